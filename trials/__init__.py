@@ -1,0 +1,1 @@
+"""Crawl trials, campaigns, phase search, results and rerun recordings over any `hal` robot."""
