@@ -1,0 +1,476 @@
+"""The pymunk crawler: two wheeled bodies, two servo-driven wedge sliders, a rigid or spring spine.
+
+The scene is a side view reduced to the direction of travel: every anchor lies on one horizontal line
+and every body has infinite moment, so all constraint impulses are exactly horizontal and the model is
+a chain of 1-D bodies solved by Chipmunk's constraint solver. Gravity enters through the normal forces
+(wheel load, the feet's preload), which are nominal and constant. No collision shapes, no Python
+callbacks: each step is one ``cpSpaceStep`` plus a handful of field reads and writes.
+
+Constraints (all pymunk/Chipmunk joints):
+- wheels: a velocity-only pin to the ground (``max_bias`` 0) capped at c_rr·(m·g − preload) —
+  Coulomb-like rolling resistance, the documented equivalent of passive wheels;
+- wedge: a velocity-only pin to the ground capped at μ_low·N (isotropic friction) plus a one-sided
+  rope (a slide joint that can only pull) capped at |μ_back − μ_fwd|·N, which resists motion only
+  in the high-friction direction;
+- servo: a pin between chassis and slider whose length is the setpoint, ``max_force`` = stall force,
+  ``max_bias`` = no-load speed, in parallel with a damper c = F_stall / v0 (the motor's back-EMF), which
+  together realise the constant-voltage torque–speed line F ∈ [−F_s − c·v, F_s − c·v];
+- spine: a pin (rigid) or a damped spring with end stops (spring).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import pymunk
+from numpy.typing import NDArray
+from pymunk import batch as pm_batch
+
+from sim.params import SimParams
+
+__all__ = ["CrawlerSim", "SimBlock", "SimState", "Spine"]
+
+FloatArray = NDArray[np.float64]
+Spine = Literal["rigid", "spring"]
+
+_FAR_M = 1000.0  # ground anchors of the friction joints: far ahead, so their lines stay horizontal
+_SERVO_ARM_M = 0.1  # servo anchor this far behind the slide centre (pin lengths stay positive)
+_N_BODIES = 4  # rear chassis, front chassis, rear slider, front slider
+_REC = 4  # floats recorded per body per step: x, y, vx, vy
+
+
+@dataclass(frozen=True, slots=True)
+class SimState:
+    """One instant of the crawler (same fields as ``hal.PlantState``; 0 = rear, 1 = front)."""
+
+    time_s: float
+    position_m: FloatArray
+    current_a: FloatArray
+    distance_m: float
+    spring_deflection_m: float
+    foot_slip_m: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class SimBlock:
+    """N recorded steps, one row per step (same fields as ``hal.PlantBlock``)."""
+
+    time_s: FloatArray
+    setpoint_m: FloatArray
+    position_m: FloatArray
+    current_a: FloatArray
+    force_n: FloatArray
+    body_x_m: FloatArray
+    distance_m: FloatArray
+    spring_deflection_m: FloatArray
+    foot_slip_m: FloatArray
+
+
+class _Fast:
+    """Direct field access to Chipmunk pin joints (dist, signed jnAcc) and the raw step function.
+
+    The layout is found by probing live joints and checked against pymunk's own getters; if the
+    probe fails (another Chipmunk build) every access falls back to the public pymunk API.
+    """
+
+    def __init__(self) -> None:
+        self.ok = False
+        self.dist_ix = -1
+        self.jn_ix = -1
+        self.max_force_ix = -1
+        self.vel_ix = -1
+        try:
+            from pymunk._chipmunk_cffi import ffi, lib
+
+            self.ffi: Any = ffi
+            self.lib: Any = lib
+            self._probe()
+        except Exception:
+            self.ok = False
+
+    def _probe(self) -> None:
+        space = pymunk.Space()
+        a = pymunk.Body(1.0, math.inf)
+        b = pymunk.Body(0.25, math.inf)
+        b.position = (0.123456789, 0.0)
+        b.velocity = (0.7, 0.0)
+        pin = pymunk.PinJoint(a, b)
+        pin.max_force = 3.0
+        space.add(a, b, pin)
+        space.step(0.001)
+        p = self.ffi.cast("double *", pin._constraint)
+        dist = [i for i in range(4, 40) if p[i] == 0.123456789]
+        jn = [i for i in range(4, 40) if abs(p[i]) == pin.impulse and p[i] != 0.0]
+        mf = [i for i in range(4, 40) if p[i] == 3.0]
+        pb = self.ffi.cast("double *", b._body)
+        b.velocity = (0.654321, 0.0)
+        vel = [i for i in range(2, 40) if pb[i] == 0.654321]
+        if len(dist) != 1 or len(jn) != 1 or len(mf) != 1 or len(vel) != 1:
+            return
+        self.dist_ix, self.jn_ix, self.max_force_ix, self.vel_ix = dist[0], jn[0], mf[0], vel[0]
+        p[self.dist_ix] = 0.2
+        p[self.max_force_ix] = 2.5
+        # pulled back, so the sign is meaningful; writes land where pymunk reads
+        self.ok = pin.distance == 0.2 and pin.max_force == 2.5 and p[self.jn_ix] < 0.0
+
+
+_FAST = _Fast()
+
+
+class CrawlerSim:
+    """The crawler plant: ``reset(seed)``, ``set_setpoints``, ``step``/``step_block``, ``state``.
+
+    Structurally a ``hal.Plant``. Deterministic: the same parameters, spine and seed give bit-identical
+    trajectories; ``seed=None`` runs the nominal parameters, an integer seed draws one repetition's
+    scatter (see `effective_params`).
+    """
+
+    n_servos = 2
+
+    def __init__(
+        self,
+        params: SimParams | None = None,
+        *,
+        spine: Spine = "rigid",
+        stiffness_n_per_mm: float | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if spine not in ("rigid", "spring"):
+            raise ValueError(f"spine must be 'rigid' or 'spring', got {spine!r}")
+        if spine == "spring":
+            if stiffness_n_per_mm is None or not (0.0 < stiffness_n_per_mm <= 1e5):
+                raise ValueError(f"a spring spine needs 0 < stiffness_n_per_mm ≤ 1e5, got {stiffness_n_per_mm}")
+        self.params = params if params is not None else SimParams()
+        self.spine: Spine = spine
+        self.stiffness_n_per_mm = stiffness_n_per_mm if spine == "spring" else None
+        self.fast = _FAST.ok
+        self.reset(seed)
+
+    # ----------------------------------------------------------------- Plant shape
+    @property
+    def dt_s(self) -> float:
+        return self.params.dt_s
+
+    def reset(self, seed: int | None = None) -> None:
+        """Rebuild the scene with the robot at rest, sliders centred; `seed` draws the repetition's scatter."""
+        self.seed = seed
+        self.effective_params = _scatter(self.params, seed)
+        self._build(self.effective_params)
+        self._steps = 0
+        self._setpoint = np.zeros(2)
+        self._last_position = np.zeros(2)
+        self._last_current = np.zeros(2)
+        self._last_foot_x = np.array([self._x0[2], self._x0[3]])
+        self._slip = np.zeros(2)
+        self._last_body_x = np.zeros(2)
+        self._last_jn = (0.0, 0.0)
+
+    def set_setpoints(self, position_m: FloatArray) -> None:
+        """Command both sliders (m along the slide from its centre, positive forward; held until changed)."""
+        sp = np.asarray(position_m, dtype=np.float64).reshape(2)
+        self._setpoint = sp.copy()
+
+    def step(self, n: int = 1) -> None:
+        """Advance `n` steps holding the current setpoints (still tracking slip and state)."""
+        if n > 0:
+            self.step_block(np.broadcast_to(self._setpoint, (n, 2)))
+
+    def state(self) -> SimState:
+        """The crawler now."""
+        return SimState(
+            time_s=self._steps * self.params.dt_s,
+            position_m=self._last_position.copy(),
+            current_a=self._last_current.copy(),
+            distance_m=float(self._last_body_x[0]),
+            spring_deflection_m=self._deflection(self._last_body_x),
+            foot_slip_m=self._slip.copy(),
+        )
+
+    def step_block(self, setpoint_m: FloatArray) -> SimBlock:
+        """Advance one step per row of `setpoint_m` (N, 2), recording every step into numpy arrays."""
+        sp = np.asarray(setpoint_m, dtype=np.float64)
+        if sp.ndim != 2 or sp.shape[1] != 2:
+            raise ValueError(f"setpoint_m must have shape (N, 2), got {sp.shape}")
+        n = sp.shape[0]
+        raw, jn = self._run(sp, n)
+        return self._record(sp, raw, jn, n)
+
+    # ----------------------------------------------------------------- internals
+    def _build(self, p: SimParams) -> None:
+        space = pymunk.Space()
+        space.iterations = p.solver_iterations
+        ground = space.static_body
+        spacing = p.body_spacing_m
+        chassis_mass = (p.rear_mass_kg - p.slider_mass_kg, p.front_mass_kg - p.slider_mass_kg)
+        if min(chassis_mass) <= 0.0:
+            raise ValueError("slider_mass_kg must be below each half's mass")
+        xs = (0.0, spacing)
+        chassis = []
+        sliders = []
+        for i in range(2):
+            c = pymunk.Body(chassis_mass[i], math.inf)
+            c.position = (xs[i], 0.0)
+            s = pymunk.Body(p.slider_mass_kg, math.inf)
+            s.position = (xs[i], 0.0)
+            chassis.append(c)
+            sliders.append(s)
+        space.add(*chassis, *sliders)
+        joints: list[pymunk.Constraint] = []
+        servos: list[pymunk.PinJoint] = []
+        f_stall = p.servo_stall_force_n
+        c_emf = f_stall / p.servo_no_load_speed_m_per_s
+        # error_bias is the fraction of error left after one second: exp(-1/τ) gives a first-order loop.
+        servo_error_bias = math.exp(-1.0 / p.servo_time_constant_s)
+        mu_lo = min(p.mu_forward, p.mu_backward)
+        mu_extra = abs(p.mu_backward - p.mu_forward)
+        # the rope's anchor sits on the side it pulls toward: ahead resists backward motion
+        rope_side = _FAR_M if p.mu_backward > p.mu_forward else -_FAR_M
+        masses = (p.rear_mass_kg, p.front_mass_kg)
+        for i in range(2):
+            c, s = chassis[i], sliders[i]
+            wheel_load_n = max(masses[i] * p.gravity_m_per_s2 - p.foot_preload_n, 0.0)
+            roll = pymunk.PinJoint(ground, c, (xs[i] + _FAR_M, 0.0), (0.0, 0.0))
+            roll.max_bias = 0.0
+            roll.max_force = p.rolling_resistance * wheel_load_n
+            fric = pymunk.PinJoint(ground, s, (xs[i] + _FAR_M, 0.0), (0.0, 0.0))
+            fric.max_bias = 0.0
+            fric.max_force = mu_lo * p.foot_preload_n
+            joints += [roll, fric]
+            if mu_extra > 0.0:
+                rope = pymunk.SlideJoint(ground, s, (xs[i] + rope_side, 0.0), (0.0, 0.0), 0.0, 0.0)
+                rope.max_bias = 0.0
+                rope.max_force = mu_extra * p.foot_preload_n
+                joints.append(rope)
+            servo = pymunk.PinJoint(c, s, (-_SERVO_ARM_M, 0.0), (0.0, 0.0))
+            servo.max_force = f_stall
+            servo.max_bias = p.servo_no_load_speed_m_per_s
+            servo.error_bias = servo_error_bias
+            joints.append(servo)
+            servos.append(servo)
+        if self.spine == "rigid":
+            joints.append(pymunk.PinJoint(chassis[0], chassis[1]))
+        else:
+            k_n_per_m = float(self.stiffness_n_per_mm or 0.0) * 1000.0
+            joints.append(
+                pymunk.DampedSpring(chassis[0], chassis[1], (0, 0), (0, 0), spacing, k_n_per_m,
+                                    p.spine_damping_n_s_per_m)
+            )
+            joints.append(
+                pymunk.SlideJoint(chassis[0], chassis[1], (0, 0), (0, 0),
+                                  spacing - p.spine_travel_m, spacing + p.spine_travel_m)
+            )
+        space.add(*joints)
+        self._space = space
+        self._chassis = chassis
+        self._sliders = sliders
+        self._servos = servos
+        self._c_emf = c_emf
+        self._k_force_n_per_a = f_stall / p.servo_stall_current_a
+        self._x0 = np.array([xs[0], xs[1], xs[0], xs[1]])
+        # the order cpSpaceEachBody reports bodies in, mapped to (rear, front, rear slider, front slider)
+        probe = pm_batch.Buffer()
+        pm_batch.get_space_bodies(space, pm_batch.BodyFields.BODY_ID, probe)
+        ids = list(memoryview(probe.int_buf()).cast("P"))
+        wanted = [b.id for b in (*chassis, *sliders)]
+        self._body_cols = np.array([ids.index(w) for w in wanted])
+        self._n_rec = len(ids)  # the ground's static body is reported too
+        self._batch_buf = pm_batch.Buffer()
+        fields = pm_batch.BodyFields.POSITION | pm_batch.BodyFields.VELOCITY
+        self._batch_fields = fields
+        if _FAST.ok:
+            ffi = _FAST.ffi
+            self._batch_data = ffi.new("pmBatchedData *")
+            self._batch_data.fields = fields.value
+            self._batch_data.floatArray = self._batch_buf._float_arr
+            self._batch_data.intArray = self._batch_buf._int_arr
+
+    def _run(self, sp: FloatArray, n: int) -> tuple[FloatArray, FloatArray]:
+        """Step `n` times; returns the raw body records (n, bodies, x y vx vy) and servo impulses (n, 2)."""
+        p = self.effective_params
+        dt = p.dt_s
+        lim = p.slide_travel_m
+        dist = (np.clip(sp, -lim, lim) + _SERVO_ARM_M).tolist()
+        # one spare record: Chipmunk's array push must never need to grow (realloc) numpy memory
+        raw = np.empty((n + 1, self._n_rec * _REC))
+        jr = np.empty(n)
+        jf = np.empty(n)
+        if _FAST.ok and n > 0:
+            ffi, lib = _FAST.ffi, _FAST.lib
+            farr = self._batch_buf._float_arr
+            saved = farr.arr, farr.max, farr.num
+            target = ffi.cast("cpFloat *", ffi.from_buffer(raw))
+            farr.arr = target
+            farr.max = raw.size
+            farr.num = 0
+            space_ptr = self._space._space
+            step = lib.cpSpaceStep
+            each = lib.cpSpaceEachBody
+            fn = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
+            data = self._batch_data
+            pr = ffi.cast("double *", self._servos[0]._constraint)
+            pf = ffi.cast("double *", self._servos[1]._constraint)
+            cr = ffi.cast("double *", self._chassis[0]._body)
+            cf = ffi.cast("double *", self._chassis[1]._body)
+            sr = ffi.cast("double *", self._sliders[0]._body)
+            sf = ffi.cast("double *", self._sliders[1]._body)
+            di, ji, mi, vi = _FAST.dist_ix, _FAST.jn_ix, _FAST.max_force_ix, _FAST.vel_ix
+            f_stall = p.servo_stall_force_n
+            c_emf = self._c_emf  # back-EMF slope of the line F_s − c·v (N per m/s)
+            jr_mv = memoryview(jr)
+            jf_mv = memoryview(jf)
+            j_r, j_f = self._last_jn
+            try:
+                for i in range(n):
+                    pr[di], pf[di] = dist[i]
+                    # the drive can give F_s − c·v along its push and F_s + c·v against it (braking)
+                    cap = f_stall - c_emf * (sr[vi] - cr[vi]) * (1.0 if j_r >= 0.0 else -1.0)
+                    pr[mi] = cap if cap > 0.0 else 0.0
+                    cap = f_stall - c_emf * (sf[vi] - cf[vi]) * (1.0 if j_f >= 0.0 else -1.0)
+                    pf[mi] = cap if cap > 0.0 else 0.0
+                    step(space_ptr, dt)
+                    each(space_ptr, fn, data)
+                    j_r = jr_mv[i] = pr[ji]
+                    j_f = jf_mv[i] = pf[ji]
+            finally:
+                grown = farr.arr != target or farr.num != n * self._n_rec * _REC
+                farr.arr, farr.max, farr.num = saved
+            if grown:  # pragma: no cover - the spare record makes this impossible
+                raise RuntimeError("pymunk batch buffer was reallocated during a block")
+        else:
+            sr, sf = self._servos
+            bodies = (*self._chassis, *self._sliders)
+            j_last = list(self._last_jn)
+            for i in range(n):
+                sr.distance, sf.distance = dist[i]
+                for j, s in enumerate((sr, sf)):
+                    v = bodies[2 + j].velocity.x - bodies[j].velocity.x
+                    s.max_force = max(p.servo_stall_force_n - self._c_emf * v * (1.0 if j_last[j] >= 0 else -1.0), 0.0)
+                self._space.step(dt)
+                for k, b in enumerate(bodies):
+                    base = int(self._body_cols[k]) * _REC
+                    raw[i, base : base + 4] = (b.position.x, b.position.y, b.velocity.x, b.velocity.y)
+                # pymunk reports |impulse|: take the sign from the slider's side of the setpoint
+                for j, (s, arr) in enumerate(((sr, jr), (sf, jf))):
+                    ahead = (bodies[2 + j].position.x - bodies[j].position.x + _SERVO_ARM_M) > s.distance
+                    arr[i] = j_last[j] = -s.impulse if ahead else s.impulse
+        return raw[:n].reshape(n, self._n_rec, _REC), np.column_stack([jr, jf])
+        if _FAST.ok:
+            ffi, lib = _FAST.ffi, _FAST.lib
+            farr = self._batch_buf._float_arr
+            farr.arr = ffi.cast("cpFloat *", ffi.from_buffer(raw))
+            farr.max = raw.size
+            farr.num = 0
+            space_ptr = self._space._space
+            step = lib.cpSpaceStep
+            each = lib.cpSpaceEachBody
+            fn = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
+            data = self._batch_data
+            pr = ffi.cast("double *", self._servos[0]._constraint)
+            pf = ffi.cast("double *", self._servos[1]._constraint)
+            di, ji = _FAST.dist_ix, _FAST.jn_ix
+            jr_mv = memoryview(jn[:, 0].copy())
+            jf_mv = memoryview(jn[:, 1].copy())
+            try:
+                for i in range(n):
+                    pr[di], pf[di] = dist[i]
+                    step(space_ptr, dt)
+                    each(space_ptr, fn, data)
+                    jr_mv[i] = pr[ji]
+                    jf_mv[i] = pf[ji]
+            finally:
+                # never leave Chipmunk pointing at numpy memory it might free or grow
+                farr.arr = ffi.NULL
+                farr.max = 0
+                farr.num = 0
+            if farr.num != 0:  # pragma: no cover - guarded above
+                raise RuntimeError("batch buffer misuse")
+            jn[:, 0] = np.frombuffer(jr_mv, dtype=np.float64)
+            jn[:, 1] = np.frombuffer(jf_mv, dtype=np.float64)
+        else:  # pragma: no cover - only on a Chipmunk build whose layout the probe does not know
+            sr, sf = self._servos
+            bodies = (*self._chassis, *self._sliders)
+            j_last = list(self._last_jn)
+            for i in range(n):
+                sr.distance, sf.distance = dist[i]
+                for j, s in enumerate((sr, sf)):
+                    v = bodies[2 + j].velocity.x - bodies[j].velocity.x
+                    s.max_force = max(p.servo_stall_force_n - self._c_emf * v * (1.0 if j_last[j] >= 0 else -1.0), 0.0)
+                self._space.step(dt)
+                for k, b in enumerate(bodies):
+                    raw[i, self._body_cols[k] * _REC : self._body_cols[k] * _REC + 4] = (
+                        b.position.x, b.position.y, b.velocity.x, b.velocity.y)
+                jn[i, 0] = math.copysign(sr.impulse, sr.distance - (b.position.x - bodies[0].position.x))
+                jn[i, 1] = sf.impulse
+        return raw.reshape(n, _N_BODIES, _REC), jn
+
+    def _record(self, sp: FloatArray, raw: FloatArray, jn: FloatArray, n: int) -> SimBlock:
+        p = self.effective_params
+        dt = p.dt_s
+        cols = self._body_cols
+        x = raw[:, cols, 0]  # (n, 4) absolute x: rear, front, rear slider, front slider
+        v = raw[:, cols, 2]
+        body_x = x[:, 0:2] - self._x0[0:2]
+        position = x[:, 2:4] - x[:, 0:2]
+        v_rel = v[:, 2:4] - v[:, 0:2]
+        force = jn / dt  # the servo's force on its slider (positive forward)
+        current = force / self._k_force_n_per_a
+        foot_x = x[:, 2:4]
+        prev = np.vstack([self._last_foot_x[None, :], foot_x[:-1]])
+        back = np.maximum(prev - foot_x, 0.0)
+        slip = self._slip[None, :] + np.cumsum(back, axis=0)
+        if self.spine == "rigid":
+            deflection = np.zeros(n)
+        else:
+            deflection = (body_x[:, 1] - body_x[:, 0]).copy()
+        time = (self._steps + 1 + np.arange(n)) * dt
+        self._steps += n
+        if n:
+            self._last_position = position[-1].copy()
+            self._last_current = current[-1].copy()
+            self._last_foot_x = foot_x[-1].copy()
+            self._slip = slip[-1].copy()
+            self._last_body_x = body_x[-1].copy()
+            self._setpoint = sp[-1].copy()
+            self._last_jn = (float(jn[-1, 0]), float(jn[-1, 1]))
+        return SimBlock(
+            time_s=time,
+            setpoint_m=np.array(sp, dtype=np.float64),
+            position_m=position,
+            current_a=current,
+            force_n=force,
+            body_x_m=body_x,
+            distance_m=body_x[:, 0].copy(),
+            spring_deflection_m=deflection,
+            foot_slip_m=slip,
+        )
+
+    def _deflection(self, body_x: FloatArray) -> float:
+        return 0.0 if self.spine == "rigid" else float(body_x[1] - body_x[0])
+
+    # ----------------------------------------------------------------- for the bench
+    @property
+    def space(self) -> pymunk.Space:
+        """The pymunk scene (for benchmarks and inspection; do not add or remove objects)."""
+        return self._space
+
+
+def _scatter(params: SimParams, seed: int | None) -> SimParams:
+    """One repetition's parameters: nominal for ``seed=None``, else seeded Gaussian scatter (±3 σ clip).
+
+    What varies between repeats on a bench: the floor patch under each wedge and its wear (both friction
+    coefficients together, ``scatter_friction_rel``), how the foot reseats its preload spring when the
+    robot is placed (``scatter_preload_rel``), and wheel drag (``scatter_rolling_rel``).
+    """
+    if seed is None:
+        return params
+    rng = np.random.default_rng(seed)
+    z = np.clip(rng.standard_normal(4), -3.0, 3.0)
+    return params.replace(
+        mu_forward=params.mu_forward * (1.0 + params.scatter_friction_rel * float(z[0])),
+        mu_backward=params.mu_backward * (1.0 + params.scatter_friction_rel * float(z[1])),
+        foot_preload_n=params.foot_preload_n * (1.0 + params.scatter_preload_rel * float(z[2])),
+        rolling_resistance=params.rolling_resistance * (1.0 + params.scatter_rolling_rel * float(z[3])),
+    )
