@@ -1,0 +1,263 @@
+"""A C99 header for firmware: ids, sizes, scales, ranges, structs and pack/unpack functions, the CRC,
+COBS framing and the schema hash — everything generated from the same definitions as the Python
+codec, so the two cannot drift. Structs hold raw wire values: physical = raw × scale.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+
+from firmware_protocol import MAX_FRAME, PROTOCOL_VERSION, SCHEMA_HASH
+from firmware_protocol.messages import MESSAGES
+from firmware_protocol.schema import FieldSpec, Message, WireType
+
+__all__ = ["c_name", "c_type", "export_c_header"]
+
+PREFIX = "crawler"
+
+
+def c_name(msg: type[Message]) -> str:
+    """snake_case of a message class name: `StageWaveform` → `stage_waveform`."""
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", msg.__name__).lower()
+
+
+def c_type(wire: WireType) -> str:
+    for bits in (8, 16, 32):
+        if wire.bits <= bits:
+            return f"{'int' if wire.signed else 'uint'}{bits}_t"
+    raise ValueError(f"no C type for {wire.name}")
+
+
+def _define(name: str, value: str, comment: str = "") -> str:
+    line = f"#define {name} {value}"
+    return f"{line:<64} /* {comment} */" if comment else line
+
+
+def _scale_literal(spec: FieldSpec) -> str:
+    return f"{spec.scale:.10g}" if not spec.is_integer else "1"
+
+
+def _int_literal(value: int) -> str:
+    return f"({value + 1}LL - 1)" if value < -(2**31) + 1 else (f"{value}" if value >= 0 else f"({value})")
+
+
+def _message_block(msg: type[Message]) -> list[str]:
+    n = c_name(msg)
+    up = n.upper()
+    doc = (msg.__doc__ or "").strip().splitlines()[0]
+    out = [
+        f"/* ---- {msg.__name__} (0x{msg.ID:02X}, {msg.DIRECTION.value}{', acked' if msg.ACKED else ''}): "
+        f"{doc} */",
+        _define(f"CRAWLER_ID_{up}", f"0x{msg.ID:02X}u"),
+        _define(f"CRAWLER_SIZE_{up}", f"{msg.SIZE}u"),
+    ]
+    for s in msg.FIELDS:
+        f = f"CRAWLER_{up}_{s.name.upper()}"
+        unit = f" {s.unit}" if s.unit else ""
+        out.append(_define(f"{f}_SCALE", _scale_literal(s), f"{s.wire.name} at bit {s.shift}; raw × scale ={unit}"))
+        out.append(_define(f"{f}_RAW_MIN", _int_literal(s.raw_range[0])))
+        out.append(_define(f"{f}_RAW_MAX", _int_literal(s.raw_range[1])))
+    out.append("typedef struct {")
+    if not msg.FIELDS:
+        out.append("    uint8_t unused_; /* no fields: C99 has no empty structs */")
+    for s in msg.FIELDS:
+        out.append(f"    {c_type(s.wire)} {s.name}; /* {s.doc} */")
+    out.append(f"}} {PREFIX}_{n}_t;")
+    out.append("")
+    # pack
+    out.append(f"static inline void {PREFIX}_{n}_pack(const {PREFIX}_{n}_t *m, uint8_t *out)")
+    out.append("{")
+    out.append("    uint64_t v = 0;")
+    for s in msg.FIELDS:
+        mask = (1 << s.wire.bits) - 1
+        out.append(f"    v |= ((uint64_t)(int64_t)m->{s.name} & 0x{mask:X}u) << {s.shift};")
+    if not msg.FIELDS:
+        out.append("    (void)m;")
+    out.append(f"    crawler_put_le(v, out, {msg.SIZE}u);")
+    out.append("}")
+    out.append("")
+    # unpack
+    out.append(f"/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if the payload is not a valid {msg.__name__}. */")
+    out.append(f"static inline int {PREFIX}_{n}_unpack({PREFIX}_{n}_t *m, const uint8_t *in, size_t len)")
+    out.append("{")
+    out.append(f"    uint64_t v;")
+    out.append(f"    if (len != {msg.SIZE}u) return CRAWLER_ERR_LENGTH;")
+    out.append(f"    v = crawler_get_le(in, {msg.SIZE}u);")
+    if not msg.FIELDS:
+        out.append("    (void)v;")
+        out.append("    m->unused_ = 0;")
+    for s in msg.FIELDS:
+        mask = (1 << s.wire.bits) - 1
+        raw = f"(int64_t)((v >> {s.shift}) & 0x{mask:X}u)"
+        if s.wire.signed:
+            raw = f"crawler_sign_extend({raw}, {s.wire.bits})"
+        f = f"CRAWLER_{up}_{s.name.upper()}"
+        out.append("    {")
+        out.append(f"        int64_t r = {raw};")
+        out.append(f"        if (r < {f}_RAW_MIN || r > {f}_RAW_MAX) return CRAWLER_ERR_VALUE;")
+        if s.enum is not None and issubclass(s.enum, enum.IntFlag):
+            allowed = sum(int(x) for x in s.enum)
+            out.append(f"        if (r & ~0x{allowed:X}LL) return CRAWLER_ERR_VALUE;")
+        elif s.enum is not None:
+            cond = " && ".join(f"r != {int(x)}" for x in s.enum)
+            out.append(f"        if ({cond}) return CRAWLER_ERR_VALUE;")
+        out.append(f"        m->{s.name} = ({c_type(s.wire)})r;")
+        out.append("    }")
+    out.append("    return 0;")
+    out.append("}")
+    out.append("")
+    return out
+
+
+def _enum_block(kind: type[enum.IntEnum] | type[enum.IntFlag]) -> list[str]:
+    up = re.sub(r"(?<!^)(?=[A-Z])", "_", kind.__name__).upper()
+    out = [f"/* {kind.__name__}: {(kind.__doc__ or kind.__name__).strip().splitlines()[0]} */"]
+    out += [_define(f"CRAWLER_{up}_{m.name}", f"0x{int(m):X}u") for m in kind]
+    return [*out, ""]
+
+
+_PRELUDE = r"""
+#define CRAWLER_ERR_LENGTH (-1)
+#define CRAWLER_ERR_VALUE  (-2)
+#define CRAWLER_ERR_CRC    (-3)
+#define CRAWLER_ERR_COBS   (-4)
+#define CRAWLER_ERR_ID     (-5)
+
+/* CAN: arbitration id = message id << 4 | node id (node 0 = broadcast from the host). */
+#define CRAWLER_CAN_ID(msg_id, node) ((uint16_t)((((unsigned)(msg_id)) << 4) | ((unsigned)(node) & 0xFu)))
+#define CRAWLER_CAN_MSG_ID(can_id) ((uint8_t)(((unsigned)(can_id) >> 4) & 0x7Fu))
+#define CRAWLER_CAN_NODE(can_id) ((uint8_t)((unsigned)(can_id) & 0xFu))
+
+static inline void crawler_put_le(uint64_t v, uint8_t *out, size_t n)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) out[i] = (uint8_t)(v >> (8u * i));
+}
+
+static inline uint64_t crawler_get_le(const uint8_t *in, size_t n)
+{
+    uint64_t v = 0;
+    size_t i;
+    for (i = 0; i < n; ++i) v |= (uint64_t)in[i] << (8u * i);
+    return v;
+}
+
+static inline int64_t crawler_sign_extend(int64_t raw, unsigned bits)
+{
+    int64_t sign = (int64_t)1 << (bits - 1u);
+    return (raw & sign) ? raw - (sign << 1) : raw;
+}
+
+/* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor. */
+static inline uint16_t crawler_crc16(const uint8_t *data, size_t len)
+{
+    uint16_t crc = 0xFFFFu;
+    size_t i;
+    unsigned b;
+    for (i = 0; i < len; ++i) {
+        crc ^= (uint16_t)((uint16_t)data[i] << 8);
+        for (b = 0; b < 8u; ++b)
+            crc = (uint16_t)((crc & 0x8000u) ? (((unsigned)crc << 1) ^ 0x1021u) : ((unsigned)crc << 1));
+    }
+    return crc;
+}
+
+/* COBS-encode len bytes (len <= 253) into out; returns the encoded length (len + 1). */
+static inline size_t crawler_cobs_encode(const uint8_t *in, size_t len, uint8_t *out)
+{
+    size_t code_at = 0, o = 1, i;
+    uint8_t code = 1;
+    for (i = 0; i < len; ++i) {
+        if (in[i] == 0) {
+            out[code_at] = code;
+            code_at = o++;
+            code = 1;
+        } else {
+            out[o++] = in[i];
+            ++code;
+        }
+    }
+    out[code_at] = code;
+    return o;
+}
+
+/* COBS-decode len bytes (no delimiter) into out; returns the decoded length or CRAWLER_ERR_COBS. */
+static inline int crawler_cobs_decode(const uint8_t *in, size_t len, uint8_t *out)
+{
+    size_t i = 0, o = 0, k;
+    while (i < len) {
+        uint8_t code = in[i++];
+        if (code == 0 || i + code - 1u > len) return CRAWLER_ERR_COBS;
+        for (k = 1; k < code; ++k) {
+            if (in[i] == 0) return CRAWLER_ERR_COBS;
+            out[o++] = in[i++];
+        }
+        if (code < 0xFFu && i < len) out[o++] = 0;
+    }
+    return (int)o;
+}
+
+/* A whole serial frame: COBS(id, payload, crc16 little-endian) then 0x00. Returns its length. */
+static inline size_t crawler_serial_frame(uint8_t msg_id, const uint8_t *payload, size_t len, uint8_t *out)
+{
+    uint8_t body[CRAWLER_MAX_PAYLOAD + 3u];
+    uint16_t crc;
+    size_t n;
+    body[0] = msg_id;
+    memcpy(body + 1, payload, len);
+    crc = crawler_crc16(body, len + 1u);
+    body[len + 1u] = (uint8_t)(crc & 0xFFu);
+    body[len + 2u] = (uint8_t)(crc >> 8);
+    n = crawler_cobs_encode(body, len + 3u, out);
+    out[n] = 0;
+    return n + 1u;
+}
+
+/* Undo crawler_serial_frame (delimiter removed): the message id, and the payload into payload.
+   Returns the payload length, or a CRAWLER_ERR_* code. */
+static inline int crawler_serial_unframe(const uint8_t *frame, size_t len, uint8_t *msg_id, uint8_t *payload)
+{
+    uint8_t body[CRAWLER_MAX_FRAME];
+    int n;
+    if (len > CRAWLER_MAX_FRAME) return CRAWLER_ERR_LENGTH;
+    n = crawler_cobs_decode(frame, len, body);
+    if (n < 0) return n;
+    if (n < 3) return CRAWLER_ERR_LENGTH;
+    if (crawler_crc16(body, (size_t)n - 2u) != (uint16_t)(body[n - 2] | (body[n - 1] << 8))) return CRAWLER_ERR_CRC;
+    *msg_id = body[0];
+    memcpy(payload, body + 1, (size_t)n - 3u);
+    return n - 3;
+}
+"""
+
+
+def export_c_header() -> str:
+    """The header's text."""
+    kinds: dict[str, type[enum.IntEnum] | type[enum.IntFlag]] = {}
+    for msg in MESSAGES:
+        for s in msg.FIELDS:
+            if s.enum is not None:
+                kinds[s.enum.__name__] = s.enum
+    lines = [
+        "/* crawler firmware protocol — generated by `crawler export c-header`; do not edit.",
+        " * The specification is docs/protocol.md; test vectors are firmware_protocol/vectors.json. */",
+        "#ifndef CRAWLER_PROTOCOL_H",
+        "#define CRAWLER_PROTOCOL_H",
+        "",
+        "#include <stddef.h>",
+        "#include <stdint.h>",
+        "#include <string.h>",
+        "",
+        _define("CRAWLER_PROTOCOL_VERSION", f"{PROTOCOL_VERSION}u"),
+        _define("CRAWLER_SCHEMA_HASH", f"0x{SCHEMA_HASH:04X}u", "carried in DeviceInfo and Status"),
+        _define("CRAWLER_MAX_PAYLOAD", "8u"),
+        _define("CRAWLER_MAX_FRAME", f"{MAX_FRAME}u", "a COBS frame without its 0x00 delimiter"),
+        _PRELUDE,
+    ]
+    for kind in kinds.values():
+        lines += _enum_block(kind)
+    for msg in MESSAGES:
+        lines += _message_block(msg)
+    lines += ["#endif /* CRAWLER_PROTOCOL_H */", ""]
+    return "\n".join(lines)

@@ -1,0 +1,469 @@
+"""Every message of the host ⇄ device protocol, with its id, direction, fields and enumerations.
+
+Ids are 7 bits; on CAN a lower id wins arbitration, so ids are grouped by urgency:
+0x00–0x07 safety, 0x08–0x0F link upkeep, 0x10–0x1F real-time streams, 0x20–0x3F configuration.
+Commands marked acked carry a `seq` that the device echoes in its Ack or Nack.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from firmware_protocol.schema import (
+    I16,
+    I24,
+    I32,
+    U2,
+    U4,
+    U6,
+    U8,
+    U12,
+    U16,
+    U32,
+    Direction,
+    Message,
+    message,
+    wire,
+)
+
+__all__ = [
+    "DECODERS",
+    "MEANINGS",
+    "MESSAGES",
+    "Ack",
+    "Capability",
+    "ClearFault",
+    "ConfigureLimits",
+    "ConfigureTelemetry",
+    "ConfigureWatchdog",
+    "DeviceInfo",
+    "DeviceState",
+    "EStop",
+    "Fault",
+    "FaultCode",
+    "FaultFlags",
+    "GetInfo",
+    "Heartbeat",
+    "Nack",
+    "NackCode",
+    "Odometry",
+    "OdometryEvent",
+    "ResetPlant",
+    "SampleClock",
+    "ServoFlags",
+    "Setpoint",
+    "StageShape",
+    "StageWaveform",
+    "Start",
+    "Status",
+    "Stop",
+    "Telemetry",
+    "TimeSyncRequest",
+    "TimeSyncResponse",
+]
+
+H2D = Direction.HOST_TO_DEVICE
+D2H = Direction.DEVICE_TO_HOST
+ALL_SERVOS = 0xFF
+SEQ_DOC = "command sequence number (host's choice, usually incrementing), echoed in the Ack or Nack"
+SERVO_DOC = "servo index (0 = rear, 1 = front)"
+MASK_DOC = "bit i selects servo i; 0xFF = every servo"
+
+
+class DeviceState(enum.IntEnum):
+    """The device's state machine (see the protocol spec for the transitions)."""
+
+    BOOT = 0
+    IDLE = 1
+    RUNNING = 2
+    STOPPING = 3
+    DIRECT = 4
+    FAULT = 5
+    ESTOP = 6
+
+
+class FaultFlags(enum.IntFlag):
+    """Latched fault bits, reported in Status (cleared by ClearFault)."""
+
+    WATCHDOG = 1 << 0
+    OVERCURRENT = 1 << 1
+    TRAVEL_LIMIT = 1 << 2
+    UNDERVOLTAGE = 1 << 3
+    OVERVOLTAGE = 1 << 4
+    STALL = 1 << 5
+    COMM = 1 << 6
+    ESTOP = 1 << 7
+    INTERNAL = 1 << 8
+    RESET = 1 << 9
+
+
+class FaultCode(enum.IntEnum):
+    """What a Fault message reports; `value` is in the unit given here."""
+
+    WATCHDOG = 1
+    OVERCURRENT = 2
+    TRAVEL_LIMIT = 3
+    UNDERVOLTAGE = 4
+    OVERVOLTAGE = 5
+    STALL = 6
+    COMM = 7
+    ESTOP = 8
+    INTERNAL = 9
+    RESET = 10
+
+
+class ServoFlags(enum.IntFlag):
+    """Per-servo status bits in each Telemetry sample."""
+
+    ENABLED = 1 << 0
+    OSCILLATING = 1 << 1
+    DIRECT = 1 << 2
+    LIMITED = 1 << 3
+    OVERCURRENT = 1 << 4
+    FAULT = 1 << 5
+
+
+class Capability(enum.IntFlag):
+    """What a device can do, reported in DeviceInfo."""
+
+    OSCILLATOR = 1 << 0
+    DIRECT_SETPOINT = 1 << 1
+    CURRENT_SENSE = 1 << 2
+    ODOMETRY = 1 << 3
+    FINISH_LINE = 1 << 4
+    VIRTUAL = 1 << 5
+    PLANT_RESET = 1 << 6
+    CAN_FD = 1 << 7
+
+
+class NackCode(enum.IntEnum):
+    """Why a command was refused; `detail` is given per code."""
+
+    UNKNOWN_COMMAND = 1
+    BAD_VALUE = 2
+    BAD_STATE = 3
+    LIMIT = 4
+    BAD_SERVO = 5
+    UNSUPPORTED = 6
+    FAULT_LATCHED = 7
+    TIME_PAST = 8
+
+
+class OdometryEvent(enum.IntEnum):
+    """Why an Odometry message was sent."""
+
+    PERIODIC = 0
+    START_LINE = 1
+    FINISH_LINE = 2
+
+
+MEANINGS: dict[enum.Enum, str] = {
+    DeviceState.BOOT: "starting up; accepts only GetInfo",
+    DeviceState.IDLE: "servos hold position; waveforms may be staged",
+    DeviceState.RUNNING: "oscillators running",
+    DeviceState.STOPPING: "soft stop in progress: amplitudes decaying towards zero",
+    DeviceState.DIRECT: "following streamed Setpoint messages",
+    DeviceState.FAULT: "a latched fault stopped the servos; ClearFault to leave",
+    DeviceState.ESTOP: "e-stopped: motors unpowered; ClearFault to leave",
+    FaultFlags.WATCHDOG: "no Heartbeat within the watchdog timeout",
+    FaultFlags.TRAVEL_LIMIT: "a slider reached the end of its configured travel",
+    FaultFlags.STALL: "a servo could not follow its command",
+    FaultFlags.COMM: "received frames with bad CRC or framing",
+    FaultFlags.ESTOP: "an EStop was received",
+    FaultFlags.RESET: "the device restarted (set at boot until cleared)",
+    FaultCode.WATCHDOG: "value: ms since the last Heartbeat",
+    FaultCode.OVERCURRENT: "value: current in mA",
+    FaultCode.TRAVEL_LIMIT: "value: position in 0.01 mm",
+    FaultCode.UNDERVOLTAGE: "value: bus voltage in mV",
+    FaultCode.OVERVOLTAGE: "value: bus voltage in mV",
+    FaultCode.STALL: "value: following error in 0.01 mm",
+    FaultCode.COMM: "value: count of bad frames received",
+    FaultCode.ESTOP: "value: 0",
+    FaultCode.INTERNAL: "value: a firmware-defined code",
+    FaultCode.RESET: "value: firmware-defined reset cause",
+    ServoFlags.ENABLED: "motor powered",
+    ServoFlags.OSCILLATING: "the on-board oscillator drives this servo",
+    ServoFlags.DIRECT: "streamed setpoints drive this servo",
+    ServoFlags.LIMITED: "the command was clipped to the configured travel or speed",
+    ServoFlags.OVERCURRENT: "current above the configured limit this sample",
+    ServoFlags.FAULT: "a latched fault concerns this servo",
+    Capability.OSCILLATOR: "runs the reference oscillator on board (StageWaveform/StageShape/Start)",
+    Capability.DIRECT_SETPOINT: "follows streamed Setpoint messages",
+    Capability.CURRENT_SENSE: "Telemetry.current_a is measured (otherwise 0)",
+    Capability.ODOMETRY: "sends Odometry with distance travelled",
+    Capability.FINISH_LINE: "sends an Odometry FINISH event at a finish-line sensor",
+    Capability.VIRTUAL: "a simulated device, not a robot",
+    Capability.PLANT_RESET: "accepts ResetPlant (places the robot at the start by itself)",
+    Capability.CAN_FD: "accepts CAN FD frames",
+    NackCode.UNKNOWN_COMMAND: "detail: 0",
+    NackCode.BAD_VALUE: "detail: index of the offending field (0 = first)",
+    NackCode.BAD_STATE: "detail: the DeviceState the device is in",
+    NackCode.LIMIT: "detail: servo index whose configured limit the command exceeds",
+    NackCode.BAD_SERVO: "detail: the servo index that does not exist",
+    NackCode.UNSUPPORTED: "detail: the Capability bit number the device lacks",
+    NackCode.FAULT_LATCHED: "detail: 0; clear the fault first",
+    NackCode.TIME_PAST: "detail: 0; a Start time already in the past",
+    OdometryEvent.PERIODIC: "a regular distance update",
+    OdometryEvent.START_LINE: "the robot crossed the start-line sensor",
+    OdometryEvent.FINISH_LINE: "the robot crossed the finish-line sensor",
+}
+"""What each enumeration value means (for FaultCode: the unit of Fault.value; for NackCode: Nack.detail)."""
+
+
+# --- safety: 0x00–0x07 -----------------------------------------------------------------------
+
+
+@message(0x00, H2D)
+class EStop(Message):
+    """Immediate stop: motors unpowered at once, state ESTOP (latched until ClearFault). Never refused."""
+
+
+@message(0x01, D2H)
+class Fault(Message):
+    """A fault happened (sent once per occurrence; Status keeps the latched bit)."""
+
+    code: FaultCode = wire(U8, enum=FaultCode, doc="what happened")
+    servo: int = wire(U8, doc="servo concerned, or 0xFF for the whole device")
+    value: int = wire(I32, doc="a measurement, in the unit FaultCode gives")
+
+
+@message(0x02, H2D)
+class Stop(Message):
+    """Soft stop: the oscillators' amplitudes decay to zero at rate α, then the servos hold. Unacked."""
+
+    servo_mask: int = wire(U8, doc=MASK_DOC)
+
+
+@message(0x03, H2D, acked=True)
+class ClearFault(Message):
+    """Clear latched faults (and e-stop) and return to IDLE; refused while the cause persists."""
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+
+
+# --- link upkeep: 0x08–0x0F ------------------------------------------------------------------
+
+
+@message(0x08, H2D)
+class Heartbeat(Message):
+    """The host is alive: feeds the device watchdog."""
+
+    seq: int = wire(U8, doc="increments with every Heartbeat; echoed in Status")
+
+
+@message(0x09, D2H)
+class Status(Message):
+    """The device's heartbeat, sent at the configured status rate (default 10 Hz)."""
+
+    state: DeviceState = wire(U4, enum=DeviceState, doc="device state")
+    faults: FaultFlags = wire(U12, enum=FaultFlags, doc="latched fault bits")
+    bus_voltage_v: float = wire(U16, scale=0.001, unit="V", doc="supply voltage at the motor drivers")
+    schema_hash: int = wire(U16, doc="the device's SCHEMA_HASH; a host refuses a mismatch")
+    heartbeat_seq: int = wire(U8, doc="seq of the last Heartbeat received")
+    seq: int = wire(U8, doc="increments with every Status, for loss counting")
+
+
+@message(0x0A, D2H)
+class Ack(Message):
+    """An acked command was accepted."""
+
+    command_id: int = wire(U8, hi=0x7F, doc="id of the accepted message")
+    seq: int = wire(U8, doc="its seq")
+
+
+@message(0x0B, D2H)
+class Nack(Message):
+    """An acked command was refused; nothing of it took effect."""
+
+    command_id: int = wire(U8, hi=0x7F, doc="id of the refused message")
+    seq: int = wire(U8, doc="its seq")
+    error: NackCode = wire(U8, enum=NackCode, doc="why")
+    detail: int = wire(U8, doc="more on why, as NackCode gives")
+
+
+# --- real-time streams: 0x10–0x1F ------------------------------------------------------------
+
+
+@message(0x10, H2D)
+class Setpoint(Message):
+    """Direct mode: the position one servo must go to now (unacked; stream at a fixed rate)."""
+
+    servo: int = wire(U8, hi=3, doc=SERVO_DOC)
+    seq: int = wire(U8, doc="increments per servo with every Setpoint, for loss counting")
+    position_mm: float = wire(I16, scale=0.01, unit="mm", doc="slider position from the slide's centre")
+
+
+@message(0x11, D2H)
+class Telemetry(Message):
+    """One servo's sample. Sample k of every servo is taken at the same device time (see SampleClock)."""
+
+    seq: int = wire(U8, doc="sample index k mod 256 (the same for every servo's frame of one sample)")
+    servo: int = wire(U2, doc=SERVO_DOC)
+    flags: ServoFlags = wire(U6, enum=ServoFlags, doc="servo status bits")
+    position_mm: float = wire(I16, scale=0.01, unit="mm", doc="measured slider position")
+    command_mm: float = wire(I16, scale=0.01, unit="mm", doc="commanded slider position")
+    current_a: float = wire(I16, scale=0.001, unit="A", doc="motor current")
+
+
+@message(0x12, D2H)
+class SampleClock(Message):
+    """Ties sample indices to device time: sample `sample_index` was taken at `device_time_us`.
+
+    Sent when telemetry starts and at least once a second; sample k's time is
+    device_time_us + (k − sample_index) × 10⁶ / rate_hz.
+    """
+
+    sample_index: int = wire(U32, doc="full sample index k")
+    device_time_us: int = wire(U32, unit="µs", doc="device clock (wraps every 2³² µs)")
+
+
+@message(0x13, D2H)
+class Odometry(Message):
+    """Distance the robot has travelled along the track, measured on the robot or at a sensor."""
+
+    device_time_us: int = wire(U32, unit="µs", doc="device clock when measured")
+    distance_mm: float = wire(I24, scale=0.1, unit="mm", doc="distance since the last Start")
+    event: OdometryEvent = wire(U8, enum=OdometryEvent, doc="why this was sent")
+
+
+@message(0x14, H2D)
+class TimeSyncRequest(Message):
+    """Asks for the device clock; answered at once by TimeSyncResponse."""
+
+    host_time_us: int = wire(U32, unit="µs", doc="host clock when sent (echoed back)")
+
+
+@message(0x15, D2H)
+class TimeSyncResponse(Message):
+    """Both clocks: the request's host time and the device time at which the request was received."""
+
+    host_time_us: int = wire(U32, unit="µs", doc="host_time_us of the request")
+    device_time_us: int = wire(U32, unit="µs", doc="device clock on receipt of the request")
+
+
+# --- configuration: 0x20–0x3F ----------------------------------------------------------------
+
+
+@message(0x20, H2D)
+class GetInfo(Message):
+    """Asks for DeviceInfo (allowed in every state)."""
+
+
+@message(0x21, D2H)
+class DeviceInfo(Message):
+    """Who the device is; the host checks protocol_version and schema_hash before anything else."""
+
+    firmware_major: int = wire(U8, doc="firmware version, major")
+    firmware_minor: int = wire(U8, doc="firmware version, minor")
+    firmware_patch: int = wire(U8, doc="firmware version, patch")
+    protocol_version: int = wire(U8, doc="PROTOCOL_VERSION the firmware implements")
+    schema_hash: int = wire(U16, doc="SCHEMA_HASH the firmware was built against")
+    servo_count: int = wire(U8, lo=1, hi=4, doc="number of servos")
+    capabilities: Capability = wire(U8, enum=Capability, doc="what the device can do")
+
+
+@message(0x22, H2D, acked=True)
+class ConfigureLimits(Message):
+    """One servo's limits; the device clips commands to them and faults beyond them."""
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+    servo: int = wire(U8, hi=3, doc=SERVO_DOC)
+    travel_mm: float = wire(U16, scale=0.01, unit="mm", hi=300.0, doc="allowed |position| from centre")
+    current_a: float = wire(U16, scale=0.001, unit="A", hi=30.0, doc="over-current fault threshold")
+    speed_mm_s: float = wire(U16, scale=0.1, unit="mm/s", hi=5000.0, doc="maximum commanded speed")
+
+
+@message(0x23, H2D, acked=True)
+class ConfigureTelemetry(Message):
+    """Telemetry and Status rates; telemetry restarts at sample index 0 with a SampleClock."""
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+    rate_hz: int = wire(U16, hi=2000, unit="Hz", doc="Telemetry samples per second per servo (0 = off)")
+    servo_mask: int = wire(U8, doc=MASK_DOC)
+    status_rate_hz: int = wire(U8, lo=1, hi=100, unit="Hz", doc="Status messages per second")
+
+
+@message(0x24, H2D, acked=True)
+class ConfigureWatchdog(Message):
+    """Watchdog timeout: no Heartbeat for this long stops the servos and latches WATCHDOG."""
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+    timeout_ms: int = wire(U16, lo=10, hi=10000, unit="ms", doc="watchdog period")
+
+
+@message(0x25, H2D, acked=True)
+class StageWaveform(Message):
+    """Stage one servo's oscillator targets (A_i, f, phase p_i); they take effect at Start.
+
+    While running, a staged change takes effect at the next Start too, and the oscillator moves to it
+    smoothly (amplitude at rate α, phase through the coupling).
+    """
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+    servo: int = wire(U8, hi=3, doc=SERVO_DOC)
+    amplitude_mm: float = wire(U16, scale=0.01, unit="mm", hi=100.0, doc="target amplitude A_i")
+    frequency_hz: float = wire(U16, scale=0.001, unit="Hz", hi=20.0, doc="oscillator frequency f")
+    phase_deg: float = wire(U16, scale=0.01, unit="°", hi=359.99, doc="phase p_i; φ_ij = p_j − p_i")
+
+
+@message(0x26, H2D, acked=True)
+class StageShape(Message):
+    """Stage one servo's offset, duty factor, coupling and α; they take effect at Start."""
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+    servo: int = wire(U8, hi=3, doc=SERVO_DOC)
+    offset_mm: float = wire(I16, scale=0.01, unit="mm", lo=-100.0, hi=100.0, doc="target offset O_i")
+    duty: float = wire(U8, scale=0.004, lo=0.1, hi=0.9, doc="duty factor D (0.5 = pure sinusoid)")
+    coupling_per_s: float = wire(U16, scale=0.01, unit="1/s", hi=200.0, doc="coupling gain k_ij")
+    alpha_per_s: float = wire(U8, scale=0.2, unit="1/s", lo=0.2, hi=50.0, doc="amplitude/offset rate α")
+
+
+@message(0x27, H2D, acked=True)
+class Start(Message):
+    """Commit every staged parameter of the selected servos at one device time (a deferred trigger).
+
+    From IDLE the oscillators start with φ_i = p_i, a_i = 0 and o_i at the current position, so the
+    phase difference is exact from the first cycle; while RUNNING the staged targets are adopted.
+    """
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+    servo_mask: int = wire(U8, doc=MASK_DOC)
+    start_time_us: int = wire(U32, unit="µs", doc="device time to commit at; 0 = on receipt")
+
+
+@message(0x28, H2D, acked=True)
+class ResetPlant(Message):
+    """Virtual devices only (Capability.PLANT_RESET): put the simulated robot back at the start."""
+
+    seq: int = wire(U8, doc=SEQ_DOC)
+    seed: int = wire(U32, doc="seed of the repetition's scatter")
+
+
+MESSAGES: tuple[type[Message], ...] = (
+    EStop,
+    Fault,
+    Stop,
+    ClearFault,
+    Heartbeat,
+    Status,
+    Ack,
+    Nack,
+    Setpoint,
+    Telemetry,
+    SampleClock,
+    Odometry,
+    TimeSyncRequest,
+    TimeSyncResponse,
+    GetInfo,
+    DeviceInfo,
+    ConfigureLimits,
+    ConfigureTelemetry,
+    ConfigureWatchdog,
+    StageWaveform,
+    StageShape,
+    Start,
+    ResetPlant,
+)
+
+DECODERS: dict[int, type[Message]] = {msg.ID: msg for msg in MESSAGES}
+assert len(DECODERS) == len(MESSAGES), "message ids must be unique"

@@ -1,0 +1,307 @@
+"""How messages are declared, validated and laid out on the wire.
+
+A message is a frozen keyword-only dataclass whose fields are declared with `wire(...)`: a wire
+type (width in bits, signed or not), a fixed-point scale, a unit and a valid range. Fields are packed
+least-significant bit first, in declaration order, into a little-endian payload of at most 8 bytes
+(the same layout a DBC file calls Intel byte order), so every message fits one classic CAN frame.
+
+The payload codec is compiled per message into a flat table of (name, shift, mask, ...) at import.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import math
+from dataclasses import MISSING, dataclass, field, fields
+from typing import Any, ClassVar, TypeVar
+
+from firmware_protocol.errors import FieldValueError, FrameLengthError, LocalProtocolError
+
+__all__ = [
+    "I8",
+    "I16",
+    "I24",
+    "I32",
+    "U2",
+    "U4",
+    "U6",
+    "U8",
+    "U12",
+    "U16",
+    "U24",
+    "U32",
+    "Direction",
+    "FieldSpec",
+    "Message",
+    "WireType",
+    "message",
+    "wire",
+]
+
+MAX_PAYLOAD = 8
+
+
+@dataclass(frozen=True, slots=True)
+class WireType:
+    """An integer on the wire: `bits` wide, two's complement when `signed`."""
+
+    bits: int
+    signed: bool
+
+    @property
+    def name(self) -> str:
+        return f"{'i' if self.signed else 'u'}{self.bits}"
+
+    @property
+    def raw_min(self) -> int:
+        return -(1 << (self.bits - 1)) if self.signed else 0
+
+    @property
+    def raw_max(self) -> int:
+        return (1 << (self.bits - 1)) - 1 if self.signed else (1 << self.bits) - 1
+
+
+U2, U4, U6, U8, U12, U16, U24, U32 = (WireType(b, False) for b in (2, 4, 6, 8, 12, 16, 24, 32))
+I8, I16, I24, I32 = (WireType(b, True) for b in (8, 16, 24, 32))
+
+
+class Direction(enum.Enum):
+    HOST_TO_DEVICE = "host → device"
+    DEVICE_TO_HOST = "device → host"
+
+
+@dataclass(frozen=True, slots=True)
+class FieldSpec:
+    """One field: its wire type, physical value = raw × scale, valid physical range and meaning."""
+
+    name: str
+    wire: WireType
+    scale: float
+    unit: str
+    lo: float
+    hi: float
+    doc: str
+    enum: type[enum.IntEnum] | type[enum.IntFlag] | None
+    shift: int = 0  # bit offset in the payload, set when the message is laid out
+    raw_range: tuple[int, int] = (0, 0)  # the valid range in wire units, set with the layout
+
+    @property
+    def is_integer(self) -> bool:
+        return self.scale == 1
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.wire.bits) - 1
+
+    def check(self, owner: str, value: object) -> None:
+        """Raise LocalProtocolError naming the field if `value` is not a valid value of it."""
+        label = f"{owner}.{self.name}"
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise LocalProtocolError(f"{label} must be a number, not {value!r}")
+        if self.is_integer and not isinstance(value, int):
+            raise LocalProtocolError(f"{label} must be an integer, not {value!r}")
+        # Compared in wire units: a value is valid when what would be sent is within range.
+        raw_lo, raw_hi = self.raw_range
+        if not math.isfinite(value) or not raw_lo <= round(value / self.scale) <= raw_hi:
+            raise LocalProtocolError(
+                f"{label} = {value!r} is out of range {_fmt(self.lo)}..{_fmt(self.hi)}"
+                + (f" {self.unit}" if self.unit else "")
+            )
+        if self.enum is not None:
+            try:
+                _to_enum(self.enum, int(value))
+            except ValueError:
+                raise LocalProtocolError(f"{label} = {value!r} is not a {self.enum.__name__}") from None
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+
+
+def _to_enum(kind: type[enum.IntEnum] | type[enum.IntFlag], raw: int) -> Any:
+    """The member of `kind` for `raw`; ValueError for a value (or a flag bit) it does not define."""
+    if issubclass(kind, enum.IntFlag):
+        if raw & ~_flag_mask(kind):
+            raise ValueError(f"{raw:#x} sets bits {kind.__name__} does not define")
+        return kind(raw)
+    return kind(raw)
+
+
+_FLAG_MASKS: dict[type[enum.IntFlag], int] = {}
+
+
+def _flag_mask(flag: type[enum.IntFlag]) -> int:
+    mask = _FLAG_MASKS.get(flag)
+    if mask is None:
+        mask = _FLAG_MASKS[flag] = sum(int(m) for m in flag)
+    return mask
+
+
+class _EnumDecoder:
+    """raw → enum member, memoised (constructing IntFlag members is slow, lookups are not)."""
+
+    __slots__ = ("cache", "kind")
+
+    def __init__(self, kind: type[enum.IntEnum] | type[enum.IntFlag]) -> None:
+        self.kind = kind
+        self.cache: dict[int, Any] = {}
+
+    def __call__(self, raw: int) -> Any:
+        member = self.cache.get(raw)
+        if member is None:
+            member = self.cache[raw] = _to_enum(self.kind, raw)
+        return member
+
+
+def wire(
+    wire_type: WireType,
+    *,
+    scale: float = 1,
+    unit: str = "",
+    lo: float | None = None,
+    hi: float | None = None,
+    doc: str,
+    enum: type[enum.IntEnum] | type[enum.IntFlag] | None = None,
+) -> Any:
+    """Declare a message field (a required dataclass field carrying its wire description)."""
+    return field(
+        metadata={"wire": (wire_type, scale, unit, lo, hi, doc, enum)},
+    )
+
+
+class Message:
+    """Base of every protocol message. Subclasses are made with `@message(...)`."""
+
+    ID: ClassVar[int]
+    DIRECTION: ClassVar[Direction]
+    ACKED: ClassVar[bool]
+    FIELDS: ClassVar[tuple[FieldSpec, ...]]
+    SIZE: ClassVar[int]
+    __slots__ = ()
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        for spec in self.FIELDS:
+            spec.check(name, getattr(self, spec.name))
+
+    def encode(self) -> bytes:
+        """The payload bytes of this message."""
+        packed = 0
+        for name, shift, mask, scale, is_int in self._ENCODE:
+            value = getattr(self, name)
+            raw = value if is_int else round(value / scale)
+            packed |= (raw & mask) << shift
+        return packed.to_bytes(self.SIZE, "little")
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes) -> M:
+        """The message these payload bytes carry; RemoteProtocolError if they are not one."""
+        if len(payload) != cls.SIZE:
+            raise FrameLengthError(f"{cls.__name__} payload is {len(payload)} bytes, expected {cls.SIZE}")
+        packed = int.from_bytes(payload, "little")
+        # Raw values are integers of the right width by construction, so only the range and the
+        # enumeration need checking: the object is built without re-running __post_init__.
+        msg = object.__new__(cls)
+        for name, shift, mask, sign_bit, raw_lo, raw_hi, scale, convert in cls._DECODE:
+            raw = (packed >> shift) & mask
+            if raw & sign_bit:
+                raw -= mask + 1
+            if not raw_lo <= raw <= raw_hi:
+                raise FieldValueError(cls._out_of_range(name, raw))
+            if convert is None:
+                value: Any = raw * scale
+            elif convert is int:
+                value = raw
+            else:
+                try:
+                    value = convert(raw)
+                except ValueError as exc:
+                    raise FieldValueError(f"{cls.__name__}.{name}: {exc}") from None
+            object.__setattr__(msg, name, value)
+        return msg
+
+    @classmethod
+    def _out_of_range(cls, name: str, raw: int) -> str:
+        spec = next(s for s in cls.FIELDS if s.name == name)
+        value = raw if spec.is_integer else raw * spec.scale
+        return f"{cls.__name__}.{name} = {value!r} is out of range {_fmt(spec.lo)}..{_fmt(spec.hi)} {spec.unit}"
+
+    def fields_dict(self) -> dict[str, Any]:
+        """Field values by name (enums as plain ints), for JSON."""
+        return {spec.name: _plain(getattr(self, spec.name)) for spec in self.FIELDS}
+
+    # Filled in by @message: flat tables that make the codec a single loop.
+    _ENCODE: ClassVar[tuple[tuple[str, int, int, float, bool], ...]]
+    _DECODE: ClassVar[tuple[tuple[str, int, int, int, int, int, float, Any], ...]]
+
+
+def _plain(value: Any) -> Any:
+    return int(value) if isinstance(value, enum.IntEnum | enum.IntFlag) else value
+
+
+M = TypeVar("M", bound=Message)
+
+
+def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Any:
+    """Class decorator: make `cls` a frozen keyword-only message dataclass and lay out its fields."""
+    if not 0 <= msg_id <= 0x7F:
+        raise ValueError(f"message id {msg_id:#x} does not fit 7 bits")
+
+    def decorate(cls: type[M]) -> type[M]:
+        cls = dataclass(frozen=True, kw_only=True, slots=True)(cls)
+        specs: list[FieldSpec] = []
+        shift = 0
+        for f in fields(cls):  # type: ignore[arg-type]
+            if "wire" not in f.metadata or f.default is not MISSING:
+                raise TypeError(f"{cls.__name__}.{f.name} must be declared with wire(...)")
+            wt, scale, unit, lo, hi, doc, enum_type = f.metadata["wire"]
+            lo = wt.raw_min * scale if lo is None else lo
+            hi = wt.raw_max * scale if hi is None else hi
+            if lo < wt.raw_min * scale or hi > wt.raw_max * scale:
+                raise TypeError(f"{cls.__name__}.{f.name}: range {lo}..{hi} does not fit {wt.name}×{scale}")
+            raw_range = (math.ceil(lo / scale - 1e-9), math.floor(hi / scale + 1e-9))
+            specs.append(FieldSpec(f.name, wt, scale, unit, lo, hi, doc, enum_type, shift, raw_range))
+            shift += wt.bits
+        if shift % 8 or shift > 8 * MAX_PAYLOAD:
+            raise TypeError(f"{cls.__name__} is {shift} bits: must be whole bytes, at most {MAX_PAYLOAD}")
+        cls.ID = msg_id
+        cls.DIRECTION = direction
+        cls.ACKED = acked
+        cls.FIELDS = tuple(specs)
+        cls.SIZE = shift // 8
+        cls._ENCODE = tuple((s.name, s.shift, s.mask, s.scale, s.is_integer) for s in specs)
+        cls._DECODE = tuple(
+            (
+                s.name,
+                s.shift,
+                s.mask,
+                (1 << (s.wire.bits - 1)) if s.wire.signed else 0,
+                *s.raw_range,
+                s.scale,
+                _EnumDecoder(s.enum) if s.enum is not None else (int if s.is_integer else None),
+            )
+            for s in specs
+        )
+        return cls
+
+    return decorate
+
+
+def schema_text(messages: tuple[type[Message], ...]) -> str:
+    """A canonical text of every message definition: what the schema hash is computed over."""
+    lines = []
+    for msg in sorted(messages, key=lambda m: m.ID):
+        parts = [f"{msg.ID:02x} {msg.__name__} {msg.DIRECTION.name}{' ACKED' if msg.ACKED else ''}"]
+        for s in msg.FIELDS:
+            parts.append(f"{s.name}:{s.wire.name}*{s.scale!r}[{s.lo!r},{s.hi!r}]{s.unit}")
+            if s.enum is not None:
+                parts.append(",".join(f"{m.name}={int(m)}" for m in s.enum))
+        lines.append(" ".join(parts))
+    return "\n".join(lines) + "\n"
+
+
+def schema_hash(messages: tuple[type[Message], ...]) -> int:
+    """16-bit hash of the message definitions (the first two bytes of SHA-256, big-endian)."""
+    digest = hashlib.sha256(schema_text(messages).encode()).digest()
+    return int.from_bytes(digest[:2], "big")
