@@ -26,7 +26,9 @@ def decode_serial_capture(path: Path) -> dict[str, Any]:
                     errors.append({"offset": item.offset, "error": str(item.error)})
                 else:
                     msg = item.message
-                    messages.append({"offset": item.offset, "type": type(msg).__name__, "fields": msg.fields_dict()})
+                    messages.append(
+                        {"offset": item.offset, "type": type(msg).__name__, "fields": msg.fields_dict()}
+                    )
     return {"messages": messages, "errors": errors}
 
 

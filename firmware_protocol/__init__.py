@@ -58,7 +58,15 @@ from firmware_protocol.messages import (
     TimeSyncResponse,
 )
 from firmware_protocol.schema import Direction, FieldSpec, Message, schema_hash, schema_text
-from firmware_protocol.serial import MAX_FRAME, BadFrame, Decoded, SerialDecoder, crc16, decode_frame, encode_frame
+from firmware_protocol.serial import (
+    MAX_FRAME,
+    BadFrame,
+    Decoded,
+    SerialDecoder,
+    crc16,
+    decode_frame,
+    encode_frame,
+)
 
 PROTOCOL_VERSION = 1
 """Bumped by hand when the meaning of the protocol changes in a way the schema hash cannot see."""

@@ -13,8 +13,9 @@ from __future__ import annotations
 import enum
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, dataclass_transform
 
 from firmware_protocol.errors import FieldValueError, FrameLengthError, LocalProtocolError
 
@@ -225,7 +226,14 @@ class Message:
     def _out_of_range(cls, name: str, raw: int) -> str:
         spec = next(s for s in cls.FIELDS if s.name == name)
         value = raw if spec.is_integer else raw * spec.scale
-        return f"{cls.__name__}.{name} = {value!r} is out of range {_fmt(spec.lo)}..{_fmt(spec.hi)} {spec.unit}"
+        return (
+            f"{cls.__name__}.{name} = {value!r} is out of range {_fmt(spec.lo)}..{_fmt(spec.hi)} {spec.unit}"
+        )
+
+    @classmethod
+    def from_raw(cls: type[M], **raw: int) -> M:
+        """The message whose fields have these raw wire values (physical = raw × scale)."""
+        return cls(**{s.name: raw[s.name] if s.is_integer else raw[s.name] * s.scale for s in cls.FIELDS})
 
     def fields_dict(self) -> dict[str, Any]:
         """Field values by name (enums as plain ints), for JSON."""
@@ -243,7 +251,8 @@ def _plain(value: Any) -> Any:
 M = TypeVar("M", bound=Message)
 
 
-def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Any:
+@dataclass_transform(kw_only_default=True, frozen_default=True, field_specifiers=(wire,))
+def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Callable[[type[M]], type[M]]:
     """Class decorator: make `cls` a frozen keyword-only message dataclass and lay out its fields."""
     if not 0 <= msg_id <= 0x7F:
         raise ValueError(f"message id {msg_id:#x} does not fit 7 bits")

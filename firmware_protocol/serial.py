@@ -54,7 +54,8 @@ def crc16(data: bytes) -> int:
 def encode_frame(msg: Message) -> bytes:
     """The bytes that carry `msg` on a serial link, delimiter included."""
     body = bytes((msg.ID,)) + msg.encode()
-    return cobs.encode(body + crc16(body).to_bytes(2, "little")) + DELIMITER
+    stuffed: bytes = cobs.encode(body + crc16(body).to_bytes(2, "little"))
+    return stuffed + DELIMITER
 
 
 def decode_frame(stuffed: bytes) -> Message:

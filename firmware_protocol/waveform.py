@@ -74,7 +74,9 @@ def duty_angle(phase_rad: FloatArray | float, duty: FloatArray | float) -> Float
     return np.asarray(np.where(phi <= TWO_PI * d, rising, falling), dtype=float)
 
 
-def position(phase_rad: FloatArray, amplitude_m: FloatArray, offset_m: FloatArray, duty: FloatArray) -> FloatArray:
+def position(
+    phase_rad: FloatArray, amplitude_m: FloatArray, offset_m: FloatArray, duty: FloatArray
+) -> FloatArray:
     """x = a cos θ(φ) + o, elementwise."""
     return np.asarray(amplitude_m * np.cos(duty_angle(phase_rad, duty)) + offset_m, dtype=float)
 

@@ -55,7 +55,9 @@ def _message_block(msg: type[Message]) -> list[str]:
     for s in msg.FIELDS:
         f = f"CRAWLER_{up}_{s.name.upper()}"
         unit = f" {s.unit}" if s.unit else ""
-        out.append(_define(f"{f}_SCALE", _scale_literal(s), f"{s.wire.name} at bit {s.shift}; raw × scale ={unit}"))
+        out.append(
+            _define(f"{f}_SCALE", _scale_literal(s), f"{s.wire.name} at bit {s.shift}; raw × scale ={unit}")
+        )
         out.append(_define(f"{f}_RAW_MIN", _int_literal(s.raw_range[0])))
         out.append(_define(f"{f}_RAW_MAX", _int_literal(s.raw_range[1])))
     out.append("typedef struct {")
@@ -78,10 +80,12 @@ def _message_block(msg: type[Message]) -> list[str]:
     out.append("}")
     out.append("")
     # unpack
-    out.append(f"/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if the payload is not a valid {msg.__name__}. */")
+    out.append(
+        f"/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if not a valid {msg.__name__}. */"
+    )
     out.append(f"static inline int {PREFIX}_{n}_unpack({PREFIX}_{n}_t *m, const uint8_t *in, size_t len)")
     out.append("{")
-    out.append(f"    uint64_t v;")
+    out.append("    uint64_t v;")
     out.append(f"    if (len != {msg.SIZE}u) return CRAWLER_ERR_LENGTH;")
     out.append(f"    v = crawler_get_le(in, {msg.SIZE}u);")
     if not msg.FIELDS:
@@ -224,7 +228,8 @@ static inline int crawler_serial_unframe(const uint8_t *frame, size_t len, uint8
     n = crawler_cobs_decode(frame, len, body);
     if (n < 0) return n;
     if (n < 3) return CRAWLER_ERR_LENGTH;
-    if (crawler_crc16(body, (size_t)n - 2u) != (uint16_t)(body[n - 2] | (body[n - 1] << 8))) return CRAWLER_ERR_CRC;
+    if (crawler_crc16(body, (size_t)n - 2u) != (uint16_t)(body[n - 2] | (body[n - 1] << 8)))
+        return CRAWLER_ERR_CRC;
     *msg_id = body[0];
     memcpy(payload, body + 1, (size_t)n - 3u);
     return n - 3;

@@ -23,7 +23,7 @@ def _signal(spec: FieldSpec, receiver: str) -> str:
     hi = spec.raw_range[1] * spec.scale
     unit = spec.unit.replace('"', "'")
     return (
-        f' SG_ {spec.name} : {spec.shift}|{spec.wire.bits}@1{sign} ({scale},0) '
+        f" SG_ {spec.name} : {spec.shift}|{spec.wire.bits}@1{sign} ({scale},0) "
         f'[{lo:.10g}|{hi:.10g}] "{unit}" {receiver}'
     )
 
@@ -31,7 +31,7 @@ def _signal(spec: FieldSpec, receiver: str) -> str:
 def export_dbc(node: int = 1) -> str:
     """The DBC text for a device at CAN node `node`."""
     lines = [
-        'VERSION "crawler protocol v{} schema 0x{:04X}"'.format(PROTOCOL_VERSION, SCHEMA_HASH),
+        f'VERSION "crawler protocol v{PROTOCOL_VERSION} schema 0x{SCHEMA_HASH:04X}"',
         "",
         "NS_ :",
         "",
@@ -43,7 +43,9 @@ def export_dbc(node: int = 1) -> str:
     comments, values = [], []
     for msg in MESSAGES:
         frame_id = can_id(msg.ID, node)
-        sender, receiver = ("HOST", "DEVICE") if msg.DIRECTION is Direction.HOST_TO_DEVICE else ("DEVICE", "HOST")
+        sender, receiver = (
+            ("HOST", "DEVICE") if msg.DIRECTION is Direction.HOST_TO_DEVICE else ("DEVICE", "HOST")
+        )
         lines.append(f"BO_ {frame_id} {msg.__name__}: {msg.SIZE} {sender}")
         lines.extend(_signal(spec, receiver) for spec in msg.FIELDS)
         lines.append("")

@@ -9,13 +9,13 @@ import enum
 
 from firmware_protocol import MAX_FRAME, PROTOCOL_VERSION, SCHEMA_HASH
 from firmware_protocol.can import can_id
-from firmware_protocol.messages import MEANINGS, MESSAGES, Telemetry
+from firmware_protocol.messages import MEANINGS, MESSAGES, ServoFlags, Telemetry
 from firmware_protocol.schema import Direction, FieldSpec, Message, _fmt
 from firmware_protocol.serial import encode_frame
 
 __all__ = ["export_spec"]
 
-_EXAMPLE = Telemetry(seq=5, servo=1, flags=3, position_mm=-3.21, command_mm=4.5, current_a=-0.123)
+_EXAMPLE = Telemetry(seq=5, servo=1, flags=ServoFlags(3), position_mm=-3.21, command_mm=4.5, current_a=-0.123)
 
 _INTRO = """\
 # crawler firmware protocol, version {version}

@@ -43,11 +43,6 @@ def _raw_random(spec: FieldSpec, rng: random.Random) -> int:
     return rng.choice(members)
 
 
-def _build(cls: type[Message], raw: dict[str, int]) -> Message:
-    values = {s.name: raw[s.name] if s.is_integer else raw[s.name] * s.scale for s in cls.FIELDS}
-    return cls(**values)
-
-
 def vector_messages() -> list[tuple[str, Message, dict[str, int]]]:
     """(name, message, raw field values) for each vector: every message at its minimum, maximum and
     one seeded random point."""
@@ -65,7 +60,7 @@ def vector_messages() -> list[tuple[str, Message, dict[str, int]]]:
             if key in seen:
                 continue
             seen.add(key)
-            out.append((f"{cls.__name__}/{label}", _build(cls, raw), raw))
+            out.append((f"{cls.__name__}/{label}", cls.from_raw(**raw), raw))
     return out
 
 
