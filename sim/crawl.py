@@ -28,9 +28,9 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-DEFAULT_FREQUENCY_HZ = 2.29  # a few times below the spring–mass frequencies of the 3.6–16 N/mm springs
-DEFAULT_AMPLITUDE_M = 0.0108  # ±10.8 mm stroke: inside the ±15 mm slide
-DEFAULT_DISTANCE_M = 2.44  # the course: rigid takes about the paper's 17.5 s over it
+DEFAULT_FREQUENCY_HZ = 2.18  # 4–9× below the spine's spring–mass frequencies for 3.6–16.42 N/mm
+DEFAULT_AMPLITUDE_M = 0.011  # ±11 mm stroke: inside the ±15 mm slide
+DEFAULT_DISTANCE_M = 2.30  # the course: rigid takes 17.4 s over it (the paper: 17.52 s)
 DEFAULT_RAMP_RATE_PER_S = 5.0  # α: amplitude reaches 63 % in 0.2 s, a soft start without a jolt
 
 
