@@ -14,17 +14,18 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 import sim
 
 
-def _best(fn: object, repeats: int) -> float:
+def _best(fn: Callable[[], object], repeats: int) -> float:
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        fn()  # type: ignore[operator]
+        fn()
         best = min(best, time.perf_counter() - t0)
     return best
 
@@ -36,7 +37,8 @@ def main() -> None:
     args = ap.parse_args()
 
     params = sim.SimParams()
-    spine, k = "spring", 7.54
+    spine: sim.Spine = "spring"
+    k = 7.54
     probe = sim.run_crawl(params, spine=spine, stiffness_n_per_mm=k)
     n_steps = probe.block.time_s.size  # exactly the steps one trial takes
     sim_time_s = n_steps * params.dt_s
@@ -51,9 +53,13 @@ def main() -> None:
     def trial() -> None:
         sim.run_crawl(params, spine=spine, stiffness_n_per_mm=k)
 
-    t_setpoints = (np.arange(n_steps) + 1) * params.dt_s
-    sp = sim.setpoints(t_setpoints, frequency_hz=sim.DEFAULT_FREQUENCY_HZ, amplitude_m=sim.DEFAULT_AMPLITUDE_M,
-                       phase_deg=180.0)
+    t_setpoints = (np.arange(n_steps, dtype=np.float64) + 1) * params.dt_s
+    sp = sim.setpoints(
+        t_setpoints,
+        frequency_hz=sim.DEFAULT_FREQUENCY_HZ,
+        amplitude_m=sim.DEFAULT_AMPLITUDE_M,
+        phase_deg=180.0,
+    )
 
     def block() -> None:
         sim.CrawlerSim(params, spine=spine, stiffness_n_per_mm=k).step_block(sp)
@@ -81,7 +87,10 @@ def main() -> None:
     if args.json:
         print(json.dumps(out, indent=2))
         return
-    print(f"scene: {spine} spine {k} N/mm, {params.solver_iterations} solver iterations, dt {params.dt_s * 1e3:g} ms")
+    print(
+        f"scene: {spine} spine {k} N/mm, {params.solver_iterations} solver iterations,"
+        f" dt {params.dt_s * 1e3:g} ms, fast path {out['fast_path']}"
+    )
     print(f"one trial: {n_steps} steps = {sim_time_s:.2f} s simulated (best of {args.repeats})")
     print(f"bare space.step        {t_bare:7.4f} s   ({n_steps / t_bare:,.0f} steps/s)")
     print(f"full trial loop        {t_trial:7.4f} s   (run_crawl: setpoints, steps, every step recorded)")

@@ -52,7 +52,11 @@ class CrawlResult:
 
 
 def setpoints(
-    t_s: FloatArray, *, frequency_hz: float, amplitude_m: float, phase_deg: float,
+    t_s: FloatArray,
+    *,
+    frequency_hz: float,
+    amplitude_m: float,
+    phase_deg: float,
     ramp_rate_per_s: float = DEFAULT_RAMP_RATE_PER_S,
 ) -> FloatArray:
     """(N, 2) slider setpoints at times `t_s`: rear cos(2πft), front cos(2πft + phase), soft-started."""
@@ -79,19 +83,33 @@ def run_crawl(
     model = CrawlerSim(params, spine=spine, stiffness_n_per_mm=stiffness_n_per_mm, seed=seed)
     p = model.effective_params
     dt = p.dt_s
-    n_total = int(math.ceil(timeout_s / dt))
-    chunk = max(1, int(round(chunk_s / dt)))
+    n_total = math.ceil(timeout_s / dt)
+    chunk = max(1, round(chunk_s / dt))
     blocks: list[SimBlock] = []
     done = 0
+    covered = 0.0
     while done < n_total:
         n = min(chunk, n_total - done)
-        t = (done + 1 + np.arange(n)) * dt
-        blk = model.step_block(setpoints(t, frequency_hz=frequency_hz, amplitude_m=amplitude_m,
-                                         phase_deg=phase_deg, ramp_rate_per_s=ramp_rate_per_s))
+        t = (done + 1 + np.arange(n, dtype=np.float64)) * dt
+        sp = setpoints(
+            t,
+            frequency_hz=frequency_hz,
+            amplitude_m=amplitude_m,
+            phase_deg=phase_deg,
+            ramp_rate_per_s=ramp_rate_per_s,
+        )
+        blk = model.step_block(sp)
         blocks.append(blk)
         done += n
-        if blk.distance_m[-1] >= distance_m:
+        last = float(blk.distance_m[-1])
+        if last >= distance_m:
             break
+        # aim the next block at the finish (plus a margin) so the trial does not run on past it
+        speed = (last - covered) / (n * dt)
+        covered = last
+        if speed > 0.0 and math.isfinite(distance_m):
+            eta = 1.05 * (distance_m - last) / speed + 0.05
+            chunk = max(min(round(chunk_s / dt), round(eta / dt)), round(0.05 / dt), 1)
     block = _concat(blocks)
     d = block.distance_m
     hit = np.flatnonzero(d >= distance_m)
@@ -110,8 +128,9 @@ def run_crawl(
     return _summarise(block, model, time_s, hit.size > 0, frequency_hz)
 
 
-def _summarise(block: SimBlock, model: CrawlerSim, time_s: float, completed: bool,
-               frequency_hz: float) -> CrawlResult:
+def _summarise(
+    block: SimBlock, model: CrawlerSim, time_s: float, completed: bool, frequency_hz: float
+) -> CrawlResult:
     p = model.effective_params
     dt = p.dt_s
     t = block.time_s
@@ -149,9 +168,9 @@ def _summarise(block: SimBlock, model: CrawlerSim, time_s: float, completed: boo
 
 
 def _concat(blocks: list[SimBlock]) -> SimBlock:
-    return SimBlock(**{
-        name: np.concatenate([getattr(b, name) for b in blocks], axis=0) for name in SimBlock.__slots__
-    })
+    return SimBlock(
+        **{name: np.concatenate([getattr(b, name) for b in blocks], axis=0) for name in SimBlock.__slots__}
+    )
 
 
 def _slice(block: SimBlock, end: int) -> SimBlock:

@@ -38,7 +38,6 @@ Spine = Literal["rigid", "spring"]
 
 _FAR_M = 1000.0  # ground anchors of the friction joints: far ahead, so their lines stay horizontal
 _SERVO_ARM_M = 0.1  # servo anchor this far behind the slide centre (pin lengths stay positive)
-_N_BODIES = 4  # rear chassis, front chassis, rear slider, front slider
 _REC = 4  # floats recorded per body per step: x, y, vx, vy
 
 
@@ -140,9 +139,8 @@ class CrawlerSim:
     ) -> None:
         if spine not in ("rigid", "spring"):
             raise ValueError(f"spine must be 'rigid' or 'spring', got {spine!r}")
-        if spine == "spring":
-            if stiffness_n_per_mm is None or not (0.0 < stiffness_n_per_mm <= 1e5):
-                raise ValueError(f"a spring spine needs 0 < stiffness_n_per_mm ≤ 1e5, got {stiffness_n_per_mm}")
+        if spine == "spring" and (stiffness_n_per_mm is None or not 0.0 < stiffness_n_per_mm <= 1e5):
+            raise ValueError(f"a spring spine needs 0 < stiffness_n_per_mm ≤ 1e5, got {stiffness_n_per_mm}")
         self.params = params if params is not None else SimParams()
         self.spine: Spine = spine
         self.stiffness_n_per_mm = stiffness_n_per_mm if spine == "spring" else None
@@ -155,7 +153,7 @@ class CrawlerSim:
         return self.params.dt_s
 
     def reset(self, seed: int | None = None) -> None:
-        """Rebuild the scene with the robot at rest, sliders centred; `seed` draws the repetition's scatter."""
+        """Rebuild the scene, robot at rest with sliders centred; `seed` draws the repetition's scatter."""
         self.seed = seed
         self.effective_params = _scatter(self.params, seed)
         self._build(self.effective_params)
@@ -255,12 +253,19 @@ class CrawlerSim:
         else:
             k_n_per_m = float(self.stiffness_n_per_mm or 0.0) * 1000.0
             joints.append(
-                pymunk.DampedSpring(chassis[0], chassis[1], (0, 0), (0, 0), spacing, k_n_per_m,
-                                    p.spine_damping_n_s_per_m)
+                pymunk.DampedSpring(
+                    chassis[0], chassis[1], (0, 0), (0, 0), spacing, k_n_per_m, p.spine_damping_n_s_per_m
+                )
             )
             joints.append(
-                pymunk.SlideJoint(chassis[0], chassis[1], (0, 0), (0, 0),
-                                  spacing - p.spine_travel_m, spacing + p.spine_travel_m)
+                pymunk.SlideJoint(
+                    chassis[0],
+                    chassis[1],
+                    (0, 0),
+                    (0, 0),
+                    spacing - p.spine_travel_m,
+                    spacing + p.spine_travel_m,
+                )
             )
         space.add(*joints)
         self._space = space
@@ -297,7 +302,7 @@ class CrawlerSim:
         raw = np.empty((n + 1, self._n_rec * _REC))
         jr = np.empty(n)
         jf = np.empty(n)
-        if _FAST.ok and n > 0:
+        if self.fast and n > 0:
             ffi, lib = _FAST.ffi, _FAST.lib
             farr = self._batch_buf._float_arr
             saved = farr.arr, farr.max, farr.num
@@ -319,16 +324,18 @@ class CrawlerSim:
             di, ji, mi, vi = _FAST.dist_ix, _FAST.jn_ix, _FAST.max_force_ix, _FAST.vel_ix
             f_stall = p.servo_stall_force_n
             c_emf = self._c_emf  # back-EMF slope of the line F_s − c·v (N per m/s)
-            jr_mv = memoryview(jr)
-            jf_mv = memoryview(jf)
+            jr_mv = memoryview(jr)  # type: ignore[arg-type]  # numpy arrays export the buffer protocol
+            jf_mv = memoryview(jf)  # type: ignore[arg-type]
             j_r, j_f = self._last_jn
             try:
                 for i in range(n):
                     pr[di], pf[di] = dist[i]
                     # the drive can give F_s − c·v along its push and F_s + c·v against it (braking)
-                    cap = f_stall - c_emf * (sr[vi] - cr[vi]) * (1.0 if j_r >= 0.0 else -1.0)
+                    drop = c_emf * (sr[vi] - cr[vi])
+                    cap = f_stall - drop if j_r >= 0.0 else f_stall + drop
                     pr[mi] = cap if cap > 0.0 else 0.0
-                    cap = f_stall - c_emf * (sf[vi] - cf[vi]) * (1.0 if j_f >= 0.0 else -1.0)
+                    drop = c_emf * (sf[vi] - cf[vi])
+                    cap = f_stall - drop if j_f >= 0.0 else f_stall + drop
                     pf[mi] = cap if cap > 0.0 else 0.0
                     step(space_ptr, dt)
                     each(space_ptr, fn, data)
@@ -347,85 +354,33 @@ class CrawlerSim:
                 sr.distance, sf.distance = dist[i]
                 for j, s in enumerate((sr, sf)):
                     v = bodies[2 + j].velocity.x - bodies[j].velocity.x
-                    s.max_force = max(p.servo_stall_force_n - self._c_emf * v * (1.0 if j_last[j] >= 0 else -1.0), 0.0)
+                    push = 1.0 if j_last[j] >= 0 else -1.0
+                    s.max_force = max(p.servo_stall_force_n - self._c_emf * v * push, 0.0)
                 self._space.step(dt)
                 for k, b in enumerate(bodies):
                     base = int(self._body_cols[k]) * _REC
                     raw[i, base : base + 4] = (b.position.x, b.position.y, b.velocity.x, b.velocity.y)
-                # pymunk reports |impulse|: take the sign from the slider's side of the setpoint
+                # pymunk reports |impulse| only: estimate the sign from the slider's side of the setpoint
                 for j, (s, arr) in enumerate(((sr, jr), (sf, jf))):
                     ahead = (bodies[2 + j].position.x - bodies[j].position.x + _SERVO_ARM_M) > s.distance
                     arr[i] = j_last[j] = -s.impulse if ahead else s.impulse
         return raw[:n].reshape(n, self._n_rec, _REC), np.column_stack([jr, jf])
-        if _FAST.ok:
-            ffi, lib = _FAST.ffi, _FAST.lib
-            farr = self._batch_buf._float_arr
-            farr.arr = ffi.cast("cpFloat *", ffi.from_buffer(raw))
-            farr.max = raw.size
-            farr.num = 0
-            space_ptr = self._space._space
-            step = lib.cpSpaceStep
-            each = lib.cpSpaceEachBody
-            fn = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
-            data = self._batch_data
-            pr = ffi.cast("double *", self._servos[0]._constraint)
-            pf = ffi.cast("double *", self._servos[1]._constraint)
-            di, ji = _FAST.dist_ix, _FAST.jn_ix
-            jr_mv = memoryview(jn[:, 0].copy())
-            jf_mv = memoryview(jn[:, 1].copy())
-            try:
-                for i in range(n):
-                    pr[di], pf[di] = dist[i]
-                    step(space_ptr, dt)
-                    each(space_ptr, fn, data)
-                    jr_mv[i] = pr[ji]
-                    jf_mv[i] = pf[ji]
-            finally:
-                # never leave Chipmunk pointing at numpy memory it might free or grow
-                farr.arr = ffi.NULL
-                farr.max = 0
-                farr.num = 0
-            if farr.num != 0:  # pragma: no cover - guarded above
-                raise RuntimeError("batch buffer misuse")
-            jn[:, 0] = np.frombuffer(jr_mv, dtype=np.float64)
-            jn[:, 1] = np.frombuffer(jf_mv, dtype=np.float64)
-        else:  # pragma: no cover - only on a Chipmunk build whose layout the probe does not know
-            sr, sf = self._servos
-            bodies = (*self._chassis, *self._sliders)
-            j_last = list(self._last_jn)
-            for i in range(n):
-                sr.distance, sf.distance = dist[i]
-                for j, s in enumerate((sr, sf)):
-                    v = bodies[2 + j].velocity.x - bodies[j].velocity.x
-                    s.max_force = max(p.servo_stall_force_n - self._c_emf * v * (1.0 if j_last[j] >= 0 else -1.0), 0.0)
-                self._space.step(dt)
-                for k, b in enumerate(bodies):
-                    raw[i, self._body_cols[k] * _REC : self._body_cols[k] * _REC + 4] = (
-                        b.position.x, b.position.y, b.velocity.x, b.velocity.y)
-                jn[i, 0] = math.copysign(sr.impulse, sr.distance - (b.position.x - bodies[0].position.x))
-                jn[i, 1] = sf.impulse
-        return raw.reshape(n, _N_BODIES, _REC), jn
 
     def _record(self, sp: FloatArray, raw: FloatArray, jn: FloatArray, n: int) -> SimBlock:
         p = self.effective_params
         dt = p.dt_s
         cols = self._body_cols
         x = raw[:, cols, 0]  # (n, 4) absolute x: rear, front, rear slider, front slider
-        v = raw[:, cols, 2]
         body_x = x[:, 0:2] - self._x0[0:2]
         position = x[:, 2:4] - x[:, 0:2]
-        v_rel = v[:, 2:4] - v[:, 0:2]
         force = jn / dt  # the servo's force on its slider (positive forward)
         current = force / self._k_force_n_per_a
         foot_x = x[:, 2:4]
         prev = np.vstack([self._last_foot_x[None, :], foot_x[:-1]])
         back = np.maximum(prev - foot_x, 0.0)
         slip = self._slip[None, :] + np.cumsum(back, axis=0)
-        if self.spine == "rigid":
-            deflection = np.zeros(n)
-        else:
-            deflection = (body_x[:, 1] - body_x[:, 0]).copy()
-        time = (self._steps + 1 + np.arange(n)) * dt
+        deflection = np.zeros(n) if self.spine == "rigid" else body_x[:, 1] - body_x[:, 0]
+        time = (self._steps + 1 + np.arange(n, dtype=np.float64)) * dt
         self._steps += n
         if n:
             self._last_position = position[-1].copy()

@@ -34,56 +34,160 @@ class SimParams:
     """The crawler's physical and numerical parameters (SI units; see `param_table` for each one's why)."""
 
     # --- numerics
-    dt_s: float = _p(0.001, "s", 1e-5, 0.01, "1 ms resolves the spring's ringing (≤ 25 Hz at 16 N/mm) "
-                     "with > 40 steps a period; halving it changes crawl time < 1 %")
-    solver_iterations: int = _p(20, "1", 1, 1000, "Gauss–Seidel passes per step: enough for the "
-                                "foot–servo–spine chain to converge (time-step test < 1 %)")
+    dt_s: float = _p(
+        0.001,
+        "s",
+        1e-5,
+        0.01,
+        "1 ms resolves the spring's ringing (≤ 25 Hz at 16 N/mm) "
+        "with > 40 steps a period; halving it changes crawl time < 1 %",
+    )
+    solver_iterations: int = _p(
+        20,
+        "1",
+        1,
+        1000,
+        "Gauss–Seidel passes per step: enough for the "
+        "foot–servo–spine chain to converge (time-step test < 1 %)",
+    )
     # --- bodies
-    rear_mass_kg: float = _p(1.59, "kg", 0.01, 100.0, "rear half: chassis, servo, wheels; same order "
-                             "as the paper's 1 kg half-body (Table 2)")
-    front_mass_kg: float = _p(3.55, "kg", 0.01, 100.0, "front half also carries the controller and "
-                              "the battery pack, so it is about twice the rear")
-    slider_mass_kg: float = _p(0.048, "kg", 1e-4, 10.0, "slider carriage and wedge foot (a small "
-                               "aluminium part), included in each half's mass")
-    body_spacing_m: float = _p(0.12, "m", 0.01, 2.0, "centre-to-centre spine length: twice the paper's "
-                               "60 mm half-body length (Table 2)")
+    rear_mass_kg: float = _p(
+        1.59,
+        "kg",
+        0.01,
+        100.0,
+        "rear half: chassis, servo, wheels; same order as the paper's 1 kg half-body (Table 2)",
+    )
+    front_mass_kg: float = _p(
+        3.55,
+        "kg",
+        0.01,
+        100.0,
+        "front half also carries the controller and the battery pack, so it is about twice the rear",
+    )
+    slider_mass_kg: float = _p(
+        0.048,
+        "kg",
+        1e-4,
+        10.0,
+        "slider carriage and wedge foot (a small aluminium part), included in each half's mass",
+    )
+    body_spacing_m: float = _p(
+        0.12,
+        "m",
+        0.01,
+        2.0,
+        "centre-to-centre spine length: twice the paper's 60 mm half-body length (Table 2)",
+    )
     # --- spine
-    spine_damping_n_s_per_m: float = _p(5.8, "N·s/m", 0.0, 1e4, "light damping of a steel coil spring "
-                                        "on a linear guide (guide friction, air); ζ ≈ 0.02–0.05")
-    spine_travel_m: float = _p(0.025, "m", 1e-4, 1.0, "end stops of the spring's guide: ±25 mm, "
-                               "beyond the deflection of even the softest spring at the defaults")
+    spine_damping_n_s_per_m: float = _p(
+        5.8,
+        "N·s/m",
+        0.0,
+        1e4,
+        "light damping of a steel coil spring on a linear guide (guide friction, air); ζ ≈ 0.02–0.05",
+    )
+    spine_travel_m: float = _p(
+        0.025,
+        "m",
+        1e-4,
+        1.0,
+        "end stops of the spring's guide: ±25 mm, "
+        "beyond the deflection of even the softest spring at the defaults",
+    )
     # --- feet (the wedges)
-    foot_preload_n: float = _p(9.3, "N", 0.0, 1000.0, "normal force of each wedge foot on the ground, "
-                               "set by its preload spring (nominal, constant over the stroke)")
-    mu_forward: float = _p(0.0485, "1", 0.0, 5.0, "wedge sliding forward: the bristles/edge lie down, "
-                           "polymer-on-floor friction ≈ 0.05")
-    mu_backward: float = _p(0.90, "1", 0.0, 5.0, "wedge dragged backward: the edge digs in; high "
-                            "friction, below the 1.0 that would mean gouging the floor")
+    foot_preload_n: float = _p(
+        9.3,
+        "N",
+        0.0,
+        1000.0,
+        "normal force of each wedge foot on the ground, "
+        "set by its preload spring (nominal, constant over the stroke)",
+    )
+    mu_forward: float = _p(
+        0.0485,
+        "1",
+        0.0,
+        5.0,
+        "wedge sliding forward: the bristles/edge lie down, polymer-on-floor friction ≈ 0.05",
+    )
+    mu_backward: float = _p(
+        0.90,
+        "1",
+        0.0,
+        5.0,
+        "wedge dragged backward: the edge digs in; high "
+        "friction, below the 1.0 that would mean gouging the floor",
+    )
     # --- wheels
-    rolling_resistance: float = _p(0.0052, "1", 0.0, 1.0, "rolling-resistance coefficient of small "
-                                   "ball-bearing wheels with hard tyres on a hard floor")
-    gravity_m_per_s2: float = _p(9.81, "m/s²", 0.0, 100.0, "standard gravity: loads the wheels "
-                                 "(weight minus the feet's preload)")
+    rolling_resistance: float = _p(
+        0.0052,
+        "1",
+        0.0,
+        1.0,
+        "rolling-resistance coefficient of small ball-bearing wheels with hard tyres on a hard floor",
+    )
+    gravity_m_per_s2: float = _p(
+        9.81, "m/s²", 0.0, 100.0, "standard gravity: loads the wheels (weight minus the feet's preload)"
+    )
     # --- servos (DC motor at constant supply voltage, geared to the slide)
-    servo_stall_force_n: float = _p(40.0, "N", 0.01, 1e4, "stall force on the slider at the supply "
-                                    "voltage (a standard hobby servo through a small pinion)")
-    servo_no_load_speed_m_per_s: float = _p(0.27, "m/s", 1e-3, 100.0, "slider speed with no load at "
-                                            "the supply voltage (about 60°/0.1 s on that pinion)")
-    servo_stall_current_a: float = _p(1.5, "A", 1e-3, 100.0, "motor current at stall (supply voltage "
-                                      "over winding resistance) of a standard servo")
-    servo_supply_voltage_v: float = _p(6.0, "V", 0.1, 100.0, "the constant supply the paper holds: "
-                                       "6 V, the usual servo rail")
-    servo_time_constant_s: float = _p(0.005, "s", 1e-5, 1.0, "position-loop time constant of the "
-                                      "servo below its limits (a stiff digital servo: 5 ms)")
-    slide_travel_m: float = _p(0.015, "m", 1e-4, 1.0, "slide end stops: setpoints are clipped to "
-                               "±15 mm (the default stroke amplitude is 11 mm)")
+    servo_stall_force_n: float = _p(
+        40.0,
+        "N",
+        0.01,
+        1e4,
+        "stall force on the slider at the supply voltage (a standard hobby servo through a small pinion)",
+    )
+    servo_no_load_speed_m_per_s: float = _p(
+        0.27,
+        "m/s",
+        1e-3,
+        100.0,
+        "slider speed with no load at the supply voltage (about 60°/0.1 s on that pinion)",
+    )
+    servo_stall_current_a: float = _p(
+        1.5,
+        "A",
+        1e-3,
+        100.0,
+        "motor current at stall (supply voltage over winding resistance) of a standard servo",
+    )
+    servo_supply_voltage_v: float = _p(
+        6.0, "V", 0.1, 100.0, "the constant supply the paper holds: 6 V, the usual servo rail"
+    )
+    servo_time_constant_s: float = _p(
+        0.005,
+        "s",
+        1e-5,
+        1.0,
+        "position-loop time constant of the servo below its limits (a stiff digital servo: 5 ms)",
+    )
+    slide_travel_m: float = _p(
+        0.015,
+        "m",
+        1e-4,
+        1.0,
+        "slide end stops: setpoints are clipped to ±15 mm (the default stroke amplitude is 11 mm)",
+    )
     # --- seeded repeat-to-repeat scatter (seed=None means none)
-    scatter_friction_rel: float = _p(0.02, "1", 0.0, 0.5, "1-σ relative variation of both wedge "
-                                     "friction coefficients between repetitions (floor patch, wear)")
-    scatter_preload_rel: float = _p(0.02, "1", 0.0, 0.5, "1-σ relative variation of the feet's "
-                                    "preload (the foot reseats differently when the robot is placed)")
-    scatter_rolling_rel: float = _p(0.10, "1", 0.0, 0.5, "1-σ relative variation of rolling "
-                                    "resistance (dust on the wheels, bearing drag)")
+    scatter_friction_rel: float = _p(
+        0.02,
+        "1",
+        0.0,
+        0.5,
+        "1-σ relative variation of both wedge friction coefficients between repetitions (floor patch, wear)",
+    )
+    scatter_preload_rel: float = _p(
+        0.02,
+        "1",
+        0.0,
+        0.5,
+        "1-σ relative variation of the feet's "
+        "preload (the foot reseats differently when the robot is placed)",
+    )
+    scatter_rolling_rel: float = _p(
+        0.10, "1", 0.0, 0.5, "1-σ relative variation of rolling resistance (dust on the wheels, bearing drag)"
+    )
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -15,9 +15,11 @@ from sim import CrawlerSim, SimParamError, SimParams, load_params, run_crawl
 
 
 def _drive(model: CrawlerSim, n: int = 3000) -> sim.SimBlock:
-    t = (np.arange(n) + 1) * model.dt_s
-    return model.step_block(sim.setpoints(t, frequency_hz=sim.DEFAULT_FREQUENCY_HZ, amplitude_m=sim.DEFAULT_AMPLITUDE_M,
-                                          phase_deg=180.0))
+    t = (np.arange(n, dtype=np.float64) + 1) * model.dt_s
+    sp = sim.setpoints(
+        t, frequency_hz=sim.DEFAULT_FREQUENCY_HZ, amplitude_m=sim.DEFAULT_AMPLITUDE_M, phase_deg=180.0
+    )
+    return model.step_block(sp)
 
 
 # ------------------------------------------------------------------ the Plant shape
@@ -38,8 +40,14 @@ def test_sim_imports_nothing_of_ours() -> None:
         "print(sorted(m for m in sys.modules if m.split('.')[0] in ours))"
     )
     root = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root,
-                         env={"PYTHONPATH": str(root)})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=root,
+        env={"PYTHONPATH": str(root)},
+    )
     assert out.stdout.strip() == "[]"
 
 
@@ -80,6 +88,18 @@ def test_rigid_reports_zero_deflection() -> None:
     blk = _drive(CrawlerSim(spine="rigid"), 500)
     assert np.all(blk.spring_deflection_m == 0.0)
     np.testing.assert_allclose(blk.body_x_m[:, 0], blk.body_x_m[:, 1], atol=1e-9)
+
+
+def test_public_api_fallback_matches_the_fast_path() -> None:
+    fast = CrawlerSim(spine="spring", stiffness_n_per_mm=7.54, seed=2)
+    slow = CrawlerSim(spine="spring", stiffness_n_per_mm=7.54, seed=2)
+    assert fast.fast
+    slow.fast = False  # what runs on a Chipmunk build whose struct layout the probe does not recognise
+    a, b = _drive(fast, 1500), _drive(slow, 1500)
+    np.testing.assert_allclose(a.body_x_m, b.body_x_m, atol=1e-9)
+    np.testing.assert_allclose(a.position_m, b.position_m, atol=1e-9)
+    # pymunk's public API reports |impulse| only: the fallback's force sign is an estimate
+    np.testing.assert_allclose(np.abs(a.force_n), np.abs(b.force_n), atol=1e-6)
 
 
 def test_bad_construction_is_refused() -> None:
@@ -167,7 +187,7 @@ def test_bad_overrides_are_named(overrides: dict[str, object], match: str) -> No
 def test_bad_toml_is_reported(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text("[sim]\nmu_forward = = 1\n")
-    with pytest.raises(SimParamError, match="bad.toml"):
+    with pytest.raises(SimParamError, match=r"bad\.toml"):
         load_params(path)
     path.write_text("[sim]\nwheel_count = 4\n")
     with pytest.raises(SimParamError, match="wheel_count"):

@@ -1,4 +1,4 @@
-"""Physical sense away from the tuned point: symmetry, limits, convergence, the servo's constant-voltage line."""
+"""Physical sense away from the tuned point: symmetry, limits, convergence, the servo's voltage limits."""
 
 from __future__ import annotations
 
@@ -29,7 +29,9 @@ def test_no_wedge_anisotropy_gives_no_net_crawl() -> None:
 
 
 def test_zero_amplitude_gives_no_crawl() -> None:
-    res = run_crawl(amplitude_m=0.0, distance_m=math.inf, timeout_s=3.0, spine="spring", stiffness_n_per_mm=7.54)
+    res = run_crawl(
+        amplitude_m=0.0, distance_m=math.inf, timeout_s=3.0, spine="spring", stiffness_n_per_mm=7.54
+    )
     assert res.distance_m == 0.0
     assert np.all(res.block.force_n == 0.0)
 
@@ -41,7 +43,7 @@ def test_reversed_wedge_crawls_backward(spine: sim.Spine, k: float | None) -> No
     rev = SimParams(mu_forward=p.mu_backward, mu_backward=p.mu_forward)
     backward = _distance_after(rev, 5.0, spine=spine, stiffness_n_per_mm=k)
     assert forward > 0.3
-    # the mirror image of the robot: same speed, the other way (not exact: sin is not mirror-symmetric in time)
+    # the mirror image of the robot: about the same speed, the other way
     assert -1.1 * forward < backward < -0.9 * forward
 
 

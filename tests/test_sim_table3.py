@@ -15,7 +15,13 @@ import pytest
 from sim import DEFAULT_FREQUENCY_HZ, CrawlResult, run_crawl
 
 # (stiffness N/mm or None for rigid, paper time s, paper improvement %), in the paper's case order
-PAPER = [(7.54, 16.11, 8.05), (16.42, 16.46, 6.05), (3.60, 17.31, 1.20), (None, 17.52, 0.00), (0.51, 17.84, -1.83)]
+PAPER = [
+    (7.54, 16.11, 8.05),
+    (16.42, 16.46, 6.05),
+    (3.60, 17.31, 1.20),
+    (None, 17.52, 0.00),
+    (0.51, 17.84, -1.83),
+]
 REPS = (1, 2, 3)  # three repetitions, as in the paper
 
 
