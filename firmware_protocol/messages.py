@@ -19,6 +19,7 @@ from firmware_protocol.schema import (
     U8,
     U12,
     U16,
+    U24,
     U32,
     Direction,
     Message,
@@ -433,10 +434,16 @@ class Start(Message):
 
 @message(0x28, H2D, acked=True)
 class ResetPlant(Message):
-    """Virtual devices only (Capability.PLANT_RESET): put the simulated robot back at the start."""
+    """Virtual devices only (Capability.PLANT_RESET): rebuild the simulated robot at the start, at rest.
+
+    What an operator does by hand on a real robot: fit the spine and place the robot at the start line.
+    """
 
     seq: int = wire(U8, doc=SEQ_DOC)
     seed: int = wire(U32, doc="seed of the repetition's scatter")
+    stiffness_n_per_mm: float = wire(
+        U24, scale=0.001, unit="N/mm", hi=10000.0, doc="spine spring stiffness; 0 = a rigid spine"
+    )
 
 
 MESSAGES: tuple[type[Message], ...] = (

@@ -7,7 +7,6 @@ body's slide from its centre, positive forward.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -18,31 +17,58 @@ __all__ = ["Plant", "PlantBlock", "PlantState"]
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True)
-class PlantState:
+class PlantState(Protocol):
     """One instant of the plant (arrays of shape (n_servos,) are indexed 0 = rear, 1 = front)."""
 
-    time_s: float
-    position_m: FloatArray  # measured slider positions
-    current_a: FloatArray  # motor currents
-    distance_m: float  # distance travelled by the robot since the last reset (its rear body)
-    spring_deflection_m: float  # spine extension from rest (0 for a rigid spine)
-    foot_slip_m: FloatArray  # cumulative backward travel of each foot on the ground since reset
+    @property
+    def time_s(self) -> float: ...
+    @property
+    def position_m(self) -> FloatArray:
+        """Measured slider positions."""
+        ...
+
+    @property
+    def current_a(self) -> FloatArray:
+        """Motor currents."""
+        ...
+
+    @property
+    def distance_m(self) -> float:
+        """Distance travelled by the robot since the last reset (its rear body)."""
+        ...
+
+    @property
+    def spring_deflection_m(self) -> float:
+        """Spine extension from rest (0 for a rigid spine)."""
+        ...
+
+    @property
+    def foot_slip_m(self) -> FloatArray:
+        """Cumulative backward travel of each foot on the ground since reset."""
+        ...
 
 
-@dataclass(frozen=True, slots=True)
-class PlantBlock:
-    """A block of N steps, one row per step (state after that step)."""
+class PlantBlock(Protocol):
+    """A block of N steps, one row per step (the state after that step)."""
 
-    time_s: FloatArray  # (N,)
-    setpoint_m: FloatArray  # (N, n_servos) commanded slider positions
-    position_m: FloatArray  # (N, n_servos)
-    current_a: FloatArray  # (N, n_servos)
-    force_n: FloatArray  # (N, n_servos) servo force on each slider
-    body_x_m: FloatArray  # (N, 2) rear and front body positions along the track, from reset
-    distance_m: FloatArray  # (N,)
-    spring_deflection_m: FloatArray  # (N,)
-    foot_slip_m: FloatArray  # (N, n_servos) cumulative
+    @property
+    def time_s(self) -> FloatArray: ...  # (N,)
+    @property
+    def setpoint_m(self) -> FloatArray: ...  # (N, n_servos) commanded slider positions
+    @property
+    def position_m(self) -> FloatArray: ...  # (N, n_servos)
+    @property
+    def current_a(self) -> FloatArray: ...  # (N, n_servos)
+    @property
+    def force_n(self) -> FloatArray: ...  # (N, n_servos) servo force on each slider
+    @property
+    def body_x_m(self) -> FloatArray: ...  # (N, 2) rear and front body positions, from reset
+    @property
+    def distance_m(self) -> FloatArray: ...  # (N,)
+    @property
+    def spring_deflection_m(self) -> FloatArray: ...  # (N,)
+    @property
+    def foot_slip_m(self) -> FloatArray: ...  # (N, n_servos) cumulative
 
 
 @runtime_checkable

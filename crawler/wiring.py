@@ -1,0 +1,117 @@
+"""Wiring device URIs to backends: the only place that knows both `hal` and `sim`."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hal.device_ports import (
+    CanDevicePort,
+    DevicePort,
+    FaultPlan,
+    PtyPort,
+    SocketcandServerPort,
+    TcpSerialPort,
+)
+from hal.errors import DeviceUriError
+from hal.links import open_link
+from hal.plant import Plant
+from hal.robot import DeviceRobot, Robot, ServoLimits, SimRobot, Spine
+from hal.session import DeviceSession, SessionConfig
+from hal.uri import parse_device_uri
+from sim import CrawlerSim, SimParams, load_params
+
+__all__ = ["make_device_port", "open_robot", "plant_factory", "sim_params"]
+
+
+def sim_params(config: Path | None = None, overrides: Mapping[str, Any] | None = None) -> SimParams:
+    """The sim's parameters: defaults, a TOML file, then `--set sim.KEY=VALUE` overrides."""
+    return load_params(config, overrides)
+
+
+def plant_factory(params: SimParams) -> Callable[[Spine], Plant]:
+    def make(spine: Spine) -> Plant:
+        return CrawlerSim(params, spine=spine.kind, stiffness_n_per_mm=spine.stiffness_n_per_mm)
+
+    return make
+
+
+def stiffness_plant_factory(params: SimParams) -> Callable[[float | None], Plant]:
+    """For the virtual firmware: stiffness in N/mm (None = rigid) to a plant."""
+    make = plant_factory(params)
+    return lambda k: make(Spine("rigid") if k is None else Spine("spring", k))
+
+
+def _operator_prompt(yes: bool) -> Callable[[str], None]:
+    def prompt(text: str) -> None:
+        if yes:
+            print(f"[--yes] {text}", file=sys.stderr)
+            return
+        print(text, file=sys.stderr, end=" ")
+        try:
+            answer = input()
+        except EOFError:
+            raise KeyboardInterrupt("no operator at the prompt") from None
+        if answer.strip().lower() in ("a", "abort", "q", "quit"):
+            raise KeyboardInterrupt("operator aborted")
+
+    return prompt
+
+
+def open_robot(
+    device: str,
+    *,
+    params: SimParams | None = None,
+    limits: tuple[ServoLimits, ...] | None = None,
+    session_config: SessionConfig | None = None,
+    yes: bool = False,
+    can_log: Path | None = None,
+) -> Robot:
+    """The robot a device URI names, connected and configured."""
+    uri = parse_device_uri(device)
+    if uri.kind == "sim":
+        return SimRobot(plant_factory(params or SimParams()), limits)
+    link = open_link(uri, can_log=can_log)
+    session = DeviceSession(link, session_config)
+    try:
+        session.open()
+        return DeviceRobot(session, uri.text, limits, operator=_operator_prompt(yes))
+    except BaseException:
+        session.estop()
+        session.close()
+        raise
+
+
+def make_device_port(
+    *, serial: str | None = None, tcp: str | None = None, can_spec: str | None = None, faults: FaultPlan
+) -> DevicePort:
+    """The device end `crawler emulate` serves: a pty (LINK symlink optional), TCP, or CAN."""
+    if serial is not None:
+        return PtyPort(faults, link=serial or None)
+    if tcp is not None:
+        host, _, port = tcp.rpartition(":")
+        if not port.isdigit():
+            raise DeviceUriError(f"--tcp {tcp!r}: expected HOST:PORT, e.g. 127.0.0.1:7000")
+        return TcpSerialPort(host or "127.0.0.1", int(port), faults)
+    if can_spec is not None:
+        if can_spec.startswith("serve"):
+            # serve[:HOST]:PORT[/CHANNEL] — a socketcand rawmode server for hosts in other processes
+            rest = can_spec[len("serve") :].lstrip(":")
+            rest, _, channel = rest.partition("/")
+            host, _, port = rest.rpartition(":")
+            if not port.isdigit():
+                raise DeviceUriError(
+                    f"--can {can_spec!r}: expected serve:HOST:PORT, e.g. serve:127.0.0.1:29536"
+                )
+            return SocketcandServerPort(host or "127.0.0.1", int(port), channel or "vcan0", faults=faults)
+        uri = parse_device_uri(f"can:{can_spec}")
+        try:
+            bus = can.Bus(interface=uri.interface, channel=uri.channel, **uri.options)
+        except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
+            raise DeviceUriError(f"--can {can_spec}: {exc}") from exc
+        return CanDevicePort(bus, uri.node, faults, uri=uri.text)
+    raise DeviceUriError("emulate needs one of --serial, --tcp or --can")

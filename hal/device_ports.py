@@ -1,0 +1,486 @@
+"""The device end of a link, for the virtual firmware: a pty, a TCP port, a python-can bus, or a
+socketcand rawmode server on 127.0.0.1 — with fault injection on the frames that cross it.
+
+`DevicePort` does the shared work (fault injection, delays, counters); a backend fills in how raw
+frames are written and read.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import random
+import select
+import socket
+import time
+import tty
+from abc import ABC, abstractmethod
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+import firmware_protocol as fp
+from firmware_protocol import CanFrame, Direction, Message, RemoteProtocolError, SerialDecoder
+from hal.can_frames import from_can_message, to_can_message
+from hal.errors import DeviceUriError
+
+__all__ = [
+    "CanDevicePort",
+    "DevicePort",
+    "FaultPlan",
+    "PtyPort",
+    "SocketcandServerPort",
+    "TcpSerialPort",
+    "parse_faults",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class FaultPlan:
+    """Faults to inject. Times are device seconds after the first Start (so a handshake is clean);
+    rates apply to every frame in either direction."""
+
+    drop: float = 0.0  # fraction of frames lost
+    corrupt: float = (
+        0.0  # fraction of serial frames with one bit flipped (on CAN: lost, the bus CRC drops them)
+    )
+    delay_s: float = 0.0  # extra latency of every frame the device sends (wall seconds)
+    stall_at_s: float | None = None  # the link goes quiet (nothing in or out) at this time …
+    stall_for_s: float = 0.0  # … for this long
+    die_at_s: float | None = None  # the firmware stops dead
+    reset_at_s: float | None = None  # the firmware restarts, losing its state
+    overcurrent_at_s: float | None = None  # servo 0 reports an over-current
+    seed: int = 0
+
+    @property
+    def any(self) -> bool:
+        return self != FaultPlan(seed=self.seed)
+
+
+_FAULT_KEYS = {
+    "drop": "drop",
+    "corrupt": "corrupt",
+    "delay": "delay_s",
+    "die": "die_at_s",
+    "reset": "reset_at_s",
+    "overcurrent": "overcurrent_at_s",
+    "seed": "seed",
+}
+
+
+def parse_faults(text: str) -> FaultPlan:
+    """`drop=0.05,corrupt=0.01,delay=0.01,stall=2@3,die=5,reset=4,overcurrent=3,seed=1`."""
+    values: dict[str, Any] = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        key, sep, value = item.partition("=")
+        try:
+            if key == "stall":
+                dur, at_sep, at = value.partition("@")
+                values["stall_for_s"], values["stall_at_s"] = float(dur), float(at) if at_sep else 0.0
+                continue
+            if not sep or key not in _FAULT_KEYS:
+                raise KeyError(key)
+            values[_FAULT_KEYS[key]] = int(value) if key == "seed" else float(value)
+        except KeyError:
+            raise DeviceUriError(
+                f"fault {item!r}: expected one of drop=P, corrupt=P, delay=S, stall=S@T, die=T, reset=T, "
+                "overcurrent=T, seed=N"
+            ) from None
+        except ValueError:
+            raise DeviceUriError(f"fault {item!r}: {value!r} is not a number") from None
+    for key in ("drop", "corrupt"):
+        if not 0.0 <= values.get(key, 0.0) <= 1.0:
+            raise DeviceUriError(f"fault {key}={values[key]}: a fraction must be between 0 and 1")
+    return FaultPlan(**values)
+
+
+class DevicePort(ABC):
+    """Frames to and from the host, as the device sees them."""
+
+    def __init__(self, faults: FaultPlan | None = None) -> None:
+        self.faults = faults or FaultPlan()
+        self._rng = random.Random(self.faults.seed)
+        self._delayed: deque[tuple[float, Any]] = deque()
+        self.stalled = False
+        self.sent = 0
+        self.received = 0
+        self.dropped = 0
+        self.bad_frames = 0
+
+    def write(self, msgs: list[Message]) -> None:
+        """Send messages (faults applied)."""
+        if self.stalled:
+            self.dropped += len(msgs)
+            return
+        raws = []
+        for msg in msgs:
+            if self.faults.drop and self._rng.random() < self.faults.drop:
+                self.dropped += 1
+                continue
+            raw = self._encode(msg)
+            if self.faults.corrupt and self._rng.random() < self.faults.corrupt:
+                raw = self._corrupt(raw)
+                if raw is None:
+                    self.dropped += 1
+                    continue
+            raws.append(raw)
+        if not raws:
+            return
+        if self.faults.delay_s:
+            due = time.monotonic() + self.faults.delay_s
+            self._delayed.extend((due, r) for r in raws)
+            return
+        self._send(raws)
+        self.sent += len(raws)
+
+    def flush_delayed(self) -> None:
+        """Send the delayed frames that are due."""
+        now = time.monotonic()
+        due = []
+        while self._delayed and self._delayed[0][0] <= now:
+            due.append(self._delayed.popleft()[1])
+        if due and not self.stalled:
+            self._send(due)
+            self.sent += len(due)
+
+    def read(self, timeout_s: float) -> list[Message]:
+        """Messages from the host within `timeout_s` (faults applied)."""
+        msgs = self._receive(timeout_s)
+        if self.stalled:
+            self.dropped += len(msgs)
+            return []
+        out = []
+        for m in msgs:
+            if self.faults.drop and self._rng.random() < self.faults.drop:
+                self.dropped += 1
+                continue
+            out.append(m)
+        self.received += len(out)
+        return out
+
+    def _corrupt(self, raw: Any) -> Any:
+        if isinstance(raw, bytes | bytearray):
+            b = bytearray(raw)
+            i = self._rng.randrange(len(b) - 1)  # never the delimiter
+            b[i] ^= 1 << self._rng.randrange(8)
+            return bytes(b)
+        return None  # a CAN frame with a bad CRC never reaches the host
+
+    @abstractmethod
+    def _encode(self, msg: Message) -> Any: ...
+
+    @abstractmethod
+    def _send(self, raws: list[Any]) -> None: ...
+
+    @abstractmethod
+    def _receive(self, timeout_s: float) -> list[Message]: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def describe(self) -> str:
+        """The device URI the host should use."""
+        return "?"
+
+
+# ------------------------------------------------------------------------------------- serial
+
+
+class _SerialStreamPort(DevicePort):
+    """Serial framing over a file descriptor (a pty master, a TCP socket)."""
+
+    def __init__(self, faults: FaultPlan | None) -> None:
+        super().__init__(faults)
+        self.decoder = SerialDecoder(max_errors_kept=10)
+
+    def _encode(self, msg: Message) -> bytes:
+        return fp.encode_frame(msg)
+
+    def _decode(self, data: bytes) -> list[Message]:
+        self.decoder.feed(data)
+        msgs = [m for m in self.decoder.messages() if m.DIRECTION is Direction.HOST_TO_DEVICE]
+        self.bad_frames = self.decoder.frames_bad
+        return msgs
+
+
+class PtyPort(_SerialStreamPort):
+    """A pseudo-terminal: the host opens the slave (`serial:/dev/pts/N`), the device keeps the master."""
+
+    def __init__(self, faults: FaultPlan | None = None, link: str | None = None) -> None:
+        super().__init__(faults)
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.slave_name = os.ttyname(slave)
+        # Keep a slave fd open ourselves, so the master never sees a hang-up between host sessions.
+        self._slave_keepalive = slave
+        os.set_blocking(self.master, False)
+        self.link = link
+        if link:
+            if os.path.lexists(link):
+                os.unlink(link)
+            os.symlink(self.slave_name, link)
+        self._out = bytearray()
+
+    def describe(self) -> str:
+        return f"serial:{self.link or self.slave_name}"
+
+    def _send(self, raws: list[bytes]) -> None:
+        self._out += b"".join(raws)
+        self._pump_out()
+
+    def _pump_out(self) -> None:
+        while self._out:
+            try:
+                n = os.write(self.master, self._out)
+            except BlockingIOError:
+                return  # the pty's buffer is full: the host is not reading; keep the rest
+            except OSError as exc:
+                if exc.errno == errno.EIO:
+                    self._out.clear()
+                    return
+                raise
+            del self._out[:n]
+        # bounded: a host that never reads loses the oldest telemetry, as a UART would
+        if len(self._out) > 1 << 20:
+            del self._out[: len(self._out) - (1 << 20)]
+
+    def _receive(self, timeout_s: float) -> list[Message]:
+        self._pump_out()
+        r, _, _ = select.select([self.master], [], [], max(0.0, timeout_s))
+        if not r:
+            return []
+        try:
+            data = os.read(self.master, 65536)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except OSError as exc:
+            if exc.errno == errno.EIO:
+                return []
+            raise
+        return self._decode(data)
+
+    def close(self) -> None:
+        for fd in (self.master, self._slave_keepalive):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        if self.link and os.path.islink(self.link):
+            os.unlink(self.link)
+
+
+class TcpSerialPort(_SerialStreamPort):
+    """Serial framing over TCP on 127.0.0.1 (the host uses `serial:socket://127.0.0.1:PORT`)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, faults: FaultPlan | None = None) -> None:
+        super().__init__(faults)
+        self.server = socket.create_server((host, port))
+        self.server.setblocking(False)
+        self.address = self.server.getsockname()[:2]
+        self.client: socket.socket | None = None
+
+    def describe(self) -> str:
+        return f"serial:socket://{self.address[0]}:{self.address[1]}"
+
+    def _send(self, raws: list[bytes]) -> None:
+        if self.client is None:
+            return
+        try:
+            self.client.sendall(b"".join(raws))
+        except OSError:
+            self._drop_client()
+
+    def _drop_client(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+            self.decoder = SerialDecoder(max_errors_kept=10)
+
+    def _receive(self, timeout_s: float) -> list[Message]:
+        socks = [self.server] + ([self.client] if self.client else [])
+        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
+        msgs: list[Message] = []
+        if self.server in r:
+            conn, _ = self.server.accept()
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._drop_client()  # one host at a time: a new connection replaces the old one
+            self.client = conn
+        elif self.client is not None and self.client in r:
+            try:
+                data = self.client.recv(65536)
+            except OSError:
+                data = b""
+            if not data:
+                self._drop_client()
+            else:
+                msgs = self._decode(data)
+        return msgs
+
+    def close(self) -> None:
+        self._drop_client()
+        self.server.close()
+
+
+# ---------------------------------------------------------------------------------------- CAN
+
+
+class _CanFramePort(DevicePort):
+    def __init__(self, node: int, faults: FaultPlan | None) -> None:
+        super().__init__(faults)
+        self.node = node
+
+    def _encode(self, msg: Message) -> CanFrame:
+        return fp.encode_can(msg, self.node)
+
+    def _accept(self, frame: CanFrame) -> list[Message]:
+        try:
+            node, msg = fp.decode_can(frame)
+        except RemoteProtocolError:
+            self.bad_frames += 1
+            return []
+        if node not in (self.node, fp.BROADCAST_NODE) or msg.DIRECTION is not Direction.HOST_TO_DEVICE:
+            return []
+        return [msg]
+
+
+class CanDevicePort(_CanFramePort):
+    """A node on any python-can bus."""
+
+    def __init__(
+        self, bus: can.BusABC, node: int = 1, faults: FaultPlan | None = None, uri: str = ""
+    ) -> None:
+        super().__init__(node, faults)
+        self.bus = bus
+        self.uri = uri
+
+    def describe(self) -> str:
+        return self.uri
+
+    def _send(self, raws: list[CanFrame]) -> None:
+        for frame in raws:
+            try:
+                self.bus.send(to_can_message(frame, time.time()), timeout=0.1)
+            except can.CanError:
+                self.dropped += 1  # bus off or full: the frame is lost, as on a real bus
+
+    def _receive(self, timeout_s: float) -> list[Message]:
+        out: list[Message] = []
+        raw = self.bus.recv(timeout=max(0.0, timeout_s))
+        while raw is not None:
+            if not (raw.is_error_frame or raw.is_remote_frame):
+                out += self._accept(from_can_message(raw))
+            raw = self.bus.recv(timeout=0.0)
+        return out
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+class SocketcandServerPort(_CanFramePort):
+    """A socketcand rawmode server on 127.0.0.1: a CAN bus across processes, for python-can's
+    `socketcand` client (`can:socketcand:CHANNEL?host=127.0.0.1&port=N`). One client at a time."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        channel: str = "vcan0",
+        node: int = 1,
+        faults: FaultPlan | None = None,
+    ) -> None:
+        super().__init__(node, faults)
+        self.server = socket.create_server((host, port))
+        self.server.setblocking(False)
+        self.address = self.server.getsockname()[:2]
+        self.channel = channel
+        self.client: socket.socket | None = None
+        self._buf = ""
+        self._phase = "closed"  # closed → hello → open → raw
+        self._hold_until = 0.0
+
+    def describe(self) -> str:
+        host, port = self.address
+        query = f"host={host}&port={port}" + (f"&node={self.node}" if self.node != 1 else "")
+        return f"can:socketcand:{self.channel}?{query}"
+
+    def _send_text(self, text: str) -> None:
+        if self.client is None:
+            return
+        try:
+            self.client.sendall(text.encode("ascii"))
+        except OSError:
+            self._drop_client()
+
+    def _send(self, raws: list[CanFrame]) -> None:
+        # The client reads "< ok >" with a bare recv(): frames must not share that read, so hold
+        # them briefly after the handshake (they are lost, as on a bus nobody listened to yet).
+        if self._phase != "raw" or time.monotonic() < self._hold_until:
+            return
+        ts = time.time()
+        self._send_text(
+            "".join(f"< frame {f.arbitration_id:03X} {ts:.6f} {f.data.hex().upper()} >" for f in raws)
+        )
+
+    def _drop_client(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        self.client, self._buf, self._phase = None, "", "closed"
+
+    def _receive(self, timeout_s: float) -> list[Message]:
+        socks = [self.server] + ([self.client] if self.client else [])
+        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
+        if self.server in r:
+            conn, _ = self.server.accept()
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._drop_client()
+            self.client, self._phase = conn, "hello"
+            self._send_text("< hi >")
+            return []
+        if self.client is None or self.client not in r:
+            return []
+        try:
+            data = self.client.recv(65536)
+        except OSError:
+            data = b""
+        if not data:
+            self._drop_client()
+            return []
+        self._buf += data.decode("ascii", "replace")
+        out: list[Message] = []
+        while True:
+            start, end = self._buf.find("<"), self._buf.find(">")
+            if start < 0 or end < 0:
+                self._buf = self._buf[-200:] if start < 0 else self._buf[start:]
+                break
+            command, self._buf = self._buf[start + 1 : end].split(), self._buf[end + 1 :]
+            out += self._command(command)
+        return out
+
+    def _command(self, words: list[str]) -> list[Message]:
+        if not words:
+            return []
+        if words[0] == "open" and self._phase == "hello":
+            self._phase = "open"
+            self._send_text("< ok >")
+        elif words[0] == "rawmode" and self._phase == "open":
+            self._phase = "raw"
+            self._hold_until = time.monotonic() + 0.2
+            self._send_text("< ok >")
+        elif words[0] == "send" and self._phase == "raw" and len(words) >= 3:
+            try:
+                ident, length = int(words[1], 16), int(words[2], 16)
+                data = bytes(int(b, 16) for b in words[3 : 3 + length])
+            except ValueError:
+                self.bad_frames += 1
+                return []
+            self._hold_until = 0.0  # the client is reading frames now
+            return self._accept(CanFrame(ident, data, is_extended_id=len(words[1]) > 3))
+        else:
+            self.bad_frames += 1
+        return []
+
+    def close(self) -> None:
+        self._drop_client()
+        self.server.close()

@@ -1,0 +1,224 @@
+"""Links: protocol messages over a serial port or a CAN bus, with a reader thread that never blocks
+the caller.
+
+`Link` carries the shared work (the reader thread, the inbox, counters, closing); a backend fills in
+`_read` (block briefly for incoming messages) and `_write` (send one message). Foreign exceptions are
+translated into `LinkError` here, at the boundary.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Any
+
+import can
+import serial
+
+from firmware_protocol import (
+    Direction,
+    Message,
+    RemoteProtocolError,
+    SerialDecoder,
+    decode_can,
+    encode_can,
+    encode_frame,
+)
+from hal.can_frames import from_can_message, to_can_message
+from hal.errors import DeviceUriError, LinkError
+from hal.uri import DeviceUri
+
+__all__ = ["CanLink", "Link", "SerialLink", "open_link"]
+
+
+class Link(ABC):
+    """A bidirectional message link; received messages wait in an inbox as (host time, message)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.inbox: queue.SimpleQueue[tuple[float, Message]] = queue.SimpleQueue()
+        self.frames_sent = 0
+        self.frames_received = 0
+        self.frames_bad = 0
+        self.failure: LinkError | None = None
+        self._closing = threading.Event()
+        self._send_lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read_loop, name=f"link-reader {name}", daemon=True)
+
+    def start(self) -> None:
+        self._reader.start()
+
+    def send(self, msg: Message) -> None:
+        """Send one message; LinkError if the link has failed."""
+        if self.failure is not None:
+            raise self.failure
+        with self._send_lock:
+            try:
+                self._write(msg)
+            except LinkError as exc:
+                self.failure = exc
+                raise
+        self.frames_sent += 1
+
+    def recv(self, timeout: float | None = None) -> tuple[float, Message] | None:
+        """The next received (host time, message), or None after `timeout` seconds."""
+        try:
+            return self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def _read_loop(self) -> None:
+        while not self._closing.is_set():
+            try:
+                for msg in self._read():
+                    self.frames_received += 1
+                    self.inbox.put((time.monotonic(), msg))
+            except LinkError as exc:
+                if not self._closing.is_set():
+                    self.failure = exc
+                return
+
+    @abstractmethod
+    def _read(self) -> list[Message]:
+        """Block for at most ~50 ms; the messages that arrived."""
+
+    @abstractmethod
+    def _write(self, msg: Message) -> None: ...
+
+    @abstractmethod
+    def _close_transport(self) -> None: ...
+
+    def close(self) -> None:
+        """Stop the reader and release the port or bus (idempotent)."""
+        if self._closing.is_set():
+            return
+        self._closing.set()
+        if self._reader.is_alive():
+            self._reader.join(2.0)
+        self._close_transport()
+
+    def __enter__(self) -> Link:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SerialLink(Link):
+    """Messages framed by the protocol's serial codec over anything pyserial opens by URL."""
+
+    def __init__(self, port: serial.SerialBase, name: str | None = None) -> None:
+        super().__init__(name or str(port.port))
+        self.port = port
+        self.decoder = SerialDecoder()
+        # A lone delimiter: the device discards whatever partial frame it holds.
+        self._write_bytes(b"\x00")
+
+    @classmethod
+    def open(cls, port: str, baudrate: int) -> SerialLink:
+        try:
+            ser = serial.serial_for_url(port, baudrate=baudrate, timeout=0.05, write_timeout=1.0)
+        except (serial.SerialException, ValueError, OSError) as exc:
+            raise LinkError(f"serial:{port}: {exc}") from exc
+        link = cls(ser)
+        link.start()
+        return link
+
+    def _write_bytes(self, data: bytes) -> None:
+        try:
+            self.port.write(data)
+        except (serial.SerialException, OSError) as exc:
+            raise LinkError(f"serial:{self.port.port}: write failed: {exc}") from exc
+
+    def _write(self, msg: Message) -> None:
+        self._write_bytes(encode_frame(msg))
+
+    def _read(self) -> list[Message]:
+        try:
+            first = self.port.read(1)
+            data = first + self.port.read(self.port.in_waiting) if first else b""  # type: ignore[attr-defined]
+        except (serial.SerialException, OSError, TypeError) as exc:
+            # TypeError: pyserial's socket:// handler on a socket closed under it
+            raise LinkError(f"serial:{self.port.port}: read failed: {exc}") from exc
+        if not data:
+            return []
+        self.decoder.feed(data)
+        msgs = list(self.decoder.messages())
+        self.frames_bad = self.decoder.frames_bad
+        return msgs
+
+    def _close_transport(self) -> None:
+        try:
+            self.port.close()
+        except (serial.SerialException, OSError):
+            pass
+
+
+class CanLink(Link):
+    """Messages as classic CAN frames to and from one device node on any python-can bus."""
+
+    def __init__(self, bus: can.BusABC, node: int, *, log_path: Path | None = None, name: str = "") -> None:
+        super().__init__(name or str(bus.channel_info))
+        self.bus = bus
+        self.node = node
+        self._logger: can.Listener | None = can.Logger(str(log_path)) if log_path else None
+
+    @classmethod
+    def open(cls, uri: DeviceUri, log_path: Path | None = None) -> CanLink:
+        options: dict[str, Any] = dict(uri.options)
+        try:
+            bus = can.Bus(interface=uri.interface, channel=uri.channel, **options)
+        except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
+            raise LinkError(f"{uri.text}: cannot open the CAN bus: {exc}") from exc
+        except can.exceptions.CanInterfaceNotImplementedError as exc:  # pragma: no cover - import-time
+            raise DeviceUriError(f"{uri.text}: {exc}") from exc
+        link = cls(bus, uri.node, log_path=log_path, name=uri.text)
+        link.start()
+        return link
+
+    def _write(self, msg: Message) -> None:
+        raw = to_can_message(encode_can(msg, self.node), timestamp=time.time())
+        try:
+            self.bus.send(raw, timeout=0.5)
+        except (can.CanError, OSError) as exc:
+            raise LinkError(f"{self.name}: send failed: {exc}") from exc
+        if self._logger is not None:
+            self._logger(raw)
+
+    def _read(self) -> list[Message]:
+        try:
+            raw = self.bus.recv(timeout=0.05)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise LinkError(f"{self.name}: receive failed: {exc}") from exc
+        if raw is None:
+            return []
+        if self._logger is not None:
+            self._logger(raw)
+        if raw.is_error_frame or raw.is_remote_frame:
+            self.frames_bad += 1
+            return []
+        try:
+            node, msg = decode_can(from_can_message(raw))
+        except RemoteProtocolError:
+            self.frames_bad += 1
+            return []
+        if node != self.node or msg.DIRECTION is not Direction.DEVICE_TO_HOST:
+            return []  # another device on the bus, or a host's frame
+        return [msg]
+
+    def _close_transport(self) -> None:
+        if self._logger is not None:
+            self._logger.stop()
+        self.bus.shutdown()
+
+
+def open_link(uri: DeviceUri, *, can_log: Path | None = None) -> Link:
+    """The link a serial: or can: URI names, opened and reading."""
+    if uri.kind == "serial":
+        return SerialLink.open(uri.port, uri.baudrate)
+    if uri.kind == "can":
+        return CanLink.open(uri, log_path=can_log)
+    raise DeviceUriError(f"{uri.text}: not a link URI")

@@ -1,0 +1,518 @@
+"""The host session with a device: handshake, acked commands, heartbeat and link watch, time sync,
+telemetry into numpy blocks, loss counters, stop and e-stop.
+
+One `DeviceSession` per link. Received messages are dispatched on the link's reader thread into
+small, lock-protected stores; the caller's thread only ever waits on conditions with timeouts.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+import firmware_protocol as fp
+from hal.errors import (
+    AckTimeout,
+    CommandRefused,
+    DeviceFault,
+    HalError,
+    LinkError,
+    LinkLost,
+    ProtocolMismatch,
+)
+from hal.links import Link
+
+__all__ = ["ClockEstimate", "DeviceSession", "LossCounters", "SessionConfig", "TelemetryFrames"]
+
+FloatArray = NDArray[np.float64]
+US = 1e-6
+
+
+@dataclass(frozen=True, slots=True)
+class SessionConfig:
+    """How the host runs the link (wall-clock seconds unless a name says otherwise)."""
+
+    telemetry_rate_hz: int = 500
+    status_rate_hz: int = 20
+    heartbeat_period_s: float = 0.02
+    watchdog_ms: int = 250  # on the device clock
+    link_timeout_s: float = 1.0  # no Status for this long: the link is lost
+    ack_timeout_s: float = 0.3
+    ack_retries: int = 2
+    time_sync_period_s: float = 0.5
+
+
+@dataclass(slots=True)
+class LossCounters:
+    """What went missing: telemetry samples per servo, Status messages, bad frames on the link."""
+
+    telemetry_lost: list[int] = field(default_factory=lambda: [0, 0])
+    telemetry_received: list[int] = field(default_factory=lambda: [0, 0])
+    status_lost: int = 0
+    bad_frames: int = 0
+    ack_retries: int = 0
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "telemetry_lost": list(self.telemetry_lost),
+            "telemetry_received": list(self.telemetry_received),
+            "status_lost": self.status_lost,
+            "bad_frames": self.bad_frames,
+            "ack_retries": self.ack_retries,
+        }
+
+
+class ClockEstimate:
+    """Device clock against host clock, device ≈ offset + drift × host, from time-sync exchanges.
+
+    Each exchange gives (host midpoint, device time); the fit is least squares over the last 32,
+    weighting out exchanges whose round trip is far above the best.
+    """
+
+    def __init__(self) -> None:
+        self._points: deque[tuple[float, float, float]] = deque(maxlen=32)  # host_mid, device_s, rtt
+        self.offset_s = 0.0
+        self.drift = 1.0
+        self.samples = 0
+
+    def add(self, host_send_s: float, host_recv_s: float, device_s: float) -> None:
+        self._points.append(((host_send_s + host_recv_s) / 2, device_s, host_recv_s - host_send_s))
+        self.samples += 1
+        pts = np.array(self._points)
+        good = pts[pts[:, 2] <= 3 * pts[:, 2].min() + 1e-4]
+        if len(good) >= 3 and np.ptp(good[:, 0]) > 0.05:
+            drift, offset = np.polyfit(good[:, 0] - good[0, 0], good[:, 1], 1)
+            self.drift, self.offset_s = float(drift), float(offset - drift * good[0, 0])
+        else:
+            last = good[-1]
+            self.offset_s = float(last[1] - self.drift * last[0])
+
+    def device_time(self, host_s: float) -> float:
+        return self.offset_s + self.drift * host_s
+
+    @property
+    def best_rtt_s(self) -> float:
+        return min((p[2] for p in self._points), default=math.nan)
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryFrames:
+    """Telemetry samples, one row per sample index; NaN where a servo's frame was lost."""
+
+    sample_index: NDArray[np.int64]  # (N,)
+    time_s: FloatArray  # (N,) device clock
+    position_m: FloatArray  # (N, S)
+    command_m: FloatArray  # (N, S)
+    current_a: FloatArray  # (N, S)
+    flags: NDArray[np.int64]  # (N, S), -1 where lost
+    host_time_s: FloatArray  # (N,) host clock at receipt of the sample's first frame
+
+
+class _Unwrapper:
+    """Unwraps a counter of `bits` bits into an ever-increasing integer."""
+
+    def __init__(self, bits: int) -> None:
+        self.modulus = 1 << bits
+        self.last: int | None = None
+
+    def __call__(self, value: int, hint: int | None = None) -> int:
+        if self.last is None:
+            self.last = value if hint is None else hint - ((hint - value) % self.modulus)
+            return self.last
+        base = self.last if hint is None else hint
+        delta = (value - base) % self.modulus
+        if delta > self.modulus // 2:
+            delta -= self.modulus
+        full = base + delta
+        self.last = max(self.last, full)
+        return full
+
+
+class DeviceSession:
+    """Talks to one device over a `Link`.
+
+    `open()` performs the handshake (DeviceInfo, version and schema check, faults cleared, limits,
+    watchdog and telemetry configured, clocks synchronised) and starts the heartbeat. `failure`
+    holds the first error that must end a run (lost link, device fault); `check()` raises it.
+    """
+
+    def __init__(self, link: Link, config: SessionConfig | None = None, *, n_servos: int = 2) -> None:
+        self.link = link
+        self.config = config or SessionConfig()
+        self.n_servos = n_servos
+        self.info: fp.DeviceInfo | None = None
+        self.state = fp.DeviceState.BOOT
+        self.faults = fp.FaultFlags(0)
+        self.bus_voltage_v = math.nan
+        self.fault_reports: list[fp.Fault] = []
+        self.failure: HalError | None = None
+        self.loss = LossCounters(telemetry_lost=[0] * n_servos, telemetry_received=[0] * n_servos)
+        self.clock = ClockEstimate()
+        self._cond = threading.Condition()
+        self._acks: dict[tuple[int, int], fp.Ack | fp.Nack] = {}
+        self._seq = 0
+        self._hb_seq = 0
+        self._last_status_host = time.monotonic()
+        self._status_seq: int | None = None
+        self._sync_sent: dict[int, float] = {}
+        # telemetry
+        self._rate_hz = 0
+        self._rows: dict[int, list[float]] = {}
+        self._row_host: dict[int, float] = {}
+        self._next_k = [0] * n_servos
+        self._seen_k = [False] * n_servos
+        self._k_unwrap = _Unwrapper(8)
+        self._clock_ref: tuple[int, float] | None = None  # (sample index, device time s)
+        self._dev_unwrap = _Unwrapper(32)
+        self._newest_k = -1
+        self._taken_k = -1
+        self.odometry: deque[tuple[float, float, int]] = deque(maxlen=100_000)  # device s, m, event
+        self.watchdog_ms = self.config.watchdog_ms
+        self._armed = False  # faults end the run only once the handshake is over
+        self.on_message: Callable[[float, fp.Message], None] | None = None
+        self._stop_threads = threading.Event()
+        self._heartbeat = threading.Thread(target=self._heartbeat_loop, name="session-heartbeat", daemon=True)
+        self._drain = threading.Thread(target=self._drain_loop, name="session-dispatch", daemon=True)
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self, *, clear_faults: bool = True) -> fp.DeviceInfo:
+        """Handshake and start the heartbeat; the device's info."""
+        self._drain.start()
+        info = self._request_info()
+        if info.protocol_version != fp.PROTOCOL_VERSION or info.schema_hash != fp.SCHEMA_HASH:
+            raise ProtocolMismatch(
+                f"{self.link.name}: device speaks protocol v{info.protocol_version} schema "
+                f"0x{info.schema_hash:04X}; this host speaks v{fp.PROTOCOL_VERSION} schema "
+                f"0x{fp.SCHEMA_HASH:04X}. Update the firmware or the host so they match."
+            )
+        self.info = info
+        self.n_servos = info.servo_count
+        self._last_status_host = time.monotonic()
+        self._heartbeat.start()
+        self.send(fp.Stop(servo_mask=fp.ALL_SERVOS))  # whatever it was doing, it stops
+        if clear_faults:
+            self.command(fp.ClearFault)
+        cfg = self.config
+        for _ in range(7):  # spread over > 100 ms, so the drift of a scaled-time device is known
+            self.sync_clock()
+            time.sleep(0.02)
+        # The watchdog runs on the device clock: it must cover several heartbeats however fast
+        # that clock runs against ours (a virtual device in scaled time).
+        watchdog_ms = max(cfg.watchdog_ms, math.ceil(5 * cfg.heartbeat_period_s * self.clock.drift * 1000))
+        self.watchdog_ms = min(watchdog_ms, 10000)
+        self.command(fp.ConfigureWatchdog, timeout_ms=self.watchdog_ms)
+        self.configure_telemetry(cfg.telemetry_rate_hz)
+        self._armed = True
+        return info
+
+    def _request_info(self) -> fp.DeviceInfo:
+        for _ in range(5):
+            self.send(fp.GetInfo())
+            with self._cond:
+                if self._cond.wait_for(lambda: self.info is not None, timeout=0.4):
+                    info, self.info = self.info, None
+                    assert info is not None
+                    return info
+        raise LinkError(
+            f"{self.link.name}: no DeviceInfo from the device (is it powered, is this the right port, "
+            "baud rate or CAN bitrate and node?)"
+        )
+
+    def close(self) -> None:
+        """Stop the heartbeat and close the link (the device's watchdog then stops it if it runs)."""
+        self._stop_threads.set()
+        for t in (self._heartbeat, self._drain):
+            if t.is_alive():
+                t.join(2.0)
+        self.link.close()
+
+    # ------------------------------------------------------------------ sending
+    def send(self, msg: fp.Message) -> None:
+        """Send an unacked message (LinkError if the link has failed)."""
+        try:
+            self.link.send(msg)
+        except LinkError as exc:
+            self._fail(exc)
+            raise
+
+    def command(self, kind: type[fp.Message], **fields: Any) -> fp.Ack:
+        """Send the acked command `kind(seq=…, **fields)`; its Ack, or CommandRefused / AckTimeout."""
+        with self._cond:
+            self._seq = (self._seq + 1) % 256
+            seq = self._seq
+        msg = kind(seq=seq, **fields)  # type: ignore[call-arg]  # every acked message has a seq
+        key = (msg.ID, seq)
+        for attempt in range(self.config.ack_retries + 1):
+            if attempt:
+                self.loss.ack_retries += 1
+            self.send(msg)
+            with self._cond:
+                if self._cond.wait_for(lambda: key in self._acks, timeout=self.config.ack_timeout_s):
+                    reply = self._acks.pop(key)
+                    if isinstance(reply, fp.Nack):
+                        raise CommandRefused(
+                            f"device refused {type(msg).__name__}: {fp.NackCode(reply.error).name} "
+                            f"(detail {reply.detail})"
+                        )
+                    return reply
+        raise AckTimeout(f"{self.link.name}: no answer to {type(msg).__name__} after {attempt + 1} tries")
+
+    def configure_telemetry(self, rate_hz: int) -> None:
+        cfg = self.config
+        self.command(
+            fp.ConfigureTelemetry,
+            rate_hz=rate_hz,
+            servo_mask=fp.ALL_SERVOS,
+            status_rate_hz=cfg.status_rate_hz,
+        )
+        with self._cond:
+            self._rate_hz = rate_hz
+
+    def configure_limits(self, servo: int, travel_mm: float, current_a: float, speed_mm_s: float) -> None:
+        self.command(
+            fp.ConfigureLimits, servo=servo, travel_mm=travel_mm, current_a=current_a, speed_mm_s=speed_mm_s
+        )
+
+    def sync_clock(self) -> None:
+        """Send one time-sync request (the answer updates `clock`)."""
+        host_us = int(time.monotonic() * 1e6) % (1 << 32)
+        with self._cond:
+            self._sync_sent[host_us] = time.monotonic()
+        self.send(fp.TimeSyncRequest(host_time_us=host_us))
+
+    def estop(self) -> None:
+        """E-stop now (best effort: also when the link is failing)."""
+        try:
+            self.link.send(fp.EStop())
+        except LinkError:
+            pass
+
+    # ------------------------------------------------------------------ state
+    def check(self) -> None:
+        """Raise the failure that ended the run, if any."""
+        if self.failure is not None:
+            raise self.failure
+        if self.link.failure is not None:
+            self._fail(self.link.failure)
+            raise self.link.failure
+
+    def _fail(self, exc: HalError) -> None:
+        with self._cond:
+            if self.failure is None:
+                self.failure = exc
+            self._cond.notify_all()
+
+    def wait_for_state(self, states: set[fp.DeviceState], timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: self.state in states or self.failure is not None, timeout_s)
+
+    def device_now_s(self) -> float:
+        """The device clock now, estimated."""
+        return self.clock.device_time(time.monotonic())
+
+    # ------------------------------------------------------------------ threads
+    def _heartbeat_loop(self) -> None:
+        cfg = self.config
+        next_sync = time.monotonic() + cfg.time_sync_period_s
+        while not self._stop_threads.wait(cfg.heartbeat_period_s):
+            self._hb_seq = (self._hb_seq + 1) % 256
+            try:
+                self.link.send(fp.Heartbeat(seq=self._hb_seq))
+                if time.monotonic() >= next_sync:
+                    next_sync += cfg.time_sync_period_s
+                    self.sync_clock()
+            except LinkError as exc:
+                self._fail(exc)
+                return
+            quiet = time.monotonic() - self._last_status_host
+            if quiet > cfg.link_timeout_s:
+                self._fail(LinkLost(f"{self.link.name}: no Status from the device for {quiet:.1f} s"))
+                self.estop()
+                return
+
+    def _drain_loop(self) -> None:
+        link = self.link
+        while not self._stop_threads.is_set():
+            item = link.recv(timeout=0.05)
+            if item is None:
+                if link.failure is not None:
+                    self._fail(link.failure)
+                    return
+                continue
+            host_s, msg = item
+            self._dispatch(host_s, msg)
+            if self.on_message is not None:
+                self.on_message(host_s, msg)
+        self.loss.bad_frames = link.frames_bad
+
+    def _dispatch(self, host_s: float, msg: fp.Message) -> None:
+        handler = _HANDLERS.get(type(msg))
+        if handler is not None:
+            handler(self, host_s, msg)
+
+    def _on_telemetry(self, host_s: float, msg: fp.Telemetry) -> None:
+        s = msg.servo
+        if s >= self.n_servos:
+            return
+        with self._cond:
+            k = self._k_unwrap(msg.seq)
+            row = self._rows.get(k)
+            if row is None:
+                if k <= self._taken_k:
+                    return  # too late: that sample was already delivered
+                row = self._rows[k] = [math.nan] * (4 * self.n_servos)
+                self._row_host[k] = host_s
+            base = 4 * s
+            row[base : base + 4] = (
+                msg.position_mm * 1e-3,
+                msg.command_mm * 1e-3,
+                msg.current_a,
+                int(msg.flags),
+            )
+            if self._seen_k[s] and k > self._next_k[s]:
+                self.loss.telemetry_lost[s] += k - self._next_k[s]
+            if k >= self._next_k[s] or not self._seen_k[s]:
+                self._next_k[s] = k + 1
+            self._seen_k[s] = True
+            self.loss.telemetry_received[s] += 1
+            self._newest_k = max(self._newest_k, k)
+            self._cond.notify_all()
+
+    def _on_sample_clock(self, host_s: float, msg: fp.SampleClock) -> None:
+        with self._cond:
+            dev_s = self._dev_unwrap(msg.device_time_us) * US
+            if self._clock_ref is None or msg.sample_index < (self._clock_ref[0]):
+                # telemetry (re)started: indices count from here
+                self._k_unwrap = _Unwrapper(8)
+                self._k_unwrap(msg.sample_index % 256, msg.sample_index)
+                self._rows.clear()
+                self._row_host.clear()
+                self._taken_k = msg.sample_index - 1
+                self._newest_k = msg.sample_index - 1
+                self._next_k = [msg.sample_index] * self.n_servos
+            elif self._k_unwrap.last is not None and msg.sample_index > self._k_unwrap.last:
+                self._k_unwrap.last = msg.sample_index  # re-anchor after a long gap in telemetry
+            self._clock_ref = (msg.sample_index, dev_s)
+
+    def _on_status(self, host_s: float, msg: fp.Status) -> None:
+        with self._cond:
+            self._last_status_host = host_s
+            if self._status_seq is not None:
+                self.loss.status_lost += (msg.seq - self._status_seq - 1) % 256
+            self._status_seq = msg.seq
+            self.state = fp.DeviceState(msg.state)
+            self.faults = fp.FaultFlags(msg.faults)
+            self.bus_voltage_v = msg.bus_voltage_v
+            self._cond.notify_all()
+        if self._armed and self.state in (fp.DeviceState.FAULT, fp.DeviceState.ESTOP):
+            # The Fault message itself may have been lost; Status says it all the same.
+            self._fail(DeviceFault(f"device is in {self.state.name} (faults: {_flag_names(self.faults)})"))
+        if msg.schema_hash != fp.SCHEMA_HASH:
+            self._fail(ProtocolMismatch(f"device Status carries schema 0x{msg.schema_hash:04X}"))
+
+    def _on_fault(self, host_s: float, msg: fp.Fault) -> None:
+        self.fault_reports.append(msg)
+        if not self._armed:
+            return  # reported before this session took charge (a boot, an earlier run)
+        code = fp.FaultCode(msg.code)
+        if code is not fp.FaultCode.RESET:
+            servo = "device" if msg.servo == 0xFF else f"servo {msg.servo}"
+            self._fail(DeviceFault(f"device fault {code.name} on {servo} (value {msg.value})"))
+        else:
+            self._fail(DeviceFault("the device reset during the run (state lost)"))
+
+    def _on_ack(self, host_s: float, msg: fp.Ack | fp.Nack) -> None:
+        with self._cond:
+            self._acks[(msg.command_id, msg.seq)] = msg
+            self._cond.notify_all()
+
+    def _on_info(self, host_s: float, msg: fp.DeviceInfo) -> None:
+        with self._cond:
+            self.info = msg
+            self._cond.notify_all()
+
+    def _on_time_sync(self, host_s: float, msg: fp.TimeSyncResponse) -> None:
+        with self._cond:
+            sent = self._sync_sent.pop(msg.host_time_us, None)
+            if len(self._sync_sent) > 64:
+                self._sync_sent.clear()
+        if sent is not None:
+            self.clock.add(sent, host_s, self._dev_unwrap(msg.device_time_us) * US)
+
+    def _on_odometry(self, host_s: float, msg: fp.Odometry) -> None:
+        self.odometry.append(
+            (self._dev_unwrap(msg.device_time_us) * US, msg.distance_mm * 1e-3, int(msg.event))
+        )
+
+    # ------------------------------------------------------------------ telemetry out
+    def take_telemetry(self, *, until_complete: bool = True) -> TelemetryFrames:
+        """Every sample received since the last call, oldest first, as arrays on the device clock.
+
+        With `until_complete`, the newest sample is held back until a later one arrives (its other
+        servo's frame may still be on the wire).
+        """
+        with self._cond:
+            ref = self._clock_ref
+            rate = self._rate_hz
+            last = self._newest_k - (1 if until_complete else 0)
+            ks = sorted(k for k in self._rows if self._taken_k < k <= last)
+            rows = [self._rows.pop(k) for k in ks]
+            hosts = [self._row_host.pop(k) for k in ks]
+            if ks:
+                self._taken_k = ks[-1]
+        s = self.n_servos
+        data = np.array(rows, dtype=float).reshape(len(rows), s, 4)
+        k_arr = np.array(ks, dtype=np.int64)
+        if ref is not None and rate:
+            t = ref[1] + (k_arr - ref[0]) / rate
+        else:
+            t = np.full(len(ks), math.nan)
+        flags = np.where(np.isnan(data[:, :, 3]), -1, np.nan_to_num(data[:, :, 3])).astype(np.int64)
+        return TelemetryFrames(
+            sample_index=k_arr,
+            time_s=t,
+            position_m=data[:, :, 0],
+            command_m=data[:, :, 1],
+            current_a=data[:, :, 2],
+            flags=flags,
+            host_time_s=np.array(hosts, dtype=float),
+        )
+
+    def wait_for_sample(self, device_time_s: float, timeout_s: float) -> bool:
+        """Wait until a sample at or after `device_time_s` (device clock) has arrived."""
+
+        def arrived() -> bool:
+            if self.failure is not None:
+                return True
+            ref, rate = self._clock_ref, self._rate_hz
+            if ref is None or not rate or self._newest_k < 0:
+                return False
+            return ref[1] + (self._newest_k - ref[0]) / rate >= device_time_s
+
+        with self._cond:
+            return self._cond.wait_for(arrived, timeout_s)
+
+
+def _flag_names(flags: fp.FaultFlags) -> str:
+    return ", ".join(f.name or "?" for f in fp.FaultFlags if f & flags) or "none"
+
+
+_HANDLERS: dict[type[fp.Message], Callable[[DeviceSession, float, fp.Message], None]] = {
+    fp.Telemetry: DeviceSession._on_telemetry,  # type: ignore[dict-item]
+    fp.SampleClock: DeviceSession._on_sample_clock,  # type: ignore[dict-item]
+    fp.Status: DeviceSession._on_status,  # type: ignore[dict-item]
+    fp.Fault: DeviceSession._on_fault,  # type: ignore[dict-item]
+    fp.Ack: DeviceSession._on_ack,  # type: ignore[dict-item]
+    fp.Nack: DeviceSession._on_ack,  # type: ignore[dict-item]
+    fp.DeviceInfo: DeviceSession._on_info,  # type: ignore[dict-item]
+    fp.TimeSyncResponse: DeviceSession._on_time_sync,  # type: ignore[dict-item]
+    fp.Odometry: DeviceSession._on_odometry,  # type: ignore[dict-item]
+}

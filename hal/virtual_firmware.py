@@ -1,0 +1,567 @@
+"""The virtual firmware: the device end of the protocol driving a `Plant`, in real or scaled time.
+
+It does what docs/protocol.md asks of a firmware — state machine, acked commands, staged waveforms
+committed at a device time, the reference oscillator, direct setpoints, limits, watchdog, telemetry
+on a sample clock, status, time sync, odometry — and reports itself as VIRTUAL with PLANT_RESET.
+
+Device time is the plant's clock. The loop advances the plant in short blocks and paces them so
+that device time runs `speed` times faster than wall time (as fast as it can when `speed` is inf).
+Every notable event goes to an optional JSON-lines log, so tests can check from the device side.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import IO, Any
+
+import numpy as np
+
+import firmware_protocol as fp
+from firmware_protocol.waveform import Oscillator, ServoWave
+from hal.device_ports import DevicePort
+from hal.plant import Plant
+
+__all__ = ["FIRMWARE_VERSION", "VirtualFirmware"]
+
+FIRMWARE_VERSION = (0, 1, 0)
+N_SERVOS = 2
+CAPABILITIES = (
+    fp.Capability.OSCILLATOR
+    | fp.Capability.DIRECT_SETPOINT
+    | fp.Capability.CURRENT_SENSE
+    | fp.Capability.ODOMETRY
+    | fp.Capability.VIRTUAL
+    | fp.Capability.PLANT_RESET
+)
+# The firmware's own maxima (ConfigureLimits may lower them, not raise them).
+MAX_TRAVEL_MM = 15.0
+MAX_CURRENT_A = 10.0
+MAX_SPEED_MM_S = 1000.0
+BUS_VOLTAGE_V = 6.0
+ODOMETRY_PERIOD_S = 0.01
+SAMPLE_CLOCK_PERIOD_S = 1.0
+S = fp.DeviceState
+PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
+
+
+@dataclass(slots=True)
+class _Staged:
+    wave: fp.StageWaveform | None = None
+    shape: fp.StageShape | None = None
+
+
+@dataclass(slots=True)
+class _Config:
+    """What a reset loses."""
+
+    watchdog_s: float = 0.5
+    telemetry_hz: int = 0
+    telemetry_mask: int = fp.ALL_SERVOS
+    status_hz: int = 10
+    travel_mm: list[float] = field(default_factory=lambda: [MAX_TRAVEL_MM] * N_SERVOS)
+    current_a: list[float] = field(default_factory=lambda: [MAX_CURRENT_A] * N_SERVOS)
+    speed_mm_s: list[float] = field(default_factory=lambda: [MAX_SPEED_MM_S] * N_SERVOS)
+
+
+class VirtualFirmware:
+    """Run with `run(stop_event)` (blocks) or `start()`/`stop()` on a thread of its own."""
+
+    def __init__(
+        self,
+        port: DevicePort,
+        make_plant: PlantFactory,
+        *,
+        speed: float = 1.0,
+        events: IO[str] | None = None,
+        on_die: Callable[[], None] | None = None,
+    ) -> None:
+        if not speed > 0:
+            raise ValueError(f"speed must be positive, not {speed}")
+        self.port = port
+        self.make_plant = make_plant
+        self.speed = speed
+        self.plant = make_plant(None)
+        self.plant.reset(0)
+        self.dt = self.plant.dt_s
+        self.block_ticks = max(2, round(0.002 * min(speed, 50.0) / self.dt))
+        self._events = events
+        self._on_die = on_die
+        self.tick = 0  # device time = tick × dt
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.first_start_s: float | None = None
+        self._fault_done: set[str] = set()
+        self._boot()
+
+    # ------------------------------------------------------------------ state
+    def _boot(self) -> None:
+        self.state = S.IDLE
+        self.faults = fp.FaultFlags.RESET
+        self.cfg = _Config()
+        self.osc = Oscillator(N_SERVOS)
+        self.staged = [_Staged() for _ in range(N_SERVOS)]
+        self.pending_start: tuple[float, int] | None = None  # device time, servo mask
+        self.hold = self.plant.state().position_m.copy()  # where the servos are held when not moving
+        self.direct = self.hold.copy()
+        self.last_heartbeat_s = self.now_s
+        self.status_seq = 0
+        self.heartbeat_seq = 0
+        self.sample_k = 0
+        self.next_sample_tick: int | None = None
+        self.next_sample_clock_s = math.inf
+        self.next_status_s = self.now_s
+        self.next_odometry_s = self.now_s
+        self.distance_origin_m = self.plant.state().distance_m
+        self.answered: dict[tuple[int, int], fp.Message] = {}
+        self._pending_out: list[fp.Message] = []
+        self._send(fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0))
+
+    @property
+    def now_s(self) -> float:
+        return self.tick * self.dt
+
+    def _now_us(self) -> int:
+        return round(self.now_s * 1e6) % (1 << 32)
+
+    def _log(self, kind: str, **data: Any) -> None:
+        if self._events is not None:
+            self._events.write(
+                json.dumps({"t": round(self.now_s, 6), "wall": time.time(), "event": kind, **data}) + "\n"
+            )
+            self._events.flush()
+
+    def _send(self, msg: fp.Message) -> None:
+        self._pending_out.append(msg)
+
+    def _flush(self) -> None:
+        if self._pending_out:
+            self.port.write(self._pending_out)
+            self._pending_out = []
+        self.port.flush_delayed()
+
+    # ------------------------------------------------------------------ running
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self.run, name="virtual-firmware", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """The firmware's main loop, until `stop` (or `self.stop()`) or a `die` fault."""
+        stop = stop or self._stop
+        wall0 = time.monotonic()
+        dev0 = self.now_s
+        self._log("boot", speed=self.speed)
+        try:
+            while not stop.is_set() and not self._stop.is_set():
+                due = wall0 + (self.now_s - dev0) / self.speed if math.isfinite(self.speed) else 0.0
+                while True:
+                    wait = due - time.monotonic()
+                    for msg in self.port.read(max(0.0, min(wait, 0.005))):
+                        self._handle(msg)
+                    self._flush()
+                    if wait <= 0:
+                        break
+                if self._inject_faults():
+                    return
+                self._advance(self.block_ticks)
+                self._flush()
+        finally:
+            self._log("halt")
+
+    # ------------------------------------------------------------------ faults (injected)
+    def _inject_faults(self) -> bool:
+        plan = self.port.faults
+        if self.first_start_s is None:
+            return False
+        t = self.now_s - self.first_start_s
+
+        def due(name: str, at: float | None) -> bool:
+            if at is not None and t >= at and name not in self._fault_done:
+                self._fault_done.add(name)
+                return True
+            return False
+
+        if plan.stall_at_s is not None:
+            stalled = plan.stall_at_s <= t < plan.stall_at_s + plan.stall_for_s
+            if stalled != self.port.stalled:
+                self.port.stalled = stalled
+                self._log("stall_begin" if stalled else "stall_end")
+        if due("die", plan.die_at_s):
+            self._log("die")
+            self.port.close()
+            if self._on_die is not None:
+                self._on_die()
+            return True
+        if due("reset", plan.reset_at_s):
+            self._log("reset")
+            self._boot()
+        if due("overcurrent", plan.overcurrent_at_s):
+            self._fault(
+                fp.FaultCode.OVERCURRENT, fp.FaultFlags.OVERCURRENT, 0, int(self.cfg.current_a[0] * 1500)
+            )
+        return False
+
+    def _fault(self, code: fp.FaultCode, flag: fp.FaultFlags, servo: int, value: int) -> None:
+        """Latch a fault: stop moving at once and hold where the servos are."""
+        self.faults |= flag
+        self.state = S.FAULT
+        self._hold_here()
+        self._send(fp.Fault(code=code, servo=servo, value=value))
+        self._log("fault", code=code.name, servo=servo, value=value)
+
+    def _hold_here(self) -> None:
+        self.osc = Oscillator(N_SERVOS)
+        self.pending_start = None
+        self.hold = self.plant.state().position_m.copy()
+        self._log("servos_stopped")
+
+    # ------------------------------------------------------------------ the control loop
+    def _advance(self, n: int) -> None:
+        # A deferred Start inside this block: run up to it, commit, run the rest.
+        if self.pending_start is not None:
+            at_tick = math.ceil(self.pending_start[0] / self.dt - 1e-9)
+            if self.tick <= at_tick < self.tick + n:
+                first = at_tick - self.tick
+                if first:
+                    self._step(first)
+                self._commit_start()
+                n -= first
+            elif at_tick < self.tick:
+                self._commit_start()
+        if n > 0:
+            self._step(n)
+
+    def _step(self, n: int) -> None:
+        if self.state in (S.RUNNING, S.STOPPING):
+            command = self.osc.run(n, self.dt)
+        elif self.state == S.DIRECT:
+            command = np.broadcast_to(self.direct, (n, N_SERVOS))
+        else:
+            command = np.broadcast_to(self.hold, (n, N_SERVOS))
+        travel = np.array(self.cfg.travel_mm) * 1e-3
+        limited = np.abs(command) > travel
+        command = np.clip(command, -travel, travel)
+        blk = self.plant.step_block(np.ascontiguousarray(command))
+        start_tick = self.tick
+        self.tick += n
+        self._telemetry(start_tick, blk, command, limited)
+        self._housekeeping(blk)
+
+    def _telemetry(self, start_tick: int, blk: Any, command: np.ndarray, limited: np.ndarray) -> None:
+        if not self.cfg.telemetry_hz or self.next_sample_tick is None:
+            return
+        every = round(1.0 / (self.cfg.telemetry_hz * self.dt))
+        end_tick = start_tick + len(blk.time_s)
+        while self.next_sample_tick <= end_tick:
+            row = self.next_sample_tick - start_tick - 1  # state after tick next_sample_tick
+            if row >= 0:
+                if self.sample_k == 0 or self.now_s >= self.next_sample_clock_s:
+                    self._send(
+                        fp.SampleClock(
+                            sample_index=self.sample_k,
+                            device_time_us=round(self.next_sample_tick * self.dt * 1e6) % (1 << 32),
+                        )
+                    )
+                    self.next_sample_clock_s = self.next_sample_tick * self.dt + SAMPLE_CLOCK_PERIOD_S
+                for s in range(N_SERVOS):
+                    if not self.cfg.telemetry_mask & (1 << s):
+                        continue
+                    self._send(self._sample(s, blk, row, command, limited))
+                self.sample_k += 1
+            self.next_sample_tick += every
+
+    def _sample(self, s: int, blk: Any, row: int, command: np.ndarray, limited: np.ndarray) -> fp.Telemetry:
+        flags = fp.ServoFlags(0)
+        if self.state != S.ESTOP:
+            flags |= fp.ServoFlags.ENABLED
+        if self.state in (S.RUNNING, S.STOPPING):
+            flags |= fp.ServoFlags.OSCILLATING
+        if self.state == S.DIRECT:
+            flags |= fp.ServoFlags.DIRECT
+        if limited[row, s]:
+            flags |= fp.ServoFlags.LIMITED
+        current = float(blk.current_a[row, s])
+        if abs(current) > self.cfg.current_a[s]:
+            flags |= fp.ServoFlags.OVERCURRENT
+        if self.state == S.FAULT:
+            flags |= fp.ServoFlags.FAULT
+        return fp.Telemetry(
+            seq=self.sample_k % 256,
+            servo=s,
+            flags=flags,
+            position_mm=_clip_i16(blk.position_m[row, s] * 1e3, 0.01),
+            command_mm=_clip_i16(command[row, s] * 1e3, 0.01),
+            current_a=_clip_i16(current, 0.001),
+        )
+
+    def _housekeeping(self, blk: Any) -> None:
+        now = self.now_s
+        # over-current: a real fault, from the plant's own current
+        peak = np.max(np.abs(blk.current_a), axis=0)
+        for s in range(N_SERVOS):
+            if peak[s] > self.cfg.current_a[s] and self.state not in (S.FAULT, S.ESTOP):
+                self._fault(fp.FaultCode.OVERCURRENT, fp.FaultFlags.OVERCURRENT, s, int(peak[s] * 1000))
+        # watchdog: only while something moves or could
+        if (
+            self.state in (S.RUNNING, S.STOPPING, S.DIRECT)
+            and now - self.last_heartbeat_s > self.cfg.watchdog_s
+        ):
+            quiet_ms = int((now - self.last_heartbeat_s) * 1000)
+            self._log("watchdog_trip", last_heartbeat=round(self.last_heartbeat_s, 6), quiet_ms=quiet_ms)
+            self._fault(fp.FaultCode.WATCHDOG, fp.FaultFlags.WATCHDOG, 0xFF, quiet_ms)
+        if self.state == S.STOPPING and self.osc.settled:
+            self.state = S.IDLE
+            self.hold = self.plant.state().position_m.copy()
+            self._log("servos_stopped")
+        if now >= self.next_status_s:
+            self.next_status_s = now + 1.0 / self.cfg.status_hz
+            self.status_seq = (self.status_seq + 1) % 256
+            self._send(
+                fp.Status(
+                    state=self.state,
+                    faults=self.faults,
+                    bus_voltage_v=BUS_VOLTAGE_V,
+                    schema_hash=fp.SCHEMA_HASH,
+                    heartbeat_seq=self.heartbeat_seq,
+                    seq=self.status_seq,
+                )
+            )
+        if now >= self.next_odometry_s:
+            self.next_odometry_s = now + ODOMETRY_PERIOD_S
+            distance_mm = (float(blk.distance_m[-1]) - self.distance_origin_m) * 1e3
+            self._send(
+                fp.Odometry(
+                    device_time_us=self._now_us(),
+                    distance_mm=max(-838860.0, min(838860.0, round(distance_mm, 1))),
+                    event=fp.OdometryEvent.PERIODIC,
+                )
+            )
+
+    def _commit_start(self) -> None:
+        assert self.pending_start is not None
+        _, mask = self.pending_start
+        self.pending_start = None
+        waves: list[ServoWave | None] = []
+        for s in range(N_SERVOS):
+            st = self.staged[s]
+            if not mask & (1 << s) or st.wave is None or st.shape is None:
+                waves.append(None)
+                continue
+            waves.append(
+                ServoWave(
+                    amplitude_m=st.wave.amplitude_mm * 1e-3,
+                    frequency_hz=st.wave.frequency_hz,
+                    phase_deg=st.wave.phase_deg,
+                    offset_m=st.shape.offset_mm * 1e-3,
+                    duty=st.shape.duty,
+                    coupling_per_s=st.shape.coupling_per_s,
+                    alpha_per_s=st.shape.alpha_per_s,
+                )
+            )
+        if self.state in (S.RUNNING, S.STOPPING):
+            self.osc.retarget(waves)
+        else:
+            self.osc = Oscillator(N_SERVOS)
+            self.osc.start(waves, self.plant.state().position_m)
+            self.distance_origin_m = self.plant.state().distance_m
+        self.state = S.RUNNING
+        if self.first_start_s is None:
+            self.first_start_s = self.now_s
+        self._log("start", phases=[w.phase_deg if w else None for w in waves])
+
+    # ------------------------------------------------------------------ messages
+    def _handle(self, msg: fp.Message) -> None:
+        handler = _HANDLERS.get(type(msg))
+        if handler is None:
+            return
+        if msg.ACKED:
+            seq = msg.seq  # type: ignore[attr-defined]
+            key = (msg.ID, seq)
+            if key in self.answered and type(msg) is not fp.ResetPlant:
+                self._send(self.answered[key])  # a retry: answer again, do not act twice
+                return
+            if self.state in (S.FAULT, S.ESTOP) and type(msg) not in (fp.ClearFault,):
+                reply: fp.Message = fp.Nack(
+                    command_id=msg.ID, seq=seq, error=fp.NackCode.FAULT_LATCHED, detail=0
+                )
+            else:
+                refusal = handler(self, msg)
+                reply = (
+                    fp.Ack(command_id=msg.ID, seq=seq)
+                    if refusal is None
+                    else fp.Nack(command_id=msg.ID, seq=seq, error=refusal[0], detail=refusal[1])
+                )
+            if len(self.answered) > 512:
+                self.answered.clear()
+            self.answered[key] = reply
+            self._send(reply)
+        else:
+            handler(self, msg)
+
+    def _on_get_info(self, msg: fp.GetInfo) -> None:
+        major, minor, patch = FIRMWARE_VERSION
+        self._send(
+            fp.DeviceInfo(
+                firmware_major=major,
+                firmware_minor=minor,
+                firmware_patch=patch,
+                protocol_version=fp.PROTOCOL_VERSION,
+                schema_hash=fp.SCHEMA_HASH,
+                servo_count=N_SERVOS,
+                capabilities=CAPABILITIES,
+            )
+        )
+
+    def _on_heartbeat(self, msg: fp.Heartbeat) -> None:
+        self.last_heartbeat_s = self.now_s
+        self.heartbeat_seq = msg.seq
+
+    def _on_time_sync(self, msg: fp.TimeSyncRequest) -> None:
+        self._send(fp.TimeSyncResponse(host_time_us=msg.host_time_us, device_time_us=self._now_us()))
+
+    def _on_estop(self, msg: fp.EStop) -> None:
+        self.faults |= fp.FaultFlags.ESTOP
+        self.state = S.ESTOP
+        self._hold_here()
+        self._log("estop")
+
+    def _on_stop(self, msg: fp.Stop) -> None:
+        if self.state == S.RUNNING:
+            self.osc.stop()
+            self.state = S.STOPPING
+            self._log("stop")
+        elif self.state == S.DIRECT:
+            self.state = S.IDLE
+            self.hold = self.direct.copy()
+            self._log("servos_stopped")
+        self.pending_start = None
+
+    def _on_clear_fault(self, msg: fp.ClearFault) -> Refusal:
+        self.faults = fp.FaultFlags(0)
+        if self.state in (S.FAULT, S.ESTOP):
+            self.state = S.IDLE
+        self.last_heartbeat_s = self.now_s
+        return None
+
+    def _on_watchdog(self, msg: fp.ConfigureWatchdog) -> Refusal:
+        self.cfg.watchdog_s = msg.timeout_ms / 1000
+        self.last_heartbeat_s = self.now_s
+        return None
+
+    def _on_telemetry_cfg(self, msg: fp.ConfigureTelemetry) -> Refusal:
+        if msg.rate_hz and abs(1.0 / (msg.rate_hz * self.dt) - round(1.0 / (msg.rate_hz * self.dt))) > 1e-9:
+            return fp.NackCode.BAD_VALUE, 1  # the rate must divide the control rate
+        self.cfg.telemetry_hz = msg.rate_hz
+        self.cfg.telemetry_mask = msg.servo_mask
+        self.cfg.status_hz = msg.status_rate_hz
+        self.sample_k = 0
+        self.next_sample_tick = self.tick + 1 if msg.rate_hz else None
+        return None
+
+    def _on_limits(self, msg: fp.ConfigureLimits) -> Refusal:
+        if msg.servo >= N_SERVOS:
+            return fp.NackCode.BAD_SERVO, msg.servo
+        if msg.travel_mm > MAX_TRAVEL_MM or msg.current_a > MAX_CURRENT_A or msg.speed_mm_s > MAX_SPEED_MM_S:
+            return fp.NackCode.LIMIT, msg.servo
+        self.cfg.travel_mm[msg.servo] = msg.travel_mm
+        self.cfg.current_a[msg.servo] = msg.current_a
+        self.cfg.speed_mm_s[msg.servo] = msg.speed_mm_s
+        return None
+
+    def _on_stage_wave(self, msg: fp.StageWaveform) -> Refusal:
+        if msg.servo >= N_SERVOS:
+            return fp.NackCode.BAD_SERVO, msg.servo
+        self.staged[msg.servo].wave = msg
+        return None
+
+    def _on_stage_shape(self, msg: fp.StageShape) -> Refusal:
+        if msg.servo >= N_SERVOS:
+            return fp.NackCode.BAD_SERVO, msg.servo
+        self.staged[msg.servo].shape = msg
+        return None
+
+    def _on_start(self, msg: fp.Start) -> Refusal:
+        if self.state == S.DIRECT:
+            return fp.NackCode.BAD_STATE, int(self.state)
+        for s in range(N_SERVOS):
+            if not msg.servo_mask & (1 << s):
+                continue
+            st = self.staged[s]
+            if st.wave is None or st.shape is None:
+                return fp.NackCode.BAD_VALUE, s
+            a, d = st.wave.amplitude_mm, st.shape.duty
+            peak = 2 * math.pi * st.wave.frequency_hz * a / (2 * min(d, 1 - d))
+            if abs(st.shape.offset_mm) + a > self.cfg.travel_mm[s] or peak > self.cfg.speed_mm_s[s]:
+                return fp.NackCode.LIMIT, s
+        if msg.start_time_us:
+            at = _unwrap_near(msg.start_time_us * 1e-6, self.now_s)
+            if at < self.now_s - 1.0:
+                return fp.NackCode.TIME_PAST, 0
+        else:
+            at = self.now_s
+        self.pending_start = (max(at, self.now_s), msg.servo_mask)
+        return None
+
+    def _on_setpoint(self, msg: fp.Setpoint) -> None:
+        if self.state not in (S.IDLE, S.DIRECT) or msg.servo >= N_SERVOS:
+            return
+        if self.state == S.IDLE:
+            self.direct = self.hold.copy()
+            self.state = S.DIRECT
+            if self.first_start_s is None:
+                self.first_start_s = self.now_s
+        self.direct[msg.servo] = msg.position_mm * 1e-3
+
+    def _on_reset_plant(self, msg: fp.ResetPlant) -> Refusal:
+        if self.state != S.IDLE:
+            return fp.NackCode.BAD_STATE, int(self.state)
+        stiffness = msg.stiffness_n_per_mm or None
+        tick = self.tick
+        self.plant = self.make_plant(stiffness)
+        self.plant.reset(msg.seed)
+        self.tick = tick  # the device clock runs on; only the robot is placed anew
+        self.hold = self.plant.state().position_m.copy()
+        self.distance_origin_m = self.plant.state().distance_m
+        self._log("reset_plant", seed=msg.seed, stiffness_n_per_mm=stiffness)
+        return None
+
+
+Refusal = tuple[fp.NackCode, int] | None
+
+
+def _clip_i16(value: float, scale: float) -> float:
+    limit = 32767 * scale
+    return max(-limit, min(limit, round(value / scale) * scale))
+
+
+def _unwrap_near(t_s: float, now_s: float) -> float:
+    """A 32-bit µs device time, unwrapped to the wrap-around nearest `now_s`."""
+    span = (1 << 32) * 1e-6
+    return t_s + span * round((now_s - t_s) / span)
+
+
+_HANDLERS: dict[type[fp.Message], Callable[[VirtualFirmware, Any], Refusal]] = {
+    fp.GetInfo: VirtualFirmware._on_get_info,
+    fp.Heartbeat: VirtualFirmware._on_heartbeat,
+    fp.TimeSyncRequest: VirtualFirmware._on_time_sync,
+    fp.EStop: VirtualFirmware._on_estop,
+    fp.Stop: VirtualFirmware._on_stop,
+    fp.ClearFault: VirtualFirmware._on_clear_fault,
+    fp.ConfigureWatchdog: VirtualFirmware._on_watchdog,
+    fp.ConfigureTelemetry: VirtualFirmware._on_telemetry_cfg,
+    fp.ConfigureLimits: VirtualFirmware._on_limits,
+    fp.StageWaveform: VirtualFirmware._on_stage_wave,
+    fp.StageShape: VirtualFirmware._on_stage_shape,
+    fp.Start: VirtualFirmware._on_start,
+    fp.Setpoint: VirtualFirmware._on_setpoint,
+    fp.ResetPlant: VirtualFirmware._on_reset_plant,
+}
