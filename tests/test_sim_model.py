@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import sim
+from hal.plant import Plant, PlantBlock, PlantState
 from sim import CrawlerSim, SimParamError, SimParams, load_params, run_crawl
 
 
@@ -23,15 +24,19 @@ def _drive(model: CrawlerSim, n: int = 3000) -> sim.SimBlock:
 
 
 # ------------------------------------------------------------------ the Plant shape
+def _members(cls: type) -> list[str]:
+    return [name for name, v in vars(cls).items() if isinstance(v, property)]
+
+
 def test_fields_match_hal_plant_shape() -> None:
-    hal_plant = pytest.importorskip("hal.plant")
-    assert [f.name for f in dataclasses.fields(sim.SimBlock)] == [
-        f.name for f in dataclasses.fields(hal_plant.PlantBlock)
-    ]
-    assert [f.name for f in dataclasses.fields(sim.SimState)] == [
-        f.name for f in dataclasses.fields(hal_plant.PlantState)
-    ]
-    assert isinstance(CrawlerSim(), hal_plant.Plant)
+    assert [f.name for f in dataclasses.fields(sim.SimBlock)] == _members(PlantBlock)
+    assert [f.name for f in dataclasses.fields(sim.SimState)] == _members(PlantState)
+    model = CrawlerSim()
+    assert isinstance(model, Plant)
+    plant: Plant = model  # mypy checks the structural match, including the block and state types
+    block: PlantBlock = plant.step_block(np.zeros((3, 2)))
+    state: PlantState = plant.state()
+    assert block.time_s.shape == (3,) and state.time_s == pytest.approx(0.003)
 
 
 def test_sim_imports_nothing_of_ours() -> None:
