@@ -1,0 +1,204 @@
+"""Running one crawl trial on any `hal` robot, and what it measured.
+
+place → synchronized start → crawl until the course is covered (or the timeout) → soft stop. The
+crawl time is where the robot's distance crosses the course length, interpolated between samples.
+Every figure is computed from telemetry, not echoed from the command.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
+from hal.robot import Robot, Spine, TelemetryBlock
+from trials.spec import TrialSpec
+
+__all__ = ["TrialResult", "measured_phase_deg", "run_trial"]
+
+Status = Literal["completed", "timeout", "fault", "aborted"]
+CHUNK_S = 0.25
+SUPPLY_VOLTAGE_V = 6.0  # the paper holds the supply constant; the servo rail of the robot and the sim
+
+
+@dataclass(slots=True)
+class TrialResult:
+    """What one trial measured. NaN where the robot does not measure a figure."""
+
+    status: Status
+    reason: str
+    spec: TrialSpec
+    time_s: float
+    distance_mm: float
+    mean_speed_mm_s: float
+    measured_phase_deg: float
+    mean_current_a: list[float]
+    rms_current_a: list[float]
+    energy_j: float
+    cost_of_transport: float
+    slip_mm: list[float]
+    telemetry: TelemetryBlock = field(repr=False)
+    loss: dict[str, Any] = field(default_factory=dict)
+    device: dict[str, Any] = field(default_factory=dict)
+    rrd: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The trial's JSON shape (DESIGN.md), with `spec` holding the values it actually ran with."""
+
+        def num(x: float) -> float | None:
+            return None if x is None or not math.isfinite(x) else round(float(x), 6)
+
+        return {
+            "status": self.status,
+            "reason": self.reason,
+            "time_s": num(self.time_s),
+            "distance_mm": num(self.distance_mm),
+            "mean_speed_mm_s": num(self.mean_speed_mm_s),
+            "measured_phase_deg": num(self.measured_phase_deg),
+            "mean_current_a": [num(x) for x in self.mean_current_a],
+            "rms_current_a": [num(x) for x in self.rms_current_a],
+            "energy_j": num(self.energy_j),
+            "cost_of_transport": num(self.cost_of_transport),
+            "slip_mm": [num(x) for x in self.slip_mm],
+            "loss": self.loss,
+            "device": self.device,
+            "rrd": self.rrd,
+            "spec": self.spec.as_dict(),
+        }
+
+
+def measured_phase_deg(time_s: np.ndarray, position_m: np.ndarray, frequency_hz: float) -> float:
+    """Front minus rear phase of the sliders' fundamentals at `frequency_hz`, after the soft start."""
+    if len(time_s) < 10:
+        return math.nan
+    sel = (time_s > min(1.0, 0.5 * time_s[-1])) & np.all(np.isfinite(position_m), axis=1)
+    if sel.sum() < 10:
+        return math.nan
+    ph = np.exp(-2j * math.pi * frequency_hz * time_s[sel])
+    centred = position_m[sel] - position_m[sel].mean(axis=0)
+    rear, front = complex(np.sum(centred[:, 0] * ph)), complex(np.sum(centred[:, 1] * ph))
+    if abs(rear) == 0 or abs(front) == 0:
+        return math.nan
+    return math.degrees(np.angle(front / rear)) % 360.0
+
+
+def _crossing(block: TelemetryBlock, distance_m: float) -> tuple[float, int] | None:
+    d = block.distance_m
+    hit = np.flatnonzero(np.nan_to_num(d, nan=-np.inf) >= distance_m)
+    if not hit.size:
+        return None
+    k = int(hit[0])
+    if k == 0:
+        return float(block.time_s[0]), 1
+    d0, d1, t0, t1 = d[k - 1], d[k], block.time_s[k - 1], block.time_s[k]
+    frac = (distance_m - d0) / (d1 - d0) if d1 > d0 else 1.0
+    return float(t0 + frac * (t1 - t0)), k + 1
+
+
+def run_trial(
+    robot: Robot,
+    spec: TrialSpec,
+    *,
+    robot_mass_kg: float = 5.2,
+    on_progress: Callable[[float, float], None] | None = None,
+) -> TrialResult:
+    """Run `spec` on `robot`. A fault or a lost link ends the trial with the robot stopped and the
+    status saying why; Ctrl-C stops the robot, records the trial as aborted, and re-raises."""
+    spine = Spine("rigid") if spec.spine == "rigid" else Spine("spring", spec.stiffness_n_per_mm)
+    cmd = robot.make_waveforms(  # LimitError here: nothing has moved
+        amplitude_mm=spec.amplitude_mm,
+        frequency_hz=spec.frequency_hz,
+        phase_deg=spec.phase_deg,
+        duty=spec.duty,
+        coupling_per_s=spec.coupling_per_s,
+        alpha_per_s=spec.alpha_per_s,
+    )
+    distance_m = spec.distance_mm * 1e-3
+    blocks: list[TelemetryBlock] = []
+    status: Status = "timeout"
+    reason = f"did not cover {spec.distance_mm:g} mm within {spec.timeout_s:g} s"
+    crossed: tuple[float, int] | None = None
+    robot.place(spine, spec.seed)
+    try:
+        robot.start(cmd)
+        elapsed = 0.0
+        while elapsed < spec.timeout_s:
+            blk = robot.advance(min(CHUNK_S, spec.timeout_s - elapsed))
+            elapsed += CHUNK_S
+            blocks.append(blk)
+            if len(blk) and on_progress is not None:
+                on_progress(float(blk.time_s[-1]), float(np.nan_to_num(blk.distance_m[-1])))
+            if len(blk) and (crossed := _crossing(blk, distance_m)) is not None:
+                status, reason = "completed", ""
+                break
+        robot.stop()
+    except (DeviceFault, LinkError, TelemetryTimeout) as exc:
+        status, reason = "fault", f"{type(exc).__name__}: {exc}"
+        stopped = robot.safe_stop()
+        reason += f" ({stopped})"
+    except KeyboardInterrupt:
+        robot.safe_stop()
+        raise
+    except HalError as exc:
+        status, reason = "fault", f"{type(exc).__name__}: {exc}"
+        robot.safe_stop()
+    telemetry = TelemetryBlock.concat(blocks)
+    time_s = math.nan
+    if crossed is not None:
+        # the crossing is inside the last block: keep the telemetry up to it
+        time_s = crossed[0]
+        telemetry = telemetry.head(len(telemetry) - len(blocks[-1]) + crossed[1])
+    return _summarise(robot, spec, status, reason, time_s, telemetry, robot_mass_kg)
+
+
+def _summarise(
+    robot: Robot,
+    spec: TrialSpec,
+    status: Status,
+    reason: str,
+    time_s: float,
+    tel: TelemetryBlock,
+    robot_mass_kg: float,
+) -> TrialResult:
+    n_servos = tel.position_m.shape[1] if tel.position_m.ndim == 2 else 2
+    nan = [math.nan] * n_servos
+    if len(tel) >= 2:
+        dt = np.diff(tel.time_s, prepend=tel.time_s[0])
+        duration = float(tel.time_s[-1] - tel.time_s[0])
+        cur = np.nan_to_num(tel.current_a)
+        mean_current = [float(np.mean(np.abs(cur[:, i]))) for i in range(n_servos)]
+        rms_current = [float(np.sqrt(np.mean(cur[:, i] ** 2))) for i in range(n_servos)]
+        # electrical energy drawn from the constant supply: V·∫Σ|I| dt
+        energy = float(SUPPLY_VOLTAGE_V * np.sum(np.abs(cur).sum(axis=1) * dt))
+        dist = np.nan_to_num(tel.distance_m)
+        covered = float(dist[-1]) if len(dist) else math.nan
+        slip = [float(tel.foot_slip_m[-1, i] * 1e3) for i in range(n_servos)]
+    else:
+        duration, mean_current, rms_current, energy, covered, slip = 0.0, nan, nan, math.nan, math.nan, nan
+    if status == "completed":
+        covered = spec.distance_mm * 1e-3
+        duration = time_s
+    speed = covered / duration * 1e3 if duration > 0 else math.nan
+    cot = energy / (robot_mass_kg * 9.81 * covered) if covered and covered > 0 else math.nan
+    session = getattr(robot, "session", None)
+    return TrialResult(
+        status=status,
+        reason=reason,
+        spec=spec,
+        time_s=time_s,
+        distance_mm=covered * 1e3,
+        mean_speed_mm_s=speed,
+        measured_phase_deg=measured_phase_deg(tel.time_s, tel.position_m, spec.frequency_hz),
+        mean_current_a=mean_current,
+        rms_current_a=rms_current,
+        energy_j=energy,
+        cost_of_transport=cot,
+        slip_mm=slip,
+        telemetry=tel,
+        loss=session.loss.as_dict() if session is not None else {},
+        device=robot.info.as_dict(),
+    )
