@@ -38,7 +38,7 @@ def improvements(times: dict[float | None, float]) -> dict[float | None, float]:
 
 
 def table3(seeds: list[int | None], **kw: float | int | None) -> dict[float | None, float]:
-    return {k: float(np.mean([t_of(k, seed=s, **kw) for s in seeds])) for k in CASES}
+    return {k: float(np.mean([t_of(k, None, seed=s, **kw) for s in seeds])) for k in CASES}
 
 
 def main() -> None:
