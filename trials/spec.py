@@ -87,7 +87,7 @@ class TrialSpec:
             raise TrialSpecError(f"unknown trial field(s): {', '.join(hints)}")
         if "spine" not in values:
             raise TrialSpecError("spine: required ('rigid' or 'spring')")
-        coerced = {
+        coerced: dict[str, Any] = {
             k: float(v)
             if isinstance(v, int) and not isinstance(v, bool) and k not in ("repetition", "seed")
             else v
