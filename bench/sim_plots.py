@@ -219,7 +219,9 @@ def main() -> None:
         lab = "rigid" if k is None else f"{k} N/mm"
         axs[0].plot(b.time_s[sel], vx[sel], label=f"rear body speed, {lab}")
         axs[1].plot(b.time_s[sel], b.spring_deflection_m[sel] * 1e3, label=lab)
-        axs[2].plot(b.time_s[sel], (b.foot_slip_m[sel] - b.foot_slip_m[sel][0]) * 1e3, label=lab)
+        slip = (b.foot_slip_m[sel] - b.foot_slip_m[sel][0]) * 1e3
+        axs[2].plot(b.time_s[sel], slip[:, 0], label=f"rear foot, {lab}")
+        axs[2].plot(b.time_s[sel], slip[:, 1], ls="--", label=f"front foot, {lab}")
     stroke = 4 * sim.DEFAULT_AMPLITUDE_M * F0
     axs[0].axhline(stroke, color="k", ls=":", label="stroke speed 4Af")
     axs[0].set_ylabel("m/s")
