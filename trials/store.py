@@ -1,0 +1,425 @@
+"""The results folder: a campaign's spec, every trial it ran, and their provenance, in a versioned format.
+
+    DIR/campaign.json     the campaign as given, written once
+    DIR/results.sqlite    one row per trial in `trials`, the format version in `meta`
+
+Each trial is committed in its own transaction the moment it ends, so killing the process loses at
+most the trial in progress, and `--resume` repeats exactly the trials that did not end. The format
+is specified in docs/results.md; a test holds the two together.
+
+Durability: WAL journal with synchronous=FULL. Once `record()` returns, the trial is in the WAL and
+fsynced, so it survives kill -9 and a power cut alike, for one fsync per trial (milliseconds, against
+seconds of crawling). WAL also lets `crawler report` read a campaign that is still running without
+blocking its writer. `close()` checkpoints the WAL back into results.sqlite, so a finished folder is
+self-contained; after a crash the -wal file beside it holds the last trials and SQLite replays it
+on the next open (copy the whole folder, not the .sqlite alone).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sqlite3
+import threading
+from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Final
+
+from trials.trial import TrialResult
+
+__all__ = [
+    "CAMPAIGN_FILE",
+    "CSV_COLUMNS",
+    "DATABASE_FILE",
+    "DONE_STATUSES",
+    "RESULTS_SCHEMA_VERSION",
+    "TRIAL_COLUMNS",
+    "ResultsStore",
+    "ResultsStoreError",
+    "software_version",
+]
+
+RESULTS_SCHEMA_VERSION: Final = 1
+CAMPAIGN_FILE: Final = "campaign.json"
+DATABASE_FILE: Final = "results.sqlite"
+CSV_FILE: Final = "results.csv"
+KINDS: Final = ("table3", "campaign", "sweep-phase", "find-phase", "trial")
+# A trial with one of these statuses has ended and is not repeated by --resume; "aborted" has not.
+DONE_STATUSES: Final = ("completed", "timeout", "fault")
+
+# (column, SQLite declaration). The order is the table's and the CSV's; docs/results.md lists each.
+_COLUMNS: Final[tuple[tuple[str, str], ...]] = (
+    ("id", "INTEGER PRIMARY KEY AUTOINCREMENT"),
+    ("key", "TEXT NOT NULL UNIQUE"),
+    ("case_name", "TEXT NOT NULL"),
+    ("repetition", "INTEGER NOT NULL"),
+    ("attempt", "INTEGER NOT NULL"),
+    ("status", "TEXT NOT NULL CHECK (status IN ('completed', 'timeout', 'fault', 'aborted'))"),
+    ("reason", "TEXT NOT NULL"),
+    ("spine", "TEXT NOT NULL CHECK (spine IN ('rigid', 'spring'))"),
+    ("stiffness_n_per_mm", "REAL"),
+    ("phase_deg", "REAL NOT NULL"),
+    ("frequency_hz", "REAL NOT NULL"),
+    ("amplitude_mm", "REAL NOT NULL"),
+    ("duty", "REAL NOT NULL"),
+    ("course_mm", "REAL NOT NULL"),
+    ("timeout_s", "REAL NOT NULL"),
+    ("coupling_per_s", "REAL NOT NULL"),
+    ("alpha_per_s", "REAL NOT NULL"),
+    ("seed", "INTEGER NOT NULL"),
+    ("time_s", "REAL"),
+    ("distance_mm", "REAL"),
+    ("mean_speed_mm_s", "REAL"),
+    ("measured_phase_deg", "REAL"),
+    ("mean_current_rear_a", "REAL"),
+    ("mean_current_front_a", "REAL"),
+    ("rms_current_rear_a", "REAL"),
+    ("rms_current_front_a", "REAL"),
+    ("energy_j", "REAL"),
+    ("cost_of_transport", "REAL"),
+    ("slip_rear_mm", "REAL"),
+    ("slip_front_mm", "REAL"),
+    ("telemetry_lost_rear", "INTEGER"),
+    ("telemetry_lost_front", "INTEGER"),
+    ("telemetry_received_rear", "INTEGER"),
+    ("telemetry_received_front", "INTEGER"),
+    ("status_lost", "INTEGER"),
+    ("bad_frames", "INTEGER"),
+    ("ack_retries", "INTEGER"),
+    ("started_at", "TEXT NOT NULL"),
+    ("recorded_at", "TEXT NOT NULL"),
+    ("wall_s", "REAL NOT NULL"),
+    ("rrd", "TEXT"),
+    ("software_version", "TEXT NOT NULL"),
+    ("device_uri", "TEXT"),
+    ("device_virtual", "INTEGER"),
+    ("firmware", "TEXT"),
+    ("protocol_version", "INTEGER"),
+    ("schema_hash", "TEXT"),
+    ("spec_json", "TEXT NOT NULL"),
+    ("device_json", "TEXT NOT NULL"),
+    ("loss_json", "TEXT NOT NULL"),
+)
+TRIAL_COLUMNS: Final[tuple[str, ...]] = tuple(name for name, _ in _COLUMNS)
+# The CSV holds the scalars: not the row id, not the nested JSON (that stays in the database).
+CSV_COLUMNS: Final[tuple[str, ...]] = tuple(c for c in TRIAL_COLUMNS if c != "id" and not c.endswith("_json"))
+
+_SCHEMA: Final = (
+    "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
+    "CREATE TABLE trials (\n    " + ",\n    ".join(f"{n} {d}" for n, d in _COLUMNS) + "\n)",
+    "CREATE INDEX trials_case ON trials (case_name)",
+)
+
+
+class ResultsStoreError(ValueError):
+    """A folder that is not a results folder, one from a newer format, or a trial that cannot go in."""
+
+
+def software_version() -> str:
+    """The installed crawler's version (trials may not import crawler, so ask the package metadata)."""
+    try:
+        return version("crawler")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _at(values: list[Any], i: int) -> Any:
+    return values[i] if i < len(values) else None
+
+
+def _iso_utc(when: datetime) -> str:
+    # A naive datetime is taken as local time, the way datetime.now() gives it.
+    return when.astimezone(UTC).isoformat(timespec="milliseconds")
+
+
+def _connect(path: Path) -> sqlite3.Connection:
+    # autocommit off by isolation_level=None: transactions are ours (BEGIN IMMEDIATE … COMMIT).
+    conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30.0)
+    conn.row_factory = sqlite3.Row
+    return conn
+
+
+class ResultsStore:
+    """One results folder, open for recording trials and reading them back."""
+
+    def __init__(self, folder: Path, conn: sqlite3.Connection, campaign: dict[str, Any]) -> None:
+        """Use `create` or `open`."""
+        self.folder = folder
+        self._conn: sqlite3.Connection | None = conn
+        self._campaign = campaign
+        self._lock = threading.Lock()  # the campaign runner may record from a future's callback thread
+        self._software_version = software_version()
+
+    # -- opening -----------------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, folder: Path, campaign: dict[str, Any]) -> ResultsStore:
+        """Make a new results folder for `campaign` (refusing one that already holds results)."""
+        folder = Path(folder)
+        if (folder / DATABASE_FILE).exists() or (folder / CAMPAIGN_FILE).exists():
+            raise ResultsStoreError(
+                f"{folder} already holds results; open it to resume, or choose another --out"
+            )
+        if campaign.get("kind") not in KINDS:
+            raise ResultsStoreError(
+                f"campaign kind: expected one of {', '.join(KINDS)}, got {campaign.get('kind')!r}"
+            )
+        try:
+            text = json.dumps(campaign, indent=2, allow_nan=False) + "\n"
+        except (TypeError, ValueError) as exc:
+            raise ResultsStoreError(f"campaign is not JSON-serialisable: {exc}") from exc
+        folder.mkdir(parents=True, exist_ok=True)
+        conn = _connect(folder / DATABASE_FILE)
+        try:
+            cls._configure(conn)
+            conn.execute("BEGIN IMMEDIATE")
+            for statement in _SCHEMA:
+                conn.execute(statement)
+            meta = {
+                "schema_version": str(RESULTS_SCHEMA_VERSION),
+                "created_at": _iso_utc(datetime.now(UTC)),
+                "software_version": software_version(),
+            }
+            conn.executemany("INSERT INTO meta (key, value) VALUES (?, ?)", meta.items())
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.close()
+            raise
+        # campaign.json last and atomically: a folder with it is a complete, openable results folder.
+        tmp = folder / (CAMPAIGN_FILE + ".tmp")
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, folder / CAMPAIGN_FILE)
+        return cls(folder, conn, json.loads(text))
+
+    @classmethod
+    def open(cls, folder: Path) -> ResultsStore:
+        """Open an existing results folder (for --resume and for report)."""
+        folder = Path(folder)
+        db, spec = folder / DATABASE_FILE, folder / CAMPAIGN_FILE
+        if not folder.is_dir():
+            raise ResultsStoreError(f"{folder}: no such results folder")
+        missing = [p.name for p in (db, spec) if not p.is_file()]
+        if missing:
+            raise ResultsStoreError(f"{folder} is not a results folder (no {' or '.join(missing)})")
+        try:
+            campaign = json.loads(spec.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ResultsStoreError(f"{spec}: unreadable campaign: {exc}") from exc
+        if not isinstance(campaign, dict):
+            raise ResultsStoreError(f"{spec}: expected a JSON object")
+        conn = _connect(db)
+        try:
+            try:
+                found = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+            except sqlite3.DatabaseError as exc:
+                raise ResultsStoreError(f"{db} is not a results database: {exc}") from exc
+            if found is None or not str(found[0]).isdigit():
+                raise ResultsStoreError(f"{db} is not a results database (no schema_version in meta)")
+            found_version = int(found[0])
+            if found_version > RESULTS_SCHEMA_VERSION:
+                raise ResultsStoreError(
+                    f"{db} has results schema version {found_version}; this crawler "
+                    f"({software_version()}) reads up to version {RESULTS_SCHEMA_VERSION}: upgrade crawler"
+                )
+            cls._configure(conn)
+        except BaseException:
+            conn.close()
+            raise
+        return cls(folder, conn, campaign)
+
+    @staticmethod
+    def _configure(conn: sqlite3.Connection) -> None:
+        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        if str(mode).lower() != "wal":  # e.g. a filesystem without shared memory: a rollback journal
+            conn.execute("PRAGMA journal_mode = DELETE")
+        conn.execute("PRAGMA synchronous = FULL")
+        conn.execute("PRAGMA foreign_keys = ON")
+
+    # -- reading and writing -----------------------------------------------------------------------
+
+    @property
+    def campaign(self) -> dict[str, Any]:
+        """The campaign spec as given to `create` (as read back from campaign.json)."""
+        return self._campaign
+
+    @property
+    def meta(self) -> dict[str, str]:
+        """The `meta` table: schema_version, created_at, software_version."""
+        return {r["key"]: r["value"] for r in self._db.execute("SELECT key, value FROM meta")}
+
+    @property
+    def _db(self) -> sqlite3.Connection:
+        if self._conn is None:
+            raise ResultsStoreError(f"{self.folder}: the results store is closed")
+        return self._conn
+
+    def record(
+        self,
+        key: str,
+        case: str,
+        result: TrialResult,
+        *,
+        started_at: datetime,
+        wall_s: float,
+        rrd: str | None,
+    ) -> None:
+        """Commit one ended trial. An aborted trial recorded earlier under `key` is replaced (its
+        `attempt` counts on); a trial under a key that is already done is an error."""
+        row = self._row(key, case, result, started_at=started_at, wall_s=wall_s, rrd=rrd)
+        names = ", ".join(row)
+        marks = ", ".join("?" for _ in row)
+        with self._lock:
+            db = self._db
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                old = db.execute("SELECT status, attempt FROM trials WHERE key = ?", (key,)).fetchone()
+                if old is not None:
+                    if old["status"] in DONE_STATUSES:
+                        raise ResultsStoreError(f"trial {key!r} is already recorded as {old['status']}")
+                    row["attempt"] = old["attempt"] + 1
+                    db.execute("DELETE FROM trials WHERE key = ?", (key,))
+                db.execute(f"INSERT INTO trials ({names}) VALUES ({marks})", tuple(row.values()))
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+
+    def _row(
+        self,
+        key: str,
+        case: str,
+        result: TrialResult,
+        *,
+        started_at: datetime,
+        wall_s: float,
+        rrd: str | None,
+    ) -> dict[str, Any]:
+        spec, loss, device = result.spec, result.loss, result.device
+        lost = list(loss.get("telemetry_lost", []))
+        received = list(loss.get("telemetry_received", []))
+        if rrd is not None:  # inside the folder: relative, so the folder can be moved or copied whole
+            try:
+                rrd = Path(rrd).resolve().relative_to(self.folder.resolve()).as_posix()
+            except ValueError:
+                pass
+        try:
+            spec_json = json.dumps(spec.as_dict(), allow_nan=False)
+            device_json = json.dumps(device, allow_nan=False)
+            loss_json = json.dumps(loss, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise ResultsStoreError(f"trial {key!r}: provenance is not JSON-serialisable: {exc}") from exc
+        virtual = device.get("virtual")
+        return {
+            "key": key,
+            "case_name": case,
+            "repetition": spec.repetition,
+            "attempt": 1,
+            "status": result.status,
+            "reason": result.reason,
+            "spine": spec.spine,
+            "stiffness_n_per_mm": spec.stiffness_n_per_mm,
+            "phase_deg": spec.phase_deg,
+            "frequency_hz": spec.frequency_hz,
+            "amplitude_mm": spec.amplitude_mm,
+            "duty": spec.duty,
+            "course_mm": spec.distance_mm,
+            "timeout_s": spec.timeout_s,
+            "coupling_per_s": spec.coupling_per_s,
+            "alpha_per_s": spec.alpha_per_s,
+            "seed": spec.seed,
+            "time_s": _num(result.time_s),
+            "distance_mm": _num(result.distance_mm),
+            "mean_speed_mm_s": _num(result.mean_speed_mm_s),
+            "measured_phase_deg": _num(result.measured_phase_deg),
+            "mean_current_rear_a": _num(_at(result.mean_current_a, 0)),
+            "mean_current_front_a": _num(_at(result.mean_current_a, 1)),
+            "rms_current_rear_a": _num(_at(result.rms_current_a, 0)),
+            "rms_current_front_a": _num(_at(result.rms_current_a, 1)),
+            "energy_j": _num(result.energy_j),
+            "cost_of_transport": _num(result.cost_of_transport),
+            "slip_rear_mm": _num(_at(result.slip_mm, 0)),
+            "slip_front_mm": _num(_at(result.slip_mm, 1)),
+            "telemetry_lost_rear": _at(lost, 0),
+            "telemetry_lost_front": _at(lost, 1),
+            "telemetry_received_rear": _at(received, 0),
+            "telemetry_received_front": _at(received, 1),
+            "status_lost": loss.get("status_lost"),
+            "bad_frames": loss.get("bad_frames"),
+            "ack_retries": loss.get("ack_retries"),
+            "started_at": _iso_utc(started_at),
+            "recorded_at": _iso_utc(datetime.now(UTC)),
+            "wall_s": float(wall_s),
+            "rrd": rrd,
+            "software_version": self._software_version,
+            "device_uri": device.get("uri"),
+            "device_virtual": None if virtual is None else int(bool(virtual)),
+            "firmware": device.get("firmware"),
+            "protocol_version": device.get("protocol_version"),
+            "schema_hash": device.get("schema_hash"),
+            "spec_json": spec_json,
+            "device_json": device_json,
+            "loss_json": loss_json,
+        }
+
+    def done_keys(self) -> set[str]:
+        """Keys of trials that ended (completed, timeout or fault): --resume skips these."""
+        marks = ", ".join("?" for _ in DONE_STATUSES)
+        cur = self._db.execute(f"SELECT key FROM trials WHERE status IN ({marks})", DONE_STATUSES)
+        return {r[0] for r in cur}
+
+    def rows(self) -> list[dict[str, Any]]:
+        """Every trial row as stored (JSON columns as text, NULL as None), oldest first."""
+        return [dict(r) for r in self._db.execute("SELECT * FROM trials ORDER BY id")]
+
+    def export_csv(self, path: Path | None = None) -> Path:
+        """Write the scalar columns of every trial to a CSV (default: results.csv in the folder)."""
+        path = Path(path) if path is not None else self.folder / CSV_FILE
+        cols = ", ".join(CSV_COLUMNS)
+        cur = self._db.execute(f"SELECT {cols} FROM trials ORDER BY id")
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "w", newline="", encoding="utf-8") as fh:
+            out = csv.writer(fh)
+            out.writerow(CSV_COLUMNS)
+            for r in cur:
+                out.writerow(["" if v is None else v for v in r])
+        os.replace(tmp, path)
+        return path
+
+    # -- closing -----------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Checkpoint the WAL into results.sqlite and close. Safe to call twice."""
+        with self._lock:
+            if self._conn is None:
+                return
+            try:
+                self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.OperationalError:
+                pass  # a reader still holds the WAL: SQLite checkpoints it later
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> ResultsStore:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"ResultsStore({str(self.folder)!r}, kind={self._campaign.get('kind')!r})"
