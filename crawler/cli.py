@@ -308,8 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("drive", parents=[device], help="run both sliders in place for a while, then stop")
     p.add_argument("--phase", type=float, default=180.0, help="front minus rear phase, degrees")
-    p.add_argument("--frequency", type=float, default=2.29, help="Hz")
-    p.add_argument("--amplitude", type=float, default=10.8, help="mm")
+    p.add_argument("--frequency", type=float, default=2.18, help="Hz")
+    p.add_argument("--amplitude", type=float, default=11.0, help="mm")
     p.add_argument("--duty", type=float, default=0.5, help="duty factor D")
     p.add_argument("--duration", type=float, default=3.0, help="seconds of robot time")
     p.set_defaults(run=_cmd_drive)

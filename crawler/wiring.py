@@ -70,6 +70,7 @@ def open_robot(
     session_config: SessionConfig | None = None,
     yes: bool = False,
     can_log: Path | None = None,
+    direct_rate_hz: float | None = None,
 ) -> Robot:
     """The robot a device URI names, connected and configured."""
     uri = parse_device_uri(device)
@@ -79,7 +80,9 @@ def open_robot(
     session = DeviceSession(link, session_config)
     try:
         session.open()
-        return DeviceRobot(session, uri.text, limits, operator=_operator_prompt(yes))
+        return DeviceRobot(
+            session, uri.text, limits, operator=_operator_prompt(yes), direct_rate_hz=direct_rate_hz
+        )
     except BaseException:
         session.estop()
         session.close()

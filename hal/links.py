@@ -9,6 +9,7 @@ translated into `LinkError` here, at the boundary.
 from __future__ import annotations
 
 import queue
+import select
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -120,7 +121,8 @@ class SerialLink(Link):
     @classmethod
     def open(cls, port: str, baudrate: int) -> SerialLink:
         try:
-            ser = serial.serial_for_url(port, baudrate=baudrate, timeout=0.05, write_timeout=1.0)
+            # Non-blocking reads: the reader waits in select() and then takes whatever has arrived.
+            ser = serial.serial_for_url(port, baudrate=baudrate, timeout=0, write_timeout=1.0)
         except (serial.SerialException, ValueError, OSError) as exc:
             raise LinkError(f"serial:{port}: {exc}") from exc
         link = cls(ser)
@@ -136,11 +138,19 @@ class SerialLink(Link):
     def _write(self, msg: Message) -> None:
         self._write_bytes(encode_frame(msg))
 
+    def _wait_readable(self) -> None:
+        try:
+            fd = self.port.fileno()  # type: ignore[attr-defined]
+        except (AttributeError, NotImplementedError, serial.SerialException, OSError):
+            time.sleep(0.001)  # loop://, rfc2217://: no descriptor to wait on; poll
+            return
+        select.select([fd], [], [], 0.05)
+
     def _read(self) -> list[Message]:
         try:
-            first = self.port.read(1)
-            data = first + self.port.read(self.port.in_waiting) if first else b""  # type: ignore[attr-defined]
-        except (serial.SerialException, OSError, TypeError) as exc:
+            self._wait_readable()
+            data = self.port.read(65536)
+        except (serial.SerialException, OSError, TypeError, ValueError) as exc:
             # TypeError: pyserial's socket:// handler on a socket closed under it
             raise LinkError(f"serial:{self.port.port}: read failed: {exc}") from exc
         if not data:

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 import firmware_protocol as fp
 from firmware_protocol.waveform import Oscillator, ServoWave
+from hal.direct import SetpointStreamer
 from hal.errors import DeviceFault, HalError, LimitError, LinkError, TelemetryTimeout
 from hal.plant import Plant
 from hal.session import DeviceSession, TelemetryFrames
@@ -374,6 +375,7 @@ class DeviceRobot(Robot):
         limits: tuple[ServoLimits, ...] | None = None,
         *,
         operator: Callable[[str], None] | None = None,
+        direct_rate_hz: float | None = None,
     ) -> None:
         self.session = session
         info = session.info
@@ -393,6 +395,11 @@ class DeviceRobot(Robot):
         self.limits = limits or tuple(ServoLimits() for _ in range(info.servo_count))
         self._operator = operator
         self._run: _Run | None = None
+        # Direct mode: asked for, or the only way to drive a firmware without an oscillator.
+        if direct_rate_hz is None and not caps & fp.Capability.OSCILLATOR:
+            direct_rate_hz = 250.0
+        self.direct_rate_hz = direct_rate_hz
+        self.streamer: SetpointStreamer | None = None
         for i, lim in enumerate(self.limits):
             session.configure_limits(i, lim.travel_mm, lim.current_a, lim.speed_mm_s)
 
@@ -429,15 +436,37 @@ class DeviceRobot(Robot):
     def start(self, cmd: WaveformCommand) -> None:
         s = self.session
         s.check()
+        if self.direct_rate_hz is not None:
+            self._start_direct(cmd)
+            return
         self._stage(cmd)
         s.take_telemetry(until_complete=False)  # what came before the start is not this run's
         # Commit both servos together a little ahead, so that the Start arrives before its time.
         lead_s = max(0.02 * s.clock.drift, 20 * s.clock.best_rtt_s * s.clock.drift)
-        at = s.device_now_s() + lead_s
+        at = s.device_now_s(fresh=True) + lead_s
         s.command(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=int(at * 1e6) % (1 << 32) or 1)
         self._run = _Run(start_device_s=at, cursor_s=at, odo_index=len(s.odometry))
 
+    def _start_direct(self, cmd: WaveformCommand) -> None:
+        s = self.session
+        assert self.direct_rate_hz is not None
+        frames = s.take_telemetry(until_complete=False)
+        here = frames.position_m[-1] if len(frames.time_s) else np.zeros(self.info.servo_count)
+        self.streamer = SetpointStreamer(
+            s.send,
+            self.info.servo_count,
+            rate_hz=self.direct_rate_hz,
+            drift=s.clock.drift,
+            travel_m=[lim.travel_mm * 1e-3 for lim in self.limits],
+        )
+        at = s.device_now_s()
+        self.streamer.start(cmd.waves, np.nan_to_num(here))
+        self._run = _Run(start_device_s=at, cursor_s=at, odo_index=len(s.odometry))
+
     def retarget(self, cmd: WaveformCommand) -> None:
+        if self.streamer is not None:
+            self.streamer.retarget(cmd.waves)
+            return
         self._stage(cmd)
         self.session.command(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
 
@@ -481,6 +510,12 @@ class DeviceRobot(Robot):
 
     def stop(self, timeout_s: float = 5.0) -> TelemetryBlock:
         s = self.session
+        if self.streamer is not None:
+            self.streamer.soft_stop()
+            deadline = time.monotonic() + timeout_s
+            while not self.streamer.settled and time.monotonic() < deadline and s.failure is None:
+                time.sleep(0.02)
+            self.streamer.halt()
         s.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
         rest = {fp.DeviceState.IDLE, fp.DeviceState.FAULT, fp.DeviceState.ESTOP}
         deadline = time.monotonic() + timeout_s
@@ -497,7 +532,11 @@ class DeviceRobot(Robot):
         return TelemetryBlock.empty(self.info.servo_count)
 
     def estop(self) -> None:
+        if self.streamer is not None:
+            self.streamer.halt()
         self.session.estop()
 
     def close(self) -> None:
+        if self.streamer is not None:
+            self.streamer.halt()
         self.session.close()

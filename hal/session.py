@@ -87,8 +87,10 @@ class ClockEstimate:
         self._points.append(((host_send_s + host_recv_s) / 2, device_s, host_recv_s - host_send_s))
         self.samples += 1
         pts = np.array(self._points)
-        good = pts[pts[:, 2] <= 3 * pts[:, 2].min() + 1e-4]
-        if len(good) >= 3 and np.ptp(good[:, 0]) > 0.05:
+        good = pts[pts[:, 2] <= 3 * pts[:, 2].min() + 2e-3]  # drop exchanges delayed on the way
+        if len(good) < 3 or np.ptp(good[:, 0]) <= 0.05:
+            good = pts
+        if len(good) >= 2 and np.ptp(good[:, 0]) > 0.05:
             drift, offset = np.polyfit(good[:, 0] - good[0, 0], good[:, 1], 1)
             self.drift, self.offset_s = float(drift), float(offset - drift * good[0, 0])
         else:
@@ -96,7 +98,12 @@ class ClockEstimate:
             self.offset_s = float(last[1] - self.drift * last[0])
 
     def device_time(self, host_s: float) -> float:
-        return self.offset_s + self.drift * host_s
+        """The device clock at host time `host_s`: the fit, anchored at the latest exchange (a device
+        whose clock wanders, like a virtual one falling behind its pace, stays close)."""
+        if not self._points:
+            return self.offset_s + self.drift * host_s
+        host_mid, device_s, _ = self._points[-1]
+        return device_s + self.drift * (host_s - host_mid)
 
     @property
     def best_rtt_s(self) -> float:
@@ -206,7 +213,7 @@ class DeviceSession:
             time.sleep(0.02)
         # The watchdog runs on the device clock: it must cover several heartbeats however fast
         # that clock runs against ours (a virtual device in scaled time).
-        watchdog_ms = max(cfg.watchdog_ms, math.ceil(5 * cfg.heartbeat_period_s * self.clock.drift * 1000))
+        watchdog_ms = max(cfg.watchdog_ms, math.ceil(10 * cfg.heartbeat_period_s * self.clock.drift * 1000))
         self.watchdog_ms = min(watchdog_ms, 10000)
         self.command(fp.ConfigureWatchdog, timeout_ms=self.watchdog_ms)
         self.configure_telemetry(cfg.telemetry_rate_hz)
@@ -314,8 +321,13 @@ class DeviceSession:
         with self._cond:
             return self._cond.wait_for(lambda: self.state in states or self.failure is not None, timeout_s)
 
-    def device_now_s(self) -> float:
-        """The device clock now, estimated."""
+    def device_now_s(self, *, fresh: bool = False) -> float:
+        """The device clock now, estimated; with `fresh`, after a time-sync exchange made now."""
+        if fresh:
+            before = self.clock.samples
+            self.sync_clock()
+            with self._cond:
+                self._cond.wait_for(lambda: self.clock.samples > before or self.failure is not None, 0.5)
         return self.clock.device_time(time.monotonic())
 
     # ------------------------------------------------------------------ threads
@@ -446,6 +458,8 @@ class DeviceSession:
                 self._sync_sent.clear()
         if sent is not None:
             self.clock.add(sent, host_s, self._dev_unwrap(msg.device_time_us) * US)
+            with self._cond:
+                self._cond.notify_all()
 
     def _on_odometry(self, host_s: float, msg: fp.Odometry) -> None:
         self.odometry.append(

@@ -79,10 +79,12 @@ class VirtualFirmware:
         speed: float = 1.0,
         events: IO[str] | None = None,
         on_die: Callable[[], None] | None = None,
+        schema_hash: int = fp.SCHEMA_HASH,
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be positive, not {speed}")
         self.port = port
+        self.schema_hash = schema_hash  # what it claims to be built against (tests of a mismatch)
         self.make_plant = make_plant
         self.speed = speed
         self.plant = make_plant(None)
@@ -330,7 +332,7 @@ class VirtualFirmware:
                     state=self.state,
                     faults=self.faults,
                     bus_voltage_v=BUS_VOLTAGE_V,
-                    schema_hash=fp.SCHEMA_HASH,
+                    schema_hash=self.schema_hash,
                     heartbeat_seq=self.heartbeat_seq,
                     seq=self.status_seq,
                 )
@@ -415,7 +417,7 @@ class VirtualFirmware:
                 firmware_minor=minor,
                 firmware_patch=patch,
                 protocol_version=fp.PROTOCOL_VERSION,
-                schema_hash=fp.SCHEMA_HASH,
+                schema_hash=self.schema_hash,
                 servo_count=N_SERVOS,
                 capabilities=CAPABILITIES,
             )

@@ -14,9 +14,9 @@ from typing import Any, Literal
 
 __all__ = ["TrialSpec", "TrialSpecError"]
 
-DEFAULT_FREQUENCY_HZ = 2.29
-DEFAULT_AMPLITUDE_MM = 10.8
-DEFAULT_DISTANCE_MM = 2440.0
+DEFAULT_FREQUENCY_HZ = 2.18
+DEFAULT_AMPLITUDE_MM = 11.0
+DEFAULT_DISTANCE_MM = 2300.0
 
 
 class TrialSpecError(ValueError):

@@ -18,7 +18,7 @@ from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
 from hal.robot import Robot, Spine, TelemetryBlock
 from trials.spec import TrialSpec
 
-__all__ = ["TrialResult", "measured_phase_deg", "run_trial"]
+__all__ = ["TrialResult", "crossing_phase_deg", "measured_phase_deg", "run_trial"]
 
 Status = Literal["completed", "timeout", "fault", "aborted"]
 CHUNK_S = 0.25
@@ -71,11 +71,15 @@ class TrialResult:
         }
 
 
-def measured_phase_deg(time_s: np.ndarray, position_m: np.ndarray, frequency_hz: float) -> float:
-    """Front minus rear phase of the sliders' fundamentals at `frequency_hz`, after the soft start."""
+def measured_phase_deg(
+    time_s: np.ndarray, position_m: np.ndarray, frequency_hz: float, *, after_s: float | None = None
+) -> float:
+    """Front minus rear phase of the sliders' fundamentals at `frequency_hz`, from `after_s` on
+    (default: after the soft start's first second, or the second half of a shorter run)."""
     if len(time_s) < 10:
         return math.nan
-    sel = (time_s > min(1.0, 0.5 * time_s[-1])) & np.all(np.isfinite(position_m), axis=1)
+    start = min(1.0, 0.5 * time_s[-1]) if after_s is None else after_s
+    sel = (time_s >= start) & np.all(np.isfinite(position_m), axis=1)
     if sel.sum() < 10:
         return math.nan
     ph = np.exp(-2j * math.pi * frequency_hz * time_s[sel])
@@ -84,6 +88,27 @@ def measured_phase_deg(time_s: np.ndarray, position_m: np.ndarray, frequency_hz:
     if abs(rear) == 0 or abs(front) == 0:
         return math.nan
     return math.degrees(np.angle(front / rear)) % 360.0
+
+
+def crossing_phase_deg(
+    time_s: np.ndarray, position_m: np.ndarray, frequency_hz: float, offset_m: float = 0.0
+) -> float:
+    """Front minus rear phase from each slider's upward crossings of `offset_m`.
+
+    A soft-started wave a(t)·cos(ωt + p) + O crosses O where ωt + p = −π/2 mod 2π whatever a(t) is,
+    so this holds from the first cycle, where a Fourier projection is biased by the rising amplitude.
+    """
+    crossings = []
+    for i in range(2):
+        x = position_m[:, i] - offset_m
+        k = np.flatnonzero((x[:-1] < 0) & (x[1:] >= 0))
+        crossings.append(time_s[k] - x[k] * (time_s[k + 1] - time_s[k]) / (x[k + 1] - x[k]))
+    rear, front = crossings
+    if not len(rear) or not len(front):
+        return math.nan
+    # each rear crossing against the front crossing nearest before or after it
+    lags = [(r - front[np.argmin(np.abs(front - r))]) * frequency_hz * 360.0 for r in rear]
+    return float(np.degrees(np.angle(np.mean(np.exp(1j * np.radians(lags)))))) % 360.0
 
 
 def _crossing(block: TelemetryBlock, distance_m: float) -> tuple[float, int] | None:

@@ -1,0 +1,67 @@
+"""Run `crawler emulate` in another process, as a user would, and read its device-side event log."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class Emulator:
+    uri: str
+    proc: subprocess.Popen[str]
+    events_path: Path
+
+    def events(self) -> list[dict[str, Any]]:
+        if not self.events_path.exists():
+            return []
+        return [json.loads(line) for line in self.events_path.read_text().splitlines() if line.strip()]
+
+    def first(self, kind: str) -> dict[str, Any] | None:
+        return next((e for e in self.events() if e["event"] == kind), None)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def emulator(tmp_path: Path, *args: str) -> Iterator[Emulator]:
+    """`crawler emulate ARGS --events FILE` in a subprocess; yields once it printed its device URI."""
+    events = tmp_path / f"events-{len(list(tmp_path.glob('events-*')))}.jsonl"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "crawler", "emulate", *args, "--events", str(events)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    try:
+        assert proc.stdout is not None
+        uri = proc.stdout.readline().strip()
+        if not uri:
+            raise RuntimeError(f"emulator printed no URI: {proc.stderr.read() if proc.stderr else ''}")
+        yield Emulator(uri, proc, events)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
