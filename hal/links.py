@@ -140,7 +140,7 @@ class SerialLink(Link):
 
     def _wait_readable(self) -> None:
         try:
-            fd = self.port.fileno()  # type: ignore[attr-defined]
+            fd = self.port.fileno()
         except (AttributeError, NotImplementedError, serial.SerialException, OSError):
             time.sleep(0.001)  # loop://, rfc2217://: no descriptor to wait on; poll
             return
