@@ -360,6 +360,7 @@ class DeviceSession:
                     return
                 continue
             host_s, msg = item
+            self.loss.bad_frames = link.frames_bad
             self._dispatch(host_s, msg)
             if self.on_message is not None:
                 self.on_message(host_s, msg)

@@ -205,7 +205,8 @@ class VirtualFirmware:
             return True
         if due("reset", plan.reset_at_s):
             self._log("reset")
-            self._boot()
+            self._boot()  # the oscillator is gone: the servos hold where they are
+            self._log("servos_stopped")
         if due("overcurrent", plan.overcurrent_at_s):
             self._fault(
                 fp.FaultCode.OVERCURRENT, fp.FaultFlags.OVERCURRENT, 0, int(self.cfg.current_a[0] * 1500)

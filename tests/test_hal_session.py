@@ -1,0 +1,113 @@
+"""The host session against the virtual firmware on a real pty (device end on a thread here, host
+end through pyserial on the pty's slave): handshake, refusals, e-stop, retargeting, direct mode."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from crawler.wiring import open_robot, sim_params, stiffness_plant_factory
+from hal.device_ports import PtyPort
+from hal.errors import CommandRefused, LimitError, ProtocolMismatch
+from hal.robot import DeviceRobot, Spine, TelemetryBlock
+from hal.virtual_firmware import VirtualFirmware
+from trials.trial import crossing_phase_deg
+
+
+@contextmanager
+def firmware(speed: float = 10.0, **kwargs: object) -> Iterator[tuple[VirtualFirmware, str]]:
+    port = PtyPort()
+    fw = VirtualFirmware(port, stiffness_plant_factory(sim_params()), speed=speed, **kwargs)  # type: ignore[arg-type]
+    fw.start()
+    try:
+        yield fw, port.describe()
+    finally:
+        fw.stop()
+        port.close()
+
+
+def test_mismatched_schema_is_refused_naming_both() -> None:
+    with firmware(schema_hash=0x1234) as (_, uri), pytest.raises(ProtocolMismatch) as err:
+        open_robot(uri)
+    assert "0x1234" in str(err.value) and f"0x{fp.SCHEMA_HASH:04X}" in str(err.value)
+
+
+def test_limits_are_checked_before_anything_is_sent() -> None:
+    with firmware() as (_, uri), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        sent = robot.session.link.frames_sent
+        with pytest.raises(LimitError, match="exceeds the travel limit of 15 mm"):
+            robot.make_waveforms(amplitude_mm=16.0, frequency_hz=2.0, phase_deg=180.0)
+        with pytest.raises(LimitError, match="speed limit"):
+            robot.make_waveforms(amplitude_mm=10.0, frequency_hz=20.0, phase_deg=180.0)
+        # only heartbeats and time syncs went out meanwhile: no command
+        assert robot.session.link.frames_sent - sent < 10
+
+
+def test_device_refuses_limits_above_its_own_maxima() -> None:
+    with firmware() as (_, uri), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        with pytest.raises(CommandRefused, match="LIMIT"):
+            robot.session.configure_limits(0, travel_mm=50.0, current_a=1.0, speed_mm_s=100.0)
+
+
+def test_clock_estimate_finds_the_scaled_device_clock() -> None:
+    with firmware(speed=5.0) as (_, uri), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        time.sleep(1.2)
+        assert robot.session.clock.drift == pytest.approx(5.0, rel=0.03)
+
+
+def _run(robot: DeviceRobot, seconds: float, phase_deg: float = 180.0) -> TelemetryBlock:
+    robot.place(Spine("rigid"), 1)
+    robot.start(robot.make_waveforms(amplitude_mm=8.0, frequency_hz=2.0, phase_deg=phase_deg))
+    return TelemetryBlock.concat([robot.advance(0.25) for _ in range(round(seconds / 0.25))])
+
+
+def test_estop_latches_until_cleared() -> None:
+    with firmware() as (fw, uri), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        _run(robot, 1.0)
+        robot.estop()
+        assert robot.session.wait_for_state({fp.DeviceState.ESTOP}, 2.0)
+        assert robot.session.state is fp.DeviceState.ESTOP
+        with pytest.raises(CommandRefused, match="FAULT_LATCHED"):
+            robot.session.command(fp.ResetPlant, seed=1, stiffness_n_per_mm=0.0)
+        robot.session.failure = None  # the e-stop was ours
+        robot.session.command(fp.ClearFault)
+        assert robot.session.wait_for_state({fp.DeviceState.IDLE}, 2.0)
+
+
+def test_retarget_moves_the_phase_smoothly_while_running() -> None:
+    with firmware() as (_, uri), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        _run(robot, 1.0, phase_deg=180.0)
+        robot.retarget(robot.make_waveforms(amplitude_mm=8.0, frequency_hz=2.0, phase_deg=90.0))
+        blk = TelemetryBlock.concat([robot.advance(0.25) for _ in range(12)])
+        robot.stop()
+    late = blk.time_s > blk.time_s[0] + 1.5
+    assert (
+        abs(math.remainder(crossing_phase_deg(blk.time_s[late], blk.command_m[late], 2.0) - 90.0, 360)) < 1.0
+    )
+    assert np.max(np.abs(np.diff(blk.command_m, axis=0))) < 8e-3 * 2 * math.pi * 2.0 * 0.002 * 3
+
+
+def test_direct_setpoint_mode_drives_the_sliders_from_the_host() -> None:
+    with firmware(speed=1.0) as (fw, uri), open_robot(uri, direct_rate_hz=250.0) as robot:
+        assert isinstance(robot, DeviceRobot)
+        blk = _run(robot, 2.0, phase_deg=180.0)
+        robot.stop()
+        stats = robot.streamer.stats()  # type: ignore[union-attr]
+    assert stats.sent > 100
+    late = blk.time_s > 1.0
+    stroke = np.ptp(blk.command_m[late], axis=0)
+    assert np.all(stroke > 2 * 8e-3 * 0.8)  # the device followed the streamed oscillator
+    assert (
+        abs(math.remainder(crossing_phase_deg(blk.time_s[late], blk.command_m[late], 2.0) - 180.0, 360)) < 5.0
+    )
