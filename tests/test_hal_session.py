@@ -71,7 +71,7 @@ def _run(robot: DeviceRobot, seconds: float, phase_deg: float = 180.0) -> Teleme
 
 
 def test_estop_latches_until_cleared() -> None:
-    with firmware() as (fw, uri), open_robot(uri) as robot:
+    with firmware() as (_, uri), open_robot(uri) as robot:
         assert isinstance(robot, DeviceRobot)
         _run(robot, 1.0)
         robot.estop()
@@ -99,7 +99,7 @@ def test_retarget_moves_the_phase_smoothly_while_running() -> None:
 
 
 def test_direct_setpoint_mode_drives_the_sliders_from_the_host() -> None:
-    with firmware(speed=1.0) as (fw, uri), open_robot(uri, direct_rate_hz=250.0) as robot:
+    with firmware(speed=1.0) as (_, uri), open_robot(uri, direct_rate_hz=250.0) as robot:
         assert isinstance(robot, DeviceRobot)
         blk = _run(robot, 2.0, phase_deg=180.0)
         robot.stop()
