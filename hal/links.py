@@ -179,8 +179,10 @@ class CanLink(Link):
     @classmethod
     def open(cls, uri: DeviceUri, log_path: Path | None = None) -> CanLink:
         options: dict[str, Any] = dict(uri.options)
+        if uri.interface:
+            options.update(interface=uri.interface, channel=uri.channel)
         try:
-            bus = can.Bus(interface=uri.interface, channel=uri.channel, **options)
+            bus = can.Bus(**options)
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
             raise LinkError(f"{uri.text}: cannot open the CAN bus: {exc}") from exc
         except can.exceptions.CanInterfaceNotImplementedError as exc:  # pragma: no cover - import-time

@@ -59,6 +59,17 @@ def parse_device_uri(text: str) -> DeviceUri:
         if not baud.isdigit() or int(baud) <= 0:
             raise DeviceUriError(f"device {text!r}: baudrate must be a positive integer, not {baud!r}")
         return DeviceUri("serial", text, port=base, baudrate=int(baud))
+    if kind == "can" and (base == "config" or base.startswith("config:")):
+        # Interface, channel and bitrate from python-can's own configuration (~/.canrc, can.ini,
+        # CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE), optionally one named section of it.
+        node_text = params.pop("node", str(DEFAULT_NODE))
+        if not node_text.isdigit() or not 1 <= int(node_text) <= 15:
+            raise DeviceUriError(f"device {text!r}: node must be 1..15, not {node_text!r}")
+        options = {k: _number(k, v, text) for k, v in params.items()}
+        context = base.partition(":")[2]
+        if context:
+            options["context"] = context
+        return DeviceUri("can", text, node=int(node_text), options=options)
     if kind == "can":
         interface, sep, channel = base.partition(":")
         if not interface or not sep or not channel:

@@ -47,3 +47,26 @@ def test_can_with_extra_options_for_can_bus() -> None:
 def test_bad_uris_name_the_problem(text: str, message: str) -> None:
     with pytest.raises(DeviceUriError, match=message):
         parse_device_uri(text)
+
+
+def test_can_config_takes_everything_from_python_can_configuration(tmp_path: object) -> None:
+    uri = parse_device_uri("can:config:bench?node=2")
+    assert (uri.interface, uri.channel, uri.node, uri.options) == ("", "", 2, {"context": "bench"})
+
+
+def test_python_can_config_file_is_honoured() -> None:
+    import os
+    from pathlib import Path
+
+    from hal.links import CanLink
+
+    rc = Path(os.environ["HOME"]) / ".canrc"
+    rc.write_text("[default]\ninterface = virtual\nchannel = from-canrc\nreceive_own_messages = False\n")
+    try:
+        link = CanLink.open(parse_device_uri("can:config"))
+        try:
+            assert "from-canrc" in str(link.bus.channel_info)
+        finally:
+            link.close()
+    finally:
+        rc.unlink()
