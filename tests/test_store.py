@@ -391,7 +391,7 @@ def test_docs_rerun_entity_paths() -> None:
     except ImportError:
         pytest.skip("trials/recording.py is not there yet")
     documented = {r[0].strip("`") for r in _table("Rerun entity paths")}
-    assert documented == set(ENTITY_PATHS.values())
+    assert documented == set(ENTITY_PATHS)  # path -> what it shows
 
 
 def test_docs_pandas_lines_load_the_folder(written: Path, results: dict[str, TrialResult]) -> None:

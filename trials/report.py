@@ -38,8 +38,9 @@ MIN_PHASES_FOR_FIT = 3  # distinct phases with a finished trial before a phase r
 DPI = 130
 
 
-def _r(x: float | None, digits: int = 6) -> float | None:
-    return None if x is None or not math.isfinite(x) else round(float(x), digits)
+def _r(x: float | None) -> float | None:
+    """A JSON-ready number: None for a figure that is missing or not finite (JSON has no NaN)."""
+    return None if x is None or not math.isfinite(x) else float(x)
 
 
 def _completed_times(rows: Sequence[dict[str, Any]]) -> list[float]:
