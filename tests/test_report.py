@@ -158,7 +158,9 @@ def test_case_table_says_what_did_not_complete(tmp_path: Path) -> None:
         rows = store.rows()
     entries = {e["name"]: e for e in case_table(rows, campaign)}
     assert list(entries) == ["case 1", "case 2", "case 4", "extra"]  # campaign order, then the rest
-    assert entries["case 1"]["status"] == "1/2 completed" and len(entries["case 1"]["times_s"]) == 1
+    assert (
+        entries["case 1"]["status"] == "1/2 completed, 1 timeout" and len(entries["case 1"]["times_s"]) == 1
+    )
     assert entries["case 1"]["sd_time_s"] is None and entries["case 1"]["ci_time_s"] == [None, None]
     assert entries["case 1"]["improvement_pct"] is not None  # a mean, but no interval from one trial
     assert entries["case 1"]["improvement_ci_pct"] == [None, None]

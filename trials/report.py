@@ -89,6 +89,9 @@ def case_table(store_rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -
             stiffness = rows[0]["stiffness_n_per_mm"]
         expected = max(int(reps) if isinstance(reps, int) else 0, len(rows))
         status = "ok" if expected and st.n == expected else f"{st.n}/{expected} completed"
+        others = [r["status"] for r in rows if r["status"] != "completed"]
+        if others:  # say how the rest ended: "1/3 completed, 1 timeout, 1 fault"
+            status += "".join(f", {others.count(s)} {s}" for s in sorted(set(others)))
         table.append(
             {
                 "name": case["name"],
@@ -256,10 +259,26 @@ def plot_table3(entries: Sequence[dict[str, Any]], campaign: dict[str, Any], pat
         _errorbar(
             ax_t, xi, e["mean_time_s"], e["ci_time_s"], color="C0", label=once(f"{device}: mean, 95 % CI")
         )
+    scale = _paper_scale(entries)
+    ax_p = ax_t if scale == 1.0 else ax_t.twinx()
+    for xi, e in zip(x, entries, strict=True):
         if e["paper_time_s"] is not None:
-            ax_t.plot(
+            ax_p.plot(
                 [xi + 0.18], [e["paper_time_s"]], "D", color="C3", markersize=7, label=once("paper, Table 3")
             )
+            if ax_p is not ax_t:  # an invisible twin on the left axis, so its limits take the paper in
+                ax_t.plot([xi + 0.18], [e["paper_time_s"] / scale], alpha=0.0)
+    handles, labels = ax_t.get_legend_handles_labels()
+    if ax_p is not ax_t:
+        # The paper crawled a course of its own: its times on a right axis in proportion to the left,
+        # scaled so that the two rigid cases sit level; relative differences read the same on both.
+        lo, hi = ax_t.get_ylim()
+        ax_p.set_ylim(lo * scale, hi * scale)
+        ax_p.set_ylabel("paper's crawl time (s), axis scaled to match the rigid case", color="C3")
+        ax_p.tick_params(axis="y", colors="C3")
+        more_handles, more_labels = ax_p.get_legend_handles_labels()
+        handles, labels = handles + more_handles, labels + more_labels
+    ax_t.legend(handles, labels, fontsize=8.5, loc="best")
     seen.clear()
     for xi, e in zip(x, entries, strict=True):
         _errorbar(
@@ -285,7 +304,7 @@ def plot_table3(entries: Sequence[dict[str, Any]], campaign: dict[str, Any], pat
         ax.set_xticks(x, labels, fontsize=8.5)
         ax.set_xlim(-0.6, len(entries) - 0.4)
         ax.grid(axis="y", alpha=0.35)
-        ax.legend(fontsize=8.5, loc="best")
+    ax_i.legend(fontsize=8.5, loc="best")
     ax_t.set_ylabel("crawl time (s)")
     ax_t.set_title("Crawl time per case")
     ax_i.set_ylabel("improvement over rigid (%)")
@@ -293,6 +312,25 @@ def plot_table3(entries: Sequence[dict[str, Any]], campaign: dict[str, Any], pat
     fig.suptitle(_title(campaign, entries))
     fig.savefig(path, dpi=DPI)
     return path
+
+
+def _paper_scale(entries: Sequence[dict[str, Any]]) -> float:
+    """Paper time over measured time for the rigid case (or the median case), when the two are on
+    different scales (a course other than the paper's); 1.0 when they are comparable as they are."""
+    pairs = [
+        (e["paper_time_s"], e["mean_time_s"])
+        for e in entries
+        if e["paper_time_s"] is not None and e["mean_time_s"] is not None and e["mean_time_s"] > 0
+    ]
+    if not pairs:
+        return 1.0
+    rigid = [
+        e["paper_time_s"] / e["mean_time_s"]
+        for e in entries
+        if e["spine"] == "rigid" and e["paper_time_s"] is not None and e["mean_time_s"]
+    ]
+    ratio = rigid[0] if rigid else float(np.median([p / m for p, m in pairs]))
+    return 1.0 if 0.8 <= ratio <= 1.25 else ratio
 
 
 def _title(campaign: dict[str, Any], entries: Sequence[dict[str, Any]]) -> str:
@@ -419,7 +457,8 @@ def write_report(folder: Path) -> list[Path]:
     md = [
         f"# {title}",
         "",
-        f"Kind `{campaign.get('kind')}` on device `{campaign.get('device')}`; {len(rows)} trials "
+        f"Kind `{campaign.get('kind')}` on device `{campaign.get('device')}`; {len(rows)} "
+        f"trial{'' if len(rows) == 1 else 's'} "
         f"({counts}). Results schema v{meta.get('schema_version', RESULTS_SCHEMA_VERSION)}, created "
         f"{meta.get('created_at')} by crawler {meta.get('software_version')}.",
         "",
@@ -429,7 +468,7 @@ def write_report(folder: Path) -> list[Path]:
         markdown_table(entries),
     ]
     # The case plot compares cases; a one-case phase sweep has nothing to compare.
-    if entries and (len(entries) > 1 or not fits):
+    if any(e["mean_time_s"] is not None for e in entries) and (len(entries) > 1 or not fits):
         written.append(plot_table3(entries, campaign, folder / "table3.png"))
         md += ["![crawl time and improvement per case](table3.png)", ""]
     if fits:
