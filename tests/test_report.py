@@ -8,7 +8,7 @@ import math
 import time
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pytest
@@ -23,7 +23,9 @@ from trials.trial import run_trial
 
 COURSE_MM = 300.0
 REPS = 2
-PAPER = [  # Table 3: name, spine, K (N/mm), time (s), improvement (%)
+PAPER: list[
+    tuple[str, Literal["rigid", "spring"], float | None, float, float]
+] = [  # Table 3: name, spine, K (N/mm), time (s), improvement (%)
     ("case 1", "spring", 7.54, 16.11, 8.05),
     ("case 2", "spring", 16.42, 16.46, 6.05),
     ("case 3", "spring", 3.60, 17.31, 1.20),

@@ -198,8 +198,8 @@ def test_recorded_trials_survive_kill_9(tmp_path: Path) -> None:
     try:
         assert child.stdout is not None
         for line in child.stdout:
-            key, time_s = line.split()
-            seen[key] = float(time_s)
+            key, time_text = line.split()
+            seen[key] = float(time_text)
             if len(seen) == 6:  # mid-campaign: the writer is already running the next trial
                 child.send_signal(signal.SIGKILL)
                 break
