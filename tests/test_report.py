@@ -15,7 +15,7 @@ import pytest
 
 from crawler.wiring import open_robot
 from trials.phase import fit_response
-from trials.report import case_table, phase_fits, phase_table, write_report
+from trials.report import _arc_spans, case_table, phase_fits, phase_table, write_report
 from trials.spec import TrialSpec
 from trials.stats import case_stats, improvement
 from trials.store import ResultsStore, ResultsStoreError
@@ -238,3 +238,10 @@ def test_report_reads_a_campaign_while_it_runs(tmp_path: Path) -> None:
 def test_report_refuses_a_folder_that_is_not_results(tmp_path: Path) -> None:
     with pytest.raises(ResultsStoreError, match="not a results folder"):
         write_report(tmp_path)
+
+
+def test_an_interval_on_the_circle_is_drawn_within_0_to_360() -> None:
+    assert _arc_spans(170.0, 190.0) == [(170.0, 190.0)]
+    assert _arc_spans(-10.0, 20.0) == [(350.0, 360.0), (0.0, 20.0)]
+    assert _arc_spans(340.0, 370.0) == [(340.0, 360.0), (0.0, 10.0)]
+    assert _arc_spans(-200.0, 200.0) == [(0.0, 360.0)]

@@ -256,7 +256,8 @@ class ResultsStore:
     @property
     def meta(self) -> dict[str, str]:
         """The `meta` table: schema_version, created_at, software_version."""
-        return {r["key"]: r["value"] for r in self._db.execute("SELECT key, value FROM meta")}
+        with self._lock:
+            return {r["key"]: r["value"] for r in self._db.execute("SELECT key, value FROM meta")}
 
     @property
     def _db(self) -> sqlite3.Connection:
@@ -375,23 +376,26 @@ class ResultsStore:
     def done_keys(self) -> set[str]:
         """Keys of trials that ended (completed, timeout or fault): --resume skips these."""
         marks = ", ".join("?" for _ in DONE_STATUSES)
-        cur = self._db.execute(f"SELECT key FROM trials WHERE status IN ({marks})", DONE_STATUSES)
-        return {r[0] for r in cur}
+        with self._lock:
+            cur = self._db.execute(f"SELECT key FROM trials WHERE status IN ({marks})", DONE_STATUSES)
+            return {r[0] for r in cur}
 
     def rows(self) -> list[dict[str, Any]]:
         """Every trial row as stored (JSON columns as text, NULL as None), oldest first."""
-        return [dict(r) for r in self._db.execute("SELECT * FROM trials ORDER BY id")]
+        with self._lock:
+            return [dict(r) for r in self._db.execute("SELECT * FROM trials ORDER BY id")]
 
     def export_csv(self, path: Path | None = None) -> Path:
         """Write the scalar columns of every trial to a CSV (default: results.csv in the folder)."""
         path = Path(path) if path is not None else self.folder / CSV_FILE
         cols = ", ".join(CSV_COLUMNS)
-        cur = self._db.execute(f"SELECT {cols} FROM trials ORDER BY id")
+        with self._lock:
+            table = self._db.execute(f"SELECT {cols} FROM trials ORDER BY id").fetchall()
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "w", newline="", encoding="utf-8") as fh:
             out = csv.writer(fh)
             out.writerow(CSV_COLUMNS)
-            for r in cur:
+            for r in table:
                 out.writerow(["" if v is None else v for v in r])
         os.replace(tmp, path)
         return path
