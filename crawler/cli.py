@@ -275,6 +275,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     device.add_argument("--yes", action="store_true", help="skip operator prompts (scripted bench runs)")
 
+    from crawler.experiments import add_parsers
+
+    add_parsers(sub, device)
+
     p = sub.add_parser(
         "emulate", parents=[common], help="run the virtual firmware on a pty, TCP port or CAN bus"
     )

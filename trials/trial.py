@@ -18,7 +18,7 @@ from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
 from hal.robot import Robot, Spine, TelemetryBlock
 from trials.spec import TrialSpec
 
-__all__ = ["TrialResult", "crossing_phase_deg", "measured_phase_deg", "run_trial"]
+__all__ = ["TrialAborted", "TrialResult", "crossing_phase_deg", "measured_phase_deg", "run_trial"]
 
 Status = Literal["completed", "timeout", "fault", "aborted"]
 CHUNK_S = 0.25
@@ -69,6 +69,14 @@ class TrialResult:
             "rrd": self.rrd,
             "spec": self.spec.as_dict(),
         }
+
+
+class TrialAborted(KeyboardInterrupt):
+    """Ctrl-C during a trial: the robot was stopped; `result` is the trial, marked aborted."""
+
+    def __init__(self, result: TrialResult) -> None:
+        super().__init__(result.reason)
+        self.result = result
 
 
 def measured_phase_deg(
@@ -165,9 +173,11 @@ def run_trial(
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
         stopped = robot.safe_stop()
         reason += f" ({stopped})"
-    except KeyboardInterrupt:
-        robot.safe_stop()
-        raise
+    except KeyboardInterrupt as exc:
+        stopped = robot.safe_stop()
+        tel = TelemetryBlock.concat(blocks)
+        reason = f"interrupted ({exc or 'Ctrl-C'}); {stopped}"
+        raise TrialAborted(_summarise(robot, spec, "aborted", reason, math.nan, tel, robot_mass_kg)) from None
     except HalError as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
         robot.safe_stop()
