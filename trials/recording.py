@@ -1,0 +1,610 @@
+"""Rerun recordings of crawl trials: one .rrd per trial, its plots and 2D scene on the trial's clock.
+
+Cost is the design constraint: a sim trial takes about 0.1 s, and a recording must add under a
+tenth of that (bench/rerun_bench.py). So every series goes as whole columns, all of a trial's
+chunks go to rerun in one call, what never changes (styles, sizes) is built once per process, and
+the series are kept at or below `DEFAULT_MAX_RATE_HZ` (the sim samples at 1 kHz, far more than a
+2.3 Hz drive and its 10–25 Hz spring ringing need; every recorded sample is an exact telemetry
+sample). Each trial has its own `RecordingStream`, so trials side by side never share a sink.
+
+Units are those users think in (mm, mm/s, A), and each entity path names its unit. The 2D scene
+is a side view in mm, x forward and y down (rerun's 2D convention, so heights are negative), in a
+frame that follows the robot: x = 0 is the robot's centre averaged over one drive period, so the
+bodies surge and the ground marks slide backward as it crawls.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import uuid
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+import pyarrow as pa  # type: ignore[import-untyped]
+import rerun as rr
+import rerun.blueprint as rrb
+from numpy.typing import NDArray
+from rerun.chunk import Chunk, RrdReader
+
+from hal.robot import TelemetryBlock
+from trials.trial import TrialResult
+
+__all__ = [
+    "DEFAULT_MAX_RATE_HZ",
+    "ENTITY_PATHS",
+    "TIMELINE",
+    "Geometry",
+    "RecordingError",
+    "default_blueprint",
+    "record_trial",
+    "rrd_files",
+    "summary_markdown",
+    "view",
+]
+
+FloatArray = NDArray[np.float64]
+TIMELINE = "trial_time"  # a duration timeline: seconds since the trial's start, on the robot's clock
+DEFAULT_MAX_RATE_HZ = 250.0  # series above this rate are thinned to every k-th sample
+
+
+class RecordingError(RuntimeError):
+    """A recording that cannot be shown: a path that is not there or not an .rrd file."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Geometry:
+    """Sizes for drawing the robot in the 2D scene (m), and the scene's frame rate.
+
+    The defaults are the built-in sim's (sim/params.py, sim/model.py): trials never import the sim,
+    so whoever draws another robot passes its numbers here."""
+
+    body_spacing_m: float = 0.12  # centre to centre of the two bodies at rest
+    body_length_m: float = 0.06  # the paper's half-body length (Table 2)
+    body_height_m: float = 0.025
+    wheel_radius_m: float = 0.010
+    wheel_base_m: float = 0.05  # between the two wheels of one body
+    wedge_width_m: float = 0.010
+    ground_mark_m: float = 0.05  # spacing of the marks on the ground
+    scene_rate_hz: float = 30.0  # the scene is a film: 30 frames/s is smooth and costs little
+
+    def view_range_mm(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Visual bounds of the 2D view: the robot and a margin, (x range, y range) in mm."""
+        half = (self.body_spacing_m + self.body_length_m) / 2 * 1e3 + 40.0
+        top = (self.wheel_radius_m + self.body_height_m) * 1e3 + 20.0
+        return (-half, half), (-top, 12.0)
+
+
+# --------------------------------------------------------------------------------- the series
+
+Rgb = tuple[int, int, int]
+REAR, FRONT = (31, 119, 180), (255, 127, 14)
+REAR_LIGHT, FRONT_LIGHT = (140, 190, 230), (255, 200, 140)
+
+
+@dataclass(frozen=True, slots=True)
+class _Series:
+    """One plotted entity; series that share a plot share an entity (and so one time column)."""
+
+    path: str
+    doc: str
+    names: tuple[str, ...]
+    colors: tuple[Rgb, ...]
+    widths: tuple[float, ...]
+    values: Callable[[TelemetryBlock, slice, float], FloatArray]  # (telemetry, rows, period s) -> (n, k)
+
+
+SERIES: tuple[_Series, ...] = (
+    _Series(
+        "position_mm",
+        "slider positions on their slides, commanded and measured, rear and front (mm, 0 = centre of travel)",
+        ("rear commanded", "rear measured", "front commanded", "front measured"),
+        (REAR_LIGHT, REAR, FRONT_LIGHT, FRONT),
+        (1.0, 2.0, 1.0, 2.0),
+        lambda t, i, _p: np.column_stack([t.command_m[i, 0], t.position_m[i, 0], t.command_m[i, 1], t.position_m[i, 1]])
+        * 1e3,
+    ),
+    _Series(
+        "distance_mm",
+        "distance travelled since the trial started (mm)",
+        ("distance",),
+        ((44, 160, 44),),
+        (2.0,),
+        lambda t, i, _p: t.distance_m[i, None] * 1e3,
+    ),
+    _Series(
+        "speed_mm_s",
+        "crawl speed: the distance's rate of change over one drive period, centred (mm/s)",
+        ("speed",),
+        ((148, 103, 189),),
+        (2.0,),
+        lambda t, i, p: _windowed_rate(t.time_s, t.distance_m, t.time_s[i], p)[:, None] * 1e3,
+    ),
+    _Series(
+        "current_a",
+        "servo motor currents, rear and front (A)",
+        ("rear", "front"),
+        (REAR, FRONT),
+        (1.5, 1.5),
+        lambda t, i, _p: t.current_a[i, :2],
+    ),
+    _Series(
+        "slip_mm",
+        "cumulative backward travel of each wedge foot on the ground (mm; sim only)",
+        ("rear foot", "front foot"),
+        (REAR, FRONT),
+        (1.5, 1.5),
+        lambda t, i, _p: t.foot_slip_m[i, :2] * 1e3,
+    ),
+    _Series(
+        "deflection_mm",
+        "spine deflection: front minus rear body displacement (mm; 0 for a rigid spine; sim only)",
+        ("spine deflection",),
+        ((214, 39, 40),),
+        (1.5,),
+        lambda t, i, _p: t.spring_deflection_m[i, None] * 1e3,
+    ),
+)
+
+SCENE_PATHS: dict[str, str] = {
+    "scene/robot": "line strips: rear body, front body, rear wedge, front wedge (vertical back face, tip on "
+    "the ground), spine (a zigzag spring, or a straight bar when rigid)",
+    "scene/wheels": "the passive wheels, two per body in the side view (points of the wheel radius)",
+    "scene/ground": "the ground line with a mark every Geometry.ground_mark_m, sliding back as the robot crawls",
+}
+DOCUMENT_PATHS: dict[str, str] = {
+    "trial/summary": "the trial's result and spec (static Markdown document)",
+    "trial/json": "TrialResult.as_dict() as JSON (static text document)",
+}
+
+ENTITY_PATHS: dict[str, str] = {**{s.path: s.doc for s in SERIES}, **SCENE_PATHS, **DOCUMENT_PATHS}
+"""Every entity path a recording may hold, with what it shows. Series are on the `trial_time`
+timeline (at most `DEFAULT_MAX_RATE_HZ` unless asked otherwise); the scene at
+`Geometry.scene_rate_hz`, only where the robot reports its bodies' positions (the sim); a series
+the robot does not measure at all (slip, deflection on a real device) is left out."""
+
+
+# ---------------------------------------------------------------------------------- numerics
+
+
+def _windowed_rate(time_s: FloatArray, y: FloatArray, at_s: FloatArray, width_s: float) -> FloatArray:
+    """dy/dt averaged over a centred window of `width_s` (narrower at the ends) around each of
+    `at_s`: a smoothed derivative that needs no uniform sampling and removes the drive's ripple."""
+    ok = np.isfinite(y) & np.isfinite(time_s)
+    if ok.sum() < 2:
+        return np.full(len(at_s), math.nan)
+    tf, yf = time_s[ok], y[ok]
+    lo = np.clip(at_s - width_s / 2, tf[0], tf[-1])
+    hi = np.clip(at_s + width_s / 2, tf[0], tf[-1])
+    span = hi - lo
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = (np.interp(hi, tf, yf) - np.interp(lo, tf, yf)) / span
+    return np.where(span > 0, rate, math.nan)
+
+
+def _windowed_mean(time_s: FloatArray, y: FloatArray, at_s: FloatArray, width_s: float) -> FloatArray:
+    """The mean of y over a centred window of `width_s` around each of `at_s` (trapezoid rule)."""
+    integral = np.concatenate([[0.0], np.cumsum(np.diff(time_s) * (y[1:] + y[:-1]) / 2)])
+    lo = np.clip(at_s - width_s / 2, time_s[0], time_s[-1])
+    hi = np.clip(at_s + width_s / 2, time_s[0], time_s[-1])
+    span = hi - lo
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (np.interp(hi, time_s, integral) - np.interp(lo, time_s, integral)) / span
+    return np.where(span > 0, mean, np.interp(at_s, time_s, y))
+
+
+def _stride(time_s: FloatArray, max_rate_hz: float | None) -> int:
+    """Every how many samples to record so that the series stay at or below `max_rate_hz`."""
+    if max_rate_hz is None or len(time_s) < 2:
+        return 1
+    span = float(time_s[-1] - time_s[0])
+    rate = (len(time_s) - 1) / span if span > 0 else math.inf
+    return max(1, math.ceil(rate / max_rate_hz - 1e-9))
+
+
+def _scene_rows(time_s: FloatArray, ok: NDArray[np.bool_], rate_hz: float) -> NDArray[np.intp]:
+    """Indices of the samples that become scene frames: the first sample at or after each frame
+    time, among the samples where the geometry is known."""
+    idx = np.flatnonzero(ok)
+    if not idx.size:
+        return idx
+    t = time_s[idx]
+    frames = np.arange(t[0], t[-1] + 1e-12, 1.0 / rate_hz)
+    pick = np.unique(np.searchsorted(t, frames - 1e-9))
+    return idx[pick[pick < len(idx)]]
+
+
+# ------------------------------------------------------------------------------------ chunks
+
+_VEC2_TYPE = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
+_STRIP_TYPE = pa.list_(pa.field("item", _VEC2_TYPE, nullable=False))
+
+
+def _static(path: str, archetype: rr.AsComponents) -> Chunk:
+    """A static chunk of one row holding `archetype` (built once and reused: sending a prepared
+    chunk costs a small fraction of a `log` call)."""
+    columns = [b.partition([len(b.as_arrow_array())]) for b in archetype.as_component_batches()]
+    return Chunk.from_columns(path, indexes=[], columns=columns)
+
+
+def _strips(points: FloatArray, sizes: tuple[int, ...]) -> Any:
+    """Frames of line strips as one Arrow array: `points` (n frames, sum(sizes), 2), each frame cut
+    into strips of `sizes` points. Built directly because rerun's converter walks strips in Python,
+    which would cost more than the rest of the scene."""
+    n = points.shape[0]
+    values = pa.array(points.astype(np.float32).ravel(), type=pa.float32())
+    vec = pa.FixedSizeListArray.from_arrays(values, type=_VEC2_TYPE)
+    offsets = np.concatenate([[0], np.cumsum(np.tile(np.asarray(sizes), n))]).astype(np.int32)
+    return pa.ListArray.from_arrays(pa.array(offsets), vec, type=_STRIP_TYPE)
+
+
+@functools.cache
+def _series_styles() -> dict[str, Chunk]:
+    return {
+        s.path: _static(s.path, rr.SeriesLines(names=s.names, colors=s.colors, widths=s.widths)) for s in SERIES
+    }
+
+
+def _series_chunks(tel: TelemetryBlock, period_s: float, stride: int) -> Iterator[Chunk]:
+    rows = slice(None, None, stride)
+    times = [rr.TimeColumn(TIMELINE, duration=tel.time_s[rows])]
+    styles = _series_styles()
+    for s in SERIES:
+        values = s.values(tel, rows, period_s)
+        if not np.isfinite(values).any():
+            continue  # not measured by this robot (a real device reports no slip or deflection)
+        yield styles[s.path]
+        yield Chunk.from_columns(s.path, indexes=times, columns=rr.Scalars.columns(scalars=values))
+
+
+@functools.cache
+def _scene_styles(geo: Geometry, spring: bool) -> tuple[Chunk, ...]:
+    """What does not change over a trial: sizes, colours, labels, per instance."""
+    dark = (60, 60, 60)
+    spine = ((214, 39, 40), 0.6, "spring") if spring else ((120, 120, 120), 2.0, "rigid spine")
+    return (
+        _static(
+            "scene/robot",
+            rr.LineStrips2D.from_fields(
+                colors=[REAR, FRONT, dark, dark, spine[0]],
+                radii=[1.0, 1.0, 0.8, 0.8, spine[1]],
+                labels=["rear body", "front body", "rear wedge", "front wedge", spine[2]],
+                show_labels=False,
+                draw_order=10.0,
+            ),
+        ),
+        _static(
+            "scene/wheels",
+            rr.Points2D.from_fields(radii=geo.wheel_radius_m * 1e3, colors=(90, 90, 90), draw_order=20.0),
+        ),
+        _static("scene/ground", rr.LineStrips2D.from_fields(radii=0.5, colors=(0, 0, 0), draw_order=0.0)),
+    )
+
+
+def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterator[Chunk]:
+    """The robot as 2D geometry over time; nothing if its bodies are not measured (a real robot)."""
+    tel = result.telemetry
+    ok = (
+        np.isfinite(tel.body_x_m).all(axis=1)
+        & np.isfinite(tel.position_m[:, :2]).all(axis=1)
+        & np.isfinite(tel.time_s)
+    )
+    rows = _scene_rows(tel.time_s, ok, geo.scene_rate_hz)
+    if not rows.size:
+        return
+    mm = 1e3
+    spacing, length, height = geo.body_spacing_m * mm, geo.body_length_m * mm, geo.body_height_m * mm
+    r, base, wedge = geo.wheel_radius_m * mm, geo.wheel_base_m * mm, geo.wedge_width_m * mm
+    n = len(rows)
+    # The frame follows the robot's centre, averaged over one drive period.
+    origin = _windowed_mean(tel.time_s[ok], tel.body_x_m[ok, 0] * mm, tel.time_s[rows], period_s) + spacing / 2
+    body = tel.body_x_m[rows] * mm + np.array([0.0, spacing]) - origin[:, None]  # (n, 2) centres
+    slider = body + tel.position_m[rows, :2] * mm  # (n, 2) wedge centres
+    body_y = -(r + height / 2)
+    times = [rr.TimeColumn(TIMELINE, duration=tel.time_s[rows])]
+    yield from _scene_styles(geo, result.spec.spine == "spring")
+
+    # The robot's strips, frame by frame: two bodies (closed boxes), two wedges, the spine.
+    box = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]]) * np.array([length / 2, height / 2])
+    bodies = np.empty((n, 2, 5, 2))
+    bodies[..., 0] = body[:, :, None] + box[:, 0]
+    bodies[..., 1] = body_y + box[:, 1]
+    tri = np.array([[-wedge / 2, -r], [wedge / 2, -r], [-wedge / 2, 0.0], [-wedge / 2, -r]])
+    wedges = np.empty((n, 2, 4, 2))
+    wedges[..., 0] = slider[:, :, None] + tri[:, 0]
+    wedges[..., 1] = tri[:, 1]
+    left, right = body[:, 0] + length / 2, body[:, 1] - length / 2
+    corners = 14 if result.spec.spine == "spring" else 0
+    zig = np.zeros(corners + 2)
+    zig[1:-1] = np.where(np.arange(corners) % 2 == 0, -1.0, 1.0) * height / 4
+    spine = np.empty((n, corners + 2, 2))
+    spine[..., 0] = left[:, None] + (right - left)[:, None] * np.linspace(0.0, 1.0, corners + 2)
+    spine[..., 1] = body_y + zig
+    points = np.concatenate([bodies.reshape(n, 10, 2), wedges.reshape(n, 8, 2), spine], axis=1)
+    strips = _strips(points, (5, 5, 4, 4, corners + 2))
+    yield Chunk.from_columns("scene/robot", times, rr.LineStrips2D.columns(strips=strips).partition(np.full(n, 5)))
+
+    wheel_x = (body[:, :, None] + np.array([-base / 2, base / 2])).reshape(n, 4)
+    wheels = np.stack([wheel_x, np.full_like(wheel_x, -r)], axis=-1).reshape(-1, 2)
+    yield Chunk.from_columns("scene/wheels", times, rr.Points2D.columns(positions=wheels).partition(np.full(n, 4)))
+
+    # The ground: one strip per frame along y = 0, dipping into a hatch mark every ground_mark_m.
+    (x_lo, x_hi), _ = geo.view_range_mm()
+    mark = geo.ground_mark_m * mm
+    count = int(math.ceil((x_hi - x_lo) / mark)) + 3
+    first = np.floor((origin + x_lo) / mark) - 1
+    mark_x = (first[:, None] + np.arange(count)) * mark - origin[:, None]  # (n, count) in the frame
+    ground = np.zeros((n, count, 3, 2))
+    ground[..., 0] = mark_x[..., None] + np.array([0.0, -4.0, 0.0])
+    ground[..., 1, 1] = 6.0
+    strips = _strips(ground.reshape(n, 3 * count, 2), (3 * count,))
+    yield Chunk.from_columns("scene/ground", times, rr.LineStrips2D.columns(strips=strips))
+
+
+# ---------------------------------------------------------------------------------- documents
+
+
+def _fmt(value: Any, digits: int = 4) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}" if math.isfinite(value) else "—"
+    if isinstance(value, list | tuple):
+        return ", ".join(_fmt(v, digits) for v in value)
+    return str(value)
+
+
+def summary_markdown(result: TrialResult) -> str:
+    """The trial's result and spec as Markdown: what the recording's document view shows."""
+    spec = result.spec
+    lines = [
+        f"# {spec.case_name}, repetition {spec.repetition} (seed {spec.seed})",
+        "",
+        f"**{result.status}**" + (f": {result.reason}" if result.reason else ""),
+        "",
+        "| result | value |",
+        "|---|---|",
+    ]
+    rows: list[tuple[str, Any]] = [
+        ("crawl time (s)", result.time_s),
+        ("distance (mm)", result.distance_mm),
+        ("mean speed (mm/s)", result.mean_speed_mm_s),
+        ("measured phase (°)", result.measured_phase_deg),
+        ("mean |current| rear, front (A)", result.mean_current_a),
+        ("rms current rear, front (A)", result.rms_current_a),
+        ("energy (J)", result.energy_j),
+        ("cost of transport", result.cost_of_transport),
+        ("foot slip rear, front (mm)", result.slip_mm),
+        ("telemetry samples", len(result.telemetry)),
+    ]
+    lines += [f"| {name} | {_fmt(value)} |" for name, value in rows]
+    for title, table in (("spec", spec.as_dict()), ("device", result.device), ("link", result.loss)):
+        if table:
+            lines += ["", f"| {title} | value |", "|---|---|"]
+            lines += [f"| {k} | {_fmt(v, 6)} |" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _document_chunks(result: TrialResult) -> list[Chunk]:
+    return [
+        _static("trial/summary", rr.TextDocument(summary_markdown(result), media_type=rr.MediaType.MARKDOWN)),
+        _static("trial/json", rr.TextDocument(json.dumps(result.as_dict(), indent=1), media_type="text/plain")),
+    ]
+
+
+# --------------------------------------------------------------------------------- recording
+
+
+def _listening(uri: str, timeout_s: float = 0.5) -> bool:
+    """Whether anything listens at a rerun+http://host:port/proxy URI. A gRPC sink to nobody stalls
+    the end of each recording for 5 s and then drops the data."""
+    try:
+        parts = urlsplit(uri)
+        host, port = parts.hostname or "127.0.0.1", parts.port or 9876
+    except ValueError:
+        return False
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def default_recording_name(result: TrialResult) -> str:
+    """How the viewer lists a trial: case, repetition, seed and outcome."""
+    spec = result.spec
+    return f"{spec.case_name} · rep {spec.repetition} · seed {spec.seed} · {result.status}"
+
+
+def record_trial(
+    result: TrialResult,
+    path: Path | None,
+    *,
+    live_uri: str | None = None,
+    application_id: str = "crawler",
+    recording_name: str | None = None,
+    geometry: Geometry | None = None,
+    max_rate_hz: float | None = DEFAULT_MAX_RATE_HZ,
+) -> Path | None:
+    """Record one trial to an .rrd file at `path` and/or stream it to a running viewer at `live_uri`
+    (e.g. "rerun+http://127.0.0.1:9876/proxy"). Returns `path`, the file complete, or None if
+    nothing was recorded. `max_rate_hz=None` records every telemetry sample.
+
+    A live viewer that is not listening is warned about and skipped (the file is still written), so
+    a campaign does not stall when its viewer is closed. The layout (`default_blueprint`) goes with
+    live streams; `view` adds it when opening files, which keeps it out of each file's cost."""
+    geo = geometry or Geometry()
+    sinks: list[rr.FileSink | rr.GrpcSink] = []
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(path))
+    live = live_uri is not None and _listening(live_uri)
+    if live_uri is not None and not live:
+        warnings.warn(
+            f"no rerun viewer listens at {live_uri} (start one with `rerun --bind 127.0.0.1`); "
+            + ("the trial goes to its file only" if path is not None else "the trial is not recorded"),
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    if live_uri is not None and live:
+        sinks.append(rr.GrpcSink(live_uri))
+    if not sinks:
+        return None
+    tel = result.telemetry
+    f = result.spec.frequency_hz
+    period_s = 1.0 / f if f > 0 else 0.5
+    rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
+    try:
+        rec.set_sinks(*sinks, default_blueprint=default_blueprint(geo) if live else None)
+        rec.send_recording_name(recording_name or default_recording_name(result))
+        # Each chunk goes as soon as it is built: rerun encodes it on its own thread meanwhile.
+        if len(tel):
+            for chunk in _series_chunks(tel, period_s, _stride(tel.time_s, max_rate_hz)):
+                rec.send_chunks(chunk)
+            for chunk in _scene_chunks(result, geo, period_s):
+                rec.send_chunks(chunk)
+        rec.send_chunks(_document_chunks(result))
+    finally:
+        rec.disconnect()  # writes the file's footer and closes it, ends the live stream
+    return path
+
+
+# --------------------------------------------------------------------------------- blueprint
+
+
+def default_blueprint(geometry: Geometry | None = None) -> rrb.Blueprint:
+    """The layout a user wants first: slider positions commanded vs measured, distance and speed,
+    currents, slip and deflection on the left; the 2D scene and the trial's summary on the right."""
+    (x0, x1), (y0, y1) = (geometry or Geometry()).view_range_mm()
+    plots = rrb.Vertical(
+        rrb.TimeSeriesView(origin="position_mm", name="Slider position (mm): commanded vs measured"),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(origin="distance_mm", name="Distance (mm)"),
+            rrb.TimeSeriesView(origin="speed_mm_s", name="Speed (mm/s)"),
+        ),
+        rrb.TimeSeriesView(origin="current_a", name="Current (A)"),
+        rrb.TimeSeriesView(
+            origin="/", contents=["slip_mm/**", "deflection_mm/**"], name="Foot slip, spine deflection (mm)"
+        ),
+        row_shares=[3, 2, 2, 2],
+    )
+    side = rrb.Vertical(
+        rrb.Spatial2DView(
+            origin="scene",
+            name="Robot, side view (mm)",
+            visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[y0, y1]),
+        ),
+        rrb.TextDocumentView(origin="trial/summary", name="Trial"),
+        row_shares=[2, 3],
+    )
+    return rrb.Blueprint(rrb.Horizontal(plots, side, column_shares=[3, 2]), collapse_panels=True)
+
+
+# -------------------------------------------------------------------------------------- view
+
+
+def rrd_files(paths: Sequence[Path]) -> list[Path]:
+    """The .rrd files named, folders searched recursively (each sorted); RecordingError for a path
+    that does not exist or a file that is not .rrd."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            out += sorted(p.rglob("*.rrd"))
+        elif p.is_file() and p.suffix == ".rrd":
+            out.append(p)
+        elif p.exists():
+            raise RecordingError(f"{p}: not an .rrd file")
+        else:
+            raise RecordingError(f"{p}: no such file or folder")
+    return out
+
+
+def viewer_binary() -> str | None:
+    """The rerun viewer that ships in the rerun-sdk wheel (RERUN_CLI_PATH overrides it, as rerun's
+    own launcher allows), else one on PATH."""
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return override
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin:
+        folder = Path(spec.origin).parent
+        exe = ".exe" if sys.platform.startswith("win") else ""
+        for candidate in (folder / "Rerun.app" / "Contents" / "MacOS" / "Rerun", folder / f"rerun{exe}"):
+            if candidate.is_file():
+                return str(candidate)
+    return shutil.which("rerun")
+
+
+def _has_display() -> bool:
+    if sys.platform == "darwin" or sys.platform.startswith("win"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _blueprint_files(files: list[Path], folder: Path) -> list[Path]:
+    """One .rbl of `default_blueprint` per application id found in `files` (the viewer applies a
+    blueprint to the recordings of its application id)."""
+    app_ids: set[str] = set()
+    for f in files:
+        try:
+            app_ids.update(entry.application_id for entry in RrdReader(f).recordings())
+        except Exception:  # an unreadable file: the viewer will say what is wrong with it
+            continue
+    out = []
+    for i, app_id in enumerate(sorted(app_ids)):
+        rbl = folder / f"layout-{i}.rbl"
+        default_blueprint().save(app_id, rbl)
+        out.append(rbl)
+    return out
+
+
+def view(paths: list[Path]) -> int:
+    """Open the .rrd files (for a folder, every .rrd under it) in the rerun viewer, with the default
+    layout, and wait for it to close. Returns its exit code; 2 for bad paths; 1, with a message on
+    stderr, where no viewer can open (no display, no viewer binary)."""
+    try:
+        files = rrd_files(paths)
+    except RecordingError as exc:
+        print(f"crawler view: {exc}", file=sys.stderr)
+        return 2
+    if not files:
+        print(f"crawler view: no .rrd files in {', '.join(map(str, paths))}", file=sys.stderr)
+        return 2
+    if not _has_display():
+        print(
+            "crawler view: no display here (neither DISPLAY nor WAYLAND_DISPLAY is set), so the rerun "
+            f"viewer cannot open. Copy the {len(files)} .rrd file(s) to a machine with a display and run "
+            "`crawler view` (or `rerun FILE...`) there.",
+            file=sys.stderr,
+        )
+        return 1
+    exe = viewer_binary()
+    if exe is None:
+        print("crawler view: the rerun viewer was not found (it comes with rerun-sdk)", file=sys.stderr)
+        return 1
+    with tempfile.TemporaryDirectory(prefix="crawler-view-") as tmp:
+        layouts = _blueprint_files(files, Path(tmp))
+        # --bind: the viewer also serves gRPC for SDKs to connect to; keep that on this machine.
+        argv = [exe, "--bind", "127.0.0.1", *map(str, files), *map(str, layouts)]
+        try:
+            return subprocess.call(argv)
+        except KeyboardInterrupt:
+            return 130
+        except OSError as exc:
+            print(f"crawler view: cannot start {exe}: {exc}", file=sys.stderr)
+            return 1
