@@ -70,7 +70,8 @@ def _trial_fields(args: argparse.Namespace) -> dict[str, Any]:
 
 def _run(args: argparse.Namespace, campaign: Any, tasks: list[Any]) -> Any:
     from crawler.run import default_out, run
-    from hal.errors import DeviceUriError, HalError
+    from hal.errors import DeviceUriError, HalError, LimitError
+    from trials.campaign import CampaignStopped
 
     mode, live = _rerun(args)
     if args.resume and not args.out:
@@ -91,10 +92,10 @@ def _run(args: argparse.Namespace, campaign: Any, tasks: list[Any]) -> Any:
             yes=args.yes,
             progress=not args.json and sys.stderr.isatty(),
         )
-    except DeviceUriError as exc:
+    except (DeviceUriError, LimitError) as exc:
         raise UsageError(str(exc)) from exc
-    except HalError as exc:
-        raise DeviceError(str(exc)) from exc
+    except (HalError, CampaignStopped) as exc:
+        raise DeviceError(f"{exc} (the results so far are in {out})") from exc
     except ValueError as exc:  # results folder, resume mismatch, dask on hardware
         raise UsageError(str(exc)) from exc
 

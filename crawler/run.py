@@ -19,7 +19,7 @@ from crawler.wiring import open_robot
 from hal.robot import Robot, stop_on_signals
 from hal.uri import parse_device_uri
 from sim import SimParams
-from trials.campaign import Campaign, Recorder, Task, run_campaign
+from trials.campaign import Campaign, Recorder, Task, preflight, run_campaign
 from trials.store import ResultsStore
 
 __all__ = ["SimFactory", "default_out", "executor_for", "open_store", "run"]
@@ -94,29 +94,32 @@ def run(
     yes: bool,
     progress: bool,
 ) -> ResultsStore:
-    """Run `tasks` into the results folder `out` (created, or continued with `resume`)."""
-    store = open_store(out, campaign.as_dict(device), resume)
+    """Run `tasks` into the results folder `out` (created, or continued with `resume`). Every
+    task's drive is checked against the robot's limits before the folder is made or anything moves."""
     recorder = Recorder(recorder_mode, out, live_uri)
+    store: ResultsStore | None = None
     try:
         with stop_on_signals(), executor_for(device, workers, dask) as executor:
             if executor is not None:
+                factory = SimFactory(params)
+                with factory() as probe:
+                    preflight(probe, tasks)
+                store = open_store(out, campaign.as_dict(device), resume)
                 run_campaign(
-                    tasks,
-                    store,
-                    factory=SimFactory(params),
-                    executor=executor,
-                    recorder=recorder,
-                    progress=progress,
+                    tasks, store, factory=factory, executor=executor, recorder=recorder, progress=progress
                 )
             else:
                 with open_robot(device, params=params, yes=yes) as robot:
+                    preflight(robot, tasks)
+                    store = open_store(out, campaign.as_dict(device), resume)
                     run_campaign(tasks, store, robot=robot, recorder=recorder, progress=progress)
         store.export_csv()
     except BaseException:
-        try:
-            store.export_csv()
-        finally:
-            store.close()
+        if store is not None:
+            try:
+                store.export_csv()
+            finally:
+                store.close()
         raise
     return store
 

@@ -227,6 +227,10 @@ class Robot(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
+    def recover(self, reason: str) -> bool:
+        """After a faulted trial: can the campaign go on? (The sim always can.)"""
+        return True
+
     def safe_stop(self) -> str:
         """Stop by whatever still works: soft stop, else e-stop. Returns which."""
         try:
@@ -530,6 +534,23 @@ class DeviceRobot(Robot):
         if self._run is not None:
             return self._to_block(s.take_telemetry(until_complete=False), self._run)
         return TelemetryBlock.empty(self.info.servo_count)
+
+    def recover(self, reason: str) -> bool:
+        """After a faulted trial: a lost link ends the campaign; a device fault is cleared (on a
+        real robot only once the operator has looked at it) and the campaign goes on."""
+        s = self.session
+        if isinstance(s.failure, LinkError) or s.link.failure is not None:
+            return False
+        if not self.info.virtual:
+            if self._operator is None:
+                return False
+            self._operator(
+                f"The trial faulted ({reason}). Check the robot, then press Enter to clear the fault"
+            )
+        try:
+            return s.clear_faults()
+        except HalError:
+            return False
 
     def estop(self) -> None:
         if self.streamer is not None:

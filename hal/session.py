@@ -295,6 +295,20 @@ class DeviceSession:
             self._sync_sent[host_us] = time.monotonic()
         self.send(fp.TimeSyncRequest(host_time_us=host_us))
 
+    def clear_faults(self, timeout_s: float = 2.0) -> bool:
+        """Clear a latched device fault and forget it; True once the device is IDLE again."""
+        with self._cond:
+            self._armed = False  # a Status still saying FAULT may be on its way
+            self.failure = None
+        try:
+            self.command(fp.ClearFault)
+            idle = self.wait_for_state({fp.DeviceState.IDLE}, timeout_s)
+        finally:
+            with self._cond:
+                self.failure = None
+                self._armed = True
+        return idle and self.state is fp.DeviceState.IDLE
+
     def estop(self) -> None:
         """E-stop now (best effort: also when the link is failing)."""
         try:

@@ -17,13 +17,21 @@ os.environ.pop("CAN_CHANNEL", None)
 os.environ.pop("CAN_CONFIG", None)
 
 
+# Process-wide pools that libraries keep for the life of the process, by design (not ours to close).
+LIBRARY_POOLS = ("Dask-Offload", "Dask-Callback", "TCP-Executor", "IO loop")
+
+
 @pytest.fixture(autouse=True)
 def no_leaked_threads() -> Iterator[None]:
     """Every thread a test starts must be gone when it ends."""
     before = set(threading.enumerate())
     yield
     deadline = 2.0
-    leaked = [t for t in threading.enumerate() if t not in before and t.is_alive()]
+    leaked = [
+        t
+        for t in threading.enumerate()
+        if t not in before and t.is_alive() and not t.name.startswith(LIBRARY_POOLS)
+    ]
     for t in leaked:
         t.join(deadline)
     still = [t.name for t in leaked if t.is_alive()]

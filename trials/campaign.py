@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from hal.errors import LimitError
 from hal.robot import Robot, TelemetryBlock
 from trials.spec import TrialSpec, TrialSpecError
 from trials.store import ResultsStore
@@ -32,20 +33,27 @@ from trials.trial import TrialAborted, TrialResult, run_trial
 __all__ = [
     "Campaign",
     "CampaignError",
+    "CampaignStopped",
     "Case",
     "Recorder",
     "Task",
     "TaskOutcome",
     "builtin_campaign",
+    "preflight",
     "run_campaign",
     "run_task",
 ]
 
 RobotFactory = Callable[[], Robot]
+KINDS = ("table3", "campaign", "sweep-phase", "find-phase", "trial")
 
 
 class CampaignError(ValueError):
     """A campaign file or option that cannot be run."""
+
+
+class CampaignStopped(RuntimeError):
+    """A fault the robot cannot recover from ended the campaign (everything finished is kept)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,9 +120,12 @@ class Campaign:
             cases.append(case)
         if len({c.name for c in cases}) != len(cases):
             raise CampaignError(f"{source}: case names must be unique")
+        kind = str(doc.get("kind", "campaign"))
+        if kind not in KINDS:
+            raise CampaignError(f"{source}: kind {kind!r} is not one of {', '.join(KINDS)}")
         return cls(
             name=str(doc.get("name", "campaign")),
-            kind=str(doc.get("kind", "campaign")),
+            kind=kind,
             reps=reps,
             cases=tuple(cases),
             trial_defaults=dict(defaults),
@@ -256,6 +267,29 @@ def aborted_result(spec: TrialSpec, reason: str) -> TrialResult:
     )
 
 
+def preflight(robot: Robot, tasks: Iterable[Task]) -> None:
+    """Check every task's drive against the robot's limits (LimitError naming the first that fails),
+    before anything is created or moves."""
+    seen = set()
+    for task in tasks:
+        s = task.spec
+        key = (s.amplitude_mm, s.frequency_hz, s.phase_deg, s.duty, s.coupling_per_s, s.alpha_per_s)
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            robot.make_waveforms(
+                amplitude_mm=s.amplitude_mm,
+                frequency_hz=s.frequency_hz,
+                phase_deg=s.phase_deg,
+                duty=s.duty,
+                coupling_per_s=s.coupling_per_s,
+                alpha_per_s=s.alpha_per_s,
+            )
+        except LimitError as exc:
+            raise LimitError(f"case {task.case!r}: {exc}") from None
+
+
 def _progress(total: int, desc: str, enabled: bool) -> Any:
     from tqdm import tqdm
 
@@ -307,11 +341,10 @@ def run_campaign(
                 except TrialAborted as stop:
                     commit(TaskOutcome(task, stop.result, started, time.monotonic() - t0, None))
                     raise
-                commit(
-                    TaskOutcome(
-                        task, result, started, time.monotonic() - t0, recorder.record(result, task.key)
-                    )
-                )
+                rrd = recorder.record(result, task.key)
+                commit(TaskOutcome(task, result, started, time.monotonic() - t0, rrd))
+                if result.status == "fault" and not robot.recover(result.reason):
+                    raise CampaignStopped(f"{task.case} rep {task.spec.repetition}: {result.reason}")
         else:
             if factory is None:
                 raise CampaignError("a parallel campaign needs a robot factory")
