@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from trials.phase import PhaseFit, fit_response
-from trials.stats import CaseStats, case_stats, improvement
+from trials.stats import CaseStats, Improvement, case_stats, improvement
 from trials.store import RESULTS_SCHEMA_VERSION, ResultsStore
 
 if TYPE_CHECKING:
@@ -83,7 +83,10 @@ def case_table(store_rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -
         rows = groups.get(case["name"], [])
         spine = spine_of(case)
         st = stats[case["name"]]
-        imp = improvement(st, reference) if reference is not None else None
+        if reference is not None and st is reference:
+            imp = Improvement(0.0, (0.0, 0.0)) if st.n else None  # the reference itself: exactly zero
+        else:
+            imp = improvement(st, reference) if reference is not None else None
         stiffness = case.get("stiffness_n_per_mm")
         if stiffness is None and spine == "spring" and rows:
             stiffness = rows[0]["stiffness_n_per_mm"]
