@@ -97,7 +97,8 @@ def latency(robot: DeviceRobot, n: int) -> None:
         f"p99 {np.percentile(a, 99):.2f} ms"
     )
     print(
-        f"  bare protocol round trip (TimeSync): median {np.median(b):.2f} ms, p99 {np.percentile(b, 99):.2f} ms; "
+        f"  bare protocol round trip (TimeSync): median {np.median(b):.2f} ms, "
+        f"p99 {np.percentile(b, 99):.2f} ms; "
         f"latency / round trip = {np.median(a) / np.median(b):.1f}×"
     )
 
