@@ -57,7 +57,11 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 TIMELINE = "trial_time"  # a duration timeline: seconds since the trial's start, on the robot's clock
-DEFAULT_MAX_RATE_HZ = 250.0  # series above this rate are thinned to every k-th sample
+# Series sampled faster are thinned to every k-th sample. At 100 Hz (Nyquist 50 Hz) a default sim
+# trial keeps all of the spine deflection's and slider positions' power (ringing peaks near 11 Hz)
+# and 98 % of the currents'.
+DEFAULT_MAX_RATE_HZ = 100.0
+SLOW_RATE_HZ = 25.0  # the cap for series that change over a drive period (distance, speed)
 
 
 class RecordingError(RuntimeError):
@@ -104,6 +108,7 @@ class _Series:
     colors: tuple[Rgb, ...]
     widths: tuple[float, ...]
     values: Callable[[TelemetryBlock, slice, float], FloatArray]  # (telemetry, rows, period s) -> (n, k)
+    slow: bool = False  # changes over a drive period, not within one: SLOW_RATE_HZ is enough
 
 
 SERIES: tuple[_Series, ...] = (
@@ -123,6 +128,7 @@ SERIES: tuple[_Series, ...] = (
         ((44, 160, 44),),
         (2.0,),
         lambda t, i, _p: t.distance_m[i, None] * 1e3,
+        slow=True,
     ),
     _Series(
         "speed_mm_s",
@@ -131,6 +137,7 @@ SERIES: tuple[_Series, ...] = (
         ((148, 103, 189),),
         (2.0,),
         lambda t, i, p: _windowed_rate(t.time_s, t.distance_m, t.time_s[i], p)[:, None] * 1e3,
+        slow=True,
     ),
     _Series(
         "current_a",
@@ -141,32 +148,24 @@ SERIES: tuple[_Series, ...] = (
         lambda t, i, _p: t.current_a[i, :2],
     ),
     _Series(
-        "slip_mm",
-        "cumulative backward travel of each wedge foot on the ground (mm; sim only)",
-        ("rear foot", "front foot"),
-        (REAR, FRONT),
-        (1.5, 1.5),
-        lambda t, i, _p: t.foot_slip_m[i, :2] * 1e3,
-    ),
-    _Series(
-        "deflection_mm",
-        "spine deflection: front minus rear body displacement (mm; 0 for a rigid spine; sim only)",
-        ("spine deflection",),
-        ((214, 39, 40),),
-        (1.5,),
-        lambda t, i, _p: t.spring_deflection_m[i, None] * 1e3,
+        "slip_deflection_mm",
+        "cumulative backward travel of each wedge foot on the ground, and the spine's deflection (front minus "
+        "rear body displacement, 0 when rigid) (mm; sim only)",
+        ("rear foot slip", "front foot slip", "spine deflection"),
+        (REAR, FRONT, (214, 39, 40)),
+        (1.5, 1.5, 1.5),
+        lambda t, i, _p: np.column_stack([t.foot_slip_m[i, 0], t.foot_slip_m[i, 1], t.spring_deflection_m[i]]) * 1e3,
     ),
 )
 
 SCENE_PATHS: dict[str, str] = {
-    "scene/robot": "line strips: rear body, front body, rear wedge, front wedge (vertical back face, tip on "
-    "the ground), spine (a zigzag spring, or a straight bar when rigid)",
+    "scene/robot": "line strips, in this order: rear body, front body, rear wedge, front wedge (vertical back "
+    "face, tip on the ground), spine (a zigzag spring, or a straight bar when rigid), and the ground line with "
+    "a mark every Geometry.ground_mark_m (the marks slide back as the robot crawls)",
     "scene/wheels": "the passive wheels, two per body in the side view (points of the wheel radius)",
-    "scene/ground": "the ground line with a mark every Geometry.ground_mark_m, sliding back as the robot crawls",
 }
 DOCUMENT_PATHS: dict[str, str] = {
-    "trial/summary": "the trial's result and spec (static Markdown document)",
-    "trial/json": "TrialResult.as_dict() as JSON (static text document)",
+    "trial": "the trial's result and spec: tables, then TrialResult.as_dict() as a JSON block (static Markdown)",
 }
 
 ENTITY_PATHS: dict[str, str] = {**{s.path: s.doc for s in SERIES}, **SCENE_PATHS, **DOCUMENT_PATHS}
@@ -214,16 +213,12 @@ def _stride(time_s: FloatArray, max_rate_hz: float | None) -> int:
     return max(1, math.ceil(rate / max_rate_hz - 1e-9))
 
 
-def _scene_rows(time_s: FloatArray, ok: NDArray[np.bool_], rate_hz: float) -> NDArray[np.intp]:
-    """Indices of the samples that become scene frames: the first sample at or after each frame
-    time, among the samples where the geometry is known."""
-    idx = np.flatnonzero(ok)
-    if not idx.size:
-        return idx
-    t = time_s[idx]
-    frames = np.arange(t[0], t[-1] + 1e-12, 1.0 / rate_hz)
-    pick = np.unique(np.searchsorted(t, frames - 1e-9))
-    return idx[pick[pick < len(idx)]]
+def _scene_rows(time_s: FloatArray, rate_hz: float) -> NDArray[np.intp]:
+    """Indices of the samples that become scene frames: the first sample at or after each frame time."""
+    if not len(time_s):
+        return np.zeros(0, dtype=np.intp)
+    frames = np.arange(time_s[0], time_s[-1] + 1e-12, 1.0 / rate_hz)
+    return np.unique(np.searchsorted(time_s, frames - 1e-9))
 
 
 # ------------------------------------------------------------------------------------ chunks
@@ -257,11 +252,16 @@ def _series_styles() -> dict[str, Chunk]:
     }
 
 
-def _series_chunks(tel: TelemetryBlock, period_s: float, stride: int) -> Iterator[Chunk]:
-    rows = slice(None, None, stride)
-    times = [rr.TimeColumn(TIMELINE, duration=tel.time_s[rows])]
+def _series_chunks(tel: TelemetryBlock, period_s: float, max_rate_hz: float | None) -> Iterator[Chunk]:
+    slow_rate_hz = None if max_rate_hz is None else min(max_rate_hz, SLOW_RATE_HZ)
+    clocks = {
+        slow: (rows, [rr.TimeColumn(TIMELINE, duration=tel.time_s[rows])])
+        for slow, rate in ((False, max_rate_hz), (True, slow_rate_hz))
+        for rows in [slice(None, None, _stride(tel.time_s, rate))]
+    }
     styles = _series_styles()
     for s in SERIES:
+        rows, times = clocks[s.slow]
         values = s.values(tel, rows, period_s)
         if not np.isfinite(values).any():
             continue  # not measured by this robot (a real device reports no slip or deflection)
@@ -271,16 +271,16 @@ def _series_chunks(tel: TelemetryBlock, period_s: float, stride: int) -> Iterato
 
 @functools.cache
 def _scene_styles(geo: Geometry, spring: bool) -> tuple[Chunk, ...]:
-    """What does not change over a trial: sizes, colours, labels, per instance."""
+    """What does not change over a trial: colours, widths and labels of each strip; wheel size."""
     dark = (60, 60, 60)
     spine = ((214, 39, 40), 0.6, "spring") if spring else ((120, 120, 120), 2.0, "rigid spine")
     return (
         _static(
             "scene/robot",
             rr.LineStrips2D.from_fields(
-                colors=[REAR, FRONT, dark, dark, spine[0]],
-                radii=[1.0, 1.0, 0.8, 0.8, spine[1]],
-                labels=["rear body", "front body", "rear wedge", "front wedge", spine[2]],
+                colors=[REAR, FRONT, dark, dark, spine[0], (0, 0, 0)],
+                radii=[1.0, 1.0, 0.8, 0.8, spine[1], 0.4],
+                labels=["rear body", "front body", "rear wedge", "front wedge", spine[2], "ground"],
                 show_labels=False,
                 draw_order=10.0,
             ),
@@ -289,34 +289,34 @@ def _scene_styles(geo: Geometry, spring: bool) -> tuple[Chunk, ...]:
             "scene/wheels",
             rr.Points2D.from_fields(radii=geo.wheel_radius_m * 1e3, colors=(90, 90, 90), draw_order=20.0),
         ),
-        _static("scene/ground", rr.LineStrips2D.from_fields(radii=0.5, colors=(0, 0, 0), draw_order=0.0)),
     )
+
+
+SPRING_CORNERS = 12  # of the zigzag that draws a spring spine
 
 
 def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterator[Chunk]:
     """The robot as 2D geometry over time; nothing if its bodies are not measured (a real robot)."""
     tel = result.telemetry
-    ok = (
-        np.isfinite(tel.body_x_m).all(axis=1)
-        & np.isfinite(tel.position_m[:, :2]).all(axis=1)
-        & np.isfinite(tel.time_s)
-    )
-    rows = _scene_rows(tel.time_s, ok, geo.scene_rate_hz)
+    rows = _scene_rows(tel.time_s, geo.scene_rate_hz)
+    rows = rows[np.isfinite(tel.body_x_m[rows]).all(axis=1) & np.isfinite(tel.position_m[rows, :2]).all(axis=1)]
     if not rows.size:
         return
+    yield from _scene_styles(geo, result.spec.spine == "spring")
     mm = 1e3
     spacing, length, height = geo.body_spacing_m * mm, geo.body_length_m * mm, geo.body_height_m * mm
     r, base, wedge = geo.wheel_radius_m * mm, geo.wheel_base_m * mm, geo.wedge_width_m * mm
     n = len(rows)
-    # The frame follows the robot's centre, averaged over one drive period.
-    origin = _windowed_mean(tel.time_s[ok], tel.body_x_m[ok, 0] * mm, tel.time_s[rows], period_s) + spacing / 2
+    # The frame follows the robot's centre averaged over one drive period (from every 5th sample:
+    # plenty for a window of hundreds of milliseconds).
+    sub = np.arange(rows[0], rows[-1] + 1, 5)
+    sub = sub[np.isfinite(tel.body_x_m[sub, 0])]
+    origin = _windowed_mean(tel.time_s[sub], tel.body_x_m[sub, 0] * mm, tel.time_s[rows], period_s) + spacing / 2
     body = tel.body_x_m[rows] * mm + np.array([0.0, spacing]) - origin[:, None]  # (n, 2) centres
     slider = body + tel.position_m[rows, :2] * mm  # (n, 2) wedge centres
     body_y = -(r + height / 2)
     times = [rr.TimeColumn(TIMELINE, duration=tel.time_s[rows])]
-    yield from _scene_styles(geo, result.spec.spine == "spring")
 
-    # The robot's strips, frame by frame: two bodies (closed boxes), two wedges, the spine.
     box = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]]) * np.array([length / 2, height / 2])
     bodies = np.empty((n, 2, 5, 2))
     bodies[..., 0] = body[:, :, None] + box[:, 0]
@@ -325,22 +325,14 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     wedges = np.empty((n, 2, 4, 2))
     wedges[..., 0] = slider[:, :, None] + tri[:, 0]
     wedges[..., 1] = tri[:, 1]
-    left, right = body[:, 0] + length / 2, body[:, 1] - length / 2
-    corners = 14 if result.spec.spine == "spring" else 0
+    corners = SPRING_CORNERS if result.spec.spine == "spring" else 0
     zig = np.zeros(corners + 2)
     zig[1:-1] = np.where(np.arange(corners) % 2 == 0, -1.0, 1.0) * height / 4
+    left, right = body[:, 0] + length / 2, body[:, 1] - length / 2
     spine = np.empty((n, corners + 2, 2))
     spine[..., 0] = left[:, None] + (right - left)[:, None] * np.linspace(0.0, 1.0, corners + 2)
     spine[..., 1] = body_y + zig
-    points = np.concatenate([bodies.reshape(n, 10, 2), wedges.reshape(n, 8, 2), spine], axis=1)
-    strips = _strips(points, (5, 5, 4, 4, corners + 2))
-    yield Chunk.from_columns("scene/robot", times, rr.LineStrips2D.columns(strips=strips).partition(np.full(n, 5)))
-
-    wheel_x = (body[:, :, None] + np.array([-base / 2, base / 2])).reshape(n, 4)
-    wheels = np.stack([wheel_x, np.full_like(wheel_x, -r)], axis=-1).reshape(-1, 2)
-    yield Chunk.from_columns("scene/wheels", times, rr.Points2D.columns(positions=wheels).partition(np.full(n, 4)))
-
-    # The ground: one strip per frame along y = 0, dipping into a hatch mark every ground_mark_m.
+    # The ground: along y = 0, dipping into a hatch mark every ground_mark_m, fixed to the ground.
     (x_lo, x_hi), _ = geo.view_range_mm()
     mark = geo.ground_mark_m * mm
     count = int(math.ceil((x_hi - x_lo) / mark)) + 3
@@ -349,8 +341,13 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     ground = np.zeros((n, count, 3, 2))
     ground[..., 0] = mark_x[..., None] + np.array([0.0, -4.0, 0.0])
     ground[..., 1, 1] = 6.0
-    strips = _strips(ground.reshape(n, 3 * count, 2), (3 * count,))
-    yield Chunk.from_columns("scene/ground", times, rr.LineStrips2D.columns(strips=strips))
+    parts = (bodies.reshape(n, 10, 2), wedges.reshape(n, 8, 2), spine, ground.reshape(n, 3 * count, 2))
+    strips = _strips(np.concatenate(parts, axis=1), (5, 5, 4, 4, corners + 2, 3 * count))
+    yield Chunk.from_columns("scene/robot", times, rr.LineStrips2D.columns(strips=strips).partition(np.full(n, 6)))
+
+    wheel_x = (body[:, :, None] + np.array([-base / 2, base / 2])).reshape(n, 4)
+    wheels = np.stack([wheel_x, np.full_like(wheel_x, -r)], axis=-1).reshape(-1, 2)
+    yield Chunk.from_columns("scene/wheels", times, rr.Points2D.columns(positions=wheels).partition(np.full(n, 4)))
 
 
 # ---------------------------------------------------------------------------------- documents
@@ -397,11 +394,9 @@ def summary_markdown(result: TrialResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _document_chunks(result: TrialResult) -> list[Chunk]:
-    return [
-        _static("trial/summary", rr.TextDocument(summary_markdown(result), media_type=rr.MediaType.MARKDOWN)),
-        _static("trial/json", rr.TextDocument(json.dumps(result.as_dict(), indent=1), media_type="text/plain")),
-    ]
+def _document_chunk(result: TrialResult) -> Chunk:
+    text = f"{summary_markdown(result)}\n```json\n{json.dumps(result.as_dict(), indent=1)}\n```\n"
+    return _static("trial", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
 
 
 # --------------------------------------------------------------------------------- recording
@@ -472,11 +467,11 @@ def record_trial(
         rec.send_recording_name(recording_name or default_recording_name(result))
         # Each chunk goes as soon as it is built: rerun encodes it on its own thread meanwhile.
         if len(tel):
-            for chunk in _series_chunks(tel, period_s, _stride(tel.time_s, max_rate_hz)):
+            for chunk in _series_chunks(tel, period_s, max_rate_hz):
                 rec.send_chunks(chunk)
             for chunk in _scene_chunks(result, geo, period_s):
                 rec.send_chunks(chunk)
-        rec.send_chunks(_document_chunks(result))
+        rec.send_chunks(_document_chunk(result))
     finally:
         rec.disconnect()  # writes the file's footer and closes it, ends the live stream
     return path
@@ -496,9 +491,7 @@ def default_blueprint(geometry: Geometry | None = None) -> rrb.Blueprint:
             rrb.TimeSeriesView(origin="speed_mm_s", name="Speed (mm/s)"),
         ),
         rrb.TimeSeriesView(origin="current_a", name="Current (A)"),
-        rrb.TimeSeriesView(
-            origin="/", contents=["slip_mm/**", "deflection_mm/**"], name="Foot slip, spine deflection (mm)"
-        ),
+        rrb.TimeSeriesView(origin="slip_deflection_mm", name="Foot slip, spine deflection (mm)"),
         row_shares=[3, 2, 2, 2],
     )
     side = rrb.Vertical(
@@ -507,7 +500,7 @@ def default_blueprint(geometry: Geometry | None = None) -> rrb.Blueprint:
             name="Robot, side view (mm)",
             visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[y0, y1]),
         ),
-        rrb.TextDocumentView(origin="trial/summary", name="Trial"),
+        rrb.TextDocumentView(origin="trial", name="Trial"),
         row_shares=[2, 3],
     )
     return rrb.Blueprint(rrb.Horizontal(plots, side, column_shares=[3, 2]), collapse_panels=True)
