@@ -141,7 +141,10 @@ def test_case_table_is_the_table3_json(table3: Path) -> None:
         assert lo < e["mean_time_s"] < hi
         imp = improvement(st, rigid)
         assert e["improvement_pct"] == pytest.approx(imp.pct)
-        assert e["improvement_ci_pct"] == pytest.approx(list(imp.ci_pct))
+        if spine == "rigid":  # the reference against itself: exactly zero, no spread
+            assert e["improvement_ci_pct"] == [0.0, 0.0]
+        else:
+            assert e["improvement_ci_pct"] == pytest.approx(list(imp.ci_pct))
         assert e["phases_deg"] == [180.0]
     rigid_entry = entries[3]
     assert rigid_entry["stiffness_n_per_mm"] is None and rigid_entry["improvement_pct"] == 0.0
