@@ -118,8 +118,10 @@ SERIES: tuple[_Series, ...] = (
         ("rear commanded", "rear measured", "front commanded", "front measured"),
         (REAR_LIGHT, REAR, FRONT_LIGHT, FRONT),
         (1.0, 2.0, 1.0, 2.0),
-        lambda t, i, _p: np.column_stack([t.command_m[i, 0], t.position_m[i, 0], t.command_m[i, 1], t.position_m[i, 1]])
-        * 1e3,
+        lambda t, i, _p: (
+            np.column_stack([t.command_m[i, 0], t.position_m[i, 0], t.command_m[i, 1], t.position_m[i, 1]])
+            * 1e3
+        ),
     ),
     _Series(
         "distance_mm",
@@ -149,23 +151,26 @@ SERIES: tuple[_Series, ...] = (
     ),
     _Series(
         "slip_deflection_mm",
-        "cumulative backward travel of each wedge foot on the ground, and the spine's deflection (front minus "
-        "rear body displacement, 0 when rigid) (mm; sim only)",
+        "cumulative backward travel of each wedge foot on the ground, and the spine's deflection "
+        "(front minus rear body displacement, 0 when rigid) (mm; sim only)",
         ("rear foot slip", "front foot slip", "spine deflection"),
         (REAR, FRONT, (214, 39, 40)),
         (1.5, 1.5, 1.5),
-        lambda t, i, _p: np.column_stack([t.foot_slip_m[i, 0], t.foot_slip_m[i, 1], t.spring_deflection_m[i]]) * 1e3,
+        lambda t, i, _p: (
+            np.column_stack([t.foot_slip_m[i, 0], t.foot_slip_m[i, 1], t.spring_deflection_m[i]]) * 1e3
+        ),
     ),
 )
 
 SCENE_PATHS: dict[str, str] = {
-    "scene/robot": "line strips, in this order: rear body, front body, rear wedge, front wedge (vertical back "
-    "face, tip on the ground), spine (a zigzag spring, or a straight bar when rigid), and the ground line with "
-    "a mark every Geometry.ground_mark_m (the marks slide back as the robot crawls)",
+    "scene/robot": "line strips, in this order: rear body, front body, rear wedge, front wedge "
+    "(vertical back face, tip on the ground), spine (a zigzag spring, or a straight bar when rigid), "
+    "and the ground line with a mark every Geometry.ground_mark_m (sliding back as the robot crawls)",
     "scene/wheels": "the passive wheels, two per body in the side view (points of the wheel radius)",
 }
 DOCUMENT_PATHS: dict[str, str] = {
-    "trial": "the trial's result and spec: tables, then TrialResult.as_dict() as a JSON block (static Markdown)",
+    "trial": "the trial's result and spec: tables, then TrialResult.as_dict() as a JSON block "
+    "(static Markdown)",
 }
 
 ENTITY_PATHS: dict[str, str] = {**{s.path: s.doc for s in SERIES}, **SCENE_PATHS, **DOCUMENT_PATHS}
@@ -194,14 +199,15 @@ def _windowed_rate(time_s: FloatArray, y: FloatArray, at_s: FloatArray, width_s:
 
 
 def _windowed_mean(time_s: FloatArray, y: FloatArray, at_s: FloatArray, width_s: float) -> FloatArray:
-    """The mean of y over a centred window of `width_s` around each of `at_s` (trapezoid rule)."""
+    """The mean of y over a window of `width_s` centred on each of `at_s`, narrowed symmetrically
+    near the ends so that it stays centred (trapezoid rule)."""
     integral = np.concatenate([[0.0], np.cumsum(np.diff(time_s) * (y[1:] + y[:-1]) / 2)])
-    lo = np.clip(at_s - width_s / 2, time_s[0], time_s[-1])
-    hi = np.clip(at_s + width_s / 2, time_s[0], time_s[-1])
-    span = hi - lo
+    half = np.clip(np.minimum(at_s - time_s[0], time_s[-1] - at_s), 0.0, width_s / 2)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = (np.interp(hi, time_s, integral) - np.interp(lo, time_s, integral)) / span
-    return np.where(span > 0, mean, np.interp(at_s, time_s, y))
+        mean = (np.interp(at_s + half, time_s, integral) - np.interp(at_s - half, time_s, integral)) / (
+            2 * half
+        )
+    return np.where(half > 0, mean, np.interp(at_s, time_s, y))
 
 
 def _stride(time_s: FloatArray, max_rate_hz: float | None) -> int:
@@ -248,7 +254,8 @@ def _strips(points: FloatArray, sizes: tuple[int, ...]) -> Any:
 @functools.cache
 def _series_styles() -> dict[str, Chunk]:
     return {
-        s.path: _static(s.path, rr.SeriesLines(names=s.names, colors=s.colors, widths=s.widths)) for s in SERIES
+        s.path: _static(s.path, rr.SeriesLines(names=s.names, colors=s.colors, widths=s.widths))
+        for s in SERIES
     }
 
 
@@ -299,7 +306,9 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     """The robot as 2D geometry over time; nothing if its bodies are not measured (a real robot)."""
     tel = result.telemetry
     rows = _scene_rows(tel.time_s, geo.scene_rate_hz)
-    rows = rows[np.isfinite(tel.body_x_m[rows]).all(axis=1) & np.isfinite(tel.position_m[rows, :2]).all(axis=1)]
+    rows = rows[
+        np.isfinite(tel.body_x_m[rows]).all(axis=1) & np.isfinite(tel.position_m[rows, :2]).all(axis=1)
+    ]
     if not rows.size:
         return
     yield from _scene_styles(geo, result.spec.spine == "spring")
@@ -311,7 +320,9 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     # plenty for a window of hundreds of milliseconds).
     sub = np.arange(rows[0], rows[-1] + 1, 5)
     sub = sub[np.isfinite(tel.body_x_m[sub, 0])]
-    origin = _windowed_mean(tel.time_s[sub], tel.body_x_m[sub, 0] * mm, tel.time_s[rows], period_s) + spacing / 2
+    origin = (
+        _windowed_mean(tel.time_s[sub], tel.body_x_m[sub, 0] * mm, tel.time_s[rows], period_s) + spacing / 2
+    )
     body = tel.body_x_m[rows] * mm + np.array([0.0, spacing]) - origin[:, None]  # (n, 2) centres
     slider = body + tel.position_m[rows, :2] * mm  # (n, 2) wedge centres
     body_y = -(r + height / 2)
@@ -335,7 +346,7 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     # The ground: along y = 0, dipping into a hatch mark every ground_mark_m, fixed to the ground.
     (x_lo, x_hi), _ = geo.view_range_mm()
     mark = geo.ground_mark_m * mm
-    count = int(math.ceil((x_hi - x_lo) / mark)) + 3
+    count = math.ceil((x_hi - x_lo) / mark) + 3
     first = np.floor((origin + x_lo) / mark) - 1
     mark_x = (first[:, None] + np.arange(count)) * mark - origin[:, None]  # (n, count) in the frame
     ground = np.zeros((n, count, 3, 2))
@@ -343,11 +354,15 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     ground[..., 1, 1] = 6.0
     parts = (bodies.reshape(n, 10, 2), wedges.reshape(n, 8, 2), spine, ground.reshape(n, 3 * count, 2))
     strips = _strips(np.concatenate(parts, axis=1), (5, 5, 4, 4, corners + 2, 3 * count))
-    yield Chunk.from_columns("scene/robot", times, rr.LineStrips2D.columns(strips=strips).partition(np.full(n, 6)))
+    yield Chunk.from_columns(
+        "scene/robot", times, rr.LineStrips2D.columns(strips=strips).partition(np.full(n, 6))
+    )
 
     wheel_x = (body[:, :, None] + np.array([-base / 2, base / 2])).reshape(n, 4)
     wheels = np.stack([wheel_x, np.full_like(wheel_x, -r)], axis=-1).reshape(-1, 2)
-    yield Chunk.from_columns("scene/wheels", times, rr.Points2D.columns(positions=wheels).partition(np.full(n, 4)))
+    yield Chunk.from_columns(
+        "scene/wheels", times, rr.Points2D.columns(positions=wheels).partition(np.full(n, 4))
+    )
 
 
 # ---------------------------------------------------------------------------------- documents
@@ -379,7 +394,7 @@ def summary_markdown(result: TrialResult) -> str:
         ("distance (mm)", result.distance_mm),
         ("mean speed (mm/s)", result.mean_speed_mm_s),
         ("measured phase (°)", result.measured_phase_deg),
-        ("mean |current| rear, front (A)", result.mean_current_a),
+        ("mean absolute current rear, front (A)", result.mean_current_a),
         ("rms current rear, front (A)", result.rms_current_a),
         ("energy (J)", result.energy_j),
         ("cost of transport", result.cost_of_transport),

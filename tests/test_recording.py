@@ -1,0 +1,403 @@
+"""Rerun recordings of real sim trials, read back from the .rrd files with rerun's own reader.
+
+No mocks of rerun: every test records with the real SDK and reads with `rerun.chunk.RrdReader`; the
+live test streams to the viewer binary from the wheel, run headless as `--test-receive`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from crawler.wiring import open_robot
+from trials.recording import (
+    DEFAULT_MAX_RATE_HZ,
+    ENTITY_PATHS,
+    SLOW_RATE_HZ,
+    Geometry,
+    default_blueprint,
+    record_trial,
+    view,
+    viewer_binary,
+)
+from trials.spec import TrialSpec
+from trials.trial import TrialResult, run_trial
+
+SHORT_MM = 800.0  # a third of the course: every figure is there, in a third of the time
+
+
+def _run(spec: TrialSpec) -> TrialResult:
+    with open_robot("sim") as robot:
+        return run_trial(robot, spec)
+
+
+@pytest.fixture(scope="module")
+def spring() -> TrialResult:
+    return _run(TrialSpec(spine="spring", stiffness_n_per_mm=7.54, seed=1, distance_mm=SHORT_MM))
+
+
+@pytest.fixture(scope="module")
+def rigid() -> TrialResult:
+    return _run(TrialSpec(spine="rigid", seed=2, distance_mm=SHORT_MM))
+
+
+@dataclasses.dataclass
+class Entity:
+    """One entity read back: its static components, and its temporal rows in time order."""
+
+    static: dict[str, Any]
+    time_s: np.ndarray
+    columns: dict[str, list[Any]]
+
+    def __len__(self) -> int:
+        return len(self.time_s)
+
+
+def read(path: Path) -> dict[str, Entity]:
+    """Every entity of the file's (only) recording, keyed by path without the leading slash."""
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1
+    static: dict[str, dict[str, Any]] = {}
+    temporal: dict[str, list[Any]] = {}
+    for chunk in reader.stream():
+        name = chunk.entity_path.lstrip("/")
+        batch = chunk.to_record_batch()
+        if chunk.is_static:
+            row = {f.name: batch.column(i)[0].as_py() for i, f in enumerate(batch.schema) if ":" in f.name}
+            static.setdefault(name, {}).update(row)
+        else:
+            temporal.setdefault(name, []).append(batch)
+    out = {}
+    for name in sorted(set(static) | set(temporal)):
+        batches = temporal.get(name, [])
+        times = [b.column("trial_time").to_numpy().astype("int64") for b in batches]
+        t_ns = np.concatenate(times) if times else np.zeros(0, dtype=np.int64)
+        cols: dict[str, list[Any]] = {}
+        for b in batches:
+            for i, f in enumerate(b.schema):
+                if ":" in f.name:
+                    cols.setdefault(f.name, []).extend(b.column(i).to_pylist())
+        order = np.argsort(t_ns, kind="stable")
+        out[name] = Entity(
+            static.get(name, {}), t_ns[order] * 1e-9, {k: [v[j] for j in order] for k, v in cols.items()}
+        )
+    return out
+
+
+def scalars(entity: Entity) -> np.ndarray:
+    return np.array(entity.columns["Scalars:scalars"], dtype=np.float64)
+
+
+# ------------------------------------------------------------------------------------ contents
+
+
+def test_every_entity_path_is_recorded_and_documented(spring: TrialResult, tmp_path: Path) -> None:
+    path = record_trial(spring, tmp_path / "t.rrd")
+    assert path == tmp_path / "t.rrd"
+    entities = read(path)
+    assert set(entities) - {"__properties"} == set(ENTITY_PATHS)
+    assert all(doc.strip() for doc in ENTITY_PATHS.values())
+    assert entities["__properties"].static["RecordingInfo:name"] == [
+        "spring 7.54 N/mm · rep 0 · seed 1 · completed"
+    ]
+
+
+def test_every_sample_when_asked_matches_the_telemetry(spring: TrialResult, tmp_path: Path) -> None:
+    tel = spring.telemetry
+    entities = read(record_trial(spring, tmp_path / "t.rrd", max_rate_hz=None) or Path())
+    for name in ("position_mm", "distance_mm", "speed_mm_s", "current_a", "slip_deflection_mm"):
+        e = entities[name]
+        assert len(e) == len(tel), name
+        np.testing.assert_allclose(e.time_s, tel.time_s, rtol=0, atol=1e-9)
+    pos = scalars(entities["position_mm"])
+    assert pos.shape == (len(tel), 4)
+    for col, want in enumerate(
+        (tel.command_m[:, 0], tel.position_m[:, 0], tel.command_m[:, 1], tel.position_m[:, 1])
+    ):
+        np.testing.assert_allclose(pos[:, col] * 1e-3, want, rtol=1e-12, atol=1e-15)
+    # to float32 precision at least, as the brief asks; in fact float64 throughout
+    np.testing.assert_array_equal(
+        (pos[:, 1] * 1e-3).astype(np.float32), tel.position_m[:, 0].astype(np.float32)
+    )
+    np.testing.assert_allclose(scalars(entities["current_a"]), tel.current_a, rtol=1e-12)
+    np.testing.assert_allclose(scalars(entities["distance_mm"])[:, 0], tel.distance_m * 1e3, rtol=1e-12)
+    sd = scalars(entities["slip_deflection_mm"])
+    np.testing.assert_allclose(sd[:, :2], tel.foot_slip_m * 1e3, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(sd[:, 2], tel.spring_deflection_m * 1e3, rtol=1e-12, atol=1e-12)
+    names = entities["position_mm"].static["SeriesLines:names"]
+    assert names == ["rear commanded", "rear measured", "front commanded", "front measured"]
+
+
+def test_speed_is_the_smoothed_rate_of_the_distance(spring: TrialResult, tmp_path: Path) -> None:
+    tel = spring.telemetry
+    e = read(record_trial(spring, tmp_path / "t.rrd", max_rate_hz=None) or Path())["speed_mm_s"]
+    speed = scalars(e)[:, 0]
+    assert np.isfinite(speed).all()
+    # Integrated over the steady part, the speed gives back the distance covered there.
+    steady = (tel.time_s > 2.0) & (tel.time_s < tel.time_s[-1] - 1.0)
+    t, v = tel.time_s[steady], speed[steady]
+    covered_mm = (tel.distance_m[steady][-1] - tel.distance_m[steady][0]) * 1e3
+    assert np.sum((v[1:] + v[:-1]) / 2 * np.diff(t)) == pytest.approx(covered_mm, rel=0.02)
+    # Averaged over a drive period, it has none of the stroke's ripple left.
+    assert np.std(v) < 0.25 * np.mean(v)
+
+
+def test_default_rates_keep_exact_samples(spring: TrialResult, tmp_path: Path) -> None:
+    tel = spring.telemetry
+    entities = read(record_trial(spring, tmp_path / "t.rrd") or Path())
+    rate_hz = (len(tel) - 1) / (tel.time_s[-1] - tel.time_s[0])
+    for name, cap in (("position_mm", DEFAULT_MAX_RATE_HZ), ("distance_mm", SLOW_RATE_HZ)):
+        stride = math.ceil(rate_hz / cap - 1e-9)
+        e = entities[name]
+        assert len(e) == len(tel.time_s[::stride])
+        assert len(e) / (tel.time_s[-1] - tel.time_s[0]) <= cap * 1.01
+        np.testing.assert_allclose(e.time_s, tel.time_s[::stride], atol=1e-9)
+    np.testing.assert_allclose(
+        scalars(entities["position_mm"])[:, 1] * 1e-3, tel.position_m[::10, 0], rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        scalars(entities["distance_mm"])[:, 0] * 1e-3, tel.distance_m[::40], rtol=1e-12
+    )
+
+
+def test_scene_draws_the_robot_where_the_telemetry_puts_it(spring: TrialResult, tmp_path: Path) -> None:
+    geo = Geometry()
+    tel = spring.telemetry
+    entities = read(record_trial(spring, tmp_path / "t.rrd", geometry=geo) or Path())
+    robot, wheels = entities["scene/robot"], entities["scene/wheels"]
+    frames = len(robot)
+    assert frames == pytest.approx((tel.time_s[-1] - tel.time_s[0]) * geo.scene_rate_hz, abs=2)
+    assert len(wheels) == frames
+    idx = np.searchsorted(tel.time_s, robot.time_s - 1e-9)
+    np.testing.assert_allclose(tel.time_s[idx], robot.time_s, atol=1e-9)
+    strips = robot.columns["LineStrips2D:strips"]
+    assert all(len(frame) == 6 for frame in strips)
+    assert robot.static["LineStrips2D:labels"][:5] == [
+        "rear body",
+        "front body",
+        "rear wedge",
+        "front wedge",
+        "spring",
+    ]
+    centre = np.array([[np.mean(np.array(f[k])[:4, 0]) for k in (0, 1)] for f in strips])  # boxes: 4 corners
+    # Front minus rear body: the spacing plus the spine's deflection (float32 geometry, in mm).
+    np.testing.assert_allclose(
+        centre[:, 1] - centre[:, 0], geo.body_spacing_m * 1e3 + tel.spring_deflection_m[idx] * 1e3, atol=2e-3
+    )
+    # Each wedge's back face sits at its slider's position on its body (the vertical face at -w/2).
+    for k, body in ((2, 0), (3, 1)):
+        back_x = np.array([f[k][0][0] for f in strips])
+        want = centre[:, body] + tel.position_m[idx, body] * 1e3 - geo.wedge_width_m * 1e3 / 2
+        np.testing.assert_allclose(back_x, want, atol=2e-3)
+    spine = strips[0][4]
+    assert len(spine) > 2  # a zigzag
+    # The frame follows the robot: its centre stays near x = 0 while it crawls SHORT_MM.
+    assert np.abs(centre.mean(axis=1)).max() < 15.0
+    w = np.array(wheels.columns["Points2D:positions"])
+    assert w.shape == (frames, 4, 2)
+    np.testing.assert_allclose(w[:, 1, 0] - w[:, 0, 0], geo.wheel_base_m * 1e3, atol=1e-3)
+    assert wheels.static["Points2D:radii"] == [pytest.approx(geo.wheel_radius_m * 1e3)]
+
+
+def test_rigid_spine_is_a_straight_bar(rigid: TrialResult, tmp_path: Path) -> None:
+    entities = read(record_trial(rigid, tmp_path / "t.rrd") or Path())
+    robot = entities["scene/robot"]
+    assert all(len(frame[4]) == 2 for frame in robot.columns["LineStrips2D:strips"])
+    assert robot.static["LineStrips2D:labels"][4] == "rigid spine"
+    np.testing.assert_allclose(scalars(entities["slip_deflection_mm"])[:, 2], 0.0)
+
+
+def test_document_holds_the_result_and_spec(spring: TrialResult, tmp_path: Path) -> None:
+    doc = read(record_trial(spring, tmp_path / "t.rrd") or Path())["trial"].static
+    assert doc["TextDocument:media_type"] == ["text/markdown"]
+    text = doc["TextDocument:text"][0]
+    assert text.startswith("# spring 7.54 N/mm, repetition 0 (seed 1)")
+    assert "**completed**" in text and "| stiffness_n_per_mm | 7.54 |" in text
+    block = text.split("```json\n", 1)[1].rsplit("\n```", 1)[0]
+    assert json.loads(block) == json.loads(json.dumps(spring.as_dict()))
+
+
+def _device_like(result: TrialResult) -> TrialResult:
+    """What a real robot reports: positions, commands, currents and distance, nothing else."""
+    tel = result.telemetry
+    n = len(tel)
+    nan = np.full((n, 2), math.nan)
+    return dataclasses.replace(
+        result,
+        telemetry=dataclasses.replace(
+            tel, foot_slip_m=nan, spring_deflection_m=np.full(n, math.nan), body_x_m=nan.copy()
+        ),
+        device={"uri": "serial:/dev/ttyUSB0", "virtual": False},
+    )
+
+
+def test_a_device_without_geometry_records_no_scene(spring: TrialResult, tmp_path: Path) -> None:
+    entities = read(record_trial(_device_like(spring), tmp_path / "t.rrd") or Path())
+    assert not [name for name in entities if name.startswith("scene/")]
+    assert "slip_deflection_mm" not in entities  # not measured at all: left out, not a line of NaN
+    assert {"position_mm", "current_a", "distance_mm", "speed_mm_s", "trial"} <= set(entities)
+
+
+def test_an_empty_trial_still_records_its_document(spring: TrialResult, tmp_path: Path) -> None:
+    empty = dataclasses.replace(spring, status="fault", reason="LinkLost", telemetry=spring.telemetry.head(0))
+    entities = read(record_trial(empty, tmp_path / "t.rrd") or Path())
+    assert set(entities) - {"__properties"} == {"trial"}
+    assert "**fault**: LinkLost" in entities["trial"].static["TextDocument:text"][0]
+
+
+def test_nowhere_to_record_records_nothing(spring: TrialResult) -> None:
+    assert record_trial(spring, None) is None
+
+
+def test_blueprint_saves_as_a_blueprint_file(tmp_path: Path) -> None:
+    default_blueprint().save("crawler", tmp_path / "layout.rbl")
+    reader = RrdReader(tmp_path / "layout.rbl")
+    assert [b.application_id for b in reader.blueprints()] == ["crawler"]
+
+
+# ------------------------------------------------------------------------------------ live
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"the receiver exited early ({proc.returncode})")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    pytest.fail("the receiver never listened")
+
+
+@pytest.fixture
+def receiver() -> Iterator[tuple[subprocess.Popen[bytes], int]]:
+    """`rerun --test-receive` on 127.0.0.1: a headless viewer that exits 0 once it has ingested a stream."""
+    exe = viewer_binary()
+    if exe is None:
+        pytest.skip("no rerun viewer binary in this environment")
+    try:
+        subprocess.run([exe, "--version"], capture_output=True, timeout=30, check=True)
+    except (OSError, subprocess.SubprocessError) as exc:
+        pytest.skip(f"the rerun viewer binary cannot run here: {exc}")
+    port = _free_port()
+    proc = subprocess.Popen(
+        [exe, "--test-receive", "--bind", "127.0.0.1", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "RUST_LOG": "info"},
+    )
+    try:
+        _wait_listening(port, proc)
+        yield proc, port
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
+def test_live_stream_reaches_a_viewer_and_the_file_is_written(
+    spring: TrialResult, tmp_path: Path, receiver: tuple[subprocess.Popen[bytes], int]
+) -> None:
+    proc, port = receiver
+    path = record_trial(spring, tmp_path / "t.rrd", live_uri=f"rerun+http://127.0.0.1:{port}/proxy")
+    # The receiver quits some seconds after the stream ends, having checked what it ingested.
+    out, _ = proc.communicate(timeout=60)
+    log = out.decode(errors="replace")
+    assert proc.returncode == 0, log
+    assert "Received first message" in log
+    assert path is not None and set(read(path)) - {"__properties"} == set(ENTITY_PATHS)
+
+
+def test_a_viewer_that_is_not_there_is_warned_about_and_skipped(spring: TrialResult, tmp_path: Path) -> None:
+    uri = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    t0 = time.monotonic()
+    with pytest.warns(RuntimeWarning, match="no rerun viewer listens"):
+        path = record_trial(spring, tmp_path / "t.rrd", live_uri=uri)
+    assert time.monotonic() - t0 < 2.0  # no gRPC sink waiting out its connection timeout
+    assert path is not None and "position_mm" in read(path)
+    with warnings.catch_warnings(record=True), pytest.warns(RuntimeWarning, match="not recorded"):
+        assert record_trial(spring, None, live_uri=uri) is None
+
+
+# ------------------------------------------------------------------------------------ view
+
+
+@pytest.fixture
+def two_files(spring: TrialResult, rigid: TrialResult, tmp_path: Path) -> Path:
+    record_trial(spring, tmp_path / "run" / "rrd" / "a.rrd")
+    record_trial(rigid, tmp_path / "run" / "rrd" / "b.rrd")
+    return tmp_path / "run"
+
+
+def test_view_says_why_without_a_display(
+    two_files: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    if sys.platform == "darwin" or sys.platform.startswith("win"):
+        pytest.skip("these always have a display")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert view([two_files]) == 1
+    err = capsys.readouterr().err
+    assert "no display" in err and "2 .rrd file(s)" in err
+
+
+def test_view_rejects_what_is_not_a_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert view([tmp_path / "missing"]) == 2
+    (tmp_path / "notes.txt").write_text("x")
+    assert view([tmp_path / "notes.txt"]) == 2
+    (tmp_path / "empty").mkdir()
+    assert view([tmp_path / "empty"]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_view_starts_the_viewer_on_loopback_with_the_files_and_the_layout(
+    two_files: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A stand-in for the viewer process (no display here): it records how it was started and
+    # reads the layout file it was given with rerun's reader, while that file still exists.
+    seen = tmp_path / "argv.json"
+    script = tmp_path / "fake_viewer.py"
+    script.write_text(
+        "import json, sys\n"
+        "from rerun.chunk import RrdReader\n"
+        "rbl = [a for a in sys.argv[1:] if a.endswith('.rbl')]\n"
+        "apps = [b.application_id for f in rbl for b in RrdReader(f).blueprints()]\n"
+        f"json.dump({{'argv': sys.argv[1:], 'apps': apps}}, open({str(seen)!r}, 'w'))\n"
+        "sys.exit(7)\n"
+    )
+    launcher = tmp_path / "viewer"
+    launcher.write_text(f'#!/bin/sh\nexec {sys.executable} {script} "$@"\n')
+    launcher.chmod(0o755)
+    monkeypatch.setenv("RERUN_CLI_PATH", str(launcher))
+    monkeypatch.setenv("DISPLAY", ":99")
+    assert view([two_files]) == 7  # the viewer's exit code
+    got = json.loads(seen.read_text())
+    argv = got["argv"]
+    assert argv[:2] == ["--bind", "127.0.0.1"]
+    assert [Path(a).name for a in argv if a.endswith(".rrd")] == ["a.rrd", "b.rrd"]
+    assert got["apps"] == ["crawler"]
+    assert not [a for a in argv if a.endswith(".rbl") and Path(a).exists()]  # cleaned up after
