@@ -81,7 +81,7 @@ class Geometry:
     wheel_radius_m: float = 0.010
     wheel_base_m: float = 0.05  # between the two wheels of one body
     wedge_width_m: float = 0.010
-    ground_mark_m: float = 0.05  # spacing of the marks on the ground
+    ground_mark_m: float = 0.1  # spacing of the marks on the ground
     scene_rate_hz: float = 30.0  # the scene is a film: 30 frames/s is smooth and costs little
 
     def view_range_mm(self) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -251,6 +251,18 @@ def _strips(points: FloatArray, sizes: tuple[int, ...]) -> Any:
     return pa.ListArray.from_arrays(pa.array(offsets), vec, type=_STRIP_TYPE)
 
 
+def _column(descriptor: rr.ComponentDescriptor, batch: Any, rows: int, per_row: int) -> rr.ComponentColumn:
+    """`rows` rows of `per_row` instances each, from a batch of rows × per_row: the archetypes'
+    `columns()` do the same with much validation, which costs more than the data here."""
+    offsets = np.arange(0, rows * per_row + 1, per_row, dtype=np.int32)
+    return rr.ComponentColumn(descriptor, batch, offsets=offsets)
+
+
+_SCALARS = rr.Scalars.descriptor_scalars()
+_STRIPS = rr.LineStrips2D.descriptor_strips()
+_POSITIONS = rr.Points2D.descriptor_positions()
+
+
 @functools.cache
 def _series_styles() -> dict[str, Chunk]:
     return {
@@ -273,7 +285,8 @@ def _series_chunks(tel: TelemetryBlock, period_s: float, max_rate_hz: float | No
         if not np.isfinite(values).any():
             continue  # not measured by this robot (a real device reports no slip or deflection)
         yield styles[s.path]
-        yield Chunk.from_columns(s.path, indexes=times, columns=rr.Scalars.columns(scalars=values))
+        column = _column(_SCALARS, rr.components.ScalarBatch(values.ravel()), *values.shape)
+        yield Chunk.from_columns(s.path, indexes=times, columns=[column])
 
 
 @functools.cache
@@ -299,7 +312,7 @@ def _scene_styles(geo: Geometry, spring: bool) -> tuple[Chunk, ...]:
     )
 
 
-SPRING_CORNERS = 12  # of the zigzag that draws a spring spine
+SPRING_CORNERS = 8  # of the zigzag that draws a spring spine
 
 
 def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterator[Chunk]:
@@ -346,8 +359,8 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     # The ground: along y = 0, dipping into a hatch mark every ground_mark_m, fixed to the ground.
     (x_lo, x_hi), _ = geo.view_range_mm()
     mark = geo.ground_mark_m * mm
-    count = math.ceil((x_hi - x_lo) / mark) + 3
-    first = np.floor((origin + x_lo) / mark) - 1
+    count = math.ceil((x_hi - x_lo) / mark) + 1  # from at or left of x_lo to at or right of x_hi
+    first = np.floor((origin + x_lo) / mark)
     mark_x = (first[:, None] + np.arange(count)) * mark - origin[:, None]  # (n, count) in the frame
     ground = np.zeros((n, count, 3, 2))
     ground[..., 0] = mark_x[..., None] + np.array([0.0, -4.0, 0.0])
@@ -355,13 +368,13 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     parts = (bodies.reshape(n, 10, 2), wedges.reshape(n, 8, 2), spine, ground.reshape(n, 3 * count, 2))
     strips = _strips(np.concatenate(parts, axis=1), (5, 5, 4, 4, corners + 2, 3 * count))
     yield Chunk.from_columns(
-        "scene/robot", times, rr.LineStrips2D.columns(strips=strips).partition(np.full(n, 6))
+        "scene/robot", times, [_column(_STRIPS, rr.components.LineStrip2DBatch(strips), n, 6)]
     )
 
     wheel_x = (body[:, :, None] + np.array([-base / 2, base / 2])).reshape(n, 4)
-    wheels = np.stack([wheel_x, np.full_like(wheel_x, -r)], axis=-1).reshape(-1, 2)
+    wheels = np.stack([wheel_x, np.full_like(wheel_x, -r)], axis=-1).reshape(-1, 2).astype(np.float32)
     yield Chunk.from_columns(
-        "scene/wheels", times, rr.Points2D.columns(positions=wheels).partition(np.full(n, 4))
+        "scene/wheels", times, [_column(_POSITIONS, rr.components.Position2DBatch(wheels), n, 4)]
     )
 
 
@@ -410,7 +423,7 @@ def summary_markdown(result: TrialResult) -> str:
 
 
 def _document_chunk(result: TrialResult) -> Chunk:
-    text = f"{summary_markdown(result)}\n```json\n{json.dumps(result.as_dict(), indent=1)}\n```\n"
+    text = f"{summary_markdown(result)}\n```json\n{json.dumps(result.as_dict())}\n```\n"
     return _static("trial", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
 
 
