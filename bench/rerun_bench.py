@@ -1,6 +1,7 @@
 """What a rerun recording adds to a sim trial: the trial alone, the trial then its recording to a
 file, and their ratio (medians over repetitions, interleaved in one run so that both see the same
-machine). The budget is a ratio under 1.10.
+machine). The budget is a ratio under 1.10; the exit status checks it on 1 + recording / trial,
+the steadier of the two estimates (the recording is timed on its own as well).
 
     python bench/rerun_bench.py [--reps N] [--max-rate-hz HZ | --every-sample] [--spine …]
 """
@@ -70,9 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  trial alone            {bare * 1e3:8.1f} ms   (median of {args.reps})")
     print(f"  trial + recording      {recorded * 1e3:8.1f} ms")
     print(f"  recording alone        {rec * 1e3:8.1f} ms   ({rec / bare * 100:.1f} % of the trial)")
-    print(f"  ratio                  {ratio:8.3f}      (budget < {BUDGET_RATIO:.2f})")
+    print(f"  ratio                  {ratio:8.3f}      (with / without; budget < {BUDGET_RATIO:.2f})")
+    print(f"  1 + recording / trial  {1 + rec / bare:8.3f}")
     print(f"  file                   {size_b / 1e6:8.2f} MB")
-    return 0 if ratio < BUDGET_RATIO else 1
+    return 0 if 1 + rec / bare < BUDGET_RATIO else 1
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 """Rerun recordings of crawl trials: one .rrd per trial, its plots and 2D scene on the trial's clock.
 
-Cost is the design constraint: a sim trial takes about 0.1 s, and a recording must add under a
-tenth of that (bench/rerun_bench.py). So every series goes as whole columns, all of a trial's
-chunks go to rerun in one call, what never changes (styles, sizes) is built once per process, and
-the series are kept at or below `DEFAULT_MAX_RATE_HZ` (the sim samples at 1 kHz, far more than a
-2.3 Hz drive and its 10–25 Hz spring ringing need; every recorded sample is an exact telemetry
-sample). Each trial has its own `RecordingStream`, so trials side by side never share a sink.
+Cost is the design constraint: a sim trial takes about 0.1 s and a recording must add under a
+tenth of that (bench/rerun_bench.py). So every series goes as whole columns built from Arrow
+arrays, each chunk goes to rerun as soon as it is built (rerun encodes it on its own thread while
+the next is built), what never changes (styles, sizes) is built once per process, and series are
+capped at `DEFAULT_MAX_RATE_HZ` (slow ones at `SLOW_RATE_HZ`): the sim samples at 1 kHz, far more
+than a 2.2 Hz drive and its ~11 Hz spring ringing need. A capped series keeps every k-th sample,
+exact; `max_rate_hz=None` records every one. Each trial has its own `RecordingStream` and sink.
 
 Units are those users think in (mm, mm/s, A), and each entity path names its unit. The 2D scene
 is a side view in mm, x forward and y down (rerun's 2D convention, so heights are negative), in a
@@ -45,14 +46,17 @@ from trials.trial import TrialResult
 __all__ = [
     "DEFAULT_MAX_RATE_HZ",
     "ENTITY_PATHS",
+    "SLOW_RATE_HZ",
     "TIMELINE",
     "Geometry",
     "RecordingError",
     "default_blueprint",
+    "default_recording_name",
     "record_trial",
     "rrd_files",
     "summary_markdown",
     "view",
+    "viewer_binary",
 ]
 
 FloatArray = NDArray[np.float64]
