@@ -439,7 +439,8 @@ def _listening(uri: str, timeout_s: float = 0.5) -> bool:
     the end of each recording for 5 s and then drops the data."""
     try:
         parts = urlsplit(uri)
-        host, port = parts.hostname or "127.0.0.1", parts.port or 9876
+        tls = parts.scheme in ("rerun", "rerun+https")  # rerun:// is rerun+https://
+        host, port = parts.hostname or "127.0.0.1", parts.port or (443 if tls else 9876)
     except ValueError:
         return False
     try:
