@@ -305,9 +305,12 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    from trials.recording import rrd_files, view
+    from trials.recording import RecordingError, rrd_files, view
 
-    paths = rrd_files([Path(p) for p in args.paths])
+    try:
+        paths = rrd_files([Path(p) for p in args.paths])
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from exc
     if not paths:
         raise UsageError(f"no .rrd files in {' '.join(args.paths)}")
     return view(paths)
