@@ -28,7 +28,7 @@ from hal.errors import LimitError
 from hal.robot import Robot, TelemetryBlock
 from trials.spec import TrialSpec, TrialSpecError
 from trials.store import ResultsStore
-from trials.trial import TrialAborted, TrialResult, run_trial
+from trials.trial import TrialAborted, TrialResult, run_trial, waveforms_for
 
 __all__ = [
     "Campaign",
@@ -278,14 +278,7 @@ def preflight(robot: Robot, tasks: Iterable[Task]) -> None:
             continue
         seen.add(key)
         try:
-            robot.make_waveforms(
-                amplitude_mm=s.amplitude_mm,
-                frequency_hz=s.frequency_hz,
-                phase_deg=s.phase_deg,
-                duty=s.duty,
-                coupling_per_s=s.coupling_per_s,
-                alpha_per_s=s.alpha_per_s,
-            )
+            waveforms_for(robot, task.spec)
         except LimitError as exc:
             raise LimitError(f"case {task.case!r}: {exc}") from None
 

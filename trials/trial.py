@@ -15,10 +15,17 @@ from typing import Any, Literal
 import numpy as np
 
 from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
-from hal.robot import Robot, Spine, TelemetryBlock
+from hal.robot import Robot, Spine, TelemetryBlock, WaveformCommand
 from trials.spec import TrialSpec
 
-__all__ = ["TrialAborted", "TrialResult", "crossing_phase_deg", "measured_phase_deg", "run_trial"]
+__all__ = [
+    "TrialAborted",
+    "TrialResult",
+    "crossing_phase_deg",
+    "measured_phase_deg",
+    "run_trial",
+    "waveforms_for",
+]
 
 Status = Literal["completed", "timeout", "fault", "aborted"]
 CHUNK_S = 0.25
@@ -132,6 +139,18 @@ def _crossing(block: TelemetryBlock, distance_m: float) -> tuple[float, int] | N
     return float(t0 + frac * (t1 - t0)), k + 1
 
 
+def waveforms_for(robot: Robot, spec: TrialSpec) -> WaveformCommand:
+    """The spec's drive as the robot's waveform command (LimitError if it exceeds a limit)."""
+    return robot.make_waveforms(
+        amplitude_mm=spec.amplitude_mm,
+        frequency_hz=spec.frequency_hz,
+        phase_deg=spec.phase_deg,
+        duty=spec.duty,
+        coupling_per_s=spec.coupling_per_s,
+        alpha_per_s=spec.alpha_per_s,
+    )
+
+
 def run_trial(
     robot: Robot,
     spec: TrialSpec,
@@ -142,14 +161,7 @@ def run_trial(
     """Run `spec` on `robot`. A fault or a lost link ends the trial with the robot stopped and the
     status saying why; Ctrl-C stops the robot, records the trial as aborted, and re-raises."""
     spine = Spine("rigid") if spec.spine == "rigid" else Spine("spring", spec.stiffness_n_per_mm)
-    cmd = robot.make_waveforms(  # LimitError here: nothing has moved
-        amplitude_mm=spec.amplitude_mm,
-        frequency_hz=spec.frequency_hz,
-        phase_deg=spec.phase_deg,
-        duty=spec.duty,
-        coupling_per_s=spec.coupling_per_s,
-        alpha_per_s=spec.alpha_per_s,
-    )
+    cmd = waveforms_for(robot, spec)  # LimitError here: nothing has moved
     distance_m = spec.distance_mm * 1e-3
     blocks: list[TelemetryBlock] = []
     status: Status = "timeout"
