@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 import firmware_protocol as fp
 from firmware_protocol.waveform import Oscillator, ServoWave
 from hal.direct import SetpointStreamer
-from hal.errors import DeviceFault, HalError, LimitError, LinkError, TelemetryTimeout
+from hal.errors import CommandRefused, DeviceFault, HalError, LimitError, LinkError, TelemetryTimeout
 from hal.plant import Plant
 from hal.session import DeviceSession, TelemetryFrames
 
@@ -363,9 +363,9 @@ class SimRobot(Robot):
 class _Run:
     """Bookkeeping of one started run on a device."""
 
-    start_device_s: float
+    start_device_s: float  # when the oscillators were asked to start; corrected from telemetry
     cursor_s: float  # device time up to which the run has been advanced
-    odo_index: int = 0
+    confirmed: bool = False  # the telemetry has shown the oscillators running
     blocks: list[TelemetryBlock] = field(default_factory=list)
 
 
@@ -447,9 +447,17 @@ class DeviceRobot(Robot):
         s.take_telemetry(until_complete=False)  # what came before the start is not this run's
         # Commit both servos together a little ahead, so that the Start arrives before its time.
         lead_s = max(0.02 * s.clock.drift, 20 * s.clock.best_rtt_s * s.clock.drift)
-        at = s.device_now_s(fresh=True) + lead_s
-        s.command(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=int(at * 1e6) % (1 << 32) or 1)
-        self._run = _Run(start_device_s=at, cursor_s=at, odo_index=len(s.odometry))
+        for attempt in range(3):
+            at = s.device_now_s(fresh=True) + lead_s
+            try:
+                s.command(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=int(at * 1e6) % (1 << 32) or 1)
+                break
+            except CommandRefused as exc:
+                # Lost and resent until its time had passed: ask again for a time ahead of now.
+                if "TIME_PAST" not in str(exc) or attempt == 2:
+                    raise
+                lead_s *= 4
+        self._run = _Run(start_device_s=at, cursor_s=at)
 
     def _start_direct(self, cmd: WaveformCommand) -> None:
         s = self.session
@@ -465,7 +473,7 @@ class DeviceRobot(Robot):
         )
         at = s.device_now_s()
         self.streamer.start(cmd.waves, np.nan_to_num(here))
-        self._run = _Run(start_device_s=at, cursor_s=at, odo_index=len(s.odometry))
+        self._run = _Run(start_device_s=at, cursor_s=at, confirmed=True)
 
     def retarget(self, cmd: WaveformCommand) -> None:
         if self.streamer is not None:
@@ -489,12 +497,30 @@ class DeviceRobot(Robot):
         run.cursor_s = target
         return block
 
+    def _confirm_start(self, frames: TelemetryFrames, run: _Run) -> None:
+        """Find when the oscillators really started: the first sample flagged OSCILLATING on every
+        servo. A Start that arrived in time commits at its time; one delayed (lost and resent) at
+        the first tick after it arrived, which this bounds to one sample period."""
+        flags = np.where(frames.flags < 0, 0, frames.flags)
+        running = np.all(flags & int(fp.ServoFlags.OSCILLATING) != 0, axis=1) & np.isfinite(frames.time_s)
+        if not running.any():
+            return
+        k = int(np.argmax(running))
+        t1 = float(frames.time_s[k])
+        t0 = float(frames.time_s[k - 1]) if k > 0 else -math.inf
+        run.start_device_s = run.start_device_s if t0 < run.start_device_s <= t1 + 1e-9 else t1
+        run.confirmed = True
+
     def _to_block(self, frames: TelemetryFrames, run: _Run) -> TelemetryBlock:
+        if not run.confirmed and self.streamer is None:
+            self._confirm_start(frames, run)
+            if not run.confirmed:
+                return TelemetryBlock.empty(self.info.servo_count)  # not moving yet
         keep = frames.time_s >= run.start_device_s - 1e-9
         t = frames.time_s[keep] - run.start_device_s
         n, s = len(t), frames.position_m.shape[1]
-        # Distance: the device's odometry, interpolated onto the samples' times.
-        odo = [o for o in list(self.session.odometry)[run.odo_index :] if o[0] >= run.start_device_s - 0.05]
+        # Distance: the device's odometry (distance since its Start), interpolated onto the samples.
+        odo = [o for o in list(self.session.odometry) if o[0] >= run.start_device_s]
         if odo and n:
             ot = np.array([o[0] for o in odo]) - run.start_device_s
             od = np.array([o[1] for o in odo])
@@ -524,9 +550,14 @@ class DeviceRobot(Robot):
         rest = {fp.DeviceState.IDLE, fp.DeviceState.FAULT, fp.DeviceState.ESTOP}
         deadline = time.monotonic() + timeout_s
         time.sleep(min(0.05, 2.0 / max(1.0, s.config.status_rate_hz)))  # let a Status after the Stop arrive
+        resend = time.monotonic() + 0.25
         while not (s.state in rest or isinstance(s.failure, LinkError)):
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 raise HalError(f"the device did not come to rest within {timeout_s:g} s")
+            if now > resend and s.state in (fp.DeviceState.RUNNING, fp.DeviceState.DIRECT):
+                s.send(fp.Stop(servo_mask=fp.ALL_SERVOS))  # Stop is unacked: it may have been lost
+                resend = now + 0.25
             if s.wait_for_state(rest, 0.05):
                 time.sleep(0.005)  # woken by a failure while the Status still says it moves
         if isinstance(s.failure, LinkError):

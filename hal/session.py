@@ -8,6 +8,7 @@ small, lock-protected stores; the caller's thread only ever waits on conditions 
 from __future__ import annotations
 
 import math
+import random
 import threading
 import time
 from collections import deque
@@ -46,7 +47,7 @@ class SessionConfig:
     watchdog_ms: int = 250  # on the device clock
     link_timeout_s: float = 1.0  # no Status for this long: the link is lost
     ack_timeout_s: float = 0.3
-    ack_retries: int = 2
+    ack_retries: int = 4
     time_sync_period_s: float = 0.5
 
 
@@ -165,7 +166,7 @@ class DeviceSession:
         self.clock = ClockEstimate()
         self._cond = threading.Condition()
         self._acks: dict[tuple[int, int], fp.Ack | fp.Nack] = {}
-        self._seq = 0
+        self._seq = random.randrange(256)  # a new session's commands never look like an old one's retries
         self._hb_seq = 0
         self._last_status_host = time.monotonic()
         self._status_seq: int | None = None
@@ -181,7 +182,7 @@ class DeviceSession:
         self._dev_unwrap = _Unwrapper(32)
         self._newest_k = -1
         self._taken_k = -1
-        self.odometry: deque[tuple[float, float, int]] = deque(maxlen=100_000)  # device s, m, event
+        self.odometry: deque[tuple[float, float, int]] = deque(maxlen=20_000)  # device s, m, event
         self.watchdog_ms = self.config.watchdog_ms
         self._armed = False  # faults end the run only once the handshake is over
         self.on_message: Callable[[float, fp.Message], None] | None = None

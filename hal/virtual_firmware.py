@@ -119,7 +119,7 @@ class VirtualFirmware:
         self.next_status_s = self.now_s
         self.next_odometry_s = self.now_s
         self.distance_origin_m = self.plant.state().distance_m
-        self.answered: dict[tuple[int, int], fp.Message] = {}
+        self.last_command: tuple[fp.Message, fp.Message] | None = None  # and its answer, for retries
         self._pending_out: list[fp.Message] = []
         self._send(fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0))
 
@@ -388,9 +388,8 @@ class VirtualFirmware:
             return
         if msg.ACKED:
             seq = msg.seq  # type: ignore[attr-defined]
-            key = (msg.ID, seq)
-            if key in self.answered and type(msg) is not fp.ResetPlant:
-                self._send(self.answered[key])  # a retry: answer again, do not act twice
+            if self.last_command is not None and self.last_command[0] == msg:
+                self._send(self.last_command[1])  # a retry of the last command: answer again, act once
                 return
             if self.state in (S.FAULT, S.ESTOP) and type(msg) not in (fp.ClearFault,):
                 reply: fp.Message = fp.Nack(
@@ -403,9 +402,7 @@ class VirtualFirmware:
                     if refusal is None
                     else fp.Nack(command_id=msg.ID, seq=seq, error=refusal[0], detail=refusal[1])
                 )
-            if len(self.answered) > 512:
-                self.answered.clear()
-            self.answered[key] = reply
+            self.last_command = (msg, reply)
             self._send(reply)
         else:
             handler(self, msg)

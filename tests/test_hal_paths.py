@@ -71,8 +71,8 @@ def test_can_across_processes_matches_the_sim(tmp_path: Path, sim_result: float)
 
 def test_synchronized_start_phase_is_exact_at_other_phases(tmp_path: Path) -> None:
     """The device's commanded positions (as it reports them in telemetry) keep the commanded phase
-    difference to well under 0.5° from the first cycle; the measured slider positions follow within
-    the servos' own dynamics (the two bodies load their servos differently)."""
+    difference to well under 0.5° from the first cycle; the measured slider positions lag by the
+    servos' own dynamics (the two bodies load their servos differently), as they do in the sim."""
     with emulator(tmp_path, "--serial", "--speed", "20") as emu, open_robot(emu.uri) as robot:
         for phase in (90.0, 270.0):
             result = run_trial(robot, SPEC.replace(phase_deg=phase, distance_mm=200.0))
@@ -86,4 +86,7 @@ def test_synchronized_start_phase_is_exact_at_other_phases(tmp_path: Path) -> No
                 tel.time_s[first_cycle], tel.command_m[first_cycle], SPEC.frequency_hz
             )
             assert abs(math.remainder(on_first_cycle - phase, 360.0)) < 0.5, (phase, on_first_cycle)
-            assert abs(math.remainder(result.measured_phase_deg - phase, 360.0)) < 5.0
+            # the sliders themselves follow with the servos' own lag, exactly as in the sim
+            with open_robot("sim") as sim:
+                reference = run_trial(sim, SPEC.replace(phase_deg=phase, distance_mm=200.0))
+            assert abs(math.remainder(result.measured_phase_deg - reference.measured_phase_deg, 360.0)) < 0.5

@@ -71,8 +71,10 @@ host counts it as a remote protocol error).
 - Commands marked *acked* carry a `seq` chosen by the host (it increments it per command). The
   device answers each with `Ack` (accepted: it has taken effect, or is staged) or `Nack` (refused:
   nothing of it took effect), echoing `command_id` and `seq`, within 10 ms. The host waits for the
-  answer before sending the next acked command and retries after 100 ms at most twice; a device
-  that receives a repeated (`command_id`, `seq`) must answer it again without acting twice.
+  answer before sending the next acked command and retries it (the same message, byte for byte)
+  after a timeout; a device that receives again the very command it answered last (same id, seq
+  and payload) must answer it again without acting twice. A host starts each session at a random
+  `seq`, so a new session's first command is not taken for the last one's retry.
 - Streams carry their own counters for loss detection: `Heartbeat.seq`, `Status.seq`,
   `Setpoint.seq` (per servo) and `Telemetry.seq` (the sample index modulo 256).
 - Telemetry is sampled on a timer at `ConfigureTelemetry.rate_hz`: sample k of every selected servo
