@@ -111,3 +111,18 @@ def test_direct_setpoint_mode_drives_the_sliders_from_the_host() -> None:
     assert (
         abs(math.remainder(crossing_phase_deg(blk.time_s[late], blk.command_m[late], 2.0) - 180.0, 360)) < 5.0
     )
+
+
+def test_a_second_session_on_the_same_device_is_not_taken_for_retries() -> None:
+    """Each session's commands count from a random seq, and the device treats only a repeat of the
+    very command it answered last as a retry: session after session, every Start acts."""
+    from trials.spec import TrialSpec
+    from trials.trial import run_trial
+
+    spec = TrialSpec(spine="rigid", distance_mm=150.0)
+    with firmware() as (fw, uri):
+        for _ in range(4):
+            with open_robot(uri) as robot:
+                result = run_trial(robot, spec)
+            assert result.status == "completed", result.reason
+        assert fw.first_start_s is not None
