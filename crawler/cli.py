@@ -120,7 +120,13 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from exc
     events = open(args.events, "a", encoding="utf-8") if args.events else None  # noqa: SIM115
     firmware = VirtualFirmware(
-        port, stiffness_plant_factory(params), speed=speed, events=events, on_die=lambda: os._exit(3)
+        port,
+        stiffness_plant_factory(params),
+        speed=speed,
+        events=events,
+        on_die=lambda: os._exit(3),
+        odometry=not args.no_odometry,
+        finish_line_mm=args.finish_line,
     )
     print(port.describe(), flush=True)
     stop = threading.Event()
@@ -305,6 +311,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="drop=P,corrupt=P,delay=S,stall=S@T,die=T,reset=T,overcurrent=T (T: s after Start)",
     )
     p.add_argument("--events", metavar="FILE", help="append the firmware's events as JSON lines")
+    p.add_argument("--no-odometry", action="store_true", help="a robot that does not measure its distance")
+    p.add_argument(
+        "--finish-line",
+        type=float,
+        metavar="MM",
+        help="a finish-line sensor this far from where each run starts",
+    )
     p.set_defaults(run=_cmd_emulate)
 
     p = sub.add_parser("info", parents=[device], help="who is on the other end, its state and link health")

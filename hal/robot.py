@@ -12,7 +12,9 @@ servos — softly where the link works, by e-stop otherwise — before the error
 from __future__ import annotations
 
 import math
+import select
 import signal
+import sys
 import threading
 import time
 import types
@@ -231,6 +233,11 @@ class Robot(ABC):
         """After a faulted trial: can the campaign go on? (The sim always can.)"""
         return True
 
+    def finish_time_s(self) -> float | None:
+        """When the run crossed the finish line by a finish-line sensor or the operator's Enter,
+        on the run's clock; None when the robot's distance says it instead (or not yet)."""
+        return None
+
     def safe_stop(self) -> str:
         """Stop by whatever still works: soft stop, else e-stop. Returns which."""
         try:
@@ -369,6 +376,35 @@ class _Run:
     blocks: list[TelemetryBlock] = field(default_factory=list)
 
 
+class _FinishWatch:
+    """Waits for the operator's Enter at the finish line and notes the device time it came."""
+
+    def __init__(self, session: DeviceSession) -> None:
+        self.session = session
+        self.pressed_at: float | None = None
+        self._stop = threading.Event()
+        print("Press Enter when the robot crosses the finish line.", file=sys.stderr, flush=True)
+        self._thread = threading.Thread(target=self._wait, name="finish-line-enter", daemon=True)
+        self._thread.start()
+
+    def _wait(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([sys.stdin], [], [], 0.1)
+            except (OSError, ValueError):  # no usable stdin
+                return
+            if ready:
+                line = sys.stdin.readline()
+                if line == "":
+                    return  # end of input: nobody will press Enter
+                self.pressed_at = self.session.device_now_s()
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+
+
 class DeviceRobot(Robot):
     """A device over a serial or CAN link (the real robot, or the virtual firmware)."""
 
@@ -404,6 +440,7 @@ class DeviceRobot(Robot):
             direct_rate_hz = 250.0
         self.direct_rate_hz = direct_rate_hz
         self.streamer: SetpointStreamer | None = None
+        self._finish_watch: _FinishWatch | None = None
         for i, lim in enumerate(self.limits):
             session.configure_limits(i, lim.travel_mm, lim.current_a, lim.speed_mm_s)
 
@@ -458,6 +495,8 @@ class DeviceRobot(Robot):
                     raise
                 lead_s *= 4
         self._run = _Run(start_device_s=at, cursor_s=at)
+        if self.needs_operator_finish and self._operator is not None:
+            self._finish_watch = _FinishWatch(self.session)
 
     def _start_direct(self, cmd: WaveformCommand) -> None:
         s = self.session
@@ -497,6 +536,23 @@ class DeviceRobot(Robot):
         run.cursor_s = target
         return block
 
+    @property
+    def needs_operator_finish(self) -> bool:
+        """Neither odometry nor a finish-line sensor: the operator marks the finish."""
+        caps = fp.Capability(self.info.capabilities)
+        return not caps & (fp.Capability.ODOMETRY | fp.Capability.FINISH_LINE)
+
+    def finish_time_s(self) -> float | None:
+        run = self._run
+        if run is None or not run.confirmed:
+            return None
+        for device_s, _, event in list(self.session.odometry):
+            if event == fp.OdometryEvent.FINISH_LINE and device_s >= run.start_device_s:
+                return device_s - run.start_device_s
+        if self._finish_watch is not None and self._finish_watch.pressed_at is not None:
+            return self._finish_watch.pressed_at - run.start_device_s
+        return None
+
     def _confirm_start(self, frames: TelemetryFrames, run: _Run) -> None:
         """Find when the oscillators really started: the first sample flagged OSCILLATING on every
         servo. A Start that arrived in time commits at its time; one delayed (lost and resent) at
@@ -520,7 +576,8 @@ class DeviceRobot(Robot):
         t = frames.time_s[keep] - run.start_device_s
         n, s = len(t), frames.position_m.shape[1]
         # Distance: the device's odometry (distance since its Start), interpolated onto the samples.
-        odo = [o for o in list(self.session.odometry) if o[0] >= run.start_device_s]
+        periodic = int(fp.OdometryEvent.PERIODIC)  # the line sensors' events are not a distance series
+        odo = [o for o in list(self.session.odometry) if o[0] >= run.start_device_s and o[2] == periodic]
         if odo and n:
             ot = np.array([o[0] for o in odo]) - run.start_device_s
             od = np.array([o[1] for o in odo])
@@ -540,6 +597,9 @@ class DeviceRobot(Robot):
 
     def stop(self, timeout_s: float = 5.0) -> TelemetryBlock:
         s = self.session
+        if self._finish_watch is not None:
+            self._finish_watch.close()
+            self._finish_watch = None
         if self.streamer is not None:
             self.streamer.soft_stop()
             deadline = time.monotonic() + timeout_s

@@ -80,11 +80,21 @@ class VirtualFirmware:
         events: IO[str] | None = None,
         on_die: Callable[[], None] | None = None,
         schema_hash: int = fp.SCHEMA_HASH,
+        odometry: bool = True,
+        finish_line_mm: float | None = None,
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be positive, not {speed}")
         self.port = port
         self.schema_hash = schema_hash  # what it claims to be built against (tests of a mismatch)
+        # A robot that measures its distance sends Odometry; one with a finish-line sensor says when
+        # it crosses the line (this far from where the run started); one with neither needs an operator.
+        self.odometry = odometry
+        self.finish_line_mm = finish_line_mm
+        self.capabilities = CAPABILITIES & ~(fp.Capability(0) if odometry else fp.Capability.ODOMETRY)
+        if finish_line_mm is not None:
+            self.capabilities |= fp.Capability.FINISH_LINE
+        self._finished = False
         self.make_plant = make_plant
         self.speed = speed
         self.plant = make_plant(None)
@@ -338,7 +348,21 @@ class VirtualFirmware:
                     seq=self.status_seq,
                 )
             )
-        if now >= self.next_odometry_s:
+        if self.finish_line_mm is not None and not self._finished and self.state in (S.RUNNING, S.STOPPING):
+            travelled_mm = (blk.distance_m - self.distance_origin_m) * 1e3
+            crossed = np.flatnonzero(travelled_mm >= self.finish_line_mm)
+            if crossed.size:
+                self._finished = True
+                at_tick = self.tick - len(blk.distance_m) + int(crossed[0]) + 1
+                self._send(
+                    fp.Odometry(
+                        device_time_us=round(at_tick * self.dt * 1e6) % (1 << 32),
+                        distance_mm=round(self.finish_line_mm, 1),
+                        event=fp.OdometryEvent.FINISH_LINE,
+                    )
+                )
+                self._log("finish_line", at=round(at_tick * self.dt, 6))
+        if self.odometry and now >= self.next_odometry_s:
             self.next_odometry_s = now + ODOMETRY_PERIOD_S
             distance_mm = (float(blk.distance_m[-1]) - self.distance_origin_m) * 1e3
             self._send(
@@ -376,6 +400,7 @@ class VirtualFirmware:
             self.osc = Oscillator(N_SERVOS)
             self.osc.start(waves, self.plant.state().position_m)
             self.distance_origin_m = self.plant.state().distance_m
+            self._finished = False
         self.state = S.RUNNING
         if self.first_start_s is None:
             self.first_start_s = self.now_s
@@ -417,7 +442,7 @@ class VirtualFirmware:
                 protocol_version=fp.PROTOCOL_VERSION,
                 schema_hash=self.schema_hash,
                 servo_count=N_SERVOS,
-                capabilities=CAPABILITIES,
+                capabilities=self.capabilities,
             )
         )
 

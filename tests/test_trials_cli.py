@@ -333,3 +333,65 @@ def test_ctrl_c_stops_the_robot_records_the_trial_as_aborted_and_exits_130(tmp_p
     assert [r["status"] for r in recorded] == ["aborted"]
     resumed = crawler("table3", "--reps", "1", "--out", str(out), "--resume", "--rerun", "off", "--json")
     assert resumed.returncode == 2 and "same campaign" in resumed.stderr  # --reps differs: refused
+
+
+def test_a_finish_line_sensor_times_a_robot_without_odometry(tmp_path: Path) -> None:
+    sim = run_json(
+        "trial", "--spine", "rigid", "--distance", "500", "--out", str(tmp_path / "s"), "--rerun", "off"
+    )
+    with emulator(tmp_path, "--serial", "--speed", "20", "--no-odometry", "--finish-line", "500") as emu:
+        dev = run_json(
+            "trial",
+            "--spine",
+            "rigid",
+            "--distance",
+            "500",
+            "--device",
+            emu.uri,
+            "--out",
+            str(tmp_path / "d"),
+            "--rerun",
+            "off",
+        )
+        assert emu.first("finish_line") is not None
+    assert dev["status"] == "completed"
+    assert dev["time_s"] == pytest.approx(sim["time_s"], rel=0.02)
+
+
+def test_the_operator_marks_the_finish_when_the_robot_cannot(tmp_path: Path) -> None:
+    with emulator(tmp_path, "--serial", "--speed", "5", "--no-odometry") as emu:
+        host = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "crawler",
+                "trial",
+                "--spine",
+                "rigid",
+                "--device",
+                emu.uri,
+                "--yes",
+                "--out",
+                str(tmp_path / "o"),
+                "--rerun",
+                "off",
+                "--json",
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        deadline = time.monotonic() + 30
+        while emu.first("start") is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)  # about 5 s of robot time at --speed 5
+        assert host.stdin is not None
+        host.stdin.write("\n")
+        host.stdin.flush()
+        out, err = host.communicate(timeout=30)
+    assert host.returncode == 0, err
+    assert "Press Enter when the robot crosses the finish line" in err
+    doc = json.loads(out)
+    assert doc["status"] == "completed"
+    assert 3.0 < doc["time_s"] < 8.0  # the press, on the device's clock

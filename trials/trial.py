@@ -180,6 +180,11 @@ def run_trial(
             if len(blk) and (crossed := _crossing(blk, distance_m)) is not None:
                 status, reason = "completed", ""
                 break
+            finish = robot.finish_time_s()  # a finish-line sensor, or the operator's Enter
+            if finish is not None and len(blk):
+                crossed = (finish, int(np.searchsorted(blk.time_s, finish, side="right")))
+                status, reason = "completed", ""
+                break
         robot.stop()
     except (DeviceFault, LinkError, TelemetryTimeout) as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
