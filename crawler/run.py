@@ -4,7 +4,6 @@ an executor and a results folder around `trials`.
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 from collections.abc import Iterator
@@ -122,7 +121,3 @@ def run(
                 store.close()
         raise
     return store
-
-
-def finite(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else x

@@ -151,8 +151,7 @@ class Campaign:
             for c in campaign.cases
         )
         campaign = dataclasses.replace(campaign, cases=cases)
-        for t in campaign.tasks():
-            _ = t  # every spec validated by tasks()
+        campaign.tasks()  # validates every case's spec now (CampaignError naming the case)
         return campaign
 
     def tasks(self) -> list[Task]:
