@@ -350,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from hal.errors import HalError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -359,6 +361,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except DeviceError as exc:
         print(f"crawler: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except HalError as exc:  # the robot was stopped on the way out; say why it had to be
+        print(f"crawler: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:
         print("crawler: interrupted (servos stopped)", file=sys.stderr)

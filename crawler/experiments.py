@@ -223,9 +223,9 @@ def _cmd_sweep_phase(args: argparse.Namespace) -> int:
 def _cmd_find_phase(args: argparse.Namespace) -> int:
     from crawler.run import default_out, open_store
     from crawler.wiring import open_robot
-    from hal.errors import HalError
+    from hal.errors import DeviceUriError, HalError, LimitError
     from hal.robot import stop_on_signals
-    from trials.campaign import Recorder
+    from trials.campaign import CampaignStopped, Recorder, preflight
     from trials.phase import PhaseSearch
     from trials.report import write_report
     from trials.trial import TrialAborted, run_trial
@@ -235,18 +235,19 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
     mode, live = _rerun(args)
     fields = {k: v for k, v in _trial_fields(args).items() if k != "phase_deg"}
     campaign = _one_case(args, "find-phase", "find-phase", fields, 1)
-    base_spec = campaign.tasks()[0].spec
+    tasks = campaign.tasks()
+    base_spec = tasks[0].spec
     out = Path(args.out) if args.out else default_out("find-phase")
     recorder = Recorder(mode, out, live)
-    try:
-        store = open_store(out, campaign.as_dict(args.device), args.resume)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from exc
-    done = {r["key"]: r for r in store.rows() if r["status"] != "aborted"}
+    store = None
     try:
         with stop_on_signals(), open_robot(args.device, params=_params(args), yes=args.yes) as robot:
+            preflight(robot, tasks)  # before the folder is made or anything moves
+            store = open_store(out, campaign.as_dict(args.device), args.resume)
+            done = {r["key"]: r for r in store.rows() if r["status"] != "aborted"}
 
             def measure(phase: float, i: int) -> float:
+                assert store is not None
                 key = f"trial{i:02d}@{phase:g}"
                 if key in done:  # --resume: the search makes the same choices from the same data
                     t = done[key]["time_s"]
@@ -261,14 +262,24 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
                 rrd = recorder.record(result, key)
                 wall = (datetime.now(UTC) - started).total_seconds()
                 store.record(key, "find-phase", result, started_at=started, wall_s=wall, rrd=rrd)
+                if result.status == "fault" and not robot.recover(result.reason):
+                    raise CampaignStopped(f"trial at {phase:g}°: {result.reason}")
                 return result.time_s if result.status == "completed" else math.nan
 
-            fit, points = PhaseSearch(budget=args.budget, seed=args.seed or 0).run(measure)
+            try:
+                fit, points = PhaseSearch(budget=args.budget, seed=args.seed or 0).run(measure)
+            except ValueError as exc:  # too few trials finished to fit anything
+                raise DeviceError(f"find-phase: {exc} (the results so far are in {out})") from exc
         store.export_csv()
-    except HalError as exc:
-        raise DeviceError(str(exc)) from exc
+    except (DeviceUriError, LimitError) as exc:
+        raise UsageError(str(exc)) from exc
+    except (HalError, CampaignStopped) as exc:
+        raise DeviceError(f"{exc} (the results so far are in {out})") from exc
+    except ValueError as exc:  # the results folder
+        raise UsageError(str(exc)) from exc
     finally:
-        store.close()
+        if store is not None:
+            store.close()
     write_report(out)
     doc = {
         "best_phase_deg": fit.best_phase_deg,
@@ -285,7 +296,7 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
             f"{d['ci_deg'][1]:g}°) from {d['trials']} trials\nresults: {d['out']}"
         ),
     )
-    return EXIT_OK
+    return EXIT_FAILED if any(math.isnan(t) for _, t in points) else EXIT_OK
 
 
 def _cmd_report(args: argparse.Namespace) -> int:

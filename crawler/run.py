@@ -69,7 +69,8 @@ def open_store(out: Path, campaign: dict[str, Any], resume: bool) -> ResultsStor
     if resume:
         store = ResultsStore.open(out)
         old = store.campaign
-        if old.get("cases") != campaign.get("cases") or old.get("reps") != campaign.get("reps"):
+        same = ("cases", "reps", "base_seed", "trial_defaults", "device")
+        if any(old.get(k) != campaign.get(k) for k in same):
             store.close()
             raise ValueError(f"{out}: --resume needs the same campaign as the one started there")
         return store

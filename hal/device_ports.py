@@ -305,6 +305,7 @@ class TcpSerialPort(_SerialStreamPort):
         if self.server in r:
             conn, _ = self.server.accept()
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(0.5)  # a host that stops reading is dropped, never blocks the firmware
             self._drop_client()  # one host at a time: a new connection replaces the old one
             self.client = conn
         elif self.client is not None and self.client in r:
@@ -434,6 +435,7 @@ class SocketcandServerPort(_CanFramePort):
         if self.server in r:
             conn, _ = self.server.accept()
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(0.5)  # a host that stops reading is dropped, never blocks the firmware
             self._drop_client()
             self.client, self._phase = conn, "hello"
             self._send_text("< hi >")

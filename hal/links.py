@@ -183,10 +183,10 @@ class CanLink(Link):
             options.update(interface=uri.interface, channel=uri.channel)
         try:
             bus = can.Bus(**options)
+        except can.exceptions.CanInterfaceNotImplementedError as exc:  # a CanError: check it first
+            raise DeviceUriError(f"{uri.text}: {exc}") from exc
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
             raise LinkError(f"{uri.text}: cannot open the CAN bus: {exc}") from exc
-        except can.exceptions.CanInterfaceNotImplementedError as exc:  # pragma: no cover - import-time
-            raise DeviceUriError(f"{uri.text}: {exc}") from exc
         link = cls(bus, uri.node, log_path=log_path, name=uri.text)
         link.start()
         return link

@@ -246,6 +246,9 @@ class Robot(ABC):
         except HalError:
             self.estop()
             return "e-stop"
+        except BaseException:  # a second Ctrl-C during the soft stop: stop now, then go on out
+            self.estop()
+            raise
 
     def __enter__(self) -> Robot:
         return self
@@ -606,10 +609,14 @@ class DeviceRobot(Robot):
             while not self.streamer.settled and time.monotonic() < deadline and s.failure is None:
                 time.sleep(0.02)
             self.streamer.halt()
+        seen = s.status_count
         s.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
         rest = {fp.DeviceState.IDLE, fp.DeviceState.FAULT, fp.DeviceState.ESTOP}
         deadline = time.monotonic() + timeout_s
-        time.sleep(min(0.05, 2.0 / max(1.0, s.config.status_rate_hz)))  # let a Status after the Stop arrive
+        # The state is only believed from a Status sent after the Stop arrived: the second one
+        # received from now on (the first may have been on its way already).
+        while s.status_count < seen + 2 and time.monotonic() < deadline and s.link.failure is None:
+            time.sleep(0.005)
         resend = time.monotonic() + 0.25
         while not (s.state in rest or isinstance(s.failure, LinkError)):
             now = time.monotonic()
@@ -639,7 +646,13 @@ class DeviceRobot(Robot):
                 f"The trial faulted ({reason}). Check the robot, then press Enter to clear the fault"
             )
         try:
-            return s.clear_faults()
+            if not s.clear_faults():
+                return False
+            # A device that restarted lost its configuration: give it all again.
+            s.configure()
+            for i, lim in enumerate(self.limits):
+                s.configure_limits(i, lim.travel_mm, lim.current_a, lim.speed_mm_s)
+            return True
         except HalError:
             return False
 

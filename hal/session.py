@@ -170,6 +170,7 @@ class DeviceSession:
         self._hb_seq = 0
         self._last_status_host = time.monotonic()
         self._status_seq: int | None = None
+        self.status_count = 0  # Status messages received (a fresh one is proof of the state)
         self._sync_sent: dict[int, float] = {}
         # telemetry
         self._rate_hz = 0
@@ -181,6 +182,7 @@ class DeviceSession:
         self._clock_ref: tuple[int, float] | None = None  # (sample index, device time s)
         self._dev_unwrap = _Unwrapper(32)
         self._newest_k = -1
+        self._newest_host: float | None = None
         self._taken_k = -1
         self.odometry: deque[tuple[float, float, int]] = deque(maxlen=20_000)  # device s, m, event
         self.watchdog_ms = self.config.watchdog_ms
@@ -216,10 +218,14 @@ class DeviceSession:
         # that clock runs against ours (a virtual device in scaled time).
         watchdog_ms = max(cfg.watchdog_ms, math.ceil(10 * cfg.heartbeat_period_s * self.clock.drift * 1000))
         self.watchdog_ms = min(watchdog_ms, 10000)
-        self.command(fp.ConfigureWatchdog, timeout_ms=self.watchdog_ms)
-        self.configure_telemetry(cfg.telemetry_rate_hz)
+        self.configure()
         self._armed = True
         return info
+
+    def configure(self) -> None:
+        """The watchdog and telemetry configuration (again, after a device restarted)."""
+        self.command(fp.ConfigureWatchdog, timeout_ms=self.watchdog_ms)
+        self.configure_telemetry(self.config.telemetry_rate_hz)
 
     def _request_info(self) -> fp.DeviceInfo:
         for _ in range(5):
@@ -391,7 +397,13 @@ class DeviceSession:
         if s >= self.n_servos:
             return
         with self._cond:
-            k = self._k_unwrap(msg.seq)
+            hint = None
+            if self._newest_k >= 0 and self._rate_hz and self._newest_host is not None:
+                # After a long gap the 8-bit seq is ambiguous: the host clock says how many went by.
+                gap = (host_s - self._newest_host) * self._rate_hz * self.clock.drift
+                if gap > 64:
+                    hint = self._newest_k + round(gap)
+            k = self._k_unwrap(msg.seq, hint)
             row = self._rows.get(k)
             if row is None:
                 if k <= self._taken_k:
@@ -411,7 +423,8 @@ class DeviceSession:
                 self._next_k[s] = k + 1
             self._seen_k[s] = True
             self.loss.telemetry_received[s] += 1
-            self._newest_k = max(self._newest_k, k)
+            if k >= self._newest_k:
+                self._newest_k, self._newest_host = k, host_s
             self._cond.notify_all()
 
     def _on_sample_clock(self, host_s: float, msg: fp.SampleClock) -> None:
@@ -436,6 +449,7 @@ class DeviceSession:
             if self._status_seq is not None:
                 self.loss.status_lost += (msg.seq - self._status_seq - 1) % 256
             self._status_seq = msg.seq
+            self.status_count += 1
             self.state = fp.DeviceState(msg.state)
             self.faults = fp.FaultFlags(msg.faults)
             self.bus_voltage_v = msg.bus_voltage_v

@@ -395,3 +395,23 @@ def test_the_operator_marks_the_finish_when_the_robot_cannot(tmp_path: Path) -> 
     doc = json.loads(out)
     assert doc["status"] == "completed"
     assert 3.0 < doc["time_s"] < 8.0  # the press, on the device's clock
+
+
+def test_after_a_device_reset_the_campaign_configures_it_again_and_carries_on(tmp_path: Path) -> None:
+    with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "reset=3") as emu:
+        run_json(
+            "table3",
+            "--reps",
+            "1",
+            "--device",
+            emu.uri,
+            "--out",
+            str(tmp_path / "r"),
+            "--rerun",
+            "off",
+            ok=(1,),
+        )
+    recorded = rows(tmp_path / "r")
+    assert [r["status"] for r in recorded] == ["fault"] + ["completed"] * 4
+    assert "reset" in recorded[0]["reason"].lower()
+    assert all(r["telemetry_received_rear"] > 100 for r in recorded[1:])

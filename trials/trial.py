@@ -126,14 +126,24 @@ def crossing_phase_deg(
     return float(np.degrees(np.angle(np.mean(np.exp(1j * np.radians(lags)))))) % 360.0
 
 
-def _crossing(block: TelemetryBlock, distance_m: float) -> tuple[float, int] | None:
+def _crossing(
+    block: TelemetryBlock, distance_m: float, before: tuple[float, float] | None = None
+) -> tuple[float, int] | None:
+    """When the distance first reaches `distance_m` in `block`, interpolated between samples (the
+    previous block's last sample `before` = (time, distance) when it is the first), and how many of
+    the block's samples that keeps."""
     d = block.distance_m
     hit = np.flatnonzero(np.nan_to_num(d, nan=-np.inf) >= distance_m)
     if not hit.size:
         return None
     k = int(hit[0])
     if k == 0:
-        return float(block.time_s[0]), 1
+        if before is None or not np.isfinite(before[1]):
+            return float(block.time_s[0]), 1
+        t0, d0 = before
+        d1, t1 = d[0], block.time_s[0]
+        frac = (distance_m - d0) / (d1 - d0) if d1 > d0 else 1.0
+        return float(t0 + frac * (t1 - t0)), 1
     d0, d1, t0, t1 = d[k - 1], d[k], block.time_s[k - 1], block.time_s[k]
     frac = (distance_m - d0) / (d1 - d0) if d1 > d0 else 1.0
     return float(t0 + frac * (t1 - t0)), k + 1
@@ -177,7 +187,11 @@ def run_trial(
             blocks.append(blk)
             if len(blk) and on_progress is not None:
                 on_progress(float(blk.time_s[-1]), float(np.nan_to_num(blk.distance_m[-1])))
-            if len(blk) and (crossed := _crossing(blk, distance_m)) is not None:
+            before = next(
+                ((float(b.time_s[-1]), float(b.distance_m[-1])) for b in reversed(blocks[:-1]) if len(b)),
+                None,
+            )
+            if len(blk) and (crossed := _crossing(blk, distance_m, before)) is not None:
                 status, reason = "completed", ""
                 break
             finish = robot.finish_time_s()  # a finish-line sensor, or the operator's Enter
