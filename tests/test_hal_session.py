@@ -126,3 +126,44 @@ def test_a_second_session_on_the_same_device_is_not_taken_for_retries() -> None:
                 result = run_trial(robot, spec)
             assert result.status == "completed", result.reason
         assert fw.first_start_s is not None
+
+
+def test_telemetry_after_a_long_gap_keeps_its_sample_index_and_counts_the_loss() -> None:
+    """The 8-bit seq wraps every 256 samples; after a longer gap the host clock says how many went
+    by, so the samples keep their device times and the gap is counted as lost."""
+    from hal.links import SerialLink
+    from hal.session import DeviceSession
+
+    link = SerialLink.open("loop://", 115200)
+    session = DeviceSession(link)
+    try:
+        rate = 500
+        session._rate_hz = rate
+        session._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=1_000_000))
+
+        def sample(k: int, host_s: float) -> None:
+            for servo in (0, 1):
+                session._dispatch(
+                    host_s,
+                    fp.Telemetry(
+                        seq=k % 256,
+                        servo=servo,
+                        flags=fp.ServoFlags.ENABLED,
+                        position_mm=k * 0.01,
+                        command_mm=0.0,
+                        current_a=0.0,
+                    ),
+                )
+
+        for k in range(100):
+            sample(k, k / rate)
+        for k in range(400, 450):  # 300 samples (0.6 s) lost on the way
+            sample(k, k / rate)
+        frames = session.take_telemetry(until_complete=False)
+    finally:
+        session.close()
+    assert list(frames.sample_index[:100]) == list(range(100))
+    assert list(frames.sample_index[100:]) == list(range(400, 450))
+    assert frames.time_s[-1] == pytest.approx(1.0 + 449 / rate)
+    assert frames.position_m[-1, 0] == pytest.approx(4.49e-3)
+    assert session.loss.telemetry_lost == [300, 300]
