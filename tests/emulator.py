@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -28,6 +29,15 @@ class Emulator:
 
     def first(self, kind: str) -> dict[str, Any] | None:
         return next((e for e in self.events() if e["event"] == kind), None)
+
+    def wait_for(self, kind: str, timeout_s: float = 30.0) -> dict[str, Any]:
+        """The first event of `kind`, once the device has logged it."""
+        deadline = time.monotonic() + timeout_s
+        while (event := self.first(kind)) is None:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the virtual firmware logged no {kind!r} within {timeout_s:g} s")
+            time.sleep(0.05)
+        return event
 
 
 def free_port() -> int:

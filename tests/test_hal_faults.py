@@ -97,10 +97,7 @@ def test_interrupting_the_host_stops_the_robot_and_exits_130(tmp_path: Path, sig
             stderr=subprocess.PIPE,
             text=True,
         )
-        deadline = time.monotonic() + 20
-        while emu.first("start") is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert emu.first("start") is not None, "the drive never started"
+        emu.wait_for("start")
         host.send_signal(sig)
         _, err = host.communicate(timeout=20)
         assert host.returncode == 130, err

@@ -319,9 +319,7 @@ def test_ctrl_c_stops_the_robot_records_the_trial_as_aborted_and_exits_130(tmp_p
             stderr=subprocess.PIPE,
             text=True,
         )
-        deadline = time.monotonic() + 30
-        while emu.first("start") is None and time.monotonic() < deadline:
-            time.sleep(0.05)
+        emu.wait_for("start")
         time.sleep(0.5)
         host.send_signal(signal.SIGINT)
         _, err = host.communicate(timeout=30)
@@ -382,9 +380,7 @@ def test_the_operator_marks_the_finish_when_the_robot_cannot(tmp_path: Path) -> 
             stderr=subprocess.PIPE,
             text=True,
         )
-        deadline = time.monotonic() + 30
-        while emu.first("start") is None and time.monotonic() < deadline:
-            time.sleep(0.05)
+        emu.wait_for("start")
         time.sleep(1.0)  # about 5 s of robot time at --speed 5
         assert host.stdin is not None
         host.stdin.write("\n")
