@@ -221,7 +221,7 @@ def _cmd_sweep_phase(args: argparse.Namespace) -> int:
 
 
 def _cmd_find_phase(args: argparse.Namespace) -> int:
-    from crawler.run import default_out, open_store
+    from crawler.run import campaign_doc, default_out, open_store
     from crawler.wiring import open_robot
     from hal.errors import DeviceUriError, HalError, LimitError
     from hal.robot import stop_on_signals
@@ -243,7 +243,7 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
     try:
         with stop_on_signals(), open_robot(args.device, params=_params(args), yes=args.yes) as robot:
             preflight(robot, tasks)  # before the folder is made or anything moves
-            store = open_store(out, campaign.as_dict(args.device), args.resume)
+            store = open_store(out, campaign_doc(campaign, args.device, _params(args)), args.resume)
             done = {r["key"]: r for r in store.rows() if r["status"] != "aborted"}
 
             def measure(phase: float, i: int) -> float:

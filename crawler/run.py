@@ -21,7 +21,7 @@ from sim import SimParams
 from trials.campaign import Campaign, Recorder, Task, preflight, run_campaign
 from trials.store import ResultsStore
 
-__all__ = ["SimFactory", "default_out", "executor_for", "open_store", "run"]
+__all__ = ["SimFactory", "campaign_doc", "default_out", "executor_for", "open_store", "run"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,11 +65,20 @@ def executor_for(device: str, workers: int | None, dask: str | None) -> Iterator
         yield pool
 
 
+def campaign_doc(campaign: Campaign, device: str, params: SimParams) -> dict[str, Any]:
+    """What the results folder keeps of the campaign: its cases and trial defaults, the device, and
+    on the in-process sim every sim parameter (the provenance a rerun of it needs)."""
+    doc = campaign.as_dict(device)
+    if parse_device_uri(device).kind == "sim":
+        doc["sim_params"] = params.to_dict()
+    return doc
+
+
 def open_store(out: Path, campaign: dict[str, Any], resume: bool) -> ResultsStore:
     if resume:
         store = ResultsStore.open(out)
         old = store.campaign
-        same = ("cases", "reps", "base_seed", "trial_defaults", "device")
+        same = ("cases", "reps", "base_seed", "trial_defaults", "device", "sim_params")
         if any(old.get(k) != campaign.get(k) for k in same):
             store.close()
             raise ValueError(f"{out}: --resume needs the same campaign as the one started there")
@@ -104,14 +113,14 @@ def run(
                 factory = SimFactory(params)
                 with factory() as probe:
                     preflight(probe, tasks)
-                store = open_store(out, campaign.as_dict(device), resume)
+                store = open_store(out, campaign_doc(campaign, device, params), resume)
                 run_campaign(
                     tasks, store, factory=factory, executor=executor, recorder=recorder, progress=progress
                 )
             else:
                 with open_robot(device, params=params, yes=yes) as robot:
                     preflight(robot, tasks)
-                    store = open_store(out, campaign.as_dict(device), resume)
+                    store = open_store(out, campaign_doc(campaign, device, params), resume)
                     run_campaign(tasks, store, robot=robot, recorder=recorder, progress=progress)
         store.export_csv()
     except BaseException:
