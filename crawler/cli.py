@@ -179,7 +179,7 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     import numpy as np
 
     from hal.errors import HalError
-    from hal.robot import Spine, stop_on_signals
+    from hal.robot import Spine, TelemetryBlock, stop_on_signals
 
     robot = _open(args)
     try:
@@ -198,8 +198,6 @@ def _cmd_drive(args: argparse.Namespace) -> int:
             blocks.append(robot.advance(min(0.25, args.duration - t)))
             t += 0.25
         robot.stop()
-    from hal.robot import TelemetryBlock
-
     blk = TelemetryBlock.concat(blocks)
     pos = blk.position_m
     doc = {

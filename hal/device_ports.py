@@ -271,57 +271,86 @@ class PtyPort(_SerialStreamPort):
             os.unlink(self.link)
 
 
+class _OneClientServer:
+    """A TCP server on one address serving one client at a time (a new connection replaces the old
+    one). A client that stops reading is dropped after 0.5 s, so it never blocks the firmware."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.server = socket.create_server((host, port))
+        self.server.setblocking(False)
+        self.address: tuple[str, int] = self.server.getsockname()[:2]
+        self.client: socket.socket | None = None
+
+    def poll(self, timeout_s: float) -> tuple[str, bytes]:
+        """What happened within `timeout_s`: ("accepted", b""), ("data", bytes), ("closed", b"")
+        or ("", b"") for nothing."""
+        socks = [self.server] + ([self.client] if self.client else [])
+        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
+        if self.server in r:
+            conn, _ = self.server.accept()
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(0.5)
+            self.drop()
+            self.client = conn
+            return "accepted", b""
+        if self.client is None or self.client not in r:
+            return "", b""
+        try:
+            data = self.client.recv(65536)
+        except OSError:
+            data = b""
+        if not data:
+            self.drop()
+            return "closed", b""
+        return "data", data
+
+    def send(self, data: bytes) -> bool:
+        """Send to the client; False (and the client dropped) if there is none or it failed."""
+        if self.client is None:
+            return False
+        try:
+            self.client.sendall(data)
+            return True
+        except OSError:
+            self.drop()
+            return False
+
+    def drop(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+
+    def close(self) -> None:
+        self.drop()
+        self.server.close()
+
+
 class TcpSerialPort(_SerialStreamPort):
     """Serial framing over TCP on 127.0.0.1 (the host uses `serial:socket://127.0.0.1:PORT`)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, faults: FaultPlan | None = None) -> None:
         super().__init__(faults)
-        self.server = socket.create_server((host, port))
-        self.server.setblocking(False)
-        self.address = self.server.getsockname()[:2]
-        self.client: socket.socket | None = None
+        self.tcp = _OneClientServer(host, port)
+        self.address = self.tcp.address
 
     def describe(self) -> str:
         return f"serial:socket://{self.address[0]}:{self.address[1]}"
 
     def _send(self, raws: list[bytes]) -> None:
-        if self.client is None:
-            return
-        try:
-            self.client.sendall(b"".join(raws))
-        except OSError:
-            self._drop_client()
+        if not self.tcp.send(b"".join(raws)):
+            self._fresh_decoder()
 
-    def _drop_client(self) -> None:
-        if self.client is not None:
-            self.client.close()
-            self.client = None
-            self.decoder = SerialDecoder(max_errors_kept=10)
+    def _fresh_decoder(self) -> None:
+        self.decoder = SerialDecoder(max_errors_kept=10)  # a new host starts a new stream
 
     def _receive(self, timeout_s: float) -> list[Message]:
-        socks = [self.server] + ([self.client] if self.client else [])
-        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
-        msgs: list[Message] = []
-        if self.server in r:
-            conn, _ = self.server.accept()
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn.settimeout(0.5)  # a host that stops reading is dropped, never blocks the firmware
-            self._drop_client()  # one host at a time: a new connection replaces the old one
-            self.client = conn
-        elif self.client is not None and self.client in r:
-            try:
-                data = self.client.recv(65536)
-            except OSError:
-                data = b""
-            if not data:
-                self._drop_client()
-            else:
-                msgs = self._decode(data)
-        return msgs
+        what, data = self.tcp.poll(timeout_s)
+        if what in ("accepted", "closed"):
+            self._fresh_decoder()
+        return self._decode(data) if what == "data" else []
 
     def close(self) -> None:
-        self._drop_client()
-        self.server.close()
+        self.tcp.close()
 
 
 # ---------------------------------------------------------------------------------------- CAN
@@ -392,11 +421,9 @@ class SocketcandServerPort(_CanFramePort):
         faults: FaultPlan | None = None,
     ) -> None:
         super().__init__(node, faults)
-        self.server = socket.create_server((host, port))
-        self.server.setblocking(False)
-        self.address = self.server.getsockname()[:2]
+        self.tcp = _OneClientServer(host, port)
+        self.address = self.tcp.address
         self.channel = channel
-        self.client: socket.socket | None = None
         self._buf = ""
         self._phase = "closed"  # closed → hello → open → raw
         self._hold_until = 0.0
@@ -407,12 +434,8 @@ class SocketcandServerPort(_CanFramePort):
         return f"can:socketcand:{self.channel}?{query}"
 
     def _send_text(self, text: str) -> None:
-        if self.client is None:
-            return
-        try:
-            self.client.sendall(text.encode("ascii"))
-        except OSError:
-            self._drop_client()
+        if not self.tcp.send(text.encode("ascii")):
+            self._buf, self._phase = "", "closed"
 
     def _send(self, raws: list[CanFrame]) -> None:
         # The client reads "< ok >" with a bare recv(): frames must not share that read, so hold
@@ -424,30 +447,14 @@ class SocketcandServerPort(_CanFramePort):
             "".join(f"< frame {f.arbitration_id:03X} {ts:.6f} {f.data.hex().upper()} >" for f in raws)
         )
 
-    def _drop_client(self) -> None:
-        if self.client is not None:
-            self.client.close()
-        self.client, self._buf, self._phase = None, "", "closed"
-
     def _receive(self, timeout_s: float) -> list[Message]:
-        socks = [self.server] + ([self.client] if self.client else [])
-        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
-        if self.server in r:
-            conn, _ = self.server.accept()
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn.settimeout(0.5)  # a host that stops reading is dropped, never blocks the firmware
-            self._drop_client()
-            self.client, self._phase = conn, "hello"
+        what, data = self.tcp.poll(timeout_s)
+        if what == "accepted":
+            self._buf, self._phase = "", "hello"
             self._send_text("< hi >")
-            return []
-        if self.client is None or self.client not in r:
-            return []
-        try:
-            data = self.client.recv(65536)
-        except OSError:
-            data = b""
-        if not data:
-            self._drop_client()
+        elif what == "closed":
+            self._buf, self._phase = "", "closed"
+        if what != "data":
             return []
         self._buf += data.decode("ascii", "replace")
         out: list[Message] = []
@@ -484,5 +491,4 @@ class SocketcandServerPort(_CanFramePort):
         return []
 
     def close(self) -> None:
-        self._drop_client()
-        self.server.close()
+        self.tcp.close()
