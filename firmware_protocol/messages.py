@@ -310,7 +310,7 @@ class Telemetry(Message):
 class SampleClock(Message):
     """Ties sample indices to device time: sample `sample_index` was taken at `device_time_us`.
 
-    Sent when telemetry starts and at least once a second; sample k's time is
+    Sent when telemetry starts, then at least every 128 samples and once a second; sample k's time is
     device_time_us + (k − sample_index) × 10⁶ / rate_hz.
     """
 

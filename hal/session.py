@@ -35,6 +35,7 @@ __all__ = ["ClockEstimate", "DeviceSession", "LossCounters", "SessionConfig", "T
 
 FloatArray = NDArray[np.float64]
 US = 1e-6
+SEQ_BEHIND = 16  # telemetry frames arrive at most this many samples out of order
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,10 +126,12 @@ class TelemetryFrames:
 
 
 class _Unwrapper:
-    """Unwraps a counter of `bits` bits into an ever-increasing integer."""
+    """Unwraps a counter of `bits` bits into an ever-increasing integer. A value is taken to be at
+    most `behind` steps before the latest (late or reordered), else ahead of it."""
 
-    def __init__(self, bits: int) -> None:
+    def __init__(self, bits: int, behind: int | None = None) -> None:
         self.modulus = 1 << bits
+        self.behind = self.modulus // 2 if behind is None else behind
         self.last: int | None = None
 
     def __call__(self, value: int, hint: int | None = None) -> int:
@@ -137,7 +140,7 @@ class _Unwrapper:
             return self.last
         base = self.last if hint is None else hint
         delta = (value - base) % self.modulus
-        if delta > self.modulus // 2:
+        if delta >= self.modulus - self.behind:
             delta -= self.modulus
         full = base + delta
         self.last = max(self.last, full)
@@ -178,11 +181,10 @@ class DeviceSession:
         self._row_host: dict[int, float] = {}
         self._next_k = [0] * n_servos
         self._seen_k = [False] * n_servos
-        self._k_unwrap = _Unwrapper(8)
+        self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
         self._clock_ref: tuple[int, float] | None = None  # (sample index, device time s)
         self._dev_unwrap = _Unwrapper(32)
         self._newest_k = -1
-        self._newest_host: float | None = None
         self._taken_k = -1
         self.odometry: deque[tuple[float, float, int]] = deque(maxlen=20_000)  # device s, m, event
         self.watchdog_ms = self.config.watchdog_ms
@@ -397,13 +399,10 @@ class DeviceSession:
         if s >= self.n_servos:
             return
         with self._cond:
-            hint = None
-            if self._newest_k >= 0 and self._rate_hz and self._newest_host is not None:
-                # After a long gap the 8-bit seq is ambiguous: the host clock says how many went by.
-                gap = (host_s - self._newest_host) * self._rate_hz * self.clock.drift
-                if gap > 64:
-                    hint = self._newest_k + round(gap)
-            k = self._k_unwrap(msg.seq, hint)
+            # The 8-bit seq tells gaps of up to 256 − SEQ_BEHIND samples; the SampleClock the device
+            # sends at least every 128 samples re-anchors the count after anything longer. (The
+            # host clock cannot: frames read after a stall of the host arrive bunched together.)
+            k = self._k_unwrap(msg.seq)
             row = self._rows.get(k)
             if row is None:
                 if k <= self._taken_k:
@@ -423,8 +422,7 @@ class DeviceSession:
                 self._next_k[s] = k + 1
             self._seen_k[s] = True
             self.loss.telemetry_received[s] += 1
-            if k >= self._newest_k:
-                self._newest_k, self._newest_host = k, host_s
+            self._newest_k = max(self._newest_k, k)
             self._cond.notify_all()
 
     def _on_sample_clock(self, host_s: float, msg: fp.SampleClock) -> None:
@@ -432,7 +430,7 @@ class DeviceSession:
             dev_s = self._dev_unwrap(msg.device_time_us) * US
             if self._clock_ref is None or msg.sample_index < (self._clock_ref[0]):
                 # telemetry (re)started: indices count from here
-                self._k_unwrap = _Unwrapper(8)
+                self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
                 self._k_unwrap(msg.sample_index % 256, msg.sample_index)
                 self._rows.clear()
                 self._row_host.clear()
@@ -440,7 +438,8 @@ class DeviceSession:
                 self._newest_k = msg.sample_index - 1
                 self._next_k = [msg.sample_index] * self.n_servos
             elif self._k_unwrap.last is not None and msg.sample_index > self._k_unwrap.last:
-                self._k_unwrap.last = msg.sample_index  # re-anchor after a long gap in telemetry
+                # re-anchor after a gap in telemetry longer than the seq can tell
+                self._k_unwrap.last = msg.sample_index
             self._clock_ref = (msg.sample_index, dev_s)
 
     def _on_status(self, host_s: float, msg: fp.Status) -> None:

@@ -45,6 +45,7 @@ MAX_SPEED_MM_S = 1000.0
 BUS_VOLTAGE_V = 6.0
 ODOMETRY_PERIOD_S = 0.01
 SAMPLE_CLOCK_PERIOD_S = 1.0
+SAMPLE_CLOCK_EVERY = 128  # samples: the 8-bit seq is re-anchored well before it can alias
 S = fp.DeviceState
 PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
 
@@ -284,7 +285,8 @@ class VirtualFirmware:
                             device_time_us=round(self.next_sample_tick * self.dt * 1e6) % (1 << 32),
                         )
                     )
-                    self.next_sample_clock_s = self.next_sample_tick * self.dt + SAMPLE_CLOCK_PERIOD_S
+                    period_s = min(SAMPLE_CLOCK_PERIOD_S, SAMPLE_CLOCK_EVERY / self.cfg.telemetry_hz)
+                    self.next_sample_clock_s = self.next_sample_tick * self.dt + period_s
                 for s in range(N_SERVOS):
                     if not self.cfg.telemetry_mask & (1 << s):
                         continue

@@ -129,8 +129,9 @@ def test_a_second_session_on_the_same_device_is_not_taken_for_retries() -> None:
 
 
 def test_telemetry_after_a_long_gap_keeps_its_sample_index_and_counts_the_loss() -> None:
-    """The 8-bit seq wraps every 256 samples; after a longer gap the host clock says how many went
-    by, so the samples keep their device times and the gap is counted as lost."""
+    """The 8-bit seq wraps every 256 samples: a shorter gap is told by the seq alone, a longer one
+    by the SampleClock the device sends at least every 128 samples. Either way the samples keep their
+    indices and device times, and the gap is counted as lost."""
     from hal.links import SerialLink
     from hal.session import DeviceSession
 
@@ -157,13 +158,16 @@ def test_telemetry_after_a_long_gap_keeps_its_sample_index_and_counts_the_loss()
 
         for k in range(100):
             sample(k, k / rate)
-        for k in range(400, 450):  # 300 samples (0.6 s) lost on the way
+        for k in range(300, 350):  # 200 samples lost: within what the seq tells
+            sample(k, k / rate)
+        # 300 more lost; the device's next SampleClock (sample 650) re-anchors the count
+        session._dispatch(650 / rate, fp.SampleClock(sample_index=650, device_time_us=1_000_000 + 650 * 2000))
+        for k in range(650, 700):
             sample(k, k / rate)
         frames = session.take_telemetry(until_complete=False)
     finally:
         session.close()
-    assert list(frames.sample_index[:100]) == list(range(100))
-    assert list(frames.sample_index[100:]) == list(range(400, 450))
-    assert frames.time_s[-1] == pytest.approx(1.0 + 449 / rate)
-    assert frames.position_m[-1, 0] == pytest.approx(4.49e-3)
-    assert session.loss.telemetry_lost == [300, 300]
+    assert list(frames.sample_index) == [*range(100), *range(300, 350), *range(650, 700)]
+    assert frames.time_s[-1] == pytest.approx(1.0 + 699 / rate)
+    assert frames.position_m[-1, 0] == pytest.approx(6.99e-3)
+    assert session.loss.telemetry_lost == [500, 500]

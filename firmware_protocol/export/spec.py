@@ -79,8 +79,9 @@ host counts it as a remote protocol error).
   `Setpoint.seq` (per servo) and `Telemetry.seq` (the sample index modulo 256).
 - Telemetry is sampled on a timer at `ConfigureTelemetry.rate_hz`: sample k of every selected servo
   is taken at the same instant, and `Telemetry.seq = k mod 256`. `SampleClock` ties a full sample
-  index to the device clock when telemetry starts and at least once a second, so the host knows every
-  sample's device time exactly: `t_k = device_time_us + (k − sample_index) · 10⁶ / rate_hz`.
+  index to the device clock when telemetry starts, then at least every 128 samples and once a second
+  (so a host never has to guess across a wrap of the 8-bit seq), and the host knows every sample's
+  device time exactly: `t_k = device_time_us + (k − sample_index) · 10⁶ / rate_hz`.
 - The device clock is a free-running microsecond counter (32 bits, wrapping). `TimeSyncRequest` is
   answered at once by `TimeSyncResponse`, carrying the host's time back with the device time of
   receipt; from several exchanges the host estimates offset and drift.
