@@ -1,0 +1,48 @@
+# The crawler reference firmware: `make` builds every port whose compiler is installed.
+#   build/posix/crawler-fw-posix       the firmware as a Linux process (pty or TCP)
+#   build/mps2-an385/crawler-fw.elf    Cortex-M3 image for QEMU's mps2-an385 board
+# Both with -std=c99 -Wall -Wextra -pedantic -Werror. `make size` prints the Cortex-M image's
+# flash and RAM; `make clean` removes build/.
+
+STRICT   := -std=c99 -Wall -Wextra -pedantic -Werror
+CORE     := core/fw.c core/osc.c bench/standin.c
+INCLUDES := -Iinclude -Icore -Ibench
+HEADERS  := $(wildcard include/*.h core/*.h bench/*.h)
+
+CC       ?= cc
+ARM_CC   := arm-none-eabi-gcc
+ARM_SIZE := arm-none-eabi-size
+HAVE_ARM := $(shell command -v $(ARM_CC) >/dev/null 2>&1 && echo yes)
+
+POSIX_BIN := build/posix/crawler-fw-posix
+ARM_ELF   := build/mps2-an385/crawler-fw.elf
+ARM_FLAGS := -mcpu=cortex-m3 -mthumb -mfloat-abi=soft -Os -g -ffunction-sections -fdata-sections \
+             -fno-common -ffreestanding
+
+.PHONY: all posix mps2-an385 size clean
+ifeq ($(HAVE_ARM),yes)
+all: posix mps2-an385
+else
+all: posix
+	@echo "note: $(ARM_CC) not found, the mps2-an385 port was not built (Debian: apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi)"
+endif
+
+posix: $(POSIX_BIN)
+mps2-an385: $(ARM_ELF)
+
+$(POSIX_BIN): $(CORE) ports/posix/main.c $(HEADERS) Makefile
+	@mkdir -p $(dir $@)
+	$(CC) $(STRICT) -O2 -DCRAWLER_FAULTS $(INCLUDES) -o $@ $(CORE) ports/posix/main.c
+
+$(ARM_ELF): $(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c ports/mps2-an385/link.ld $(HEADERS) Makefile
+	@mkdir -p $(dir $@)
+	$(ARM_CC) $(STRICT) $(ARM_FLAGS) $(INCLUDES) -nostartfiles --specs=nano.specs --specs=nosys.specs \
+		-T ports/mps2-an385/link.ld -Wl,--gc-sections -Wl,-Map=$(@:.elf=.map) -o $@ \
+		$(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c
+	$(ARM_SIZE) $@
+
+size: $(ARM_ELF)
+	$(ARM_SIZE) -A $(ARM_ELF)
+
+clean:
+	rm -rf build

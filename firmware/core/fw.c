@@ -1,0 +1,851 @@
+/* The portable firmware core: framing, the state machine, acked commands, limits, the staged and
+ * synchronised Start, the oscillator, Stop/EStop, the watchdog, telemetry with SampleClock,
+ * Status, TimeSync, Odometry and direct setpoints. The specification is docs/protocol.md; the
+ * wire format comes only from the generated crawler_protocol.h.
+ *
+ * Everything runs in crawler_poll(), in the main loop: received bytes are decoded and answered at
+ * once, then every control tick whose time has come runs (CRAWLER_TICK_US apart, on the board's
+ * microsecond clock, compared by signed differences so that its wrap is harmless).
+ */
+#include <string.h>
+
+#include "crawler_board.h"
+#include "crawler_fw.h"
+#include "crawler_protocol.h"
+#include "osc.h"
+
+#define MAX_SERVOS CRAWLER_BOARD_MAX_SERVOS
+#define ALL_SERVOS 0xFFu
+#define TICKS_PER_S (1000000u / CRAWLER_TICK_US)
+#define ODOMETRY_PERIOD_TICKS (10000u / CRAWLER_TICK_US) /* 100 Hz */
+#define SAMPLE_CLOCK_EVERY 128u                          /* samples: well inside the 8-bit seq */
+#define START_PAST_LIMIT_US 1000000                      /* a Start more than 1 s old is refused */
+#define MAX_CATCH_UP_TICKS 50u                           /* behind by more: skip, do not burst */
+#define SETTLED_MM 0.001f
+
+#ifdef CRAWLER_FAULTS
+crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0};
+#define FAULT(name) (crawler_faults.name)
+#else
+#define FAULT(name) 0
+#endif
+
+typedef struct {
+    uint8_t have_wave, have_shape;
+    crawler_stage_waveform_t wave;
+    crawler_stage_shape_t shape;
+} staged_t;
+
+/* A lock-free single-producer single-consumer byte ring (the producer may be an interrupt). */
+typedef struct {
+    volatile uint16_t head; /* written by the producer only */
+    volatile uint16_t tail; /* written by the consumer only */
+} ring_t;
+
+static uint8_t rx_buf[CRAWLER_RX_RING];
+static ring_t rx_ring;
+static uint8_t tx_buf[CRAWLER_TX_RING];
+static uint16_t tx_head, tx_tail;
+
+static struct {
+    const crawler_board_info_t *board;
+    uint8_t state;
+    uint16_t faults;
+    uint8_t capabilities;
+    /* configuration (lost at a reset) */
+    uint32_t watchdog_us;
+    uint16_t telemetry_hz;
+    uint8_t telemetry_mask;
+    uint8_t status_hz;
+    float travel_mm[MAX_SERVOS], current_limit_a[MAX_SERVOS], speed_mm_s[MAX_SERVOS];
+    /* clocks */
+    uint32_t next_tick_us;
+    uint32_t last_heartbeat_us;
+    uint8_t heartbeat_seq, status_seq;
+    uint32_t status_countdown, odometry_countdown;
+    /* telemetry */
+    uint8_t telemetry_on;
+    uint32_t telemetry_every, telemetry_countdown, telemetry_phase_us;
+    uint32_t sample_k, next_clock_k, telemetry_frames;
+    /* servos */
+    float command_mm[MAX_SERVOS], position_mm[MAX_SERVOS], current_a[MAX_SERVOS];
+    float hold_mm[MAX_SERVOS], direct_mm[MAX_SERVOS];
+    uint8_t limited[MAX_SERVOS], powered[MAX_SERVOS];
+    osc_t osc;
+    staged_t staged[MAX_SERVOS];
+    uint8_t start_pending, start_mask;
+    uint32_t start_at_us;
+    /* odometry */
+    float odometry_origin_mm, odometry_mm;
+    /* the last acked command and its answer, for retries */
+    uint8_t last_cmd[1 + CRAWLER_MAX_PAYLOAD], last_cmd_len;
+    uint8_t last_reply[1 + CRAWLER_MAX_PAYLOAD], last_reply_len;
+    /* the frame being received */
+    uint8_t frame[CRAWLER_MAX_FRAME];
+    uint8_t frame_len, frame_overlong;
+    uint32_t frames_out;
+#ifdef CRAWLER_FAULTS
+    uint8_t delayed[1 + CRAWLER_MAX_PAYLOAD], delayed_len;
+    uint32_t delayed_at_us;
+#endif
+} fw;
+
+static crawler_stats_t stats;
+
+/* ------------------------------------------------------------------------------------ link */
+
+void crawler_link_rx(uint8_t byte)
+{
+    uint16_t head = rx_ring.head;
+    uint16_t next = (uint16_t)((head + 1u) & (CRAWLER_RX_RING - 1u));
+    if (next == rx_ring.tail) {
+        ++stats.rx_overflow;
+        return;
+    }
+    rx_buf[head] = byte;
+    rx_ring.head = next;
+}
+
+static void tx_flush(void)
+{
+    while (tx_tail != tx_head) {
+        uint16_t end = tx_head > tx_tail ? tx_head : (uint16_t)CRAWLER_TX_RING;
+        size_t n = board_link_write(tx_buf + tx_tail, (size_t)(end - tx_tail));
+        if (n == 0) return;
+        tx_tail = (uint16_t)((tx_tail + n) & (CRAWLER_TX_RING - 1u));
+    }
+}
+
+/* Frame and queue one message; a frame that does not fit whole is dropped (and counted). */
+static void send_raw(uint8_t id, const uint8_t *payload, size_t len)
+{
+    uint8_t frame[CRAWLER_MAX_FRAME + 1u];
+    size_t n = crawler_serial_frame(id, payload, len, frame), free_bytes, i;
+    ++fw.frames_out;
+#ifdef CRAWLER_FAULTS
+    if (crawler_faults.corrupt_every && fw.frames_out % crawler_faults.corrupt_every == 0) {
+        frame[1] ^= (frame[1] == 0x01u) ? 0x02u : 0x01u; /* never makes a 0x00 */
+    }
+#endif
+    free_bytes = (size_t)((tx_tail - tx_head - 1u) & (CRAWLER_TX_RING - 1u));
+    if (n > free_bytes) {
+        tx_flush();
+        free_bytes = (size_t)((tx_tail - tx_head - 1u) & (CRAWLER_TX_RING - 1u));
+        if (n > free_bytes) {
+            ++stats.tx_dropped;
+            return;
+        }
+    }
+    for (i = 0; i < n; ++i) {
+        tx_buf[tx_head] = frame[i];
+        tx_head = (uint16_t)((tx_head + 1u) & (CRAWLER_TX_RING - 1u));
+    }
+}
+
+#define SEND(kind, ID, SIZE, msg)                         \
+    do {                                                  \
+        uint8_t p_[CRAWLER_MAX_PAYLOAD];                  \
+        crawler_##kind##_pack(&(msg), p_);                \
+        send_raw(ID, p_, SIZE);                           \
+    } while (0)
+
+static int16_t raw_i16(float value, float scale)
+{
+    float r = value / scale;
+    if (r > 32767.0f) return 32767;
+    if (r < -32767.0f) return -32767;
+    return (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+}
+
+static void send_fault(uint8_t code, uint8_t servo, int32_t value)
+{
+    crawler_fault_t m;
+    m.code = code;
+    m.servo = servo;
+    m.value = value;
+    SEND(fault, CRAWLER_ID_FAULT, CRAWLER_SIZE_FAULT, m);
+}
+
+static void send_status(void)
+{
+    crawler_status_t m;
+    float v = board_bus_voltage_v();
+    m.state = fw.state;
+    m.faults = fw.faults;
+    m.bus_voltage_v = (uint16_t)(v <= 0.0f ? 0.0f : v >= 65.535f ? 65535.0f : v * 1000.0f + 0.5f);
+    m.schema_hash = CRAWLER_SCHEMA_HASH;
+    m.heartbeat_seq = fw.heartbeat_seq;
+    fw.status_seq = (uint8_t)(fw.status_seq + 1u);
+    m.seq = fw.status_seq;
+    SEND(status, CRAWLER_ID_STATUS, CRAWLER_SIZE_STATUS, m);
+}
+
+static void send_info(void)
+{
+    crawler_device_info_t m;
+    m.firmware_major = CRAWLER_FW_VERSION_MAJOR;
+    m.firmware_minor = CRAWLER_FW_VERSION_MINOR;
+    m.firmware_patch = CRAWLER_FW_VERSION_PATCH;
+    m.protocol_version = CRAWLER_PROTOCOL_VERSION;
+    m.schema_hash = CRAWLER_SCHEMA_HASH;
+    m.servo_count = fw.board->servo_count;
+    m.capabilities = fw.capabilities;
+    SEND(device_info, CRAWLER_ID_DEVICE_INFO, CRAWLER_SIZE_DEVICE_INFO, m);
+}
+
+static void send_odometry(uint32_t time_us, float distance_mm, uint8_t event)
+{
+    crawler_odometry_t m;
+    float r = distance_mm * 10.0f;
+    if (FAULT(odometry_backwards)) r = -r;
+    if (r > 8388607.0f) r = 8388607.0f;
+    if (r < -8388608.0f) r = -8388608.0f;
+    m.device_time_us = time_us;
+    m.distance_mm = (int32_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    m.event = event;
+    SEND(odometry, CRAWLER_ID_ODOMETRY, CRAWLER_SIZE_ODOMETRY, m);
+}
+
+/* ------------------------------------------------------------------------------------ state */
+
+static unsigned n_servos(void) { return fw.board->servo_count; }
+
+static void hold_here(void)
+{
+    unsigned i;
+    osc_reset(&fw.osc, n_servos());
+    fw.start_pending = 0;
+    for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.position_mm[i];
+}
+
+static void latch_fault(uint8_t code, uint16_t flag, uint8_t servo, int32_t value)
+{
+    fw.faults |= flag;
+    fw.state = CRAWLER_DEVICE_STATE_FAULT;
+    hold_here();
+    send_fault(code, servo, value);
+}
+
+void crawler_init(void)
+{
+    unsigned i;
+    const crawler_board_info_t *b = board_info();
+    memset(&fw, 0, sizeof fw);
+    memset(&stats, 0, sizeof stats);
+    rx_ring.head = rx_ring.tail = 0;
+    tx_head = tx_tail = 0;
+    fw.board = b;
+    fw.capabilities = (uint8_t)(CRAWLER_CAPABILITY_OSCILLATOR | CRAWLER_CAPABILITY_DIRECT_SETPOINT
+                                | (b->has_current_sense ? CRAWLER_CAPABILITY_CURRENT_SENSE : 0u)
+                                | (b->has_odometry ? CRAWLER_CAPABILITY_ODOMETRY : 0u)
+                                | (b->has_finish_line ? CRAWLER_CAPABILITY_FINISH_LINE : 0u));
+    fw.state = CRAWLER_DEVICE_STATE_BOOT;
+    fw.faults = CRAWLER_FAULT_FLAGS_RESET;
+    fw.watchdog_us = 250000u;
+    fw.telemetry_mask = ALL_SERVOS;
+    fw.status_hz = 10u;
+    for (i = 0; i < b->servo_count; ++i) {
+        fw.travel_mm[i] = b->max_travel_mm[i];
+        fw.current_limit_a[i] = b->max_current_a[i];
+        fw.speed_mm_s[i] = b->max_speed_mm_s[i];
+        board_servo_read(i, &fw.position_mm[i], &fw.current_a[i]);
+        fw.hold_mm[i] = fw.command_mm[i] = fw.direct_mm[i] = fw.position_mm[i];
+        fw.powered[i] = 1;
+    }
+#ifdef CRAWLER_FAULTS
+    fw.delayed_len = 0;
+#endif
+    osc_reset(&fw.osc, b->servo_count);
+    fw.next_tick_us = board_time_us();
+    fw.last_heartbeat_us = fw.next_tick_us;
+    if (b->has_odometry) board_odometry_mm(&fw.odometry_origin_mm);
+    send_fault(CRAWLER_FAULT_CODE_RESET, 0xFFu, 0);
+}
+
+const crawler_stats_t *crawler_stats(void) { return &stats; }
+
+/* ------------------------------------------------------------------------------------ commands */
+
+typedef struct {
+    uint8_t error, detail; /* error 0 = accepted */
+} verdict_t;
+
+static const verdict_t ACCEPT = {0u, 0u};
+
+static verdict_t refuse(uint8_t error, uint8_t detail)
+{
+    verdict_t v;
+    v.error = error;
+    v.detail = detail;
+    return v;
+}
+
+static verdict_t on_limits(const crawler_configure_limits_t *m)
+{
+    const crawler_board_info_t *b = fw.board;
+    float travel = (float)m->travel_mm * 0.01f, current = (float)m->current_a * 0.001f;
+    float speed = (float)m->speed_mm_s * 0.1f;
+    if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
+    if (travel > b->max_travel_mm[m->servo] + 1e-4f || current > b->max_current_a[m->servo] + 1e-5f
+        || speed > b->max_speed_mm_s[m->servo] + 1e-3f)
+        return refuse(CRAWLER_NACK_CODE_LIMIT, m->servo);
+    fw.travel_mm[m->servo] = travel;
+    fw.current_limit_a[m->servo] = current;
+    fw.speed_mm_s[m->servo] = speed;
+    return ACCEPT;
+}
+
+static verdict_t on_telemetry_cfg(const crawler_configure_telemetry_t *m)
+{
+    if (m->rate_hz && TICKS_PER_S % m->rate_hz) return refuse(CRAWLER_NACK_CODE_BAD_VALUE, 1u);
+    fw.telemetry_hz = m->rate_hz;
+    fw.telemetry_mask = m->servo_mask;
+    fw.status_hz = m->status_rate_hz;
+    fw.status_countdown = 1u;
+    fw.telemetry_on = m->rate_hz != 0u;
+    fw.telemetry_every = m->rate_hz ? TICKS_PER_S / m->rate_hz : 0u;
+    fw.telemetry_countdown = 1u; /* the first sample is the next tick */
+    fw.sample_k = 0u;
+    fw.next_clock_k = 0u;
+    fw.telemetry_phase_us = 0u;
+    return ACCEPT;
+}
+
+static verdict_t on_watchdog(const crawler_configure_watchdog_t *m)
+{
+    fw.watchdog_us = (uint32_t)m->timeout_ms * 1000u;
+    fw.last_heartbeat_us = board_time_us();
+    return ACCEPT;
+}
+
+static verdict_t on_clear_fault(void)
+{
+    if (FAULT(clear_fault_ignored)) return ACCEPT;
+    fw.faults = 0u;
+    if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
+        unsigned i;
+        fw.state = CRAWLER_DEVICE_STATE_IDLE;
+        for (i = 0; i < n_servos(); ++i) {
+            fw.hold_mm[i] = fw.position_mm[i];
+            fw.powered[i] = 1;
+        }
+    }
+    fw.last_heartbeat_us = board_time_us();
+    return ACCEPT;
+}
+
+static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
+{
+    unsigned i;
+    if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) return refuse(CRAWLER_NACK_CODE_BAD_STATE, fw.state);
+    for (i = 0; i < n_servos(); ++i) {
+        const staged_t *st = &fw.staged[i];
+        float a, d, peak;
+        if (!(m->servo_mask & (1u << i))) continue;
+        if (!st->have_wave || !st->have_shape) return refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)i);
+        a = (float)st->wave.amplitude_mm * 0.01f;
+        d = (float)st->shape.duty * 0.004f;
+        peak = 2.0f * 3.14159265f * (float)st->wave.frequency_hz * 0.001f * a / (2.0f * (d < 1.0f - d ? d : 1.0f - d));
+        if (FAULT(ignore_limits)) continue;
+        if ((float)(st->shape.offset_mm < 0 ? -st->shape.offset_mm : st->shape.offset_mm) * 0.01f + a
+                > fw.travel_mm[i] + 1e-4f
+            || peak > fw.speed_mm_s[i] + 1e-3f)
+            return refuse(CRAWLER_NACK_CODE_LIMIT, (uint8_t)i);
+    }
+    if (m->start_time_us != 0u && (int32_t)(now_us - m->start_time_us) > START_PAST_LIMIT_US)
+        return refuse(CRAWLER_NACK_CODE_TIME_PAST, 0u);
+    fw.start_pending = 1;
+    fw.start_mask = m->servo_mask;
+    fw.start_at_us = m->start_time_us ? m->start_time_us : now_us;
+#ifdef CRAWLER_FAULTS
+    fw.start_at_us += (uint32_t)crawler_faults.start_late_us;
+#endif
+    return ACCEPT;
+}
+
+static verdict_t on_stage_wave(const crawler_stage_waveform_t *m)
+{
+    if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
+    fw.staged[m->servo].wave = *m;
+    fw.staged[m->servo].have_wave = 1;
+    return ACCEPT;
+}
+
+static verdict_t on_stage_shape(const crawler_stage_shape_t *m)
+{
+    if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
+    fw.staged[m->servo].shape = *m;
+    fw.staged[m->servo].have_shape = 1;
+    return ACCEPT;
+}
+
+static void on_stop(const crawler_stop_t *m)
+{
+    unsigned i;
+    (void)m;
+    fw.start_pending = 0;
+    if (fw.state == CRAWLER_DEVICE_STATE_RUNNING) {
+        for (i = 0; i < n_servos(); ++i) {
+            osc_stop(&fw.osc, i);
+            if (FAULT(stop_abrupt)) fw.osc.servo[i].amplitude_mm = 0.0f;
+        }
+        fw.state = CRAWLER_DEVICE_STATE_STOPPING;
+    } else if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) {
+        for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.direct_mm[i];
+        fw.state = CRAWLER_DEVICE_STATE_IDLE;
+    }
+}
+
+static void on_estop(void)
+{
+    unsigned i;
+    fw.faults |= CRAWLER_FAULT_FLAGS_ESTOP;
+    fw.state = CRAWLER_DEVICE_STATE_ESTOP;
+    hold_here();
+    for (i = 0; i < n_servos(); ++i) fw.powered[i] = (uint8_t)(FAULT(estop_one) && i != 0u);
+    /* unpowered now, not at the next tick */
+    for (i = 0; i < n_servos(); ++i) board_servo_command(i, fw.position_mm[i], fw.powered[i]);
+}
+
+static void on_setpoint(const crawler_setpoint_t *m)
+{
+    unsigned i;
+    if (m->servo >= n_servos()) return;
+    if (fw.state == CRAWLER_DEVICE_STATE_IDLE) {
+        for (i = 0; i < n_servos(); ++i) fw.direct_mm[i] = fw.hold_mm[i];
+        fw.state = CRAWLER_DEVICE_STATE_DIRECT;
+    }
+    if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) fw.direct_mm[m->servo] = (float)m->position_mm * 0.01f;
+}
+
+static void send_answer(uint8_t id, uint8_t seq, verdict_t v, uint32_t now_us)
+{
+    uint8_t payload[CRAWLER_MAX_PAYLOAD];
+    uint8_t reply_id;
+    size_t size;
+    if (v.error == 0u) {
+        crawler_ack_t a;
+        a.command_id = id;
+        a.seq = seq;
+        crawler_ack_pack(&a, payload);
+        reply_id = CRAWLER_ID_ACK;
+        size = CRAWLER_SIZE_ACK;
+    } else {
+        crawler_nack_t n;
+        n.command_id = id;
+        n.seq = seq;
+        n.error = v.error;
+        n.detail = v.detail;
+        crawler_nack_pack(&n, payload);
+        reply_id = CRAWLER_ID_NACK;
+        size = CRAWLER_SIZE_NACK;
+    }
+    fw.last_reply[0] = reply_id;
+    memcpy(fw.last_reply + 1, payload, size);
+    fw.last_reply_len = (uint8_t)(size + 1u);
+#ifdef CRAWLER_FAULTS
+    if (crawler_faults.slow_ack_us) {
+        memcpy(fw.delayed, fw.last_reply, fw.last_reply_len);
+        fw.delayed_len = fw.last_reply_len;
+        fw.delayed_at_us = now_us + crawler_faults.slow_ack_us;
+        return;
+    }
+#endif
+    (void)now_us;
+    send_raw(reply_id, payload, size);
+}
+
+/* An acked command: a retry of the last one is answered again without acting twice. */
+static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t now_us)
+{
+    verdict_t v = ACCEPT;
+    int bad = 0;
+    uint8_t seq = len > 0 ? payload[0] : 0u;
+#ifdef CRAWLER_FAULTS
+    if (crawler_faults.no_ack_id == (int16_t)id) return;
+#endif
+    if (fw.last_reply_len && fw.last_cmd_len == (uint8_t)(len + 1) && fw.last_cmd[0] == id
+        && memcmp(fw.last_cmd + 1, payload, (size_t)len) == 0 && !FAULT(retry_acts_twice)) {
+        send_raw(fw.last_reply[0], fw.last_reply + 1, (size_t)fw.last_reply_len - 1u);
+        return;
+    }
+    if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
+        if (id != CRAWLER_ID_CLEAR_FAULT) v = refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, 0u);
+    }
+    if (v.error == 0u) {
+        switch (id) {
+        case CRAWLER_ID_CLEAR_FAULT: {
+            crawler_clear_fault_t m;
+            if (crawler_clear_fault_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = on_clear_fault();
+            break;
+        }
+        case CRAWLER_ID_CONFIGURE_LIMITS: {
+            crawler_configure_limits_t m;
+            if (crawler_configure_limits_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = on_limits(&m);
+            break;
+        }
+        case CRAWLER_ID_CONFIGURE_TELEMETRY: {
+            crawler_configure_telemetry_t m;
+            if (crawler_configure_telemetry_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = on_telemetry_cfg(&m);
+            break;
+        }
+        case CRAWLER_ID_CONFIGURE_WATCHDOG: {
+            crawler_configure_watchdog_t m;
+            if (crawler_configure_watchdog_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = on_watchdog(&m);
+            break;
+        }
+        case CRAWLER_ID_STAGE_WAVEFORM: {
+            crawler_stage_waveform_t m;
+            if (crawler_stage_waveform_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = on_stage_wave(&m);
+            break;
+        }
+        case CRAWLER_ID_STAGE_SHAPE: {
+            crawler_stage_shape_t m;
+            if (crawler_stage_shape_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = on_stage_shape(&m);
+            break;
+        }
+        case CRAWLER_ID_START: {
+            crawler_start_t m;
+            if (crawler_start_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = on_start(&m, now_us);
+            break;
+        }
+        case CRAWLER_ID_RESET_PLANT: {
+            crawler_reset_plant_t m;
+            if (crawler_reset_plant_unpack(&m, payload, (size_t)len)) bad = 1;
+            else v = refuse(CRAWLER_NACK_CODE_UNSUPPORTED, 6u); /* Capability PLANT_RESET is bit 6 */
+            break;
+        }
+        default:
+            break;
+        }
+    }
+    if (bad) {
+        ++stats.frames_bad;
+        v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, 0u);
+    }
+    fw.last_cmd[0] = id;
+    memcpy(fw.last_cmd + 1, payload, (size_t)len);
+    fw.last_cmd_len = (uint8_t)(len + 1);
+    send_answer(id, seq, v, now_us);
+}
+
+static int is_acked(uint8_t id)
+{
+    switch (id) {
+    case CRAWLER_ID_CLEAR_FAULT:
+    case CRAWLER_ID_CONFIGURE_LIMITS:
+    case CRAWLER_ID_CONFIGURE_TELEMETRY:
+    case CRAWLER_ID_CONFIGURE_WATCHDOG:
+    case CRAWLER_ID_STAGE_WAVEFORM:
+    case CRAWLER_ID_STAGE_SHAPE:
+    case CRAWLER_ID_START:
+    case CRAWLER_ID_RESET_PLANT:
+        return 1;
+    default:
+        return 0;
+    }
+}
+
+static void handle_message(uint8_t id, const uint8_t *payload, int len)
+{
+    uint32_t now_us = board_time_us();
+    ++stats.frames_in;
+    if (is_acked(id)) {
+        handle_acked(id, payload, len, now_us);
+        return;
+    }
+    switch (id) {
+    case CRAWLER_ID_E_STOP: {
+        crawler_e_stop_t m;
+        if (crawler_e_stop_unpack(&m, payload, (size_t)len)) break;
+        on_estop();
+        return;
+    }
+    case CRAWLER_ID_STOP: {
+        crawler_stop_t m;
+        if (crawler_stop_unpack(&m, payload, (size_t)len)) break;
+        on_stop(&m);
+        return;
+    }
+    case CRAWLER_ID_HEARTBEAT: {
+        crawler_heartbeat_t m;
+        if (crawler_heartbeat_unpack(&m, payload, (size_t)len)) break;
+        fw.last_heartbeat_us = now_us;
+        fw.heartbeat_seq = m.seq;
+        return;
+    }
+    case CRAWLER_ID_SETPOINT: {
+        crawler_setpoint_t m;
+        if (crawler_setpoint_unpack(&m, payload, (size_t)len)) break;
+        on_setpoint(&m);
+        return;
+    }
+    case CRAWLER_ID_TIME_SYNC_REQUEST: {
+        crawler_time_sync_request_t m;
+        crawler_time_sync_response_t r;
+        if (crawler_time_sync_request_unpack(&m, payload, (size_t)len)) break;
+        r.host_time_us = m.host_time_us;
+        r.device_time_us = now_us;
+        SEND(time_sync_response, CRAWLER_ID_TIME_SYNC_RESPONSE, CRAWLER_SIZE_TIME_SYNC_RESPONSE, r);
+        return;
+    }
+    case CRAWLER_ID_GET_INFO: {
+        crawler_get_info_t m;
+        if (crawler_get_info_unpack(&m, payload, (size_t)len)) break;
+        send_info();
+        return;
+    }
+    case CRAWLER_ID_FAULT:
+    case CRAWLER_ID_STATUS:
+    case CRAWLER_ID_ACK:
+    case CRAWLER_ID_NACK:
+    case CRAWLER_ID_TELEMETRY:
+    case CRAWLER_ID_SAMPLE_CLOCK:
+    case CRAWLER_ID_ODOMETRY:
+    case CRAWLER_ID_TIME_SYNC_RESPONSE:
+    case CRAWLER_ID_DEVICE_INFO:
+        return; /* device → host messages: not for us (an echo on the line) */
+    default: {
+        /* an id this protocol does not have: refused, whatever it was */
+        verdict_t v = refuse(CRAWLER_NACK_CODE_UNKNOWN_COMMAND, id);
+        if (FAULT(silent_unknown)) return;
+        send_answer(id, len > 0 ? payload[0] : 0u, v, now_us);
+        fw.last_reply_len = 0; /* not a command a retry could repeat */
+        return;
+    }
+    }
+    ++stats.frames_bad; /* a known unacked message with a bad length or value: dropped */
+    --stats.frames_in;
+}
+
+static void receive(void)
+{
+    while (rx_ring.tail != rx_ring.head) {
+        uint16_t tail = rx_ring.tail;
+        uint8_t byte = rx_buf[tail];
+        rx_ring.tail = (uint16_t)((tail + 1u) & (CRAWLER_RX_RING - 1u));
+        if (byte != 0u) {
+            if (fw.frame_len < CRAWLER_MAX_FRAME) fw.frame[fw.frame_len++] = byte;
+            else fw.frame_overlong = 1;
+            continue;
+        }
+        if (fw.frame_overlong) {
+            ++stats.frames_bad;
+        } else if (fw.frame_len) {
+            uint8_t id, payload[CRAWLER_MAX_PAYLOAD + 3u];
+            int n = crawler_serial_unframe(fw.frame, fw.frame_len, &id, payload);
+            if (n < 0 || n > (int)CRAWLER_MAX_PAYLOAD) ++stats.frames_bad;
+            else handle_message(id, payload, n);
+        }
+        fw.frame_len = 0;
+        fw.frame_overlong = 0;
+    }
+}
+
+/* ------------------------------------------------------------------------------------ the tick */
+
+static void commit_start(uint32_t tick_us)
+{
+    unsigned i;
+    uint32_t late_us = tick_us - fw.start_at_us;
+    int from_rest = fw.state != CRAWLER_DEVICE_STATE_RUNNING && fw.state != CRAWLER_DEVICE_STATE_STOPPING;
+    fw.start_pending = 0;
+    if (from_rest) osc_reset(&fw.osc, n_servos());
+    for (i = 0; i < n_servos(); ++i) {
+        const staged_t *st = &fw.staged[i];
+        osc_wave_t w;
+        if (!(fw.start_mask & (1u << i)) || !st->have_wave || !st->have_shape) continue;
+        w.amplitude_raw = st->wave.amplitude_mm;
+        w.frequency_raw = st->wave.frequency_hz;
+        w.phase_raw = st->wave.phase_deg;
+        w.offset_raw = st->shape.offset_mm;
+        w.duty_raw = st->shape.duty;
+        w.coupling_raw = st->shape.coupling_per_s;
+        w.alpha_raw = st->shape.alpha_per_s;
+        osc_adopt(&fw.osc, i, &w, CRAWLER_TICK_US);
+        if (from_rest) {
+            osc_start(&fw.osc, i, fw.position_mm[i], late_us, CRAWLER_TICK_US);
+#ifdef CRAWLER_FAULTS
+            if (i == 1u && crawler_faults.phase_error_deg != 0.0f)
+                fw.osc.servo[i].phase += (uint32_t)(int32_t)(crawler_faults.phase_error_deg / 360.0f * 4294967296.0f);
+#endif
+        }
+    }
+    if (from_rest && fw.board->has_odometry) {
+        board_odometry_mm(&fw.odometry_origin_mm);
+        fw.odometry_mm = 0.0f;
+    }
+    fw.state = CRAWLER_DEVICE_STATE_RUNNING;
+}
+
+static uint8_t servo_flags(unsigned i)
+{
+    uint8_t f = 0u;
+    if (fw.powered[i]) f |= CRAWLER_SERVO_FLAGS_ENABLED;
+    if (fw.state == CRAWLER_DEVICE_STATE_RUNNING || fw.state == CRAWLER_DEVICE_STATE_STOPPING)
+        if (fw.osc.servo[i].running) f |= CRAWLER_SERVO_FLAGS_OSCILLATING;
+    if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) f |= CRAWLER_SERVO_FLAGS_DIRECT;
+    if (fw.limited[i]) f |= CRAWLER_SERVO_FLAGS_LIMITED;
+    if (fw.current_a[i] > fw.current_limit_a[i] || -fw.current_a[i] > fw.current_limit_a[i])
+        f |= CRAWLER_SERVO_FLAGS_OVERCURRENT;
+    if (fw.state == CRAWLER_DEVICE_STATE_FAULT) f |= CRAWLER_SERVO_FLAGS_FAULT;
+    return f;
+}
+
+static void sample(uint32_t tick_us)
+{
+    unsigned i;
+    if (fw.sample_k == 0u || (fw.sample_k >= fw.next_clock_k && !FAULT(no_sample_clock))) {
+        crawler_sample_clock_t c;
+        uint32_t every = fw.telemetry_hz < SAMPLE_CLOCK_EVERY ? fw.telemetry_hz : SAMPLE_CLOCK_EVERY;
+        c.sample_index = fw.sample_k;
+        c.device_time_us = tick_us;
+        SEND(sample_clock, CRAWLER_ID_SAMPLE_CLOCK, CRAWLER_SIZE_SAMPLE_CLOCK, c);
+        fw.next_clock_k = fw.sample_k + (every ? every : 1u);
+    }
+    for (i = 0; i < n_servos(); ++i) {
+        crawler_telemetry_t t;
+        if (!(fw.telemetry_mask & (1u << i))) continue;
+        ++fw.telemetry_frames;
+#ifdef CRAWLER_FAULTS
+        if (crawler_faults.drop_telemetry_every && fw.telemetry_frames % crawler_faults.drop_telemetry_every == 0)
+            continue;
+#endif
+        t.seq = (uint8_t)fw.sample_k;
+        t.servo = (uint8_t)i;
+        t.flags = servo_flags(i);
+        t.position_mm = raw_i16(fw.position_mm[i], 0.01f);
+        t.command_mm = raw_i16(fw.command_mm[i], 0.01f);
+        t.current_a = raw_i16(fw.current_a[i], 0.001f);
+        SEND(telemetry, CRAWLER_ID_TELEMETRY, CRAWLER_SIZE_TELEMETRY, t);
+    }
+    ++fw.sample_k;
+}
+
+static void control_tick(uint32_t tick_us)
+{
+    unsigned i;
+    uint8_t st;
+    float dt_s = (float)CRAWLER_TICK_US * 1e-6f;
+    if (fw.state == CRAWLER_DEVICE_STATE_BOOT) fw.state = CRAWLER_DEVICE_STATE_IDLE;
+    if (fw.state == CRAWLER_DEVICE_STATE_RUNNING || fw.state == CRAWLER_DEVICE_STATE_STOPPING) osc_step(&fw.osc);
+    if (fw.start_pending && (int32_t)(tick_us - fw.start_at_us) >= 0) commit_start(tick_us);
+    st = fw.state;
+    for (i = 0; i < n_servos(); ++i) {
+        float want, step_max = fw.speed_mm_s[i] * dt_s, prev = fw.command_mm[i];
+        if (st == CRAWLER_DEVICE_STATE_RUNNING || st == CRAWLER_DEVICE_STATE_STOPPING)
+            want = fw.osc.servo[i].running ? osc_position_mm(&fw.osc, i) : fw.hold_mm[i];
+        else if (st == CRAWLER_DEVICE_STATE_DIRECT)
+            want = fw.direct_mm[i];
+        else if (st == CRAWLER_DEVICE_STATE_ESTOP && !fw.powered[i])
+            want = prev = fw.position_mm[i];
+        else
+            want = fw.hold_mm[i];
+        fw.limited[i] = 0;
+        if (want > fw.travel_mm[i]) want = fw.travel_mm[i], fw.limited[i] = 1;
+        if (want < -fw.travel_mm[i]) want = -fw.travel_mm[i], fw.limited[i] = 1;
+        if (want > prev + step_max) want = prev + step_max, fw.limited[i] = 1;
+        if (want < prev - step_max) want = prev - step_max, fw.limited[i] = 1;
+        fw.command_mm[i] = want;
+        board_servo_command(i, want, fw.powered[i]);
+    }
+    for (i = 0; i < n_servos(); ++i) board_servo_read(i, &fw.position_mm[i], &fw.current_a[i]);
+    /* over-current: a latched fault, the servos holding where they are */
+    for (i = 0; i < n_servos(); ++i) {
+        float c = fw.current_a[i] < 0.0f ? -fw.current_a[i] : fw.current_a[i];
+        if (c > fw.current_limit_a[i] && fw.state != CRAWLER_DEVICE_STATE_FAULT
+            && fw.state != CRAWLER_DEVICE_STATE_ESTOP)
+            latch_fault(CRAWLER_FAULT_CODE_OVERCURRENT, CRAWLER_FAULT_FLAGS_OVERCURRENT, (uint8_t)i,
+                        (int32_t)(c * 1000.0f + 0.5f));
+    }
+    /* the watchdog: while anything moves */
+    if ((fw.state == CRAWLER_DEVICE_STATE_RUNNING || fw.state == CRAWLER_DEVICE_STATE_STOPPING
+         || fw.state == CRAWLER_DEVICE_STATE_DIRECT) && !FAULT(no_watchdog)) {
+        uint32_t gap = tick_us - fw.last_heartbeat_us;
+        uint32_t limit = FAULT(watchdog_late) ? 4u * fw.watchdog_us : fw.watchdog_us;
+        if ((int32_t)gap > (int32_t)limit)
+            latch_fault(CRAWLER_FAULT_CODE_WATCHDOG, CRAWLER_FAULT_FLAGS_WATCHDOG, 0xFFu, (int32_t)(gap / 1000u));
+    }
+    if (fw.state == CRAWLER_DEVICE_STATE_STOPPING && osc_settled(&fw.osc)) {
+        for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.command_mm[i];
+        osc_reset(&fw.osc, n_servos());
+        fw.state = CRAWLER_DEVICE_STATE_IDLE;
+    }
+    /* telemetry, on its sample clock */
+    if (fw.telemetry_on && --fw.telemetry_countdown == 0u) {
+        fw.telemetry_countdown = fw.telemetry_every;
+#ifdef CRAWLER_FAULTS
+        if (crawler_faults.telemetry_rate_error != 0.0f) {
+            /* a clock running off: every so often a sample comes one tick late */
+            fw.telemetry_phase_us += (uint32_t)(crawler_faults.telemetry_rate_error * 1e6f);
+            if (fw.telemetry_phase_us >= 1000000u) {
+                fw.telemetry_phase_us -= 1000000u;
+                fw.telemetry_countdown += 1u;
+            }
+        }
+#endif
+        sample(tick_us);
+    }
+    /* odometry and the finish line */
+    if (fw.board->has_odometry) {
+        float d;
+        if (board_odometry_mm(&d)) fw.odometry_mm = d - fw.odometry_origin_mm;
+        if (--fw.odometry_countdown == 0u || fw.odometry_countdown > ODOMETRY_PERIOD_TICKS) {
+            fw.odometry_countdown = ODOMETRY_PERIOD_TICKS;
+            send_odometry(tick_us, fw.odometry_mm, CRAWLER_ODOMETRY_EVENT_PERIODIC);
+        }
+    }
+    if (fw.board->has_finish_line) {
+        uint32_t at;
+        if (board_finish_line(&at)) send_odometry(at, fw.odometry_mm, CRAWLER_ODOMETRY_EVENT_FINISH_LINE);
+    }
+    if (--fw.status_countdown == 0u || fw.status_countdown > TICKS_PER_S) {
+        fw.status_countdown = (TICKS_PER_S + fw.status_hz / 2u) / (fw.status_hz ? fw.status_hz : 1u);
+        send_status();
+    }
+}
+
+void crawler_poll(void)
+{
+    uint32_t now_us, behind;
+    receive();
+#ifdef CRAWLER_FAULTS
+    if (fw.delayed_len && (int32_t)(board_time_us() - fw.delayed_at_us) >= 0) {
+        send_raw(fw.delayed[0], fw.delayed + 1, (size_t)fw.delayed_len - 1u);
+        fw.delayed_len = 0;
+    }
+#endif
+    now_us = board_time_us();
+    behind = now_us - fw.next_tick_us;
+    if ((int32_t)behind >= 0 && behind > MAX_CATCH_UP_TICKS * CRAWLER_TICK_US) {
+        /* the main loop stalled: drop the missed ticks rather than run them in a burst */
+        stats.ticks_late += behind / CRAWLER_TICK_US;
+        fw.next_tick_us += (behind / CRAWLER_TICK_US) * CRAWLER_TICK_US;
+        fw.next_clock_k = fw.sample_k; /* the sample grid moved: re-anchor it at once */
+    }
+    while ((int32_t)(now_us - fw.next_tick_us) >= 0) {
+        uint32_t t0 = board_time_us(), cost;
+        control_tick(fw.next_tick_us);
+        cost = board_time_us() - t0;
+        if (cost > stats.tick_cost_max_us) stats.tick_cost_max_us = cost;
+        fw.next_tick_us += CRAWLER_TICK_US;
+        tx_flush();
+        receive();
+        now_us = board_time_us();
+    }
+    tx_flush();
+}
+
+uint32_t crawler_idle_us(void)
+{
+    int32_t wait = (int32_t)(fw.next_tick_us - board_time_us());
+    if (rx_ring.tail != rx_ring.head || tx_tail != tx_head) return 0u;
+    return wait > 0 ? (uint32_t)wait : 0u;
+}

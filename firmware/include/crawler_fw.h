@@ -1,0 +1,80 @@
+/* The portable firmware core: what a port's main() calls.
+ *
+ *     int main(void) { board_setup(); crawler_init(); for (;;) { crawler_poll(); sleep_until_irq(); } }
+ *
+ * crawler_link_rx() is the only function that may be called from an interrupt; everything else
+ * runs in the main loop. The core keeps all its state in static, fixed-size storage.
+ */
+#ifndef CRAWLER_FW_H
+#define CRAWLER_FW_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define CRAWLER_FW_VERSION_MAJOR 1u
+#define CRAWLER_FW_VERSION_MINOR 0u
+#define CRAWLER_FW_VERSION_PATCH 0u
+
+/* The control period: the oscillator, limits, sampling and the watchdog run every tick. */
+#define CRAWLER_TICK_US 1000u
+
+/* Ring buffer sizes (powers of two). RX holds what arrives between two polls; TX holds about
+ * 40 ms of telemetry at 1 kHz × 2 servos, so a slow link loses frames only after that. */
+#ifndef CRAWLER_RX_RING
+#define CRAWLER_RX_RING 256u
+#endif
+#ifndef CRAWLER_TX_RING
+#define CRAWLER_TX_RING 1024u
+#endif
+
+/* Reset the core (as at power-on): state BOOT, then IDLE with fault bit RESET. */
+void crawler_init(void);
+
+/* One received link byte (interrupt-safe: a single producer, the main loop is the consumer). */
+void crawler_link_rx(uint8_t byte);
+
+/* Do whatever is due: decode received frames and answer them, run every control tick whose time
+ * has come, push queued bytes to board_link_write(). Never blocks. */
+void crawler_poll(void);
+
+/* Microseconds until crawler_poll() has work that is not triggered by a received byte (the next
+ * control tick), so a port may sleep that long or until a byte arrives. 0 = poll again now. */
+uint32_t crawler_idle_us(void);
+
+/* Counters, for ports and tests. */
+typedef struct {
+    uint32_t frames_in;       /* good frames received */
+    uint32_t frames_bad;      /* bad CRC, bad COBS, too long, bad length or value */
+    uint32_t rx_overflow;     /* bytes lost because the RX ring was full */
+    uint32_t tx_dropped;      /* frames not sent because the TX ring was full */
+    uint32_t ticks_late;      /* control ticks skipped because the main loop fell behind */
+    uint32_t tick_cost_max_us; /* the longest control tick measured, in board_time_us() units */
+} crawler_stats_t;
+const crawler_stats_t *crawler_stats(void);
+
+/* Device-side faults, for testing a host or a conformance suite against a firmware that is wrong
+ * on purpose. Only in builds with CRAWLER_FAULTS defined (the POSIX port); zero = behave. */
+#ifdef CRAWLER_FAULTS
+typedef struct {
+    uint32_t corrupt_every;        /* flip one bit in every Nth frame sent */
+    uint32_t drop_telemetry_every; /* leave out every Nth Telemetry frame */
+    int16_t no_ack_id;             /* never answer this command id (-1 = off) */
+    uint32_t slow_ack_us;          /* answer acked commands this late */
+    uint8_t retry_acts_twice;      /* a retried command is carried out again */
+    uint8_t watchdog_late;         /* the watchdog trips at 4× its timeout */
+    uint8_t no_watchdog;           /* the watchdog never trips */
+    int32_t start_late_us;         /* Start commits this much after the requested time */
+    float phase_error_deg;         /* servo 1 starts this far off its commanded phase */
+    uint8_t ignore_limits;         /* Start never refused for travel or speed */
+    uint8_t estop_one;             /* EStop unpowers servo 0 only */
+    uint8_t stop_abrupt;           /* Stop halts at once instead of decaying at α */
+    float telemetry_rate_error;    /* telemetry period off by this fraction (0.02 = 2 % slow) */
+    uint8_t no_sample_clock;       /* SampleClock only when telemetry starts */
+    uint8_t silent_unknown;        /* unknown ids and garbage get no answer */
+    uint8_t odometry_backwards;    /* Odometry counts down */
+    uint8_t clear_fault_ignored;   /* ClearFault is acked but nothing is cleared */
+} crawler_faults_t;
+extern crawler_faults_t crawler_faults;
+#endif
+
+#endif /* CRAWLER_FW_H */
