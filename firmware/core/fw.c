@@ -256,8 +256,10 @@ void crawler_init(void)
     fw.delayed_len = 0;
 #endif
     osc_reset(&fw.osc, b->servo_count);
-    fw.next_tick_us = board_time_us();
-    fw.last_heartbeat_us = fw.next_tick_us;
+    /* Ticks on whole multiples of the period, so a board whose timer interrupt marks those (the
+       SysTick of ports/mps2-an385) wakes exactly when a tick is due. */
+    fw.last_heartbeat_us = board_time_us();
+    fw.next_tick_us = fw.last_heartbeat_us - fw.last_heartbeat_us % CRAWLER_TICK_US + CRAWLER_TICK_US;
     if (b->has_odometry) board_odometry_mm(&fw.odometry_origin_mm);
     send_fault(CRAWLER_FAULT_CODE_RESET, 0xFFu, 0);
 }
