@@ -33,6 +33,7 @@ from firmware_protocol.messages import (
     ConfigureTelemetry,
     ConfigureWatchdog,
     DeviceInfo,
+    DeviceLimits,
     DeviceState,
     EStop,
     Fault,
@@ -56,6 +57,8 @@ from firmware_protocol.messages import (
     Telemetry,
     TimeSyncRequest,
     TimeSyncResponse,
+    describe_fault,
+    meaning,
 )
 from firmware_protocol.schema import Direction, FieldSpec, Message, schema_hash, schema_text
 from firmware_protocol.serial import (
@@ -68,7 +71,7 @@ from firmware_protocol.serial import (
     encode_frame,
 )
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 """Bumped by hand when the meaning of the protocol changes in a way the schema hash cannot see."""
 
 SCHEMA_HASH = schema_hash(MESSAGES)
@@ -94,6 +97,7 @@ __all__ = [
     "CrcError",
     "Decoded",
     "DeviceInfo",
+    "DeviceLimits",
     "DeviceState",
     "Direction",
     "EStop",
@@ -131,8 +135,10 @@ __all__ = [
     "crc16",
     "decode_can",
     "decode_frame",
+    "describe_fault",
     "encode_can",
     "encode_frame",
+    "meaning",
     "schema_hash",
     "schema_text",
     "split_can_id",

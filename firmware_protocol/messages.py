@@ -29,6 +29,7 @@ from firmware_protocol.schema import (
 
 __all__ = [
     "DECODERS",
+    "FAULT_VALUE_UNITS",
     "MEANINGS",
     "MESSAGES",
     "Ack",
@@ -38,6 +39,7 @@ __all__ = [
     "ConfigureTelemetry",
     "ConfigureWatchdog",
     "DeviceInfo",
+    "DeviceLimits",
     "DeviceState",
     "EStop",
     "Fault",
@@ -61,6 +63,8 @@ __all__ = [
     "Telemetry",
     "TimeSyncRequest",
     "TimeSyncResponse",
+    "describe_fault",
+    "meaning",
 ]
 
 H2D = Direction.HOST_TO_DEVICE
@@ -158,57 +162,115 @@ class OdometryEvent(enum.IntEnum):
     FINISH_LINE = 2
 
 
-MEANINGS: dict[enum.Enum, str] = {
-    DeviceState.BOOT: "starting up; accepts only GetInfo",
-    DeviceState.IDLE: "servos hold position; waveforms may be staged",
-    DeviceState.RUNNING: "oscillators running",
-    DeviceState.STOPPING: "soft stop in progress: amplitudes decaying towards zero",
-    DeviceState.DIRECT: "following streamed Setpoint messages",
-    DeviceState.FAULT: "a latched fault stopped the servos; ClearFault to leave",
-    DeviceState.ESTOP: "e-stopped: motors unpowered; ClearFault to leave",
-    FaultFlags.WATCHDOG: "no Heartbeat within the watchdog timeout",
-    FaultFlags.TRAVEL_LIMIT: "a slider reached the end of its configured travel",
-    FaultFlags.STALL: "a servo could not follow its command",
-    FaultFlags.COMM: "received frames with bad CRC or framing",
-    FaultFlags.ESTOP: "an EStop was received",
-    FaultFlags.RESET: "the device restarted (set at boot until cleared)",
-    FaultCode.WATCHDOG: "value: ms since the last Heartbeat",
-    FaultCode.OVERCURRENT: "value: current in mA",
-    FaultCode.TRAVEL_LIMIT: "value: position in 0.01 mm",
-    FaultCode.UNDERVOLTAGE: "value: bus voltage in mV",
-    FaultCode.OVERVOLTAGE: "value: bus voltage in mV",
-    FaultCode.STALL: "value: following error in 0.01 mm",
-    FaultCode.COMM: "value: count of bad frames received",
-    FaultCode.ESTOP: "value: 0",
-    FaultCode.INTERNAL: "value: a firmware-defined code",
-    FaultCode.RESET: "value: firmware-defined reset cause",
-    ServoFlags.ENABLED: "motor powered",
-    ServoFlags.OSCILLATING: "the on-board oscillator drives this servo",
-    ServoFlags.DIRECT: "streamed setpoints drive this servo",
-    ServoFlags.LIMITED: "the command was clipped to the configured travel or speed",
-    ServoFlags.OVERCURRENT: "current above the configured limit this sample",
-    ServoFlags.FAULT: "a latched fault concerns this servo",
-    Capability.OSCILLATOR: "runs the reference oscillator on board (StageWaveform/StageShape/Start)",
-    Capability.DIRECT_SETPOINT: "follows streamed Setpoint messages",
-    Capability.CURRENT_SENSE: "Telemetry.current_a is measured (otherwise 0)",
-    Capability.ODOMETRY: "sends Odometry with distance travelled",
-    Capability.FINISH_LINE: "sends an Odometry FINISH event at a finish-line sensor",
-    Capability.VIRTUAL: "a simulated device, not a robot",
-    Capability.PLANT_RESET: "accepts ResetPlant (places the robot at the start by itself)",
-    Capability.CAN_FD: "accepts CAN FD frames",
-    NackCode.UNKNOWN_COMMAND: "detail: 0",
-    NackCode.BAD_VALUE: "detail: index of the offending field (0 = first)",
-    NackCode.BAD_STATE: "detail: the DeviceState the device is in",
-    NackCode.LIMIT: "detail: servo index whose configured limit the command exceeds",
-    NackCode.BAD_SERVO: "detail: the servo index that does not exist",
-    NackCode.UNSUPPORTED: "detail: the Capability bit number the device lacks",
-    NackCode.FAULT_LATCHED: "detail: 0; clear the fault first",
-    NackCode.TIME_PAST: "detail: 0; a Start time already in the past",
-    OdometryEvent.PERIODIC: "a regular distance update",
-    OdometryEvent.START_LINE: "the robot crossed the start-line sensor",
-    OdometryEvent.FINISH_LINE: "the robot crossed the finish-line sensor",
+MEANINGS: dict[type[enum.Enum], dict[enum.Enum, str]] = {
+    DeviceState: {
+        DeviceState.BOOT: "starting up (at most 1 s after power-on); answers GetInfo and TimeSyncRequest, "
+        "Nacks other acked commands with BAD_STATE",
+        DeviceState.IDLE: "servos hold position; waveforms may be staged; the watchdog is disarmed",
+        DeviceState.RUNNING: "the on-board oscillators drive the servos; the watchdog is armed",
+        DeviceState.STOPPING: "soft stop in progress: amplitudes decaying towards zero at α; watchdog armed",
+        DeviceState.DIRECT: "following streamed Setpoint messages; the watchdog is armed",
+        DeviceState.FAULT: "a latched fault stopped the servos (they hold where they were); "
+        "ClearFault to leave",
+        DeviceState.ESTOP: "e-stopped: motors unpowered; ClearFault to leave",
+    },
+    FaultFlags: {
+        FaultFlags.WATCHDOG: "no Heartbeat within the watchdog timeout while the watchdog was armed",
+        FaultFlags.OVERCURRENT: "a motor current exceeded its configured limit",
+        FaultFlags.TRAVEL_LIMIT: "a slider reached the end of its configured travel",
+        FaultFlags.UNDERVOLTAGE: "the motor supply fell below the firmware's minimum",
+        FaultFlags.OVERVOLTAGE: "the motor supply rose above the firmware's maximum",
+        FaultFlags.STALL: "a servo could not follow its command",
+        FaultFlags.COMM: "received frames with bad CRC or framing (informational: does not stop the servos)",
+        FaultFlags.ESTOP: "an EStop was received",
+        FaultFlags.INTERNAL: "a firmware-internal error (its Fault value says which)",
+        FaultFlags.RESET: "the device restarted (set at boot until cleared; informational)",
+    },
+    FaultCode: {
+        FaultCode.WATCHDOG: "value: ms since the last watchdog restart (Heartbeat) when it tripped",
+        FaultCode.OVERCURRENT: "value: the measured current in mA (absolute)",
+        FaultCode.TRAVEL_LIMIT: "value: the slider position in 0.01 mm",
+        FaultCode.UNDERVOLTAGE: "value: the bus voltage in mV",
+        FaultCode.OVERVOLTAGE: "value: the bus voltage in mV",
+        FaultCode.STALL: "value: the following error in 0.01 mm",
+        FaultCode.COMM: "value: the count of bad frames received since boot",
+        FaultCode.ESTOP: "value: 0 (the EStop message itself)",
+        FaultCode.INTERNAL: "value: a firmware-defined error code",
+        FaultCode.RESET: "value: a firmware-defined reset cause (0 = power-on)",
+    },
+    ServoFlags: {
+        ServoFlags.ENABLED: "motor powered",
+        ServoFlags.OSCILLATING: "the on-board oscillator drives this servo",
+        ServoFlags.DIRECT: "streamed setpoints drive this servo",
+        ServoFlags.LIMITED: "the command was clipped to the configured travel or speed",
+        ServoFlags.OVERCURRENT: "current above the configured limit this sample",
+        ServoFlags.FAULT: "a latched fault concerns this servo",
+    },
+    Capability: {
+        Capability.OSCILLATOR: "runs the reference oscillator on board (StageWaveform/StageShape/Start)",
+        Capability.DIRECT_SETPOINT: "follows streamed Setpoint messages",
+        Capability.CURRENT_SENSE: "Telemetry.current_a is measured (otherwise 0)",
+        Capability.ODOMETRY: "sends Odometry PERIODIC with the distance travelled (100 Hz)",
+        Capability.FINISH_LINE: "sends an Odometry FINISH_LINE event when the robot crosses a "
+        "finish-line sensor",
+        Capability.VIRTUAL: "a simulated device, not a robot",
+        Capability.PLANT_RESET: "accepts ResetPlant (places the simulated robot at the start by itself)",
+        Capability.CAN_FD: "accepts CAN FD frames",
+    },
+    NackCode: {
+        NackCode.UNKNOWN_COMMAND: "the message id is not a host → device message; detail: 0, seq: the first "
+        "payload byte (0 if none)",
+        NackCode.BAD_VALUE: "a field is out of range or the payload length is wrong; detail: index of the "
+        "offending field (0 = first), 0xFF for a wrong length",
+        NackCode.BAD_STATE: "not allowed in this state; detail: the DeviceState the device is in",
+        NackCode.LIMIT: "beyond the device's limits; detail: the servo index whose limit the command exceeds",
+        NackCode.BAD_SERVO: "no such servo; detail: the servo index that does not exist",
+        NackCode.UNSUPPORTED: "the device lacks a capability; detail: the Capability bit number",
+        NackCode.FAULT_LATCHED: "a fault is latched (or its cause persists, for ClearFault); detail: the "
+        "FaultCode concerned, 0 if none in particular",
+        NackCode.TIME_PAST: "Start's start_time_us is more than 1 s in the past; detail: 0",
+    },
+    OdometryEvent: {
+        OdometryEvent.PERIODIC: "a regular distance update (100 Hz)",
+        OdometryEvent.START_LINE: "the robot crossed the start-line sensor",
+        OdometryEvent.FINISH_LINE: "the robot crossed the finish-line sensor",
+    },
 }
-"""What each enumeration value means (for FaultCode: the unit of Fault.value; for NackCode: Nack.detail)."""
+"""What each enumeration member means, per enumeration (for FaultCode: the unit of Fault.value; for
+NackCode: Nack.detail). Keyed by type first: IntEnum members of different types with the same value
+compare equal, so one flat table would let one type's text overwrite another's."""
+
+
+def meaning(member: enum.Enum) -> str:
+    """The documented meaning of one enumeration member."""
+    return MEANINGS[type(member)][member]
+
+
+# Fault.value in words, for a host's message: (unit, raw → unit factor, decimals shown), per code.
+FAULT_VALUE_UNITS: dict[FaultCode, tuple[str, float, int]] = {
+    FaultCode.WATCHDOG: ("ms", 1.0, 0),
+    FaultCode.OVERCURRENT: ("A", 0.001, 1),
+    FaultCode.TRAVEL_LIMIT: ("mm", 0.01, 2),
+    FaultCode.UNDERVOLTAGE: ("V", 0.001, 2),
+    FaultCode.OVERVOLTAGE: ("V", 0.001, 2),
+    FaultCode.STALL: ("mm", 0.01, 2),
+    FaultCode.COMM: ("bad frames", 1.0, 0),
+    FaultCode.ESTOP: ("", 0.0, 0),
+    FaultCode.INTERNAL: ("(firmware code)", 1.0, 0),
+    FaultCode.RESET: ("(reset cause)", 1.0, 0),
+}
+
+
+def describe_fault(code: FaultCode, servo: int, value: int) -> str:
+    """A Fault in words, with its value in its unit: `over-current on servo 0: 10.0 A`."""
+    where = "the device" if servo == 0xFF else f"servo {servo}"
+    name = {FaultCode.OVERCURRENT: "over-current", FaultCode.ESTOP: "e-stop"}.get(
+        code, code.name.lower().replace("_", " ")
+    )
+    unit, factor, decimals = FAULT_VALUE_UNITS[code]
+    if not unit:
+        return f"{name} on {where}"
+    return f"{name} on {where}: {value * factor:.{decimals}f} {unit}"
 
 
 # --- safety: 0x00–0x07 -----------------------------------------------------------------------
@@ -216,7 +278,11 @@ MEANINGS: dict[enum.Enum, str] = {
 
 @message(0x00, H2D)
 class EStop(Message):
-    """Immediate stop: motors unpowered at once, state ESTOP (latched until ClearFault). Never refused."""
+    """Immediate stop: motors unpowered at once, in every state; never refused, never answered.
+
+    The device enters ESTOP, sets the ESTOP fault bit and sends `Fault ESTOP` (value 0) once per
+    EStop that finds it not already e-stopped; it stays in ESTOP until an accepted ClearFault.
+    """
 
 
 @message(0x01, D2H)
@@ -230,14 +296,25 @@ class Fault(Message):
 
 @message(0x02, H2D)
 class Stop(Message):
-    """Soft stop: the oscillators' amplitudes decay to zero at rate α, then the servos hold. Unacked."""
+    """Soft stop of every servo: amplitudes decay to zero at rate α, then the servos hold. Unacked.
 
-    servo_mask: int = wire(U8, doc=MASK_DOC)
+    A Stop always stops every servo, whatever its mask (stopping one slider and leaving the other
+    running is not offered); it also cancels a Start not yet committed. In DIRECT the servos hold the
+    last setpoint at once. In IDLE, FAULT and ESTOP it changes nothing.
+    """
+
+    servo_mask: int = wire(U8, doc="0xFF (v1 defined a mask; a v2 device stops every servo whatever it says)")
 
 
 @message(0x03, H2D, acked=True)
 class ClearFault(Message):
-    """Clear latched faults (and e-stop) and return to IDLE; refused while the cause persists."""
+    """Clear every latched fault bit (and an e-stop): from FAULT or ESTOP the device enters IDLE.
+
+    Refused with `Nack FAULT_LATCHED` (detail = the FaultCode) while a cause persists (a current still
+    above its limit, an e-stop input still asserted), and then nothing is cleared. Accepted in every
+    other state too: in RUNNING, STOPPING or DIRECT it clears the bits (RESET, COMM) and nothing else
+    changes. An accepted ClearFault restarts the watchdog window.
+    """
 
     seq: int = wire(U8, doc=SEQ_DOC)
 
@@ -247,7 +324,7 @@ class ClearFault(Message):
 
 @message(0x08, H2D)
 class Heartbeat(Message):
-    """The host is alive: feeds the device watchdog."""
+    """The host is alive: every Heartbeat restarts the device's watchdog window."""
 
     seq: int = wire(U8, doc="increments with every Heartbeat; echoed in Status")
 
@@ -323,7 +400,12 @@ class Odometry(Message):
     """Distance the robot has travelled along the track, measured on the robot or at a sensor."""
 
     device_time_us: int = wire(U32, unit="µs", doc="device clock when measured")
-    distance_mm: float = wire(I24, scale=0.1, unit="mm", doc="distance since the last Start")
+    distance_mm: float = wire(
+        I24,
+        scale=0.1,
+        unit="mm",
+        doc="distance since the last Start from IDLE (a Start while RUNNING keeps it)",
+    )
     event: OdometryEvent = wire(U8, enum=OdometryEvent, doc="why this was sent")
 
 
@@ -347,7 +429,7 @@ class TimeSyncResponse(Message):
 
 @message(0x20, H2D)
 class GetInfo(Message):
-    """Asks for DeviceInfo (allowed in every state)."""
+    """Asks who the device is: answered, in every state, by DeviceInfo then one DeviceLimits per servo."""
 
 
 @message(0x21, D2H)
@@ -363,9 +445,23 @@ class DeviceInfo(Message):
     capabilities: Capability = wire(U8, enum=Capability, doc="what the device can do")
 
 
+@message(0x29, D2H)
+class DeviceLimits(Message):
+    """One servo's maxima: what the firmware allows at most (sent after DeviceInfo, one per servo).
+
+    They are also the limits in force after boot. ConfigureLimits may lower them, never raise them
+    (`Nack LIMIT`); a host applies the lower of what its user asked and these.
+    """
+
+    servo: int = wire(U8, hi=3, doc=SERVO_DOC)
+    travel_mm: float = wire(U16, scale=0.01, unit="mm", hi=300.0, doc="largest allowed |position|")
+    current_a: float = wire(U16, scale=0.001, unit="A", hi=30.0, doc="largest over-current threshold")
+    speed_mm_s: float = wire(U16, scale=0.1, unit="mm/s", hi=5000.0, doc="largest commanded speed")
+
+
 @message(0x22, H2D, acked=True)
 class ConfigureLimits(Message):
-    """One servo's limits; the device clips commands to them and faults beyond them."""
+    """One servo's limits, at most its DeviceLimits; the device clips commands to them and faults beyond."""
 
     seq: int = wire(U8, doc=SEQ_DOC)
     servo: int = wire(U8, hi=3, doc=SERVO_DOC)
@@ -386,7 +482,11 @@ class ConfigureTelemetry(Message):
 
 @message(0x24, H2D, acked=True)
 class ConfigureWatchdog(Message):
-    """Watchdog timeout: no Heartbeat for this long stops the servos and latches WATCHDOG."""
+    """Watchdog timeout (500 ms from power-on until configured); accepting it restarts the window.
+
+    While armed (RUNNING, STOPPING, DIRECT), a window longer than the timeout with no Heartbeat
+    stops the servos where they are, sends `Fault WATCHDOG` and latches FAULT.
+    """
 
     seq: int = wire(U8, doc=SEQ_DOC)
     timeout_ms: int = wire(U16, lo=10, hi=10000, unit="ms", doc="watchdog period")
@@ -423,8 +523,11 @@ class StageShape(Message):
 class Start(Message):
     """Commit every staged parameter of the selected servos at one device time (a deferred trigger).
 
-    From IDLE the oscillators start with φ_i = p_i, a_i = 0 and o_i at the current position, so the
-    phase difference is exact from the first cycle; while RUNNING the staged targets are adopted.
+    From IDLE the oscillators start with φ_i = p_i, a_i = 0 and o_i at the servo's *measured*
+    position, so the phase difference is exact from the first cycle; while RUNNING the staged targets
+    are adopted. "Past" is decided on the wrapping clock by the signed 32-bit difference
+    d = (start_time_us − now) mod 2³² read as int32: d ≥ 0 commits at that time, −10⁶ ≤ d < 0 (up to
+    1 s late) commits at once, d < −10⁶ is refused with `Nack TIME_PAST`.
     """
 
     seq: int = wire(U8, doc=SEQ_DOC)
@@ -463,6 +566,7 @@ MESSAGES: tuple[type[Message], ...] = (
     TimeSyncResponse,
     GetInfo,
     DeviceInfo,
+    DeviceLimits,
     ConfigureLimits,
     ConfigureTelemetry,
     ConfigureWatchdog,

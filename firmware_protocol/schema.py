@@ -303,7 +303,8 @@ def schema_text(messages: tuple[type[Message], ...]) -> str:
     for msg in sorted(messages, key=lambda m: m.ID):
         parts = [f"{msg.ID:02x} {msg.__name__} {msg.DIRECTION.name}{' ACKED' if msg.ACKED else ''}"]
         for s in msg.FIELDS:
-            parts.append(f"{s.name}:{s.wire.name}*{s.scale!r}[{s.lo!r},{s.hi!r}]{s.unit}")
+            lo, hi = s.raw_range  # raw integers: no float formatting in the hash's input
+            parts.append(f"{s.name}:{s.wire.name}*{s.scale!r}[{lo},{hi}]{s.unit}")
             if s.enum is not None:
                 parts.append(",".join(f"{m.name}={int(m)}" for m in s.enum))
         lines.append(" ".join(parts))

@@ -157,6 +157,16 @@ class Robot(ABC):
 
     info: RobotInfo
     limits: tuple[ServoLimits, ...]
+    device_limits: tuple[ServoLimits, ...] | None = None  # the device's own maxima, where it reports them
+
+    def _limit_source(self, servo: int, name: str) -> str:
+        """' (the device's maximum)' when the device's own limit is the one that binds."""
+        dev = self.device_limits
+        if dev is None or servo >= len(dev):
+            return ""
+        if getattr(dev[servo], name) <= getattr(self.limits[servo], name):
+            return " (the device's maximum)"
+        return ""
 
     def make_waveforms(
         self,
@@ -177,6 +187,7 @@ class Robot(ABC):
                 raise LimitError(
                     f"servo {i}: amplitude {amplitude_mm:g} mm + |offset| {abs(offset_mm):g} mm = "
                     f"{reach:g} mm exceeds the travel limit of {lim.travel_mm:g} mm"
+                    f"{self._limit_source(i, 'travel_mm')}"
                 )
             peak = (
                 2 * math.pi * frequency_hz * amplitude_mm / (2 * min(duty, 1 - duty)) if 0 < duty < 1 else 0
@@ -184,7 +195,7 @@ class Robot(ABC):
             if peak > lim.speed_mm_s:
                 raise LimitError(
                     f"servo {i}: peak slider speed {peak:.0f} mm/s (2π·f·A / 2min(D, 1−D)) exceeds the "
-                    f"speed limit of {lim.speed_mm_s:g} mm/s"
+                    f"speed limit of {lim.speed_mm_s:g} mm/s{self._limit_source(i, 'speed_mm_s')}"
                 )
         try:
             rear = ServoWave(
@@ -435,7 +446,24 @@ class DeviceRobot(Robot):
             info.schema_hash,
             int(caps),
         )
-        self.limits = limits or tuple(ServoLimits() for _ in range(info.servo_count))
+        requested = limits or tuple(ServoLimits() for _ in range(info.servo_count))
+        if len(session.device_limits) >= info.servo_count:
+            self.device_limits = tuple(
+                ServoLimits(d.travel_mm, d.current_a, d.speed_mm_s)
+                for d in (session.device_limits[i] for i in range(info.servo_count))
+            )
+            # The lower of what the user asked and what the firmware allows: a device whose maxima
+            # are below the host's defaults can still be used, within its own limits.
+            self.limits = tuple(
+                ServoLimits(
+                    min(r.travel_mm, d.travel_mm),
+                    min(r.current_a, d.current_a),
+                    min(r.speed_mm_s, d.speed_mm_s),
+                )
+                for r, d in zip(requested, self.device_limits, strict=False)
+            )
+        else:
+            self.limits = requested
         self._operator = operator
         self._run: _Run | None = None
         # Direct mode: asked for, or the only way to drive a firmware without an oscillator.

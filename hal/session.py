@@ -164,6 +164,9 @@ class DeviceSession:
         self.faults = fp.FaultFlags(0)
         self.bus_voltage_v = math.nan
         self.fault_reports: list[fp.Fault] = []
+        self.device_limits: dict[int, fp.DeviceLimits] = {}  # servo → the firmware's own maxima
+        self.faults_at_connect = fp.FaultFlags(0)
+        self.state_at_connect: fp.DeviceState | None = None
         self.failure: HalError | None = None
         self.loss = LossCounters(telemetry_lost=[0] * n_servos, telemetry_received=[0] * n_servos)
         self.clock = ClockEstimate()
@@ -196,7 +199,13 @@ class DeviceSession:
 
     # ------------------------------------------------------------------ lifecycle
     def open(self, *, clear_faults: bool = True) -> fp.DeviceInfo:
-        """Handshake and start the heartbeat; the device's info."""
+        """Handshake and start the heartbeat; the device's info.
+
+        What the device had latched when we connected is kept in `faults_at_connect` (and
+        `state_at_connect`) before anything is cleared. The first Heartbeat goes out before
+        ClearFault, so a device whose watchdog is armed never sees a ClearFault without one.
+        """
+        self.link.discard_input()  # what a device sent while nobody listened is stale
         self._drain.start()
         info = self._request_info()
         if info.protocol_version != fp.PROTOCOL_VERSION or info.schema_hash != fp.SCHEMA_HASH:
@@ -208,6 +217,12 @@ class DeviceSession:
         self.info = info
         self.n_servos = info.servo_count
         self._last_status_host = time.monotonic()
+        with self._cond:  # the device's own word on its state, before we change anything
+            self._cond.wait_for(lambda: self.status_count > 0, timeout=0.5)
+            self.state_at_connect = self.state if self.status_count else None
+            self.faults_at_connect = self.faults
+        self._hb_seq = (self._hb_seq + 1) % 256
+        self.send(fp.Heartbeat(seq=self._hb_seq))
         self._heartbeat.start()
         self.send(fp.Stop(servo_mask=fp.ALL_SERVOS))  # whatever it was doing, it stops
         if clear_faults:
@@ -236,6 +251,9 @@ class DeviceSession:
                 if self._cond.wait_for(lambda: self.info is not None, timeout=0.4):
                     info, self.info = self.info, None
                     assert info is not None
+                    # Its DeviceLimits follow at once, one per servo (a v1 device sends none).
+                    count = info.servo_count
+                    self._cond.wait_for(lambda: len(self.device_limits) >= count, timeout=0.2)  # noqa: B023
                     return info
         raise LinkError(
             f"{self.link.name}: no DeviceInfo from the device (is it powered, is this the right port, "
@@ -465,8 +483,8 @@ class DeviceSession:
             return  # reported before this session took charge (a boot, an earlier run)
         code = fp.FaultCode(msg.code)
         if code is not fp.FaultCode.RESET:
-            servo = "device" if msg.servo == 0xFF else f"servo {msg.servo}"
-            self._fail(DeviceFault(f"device fault {code.name} on {servo} (value {msg.value})"))
+            what = fp.describe_fault(code, msg.servo, msg.value)
+            self._fail(DeviceFault(f"device fault {code.name}: {what}"))
         else:
             self._fail(DeviceFault("the device reset during the run (state lost)"))
 
@@ -478,6 +496,11 @@ class DeviceSession:
     def _on_info(self, host_s: float, msg: fp.DeviceInfo) -> None:
         with self._cond:
             self.info = msg
+            self._cond.notify_all()
+
+    def _on_limits(self, host_s: float, msg: fp.DeviceLimits) -> None:
+        with self._cond:
+            self.device_limits[msg.servo] = msg
             self._cond.notify_all()
 
     def _on_time_sync(self, host_s: float, msg: fp.TimeSyncResponse) -> None:
@@ -556,6 +579,7 @@ _HANDLERS: dict[type[fp.Message], Callable[[DeviceSession, float, fp.Message], N
     fp.Ack: DeviceSession._on_ack,  # type: ignore[dict-item]
     fp.Nack: DeviceSession._on_ack,  # type: ignore[dict-item]
     fp.DeviceInfo: DeviceSession._on_info,  # type: ignore[dict-item]
+    fp.DeviceLimits: DeviceSession._on_limits,  # type: ignore[dict-item]
     fp.TimeSyncResponse: DeviceSession._on_time_sync,  # type: ignore[dict-item]
     fp.Odometry: DeviceSession._on_odometry,  # type: ignore[dict-item]
 }

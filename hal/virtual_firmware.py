@@ -64,9 +64,9 @@ class _Config:
     telemetry_hz: int = 0
     telemetry_mask: int = fp.ALL_SERVOS
     status_hz: int = 10
-    travel_mm: list[float] = field(default_factory=lambda: [MAX_TRAVEL_MM] * N_SERVOS)
-    current_a: list[float] = field(default_factory=lambda: [MAX_CURRENT_A] * N_SERVOS)
-    speed_mm_s: list[float] = field(default_factory=lambda: [MAX_SPEED_MM_S] * N_SERVOS)
+    travel_mm: list[float] = field(default_factory=list)
+    current_a: list[float] = field(default_factory=list)
+    speed_mm_s: list[float] = field(default_factory=list)
 
 
 class VirtualFirmware:
@@ -83,6 +83,7 @@ class VirtualFirmware:
         schema_hash: int = fp.SCHEMA_HASH,
         odometry: bool = True,
         finish_line_mm: float | None = None,
+        maxima: tuple[float, float, float] = (MAX_TRAVEL_MM, MAX_CURRENT_A, MAX_SPEED_MM_S),
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be positive, not {speed}")
@@ -97,6 +98,9 @@ class VirtualFirmware:
             self.capabilities |= fp.Capability.FINISH_LINE
         self._finished = False
         self.make_plant = make_plant
+        # The firmware's own maxima per servo (travel mm, current A, speed mm/s): the limits at boot,
+        # reported in DeviceLimits; ConfigureLimits may lower them, not raise them.
+        self.maxima = [maxima] * N_SERVOS
         self.speed = speed
         self.plant = make_plant(None)
         self.plant.reset(0)
@@ -115,7 +119,11 @@ class VirtualFirmware:
     def _boot(self) -> None:
         self.state = S.IDLE
         self.faults = fp.FaultFlags.RESET
-        self.cfg = _Config()
+        self.cfg = _Config(
+            travel_mm=[m[0] for m in self.maxima],
+            current_a=[m[1] for m in self.maxima],
+            speed_mm_s=[m[2] for m in self.maxima],
+        )
         self.osc = Oscillator(N_SERVOS)
         self.staged = [_Staged() for _ in range(N_SERVOS)]
         self.pending_start: tuple[float, int] | None = None  # device time, servo mask
@@ -403,6 +411,7 @@ class VirtualFirmware:
             self.osc.start(waves, self.plant.state().position_m)
             self.distance_origin_m = self.plant.state().distance_m
             self._finished = False
+            self.last_heartbeat_s = self.now_s  # entering RUNNING restarts the watchdog window
         self.state = S.RUNNING
         if self.first_start_s is None:
             self.first_start_s = self.now_s
@@ -447,6 +456,8 @@ class VirtualFirmware:
                 capabilities=self.capabilities,
             )
         )
+        for servo, (travel, current, speed) in enumerate(self.maxima):
+            self._send(fp.DeviceLimits(servo=servo, travel_mm=travel, current_a=current, speed_mm_s=speed))
 
     def _on_heartbeat(self, msg: fp.Heartbeat) -> None:
         self.last_heartbeat_s = self.now_s
@@ -456,6 +467,8 @@ class VirtualFirmware:
         self._send(fp.TimeSyncResponse(host_time_us=msg.host_time_us, device_time_us=self._now_us()))
 
     def _on_estop(self, msg: fp.EStop) -> None:
+        if self.state != S.ESTOP:
+            self._send(fp.Fault(code=fp.FaultCode.ESTOP, servo=0xFF, value=0))
         self.faults |= fp.FaultFlags.ESTOP
         self.state = S.ESTOP
         self._hold_here()
@@ -497,7 +510,8 @@ class VirtualFirmware:
     def _on_limits(self, msg: fp.ConfigureLimits) -> Refusal:
         if msg.servo >= N_SERVOS:
             return fp.NackCode.BAD_SERVO, msg.servo
-        if msg.travel_mm > MAX_TRAVEL_MM or msg.current_a > MAX_CURRENT_A or msg.speed_mm_s > MAX_SPEED_MM_S:
+        travel, current, speed = self.maxima[msg.servo]
+        if msg.travel_mm > travel or msg.current_a > current or msg.speed_mm_s > speed:
             return fp.NackCode.LIMIT, msg.servo
         self.cfg.travel_mm[msg.servo] = msg.travel_mm
         self.cfg.current_a[msg.servo] = msg.current_a
@@ -544,6 +558,7 @@ class VirtualFirmware:
         if self.state == S.IDLE:
             self.direct = self.hold.copy()
             self.state = S.DIRECT
+            self.last_heartbeat_s = self.now_s  # entering DIRECT restarts the watchdog window
             if self.first_start_s is None:
                 self.first_start_s = self.now_s
         self.direct[msg.servo] = msg.position_mm * 1e-3

@@ -83,6 +83,7 @@ def test_overcurrent_fault_stops_the_servos_and_ends_the_trial(tmp_path: Path) -
         events = emu.events()
     assert result.status == "fault"
     assert "OVERCURRENT" in result.reason, result.reason
+    assert "over-current on servo 0: 7.5 A" in result.reason, result.reason  # Fault.value in its unit (mA)
     fault = next(e for e in events if e["event"] == "fault")
     assert fault["code"] == "OVERCURRENT"
     assert any(e["event"] == "servos_stopped" and e["t"] == fault["t"] for e in events)

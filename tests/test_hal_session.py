@@ -75,8 +75,13 @@ def test_estop_latches_until_cleared() -> None:
         assert isinstance(robot, DeviceRobot)
         _run(robot, 1.0)
         robot.estop()
-        assert robot.session.wait_for_state({fp.DeviceState.ESTOP}, 2.0)
+        deadline = time.monotonic() + 2.0  # the Fault ESTOP wakes waiters before the Status comes
+        while robot.session.state is not fp.DeviceState.ESTOP and time.monotonic() < deadline:
+            robot.session.wait_for_state({fp.DeviceState.ESTOP}, 0.1)
         assert robot.session.state is fp.DeviceState.ESTOP
+        # v2: the device says so in a Fault ESTOP frame as well as in the fault bit
+        assert any(f.code == fp.FaultCode.ESTOP for f in robot.session.fault_reports)
+        assert robot.session.faults & fp.FaultFlags.ESTOP
         with pytest.raises(CommandRefused, match="FAULT_LATCHED"):
             robot.session.command(fp.ResetPlant, seed=1, stiffness_n_per_mm=0.0)
         robot.session.failure = None  # the e-stop was ours

@@ -11,7 +11,7 @@ import cantools
 import pytest
 
 import firmware_protocol as fp
-from firmware_protocol.export.c_header import c_name, export_c_header
+from firmware_protocol.export.c_header import c_field, c_name, export_c_header
 from firmware_protocol.export.dbc import export_dbc
 from firmware_protocol.export.spec import export_spec
 from firmware_protocol.export.vectors import VECTORS_PATH, export_vectors
@@ -80,8 +80,9 @@ def test_c_header_compiles_and_encodes_every_vector_byte_for_byte(tmp_path: Path
     for i, v in enumerate(VECTORS["vectors"]):
         cls = fp.DECODERS[v["id"]]
         n = c_name(cls)
-        init = ", ".join(f".{k} = {_c_literal(r)}" for k, r in v["raw"].items()) or ".unused_ = 0"
-        same = " || ".join(f"back.{k} != m.{k}" for k in v["raw"]) or "0"
+        member = {f.name: c_field(f) for f in cls.FIELDS}
+        init = ", ".join(f".{member[k]} = {_c_literal(r)}" for k, r in v["raw"].items()) or ".unused_ = 0"
+        same = " || ".join(f"back.{member[k]} != m.{member[k]}" for k in v["raw"]) or "0"
         body.append(f"""
     {{
         crawler_{n}_t m = {{ {init} }}, back;

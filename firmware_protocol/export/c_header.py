@@ -1,6 +1,8 @@
 """A C99 header for firmware: ids, sizes, scales, ranges, structs and pack/unpack functions, the CRC,
 COBS framing and the schema hash — everything generated from the same definitions as the Python
-codec, so the two cannot drift. Structs hold raw wire values: physical = raw × scale.
+codec, so the two cannot drift. Structs hold raw wire values: physical = raw × scale. A scaled field's
+member is named `<quantity>_raw` (`position_raw`, in 0.01 mm), never by its physical unit, and comes
+with inline helpers `crawler_<message>_<field>_from_raw()` and `…_to_raw()` (rounded, clamped to range).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from firmware_protocol import MAX_FRAME, PROTOCOL_VERSION, SCHEMA_HASH
 from firmware_protocol.messages import MESSAGES
 from firmware_protocol.schema import FieldSpec, Message, WireType
 
-__all__ = ["c_name", "c_type", "export_c_header"]
+__all__ = ["c_field", "c_name", "c_type", "export_c_header"]
 
 PREFIX = "crawler"
 
@@ -20,6 +22,15 @@ PREFIX = "crawler"
 def c_name(msg: type[Message]) -> str:
     """snake_case of a message class name: `StageWaveform` → `stage_waveform`."""
     return re.sub(r"(?<!^)(?=[A-Z])", "_", msg.__name__).lower()
+
+
+_UNIT_SUFFIX = re.compile(r"_(n_per_mm|mm_s|per_s|mm|deg|hz|a|v)$")
+
+
+def c_field(spec: FieldSpec) -> str:
+    """The struct member of a field: its own name when raw is physical (scale 1), else `<quantity>_raw`
+    (`position_mm` → `position_raw`), so a reader cannot take a raw count for millimetres."""
+    return spec.name if spec.is_integer else _UNIT_SUFFIX.sub("", spec.name) + "_raw"
 
 
 def c_type(wire: WireType) -> str:
@@ -35,7 +46,7 @@ def _define(name: str, value: str, comment: str = "") -> str:
 
 
 def _scale_literal(spec: FieldSpec) -> str:
-    return f"{spec.scale:.10g}" if not spec.is_integer else "1"
+    return f"{spec.scale:.10g}f" if not spec.is_integer else "1"
 
 
 def _int_literal(value: int) -> str:
@@ -64,7 +75,8 @@ def _message_block(msg: type[Message]) -> list[str]:
     if not msg.FIELDS:
         out.append("    uint8_t unused_; /* no fields: C99 has no empty structs */")
     for s in msg.FIELDS:
-        out.append(f"    {c_type(s.wire)} {s.name}; /* {s.doc} */")
+        unit = f"raw, × {_scale_literal(s)} = {s.unit or 'physical'}; " if not s.is_integer else ""
+        out.append(f"    {c_type(s.wire)} {c_field(s)}; /* {unit}{s.doc} */")
     out.append(f"}} {PREFIX}_{n}_t;")
     out.append("")
     # pack
@@ -73,16 +85,14 @@ def _message_block(msg: type[Message]) -> list[str]:
     out.append("    uint64_t v = 0;")
     for s in msg.FIELDS:
         mask = (1 << s.wire.bits) - 1
-        out.append(f"    v |= ((uint64_t)(int64_t)m->{s.name} & 0x{mask:X}u) << {s.shift};")
+        out.append(f"    v |= ((uint64_t)(int64_t)m->{c_field(s)} & 0x{mask:X}u) << {s.shift};")
     if not msg.FIELDS:
         out.append("    (void)m;")
     out.append(f"    crawler_put_le(v, out, {msg.SIZE}u);")
     out.append("}")
     out.append("")
     # unpack
-    out.append(
-        f"/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if not a valid {msg.__name__}. */"
-    )
+    out.append(f"/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if not a valid {msg.__name__}. */")
     out.append(f"static inline int {PREFIX}_{n}_unpack({PREFIX}_{n}_t *m, const uint8_t *in, size_t len)")
     out.append("{")
     out.append("    uint64_t v;")
@@ -106,11 +116,30 @@ def _message_block(msg: type[Message]) -> list[str]:
         elif s.enum is not None:
             cond = " && ".join(f"r != {int(x)}" for x in s.enum)
             out.append(f"        if ({cond}) return CRAWLER_ERR_VALUE;")
-        out.append(f"        m->{s.name} = ({c_type(s.wire)})r;")
+        out.append(f"        m->{c_field(s)} = ({c_type(s.wire)})r;")
         out.append("    }")
     out.append("    return 0;")
     out.append("}")
     out.append("")
+    for s in msg.FIELDS:
+        if s.is_integer:
+            continue
+        f = f"CRAWLER_{up}_{s.name.upper()}"
+        fn = f"{PREFIX}_{n}_{s.name}"
+        unit = s.unit or "physical units"
+        out += [
+            f"/* {msg.__name__}.{s.name}: raw → {unit}. */",
+            f"static inline float {fn}_from_raw(int32_t raw) {{ return (float)raw * {f}_SCALE; }}",
+            f"/* {msg.__name__}.{s.name}: {unit} → raw, rounded to nearest, clamped to the field's range. */",
+            f"static inline {c_type(s.wire)} {fn}_to_raw(float value)",
+            "{",
+            f"    float r = value / {f}_SCALE;",
+            f"    if (r <= (float){f}_RAW_MIN) return ({c_type(s.wire)}){f}_RAW_MIN;",
+            f"    if (r >= (float){f}_RAW_MAX) return ({c_type(s.wire)}){f}_RAW_MAX;",
+            f"    return ({c_type(s.wire)})(r < 0.0f ? r - 0.5f : r + 0.5f);",
+            "}",
+            "",
+        ]
     return out
 
 
@@ -246,7 +275,7 @@ def export_c_header() -> str:
                 kinds[s.enum.__name__] = s.enum
     lines = [
         "/* crawler firmware protocol — generated by `crawler export c-header`; do not edit.",
-        " * The specification is docs/protocol.md; test vectors are firmware_protocol/vectors.json. */",
+        " * The specification: `crawler export spec`; test vectors: `crawler export vectors`. */",
         "#ifndef CRAWLER_PROTOCOL_H",
         "#define CRAWLER_PROTOCOL_H",
         "",

@@ -6,11 +6,12 @@ A test regenerates it and fails if the committed file differs, so the spec canno
 from __future__ import annotations
 
 import enum
+import math
 
 from firmware_protocol import MAX_FRAME, PROTOCOL_VERSION, SCHEMA_HASH
 from firmware_protocol.can import can_id
-from firmware_protocol.messages import MEANINGS, MESSAGES, ServoFlags, Telemetry
-from firmware_protocol.schema import Direction, FieldSpec, Message, _fmt
+from firmware_protocol.messages import MESSAGES, ServoFlags, Telemetry, meaning
+from firmware_protocol.schema import Direction, FieldSpec, Message
 from firmware_protocol.serial import encode_frame
 
 __all__ = ["export_spec"]
@@ -21,12 +22,14 @@ _INTRO = """\
 # crawler firmware protocol, version {version}
 
 This is the contract between the host (the `crawler` software) and the robot's microcontroller. It
-is generated from the message definitions in `firmware_protocol/` (`crawler export spec`); a test
-fails if this file and the code disagree. With it, the C header (`crawler export c-header`) and the
-test vectors (`firmware_protocol/vectors.json`) a firmware author can implement the device side.
+is generated from the message definitions in the host's code (`crawler export spec`), and a test
+fails if the two disagree. With this text, the C header (`crawler export c-header -o crawler_protocol.h`)
+and the test vectors (`crawler export vectors -o vectors.json`: every message's payload, CAN frame
+and serial frame, for a firmware's own tests), a firmware author can implement the device side
+without reading the host's code. `crawler conformance --device URI` grades a firmware against it.
 
 - Protocol version: **{version}**. Schema hash: **0x{hash:04X}** — the first two bytes (big-endian)
-  of the SHA-256 of the canonical schema text (`firmware_protocol.schema_text`), in the spirit of
+  of the SHA-256 of the canonical schema text at the end of this document, in the spirit of
   MAVLink's CRC_EXTRA. It changes whenever any message, field, type, scale, range or enumeration
   changes. The device reports both in `DeviceInfo` and the hash in every `Status`; the host refuses
   a device whose version or hash differ from its own, naming both.
@@ -87,34 +90,110 @@ host counts it as a remote protocol error).
   receipt; from several exchanges the host estimates offset and drift.
 
 ## Device behaviour
-States (`DeviceState`): BOOT → IDLE after start-up (with fault bit RESET set until cleared).
+Everything below is what a device must do; where a rule names a number, that number is the rule.
+
+### States
+`DeviceState`: BOOT → IDLE after start-up, with fault bit RESET set (informational; it does not
+stop anything) until a ClearFault, and one `Fault RESET` sent.
+- **BOOT** lasts at most 1 s after power-on. The device sends Status, answers GetInfo and
+  TimeSyncRequest, and answers every acked command with `Nack BAD_STATE` (detail 0 = BOOT). A host
+  waits for a Status that shows another state.
 - **IDLE**: servos hold position. Waveforms may be staged (`StageWaveform`, `StageShape`); nothing
   moves until `Start`. The first `Setpoint` enters DIRECT.
 - **Start** commits every staged parameter of the selected servos at `start_time_us` (device time;
   0 = on receipt) together, like a deferred trigger. From IDLE each oscillator starts with φ_i = p_i,
-  a_i = 0 and o_i at the servo's current position (a soft start through α); the state becomes
-  RUNNING. While RUNNING, a Start adopts newly staged targets and the oscillator reaches them
-  smoothly. Start is refused (`Nack LIMIT`, detail = servo) when |O_i| + A_i exceeds the servo's
-  travel or the peak speed 2π·f·A_i / (2·min(D, 1 − D)) exceeds its speed limit, and (`TIME_PAST`)
-  when `start_time_us` is more than 1 s in the past.
-- **Stop** (soft, unacked): target amplitudes become zero and decay at α (STOPPING); when every
+  a_i = 0 and o_i at the servo's **measured** position (a soft start through α); the state becomes
+  RUNNING. While RUNNING (or STOPPING), a Start adopts newly staged targets and the oscillator
+  reaches them smoothly. Start is refused with `Nack LIMIT` (detail = servo) when |O_i| + A_i exceeds
+  the servo's travel or the peak speed 2π·f·A_i / (2·min(D, 1 − D)) exceeds its speed limit; with
+  `Nack BAD_VALUE` (detail = servo) when a selected servo has nothing staged; with `Nack BAD_STATE`
+  in DIRECT. Whether `start_time_us` is past is decided on the wrapping clock by the signed 32-bit
+  difference d = (start_time_us − now) mod 2³² read as int32: d ≥ 0 commits at that time (so a start
+  may be scheduled up to about 35 minutes ahead); −1,000,000 ≤ d < 0 (up to 1 s late) commits at
+  once; d < −1,000,000 is refused with `Nack TIME_PAST`.
+- **Stop** (soft, unacked) stops **every** servo whatever its mask (hosts send 0xFF) and cancels a
+  Start not yet committed: target amplitudes become zero and decay at α (STOPPING); when every
   amplitude is below 1 µm the servos hold and the state is IDLE. In DIRECT, Stop holds the last
-  setpoint and returns to IDLE.
-- **EStop**: motors unpowered at once, whatever the state; ESTOP is latched until `ClearFault`.
-- **Watchdog**: whenever a servo is powered, a gap of more than the watchdog timeout (default 500 ms;
-  `ConfigureWatchdog`) between Heartbeats makes the device stop the oscillators and setpoint
-  streams at once (the servos hold where they are), send `Fault WATCHDOG`, set the fault bit and
-  enter FAULT. The host sends Heartbeats at least four times per timeout.
-- **Limits** (`ConfigureLimits`, per servo; at boot, the firmware's own maxima, which a
-  ConfigureLimits may lower but not raise: `Nack LIMIT`): commands are clipped to ±travel and to the
-  speed limit (Telemetry flag LIMITED); a current above the limit sends `Fault OVERCURRENT` and enters
-  FAULT with the servos holding.
-- **FAULT** and **ESTOP** refuse everything but GetInfo, TimeSyncRequest, Heartbeat, EStop, Stop and
-  ClearFault (`Nack FAULT_LATCHED`). `ClearFault` returns to IDLE and clears the fault bits.
-- **Status** is sent at `status_rate_hz` (default 10 Hz) in every state; **telemetry** is off at
-  boot (`rate_hz` 0) until configured.
+  setpoint and returns to IDLE at once. In IDLE, FAULT and ESTOP it changes nothing.
+- **EStop** (unacked, never refused): motors unpowered at once, whatever the state. The device
+  enters ESTOP, sets the fault bit ESTOP **and** sends one `Fault ESTOP` (servo 0xFF, value 0) when
+  it was not already e-stopped. ESTOP is latched until an accepted ClearFault.
+- **FAULT** and **ESTOP** refuse every acked command but ClearFault with `Nack FAULT_LATCHED`
+  (detail = the FaultCode that latched, 0 if several); GetInfo, TimeSyncRequest, Heartbeat, EStop and
+  Stop are served as usual, and Setpoint is ignored.
+- **ClearFault** clears every latched bit; from FAULT or ESTOP the device enters IDLE (servos hold
+  where they are). It is refused with `Nack FAULT_LATCHED` (detail = the FaultCode) while a cause
+  persists — a current still above its limit, a hardware e-stop input still asserted — and then
+  nothing is cleared. In RUNNING, STOPPING or DIRECT it is accepted, clears the bits (RESET, COMM)
+  and changes nothing else. In BOOT it is refused like every acked command.
 - A device that reports capability `VIRTUAL` is a simulation; with `PLANT_RESET` it accepts
-  `ResetPlant`, which puts the simulated robot back at the start (only in IDLE).
+  `ResetPlant`, which puts the simulated robot back at the start (only in IDLE; `Nack BAD_STATE`
+  otherwise).
+
+### The watchdog
+- The watchdog is **armed only in RUNNING, STOPPING and DIRECT** — the states in which the servos
+  follow a moving command. In BOOT, IDLE, FAULT and ESTOP it is disarmed and never trips, so a
+  device left alone between host sessions stays IDLE.
+- Its window **restarts** at power-on, at every Heartbeat, at an accepted ClearFault, at an accepted
+  ConfigureWatchdog, and on entering RUNNING or DIRECT (the command that moves the robot came from a
+  live host). While armed, when more than the timeout has passed since the window last restarted,
+  the device stops the oscillators and setpoint streams at once (the servos hold where they are),
+  sends `Fault WATCHDOG` (value = the ms since the last restart), sets the fault bit and enters FAULT.
+  A device checks at least every control period, so it trips within the timeout plus one period.
+- The timeout is **500 ms** from power-on until a `ConfigureWatchdog` sets another (10–10,000 ms);
+  a reset restores 500 ms. The `crawler` host configures 250 ms, and sends a Heartbeat every 20 ms
+  (at least four per timeout), its first one before any ClearFault.
+
+### Limits
+- At boot each servo's limits are the firmware's own maxima, which the device reports in one
+  `DeviceLimits` per servo after every `DeviceInfo`. `ConfigureLimits` may lower them, never raise
+  them (`Nack LIMIT`, detail = servo). A host applies the lower of what its user asked and these, and
+  refuses a trial that needs more before anything moves.
+- Commands are clipped to ±travel and to the speed limit (Telemetry flag LIMITED); a current above
+  the limit sends `Fault OVERCURRENT` (value in mA) and enters FAULT with the servos holding.
+
+### Streams and timing
+- **Status** is sent at `status_rate_hz` (default 10 Hz) in every state, BOOT included.
+- **Telemetry** is off at boot (`rate_hz` 0) until configured; the rate must divide the control rate
+  (`Nack BAD_VALUE`, detail 1, otherwise).
+- **Odometry** (capability `ODOMETRY`): a PERIODIC message at 100 Hz in every state, with the distance
+  since the last Start from IDLE; a Start while RUNNING does not reset it. A `FINISH_LINE` event
+  (capability `FINISH_LINE`) is sent once per run, at the device time the sensor saw the robot.
+- **Control period**: the reference firmware runs the oscillator and the servo loop at dt = 1 ms.
+  A device may use any dt from 0.5 to 2 ms: from IDLE every servo starts at its exact phase and,
+  at equal frequencies, the phase difference stays exact whatever dt (the coupling term is zero);
+  while the coupling re-phases the oscillators after a retarget, 2 ms against 1 ms changes the phase
+  difference by at most 0.2° (measured: 180° → 90° with k = 10/s).
+
+### Answers to what a device does not expect
+- An unknown message id, or a device → host id received by the device: `Nack UNKNOWN_COMMAND` with
+  `command_id` = that id, `seq` = its first payload byte (0 if the payload is empty), detail 0.
+- An acked command whose payload length is wrong: `Nack BAD_VALUE`, detail 0xFF; one whose field is
+  out of range: `Nack BAD_VALUE`, detail = the index of that field in the message's table (0 = seq).
+  Their `seq` is the first payload byte. Unacked messages with such errors are dropped.
+- A serial frame with a bad CRC or bad COBS, or an over-long frame: dropped, counted, fault bit COMM
+  set (informational); the receiver resynchronises at the next 0x00. None of these may disturb a
+  running oscillator.
+
+### For the host
+A trial's course is 2300 mm by default (`crawler trial --distance MM`). The host opens a session by
+sending 0x00, GetInfo (it reads DeviceInfo and the DeviceLimits), a Heartbeat, Stop, ClearFault,
+time syncs, ConfigureWatchdog, ConfigureLimits and ConfigureTelemetry, then heartbeats every 20 ms
+for as long as it holds the link.
+
+## Changes from version 1
+- `DeviceLimits` (0x29, new): the device reports each servo's maxima after DeviceInfo.
+- The watchdog runs only in RUNNING, STOPPING and DIRECT, and the events that restart it are listed;
+  v1 said "whenever a servo is powered", which tripped a literal device between host sessions. The
+  default timeout is one number: 500 ms until configured.
+- `Stop` stops every servo whatever its mask; EStop sends `Fault ESTOP` and sets the ESTOP bit.
+- Rules that v1 left open are now given: BOOT, the control period, where the offset starts, Start
+  times in the past on the wrapping clock, Odometry rate and reset, ClearFault while running and
+  when a cause persists, and the Nack detail and seq for bad values and unknown ids.
+- Every enumeration member has its own meaning (v1's tables repeated other members' text) and every
+  FaultCode the unit of `Fault.value`.
+- The C header names scaled fields by their raw unit (`position_raw`, in 0.01 mm) and has inline
+  physical ↔ raw helpers; the schema text lists raw ranges.
 
 ## The waveform (on-board oscillator)
 {waveform}
@@ -129,8 +208,11 @@ States (`DeviceState`): BOOT → IDLE after start-up (with fault bit RESET set u
 def _range(spec: FieldSpec) -> str:
     if spec.enum is not None:
         return f"`{spec.enum.__name__}`"
-    lo, hi = (r * spec.scale for r in spec.raw_range)
-    return f"{_fmt(round(lo, 9))} … {_fmt(round(hi, 9))}"
+    lo, hi = spec.raw_range
+    if spec.is_integer:
+        return f"{lo} … {hi}"
+    decimals = max(0, -math.floor(math.log10(spec.scale) + 1e-9))  # the scale's own resolution
+    return f"{lo * spec.scale:.{decimals}f} … {hi * spec.scale:.{decimals}f}"
 
 
 def _message_section(msg: type[Message]) -> list[str]:
@@ -155,7 +237,7 @@ def _enum_section(kind: type[enum.IntEnum] | type[enum.IntFlag]) -> list[str]:
     doc = (kind.__doc__ or "").strip().splitlines()[0]
     out = [f"### {kind.__name__}{' (bit flags)' if flag else ''}", doc, "", "| value | name | meaning |"]
     out.append("|---|---|---|")
-    out += [f"| {f'0x{int(m):X}' if flag else int(m)} | {m.name} | {MEANINGS.get(m, '')} |" for m in kind]
+    out += [f"| {f'0x{int(m):X}' if flag else int(m)} | {m.name} | {meaning(m)} |" for m in kind]
     return [*out, ""]
 
 
