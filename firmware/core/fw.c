@@ -149,14 +149,6 @@ static void send_raw(uint8_t id, const uint8_t *payload, size_t len)
         send_raw(ID, p_, SIZE);                           \
     } while (0)
 
-static int16_t raw_i16(float value, float scale)
-{
-    float r = value / scale;
-    if (r > 32767.0f) return 32767;
-    if (r < -32767.0f) return -32767;
-    return (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
-}
-
 static void send_fault(uint8_t code, uint8_t servo, int32_t value)
 {
     crawler_fault_t m;
@@ -169,10 +161,9 @@ static void send_fault(uint8_t code, uint8_t servo, int32_t value)
 static void send_status(void)
 {
     crawler_status_t m;
-    float v = board_bus_voltage_v();
     m.state = fw.state;
     m.faults = fw.faults;
-    m.bus_voltage_v = (uint16_t)(v <= 0.0f ? 0.0f : v >= 65.535f ? 65535.0f : v * 1000.0f + 0.5f);
+    m.bus_voltage_raw = crawler_status_bus_voltage_v_to_raw(board_bus_voltage_v());
     m.schema_hash = CRAWLER_SCHEMA_HASH;
     m.heartbeat_seq = fw.heartbeat_seq;
     fw.status_seq = (uint8_t)(fw.status_seq + 1u);
@@ -183,6 +174,7 @@ static void send_status(void)
 static void send_info(void)
 {
     crawler_device_info_t m;
+    unsigned i;
     m.firmware_major = CRAWLER_FW_VERSION_MAJOR;
     m.firmware_minor = CRAWLER_FW_VERSION_MINOR;
     m.firmware_patch = CRAWLER_FW_VERSION_PATCH;
@@ -191,17 +183,21 @@ static void send_info(void)
     m.servo_count = fw.board->servo_count;
     m.capabilities = fw.capabilities;
     SEND(device_info, CRAWLER_ID_DEVICE_INFO, CRAWLER_SIZE_DEVICE_INFO, m);
+    for (i = 0; i < fw.board->servo_count; ++i) {
+        crawler_device_limits_t l;
+        l.servo = (uint8_t)i;
+        l.travel_raw = crawler_device_limits_travel_mm_to_raw(fw.board->max_travel_mm[i]);
+        l.current_raw = crawler_device_limits_current_a_to_raw(fw.board->max_current_a[i]);
+        l.speed_raw = crawler_device_limits_speed_mm_s_to_raw(fw.board->max_speed_mm_s[i]);
+        SEND(device_limits, CRAWLER_ID_DEVICE_LIMITS, CRAWLER_SIZE_DEVICE_LIMITS, l);
+    }
 }
 
 static void send_odometry(uint32_t time_us, float distance_mm, uint8_t event)
 {
     crawler_odometry_t m;
-    float r = distance_mm * 10.0f;
-    if (FAULT(odometry_backwards)) r = -r;
-    if (r > 8388607.0f) r = 8388607.0f;
-    if (r < -8388608.0f) r = -8388608.0f;
     m.device_time_us = time_us;
-    m.distance_mm = (int32_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    m.distance_raw = crawler_odometry_distance_mm_to_raw(FAULT(odometry_backwards) ? -distance_mm : distance_mm);
     m.event = event;
     SEND(odometry, CRAWLER_ID_ODOMETRY, CRAWLER_SIZE_ODOMETRY, m);
 }
@@ -241,7 +237,7 @@ void crawler_init(void)
                                 | (b->has_finish_line ? CRAWLER_CAPABILITY_FINISH_LINE : 0u));
     fw.state = CRAWLER_DEVICE_STATE_BOOT;
     fw.faults = CRAWLER_FAULT_FLAGS_RESET;
-    fw.watchdog_us = 250000u;
+    fw.watchdog_us = 500000u; /* until a ConfigureWatchdog */
     fw.telemetry_mask = ALL_SERVOS;
     fw.status_hz = 10u;
     for (i = 0; i < b->servo_count; ++i) {
@@ -285,8 +281,9 @@ static verdict_t refuse(uint8_t error, uint8_t detail)
 static verdict_t on_limits(const crawler_configure_limits_t *m)
 {
     const crawler_board_info_t *b = fw.board;
-    float travel = (float)m->travel_mm * 0.01f, current = (float)m->current_a * 0.001f;
-    float speed = (float)m->speed_mm_s * 0.1f;
+    float travel = crawler_configure_limits_travel_mm_from_raw(m->travel_raw);
+    float current = crawler_configure_limits_current_a_from_raw(m->current_raw);
+    float speed = crawler_configure_limits_speed_mm_s_from_raw(m->speed_raw);
     if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
     if (travel > b->max_travel_mm[m->servo] + 1e-4f || current > b->max_current_a[m->servo] + 1e-5f
         || speed > b->max_speed_mm_s[m->servo] + 1e-3f)
@@ -322,7 +319,12 @@ static verdict_t on_watchdog(const crawler_configure_watchdog_t *m)
 
 static verdict_t on_clear_fault(void)
 {
+    unsigned s;
     if (FAULT(clear_fault_ignored)) return ACCEPT;
+    for (s = 0; s < n_servos(); ++s) {
+        float c = fw.current_a[s] < 0.0f ? -fw.current_a[s] : fw.current_a[s];
+        if (c > fw.current_limit_a[s]) return refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, CRAWLER_FAULT_CODE_OVERCURRENT);
+    }
     fw.faults = 0u;
     if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
         unsigned i;
@@ -342,19 +344,19 @@ static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
     if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) return refuse(CRAWLER_NACK_CODE_BAD_STATE, fw.state);
     for (i = 0; i < n_servos(); ++i) {
         const staged_t *st = &fw.staged[i];
-        float a, d, peak;
+        float a, d, o, peak;
         if (!(m->servo_mask & (1u << i))) continue;
         if (!st->have_wave || !st->have_shape) return refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)i);
-        a = (float)st->wave.amplitude_mm * 0.01f;
-        d = (float)st->shape.duty * 0.004f;
-        peak = 2.0f * 3.14159265f * (float)st->wave.frequency_hz * 0.001f * a / (2.0f * (d < 1.0f - d ? d : 1.0f - d));
+        a = crawler_stage_waveform_amplitude_mm_from_raw(st->wave.amplitude_raw);
+        d = crawler_stage_shape_duty_from_raw(st->shape.duty_raw);
+        o = crawler_stage_shape_offset_mm_from_raw(st->shape.offset_raw);
+        peak = 2.0f * 3.14159265f * crawler_stage_waveform_frequency_hz_from_raw(st->wave.frequency_raw) * a
+               / (2.0f * (d < 1.0f - d ? d : 1.0f - d));
         if (FAULT(ignore_limits)) continue;
-        if ((float)(st->shape.offset_mm < 0 ? -st->shape.offset_mm : st->shape.offset_mm) * 0.01f + a
-                > fw.travel_mm[i] + 1e-4f
-            || peak > fw.speed_mm_s[i] + 1e-3f)
+        if ((o < 0.0f ? -o : o) + a > fw.travel_mm[i] + 1e-4f || peak > fw.speed_mm_s[i] + 1e-3f)
             return refuse(CRAWLER_NACK_CODE_LIMIT, (uint8_t)i);
     }
-    if (m->start_time_us != 0u && (int32_t)(now_us - m->start_time_us) > START_PAST_LIMIT_US)
+    if (m->start_time_us != 0u && (int32_t)(m->start_time_us - now_us) < -START_PAST_LIMIT_US)
         return refuse(CRAWLER_NACK_CODE_TIME_PAST, 0u);
     fw.start_pending = 1;
     fw.start_mask = m->servo_mask;
@@ -401,6 +403,7 @@ static void on_stop(const crawler_stop_t *m)
 static void on_estop(void)
 {
     unsigned i;
+    if (fw.state != CRAWLER_DEVICE_STATE_ESTOP) send_fault(CRAWLER_FAULT_CODE_ESTOP, 0xFFu, 0);
     fw.faults |= CRAWLER_FAULT_FLAGS_ESTOP;
     fw.state = CRAWLER_DEVICE_STATE_ESTOP;
     hold_here();
@@ -416,8 +419,9 @@ static void on_setpoint(const crawler_setpoint_t *m)
     if (fw.state == CRAWLER_DEVICE_STATE_IDLE) {
         for (i = 0; i < n_servos(); ++i) fw.direct_mm[i] = fw.hold_mm[i];
         fw.state = CRAWLER_DEVICE_STATE_DIRECT;
+        fw.last_heartbeat_us = board_time_us(); /* entering DIRECT restarts the watchdog window */
     }
-    if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) fw.direct_mm[m->servo] = (float)m->position_mm * 0.01f;
+    if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) fw.direct_mm[m->servo] = crawler_setpoint_position_mm_from_raw(m->position_raw);
 }
 
 static void send_answer(uint8_t id, uint8_t seq, verdict_t v, uint32_t now_us)
@@ -457,6 +461,72 @@ static void send_answer(uint8_t id, uint8_t seq, verdict_t v, uint32_t now_us)
     send_raw(reply_id, payload, size);
 }
 
+/* The fields of acked commands whose range is narrower than their type, for the Nack BAD_VALUE
+   detail (the field's index in the message's table): every such field is whole bytes, at a byte
+   offset; the ranges come from the generated header. */
+typedef struct {
+    uint8_t id, index, offset, size, is_signed;
+    int32_t raw_min, raw_max;
+} field_range_t;
+
+#define RANGE(ID, idx, off, size, sgn, F) {CRAWLER_ID_##ID, idx, off, size, sgn, CRAWLER_##F##_RAW_MIN, CRAWLER_##F##_RAW_MAX}
+static const field_range_t RANGES[] = {
+    RANGE(CONFIGURE_LIMITS, 1, 1, 1, 0, CONFIGURE_LIMITS_SERVO),
+    RANGE(CONFIGURE_LIMITS, 2, 2, 2, 0, CONFIGURE_LIMITS_TRAVEL_MM),
+    RANGE(CONFIGURE_LIMITS, 3, 4, 2, 0, CONFIGURE_LIMITS_CURRENT_A),
+    RANGE(CONFIGURE_LIMITS, 4, 6, 2, 0, CONFIGURE_LIMITS_SPEED_MM_S),
+    RANGE(CONFIGURE_TELEMETRY, 1, 1, 2, 0, CONFIGURE_TELEMETRY_RATE_HZ),
+    RANGE(CONFIGURE_TELEMETRY, 3, 4, 1, 0, CONFIGURE_TELEMETRY_STATUS_RATE_HZ),
+    RANGE(CONFIGURE_WATCHDOG, 1, 1, 2, 0, CONFIGURE_WATCHDOG_TIMEOUT_MS),
+    RANGE(STAGE_WAVEFORM, 1, 1, 1, 0, STAGE_WAVEFORM_SERVO),
+    RANGE(STAGE_WAVEFORM, 2, 2, 2, 0, STAGE_WAVEFORM_AMPLITUDE_MM),
+    RANGE(STAGE_WAVEFORM, 3, 4, 2, 0, STAGE_WAVEFORM_FREQUENCY_HZ),
+    RANGE(STAGE_WAVEFORM, 4, 6, 2, 0, STAGE_WAVEFORM_PHASE_DEG),
+    RANGE(STAGE_SHAPE, 1, 1, 1, 0, STAGE_SHAPE_SERVO),
+    RANGE(STAGE_SHAPE, 2, 2, 2, 1, STAGE_SHAPE_OFFSET_MM),
+    RANGE(STAGE_SHAPE, 3, 4, 1, 0, STAGE_SHAPE_DUTY),
+    RANGE(STAGE_SHAPE, 4, 5, 2, 0, STAGE_SHAPE_COUPLING_PER_S),
+    RANGE(STAGE_SHAPE, 5, 7, 1, 0, STAGE_SHAPE_ALPHA_PER_S),
+    RANGE(RESET_PLANT, 2, 5, 3, 0, RESET_PLANT_STIFFNESS_N_PER_MM),
+};
+
+static uint8_t bad_field(uint8_t id, const uint8_t *payload)
+{
+    size_t i;
+    for (i = 0; i < sizeof RANGES / sizeof RANGES[0]; ++i) {
+        const field_range_t *f = &RANGES[i];
+        int64_t raw;
+        if (f->id != id) continue;
+        raw = crawler_get_le(payload + f->offset, f->size);
+        if (f->is_signed) raw = crawler_sign_extend(raw, 8u * f->size);
+        if (raw < f->raw_min || raw > f->raw_max) return f->index;
+    }
+    return 0u;
+}
+
+static uint8_t latched_code(void)
+{
+    /* the FaultCode of the one latched fault (RESET and COMM are informational), 0 if several */
+    static const struct { uint16_t flag; uint8_t code; } MAP[] = {
+        {CRAWLER_FAULT_FLAGS_WATCHDOG, CRAWLER_FAULT_CODE_WATCHDOG},
+        {CRAWLER_FAULT_FLAGS_OVERCURRENT, CRAWLER_FAULT_CODE_OVERCURRENT},
+        {CRAWLER_FAULT_FLAGS_TRAVEL_LIMIT, CRAWLER_FAULT_CODE_TRAVEL_LIMIT},
+        {CRAWLER_FAULT_FLAGS_UNDERVOLTAGE, CRAWLER_FAULT_CODE_UNDERVOLTAGE},
+        {CRAWLER_FAULT_FLAGS_OVERVOLTAGE, CRAWLER_FAULT_CODE_OVERVOLTAGE},
+        {CRAWLER_FAULT_FLAGS_STALL, CRAWLER_FAULT_CODE_STALL},
+        {CRAWLER_FAULT_FLAGS_ESTOP, CRAWLER_FAULT_CODE_ESTOP},
+        {CRAWLER_FAULT_FLAGS_INTERNAL, CRAWLER_FAULT_CODE_INTERNAL},
+    };
+    size_t i;
+    uint8_t code = 0u;
+    for (i = 0; i < sizeof MAP / sizeof MAP[0]; ++i) {
+        if (!(fw.faults & MAP[i].flag)) continue;
+        if (code) return 0u;
+        code = MAP[i].code;
+    }
+    return code;
+}
+
 /* An acked command: a retry of the last one is answered again without acting twice. */
 static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t now_us)
 {
@@ -471,67 +541,59 @@ static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t n
         send_raw(fw.last_reply[0], fw.last_reply + 1, (size_t)fw.last_reply_len - 1u);
         return;
     }
-    if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
-        if (id != CRAWLER_ID_CLEAR_FAULT) v = refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, 0u);
+    if (fw.state == CRAWLER_DEVICE_STATE_BOOT) {
+        v = refuse(CRAWLER_NACK_CODE_BAD_STATE, CRAWLER_DEVICE_STATE_BOOT);
+    } else if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
+        if (id != CRAWLER_ID_CLEAR_FAULT) v = refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, latched_code());
     }
     if (v.error == 0u) {
         switch (id) {
         case CRAWLER_ID_CLEAR_FAULT: {
             crawler_clear_fault_t m;
-            if (crawler_clear_fault_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = on_clear_fault();
+            if ((bad = crawler_clear_fault_unpack(&m, payload, (size_t)len)) == 0) v = on_clear_fault();
             break;
         }
         case CRAWLER_ID_CONFIGURE_LIMITS: {
             crawler_configure_limits_t m;
-            if (crawler_configure_limits_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = on_limits(&m);
+            if ((bad = crawler_configure_limits_unpack(&m, payload, (size_t)len)) == 0) v = on_limits(&m);
             break;
         }
         case CRAWLER_ID_CONFIGURE_TELEMETRY: {
             crawler_configure_telemetry_t m;
-            if (crawler_configure_telemetry_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = on_telemetry_cfg(&m);
+            if ((bad = crawler_configure_telemetry_unpack(&m, payload, (size_t)len)) == 0) v = on_telemetry_cfg(&m);
             break;
         }
         case CRAWLER_ID_CONFIGURE_WATCHDOG: {
             crawler_configure_watchdog_t m;
-            if (crawler_configure_watchdog_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = on_watchdog(&m);
+            if ((bad = crawler_configure_watchdog_unpack(&m, payload, (size_t)len)) == 0) v = on_watchdog(&m);
             break;
         }
         case CRAWLER_ID_STAGE_WAVEFORM: {
             crawler_stage_waveform_t m;
-            if (crawler_stage_waveform_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = on_stage_wave(&m);
+            if ((bad = crawler_stage_waveform_unpack(&m, payload, (size_t)len)) == 0) v = on_stage_wave(&m);
             break;
         }
         case CRAWLER_ID_STAGE_SHAPE: {
             crawler_stage_shape_t m;
-            if (crawler_stage_shape_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = on_stage_shape(&m);
+            if ((bad = crawler_stage_shape_unpack(&m, payload, (size_t)len)) == 0) v = on_stage_shape(&m);
             break;
         }
         case CRAWLER_ID_START: {
             crawler_start_t m;
-            if (crawler_start_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = on_start(&m, now_us);
+            if ((bad = crawler_start_unpack(&m, payload, (size_t)len)) == 0) v = on_start(&m, now_us);
             break;
         }
         case CRAWLER_ID_RESET_PLANT: {
             crawler_reset_plant_t m;
-            if (crawler_reset_plant_unpack(&m, payload, (size_t)len)) bad = 1;
-            else v = refuse(CRAWLER_NACK_CODE_UNSUPPORTED, 6u); /* Capability PLANT_RESET is bit 6 */
+            if ((bad = crawler_reset_plant_unpack(&m, payload, (size_t)len)) == 0) v = refuse(CRAWLER_NACK_CODE_UNSUPPORTED, 6u); /* Capability PLANT_RESET is bit 6 */
             break;
         }
         default:
             break;
         }
     }
-    if (bad) {
-        ++stats.frames_bad;
-        v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, 0u);
-    }
+    if (bad == CRAWLER_ERR_LENGTH) v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, 0xFFu);
+    else if (bad) v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, bad_field(id, payload));
     fw.last_cmd[0] = id;
     memcpy(fw.last_cmd + 1, payload, (size_t)len);
     fw.last_cmd_len = (uint8_t)(len + 1);
@@ -604,27 +666,25 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
         send_info();
         return;
     }
-    case CRAWLER_ID_FAULT:
-    case CRAWLER_ID_STATUS:
-    case CRAWLER_ID_ACK:
-    case CRAWLER_ID_NACK:
-    case CRAWLER_ID_TELEMETRY:
-    case CRAWLER_ID_SAMPLE_CLOCK:
-    case CRAWLER_ID_ODOMETRY:
-    case CRAWLER_ID_TIME_SYNC_RESPONSE:
-    case CRAWLER_ID_DEVICE_INFO:
-        return; /* device → host messages: not for us (an echo on the line) */
     default: {
-        /* an id this protocol does not have: refused, whatever it was */
-        verdict_t v = refuse(CRAWLER_NACK_CODE_UNKNOWN_COMMAND, id);
+        /* an id that is not a host → device message: refused, whatever it was. An id above 0x7F
+           cannot be named in a Nack (command_id is 7 bits): that frame is dropped as garbage. */
+        verdict_t v = refuse(CRAWLER_NACK_CODE_UNKNOWN_COMMAND, 0u);
+        if (id > CRAWLER_NACK_COMMAND_ID_RAW_MAX) break;
         if (FAULT(silent_unknown)) return;
         send_answer(id, len > 0 ? payload[0] : 0u, v, now_us);
         fw.last_reply_len = 0; /* not a command a retry could repeat */
         return;
     }
     }
-    ++stats.frames_bad; /* a known unacked message with a bad length or value: dropped */
+    ++stats.frames_bad; /* an unacked message with a bad length or value: dropped */
     --stats.frames_in;
+}
+
+static void bad_frame(void)
+{
+    ++stats.frames_bad;
+    fw.faults |= CRAWLER_FAULT_FLAGS_COMM; /* informational: nothing stops */
 }
 
 static void receive(void)
@@ -639,11 +699,11 @@ static void receive(void)
             continue;
         }
         if (fw.frame_overlong) {
-            ++stats.frames_bad;
+            bad_frame();
         } else if (fw.frame_len) {
             uint8_t id, payload[CRAWLER_MAX_PAYLOAD + 3u];
             int n = crawler_serial_unframe(fw.frame, fw.frame_len, &id, payload);
-            if (n < 0 || n > (int)CRAWLER_MAX_PAYLOAD) ++stats.frames_bad;
+            if (n < 0 || n > (int)CRAWLER_MAX_PAYLOAD) bad_frame();
             else handle_message(id, payload, n);
         }
         fw.frame_len = 0;
@@ -656,7 +716,10 @@ static void receive(void)
 static void commit_start(uint32_t tick_us)
 {
     unsigned i;
+    /* A timely Start falls between two ticks: the phase is advanced by that fraction, so the wave
+       is the one that started at start_time_us. One that came late commits now, at φ = p. */
     uint32_t late_us = tick_us - fw.start_at_us;
+    if (late_us >= CRAWLER_TICK_US) late_us = 0u;
     int from_rest = fw.state != CRAWLER_DEVICE_STATE_RUNNING && fw.state != CRAWLER_DEVICE_STATE_STOPPING;
     fw.start_pending = 0;
     if (from_rest) osc_reset(&fw.osc, n_servos());
@@ -664,13 +727,13 @@ static void commit_start(uint32_t tick_us)
         const staged_t *st = &fw.staged[i];
         osc_wave_t w;
         if (!(fw.start_mask & (1u << i)) || !st->have_wave || !st->have_shape) continue;
-        w.amplitude_raw = st->wave.amplitude_mm;
-        w.frequency_raw = st->wave.frequency_hz;
-        w.phase_raw = st->wave.phase_deg;
-        w.offset_raw = st->shape.offset_mm;
-        w.duty_raw = st->shape.duty;
-        w.coupling_raw = st->shape.coupling_per_s;
-        w.alpha_raw = st->shape.alpha_per_s;
+        w.amplitude_raw = st->wave.amplitude_raw;
+        w.frequency_raw = st->wave.frequency_raw;
+        w.phase_raw = st->wave.phase_raw;
+        w.offset_raw = st->shape.offset_raw;
+        w.duty_raw = st->shape.duty_raw;
+        w.coupling_raw = st->shape.coupling_raw;
+        w.alpha_raw = st->shape.alpha_raw;
         osc_adopt(&fw.osc, i, &w, CRAWLER_TICK_US);
         if (from_rest) {
             osc_start(&fw.osc, i, fw.position_mm[i], late_us, CRAWLER_TICK_US);
@@ -680,6 +743,7 @@ static void commit_start(uint32_t tick_us)
 #endif
         }
     }
+    if (from_rest) fw.last_heartbeat_us = tick_us; /* entering RUNNING restarts the watchdog window */
     if (from_rest && fw.board->has_odometry) {
         board_odometry_mm(&fw.odometry_origin_mm);
         fw.odometry_mm = 0.0f;
@@ -723,9 +787,9 @@ static void sample(uint32_t tick_us)
         t.seq = (uint8_t)fw.sample_k;
         t.servo = (uint8_t)i;
         t.flags = servo_flags(i);
-        t.position_mm = raw_i16(fw.position_mm[i], 0.01f);
-        t.command_mm = raw_i16(fw.command_mm[i], 0.01f);
-        t.current_a = raw_i16(fw.current_a[i], 0.001f);
+        t.position_raw = crawler_telemetry_position_mm_to_raw(fw.position_mm[i]);
+        t.command_raw = crawler_telemetry_command_mm_to_raw(fw.command_mm[i]);
+        t.current_raw = crawler_telemetry_current_a_to_raw(fw.current_a[i]);
         SEND(telemetry, CRAWLER_ID_TELEMETRY, CRAWLER_SIZE_TELEMETRY, t);
     }
     ++fw.sample_k;
