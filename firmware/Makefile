@@ -2,7 +2,7 @@
 #   build/posix/crawler-fw-posix       the firmware as a Linux process (pty or TCP)
 #   build/mps2-an385/crawler-fw.elf    Cortex-M3 image for QEMU's mps2-an385 board
 # Both with -std=c99 -Wall -Wextra -pedantic -Werror. `make size` prints the Cortex-M image's
-# flash and RAM; `make clean` removes build/.
+# flash and RAM; `make clean` removes build/ (`BUILD=DIR` builds elsewhere).
 
 STRICT   := -std=c99 -Wall -Wextra -pedantic -Werror
 CORE     := core/fw.c core/osc.c bench/standin.c
@@ -14,8 +14,9 @@ ARM_CC   := arm-none-eabi-gcc
 ARM_SIZE := arm-none-eabi-size
 HAVE_ARM := $(shell command -v $(ARM_CC) >/dev/null 2>&1 && echo yes)
 
-POSIX_BIN := build/posix/crawler-fw-posix
-ARM_ELF   := build/mps2-an385/crawler-fw.elf
+BUILD     ?= build
+POSIX_BIN := $(BUILD)/posix/crawler-fw-posix
+ARM_ELF   := $(BUILD)/mps2-an385/crawler-fw.elf
 ARM_FLAGS := -mcpu=cortex-m3 -mthumb -mfloat-abi=soft -Os -g -ffunction-sections -fdata-sections \
              -fno-common -ffreestanding
 
@@ -45,4 +46,4 @@ size: $(ARM_ELF)
 	$(ARM_SIZE) -A $(ARM_ELF)
 
 clean:
-	rm -rf build
+	rm -rf $(BUILD)
