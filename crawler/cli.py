@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -62,8 +61,8 @@ def _set_overrides(items: list[str]) -> dict[str, dict[str, str]]:
         section, dot, name = key.partition(".")
         if not sep or not dot or not name:
             raise UsageError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. sim.mu_forward=0.06")
-        if section not in ("sim", "trial"):
-            raise UsageError(f"--set {item!r}: unknown section {section!r}; expected sim or trial")
+        if section not in ("sim", "trial", "limits"):
+            raise UsageError(f"--set {item!r}: unknown section {section!r}; expected sim, trial or limits")
         out.setdefault(section, {})[name] = value
     return out
 
@@ -79,11 +78,12 @@ def _params(args: argparse.Namespace) -> Any:
 
 
 def _open(args: argparse.Namespace) -> Any:
-    from crawler.wiring import open_robot
+    from crawler.wiring import open_robot, servo_limits
     from hal.errors import DeviceUriError, HalError
 
     try:
-        return open_robot(args.device, params=_params(args), yes=getattr(args, "yes", False))
+        limits = servo_limits(_set_overrides(args.set).get("limits"))
+        return open_robot(args.device, params=_params(args), limits=limits, yes=getattr(args, "yes", False))
     except DeviceUriError as exc:
         raise UsageError(str(exc)) from exc
     except HalError as exc:
@@ -92,155 +92,6 @@ def _open(args: argparse.Namespace) -> Any:
 
 class DeviceError(Exception):
     """The device could not be reached or failed: exit 1."""
-
-
-def _cmd_emulate(args: argparse.Namespace) -> int:
-    import os
-    import threading
-
-    from crawler.wiring import make_device_port, stiffness_plant_factory
-    from hal.device_ports import parse_faults
-    from hal.errors import DeviceUriError
-    from hal.robot import stop_on_signals
-    from hal.virtual_firmware import VirtualFirmware
-
-    try:
-        faults = parse_faults(args.faults or "")
-        speed = float("inf") if args.speed == "max" else float(args.speed)
-        if not speed > 0:
-            raise ValueError
-    except DeviceUriError as exc:
-        raise UsageError(str(exc)) from exc
-    except ValueError:
-        raise UsageError(f"--speed {args.speed!r}: expected a positive number or 'max'") from None
-    params = _params(args)
-    try:
-        port = make_device_port(serial=args.serial, tcp=args.tcp, can_spec=args.can, faults=faults)
-    except (DeviceUriError, OSError) as exc:
-        raise UsageError(str(exc)) from exc
-    events = open(args.events, "a", encoding="utf-8") if args.events else None  # noqa: SIM115
-    firmware = VirtualFirmware(
-        port,
-        stiffness_plant_factory(params),
-        speed=speed,
-        events=events,
-        on_die=lambda: os._exit(3),
-        odometry=not args.no_odometry,
-        finish_line_mm=args.finish_line,
-    )
-    print(port.describe(), flush=True)
-    stop = threading.Event()
-    try:
-        with stop_on_signals():
-            firmware.run(stop)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        port.close()
-        if events is not None:
-            events.close()
-    return EXIT_OK
-
-
-def _cmd_info(args: argparse.Namespace) -> int:
-    robot = _open(args)
-    with robot:
-        doc: dict[str, Any] = {
-            "device": args.device,
-            "info": robot.info.as_dict(),
-            "limits": [
-                {"travel_mm": lim.travel_mm, "current_a": lim.current_a, "speed_mm_s": lim.speed_mm_s}
-                for lim in robot.limits
-            ],
-        }
-        session = getattr(robot, "session", None)
-        if session is not None:
-            time.sleep(0.3)
-            doc["state"] = session.state.name
-            doc["faults"] = [f.name for f in type(session.faults) if f & session.faults]
-            doc["bus_voltage_v"] = session.bus_voltage_v
-            doc["clock"] = {
-                "drift": session.clock.drift,
-                "best_round_trip_ms": session.clock.best_rtt_s * 1e3,
-            }
-            doc["loss"] = session.loss.as_dict()
-
-    def text(d: dict[str, Any]) -> str:
-        lines = [f"{k}: {v}" for k, v in d["info"].items()]
-        lines += [f"{k}: {v}" for k, v in d.items() if k not in ("info", "device")]
-        return "\n".join(lines)
-
-    _emit(args, doc, text)
-    return EXIT_OK
-
-
-def _cmd_drive(args: argparse.Namespace) -> int:
-    """Run the sliders in place for a while (no trial), then stop; a bench check of the drive."""
-    import numpy as np
-
-    from hal.errors import HalError
-    from hal.robot import Spine, TelemetryBlock, stop_on_signals
-
-    robot = _open(args)
-    try:
-        cmd = robot.make_waveforms(
-            amplitude_mm=args.amplitude, frequency_hz=args.frequency, phase_deg=args.phase, duty=args.duty
-        )
-    except HalError as exc:
-        robot.close()
-        raise UsageError(str(exc)) from exc
-    with stop_on_signals(), robot:
-        robot.place(Spine("rigid"), args.seed)
-        robot.start(cmd)
-        blocks = []
-        t = 0.0
-        while t < args.duration:
-            blocks.append(robot.advance(min(0.25, args.duration - t)))
-            t += 0.25
-        robot.stop()
-    blk = TelemetryBlock.concat(blocks)
-    pos = blk.position_m
-    doc = {
-        "device": args.device,
-        "duration_s": float(blk.time_s[-1]) if len(blk) else 0.0,
-        "samples": len(blk),
-        "stroke_mm": [float(np.ptp(pos[:, i]) * 1e3) for i in range(pos.shape[1])] if len(blk) else [],
-        "mean_abs_current_a": [float(np.nanmean(np.abs(blk.current_a[:, i]))) for i in range(pos.shape[1])]
-        if len(blk)
-        else [],
-    }
-    _emit(args, doc, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items()))
-    return EXIT_OK
-
-
-def _cmd_monitor(args: argparse.Namespace) -> int:
-    """Print the device's state and telemetry without moving anything."""
-    from hal.robot import stop_on_signals
-
-    robot = _open(args)
-    session = getattr(robot, "session", None)
-    if session is None:
-        robot.close()
-        raise UsageError("monitor needs a serial: or can: device")
-    end = time.monotonic() + args.duration
-    with stop_on_signals(), robot:
-        while time.monotonic() < end:
-            time.sleep(0.2)
-            frames = session.take_telemetry()
-            last = (
-                " ".join(
-                    f"x{i}={frames.position_m[-1, i] * 1e3:+.2f}mm i{i}={frames.current_a[-1, i]:+.3f}A"
-                    for i in range(frames.position_m.shape[1])
-                )
-                if len(frames.time_s)
-                else "no telemetry"
-            )
-            print(
-                f"{session.state.name:<8} faults={int(session.faults):#05x} "
-                f"{session.bus_voltage_v:.2f}V {last}",
-                flush=True,
-            )
-    return EXIT_OK
 
 
 def _emit(args: argparse.Namespace, doc: dict[str, Any], as_text: Callable[[dict[str, Any]], str]) -> None:
@@ -279,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     device.add_argument("--yes", action="store_true", help="skip operator prompts (scripted bench runs)")
 
+    from crawler import devices
     from crawler.experiments import add_parsers
 
     add_parsers(sub, device)
@@ -311,15 +163,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--events", metavar="FILE", help="append the firmware's events as JSON lines")
     p.add_argument("--no-odometry", action="store_true", help="a robot that does not measure its distance")
     p.add_argument(
+        "--maxima",
+        metavar="MM,A,MM_S",
+        help="the firmware's own limits per servo: travel, current, speed (default 15,10,1000)",
+    )
+    p.add_argument(
         "--finish-line",
         type=float,
         metavar="MM",
         help="a finish-line sensor this far from where each run starts",
     )
-    p.set_defaults(run=_cmd_emulate)
+    p.set_defaults(run=devices.cmd_emulate)
 
     p = sub.add_parser("info", parents=[device], help="who is on the other end, its state and link health")
-    p.set_defaults(run=_cmd_info)
+    p.set_defaults(run=devices.cmd_info)
 
     p = sub.add_parser("drive", parents=[device], help="run both sliders in place for a while, then stop")
     p.add_argument("--phase", type=float, default=180.0, help="front minus rear phase, degrees")
@@ -327,11 +184,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--amplitude", type=float, default=11.0, help="mm")
     p.add_argument("--duty", type=float, default=0.5, help="duty factor D")
     p.add_argument("--duration", type=float, default=3.0, help="seconds of robot time")
-    p.set_defaults(run=_cmd_drive)
+    p.set_defaults(run=devices.cmd_drive)
 
     p = sub.add_parser("monitor", parents=[device], help="print state and telemetry without moving")
     p.add_argument("--duration", type=float, default=10.0, help="seconds (wall)")
-    p.set_defaults(run=_cmd_monitor)
+    p.set_defaults(run=devices.cmd_monitor)
 
     p = sub.add_parser("decode", help="decode a captured serial byte stream or a CAN log")
     p.add_argument("kind", choices=["serial", "can"], help="serial: raw bytes; can: candump .log, .asc, .blf")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -25,7 +27,7 @@ from hal.session import DeviceSession, SessionConfig
 from hal.uri import parse_device_uri
 from sim import CrawlerSim, SimParams, load_params
 
-__all__ = ["make_device_port", "open_robot", "plant_factory", "sim_params"]
+__all__ = ["make_device_port", "open_robot", "plant_factory", "servo_limits", "sim_params"]
 
 
 def sim_params(config: Path | None = None, overrides: Mapping[str, Any] | None = None) -> SimParams:
@@ -87,6 +89,30 @@ def open_robot(
         session.estop()
         session.close()
         raise
+
+
+LIMIT_KEYS = {"travel_mm": "±mm from centre", "current_a": "A", "speed_mm_s": "mm/s"}
+
+
+def servo_limits(overrides: Mapping[str, str] | None, n_servos: int = 2) -> tuple[ServoLimits, ...] | None:
+    """`--set limits.KEY=VALUE` (travel_mm, current_a, speed_mm_s) as the limits asked of every servo;
+    a device applies the lower of these and its own maxima. None when nothing was asked."""
+    if not overrides:
+        return None
+    values: dict[str, float] = {}
+    for key, text in overrides.items():
+        if key not in LIMIT_KEYS:
+            raise DeviceUriError(
+                f"--set limits.{key}: unknown limit; expected one of {', '.join(LIMIT_KEYS)}"
+            )
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > 0):
+            raise DeviceUriError(f"--set limits.{key}={text}: expected a positive number ({LIMIT_KEYS[key]})")
+        values[key] = value
+    return tuple(ServoLimits(**{**dataclasses.asdict(ServoLimits()), **values}) for _ in range(n_servos))
 
 
 def make_device_port(

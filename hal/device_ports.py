@@ -205,6 +205,9 @@ class _SerialStreamPort(DevicePort):
         return msgs
 
 
+OUT_BACKLOG_BYTES = 64 * 1024
+
+
 class PtyPort(_SerialStreamPort):
     """A pseudo-terminal: the host opens the slave (`serial:/dev/pts/N`), the device keeps the master."""
 
@@ -219,6 +222,15 @@ class PtyPort(_SerialStreamPort):
         self.link = link
         if link:
             if os.path.lexists(link):
+                # Only ever replace a link of our own (a symlink to a pty), never a user's file.
+                target = os.readlink(link) if os.path.islink(link) else ""
+                if not target.startswith("/dev/pts/"):
+                    os.close(self.master)
+                    os.close(slave)
+                    raise DeviceUriError(
+                        f"--serial {link}: exists and is not a link to a pseudo-terminal; "
+                        "choose another name (nothing was changed)"
+                    )
                 os.unlink(link)
             os.symlink(self.slave_name, link)
         self._out = bytearray()
@@ -242,9 +254,11 @@ class PtyPort(_SerialStreamPort):
                     return
                 raise
             del self._out[:n]
-        # bounded: a host that never reads loses the oldest telemetry, as a UART would
-        if len(self._out) > 1 << 20:
-            del self._out[: len(self._out) - (1 << 20)]
+        # Bounded, as a UART sends into the void when nobody listens: an idle device must not pile
+        # up minutes of Status and Odometry for the next host to wade through (its DeviceInfo would
+        # come only after them). 64 KiB holds 2.5 s of full-rate telemetry through a host's hiccup.
+        if len(self._out) > OUT_BACKLOG_BYTES:
+            del self._out[: len(self._out) - OUT_BACKLOG_BYTES]
 
     def _receive(self, timeout_s: float) -> list[Message]:
         self._pump_out()

@@ -562,7 +562,14 @@ class DeviceRobot(Robot):
         arrived = s.wait_for_sample(target, wall)
         s.check()
         if not arrived:
-            raise TelemetryTimeout(f"no telemetry for {wall:.1f} s while the robot ran")
+            # The gap as the device's clock saw it (the host's own wait includes its margins).
+            newest = s.newest_sample_s()
+            since = run.cursor_s if newest is None else max(newest, run.start_device_s)
+            gap_s = s.device_now_s() - since
+            raise TelemetryTimeout(
+                f"no telemetry for {gap_s:.1f} s of device time while the robot ran "
+                f"(the host waited {wall:.1f} s)"
+            )
         block = self._to_block(s.take_telemetry(), run)
         run.cursor_s = target
         return block
@@ -643,7 +650,12 @@ class DeviceRobot(Robot):
         deadline = time.monotonic() + timeout_s
         # The state is only believed from a Status sent after the Stop arrived: the second one
         # received from now on (the first may have been on its way already).
-        while s.status_count < seen + 2 and time.monotonic() < deadline and s.link.failure is None:
+        while (
+            s.status_count < seen + 2
+            and time.monotonic() < deadline
+            and s.link.failure is None
+            and not isinstance(s.failure, LinkError)  # a lost link sends no Status: do not wait for one
+        ):
             time.sleep(0.005)
         resend = time.monotonic() + 0.25
         while not (s.state in rest or isinstance(s.failure, LinkError)):

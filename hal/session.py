@@ -387,8 +387,10 @@ class DeviceSession:
                 return
             quiet = time.monotonic() - self._last_status_host
             if quiet > cfg.link_timeout_s:
-                self._fail(LinkLost(f"{self.link.name}: no Status from the device for {quiet:.1f} s"))
-                self.estop()
+                self.estop()  # first: the robot stops before anyone hears why
+                self._fail(
+                    LinkLost(f"{self.link.name}: no Status from the device for {quiet:.1f} s; e-stop sent")
+                )
                 return
 
     def _drain_loop(self) -> None:
@@ -551,6 +553,14 @@ class DeviceSession:
             flags=flags,
             host_time_s=np.array(hosts, dtype=float),
         )
+
+    def newest_sample_s(self) -> float | None:
+        """Device time of the newest telemetry sample received (None before any)."""
+        with self._cond:
+            ref, rate = self._clock_ref, self._rate_hz
+            if ref is None or not rate or self._newest_k < 0:
+                return None
+            return ref[1] + (self._newest_k - ref[0]) / rate
 
     def wait_for_sample(self, device_time_s: float, timeout_s: float) -> bool:
         """Wait until a sample at or after `device_time_s` (device clock) has arrived."""

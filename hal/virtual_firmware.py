@@ -26,7 +26,7 @@ from firmware_protocol.waveform import Oscillator, ServoWave
 from hal.device_ports import DevicePort
 from hal.plant import Plant
 
-__all__ = ["FIRMWARE_VERSION", "VirtualFirmware"]
+__all__ = ["DEFAULT_MAXIMA", "FIRMWARE_VERSION", "VirtualFirmware"]
 
 FIRMWARE_VERSION = (0, 1, 0)
 N_SERVOS = 2
@@ -42,6 +42,7 @@ CAPABILITIES = (
 MAX_TRAVEL_MM = 15.0
 MAX_CURRENT_A = 10.0
 MAX_SPEED_MM_S = 1000.0
+DEFAULT_MAXIMA = (MAX_TRAVEL_MM, MAX_CURRENT_A, MAX_SPEED_MM_S)
 BUS_VOLTAGE_V = 6.0
 ODOMETRY_PERIOD_S = 0.01
 SAMPLE_CLOCK_PERIOD_S = 1.0
@@ -83,7 +84,7 @@ class VirtualFirmware:
         schema_hash: int = fp.SCHEMA_HASH,
         odometry: bool = True,
         finish_line_mm: float | None = None,
-        maxima: tuple[float, float, float] = (MAX_TRAVEL_MM, MAX_CURRENT_A, MAX_SPEED_MM_S),
+        maxima: tuple[float, float, float] = DEFAULT_MAXIMA,
     ) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be positive, not {speed}")

@@ -1,0 +1,259 @@
+"""The device commands: `emulate` (the virtual firmware), `info`, `drive` and `monitor`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import IO, Any
+
+from crawler.cli import EXIT_INTERRUPTED, EXIT_OK, DeviceError, UsageError, _emit, _open, _params
+
+__all__ = ["cmd_drive", "cmd_emulate", "cmd_info", "cmd_monitor"]
+
+INFO_SETTLE_S = 0.5  # how long `info` listens before it reports: 250 samples at the host's rate
+
+
+def _limits_doc(limits: Any) -> list[dict[str, float]] | None:
+    if limits is None:
+        return None
+    return [
+        {
+            "travel_mm": round(lim.travel_mm, 2),
+            "current_a": round(lim.current_a, 3),
+            "speed_mm_s": round(lim.speed_mm_s, 1),
+        }
+        for lim in limits
+    ]
+
+
+def _flag_names(flags: Any) -> list[str]:
+    return [f.name for f in type(flags) if f & flags]
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    """Who is on the other end: what it had latched when we connected, its own limits beside the ones
+    applied, its state now, and whether telemetry flows."""
+    robot = _open(args)
+    with robot:
+        doc: dict[str, Any] = {
+            "device": args.device,
+            "info": robot.info.as_dict(),
+            "limits": _limits_doc(robot.limits),
+            "device_limits": _limits_doc(robot.device_limits),
+        }
+        session = getattr(robot, "session", None)
+        if session is not None:
+            time.sleep(INFO_SETTLE_S)
+            at_connect = session.state_at_connect
+            doc["state_at_connect"] = at_connect.name if at_connect is not None else None
+            doc["faults_at_connect"] = _flag_names(session.faults_at_connect)
+            doc["state"] = session.state.name
+            doc["faults"] = _flag_names(session.faults)
+            doc["bus_voltage_v"] = (
+                round(session.bus_voltage_v, 2) if math.isfinite(session.bus_voltage_v) else None
+            )
+            doc["clock"] = {
+                "drift": round(session.clock.drift, 6),
+                "best_round_trip_ms": round(session.clock.best_rtt_s * 1e3, 3),
+            }
+            doc["loss"] = session.loss.as_dict()
+            received = session.loss.telemetry_received
+            if not all(received):
+                silent = ", ".join(str(i) for i, n in enumerate(received) if not n)
+                raise DeviceError(
+                    f"{args.device}: no telemetry from servo(s) {silent} within {INFO_SETTLE_S:g} s of "
+                    f"configuring {session.config.telemetry_rate_hz} Hz (the device answers, but sends no "
+                    "Telemetry: check its ConfigureTelemetry handling)"
+                )
+
+    def text(d: dict[str, Any]) -> str:
+        lines = [f"{k}: {v}" for k, v in d["info"].items()]
+        for key in ("limits", "device_limits"):
+            if d.get(key):
+                rows = "; ".join(
+                    f"servo {i}: ±{lim['travel_mm']:g} mm, {lim['current_a']:g} A, {lim['speed_mm_s']:g} mm/s"
+                    for i, lim in enumerate(d[key])
+                )
+                lines.append(f"{key.replace('_', ' ')}: {rows}")
+        skip = ("info", "device", "limits", "device_limits")
+        lines += [f"{k.replace('_', ' ')}: {v}" for k, v in d.items() if k not in skip]
+        return "\n".join(lines)
+
+    _emit(args, doc, text)
+    return EXIT_OK
+
+
+def cmd_drive(args: argparse.Namespace) -> int:
+    """Run the sliders in place for a while (no trial), then stop; a bench check of the drive."""
+    import numpy as np
+
+    from hal.errors import HalError
+    from hal.robot import Spine, TelemetryBlock, stop_on_signals
+
+    for name in ("phase", "frequency", "amplitude", "duty", "duration"):
+        value = getattr(args, name)
+        if not math.isfinite(value):
+            raise UsageError(f"--{name} {value}: expected a finite number")
+    if args.duration <= 0:
+        raise UsageError(f"--duration {args.duration:g}: expected a positive number of seconds")
+    robot = _open(args)
+    try:
+        cmd = robot.make_waveforms(
+            amplitude_mm=args.amplitude, frequency_hz=args.frequency, phase_deg=args.phase, duty=args.duty
+        )
+    except HalError as exc:
+        robot.close()
+        raise UsageError(str(exc)) from exc
+    with stop_on_signals(), robot:
+        robot.place(Spine("rigid"), args.seed)
+        robot.start(cmd)
+        blocks = []
+        t = 0.0
+        while t < args.duration:
+            blocks.append(robot.advance(min(0.25, args.duration - t)))
+            t += 0.25
+        robot.stop()
+    blk = TelemetryBlock.concat(blocks)
+    pos = blk.position_m
+    n = pos.shape[1] if len(blk) else 0
+    doc = {
+        "device": args.device,
+        "duration_s": round(float(blk.time_s[-1]), 3) if len(blk) else 0.0,
+        "samples": len(blk),
+        "stroke_mm": [round(float(np.ptp(pos[:, i]) * 1e3), 3) for i in range(n)],
+        "mean_abs_current_a": [round(float(np.nanmean(np.abs(blk.current_a[:, i]))), 4) for i in range(n)],
+    }
+    _emit(args, doc, lambda d: "\n".join(f"{k.replace('_', ' ')}: {v}" for k, v in d.items()))
+    return EXIT_OK
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    """Print the device's state and telemetry without moving anything (with --json: JSON lines)."""
+    from hal.robot import stop_on_signals
+
+    robot = _open(args)
+    session = getattr(robot, "session", None)
+    if session is None:
+        robot.close()
+        raise UsageError("monitor needs a serial: or can: device")
+    end = time.monotonic() + args.duration
+    with stop_on_signals(), robot:
+        while time.monotonic() < end:
+            time.sleep(0.2)
+            frames = session.take_telemetry()
+            have = len(frames.time_s) > 0
+            servos = range(frames.position_m.shape[1]) if have else range(0)
+            if args.json:
+                line = {
+                    "time_s": round(time.time(), 3),
+                    "state": session.state.name,
+                    "faults": _flag_names(session.faults),
+                    "bus_voltage_v": round(session.bus_voltage_v, 2)
+                    if math.isfinite(session.bus_voltage_v)
+                    else None,
+                    "position_mm": [round(float(frames.position_m[-1, i]) * 1e3, 2) for i in servos],
+                    "current_a": [round(float(frames.current_a[-1, i]), 3) for i in servos],
+                    "samples": len(frames.time_s),
+                }
+                print(json.dumps(line), flush=True)
+                continue
+            last = (
+                " ".join(
+                    f"x{i}={frames.position_m[-1, i] * 1e3:+.2f}mm i{i}={frames.current_a[-1, i]:+.3f}A"
+                    for i in servos
+                )
+                or "no telemetry"
+            )
+            print(
+                f"{session.state.name:<8} faults={','.join(_flag_names(session.faults)) or 'none'} "
+                f"{session.bus_voltage_v:.2f}V {last}",
+                flush=True,
+            )
+    return EXIT_OK
+
+
+def _open_events(path: str | None) -> IO[str] | None:
+    if not path:
+        return None
+    try:
+        return open(path, "a", encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"--events {path}: cannot write it ({exc.strerror or exc})") from None
+
+
+def _maxima(text: str | None) -> tuple[float, float, float] | None:
+    if not text:
+        return None
+    try:
+        travel, current, speed = (float(x) for x in text.split(","))
+    except ValueError:
+        raise UsageError(
+            f"--maxima {text!r}: expected TRAVEL_MM,CURRENT_A,SPEED_MM_S, e.g. 15,3,400"
+        ) from None
+    if not all(math.isfinite(v) and v > 0 for v in (travel, current, speed)):
+        raise UsageError(f"--maxima {text!r}: every limit must be a positive number")
+    return travel, current, speed
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    """The virtual firmware on a pty, TCP port or CAN bus, until killed (exit 130 on Ctrl-C/SIGTERM)."""
+    import os
+    import threading
+
+    from crawler.wiring import make_device_port, stiffness_plant_factory
+    from hal.device_ports import parse_faults
+    from hal.errors import DeviceUriError
+    from hal.robot import stop_on_signals
+    from hal.virtual_firmware import DEFAULT_MAXIMA, VirtualFirmware
+
+    try:
+        faults = parse_faults(args.faults or "")
+        speed = float("inf") if args.speed == "max" else float(args.speed)
+        if not speed > 0:
+            raise ValueError
+    except DeviceUriError as exc:
+        raise UsageError(str(exc)) from exc
+    except ValueError:
+        raise UsageError(f"--speed {args.speed!r}: expected a positive number or 'max'") from None
+    if args.tcp is not None:
+        _, _, port_text = args.tcp.rpartition(":")
+        if port_text.isdigit() and not 0 <= int(port_text) <= 65535:
+            raise UsageError(f"--tcp {args.tcp}: the port must be 0–65535 (0 picks a free one)")
+    if args.serial and Path(args.serial).parent != Path() and not Path(args.serial).parent.is_dir():
+        raise UsageError(f"--serial {args.serial}: no folder {Path(args.serial).parent}")
+    maxima = _maxima(args.maxima)
+    params = _params(args)
+    events = _open_events(args.events)  # before the port exists: a bad --events changes nothing
+    try:
+        port = make_device_port(serial=args.serial, tcp=args.tcp, can_spec=args.can, faults=faults)
+    except (DeviceUriError, OSError, OverflowError) as exc:
+        if events is not None:
+            events.close()
+        raise UsageError(str(exc)) from exc
+    firmware = VirtualFirmware(
+        port,
+        stiffness_plant_factory(params),
+        speed=speed,
+        events=events,
+        on_die=lambda: os._exit(3),
+        odometry=not args.no_odometry,
+        finish_line_mm=args.finish_line,
+        maxima=maxima or DEFAULT_MAXIMA,
+    )
+    print(port.describe(), flush=True)
+    stop = threading.Event()
+    try:
+        with stop_on_signals():
+            firmware.run(stop)
+    except KeyboardInterrupt:
+        print("crawler: emulator stopped", file=sys.stderr)
+        return EXIT_INTERRUPTED  # like every other command interrupted by Ctrl-C or SIGTERM
+    finally:
+        port.close()
+        if events is not None:
+            events.close()
+    return EXIT_OK
