@@ -1,0 +1,238 @@
+"""The C reference firmware (firmware/): its checked-in header, its strict build, and the host
+driving it for real — the POSIX build on a pty and the Cortex-M3 image on QEMU's mps2-an385 — with
+`crawler` in another process, as a user would. The QEMU tests skip, naming the Debian packages,
+where the cross compiler or the emulator is missing."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FIRMWARE = ROOT / "firmware"
+RUN = FIRMWARE / "run"
+STRICT = "-std=c99 -Wall -Wextra -pedantic -Werror"
+HAVE_ARM = shutil.which("arm-none-eabi-gcc") is not None
+HAVE_QEMU = shutil.which("qemu-system-arm") is not None
+needs_arm = pytest.mark.skipif(
+    not HAVE_ARM,
+    reason="arm-none-eabi-gcc not installed "
+    "(Debian: apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi)",
+)
+needs_qemu = pytest.mark.skipif(
+    not (HAVE_ARM and HAVE_QEMU),
+    reason="qemu-system-arm or arm-none-eabi-gcc not installed (Debian: apt-get install qemu-system-arm "
+    "gcc-arm-none-eabi libnewlib-arm-none-eabi)",
+)
+FLASH_BUDGET = 32 * 1024
+RAM_BUDGET = 8 * 1024
+
+
+def crawler(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "crawler", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def built() -> None:
+    """Build once (firmware/run would build on first use; doing it here keeps timings honest)."""
+    subprocess.run(["make", "-s", "-C", str(FIRMWARE)], check=True, capture_output=True, timeout=300)
+
+
+@contextmanager
+def firmware(*args: str) -> Iterator[str]:
+    """`firmware/run ARGS` in its own process; yields the URI from its first stdout line."""
+    proc = subprocess.Popen([str(RUN), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        uri = proc.stdout.readline().strip()
+        if not uri:
+            raise AssertionError(f"firmware/run printed no URI: {proc.stderr.read() if proc.stderr else ''}")
+        yield uri
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def trial(uri: str, out: Path, *extra: str) -> dict[str, Any]:
+    result = crawler(
+        "trial",
+        "--spine",
+        "rigid",
+        "--distance",
+        "300",
+        "--device",
+        uri,
+        "--yes",
+        "--json",
+        "--rerun",
+        "off",
+        "--out",
+        str(out),
+        *extra,
+    )
+    assert result.returncode == 0, result.stderr
+    doc: dict[str, Any] = json.loads(result.stdout)
+    return doc
+
+
+def info(uri: str) -> subprocess.CompletedProcess[str]:
+    return crawler("info", "--device", uri, "--json", timeout=60)
+
+
+# ---------------------------------------------------------------------------------- build
+
+
+def test_checked_in_header_is_what_crawler_exports(tmp_path: Path) -> None:
+    out = tmp_path / "crawler_protocol.h"
+    result = crawler("export", "c-header", "-o", str(out))
+    assert result.returncode == 0, result.stderr
+    assert (FIRMWARE / "include" / "crawler_protocol.h").read_text() == out.read_text(), (
+        "firmware/include/crawler_protocol.h is stale: run "
+        "`crawler export c-header -o firmware/include/crawler_protocol.h`"
+    )
+
+
+def test_make_builds_the_posix_port_with_strict_flags(tmp_path: Path) -> None:
+    result = subprocess.run(
+        ["make", "-C", str(FIRMWARE), f"BUILD={tmp_path}", "posix"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert STRICT in result.stdout
+    binary = tmp_path / "posix" / "crawler-fw-posix"
+    help_text = subprocess.run([str(binary), "--help"], capture_output=True, text=True, timeout=10).stdout
+    for fault in ("corrupt=N", "no-ack=ID", "watchdog-late", "drop-telemetry=N"):
+        assert fault in help_text
+
+
+@needs_arm
+def test_make_builds_every_port_and_the_mcu_image_fits_its_budget(tmp_path: Path) -> None:
+    result = subprocess.run(
+        ["make", "-C", str(FIRMWARE), f"BUILD={tmp_path}"], capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    compiler = re.compile(r"^(cc|gcc|arm-none-eabi-gcc) ")
+    commands = [line for line in result.stdout.splitlines() if compiler.match(line)]
+    assert any(c.startswith("arm-none-eabi-gcc") for c in commands)
+    assert all(STRICT in c for c in commands), commands
+    elf = tmp_path / "mps2-an385" / "crawler-fw.elf"
+    sizes = subprocess.run(["arm-none-eabi-size", "-A", str(elf)], capture_output=True, text=True, check=True)
+    section = {m[1]: int(m[2]) for m in re.finditer(r"^(\.\w[\w.]*)\s+(\d+)", sizes.stdout, re.M)}
+    flash = section[".text"] + section.get(".ARM.exidx", 0) + section.get(".data", 0)
+    ram = section.get(".data", 0) + section[".bss"] + section[".stack"]
+    assert flash <= FLASH_BUDGET, f"flash {flash} B"
+    assert ram <= RAM_BUDGET, f"RAM {ram} B"
+
+
+def test_bad_usage_is_one_line_and_exit_2() -> None:
+    for args in (["posix", "--fault", "bogus"], ["posix", "--tcp", "99999"], ["nonsense"]):
+        result = subprocess.run([str(RUN), *args], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2, (args, result.stderr)
+        assert result.stdout == ""
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+# ---------------------------------------------------------------------------------- on the POSIX build
+
+
+def test_trial_on_the_posix_firmware_completes_at_the_commanded_phase(tmp_path: Path) -> None:
+    with firmware("posix") as uri:
+        assert re.fullmatch(r"serial:/dev/pts/\d+", uri)
+        doc = trial(uri, tmp_path / "runs", "--phase", "150")
+    assert doc["status"] == "completed", doc["reason"]
+    assert doc["distance_mm"] == pytest.approx(300.0)
+    assert abs(doc["measured_phase_deg"] - 150.0) < 1.0
+    # the stand-in's odometry: about 4·A·f, after the soft start
+    assert 0.5 * 4 * 11.0 * 2.18 < doc["mean_speed_mm_s"] < 1.2 * 4 * 11.0 * 2.18
+
+
+def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
+    with firmware("posix", "--tcp", "0", "--max-current", "3") as uri:
+        assert re.fullmatch(r"serial:socket://127\.0\.0\.1:\d+", uri)
+        result = info(uri)
+    assert result.returncode == 0, result.stderr
+    doc = json.loads(result.stdout)
+    assert doc["info"]["protocol_version"] == 2
+    assert [lim["current_a"] for lim in doc["device_limits"]] == [3.0, 3.0]
+    assert [lim["current_a"] for lim in doc["limits"]] == [3.0, 3.0]  # the lower of asked and allowed
+    assert set(doc["info"]["capabilities"]) >= {"OSCILLATOR", "DIRECT_SETPOINT", "ODOMETRY"}
+
+
+def test_a_host_killed_mid_run_leaves_a_watchdog_fault_for_the_next(tmp_path: Path) -> None:
+    with firmware("posix") as uri:
+        drive = subprocess.Popen(
+            [sys.executable, "-m", "crawler", "drive", "--device", uri, "--duration", "30", "--yes"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            time.sleep(3.0)  # handshake, then the sliders run
+            assert drive.poll() is None, "crawler drive exited early"
+        finally:
+            os.kill(drive.pid, signal.SIGKILL)
+            drive.wait()
+        result = info(uri)
+        assert result.returncode == 0, result.stderr
+        doc = json.loads(result.stdout)
+        assert "WATCHDOG" in doc["faults_at_connect"]
+        assert doc["faults"] == [] and doc["state"] == "IDLE"  # cleared by this session
+        again = info(uri)  # and the session after that starts clean: the watchdog sleeps in IDLE
+        assert again.returncode == 0, again.stderr
+        assert "WATCHDOG" not in json.loads(again.stdout)["faults_at_connect"]
+
+
+@pytest.mark.parametrize(
+    ("fault", "check"),
+    [
+        ("corrupt=20", lambda doc: doc["loss"]["bad_frames"] > 0),
+        ("drop-telemetry=25", lambda doc: sum(doc["loss"]["telemetry_lost"]) > 0),
+    ],
+)
+def test_device_side_faults_show_on_the_host(fault: str, check: Any) -> None:
+    with firmware("posix", "--fault", fault) as uri:
+        result = info(uri)
+    doc = json.loads(result.stdout)
+    assert check(doc), doc["loss"]
+
+
+def test_a_command_never_answered_fails_naming_it() -> None:
+    with firmware("posix", "--fault", "no-ack=0x24") as uri:
+        result = info(uri)
+    assert result.returncode != 0
+    assert "ConfigureWatchdog" in result.stdout + result.stderr
+
+
+# ---------------------------------------------------------------------------------- on the MCU image
+
+
+@needs_qemu
+def test_trial_on_the_qemu_cortex_m3_image_completes_at_the_commanded_phase(tmp_path: Path) -> None:
+    with firmware("qemu") as uri:
+        assert re.fullmatch(r"serial:socket://127\.0\.0\.1:\d+", uri)
+        doc = trial(uri, tmp_path / "runs")
+    assert doc["status"] == "completed", doc["reason"]
+    assert doc["distance_mm"] == pytest.approx(300.0)
+    assert abs(doc["measured_phase_deg"] - 180.0) < 1.0
