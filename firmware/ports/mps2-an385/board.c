@@ -145,6 +145,10 @@ int main(void)
     SYST_RVR = SYSTICK_RELOAD;
     SYST_CVR = 0u;
     SYST_CSR = 0x7u; /* core clock, interrupt, enable */
+    /* The counter reads 0 until it first loads the reload value; a time read then would be a wrap
+       ahead of the next one (the clock would step back 0.67 s and BOOT would last that long). */
+    while (SYST_CVR == 0u) {
+    }
     UART_BAUDDIV = CORE_HZ / BAUD;
     UART_CTRL = CTRL_TX_EN | CTRL_RX_EN | CTRL_RX_INTEN;
     NVIC_ISER0 = (1u << 0) | (1u << TIMER_IRQ); /* UART0 RX, Timer0 */
