@@ -169,6 +169,15 @@ def test_trial_on_the_posix_firmware_completes_at_the_commanded_phase(tmp_path: 
     assert 0.5 * 4 * 11.0 * 2.18 < doc["mean_speed_mm_s"] < 1.2 * 4 * 11.0 * 2.18
 
 
+def test_trial_across_the_32_bit_device_clock_wrap(tmp_path: Path) -> None:
+    # the clock wraps about 3 s after boot: during the handshake's time syncs or the crawl itself
+    with firmware("posix", "--clock-start", str((1 << 32) - 3_000_000)) as uri:
+        doc = trial(uri, tmp_path / "runs")
+    assert doc["status"] == "completed", doc["reason"]
+    assert abs(doc["measured_phase_deg"] - 180.0) < 1.0
+    assert 2.0 < doc["time_s"] < 6.0
+
+
 def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
     with firmware("posix", "--tcp", "0", "--max-current", "3") as uri:
         assert re.fullmatch(r"serial:socket://127\.0\.0\.1:\d+", uri)

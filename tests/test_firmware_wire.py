@@ -1,0 +1,237 @@
+"""The POSIX build of the C firmware, frame by frame over its pty: what docs/protocol.md's "Device
+behaviour" asks, checked from the wire with the host's own codec (the device is C in another
+process; nothing of the host's session logic is involved)."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import serial
+from cobs import cobs
+
+import firmware_protocol as fp
+
+ROOT = Path(__file__).resolve().parent.parent
+RUN = ROOT / "firmware" / "run"
+S = fp.DeviceState
+
+
+class Wire:
+    """The host end of the pty: frames out, decoded messages in."""
+
+    def __init__(self, port: str) -> None:
+        self.port = serial.Serial(port, timeout=0)
+        self.decoder = fp.SerialDecoder()
+        self.seen: list[fp.Message] = []
+        self.port.write(b"\x00")
+
+    def send(self, msg: fp.Message) -> None:
+        self.port.write(fp.encode_frame(msg))
+
+    def send_raw(self, msg_id: int, payload: bytes) -> None:
+        body = bytes([msg_id]) + payload
+        crc = fp.crc16(body)
+        self.port.write(cobs.encode(body + bytes([crc & 0xFF, crc >> 8])) + b"\x00")
+
+    def poll(self) -> None:
+        data = self.port.read(65536)
+        if data:
+            self.decoder.feed(data)
+            self.seen += list(self.decoder.messages())
+
+    def wait_for(self, pred: Callable[[fp.Message], bool], timeout_s: float = 1.0) -> fp.Message:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.poll()
+            for i, msg in enumerate(self.seen):
+                if pred(msg):
+                    del self.seen[: i + 1]
+                    return msg
+            if time.monotonic() > deadline:
+                raise AssertionError("no matching message")
+            time.sleep(0.002)
+
+    def answer(self, command_id: int, seq: int, timeout_s: float = 1.0) -> fp.Ack | fp.Nack:
+        msg = self.wait_for(
+            lambda m: isinstance(m, fp.Ack | fp.Nack) and m.command_id == command_id and m.seq == seq,
+            timeout_s,
+        )
+        assert isinstance(msg, fp.Ack | fp.Nack)
+        return msg
+
+    def status(self, timeout_s: float = 1.0) -> fp.Status:
+        self.seen.clear()
+        msg = self.wait_for(lambda m: isinstance(m, fp.Status), timeout_s)
+        assert isinstance(msg, fp.Status)
+        return msg
+
+    def device_us(self) -> int:
+        self.send(fp.TimeSyncRequest(host_time_us=12345))
+        msg = self.wait_for(lambda m: isinstance(m, fp.TimeSyncResponse) and m.host_time_us == 12345)
+        assert isinstance(msg, fp.TimeSyncResponse)
+        return msg.device_time_us
+
+    def stage(self, seq: int) -> None:
+        for servo in (0, 1):
+            self.send(
+                fp.StageWaveform(
+                    seq=seq, servo=servo, amplitude_mm=5.0, frequency_hz=2.0, phase_deg=180.0 * servo
+                )
+            )
+            assert isinstance(self.answer(0x25, seq), fp.Ack)
+            seq += 1
+            self.send(
+                fp.StageShape(
+                    seq=seq, servo=servo, offset_mm=0.0, duty=0.5, coupling_per_s=10.0, alpha_per_s=5.0
+                )
+            )
+            assert isinstance(self.answer(0x26, seq), fp.Ack)
+            seq += 1
+
+    def close(self) -> None:
+        self.port.close()
+
+
+@pytest.fixture
+def wire() -> Iterator[Wire]:
+    subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "posix"], check=True, capture_output=True)
+    proc = subprocess.Popen([str(RUN), "posix"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        uri = proc.stdout.readline().strip()
+        w = Wire(uri.removeprefix("serial:"))
+        try:
+            yield w
+        finally:
+            w.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
+def test_get_info_is_answered_by_device_info_then_one_device_limits_per_servo(wire: Wire) -> None:
+    wire.send(fp.GetInfo())
+    info = wire.wait_for(lambda m: isinstance(m, fp.DeviceInfo))
+    assert isinstance(info, fp.DeviceInfo)
+    assert (info.protocol_version, info.schema_hash, info.servo_count) == (
+        fp.PROTOCOL_VERSION,
+        fp.SCHEMA_HASH,
+        2,
+    )
+    limits = [wire.wait_for(lambda m: isinstance(m, fp.DeviceLimits)) for _ in range(2)]
+    assert [lim.servo for lim in limits if isinstance(lim, fp.DeviceLimits)] == [0, 1]
+    assert all(isinstance(lim, fp.DeviceLimits) and lim.travel_mm == 15.0 for lim in limits)
+
+
+def test_what_a_device_does_not_expect_is_answered_as_the_spec_says(wire: Wire) -> None:
+    wire.send_raw(0x50, bytes([7, 1, 2]))  # no such message
+    nack = wire.answer(0x50, 7)
+    assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (fp.NackCode.UNKNOWN_COMMAND, 0)
+    wire.send_raw(0x09, bytes([9] * 8))  # a device → host id
+    nack = wire.answer(0x09, 9)
+    assert isinstance(nack, fp.Nack) and nack.error == fp.NackCode.UNKNOWN_COMMAND
+    wire.send_raw(0x24, bytes([11, 5, 0]))  # ConfigureWatchdog timeout 5 ms: field 1 out of range
+    nack = wire.answer(0x24, 11)
+    assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (fp.NackCode.BAD_VALUE, 1)
+    wire.send_raw(0x24, bytes([12, 100]))  # wrong length
+    nack = wire.answer(0x24, 12)
+    assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (fp.NackCode.BAD_VALUE, 0xFF)
+    wire.send_raw(0x26, bytes([13, 0, 0, 0, 250, 0, 0, 25]))  # StageShape duty 1.0: field 3
+    nack = wire.answer(0x26, 13)
+    assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (fp.NackCode.BAD_VALUE, 3)
+    wire.send(fp.ConfigureTelemetry(seq=14, rate_hz=300, servo_mask=0xFF, status_rate_hz=10))
+    nack = wire.answer(0x23, 14)  # 300 Hz does not divide the 1 kHz control rate
+    assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (fp.NackCode.BAD_VALUE, 1)
+    wire.send(fp.ResetPlant(seq=15, seed=1, stiffness_n_per_mm=0.0))
+    nack = wire.answer(0x28, 15)  # not a virtual device
+    assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (fp.NackCode.UNSUPPORTED, 6)
+    wire.port.write(b"\x05\x01\x02\x03\x04\x00")  # garbage: a bad CRC
+    assert wire.status().faults & fp.FaultFlags.COMM
+
+
+def test_a_retry_is_answered_again_without_starting_twice(wire: Wire) -> None:
+    wire.send(fp.ConfigureTelemetry(seq=1, rate_hz=100, servo_mask=0xFF, status_rate_hz=20))
+    assert isinstance(wire.answer(0x23, 1), fp.Ack)
+    wire.stage(20)
+    start = fp.Start(seq=30, servo_mask=0xFF, start_time_us=0)
+    wire.send(start)
+    assert isinstance(wire.answer(0x27, 30), fp.Ack)
+    for k in range(75):  # 1.5 s: the soft start (α = 5/s) has the amplitude at 4.97 of 5 mm
+        time.sleep(0.02)
+        wire.send(fp.Heartbeat(seq=k))
+    wire.send(start)  # the very same bytes: answered again, not a second start from rest
+    assert isinstance(wire.answer(0x27, 30), fp.Ack)
+    wire.seen.clear()
+    peak = 0.0
+    for k in range(15):  # 0.3 s, more than half a 2 Hz cycle: |command| passes its amplitude
+        time.sleep(0.02)
+        wire.send(fp.Heartbeat(seq=100 + k))
+        wire.poll()
+    for m in wire.seen:
+        if isinstance(m, fp.Telemetry) and m.servo == 0:
+            peak = max(peak, abs(m.command_mm))
+    assert peak > 4.5  # restarted from rest it could not pass 3.6 mm within 0.3 s
+
+
+def test_estop_reports_once_latches_and_clears(wire: Wire) -> None:
+    wire.send(fp.EStop())
+    fault = wire.wait_for(lambda m: isinstance(m, fp.Fault) and m.code == fp.FaultCode.ESTOP)
+    assert isinstance(fault, fp.Fault) and (fault.servo, fault.value) == (0xFF, 0)
+    wire.send(fp.EStop())  # already e-stopped: no second Fault
+    time.sleep(0.1)
+    wire.poll()
+    assert not any(isinstance(m, fp.Fault) for m in wire.seen)
+    status = wire.status()
+    assert status.state == S.ESTOP and status.faults & fp.FaultFlags.ESTOP
+    wire.send(fp.ConfigureWatchdog(seq=40, timeout_ms=300))
+    nack = wire.answer(0x24, 40)
+    assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (
+        fp.NackCode.FAULT_LATCHED,
+        fp.FaultCode.ESTOP,
+    )
+    wire.send(fp.ClearFault(seq=41))
+    assert isinstance(wire.answer(0x03, 41), fp.Ack)
+    status = wire.status()
+    assert status.state == S.IDLE and status.faults == 0
+
+
+def test_start_in_the_past_on_the_wrapping_clock(wire: Wire) -> None:
+    wire.stage(50)
+    now = wire.device_us()
+    wire.send(fp.Start(seq=60, servo_mask=0xFF, start_time_us=(now - 2_000_000) % (1 << 32) or 1))
+    nack = wire.answer(0x27, 60)
+    assert isinstance(nack, fp.Nack) and nack.error == fp.NackCode.TIME_PAST
+    assert wire.status().state == S.IDLE
+    now = wire.device_us()
+    wire.send(fp.Start(seq=61, servo_mask=0xFF, start_time_us=(now - 500_000) % (1 << 32) or 1))
+    assert isinstance(wire.answer(0x27, 61), fp.Ack)  # up to 1 s late: commits at once
+    wire.send(fp.Heartbeat(seq=1))
+    assert wire.status().state == S.RUNNING
+    wire.send(fp.Stop(servo_mask=0x01))  # any mask: every servo stops
+    deadline = time.monotonic() + 3.0
+    while (state := wire.status().state) != S.IDLE and time.monotonic() < deadline:
+        wire.send(fp.Heartbeat(seq=2))
+    assert state == S.IDLE
+
+
+def test_the_watchdog_sleeps_in_idle_and_trips_while_running(wire: Wire) -> None:
+    time.sleep(0.7)  # longer than the 500 ms default, no Heartbeat: IDLE does not trip
+    status = wire.status()
+    assert status.state == S.IDLE and not status.faults & fp.FaultFlags.WATCHDOG
+    wire.send(fp.ConfigureWatchdog(seq=70, timeout_ms=100))
+    assert isinstance(wire.answer(0x24, 70), fp.Ack)
+    wire.stage(71)
+    wire.send(fp.Start(seq=80, servo_mask=0xFF, start_time_us=0))
+    assert isinstance(wire.answer(0x27, 80), fp.Ack)
+    fault = wire.wait_for(lambda m: isinstance(m, fp.Fault) and m.code == fp.FaultCode.WATCHDOG, 1.0)
+    assert isinstance(fault, fp.Fault)
+    assert 100 <= fault.value <= 102  # the timeout plus at most one control period (1 ms), in ms
+    status = wire.status()
+    assert status.state == S.FAULT and status.faults & fp.FaultFlags.WATCHDOG
