@@ -2,11 +2,14 @@
 the Cortex-M3 image on QEMU (mps2-an385), beside the same soak over the POSIX build on a pty
 measured in the same run as the baseline.
 
-    python bench/firmware_bench.py [--seconds 60] [--rate 1000] [--only qemu|posix]
+    python bench/firmware_bench.py [--seconds 60] [--rate 1000] [--only qemu|posix|tick]
 
 Prints per device: samples delivered, telemetry frames received and lost, bad frames, Status lost,
 the host process's CPU and the device process's CPU (QEMU's or the POSIX firmware's) as a share of
-one core; the TimeSync round trip; then QEMU's figures as ratios of the POSIX baseline.
+one core; the TimeSync round trip; then QEMU's figures as ratios of the POSIX baseline. Last, the
+control tick's cost on the Cortex-M3 image: QEMU with -icount 5 (every instruction takes 32 ns,
+about a 25 MHz M3 at 0.8 instructions per cycle) running the same soak for 10 s, read from the
+firmware's own counters on UART1.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import os
 import resource
 import signal
 import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +46,7 @@ class Soak:
     host_cpu: float  # share of one core
     device_cpu: float
     rtt_ms: float
+    diag: str  # the firmware's UART1 counter lines written while the soak ran
 
 
 def host_cpu_s() -> float:
@@ -71,8 +76,8 @@ def children(pid: int) -> list[int]:
     return out
 
 
-def soak(target: str, seconds: float, rate: int) -> Soak:
-    proc = subprocess.Popen([str(RUN), target], stdout=subprocess.PIPE, text=True)
+def soak(target: str, seconds: float, rate: int, *run_args: str, diag: Path | None = None) -> Soak:
+    proc = subprocess.Popen([str(RUN), target, *run_args], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
         uri = proc.stdout.readline().strip()
@@ -85,10 +90,12 @@ def soak(target: str, seconds: float, rate: int) -> Soak:
             before = list(s.loss.telemetry_received)
             lost0, bad0, status0 = list(s.loss.telemetry_lost), s.loss.bad_frames, s.loss.status_lost
             c0, d0, w0 = host_cpu_s(), process_cpu_s(proc.pid), time.monotonic()
+            diag_from = diag.stat().st_size if diag is not None and diag.exists() else 0
             samples = 0
             while time.monotonic() - w0 < seconds:
                 samples += len(robot.advance(0.5))
             wall = time.monotonic() - w0
+            diag_to = diag.stat().st_size if diag is not None and diag.exists() else 0
             host, device = host_cpu_s() - c0, process_cpu_s(proc.pid) - d0
             loss = s.loss
             result = Soak(
@@ -102,6 +109,7 @@ def soak(target: str, seconds: float, rate: int) -> Soak:
                 host_cpu=host / wall,
                 device_cpu=device / wall,
                 rtt_ms=s.clock.best_rtt_s * 1e3,
+                diag=diag.read_bytes()[diag_from:diag_to].decode() if diag is not None else "",
             )
             robot.stop()
             return result
@@ -131,7 +139,7 @@ def main() -> None:
     )
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--rate", type=int, default=1000)
-    parser.add_argument("--only", choices=("qemu", "posix"))
+    parser.add_argument("--only", choices=("qemu", "posix", "tick"))
     args = parser.parse_args()
     results = {}
     for target in ("posix", "qemu"):
@@ -145,6 +153,34 @@ def main() -> None:
             f"qemu / posix: host CPU {ratio[0]:.2f}×, device CPU {ratio[1]:.1f}×, "
             f"frames lost {sum(q.lost)} vs {sum(p.lost)}"
         )
+    if args.only in (None, "tick"):
+        tick_cost(args.rate)
+
+
+def tick_cost(rate: int) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        diag = Path(tmp) / "diag.txt"
+        r = soak("qemu", 10.0, rate, "--icount", str(ICOUNT_SHIFT), "--diag", str(diag), diag=diag)
+    lines = [
+        {k: int(v) for k, v in (item.split("=") for item in line.split())}
+        for line in r.diag.splitlines()
+        if line.startswith("ticks=")
+    ]
+    ns = 1 << ICOUNT_SHIFT
+    mean_us = float(np.mean([line["tick_mean_ns"] for line in lines])) / 1000
+    max_us = max(line["tick_max_us"] for line in lines)
+    print(
+        f"control tick on the Cortex-M3 image, QEMU -icount {ICOUNT_SHIFT} ({ns} ns per instruction), "
+        f"oscillating, telemetry {rate} Hz × 2 servos, {len(lines)} s:"
+    )
+    print(
+        f"  mean {mean_us:.0f} µs = {mean_us * 1000 / ns:.0f} instructions, max {max_us} µs = "
+        f"{max_us * 1000 / ns:.0f} instructions, of a {1000} µs period; frames lost {sum(r.lost)}, "
+        f"ticks late {lines[-1]['ticks_late']}, tx dropped {lines[-1]['tx_dropped']}"
+    )
+
+
+ICOUNT_SHIFT = 5
 
 
 if __name__ == "__main__":

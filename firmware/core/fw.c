@@ -260,7 +260,7 @@ void crawler_init(void)
     send_fault(CRAWLER_FAULT_CODE_RESET, 0xFFu, 0);
 }
 
-const crawler_stats_t *crawler_stats(void) { return &stats; }
+crawler_stats_t *crawler_stats(void) { return &stats; }
 
 /* ------------------------------------------------------------------------------------ commands */
 
@@ -901,6 +901,8 @@ void crawler_poll(void)
         control_tick(fw.next_tick_us);
         cost = board_time_us() - t0;
         if (cost > stats.tick_cost_max_us) stats.tick_cost_max_us = cost;
+        stats.tick_cost_sum_us += cost;
+        ++stats.ticks;
         fw.next_tick_us += CRAWLER_TICK_US;
         tx_flush();
         receive();

@@ -83,8 +83,10 @@ void osc_step(osc_t *osc)
         for (j = 0; j < osc->n; ++j) {
             const osc_servo_t *o = &osc->servo[j];
             if (j == i || !o->running) continue;
-            /* e_ij = (φ_j − p_j) − (φ_i − p_i), exact in turn counters */
-            pull += osc_sin_turns((o->phase - o->target_phase) - (s->phase - s->target_phase));
+            /* e_ij = (φ_j − p_j) − (φ_i − p_i), exact in turn counters: locked servos (an error of
+               exactly 0, the usual case at one frequency) cost no sine */
+            uint32_t e = (o->phase - o->target_phase) - (s->phase - s->target_phase);
+            if (e != 0u) pull += osc_sin_turns(e);
         }
         step[i] = s->increment;
         if (pull != 0.0f) {

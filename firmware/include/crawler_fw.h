@@ -41,16 +41,18 @@ void crawler_poll(void);
  * control tick), so a port may sleep that long or until a byte arrives. 0 = poll again now. */
 uint32_t crawler_idle_us(void);
 
-/* Counters, for ports and tests. */
+/* Counters, for ports and tests. A port may zero tick_cost_max_us to measure the next interval. */
 typedef struct {
     uint32_t frames_in;       /* good frames received */
     uint32_t frames_bad;      /* bad CRC, bad COBS, too long, bad length or value */
     uint32_t rx_overflow;     /* bytes lost because the RX ring was full */
     uint32_t tx_dropped;      /* frames not sent because the TX ring was full */
     uint32_t ticks_late;      /* control ticks skipped because the main loop fell behind */
-    uint32_t tick_cost_max_us; /* the longest control tick measured, in board_time_us() units */
+    uint32_t ticks;           /* control ticks run */
+    uint32_t tick_cost_max_us; /* the longest control tick, on board_time_us() */
+    uint32_t tick_cost_sum_us; /* … and all of them together (mean = sum / ticks) */
 } crawler_stats_t;
-const crawler_stats_t *crawler_stats(void);
+crawler_stats_t *crawler_stats(void);
 
 /* Device-side faults, for testing a host or a conformance suite against a firmware that is wrong
  * on purpose. Only in builds with CRAWLER_FAULTS defined (the POSIX port); zero = behave. */

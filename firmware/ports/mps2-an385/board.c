@@ -7,6 +7,9 @@
  * 0.67 s, counted by its interrupt); the microsecond clock is that count / 25. A SysTick that
  * interrupted every millisecond would lose time whenever two interrupts fell due before the first
  * was served (QEMU's vCPU thread descheduled on a busy host): measured 13 % slow here.
+ * Diagnostics: once a second a text line on UART1 (0x40005000) with the core's counters and the
+ * control tick's cost (`firmware/run qemu --diag FILE`; run with `--icount 5` to make that cost
+ * count instructions, 32 ns each, rather than host time).
  * Sleep: between jobs the core sleeps in WFI; APB Timer0 (IRQ 8) is set as a one-shot to wake it
  * when the next control tick is due, and a received byte wakes it at once.
  */
@@ -29,6 +32,7 @@
 #define UART_CTRL REG(UART0 + 0x08u)
 #define UART_INTCLEAR REG(UART0 + 0x0Cu)
 #define UART_BAUDDIV REG(UART0 + 0x10u)
+#define UART1 0x40005000u
 #define STATE_TXFULL 0x1u
 #define STATE_RXFULL 0x2u
 #define CTRL_TX_EN 0x1u
@@ -140,8 +144,52 @@ int board_finish_line(uint32_t *time_us)
 
 float board_bus_voltage_v(void) { return 6.0f; }
 
+static void diag_put(const char *text)
+{
+    while (*text) {
+        while (REG(UART1 + 0x04u) & STATE_TXFULL) {
+        }
+        REG(UART1 + 0x00u) = (uint8_t)*text++;
+    }
+}
+
+static void diag_num(const char *name, uint32_t v)
+{
+    char buf[12];
+    int i = 11;
+    buf[i] = '\0';
+    do {
+        buf[--i] = (char)('0' + v % 10u);
+        v /= 10u;
+    } while (v && i > 0);
+    diag_put(name);
+    diag_put(buf + i);
+}
+
+/* One line of counters, the tick's cost over the last interval: what a bench reads to see the
+   firmware's own timing. */
+static void diag_line(void)
+{
+    static uint32_t ticks_before, sum_before;
+    crawler_stats_t *st = crawler_stats();
+    uint32_t ticks = st->ticks - ticks_before, sum = st->tick_cost_sum_us - sum_before;
+    diag_num("ticks=", ticks);
+    diag_num(" ticks_late=", st->ticks_late);
+    diag_num(" tick_max_us=", st->tick_cost_max_us);
+    diag_num(" tick_mean_ns=", ticks ? (uint32_t)((uint64_t)sum * 1000u / ticks) : 0u);
+    diag_num(" frames_in=", st->frames_in);
+    diag_num(" frames_bad=", st->frames_bad);
+    diag_num(" rx_overflow=", st->rx_overflow);
+    diag_num(" tx_dropped=", st->tx_dropped);
+    diag_put("\n");
+    ticks_before = st->ticks;
+    sum_before = st->tick_cost_sum_us;
+    st->tick_cost_max_us = 0u;
+}
+
 int main(void)
 {
+    uint32_t next_diag_us;
     SYST_RVR = SYSTICK_RELOAD;
     SYST_CVR = 0u;
     SYST_CSR = 0x7u; /* core clock, interrupt, enable */
@@ -151,12 +199,19 @@ int main(void)
     }
     UART_BAUDDIV = CORE_HZ / BAUD;
     UART_CTRL = CTRL_TX_EN | CTRL_RX_EN | CTRL_RX_INTEN;
+    REG(UART1 + 0x10u) = CORE_HZ / BAUD;
+    REG(UART1 + 0x08u) = CTRL_TX_EN;
     NVIC_ISER0 = (1u << 0) | (1u << TIMER_IRQ); /* UART0 RX, Timer0 */
     standin_init(info.servo_count, board_time_us());
     crawler_init();
+    next_diag_us = board_time_us() + 1000000u;
     for (;;) {
         uint32_t idle;
         crawler_poll();
+        if ((int32_t)(board_time_us() - next_diag_us) >= 0) {
+            next_diag_us += 1000000u;
+            diag_line();
+        }
         /* Sleep until the next tick or a received byte; with interrupts masked around the check,
            one that arrives in between still ends the WFI at once. */
         __asm volatile("cpsid i" ::: "memory");
