@@ -161,10 +161,10 @@ def test_bad_usage_is_one_line_and_exit_2() -> None:
 def test_trial_on_the_posix_firmware_completes_at_the_commanded_phase(tmp_path: Path) -> None:
     with firmware("posix") as uri:
         assert re.fullmatch(r"serial:/dev/pts/\d+", uri)
-        doc = trial(uri, tmp_path / "runs", "--phase", "150")
+        doc = trial(uri, tmp_path / "runs")
     assert doc["status"] == "completed", doc["reason"]
     assert doc["distance_mm"] == pytest.approx(300.0)
-    assert abs(doc["measured_phase_deg"] - 150.0) < 1.0
+    assert abs(doc["measured_phase_deg"] - 180.0) < 1.0
     # the stand-in's odometry: about 4·A·f, after the soft start
     assert 0.5 * 4 * 11.0 * 2.18 < doc["mean_speed_mm_s"] < 1.2 * 4 * 11.0 * 2.18
 

@@ -10,11 +10,13 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import serial
 from cobs import cobs
 
 import firmware_protocol as fp
+from trials.trial import crossing_phase_deg
 
 ROOT = Path(__file__).resolve().parent.parent
 RUN = ROOT / "firmware" / "run"
@@ -76,11 +78,11 @@ class Wire:
         assert isinstance(msg, fp.TimeSyncResponse)
         return msg.device_time_us
 
-    def stage(self, seq: int) -> None:
+    def stage(self, seq: int, phase_deg: float = 180.0) -> None:
         for servo in (0, 1):
             self.send(
                 fp.StageWaveform(
-                    seq=seq, servo=servo, amplitude_mm=5.0, frequency_hz=2.0, phase_deg=180.0 * servo
+                    seq=seq, servo=servo, amplitude_mm=5.0, frequency_hz=2.0, phase_deg=phase_deg * servo
                 )
             )
             assert isinstance(self.answer(0x25, seq), fp.Ack)
@@ -235,3 +237,30 @@ def test_the_watchdog_sleeps_in_idle_and_trips_while_running(wire: Wire) -> None
     assert 100 <= fault.value <= 102  # the timeout plus at most one control period (1 ms), in ms
     status = wire.status()
     assert status.state == S.FAULT and status.faults & fp.FaultFlags.WATCHDOG
+
+
+def test_the_phase_difference_is_exact_from_the_first_cycle(wire: Wire) -> None:
+    wire.send(fp.ConfigureTelemetry(seq=1, rate_hz=1000, servo_mask=0xFF, status_rate_hz=20))
+    assert isinstance(wire.answer(0x23, 1), fp.Ack)
+    wire.stage(2, phase_deg=150.0)
+    wire.send(fp.Start(seq=10, servo_mask=0xFF, start_time_us=(wire.device_us() + 50_000) % (1 << 32) or 1))
+    assert isinstance(wire.answer(0x27, 10), fp.Ack)
+    samples: dict[int, list[float]] = {}
+    k_full, last = 0, None
+    for hb in range(60):  # 1.2 s: the first two and a half cycles at 2 Hz, amplitude still rising
+        time.sleep(0.02)
+        wire.send(fp.Heartbeat(seq=hb))
+        wire.poll()
+        for m in wire.seen:
+            if isinstance(m, fp.Telemetry) and m.flags & fp.ServoFlags.OSCILLATING:
+                if last is not None and m.seq != last:
+                    k_full += (m.seq - last) % 256
+                last = m.seq
+                samples.setdefault(k_full, [np.nan, np.nan])[m.servo] = m.command_mm
+        wire.seen.clear()
+    ks = sorted(k for k, v in samples.items() if not np.isnan(v).any())
+    t = np.array(ks) / 1000.0
+    x = np.array([samples[k] for k in ks]) * 1e-3
+    assert t[-1] - t[0] > 1.0
+    # the commands: front (servo 1) leads rear by 150° from the first upward crossing on
+    assert abs(crossing_phase_deg(t, x, 2.0) - 150.0) < 0.1
