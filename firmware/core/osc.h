@@ -55,7 +55,7 @@ float osc_position_mm(const osc_t *osc, unsigned i);
 /* Every running servo's target amplitude is 0 and its amplitude below 1 µm. */
 int osc_settled(const osc_t *osc);
 
-/* sin of a turn counter (2^32 = 2π), to about 1e-6: no libm, a few float multiplies. */
+/* sin of a turn counter (2^32 = 2π), within 2e-7: no libm, a few float multiplies. */
 float osc_sin_turns(uint32_t phase);
 
 #endif /* CRAWLER_OSC_H */
