@@ -178,6 +178,16 @@ def test_trial_across_the_32_bit_device_clock_wrap(tmp_path: Path) -> None:
     assert 2.0 < doc["time_s"] < 6.0
 
 
+def test_trial_ends_at_the_finish_line_on_a_robot_without_odometry(tmp_path: Path) -> None:
+    with firmware("posix", "--no-odometry", "--finish-line", "300") as uri:
+        by_sensor = trial(uri, tmp_path / "a")
+    with firmware("posix") as uri:
+        by_odometry = trial(uri, tmp_path / "b")
+    assert by_sensor["status"] == "completed", by_sensor["reason"]
+    # the same stand-in crossing the same 300 mm: the sensor's time is the odometry's, within a tick
+    assert by_sensor["time_s"] == pytest.approx(by_odometry["time_s"], abs=0.005)
+
+
 def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
     with firmware("posix", "--tcp", "0", "--max-current", "3") as uri:
         assert re.fullmatch(r"serial:socket://127\.0\.0\.1:\d+", uri)

@@ -12,6 +12,10 @@ static struct {
     uint32_t last_us[CRAWLER_BOARD_MAX_SERVOS];
     int32_t distance_whole_mm; /* kept apart from the fraction, so float rounding does not grow */
     float distance_frac_mm;
+    /* the finish line */
+    float finish_mm, start_mm;
+    uint32_t last_motion_us, crossed_us;
+    uint8_t armed, crossed;
 } s;
 
 void standin_init(unsigned n_servos, uint32_t now_us)
@@ -24,6 +28,37 @@ void standin_init(unsigned n_servos, uint32_t now_us)
         s.position_mm[i] = s.command_mm[i] = s.speed_mm_s[i] = 0.0f;
         s.powered[i] = 1;
         s.last_us[i] = now_us;
+    }
+    s.last_motion_us = now_us;
+    s.armed = s.crossed = 0;
+}
+
+void standin_set_finish_line(float finish_mm) { s.finish_mm = finish_mm; }
+
+int standin_finish_line(uint32_t *time_us)
+{
+    if (!s.crossed) return 0;
+    s.crossed = 0;
+    *time_us = s.crossed_us;
+    return 1;
+}
+
+float standin_distance_mm(void) { return (float)s.distance_whole_mm + s.distance_frac_mm; }
+
+static void watch_finish_line(float speed_mm_s, uint32_t now_us)
+{
+    float d = standin_distance_mm();
+    if (s.finish_mm <= 0.0f) return;
+    if (speed_mm_s > STANDIN_REST_MM_S || speed_mm_s < -STANDIN_REST_MM_S) {
+        s.last_motion_us = now_us;
+    } else if (now_us - s.last_motion_us > (uint32_t)(STANDIN_REST_S * 1e6f)) {
+        s.armed = 1; /* at rest: the robot stands at a start line */
+        s.start_mm = d;
+    }
+    if (s.armed && d - s.start_mm >= s.finish_mm) {
+        s.armed = 0;
+        s.crossed = 1;
+        s.crossed_us = now_us;
     }
 }
 
@@ -54,6 +89,7 @@ void standin_command(unsigned servo, float position_mm, int powered, uint32_t no
     }
     s.command_mm[servo] = position_mm;
     s.powered[servo] = (uint8_t)(powered != 0);
+    watch_finish_line(s.speed_mm_s[servo], now_us);
 }
 
 void standin_read(unsigned servo, float *position_mm, float *current_a)
@@ -74,4 +110,4 @@ void standin_read(unsigned servo, float *position_mm, float *current_a)
     *current_a = STANDIN_IDLE_A + STANDIN_A_PER_MM_S * v + STANDIN_A_PER_MM * e;
 }
 
-float standin_distance_mm(void) { return (float)s.distance_whole_mm + s.distance_frac_mm; }
+

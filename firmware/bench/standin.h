@@ -8,6 +8,8 @@
  * - Odometry: the body advances STANDIN_GAIN times the mean rearward travel of the sliders (each
  *   slider pushes the robot forward only while it moves backward, like the wedge's ratchet), so a
  *   sinusoid of amplitude A at f crawls at about 4·A·f whatever the phase, spine or friction.
+ * - Finish line (optional): a sensor STANDIN finish_mm ahead of where the robot stood when its
+ *   sliders last began to move after STANDIN_REST_S at rest; it fires once per such start.
  */
 #ifndef CRAWLER_STANDIN_H
 #define CRAWLER_STANDIN_H
@@ -20,6 +22,8 @@
 #define STANDIN_A_PER_MM_S 0.002f
 #define STANDIN_A_PER_MM 0.05f
 #define STANDIN_GAIN 2.0f
+#define STANDIN_REST_S 0.2f
+#define STANDIN_REST_MM_S 1.0f
 
 void standin_init(unsigned n_servos, uint32_t now_us);
 /* A new command for one servo at device time now_us (the model runs up to now first). */
@@ -27,5 +31,9 @@ void standin_command(unsigned servo, float position_mm, int powered, uint32_t no
 void standin_read(unsigned servo, float *position_mm, float *current_a);
 /* The distance travelled since standin_init, in mm. */
 float standin_distance_mm(void);
+/* Put a finish-line sensor this far ahead of each start from rest (0 = none). */
+void standin_set_finish_line(float finish_mm);
+/* 1 once per crossing of the finish line, with the device time it was crossed. */
+int standin_finish_line(uint32_t *time_us);
 
 #endif /* CRAWLER_STANDIN_H */

@@ -27,6 +27,7 @@
 static const char USAGE[] =
     "usage: crawler-fw-posix [--tcp PORT] [--link PATH] [--fault SPEC]... [--clock-start US]\n"
     "                        [--max-travel MM] [--max-current A] [--max-speed MM_S] [--no-odometry]\n"
+    "                        [--finish-line MM]\n"
     "\n"
     "The crawler reference firmware as a Linux process, with a bench stand-in for the servos\n"
     "(tracking lag, current model, crude odometry; docs/firmware.md). Prints the device URI on its\n"
@@ -39,6 +40,7 @@ static const char USAGE[] =
     "  --max-travel MM, --max-current A, --max-speed MM_S\n"
     "                    the firmware's own maxima per servo (default 15 mm, 10 A, 1000 mm/s)\n"
     "  --no-odometry     a robot that does not measure its distance\n"
+    "  --finish-line MM  a finish-line sensor MM ahead of where each run starts from rest\n"
     "  --fault SPEC      behave wrongly on purpose, for testing hosts and conformance suites;\n"
     "                    SPEC is a comma-separated list, --fault may be repeated:\n"
     "      corrupt=N          flip a bit in every Nth frame sent (its CRC fails)\n"
@@ -64,6 +66,7 @@ static int link_fd = -1;   /* where bytes go: the pty master or the TCP client *
 static int listen_fd = -1; /* TCP only */
 static int is_tcp;
 static uint32_t clock_start_us;
+static float finish_line_mm;
 static struct timespec t0;
 static crawler_board_info_t info = {
     2u, 1u, 0u, 1u, {15.0f, 15.0f, 15.0f, 15.0f}, {10.0f, 10.0f, 10.0f, 10.0f},
@@ -117,8 +120,7 @@ int board_odometry_mm(float *distance_mm)
 
 int board_finish_line(uint32_t *time_us)
 {
-    (void)time_us;
-    return 0;
+    return info.has_finish_line && standin_finish_line(time_us);
 }
 
 float board_bus_voltage_v(void) { return 6.0f; }
@@ -267,6 +269,11 @@ int main(int argc, char **argv)
             double p = number(v, "--tcp PORT");
             if (p < 0 || p > 65535 || p != (int)p) die_usage("--tcp PORT must be 0..65535", v);
             port = (int)p;
+        } else if (!strcmp(a, "--finish-line")) {
+            float mm = (float)number(v, "--finish-line MM");
+            if (!(mm > 0)) die_usage("--finish-line MM must be positive", v);
+            info.has_finish_line = 1;
+            finish_line_mm = mm;
         } else if (!strcmp(a, "--link")) {
             link_path = argv[i];
         } else if (!strcmp(a, "--fault")) {
@@ -317,6 +324,7 @@ int main(int argc, char **argv)
     fflush(stdout);
 
     standin_init(info.servo_count, board_time_us());
+    standin_set_finish_line(finish_line_mm);
     crawler_init();
     while (!stop_requested) {
         fd_set rd;
