@@ -59,6 +59,7 @@ from firmware_protocol.messages import (
     TimeSyncResponse,
     describe_fault,
     meaning,
+    refusal_for,
 )
 from firmware_protocol.schema import Direction, FieldSpec, Message, schema_hash, schema_text
 from firmware_protocol.serial import (
@@ -139,6 +140,7 @@ __all__ = [
     "encode_can",
     "encode_frame",
     "meaning",
+    "refusal_for",
     "schema_hash",
     "schema_text",
     "split_can_id",

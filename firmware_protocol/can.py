@@ -11,7 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from firmware_protocol.errors import FrameLengthError, LocalProtocolError, UnknownMessageError
+from firmware_protocol.errors import (
+    FrameLengthError,
+    LocalProtocolError,
+    RemoteProtocolError,
+    UnknownMessageError,
+)
 from firmware_protocol.messages import DECODERS
 from firmware_protocol.schema import Message
 
@@ -55,11 +60,17 @@ def decode_can(frame: CanFrame) -> tuple[int, Message]:
         raise UnknownMessageError(f"CAN id {frame.arbitration_id:#x} is not an 11-bit id of this protocol")
     message_id, node = split_can_id(frame.arbitration_id)
     cls = DECODERS.get(message_id)
-    if cls is None:
-        raise UnknownMessageError(f"CAN id {frame.arbitration_id:#05x}: no message with id {message_id:#04x}")
-    if len(frame.data) != cls.SIZE:
-        raise FrameLengthError(
-            f"CAN id {frame.arbitration_id:#05x} ({cls.__name__}): {len(frame.data)} data bytes, "
-            f"expected {cls.SIZE}"
-        )
-    return node, cls.decode(bytes(frame.data))
+    try:
+        if cls is None:
+            raise UnknownMessageError(
+                f"CAN id {frame.arbitration_id:#05x}: no message with id {message_id:#04x}"
+            )
+        if len(frame.data) != cls.SIZE:
+            raise FrameLengthError(
+                f"CAN id {frame.arbitration_id:#05x} ({cls.__name__}): {len(frame.data)} data bytes, "
+                f"expected {cls.SIZE}"
+            )
+        return node, cls.decode(bytes(frame.data))
+    except RemoteProtocolError as exc:
+        exc.message_id, exc.payload = message_id, bytes(frame.data)
+        raise

@@ -35,7 +35,14 @@ class LocalProtocolError(ProtocolError):
 
 
 class RemoteProtocolError(ProtocolError):
-    """What the other end sent is invalid."""
+    """What the other end sent is invalid.
+
+    When the frame itself arrived intact (CRC good) but its message is not valid, `message_id` and
+    `payload` say what it carried, so a device can answer it as the spec asks (`refusal_for`).
+    """
+
+    message_id: int | None = None
+    payload: bytes | None = None
 
 
 class CrcError(RemoteProtocolError):
@@ -55,4 +62,8 @@ class UnknownMessageError(RemoteProtocolError):
 
 
 class FieldValueError(RemoteProtocolError):
-    """A field decoded to a value outside its range or enumeration."""
+    """A field decoded to a value outside its range or enumeration (`field` names it)."""
+
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field

@@ -273,6 +273,24 @@ def describe_fault(code: FaultCode, servo: int, value: int) -> str:
     return f"{name} on {where}: {value * factor:.{decimals}f} {unit}"
 
 
+def refusal_for(message_id: int, payload: bytes) -> Nack | None:
+    """What a device answers to an intact frame it cannot act on (see "Answers to what a device does
+    not expect" in the spec): an unknown or device → host id, or an acked command with a wrong length
+    or a field out of range. None where the spec says to drop it silently (a bad unacked message)."""
+    seq = payload[0] if payload else 0
+    cls = DECODERS.get(message_id)
+    if cls is None or cls.DIRECTION is Direction.DEVICE_TO_HOST:
+        return Nack(command_id=message_id & 0x7F, seq=seq, error=NackCode.UNKNOWN_COMMAND, detail=0)
+    if not cls.ACKED:
+        return None
+    if len(payload) != cls.SIZE:
+        return Nack(command_id=message_id, seq=seq, error=NackCode.BAD_VALUE, detail=0xFF)
+    bad = cls.first_invalid_field(payload)
+    if bad is None:
+        return None  # it is valid: act on it
+    return Nack(command_id=message_id, seq=seq, error=NackCode.BAD_VALUE, detail=bad)
+
+
 # --- safety: 0x00–0x07 -----------------------------------------------------------------------
 
 

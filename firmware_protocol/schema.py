@@ -209,7 +209,7 @@ class Message:
             if raw & sign_bit:
                 raw -= mask + 1
             if not raw_lo <= raw <= raw_hi:
-                raise FieldValueError(cls._out_of_range(name, raw))
+                raise FieldValueError(cls._out_of_range(name, raw), field=name)
             if convert is None:
                 value: Any = raw * scale
             elif convert is int:
@@ -218,9 +218,19 @@ class Message:
                 try:
                     value = convert(raw)
                 except ValueError as exc:
-                    raise FieldValueError(f"{cls.__name__}.{name}: {exc}") from None
+                    raise FieldValueError(f"{cls.__name__}.{name}: {exc}", field=name) from None
             object.__setattr__(msg, name, value)
         return msg
+
+    @classmethod
+    def first_invalid_field(cls, payload: bytes) -> int | None:
+        """Index of the first field whose raw value is out of range or not in its enumeration, in a
+        payload of the right size (None if every field is valid)."""
+        try:
+            cls.decode(payload)
+        except FieldValueError as exc:
+            return next((i for i, s in enumerate(cls.FIELDS) if s.name == exc.field), None)
+        return None
 
     @classmethod
     def _out_of_range(cls, name: str, raw: int) -> str:

@@ -71,10 +71,19 @@ def decode_frame(stuffed: bytes) -> Message:
     content, received = body[:-2], int.from_bytes(body[-2:], "little")
     if crc16(content) != received:
         raise CrcError(f"CRC {received:#06x} does not match {crc16(content):#06x}")
-    cls = DECODERS.get(content[0])
-    if cls is None:
-        raise UnknownMessageError(f"no message with id {content[0]:#04x}")
-    return cls.decode(content[1:])
+    return _decode_content(content[0], content[1:])
+
+
+def _decode_content(message_id: int, payload: bytes) -> Message:
+    """The message an intact frame carries; the error keeps the id and payload for a reply."""
+    cls = DECODERS.get(message_id)
+    try:
+        if cls is None:
+            raise UnknownMessageError(f"no message with id {message_id:#04x}")
+        return cls.decode(payload)
+    except RemoteProtocolError as exc:
+        exc.message_id, exc.payload = message_id, bytes(payload)
+        raise
 
 
 @dataclass(frozen=True, slots=True)

@@ -22,7 +22,7 @@ from typing import Any
 import can
 
 import firmware_protocol as fp
-from firmware_protocol import CanFrame, Direction, Message, RemoteProtocolError, SerialDecoder
+from firmware_protocol import BadFrame, CanFrame, Direction, Message, RemoteProtocolError, SerialDecoder
 from hal.can_frames import from_can_message, to_can_message
 from hal.errors import DeviceUriError
 
@@ -108,6 +108,17 @@ class DevicePort(ABC):
         self.received = 0
         self.dropped = 0
         self.bad_frames = 0
+        self.refusals: list[fp.Nack] = []  # answers to intact frames the firmware cannot act on
+
+    def _refuse(self, message_id: int, payload: bytes) -> None:
+        nack = fp.refusal_for(message_id, payload)
+        if nack is not None:
+            self.refusals.append(nack)
+
+    def take_refusals(self) -> list[fp.Nack]:
+        """The Nacks owed for unknown ids and bad commands received since the last call."""
+        out, self.refusals = self.refusals, []
+        return out
 
     def write(self, msgs: list[Message]) -> None:
         """Send messages (faults applied)."""
@@ -200,7 +211,16 @@ class _SerialStreamPort(DevicePort):
 
     def _decode(self, data: bytes) -> list[Message]:
         self.decoder.feed(data)
-        msgs = [m for m in self.decoder.messages() if m.DIRECTION is Direction.HOST_TO_DEVICE]
+        msgs = []
+        for event in self.decoder.events():
+            if isinstance(event, BadFrame):
+                err = event.error
+                if err.message_id is not None and err.payload is not None:
+                    self._refuse(err.message_id, err.payload)
+            elif event.message.DIRECTION is Direction.HOST_TO_DEVICE:
+                msgs.append(event.message)
+            else:
+                self._refuse(event.message.ID, event.message.encode())
         self.bad_frames = self.decoder.frames_bad
         return msgs
 
@@ -381,10 +401,17 @@ class _CanFramePort(DevicePort):
     def _accept(self, frame: CanFrame) -> list[Message]:
         try:
             node, msg = fp.decode_can(frame)
-        except RemoteProtocolError:
+        except RemoteProtocolError as exc:
             self.bad_frames += 1
+            ours = (frame.arbitration_id & 0xF) in (self.node, fp.BROADCAST_NODE)
+            if ours and not frame.is_extended_id and exc.message_id is not None and exc.payload is not None:
+                self._refuse(exc.message_id, exc.payload)
             return []
-        if node not in (self.node, fp.BROADCAST_NODE) or msg.DIRECTION is not Direction.HOST_TO_DEVICE:
+        if node not in (self.node, fp.BROADCAST_NODE):
+            return []
+        if msg.DIRECTION is not Direction.HOST_TO_DEVICE:
+            # Our own replies echo on some buses (a device sees every frame): only a D2H id sent to
+            # us by the host is owed an answer, and a host never does that; so drop it here.
             return []
         return [msg]
 

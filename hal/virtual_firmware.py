@@ -189,6 +189,9 @@ class VirtualFirmware:
                     wait = due - time.monotonic()
                     for msg in self.port.read(max(0.0, min(wait, 0.005))):
                         self._handle(msg)
+                    for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
+                        self._send(nack)
+                        self._log("refused", command_id=nack.command_id, error=nack.error.name)
                     self._flush()
                     if wait <= 0:
                         break

@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
+import serial as pyserial
+from cobs import cobs
 
 import firmware_protocol as fp
 from firmware_protocol.export.spec import export_spec
@@ -104,7 +106,8 @@ def test_device_maxima_below_the_hosts_defaults(tmp_path: Path) -> None:
         assert doc["device_limits"][0] == {"travel_mm": 10.0, "current_a": 3.0, "speed_mm_s": 300.0}
         assert doc["limits"][0] == {"travel_mm": 10.0, "current_a": 3.0, "speed_mm_s": 300.0}
         # the user may ask for less than the device allows, never more
-        lower = json.loads(_crawler("info", "--device", emu.uri, "--json", "--set", "limits.current_a=2").stdout)
+        asked = _crawler("info", "--device", emu.uri, "--json", "--set", "limits.current_a=2")
+        lower = json.loads(asked.stdout)
         assert lower["limits"][1]["current_a"] == 2.0
         # a drive that needs 11 mm of travel is refused before anything moves, naming the device's limit
         refused = _crawler("drive", "--device", emu.uri, "--amplitude", "11", "--duration", "1")
@@ -163,3 +166,38 @@ def test_emulate_never_replaces_a_users_file(tmp_path: Path) -> None:
 def test_drive_refuses_a_phase_that_is_not_a_number() -> None:
     got = _crawler("drive", "--phase", "nan")
     assert got.returncode == 2 and "--phase nan" in got.stderr
+
+
+def _frames_until(port: object, want: type[fp.Message], timeout_s: float = 3.0) -> list[fp.Message]:
+    assert isinstance(port, pyserial.SerialBase)
+    dec = fp.SerialDecoder()
+    got: list[fp.Message] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not any(isinstance(m, want) for m in got):
+        dec.feed(port.read(4096))
+        got += list(dec.messages())
+    return got
+
+
+def test_unknown_ids_and_bad_commands_are_answered_as_the_spec_says(tmp_path: Path) -> None:
+    with emulator(tmp_path, "--serial") as emu:
+        port = pyserial.serial_for_url(emu.uri.removeprefix("serial:"), timeout=0.05)
+        try:
+            cases = [
+                # (message id, payload, the Nack the spec asks for)
+                (0x55, bytes([7, 1, 2]), (fp.NackCode.UNKNOWN_COMMAND, 7, 0)),  # no such id
+                (fp.Status.ID, bytes(8), (fp.NackCode.UNKNOWN_COMMAND, 0, 0)),  # a device → host id
+                (fp.ConfigureWatchdog.ID, bytes([9, 1]), (fp.NackCode.BAD_VALUE, 9, 0xFF)),  # short
+                (fp.ConfigureWatchdog.ID, bytes([3, 1, 0]), (fp.NackCode.BAD_VALUE, 3, 1)),  # 1 ms < 10
+            ]
+            for message_id, payload, (error, seq, detail) in cases:
+                body = bytes([message_id]) + payload
+                crc = fp.crc16(body).to_bytes(2, "little")
+                frame = cobs.encode(body + crc) + b"\0"
+                port.write(frame)
+                nacks = [m for m in _frames_until(port, fp.Nack) if isinstance(m, fp.Nack)]
+                assert nacks, f"no Nack for id {message_id:#x}"
+                n = nacks[0]
+                assert (n.command_id, n.seq, n.error, n.detail) == (message_id, seq, error, detail)
+        finally:
+            port.close()
