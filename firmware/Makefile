@@ -17,6 +17,9 @@ HAVE_ARM := $(shell command -v $(ARM_CC) >/dev/null 2>&1 && echo yes)
 BUILD     ?= build
 POSIX_BIN := $(BUILD)/posix/crawler-fw-posix
 ARM_ELF   := $(BUILD)/mps2-an385/crawler-fw.elf
+# A Linux process may be stopped by the scheduler for a while: it catches up to 2 s of missed ticks
+# (the oscillator and sample clock keep device time) with rings large enough for the burst.
+POSIX_DEFS := -DCRAWLER_FAULTS -DCRAWLER_MAX_CATCH_UP_TICKS=2000u -DCRAWLER_TX_RING=65536u -DCRAWLER_RX_RING=4096u
 ARM_FLAGS := -mcpu=cortex-m3 -mthumb -mfloat-abi=soft -Os -g -ffunction-sections -fdata-sections \
              -fno-common -ffreestanding
 
@@ -33,7 +36,7 @@ mps2-an385: $(ARM_ELF)
 
 $(POSIX_BIN): $(CORE) ports/posix/main.c $(HEADERS) Makefile
 	@mkdir -p $(dir $@)
-	$(CC) $(STRICT) -O2 -DCRAWLER_FAULTS $(INCLUDES) -o $@ $(CORE) ports/posix/main.c
+	$(CC) $(STRICT) -O2 $(POSIX_DEFS) $(INCLUDES) -o $@ $(CORE) ports/posix/main.c
 
 $(ARM_ELF): $(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c ports/mps2-an385/link.ld $(HEADERS) Makefile
 	@mkdir -p $(dir $@)

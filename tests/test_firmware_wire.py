@@ -46,7 +46,7 @@ class Wire:
             self.decoder.feed(data)
             self.seen += list(self.decoder.messages())
 
-    def wait_for(self, pred: Callable[[fp.Message], bool], timeout_s: float = 1.0) -> fp.Message:
+    def wait_for(self, pred: Callable[[fp.Message], bool], timeout_s: float = 5.0) -> fp.Message:
         deadline = time.monotonic() + timeout_s
         while True:
             self.poll()
@@ -58,7 +58,7 @@ class Wire:
                 raise AssertionError("no matching message")
             time.sleep(0.002)
 
-    def answer(self, command_id: int, seq: int, timeout_s: float = 1.0) -> fp.Ack | fp.Nack:
+    def answer(self, command_id: int, seq: int, timeout_s: float = 5.0) -> fp.Ack | fp.Nack:
         msg = self.wait_for(
             lambda m: isinstance(m, fp.Ack | fp.Nack) and m.command_id == command_id and m.seq == seq,
             timeout_s,
@@ -66,7 +66,7 @@ class Wire:
         assert isinstance(msg, fp.Ack | fp.Nack)
         return msg
 
-    def status(self, timeout_s: float = 1.0) -> fp.Status:
+    def status(self, timeout_s: float = 5.0) -> fp.Status:
         self.seen.clear()
         msg = self.wait_for(lambda m: isinstance(m, fp.Status), timeout_s)
         assert isinstance(msg, fp.Status)
@@ -77,6 +77,12 @@ class Wire:
         msg = self.wait_for(lambda m: isinstance(m, fp.TimeSyncResponse) and m.host_time_us == 12345)
         assert isinstance(msg, fp.TimeSyncResponse)
         return msg.device_time_us
+
+    def relax_watchdog(self) -> None:
+        """A 10 s watchdog, for tests not about it: a test process starved by a busy machine must
+        not trip it between two Heartbeats."""
+        self.send(fp.ConfigureWatchdog(seq=250, timeout_ms=10000))
+        assert isinstance(self.answer(0x24, 250), fp.Ack)
 
     def stage(self, seq: int, phase_deg: float = 180.0) -> None:
         for servo in (0, 1):
@@ -136,6 +142,9 @@ def test_what_a_device_does_not_expect_is_answered_as_the_spec_says(wire: Wire) 
     wire.send_raw(0x50, bytes([7, 1, 2]))  # no such message
     nack = wire.answer(0x50, 7)
     assert isinstance(nack, fp.Nack) and (nack.error, nack.detail) == (fp.NackCode.UNKNOWN_COMMAND, 0)
+    wire.send_raw(0xFF, bytes([8]))  # beyond 7 bits: named by its low 7 bits, as refusal_for does
+    nack = wire.answer(0x7F, 8)
+    assert nack == fp.refusal_for(0xFF, bytes([8]))
     wire.send_raw(0x09, bytes([9] * 8))  # a device → host id
     nack = wire.answer(0x09, 9)
     assert isinstance(nack, fp.Nack) and nack.error == fp.NackCode.UNKNOWN_COMMAND
@@ -159,6 +168,7 @@ def test_what_a_device_does_not_expect_is_answered_as_the_spec_says(wire: Wire) 
 
 
 def test_a_retry_is_answered_again_without_starting_twice(wire: Wire) -> None:
+    wire.relax_watchdog()
     wire.send(fp.ConfigureTelemetry(seq=1, rate_hz=100, servo_mask=0xFF, status_rate_hz=20))
     assert isinstance(wire.answer(0x23, 1), fp.Ack)
     wire.stage(20)
@@ -205,6 +215,7 @@ def test_estop_reports_once_latches_and_clears(wire: Wire) -> None:
 
 
 def test_start_in_the_past_on_the_wrapping_clock(wire: Wire) -> None:
+    wire.relax_watchdog()
     wire.stage(50)
     now = wire.device_us()
     wire.send(fp.Start(seq=60, servo_mask=0xFF, start_time_us=(now - 2_000_000) % (1 << 32) or 1))
@@ -240,6 +251,7 @@ def test_the_watchdog_sleeps_in_idle_and_trips_while_running(wire: Wire) -> None
 
 
 def test_the_phase_difference_is_exact_from_the_first_cycle(wire: Wire) -> None:
+    wire.relax_watchdog()
     wire.send(fp.ConfigureTelemetry(seq=1, rate_hz=1000, servo_mask=0xFF, status_rate_hz=20))
     assert isinstance(wire.answer(0x23, 1), fp.Ack)
     wire.stage(2, phase_deg=150.0)

@@ -26,7 +26,8 @@
 #define STANDIN_REST_MM_S 1.0f
 
 void standin_init(unsigned n_servos, uint32_t now_us);
-/* A new command for one servo at device time now_us (the model runs up to now first). */
+/* A new command for one servo at device time now_us (the model runs up to now first: the time
+ * since this servo's last command, at most 100 ms). */
 void standin_command(unsigned servo, float position_mm, int powered, uint32_t now_us);
 void standin_read(unsigned servo, float *position_mm, float *current_a);
 /* The distance travelled since standin_init, in mm. */

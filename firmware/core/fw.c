@@ -20,7 +20,6 @@
 #define ODOMETRY_PERIOD_TICKS (10000u / CRAWLER_TICK_US) /* 100 Hz */
 #define SAMPLE_CLOCK_EVERY 128u                          /* samples: well inside the 8-bit seq */
 #define START_PAST_LIMIT_US 1000000                      /* a Start more than 1 s old is refused */
-#define MAX_CATCH_UP_TICKS 50u                           /* behind by more: skip, do not burst */
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
@@ -38,14 +37,14 @@ typedef struct {
 
 /* A lock-free single-producer single-consumer byte ring (the producer may be an interrupt). */
 typedef struct {
-    volatile uint16_t head; /* written by the producer only */
-    volatile uint16_t tail; /* written by the consumer only */
+    volatile uint32_t head; /* written by the producer only */
+    volatile uint32_t tail; /* written by the consumer only */
 } ring_t;
 
 static uint8_t rx_buf[CRAWLER_RX_RING];
 static ring_t rx_ring;
 static uint8_t tx_buf[CRAWLER_TX_RING];
-static uint16_t tx_head, tx_tail;
+static uint32_t tx_head, tx_tail; /* indices below CRAWLER_TX_RING */
 
 static struct {
     const crawler_board_info_t *board;
@@ -59,7 +58,7 @@ static struct {
     uint8_t status_hz;
     float travel_mm[MAX_SERVOS], current_limit_a[MAX_SERVOS], speed_mm_s[MAX_SERVOS];
     /* clocks */
-    uint32_t next_tick_us;
+    uint32_t next_tick_us, tick_us;
     uint32_t last_heartbeat_us;
     uint8_t heartbeat_seq, status_seq;
     uint32_t status_countdown, odometry_countdown;
@@ -96,8 +95,8 @@ static crawler_stats_t stats;
 
 void crawler_link_rx(uint8_t byte)
 {
-    uint16_t head = rx_ring.head;
-    uint16_t next = (uint16_t)((head + 1u) & (CRAWLER_RX_RING - 1u));
+    uint32_t head = rx_ring.head;
+    uint32_t next = (head + 1u) & (CRAWLER_RX_RING - 1u);
     if (next == rx_ring.tail) {
         ++stats.rx_overflow;
         return;
@@ -109,10 +108,10 @@ void crawler_link_rx(uint8_t byte)
 static void tx_flush(void)
 {
     while (tx_tail != tx_head) {
-        uint16_t end = tx_head > tx_tail ? tx_head : (uint16_t)CRAWLER_TX_RING;
-        size_t n = board_link_write(tx_buf + tx_tail, (size_t)(end - tx_tail));
+        size_t end = tx_head > tx_tail ? (size_t)tx_head : (size_t)CRAWLER_TX_RING;
+        size_t n = board_link_write(tx_buf + tx_tail, end - tx_tail);
         if (n == 0) return;
-        tx_tail = (uint16_t)((tx_tail + n) & (CRAWLER_TX_RING - 1u));
+        tx_tail = (uint32_t)((tx_tail + n) & (CRAWLER_TX_RING - 1u));
     }
 }
 
@@ -138,7 +137,7 @@ static void send_raw(uint8_t id, const uint8_t *payload, size_t len)
     }
     for (i = 0; i < n; ++i) {
         tx_buf[tx_head] = frame[i];
-        tx_head = (uint16_t)((tx_head + 1u) & (CRAWLER_TX_RING - 1u));
+        tx_head = (tx_head + 1u) & (CRAWLER_TX_RING - 1u);
     }
 }
 
@@ -668,11 +667,11 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
     }
     default: {
         /* an id that is not a host → device message: refused, whatever it was. An id above 0x7F
-           cannot be named in a Nack (command_id is 7 bits): that frame is dropped as garbage. */
+           cannot be named in a Nack (command_id is 7 bits): it is named by its low 7 bits, as the
+           host's reference device (firmware_protocol.refusal_for) does. */
         verdict_t v = refuse(CRAWLER_NACK_CODE_UNKNOWN_COMMAND, 0u);
-        if (id > CRAWLER_NACK_COMMAND_ID_RAW_MAX) break;
         if (FAULT(silent_unknown)) return;
-        send_answer(id, len > 0 ? payload[0] : 0u, v, now_us);
+        send_answer((uint8_t)(id & 0x7Fu), len > 0 ? payload[0] : 0u, v, now_us);
         fw.last_reply_len = 0; /* not a command a retry could repeat */
         return;
     }
@@ -690,9 +689,9 @@ static void bad_frame(void)
 static void receive(void)
 {
     while (rx_ring.tail != rx_ring.head) {
-        uint16_t tail = rx_ring.tail;
+        uint32_t tail = rx_ring.tail;
         uint8_t byte = rx_buf[tail];
-        rx_ring.tail = (uint16_t)((tail + 1u) & (CRAWLER_RX_RING - 1u));
+        rx_ring.tail = (tail + 1u) & (CRAWLER_RX_RING - 1u);
         if (byte != 0u) {
             if (fw.frame_len < CRAWLER_MAX_FRAME) fw.frame[fw.frame_len++] = byte;
             else fw.frame_overlong = 1;
@@ -890,7 +889,7 @@ void crawler_poll(void)
 #endif
     now_us = board_time_us();
     behind = now_us - fw.next_tick_us;
-    if ((int32_t)behind >= 0 && behind > MAX_CATCH_UP_TICKS * CRAWLER_TICK_US) {
+    if ((int32_t)behind >= 0 && behind > CRAWLER_MAX_CATCH_UP_TICKS * CRAWLER_TICK_US) {
         /* the main loop stalled: drop the missed ticks rather than run them in a burst */
         stats.ticks_late += behind / CRAWLER_TICK_US;
         fw.next_tick_us += (behind / CRAWLER_TICK_US) * CRAWLER_TICK_US;
@@ -898,6 +897,7 @@ void crawler_poll(void)
     }
     while ((int32_t)(now_us - fw.next_tick_us) >= 0) {
         uint32_t t0 = board_time_us(), cost;
+        fw.tick_us = fw.next_tick_us;
         control_tick(fw.next_tick_us);
         cost = board_time_us() - t0;
         if (cost > stats.tick_cost_max_us) stats.tick_cost_max_us = cost;
@@ -910,6 +910,8 @@ void crawler_poll(void)
     }
     tx_flush();
 }
+
+uint32_t crawler_tick_time_us(void) { return fw.tick_us; }
 
 uint32_t crawler_idle_us(void)
 {

@@ -27,6 +27,14 @@
 #define CRAWLER_TX_RING 1024u
 #endif
 
+/* A main loop that falls further behind than this many ticks skips the rest (counted) instead of
+ * running them in a burst; below it, missed ticks are run at once, so the oscillator and the sample
+ * clock keep device time. A Linux process, which the scheduler may stop for a while, sets it high
+ * (with a TX ring large enough for the burst); a microcontroller never falls behind that far. */
+#ifndef CRAWLER_MAX_CATCH_UP_TICKS
+#define CRAWLER_MAX_CATCH_UP_TICKS 50u
+#endif
+
 /* Reset the core (as at power-on): state BOOT, then IDLE with fault bit RESET. */
 void crawler_init(void);
 
@@ -36,6 +44,11 @@ void crawler_link_rx(uint8_t byte);
 /* Do whatever is due: decode received frames and answer them, run every control tick whose time
  * has come, push queued bytes to board_link_write(). Never blocks. */
 void crawler_poll(void);
+
+/* The device time of the control tick being run (its nominal time: during a catch-up after a
+ * stalled loop, earlier than board_time_us()). For boards whose servo model or sensors are
+ * evaluated per tick, like the bench stand-in. */
+uint32_t crawler_tick_time_us(void);
 
 /* Microseconds until crawler_poll() has work that is not triggered by a received byte (the next
  * control tick), so a port may sleep that long or until a byte arrives. 0 = poll again now. */

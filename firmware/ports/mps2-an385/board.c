@@ -122,7 +122,7 @@ size_t board_link_write(const uint8_t *data, size_t len)
 
 void board_servo_command(unsigned servo, float position_mm, int powered)
 {
-    standin_command(servo, position_mm, powered, board_time_us());
+    standin_command(servo, position_mm, powered, crawler_tick_time_us()); /* device time of the tick */
 }
 
 void board_servo_read(unsigned servo, float *position_mm, float *current_a)
