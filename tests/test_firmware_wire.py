@@ -30,6 +30,7 @@ class Wire:
         self.port = serial.Serial(port, timeout=0)
         self.decoder = fp.SerialDecoder()
         self.seen: list[fp.Message] = []
+        self.consumed: list[fp.Message] = []  # what wait_for went through, in order
         self.port.write(b"\x00")
 
     def send(self, msg: fp.Message) -> None:
@@ -52,6 +53,7 @@ class Wire:
             self.poll()
             for i, msg in enumerate(self.seen):
                 if pred(msg):
+                    self.consumed += self.seen[: i + 1]
                     del self.seen[: i + 1]
                     return msg
             if time.monotonic() > deadline:
@@ -114,6 +116,8 @@ def wire() -> Iterator[Wire]:
         uri = proc.stdout.readline().strip()
         w = Wire(uri.removeprefix("serial:"))
         try:
+            # as the spec asks of a host: wait for a Status that shows the device out of BOOT
+            w.wait_for(lambda m: isinstance(m, fp.Status) and m.state != S.BOOT)
             yield w
         finally:
             w.close()
@@ -122,6 +126,28 @@ def wire() -> Iterator[Wire]:
         proc.wait(10)
         if proc.stdout is not None:
             proc.stdout.close()
+
+
+def test_boot_reports_reset_then_a_boot_status_then_idle() -> None:
+    subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "posix"], check=True, capture_output=True)
+    proc = subprocess.Popen([str(RUN), "posix"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        w = Wire(proc.stdout.readline().strip().removeprefix("serial:"))
+        try:
+            w.wait_for(lambda m: isinstance(m, fp.Status) and m.state == S.IDLE)
+        finally:
+            w.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+        if proc.stdout is not None:
+            proc.stdout.close()
+    # wait_for consumed the stream up to the IDLE Status; the device kept its slave open, so
+    # nothing sent at boot was lost: Fault RESET, then Status BOOT (RESET bit set), then IDLE
+    assert w.consumed[0] == fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0)
+    first = w.consumed[1]
+    assert isinstance(first, fp.Status) and first.state == S.BOOT and first.faults & fp.FaultFlags.RESET
 
 
 def test_get_info_is_answered_by_device_info_then_one_device_limits_per_servo(wire: Wire) -> None:

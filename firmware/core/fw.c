@@ -257,6 +257,7 @@ void crawler_init(void)
     fw.next_tick_us = fw.last_heartbeat_us - fw.last_heartbeat_us % CRAWLER_TICK_US + CRAWLER_TICK_US;
     if (b->has_odometry) board_odometry_mm(&fw.odometry_origin_mm);
     send_fault(CRAWLER_FAULT_CODE_RESET, 0xFFu, 0);
+    send_status(); /* one Status in BOOT: the first tick (within 1 ms) enters IDLE */
 }
 
 crawler_stats_t *crawler_stats(void) { return &stats; }
@@ -880,7 +881,8 @@ static void control_tick(uint32_t tick_us)
 void crawler_poll(void)
 {
     uint32_t now_us, behind;
-    receive();
+    /* In BOOT, once the first tick is due, run it (it enters IDLE) before reading commands. */
+    if (fw.state != CRAWLER_DEVICE_STATE_BOOT || (int32_t)(board_time_us() - fw.next_tick_us) < 0) receive();
 #ifdef CRAWLER_FAULTS
     if (fw.delayed_len && (int32_t)(board_time_us() - fw.delayed_at_us) >= 0) {
         send_raw(fw.delayed[0], fw.delayed + 1, (size_t)fw.delayed_len - 1u);
