@@ -8,6 +8,7 @@ frames are written and read.
 from __future__ import annotations
 
 import errno
+import math
 import os
 import random
 import select
@@ -225,7 +226,8 @@ class _SerialStreamPort(DevicePort):
         return msgs
 
 
-OUT_BACKLOG_BYTES = 64 * 1024
+IDLE_BACKLOG_BYTES = 4 * 1024
+SESSION_BACKLOG_BYTES = 1 << 20
 
 
 class PtyPort(_SerialStreamPort):
@@ -254,6 +256,7 @@ class PtyPort(_SerialStreamPort):
                 os.unlink(link)
             os.symlink(self.slave_name, link)
         self._out = bytearray()
+        self._heard_at = -math.inf  # when the host last sent anything
 
     def describe(self) -> str:
         return f"serial:{self.link or self.slave_name}"
@@ -274,11 +277,13 @@ class PtyPort(_SerialStreamPort):
                     return
                 raise
             del self._out[:n]
-        # Bounded, as a UART sends into the void when nobody listens: an idle device must not pile
-        # up minutes of Status and Odometry for the next host to wade through (its DeviceInfo would
-        # come only after them). 64 KiB holds 2.5 s of full-rate telemetry through a host's hiccup.
-        if len(self._out) > OUT_BACKLOG_BYTES:
-            del self._out[: len(self._out) - OUT_BACKLOG_BYTES]
+        # Bounded, as a UART sends into the void when nobody listens: with no host (nothing heard
+        # for a second, where a host heartbeats every 20 ms) an idle device must not pile up minutes
+        # of Status and Odometry for the next host to wade through before its DeviceInfo. While a
+        # host talks, a larger backlog rides out its hiccups (scaled time sends 20× as much).
+        limit = IDLE_BACKLOG_BYTES if time.monotonic() - self._heard_at > 1.0 else SESSION_BACKLOG_BYTES
+        if len(self._out) > limit:
+            del self._out[: len(self._out) - limit]
 
     def _receive(self, timeout_s: float) -> list[Message]:
         self._pump_out()
@@ -287,6 +292,7 @@ class PtyPort(_SerialStreamPort):
             return []
         try:
             data = os.read(self.master, 65536)
+            self._heard_at = time.monotonic()
         except (BlockingIOError, InterruptedError):
             return []
         except OSError as exc:

@@ -73,8 +73,8 @@ class Link(ABC):
 
     def discard_input(self) -> int:
         """Drop everything received so far: what a device sent while nobody listened is stale (an
-        idle device's Status backlog), and the next frame boundary resynchronises the decoder."""
-        self._discard_transport_input()
+        idle device's Status backlog). Only the inbox is drained: flushing the port under the reader
+        thread (tcflush) makes pyserial take the emptied buffer for a disconnect."""
         dropped = 0
         while True:
             try:
@@ -82,9 +82,6 @@ class Link(ABC):
             except queue.Empty:
                 return dropped
             dropped += 1
-
-    def _discard_transport_input(self) -> None:  # noqa: B027 - optional hook, most links have none
-        """Drop what the transport holds unread (a backend with a receive buffer overrides this)."""
 
     def _read_loop(self) -> None:
         while not self._closing.is_set():
@@ -152,12 +149,6 @@ class SerialLink(Link):
 
     def _write(self, msg: Message) -> None:
         self._write_bytes(encode_frame(msg))
-
-    def _discard_transport_input(self) -> None:
-        try:
-            self.port.reset_input_buffer()  # type: ignore[attr-defined]  # every concrete port has it
-        except (serial.SerialException, OSError, AttributeError, NotImplementedError):
-            pass  # socket:// and friends: the inbox drain in discard_input() is what counts
 
     def _wait_readable(self) -> None:
         try:
