@@ -294,7 +294,7 @@ class DeviceSession:
                     if isinstance(reply, fp.Nack):
                         raise CommandRefused(
                             f"device refused {type(msg).__name__}: {fp.NackCode(reply.error).name} "
-                            f"(detail {reply.detail})"
+                            f"({_nack_detail(type(msg), fp.NackCode(reply.error), reply.detail)})"
                         )
                     return reply
         raise AckTimeout(f"{self.link.name}: no answer to {type(msg).__name__} after {attempt + 1} tries")
@@ -575,6 +575,26 @@ class DeviceSession:
 
         with self._cond:
             return self._cond.wait_for(arrived, timeout_s)
+
+
+def _nack_detail(kind: type[fp.Message], code: fp.NackCode, detail: int) -> str:
+    """A Nack's detail in words, as the spec gives it per code."""
+    try:
+        if code is fp.NackCode.FAULT_LATCHED and detail:
+            return f"{fp.FaultCode(detail).name} is latched or persists"
+        if code is fp.NackCode.BAD_STATE:
+            return f"the device is in {fp.DeviceState(detail).name}"
+        if code in (fp.NackCode.LIMIT, fp.NackCode.BAD_SERVO):
+            return f"servo {detail}"
+        if code is fp.NackCode.BAD_VALUE:
+            if detail == 0xFF:
+                return "wrong payload length"
+            return f"field {kind.FIELDS[detail].name}" if detail < len(kind.FIELDS) else f"detail {detail}"
+        if code is fp.NackCode.UNSUPPORTED:
+            return f"no capability {fp.Capability(1 << detail).name}"
+    except (ValueError, IndexError):
+        pass
+    return f"detail {detail}"
 
 
 def _flag_names(flags: fp.FaultFlags) -> str:

@@ -1,0 +1,111 @@
+"""Protocol v2 against a device written in C from the exported header alone (the reference firmware's
+POSIX build, on a pty in another process): what issue "Protocol v2" asked to be shown with a device
+that is not our Python.
+
+- the watchdog/ClearFault sequence across host sessions in a row (a literal v1 device tripped
+  between sessions and then refused the next session's ClearFault);
+- device maxima below the host's defaults: `info` succeeds and reports them, a drive that needs
+  more is refused with exit 2 before anything moves;
+- Fault.value in its unit in the host's message.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+RUN = Path(__file__).resolve().parents[1] / "firmware" / "run"
+
+pytestmark = pytest.mark.skipif(
+    not RUN.exists() or shutil.which("make") is None or shutil.which("cc") is None,
+    reason="needs firmware/ and a C compiler (Debian: build-essential)",
+)
+
+
+@contextmanager
+def c_device(*options: str) -> Iterator[str]:
+    proc = subprocess.Popen(
+        [str(RUN), "posix", *options], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        uri = proc.stdout.readline().strip()
+        if not uri.startswith("serial:"):
+            raise RuntimeError(f"the C device printed no URI: {proc.stderr.read() if proc.stderr else ''}")
+        yield uri
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def _crawler(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "crawler", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_watchdog_and_clear_fault_across_host_sessions() -> None:
+    with c_device() as uri:
+        first = _crawler("info", "--device", uri, "--json")
+        assert first.returncode == 0, first.stderr
+        assert json.loads(first.stdout)["faults_at_connect"] == ["RESET"]  # fresh from power-on
+        time.sleep(1.0)  # two default watchdog timeouts with no host: IDLE, so nothing trips
+        second = _crawler("info", "--device", uri, "--json")
+        assert second.returncode == 0, second.stderr
+        assert json.loads(second.stdout)["faults_at_connect"] == []
+        drive = subprocess.Popen(
+            [sys.executable, "-m", "crawler", "drive", "--device", uri, "--duration", "60", "--yes"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        time.sleep(4.0)  # connected and running
+        drive.kill()  # no soft stop, no e-stop: the C device's watchdog must stop it
+        drive.wait()
+        time.sleep(0.6)
+        third = _crawler("info", "--device", uri, "--json")
+        assert third.returncode == 0, third.stderr
+        doc = json.loads(third.stdout)
+        assert "WATCHDOG" in doc["faults_at_connect"] and doc["state_at_connect"] == "FAULT"
+        assert doc["state"] == "IDLE" and doc["faults"] == []
+
+
+def test_device_maxima_below_the_hosts_defaults() -> None:
+    with c_device("--max-travel", "10", "--max-current", "3", "--max-speed", "300") as uri:
+        info = _crawler("info", "--device", uri, "--json")
+        assert info.returncode == 0, info.stderr
+        doc = json.loads(info.stdout)
+        mine = {"travel_mm": 10.0, "current_a": 3.0, "speed_mm_s": 300.0}
+        assert doc["device_limits"] == [mine, mine]
+        assert doc["limits"] == [mine, mine]  # the lower of the host's 15/5/400 and the device's
+        refused = _crawler("drive", "--device", uri, "--amplitude", "11", "--duration", "1", "--yes")
+        assert refused.returncode == 2, refused.stderr
+        assert "travel limit of 10 mm (the device's maximum)" in refused.stderr
+        # the device never moved: the next session finds it as the last one left it
+        after = json.loads(_crawler("info", "--device", uri, "--json").stdout)
+        assert after["faults_at_connect"] == [] and after["state_at_connect"] == "IDLE"
+
+
+def test_fault_values_reach_the_user_in_their_units() -> None:
+    # A 200 mA over-current threshold: the bench stand-in holds at 120 mA and draws about 0.4 A
+    # at the drive's peak slider speed, so it trips once the sliders move.
+    with c_device("--max-current", "0.2") as uri:
+        got = _crawler("drive", "--device", uri, "--duration", "5", "--yes")
+    assert got.returncode == 1, got.stderr
+    assert "OVERCURRENT" in got.stderr and "over-current on servo" in got.stderr
+    assert " A" in got.stderr.split("over-current on servo", 1)[1].splitlines()[0]
