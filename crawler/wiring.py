@@ -23,7 +23,7 @@ from hal.plant import Plant
 from hal.robot import DeviceRobot, Robot, ServoLimits, SimRobot, Spine
 from hal.session import DeviceSession, SessionConfig
 from hal.uri import parse_device_uri
-from sim import CrawlerSim, SimParams, load_params
+from sim import SimParams, load_params, make_plant
 
 __all__ = ["make_device_port", "open_robot", "plant_factory", "sim_params"]
 
@@ -35,7 +35,7 @@ def sim_params(config: Path | None = None, overrides: Mapping[str, Any] | None =
 
 def plant_factory(params: SimParams) -> Callable[[Spine], Plant]:
     def make(spine: Spine) -> Plant:
-        return CrawlerSim(params, spine=spine.kind, stiffness_n_per_mm=spine.stiffness_n_per_mm)
+        return make_plant(params, spine=spine.kind, stiffness_n_per_mm=spine.stiffness_n_per_mm)
 
     return make
 

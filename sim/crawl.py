@@ -14,19 +14,24 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.model import CrawlerSim, SimBlock, Spine
-from sim.params import SimParams
+from sim.model2d import CrawlerSim2D, Sim2DBlock
+from sim.params import SimModel, SimParams
+from sim.terrain import Terrain
 
 __all__ = [
     "DEFAULT_AMPLITUDE_M",
+    "AnyPlant",
     "DEFAULT_DISTANCE_M",
     "DEFAULT_FREQUENCY_HZ",
     "DEFAULT_RAMP_RATE_PER_S",
     "CrawlResult",
+    "make_plant",
     "run_crawl",
     "setpoints",
 ]
 
 FloatArray = NDArray[np.float64]
+AnyPlant = CrawlerSim | CrawlerSim2D
 
 DEFAULT_FREQUENCY_HZ = 2.18  # 4–9× below the spine's spring–mass frequencies for 3.6–16.42 N/mm
 DEFAULT_AMPLITUDE_M = 0.011  # ±11 mm stroke: inside the ±15 mm slide
@@ -48,7 +53,28 @@ class CrawlResult:
     energy_j: float  # electrical energy drawn by both servos (copper loss plus mechanical work)
     measured_phase_deg: float  # front minus rear, from the measured slider positions' fundamentals
     saturated_fraction: float  # share of steps where a servo ran on its constant-voltage limit
-    block: SimBlock  # every recorded step
+    block: SimBlock | Sim2DBlock  # every recorded step (a Sim2DBlock from the 2D model)
+
+
+def make_plant(
+    params: SimParams | None = None,
+    *,
+    spine: Spine = "rigid",
+    stiffness_n_per_mm: float | None = None,
+    seed: int | None = None,
+    terrain: Terrain | None = None,
+) -> AnyPlant:
+    """The plant `params.model` names: the line model (`CrawlerSim`) or the 2D one (`CrawlerSim2D`).
+
+    `terrain` (the 2D model only) replaces the course the parameters describe, e.g. one read by
+    `sim.load_terrain` from a file.
+    """
+    p = params if params is not None else SimParams()
+    if p.model is SimModel.TWO_D:
+        return CrawlerSim2D(p, spine=spine, stiffness_n_per_mm=stiffness_n_per_mm, seed=seed, terrain=terrain)
+    if terrain is not None:
+        raise ValueError("a terrain needs the 2D model (sim.model=2d)")
+    return CrawlerSim(p, spine=spine, stiffness_n_per_mm=stiffness_n_per_mm, seed=seed)
 
 
 def setpoints(
@@ -78,14 +104,18 @@ def run_crawl(
     ramp_rate_per_s: float = DEFAULT_RAMP_RATE_PER_S,
     timeout_s: float = 60.0,
     chunk_s: float = 2.0,
+    terrain: Terrain | None = None,
 ) -> CrawlResult:
-    """Reset, drive, and stop when the rear body has covered `distance_m` (or at `timeout_s`)."""
-    model = CrawlerSim(params, spine=spine, stiffness_n_per_mm=stiffness_n_per_mm, seed=seed)
+    """Reset, drive, and stop when the rear body has covered `distance_m` (or at `timeout_s`).
+
+    The model is the one `params.model` names (`make_plant`); `terrain` is for the 2D model only.
+    """
+    model = make_plant(params, spine=spine, stiffness_n_per_mm=stiffness_n_per_mm, seed=seed, terrain=terrain)
     p = model.effective_params
     dt = p.dt_s
     n_total = math.ceil(timeout_s / dt)
     chunk = max(1, round(chunk_s / dt))
-    blocks: list[SimBlock] = []
+    blocks: list[SimBlock | Sim2DBlock] = []
     done = 0
     covered = 0.0
     while done < n_total:
@@ -129,7 +159,7 @@ def run_crawl(
 
 
 def _summarise(
-    block: SimBlock, model: CrawlerSim, time_s: float, completed: bool, frequency_hz: float
+    block: SimBlock | Sim2DBlock, model: AnyPlant, time_s: float, completed: bool, frequency_hz: float
 ) -> CrawlResult:
     p = model.effective_params
     dt = p.dt_s
@@ -167,11 +197,11 @@ def _summarise(
     )
 
 
-def _concat(blocks: list[SimBlock]) -> SimBlock:
-    return SimBlock(
-        **{name: np.concatenate([getattr(b, name) for b in blocks], axis=0) for name in SimBlock.__slots__}
-    )
+def _concat(blocks: list[SimBlock | Sim2DBlock]) -> SimBlock | Sim2DBlock:
+    cls = type(blocks[0])
+    return cls(**{name: np.concatenate([getattr(b, name) for b in blocks], axis=0) for name in cls.__slots__})
 
 
-def _slice(block: SimBlock, end: int) -> SimBlock:
-    return SimBlock(**{name: getattr(block, name)[:end] for name in SimBlock.__slots__})
+def _slice(block: SimBlock | Sim2DBlock, end: int) -> SimBlock | Sim2DBlock:
+    cls = type(block)
+    return cls(**{name: getattr(block, name)[:end] for name in cls.__slots__})

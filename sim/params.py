@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import enum
 import math
 import tomllib
 from collections.abc import Mapping
@@ -16,13 +17,49 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PARAM_PREFIX", "SimParamError", "SimParams", "load_params", "param_table"]
+__all__ = ["PARAM_PREFIX", "SimModel", "SimParamError", "SimParams", "load_params", "param_table"]
 
 PARAM_PREFIX = "sim."
 
 
 class SimParamError(ValueError):
     """A parameter key that does not exist, or a value of the wrong type or out of its range."""
+
+
+class SimModel(enum.IntEnum):
+    """Which model of the crawler a plant is: the 1-D line reduction or the 2D scene with contacts.
+
+    An integer enum so that every parameter stays a number (results, TOML and the parameter table
+    treat them alike); it parses from and prints as its label (``line``, ``2d``).
+    """
+
+    LINE = 1
+    TWO_D = 2
+
+    @property
+    def label(self) -> str:
+        return _MODEL_LABELS[self]
+
+    def __str__(self) -> str:
+        return self.label
+
+    @classmethod
+    def parse(cls, value: object) -> SimModel:
+        """A model from its label (``line``/``2d``, any case) or its number; SimParamError otherwise."""
+        if isinstance(value, SimModel):
+            return value
+        if isinstance(value, str):
+            for model, label in _MODEL_LABELS.items():
+                if value.strip().lower() == label:
+                    return model
+        elif isinstance(value, int) and not isinstance(value, bool) and value in cls._value2member_map_:
+            return cls(value)
+        choices = " or ".join(_MODEL_LABELS.values())
+        raise SimParamError(f"sim.model: expected {choices}, got {value!r}")
+
+
+_MODEL_LABELS = {SimModel.LINE: "line", SimModel.TWO_D: "2d"}
+_CHOICES: dict[str, type[SimModel]] = {"model": SimModel}  # fields that hold a named choice
 
 
 def _p(default: float | int, unit: str, lo: float, hi: float, why: str) -> Any:
@@ -33,6 +70,15 @@ def _p(default: float | int, unit: str, lo: float, hi: float, why: str) -> Any:
 class SimParams:
     """The crawler's physical and numerical parameters (SI units; see `param_table` for each one's why)."""
 
+    # --- which model
+    model: SimModel = _p(
+        SimModel.LINE,
+        "choice",
+        1,
+        2,
+        "line (default): the fast 1-D reduction tuned to Table 3; 2d: wheel and foot bodies on contacts, "
+        "pitch and terrain (docs/sim.md, 'The 2D model')",
+    )
     # --- numerics
     dt_s: float = _p(
         0.001,
@@ -189,9 +235,137 @@ class SimParams:
         0.10, "1", 0.0, 0.5, "1-σ relative variation of rolling resistance (dust on the wheels, bearing drag)"
     )
 
+    # --- the 2D model only (sim.model=2d); the line model ignores these
+    wheel_radius_m: float = _p(
+        0.010, "m", 0.001, 0.2, "small passive wheels, as in the pre-project sketch (DESIGN.md: r 10 mm)"
+    )
+    wheel_mass_kg: float = _p(
+        0.008,
+        "kg",
+        1e-4,
+        1.0,
+        "a 20 mm nylon wheel with its bearing; two per half, included in each half's mass",
+    )
+    wheel_base_m: float = _p(
+        0.05,
+        "m",
+        0.005,
+        1.0,
+        "axle to axle within one half: inside the paper's 60 mm half-body length (Table 2)",
+    )
+    wheel_friction: float = _p(
+        0.8,
+        "1",
+        0.05,
+        5.0,
+        "tyre-on-floor friction: hard rubber on a laminate floor, so the wheels roll and do not skid",
+    )
+    chassis_length_m: float = _p(
+        0.06, "m", 0.005, 1.0, "length of each half's chassis box (its moment of inertia): Table 2's 60 mm"
+    )
+    chassis_height_m: float = _p(
+        0.025, "m", 0.002, 0.5, "height of the chassis box (moment of inertia; the drawing uses the same)"
+    )
+    com_height_m: float = _p(
+        0.025,
+        "m",
+        0.002,
+        0.5,
+        "height of each half's centre of mass above the floor: axles at 10 mm plus the box's half height",
+    )
+    slide_height_m: float = _p(
+        0.02,
+        "m",
+        0.001,
+        0.5,
+        "height of the slide (the servo's line of thrust) above the floor; its moment about the "
+        "wheels' contacts is what transfers load between the wheels and pitches the body",
+    )
+    foot_mass_kg: float = _p(
+        0.012,
+        "kg",
+        1e-4,
+        1.0,
+        "the wedge and its guide pin, riding the slider on the preload spring (part of slider_mass_kg)",
+    )
+    foot_spring_n_per_mm: float = _p(
+        0.5,
+        "N/mm",
+        0.01,
+        100.0,
+        "stiffness of the feet's preload spring: a soft coil compressed about 18 mm, so the load "
+        "moves little with bounce (±0.1 mm is ±0.05 N)",
+    )
+    foot_spring_damping_n_s_per_m: float = _p(
+        2.0,
+        "N·s/m",
+        0.0,
+        1e3,
+        "damping of the foot on its guide pin (guide friction); ζ ≈ 0.2 for the 12 g foot",
+    )
+    foot_travel_m: float = _p(
+        0.01,
+        "m",
+        0.001,
+        0.2,
+        "how far the foot may move up or down on its guide from its flat-floor position "
+        "(steps and bumps within this are followed; beyond it the foot leaves or jams the ground)",
+    )
+    contact_slop_m: float = _p(
+        1e-4,
+        "m",
+        0.0,
+        0.01,
+        "contact overlap Chipmunk allows before correcting it (pymunk's 0.1 default is in scene units: 100 mm here)",
+    )
+    rolling_update_s: float = _p(
+        0.005,
+        "s",
+        1e-4,
+        1.0,
+        "how often the wheels' rolling-resistance caps are re-read from their contact impulses; "
+        "a 5 ms hold is 1/90 of a 2.2 Hz stroke",
+    )
+    # --- terrain (2D model): a slope, then steps or bumps along it (from parameters or a file)
+    slope_deg: float = _p(
+        0.0,
+        "°",
+        -45.0,
+        45.0,
+        "incline of the floor, positive uphill along the direction of travel (gravity is tilted)",
+    )
+    step_height_m: float = _p(
+        0.0,
+        "m",
+        -0.05,
+        0.05,
+        "height of each step of a staircase course, up positive (0: no steps)",
+    )
+    step_x_m: float = _p(
+        0.5, "m", 0.0, 100.0, "where the first step stands, ahead of the rear body's start position"
+    )
+    step_count: int = _p(1, "1", 1, 1000, "number of steps in the staircase")
+    step_pitch_m: float = _p(
+        0.3, "m", 0.01, 100.0, "distance from one step to the next (the robot is 0.18 m long)"
+    )
+    bump_height_m: float = _p(
+        0.0, "m", -0.05, 0.05, "height of each bump, a raised cosine (negative: a dip); 0: no bumps"
+    )
+    bump_length_m: float = _p(
+        0.05, "m", 0.002, 10.0, "length of each bump along the floor, foot to foot of its cosine"
+    )
+    bump_x_m: float = _p(0.5, "m", 0.0, 100.0, "where the first bump starts, ahead of the rear body's start")
+    bump_count: int = _p(1, "1", 1, 1000, "number of bumps")
+    bump_pitch_m: float = _p(0.3, "m", 0.01, 100.0, "distance from one bump's start to the next's")
+
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
+            if f.name in _CHOICES:
+                _CHOICES[f.name].parse(value)  # raises SimParamError naming the choices
+                if not isinstance(value, SimModel):
+                    object.__setattr__(self, f.name, _CHOICES[f.name].parse(value))
+                continue
             lo, hi = f.metadata["range"]
             want = int if f.type in ("int", int) else float
             if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -215,12 +389,19 @@ class SimParams:
                 close = difflib.get_close_matches(key, names, n=3)
                 hint = f" (did you mean {', '.join('sim.' + c for c in close)}?)" if close else ""
                 raise SimParamError(f"unknown sim parameter {raw_key!r}{hint}")
+            if key in _CHOICES:
+                changes[key] = _CHOICES[key].parse(raw_value)
+                continue
             changes[key] = _coerce(key, names[key].type, raw_value)
         return dataclasses.replace(self, **changes)
 
-    def to_dict(self) -> dict[str, float | int]:
-        """The parameters as a flat ``{name: value}`` dict (for results and TOML)."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+    def to_dict(self) -> dict[str, float | int | str]:
+        """The parameters as a flat ``{name: value}`` dict (for results and TOML; choices by label)."""
+        out: dict[str, float | int | str] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = value.label if isinstance(value, SimModel) else value
+        return out
 
 
 def _coerce(key: str, type_name: object, value: Any) -> float | int:

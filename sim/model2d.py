@@ -1,0 +1,557 @@
+"""The 2D crawler: chassis, wheels and feet as pymunk bodies on contacts, with pitch and terrain.
+
+What the line model (`sim.model`) reduces away is here as bodies and shapes, so that it can be
+measured: each half is a chassis box with mass and moment of inertia on two wheel bodies (circle
+shapes on pivot joints, rolling on the floor with friction and a rolling resistance); the slider is a
+body on a prismatic slide of its chassis (a groove joint and a gear joint), driven by the same servo
+constraint and torque–speed line as the line model; the wedge foot is a polygon body on a prismatic
+guide of its slider, pressed on the floor by a damped preload spring. Normal forces come from the
+contacts: the floor pushes back on the wheels and feet, and load moves between them as the servos'
+thrust and the spine's force act at their heights.
+
+The wedge's direction-dependent friction is the one-sided constraint DESIGN.md measured: the foot's
+contact has the low friction μ_low (so the isotropic part of its friction follows the real contact
+normal force in every solver pass), and a one-sided rope anchored 1 km ahead along the floor resists
+only backward foot motion, its force capped at |μ_b − μ_f|·N. Chipmunk cannot tie a joint's cap to a
+contact inside its solver, so N for the cap is read once a step, before the step, from the preload
+spring's compression and rate (F = k·(L₀ − L) − c·L̇, plus the foot's weight): the foot's contact force
+without the foot's own vertical inertia (12 g; bench/sim2d_bench.py measures the error against the
+contact impulse). A foot hanging at the bottom of its guide has no contact, and its rope is slack.
+The wheels' rolling resistance is a velocity-only motor between wheel and chassis whose torque is
+capped at c_rr·N·r, N read from each wheel's contact impulse every `rolling_update_s`.
+
+The floor is static segments in the slope's frame (x along the incline, y normal to it); a slope
+tilts gravity. No Python collision callbacks: each step is one ``cpSpaceStep`` and a handful of field
+reads and writes through cffi, as in the line model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+import numpy as np
+import pymunk
+from numpy.typing import NDArray
+from pymunk import batch as pm_batch
+
+from sim.model import _FAST, SimState, Spine, _scatter
+from sim.params import SimParams
+from sim.terrain import Terrain
+
+__all__ = ["FOOT_VERTICES_M", "CrawlerSim2D", "Sim2DBlock"]
+
+FloatArray = NDArray[np.float64]
+
+_FAR_M = 1000.0  # the wedge ropes' anchors: 1 km ahead along the floor, so their lines stay parallel to it
+_SERVO_ARM_M = 0.1  # servo anchor this far behind the slide centre (pin lengths stay positive)
+_SLIDE_MARGIN_M = 0.005  # the slide's hard ends lie this far beyond the setpoint clip
+_REC = 6  # floats recorded per body per step: angle, x, y, vx, vy, angular velocity
+# The carriage's and the foot's own moments of inertia are raised to m·(20 mm)² (about 10× a
+# 20 mm part's): they turn only with their chassis (gear joints), so this adds under 4 % to a half's
+# pitch inertia, and it makes Gauss–Seidel converge across the 1:1000 inertia ratio to the chassis
+# (with their true moments, 20 passes left a 7 % error in crawl distance; with these, 0.3 %).
+_GYRATION_M = 0.02
+_ROBOT_GROUP = 1  # shapes of one robot never collide with each other
+# The wedge in its own frame (m, x forward, y up, origin at the contact edge's centre): a flat sole
+# 6 mm long and a leading face at 45° that lets the foot ride up onto steps instead of catching.
+FOOT_VERTICES_M = ((-0.004, 0.0), (0.002, 0.0), (0.006, 0.004), (0.006, 0.008), (-0.004, 0.008))
+
+# body order in every record: rear chassis, front chassis, wheels rear-rear, rear-front, front-rear,
+# front-front, rear slider, front slider, rear foot, front foot
+_CHASSIS = (0, 1)
+_WHEELS = (2, 3, 4, 5)
+_SLIDERS = (6, 7)
+_FEET = (8, 9)
+
+
+@dataclass(frozen=True, slots=True)
+class Sim2DBlock:
+    """N recorded steps: the fields of ``hal.PlantBlock`` plus the 2D model's own measurements."""
+
+    time_s: FloatArray
+    setpoint_m: FloatArray
+    position_m: FloatArray
+    current_a: FloatArray
+    force_n: FloatArray
+    body_x_m: FloatArray
+    distance_m: FloatArray
+    spring_deflection_m: FloatArray
+    foot_slip_m: FloatArray
+    # --- 2D only
+    body_y_m: FloatArray  # (N, 2) height of each chassis' centre of mass above its start
+    pitch_rad: FloatArray  # (N, 2) chassis angle, positive nose up
+    foot_normal_n: FloatArray  # (N, 2) normal force each foot's rope cap was set from (0: no contact)
+    wheel_slip_m: FloatArray  # (N, 4) cumulative |skid| of each wheel's contact point
+
+
+PLANT_FIELDS = (
+    "time_s",
+    "setpoint_m",
+    "position_m",
+    "current_a",
+    "force_n",
+    "body_x_m",
+    "distance_m",
+    "spring_deflection_m",
+    "foot_slip_m",
+)
+
+
+class CrawlerSim2D:
+    """The 2D crawler plant: ``reset(seed)``, ``set_setpoints``, ``step``/``step_block``, ``state``.
+
+    Structurally a ``hal.Plant``, like `sim.CrawlerSim`; the same parameters mean the same things.
+    Deterministic: the same parameters, spine, terrain and seed give bit-identical trajectories.
+    """
+
+    n_servos = 2
+
+    def __init__(
+        self,
+        params: SimParams | None = None,
+        *,
+        spine: Spine = "rigid",
+        stiffness_n_per_mm: float | None = None,
+        seed: int | None = None,
+        terrain: Terrain | None = None,
+    ) -> None:
+        if spine not in ("rigid", "spring"):
+            raise ValueError(f"spine must be 'rigid' or 'spring', got {spine!r}")
+        if spine == "spring" and (stiffness_n_per_mm is None or not 0.0 < stiffness_n_per_mm <= 1e5):
+            raise ValueError(f"a spring spine needs 0 < stiffness_n_per_mm ≤ 1e5, got {stiffness_n_per_mm}")
+        self.params = params if params is not None else SimParams()
+        p = self.params
+        if p.slider_mass_kg <= p.foot_mass_kg:
+            raise ValueError("foot_mass_kg must be below slider_mass_kg (the foot rides on the slider)")
+        if min(p.rear_mass_kg, p.front_mass_kg) <= p.slider_mass_kg + 2 * p.wheel_mass_kg:
+            raise ValueError("each half's mass must exceed its slider's and two wheels' masses")
+        if p.slide_height_m >= p.com_height_m + p.chassis_height_m:
+            raise ValueError("slide_height_m must lie below the top of the chassis")
+        self.spine: Spine = spine
+        self.stiffness_n_per_mm = stiffness_n_per_mm if spine == "spring" else None
+        self.terrain = terrain if terrain is not None else Terrain.from_params(p)
+        self.fast = _FAST.ok
+        self.reset(seed)
+
+    # ----------------------------------------------------------------- Plant shape
+    @property
+    def dt_s(self) -> float:
+        return self.params.dt_s
+
+    def reset(self, seed: int | None = None) -> None:
+        """Rebuild the scene, robot at rest on the floor, sliders centred; `seed` draws the scatter."""
+        self.seed = seed
+        self.effective_params = _scatter(self.params, seed)
+        self._build(self.effective_params)
+        self._steps = 0
+        self._setpoint = np.zeros(2)
+        self._last_position = np.zeros(2)
+        self._last_current = np.zeros(2)
+        self._last_foot_x = self._x0[list(_FEET)].copy()
+        self._slip = np.zeros(2)
+        self._wheel_slip = np.zeros(4)
+        self._last_body_x = np.zeros(2)
+        self._last_deflection = 0.0
+        self._last_jn = [0.0, 0.0]
+        self._since_rolling = 0
+
+    def set_setpoints(self, position_m: FloatArray) -> None:
+        """Command both sliders (m along the slide from its centre, positive forward; held until changed)."""
+        self._setpoint = np.asarray(position_m, dtype=np.float64).reshape(2).copy()
+
+    def step(self, n: int = 1) -> None:
+        """Advance `n` steps holding the current setpoints."""
+        if n > 0:
+            self.step_block(np.broadcast_to(self._setpoint, (n, 2)))
+
+    def state(self) -> SimState:
+        """The crawler now."""
+        return SimState(
+            time_s=self._steps * self.params.dt_s,
+            position_m=self._last_position.copy(),
+            current_a=self._last_current.copy(),
+            distance_m=float(self._last_body_x[0]),
+            spring_deflection_m=self._last_deflection,
+            foot_slip_m=self._slip.copy(),
+        )
+
+    def step_block(self, setpoint_m: FloatArray) -> Sim2DBlock:
+        """Advance one step per row of `setpoint_m` (N, 2), recording every step into numpy arrays."""
+        sp = np.asarray(setpoint_m, dtype=np.float64)
+        if sp.ndim != 2 or sp.shape[1] != 2:
+            raise ValueError(f"setpoint_m must have shape (N, 2), got {sp.shape}")
+        n = sp.shape[0]
+        raw, jn, normal = self._run(sp, n)
+        return self._record(sp, raw, jn, normal, n)
+
+    # ----------------------------------------------------------------- the scene
+    def _build(self, p: SimParams) -> None:
+        space = pymunk.Space()
+        space.iterations = p.solver_iterations
+        slope = math.radians(self.terrain.slope_deg)
+        g = p.gravity_m_per_s2
+        space.gravity = (-g * math.sin(slope), -g * math.cos(slope))
+        space.collision_slop = p.contact_slop_m
+        ground = space.static_body
+        floor = self.terrain.polyline()
+        segments = []
+        for k in range(len(floor) - 1):
+            seg = pymunk.Segment(ground, floor[k], floor[k + 1], 0.0)
+            seg.friction = 1.0  # contact friction is the product of both shapes': the robot's set it
+            if k > 0:
+                seg.set_neighbors(floor[k - 1], floor[k + 1] if k + 2 < len(floor) else floor[k + 1])
+            segments.append(seg)
+        space.add(*segments)
+
+        robot = pymunk.ShapeFilter(group=_ROBOT_GROUP)
+        spacing = p.body_spacing_m
+        r = p.wheel_radius_m
+        h_com = p.com_height_m
+        slide_y = p.slide_height_m - h_com  # the slide's line in chassis coordinates
+        # start on the floor's highest point under the robot (flat unless a file says otherwise)
+        span = np.linspace(-0.1, spacing + 0.1, 41)
+        lift = float(np.max(self.terrain.height_at(span)))
+        xs = (0.0, spacing)
+        masses = (p.rear_mass_kg, p.front_mass_kg)
+        carriage_mass = p.slider_mass_kg - p.foot_mass_kg
+        f_stall = p.servo_stall_force_n
+        servo_error_bias = math.exp(-1.0 / p.servo_time_constant_s)
+        mu_lo = min(p.mu_forward, p.mu_backward)
+        self._mu_extra = abs(p.mu_backward - p.mu_forward)
+        rope_side = _FAR_M if p.mu_backward > p.mu_forward else -_FAR_M
+        cos_slope = math.cos(slope)
+        # the spring force at rest that gives the nominal normal force `foot_preload_n` on a flat floor
+        self._k_foot = p.foot_spring_n_per_mm * 1000.0
+        self._c_foot = p.foot_spring_damping_n_s_per_m
+        self._foot_weight_n = p.foot_mass_kg * g * cos_slope
+        spring_at_rest = max(p.foot_preload_n - p.foot_mass_kg * g, 0.0)
+        self._foot_rest_m = p.slide_height_m + spring_at_rest / self._k_foot
+        self._foot_free_m = p.slide_height_m + p.foot_travel_m  # guide length at its bottom stop
+
+        chassis, wheels, sliders, feet = [], [], [], []
+        motors, servos, ropes = [], [], []
+        joints: list[pymunk.Constraint] = []
+        shapes: list[pymunk.Shape] = []
+        for i in range(2):
+            x0 = xs[i]
+            mc = masses[i] - p.slider_mass_kg - 2 * p.wheel_mass_kg
+            c = pymunk.Body(mc, pymunk.moment_for_box(mc, (p.chassis_length_m, p.chassis_height_m)))
+            c.position = (x0, h_com + lift)
+            chassis.append(c)
+            wheel_load_n = max(masses[i] * g * cos_slope - p.foot_preload_n, 0.0) / 2
+            for dx in (-p.wheel_base_m / 2, p.wheel_base_m / 2):
+                w = pymunk.Body(p.wheel_mass_kg, pymunk.moment_for_circle(p.wheel_mass_kg, 0.0, r))
+                w.position = (x0 + dx, r + lift)
+                shape = pymunk.Circle(w, r)
+                shape.friction = p.wheel_friction
+                shape.filter = robot
+                shapes.append(shape)
+                joints.append(pymunk.PivotJoint(c, w, (dx, r - h_com), (0.0, 0.0)))
+                motor = pymunk.SimpleMotor(c, w, 0.0)
+                motor.max_force = p.rolling_resistance * wheel_load_n * r  # a torque cap (N·m)
+                motors.append(motor)
+                wheels.append(w)
+            s = pymunk.Body(carriage_mass, carriage_mass * _GYRATION_M**2)
+            s.position = (x0, p.slide_height_m + lift)
+            sliders.append(s)
+            end = p.slide_travel_m + _SLIDE_MARGIN_M
+            joints.append(pymunk.GrooveJoint(c, s, (-end, slide_y), (end, slide_y), (0.0, 0.0)))
+            joints.append(pymunk.GearJoint(c, s, 0.0, 1.0))
+            servo = pymunk.PinJoint(c, s, (-_SERVO_ARM_M, slide_y), (0.0, 0.0))
+            servo.max_force = f_stall
+            servo.max_bias = p.servo_no_load_speed_m_per_s
+            servo.error_bias = servo_error_bias
+            servos.append(servo)
+            f = pymunk.Body(p.foot_mass_kg, p.foot_mass_kg * _GYRATION_M**2)
+            f.position = (x0, lift)
+            feet.append(f)
+            sole = pymunk.Poly(f, FOOT_VERTICES_M)
+            sole.friction = mu_lo
+            sole.filter = robot
+            shapes.append(sole)
+            top, bottom = -p.slide_height_m + p.foot_travel_m, -p.slide_height_m - p.foot_travel_m
+            joints.append(pymunk.GrooveJoint(s, f, (0.0, top), (0.0, bottom), (0.0, 0.0)))
+            joints.append(pymunk.GearJoint(s, f, 0.0, 1.0))
+            joints.append(
+                pymunk.DampedSpring(s, f, (0.0, 0.0), (0.0, 0.0), self._foot_rest_m, self._k_foot, self._c_foot)
+            )
+            rope = pymunk.SlideJoint(ground, f, (x0 + rope_side, lift), (0.0, 0.0), 0.0, 0.0)
+            rope.max_bias = 0.0
+            rope.max_force = self._mu_extra * p.foot_preload_n
+            ropes.append(rope)
+        if self.spine == "rigid":
+            mid = (spacing / 2, h_com + lift)
+            joints.append(pymunk.PivotJoint(chassis[0], chassis[1], mid))
+        else:
+            k_n_per_m = float(self.stiffness_n_per_mm or 0.0) * 1000.0
+            joints.append(
+                pymunk.GrooveJoint(
+                    chassis[0],
+                    chassis[1],
+                    (spacing - p.spine_travel_m, 0.0),
+                    (spacing + p.spine_travel_m, 0.0),
+                    (0.0, 0.0),
+                )
+            )
+            joints.append(
+                pymunk.DampedSpring(
+                    chassis[0], chassis[1], (0, 0), (0, 0), spacing, k_n_per_m, p.spine_damping_n_s_per_m
+                )
+            )
+        # the halves keep their relative pitch: a plate, or a spring on a linear guide along their axis
+        joints.append(pymunk.GearJoint(chassis[0], chassis[1], 0.0, 1.0))
+        bodies = [*chassis, *wheels, *sliders, *feet]
+        space.add(*bodies, *shapes, *joints, *motors, *servos, *ropes)
+        self._space = space
+        self._bodies = bodies
+        self._wheel_shapes = [sh for sh in shapes if isinstance(sh, pymunk.Circle)]
+        self._motors = motors
+        self._servos = servos
+        self._ropes = ropes
+        self._c_emf = f_stall / p.servo_no_load_speed_m_per_s
+        self._k_force_n_per_a = f_stall / p.servo_stall_current_a
+        self._x0 = np.array([b.position.x for b in bodies])
+        self._y0 = np.array([b.position.y for b in bodies])
+        self._rolling_every = max(1, round(p.rolling_update_s / p.dt_s))
+        # the order cpSpaceEachBody reports bodies in, mapped to ours
+        probe = pm_batch.Buffer()
+        pm_batch.get_space_bodies(space, pm_batch.BodyFields.BODY_ID, probe)
+        ids = list(memoryview(probe.int_buf()).cast("P"))
+        self._body_cols = np.array([ids.index(b.id) for b in bodies])
+        self._n_rec = len(ids)
+        self._batch_buf = pm_batch.Buffer()
+        self._batch_fields = (
+            pm_batch.BodyFields.ANGLE
+            | pm_batch.BodyFields.POSITION
+            | pm_batch.BodyFields.VELOCITY
+            | pm_batch.BodyFields.ANGULAR_VELOCITY
+        )
+        if self.fast:
+            ffi = _FAST.ffi
+            self._batch_data = ffi.new("pmBatchedData *")
+            self._batch_data.fields = self._batch_fields.value
+            self._batch_data.floatArray = self._batch_buf._float_arr
+            self._batch_data.intArray = self._batch_buf._int_arr
+
+    # ----------------------------------------------------------------- stepping
+    def _update_rolling(self) -> None:
+        """Cap each wheel's rolling-resistance torque at c_rr·N·r, N from its last contact impulse."""
+        p = self.effective_params
+        k = p.rolling_resistance * p.wheel_radius_m / p.dt_s
+        for w, motor in zip(self._bodies[2:6], self._motors, strict=True):
+            jn = [0.0]
+
+            def add(arb: pymunk.Arbiter, acc: list[float] = jn) -> None:
+                acc[0] += abs(arb.total_impulse.dot(arb.normal))
+
+            w.each_arbiter(add)
+            motor.max_force = k * jn[0]
+
+    def _run(self, sp: FloatArray, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Step `n` times; returns raw body records (n, bodies, 6), servo impulses (n, 2), foot N (n, 2)."""
+        p = self.effective_params
+        dt = p.dt_s
+        lim = p.slide_travel_m
+        dist = (np.clip(sp, -lim, lim) + _SERVO_ARM_M).tolist()
+        raw = np.empty((n + 1, self._n_rec * _REC))  # one spare record: Chipmunk never reallocates it
+        jr = np.empty(n)
+        jf = np.empty(n)
+        nr = np.empty(n)
+        nf = np.empty(n)
+        f_stall = p.servo_stall_force_n
+        c_emf = self._c_emf
+        k_foot, c_foot, rest, free = self._k_foot, self._c_foot, self._foot_rest_m, self._foot_free_m
+        w_foot = self._foot_weight_n
+        extra = self._mu_extra
+        free_tol = free - 2e-4  # within 0.2 mm of the guide's bottom stop: the foot hangs, no contact
+        every = self._rolling_every
+        since = self._since_rolling
+        j_r, j_f = self._last_jn
+        if self.fast and n > 0:
+            ffi, lib = _FAST.ffi, _FAST.lib
+            farr = self._batch_buf._float_arr
+            saved = farr.arr, farr.max, farr.num
+            target = ffi.cast("cpFloat *", ffi.from_buffer(raw))
+            farr.arr = target
+            farr.max = raw.size
+            farr.num = 0
+            space_ptr = self._space._space
+            step = lib.cpSpaceStep
+            each = lib.cpSpaceEachBody
+            fn = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
+            data = self._batch_data
+            pr, pf = (ffi.cast("double *", s._constraint) for s in self._servos)
+            rr_, rf_ = (ffi.cast("double *", r._constraint) for r in self._ropes)
+            cr, cf = (ffi.cast("double *", self._bodies[i]._body) for i in _CHASSIS)
+            sr, sf = (ffi.cast("double *", self._bodies[i]._body) for i in _SLIDERS)
+            fr, ff = (ffi.cast("double *", self._bodies[i]._body) for i in _FEET)
+            di, ji, mi = _FAST.dist_ix, _FAST.jn_ix, _FAST.max_force_ix
+            vx = _FAST.vel_ix
+            vy, px, py, ang = vx + 1, vx - 2, vx - 1, vx + 4
+            jr_mv = memoryview(jr)  # type: ignore[arg-type]  # numpy arrays export the buffer protocol
+            jf_mv = memoryview(jf)  # type: ignore[arg-type]
+            nr_mv = memoryview(nr)  # type: ignore[arg-type]
+            nf_mv = memoryview(nf)  # type: ignore[arg-type]
+            cos, sin = math.cos, math.sin
+            try:
+                for i in range(n):
+                    pr[di], pf[di] = dist[i]
+                    # servo: the torque–speed line, as in the line model (velocity along the slide)
+                    a = cr[ang]
+                    ca, sa = cos(a), sin(a)
+                    drop = c_emf * ((sr[vx] - cr[vx]) * ca + (sr[vy] - cr[vy]) * sa)
+                    cap = f_stall - drop if j_r >= 0.0 else f_stall + drop
+                    pr[mi] = cap if cap > 0.0 else 0.0
+                    # wedge: the rope's cap from the preload spring's compression and rate
+                    length = (sr[py] - fr[py]) * ca - (sr[px] - fr[px]) * sa
+                    if length < free_tol:
+                        rate = (sr[vy] - fr[vy]) * ca - (sr[vx] - fr[vx]) * sa
+                        nn = k_foot * (rest - length) - c_foot * rate + w_foot
+                        nn = nn if nn > 0.0 else 0.0
+                    else:
+                        nn = 0.0
+                    nr_mv[i] = nn
+                    rr_[mi] = extra * nn
+                    a = cf[ang]
+                    ca, sa = cos(a), sin(a)
+                    drop = c_emf * ((sf[vx] - cf[vx]) * ca + (sf[vy] - cf[vy]) * sa)
+                    cap = f_stall - drop if j_f >= 0.0 else f_stall + drop
+                    pf[mi] = cap if cap > 0.0 else 0.0
+                    length = (sf[py] - ff[py]) * ca - (sf[px] - ff[px]) * sa
+                    if length < free_tol:
+                        rate = (sf[vy] - ff[vy]) * ca - (sf[vx] - ff[vx]) * sa
+                        nn = k_foot * (rest - length) - c_foot * rate + w_foot
+                        nn = nn if nn > 0.0 else 0.0
+                    else:
+                        nn = 0.0
+                    nf_mv[i] = nn
+                    rf_[mi] = extra * nn
+                    step(space_ptr, dt)
+                    each(space_ptr, fn, data)
+                    j_r = jr_mv[i] = pr[ji]
+                    j_f = jf_mv[i] = pf[ji]
+                    since += 1
+                    if since >= every:
+                        since = 0
+                        self._update_rolling()
+            finally:
+                grown = farr.arr != target or farr.num != n * self._n_rec * _REC
+                farr.arr, farr.max, farr.num = saved
+            if grown:  # pragma: no cover - the spare record makes this impossible
+                raise RuntimeError("pymunk batch buffer was reallocated during a block")
+        else:
+            bodies = self._bodies
+            buf = pm_batch.Buffer()
+            for i in range(n):
+                for j in range(2):
+                    c, s, f = bodies[_CHASSIS[j]], bodies[_SLIDERS[j]], bodies[_FEET[j]]
+                    servo, rope = self._servos[j], self._ropes[j]
+                    servo.distance = dist[i][j]
+                    ca, sa = math.cos(c.angle), math.sin(c.angle)
+                    dv = s.velocity - c.velocity
+                    drop = c_emf * (dv.x * ca + dv.y * sa)
+                    push = (j_r if j == 0 else j_f) >= 0.0
+                    servo.max_force = max(f_stall - drop if push else f_stall + drop, 0.0)
+                    d = s.position - f.position
+                    length = d.y * ca - d.x * sa
+                    nn = 0.0
+                    if length < free_tol:
+                        dvf = s.velocity - f.velocity
+                        nn = max(k_foot * (rest - length) - c_foot * (dvf.y * ca - dvf.x * sa) + w_foot, 0.0)
+                    (nr if j == 0 else nf)[i] = nn
+                    rope.max_force = extra * nn
+                self._space.step(dt)
+                buf.clear()
+                pm_batch.get_space_bodies(self._space, self._batch_fields, buf)
+                raw[i] = np.frombuffer(buf.float_buf(), dtype=np.float64)
+                # pymunk reports |impulse| only: the sign from the slider's side of the setpoint
+                for j, arr in ((0, jr), (1, jf)):
+                    c, s = bodies[_CHASSIS[j]], bodies[_SLIDERS[j]]
+                    local_x = c.world_to_local(s.position).x + _SERVO_ARM_M
+                    ahead = local_x > self._servos[j].distance
+                    arr[i] = -self._servos[j].impulse if ahead else self._servos[j].impulse
+                j_r, j_f = float(jr[i]), float(jf[i])
+                since += 1
+                if since >= every:
+                    since = 0
+                    self._update_rolling()
+        self._since_rolling = since
+        recs = raw[:n].reshape(n, self._n_rec, _REC)
+        return recs, np.column_stack([jr, jf]), np.column_stack([nr, nf])
+
+    def _record(self, sp: FloatArray, raw: FloatArray, jn: FloatArray, normal: FloatArray, n: int) -> Sim2DBlock:
+        p = self.effective_params
+        dt = p.dt_s
+        rec = raw[:, self._body_cols, :]  # (n, 10, 6): angle, x, y, vx, vy, w in our body order
+        ang, x, y = rec[..., 0], rec[..., 1], rec[..., 2]
+        a_c = ang[:, 0:2]
+        ca, sa = np.cos(a_c), np.sin(a_c)
+        dx = x[:, 6:8] - x[:, 0:2]
+        dy = y[:, 6:8] - y[:, 0:2]
+        position = dx * ca + dy * sa  # the slider along its chassis' slide, from the slide's centre
+        body_x = x[:, 0:2] - self._x0[0:2]
+        body_y = y[:, 0:2] - self._y0[0:2]
+        force = jn / dt
+        current = force / self._k_force_n_per_a
+        foot_x = x[:, 8:10]
+        prev = np.vstack([self._last_foot_x[None, :], foot_x[:-1]])
+        slip = self._slip[None, :] + np.cumsum(np.maximum(prev - foot_x, 0.0), axis=0)
+        # a wheel's contact point moves at v + ω·r along the floor (ω counter-clockwise positive)
+        skid = np.abs(rec[:, 2:6, 3] + rec[:, 2:6, 5] * p.wheel_radius_m) * dt
+        wheel_slip = self._wheel_slip[None, :] + np.cumsum(skid, axis=0)
+        if self.spine == "rigid":
+            deflection = np.zeros(n)
+        else:
+            ddx, ddy = x[:, 1] - x[:, 0], y[:, 1] - y[:, 0]
+            deflection = ddx * ca[:, 0] + ddy * sa[:, 0] - p.body_spacing_m
+        time = (self._steps + 1 + np.arange(n, dtype=np.float64)) * dt
+        self._steps += n
+        if n:
+            self._last_position = position[-1].copy()
+            self._last_current = current[-1].copy()
+            self._last_foot_x = foot_x[-1].copy()
+            self._slip = slip[-1].copy()
+            self._wheel_slip = wheel_slip[-1].copy()
+            self._last_body_x = body_x[-1].copy()
+            self._last_deflection = float(deflection[-1])
+            self._setpoint = sp[-1].copy()
+            self._last_jn = [float(jn[-1, 0]), float(jn[-1, 1])]
+        return Sim2DBlock(
+            time_s=time,
+            setpoint_m=np.array(sp, dtype=np.float64),
+            position_m=position,
+            current_a=current,
+            force_n=force,
+            body_x_m=body_x,
+            distance_m=body_x[:, 0].copy(),
+            spring_deflection_m=deflection,
+            foot_slip_m=slip,
+            body_y_m=body_y,
+            pitch_rad=a_c.copy(),
+            foot_normal_n=normal,
+            wheel_slip_m=wheel_slip,
+        )
+
+    # ----------------------------------------------------------------- for the bench and tests
+    @property
+    def space(self) -> pymunk.Space:
+        """The pymunk scene (for benchmarks and inspection; do not add or remove objects)."""
+        return self._space
+
+    @property
+    def bodies(self) -> tuple[pymunk.Body, ...]:
+        """Rear and front chassis, the four wheels (rear body's first), the two sliders, the two feet."""
+        return tuple(self._bodies)
+
+    def contact_normal_n(self) -> FloatArray:
+        """Normal force on each foot (2,) and wheel (4,) from the contacts of the last step (N)."""
+        out = np.zeros(6)
+        for k, b in enumerate([self._bodies[i] for i in (*_FEET, *_WHEELS)]):
+            acc = [0.0]
+
+            def add(arb: pymunk.Arbiter, acc: list[float] = acc) -> None:
+                acc[0] += abs(arb.total_impulse.dot(arb.normal))
+
+            b.each_arbiter(add)
+            out[k] = acc[0] / self.effective_params.dt_s
+        return out
