@@ -496,8 +496,12 @@ class CrawlerSim2D:
         foot_x = x[:, 8:10]
         prev = np.vstack([self._last_foot_x[None, :], foot_x[:-1]])
         slip = self._slip[None, :] + np.cumsum(np.maximum(prev - foot_x, 0.0), axis=0)
-        # a wheel's contact point moves at v + ω·r along the floor (ω counter-clockwise positive)
+        # a wheel's contact point moves at v + ω·r along the floor (ω counter-clockwise positive);
+        # counted only while the wheel touches it (centre within 0.2 mm of r above the floor)
         skid = np.abs(rec[:, 2:6, 3] + rec[:, 2:6, 5] * p.wheel_radius_m) * dt
+        if not self.terrain.flat or self.spine == "spring":
+            gap = y[:, 2:6] - self.terrain.height_at(x[:, 2:6]) - p.wheel_radius_m
+            skid = np.where(gap < 2e-4, skid, 0.0)
         wheel_slip = self._wheel_slip[None, :] + np.cumsum(skid, axis=0)
         if self.spine == "rigid":
             deflection = np.zeros(n)

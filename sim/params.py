@@ -60,6 +60,11 @@ class SimModel(enum.IntEnum):
 
 _MODEL_LABELS = {SimModel.LINE: "line", SimModel.TWO_D: "2d"}
 _CHOICES: dict[str, type[SimModel]] = {"model": SimModel}  # fields that hold a named choice
+# terrain fields: only the 2D model has a floor to shape, so the line model refuses them
+_TERRAIN = frozenset(
+    {"slope_deg", "step_height_m", "step_x_m", "step_count", "step_pitch_m"}
+    | {"bump_height_m", "bump_length_m", "bump_x_m", "bump_count", "bump_pitch_m"}
+)
 
 
 def _p(default: float | int, unit: str, lo: float, hi: float, why: str) -> Any:
@@ -344,7 +349,7 @@ class SimParams:
     step_x_m: float = _p(
         0.5, "m", 0.0, 100.0, "where the first step stands, ahead of the rear body's start position"
     )
-    step_count: int = _p(1, "1", 1, 1000, "number of steps in the staircase")
+    step_count: int = _p(1, "1", 1, 1000, "number of steps in the staircase (each step_pitch_m after the last)")
     step_pitch_m: float = _p(
         0.3, "m", 0.01, 100.0, "distance from one step to the next (the robot is 0.18 m long)"
     )
@@ -355,7 +360,7 @@ class SimParams:
         0.05, "m", 0.002, 10.0, "length of each bump along the floor, foot to foot of its cosine"
     )
     bump_x_m: float = _p(0.5, "m", 0.0, 100.0, "where the first bump starts, ahead of the rear body's start")
-    bump_count: int = _p(1, "1", 1, 1000, "number of bumps")
+    bump_count: int = _p(1, "1", 1, 1000, "number of bumps in the row (each bump_pitch_m after the last)")
     bump_pitch_m: float = _p(0.3, "m", 0.01, 100.0, "distance from one bump's start to the next's")
 
     def __post_init__(self) -> None:
@@ -374,6 +379,15 @@ class SimParams:
                 raise SimParamError(f"sim.{f.name}: expected an integer, got {value!r}")
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise SimParamError(f"sim.{f.name}={value!r} is outside [{lo}, {hi}] {f.metadata['unit']}")
+
+        if self.model is SimModel.LINE:
+            defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in _TERRAIN}
+            changed = [k for k, v in defaults.items() if getattr(self, k) != v]
+            if changed:
+                raise SimParamError(
+                    f"sim.{changed[0]}={getattr(self, changed[0])!r} needs sim.model=2d "
+                    "(the line model's floor is flat)"
+                )
 
     def replace(self, **changes: Any) -> SimParams:
         """A copy with some fields changed (validated)."""
