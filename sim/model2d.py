@@ -51,6 +51,7 @@ _REC = 6  # floats recorded per body per step: angle, x, y, vx, vy, angular velo
 # pitch inertia, and it makes Gauss–Seidel converge across the 1:1000 inertia ratio to the chassis
 # (with their true moments, 20 passes left a 7 % error in crawl distance; with these, 0.3 %).
 _GYRATION_M = 0.02
+_FLOOR_RADIUS_M = 0.005  # thickness of the floor's segments below its surface
 _ROBOT_GROUP = 1  # shapes of one robot never collide with each other
 # The wedge in its own frame (m, x forward, y up, origin at the contact edge's centre): a flat sole
 # 6 mm long and a leading face at 45° that lets the foot ride up onto steps instead of catching.
@@ -193,13 +194,15 @@ class CrawlerSim2D:
         space.gravity = (-g * math.sin(slope), -g * math.cos(slope))
         space.collision_slop = p.contact_slop_m
         ground = space.static_body
-        floor = self.terrain.polyline()
+        # The floor: rounded segments _FLOOR_RADIUS_M thick whose top surface is the profile (their
+        # centre line runs that far below it); a thick floor cannot be tunnelled through by a foot
+        # pressed onto it, which zero-thickness segments allowed at the vertices of a bump.
+        floor = [(x, y - _FLOOR_RADIUS_M) for x, y in self.terrain.polyline()]
         segments = []
         for k in range(len(floor) - 1):
-            seg = pymunk.Segment(ground, floor[k], floor[k + 1], 0.0)
+            seg = pymunk.Segment(ground, floor[k], floor[k + 1], _FLOOR_RADIUS_M)
             seg.friction = 1.0  # contact friction is the product of both shapes': the robot's set it
-            if k > 0:
-                seg.set_neighbors(floor[k - 1], floor[k + 1] if k + 2 < len(floor) else floor[k + 1])
+            seg.set_neighbors(floor[max(k - 1, 0)], floor[min(k + 2, len(floor) - 1)])
             segments.append(seg)
         space.add(*segments)
 
