@@ -20,10 +20,10 @@ from sim.terrain import Terrain
 
 __all__ = [
     "DEFAULT_AMPLITUDE_M",
-    "AnyPlant",
     "DEFAULT_DISTANCE_M",
     "DEFAULT_FREQUENCY_HZ",
     "DEFAULT_RAMP_RATE_PER_S",
+    "AnyPlant",
     "CrawlResult",
     "make_plant",
     "run_crawl",

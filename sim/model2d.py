@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
 import numpy as np
 import pymunk
 from numpy.typing import NDArray
@@ -63,6 +64,53 @@ _CHASSIS = (0, 1)
 _WHEELS = (2, 3, 4, 5)
 _SLIDERS = (6, 7)
 _FEET = (8, 9)
+
+
+def _probe_pivot_impulse() -> int:
+    """Index (in doubles) of a pivot joint's accumulated impulse vector jAcc; -1 if not found."""
+    if not _FAST.ok:
+        return -1
+    try:
+        space = pymunk.Space()
+        space.gravity = (0.0, -9.81)
+        b = pymunk.Body(2.0, 1.0)
+        b.position = (0.3, 0.0)
+        b.velocity = (0.5, 0.2)
+        pivot = pymunk.PivotJoint(space.static_body, b, (0.0, 0.0), (-0.3, 0.0))
+        space.add(b, pivot)
+        space.step(0.01)
+        p = _FAST.ffi.cast("double *", pivot._constraint)
+        hits = [
+            i
+            for i in range(4, 40)
+            if p[i] != 0.0 and p[i + 1] != 0.0 and abs(math.hypot(p[i], p[i + 1]) - pivot.impulse) < 1e-12
+        ]
+        return hits[0] if len(hits) == 1 else -1
+    except Exception:  # pragma: no cover - another Chipmunk build: the public API path is used
+        return -1
+
+
+def _probe_spring_impulse() -> int:
+    """Index (in doubles) of a damped spring's accumulated impulse jAcc; -1 if not found."""
+    if not _FAST.ok:
+        return -1
+    try:
+        space = pymunk.Space()
+        a, b = pymunk.Body(1.0, 1.0), pymunk.Body(1.0, 1.0)
+        b.position = (0.0, 0.1)
+        b.velocity = (0.0, 0.3)
+        spring = pymunk.DampedSpring(a, b, (0.0, 0.0), (0.0, 0.0), 0.2, 100.0, 0.7)
+        space.add(a, b, spring)
+        space.step(0.001)
+        p = _FAST.ffi.cast("double *", spring._constraint)
+        hits = [i for i in range(4, 40) if p[i] == spring.impulse and p[i] != 0.0]
+        return hits[0] if len(hits) == 1 else -1
+    except Exception:  # pragma: no cover
+        return -1
+
+
+_PIVOT_J_IX = _probe_pivot_impulse()
+_SPRING_J_IX = _probe_spring_impulse()
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,7 +179,7 @@ class CrawlerSim2D:
         self.spine: Spine = spine
         self.stiffness_n_per_mm = stiffness_n_per_mm if spine == "spring" else None
         self.terrain = terrain if terrain is not None else Terrain.from_params(p)
-        self.fast = _FAST.ok
+        self.fast = _FAST.ok and _PIVOT_J_IX >= 0 and _SPRING_J_IX >= 0
         self.reset(seed)
 
     # ----------------------------------------------------------------- Plant shape
@@ -232,7 +280,7 @@ class CrawlerSim2D:
         self._foot_free_m = p.slide_height_m + p.foot_travel_m  # guide length at its bottom stop
 
         chassis, wheels, sliders, feet = [], [], [], []
-        motors, servos, ropes = [], [], []
+        motors, servos, ropes, axles, preloads = [], [], [], [], []
         joints: list[pymunk.Constraint] = []
         shapes: list[pymunk.Shape] = []
         for i in range(2):
@@ -249,7 +297,9 @@ class CrawlerSim2D:
                 shape.friction = p.wheel_friction
                 shape.filter = robot
                 shapes.append(shape)
-                joints.append(pymunk.PivotJoint(c, w, (dx, r - h_com), (0.0, 0.0)))
+                axle = pymunk.PivotJoint(c, w, (dx, r - h_com), (0.0, 0.0))
+                axles.append(axle)
+                joints.append(axle)
                 motor = pymunk.SimpleMotor(c, w, 0.0)
                 motor.max_force = p.rolling_resistance * wheel_load_n * r  # a torque cap (N·m)
                 motors.append(motor)
@@ -275,9 +325,11 @@ class CrawlerSim2D:
             top, bottom = -p.slide_height_m + p.foot_travel_m, -p.slide_height_m - p.foot_travel_m
             joints.append(pymunk.GrooveJoint(s, f, (0.0, top), (0.0, bottom), (0.0, 0.0)))
             joints.append(pymunk.GearJoint(s, f, 0.0, 1.0))
-            joints.append(
-                pymunk.DampedSpring(s, f, (0.0, 0.0), (0.0, 0.0), self._foot_rest_m, self._k_foot, self._c_foot)
+            preload = pymunk.DampedSpring(
+                s, f, (0.0, 0.0), (0.0, 0.0), self._foot_rest_m, self._k_foot, self._c_foot
             )
+            preloads.append(preload)
+            joints.append(preload)
             rope = pymunk.SlideJoint(ground, f, (x0 + rope_side, lift), (0.0, 0.0), 0.0, 0.0)
             rope.max_bias = 0.0
             rope.max_force = self._mu_extra * p.foot_preload_n
@@ -309,6 +361,9 @@ class CrawlerSim2D:
         self._bodies = bodies
         self._wheel_shapes = [sh for sh in shapes if isinstance(sh, pymunk.Circle)]
         self._motors = motors
+        self._axles = axles
+        self._preloads = preloads
+        self._wheel_weight_n = p.wheel_mass_kg * g * cos_slope
         self._servos = servos
         self._ropes = ropes
         self._c_emf = f_stall / p.servo_no_load_speed_m_per_s
@@ -338,17 +393,13 @@ class CrawlerSim2D:
 
     # ----------------------------------------------------------------- stepping
     def _update_rolling(self) -> None:
-        """Cap each wheel's rolling-resistance torque at c_rr·N·r, N from its last contact impulse."""
+        """Cap each wheel's rolling-resistance torque at c_rr·N·r (public-API path; see `_run`)."""
         p = self.effective_params
-        k = p.rolling_resistance * p.wheel_radius_m / p.dt_s
-        for w, motor in zip(self._bodies[2:6], self._motors, strict=True):
-            jn = [0.0]
-
-            def add(arb: pymunk.Arbiter, acc: list[float] = jn) -> None:
-                acc[0] += abs(arb.total_impulse.dot(arb.normal))
-
-            w.each_arbiter(add)
-            motor.max_force = k * jn[0]
+        k = p.rolling_resistance * p.wheel_radius_m
+        for axle, motor in zip(self._axles, self._motors, strict=True):
+            # pymunk's public API gives |impulse| only; the axle's load is nearly all normal force
+            load = axle.impulse / p.dt_s
+            motor.max_force = k * (load + self._wheel_weight_n)
 
     def _run(self, sp: FloatArray, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Step `n` times; returns raw body records (n, bodies, 6), servo impulses (n, 2), foot N (n, 2)."""
@@ -363,7 +414,8 @@ class CrawlerSim2D:
         nf = np.empty(n)
         f_stall = p.servo_stall_force_n
         c_emf = self._c_emf
-        k_foot, c_foot, rest, free = self._k_foot, self._c_foot, self._foot_rest_m, self._foot_free_m
+        free = self._foot_free_m
+        inv_dt = 1.0 / dt
         w_foot = self._foot_weight_n
         extra = self._mu_extra
         free_tol = free - 2e-4  # within 0.2 mm of the guide's bottom stop: the foot hangs, no contact
@@ -390,40 +442,42 @@ class CrawlerSim2D:
             fr, ff = (ffi.cast("double *", self._bodies[i]._body) for i in _FEET)
             di, ji, mi = _FAST.dist_ix, _FAST.jn_ix, _FAST.max_force_ix
             vx = _FAST.vel_ix
-            vy, px, py, ang = vx + 1, vx - 2, vx - 1, vx + 4
+            py = vx - 1  # cpBody: p (x, y) just before v (x, y)
+            spr, spf = (ffi.cast("double *", s._constraint) for s in self._preloads)
+            sj = _SPRING_J_IX
             jr_mv = memoryview(jr)  # type: ignore[arg-type]  # numpy arrays export the buffer protocol
             jf_mv = memoryview(jf)  # type: ignore[arg-type]
             nr_mv = memoryview(nr)  # type: ignore[arg-type]
             nf_mv = memoryview(nf)  # type: ignore[arg-type]
-            cos, sin = math.cos, math.sin
+            pj = _PIVOT_J_IX
+            axle_ptrs = [
+                (ffi.cast("double *", a._constraint), ffi.cast("double *", m._constraint))
+                for a, m in zip(self._axles, self._motors, strict=True)
+            ]
+            w_wheel = self._wheel_weight_n
+            k_roll = p.rolling_resistance * p.wheel_radius_m
             try:
                 for i in range(n):
                     pr[di], pf[di] = dist[i]
-                    # servo: the torque–speed line, as in the line model (velocity along the slide)
-                    a = cr[ang]
-                    ca, sa = cos(a), sin(a)
-                    drop = c_emf * ((sr[vx] - cr[vx]) * ca + (sr[vy] - cr[vy]) * sa)
+                    # servo: the torque–speed line, as in the line model; the slide's velocity is
+                    # taken along x (the pitch is a degree or two: cos > 0.999)
+                    drop = c_emf * (sr[vx] - cr[vx])
                     cap = f_stall - drop if j_r >= 0.0 else f_stall + drop
                     pr[mi] = cap if cap > 0.0 else 0.0
-                    # wedge: the rope's cap from the preload spring's compression and rate
-                    length = (sr[py] - fr[py]) * ca - (sr[px] - fr[px]) * sa
-                    if length < free_tol:
-                        rate = (sr[vy] - fr[vy]) * ca - (sr[vx] - fr[vx]) * sa
-                        nn = k_foot * (rest - length) - c_foot * rate + w_foot
+                    drop = c_emf * (sf[vx] - cf[vx])
+                    cap = f_stall - drop if j_f >= 0.0 else f_stall + drop
+                    pf[mi] = cap if cap > 0.0 else 0.0
+                    # wedge: the rope's cap from the preload spring's last force plus the foot's
+                    # weight, unless the foot hangs at the bottom of its guide (no contact)
+                    if sr[py] - fr[py] < free_tol:
+                        nn = spr[sj] * inv_dt + w_foot
                         nn = nn if nn > 0.0 else 0.0
                     else:
                         nn = 0.0
                     nr_mv[i] = nn
                     rr_[mi] = extra * nn
-                    a = cf[ang]
-                    ca, sa = cos(a), sin(a)
-                    drop = c_emf * ((sf[vx] - cf[vx]) * ca + (sf[vy] - cf[vy]) * sa)
-                    cap = f_stall - drop if j_f >= 0.0 else f_stall + drop
-                    pf[mi] = cap if cap > 0.0 else 0.0
-                    length = (sf[py] - ff[py]) * ca - (sf[px] - ff[px]) * sa
-                    if length < free_tol:
-                        rate = (sf[vy] - ff[vy]) * ca - (sf[vx] - ff[vx]) * sa
-                        nn = k_foot * (rest - length) - c_foot * rate + w_foot
+                    if sf[py] - ff[py] < free_tol:
+                        nn = spf[sj] * inv_dt + w_foot
                         nn = nn if nn > 0.0 else 0.0
                     else:
                         nn = 0.0
@@ -435,8 +489,12 @@ class CrawlerSim2D:
                     j_f = jf_mv[i] = pf[ji]
                     since += 1
                     if since >= every:
+                        # rolling caps from each wheel's normal force: the axle's push on the wheel
+                        # (normal to the floor) plus the wheel's weight, i.e. the contact's load
                         since = 0
-                        self._update_rolling()
+                        for ax, mo in axle_ptrs:
+                            load = w_wheel - ax[pj + 1] * inv_dt
+                            mo[mi] = k_roll * load if load > 0.0 else 0.0
             finally:
                 grown = farr.arr != target or farr.num != n * self._n_rec * _REC
                 farr.arr, farr.max, farr.num = saved
@@ -450,17 +508,12 @@ class CrawlerSim2D:
                     c, s, f = bodies[_CHASSIS[j]], bodies[_SLIDERS[j]], bodies[_FEET[j]]
                     servo, rope = self._servos[j], self._ropes[j]
                     servo.distance = dist[i][j]
-                    ca, sa = math.cos(c.angle), math.sin(c.angle)
-                    dv = s.velocity - c.velocity
-                    drop = c_emf * (dv.x * ca + dv.y * sa)
+                    drop = c_emf * (s.velocity.x - c.velocity.x)
                     push = (j_r if j == 0 else j_f) >= 0.0
                     servo.max_force = max(f_stall - drop if push else f_stall + drop, 0.0)
-                    d = s.position - f.position
-                    length = d.y * ca - d.x * sa
                     nn = 0.0
-                    if length < free_tol:
-                        dvf = s.velocity - f.velocity
-                        nn = max(k_foot * (rest - length) - c_foot * (dvf.y * ca - dvf.x * sa) + w_foot, 0.0)
+                    if s.position.y - f.position.y < free_tol:
+                        nn = max(self._preloads[j].impulse * inv_dt + w_foot, 0.0)
                     (nr if j == 0 else nf)[i] = nn
                     rope.max_force = extra * nn
                 self._space.step(dt)
@@ -482,7 +535,9 @@ class CrawlerSim2D:
         recs = raw[:n].reshape(n, self._n_rec, _REC)
         return recs, np.column_stack([jr, jf]), np.column_stack([nr, nf])
 
-    def _record(self, sp: FloatArray, raw: FloatArray, jn: FloatArray, normal: FloatArray, n: int) -> Sim2DBlock:
+    def _record(
+        self, sp: FloatArray, raw: FloatArray, jn: FloatArray, normal: FloatArray, n: int
+    ) -> Sim2DBlock:
         p = self.effective_params
         dt = p.dt_s
         rec = raw[:, self._body_cols, :]  # (n, 10, 6): angle, x, y, vx, vy, w in our body order

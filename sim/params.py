@@ -76,7 +76,7 @@ class SimParams:
     """The crawler's physical and numerical parameters (SI units; see `param_table` for each one's why)."""
 
     # --- which model
-    model: SimModel = _p(
+    model: SimModel = _p(  # noqa: RUF009 - a field() with metadata, like every other parameter
         SimModel.LINE,
         "choice",
         1,
@@ -321,7 +321,8 @@ class SimParams:
         "m",
         0.0,
         0.01,
-        "contact overlap Chipmunk allows before correcting it (pymunk's 0.1 default is in scene units: 100 mm here)",
+        "contact overlap Chipmunk allows before correcting it "
+        "(pymunk's 0.1 default is in scene units: 100 mm here)",
     )
     rolling_update_s: float = _p(
         0.005,
@@ -349,7 +350,9 @@ class SimParams:
     step_x_m: float = _p(
         0.5, "m", 0.0, 100.0, "where the first step stands, ahead of the rear body's start position"
     )
-    step_count: int = _p(1, "1", 1, 1000, "number of steps in the staircase (each step_pitch_m after the last)")
+    step_count: int = _p(
+        1, "1", 1, 1000, "number of steps in the staircase (each step_pitch_m after the last)"
+    )
     step_pitch_m: float = _p(
         0.3, "m", 0.01, 100.0, "distance from one step to the next (the robot is 0.18 m long)"
     )

@@ -89,7 +89,10 @@ class Terrain:
         """Floor height at `x_m` (the upper side of a vertical step)."""
         pts = np.array(self.polyline())
         # np.interp takes the later of two vertices at the same x: the top of a rising step
-        return np.interp(np.asarray(x_m, dtype=np.float64), pts[:, 0], pts[:, 1])
+        out: np.typing.NDArray[np.float64] = np.interp(
+            np.asarray(x_m, dtype=np.float64), pts[:, 0], pts[:, 1]
+        )
+        return out
 
     @property
     def flat(self) -> bool:

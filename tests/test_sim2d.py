@@ -65,7 +65,7 @@ def test_model_parameter_parses_and_is_checked() -> None:
     assert SimParams().with_overrides({"sim.model": "2d"}).model is SimModel.TWO_D
     assert SimParams().with_overrides({"model": "LINE"}).model is SimModel.LINE
     assert P2.to_dict()["model"] == "2d"
-    with pytest.raises(SimParamError, match="sim.model: expected line or 2d, got '3d'"):
+    with pytest.raises(SimParamError, match=r"sim\.model: expected line or 2d, got '3d'"):
         SimParams().with_overrides({"sim.model": "3d"})
     with pytest.raises(SimParamError, match=r"sim.slope_deg=5.0 needs sim.model=2d"):
         SimParams().with_overrides({"sim.slope_deg": "5"})
@@ -85,7 +85,9 @@ def test_cli_trial_on_the_2d_model(tmp_path: Path) -> None:
     assert abs(doc["time_s"] - line.time_s) < 0.1 * line.time_s  # a different model, the same robot
     bad = subprocess.run([*cmd[:-1], "--set", "sim.slope_deg=3"], capture_output=True, text=True, env=env)
     assert bad.returncode == 0  # slope is the 2D model's: accepted with sim.model=2d ...
-    bad = subprocess.run([*cmd[:8], "--set", "sim.slope_deg=3", "--rerun", "off"], capture_output=True, text=True, env=env)
+    bad = subprocess.run(
+        [*cmd[:8], "--set", "sim.slope_deg=3", "--rerun", "off"], capture_output=True, text=True, env=env
+    )
     assert bad.returncode == 2 and "needs sim.model=2d" in bad.stderr  # ... and refused without it
 
 
@@ -102,8 +104,10 @@ def test_public_api_fallback_matches_the_fast_path() -> None:
     assert fast.fast
     slow.fast = False
     a, b = _drive(fast, 800), _drive(slow, 800)
-    np.testing.assert_allclose(a.body_x_m, b.body_x_m, atol=1e-9)
-    np.testing.assert_allclose(a.pitch_rad, b.pitch_rad, atol=1e-9)
+    # the public API gives the axles' |impulse| only, so the fallback's rolling caps use the axle
+    # load's magnitude rather than its normal component: trajectories agree to well under a micron
+    np.testing.assert_allclose(a.body_x_m, b.body_x_m, atol=1e-7)
+    np.testing.assert_allclose(a.pitch_rad, b.pitch_rad, atol=1e-7)
     np.testing.assert_allclose(np.abs(a.force_n), np.abs(b.force_n), atol=1e-6)
 
 
@@ -154,7 +158,7 @@ def test_time_step_convergence(k: float | None) -> None:
     assert abs(t_half - t1) / t1 < 0.01, (t1, t_half)
 
 
-# ------------------------------------------------------------------ Table 3: the 2D model against the line model
+# ------------------------------------------------------------------ Table 3 against the line model
 @pytest.fixture(scope="module")
 def table3() -> dict[str, dict[float | None, float]]:
     return {
@@ -187,12 +191,16 @@ def test_phase_sweep_best_near_180() -> None:
 def test_terrain_from_parameters() -> None:
     p = P2.replace(step_height_m=0.002, step_x_m=0.5, step_count=2, step_pitch_m=0.3)
     t = Terrain.from_params(p)
-    np.testing.assert_allclose(t.height_at([0.0, 0.49, 0.51, 0.79, 0.81, 5.0]), [0, 0, 0.002, 0.002, 0.004, 0.004])
+    np.testing.assert_allclose(
+        t.height_at([0.0, 0.49, 0.51, 0.79, 0.81, 5.0]), [0, 0, 0.002, 0.002, 0.004, 0.004]
+    )
     b = Terrain.from_params(P2.replace(bump_height_m=0.003, bump_length_m=0.05, bump_x_m=1.0))
     assert b.height_at(1.025) == pytest.approx(0.003)
     assert b.height_at(0.9) == 0.0 and b.height_at(1.2) == 0.0
     with pytest.raises(SimParamError, match="overlaps"):
-        Terrain.from_params(P2.replace(step_height_m=0.002, bump_height_m=0.002, bump_x_m=0.49, bump_length_m=0.05))
+        Terrain.from_params(
+            P2.replace(step_height_m=0.002, bump_height_m=0.002, bump_x_m=0.49, bump_length_m=0.05)
+        )
 
 
 def test_terrain_from_a_file(tmp_path: Path) -> None:
