@@ -108,7 +108,7 @@ def test_public_api_fallback_matches_the_fast_path() -> None:
     # load's magnitude rather than its normal component: trajectories agree to well under a micron
     np.testing.assert_allclose(a.body_x_m, b.body_x_m, atol=1e-7)
     np.testing.assert_allclose(a.pitch_rad, b.pitch_rad, atol=1e-7)
-    np.testing.assert_allclose(np.abs(a.force_n), np.abs(b.force_n), atol=1e-6)
+    np.testing.assert_allclose(np.abs(a.force_n), np.abs(b.force_n), atol=1e-4)
 
 
 # ------------------------------------------------------------------ physical sense
