@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from pymunk import batch as pm_batch
 
 from sim.model import _FAST, SimState, Spine, _scatter
-from sim.params import SimParams
+from sim.params import SimParams, check_2d
 from sim.terrain import Terrain
 
 __all__ = ["FOOT_VERTICES_M", "CrawlerSim2D", "Sim2DBlock"]
@@ -170,12 +170,7 @@ class CrawlerSim2D:
             raise ValueError(f"a spring spine needs 0 < stiffness_n_per_mm ≤ 1e5, got {stiffness_n_per_mm}")
         self.params = params if params is not None else SimParams()
         p = self.params
-        if p.slider_mass_kg <= p.foot_mass_kg:
-            raise ValueError("foot_mass_kg must be below slider_mass_kg (the foot rides on the slider)")
-        if min(p.rear_mass_kg, p.front_mass_kg) <= p.slider_mass_kg + 2 * p.wheel_mass_kg:
-            raise ValueError("each half's mass must exceed its slider's and two wheels' masses")
-        if p.slide_height_m >= p.com_height_m + p.chassis_height_m:
-            raise ValueError("slide_height_m must lie below the top of the chassis")
+        check_2d(p)  # SimParamError (a ValueError) for a scene the 2D model cannot build or resolve
         self.spine: Spine = spine
         self.stiffness_n_per_mm = stiffness_n_per_mm if spine == "spring" else None
         self.terrain = terrain if terrain is not None else Terrain.from_params(p)

@@ -17,7 +17,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PARAM_PREFIX", "SimModel", "SimParamError", "SimParams", "load_params", "param_table"]
+__all__ = [
+    "PARAM_PREFIX",
+    "SimModel",
+    "SimParamError",
+    "SimParams",
+    "check_2d",
+    "load_params",
+    "param_table",
+]
 
 PARAM_PREFIX = "sim."
 
@@ -392,6 +400,9 @@ class SimParams:
                     "(the line model's floor is flat)"
                 )
 
+        if self.model is SimModel.TWO_D:
+            check_2d(self)
+
     def replace(self, **changes: Any) -> SimParams:
         """A copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)
@@ -419,6 +430,28 @@ class SimParams:
             value = getattr(self, f.name)
             out[f.name] = value.label if isinstance(value, SimModel) else value
         return out
+
+
+def check_2d(p: SimParams) -> None:
+    """The 2D model's consistency checks: parts that fit in their halves, a foot the time step resolves."""
+    if p.slider_mass_kg <= p.foot_mass_kg:
+        raise SimParamError(
+            "sim.foot_mass_kg must be below sim.slider_mass_kg (the foot rides on the slider)"
+        )
+    if min(p.rear_mass_kg, p.front_mass_kg) <= p.slider_mass_kg + 2 * p.wheel_mass_kg:
+        raise SimParamError("each half's mass must exceed its slider's and two wheels' masses")
+    if p.slide_height_m >= p.com_height_m + p.chassis_height_m / 2:
+        raise SimParamError("sim.slide_height_m must lie below the top of the chassis")
+    # Chipmunk's damped springs are explicit: the foot on its preload spring must be resolved by dt
+    # (a 0.5 g foot, ω·dt = 1 and c·dt/m = 4, gave a rigid crawl 10 % too fast)
+    omega_dt = math.sqrt(p.foot_spring_n_per_mm * 1000.0 / p.foot_mass_kg) * p.dt_s
+    damp_dt = p.foot_spring_damping_n_s_per_m * p.dt_s / p.foot_mass_kg
+    if omega_dt > 0.5 or damp_dt > 0.5:
+        raise SimParamError(
+            f"the foot on its preload spring is not resolved by sim.dt_s={p.dt_s:g} "
+            f"(ω·dt = {omega_dt:.2f}, c·dt/m = {damp_dt:.2f}; both must be ≤ 0.5): raise sim.foot_mass_kg "
+            "or lower sim.dt_s, sim.foot_spring_n_per_mm or sim.foot_spring_damping_n_s_per_m"
+        )
 
 
 def _coerce(key: str, type_name: object, value: Any) -> float | int:

@@ -71,6 +71,11 @@ def test_model_parameter_parses_and_is_checked() -> None:
         SimParams().with_overrides({"sim.slope_deg": "5"})
     with pytest.raises(ValueError, match="2D model"):
         sim.make_plant(SimParams(), terrain=Terrain())
+    # a foot the time step cannot resolve is refused before anything is built
+    with pytest.raises(SimParamError, match=r"not resolved by sim\.dt_s=0\.001 \(ω·dt = 1\.00"):
+        P2.with_overrides({"sim.foot_mass_kg": "0.0005"})
+    with pytest.raises(SimParamError, match="foot_mass_kg must be below"):
+        P2.replace(foot_mass_kg=0.05)
 
 
 def test_cli_trial_on_the_2d_model(tmp_path: Path) -> None:
