@@ -5,7 +5,7 @@
 Bare stepping steps the very scene a 2D trial builds (same bodies, shapes, joints, solver passes)
 with ``space.step`` and nothing else. The trial loop is `sim.run_crawl` on the 2D model: setpoints,
 stepping with the servos' torque–speed line and the wedges' caps set from the preload springs, the
-wheels' rolling caps from their contacts, every step recorded, the summary. Best of N for each.
+wheels' rolling caps from their contacts, every step recorded, the summary. Best of N for each, interleaved.
 Targets (issue 12): trial loop ≤ 1.3 × bare stepping; a 17 s 2D trial well under 2 s. Also printed:
 a 2D trial against a line-model trial, and how far the wedge caps' normal force (from the preload
 spring) is from the foot's contact normal force, step by step.
@@ -23,12 +23,15 @@ import numpy as np
 import sim
 
 
-def _best(fn: Callable[[], object], repeats: int) -> float:
-    best = float("inf")
+def _best_interleaved(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Best of `repeats` for each, run in turn (a, b, c, a, b, c, …) so that a change in the machine's
+    load during the run hits every measurement alike, and the ratios compare like with like."""
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
     return best
 
 
@@ -89,10 +92,10 @@ def main() -> None:
 
     for fn in (bare, trial, line_trial):  # warm up
         fn()
-    t_bare = _best(bare, args.repeats)
-    t_trial = _best(trial, args.repeats)
-    t_line = _best(line_trial, args.repeats)
-    t_rigid = _best(rigid_trial, args.repeats)
+    best = _best_interleaved(
+        {"bare": bare, "trial": trial, "line": line_trial, "rigid": rigid_trial}, args.repeats
+    )
+    t_bare, t_trial, t_line, t_rigid = best["bare"], best["trial"], best["line"], best["rigid"]
     caps = cap_error(params)
     out = {
         "steps": n_steps,

@@ -284,7 +284,8 @@ class SimParams:
         "m",
         0.002,
         0.5,
-        "height of each half's centre of mass above the floor: axles at 10 mm plus the box's half height",
+        "height of each half's centre of mass above the floor: "
+        "a low chassis, its 25 mm box just above the 10 mm axles",
     )
     slide_height_m: float = _p(
         0.02,
@@ -314,7 +315,7 @@ class SimParams:
         "N·s/m",
         0.0,
         1e3,
-        "damping of the foot on its guide pin (guide friction); ζ ≈ 0.2 for the 12 g foot",
+        "damping of the foot on its guide pin (guide friction); ζ ≈ 0.4 for the 12 g foot on 0.5 N/mm",
     )
     foot_travel_m: float = _p(
         0.01,
@@ -337,8 +338,8 @@ class SimParams:
         "s",
         1e-4,
         1.0,
-        "how often the wheels' rolling-resistance caps are re-read from their contact impulses; "
-        "a 5 ms hold is 1/90 of a 2.2 Hz stroke",
+        "how often the wheels' rolling-resistance caps are re-read from each wheel's load (its axle's "
+        "push plus its weight: what its contact carries); a 5 ms hold is 1/90 of a 2.2 Hz stroke",
     )
     # --- terrain (2D model): a slope, then steps or bumps along it (from parameters or a file)
     slope_deg: float = _p(
