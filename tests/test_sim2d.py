@@ -241,8 +241,8 @@ def test_a_bump_course_is_crossed_with_pitch() -> None:
     res = _crawl(p, 7.54, distance_m=0.6)
     assert res.completed
     blk = res.block
-    # the pitch-locked frame seesaws on the crest: the heavier front tips it about the wheel on the
-    # bump and the rear body rises by up to twice the bump's height (measured: 4.0 mm for 2 mm)
+    # the pitch-locked frame rides on the wheel at the crest, nose down: the rear body's wheels leave
+    # the floor and it rises by up to twice the bump's height (measured: 4.0 mm at −1.3° for 2 mm)
     assert 0.0005 < np.max(blk.body_y_m) < 0.006
     assert np.max(np.abs(blk.pitch_rad)) > math.radians(0.5)
     assert np.max(np.abs(blk.pitch_rad[-200:])) < math.radians(0.1)  # level again past the bump
