@@ -130,6 +130,12 @@ class TelemetryBlock:
     foot_slip_m: FloatArray  # (N, S) cumulative backward foot travel (sim only)
     spring_deflection_m: FloatArray  # (N,) (sim only)
     body_x_m: FloatArray  # (N, 2) rear and front body positions (sim only)
+    # (N, 2, 2) each body's height (m) and pitch (rad), from a plant that reports them (the 2D sim)
+    body_pose: FloatArray = None  # type: ignore[assignment]  # None: NaN-filled in __post_init__
+
+    def __post_init__(self) -> None:
+        if self.body_pose is None:
+            object.__setattr__(self, "body_pose", np.full((len(self.time_s), 2, 2), math.nan))
 
     @staticmethod
     def empty(n_servos: int = 2) -> TelemetryBlock:
@@ -326,6 +332,7 @@ class SimRobot(Robot):
         n = max(1, round(duration_s / plant.dt_s))
         command = np.clip(self.osc.run(n, plant.dt_s), -self._travel_m, self._travel_m)
         blk = plant.step_block(command)
+        pose = getattr(blk, "body_pose", None)  # a Plant may report its bodies' poses too (2D sim)
         out = TelemetryBlock(
             time_s=blk.time_s - self._t0,
             position_m=blk.position_m,
@@ -335,6 +342,7 @@ class SimRobot(Robot):
             foot_slip_m=blk.foot_slip_m,
             spring_deflection_m=blk.spring_deflection_m,
             body_x_m=blk.body_x_m,
+            body_pose=pose if pose is not None else np.full((len(blk.time_s), 2, 2), math.nan),
         )
         over = np.abs(blk.current_a) > self._current_a
         if over.any():

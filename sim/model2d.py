@@ -132,6 +132,11 @@ class Sim2DBlock:
     foot_normal_n: FloatArray  # (N, 2) normal force each foot's rope cap was set from (0: no contact)
     wheel_slip_m: FloatArray  # (N, 4) cumulative |skid| of each wheel's contact point
 
+    @property
+    def body_pose(self) -> FloatArray:
+        """(N, 2, 2) each body's height (m) and pitch (rad): what a recording draws the bodies with."""
+        return np.stack([self.body_y_m, self.pitch_rad], axis=-1)
+
 
 PLANT_FIELDS = (
     "time_s",

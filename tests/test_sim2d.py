@@ -246,3 +246,38 @@ def test_a_bump_course_is_crossed_with_pitch() -> None:
     assert 0.0005 < np.max(blk.body_y_m) < 0.006
     assert np.max(np.abs(blk.pitch_rad)) > math.radians(0.5)
     assert np.max(np.abs(blk.pitch_rad[-200:])) < math.radians(0.1)  # level again past the bump
+
+
+# ------------------------------------------------------------------ recordings draw the real poses
+def test_recording_draws_the_bodies_with_their_height_and_pitch(tmp_path: Path) -> None:
+    from crawler.wiring import open_robot
+    from tests.test_recording import read
+    from trials.recording import Geometry, record_trial
+    from trials.spec import TrialSpec
+    from trials.trial import run_trial
+
+    p = P2.replace(bump_height_m=0.003, bump_length_m=0.05, bump_x_m=0.25, bump_count=1)
+    with open_robot("sim", params=p) as robot:
+        result = run_trial(robot, TrialSpec(spine="rigid", seed=1, distance_mm=450.0))
+    tel = result.telemetry
+    assert tel.body_pose.shape == (len(tel), 2, 2)
+    assert np.max(np.abs(tel.body_pose[..., 1])) > math.radians(0.5)  # it pitched on the bump
+    geo = Geometry()
+    entities = read(record_trial(result, tmp_path / "t.rrd", geometry=geo) or Path())
+    robot_e, wheels = entities["scene/robot"], entities["scene/wheels"]
+    idx = np.searchsorted(tel.time_s, robot_e.time_s - 1e-9)
+    strips = robot_e.columns["LineStrips2D:strips"]
+    for k in (0, 1):  # each body's top edge (corners 0 → 1) is turned by its pitch (y points down)
+        top = np.array([np.array(f[k][:2]) for f in strips])
+        pitch = np.arctan2(-(top[:, 1, 1] - top[:, 0, 1]), top[:, 1, 0] - top[:, 0, 0])
+        np.testing.assert_allclose(pitch, tel.body_pose[idx, k, 1], atol=2e-4)
+        centre_y = np.array([np.mean(np.array(f[k][:4])[:, 1]) for f in strips])
+        level = -(geo.wheel_radius_m + geo.body_height_m / 2) * 1e3
+        np.testing.assert_allclose(centre_y, level - tel.body_pose[idx, k, 0] * 1e3, atol=2e-3)
+    w = np.array(wheels.columns["Points2D:positions"])
+    lifted = int(np.argmax(tel.body_pose[idx, 0, 0]))
+    assert w[lifted, :2, 1].mean() < -geo.wheel_radius_m * 1e3 - 1.0  # the rear wheels rose with it
+    # a line-model trial has no poses: its scene is level, as before
+    with open_robot("sim") as robot:
+        flat = run_trial(robot, TrialSpec(spine="rigid", seed=1, distance_mm=100.0))
+    assert np.isnan(flat.telemetry.body_pose).all()

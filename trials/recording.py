@@ -346,9 +346,12 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     times = [rr.TimeColumn(TIMELINE, duration=tel.time_s[rows])]
 
     box = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]]) * np.array([length / 2, height / 2])
-    bodies = np.empty((n, 2, 5, 2))
-    bodies[..., 0] = body[:, :, None] + box[:, 0]
-    bodies[..., 1] = body_y + box[:, 1]
+    # each body's height and pitch where the plant reports them (the 2D sim), else level on the floor
+    pose = np.nan_to_num(tel.body_pose[rows])
+    lift, cos, sin = pose[..., 0] * mm, np.cos(pose[..., 1])[..., None], np.sin(pose[..., 1])[..., None]
+    bodies = np.empty((n, 2, 5, 2))  # corners turned by the pitch (nose up is up, and y points down)
+    bodies[..., 0] = body[:, :, None] + box[:, 0] * cos + box[:, 1] * sin
+    bodies[..., 1] = body_y - lift[..., None] - box[:, 0] * sin + box[:, 1] * cos
     tri = np.array([[-wedge / 2, -r], [wedge / 2, -r], [-wedge / 2, 0.0], [-wedge / 2, -r]])
     wedges = np.empty((n, 2, 4, 2))
     wedges[..., 0] = slider[:, :, None] + tri[:, 0]
@@ -359,7 +362,8 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
     left, right = body[:, 0] + length / 2, body[:, 1] - length / 2
     spine = np.empty((n, corners + 2, 2))
     spine[..., 0] = left[:, None] + (right - left)[:, None] * np.linspace(0.0, 1.0, corners + 2)
-    spine[..., 1] = body_y + zig
+    along = np.linspace(0.0, 1.0, corners + 2)  # from the rear body's lift to the front's
+    spine[..., 1] = body_y + zig - lift[:, :1] - (lift[:, 1:] - lift[:, :1]) * along
     # The ground: along y = 0, dipping into a hatch mark every ground_mark_m, fixed to the ground.
     (x_lo, x_hi), _ = geo.view_range_mm()
     mark = geo.ground_mark_m * mm
@@ -375,8 +379,10 @@ def _scene_chunks(result: TrialResult, geo: Geometry, period_s: float) -> Iterat
         "scene/robot", times, [_column(_STRIPS, rr.components.LineStrip2DBatch(strips), n, 6)]
     )
 
-    wheel_x = (body[:, :, None] + np.array([-base / 2, base / 2])).reshape(n, 4)
-    wheels = np.stack([wheel_x, np.full_like(wheel_x, -r)], axis=-1).reshape(-1, 2).astype(np.float32)
+    axle = np.array([-base / 2, base / 2])  # the axles sit height/2 below the body's centre
+    wheel_x = (body[:, :, None] + axle * cos + height / 2 * sin).reshape(n, 4)
+    wheel_y = (body_y - lift[..., None] - axle * sin + height / 2 * cos).reshape(n, 4)
+    wheels = np.stack([wheel_x, wheel_y], axis=-1).reshape(-1, 2).astype(np.float32)
     yield Chunk.from_columns(
         "scene/wheels", times, [_column(_POSITIONS, rr.components.Position2DBatch(wheels), n, 4)]
     )
