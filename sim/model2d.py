@@ -156,6 +156,7 @@ class CrawlerSim2D:
 
     Structurally a ``hal.Plant``, like `sim.CrawlerSim`; the same parameters mean the same things.
     Deterministic: the same parameters, spine, terrain and seed give bit-identical trajectories.
+    `terrain` (with its own slope) replaces the course the parameters describe.
     """
 
     n_servos = 2
