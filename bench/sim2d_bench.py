@@ -116,7 +116,7 @@ def main() -> None:
         print(json.dumps(out, indent=2))
         return
     print(
-        f"2D scene: {out['bodies']} bodies, {spine} spine {k} N/mm, {params.solver_iterations} solver"
+        f"2D scene: {out['bodies']} bodies, {spine} spine {k} N/mm, {params.solver_iterations_2d} solver"
         f" iterations, dt {dt * 1e3:g} ms, fast path {out['fast_path']}"
     )
     print(f"one trial: {n_steps} steps = {n_steps * dt:.2f} s simulated (best of {args.repeats})")

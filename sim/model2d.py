@@ -237,7 +237,7 @@ class CrawlerSim2D:
     # ----------------------------------------------------------------- the scene
     def _build(self, p: SimParams) -> None:
         space = pymunk.Space()
-        space.iterations = p.solver_iterations
+        space.iterations = p.solver_iterations_2d
         slope = math.radians(self.terrain.slope_deg)
         g = p.gravity_m_per_s2
         space.gravity = (-g * math.sin(slope), -g * math.cos(slope))

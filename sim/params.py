@@ -249,6 +249,15 @@ class SimParams:
     )
 
     # --- the 2D model only (sim.model=2d); the line model ignores these
+    solver_iterations_2d: int = _p(
+        60,
+        "1",
+        1,
+        1000,
+        "Gauss–Seidel passes per step of the 2D scene (wheels, feet, slides on contacts): at 20 its "
+        "Table 3 improvements sat up to 1.1 pp from the converged ones and cases 1 and 2 swapped; at "
+        "60 they agree with the line model within 0.2 pp in the paper's order (docs/sim.md)",
+    )
     wheel_radius_m: float = _p(
         0.010, "m", 0.001, 0.2, "small passive wheels, as in the pre-project sketch (DESIGN.md: r 10 mm)"
     )
