@@ -20,6 +20,9 @@ ARM_ELF   := $(BUILD)/mps2-an385/crawler-fw.elf
 # A Linux process may be stopped by the scheduler for a while: it catches up to 2 s of missed ticks
 # (the oscillator and sample clock keep device time) with rings large enough for the burst.
 POSIX_DEFS := -DCRAWLER_FAULTS -DCRAWLER_MAX_CATCH_UP_TICKS=2000u -DCRAWLER_TX_RING=65536u -DCRAWLER_RX_RING=4096u
+# On QEMU the emulated MCU stops whenever the host's scheduler stops QEMU (tens of ms on a busy
+# machine): it catches up to 0.5 s of ticks, with a 2 KiB TX ring. A real MCU needs neither.
+MPS2_DEFS := -DCRAWLER_MAX_CATCH_UP_TICKS=500u -DCRAWLER_TX_RING=2048u
 ARM_FLAGS := -mcpu=cortex-m3 -mthumb -mfloat-abi=soft -Os -g -ffunction-sections -fdata-sections \
              -fno-common -ffreestanding
 
@@ -40,7 +43,7 @@ $(POSIX_BIN): $(CORE) ports/posix/main.c $(HEADERS) Makefile
 
 $(ARM_ELF): $(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c ports/mps2-an385/link.ld $(HEADERS) Makefile
 	@mkdir -p $(dir $@)
-	$(ARM_CC) $(STRICT) $(ARM_FLAGS) $(INCLUDES) -nostartfiles --specs=nano.specs --specs=nosys.specs \
+	$(ARM_CC) $(STRICT) $(ARM_FLAGS) $(MPS2_DEFS) $(INCLUDES) -nostartfiles --specs=nano.specs --specs=nosys.specs \
 		-T ports/mps2-an385/link.ld -Wl,--gc-sections -Wl,-Map=$(@:.elf=.map) -o $@ \
 		$(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c
 	$(ARM_SIZE) $@

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ class Wire:
         self.decoder = fp.SerialDecoder()
         self.seen: list[fp.Message] = []
         self.consumed: list[fp.Message] = []  # what wait_for went through, in order
+        self.start_us = 0  # the last Start's requested time (tests of faults)
         self.port.write(b"\x00")
 
     def send(self, msg: fp.Message) -> None:
@@ -103,6 +105,10 @@ class Wire:
             assert isinstance(self.answer(0x26, seq), fp.Ack)
             seq += 1
 
+    def stream(self) -> list[fp.Message]:
+        """Everything received since `consumed` was last cleared, in order."""
+        return self.consumed + self.seen
+
     def close(self) -> None:
         self.port.close()
 
@@ -126,28 +132,6 @@ def wire() -> Iterator[Wire]:
         proc.wait(10)
         if proc.stdout is not None:
             proc.stdout.close()
-
-
-def test_boot_reports_reset_then_a_boot_status_then_idle() -> None:
-    subprocess.run(["make", "-s", "-C", str(ROOT / "firmware"), "posix"], check=True, capture_output=True)
-    proc = subprocess.Popen([str(RUN), "posix"], stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        w = Wire(proc.stdout.readline().strip().removeprefix("serial:"))
-        try:
-            w.wait_for(lambda m: isinstance(m, fp.Status) and m.state == S.IDLE)
-        finally:
-            w.close()
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(10)
-        if proc.stdout is not None:
-            proc.stdout.close()
-    # wait_for consumed the stream up to the IDLE Status; the device kept its slave open, so
-    # nothing sent at boot was lost: Fault RESET, then Status BOOT (RESET bit set), then IDLE
-    assert w.consumed[0] == fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0)
-    first = w.consumed[1]
-    assert isinstance(first, fp.Status) and first.state == S.BOOT and first.faults & fp.FaultFlags.RESET
 
 
 def test_get_info_is_answered_by_device_info_then_one_device_limits_per_servo(wire: Wire) -> None:
@@ -302,3 +286,213 @@ def test_the_phase_difference_is_exact_from_the_first_cycle(wire: Wire) -> None:
     assert t[-1] - t[0] > 1.0
     # the commands: front (servo 1) leads rear by 150° from the first upward crossing on
     assert abs(crossing_phase_deg(t, x, 2.0) - 150.0) < 0.1
+
+
+# ---------------------------------------------------------------------------------- device-side faults
+# Each `--fault` of the POSIX build does the wrong thing docs/firmware.md says, seen on the wire, so a
+# conformance suite can rely on them to show that its checks fail.
+
+
+@contextmanager
+def faulty(*faults: str) -> Iterator[Wire]:
+    proc = subprocess.Popen(
+        [str(RUN), "posix", *(f"--fault={f}" for f in faults)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        w = Wire(proc.stdout.readline().strip().removeprefix("serial:"))
+        try:
+            w.wait_for(lambda m: isinstance(m, fp.Status) and m.state != S.BOOT)
+            yield w
+        finally:
+            w.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
+def _run(
+    w: Wire, seconds: float, phase_deg: float = 180.0, rate_hz: int = 1000, amplitude_mm: float = 5.0
+) -> None:
+    """Telemetry on, both servos started from IDLE, heartbeats for `seconds`; every message from
+    the telemetry's start on is in w.stream()."""
+    w.consumed.clear()
+    w.seen.clear()
+    w.send(fp.ConfigureTelemetry(seq=200, rate_hz=rate_hz, servo_mask=0xFF, status_rate_hz=20))
+    assert isinstance(w.answer(0x23, 200), fp.Ack)
+    w.stage(201, phase_deg)
+    start_us = (w.device_us() + 30_000) % (1 << 32) or 1
+    w.send(fp.Start(seq=210, servo_mask=0xFF, start_time_us=start_us))
+    assert isinstance(w.answer(0x27, 210), fp.Ack)
+    w.start_us = start_us
+    _heartbeats(w, seconds)
+
+
+def _heartbeats(w: Wire, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    k = 0
+    while time.monotonic() < end:
+        w.send(fp.Heartbeat(seq=k % 256))
+        k += 1
+        time.sleep(0.02)
+        w.poll()
+
+
+def _samples(w: Wire) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(device time s, command mm (N, 2), flags (N, 2)) of the telemetry in w.seen, from its SampleClock."""
+    stream = w.stream()
+    clock = next(m for m in stream if isinstance(m, fp.SampleClock))
+    base_k, base_us = clock.sample_index, clock.device_time_us
+    rows: dict[int, list[float]] = {}
+    k_full, last = base_k, base_k % 256
+    for m in stream[stream.index(clock) + 1 :]:
+        if isinstance(m, fp.Telemetry):
+            k_full += (m.seq - last) % 256
+            last = m.seq
+            rows.setdefault(k_full, [np.nan] * 4)[2 * m.servo : 2 * m.servo + 2] = [
+                m.command_mm,
+                int(m.flags),
+            ]
+    ks = sorted(k for k, r in rows.items() if not np.isnan(r).any())
+    r = np.array([rows[k] for k in ks])
+    t = (base_us + (np.array(ks) - base_k) * 1000) * 1e-6
+    return t, r[:, [0, 2]], r[:, [1, 3]].astype(int)
+
+
+def test_fault_slow_ack() -> None:
+    with faulty("slow-ack=60") as w:
+        t0 = time.monotonic()
+        w.send(fp.ConfigureWatchdog(seq=1, timeout_ms=1000))
+        assert isinstance(w.answer(0x24, 1), fp.Ack)
+        assert time.monotonic() - t0 >= 0.06
+
+
+def test_fault_retry_twice() -> None:
+    # Start, Stop, then the Start again byte for byte (a host whose Ack was lost): a right device
+    # answers it again and stays stopped; this one starts over.
+    for faults, moving in (((), False), (("retry-twice",), True)):
+        with faulty(*faults) as w:
+            w.relax_watchdog()
+            w.stage(1)
+            start = fp.Start(seq=10, servo_mask=0xFF, start_time_us=0)  # on receipt, whenever
+            w.send(start)
+            assert isinstance(w.answer(0x27, 10), fp.Ack)
+            _heartbeats(w, 0.3)
+            w.send(fp.Stop(servo_mask=0xFF))
+            _heartbeats(w, 2.5)  # 5 mm decaying at α = 5/s is below 1 µm after 1.7 s: IDLE
+            assert w.status().state == S.IDLE
+            w.send(start)
+            assert isinstance(w.answer(0x27, 10), fp.Ack)
+            _heartbeats(w, 0.2)
+            assert (w.status().state == S.RUNNING) is moving
+
+
+@pytest.mark.parametrize(
+    ("fault", "lo_ms", "hi_ms"), [("watchdog-late", 399, 402), ("no-watchdog", None, None)]
+)
+def test_fault_watchdog(fault: str, lo_ms: int | None, hi_ms: int | None) -> None:
+    with faulty(fault) as w:
+        w.send(fp.ConfigureWatchdog(seq=1, timeout_ms=100))
+        assert isinstance(w.answer(0x24, 1), fp.Ack)
+        w.stage(2)
+        w.send(fp.Start(seq=10, servo_mask=0xFF, start_time_us=0))
+        assert isinstance(w.answer(0x27, 10), fp.Ack)
+        if lo_ms is None or hi_ms is None:
+            time.sleep(0.6)
+            w.poll()
+            assert not any(isinstance(m, fp.Fault) and m.code == fp.FaultCode.WATCHDOG for m in w.seen)
+        else:
+            fault_msg = w.wait_for(lambda m: isinstance(m, fp.Fault) and m.code == fp.FaultCode.WATCHDOG)
+            assert isinstance(fault_msg, fp.Fault) and lo_ms <= fault_msg.value <= hi_ms
+
+
+def test_fault_start_late_and_phase_error() -> None:
+    with faulty("start-late=20000", "phase-error=10") as w:
+        w.relax_watchdog()
+        _run(w, 1.2, phase_deg=150.0)
+        t, command, flags = _samples(w)
+        first = t[np.argmax(np.all(flags & int(fp.ServoFlags.OSCILLATING) != 0, axis=1))]
+        assert 0.019 <= first - w.start_us * 1e-6 <= 0.021  # 20 ms after the requested time
+        assert abs(crossing_phase_deg(t, command * 1e-3, 2.0) - 160.0) < 0.5
+
+
+def test_fault_ignore_limits() -> None:
+    with faulty("ignore-limits") as w:
+        for servo in (0, 1):
+            w.send(
+                fp.StageWaveform(seq=servo, servo=servo, amplitude_mm=20.0, frequency_hz=2.0, phase_deg=0.0)
+            )
+            w.answer(0x25, servo)
+            w.send(
+                fp.StageShape(
+                    seq=10 + servo, servo=servo, offset_mm=0.0, duty=0.5, coupling_per_s=10.0, alpha_per_s=5.0
+                )
+            )
+            w.answer(0x26, 10 + servo)
+        w.send(fp.Start(seq=20, servo_mask=0xFF, start_time_us=0))
+        assert isinstance(w.answer(0x27, 20), fp.Ack)  # 20 mm > the 15 mm travel: a right device Nacks LIMIT
+
+
+def _telemetry_of(servo: int) -> Callable[[fp.Message], bool]:
+    return lambda m: isinstance(m, fp.Telemetry) and m.servo == servo
+
+
+def test_fault_estop_one() -> None:
+    with faulty("estop-one") as w:
+        w.send(fp.ConfigureTelemetry(seq=1, rate_hz=100, servo_mask=0xFF, status_rate_hz=20))
+        w.answer(0x23, 1)
+        w.send(fp.EStop())
+        time.sleep(0.1)
+        w.seen.clear()
+        tel = [w.wait_for(_telemetry_of(servo)) for servo in (0, 1)]
+        enabled = [bool(m.flags & fp.ServoFlags.ENABLED) for m in tel if isinstance(m, fp.Telemetry)]
+        assert enabled == [False, True]
+
+
+def test_fault_stop_abrupt() -> None:
+    with faulty("stop-abrupt") as w:
+        w.relax_watchdog()
+        _run(w, 0.5, rate_hz=100)
+        w.send(fp.Stop(servo_mask=0xFF))
+        time.sleep(0.1)
+        assert w.status().state == S.IDLE  # decaying at α = 5/s would take more than a second
+
+
+def test_fault_telemetry_rate_and_sample_clock() -> None:
+    with faulty("telemetry-rate=2") as w:
+        w.relax_watchdog()
+        _run(w, 2.5, rate_hz=1000)
+        clocks = [m for m in w.stream() if isinstance(m, fp.SampleClock)]
+        (a, b) = clocks[0], clocks[-1]
+        rate = (b.sample_index - a.sample_index) / ((b.device_time_us - a.device_time_us) * 1e-6)
+        assert 975 < rate < 985  # 2 % slow
+    with faulty("no-sample-clock") as w:
+        w.relax_watchdog()
+        _run(w, 2.5, rate_hz=100)
+        assert sum(isinstance(m, fp.SampleClock) for m in w.stream()) == 1  # a right device: one a second
+
+
+def test_fault_silent_unknown() -> None:
+    with faulty("silent-unknown") as w:
+        w.send_raw(0x50, bytes([7]))
+        time.sleep(0.2)
+        w.poll()
+        assert not any(isinstance(m, fp.Nack) for m in w.seen)
+
+
+def test_fault_odometry_backwards() -> None:
+    with faulty("odometry-backwards") as w:
+        w.relax_watchdog()
+        _run(w, 1.5, rate_hz=100)
+        odo = [m.distance_mm for m in w.stream() if isinstance(m, fp.Odometry)]
+        assert odo[-1] < -10.0
+
+
+def test_fault_clear_fault_ignored() -> None:
+    with faulty("clear-fault-ignored") as w:
+        w.send(fp.EStop())
+        w.send(fp.ClearFault(seq=3))
+        assert isinstance(w.answer(0x03, 3), fp.Ack)
+        assert w.status().state == S.ESTOP

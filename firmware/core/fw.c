@@ -735,13 +735,11 @@ static void commit_start(uint32_t tick_us)
         w.coupling_raw = st->shape.coupling_raw;
         w.alpha_raw = st->shape.alpha_raw;
         osc_adopt(&fw.osc, i, &w, CRAWLER_TICK_US);
-        if (from_rest) {
-            osc_start(&fw.osc, i, fw.position_mm[i], late_us, CRAWLER_TICK_US);
 #ifdef CRAWLER_FAULTS
-            if (i == 1u && crawler_faults.phase_error_deg != 0.0f)
-                fw.osc.servo[i].phase += (uint32_t)(int32_t)(crawler_faults.phase_error_deg / 360.0f * 4294967296.0f);
+        if (i == 1u && crawler_faults.phase_error_deg != 0.0f) /* the coupling then holds it there */
+            fw.osc.servo[i].target_phase += (uint32_t)(int32_t)(crawler_faults.phase_error_deg / 360.0f * 4294967296.0f);
 #endif
-        }
+        if (from_rest) osc_start(&fw.osc, i, fw.position_mm[i], late_us, CRAWLER_TICK_US);
     }
     if (from_rest) fw.last_heartbeat_us = tick_us; /* entering RUNNING restarts the watchdog window */
     if (from_rest && fw.board->has_odometry) {

@@ -79,7 +79,7 @@ typedef struct {
     uint8_t watchdog_late;         /* the watchdog trips at 4× its timeout */
     uint8_t no_watchdog;           /* the watchdog never trips */
     int32_t start_late_us;         /* Start commits this much after the requested time */
-    float phase_error_deg;         /* servo 1 starts this far off its commanded phase */
+    float phase_error_deg;         /* servo 1 runs this far off its commanded phase */
     uint8_t ignore_limits;         /* Start never refused for travel or speed */
     uint8_t estop_one;             /* EStop unpowers servo 0 only */
     uint8_t stop_abrupt;           /* Stop halts at once instead of decaying at α */

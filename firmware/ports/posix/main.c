@@ -51,7 +51,7 @@ static const char USAGE[] =
     "      watchdog-late      the watchdog trips only after 4x its timeout\n"
     "      no-watchdog        the watchdog never trips\n"
     "      start-late=US      Start commits US microseconds after the requested time\n"
-    "      phase-error=DEG    servo 1 starts DEG degrees off its commanded phase\n"
+    "      phase-error=DEG    servo 1 runs DEG degrees off its commanded phase\n"
     "      ignore-limits      Start is never refused for travel or speed\n"
     "      estop-one          EStop unpowers servo 0 only\n"
     "      stop-abrupt        Stop halts at once instead of decaying at alpha\n"
@@ -253,18 +253,25 @@ int main(int argc, char **argv)
     int i, port = -1;
     struct sigaction sa;
     for (i = 1; i < argc; ++i) {
-        const char *a = argv[i];
-        const char *v = i + 1 < argc ? argv[i + 1] : NULL;
+        char *a = argv[i], *v = NULL;
+        char *eq = strncmp(a, "--", 2) == 0 ? strchr(a, '=') : NULL;
+        if (eq) { /* --option=value */
+            *eq = '\0';
+            v = eq + 1;
+        }
         if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
             fputs(USAGE, stdout);
             return 0;
         }
         if (!strcmp(a, "--no-odometry")) {
+            if (v) die_usage("--no-odometry takes no value", v);
             info.has_odometry = 0;
             continue;
         }
-        if (!v) die_usage("option needs a value", a);
-        ++i;
+        if (!v) {
+            if (i + 1 >= argc) die_usage("option needs a value", a);
+            v = argv[++i];
+        }
         if (!strcmp(a, "--tcp")) {
             double p = number(v, "--tcp PORT");
             if (p < 0 || p > 65535 || p != (int)p) die_usage("--tcp PORT must be 0..65535", v);
@@ -275,9 +282,9 @@ int main(int argc, char **argv)
             info.has_finish_line = 1;
             finish_line_mm = mm;
         } else if (!strcmp(a, "--link")) {
-            link_path = argv[i];
+            link_path = v;
         } else if (!strcmp(a, "--fault")) {
-            parse_faults(argv[i]);
+            parse_faults(v);
         } else if (!strcmp(a, "--clock-start")) {
             double c = number(v, "--clock-start US");
             if (c < 0 || c > 4294967295.0) die_usage("--clock-start US must be 0..4294967295", v);
