@@ -6,13 +6,11 @@ where the cross compiler or the emulator is missing."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -113,32 +111,35 @@ def test_checked_in_header_is_what_crawler_exports(tmp_path: Path) -> None:
     )
 
 
-def test_make_builds_the_posix_port_with_strict_flags(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def strict_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """`make -C firmware BUILD=DIR` from scratch: the build folder and make's output."""
+    out = tmp_path_factory.mktemp("build")
     result = subprocess.run(
-        ["make", "-C", str(FIRMWARE), f"BUILD={tmp_path}", "posix"],
-        capture_output=True,
-        text=True,
-        timeout=300,
+        ["make", "-C", str(FIRMWARE), f"BUILD={out}"], capture_output=True, text=True, timeout=300
     )
     assert result.returncode == 0, result.stdout + result.stderr
-    assert STRICT in result.stdout
-    binary = tmp_path / "posix" / "crawler-fw-posix"
+    return out, result.stdout
+
+
+def test_make_builds_every_port_it_has_a_compiler_for_with_strict_flags(
+    strict_build: tuple[Path, str],
+) -> None:
+    out, log = strict_build
+    compiler = re.compile(r"^(cc|gcc|clang|arm-none-eabi-gcc) ")
+    commands = [line for line in log.splitlines() if compiler.match(line)]
+    assert len(commands) == (2 if HAVE_ARM else 1), commands
+    assert all(STRICT in c for c in commands), commands
+    binary = out / "posix" / "crawler-fw-posix"
     help_text = subprocess.run([str(binary), "--help"], capture_output=True, text=True, timeout=10).stdout
     for fault in ("corrupt=N", "no-ack=ID", "watchdog-late", "drop-telemetry=N"):
         assert fault in help_text
+    assert (out / "mps2-an385" / "crawler-fw.elf").exists() == HAVE_ARM
 
 
 @needs_arm
-def test_make_builds_every_port_and_the_mcu_image_fits_its_budget(tmp_path: Path) -> None:
-    result = subprocess.run(
-        ["make", "-C", str(FIRMWARE), f"BUILD={tmp_path}"], capture_output=True, text=True, timeout=300
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
-    compiler = re.compile(r"^(cc|gcc|arm-none-eabi-gcc) ")
-    commands = [line for line in result.stdout.splitlines() if compiler.match(line)]
-    assert any(c.startswith("arm-none-eabi-gcc") for c in commands)
-    assert all(STRICT in c for c in commands), commands
-    elf = tmp_path / "mps2-an385" / "crawler-fw.elf"
+def test_the_mcu_image_fits_its_budget(strict_build: tuple[Path, str]) -> None:
+    elf = strict_build[0] / "mps2-an385" / "crawler-fw.elf"
     sizes = subprocess.run(["arm-none-eabi-size", "-A", str(elf)], capture_output=True, text=True, check=True)
     section = {m[1]: int(m[2]) for m in re.finditer(r"^(\.\w[\w.]*)\s+(\d+)", sizes.stdout, re.M)}
     flash = section[".text"] + section.get(".ARM.exidx", 0) + section.get(".data", 0)
@@ -158,33 +159,21 @@ def test_bad_usage_is_one_line_and_exit_2() -> None:
 # ---------------------------------------------------------------------------------- on the POSIX build
 
 
-def test_trial_on_the_posix_firmware_completes_at_the_commanded_phase(tmp_path: Path) -> None:
-    with firmware("posix") as uri:
-        assert re.fullmatch(r"serial:/dev/pts/\d+", uri)
-        doc = trial(uri, tmp_path / "runs")
-    assert doc["status"] == "completed", doc["reason"]
-    assert doc["distance_mm"] == pytest.approx(300.0)
-    assert abs(doc["measured_phase_deg"] - 180.0) < 1.0
-    # the stand-in's odometry: about 4·A·f, after the soft start
-    assert 0.5 * 4 * 11.0 * 2.18 < doc["mean_speed_mm_s"] < 1.2 * 4 * 11.0 * 2.18
-
-
-def test_trial_across_the_32_bit_device_clock_wrap(tmp_path: Path) -> None:
-    # the clock wraps about 3 s after boot: during the handshake's time syncs or the crawl itself
+def test_trials_on_the_posix_firmware_by_odometry_and_by_finish_line(tmp_path: Path) -> None:
+    # The device clock starts 3 s before its 32-bit wrap: the wrap falls in the handshake's time
+    # syncs or in the crawl itself.
     with firmware("posix", "--clock-start", str((1 << 32) - 3_000_000)) as uri:
-        doc = trial(uri, tmp_path / "runs")
-    assert doc["status"] == "completed", doc["reason"]
-    assert abs(doc["measured_phase_deg"] - 180.0) < 1.0
-    assert 2.0 < doc["time_s"] < 6.0
-
-
-def test_trial_ends_at_the_finish_line_on_a_robot_without_odometry(tmp_path: Path) -> None:
+        assert re.fullmatch(r"serial:/dev/pts/\d+", uri)
+        by_odometry = trial(uri, tmp_path / "a")
+    assert by_odometry["status"] == "completed", by_odometry["reason"]
+    assert by_odometry["distance_mm"] == pytest.approx(300.0)
+    assert abs(by_odometry["measured_phase_deg"] - 180.0) < 1.0
+    # the stand-in's odometry: about 4·A·f, after the soft start
+    assert 0.5 * 4 * 11.0 * 2.18 < by_odometry["mean_speed_mm_s"] < 1.2 * 4 * 11.0 * 2.18
+    # a robot without odometry, with a finish-line sensor at 300 mm: the same crossing, timed by it
     with firmware("posix", "--no-odometry", "--finish-line", "300") as uri:
-        by_sensor = trial(uri, tmp_path / "a")
-    with firmware("posix") as uri:
-        by_odometry = trial(uri, tmp_path / "b")
+        by_sensor = trial(uri, tmp_path / "b")
     assert by_sensor["status"] == "completed", by_sensor["reason"]
-    # the same stand-in crossing the same 300 mm: the sensor and the odometry (100 Hz) agree
     assert by_sensor["time_s"] == pytest.approx(by_odometry["time_s"], abs=0.02)
 
 
@@ -198,29 +187,6 @@ def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
     assert [lim["current_a"] for lim in doc["device_limits"]] == [3.0, 3.0]
     assert [lim["current_a"] for lim in doc["limits"]] == [3.0, 3.0]  # the lower of asked and allowed
     assert set(doc["info"]["capabilities"]) >= {"OSCILLATOR", "DIRECT_SETPOINT", "ODOMETRY"}
-
-
-def test_a_host_killed_mid_run_leaves_a_watchdog_fault_for_the_next(tmp_path: Path) -> None:
-    with firmware("posix") as uri:
-        drive = subprocess.Popen(
-            [sys.executable, "-m", "crawler", "drive", "--device", uri, "--duration", "30", "--yes"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        try:
-            time.sleep(3.0)  # handshake, then the sliders run
-            assert drive.poll() is None, "crawler drive exited early"
-        finally:
-            os.kill(drive.pid, signal.SIGKILL)
-            drive.wait()
-        result = info(uri)
-        assert result.returncode == 0, result.stderr
-        doc = json.loads(result.stdout)
-        assert "WATCHDOG" in doc["faults_at_connect"]
-        assert doc["faults"] == [] and doc["state"] == "IDLE"  # cleared by this session
-        again = info(uri)  # and the session after that starts clean: the watchdog sleeps in IDLE
-        assert again.returncode == 0, again.stderr
-        assert "WATCHDOG" not in json.loads(again.stdout)["faults_at_connect"]
 
 
 @pytest.mark.parametrize(

@@ -88,7 +88,7 @@ class Wire:
         self.send(fp.ConfigureWatchdog(seq=250, timeout_ms=10000))
         assert isinstance(self.answer(0x24, 250), fp.Ack)
 
-    def stage(self, seq: int, phase_deg: float = 180.0) -> None:
+    def stage(self, seq: int, phase_deg: float = 180.0, alpha_per_s: float = 5.0) -> None:
         for servo in (0, 1):
             self.send(
                 fp.StageWaveform(
@@ -99,7 +99,12 @@ class Wire:
             seq += 1
             self.send(
                 fp.StageShape(
-                    seq=seq, servo=servo, offset_mm=0.0, duty=0.5, coupling_per_s=10.0, alpha_per_s=5.0
+                    seq=seq,
+                    servo=servo,
+                    offset_mm=0.0,
+                    duty=0.5,
+                    coupling_per_s=10.0,
+                    alpha_per_s=alpha_per_s,
                 )
             )
             assert isinstance(self.answer(0x26, seq), fp.Ack)
@@ -375,13 +380,13 @@ def test_fault_retry_twice() -> None:
     for faults, moving in (((), False), (("retry-twice",), True)):
         with faulty(*faults) as w:
             w.relax_watchdog()
-            w.stage(1)
+            w.stage(1, alpha_per_s=25.0)
             start = fp.Start(seq=10, servo_mask=0xFF, start_time_us=0)  # on receipt, whenever
             w.send(start)
             assert isinstance(w.answer(0x27, 10), fp.Ack)
             _heartbeats(w, 0.3)
             w.send(fp.Stop(servo_mask=0xFF))
-            _heartbeats(w, 2.5)  # 5 mm decaying at α = 5/s is below 1 µm after 1.7 s: IDLE
+            _heartbeats(w, 0.8)  # 5 mm decaying at α = 25/s is below 1 µm after 0.34 s: IDLE
             assert w.status().state == S.IDLE
             w.send(start)
             assert isinstance(w.answer(0x27, 10), fp.Ack)
@@ -463,14 +468,14 @@ def test_fault_stop_abrupt() -> None:
 def test_fault_telemetry_rate_and_sample_clock() -> None:
     with faulty("telemetry-rate=2") as w:
         w.relax_watchdog()
-        _run(w, 2.5, rate_hz=1000)
+        _run(w, 1.0, rate_hz=1000)
         clocks = [m for m in w.stream() if isinstance(m, fp.SampleClock)]
         (a, b) = clocks[0], clocks[-1]
         rate = (b.sample_index - a.sample_index) / ((b.device_time_us - a.device_time_us) * 1e-6)
         assert 975 < rate < 985  # 2 % slow
     with faulty("no-sample-clock") as w:
         w.relax_watchdog()
-        _run(w, 2.5, rate_hz=100)
+        _run(w, 1.4, rate_hz=100)
         assert sum(isinstance(m, fp.SampleClock) for m in w.stream()) == 1  # a right device: one a second
 
 
