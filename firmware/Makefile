@@ -1,7 +1,8 @@
 # The crawler reference firmware: `make` builds every port whose compiler is installed.
 #   build/posix/crawler-fw-posix       the firmware as a Linux process (pty or TCP)
 #   build/mps2-an385/crawler-fw.elf    Cortex-M3 image for QEMU's mps2-an385 board
-# Both with -std=c99 -Wall -Wextra -pedantic -Werror. `make size` prints the Cortex-M image's
+# Both with -std=c99 -Wall -Wextra -pedantic -Werror. Outputs are written under a temporary name
+# and renamed, so a firmware/run that starts while another one builds never runs half a file. `make size` prints the Cortex-M image's
 # flash and RAM; `make clean` removes build/ (`BUILD=DIR` builds elsewhere).
 
 STRICT   := -std=c99 -Wall -Wextra -pedantic -Werror
@@ -39,13 +40,13 @@ mps2-an385: $(ARM_ELF)
 
 $(POSIX_BIN): $(CORE) ports/posix/main.c $(HEADERS) Makefile
 	@mkdir -p $(dir $@)
-	$(CC) $(STRICT) -O2 $(POSIX_DEFS) $(INCLUDES) -o $@ $(CORE) ports/posix/main.c
+	$(CC) $(STRICT) -O2 $(POSIX_DEFS) $(INCLUDES) -o $@.$$$$ $(CORE) ports/posix/main.c && mv -f $@.$$$$ $@
 
 $(ARM_ELF): $(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c ports/mps2-an385/link.ld $(HEADERS) Makefile
 	@mkdir -p $(dir $@)
 	$(ARM_CC) $(STRICT) $(ARM_FLAGS) $(MPS2_DEFS) $(INCLUDES) -nostartfiles --specs=nano.specs --specs=nosys.specs \
-		-T ports/mps2-an385/link.ld -Wl,--gc-sections -Wl,-Map=$(@:.elf=.map) -o $@ \
-		$(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c
+		-T ports/mps2-an385/link.ld -Wl,--gc-sections -Wl,-Map=$(@:.elf=.map) -o $@.$$$$ \
+		$(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c && mv -f $@.$$$$ $@
 	$(ARM_SIZE) $@
 
 size: $(ARM_ELF)
