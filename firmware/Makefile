@@ -2,8 +2,9 @@
 #   build/posix/crawler-fw-posix       the firmware as a Linux process (pty or TCP)
 #   build/mps2-an385/crawler-fw.elf    Cortex-M3 image for QEMU's mps2-an385 board
 # Both with -std=c99 -Wall -Wextra -pedantic -Werror. Outputs are written under a temporary name
-# and renamed, so a firmware/run that starts while another one builds never runs half a file. `make size` prints the Cortex-M image's
-# flash and RAM; `make clean` removes build/ (`BUILD=DIR` builds elsewhere).
+# and renamed, so a firmware/run that starts while another one builds never runs half a file.
+# `make size` prints the Cortex-M image's flash and RAM; `make clean` removes build/ (`BUILD=DIR`
+# builds elsewhere).
 
 STRICT   := -std=c99 -Wall -Wextra -pedantic -Werror
 CORE     := core/fw.c core/osc.c bench/standin.c
