@@ -221,6 +221,8 @@ class DeviceSession:
             self._cond.wait_for(lambda: self.status_count > 0, timeout=0.5)
             self.state_at_connect = self.state if self.status_count else None
             self.faults_at_connect = self.faults
+            # A device in BOOT (at most 1 s, the spec says) refuses acked commands: wait it out.
+            self._cond.wait_for(lambda: self.state is not fp.DeviceState.BOOT, timeout=1.5)
         self._hb_seq = (self._hb_seq + 1) % 256
         self.send(fp.Heartbeat(seq=self._hb_seq))
         self._heartbeat.start()

@@ -192,6 +192,8 @@ class VirtualFirmware:
                     for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
                         self._send(nack)
                         self._log("refused", command_id=nack.command_id, error=nack.error.name)
+                    if self.port.bad_frames:
+                        self.faults |= fp.FaultFlags.COMM  # informational: bad frames were received
                     self._flush()
                     if wait <= 0:
                         break
@@ -243,6 +245,12 @@ class VirtualFirmware:
         self._hold_here()
         self._send(fp.Fault(code=code, servo=servo, value=value))
         self._log("fault", code=code.name, servo=servo, value=value)
+
+    def _latched_code(self) -> int:
+        """The FaultCode that latched FAULT or ESTOP (Nack FAULT_LATCHED's detail), 0 if several."""
+        stopping = self.faults & ~(fp.FaultFlags.RESET | fp.FaultFlags.COMM)
+        codes = [_FLAG_CODES[f] for f in fp.FaultFlags if f & stopping and f in _FLAG_CODES]
+        return int(codes[0]) if len(codes) == 1 else 0
 
     def _hold_here(self) -> None:
         self.osc = Oscillator(N_SERVOS)
@@ -433,7 +441,7 @@ class VirtualFirmware:
                 return
             if self.state in (S.FAULT, S.ESTOP) and type(msg) not in (fp.ClearFault,):
                 reply: fp.Message = fp.Nack(
-                    command_id=msg.ID, seq=seq, error=fp.NackCode.FAULT_LATCHED, detail=0
+                    command_id=msg.ID, seq=seq, error=fp.NackCode.FAULT_LATCHED, detail=self._latched_code()
                 )
             else:
                 refusal = handler(self, msg)
@@ -582,6 +590,8 @@ class VirtualFirmware:
 
 
 Refusal = tuple[fp.NackCode, int] | None
+# Each fault bit's FaultCode (the same names), for Nack FAULT_LATCHED's detail.
+_FLAG_CODES = {f: fp.FaultCode[str(f.name)] for f in fp.FaultFlags if f.name in fp.FaultCode.__members__}
 
 
 def _clip_i16(value: float, scale: float) -> float:

@@ -23,6 +23,9 @@ from pathlib import Path
 
 import pytest
 
+from crawler.wiring import open_robot
+from hal.robot import DeviceRobot, Spine
+
 RUN = Path(__file__).resolve().parents[1] / "firmware" / "run"
 
 pytestmark = pytest.mark.skipif(
@@ -69,15 +72,14 @@ def test_watchdog_and_clear_fault_across_host_sessions() -> None:
         second = _crawler("info", "--device", uri, "--json")
         assert second.returncode == 0, second.stderr
         assert json.loads(second.stdout)["faults_at_connect"] == []
-        drive = subprocess.Popen(
-            [sys.executable, "-m", "crawler", "drive", "--device", uri, "--duration", "60", "--yes"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        time.sleep(4.0)  # connected and running
-        drive.kill()  # no soft stop, no e-stop: the C device's watchdog must stop it
-        drive.wait()
-        time.sleep(0.6)
+        # A host that vanishes mid-run (as after kill -9): running, then silence, no Stop, no EStop.
+        robot = open_robot(uri, yes=True)
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), 1)
+        robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=2.0, phase_deg=180.0))
+        assert len(robot.advance(0.5)) > 0
+        robot.session.close()  # heartbeats stop and the link closes; nothing else is sent
+        time.sleep(0.8)  # more than the 250 ms the host configured
         third = _crawler("info", "--device", uri, "--json")
         assert third.returncode == 0, third.stderr
         doc = json.loads(third.stdout)

@@ -167,8 +167,9 @@ stop anything) until a ClearFault, and one `Fault RESET` sent.
 
 ### Answers to what a device does not expect
 - An unknown message id, or (on serial) a device → host id received by the device:
-  `Nack UNKNOWN_COMMAND` with `command_id` = that id, `seq` = its first payload byte (0 if the
-  payload is empty), detail 0. On CAN a device ignores device → host ids: other devices send them.
+  `Nack UNKNOWN_COMMAND` with `command_id` = that id's low 7 bits (a serial frame's id byte may be
+  0x80–0xFF), `seq` = its first payload byte (0 if the payload is empty), detail 0. On CAN a device
+  ignores device → host ids: other devices send them.
 - An acked command whose payload length is wrong: `Nack BAD_VALUE`, detail 0xFF; one whose field is
   out of range: `Nack BAD_VALUE`, detail = the index of that field in the message's table (0 = seq).
   Their `seq` is the first payload byte. Unacked messages with such errors are dropped.
