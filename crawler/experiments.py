@@ -316,15 +316,9 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    from trials.recording import RecordingError, rrd_files, view
+    from trials.recording import view
 
-    try:
-        paths = rrd_files([Path(p) for p in args.paths])
-    except RecordingError as exc:
-        raise UsageError(str(exc)) from exc
-    if not paths:
-        raise UsageError(f"no .rrd files in {' '.join(args.paths)}")
-    return view(paths)
+    return view(args.paths)
 
 
 def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:

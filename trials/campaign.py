@@ -217,13 +217,14 @@ class Recorder:
     folder: Path | None = None
     live_uri: str | None = None
 
-    def record(self, result: TrialResult, key: str) -> str | None:
+    def record(self, result: TrialResult, key: str, case: str | None = None) -> str | None:
         if self.mode == "off":
             return None
         from trials.recording import record_trial
 
         path = self.folder / "rrd" / f"{_slug(key)}.rrd" if self.folder is not None else None
-        written = record_trial(result, path, live_uri=self.live_uri if self.mode == "live" else None)
+        live = self.live_uri if self.mode == "live" else None
+        written = record_trial(result, path, live_uri=live, case_name=case)
         if written is None or self.folder is None:
             return None
         return str(Path(written).relative_to(self.folder))
@@ -243,7 +244,7 @@ def run_task(factory: RobotFactory, task: Task, recorder: Recorder) -> TaskOutco
     started, t0 = datetime.now(UTC), time.monotonic()
     with factory() as robot:
         result = run_trial(robot, task.spec)
-    rrd = recorder.record(result, task.key)
+    rrd = recorder.record(result, task.key, task.case)
     return TaskOutcome(task, result, started, time.monotonic() - t0, rrd)
 
 
@@ -333,7 +334,7 @@ def run_campaign(
                 except TrialAborted as stop:
                     commit(TaskOutcome(task, stop.result, started, time.monotonic() - t0, None))
                     raise
-                rrd = recorder.record(result, task.key)
+                rrd = recorder.record(result, task.key, task.case)
                 commit(TaskOutcome(task, result, started, time.monotonic() - t0, rrd))
                 if result.status == "fault" and not robot.recover(result.reason):
                     raise CampaignStopped(f"{task.case} rep {task.spec.repetition}: {result.reason}")
@@ -366,6 +367,10 @@ def run_campaign(
                 raise
     finally:
         bar.close()
+        if recorder.mode != "off" and recorder.folder is not None:  # one view of all its trials
+            from trials.recording import record_campaign_overview
+
+            record_campaign_overview(recorder.folder, store.rows(), store.campaign)
     return outcomes
 
 

@@ -20,6 +20,7 @@ import functools
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -41,17 +42,25 @@ from numpy.typing import NDArray
 from rerun.chunk import Chunk, RrdReader
 
 from hal.robot import TelemetryBlock
+from trials.spec import TrialSpec
 from trials.trial import TrialResult
 
 __all__ = [
+    "APPLICATION_ID",
+    "CAMPAIGN_APPLICATION_ID",
+    "CAMPAIGN_PATHS",
+    "CAMPAIGN_RRD",
     "DEFAULT_MAX_RATE_HZ",
     "ENTITY_PATHS",
     "SLOW_RATE_HZ",
     "TIMELINE",
     "Geometry",
     "RecordingError",
+    "campaign_blueprint",
     "default_blueprint",
     "default_recording_name",
+    "read_series",
+    "record_campaign_overview",
     "record_trial",
     "rrd_files",
     "summary_markdown",
@@ -60,6 +69,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+APPLICATION_ID = "crawler"  # every trial's recording: the viewer applies one layout per application
 TIMELINE = "trial_time"  # a duration timeline: seconds since the trial's start, on the robot's clock
 # Series sampled faster are thinned to every k-th sample. At 100 Hz (Nyquist 50 Hz) a default sim
 # trial keeps all of the spine deflection's and slider positions' power (ringing peaks near 11 Hz)
@@ -100,6 +110,7 @@ class Geometry:
 Rgb = tuple[int, int, int]
 REAR, FRONT = (31, 119, 180), (255, 127, 14)
 REAR_LIGHT, FRONT_LIGHT = (140, 190, 230), (255, 200, 140)
+GROUND, WHEEL = (200, 200, 200), (120, 120, 120)
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,22 +158,30 @@ SERIES: tuple[_Series, ...] = (
     ),
     _Series(
         "current_a",
-        "servo motor currents, rear and front (A)",
+        "servo motor currents, rear and front (A; signed: positive while the servo pushes its slider "
+        "forward on the slide, negative while it pulls it back, the stroke that drives the robot; the "
+        "results' mean current is of the magnitude)",
         ("rear", "front"),
         (REAR, FRONT),
         (1.5, 1.5),
         lambda t, i, _p: t.current_a[i, :2],
     ),
     _Series(
-        "slip_deflection_mm",
-        "cumulative backward travel of each wedge foot on the ground, and the spine's deflection "
-        "(front minus rear body displacement, 0 when rigid) (mm; sim only)",
-        ("rear foot slip", "front foot slip", "spine deflection"),
-        (REAR, FRONT, (214, 39, 40)),
-        (1.5, 1.5, 1.5),
-        lambda t, i, _p: (
-            np.column_stack([t.foot_slip_m[i, 0], t.foot_slip_m[i, 1], t.spring_deflection_m[i]]) * 1e3
-        ),
+        "slip_mm",
+        "cumulative backward travel of each wedge foot on the ground, rear and front (mm; sim only)",
+        ("rear foot slip", "front foot slip"),
+        (REAR, FRONT),
+        (1.5, 1.5),
+        lambda t, i, _p: t.foot_slip_m[i, :2] * 1e3,
+        slow=True,
+    ),
+    _Series(
+        "deflection_mm",
+        "the spine's deflection: front minus rear body displacement, 0 when rigid (mm; sim only)",
+        ("spine deflection",),
+        ((214, 39, 40),),
+        (1.5,),
+        lambda t, i, _p: t.spring_deflection_m[i, None] * 1e3,
     ),
 )
 
@@ -296,14 +315,15 @@ def _series_chunks(tel: TelemetryBlock, period_s: float, max_rate_hz: float | No
 @functools.cache
 def _scene_styles(geo: Geometry, spring: bool) -> tuple[Chunk, ...]:
     """What does not change over a trial: colours, widths and labels of each strip; wheel size."""
-    dark = (60, 60, 60)
-    spine = ((214, 39, 40), 0.6, "spring") if spring else ((120, 120, 120), 2.0, "rigid spine")
+    # Light on the viewer's dark background: the wedges in their body's light colour, the ground
+    # in light grey (black and dark grey all but vanished there).
+    spine = ((214, 39, 40), 0.6, "spring") if spring else ((170, 170, 170), 2.0, "rigid spine")
     return (
         _static(
             "scene/robot",
             rr.LineStrips2D.from_fields(
-                colors=[REAR, FRONT, dark, dark, spine[0], (0, 0, 0)],
-                radii=[1.0, 1.0, 0.8, 0.8, spine[1], 0.4],
+                colors=[REAR, FRONT, REAR_LIGHT, FRONT_LIGHT, spine[0], GROUND],
+                radii=[1.0, 1.0, 0.8, 0.8, spine[1], 0.6],
                 labels=["rear body", "front body", "rear wedge", "front wedge", spine[2], "ground"],
                 show_labels=False,
                 draw_order=10.0,
@@ -311,7 +331,7 @@ def _scene_styles(geo: Geometry, spring: bool) -> tuple[Chunk, ...]:
         ),
         _static(
             "scene/wheels",
-            rr.Points2D.from_fields(radii=geo.wheel_radius_m * 1e3, colors=(90, 90, 90), draw_order=20.0),
+            rr.Points2D.from_fields(radii=geo.wheel_radius_m * 1e3, colors=WHEEL, draw_order=5.0),
         ),
     )
 
@@ -395,11 +415,20 @@ def _fmt(value: Any, digits: int = 4) -> str:
     return str(value)
 
 
-def summary_markdown(result: TrialResult) -> str:
-    """The trial's result and spec as Markdown: what the recording's document view shows."""
+def _case_title(spec: TrialSpec, case_name: str | None) -> str:
+    """The case as the results table names it, with the spine it stands for when that says more
+    ("linear, hard (spring 16.42 N/mm)")."""
+    if not case_name or case_name == spec.case_name:
+        return spec.case_name
+    return f"{case_name} ({spec.case_name})"
+
+
+def summary_markdown(result: TrialResult, case_name: str | None = None) -> str:
+    """The trial's result and spec as Markdown: what the recording's document view shows.
+    `case_name` is the campaign's name for the case (the results table's), if it has one."""
     spec = result.spec
     lines = [
-        f"# {spec.case_name}, repetition {spec.repetition} (seed {spec.seed})",
+        f"# {_case_title(spec, case_name)}, repetition {spec.repetition} (seed {spec.seed})",
         "",
         f"**{result.status}**" + (f": {result.reason}" if result.reason else ""),
         "",
@@ -426,8 +455,8 @@ def summary_markdown(result: TrialResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _document_chunk(result: TrialResult) -> Chunk:
-    text = f"{summary_markdown(result)}\n```json\n{json.dumps(result.as_dict())}\n```\n"
+def _document_chunk(result: TrialResult, case_name: str | None) -> Chunk:
+    text = f"{summary_markdown(result, case_name)}\n```json\n{json.dumps(result.as_dict())}\n```\n"
     return _static("trial", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
 
 
@@ -450,10 +479,18 @@ def _listening(uri: str, timeout_s: float = 0.5) -> bool:
         return False
 
 
-def default_recording_name(result: TrialResult) -> str:
-    """How the viewer lists a trial: case, repetition, seed and outcome."""
+def readable_id(label: str) -> str:
+    """A recording id that says what the recording is, unique all the same: the viewer lists a
+    recording by its id until it has loaded it, and merges recordings that share one."""
+    return f"{label} · {uuid.uuid4().hex[:8]}"
+
+
+def default_recording_name(result: TrialResult, case_name: str | None = None) -> str:
+    """How the viewer lists a trial: the case as the results table names it (`case_name`, the
+    campaign's name; else the spine), repetition, seed and outcome."""
     spec = result.spec
-    return f"{spec.case_name} · rep {spec.repetition} · seed {spec.seed} · {result.status}"
+    case = case_name or spec.case_name
+    return f"{case} · rep {spec.repetition} · seed {spec.seed} · {result.status}"
 
 
 def record_trial(
@@ -461,18 +498,20 @@ def record_trial(
     path: Path | None,
     *,
     live_uri: str | None = None,
-    application_id: str = "crawler",
+    application_id: str = APPLICATION_ID,
+    case_name: str | None = None,
     recording_name: str | None = None,
     geometry: Geometry | None = None,
     max_rate_hz: float | None = DEFAULT_MAX_RATE_HZ,
 ) -> Path | None:
     """Record one trial to an .rrd file at `path` and/or stream it to a running viewer at `live_uri`
     (e.g. "rerun+http://127.0.0.1:9876/proxy"). Returns `path`, the file complete, or None if
-    nothing was recorded. `max_rate_hz=None` records every telemetry sample.
+    nothing was recorded. `case_name` is the campaign's name for the case ("linear, hard"): the
+    recording is listed and titled by it. `max_rate_hz=None` records every telemetry sample.
 
-    A live viewer that is not listening is warned about and skipped (the file is still written), so
-    a campaign does not stall when its viewer is closed. The layout (`default_blueprint`) goes with
-    live streams; `view` adds it when opening files, which keeps it out of each file's cost."""
+    The layout (`default_blueprint`) goes into the file and the stream as the active blueprint, so
+    `rerun FILE.rrd` opens with it. A live viewer that is not listening is warned about and skipped
+    (the file is still written), so a campaign does not stall when its viewer is closed."""
     geo = geometry or Geometry()
     sinks: list[rr.FileSink | rr.GrpcSink] = []
     if path is not None:
@@ -492,19 +531,25 @@ def record_trial(
     if not sinks:
         return None
     tel = result.telemetry
-    f = result.spec.frequency_hz
-    period_s = 1.0 / f if f > 0 else 0.5
-    rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
+    spec = result.spec
+    period_s = 1.0 / spec.frequency_hz if spec.frequency_hz > 0 else 0.5
+    name = recording_name or default_recording_name(result, case_name)
+    rec = rr.RecordingStream(
+        application_id, recording_id=readable_id(f"{case_name or spec.case_name} · rep {spec.repetition}")
+    )
     try:
-        rec.set_sinks(*sinks, default_blueprint=default_blueprint(geo) if live else None)
-        rec.send_recording_name(recording_name or default_recording_name(result))
+        rec.set_sinks(*sinks)
+        # Active as well as default: a viewer that already shows another layout for this
+        # application (its own guess, or one the user saved) switches to ours.
+        rec.send_blueprint(_trial_blueprint(geo, period_s, spec.amplitude_mm), make_active=True)
+        rec.send_recording_name(name)
         # Each chunk goes as soon as it is built: rerun encodes it on its own thread meanwhile.
         if len(tel):
             for chunk in _series_chunks(tel, period_s, max_rate_hz):
                 rec.send_chunks(chunk)
             for chunk in _scene_chunks(result, geo, period_s):
                 rec.send_chunks(chunk)
-        rec.send_chunks(_document_chunk(result))
+        rec.send_chunks(_document_chunk(result, case_name))
     finally:
         rec.disconnect()  # writes the file's footer and closes it, ends the live stream
     return path
@@ -512,20 +557,81 @@ def record_trial(
 
 # --------------------------------------------------------------------------------- blueprint
 
+CURSOR_CYCLES_BEFORE, CURSOR_CYCLES_AFTER = 3.0, 1.0  # the window that follows the time cursor
+CURRENT_SIGN = "+ pushes the slider forward, − pulls it back; the tables give mean |I|"
 
-def default_blueprint(geometry: Geometry | None = None) -> rrb.Blueprint:
-    """The layout a user wants first: slider positions commanded vs measured, distance and speed,
-    currents, slip and deflection on the left; the 2D scene and the trial's summary on the right."""
+
+def _nice_ceil(x: float) -> float:
+    """The smallest of 1, 2, 2.5, 5 × 10^k at or above x (an axis end that reads well)."""
+    if not math.isfinite(x) or x <= 0:
+        return 1.0
+    base = 10.0 ** math.floor(math.log10(x))
+    return next(m * base for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * base >= x * (1 - 1e-9))
+
+
+@dataclass(frozen=True, slots=True)
+class _Window:
+    """What a time series view shows along time: everything (the default), or the drive cycles
+    around the time cursor, scrolling with it (the data queried, and the x axis drawn)."""
+
+    title: str
+    time_ranges: rrb.VisibleTimeRange | None = None
+    axis_x: rrb.TimeAxis | None = None
+
+    @classmethod
+    def at_cursor(cls, period_s: float) -> _Window:
+        start = rrb.TimeRangeBoundary.cursor_relative(seconds=-CURSOR_CYCLES_BEFORE * period_s)
+        end = rrb.TimeRangeBoundary.cursor_relative(seconds=CURSOR_CYCLES_AFTER * period_s)
+        return cls(
+            f"{CURSOR_CYCLES_BEFORE + CURSOR_CYCLES_AFTER:g} cycles at the cursor",
+            rrb.VisibleTimeRange(TIMELINE, start=start, end=end),
+            rrb.TimeAxis(view_range=rrb.TimeRange(start=start, end=end)),
+        )
+
+    def plot(self, origin: str, name: str, axis_y: rrb.ScalarAxis | None = None) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(
+            origin=origin,
+            name=f"{name} — {self.title}",
+            axis_y=axis_y,
+            axis_x=self.axis_x,
+            time_ranges=self.time_ranges,
+        )
+
+
+def default_blueprint(
+    geometry: Geometry | None = None, *, period_s: float | None = None, amplitude_mm: float | None = None
+) -> rrb.Blueprint:
+    """The layout every trial's recording opens with.
+
+    Left, in two tabs: the slider positions (commanded vs measured), the currents (their sign stated)
+    and the spine's deflection over the few drive cycles around the time cursor, scrolling with it
+    (the default tab), or over the whole trial; under them, always the whole trial, distance, crawl
+    speed and foot slip, each on its own axes. Right: the robot's side view and the trial's summary.
+    `period_s` (one drive cycle) sizes the cursor window, `amplitude_mm` the position axis; the
+    speed axis runs from 0 to a round figure above 2.5 × the stroke speed 4·A·f."""
     (x0, x1), (y0, y1) = (geometry or Geometry()).view_range_mm()
-    plots = rrb.Vertical(
-        rrb.TimeSeriesView(origin="position_mm", name="Slider position (mm): commanded vs measured"),
+    period = period_s if period_s and period_s > 0 else 1.0 / 2.18
+    amplitude = amplitude_mm if amplitude_mm and amplitude_mm > 0 else None
+    pos_axis = rrb.ScalarAxis(range=(-1.3 * amplitude, 1.3 * amplitude)) if amplitude else None
+    speed_axis = rrb.ScalarAxis(range=(0.0, _nice_ceil(10 * amplitude / period))) if amplitude else None
+
+    def motion(window: _Window) -> rrb.Vertical:
+        return rrb.Vertical(
+            window.plot("position_mm", "Slider position on its slide (mm), commanded vs measured", pos_axis),
+            window.plot("current_a", f"Motor current (A; {CURRENT_SIGN})"),
+            window.plot("deflection_mm", "Spine deflection, front minus rear (mm)"),
+            row_shares=[3, 2, 2],
+            name=window.title[0].upper() + window.title[1:],
+        )
+
+    left = rrb.Vertical(
+        rrb.Tabs(motion(_Window.at_cursor(period)), motion(_Window("whole trial")), active_tab=0),
         rrb.Horizontal(
             rrb.TimeSeriesView(origin="distance_mm", name="Distance (mm)"),
-            rrb.TimeSeriesView(origin="speed_mm_s", name="Speed (mm/s)"),
+            rrb.TimeSeriesView(origin="speed_mm_s", name="Crawl speed (mm/s)", axis_y=speed_axis),
+            rrb.TimeSeriesView(origin="slip_mm", name="Foot slip, cumulative (mm)"),
         ),
-        rrb.TimeSeriesView(origin="current_a", name="Current (A)"),
-        rrb.TimeSeriesView(origin="slip_deflection_mm", name="Foot slip, spine deflection (mm)"),
-        row_shares=[3, 2, 2, 2],
+        row_shares=[5, 2],
     )
     side = rrb.Vertical(
         rrb.Spatial2DView(
@@ -536,19 +642,213 @@ def default_blueprint(geometry: Geometry | None = None) -> rrb.Blueprint:
         rrb.TextDocumentView(origin="trial", name="Trial"),
         row_shares=[2, 3],
     )
-    return rrb.Blueprint(rrb.Horizontal(plots, side, column_shares=[3, 2]), collapse_panels=True)
+    # The panels stay: the recordings list says which trial is which, the time panel drives the cursor.
+    return rrb.Blueprint(
+        rrb.Horizontal(left, side, column_shares=[3, 2]),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE),
+        auto_views=False,
+    )
+
+
+@functools.cache
+def _trial_blueprint(geometry: Geometry, period_s: float, amplitude_mm: float) -> rrb.Blueprint:
+    return default_blueprint(geometry, period_s=period_s, amplitude_mm=amplitude_mm)
+
+
+# ------------------------------------------------------------------------- campaign overview
+
+CAMPAIGN_APPLICATION_ID = "crawler campaign"  # its own layout: the viewer keeps one per application
+CAMPAIGN_RRD = "campaign.rrd"
+CASE_COLORS: tuple[Rgb, ...] = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+)
+CAMPAIGN_PATHS: dict[str, str] = {
+    "crawl_time_s/<n>_<case>": "one bar per case, centred on its number n in the campaign: the mean "
+    "crawl time of its completed repetitions (s; static bar chart)",
+    "improvement_pct/<n>_<case>": "one bar per case, centred on its number n: its improvement over "
+    "rigid as the results table gives it (%; static bar chart)",
+    "distance_mm/<n>_<case>/rep<r>": "distance against time of every recorded trial, read back from its own "
+    "recording; the colour is the case's (mm, on trial_time)",
+    "cases": "the case table (number, name, repetitions, mean and interval, improvement, the paper's "
+    "figures) and which colour is which case (static Markdown)",
+}
+"""The entity paths of a campaign's overview recording (`record_campaign_overview`)."""
+
+
+def read_series(path: Path, entity: str) -> tuple[FloatArray, FloatArray]:
+    """One recorded series read back from an .rrd file: its times (s) and values (rows × k),
+    in time order; empty arrays where the file has no such entity."""
+    want = "/" + entity.lstrip("/")
+    times: list[Any] = []
+    values: list[Any] = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path != want or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if TIMELINE not in names or "Scalars:scalars" not in names:
+            continue
+        times.append(batch.column(TIMELINE).to_numpy().astype(np.int64))
+        col = batch.column("Scalars:scalars")
+        values.append(np.asarray(col.to_pylist(), dtype=np.float64).reshape(len(col), -1))
+    if not times:
+        return np.zeros(0), np.zeros((0, 1))
+    t_ns = np.concatenate(times)
+    order = np.argsort(t_ns, kind="stable")
+    return t_ns[order] * 1e-9, np.concatenate(values)[order]
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", text).strip("_") or "case"
+
+
+def record_campaign_overview(
+    folder: Path, rows: Sequence[dict[str, Any]], campaign: dict[str, Any] | None = None
+) -> Path | None:
+    """Write `folder/campaign.rrd`: one recording that compares the trials of a campaign — crawl
+    time per case, distance against time for every trial (read back from each trial's recording,
+    the `rrd` column of `rows`), and the case table — with its own layout. `rows` are the results
+    store's rows, `campaign` its campaign.json. Returns the path, or None (nothing written) when
+    fewer than two trials have a recording. Call it when a campaign ends (or stops)."""
+    folder = Path(folder)
+    recorded = [r for r in rows if r.get("rrd") and (folder / str(r["rrd"])).is_file()]
+    if len(recorded) < 2:
+        return None
+    campaign = campaign or {}
+    order = [str(c["name"]) for c in campaign.get("cases") or []]
+    order += [n for n in dict.fromkeys(str(r["case_name"]) for r in rows) if n not in order]
+    number = {name: i + 1 for i, name in enumerate(order)}
+    color = {name: CASE_COLORS[i % len(CASE_COLORS)] for i, name in enumerate(order)}
+    slugs: dict[str, str] = {}
+    for name in order:  # numbered: the bars' x, and distinct even where two names slug alike
+        slugs[name] = f"{number[name]}_{_slug(name)}"
+    cases = {str(e["name"]): e for e in _case_table(rows, campaign)}
+
+    path = folder / CAMPAIGN_RRD
+    title = str(campaign.get("name") or folder.name)
+    rec = rr.RecordingStream(CAMPAIGN_APPLICATION_ID, recording_id=readable_id(f"{title} overview"))
+    try:
+        rec.set_sinks(rr.FileSink(path))
+        rec.send_blueprint(campaign_blueprint(), make_active=True)
+        rec.send_recording_name(f"{title} · {len(rows)} trials · overview")
+        for name in order:  # a bar centred on the case's number
+            e = cases.get(name, {})
+            for root, value in (
+                ("crawl_time_s", e.get("mean_time_s")),
+                ("improvement_pct", e.get("improvement_pct")),
+            ):
+                if value is not None:
+                    bar = rr.BarChart([value], abscissa=[number[name] - 0.4], widths=[0.8], color=color[name])
+                    rec.log(f"{root}/{slugs[name]}", bar, static=True)
+        for r in recorded:
+            name = str(r["case_name"])
+            t_s, dist = read_series(folder / str(r["rrd"]), "distance_mm")
+            if not len(t_s):
+                continue
+            entity = f"distance_mm/{slugs[name]}/rep{int(r['repetition'])}"
+            rec.log(
+                entity,
+                rr.SeriesLines(names=f"{name} · rep {int(r['repetition'])}", colors=color[name], widths=1.5),
+                static=True,
+            )
+            rec.send_columns(
+                entity,
+                indexes=[rr.TimeColumn(TIMELINE, duration=t_s)],
+                columns=rr.Scalars.columns(scalars=dist[:, 0]),
+            )
+        text = _cases_markdown(rows, campaign, [cases[n] for n in order if n in cases], color)
+        rec.log("cases", rr.TextDocument(text, media_type="text/markdown"), static=True)
+    finally:
+        rec.disconnect()
+    return path
+
+
+def _case_table(rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -> list[dict[str, Any]]:
+    from trials.report import case_table  # the results table's own figures (it imports scipy)
+
+    return case_table(rows, campaign)
+
+
+def _cases_markdown(
+    rows: Sequence[dict[str, Any]],
+    campaign: dict[str, Any],
+    entries: Sequence[dict[str, Any]],
+    color: dict[str, Rgb],
+) -> str:
+    def num(x: Any, spec: str = ".2f") -> str:
+        return "—" if x is None or not math.isfinite(float(x)) else format(float(x), spec)
+
+    def interval(pair: Sequence[Any]) -> str:
+        lo, hi = pair
+        return "—" if lo is None or hi is None else f"{num(lo)} to {num(hi)}"
+
+    lines = [
+        f"# {campaign.get('name') or 'campaign'}: {len(rows)} trials on {campaign.get('device', '?')}",
+        "",
+        "Bars: each case's mean crawl time, and its improvement over rigid, at the case's number (#). "
+        "Lines: distance against time of every trial, in its case's colour; a line ends when its trial "
+        "does.",
+        "",
+        "| # | case | colour | n | mean ± sd (s) | 95 % CI (s) | improvement (%) | 95 % CI (%) "
+        "| paper (s) | status |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for i, e in enumerate(entries):
+        name = str(e["name"])
+        r, g, b = color[name]
+        lines.append(
+            f"| {i + 1} | {name} | #{r:02x}{g:02x}{b:02x} | {e['n']} | "
+            f"{num(e['mean_time_s'])} ± {num(e['sd_time_s'])} | {interval(e['ci_time_s'])} | "
+            f"{num(e['improvement_pct'])} | {interval(e['improvement_ci_pct'])} | "
+            f"{num(e.get('paper_time_s'))} | {e['status']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def campaign_blueprint() -> rrb.Blueprint:
+    """The layout of a campaign's overview: crawl time per case and the case table above, distance
+    against time of every trial below, on the trial_time timeline."""
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Vertical(
+                    rrb.BarChartView(origin="crawl_time_s", name="Mean crawl time (s) per case #"),
+                    rrb.BarChartView(origin="improvement_pct", name="Improvement over rigid (%) per case #"),
+                ),
+                rrb.TextDocumentView(origin="cases", name="Cases"),
+                column_shares=[2, 3],
+            ),
+            rrb.TimeSeriesView(origin="distance_mm", name="Distance (mm) against time, every trial"),
+            row_shares=[2, 3],
+        ),
+        rrb.TimePanel(timeline=TIMELINE),
+        rrb.SelectionPanel(state="collapsed"),
+        auto_views=False,
+    )
 
 
 # -------------------------------------------------------------------------------------- view
 
 
 def rrd_files(paths: Sequence[Path]) -> list[Path]:
-    """The .rrd files named, folders searched recursively (each sorted); RecordingError for a path
-    that does not exist or a file that is not .rrd."""
+    """The .rrd files named, folders searched recursively (each sorted, a campaign's overview last:
+    the viewer shows the last it loads); RecordingError for a path that does not exist or a file
+    that is not .rrd."""
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            out += sorted(p.rglob("*.rrd"))
+            found = sorted(p.rglob("*.rrd"))
+            out += sorted(found, key=lambda f: f.name == CAMPAIGN_RRD)
         elif p.is_file() and p.suffix == ".rrd":
             out.append(p)
         elif p.exists():
@@ -583,28 +883,32 @@ def _has_display() -> bool:
 
 
 def _blueprint_files(files: list[Path], folder: Path) -> list[Path]:
-    """One .rbl of `default_blueprint` per application id found in `files` (the viewer applies a
-    blueprint to the recordings of its application id)."""
-    app_ids: set[str] = set()
+    """For recordings made before the layout went into each file: one .rbl of `default_blueprint`
+    per application id that no file given brings a blueprint for."""
+    have: set[str] = set()
+    need: set[str] = set()
     for f in files:
         try:
-            app_ids.update(entry.application_id for entry in RrdReader(f).recordings())
+            reader = RrdReader(f)
+            have.update(b.application_id for b in reader.blueprints())
+            need.update(r.application_id for r in reader.recordings())
         except Exception:  # an unreadable file: the viewer will say what is wrong with it
             continue
     out = []
-    for i, app_id in enumerate(sorted(app_ids)):
+    for i, app_id in enumerate(sorted(need - have)):
         rbl = folder / f"layout-{i}.rbl"
         default_blueprint().save(app_id, rbl)
         out.append(rbl)
     return out
 
 
-def view(paths: list[Path]) -> int:
-    """Open the .rrd files (for a folder, every .rrd under it) in the rerun viewer, with the default
-    layout, and wait for it to close. Returns its exit code; 2 for bad paths; 1, with a message on
-    stderr, where no viewer can open (no display, no viewer binary)."""
+def view(paths: Sequence[Path | str]) -> int:
+    """`crawler view PATH...`: open the .rrd files (for a folder, every .rrd under it) in the rerun
+    viewer, each with the layout it carries, and wait for the viewer to close. Returns its exit
+    code; 2, with a one-line message on stderr, for paths that hold no recording; 1 where no viewer
+    can open (no display, no viewer binary); 130 on Ctrl-C."""
     try:
-        files = rrd_files(paths)
+        files = rrd_files([Path(p) for p in paths])
     except RecordingError as exc:
         print(f"crawler view: {exc}", file=sys.stderr)
         return 2
