@@ -321,6 +321,15 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return view(args.paths)
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from trials.compare import CompareError, compare_command
+
+    try:
+        return compare_command(args.dir_a, args.dir_b, as_json=args.json, plot=args.plot)
+    except CompareError as exc:
+        raise UsageError(str(exc)) from exc
+
+
 def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
     """The experiment commands, on the `crawler` parser's subcommands."""
     run_opts = argparse.ArgumentParser(add_help=False, parents=[device])
@@ -374,3 +383,11 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
     p = sub.add_parser("view", help="open a run's .rrd files in the rerun viewer")
     p.add_argument("paths", nargs="+", metavar="PATH")
     p.set_defaults(run=_cmd_view)
+    p = sub.add_parser("compare", help="the same campaign on two devices, side by side")
+    p.add_argument("dir_a", metavar="DIR_A")
+    p.add_argument("dir_b", metavar="DIR_B")
+    p.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    p.add_argument(
+        "--plot", metavar="PNG", default="compare.png", help="where to draw it, or off (default compare.png)"
+    )
+    p.set_defaults(run=_cmd_compare)

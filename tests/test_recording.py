@@ -21,20 +21,33 @@ from typing import Any
 
 import numpy as np
 import pytest
+import rerun as rr
 from rerun.chunk import RrdReader
 
 from crawler.wiring import open_robot
 from trials.recording import (
+    APPLICATION_ID,
+    CAMPAIGN_APPLICATION_ID,
+    CAMPAIGN_RRD,
+    CURSOR_CYCLES_AFTER,
+    CURSOR_CYCLES_BEFORE,
     DEFAULT_MAX_RATE_HZ,
     ENTITY_PATHS,
     SLOW_RATE_HZ,
+    TIMELINE,
+    VIEWER_OPTIONS,
     Geometry,
+    _slug,
     default_blueprint,
+    read_series,
+    record_campaign_overview,
     record_trial,
+    rrd_files,
     view,
     viewer_binary,
 )
 from trials.spec import TrialSpec
+from trials.store import ResultsStore
 from trials.trial import TrialResult, run_trial
 
 SHORT_MM = 800.0  # a third of the course: every figure is there, in a third of the time
@@ -119,7 +132,7 @@ def test_every_entity_path_is_recorded_and_documented(spring: TrialResult, tmp_p
 def test_every_sample_when_asked_matches_the_telemetry(spring: TrialResult, tmp_path: Path) -> None:
     tel = spring.telemetry
     entities = read(record_trial(spring, tmp_path / "t.rrd", max_rate_hz=None) or Path())
-    for name in ("position_mm", "distance_mm", "speed_mm_s", "current_a", "slip_deflection_mm"):
+    for name in ("position_mm", "distance_mm", "speed_mm_s", "current_a", "slip_mm", "deflection_mm"):
         e = entities[name]
         assert len(e) == len(tel), name
         np.testing.assert_allclose(e.time_s, tel.time_s, rtol=0, atol=1e-9)
@@ -135,9 +148,9 @@ def test_every_sample_when_asked_matches_the_telemetry(spring: TrialResult, tmp_
     )
     np.testing.assert_allclose(scalars(entities["current_a"]), tel.current_a, rtol=1e-12)
     np.testing.assert_allclose(scalars(entities["distance_mm"])[:, 0], tel.distance_m * 1e3, rtol=1e-12)
-    sd = scalars(entities["slip_deflection_mm"])
-    np.testing.assert_allclose(sd[:, :2], tel.foot_slip_m * 1e3, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(sd[:, 2], tel.spring_deflection_m * 1e3, rtol=1e-12, atol=1e-12)
+    slip, deflection = scalars(entities["slip_mm"]), scalars(entities["deflection_mm"])
+    np.testing.assert_allclose(slip, tel.foot_slip_m * 1e3, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(deflection[:, 0], tel.spring_deflection_m * 1e3, rtol=1e-12, atol=1e-12)
     names = entities["position_mm"].static["SeriesLines:names"]
     assert names == ["rear commanded", "rear measured", "front commanded", "front measured"]
 
@@ -218,7 +231,7 @@ def test_rigid_spine_is_a_straight_bar(rigid: TrialResult, tmp_path: Path) -> No
     robot = entities["scene/robot"]
     assert all(len(frame[4]) == 2 for frame in robot.columns["LineStrips2D:strips"])
     assert robot.static["LineStrips2D:labels"][4] == "rigid spine"
-    np.testing.assert_allclose(scalars(entities["slip_deflection_mm"])[:, 2], 0.0)
+    np.testing.assert_allclose(scalars(entities["deflection_mm"])[:, 0], 0.0)
 
 
 def test_document_holds_the_result_and_spec(spring: TrialResult, tmp_path: Path) -> None:
@@ -248,7 +261,7 @@ def _device_like(result: TrialResult) -> TrialResult:
 def test_a_device_without_geometry_records_no_scene(spring: TrialResult, tmp_path: Path) -> None:
     entities = read(record_trial(_device_like(spring), tmp_path / "t.rrd") or Path())
     assert not [name for name in entities if name.startswith("scene/")]
-    assert "slip_deflection_mm" not in entities  # not measured at all: left out, not a line of NaN
+    assert not {"slip_mm", "deflection_mm"} & set(entities)  # not measured: left out, not a NaN line
     assert {"position_mm", "current_a", "distance_mm", "speed_mm_s", "trial"} <= set(entities)
 
 
@@ -374,11 +387,9 @@ def test_view_rejects_what_is_not_a_recording(tmp_path: Path, capsys: pytest.Cap
     assert "no such file" in capsys.readouterr().err
 
 
-def test_view_starts_the_viewer_on_loopback_with_the_files_and_the_layout(
-    two_files: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # A stand-in for the viewer process (no display here): it records how it was started and
-    # reads the layout file it was given with rerun's reader, while that file still exists.
+def _fake_viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A stand-in for the viewer process (no display here): it records how it was started and
+    reads any layout file it was given with rerun's reader, while that file still exists."""
     seen = tmp_path / "argv.json"
     script = tmp_path / "fake_viewer.py"
     script.write_text(
@@ -394,10 +405,218 @@ def test_view_starts_the_viewer_on_loopback_with_the_files_and_the_layout(
     launcher.chmod(0o755)
     monkeypatch.setenv("RERUN_CLI_PATH", str(launcher))
     monkeypatch.setenv("DISPLAY", ":99")
+    return seen
+
+
+def test_view_starts_a_viewer_of_its_own_on_loopback_with_the_files_as_they_are(
+    two_files: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = _fake_viewer(tmp_path, monkeypatch)
     assert view([two_files]) == 7  # the viewer's exit code
-    got = json.loads(seen.read_text())
-    argv = got["argv"]
-    assert argv[:2] == ["--bind", "127.0.0.1"]
+    argv = json.loads(seen.read_text())["argv"]
+    # loopback only; its own port; no layout restored from an earlier session to race the files'
+    assert argv[: len(VIEWER_OPTIONS)] == list(VIEWER_OPTIONS)
+    assert argv[:2] == ["--bind", "127.0.0.1"] and "--persist-state" in argv
     assert [Path(a).name for a in argv if a.endswith(".rrd")] == ["a.rrd", "b.rrd"]
-    assert got["apps"] == ["crawler"]
-    assert not [a for a in argv if a.endswith(".rbl") and Path(a).exists()]  # cleaned up after
+    assert not [a for a in argv if a.endswith(".rbl")]  # each file brings its own layout
+
+
+def test_view_gives_a_layout_to_recordings_made_without_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    old = tmp_path / "old.rrd"  # as recordings were written before the layout went into the file
+    rec = rr.RecordingStream("crawler", recording_id="old")
+    rec.save(old)
+    rec.log("position_mm", rr.Scalars([1.0, 2.0]))
+    rec.disconnect()
+    assert RrdReader(old).blueprints() == []
+    seen = _fake_viewer(tmp_path, monkeypatch)
+    assert view([old]) == 7
+    got = json.loads(seen.read_text())
+    assert got["apps"] == ["crawler"]  # an .rbl of the default layout for its application
+    assert not [a for a in got["argv"] if a.endswith(".rbl") and Path(a).exists()]  # cleaned up after
+
+
+def test_crawler_view_of_a_bad_path_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "crawler", "view", str(tmp_path / "nope")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "no such file" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+# ------------------------------------------------------------------------------- the layout
+
+
+def blueprint_views(path: Path) -> dict[str, dict[str, Any]]:
+    """The views of the blueprint stored in an .rrd file, by view id: class, name, origin, and the
+    time range and axes set on each (rerun's reader, the blueprint store of the file)."""
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    views: dict[str, dict[str, Any]] = {}
+    for chunk in reader.stream(store=store):
+        parts = chunk.entity_path.strip("/").split("/")
+        if parts[0] != "view":
+            continue
+        batch = chunk.to_record_batch()
+        row = {f.name: batch.column(i)[0].as_py() for i, f in enumerate(batch.schema) if ":" in f.name}
+        views.setdefault(parts[1], {}).update(row)
+    return views
+
+
+def test_every_recording_carries_its_layout_as_the_active_blueprint(
+    spring: TrialResult, tmp_path: Path
+) -> None:
+    path = record_trial(spring, tmp_path / "t.rrd") or Path()
+    assert [b.application_id for b in RrdReader(path).blueprints()] == [APPLICATION_ID]
+    exe = viewer_binary()
+    if exe is not None:  # what a user would run to see it: `rerun rrd print` lists a Blueprint store
+        out = subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert "Blueprint" in out.stdout and "Recording" in out.stdout
+    views = blueprint_views(path)
+    origins = sorted(
+        v["ViewBlueprint:space_origin"][0] for v in views.values() if "ViewBlueprint:space_origin" in v
+    )
+    # positions, currents and deflection twice (at the cursor, whole trial); the rest once
+    assert origins == sorted(
+        ["position_mm"] * 2
+        + ["current_a"] * 2
+        + ["deflection_mm"] * 2
+        + ["distance_mm", "speed_mm_s", "slip_mm", "scene", "trial"]
+    )
+
+
+def test_views_follow_the_time_cursor_over_a_few_cycles(spring: TrialResult, tmp_path: Path) -> None:
+    views = blueprint_views(record_trial(spring, tmp_path / "t.rrd") or Path()).values()
+    period_ns = 1e9 / spring.spec.frequency_hz
+    windowed = [v for v in views if "VisibleTimeRanges:ranges" in v]
+    assert sorted(v["ViewBlueprint:space_origin"][0] for v in windowed) == [
+        "current_a",
+        "deflection_mm",
+        "position_mm",
+    ]
+    for v in windowed:
+        (entry,) = v["VisibleTimeRanges:ranges"]
+        assert entry["timeline"] == TIMELINE
+        start, end = entry["range"]["start"], entry["range"]["end"]
+        assert start == pytest.approx(-CURSOR_CYCLES_BEFORE * period_ns, rel=1e-6)
+        assert end == pytest.approx(CURSOR_CYCLES_AFTER * period_ns, rel=1e-6)
+        assert v["TimeAxis:view_range"] == [{"start": start, "end": end}]  # the x axis scrolls too
+        assert "cycles at the cursor" in v["ViewBlueprint:display_name"][0]
+    whole = [v for v in views if "whole trial" in v.get("ViewBlueprint:display_name", [""])[0]]
+    assert len(whole) == 3 and not any("VisibleTimeRanges:ranges" in v for v in whole)
+
+
+def test_axes_are_readable_and_the_current_sign_is_stated(spring: TrialResult, tmp_path: Path) -> None:
+    views = blueprint_views(record_trial(spring, tmp_path / "t.rrd") or Path()).values()
+    by_origin: dict[str, list[dict[str, Any]]] = {}
+    for v in views:
+        if "ViewBlueprint:space_origin" in v:
+            by_origin.setdefault(v["ViewBlueprint:space_origin"][0], []).append(v)
+    a = spring.spec.amplitude_mm
+    for v in by_origin["position_mm"]:  # the stroke and a margin, not a band of solid colour
+        assert v["ScalarAxis:range"] == [[pytest.approx(-1.3 * a), pytest.approx(1.3 * a)]]
+    (speed,) = by_origin["speed_mm_s"]
+    lo, hi = speed["ScalarAxis:range"][0]
+    assert lo == 0.0 and hi >= 2.5 * 4 * a * spring.spec.frequency_hz and hi in (200.0, 250.0, 500.0)
+    assert spring.mean_speed_mm_s < hi  # the trial's speed is on the axis
+    for v in by_origin["current_a"]:
+        assert "+ pushes the slider forward" in v["ViewBlueprint:display_name"][0]
+    # slip and deflection are apart, each on its own axes
+    assert len(by_origin["slip_mm"]) == 1 and "slip_deflection_mm" not in by_origin
+
+
+def test_ground_and_wedges_stand_out_on_the_dark_background(spring: TrialResult, tmp_path: Path) -> None:
+    robot = read(record_trial(spring, tmp_path / "t.rrd") or Path())["scene/robot"].static
+    labels = robot["LineStrips2D:labels"]
+    colors = robot["LineStrips2D:colors"]  # 0xRRGGBBAA
+
+    def luminance(rgba: int) -> float:
+        r, g, b = (rgba >> 24) & 255, (rgba >> 16) & 255, (rgba >> 8) & 255
+        return 0.2126 * r + 0.7152 * g + 0.0722 * b
+
+    for name in ("rear wedge", "front wedge", "ground"):
+        assert luminance(colors[labels.index(name)]) > 150, name  # the viewer's background is near black
+
+
+def test_recordings_are_named_by_the_campaigns_case(spring: TrialResult, tmp_path: Path) -> None:
+    path = record_trial(spring, tmp_path / "t.rrd", case_name="linear, normal") or Path()
+    entities = read(path)
+    assert entities["__properties"].static["RecordingInfo:name"] == [
+        "linear, normal · rep 0 · seed 1 · completed"
+    ]
+    # listed by its id until the viewer has loaded it: the id says which trial it is too
+    (entry,) = RrdReader(path).recordings()
+    assert entry.recording_id.startswith("linear, normal · rep 0 · ")
+    other = record_trial(spring, tmp_path / "u.rrd", case_name="linear, normal") or Path()
+    assert RrdReader(other).recordings()[0].recording_id != entry.recording_id  # never merged
+    assert (
+        entities["trial"]
+        .static["TextDocument:text"][0]
+        .startswith("# linear, normal (spring 7.54 N/mm), repetition 0 (seed 1)")
+    )
+
+
+# ------------------------------------------------------------------------ campaign overview
+
+
+def test_a_campaign_names_every_recording_and_writes_an_overview(tmp_path: Path) -> None:
+    """A real campaign through the command line: its recordings carry the table's case names, and
+    campaign.rrd compares its trials (crawl time per case, distance against time of every trial)."""
+    toml = tmp_path / "c.toml"
+    toml.write_text(
+        'name = "small"\nreps = 2\n[trial]\ndistance_mm = 300.0\n'
+        '[[case]]\nname = "linear, hard"\nspine = "spring"\nstiffness_n_per_mm = 16.42\n'
+        '[[case]]\nname = "rigid"\nspine = "rigid"\n'
+    )
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "crawler", "campaign", str(toml), "--out", str(out), "--workers", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    names = sorted(
+        read(f)["__properties"].static["RecordingInfo:name"][0] for f in sorted((out / "rrd").glob("*.rrd"))
+    )
+    assert names == [
+        f"{case} · rep {r} · seed {1 + r} · completed" for case in ("linear, hard", "rigid") for r in (0, 1)
+    ]
+    overview = out / CAMPAIGN_RRD
+    reader = RrdReader(overview)
+    assert [b.application_id for b in reader.blueprints()] == [CAMPAIGN_APPLICATION_ID]
+    (entry,) = reader.recordings()
+    assert entry.application_id == CAMPAIGN_APPLICATION_ID
+    entities = read(overview)
+    assert entities["__properties"].static["RecordingInfo:name"] == ["small · 4 trials · overview"]
+    with ResultsStore.open(out) as store:
+        rows = store.rows()
+    for n, case in ((1, "linear_hard"), (2, "rigid")):
+        times = [r["time_s"] for r in rows if _slug(r["case_name"]) == case]
+        bar = entities[f"crawl_time_s/{n}_{case}"].static
+        assert bar["BarChart:values"][0]["buffer"] == [pytest.approx(np.mean(times))]
+        assert bar["BarChart:abscissa"][0]["buffer"] == [pytest.approx(n - 0.4)]  # centred on n
+        for rep in (0, 1):
+            e = entities[f"distance_mm/{n}_{case}/rep{rep}"]
+            row = next(r for r in rows if _slug(r["case_name"]) == case and r["repetition"] == rep)
+            t_s, dist = read_series(out / row["rrd"], "distance_mm")  # the trial's own series
+            np.testing.assert_allclose(e.time_s, t_s, atol=1e-9)
+            np.testing.assert_allclose(scalars(e)[:, 0], dist[:, 0])
+            assert dist[-1, 0] == pytest.approx(300.0, abs=5.0)  # the course, reached
+    text = entities["cases"].static["TextDocument:text"][0]
+    assert "| 1 | linear, hard |" in text and "| 2 | rigid |" in text
+    # `crawler view` shows the overview first (the viewer shows the last file it loads)
+    assert rrd_files([out])[-1] == overview
+
+
+def test_an_overview_needs_two_recorded_trials(spring: TrialResult, tmp_path: Path) -> None:
+    record_trial(spring, tmp_path / "rrd" / "a.rrd")
+    rows = [{"case_name": "a", "repetition": 0, "status": "completed", "time_s": 1.0, "rrd": "rrd/a.rrd"}]
+    assert record_campaign_overview(tmp_path, rows, {}) is None
+    assert not (tmp_path / CAMPAIGN_RRD).exists()

@@ -54,6 +54,7 @@ __all__ = [
     "ENTITY_PATHS",
     "SLOW_RATE_HZ",
     "TIMELINE",
+    "VIEWER_OPTIONS",
     "Geometry",
     "RecordingError",
     "campaign_blueprint",
@@ -822,8 +823,16 @@ def campaign_blueprint() -> rrb.Blueprint:
         rrb.Vertical(
             rrb.Horizontal(
                 rrb.Vertical(
-                    rrb.BarChartView(origin="crawl_time_s", name="Mean crawl time (s) per case #"),
-                    rrb.BarChartView(origin="improvement_pct", name="Improvement over rigid (%) per case #"),
+                    rrb.BarChartView(
+                        origin="crawl_time_s",
+                        name="Mean crawl time (s) per case #",
+                        plot_legend=rrb.PlotLegend(visible=False),  # the case table says which # is which
+                    ),
+                    rrb.BarChartView(
+                        origin="improvement_pct",
+                        name="Improvement over rigid (%) per case #",
+                        plot_legend=rrb.PlotLegend(visible=False),
+                    ),
                 ),
                 rrb.TextDocumentView(origin="cases", name="Cases"),
                 column_shares=[2, 3],
@@ -831,7 +840,7 @@ def campaign_blueprint() -> rrb.Blueprint:
             rrb.TimeSeriesView(origin="distance_mm", name="Distance (mm) against time, every trial"),
             row_shares=[2, 3],
         ),
-        rrb.TimePanel(timeline=TIMELINE),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE),
         rrb.SelectionPanel(state="collapsed"),
         auto_views=False,
     )
@@ -902,6 +911,21 @@ def _blueprint_files(files: list[Path], folder: Path) -> list[Path]:
     return out
 
 
+VIEWER_OPTIONS = (
+    # The viewer also serves gRPC for SDKs to connect to: keep that on this machine.
+    "--bind",
+    "127.0.0.1",
+    # A viewer of its own, even where something (another viewer, a test's receiver) holds the
+    # default port: a second `rerun` would hand the files to that and exit.
+    "--port",
+    "auto",
+    # No layout restored from an earlier session: the viewer restores it while the files load, and
+    # where that lands after a file's layout (1 launch in 8 here) the recordings show in it instead.
+    "--persist-state",
+    "false",
+)
+
+
 def view(paths: Sequence[Path | str]) -> int:
     """`crawler view PATH...`: open the .rrd files (for a folder, every .rrd under it) in the rerun
     viewer, each with the layout it carries, and wait for the viewer to close. Returns its exit
@@ -929,8 +953,7 @@ def view(paths: Sequence[Path | str]) -> int:
         return 1
     with tempfile.TemporaryDirectory(prefix="crawler-view-") as tmp:
         layouts = _blueprint_files(files, Path(tmp))
-        # --bind: the viewer also serves gRPC for SDKs to connect to; keep that on this machine.
-        argv = [exe, "--bind", "127.0.0.1", *map(str, files), *map(str, layouts)]
+        argv = [exe, *VIEWER_OPTIONS, *map(str, files), *map(str, layouts)]
         try:
             return subprocess.call(argv)
         except KeyboardInterrupt:
