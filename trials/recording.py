@@ -542,7 +542,7 @@ def record_trial(
         rec.set_sinks(*sinks)
         # Active as well as default: a viewer that already shows another layout for this
         # application (its own guess, or one the user saved) switches to ours.
-        rec.send_blueprint(_trial_blueprint(geo, period_s, spec.amplitude_mm), make_active=True)
+        _send_layout(rec, application_id, geo, period_s, spec.amplitude_mm)
         rec.send_recording_name(name)
         # Each chunk goes as soon as it is built: rerun encodes it on its own thread meanwhile.
         if len(tel):
@@ -655,6 +655,43 @@ def default_blueprint(
 @functools.cache
 def _trial_blueprint(geometry: Geometry, period_s: float, amplitude_mm: float) -> rrb.Blueprint:
     return default_blueprint(geometry, period_s=period_s, amplitude_mm=amplitude_mm)
+
+
+@functools.cache
+def _layout_chunks(
+    app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float
+) -> tuple[Chunk, ...]:
+    """The trial layout as rerun chunks, made once per process: building a blueprint in Python
+    costs about 5 ms, half what the rest of a recording does, while sending ready chunks costs 2."""
+    with tempfile.TemporaryDirectory(prefix="crawler-layout-") as tmp:
+        path = Path(tmp) / "layout.rbl"
+        _trial_blueprint(geometry, period_s, amplitude_mm).save(app_id, path)
+        reader = RrdReader(path)
+        (store,) = reader.blueprints()
+        return tuple(reader.stream(store=store))
+
+
+def _send_layout(
+    rec: rr.RecordingStream, app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float
+) -> None:
+    """Send the trial layout to `rec`'s sinks as the active and default blueprint of `app_id`.
+
+    Ready chunks go through the blueprint stream that rerun's own `send_blueprint` builds (rerun's
+    bindings, not its public API); should those change, the public call does the same, slower."""
+    try:
+        import rerun_bindings as bindings  # what rerun.bindings is
+
+        stream = rr.RecordingStream._from_native(
+            bindings.new_blueprint(
+                application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True
+            )
+        )
+        for chunk in _layout_chunks(app_id, geometry, period_s, amplitude_mm):
+            stream.send_chunks(chunk)
+        storage = stream.memory_recording().storage
+        bindings.send_blueprint(storage, True, True, recording=rec.to_native())
+    except (AttributeError, TypeError, ImportError):
+        rec.send_blueprint(_trial_blueprint(geometry, period_s, amplitude_mm), make_active=True)
 
 
 # ------------------------------------------------------------------------- campaign overview
