@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from crawler.wiring import open_robot
 from trials.recording import (
     APPLICATION_ID,
     CAMPAIGN_APPLICATION_ID,
+    CAMPAIGN_PATHS,
     CAMPAIGN_RRD,
     CURSOR_CYCLES_AFTER,
     CURSOR_CYCLES_BEFORE,
@@ -609,6 +611,12 @@ def test_a_campaign_names_every_recording_and_writes_an_overview(tmp_path: Path)
             np.testing.assert_allclose(e.time_s, t_s, atol=1e-9)
             np.testing.assert_allclose(scalars(e)[:, 0], dist[:, 0])
             assert dist[-1, 0] == pytest.approx(300.0, abs=5.0)  # the course, reached
+    patterns = {
+        re.sub(r"rep\d+$", "rep<r>", re.sub(r"/\d+_[^/]+", "/<n>_<case>", name))
+        for name in entities
+        if name != "__properties"
+    }
+    assert patterns == set(CAMPAIGN_PATHS)  # what docs/results.md documents
     text = entities["cases"].static["TextDocument:text"][0]
     assert "| 1 | linear, hard |" in text and "| 2 | rigid |" in text
     # `crawler view` shows the overview first (the viewer shows the last file it loads)
