@@ -16,6 +16,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import matplotlib.ticker
 import numpy as np
 
 import sim
@@ -23,6 +24,13 @@ from sim import DEFAULT_FREQUENCY_HZ as F0
 from sim import SimParams, run_crawl
 
 PAPER = {7.54: 8.05, 16.42: 6.05, 3.60: 1.20, None: 0.0, 0.51: -1.83}
+TABLE3_SPRINGS = {
+    0.51: "linear, very soft",
+    3.60: "linear, soft",
+    7.54: "linear, normal",
+    16.42: "linear, hard",
+}
+RIGID_COLOR, SPRING_COLOR = "#555555", "#d62728"  # the same spine has the same colour in every plot
 CASES: list[float | None] = [7.54, 16.42, 3.60, None, 0.51]
 
 
@@ -88,16 +96,23 @@ def main() -> None:
     seeds: list[int | None] = [None, 1, 2, 3]
     tk = np.array([[t_of(float(k), seed=s) for s in seeds] for k in ks])
     tr = np.array([t_of(None, seed=s) for s in seeds])
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    ax.semilogx(ks, tk.mean(axis=1), "o-", label="spring (mean of 4 reps)")
-    ax.fill_between(ks, tk.min(axis=1), tk.max(axis=1), alpha=0.25)
-    ax.axhline(tr.mean(), color="k", ls="--", label=f"rigid {tr.mean():.2f} s")
-    for k in (0.51, 3.60, 7.54, 16.42):
-        ax.axvline(k, color="grey", lw=0.6)
+    fig, ax = plt.subplots(figsize=(8, 4.6))
+    ax.semilogx(ks, tk.mean(axis=1), "o-", color=SPRING_COLOR, label=f"spring, mean of {len(seeds)} reps")
+    ax.fill_between(
+        ks, tk.min(axis=1), tk.max(axis=1), color=SPRING_COLOR, alpha=0.2, label="spring, range of reps"
+    )
+    ax.axhline(
+        tr.mean(), color=RIGID_COLOR, ls="--", label=f"rigid, mean of {len(seeds)} reps: {tr.mean():.2f} s"
+    )
+    top = ax.get_ylim()[1]
+    for k, name in TABLE3_SPRINGS.items():  # the paper's springs, named as its Table 3 names them
+        ax.axvline(k, color="grey", lw=0.7, ls=":")
+        ax.text(k, top, f" {name}\n {k:g} N/mm", rotation=90, va="top", ha="right", fontsize=7, color="0.3")
     ax.set_xlabel("spine stiffness (N/mm)")
-    ax.set_ylabel(f"crawl time over {sim.DEFAULT_DISTANCE_M} m (s)")
-    ax.set_title("Crawl time against spine stiffness (defaults, 180°)")
-    ax.legend()
+    ax.set_ylabel(f"crawl time over {sim.DEFAULT_DISTANCE_M * 1e3:.0f} mm (s)")
+    ax.set_title("Crawl time against spine stiffness (sim defaults, 180°); dotted: Table 3's springs")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(out / "sim_stiffness.png", dpi=110)
     plt.close(fig)
@@ -145,20 +160,25 @@ def main() -> None:
 
     # ---------------------------------------------------------------- phase sweep
     phases = np.arange(0.0, 360.0, 15.0)
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(8, 4.6))
     print("== phase sweep (time s)")
     for k in (None, 7.54):
         tp = np.array([t_of(k, phase_deg=float(p), timeout_s=60.0) for p in phases])
-        ax.plot(phases, tp, "o-", label="rigid" if k is None else f"{k} N/mm")
+        color = RIGID_COLOR if k is None else SPRING_COLOR
+        label = "rigid" if k is None else f"linear, normal ({k} N/mm)"
+        ax.plot(phases, tp, "o-", color=color, label=label)
+        i = int(np.argmin(tp))
+        ax.plot(phases[i], tp[i], "*", ms=14, color=color, label=f"fastest, {label}: {phases[i]:.0f}°")
         print(
             f"  {k!s:5s} best {phases[int(np.argmin(tp))]:.0f}°  "
             + " ".join(f"{p:.0f}:{t:.2f}" for p, t in zip(phases, tp, strict=True))
         )
-    ax.set_xlabel("phase difference front − rear (deg)")
-    ax.set_ylabel("crawl time (s)")
+    ax.axvline(180.0, color="k", ls=":", lw=1.0, label="the paper's best phase, 180°")
+    ax.set_xlabel("phase difference, front minus rear slider (°)")
+    ax.set_ylabel(f"crawl time over {sim.DEFAULT_DISTANCE_M * 1e3:.0f} mm (s)")
     ax.set_xticks(np.arange(0, 361, 45))
-    ax.legend()
-    ax.set_title("Phase sweep")
+    ax.legend(fontsize=8)
+    ax.set_title("Phase sweep, 15° steps: one run per phase, nominal parameters (no repetition scatter)")
     fig.tight_layout()
     fig.savefig(out / "sim_phase.png", dpi=110)
     plt.close(fig)
@@ -196,41 +216,68 @@ def main() -> None:
             f" 7.54 {rs.time_s:6.2f} s ({100 * rs.saturated_fraction:4.1f} %),"
             f" improvement {100 * (rr.time_s - rs.time_s) / rr.time_s:+.2f} %"
         )
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(8, 4.6))
     arr = np.array(rows)
-    ax.plot(arr[:, 0], arr[:, 1], "o-", label="rigid")
-    ax.plot(arr[:, 0], arr[:, 2], "s-", label="7.54 N/mm")
+    ax.plot(arr[:, 0], arr[:, 1], "o-", color=RIGID_COLOR, label="rigid")
+    ax.plot(arr[:, 0], arr[:, 2], "s-", color=SPRING_COLOR, label="linear, normal (7.54 N/mm)")
+    for fs, t_r, t_s, sat_r, sat_s in rows:  # how often each run's servos sat on their limit line
+        ax.annotate(
+            f"{100 * sat_r:.0f} %",
+            (fs, t_r),
+            textcoords="offset points",
+            xytext=(4, 6),
+            fontsize=7,
+            color=RIGID_COLOR,
+        )
+        ax.annotate(
+            f"{100 * sat_s:.0f} %",
+            (fs, t_s),
+            textcoords="offset points",
+            xytext=(4, -12),
+            fontsize=7,
+            color=SPRING_COLOR,
+        )
     ax.set_xscale("log")
-    ax.set_xlabel("servo stall force (N), no-load speed fixed")
-    ax.set_ylabel("crawl time (s)")
-    ax.set_title("When the constant-voltage line binds")
-    ax.legend()
+    ax.set_xticks(stalls, [f"{fs:g}" for fs in stalls])
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+    ax.set_xlabel(
+        f"servo stall force (N); no-load speed fixed at {p.servo_no_load_speed_m_per_s * 1e3:.0f} mm/s"
+    )
+    ax.set_ylabel(f"crawl time over {sim.DEFAULT_DISTANCE_M * 1e3:.0f} mm (s)")
+    ax.set_title(
+        "Servo strength: crawl time against stall force at constant voltage\n"
+        "(labels: % of time steps a servo is held to its force–speed line)",
+        fontsize=10,
+    )
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "sim_servo.png", dpi=110)
     plt.close(fig)
 
-    fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for k in (None, 7.54):
+    fig, axs = plt.subplots(3, 1, figsize=(8.5, 7.5), sharex=True)
+    for k in (None, 7.54):  # one colour per spine in every panel; rear solid, front dashed
         spine = "rigid" if k is None else "spring"
         r = run_crawl(spine=spine, stiffness_n_per_mm=k)
         b = r.block
         sel = (b.time_s > 8.0) & (b.time_s < 9.4)
-        vx = np.gradient(b.body_x_m[:, 0], p.dt_s)
-        lab = "rigid" if k is None else f"{k} N/mm"
-        axs[0].plot(b.time_s[sel], vx[sel], label=f"rear body speed, {lab}")
-        axs[1].plot(b.time_s[sel], b.spring_deflection_m[sel] * 1e3, label=lab)
+        vx_mm_s = np.gradient(b.body_x_m[:, 0], p.dt_s) * 1e3
+        lab = "rigid" if k is None else f"linear, normal ({k} N/mm)"
+        color = RIGID_COLOR if k is None else SPRING_COLOR
+        axs[0].plot(b.time_s[sel], vx_mm_s[sel], color=color, label=lab)
+        axs[1].plot(b.time_s[sel], b.spring_deflection_m[sel] * 1e3, color=color, label=lab)
         slip = (b.foot_slip_m[sel] - b.foot_slip_m[sel][0]) * 1e3
-        axs[2].plot(b.time_s[sel], slip[:, 0], label=f"rear foot, {lab}")
-        axs[2].plot(b.time_s[sel], slip[:, 1], ls="--", label=f"front foot, {lab}")
+        axs[2].plot(b.time_s[sel], slip[:, 0], color=color, label=f"rear foot, {lab}")
+        axs[2].plot(b.time_s[sel], slip[:, 1], color=color, ls="--", label=f"front foot, {lab}")
     stroke = 4 * sim.DEFAULT_AMPLITUDE_M * F0
-    axs[0].axhline(stroke, color="k", ls=":", label="stroke speed 4Af")
-    axs[0].set_ylabel("m/s")
+    axs[0].axhline(stroke * 1e3, color="k", ls=":", label=f"stroke speed 4·A·f = {stroke * 1e3:.0f} mm/s")
+    axs[0].set_ylabel("rear body speed (mm/s)")
     axs[1].set_ylabel("spine deflection (mm)")
     axs[2].set_ylabel("foot slip since 8 s (mm)")
-    axs[2].set_xlabel("time (s)")
+    axs[2].set_xlabel("time since the trial's start (s)")
     for a in axs:
-        a.legend(fontsize=8)
-    fig.suptitle("Mechanism: body speed, spine ringing and foot slip over three strokes")
+        a.legend(fontsize=8, loc="upper right")
+        a.grid(True, alpha=0.3)
+    fig.suptitle("Mechanism over three strokes (8.0–9.4 s): body speed, spine ringing, foot slip")
     fig.tight_layout()
     fig.savefig(out / "sim_mechanism.png", dpi=110)
     plt.close(fig)

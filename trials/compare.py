@@ -298,7 +298,7 @@ def text_report(doc: dict[str, Any]) -> str:
         + (f"; only in A: {', '.join(doc['a_only'])}" if doc["a_only"] else "")
         + (f"; only in B: {', '.join(doc['b_only'])}" if doc["b_only"] else ""),
     ]
-    head = f"{'measure':<32} {'A':>9} {'B':>9}  {'B − A (95 % CI)':<26}"
+    head = f"{'measure':<31} {'A':>8} {'B':>8}  B − A (95 % CI)"
     for case in doc["cases"]:
         lines += ["", f"{case['name']}  ({case['pairs']} completed pairs)", head]
         for key in TEXT_MEASURES:
@@ -307,7 +307,7 @@ def text_report(doc: dict[str, Any]) -> str:
             lo, hi = s["diff_ci"]
             ci = "" if lo is None else f" ({_num(lo, '+' + f)} to {_num(hi, '+' + f)})"
             diff = _num(s["diff"], "+" + f) + ci
-            lines.append(f"{labels[key]:<32} {_num(s['a_mean'], f):>9} {_num(s['b_mean'], f):>9}  {diff}")
+            lines.append(f"{labels[key]:<31} {_num(s['a_mean'], f):>8} {_num(s['b_mean'], f):>8}  {diff}")
     return "\n".join(lines)
 
 
