@@ -15,8 +15,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import rerun as rr
+
 from crawler.wiring import open_robot
-from trials.recording import DEFAULT_MAX_RATE_HZ, record_trial
+from trials.recording import APPLICATION_ID, DEFAULT_MAX_RATE_HZ, Geometry, _send_layout, record_trial
 from trials.spec import TrialSpec
 from trials.trial import TrialResult, run_trial
 
@@ -49,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         bare_s: list[float] = []
         recorded_s: list[float] = []
         record_only_s: list[float] = []
+        layout_s: list[float] = []
         size_b = 0
         for i in range(args.reps):
             t0 = time.perf_counter()
@@ -64,13 +67,24 @@ def main(argv: list[str] | None = None) -> int:
             record_only_s.append(t2 - t1)
             size_b = path.stat().st_size if path is not None else 0
 
-    bare, recorded, rec = (statistics.median(x) for x in (bare_s, recorded_s, record_only_s))
+            # the part of a recording that is its layout (the blueprint every .rrd carries)
+            stream = rr.RecordingStream(APPLICATION_ID)
+            stream.set_sinks(rr.FileSink(out / f"layout-{i}.rrd"))
+            t0 = time.perf_counter()
+            _send_layout(stream, APPLICATION_ID, Geometry(), 1.0 / spec.frequency_hz, spec.amplitude_mm)
+            layout_s.append(time.perf_counter() - t0)
+            stream.disconnect()
+
+    bare, recorded, rec, layout = (
+        statistics.median(x) for x in (bare_s, recorded_s, record_only_s, layout_s)
+    )
     ratio = recorded / bare
     rate_text = "every sample" if max_rate_hz is None else f"series ≤ {max_rate_hz:g} Hz"
     print(f"sim trial ({spec.case_name}), {len(warm.telemetry)} samples; recording: {rate_text}")
     print(f"  trial alone            {bare * 1e3:8.1f} ms   (median of {args.reps})")
     print(f"  trial + recording      {recorded * 1e3:8.1f} ms")
     print(f"  recording alone        {rec * 1e3:8.1f} ms   ({rec / bare * 100:.1f} % of the trial)")
+    print(f"  of which the layout    {layout * 1e3:8.1f} ms")
     print(f"  ratio                  {ratio:8.3f}      (with / without; budget < {BUDGET_RATIO:.2f})")
     print(f"  1 + recording / trial  {1 + rec / bare:8.3f}")
     print(f"  file                   {size_b / 1e6:8.2f} MB")

@@ -97,12 +97,21 @@ def main() -> None:
     tk = np.array([[t_of(float(k), seed=s) for s in seeds] for k in ks])
     tr = np.array([t_of(None, seed=s) for s in seeds])
     fig, ax = plt.subplots(figsize=(8, 4.6))
-    ax.semilogx(ks, tk.mean(axis=1), "o-", color=SPRING_COLOR, label=f"spring, mean of {len(seeds)} reps")
+    ax.semilogx(
+        ks,
+        tk.mean(axis=1),
+        "o-",
+        color=SPRING_COLOR,
+        label=f"spring, mean of {len(seeds)} runs (nominal, seeds 1–3)",
+    )
     ax.fill_between(
-        ks, tk.min(axis=1), tk.max(axis=1), color=SPRING_COLOR, alpha=0.2, label="spring, range of reps"
+        ks, tk.min(axis=1), tk.max(axis=1), color=SPRING_COLOR, alpha=0.2, label="spring, range of the runs"
     )
     ax.axhline(
-        tr.mean(), color=RIGID_COLOR, ls="--", label=f"rigid, mean of {len(seeds)} reps: {tr.mean():.2f} s"
+        tr.mean(),
+        color=RIGID_COLOR,
+        ls="--",
+        label=f"rigid, mean of the same {len(seeds)} runs: {tr.mean():.2f} s",
     )
     top = ax.get_ylim()[1]
     for k, name in TABLE3_SPRINGS.items():  # the paper's springs, named as its Table 3 names them
@@ -221,22 +230,17 @@ def main() -> None:
     ax.plot(arr[:, 0], arr[:, 1], "o-", color=RIGID_COLOR, label="rigid")
     ax.plot(arr[:, 0], arr[:, 2], "s-", color=SPRING_COLOR, label="linear, normal (7.54 N/mm)")
     for fs, t_r, t_s, sat_r, sat_s in rows:  # how often each run's servos sat on their limit line
-        ax.annotate(
-            f"{100 * sat_r:.0f} %",
-            (fs, t_r),
-            textcoords="offset points",
-            xytext=(4, 6),
-            fontsize=7,
-            color=RIGID_COLOR,
-        )
-        ax.annotate(
-            f"{100 * sat_s:.0f} %",
-            (fs, t_s),
-            textcoords="offset points",
-            xytext=(4, -12),
-            fontsize=7,
-            color=SPRING_COLOR,
-        )
+        upper = t_r >= t_s  # the higher point's label above it, the lower one's below
+        for t, sat, color, up in ((t_r, sat_r, RIGID_COLOR, upper), (t_s, sat_s, SPRING_COLOR, not upper)):
+            ax.annotate(
+                f"{100 * sat:.0f} %",
+                (fs, t),
+                textcoords="offset points",
+                xytext=(0, 8 if up else -14),
+                ha="center",
+                fontsize=7,
+                color=color,
+            )
     ax.set_xscale("log")
     ax.set_xticks(stalls, [f"{fs:g}" for fs in stalls])
     ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
@@ -274,8 +278,8 @@ def main() -> None:
     axs[1].set_ylabel("spine deflection (mm)")
     axs[2].set_ylabel("foot slip since 8 s (mm)")
     axs[2].set_xlabel("time since the trial's start (s)")
-    for a in axs:
-        a.legend(fontsize=8, loc="upper right")
+    for a, where in zip(axs, ("upper right", "upper right", "upper left"), strict=True):
+        a.legend(fontsize=8, loc=where)
         a.grid(True, alpha=0.3)
     fig.suptitle("Mechanism over three strokes (8.0–9.4 s): body speed, spine ringing, foot slip")
     fig.tight_layout()
