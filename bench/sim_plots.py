@@ -121,7 +121,7 @@ def main() -> None:
     ax.set_ylabel(f"crawl time over {sim.DEFAULT_DISTANCE_M * 1e3:.0f} mm (s)")
     ax.set_title("Crawl time against spine stiffness (sim defaults, 180°); dotted: Table 3's springs")
     ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="center right")
     fig.tight_layout()
     fig.savefig(out / "sim_stiffness.png", dpi=110)
     plt.close(fig)

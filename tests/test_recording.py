@@ -628,3 +628,17 @@ def test_an_overview_needs_two_recorded_trials(spring: TrialResult, tmp_path: Pa
     rows = [{"case_name": "a", "repetition": 0, "status": "completed", "time_s": 1.0, "rrd": "rrd/a.rrd"}]
     assert record_campaign_overview(tmp_path, rows, {}) is None
     assert not (tmp_path / CAMPAIGN_RRD).exists()
+
+
+def test_a_damaged_trial_recording_warns_instead_of_stopping_the_campaign(
+    spring: TrialResult, tmp_path: Path
+) -> None:
+    record_trial(spring, tmp_path / "rrd" / "a.rrd")
+    (tmp_path / "rrd" / "b.rrd").write_bytes(b"not a recording")
+    rows = [
+        {"case_name": c, "repetition": 0, "status": "completed", "time_s": 1.0, "rrd": f"rrd/{c}.rrd"}
+        | {"spine": "rigid", "stiffness_n_per_mm": None, "phase_deg": 180.0}
+        for c in ("a", "b")
+    ]
+    with pytest.warns(RuntimeWarning, match="overview was not written: .*b.rrd.*Not an RRD file"):
+        assert record_campaign_overview(tmp_path, rows, {}) is None

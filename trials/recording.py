@@ -8,6 +8,11 @@ capped at `DEFAULT_MAX_RATE_HZ` (slow ones at `SLOW_RATE_HZ`): the sim samples a
 than a 2.2 Hz drive and its ~11 Hz spring ringing need. A capped series keeps every k-th sample,
 exact; `max_rate_hz=None` records every one. Each trial has its own `RecordingStream` and sink.
 
+Every file carries its layout (`default_blueprint`, sent as the active blueprint), so `rerun
+FILE.rrd` opens with it as `crawler view` does; a campaign adds `campaign.rrd`, one recording that
+compares its trials (`record_campaign_overview`), under an application of its own because the
+viewer keeps one layout per application.
+
 Units are those users think in (mm, mm/s, A), and each entity path names its unit. The 2D scene
 is a side view in mm, x forward and y down (rerun's 2D convention, so heights are negative), in a
 frame that follows the robot: x = 0 is the robot's centre averaged over one drive period, so the
@@ -757,8 +762,18 @@ def record_campaign_overview(
     time per case, distance against time for every trial (read back from each trial's recording,
     the `rrd` column of `rows`), and the case table — with its own layout. `rows` are the results
     store's rows, `campaign` its campaign.json. Returns the path, or None (nothing written) when
-    fewer than two trials have a recording. Call it when a campaign ends (or stops)."""
-    folder = Path(folder)
+    fewer than two trials have a recording. Call it when a campaign ends (or stops): it never
+    raises, so that it cannot hide why a campaign stopped; a failure is a RuntimeWarning."""
+    try:
+        return _write_overview(Path(folder), rows, campaign)
+    except Exception as exc:  # a damaged trial recording, a full disk: the results are intact
+        warnings.warn(f"{folder}: the campaign overview was not written: {exc}", RuntimeWarning, stacklevel=2)
+        return None
+
+
+def _write_overview(
+    folder: Path, rows: Sequence[dict[str, Any]], campaign: dict[str, Any] | None
+) -> Path | None:
     recorded = [r for r in rows if r.get("rrd") and (folder / str(r["rrd"])).is_file()]
     if len(recorded) < 2:
         return None
