@@ -171,10 +171,16 @@ def _measure_summary(m: Measure, pairs: Sequence[tuple[dict[str, Any], dict[str,
     mean = _circular_mean_deg if m.circular_deg else (lambda v: float(np.mean(v)) if v else None)
     d_mean, lo, hi = _t_interval(diffs)
     a_mean = mean(a_vals)
+
+    def ci(values: list[float]) -> list[float | None]:  # each side's own 95 % interval of its mean
+        return [None, None] if m.circular_deg else list(_t_interval(values)[1:])
+
     return {
         "n": len(diffs),
         "a_mean": a_mean,
         "b_mean": mean(b_vals),
+        "a_ci": ci(a_vals),
+        "b_ci": ci(b_vals),
         "diff": d_mean,
         "diff_ci": [lo, hi],
         "diff_pct": None if d_mean is None or not a_mean or m.circular_deg else 100.0 * d_mean / abs(a_mean),
@@ -315,8 +321,8 @@ PLOT_MEASURES = TEXT_MEASURES
 
 
 def plot_comparison(doc: dict[str, Any], path: Path) -> Path:
-    """Each measure in its own panel, A and B side by side per case (top row, B's 95 % interval of
-    improvement shown where there is one), and B − A with its 95 % interval below."""
+    """Each measure in its own panel: A and B side by side per case with each one's 95 % interval
+    (top row), and B − A with its 95 % interval (bottom row)."""
     from matplotlib.figure import Figure
 
     labels = {m["key"]: m["label"] for m in doc["measures"]}
