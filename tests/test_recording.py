@@ -416,9 +416,9 @@ def test_view_starts_a_viewer_of_its_own_on_loopback_with_the_files_as_they_are(
     seen = _fake_viewer(tmp_path, monkeypatch)
     assert view([two_files]) == 7  # the viewer's exit code
     argv = json.loads(seen.read_text())["argv"]
-    # loopback only; its own port; no layout restored from an earlier session to race the files'
+    # loopback only; a viewer of its own even where something holds rerun's default port
     assert argv[: len(VIEWER_OPTIONS)] == list(VIEWER_OPTIONS)
-    assert argv[:2] == ["--bind", "127.0.0.1"] and "--persist-state" in argv
+    assert argv[:4] == ["--bind", "127.0.0.1", "--port", "auto"]
     assert [Path(a).name for a in argv if a.endswith(".rrd")] == ["a.rrd", "b.rrd"]
     assert not [a for a in argv if a.endswith(".rbl")]  # each file brings its own layout
 

@@ -971,10 +971,6 @@ VIEWER_OPTIONS = (
     # default port: a second `rerun` would hand the files to that and exit.
     "--port",
     "auto",
-    # No layout restored from an earlier session: the viewer restores it while the files load, and
-    # where that lands after a file's layout (1 launch in 8 here) the recordings show in it instead.
-    "--persist-state",
-    "false",
 )
 
 
