@@ -18,7 +18,13 @@ from pathlib import Path
 import rerun as rr
 
 from crawler.wiring import open_robot
-from trials.recording import APPLICATION_ID, DEFAULT_MAX_RATE_HZ, Geometry, _send_layout, record_trial
+from trials.recording import (
+    APPLICATION_ID,
+    DEFAULT_MAX_RATE_HZ,
+    Geometry,
+    _set_sinks_with_layout,
+    record_trial,
+)
 from trials.spec import TrialSpec
 from trials.trial import TrialResult, run_trial
 
@@ -69,9 +75,11 @@ def main(argv: list[str] | None = None) -> int:
 
             # the part of a recording that is its layout (the blueprint every .rrd carries)
             stream = rr.RecordingStream(APPLICATION_ID)
-            stream.set_sinks(rr.FileSink(out / f"layout-{i}.rrd"))
             t0 = time.perf_counter()
-            _send_layout(stream, APPLICATION_ID, Geometry(), 1.0 / spec.frequency_hz, spec.amplitude_mm)
+            sink = [rr.FileSink(out / f"layout-{i}.rrd")]
+            _set_sinks_with_layout(
+                stream, sink, APPLICATION_ID, Geometry(), 1.0 / spec.frequency_hz, spec.amplitude_mm
+            )
             layout_s.append(time.perf_counter() - t0)
             stream.disconnect()
 

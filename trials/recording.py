@@ -8,7 +8,7 @@ capped at `DEFAULT_MAX_RATE_HZ` (slow ones at `SLOW_RATE_HZ`): the sim samples a
 than a 2.2 Hz drive and its ~11 Hz spring ringing need. A capped series keeps every k-th sample,
 exact; `max_rate_hz=None` records every one. Each trial has its own `RecordingStream` and sink.
 
-Every file carries its layout (`default_blueprint`, sent as the active blueprint), so `rerun
+Every file carries its layout (`default_blueprint`, written first, as the default blueprint), so `rerun
 FILE.rrd` opens with it as `crawler view` does; a campaign adds `campaign.rrd`, one recording that
 compares its trials (`record_campaign_overview`), under an application of its own because the
 viewer keeps one layout per application.
@@ -515,9 +515,10 @@ def record_trial(
     nothing was recorded. `case_name` is the campaign's name for the case ("linear, hard"): the
     recording is listed and titled by it. `max_rate_hz=None` records every telemetry sample.
 
-    The layout (`default_blueprint`) goes into the file and the stream as the active blueprint, so
-    `rerun FILE.rrd` opens with it. A live viewer that is not listening is warned about and skipped
-    (the file is still written), so a campaign does not stall when its viewer is closed."""
+    The layout (`default_blueprint`) goes into the file and the stream first, as the application's
+    default blueprint, so `rerun FILE.rrd` opens with it. A live viewer that is not listening is
+    warned about and skipped (the file is still written), so a campaign does not stall when its
+    viewer is closed."""
     geo = geometry or Geometry()
     sinks: list[rr.FileSink | rr.GrpcSink] = []
     if path is not None:
@@ -544,10 +545,7 @@ def record_trial(
         application_id, recording_id=readable_id(f"{case_name or spec.case_name} · rep {spec.repetition}")
     )
     try:
-        rec.set_sinks(*sinks)
-        # Active as well as default: a viewer that already shows another layout for this
-        # application (its own guess, or one the user saved) switches to ours.
-        _send_layout(rec, application_id, geo, period_s, spec.amplitude_mm)
+        _set_sinks_with_layout(rec, sinks, application_id, geo, period_s, spec.amplitude_mm)
         rec.send_recording_name(name)
         # Each chunk goes as soon as it is built: rerun encodes it on its own thread meanwhile.
         if len(tel):
@@ -676,13 +674,9 @@ def _layout_chunks(
         return tuple(reader.stream(store=store))
 
 
-def _send_layout(
-    rec: rr.RecordingStream, app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float
-) -> None:
-    """Send the trial layout to `rec`'s sinks as the active and default blueprint of `app_id`.
-
-    Ready chunks go through the blueprint stream that rerun's own `send_blueprint` builds (rerun's
-    bindings, not its public API); should those change, the public call does the same, slower."""
+def _layout_storage(app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float) -> Any:
+    """The trial layout as the blueprint storage rerun's sinks take, from the ready chunks (rerun's
+    bindings, as its own `set_sinks` builds it; None where those have changed)."""
     try:
         import rerun_bindings as bindings  # what rerun.bindings is
 
@@ -693,10 +687,33 @@ def _send_layout(
         )
         for chunk in _layout_chunks(app_id, geometry, period_s, amplitude_mm):
             stream.send_chunks(chunk)
-        storage = stream.memory_recording().storage
-        bindings.send_blueprint(storage, True, True, recording=rec.to_native())
+        return stream.memory_recording().storage
     except (AttributeError, TypeError, ImportError):
-        rec.send_blueprint(_trial_blueprint(geometry, period_s, amplitude_mm), make_active=True)
+        return None
+
+
+def _set_sinks_with_layout(
+    rec: rr.RecordingStream,
+    sinks: Sequence[rr.FileSink | rr.GrpcSink],
+    app_id: str,
+    geometry: Geometry,
+    period_s: float,
+    amplitude_mm: float,
+) -> None:
+    """Attach `sinks` to `rec` with the trial layout as the default blueprint of `app_id`: the sinks
+    write it before anything of the recording, so a viewer has the layout before it has any data
+    to guess a layout for (sent after the data's first message instead, the viewer showed its own
+    guess in about 1 launch in 10 of a campaign's files)."""
+    storage = _layout_storage(app_id, geometry, period_s, amplitude_mm)
+    if storage is not None:
+        try:
+            import rerun_bindings as bindings
+
+            bindings.set_sinks(list(sinks), default_blueprint=storage, recording=rec.to_native())
+            return
+        except (AttributeError, TypeError):
+            pass
+    rec.set_sinks(*sinks, default_blueprint=_trial_blueprint(geometry, period_s, amplitude_mm))
 
 
 # ------------------------------------------------------------------------- campaign overview
@@ -791,8 +808,7 @@ def _write_overview(
     title = str(campaign.get("name") or folder.name)
     rec = rr.RecordingStream(CAMPAIGN_APPLICATION_ID, recording_id=readable_id(f"{title} overview"))
     try:
-        rec.set_sinks(rr.FileSink(path))
-        rec.send_blueprint(campaign_blueprint(), make_active=True)
+        rec.set_sinks(rr.FileSink(path), default_blueprint=campaign_blueprint())  # the layout first
         rec.send_recording_name(f"{title} · {len(rows)} trials · overview")
         for name in order:  # a bar centred on the case's number
             e = cases.get(name, {})
