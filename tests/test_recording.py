@@ -470,16 +470,16 @@ def blueprint_views(path: Path) -> dict[str, dict[str, Any]]:
     return views
 
 
-def test_every_recording_carries_its_layout_as_the_active_blueprint(
-    spring: TrialResult, tmp_path: Path
-) -> None:
+def test_every_recording_carries_its_layout_first(spring: TrialResult, tmp_path: Path) -> None:
     path = record_trial(spring, tmp_path / "t.rrd") or Path()
     assert [b.application_id for b in RrdReader(path).blueprints()] == [APPLICATION_ID]
     exe = viewer_binary()
     if exe is not None:  # what a user would run to see it: `rerun rrd print` lists a Blueprint store
         out = subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
-        assert "Blueprint" in out.stdout and "Recording" in out.stdout
+        stores = re.findall(r"StoreId\(\s*(Blueprint|Recording),", out.stdout)
+        # the layout before anything of the recording: a viewer has it before it could guess one
+        assert stores and stores[0] == "Blueprint" and "Recording" in stores
     views = blueprint_views(path)
     origins = sorted(
         v["ViewBlueprint:space_origin"][0] for v in views.values() if "ViewBlueprint:space_origin" in v
