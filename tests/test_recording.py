@@ -27,7 +27,6 @@ from rerun.chunk import RrdReader
 
 from crawler.wiring import open_robot
 from trials.recording import (
-    APPLICATION_ID,
     CAMPAIGN_APPLICATION_ID,
     CAMPAIGN_PATHS,
     CAMPAIGN_RRD,
@@ -40,6 +39,7 @@ from trials.recording import (
     VIEWER_OPTIONS,
     Geometry,
     _slug,
+    case_application_id,
     default_blueprint,
     read_series,
     record_campaign_overview,
@@ -472,7 +472,10 @@ def blueprint_views(path: Path) -> dict[str, dict[str, Any]]:
 
 def test_every_recording_carries_its_layout_first(spring: TrialResult, tmp_path: Path) -> None:
     path = record_trial(spring, tmp_path / "t.rrd") or Path()
-    assert [b.application_id for b in RrdReader(path).blueprints()] == [APPLICATION_ID]
+    app_id = case_application_id(spring.spec.case_name)  # one application, and so one layout, per case
+    assert app_id == "crawler: spring 7_54 N mm"  # as rerun takes it, without renaming it
+    assert [b.application_id for b in RrdReader(path).blueprints()] == [app_id]
+    assert [r.application_id for r in RrdReader(path).recordings()] == [app_id]
     exe = viewer_binary()
     if exe is not None:  # what a user would run to see it: `rerun rrd print` lists a Blueprint store
         out = subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120)
@@ -531,6 +534,13 @@ def test_axes_are_readable_and_the_current_sign_is_stated(spring: TrialResult, t
         assert "+ pushes the slider forward" in v["ViewBlueprint:display_name"][0]
     # slip and deflection are apart, each on its own axes
     assert len(by_origin["slip_mm"]) == 1 and "slip_deflection_mm" not in by_origin
+    # deflection: symmetric, above the trial's peak, at 1, 1.5 or 2 × 10^k (the viewer labels
+    # powers of ten only: an autoscaled ±0.5 mm was labelled "0" alone)
+    peak_mm = float(np.abs(spring.telemetry.spring_deflection_m).max()) * 1e3
+    for v in by_origin["deflection_mm"]:
+        ((lo, hi),) = v["ScalarAxis:range"]
+        assert lo == -hi and peak_mm < hi <= 2.0 * 10 ** math.ceil(math.log10(1.15 * peak_mm))
+        assert round(hi / 10 ** math.floor(math.log10(hi)), 6) in (1.0, 1.5, 2.0)
 
 
 def test_ground_and_wedges_stand_out_on_the_dark_background(spring: TrialResult, tmp_path: Path) -> None:
@@ -597,6 +607,9 @@ def test_a_campaign_names_every_recording_and_writes_an_overview(tmp_path: Path)
     assert entry.application_id == CAMPAIGN_APPLICATION_ID
     entities = read(overview)
     assert entities["__properties"].static["RecordingInfo:name"] == ["small · 4 trials · overview"]
+    for f in sorted((out / "rrd").glob("*.rrd")):  # each case its own application: grouped, own axes
+        (entry,) = RrdReader(f).recordings()
+        assert entry.application_id in (case_application_id("linear, hard"), case_application_id("rigid"))
     with ResultsStore.open(out) as store:
         rows = store.rows()
     for n, case in ((1, "linear_hard"), (2, "rigid")):
@@ -635,7 +648,7 @@ def test_a_damaged_trial_recording_warns_instead_of_stopping_the_campaign(
 ) -> None:
     record_trial(spring, tmp_path / "rrd" / "a.rrd")
     (tmp_path / "rrd" / "b.rrd").write_bytes(b"not a recording")
-    rows = [
+    rows: list[dict[str, Any]] = [
         {"case_name": c, "repetition": 0, "status": "completed", "time_s": 1.0, "rrd": f"rrd/{c}.rrd"}
         | {"spine": "rigid", "stiffness_n_per_mm": None, "phase_deg": 180.0}
         for c in ("a", "b")

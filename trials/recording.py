@@ -63,6 +63,7 @@ __all__ = [
     "Geometry",
     "RecordingError",
     "campaign_blueprint",
+    "case_application_id",
     "default_blueprint",
     "default_recording_name",
     "read_series",
@@ -75,7 +76,9 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-APPLICATION_ID = "crawler"  # every trial's recording: the viewer applies one layout per application
+APPLICATION_ID = "crawler"  # trials' recordings are "crawler: CASE": the viewer keeps one layout per
+# application, and the trials of one case share their axes' ranges (spine deflection differs 10×
+# between Table 3's springs); the viewer also lists recordings grouped by application, so by case.
 TIMELINE = "trial_time"  # a duration timeline: seconds since the trial's start, on the robot's clock
 # Series sampled faster are thinned to every k-th sample. At 100 Hz (Nyquist 50 Hz) a default sim
 # trial keeps all of the spine deflection's and slider positions' power (ringing peaks near 11 Hz)
@@ -485,6 +488,14 @@ def _listening(uri: str, timeout_s: float = 0.5) -> bool:
         return False
 
 
+def case_application_id(case_name: str) -> str:
+    """The application id of a case's recordings, `crawler: CASE` in the letters, digits, spaces,
+    `_` and `-` that rerun takes as they are ("linear, hard" -> `crawler: linear hard`, "spring 7.54
+    N/mm" -> `crawler: spring 7_54 N mm`): other characters it replaces itself, warning each time."""
+    words = re.sub(r"[^A-Za-z0-9_-]+", " ", re.sub(r"(?<=\d)\.(?=\d)", "_", case_name)).split()
+    return f"{APPLICATION_ID}: {' '.join(words) or 'case'}"
+
+
 def readable_id(label: str) -> str:
     """A recording id that says what the recording is, unique all the same: the viewer lists a
     recording by its id until it has loaded it, and merges recordings that share one."""
@@ -504,7 +515,7 @@ def record_trial(
     path: Path | None,
     *,
     live_uri: str | None = None,
-    application_id: str = APPLICATION_ID,
+    application_id: str | None = None,
     case_name: str | None = None,
     recording_name: str | None = None,
     geometry: Geometry | None = None,
@@ -513,7 +524,8 @@ def record_trial(
     """Record one trial to an .rrd file at `path` and/or stream it to a running viewer at `live_uri`
     (e.g. "rerun+http://127.0.0.1:9876/proxy"). Returns `path`, the file complete, or None if
     nothing was recorded. `case_name` is the campaign's name for the case ("linear, hard"): the
-    recording is listed and titled by it. `max_rate_hz=None` records every telemetry sample.
+    recording is listed and titled by it, and its application is `case_application_id(case)`
+    unless `application_id` says otherwise. `max_rate_hz=None` records every telemetry sample.
 
     The layout (`default_blueprint`) goes into the file and the stream first, as the application's
     default blueprint, so `rerun FILE.rrd` opens with it. A live viewer that is not listening is
@@ -540,12 +552,14 @@ def record_trial(
     tel = result.telemetry
     spec = result.spec
     period_s = 1.0 / spec.frequency_hz if spec.frequency_hz > 0 else 0.5
+    app_id = application_id or case_application_id(case_name or spec.case_name)
+    deflection_mm = _axis_bound(float(np.nanmax(np.abs(tel.spring_deflection_m), initial=0.0)) * 1e3)
     name = recording_name or default_recording_name(result, case_name)
     rec = rr.RecordingStream(
-        application_id, recording_id=readable_id(f"{case_name or spec.case_name} · rep {spec.repetition}")
+        app_id, recording_id=readable_id(f"{case_name or spec.case_name} · rep {spec.repetition}")
     )
     try:
-        _set_sinks_with_layout(rec, sinks, application_id, geo, period_s, spec.amplitude_mm)
+        _set_sinks_with_layout(rec, sinks, app_id, geo, period_s, spec.amplitude_mm, deflection_mm)
         rec.send_recording_name(name)
         # Each chunk goes as soon as it is built: rerun encodes it on its own thread meanwhile.
         if len(tel):
@@ -563,6 +577,17 @@ def record_trial(
 
 CURSOR_CYCLES_BEFORE, CURSOR_CYCLES_AFTER = 3.0, 1.0  # the window that follows the time cursor
 CURRENT_SIGN = "+ pushes the slider forward, − pulls it back; the tables give mean |I|"
+
+
+def _axis_bound(peak: float) -> float:
+    """A symmetric axis bound for a signal of amplitude `peak`: the smallest of 1, 1.5, 2 × 10^k at
+    or above 1.15 × peak. The viewer labels its y axis at powers of ten only, so a bound of 1 to 2
+    of them keeps two labels in even a short plot (±0.9 mm autoscaled was labelled "0" alone)."""
+    if not math.isfinite(peak) or peak <= 0:
+        return 1.0
+    x = 1.15 * peak
+    k = math.floor(math.log10(x))
+    return next(m * 10.0**e for e in (k, k + 1) for m in (1.0, 1.5, 2.0) if m * 10.0**e >= x * (1 - 1e-9))
 
 
 def _nice_ceil(x: float) -> float:
@@ -603,7 +628,11 @@ class _Window:
 
 
 def default_blueprint(
-    geometry: Geometry | None = None, *, period_s: float | None = None, amplitude_mm: float | None = None
+    geometry: Geometry | None = None,
+    *,
+    period_s: float | None = None,
+    amplitude_mm: float | None = None,
+    deflection_mm: float | None = None,
 ) -> rrb.Blueprint:
     """The layout every trial's recording opens with.
 
@@ -611,19 +640,21 @@ def default_blueprint(
     and the spine's deflection over the few drive cycles around the time cursor, scrolling with it
     (the default tab), or over the whole trial; under them, always the whole trial, distance, crawl
     speed and foot slip, each on its own axes. Right: the robot's side view and the trial's summary.
-    `period_s` (one drive cycle) sizes the cursor window, `amplitude_mm` the position axis; the
-    speed axis runs from 0 to a round figure above 2.5 × the stroke speed 4·A·f."""
+    `period_s` (one drive cycle) sizes the cursor window, `amplitude_mm` the position axis, and
+    `deflection_mm` the deflection axis (±); the speed axis runs from 0 to a round figure above
+    2.5 × the stroke speed 4·A·f."""
     (x0, x1), (y0, y1) = (geometry or Geometry()).view_range_mm()
     period = period_s if period_s and period_s > 0 else 1.0 / 2.18
     amplitude = amplitude_mm if amplitude_mm and amplitude_mm > 0 else None
     pos_axis = rrb.ScalarAxis(range=(-1.3 * amplitude, 1.3 * amplitude)) if amplitude else None
     speed_axis = rrb.ScalarAxis(range=(0.0, _nice_ceil(10 * amplitude / period))) if amplitude else None
+    deflection_axis = rrb.ScalarAxis(range=(-deflection_mm, deflection_mm)) if deflection_mm else None
 
     def motion(window: _Window) -> rrb.Vertical:
         return rrb.Vertical(
             window.plot("position_mm", "Slider position on its slide (mm), commanded vs measured", pos_axis),
             window.plot("current_a", f"Motor current (A; {CURRENT_SIGN})"),
-            window.plot("deflection_mm", "Spine deflection, front minus rear (mm)"),
+            window.plot("deflection_mm", "Spine deflection, front minus rear (mm)", deflection_axis),
             row_shares=[3, 2, 2],
             name=window.title[0].upper() + window.title[1:],
         )
@@ -656,25 +687,31 @@ def default_blueprint(
 
 
 @functools.cache
-def _trial_blueprint(geometry: Geometry, period_s: float, amplitude_mm: float) -> rrb.Blueprint:
-    return default_blueprint(geometry, period_s=period_s, amplitude_mm=amplitude_mm)
+def _trial_blueprint(
+    geometry: Geometry, period_s: float, amplitude_mm: float, deflection_mm: float | None = None
+) -> rrb.Blueprint:
+    return default_blueprint(
+        geometry, period_s=period_s, amplitude_mm=amplitude_mm, deflection_mm=deflection_mm
+    )
 
 
 @functools.cache
 def _layout_chunks(
-    app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float
+    app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float, deflection_mm: float
 ) -> tuple[Chunk, ...]:
     """The trial layout as rerun chunks, made once per process: building a blueprint in Python
     costs about 5 ms, half what the rest of a recording does, while sending ready chunks costs 2."""
     with tempfile.TemporaryDirectory(prefix="crawler-layout-") as tmp:
         path = Path(tmp) / "layout.rbl"
-        _trial_blueprint(geometry, period_s, amplitude_mm).save(app_id, path)
+        _trial_blueprint(geometry, period_s, amplitude_mm, deflection_mm).save(app_id, path)
         reader = RrdReader(path)
         (store,) = reader.blueprints()
         return tuple(reader.stream(store=store))
 
 
-def _layout_storage(app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float) -> Any:
+def _layout_storage(
+    app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float, deflection_mm: float
+) -> Any:
     """The trial layout as the blueprint storage rerun's sinks take, from the ready chunks (rerun's
     bindings, as its own `set_sinks` builds it; None where those have changed)."""
     try:
@@ -685,7 +722,7 @@ def _layout_storage(app_id: str, geometry: Geometry, period_s: float, amplitude_
                 application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True
             )
         )
-        for chunk in _layout_chunks(app_id, geometry, period_s, amplitude_mm):
+        for chunk in _layout_chunks(app_id, geometry, period_s, amplitude_mm, deflection_mm):
             stream.send_chunks(chunk)
         return stream.memory_recording().storage
     except (AttributeError, TypeError, ImportError):
@@ -699,12 +736,13 @@ def _set_sinks_with_layout(
     geometry: Geometry,
     period_s: float,
     amplitude_mm: float,
+    deflection_mm: float = 1.0,
 ) -> None:
     """Attach `sinks` to `rec` with the trial layout as the default blueprint of `app_id`: the sinks
     write it before anything of the recording, so a viewer has the layout before it has any data
     to guess a layout for (sent after the data's first message instead, the viewer showed its own
     guess in about 1 launch in 10 of a campaign's files)."""
-    storage = _layout_storage(app_id, geometry, period_s, amplitude_mm)
+    storage = _layout_storage(app_id, geometry, period_s, amplitude_mm, deflection_mm)
     if storage is not None:
         try:
             import rerun_bindings as bindings
@@ -713,7 +751,7 @@ def _set_sinks_with_layout(
             return
         except (AttributeError, TypeError):
             pass
-    rec.set_sinks(*sinks, default_blueprint=_trial_blueprint(geometry, period_s, amplitude_mm))
+    rec.set_sinks(*sinks, default_blueprint=_trial_blueprint(geometry, period_s, amplitude_mm, deflection_mm))
 
 
 # ------------------------------------------------------------------------- campaign overview
