@@ -1,4 +1,8 @@
-"""The `crawler` command line (its commands and JSON shapes are in DESIGN.md: a contract)."""
+"""The `crawler` command line: parse, wire a device to the robot, call `trials` or `hal`, print.
+
+Commands and JSON shapes are a contract (README's command table; extend, never change meanings).
+Exit codes: 0 done, 1 a trial failed or faulted, 2 bad usage or bad input, 130 interrupted.
+"""
 
 from __future__ import annotations
 
@@ -6,17 +10,33 @@ import argparse
 import json
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
-__all__ = ["EXIT_BAD_INPUT", "EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "UsageError", "main"]
+from crawler.common import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    DeviceError,
+    UsageError,
+    error_document,
+)
+from crawler.common import emit as _emit
+from crawler.common import open_robot_for as _open
+from crawler.common import params as _params
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
-
-
-class UsageError(Exception):
-    """Bad usage or bad input: reported on stderr, exit 2, before anything moves."""
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "EXIT_FAILED",
+    "EXIT_INTERRUPTED",
+    "EXIT_OK",
+    "UsageError",
+    "build_parser",
+    "main",
+]
 
 
 def _cmd_decode(args: argparse.Namespace) -> int:
@@ -44,54 +64,26 @@ EXPORTERS: dict[str, str] = {
 def _cmd_export(args: argparse.Namespace) -> int:
     import importlib
 
+    from firmware_protocol import LocalProtocolError
+
     module, func = EXPORTERS[args.what].split(":")
     exporter: Callable[..., str] = getattr(importlib.import_module(module), func)
-    text = exporter(node=args.node) if args.what == "dbc" else exporter()
+    try:
+        text = exporter(node=args.node) if args.what == "dbc" else exporter()
+    except LocalProtocolError as exc:  # e.g. a CAN node id out of range
+        raise UsageError(f"--node {args.node}: {exc}") from exc
     if args.output:
-        Path(args.output).write_text(text, encoding="utf-8")
+        path = Path(args.output)
+        try:
+            path.write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise UsageError(f"-o {path}: cannot write it: {exc.strerror or exc}") from exc
+        _emit(args, {"status": "ok", "what": args.what, "path": str(path)}, lambda d: f"wrote {d['path']}")
+    elif args.json:
+        _emit(args, {"status": "ok", "what": args.what, "text": text}, lambda d: d["text"])
     else:
         sys.stdout.write(text)
     return EXIT_OK
-
-
-def _set_overrides(items: list[str]) -> dict[str, dict[str, str]]:
-    """`--set sim.KEY=VALUE` items, grouped by section ({"sim": {KEY: VALUE}})."""
-    out: dict[str, dict[str, str]] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        section, dot, name = key.partition(".")
-        if not sep or not dot or not name:
-            raise UsageError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. sim.mu_forward=0.06")
-        if section not in ("sim", "trial"):
-            raise UsageError(f"--set {item!r}: unknown section {section!r}; expected sim or trial")
-        out.setdefault(section, {})[name] = value
-    return out
-
-
-def _params(args: argparse.Namespace) -> Any:
-    from crawler.wiring import sim_params
-    from sim import SimParamError
-
-    try:
-        return sim_params(Path(args.config) if args.config else None, _set_overrides(args.set).get("sim"))
-    except (SimParamError, OSError) as exc:
-        raise UsageError(str(exc)) from exc
-
-
-def _open(args: argparse.Namespace) -> Any:
-    from crawler.wiring import open_robot
-    from hal.errors import DeviceUriError, HalError
-
-    try:
-        return open_robot(args.device, params=_params(args), yes=getattr(args, "yes", False))
-    except DeviceUriError as exc:
-        raise UsageError(str(exc)) from exc
-    except HalError as exc:
-        raise DeviceError(str(exc)) from exc
-
-
-class DeviceError(Exception):
-    """The device could not be reached or failed: exit 1."""
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
@@ -243,17 +235,33 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _emit(args: argparse.Namespace, doc: dict[str, Any], as_text: Callable[[dict[str, Any]], str]) -> None:
-    """Print `doc` as the one JSON document on stdout (--json) or as text."""
-    if args.json:
-        json.dump(doc, sys.stdout, ensure_ascii=False)
-        sys.stdout.write("\n")
-    else:
-        print(as_text(doc))
+class _ArgError(Exception):
+    """argparse's complaint about the command line, raised instead of exiting (so --json reports it)."""
+
+    def __init__(self, parser: argparse.ArgumentParser, message: str) -> None:
+        super().__init__(message)
+        self.parser = parser
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise _ArgError(self, message)
+
+
+DESCRIPTION = """\
+Run crawl trials of the two-body wedge-slider crawler on the built-in sim or a real robot: the
+paper's Table 3, campaigns of your own, phase sweeps and searches; talk to a device (info, drive,
+monitor), emulate one, decode captures, export the protocol.
+
+Exit codes: 0 done, 1 a trial failed or faulted, 2 bad usage or bad input, 130 interrupted (servos
+stopped first). `crawler COMMAND --help` lists a command's options; README.md has the whole table,
+docs/ the protocol, the hardware, the sim and the results folder."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="crawler", description=__doc__)
+    parser = _Parser(
+        prog="crawler", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     from crawler import __version__
 
     parser.add_argument("--version", action="version", version=f"crawler {__version__}")
@@ -342,28 +350,113 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="write the protocol spec, DBC, C header or test vectors")
     p.add_argument("what", choices=sorted(EXPORTERS))
     p.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of stdout")
+    p.add_argument("--json", action="store_true", help="one JSON document on stdout (the text, or the file)")
     p.add_argument("--node", type=int, default=1, help="CAN node id the DBC file is written for (default 1)")
     p.set_defaults(run=_cmd_export)
     return parser
 
 
+def _one_line_warning(
+    message: Warning | str, category: type[Warning], filename: str, lineno: int, line: str | None = None
+) -> str:
+    return f"crawler: warning: {message}\n"  # not the source line a warning points at: users see this
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """An exception raised while handling a Ctrl-C (e.g. cleanup that failed half-way): an interrupt."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        if isinstance(cur, KeyboardInterrupt):
+            return True
+        seen.add(id(cur))
+        cur = cur.__cause__ or cur.__context__
+    return False
+
+
+def _quiet_stdout() -> None:
+    """stdout's reader went away (`| head`): point stdout at /dev/null so exiting does not complain."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    finally:
+        os.close(devnull)
+
+
+STATUS_OF_EXIT = {
+    EXIT_OK: "ok",
+    EXIT_FAILED: "failed",
+    EXIT_BAD_INPUT: "error",
+    EXIT_INTERRUPTED: "interrupted",
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its exit code. With --json, exactly one JSON document reaches stdout on every
+    exit path: the command's own, or {"status", "error": {"kind", "message"}, "out"} when it ended
+    in an error before printing one. (A command that prints its own JSON calls `emit`, or sets
+    `args.emitted`.)"""
     from hal.errors import HalError
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    warnings.formatwarning = _one_line_warning
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        code: int = args.run(args)
+        args = parser.parse_args(argv)
+    except _ArgError as exc:
+        if "--json" in argv:
+            json.dump(error_document("error", "UsageError", str(exc), None), sys.stdout)
+            sys.stdout.write("\n")
+        exc.parser.print_usage(sys.stderr)
+        print(f"{exc.parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    wants_json = bool(getattr(args, "json", False))
+    code: int
+    failure: tuple[str, str, Path | None] | None = None  # (kind, message, results folder)
+    try:
+        code = args.run(args)
     except UsageError as exc:
         print(f"crawler: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        code, failure = EXIT_BAD_INPUT, ("UsageError", str(exc), exc.out)
     except DeviceError as exc:
         print(f"crawler: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+        kind = type(exc.__cause__).__name__ if exc.__cause__ is not None else "DeviceError"
+        code, failure = EXIT_FAILED, (kind, str(exc), exc.out)
     except HalError as exc:  # the robot was stopped on the way out; say why it had to be
         print(f"crawler: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return EXIT_FAILED
-    except KeyboardInterrupt:
+        code, failure = EXIT_FAILED, (type(exc).__name__, str(exc), None)
+    except KeyboardInterrupt as exc:
         print("crawler: interrupted (servos stopped)", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        reason = str(exc) or "Ctrl-C"
+        code, failure = (
+            EXIT_INTERRUPTED,
+            ("KeyboardInterrupt", reason, getattr(args, "interrupted_out", None)),
+        )
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_FAILED
+    except Exception as exc:
+        if not _interrupted(exc):
+            raise
+        print("crawler: interrupted (servos stopped)", file=sys.stderr)
+        code, failure = (
+            EXIT_INTERRUPTED,
+            ("KeyboardInterrupt", "Ctrl-C", getattr(args, "interrupted_out", None)),
+        )
+    if wants_json and not getattr(args, "emitted", False):
+        doc = (
+            error_document(STATUS_OF_EXIT.get(code, "failed"), *failure)
+            if failure is not None
+            else {"status": STATUS_OF_EXIT.get(code, "failed"), "exit_code": code}
+        )
+        try:
+            json.dump(doc, sys.stdout, ensure_ascii=False)
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+        except BrokenPipeError:
+            _quiet_stdout()
     return code

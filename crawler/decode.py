@@ -36,7 +36,11 @@ def decode_can_log(path: Path) -> dict[str, Any]:
     """Messages and errors in a CAN log (.log, .asc, .blf, …); offsets are frame indices."""
     messages: list[dict[str, Any]] = []
     errors: list[dict[str, Any]] = []
-    for index, raw in enumerate(read_can_log(path)):
+    try:
+        frames = list(read_can_log(path))
+    except Exception as exc:  # python-can's readers raise their own errors, struct's and zlib's
+        raise ValueError(f"not a CAN log python-can can read ({type(exc).__name__}: {exc})") from exc
+    for index, raw in enumerate(frames):
         if raw.is_error_frame or raw.is_remote_frame:
             kind = "error frame" if raw.is_error_frame else "remote frame"
             errors.append({"offset": index, "error": f"{kind} (id {raw.arbitration_id:#x})"})

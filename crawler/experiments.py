@@ -1,4 +1,8 @@
-"""The experiment commands' handlers: trial, table3, campaign, sweep-phase, find-phase, report, view."""
+"""The experiment commands: trial, table3, campaign, sweep-phase, find-phase, report, view.
+
+Each one parses its options into a campaign and a source of trials, hands them to the engine
+(through `crawler.run`), and prints what came back. No trial runs here.
+"""
 
 from __future__ import annotations
 
@@ -6,50 +10,15 @@ import argparse
 import dataclasses
 import json
 import math
+import shutil
 import sys
-import tomllib
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from crawler.cli import EXIT_FAILED, EXIT_OK, DeviceError, UsageError, _emit, _params, _set_overrides
+from crawler.common import EXIT_FAILED, EXIT_OK, DeviceError, UsageError, config_trial, emit
+from crawler.run import rerun_mode, run
 
 __all__ = ["add_parsers"]
-
-LIVE_DEFAULT = "rerun+http://127.0.0.1:9876/proxy"
-
-
-def _rerun(args: argparse.Namespace) -> tuple[str, str | None]:
-    mode, _, uri = args.rerun.partition("=")
-    if mode not in ("off", "save", "live"):
-        raise UsageError(f"--rerun {args.rerun!r}: expected off, save or live[=URI]")
-    if mode != "live" and uri:
-        raise UsageError(f"--rerun {args.rerun!r}: only live takes a URI")
-    return mode, ((uri or LIVE_DEFAULT) if mode == "live" else None)
-
-
-def _config_trial(args: argparse.Namespace) -> dict[str, Any]:
-    """[trial] of --config, then --set trial.KEY=VALUE (values parsed as numbers where they are)."""
-    values: dict[str, Any] = {}
-    if args.config:
-        try:
-            with open(args.config, "rb") as f:
-                doc = tomllib.load(f)
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise UsageError(f"--config {args.config}: {exc}") from exc
-        unknown = sorted(set(doc) - {"sim", "trial"})
-        if unknown:
-            raise UsageError(
-                f"--config {args.config}: unknown table(s) {unknown}; expected [sim] and [trial]"
-            )
-        values.update(doc.get("trial", {}))
-    for key, raw in _set_overrides(args.set).get("trial", {}).items():
-        try:
-            values[key] = int(raw) if raw.lstrip("-").isdigit() else float(raw)
-        except ValueError:
-            values[key] = raw
-    return values
-
 
 TRIAL_OPTIONS = {
     "spine": "spine",
@@ -68,50 +37,19 @@ def _trial_fields(args: argparse.Namespace) -> dict[str, Any]:
     return {f: getattr(args, o) for o, f in TRIAL_OPTIONS.items() if getattr(args, o, None) is not None}
 
 
-def _run(args: argparse.Namespace, campaign: Any, tasks: list[Any]) -> Any:
-    from crawler.run import default_out, run
-    from hal.errors import DeviceUriError, HalError, LimitError
-    from trials.campaign import CampaignStopped
-
-    mode, live = _rerun(args)
-    if args.resume and not args.out:
-        raise UsageError("--resume needs --out DIR (the folder to continue)")
-    out = Path(args.out) if args.out else default_out(campaign.kind)
-    try:
-        return run(
-            campaign,
-            tasks,
-            device=args.device,
-            params=_params(args),
-            out=out,
-            resume=args.resume,
-            workers=getattr(args, "workers", 1),
-            dask=getattr(args, "dask", None),
-            recorder_mode=mode,
-            live_uri=live,
-            yes=args.yes,
-            progress=not args.json and sys.stderr.isatty(),
-        )
-    except (DeviceUriError, LimitError) as exc:
-        raise UsageError(str(exc)) from exc
-    except (HalError, CampaignStopped) as exc:
-        raise DeviceError(f"{exc} (the results so far are in {out})") from exc
-    except ValueError as exc:  # results folder, resume mismatch, dask on hardware
-        raise UsageError(str(exc)) from exc
-
-
 def _load_campaign(args: argparse.Namespace, builtin: str | None) -> Any:
     from trials.campaign import Campaign, CampaignError, builtin_campaign
 
     try:
         campaign = builtin_campaign(builtin) if builtin else Campaign.from_toml(Path(args.file))
         if args.reps is not None:
-            if args.reps < 1:
-                raise UsageError(f"--reps {args.reps}: must be at least 1")
-            campaign = dataclasses.replace(campaign, reps=args.reps)
+            campaign = campaign.with_reps(args.reps)
         if args.seed is not None:
+            top = 2**32 - 1 - campaign.reps
+            if not 0 <= args.seed <= top:
+                raise UsageError(f"--seed {args.seed}: must be from 0 to {top}")
             campaign = dataclasses.replace(campaign, base_seed=args.seed)
-        overrides = _config_trial(args)
+        overrides = config_trial(args)
         return campaign.with_trial_overrides(overrides) if overrides else campaign
     except CampaignError as exc:
         raise UsageError(str(exc)) from exc
@@ -121,18 +59,43 @@ def _failed(rows: list[dict[str, Any]]) -> bool:
     return any(r["status"] != "completed" for r in rows)
 
 
+def _warn_failed(rows: list[dict[str, Any]]) -> None:
+    """One line on stderr per trial that did not complete, saying why (text and --json alike)."""
+    for r in rows:
+        if r["status"] != "completed":
+            print(f"crawler: trial {r['key']} ({r['status']}): {r['reason']}", file=sys.stderr)
+
+
+def _width() -> int | None:
+    """The terminal's width when stdout is one (tables are fitted to it); None for files and pipes."""
+    return shutil.get_terminal_size().columns if sys.stdout.isatty() else None
+
+
 def _cmd_table3(args: argparse.Namespace, builtin: str | None = "table3") -> int:
+    from trials.engine import FixedList
     from trials.report import case_table, markdown_table, write_report
 
     campaign = _load_campaign(args, builtin)
-    store = _run(args, campaign, campaign.tasks())
+    store = run(args, campaign, FixedList(campaign.tasks()), retry_failed=args.retry_failed)
     with store:
         rows = store.rows()
         cases = case_table(rows, store.campaign)
     write_report(store.folder)
-    doc = {"device": args.device, "cases": cases, "out": str(store.folder)}
-    _emit(args, doc, lambda d: markdown_table(d["cases"]) + f"\nresults: {d['out']}")
+    _warn_failed(rows)
+    doc = {
+        "status": "failed" if _failed(rows) else "ok",
+        "device": args.device,
+        "cases": cases,
+        "out": str(store.folder),
+    }
+    width = _width()
+    _emit_doc(args, doc, lambda d: markdown_table(d["cases"], width=width) + f"\nresults: {d['out']}")
     return EXIT_FAILED if _failed(rows) else EXIT_OK
+
+
+def _emit_doc(args: argparse.Namespace, doc: dict[str, Any], text: Any) -> None:
+    """The command's document, with a "status" first (ok, or failed when a trial did not complete)."""
+    emit(args, {"status": doc.get("status", "ok"), **doc}, text)
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
@@ -147,7 +110,7 @@ def _one_case(args: argparse.Namespace, kind: str, name: str, fields: dict[str, 
         "kind": kind,
         "reps": reps,
         "base_seed": args.seed if args.seed is not None else 1,
-        "case": [{"name": name, **_config_trial(args), **fields}],
+        "case": [{"name": name, **config_trial(args), **fields}],
     }
     try:
         return Campaign.from_dict(doc, source=kind)
@@ -155,14 +118,10 @@ def _one_case(args: argparse.Namespace, kind: str, name: str, fields: dict[str, 
         raise UsageError(str(exc).replace(f"{kind}: case {name!r}: ", "")) from exc
 
 
-def _cmd_trial(args: argparse.Namespace) -> int:
-    fields = _trial_fields(args)
-    name = "rigid" if fields.get("spine") == "rigid" else f"spring {fields.get('stiffness_n_per_mm')} N/mm"
-    campaign = _one_case(args, "trial", name, fields, 1)
-    store = _run(args, campaign, campaign.tasks())
-    with store:
-        row = store.rows()[-1]
-    doc = {
+def _trial_doc(row: dict[str, Any], folder: Path) -> dict[str, Any]:
+    from trials.report import loss_of
+
+    return {
         "status": row["status"],
         "reason": row["reason"],
         "time_s": row["time_s"],
@@ -172,128 +131,188 @@ def _cmd_trial(args: argparse.Namespace) -> int:
         "mean_current_a": [row["mean_current_rear_a"], row["mean_current_front_a"]],
         "energy_j": row["energy_j"],
         "slip_mm": [row["slip_rear_mm"], row["slip_front_mm"]],
-        "rrd": str(store.folder / row["rrd"]) if row.get("rrd") else None,
+        "loss": loss_of(row),
+        "rrd": str(folder / row["rrd"]) if row.get("rrd") else None,
         "spec": json.loads(row["spec_json"]),
-        "out": str(store.folder),
+        "out": str(folder),
     }
-    _emit(args, doc, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items()))
+
+
+def _num(x: float | None, spec: str, unit: str = "") -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:{spec}}{unit}"
+
+
+def _trial_text(d: dict[str, Any]) -> str:
+    """A trial for a reader: what happened, the figures with units, the link's health, the files."""
+    spec = d["spec"]
+    spine = "rigid spine" if spec["spine"] == "rigid" else f"spring spine {spec['stiffness_n_per_mm']:g} N/mm"
+    head = f"{spine}, phase {spec['phase_deg']:g}°, {spec['frequency_hz']:g} Hz, ±{spec['amplitude_mm']:g} mm"
+    if d["status"] == "completed":
+        what = f"completed {spec['distance_mm']:g} mm in {_num(d['time_s'], '.2f', ' s')}"
+    else:
+        what = f"{d['status']}: {d['reason']}"
+    cur = d["mean_current_a"]
+    slip = d["slip_mm"]
+    lines = [
+        head,
+        what,
+        f"  distance     {_num(d['distance_mm'], '.0f', ' mm')}, "
+        f"mean speed {_num(d['mean_speed_mm_s'], '.1f', ' mm/s')}",
+        f"  phase        {_num(d['measured_phase_deg'], '.1f', '°')} measured",
+        f"  current      rear {_num(cur[0], '.3f', ' A')}, front {_num(cur[1], '.3f', ' A')} (mean |I|)",
+        f"  energy       {_num(d['energy_j'], '.1f', ' J')}",
+        f"  foot slip    rear {_num(slip[0], '.2f', ' mm')}, front {_num(slip[1], '.2f', ' mm')}",
+        f"  telemetry    {d['loss']['summary']}",
+    ]
+    if d.get("rrd"):
+        lines.append(f"recording: {d['rrd']}")
+    lines.append(f"results: {d['out']}")
+    if d.get("error"):
+        lines.append(f"error: {d['error']['message']}")
+    return "\n".join(lines)
+
+
+def _cmd_trial(args: argparse.Namespace) -> int:
+    from trials.engine import FixedList
+    from trials.store import ResultsStore, ResultsStoreError
+
+    fields = _trial_fields(args)
+    name = "rigid" if fields.get("spine") == "rigid" else f"spring {fields.get('stiffness_n_per_mm')} N/mm"
+    campaign = _one_case(args, "trial", name, fields, 1)
+    try:
+        store = run(args, campaign, FixedList(campaign.tasks()))
+    except DeviceError as exc:
+        # The trial ended in a fault the robot could not recover from: it is in the store; show it.
+        if exc.out is None:
+            raise
+        try:
+            with ResultsStore.open(exc.out, readonly=True) as failed:
+                rows = failed.rows()
+        except ResultsStoreError:
+            raise exc from None
+        if not rows:
+            raise
+        doc = _trial_doc(rows[-1], exc.out) | {
+            "error": {"kind": type(exc.__cause__ or exc).__name__, "message": str(exc)}
+        }
+        emit(args, doc, _trial_text)
+        print(f"crawler: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    with store:
+        row = store.rows()[-1]
+    doc = _trial_doc(row, store.folder)
+    emit(args, doc, _trial_text)
     return EXIT_OK if row["status"] == "completed" else EXIT_FAILED
 
 
 def _parse_phases(text: str) -> list[float]:
     import numpy as np
 
+    from trials.campaign import MAX_PHASES
+
     try:
         start, stop, step = (float(x) for x in text.split(":"))
     except ValueError:
         raise UsageError(f"--phases {text!r}: expected START:STOP:STEP in degrees, e.g. 0:360:10") from None
+    if not all(math.isfinite(x) for x in (start, stop, step)):
+        raise UsageError(f"--phases {text!r}: expected finite numbers")
     if step <= 0 or stop <= start or not 0 <= start < 360 or stop > 360:
         raise UsageError(f"--phases {text!r}: need 0 ≤ START < STOP ≤ 360 and STEP > 0")
+    if (stop - start) / step > MAX_PHASES:
+        raise UsageError(f"--phases {text!r}: more than {MAX_PHASES} phases; use a step of 0.1° or more")
     return [float(p) for p in np.arange(start, stop - 1e-9, step)]
 
 
 def _cmd_sweep_phase(args: argparse.Namespace) -> int:
-    from trials.campaign import Case, summary_points
+    from trials.campaign import CampaignError, summary_points
+    from trials.engine import FixedList
     from trials.report import write_report
 
     phases = _parse_phases(args.phases)
     fields = {k: v for k, v in _trial_fields(args).items() if k != "phase_deg"}
-    base = _one_case(args, "sweep-phase", "sweep", fields, args.reps or 1)
-    cases = tuple(Case(f"phase {p:g}", {**base.cases[0].trial, "phase_deg": p}) for p in phases)
-    campaign = dataclasses.replace(base, cases=cases)
-    store = _run(args, campaign, campaign.tasks())
+    spine = fields.get("spine")
+    name = "rigid" if spine == "rigid" else f"spring {fields.get('stiffness_n_per_mm')} N/mm"
+    base = _one_case(args, "sweep-phase", name, fields, args.reps or 1)
+    try:
+        # One case over many phases (not a case per phase): the report draws its phase response.
+        campaign = base.with_phases(phases)
+        tasks = campaign.tasks()
+    except CampaignError as exc:
+        raise UsageError(str(exc)) from exc
+    store = run(args, campaign, FixedList(tasks), retry_failed=args.retry_failed)
     with store:
         rows = store.rows()
     write_report(store.folder)
+    _warn_failed(rows)
     points = summary_points(rows)
     best = min(points, key=lambda p: p["mean_time_s"])["phase_deg"] if points else None
-    doc = {"points": points, "best_phase_deg": best, "out": str(store.folder)}
+    doc = {
+        "status": "failed" if _failed(rows) else "ok",
+        "points": points,
+        "best_phase_deg": best,
+        "out": str(store.folder),
+    }
 
     def text(d: dict[str, Any]) -> str:
         lines = [
             f"{p['phase_deg']:>6g}°  {p['mean_time_s']:.3f} s  ({len(p['times_s'])} trials)"
             for p in d["points"]
         ]
-        return "\n".join([*lines, f"best phase: {d['best_phase_deg']}°", f"results: {d['out']}"])
+        best_text = "–" if d["best_phase_deg"] is None else f"{d['best_phase_deg']:g}°"
+        return "\n".join([*lines, f"best phase: {best_text}", f"results: {d['out']}"])
 
-    _emit(args, doc, text)
+    _emit_doc(args, doc, text)
     return EXIT_FAILED if _failed(rows) else EXIT_OK
 
 
 def _cmd_find_phase(args: argparse.Namespace) -> int:
-    from crawler.run import campaign_doc, default_out, open_store
-    from crawler.wiring import open_robot
-    from hal.errors import DeviceUriError, HalError, LimitError
-    from hal.robot import stop_on_signals
-    from trials.campaign import CampaignStopped, Recorder, preflight
-    from trials.phase import PhaseSearch
+    from trials.phase import PhaseSearch, PhaseSource
     from trials.report import write_report
-    from trials.trial import TrialAborted, run_trial
 
     if args.budget < 6:
         raise UsageError(f"--budget {args.budget}: at least 6 trials (the first six spread the phases)")
-    mode, live = _rerun(args)
+    if args.budget > 1000:
+        raise UsageError(f"--budget {args.budget}: at most 1000 trials")
+    if args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: must be at least 1")
+    rerun_mode(args)
     fields = {k: v for k, v in _trial_fields(args).items() if k != "phase_deg"}
     campaign = _one_case(args, "find-phase", "find-phase", fields, 1)
-    tasks = campaign.tasks()
-    base_spec = tasks[0].spec
-    out = Path(args.out) if args.out else default_out("find-phase")
-    recorder = Recorder(mode, out, live)
-    store = None
-    try:
-        with stop_on_signals(), open_robot(args.device, params=_params(args), yes=args.yes) as robot:
-            preflight(robot, tasks)  # before the folder is made or anything moves
-            store = open_store(out, campaign_doc(campaign, args.device, _params(args)), args.resume)
-            done = {r["key"]: r for r in store.rows() if r["status"] != "aborted"}
-
-            def measure(phase: float, i: int) -> float:
-                assert store is not None
-                key = f"trial{i:02d}@{phase:g}"
-                if key in done:  # --resume: the search makes the same choices from the same data
-                    t = done[key]["time_s"]
-                    return float(t) if t is not None else math.nan
-                spec = base_spec.replace(phase_deg=phase, repetition=i, seed=base_spec.seed + i)
-                started = datetime.now(UTC)
-                try:
-                    result = run_trial(robot, spec)
-                except TrialAborted as stop:
-                    store.record(key, "find-phase", stop.result, started_at=started, wall_s=0.0, rrd=None)
-                    raise
-                rrd = recorder.record(result, key)
-                wall = (datetime.now(UTC) - started).total_seconds()
-                store.record(key, "find-phase", result, started_at=started, wall_s=wall, rrd=rrd)
-                if result.status == "fault" and not robot.recover(result.reason):
-                    raise CampaignStopped(f"trial at {phase:g}°: {result.reason}")
-                return result.time_s if result.status == "completed" else math.nan
-
-            try:
-                fit, points = PhaseSearch(budget=args.budget, seed=args.seed or 0).run(measure)
-            except ValueError as exc:  # too few trials finished to fit anything
-                raise DeviceError(f"find-phase: {exc} (the results so far are in {out})") from exc
-        store.export_csv()
-    except (DeviceUriError, LimitError) as exc:
-        raise UsageError(str(exc)) from exc
-    except (HalError, CampaignStopped) as exc:
-        raise DeviceError(f"{exc} (the results so far are in {out})") from exc
-    except ValueError as exc:  # the results folder
-        raise UsageError(str(exc)) from exc
-    finally:
-        if store is not None:
-            store.close()
+    search = PhaseSearch(budget=args.budget, seed=args.seed or 0, batch=args.workers)
+    # The search is part of what the folder holds: --resume must continue the same one.
+    campaign = dataclasses.replace(
+        campaign, extra={"search": {"budget": args.budget, "seed": args.seed or 0, "batch": args.workers}}
+    )
+    source = PhaseSource(campaign.tasks()[0].spec, search)
+    store = run(args, campaign, source)
+    with store:
+        rows = store.rows()
+    out = store.folder
     write_report(out)
+    fit = search.fit()
+    points = search.points
+    failed = [r for r in rows if r["status"] != "completed"]
+    _warn_failed(failed)
     doc = {
+        "status": "failed" if failed else "ok",
         "best_phase_deg": fit.best_phase_deg,
         "ci_deg": [fit.ci_deg[0], fit.ci_deg[1]],
         "trials": len(points),
         "points": [{"phase_deg": p, "time_s": None if math.isnan(t) else t} for p, t in points],
+        "failed": [
+            {"key": r["key"], "phase_deg": r["phase_deg"], "status": r["status"], "reason": r["reason"]}
+            for r in failed
+        ],
         "out": str(out),
     }
-    _emit(
+    _emit_doc(
         args,
         doc,
         lambda d: (
             f"best phase {d['best_phase_deg']:g}° (95 % interval {d['ci_deg'][0]:g}° to "
-            f"{d['ci_deg'][1]:g}°) from {d['trials']} trials\nresults: {d['out']}"
+            f"{d['ci_deg'][1]:g}°) from {d['trials']} trials"
+            + (f", {len(d['failed'])} of them did not complete" if d["failed"] else "")
+            + f"\nresults: {d['out']}"
         ),
     )
     return EXIT_FAILED if any(math.isnan(t) for _, t in points) else EXIT_OK
@@ -305,13 +324,18 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     folder = Path(args.dir)
     try:
-        paths = write_report(folder)
-        with ResultsStore.open(folder) as store:
+        with ResultsStore.open(folder, readonly=True) as store:
             cases = case_table(store.rows(), store.campaign)
+        try:
+            paths = write_report(folder)
+        except OSError as exc:  # a folder we may read but not write: the table still prints
+            print(f"crawler: {folder}: tables and plots not written ({exc.strerror or exc})", file=sys.stderr)
+            paths = []
     except ResultsStoreError as exc:
         raise UsageError(str(exc)) from exc
     doc = {"out": str(folder), "files": [str(p) for p in paths], "cases": cases}
-    _emit(args, doc, lambda d: markdown_table(d["cases"]) + "\n" + "\n".join(d["files"]))
+    width = _width()
+    _emit_doc(args, doc, lambda d: markdown_table(d["cases"], width=width) + "\n" + "\n".join(d["files"]))
     return EXIT_OK
 
 
@@ -330,7 +354,9 @@ def _cmd_view(args: argparse.Namespace) -> int:
 def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
     """The experiment commands, on the `crawler` parser's subcommands."""
     run_opts = argparse.ArgumentParser(add_help=False, parents=[device])
-    run_opts.add_argument("--out", metavar="DIR", help="results folder (default runs/<time>-<kind>)")
+    run_opts.add_argument(
+        "--out", metavar="DIR", help="results folder (default runs/<date-time>-<kind>, never one that exists)"
+    )
     run_opts.add_argument("--resume", action="store_true", help="continue the campaign in --out")
     run_opts.add_argument(
         "--rerun",
@@ -339,11 +365,16 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
         help="rerun recordings: none, a file per trial (default), or also stream to a viewer",
     )
     campaign_opts = argparse.ArgumentParser(add_help=False, parents=[run_opts])
-    campaign_opts.add_argument("--reps", type=int, default=None, help="repetitions per case")
+    campaign_opts.add_argument("--reps", type=int, default=None, help="repetitions per case (1 to 1000)")
     campaign_opts.add_argument(
         "--workers", type=int, default=None, help="sim trials in parallel (default: cores)"
     )
     campaign_opts.add_argument("--dask", metavar="ADDR", help="hand sim trials to a Dask scheduler at ADDR")
+    campaign_opts.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="with --resume: run again the trials that ended in a fault",
+    )
     trial_opts = argparse.ArgumentParser(add_help=False)
     trial_opts.add_argument("--spine", choices=["rigid", "spring"], required=True)
     trial_opts.add_argument("--stiffness", type=float, metavar="N_PER_MM", help="spring stiffness, N/mm")
@@ -372,6 +403,12 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
     p.set_defaults(run=_cmd_sweep_phase)
     p = sub.add_parser("find-phase", parents=[run_opts, trial_opts], help="the best phase in few trials")
     p.add_argument("--budget", type=int, default=12, help="trials to spend (default 12)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="sim trials at a time (default 1, the sequential search; N > 1 proposes N trials at once)",
+    )
     p.set_defaults(run=_cmd_find_phase)
     p = sub.add_parser("report", help="redraw tables and plots of a results folder")
     p.add_argument("dir")

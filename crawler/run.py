@@ -1,27 +1,29 @@
-"""The experiment commands: trial, table3, campaign, sweep-phase, find-phase — wiring a device,
-an executor and a results folder around `trials`.
+"""Wiring an experiment command to the campaign engine: the device to a robot factory, the options
+to a `trials.engine.CampaignRun`, and the engine's errors to the command line's. No trial runs here.
 """
 
 from __future__ import annotations
 
-import os
-import signal
-from collections.abc import Iterator
-from concurrent.futures import Executor, ProcessPoolExecutor
-from contextlib import contextmanager
+import argparse
+import contextlib
+import shlex
+import sys
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from crawler.common import DeviceError, UsageError, params
 from crawler.wiring import open_robot
-from hal.robot import Robot, stop_on_signals
+from hal.robot import Robot
 from hal.uri import parse_device_uri
 from sim import SimParams
-from trials.campaign import Campaign, Recorder, Task, preflight, run_campaign
-from trials.store import ResultsStore
+from trials.campaign import Campaign
+from trials.engine import CampaignRun, TrialSource
 
-__all__ = ["SimFactory", "campaign_doc", "default_out", "executor_for", "open_store", "run"]
+__all__ = ["DeviceFactory", "SimFactory", "campaign_doc", "default_out", "rerun_mode", "run"]
+
+LIVE_DEFAULT = "rerun+http://127.0.0.1:9876/proxy"
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,100 +36,130 @@ class SimFactory:
         return open_robot("sim", params=self.params)
 
 
+@dataclass(frozen=True, slots=True)
+class DeviceFactory:
+    """Opens the robot a device URI names (the engine opens it once and runs every trial on it)."""
+
+    device: str
+    params: SimParams
+    yes: bool = False
+
+    def __call__(self) -> Robot:
+        return open_robot(self.device, params=self.params, yes=self.yes)
+
+
 def default_out(kind: str) -> Path:
+    """Where a command's results go without --out: runs/<date-time>-<kind> (-2, -3, … when taken)."""
     return Path("runs") / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{kind}"
 
 
-def _ignore_sigint() -> None:
-    # Workers leave Ctrl-C to the parent, which cancels them and records what was in hand.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-@contextmanager
-def executor_for(device: str, workers: int | None, dask: str | None) -> Iterator[Executor | None]:
-    """A process pool (or a Dask cluster's executor) for sim campaigns; None: run in order."""
-    if dask:
-        if parse_device_uri(device).kind != "sim":
-            raise ValueError("--dask runs sim campaigns only; hardware campaigns run one trial at a time")
-        from distributed import Client
-
-        client = Client(dask, timeout="10s")  # type: ignore[no-untyped-call]
-        try:
-            yield client.get_executor()  # type: ignore[no-untyped-call]
-        finally:
-            client.close()  # type: ignore[no-untyped-call]
-        return
-    n = workers if workers is not None else (os.cpu_count() or 1)
-    if parse_device_uri(device).kind != "sim" or n <= 1:
-        yield None
-        return
-    with ProcessPoolExecutor(max_workers=n, initializer=_ignore_sigint) as pool:
-        yield pool
-
-
-def campaign_doc(campaign: Campaign, device: str, params: SimParams) -> dict[str, Any]:
+def campaign_doc(campaign: Campaign, device: str, sim: SimParams) -> dict[str, Any]:
     """What the results folder keeps of the campaign: its cases and trial defaults, the device, and
     on the in-process sim every sim parameter (the provenance a rerun of it needs)."""
     doc = campaign.as_dict(device)
     if parse_device_uri(device).kind == "sim":
-        doc["sim_params"] = params.to_dict()
+        doc["sim_params"] = sim.to_dict()
     return doc
 
 
-def open_store(out: Path, campaign: dict[str, Any], resume: bool) -> ResultsStore:
-    if resume:
-        store = ResultsStore.open(out)
-        old = store.campaign
-        same = ("cases", "reps", "base_seed", "trial_defaults", "device", "sim_params")
-        if any(old.get(k) != campaign.get(k) for k in same):
-            store.close()
-            raise ValueError(f"{out}: --resume needs the same campaign as the one started there")
-        return store
-    if out.exists() and any(out.iterdir()):
-        raise ValueError(f"{out} exists and is not empty: pass --resume to continue it, or another --out")
-    return ResultsStore.create(out, campaign)
+def rerun_mode(args: argparse.Namespace) -> tuple[str, str | None]:
+    """--rerun off|save|live[=URI] as (mode, live URI)."""
+    mode, _, uri = args.rerun.partition("=")
+    if mode not in ("off", "save", "live"):
+        raise UsageError(f"--rerun {args.rerun!r}: expected off, save or live[=URI]")
+    if mode != "live" and uri:
+        raise UsageError(f"--rerun {args.rerun!r}: only live takes a URI")
+    return mode, ((uri or LIVE_DEFAULT) if mode == "live" else None)
+
+
+def _resume_hint(folder: Path) -> str:
+    """The command line that continues an interrupted campaign in `folder`."""
+    argv = list(sys.argv[1:])
+    if "--out" not in argv and not any(a.startswith("--out=") for a in argv):
+        argv += ["--out", str(folder)]
+    if "--resume" not in argv:
+        argv.append("--resume")
+    return "crawler " + shlex.join(argv)
+
+
+def _what_finished(folder: Path) -> None:
+    """After an interrupt: redraw the report of what finished, and say how to go on."""
+    from trials.report import write_report
+    from trials.store import ResultsStoreError
+
+    with contextlib.suppress(ResultsStoreError, OSError, ValueError):
+        write_report(folder)
+    print(
+        f"crawler: the results so far are in {folder}; to continue: {_resume_hint(folder)}", file=sys.stderr
+    )
 
 
 def run(
+    args: argparse.Namespace,
     campaign: Campaign,
-    tasks: list[Task],
+    source: TrialSource,
     *,
-    device: str,
-    params: SimParams,
-    out: Path,
-    resume: bool,
-    workers: int | None,
-    dask: str | None,
-    recorder_mode: str,
-    live_uri: str | None,
-    yes: bool,
-    progress: bool,
-) -> ResultsStore:
-    """Run `tasks` into the results folder `out` (created, or continued with `resume`). Every
-    task's drive is checked against the robot's limits before the folder is made or anything moves."""
-    recorder = Recorder(recorder_mode, out, live_uri)
-    store: ResultsStore | None = None
+    retry_failed: bool = False,
+) -> Any:
+    """Run `source`'s trials for `campaign` as the command's options say; the open results store.
+    Bad input raises UsageError before anything moves; a failure DeviceError naming the results
+    folder if one was made; an interrupt KeyboardInterrupt, after the report of what finished."""
+    from hal.errors import DeviceUriError, HalError, LimitError
+    from trials.campaign import CampaignError, CampaignStopped
+    from trials.engine import SourceError
+    from trials.store import ResultsStoreError
+
+    mode, live = rerun_mode(args)
+    if args.resume and not args.out:
+        raise UsageError("--resume needs --out DIR (the folder to continue)")
+    sim = params(args)
     try:
-        with stop_on_signals(), executor_for(device, workers, dask) as executor:
-            if executor is not None:
-                factory = SimFactory(params)
-                with factory() as probe:
-                    preflight(probe, tasks)
-                store = open_store(out, campaign_doc(campaign, device, params), resume)
-                run_campaign(
-                    tasks, store, factory=factory, executor=executor, recorder=recorder, progress=progress
-                )
-            else:
-                with open_robot(device, params=params, yes=yes) as robot:
-                    preflight(robot, tasks)
-                    store = open_store(out, campaign_doc(campaign, device, params), resume)
-                    run_campaign(tasks, store, robot=robot, recorder=recorder, progress=progress)
-        store.export_csv()
-    except BaseException:
-        if store is not None:
-            try:
-                store.export_csv()
-            finally:
-                store.close()
+        kind = parse_device_uri(args.device).kind
+    except DeviceUriError as exc:
+        raise UsageError(str(exc)) from exc
+    workers = getattr(args, "workers", None)
+    dask = getattr(args, "dask", None)
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: must be at least 1")
+    if kind != "sim":
+        if dask:
+            raise UsageError("--dask runs sim campaigns only; hardware campaigns run one trial at a time")
+        workers = 1
+    elif workers is None:
+        import os
+
+        workers = os.cpu_count() or 1
+    factory = SimFactory(sim) if kind == "sim" else DeviceFactory(args.device, sim, args.yes)
+    job = CampaignRun(
+        campaign_doc(campaign, args.device, sim),
+        source,
+        factory,
+        out=Path(args.out) if args.out else None,
+        default_out=default_out(campaign.kind),
+        resume=args.resume,
+        retry_failed=retry_failed,
+        workers=workers,
+        dask=dask,
+        recorder_mode=mode,
+        live_uri=live,
+        progress=not args.json and sys.stderr.isatty(),
+    )
+
+    def so_far() -> str:
+        return f" (the results so far are in {job.folder})" if job.folder is not None else ""
+
+    try:
+        return job.run()
+    except (DeviceUriError, LimitError, CampaignError) as exc:
+        raise UsageError(str(exc)) from exc
+    except ResultsStoreError as exc:
+        raise UsageError(str(exc), out=job.folder if args.resume else None) from exc
+    except (HalError, CampaignStopped, SourceError) as exc:
+        raise DeviceError(f"{exc}{so_far()}", out=job.folder) from exc
+    except ConnectionError as exc:  # an unreachable Dask scheduler
+        raise DeviceError(str(exc)) from exc
+    except KeyboardInterrupt:
+        if job.folder is not None:
+            _what_finished(job.folder)
+            args.interrupted_out = job.folder
         raise
-    return store

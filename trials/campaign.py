@@ -1,9 +1,8 @@
-"""Campaigns: cases × repetitions of crawl trials, run in order on hardware or in parallel on the sim
-through any `concurrent.futures.Executor` (local processes, or a Dask cluster's executor), each
-trial committed to the results store as it ends.
+"""Campaigns: cases × repetitions (× phases, for a sweep) of crawl trials, validated whole before
+the first trial, and the pieces the engine (`trials.engine`) runs them with: a task, running one
+task in a worker, a trial's recording, the limits check.
 
-The runner knows nothing of the sim: it is handed an open robot (run in order) or a picklable
-factory that opens one in each worker.
+Nothing here knows the sim: a worker is handed a picklable factory that opens a robot.
 """
 
 from __future__ import annotations
@@ -11,11 +10,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import sys
 import time
 import tomllib
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import resources
@@ -27,10 +24,12 @@ import numpy as np
 from hal.errors import LimitError
 from hal.robot import Robot, TelemetryBlock
 from trials.spec import TrialSpec, TrialSpecError
-from trials.store import ResultsStore
-from trials.trial import TrialAborted, TrialResult, run_trial, waveforms_for
+from trials.trial import TrialResult, run_trial, waveforms_for
 
 __all__ = [
+    "MAX_PHASES",
+    "MAX_REPS",
+    "MAX_TRIALS",
     "Campaign",
     "CampaignError",
     "CampaignStopped",
@@ -38,14 +37,20 @@ __all__ = [
     "Recorder",
     "Task",
     "TaskOutcome",
+    "aborted_result",
     "builtin_campaign",
     "preflight",
-    "run_campaign",
     "run_task",
+    "summary_points",
 ]
 
 RobotFactory = Callable[[], Robot]
 KINDS = ("table3", "campaign", "sweep-phase", "find-phase", "trial")
+# The same caps for a campaign file and for the options: a campaign past them is a typo, and its
+# task list alone would take seconds and hundreds of MB before the first trial.
+MAX_REPS = 1000
+MAX_PHASES = 3600  # a sweep's grid: 0.1° steps over the whole circle
+MAX_TRIALS = 100_000
 
 
 class CampaignError(ValueError):
@@ -79,6 +84,10 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9.=+-]+", "_", text).strip("_")
 
 
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
 @dataclass(frozen=True, slots=True)
 class Campaign:
     name: str
@@ -88,6 +97,7 @@ class Campaign:
     trial_defaults: dict[str, Any] = field(default_factory=dict)
     base_seed: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
+    phases_deg: tuple[float, ...] | None = None  # a sweep: every case at each of these phases
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any], *, source: str = "campaign") -> Campaign:
@@ -99,12 +109,22 @@ class Campaign:
         if not isinstance(raw_cases, list) or not raw_cases:
             raise CampaignError(f"{source}: needs at least one [[case]] table")
         reps = doc.get("reps", 3)
-        if not isinstance(reps, int) or isinstance(reps, bool) or not 1 <= reps <= 1000:
-            raise CampaignError(f"{source}: reps must be an integer from 1 to 1000, not {reps!r}")
+        if not isinstance(reps, int) or isinstance(reps, bool) or not 1 <= reps <= MAX_REPS:
+            raise CampaignError(f"{source}: reps must be an integer from 1 to {MAX_REPS}, not {reps!r}")
+        base_seed = doc.get("base_seed", 1)
+        if (
+            not isinstance(base_seed, int)
+            or isinstance(base_seed, bool)
+            or not 0 <= base_seed <= 2**32 - 1 - reps
+        ):
+            raise CampaignError(
+                f"{source}: base_seed must be an integer from 0 to {2**32 - 1 - reps}, not {base_seed!r}"
+            )
         defaults = doc.get("trial", {})
         if not isinstance(defaults, dict):
             raise CampaignError(f"{source}: [trial] must be a table")
         cases = []
+        slugs: dict[str, str] = {}
         for i, c in enumerate(raw_cases):
             if not isinstance(c, dict) or "name" not in c:
                 raise CampaignError(f"{source}: case {i + 1} needs a name")
@@ -112,14 +132,34 @@ class Campaign:
             name = str(c.pop("name"))
             paper_t = c.pop("paper_time_s", None)
             paper_i = c.pop("paper_improvement_pct", None)
+            for key, value in (("paper_time_s", paper_t), ("paper_improvement_pct", paper_i)):
+                if value is not None and not _number(value):
+                    raise CampaignError(f"{source}: case {name!r}: {key} must be a number, not {value!r}")
+            if paper_t is not None and paper_t <= 0:
+                raise CampaignError(
+                    f"{source}: case {name!r}: paper_time_s must be positive, not {paper_t!r}"
+                )
+            # The results folder keys trials (and names recordings) by the case name's slug: two names
+            # with one slug would overwrite each other's recordings and never let --resume finish.
+            slug = _slug(name)
+            if not slug:
+                raise CampaignError(f"{source}: case name {name!r} needs a letter or digit")
+            if slug in slugs:
+                raise CampaignError(
+                    f"{source}: case names {slugs[slug]!r} and {name!r} are too alike (both become "
+                    f"{slug!r} in the results folder); rename one"
+                )
+            slugs[slug] = name
             case = Case(name, c, paper_t, paper_i)
             try:  # validate now, before anything moves
                 TrialSpec.from_dict({**defaults, **case.trial})
             except TrialSpecError as exc:
                 raise CampaignError(f"{source}: case {name!r}: {exc}") from exc
             cases.append(case)
-        if len({c.name for c in cases}) != len(cases):
-            raise CampaignError(f"{source}: case names must be unique")
+        if reps * len(cases) > MAX_TRIALS:
+            raise CampaignError(
+                f"{source}: {reps} repetitions × {len(cases)} cases is more than {MAX_TRIALS:,} trials"
+            )
         kind = str(doc.get("kind", "campaign"))
         if kind not in KINDS:
             raise CampaignError(f"{source}: kind {kind!r} is not one of {', '.join(KINDS)}")
@@ -129,7 +169,7 @@ class Campaign:
             reps=reps,
             cases=tuple(cases),
             trial_defaults=dict(defaults),
-            base_seed=int(doc.get("base_seed", 1)),
+            base_seed=base_seed,
         )
 
     @classmethod
@@ -139,6 +179,8 @@ class Campaign:
                 doc = tomllib.load(f)
         except OSError as exc:
             raise CampaignError(f"{path}: {exc.strerror or exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise CampaignError(f"{path}: not UTF-8 text (byte {exc.start}): TOML files are UTF-8") from exc
         except tomllib.TOMLDecodeError as exc:
             raise CampaignError(f"{path}: {exc}") from exc
         return cls.from_dict(doc, source=str(path))
@@ -154,10 +196,37 @@ class Campaign:
         campaign.tasks()  # validates every case's spec now (CampaignError naming the case)
         return campaign
 
+    def with_reps(self, reps: int) -> Campaign:
+        """The campaign with `reps` repetitions per case (--reps), within the same caps as a file."""
+        if not 1 <= reps <= MAX_REPS:
+            raise CampaignError(f"--reps {reps}: must be from 1 to {MAX_REPS}")
+        campaign = dataclasses.replace(self, reps=reps)
+        campaign._check_size()
+        return campaign
+
+    def with_phases(self, phases_deg: Iterable[float]) -> Campaign:
+        """A sweep: every case at each of these phases (the phase is no longer a case's field)."""
+        phases = tuple(float(p) for p in phases_deg)
+        if not phases:
+            raise CampaignError("a phase sweep needs at least one phase")
+        if len(phases) > MAX_PHASES:
+            raise CampaignError(f"{len(phases)} phases is more than {MAX_PHASES} (0.1° steps)")
+        campaign = dataclasses.replace(self, phases_deg=phases)
+        campaign._check_size()
+        return campaign
+
+    def _check_size(self) -> None:
+        n = self.reps * len(self.cases) * len(self.phases_deg or (0.0,))
+        if n > MAX_TRIALS:
+            raise CampaignError(f"{n:,} trials is more than {MAX_TRIALS:,}: use fewer repetitions or phases")
+
     def tasks(self) -> list[Task]:
         """Every trial, repetition-major (rep 0 of every case, then rep 1, …) so that an interrupted
-        campaign has every case at the same depth; repetition r of each case uses seed base_seed + r."""
+        campaign has every case at the same depth; repetition r of each case uses seed base_seed + r.
+        A sweep runs each case at every phase within a repetition."""
+        self._check_size()
         out = []
+        phases: tuple[float | None, ...] = self.phases_deg or (None,)
         for rep in range(self.reps):
             for case in self.cases:
                 values = {
@@ -170,7 +239,17 @@ class Campaign:
                     spec = TrialSpec.from_dict(values)
                 except TrialSpecError as exc:
                     raise CampaignError(f"case {case.name!r}: {exc}") from exc
-                out.append(Task(f"{_slug(case.name)}#rep{rep}", case.name, spec))
+                for phase in phases:
+                    if phase is None:
+                        out.append(Task(f"{_slug(case.name)}#rep{rep}", case.name, spec))
+                        continue
+                    try:
+                        at = spec.replace(phase_deg=phase)
+                    except TrialSpecError as exc:
+                        raise CampaignError(f"phase {phase:g}: {exc}") from exc
+                    out.append(Task(f"{_slug(case.name)}@{phase:g}#rep{rep}", case.name, at))
+        if len({t.key for t in out}) != len(out):
+            raise CampaignError("two trials of the campaign have one key (phases closer than 0.001°?)")
         return out
 
     def as_dict(self, device: str) -> dict[str, Any]:
@@ -196,6 +275,7 @@ class Campaign:
             "base_seed": self.base_seed,
             "trial_defaults": self.trial_defaults,
             "cases": cases,
+            **({"phases_deg": list(self.phases_deg)} if self.phases_deg is not None else {}),
             **self.extra,
         }
 
@@ -280,99 +360,6 @@ def preflight(robot: Robot, tasks: Iterable[Task]) -> None:
             waveforms_for(robot, task.spec)
         except LimitError as exc:
             raise LimitError(f"case {task.case!r}: {exc}") from None
-
-
-def _progress(total: int, desc: str, enabled: bool) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total, desc=desc, unit="trial", file=sys.stderr, disable=not enabled, dynamic_ncols=True
-    )
-
-
-def run_campaign(
-    tasks: Sequence[Task],
-    store: ResultsStore,
-    *,
-    robot: Robot | None = None,
-    factory: RobotFactory | None = None,
-    executor: Executor | None = None,
-    recorder: Recorder | None = None,
-    progress: bool = False,
-    on_outcome: Callable[[TaskOutcome], None] | None = None,
-) -> list[TaskOutcome]:
-    """Run the tasks not yet done in `store`; every ended trial is committed as it ends.
-
-    With `robot`, in order on that robot (hardware, and the sim with one worker); with `executor`
-    and `factory`, in parallel. Ctrl-C stops the robot, records the trial in hand as aborted (so
-    `--resume` repeats it), keeps everything finished, and re-raises KeyboardInterrupt.
-    """
-    recorder = recorder or Recorder("off")
-    done = store.done_keys()
-    pending = [t for t in tasks if t.key not in done]
-    outcomes: list[TaskOutcome] = []
-    bar = _progress(len(tasks), store.campaign.get("name", "campaign"), progress)
-    bar.update(len(tasks) - len(pending))
-
-    def commit(o: TaskOutcome) -> None:
-        store.record(o.task.key, o.task.case, o.result, started_at=o.started_at, wall_s=o.wall_s, rrd=o.rrd)
-        outcomes.append(o)
-        bar.update(1)
-        if on_outcome is not None:
-            on_outcome(o)
-
-    try:
-        if executor is None:
-            if robot is None:
-                raise CampaignError("run_campaign needs a robot, or an executor and a factory")
-            for task in pending:
-                bar.set_postfix_str(f"{task.case} rep {task.spec.repetition}")
-                started, t0 = datetime.now(UTC), time.monotonic()
-                try:
-                    result = run_trial(robot, task.spec)
-                except TrialAborted as stop:
-                    commit(TaskOutcome(task, stop.result, started, time.monotonic() - t0, None))
-                    raise
-                rrd = recorder.record(result, task.key)
-                commit(TaskOutcome(task, result, started, time.monotonic() - t0, rrd))
-                if result.status == "fault" and not robot.recover(result.reason):
-                    raise CampaignStopped(f"{task.case} rep {task.spec.repetition}: {result.reason}")
-        else:
-            if factory is None:
-                raise CampaignError("a parallel campaign needs a robot factory")
-            running: dict[Future[TaskOutcome], Task] = {}
-            queue = list(pending)
-            try:
-                while queue or running:
-                    while queue and len(running) < _max_workers(executor):
-                        task = queue.pop(0)
-                        running[executor.submit(run_task, factory, task, recorder)] = task
-                    finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        task = running.pop(fut)
-                        commit(fut.result())
-                    bar.set_postfix_str(
-                        ", ".join(f"{t.case} rep {t.spec.repetition}" for t in running.values())
-                    )
-            except KeyboardInterrupt:
-                started = datetime.now(UTC)
-                for fut, task in running.items():
-                    fut.cancel()
-                    commit(
-                        TaskOutcome(
-                            task, aborted_result(task.spec, "interrupted (Ctrl-C)"), started, 0.0, None
-                        )
-                    )
-                raise
-    finally:
-        bar.close()
-    return outcomes
-
-
-def _max_workers(executor: Executor) -> int:
-    # Keep a few tasks in flight per worker; never the whole campaign (Ctrl-C cancels cheaply).
-    n = getattr(executor, "_max_workers", None)
-    return 2 * int(n) if n else 16
 
 
 def summary_points(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from trials.phase import PhaseFit, fit_response
+from trials.phase import WINDOW_DEG, PhaseFit, fit_response
 from trials.stats import CaseStats, Improvement, case_stats, improvement
 from trials.store import RESULTS_SCHEMA_VERSION, ResultsStore
 
@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 __all__ = [
     "PAPER_BEST_PHASE_DEG",
     "case_table",
+    "loss_of",
     "markdown_table",
     "phase_fits",
     "phase_table",
@@ -54,6 +55,64 @@ def _group(rows: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
     return groups
 
 
+def loss_of(row: dict[str, Any]) -> dict[str, Any]:
+    """A trial's link health from its row: samples lost and received per servo, the share lost,
+    Status messages lost and bad frames, and a one-line summary ("clean" when nothing was lost)."""
+    lost = [row.get("telemetry_lost_rear"), row.get("telemetry_lost_front")]
+    received = [row.get("telemetry_received_rear"), row.get("telemetry_received_front")]
+    n_lost = sum(int(x) for x in lost if x is not None)
+    n_all = n_lost + sum(int(x) for x in received if x is not None)
+    pct = 100.0 * n_lost / n_all if n_all else 0.0
+    status_lost = int(row.get("status_lost") or 0)
+    bad = int(row.get("bad_frames") or 0)
+    measured = any(x is not None for x in (*lost, *received))  # the sim has no link to lose anything on
+    clean = n_lost == 0 and status_lost == 0 and bad == 0
+    if not measured:
+        summary = "no link (in-process sim)"
+    elif clean:
+        summary = f"clean ({n_all} samples, none lost)"
+    else:
+        bits = [f"{n_lost} of {n_all} samples lost ({pct:.1f} %)"] if n_lost else []
+        bits += [f"{bad} bad frame{'s' if bad != 1 else ''}"] if bad else []
+        bits += [f"{status_lost} Status message{'s' if status_lost != 1 else ''} lost"] if status_lost else []
+        summary = "LOSS: " + ", ".join(bits)
+    return {
+        "clean": clean,
+        "telemetry_lost": lost,
+        "telemetry_received": received,
+        "telemetry_lost_pct": round(pct, 3),
+        "status_lost": status_lost,
+        "bad_frames": bad,
+        "summary": summary,
+    }
+
+
+# The conditions a case's crawl time depends on besides its spine: improvement over rigid compares
+# a case only with a rigid case run under the same ones (row column, campaign trial field).
+_CONDITIONS: tuple[tuple[str, str], ...] = (
+    ("phase_deg", "phase_deg"),
+    ("frequency_hz", "frequency_hz"),
+    ("amplitude_mm", "amplitude_mm"),
+    ("duty", "duty"),
+    ("course_mm", "distance_mm"),
+    ("coupling_per_s", "coupling_per_s"),
+    ("alpha_per_s", "alpha_per_s"),
+)
+
+
+def _conditions(case: dict[str, Any], rows: Sequence[dict[str, Any]]) -> frozenset[tuple[Any, ...]] | None:
+    """The set of trial conditions a case ran under (from its rows, else from the campaign)."""
+    if rows:
+        return frozenset(tuple(round(float(r[col]), 6) for col, _ in _CONDITIONS) for r in rows)
+    trial = case.get("trial")
+    if not isinstance(trial, dict):
+        return None
+    try:
+        return frozenset([tuple(round(float(trial[f]), 6) for _, f in _CONDITIONS)])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def case_table(store_rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -> list[dict[str, Any]]:
     """Per case: times, mean, sd, 95 % interval, improvement over rigid with its interval, and the
     paper's figures. Cases in the campaign's order, then any the rows hold that it does not name."""
@@ -77,16 +136,26 @@ def case_table(store_rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -
         rows = groups.get(case["name"])
         return str(rows[0]["spine"]) if rows else None
 
-    reference = next((stats[c["name"]] for c in cases if spine_of(c) == "rigid"), None)
+    conditions = {c["name"]: _conditions(c, groups.get(c["name"], [])) for c in cases}
+    rigid = [c["name"] for c in cases if spine_of(c) == "rigid"]
+
+    def reference_of(name: str) -> str | None:
+        """The rigid case run under the same conditions as `name` (itself, if it is rigid)."""
+        if name in rigid:
+            return name
+        mine = conditions[name]
+        return next((r for r in rigid if mine is not None and conditions[r] == mine), None)
+
     table: list[dict[str, Any]] = []
     for case in cases:
         rows = groups.get(case["name"], [])
         spine = spine_of(case)
         st = stats[case["name"]]
-        if reference is not None and st is reference:
+        ref = reference_of(case["name"])
+        if ref == case["name"]:
             imp = Improvement(0.0, (0.0, 0.0)) if st.n else None  # the reference itself: exactly zero
         else:
-            imp = improvement(st, reference) if reference is not None else None
+            imp = improvement(st, stats[ref]) if ref is not None else None
         stiffness = case.get("stiffness_n_per_mm")
         if stiffness is None and spine == "spring" and rows:
             stiffness = rows[0]["stiffness_n_per_mm"]
@@ -95,6 +164,9 @@ def case_table(store_rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -
         others = [r["status"] for r in rows if r["status"] != "completed"]
         if others:  # say how the rest ended: "1/3 completed, 1 timeout, 1 fault"
             status += "".join(f", {others.count(s)} {s}" for s in sorted(set(others)))
+        lossy = sum(1 for r in rows if r["status"] == "completed" and not loss_of(r)["clean"])
+        if lossy:  # completed, but the link lost telemetry or frames on the way: say so
+            status += f", {lossy} with telemetry loss"
         table.append(
             {
                 "name": case["name"],
@@ -110,6 +182,8 @@ def case_table(store_rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -
                 "paper_time_s": case.get("paper_time_s"),
                 "paper_improvement_pct": case.get("paper_improvement_pct"),
                 "phases_deg": sorted({float(r["phase_deg"]) for r in rows}),
+                "reference": ref,
+                "lossy_trials": sum(1 for r in rows if not loss_of(r)["clean"]),
                 "status": status,
             }
         )
@@ -166,51 +240,87 @@ def _phases(phases_deg: Sequence[float]) -> str:
     return f"{min(phases_deg):g}–{max(phases_deg):g} ({len(phases_deg)} phases)"
 
 
-def markdown_table(entries: Sequence[dict[str, Any]]) -> str:
-    """The case summary as a Markdown table (readable as plain text too)."""
-    head = [
-        "case",
-        "spine",
-        "K (N/mm)",
-        "phase (deg)",
-        "n",
-        "mean ± sd (s)",
-        "95 % CI (s)",
-        "improvement (%)",
-        "95 % CI (%)",
-        "paper time (s)",
-        "paper improvement (%)",
-        "status",
+# The case table's columns, and the order they are left out in when the terminal is too narrow.
+_HEAD = (
+    "case",
+    "spine",
+    "K (N/mm)",
+    "phase (deg)",
+    "n",
+    "mean ± sd (s)",
+    "95 % CI (s)",
+    "improvement (%)",
+    "95 % CI (%)",
+    "paper time (s)",
+    "paper improvement (%)",
+    "status",
+)
+_DROP_ORDER = ("95 % CI (%)", "95 % CI (s)", "spine", "phase (deg)", "paper time (s)", "n")
+_SHORT = {"paper improvement (%)": "paper (%)", "improvement (%)": "impr. (%)", "mean ± sd (s)": "time (s)"}
+
+
+def _cells(e: dict[str, Any]) -> list[str]:
+    mean_sd = "–" if e["mean_time_s"] is None else f"{e['mean_time_s']:.2f} ± {_fmt(e['sd_time_s'])}"
+    return [
+        str(e["name"]),
+        str(e["spine"]),
+        "∞" if e["spine"] == "rigid" else _fmt(e["stiffness_n_per_mm"], "g"),
+        _phases(e["phases_deg"]),
+        str(e["n"]),
+        mean_sd,
+        _interval(e["ci_time_s"]),
+        _fmt(e["improvement_pct"]),
+        _interval(e["improvement_ci_pct"]),
+        _fmt(e["paper_time_s"]),
+        _fmt(e["paper_improvement_pct"]),
+        str(e["status"]),
     ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    for e in entries:
-        mean_sd = "–" if e["mean_time_s"] is None else f"{e['mean_time_s']:.2f} ± {_fmt(e['sd_time_s'])}"
-        cells = [
-            str(e["name"]),
-            str(e["spine"]),
-            "∞" if e["spine"] == "rigid" else _fmt(e["stiffness_n_per_mm"], "g"),
-            _phases(e["phases_deg"]),
-            str(e["n"]),
-            mean_sd,
-            _interval(e["ci_time_s"]),
-            _fmt(e["improvement_pct"]),
-            _interval(e["improvement_ci_pct"]),
-            _fmt(e["paper_time_s"]),
-            _fmt(e["paper_improvement_pct"]),
-            str(e["status"]),
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
+
+
+def _render(head: Sequence[str], body: Sequence[Sequence[str]]) -> list[str]:
+    widths = [max(len(h), *(len(r[i]) for r in body)) if body else len(h) for i, h in enumerate(head)]
+    line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"  # noqa: E731
+    return [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *(line(r) for r in body)]
+
+
+def markdown_table(entries: Sequence[dict[str, Any]], *, width: int | None = None) -> str:
+    """The case summary as a Markdown table (readable as plain text too), its columns aligned.
+    With `width` (a terminal's), the least needed columns are left out, then headers shortened,
+    until the table fits; every column is in table.md and the JSON."""
+    head = list(_HEAD)
+    body = [_cells(e) for e in entries]
+    lines = _render(head, body)
+    for name in (*_DROP_ORDER, None):
+        if width is None or max(len(x) for x in lines) <= width:
+            break
+        if name is None:  # the last resort: shorter headers
+            head = [_SHORT.get(h, h) for h in head]
+        else:
+            i = head.index(name)
+            head.pop(i)
+            body = [r[:i] + r[i + 1 :] for r in body]
+        lines = _render(head, body)
     return "\n".join(lines) + "\n"
 
 
 def _phase_markdown(name: str, fit: PhaseFit, points: Sequence[dict[str, Any]]) -> str:
     lo, hi = fit.ci_deg
+    if fit.local is not None:
+        how = (
+            f"vertex of a quadratic fitted to the trials within ±{WINDOW_DEG:.0f}° of the fastest "
+            f"({fit.center_deg:g}°), interval from a residual bootstrap of that fit; the quadratic's time "
+            f"there {fit.best_time_s:.2f} s"
+        )
+    else:
+        how = (
+            f"minimum of an order-{fit.order} Fourier fit (too few trials near the fastest for a local "
+            f"fit), interval from a residual bootstrap; the fit's time there {fit.best_time_s:.2f} s"
+        )
     out = [
         f"### {name}",
         "",
-        f"Best phase {fit.best_phase_deg:.0f}° (95 % interval {lo:.0f}° to {hi:.0f}°, bootstrap of an "
-        f"order-{fit.order} Fourier fit; predicted time there {fit.best_time_s:.2f} s, residual sd "
-        f"{fit.residual_sd_s:.3f} s). The paper's best: {PAPER_BEST_PHASE_DEG:.0f}°.",
+        f"Best phase {fit.best_phase_deg:.0f}° (95 % interval {lo:.0f}° to {hi:.0f}°: {how}; Fourier fit "
+        f"residual sd {fit.residual_sd_s:.3f} s). The paper's best: {PAPER_BEST_PHASE_DEG:.0f}°.",
         "",
         "| phase (deg) | n | mean time (s) | times (s) |",
         "|---|---|---|---|",
@@ -377,8 +487,44 @@ def plot_phase_response(
         mine = [r for r in store_rows if r["case_name"] == name]
         done = [r for r in mine if r["status"] == "completed" and r["time_s"] is not None]
         lo, hi = fit.band(grid)
-        ax.fill_between(grid, lo, hi, color="C0", alpha=0.2, linewidth=0, label="fit, 95 % bootstrap band")
-        ax.plot(grid, fit.predict(grid), color="C0", linewidth=1.8, label=f"Fourier fit, order {fit.order}")
+        ax.fill_between(grid, lo, hi, color="C0", alpha=0.15, linewidth=0, label="Fourier fit, 95 % band")
+        ax.plot(
+            grid,
+            fit.predict(grid),
+            color="C0",
+            linewidth=1.4,
+            alpha=0.8,
+            label=f"Fourier fit, order {fit.order} (the response's shape)",
+        )
+        if fit.local is not None and fit.boot_local is not None:
+            # The fit that chose the best phase: a quadratic in the wrapped angle about the fastest trial.
+            u = np.linspace(-WINDOW_DEG, WINDOW_DEG, 91)
+            quad = np.column_stack([np.ones_like(u), u, u * u])
+            boot = quad @ fit.boot_local.T
+            at = fit.center_deg + u
+            for shift in (-360.0, 0.0, 360.0):  # drawn where it falls within 0..360
+                x = at + shift
+                if x.max() < 0 or x.min() > 360:
+                    continue
+                first = shift == 0.0
+                ax.fill_between(
+                    x,
+                    np.quantile(boot, 0.025, axis=1),
+                    np.quantile(boot, 0.975, axis=1),
+                    color="C1",
+                    alpha=0.25,
+                    linewidth=0,
+                    label="local quadratic fit, 95 % band" if first else "_nolegend_",
+                )
+                ax.plot(
+                    x,
+                    quad @ fit.local,
+                    color="C1",
+                    linewidth=2.0,
+                    label=f"local quadratic fit (±{WINDOW_DEG:.0f}°): chooses the best phase"
+                    if first
+                    else "_nolegend_",
+                )
         phases = np.array([float(r["phase_deg"]) for r in done])
         times = np.array([float(r["time_s"]) for r in done])
         at_zero = phases % 360.0 == 0.0  # 0° and 360° are one phase: show those trials at both ends
@@ -410,7 +556,14 @@ def plot_phase_response(
                 linewidth=0,
                 label="best phase, 95 % interval" if i == 0 else "_nolegend_",
             )
-        ax.axvline(fit.best_phase_deg, color="C2", linewidth=1.8, label="best phase (fit minimum)")
+        ax.axvline(
+            fit.best_phase_deg,
+            color="C2",
+            linewidth=1.8,
+            label="best phase (local fit's minimum)"
+            if fit.local is not None
+            else "best phase (Fourier minimum)",
+        )
         ax.axvline(
             PAPER_BEST_PHASE_DEG,
             color="C3",
@@ -445,7 +598,7 @@ def plot_phase_response(
 def write_report(folder: Path) -> list[Path]:
     """Redraw table.md, results.csv and the PNG plots of a results folder; returns the files written."""
     folder = Path(folder)
-    with ResultsStore.open(folder) as store:
+    with ResultsStore.open(folder, readonly=True) as store:  # reading needs no write access
         campaign = store.campaign
         rows = store.rows()
         meta = store.meta
@@ -470,6 +623,19 @@ def write_report(folder: Path) -> list[Path]:
         "",
         markdown_table(entries),
     ]
+    lossy = [r for r in rows if not loss_of(r)["clean"] and loss_of(r)["summary"].startswith("LOSS")]
+    if lossy:
+        md += [
+            "## Trials with telemetry loss",
+            "",
+            "These trials ended as shown above, but the link lost telemetry or frames on the way: their "
+            "figures come from fewer samples than were sent.",
+            "",
+            "| trial | status | loss |",
+            "|---|---|---|",
+            *(f"| {r['key']} | {r['status']} | {loss_of(r)['summary'][6:]} |" for r in lossy),
+            "",
+        ]
     # The case plot compares cases; a one-case phase sweep has nothing to compare.
     if any(e["mean_time_s"] is not None for e in entries) and (len(entries) > 1 or not fits):
         written.append(plot_table3(entries, campaign, folder / "table3.png"))

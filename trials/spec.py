@@ -36,7 +36,7 @@ class TrialSpec:
     phase_deg: float = _f(180.0, "°", 0.0, 360.0, "front minus rear slider phase")
     frequency_hz: float = _f(DEFAULT_FREQUENCY_HZ, "Hz", 0.05, 20.0, "drive frequency")
     amplitude_mm: float = _f(DEFAULT_AMPLITUDE_MM, "mm", 0.0, 100.0, "slider stroke amplitude")
-    duty: float = _f(0.5, "1", 0.1, 0.9, "duty factor D of the oscillator")
+    duty: float = _f(0.5, "", 0.1, 0.9, "duty factor D of the oscillator")
     distance_mm: float = _f(DEFAULT_DISTANCE_MM, "mm", 1.0, 1e6, "course length, from where the trial starts")
     timeout_s: float = _f(60.0, "s", 0.1, 3600.0, "give up after this long")
     coupling_per_s: float = _f(10.0, "1/s", 0.0, 200.0, "oscillator coupling gain")

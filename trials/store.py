@@ -40,6 +40,7 @@ __all__ = [
     "TRIAL_COLUMNS",
     "ResultsStore",
     "ResultsStoreError",
+    "claim_folder",
     "software_version",
 ]
 
@@ -140,11 +141,50 @@ def _iso_utc(when: datetime) -> str:
     return when.astimezone(UTC).isoformat(timespec="milliseconds")
 
 
-def _connect(path: Path) -> sqlite3.Connection:
+def _connect(path: Path, *, readonly: bool = False, immutable: bool = False) -> sqlite3.Connection:
     # autocommit off by isolation_level=None: transactions are ours (BEGIN IMMEDIATE … COMMIT).
-    conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30.0)
+    if readonly:
+        uri = path.resolve().as_uri() + ("?immutable=1" if immutable else "?mode=ro")
+        conn = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False, timeout=30.0)
+    else:
+        conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30.0)
     conn.row_factory = sqlite3.Row
     return conn
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def claim_folder(folder: Path, *, exact: bool) -> Path:
+    """Make the results folder a campaign writes into, and only then (so nothing exists before the
+    first check passed). `exact`: `folder` itself, which may exist if it is empty; otherwise the first
+    of FOLDER, FOLDER-2, FOLDER-3, … that does not exist yet, taken atomically (mkdir), so default
+    folders of commands run in the same second, or side by side, never collide."""
+    folder = Path(folder)
+    try:
+        if exact:
+            if folder.exists() and not folder.is_dir():
+                raise ResultsStoreError(f"--out {folder}: is a file, not a folder")
+            if folder.is_dir() and any(folder.iterdir()):
+                raise ResultsStoreError(
+                    f"{folder} exists and is not empty: pass --resume to continue it, or another --out"
+                )
+            folder.mkdir(parents=True, exist_ok=True)
+            if not os.access(folder, os.W_OK | os.X_OK):
+                raise ResultsStoreError(f"{folder}: cannot write there (permission denied)")
+            return folder
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        for n in range(1, 10_000):
+            candidate = folder if n == 1 else folder.with_name(f"{folder.name}-{n}")
+            try:
+                candidate.mkdir()
+            except FileExistsError:
+                continue
+            return candidate
+    except OSError as exc:
+        raise ResultsStoreError(f"cannot make the results folder {folder}: {_why(exc)}") from exc
+    raise ResultsStoreError(f"{folder}: 10,000 results folders of that name already exist")
 
 
 class ResultsStore:
@@ -157,6 +197,7 @@ class ResultsStore:
         self._campaign = campaign
         self._lock = threading.Lock()  # the campaign runner may record from a future's callback thread
         self._software_version = software_version()
+        self._readonly = False
 
     # -- opening -----------------------------------------------------------------------------------
 
@@ -176,8 +217,12 @@ class ResultsStore:
             text = json.dumps(campaign, indent=2, allow_nan=False) + "\n"
         except (TypeError, ValueError) as exc:
             raise ResultsStoreError(f"campaign is not JSON-serialisable: {exc}") from exc
-        folder.mkdir(parents=True, exist_ok=True)
-        conn = _connect(folder / DATABASE_FILE)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            conn = _connect(folder / DATABASE_FILE)
+        except (OSError, sqlite3.Error) as exc:
+            why = _why(exc) if isinstance(exc, OSError) else str(exc)
+            raise ResultsStoreError(f"cannot make the results folder {folder}: {why}") from exc
         try:
             cls._configure(conn)
             conn.execute("BEGIN IMMEDIATE")
@@ -190,21 +235,29 @@ class ResultsStore:
             }
             conn.executemany("INSERT INTO meta (key, value) VALUES (?, ?)", meta.items())
             conn.execute("COMMIT")
+        except sqlite3.Error as exc:
+            conn.close()
+            raise ResultsStoreError(f"cannot make the results folder {folder}: {exc}") from exc
         except BaseException:
             conn.close()
             raise
         # campaign.json last and atomically: a folder with it is a complete, openable results folder.
         tmp = folder / (CAMPAIGN_FILE + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, folder / CAMPAIGN_FILE)
+        try:
+            with open(tmp, "w", encoding="utf-8") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, folder / CAMPAIGN_FILE)
+        except OSError as exc:
+            conn.close()
+            raise ResultsStoreError(f"cannot write {folder / CAMPAIGN_FILE}: {_why(exc)}") from exc
         return cls(folder, conn, json.loads(text))
 
     @classmethod
-    def open(cls, folder: Path) -> ResultsStore:
-        """Open an existing results folder (for --resume and for report)."""
+    def open(cls, folder: Path, *, readonly: bool = False) -> ResultsStore:
+        """Open an existing results folder: to continue it (--resume), or `readonly` to read it
+        (report), which needs no write access to the folder or the database."""
         folder = Path(folder)
         db, spec = folder / DATABASE_FILE, folder / CAMPAIGN_FILE
         if not folder.is_dir():
@@ -214,11 +267,17 @@ class ResultsStore:
             raise ResultsStoreError(f"{folder} is not a results folder (no {' or '.join(missing)})")
         try:
             campaign = json.loads(spec.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
+        except OSError as exc:
+            raise ResultsStoreError(f"{spec}: cannot read it: {_why(exc)}") from exc
+        except ValueError as exc:
             raise ResultsStoreError(f"{spec}: unreadable campaign: {exc}") from exc
         if not isinstance(campaign, dict):
             raise ResultsStoreError(f"{spec}: expected a JSON object")
-        conn = _connect(db)
+        if not readonly and not os.access(folder, os.W_OK | os.X_OK):
+            raise ResultsStoreError(
+                f"{folder}: cannot write there (permission denied), so it cannot be continued"
+            )
+        conn = cls._connect_to(db, readonly)
         try:
             try:
                 found = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
@@ -232,11 +291,34 @@ class ResultsStore:
                     f"{db} has results schema version {found_version}; this crawler "
                     f"({software_version()}) reads up to version {RESULTS_SCHEMA_VERSION}: upgrade crawler"
                 )
-            cls._configure(conn)
+            if not readonly:
+                cls._configure(conn)
+        except sqlite3.Error as exc:
+            conn.close()
+            raise ResultsStoreError(f"{db}: {exc}") from exc
         except BaseException:
             conn.close()
             raise
-        return cls(folder, conn, campaign)
+        store = cls(folder, conn, campaign)
+        store._readonly = readonly
+        return store
+
+    @staticmethod
+    def _connect_to(db: Path, readonly: bool) -> sqlite3.Connection:
+        try:
+            if not readonly:
+                return _connect(db)
+            conn = _connect(db, readonly=True)
+            try:
+                conn.execute("SELECT 1 FROM meta LIMIT 1").fetchone()
+                return conn
+            except sqlite3.OperationalError:
+                # A WAL database in a folder we cannot write (no -shm to share): read it as it is.
+                # Nothing can be writing to it, since no writer could make its -shm either.
+                conn.close()
+                return _connect(db, readonly=True, immutable=True)
+        except sqlite3.Error as exc:
+            raise ResultsStoreError(f"{db}: cannot open it: {exc}") from exc
 
     @staticmethod
     def _configure(conn: sqlite3.Connection) -> None:
@@ -274,9 +356,11 @@ class ResultsStore:
         started_at: datetime,
         wall_s: float,
         rrd: str | None,
-    ) -> None:
-        """Commit one ended trial. An aborted trial recorded earlier under `key` is replaced (its
-        `attempt` counts on); a trial under a key that is already done is an error."""
+        replace_failed: bool = False,
+    ) -> dict[str, Any]:
+        """Commit one ended trial; returns its row as stored. An aborted trial recorded earlier under
+        `key` is replaced (its `attempt` counts on), and so is a faulted one with `replace_failed`
+        (`--retry-failed`); a trial under a key that is already done is an error."""
         row = self._row(key, case, result, started_at=started_at, wall_s=wall_s, rrd=rrd)
         names = ", ".join(row)
         marks = ", ".join("?" for _ in row)
@@ -286,15 +370,20 @@ class ResultsStore:
             try:
                 old = db.execute("SELECT status, attempt FROM trials WHERE key = ?", (key,)).fetchone()
                 if old is not None:
-                    if old["status"] in DONE_STATUSES:
+                    redo = old["status"] == "aborted" or (replace_failed and old["status"] == "fault")
+                    if not redo:
                         raise ResultsStoreError(f"trial {key!r} is already recorded as {old['status']}")
                     row["attempt"] = old["attempt"] + 1
                     db.execute("DELETE FROM trials WHERE key = ?", (key,))
                 db.execute(f"INSERT INTO trials ({names}) VALUES ({marks})", tuple(row.values()))
                 db.execute("COMMIT")
             except BaseException:
-                db.execute("ROLLBACK")
+                # A Ctrl-C may land after COMMIT returned: then there is nothing to roll back, and the
+                # interrupt (not a "no transaction is active" error) is what must reach the caller.
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
                 raise
+        return row
 
     def _row(
         self,
@@ -380,10 +469,24 @@ class ResultsStore:
             cur = self._db.execute(f"SELECT key FROM trials WHERE status IN ({marks})", DONE_STATUSES)
             return {r[0] for r in cur}
 
+    def ended_rows(self, *, retry_failed: bool = False) -> dict[str, dict[str, Any]]:
+        """The rows of trials that ended, by key (--resume skips these and tells their results to
+        the campaign's source); with `retry_failed`, not those that ended in a fault."""
+        statuses = tuple(s for s in DONE_STATUSES if not (retry_failed and s == "fault"))
+        marks = ", ".join("?" for _ in statuses)
+        with self._lock:
+            cur = self._db.execute(f"SELECT * FROM trials WHERE status IN ({marks}) ORDER BY id", statuses)
+            return {r["key"]: dict(r) for r in cur}
+
     def rows(self) -> list[dict[str, Any]]:
         """Every trial row as stored (JSON columns as text, NULL as None), oldest first."""
         with self._lock:
-            return [dict(r) for r in self._db.execute("SELECT * FROM trials ORDER BY id")]
+            try:
+                return [dict(r) for r in self._db.execute("SELECT * FROM trials ORDER BY id")]
+            except sqlite3.DatabaseError as exc:  # a damaged file: say so, do not guess
+                raise ResultsStoreError(
+                    f"{self.folder / DATABASE_FILE}: cannot read the trials: {exc}"
+                ) from exc
 
     def export_csv(self, path: Path | None = None) -> Path:
         """Write the scalar columns of every trial to a CSV (default: results.csv in the folder)."""
@@ -408,8 +511,9 @@ class ResultsStore:
             if self._conn is None:
                 return
             try:
-                self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-            except sqlite3.OperationalError:
+                if not self._readonly:
+                    self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.DatabaseError:
                 pass  # a reader still holds the WAL: SQLite checkpoints it later
             self._conn.close()
             self._conn = None

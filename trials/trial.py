@@ -207,7 +207,7 @@ def run_trial(
     except KeyboardInterrupt as exc:
         stopped = robot.safe_stop()
         tel = TelemetryBlock.concat(blocks)
-        reason = f"interrupted ({exc or 'Ctrl-C'}); {stopped}"
+        reason = f"interrupted ({str(exc) or 'Ctrl-C'}); {stopped}"  # an exception is truthy even when blank
         raise TrialAborted(_summarise(robot, spec, "aborted", reason, math.nan, tel, robot_mass_kg)) from None
     except HalError as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
