@@ -117,7 +117,7 @@ def run(
         kind = parse_device_uri(args.device).kind
     except DeviceUriError as exc:
         raise UsageError(str(exc)) from exc
-    workers = getattr(args, "workers", None)
+    workers = getattr(args, "workers", 1)  # trial and find-phase default to one; campaigns to cores
     dask = getattr(args, "dask", None)
     if workers is not None and workers < 1:
         raise UsageError(f"--workers {workers}: must be at least 1")

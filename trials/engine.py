@@ -158,7 +158,7 @@ def executor_for(workers: int, dask: str | None = None) -> Iterator[Executor | N
     except BaseException:
         # Interrupted or failed: do not wait for the trials in the workers; they were recorded as aborted.
         pool.shutdown(wait=False, cancel_futures=True)
-        for proc in list(getattr(pool, "_processes", {}).values()):  # no public API to end them
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):  # no public API to end them
             proc.terminate()
         raise
     else:
@@ -364,7 +364,8 @@ class CampaignRun:
         closed with its CSV exported, and the error re-raised."""
         bar = _progress(self.source.total, str(self.campaign_doc.get("name", "campaign")), self.progress)
         try:
-            with stop_on_signals(), executor_for(self.workers, self.dask) as executor:
+            workers = min(self.workers, max(1, self.source.total))  # no idle processes to start
+            with stop_on_signals(), executor_for(workers, self.dask) as executor:
                 if executor is not None:
                     with self.factory() as probe:
                         preflight(probe, self.source.planned())

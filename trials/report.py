@@ -277,19 +277,28 @@ def _cells(e: dict[str, Any]) -> list[str]:
     ]
 
 
-def _render(head: Sequence[str], body: Sequence[Sequence[str]]) -> list[str]:
-    widths = [max(len(h), *(len(r[i]) for r in body)) if body else len(h) for i, h in enumerate(head)]
-    line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"  # noqa: E731
+def _render(head: Sequence[str], body: Sequence[Sequence[str]], align: bool) -> list[str]:
+    if not align:  # a file: plain Markdown, for any renderer
+        return [
+            "| " + " | ".join(head) + " |",
+            "|" + "|".join("---" for _ in head) + "|",
+            *("| " + " | ".join(r) + " |" for r in body),
+        ]
+    widths = [max([len(h), *(len(r[i]) for r in body)]) for i, h in enumerate(head)]
+
+    def line(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
     return [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *(line(r) for r in body)]
 
 
 def markdown_table(entries: Sequence[dict[str, Any]], *, width: int | None = None) -> str:
     """The case summary as a Markdown table (readable as plain text too), its columns aligned.
-    With `width` (a terminal's), the least needed columns are left out, then headers shortened,
-    until the table fits; every column is in table.md and the JSON."""
+    With `width` (a terminal's), the columns are aligned and the least needed left out, then the
+    headers shortened, until the table fits; every column is in table.md and the JSON."""
     head = list(_HEAD)
     body = [_cells(e) for e in entries]
-    lines = _render(head, body)
+    lines = _render(head, body, width is not None)
     for name in (*_DROP_ORDER, None):
         if width is None or max(len(x) for x in lines) <= width:
             break
@@ -299,7 +308,7 @@ def markdown_table(entries: Sequence[dict[str, Any]], *, width: int | None = Non
             i = head.index(name)
             head.pop(i)
             body = [r[:i] + r[i + 1 :] for r in body]
-        lines = _render(head, body)
+        lines = _render(head, body, True)
     return "\n".join(lines) + "\n"
 
 
