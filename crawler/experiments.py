@@ -335,7 +335,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from exc
     doc = {"out": str(folder), "files": [str(p) for p in paths], "cases": cases}
     width = _width()
-    _emit_doc(args, doc, lambda d: markdown_table(d["cases"], width=width) + "\n" + "\n".join(d["files"]))
+    _emit_doc(args, doc, lambda d: "\n".join([markdown_table(d["cases"], width=width), *d["files"]]).rstrip())
     return EXIT_OK
 
 

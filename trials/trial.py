@@ -178,6 +178,7 @@ def run_trial(
     reason = f"did not cover {spec.distance_mm:g} mm within {spec.timeout_s:g} s"
     crossed: tuple[float, int] | None = None
     robot.place(spine, spec.seed)
+    loss_before = _loss(robot)  # the session counts for its whole life: this trial's share is the difference
     try:
         robot.start(cmd)
         elapsed = 0.0
@@ -208,7 +209,9 @@ def run_trial(
         stopped = robot.safe_stop()
         tel = TelemetryBlock.concat(blocks)
         reason = f"interrupted ({str(exc) or 'Ctrl-C'}); {stopped}"  # an exception is truthy even when blank
-        raise TrialAborted(_summarise(robot, spec, "aborted", reason, math.nan, tel, robot_mass_kg)) from None
+        raise TrialAborted(
+            _summarise(robot, spec, "aborted", reason, math.nan, tel, robot_mass_kg, loss_before)
+        ) from None
     except HalError as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
         robot.safe_stop()
@@ -218,7 +221,26 @@ def run_trial(
         # the crossing is inside the last block: keep the telemetry up to it
         time_s = crossed[0]
         telemetry = telemetry.head(len(telemetry) - len(blocks[-1]) + crossed[1])
-    return _summarise(robot, spec, status, reason, time_s, telemetry, robot_mass_kg)
+    return _summarise(robot, spec, status, reason, time_s, telemetry, robot_mass_kg, loss_before)
+
+
+def _loss(robot: Robot) -> dict[str, Any]:
+    session = getattr(robot, "session", None)
+    return dict(session.loss.as_dict()) if session is not None else {}
+
+
+def _loss_since(before: dict[str, Any], now: dict[str, Any]) -> dict[str, Any]:
+    """The loss counters' growth from `before` to `now` (lists element by element)."""
+    out: dict[str, Any] = {}
+    for key, value in now.items():
+        old = before.get(key)
+        if isinstance(value, list) and isinstance(old, list) and len(old) == len(value):
+            out[key] = [int(v) - int(o) for v, o in zip(value, old, strict=True)]
+        elif isinstance(value, int) and isinstance(old, int):
+            out[key] = value - old
+        else:
+            out[key] = value
+    return out
 
 
 def _summarise(
@@ -229,6 +251,7 @@ def _summarise(
     time_s: float,
     tel: TelemetryBlock,
     robot_mass_kg: float,
+    loss_before: dict[str, Any] | None = None,
 ) -> TrialResult:
     n_servos = tel.position_m.shape[1] if tel.position_m.ndim == 2 else 2
     nan = [math.nan] * n_servos
@@ -250,7 +273,7 @@ def _summarise(
         duration = time_s
     speed = covered / duration * 1e3 if duration > 0 else math.nan
     cot = energy / (robot_mass_kg * 9.81 * covered) if covered and covered > 0 else math.nan
-    session = getattr(robot, "session", None)
+    loss = _loss_since(loss_before or {}, _loss(robot))
     return TrialResult(
         status=status,
         reason=reason,
@@ -265,6 +288,6 @@ def _summarise(
         cost_of_transport=cot,
         slip_mm=slip,
         telemetry=tel,
-        loss=session.loss.as_dict() if session is not None else {},
+        loss=loss,
         device=robot.info.as_dict(),
     )
