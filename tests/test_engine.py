@@ -149,9 +149,14 @@ def test_worker_processes_die_with_their_parent_after_kill_9(tmp_path: Path) -> 
     )  # fmt: skip
     workers: list[int] = []
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and len(workers) < 2:
+    while time.monotonic() < deadline:  # well into the campaign: workers busy, trials committed
         time.sleep(0.1)
         workers = _children(proc.pid)
+        try:
+            if len(workers) >= 2 and (out / "results.sqlite").exists() and len(rows(out)) >= 6:
+                break
+        except sqlite3.OperationalError:
+            continue
     assert len(workers) >= 2, "the pool's workers must have started"
     proc.kill()
     proc.wait()
