@@ -324,6 +324,8 @@ def run_task(factory: RobotFactory, task: Task, recorder: Recorder) -> TaskOutco
     with factory() as robot:
         result = run_trial(robot, task.spec)
     rrd = recorder.record(result, task.key)
+    # The parent stores the summary only; the telemetry (about 2 MB a trial) stays here, recorded.
+    result.telemetry = TelemetryBlock.empty(result.telemetry.position_m.shape[1] if len(result.telemetry) else 2)
     return TaskOutcome(task, result, started, time.monotonic() - t0, rrd)
 
 

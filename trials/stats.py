@@ -12,9 +12,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats as scipy_stats
 
 __all__ = ["CaseStats", "Improvement", "case_stats", "improvement"]
+
+
+def _t975(dof: float) -> float:
+    """Student's t 97.5 % quantile (real degrees of freedom: Welch's are not whole). scipy.special's
+    `stdtrit` is the same function scipy.stats.t.ppf calls, without the second that importing
+    scipy.stats adds to every command that prints a table."""
+    from scipy.special import stdtrit
+
+    return float(stdtrit(dof, 0.975))
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,7 +53,7 @@ def case_stats(times_s: Sequence[float]) -> CaseStats:
     if n == 1:
         return CaseStats(1, mean, math.nan, (math.nan, math.nan))
     sd = float(t.std(ddof=1))
-    half = float(scipy_stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    half = _t975(n - 1) * sd / math.sqrt(n)
     return CaseStats(n, mean, sd, (mean - half, mean + half))
 
 
@@ -64,5 +72,5 @@ def improvement(case: CaseStats, reference: CaseStats) -> Improvement:
     # Welch–Satterthwaite for the two contributions
     ga, gb = va / tr**2, (tc**2) * vb / tr**4
     dof = (ga + gb) ** 2 / (ga**2 / (case.n - 1) + gb**2 / (reference.n - 1))
-    half = 100.0 * float(scipy_stats.t.ppf(0.975, dof)) * math.sqrt(var)
+    half = 100.0 * _t975(dof) * math.sqrt(var)
     return Improvement(pct, (pct - half, pct + half))

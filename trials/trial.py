@@ -15,7 +15,7 @@ from typing import Any, Literal
 import numpy as np
 
 from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
-from hal.robot import Robot, Spine, TelemetryBlock, WaveformCommand
+from hal.robot import Robot, SimRobot, Spine, TelemetryBlock, WaveformCommand
 from trials.spec import TrialSpec
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
 
 Status = Literal["completed", "timeout", "fault", "aborted"]
 CHUNK_S = 0.25
+SIM_CHUNK_S = 2.0
 SUPPLY_VOLTAGE_V = 6.0  # the paper holds the supply constant; the servo rail of the robot and the sim
 
 
@@ -182,10 +183,24 @@ def run_trial(
     try:
         robot.start(cmd)
         elapsed = 0.0
+        # A device's robot time passes in real time: short chunks keep the finish, Ctrl-C and the
+        # progress prompt. The in-process sim has none of that, and each chunk costs a round of
+        # Python around the physics: long ones, aimed at the finish so as not to run on past it.
+        in_process = isinstance(robot, SimRobot)
+        chunk_s = SIM_CHUNK_S if in_process else CHUNK_S
+        covered = 0.0
         while elapsed < spec.timeout_s:
-            blk = robot.advance(min(CHUNK_S, spec.timeout_s - elapsed))
-            elapsed += CHUNK_S
+            step_s = min(chunk_s, spec.timeout_s - elapsed)
+            blk = robot.advance(step_s)
+            elapsed += step_s if in_process else CHUNK_S
             blocks.append(blk)
+            if in_process and len(blk):
+                last = float(np.nan_to_num(blk.distance_m[-1]))
+                speed = (last - covered) / step_s
+                covered = last
+                if speed > 0.0:
+                    eta_s = 1.05 * (distance_m - last) / speed + 0.05
+                    chunk_s = min(SIM_CHUNK_S, max(0.05, eta_s))
             if len(blk) and on_progress is not None:
                 on_progress(float(blk.time_s[-1]), float(np.nan_to_num(blk.distance_m[-1])))
             before = next(
@@ -200,7 +215,13 @@ def run_trial(
                 crossed = (finish, int(np.searchsorted(blk.time_s, finish, side="right")))
                 status, reason = "completed", ""
                 break
-        robot.stop()
+        if isinstance(robot, SimRobot):
+            # In process there is nothing to protect and nobody reads the wind-down (the next place()
+            # builds a new plant): hold the sliders where they are, instead of simulating the ~1.9 s
+            # soft stop the oscillator needs to settle below 1 µm (11 % of a trial's physics).
+            robot.estop()
+        else:
+            robot.stop()
     except (DeviceFault, LinkError, TelemetryTimeout) as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
         stopped = robot.safe_stop()

@@ -1,0 +1,88 @@
+"""What a campaign costs beyond its physics: a 60-trial phase sweep through the whole command line,
+against the same 60 crawls through `sim.run_crawl` in one process, and on 2 workers against 1.
+
+    python bench/campaign_bench.py [--trials 60] [--distance-mm 2300]
+
+Prints the wall times and two ratios, each measured in this run:
+  campaign / physics   `crawler sweep-phase --workers 1 --rerun off` over `python -c <60 run_crawl>`
+                       (both whole processes: start-up, imports and the report included); goal ≤ 1.25
+  1 worker / 2 workers the same sweep on `--workers 2` (goal near 2 on a machine with 2 free cores)
+and find-phase on 1 and 2 workers for the same budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+PHYSICS = """
+import numpy as np
+from sim import SimParams, run_crawl
+p = SimParams()
+for phase in np.arange(0.0, 360.0, {step!r}):
+    run_crawl(p, spine="spring", stiffness_n_per_mm=7.54, phase_deg=float(phase), distance_m={dist!r}, seed=1)
+"""
+
+
+def _wall(cmd: list[str], cwd: Path) -> float:
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd[:6])}…: exit {done.returncode}\n{done.stderr[-2000:]}")
+    return wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=60)
+    ap.add_argument("--distance-mm", type=float, default=2300.0)
+    ap.add_argument("--repeat", type=int, default=2, help="best of N runs of each")
+    ap.add_argument("--budget", type=int, default=16, help="find-phase trials")
+    a = ap.parse_args()
+    step = 360.0 / a.trials
+    py = sys.executable
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        physics_cmd = [py, "-c", PHYSICS.format(step=step, dist=a.distance_mm / 1000.0)]
+        sweep = [
+            py, "-m", "crawler", "sweep-phase", "--spine", "spring", "--stiffness", "7.54",
+            "--phases", f"0:360:{step:g}", "--rerun", "off", "--json", "--set", f"trial.distance_mm={a.distance_mm:g}",
+        ]  # fmt: skip
+        find = [
+            py, "-m", "crawler", "find-phase", "--spine", "spring", "--stiffness", "7.54", "--budget",
+            str(a.budget), "--rerun", "off", "--json", "--set", f"trial.distance_mm={a.distance_mm:g}",
+        ]  # fmt: skip
+        times: dict[str, list[float]] = {}
+        for i in range(a.repeat):  # interleaved, so a neighbour's load falls on every figure alike
+            runs = {
+                "physics": physics_cmd,
+                "sweep, 1 worker": [*sweep, "--workers", "1", "--out", str(work / f"s1-{i}")],
+                "sweep, 2 workers": [*sweep, "--workers", "2", "--out", str(work / f"s2-{i}")],
+                "find-phase, 1 worker": [*find, "--workers", "1", "--out", str(work / f"f1-{i}")],
+                "find-phase, 2 workers": [*find, "--workers", "2", "--out", str(work / f"f2-{i}")],
+            }
+            for name, cmd in runs.items():
+                times.setdefault(name, []).append(_wall(cmd, work))
+        best = {k: min(v) for k, v in times.items()}
+    print(f"{a.trials} trials of {a.distance_mm:g} mm, best of {a.repeat}, {os.cpu_count()} cores")
+    for name, t in best.items():
+        print(f"  {name:<24} {t:6.2f} s")
+    physics, one, two = best["physics"], best["sweep, 1 worker"], best["sweep, 2 workers"]
+    print(f"campaign / physics (goal ≤ 1.25):        {one / physics:.2f}")
+    print(f"1 worker / 2 workers (goal near 2):       {one / two:.2f}")
+    print(
+        f"find-phase 1 / 2 workers, budget {a.budget}:  "
+        f"{best['find-phase, 1 worker'] / best['find-phase, 2 workers']:.2f}"
+    )
+    print(json.dumps({"seconds": best, "campaign_over_physics": one / physics, "speedup_2_workers": one / two}))
+
+
+if __name__ == "__main__":
+    main()
