@@ -15,10 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sqlite3
 import subprocess
 import sys
 import tempfile
 import time
+from datetime import datetime
 from pathlib import Path
 
 PHYSICS = """
@@ -28,6 +30,16 @@ p = SimParams()
 for phase in np.arange(0.0, 360.0, {step!r}):
     run_crawl(p, spine="spring", stiffness_n_per_mm=7.54, phase_deg=float(phase), distance_m={dist!r}, seed=1)
 """
+
+
+def _span(folder: Path) -> float:
+    """First trial's start to last trial's commit, from the results store: the engine's share."""
+    con = sqlite3.connect(folder / "results.sqlite")
+    try:
+        ((first, last),) = con.execute("SELECT MIN(started_at), MAX(recorded_at) FROM trials")
+    finally:
+        con.close()
+    return (datetime.fromisoformat(last) - datetime.fromisoformat(first)).total_seconds()
 
 
 def _wall(cmd: list[str], cwd: Path) -> float:
@@ -53,7 +65,8 @@ def main() -> None:
         physics_cmd = [py, "-c", PHYSICS.format(step=step, dist=a.distance_mm / 1000.0)]
         sweep = [
             py, "-m", "crawler", "sweep-phase", "--spine", "spring", "--stiffness", "7.54",
-            "--phases", f"0:360:{step:g}", "--rerun", "off", "--json", "--set", f"trial.distance_mm={a.distance_mm:g}",
+            "--phases", f"0:360:{step:g}", "--rerun", "off", "--json",
+            "--set", f"trial.distance_mm={a.distance_mm:g}",
         ]  # fmt: skip
         find = [
             py, "-m", "crawler", "find-phase", "--spine", "spring", "--stiffness", "7.54", "--budget",
@@ -70,6 +83,8 @@ def main() -> None:
             }
             for name, cmd in runs.items():
                 times.setdefault(name, []).append(_wall(cmd, work))
+            for w in (1, 2):
+                times.setdefault(f"  trials only, {w} w.", []).append(_span(work / f"s{w}-{i}"))
         best = {k: min(v) for k, v in times.items()}
     print(f"{a.trials} trials of {a.distance_mm:g} mm, best of {a.repeat}, {os.cpu_count()} cores")
     for name, t in best.items():
@@ -78,10 +93,15 @@ def main() -> None:
     print(f"campaign / physics (goal ≤ 1.25):        {one / physics:.2f}")
     print(f"1 worker / 2 workers (goal near 2):       {one / two:.2f}")
     print(
+        "  the trials alone, 1 / 2 workers:        "
+        f"{best['  trials only, 1 w.'] / best['  trials only, 2 w.']:.2f}"
+    )
+    print(
         f"find-phase 1 / 2 workers, budget {a.budget}:  "
         f"{best['find-phase, 1 worker'] / best['find-phase, 2 workers']:.2f}"
     )
-    print(json.dumps({"seconds": best, "campaign_over_physics": one / physics, "speedup_2_workers": one / two}))
+    summary = {"seconds": best, "campaign_over_physics": one / physics, "speedup_2_workers": one / two}
+    print(json.dumps(summary))
 
 
 if __name__ == "__main__":

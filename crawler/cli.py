@@ -265,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     from crawler import __version__
 
     parser.add_argument("--version", action="version", version=f"crawler {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub: Any = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")  # of _Parser
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", metavar="FILE", help="TOML configuration ([sim] and [trial] tables)")

@@ -325,7 +325,8 @@ def run_task(factory: RobotFactory, task: Task, recorder: Recorder) -> TaskOutco
         result = run_trial(robot, task.spec)
     rrd = recorder.record(result, task.key)
     # The parent stores the summary only; the telemetry (about 2 MB a trial) stays here, recorded.
-    result.telemetry = TelemetryBlock.empty(result.telemetry.position_m.shape[1] if len(result.telemetry) else 2)
+    n_servos = result.telemetry.position_m.shape[1] if len(result.telemetry) else 2
+    result.telemetry = TelemetryBlock.empty(n_servos)
     return TaskOutcome(task, result, started, time.monotonic() - t0, rrd)
 
 

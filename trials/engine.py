@@ -257,6 +257,10 @@ def run_source(
             if fresh or not batch:
                 return fresh
 
+    def run_there(task: Task) -> Future[TaskOutcome]:
+        assert executor is not None and factory is not None
+        return executor.submit(run_task, factory, task, recorder)
+
     def run_here(task: Task) -> None:
         assert robot is not None
         bar.set_postfix_str(_label(task))
@@ -282,7 +286,7 @@ def run_source(
                 while True:
                     if len(running) < limit:
                         for task in proposals(limit - len(running)):
-                            running[executor.submit(run_task, factory, task, recorder)] = task
+                            running[run_there(task)] = task
                     if not running:
                         break
                     finished, _ = wait(running, return_when=FIRST_COMPLETED)

@@ -291,7 +291,7 @@ class PhaseSource(TrialSource):
     def tell(self, task: Task, row: Mapping[str, Any]) -> None:
         t = row.get("time_s")
         done = row.get("status") == "completed" and t is not None
-        self.search.tell(self._index[task.key], float(t) if done else math.nan)
+        self.search.tell(self._index[task.key], float(t) if done and t is not None else math.nan)
 
     def planned(self) -> list[Task]:
         # The drive's limits do not depend on the phase: the spread's first trial stands for them all.
