@@ -17,7 +17,7 @@ from crawler.common import DeviceError, UsageError, params
 from crawler.wiring import open_robot
 from hal.robot import Robot
 from hal.uri import parse_device_uri
-from sim import SimParams
+from sim import SimParamError, SimParams
 from trials.campaign import Campaign
 from trials.engine import CampaignRun, TrialSource
 
@@ -112,6 +112,8 @@ def run(
     mode, live = rerun_mode(args)
     if args.resume and not args.out:
         raise UsageError("--resume needs --out DIR (the folder to continue)")
+    if retry_failed and not args.resume:
+        raise UsageError("--retry-failed goes with --resume (it runs again a folder's faulted trials)")
     sim = params(args)
     try:
         kind = parse_device_uri(args.device).kind
@@ -152,6 +154,8 @@ def run(
         return job.run()
     except (DeviceUriError, LimitError, CampaignError) as exc:
         raise UsageError(str(exc)) from exc
+    except SimParamError as exc:  # a parameter that a repetition's scatter took out of its range
+        raise UsageError(f"{exc}{so_far()}", out=job.folder) from exc
     except ResultsStoreError as exc:
         raise UsageError(str(exc), out=job.folder if args.resume else None) from exc
     except (HalError, CampaignStopped, SourceError) as exc:

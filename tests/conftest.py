@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -12,6 +14,7 @@ import pytest
 # Before anything imports python-can or rerun: their config files live under HOME.
 _HOME = tempfile.mkdtemp(prefix="crawler-test-home-")
 os.environ["HOME"] = _HOME
+atexit.register(shutil.rmtree, _HOME, ignore_errors=True)  # leave no test home behind
 os.environ.pop("CAN_INTERFACE", None)
 os.environ.pop("CAN_CHANNEL", None)
 os.environ.pop("CAN_CONFIG", None)

@@ -427,3 +427,18 @@ def test_help_names_no_missing_document_and_warnings_are_one_line(tmp_path: Path
     assert result.returncode == 0, result.stderr
     warning = [x for x in result.stderr.splitlines() if "no rerun viewer" in x]
     assert len(warning) == 1 and "warnings.warn" not in result.stderr and ".py:" not in result.stderr
+
+
+def test_the_test_suite_leaves_no_home_folder_behind(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    done = subprocess.run(
+        [PY, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_hal_uri.py"],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stdout[-2000:]
+    assert not list(tmp_path.glob("crawler-test-home-*"))

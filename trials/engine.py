@@ -348,7 +348,8 @@ class CampaignRun:
                 "phases_deg",
                 "search",
             )
-            differs = [k for k in same if old.get(k) != new.get(k)]
+            # a folder from before the search was kept in campaign.json: its search was the default one
+            differs = [k for k in same if old.get(k) != new.get(k) and not (k == "search" and k not in old)]
             if differs:
                 store.close()
                 raise ResultsStoreError(
