@@ -6,7 +6,9 @@ against the same 60 crawls through `sim.run_crawl` in one process, and on 2 work
 Prints the wall times and two ratios, each measured in this run:
   campaign / physics   `crawler sweep-phase --workers 1 --rerun off` over `python -c <60 run_crawl>`
                        (both whole processes: start-up, imports and the report included); goal ≤ 1.25
-  1 worker / 2 workers the same sweep on `--workers 2` (goal near 2 on a machine with 2 free cores)
+  1 worker / 2 workers the same sweep on `--workers 2` (goal near 2 on a machine with 2 free cores;
+                       beside it, the same crawls as two plain processes side by side, which is
+                       what the machine can give two processes during this run)
 and find-phase on 1 and 2 workers for the same budget.
 """
 
@@ -42,6 +44,17 @@ def _span(folder: Path) -> float:
     return (datetime.fromisoformat(last) - datetime.fromisoformat(first)).total_seconds()
 
 
+def _side_by_side(cmd: list[str], cwd: Path) -> float:
+    """Two copies of `cmd` at once: what the machine gives two processes right now."""
+    t0 = time.perf_counter()
+    procs = [
+        subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)
+    ]
+    for p in procs:
+        p.wait()
+    return time.perf_counter() - t0
+
+
 def _wall(cmd: list[str], cwd: Path) -> float:
     t0 = time.perf_counter()
     done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
@@ -63,6 +76,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         physics_cmd = [py, "-c", PHYSICS.format(step=step, dist=a.distance_mm / 1000.0)]
+        half_cmd = [py, "-c", PHYSICS.format(step=2 * step, dist=a.distance_mm / 1000.0)]
         sweep = [
             py, "-m", "crawler", "sweep-phase", "--spine", "spring", "--stiffness", "7.54",
             "--phases", f"0:360:{step:g}", "--rerun", "off", "--json",
@@ -83,6 +97,8 @@ def main() -> None:
             }
             for name, cmd in runs.items():
                 times.setdefault(name, []).append(_wall(cmd, work))
+            # the machine's own parallelism: half the crawls in each of two processes at once
+            times.setdefault("physics, 2 processes", []).append(_side_by_side(half_cmd, work))
             for w in (1, 2):
                 times.setdefault(f"  trials only, {w} w.", []).append(_span(work / f"s{w}-{i}"))
         best = {k: min(v) for k, v in times.items()}
@@ -92,6 +108,7 @@ def main() -> None:
     physics, one, two = best["physics"], best["sweep, 1 worker"], best["sweep, 2 workers"]
     print(f"campaign / physics (goal ≤ 1.25):        {one / physics:.2f}")
     print(f"1 worker / 2 workers (goal near 2):       {one / two:.2f}")
+    print(f"  what the machine gives 2 processes now: {physics / best['physics, 2 processes']:.2f}")
     print(
         "  the trials alone, 1 / 2 workers:        "
         f"{best['  trials only, 1 w.'] / best['  trials only, 2 w.']:.2f}"
