@@ -393,6 +393,7 @@ def test_trial_text_is_a_summary_with_units(tmp_path: Path) -> None:
     result = crawler("trial", "--spine", "spring", "--stiffness", "7.54", "--distance", "300", "--out",
                      str(tmp_path / "t"), "--rerun", "off")  # fmt: skip
     assert result.returncode == 0
+    assert not list((tmp_path / "t").glob("results.sqlite-*")), "a finished folder is self-contained"
     out = result.stdout
     assert "time_s:" not in out and "{" not in out and "[" not in out
     assert " s" in out and " mm" in out and " A" in out and "°" in out

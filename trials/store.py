@@ -306,7 +306,9 @@ class ResultsStore:
     @staticmethod
     def _connect_to(db: Path, readonly: bool) -> sqlite3.Connection:
         try:
-            if not readonly:
+            if not readonly or (os.access(db.parent, os.W_OK | os.X_OK) and os.access(db, os.W_OK)):
+                # A connection that may write but does not: the last one to close removes the -wal
+                # and -shm files, so reading a finished folder leaves it as it was.
                 return _connect(db)
             conn = _connect(db, readonly=True)
             try:
