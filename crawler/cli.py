@@ -447,7 +447,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             EXIT_INTERRUPTED,
             ("KeyboardInterrupt", "Ctrl-C", getattr(args, "interrupted_out", None)),
         )
-    if wants_json and not getattr(args, "emitted", False):
+    # A command that ended well printed its own output (its document, or emulate's URI line); one
+    # that failed before printing its document gets this one.
+    if wants_json and not getattr(args, "emitted", False) and (failure is not None or code != EXIT_OK):
         doc = (
             error_document(STATUS_OF_EXIT.get(code, "failed"), *failure)
             if failure is not None
