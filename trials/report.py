@@ -503,7 +503,7 @@ def plot_phase_response(
             color="C0",
             linewidth=1.4,
             alpha=0.8,
-            label=f"Fourier fit, order {fit.order} (the response's shape)",
+            label=f"Fourier fit, order {fit.order} (its shape)",
         )
         if fit.local is not None and fit.boot_local is not None:
             # The fit that chose the best phase: a quadratic in the wrapped angle about the fastest trial.
@@ -523,14 +523,14 @@ def plot_phase_response(
                     color="C1",
                     alpha=0.25,
                     linewidth=0,
-                    label="local quadratic fit, 95 % band" if first else "_nolegend_",
+                    label="local fit, 95 % band" if first else "_nolegend_",
                 )
                 ax.plot(
                     x,
                     quad @ fit.local,
                     color="C1",
                     linewidth=2.0,
-                    label=f"local quadratic fit (±{WINDOW_DEG:.0f}°): chooses the best phase"
+                    label=f"local quadratic fit (±{WINDOW_DEG:.0f}°), chooses the phase"
                     if first
                     else "_nolegend_",
                 )
@@ -594,7 +594,13 @@ def plot_phase_response(
     for ax in axes[: len(names)]:
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
             legend.setdefault(label, handle)
-    fig.legend(list(legend.values()), list(legend), loc="outside lower center", ncols=3, fontsize=8.5)
+    fig.legend(
+        list(legend.values()),
+        list(legend),
+        loc="outside lower center",
+        ncols=2 if cols == 1 else 3,
+        fontsize=8.5,
+    )
     title = campaign.get("name") or campaign.get("kind", "results")
     fig.suptitle(f"{title} · crawl time against phase difference")
     fig.savefig(path, dpi=DPI)
