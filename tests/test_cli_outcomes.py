@@ -178,9 +178,12 @@ def test_resume_can_retry_the_trials_that_faulted(tmp_path: Path) -> None:
     assert [r["status"] for r in rows(out)] == ["fault"] + ["completed"] * 4
     if link.is_symlink():
         link.unlink()
-    with emulator(tmp_path, "--serial", str(link), "--speed", "20"):
+    with emulator(tmp_path, "--serial", str(link), "--speed", "20"):  # one session per emulator
         plain = crawler(*args, *SHORT, "--resume")  # a plain resume keeps the fault: nothing to run
-        assert plain.returncode == 1 and one_json(plain)["cases"][0]["status"] != "ok"
+    assert plain.returncode == 1 and one_json(plain)["cases"][0]["status"] != "ok", plain.stderr
+    if link.is_symlink():
+        link.unlink()
+    with emulator(tmp_path, "--serial", str(link), "--speed", "20"):
         retried = crawler(*args, *SHORT, "--resume", "--retry-failed")
     assert retried.returncode == 0, retried.stderr
     recorded = rows(out)
