@@ -160,22 +160,16 @@ def test_case_names_that_share_a_key_are_refused_up_front(tmp_path: Path) -> Non
 def test_resume_can_retry_the_trials_that_faulted(tmp_path: Path) -> None:
     out = tmp_path / "f"
     link = tmp_path / "robot"  # one device URI for both sessions (the campaign keeps its device)
-    args = [
-        "table3",
-        "--reps",
-        "1",
-        "--device",
-        f"serial:{link}",
-        "--out",
-        str(out),
-        "--rerun",
-        "off",
-        "--json",
-    ]
+    two = tmp_path / "two.toml"
+    two.write_text(
+        'reps = 1\n[[case]]\nname = "rigid"\nspine = "rigid"\n'
+        '[[case]]\nname = "k7"\nspine = "spring"\nstiffness_n_per_mm = 7.54\n'
+    )
+    args = ["campaign", str(two), "--device", f"serial:{link}", "--out", str(out), "--rerun", "off", "--json"]
     with emulator(tmp_path, "--serial", str(link), "--speed", "20", "--faults", "overcurrent=1"):
         first = crawler(*args, *SHORT)
     assert first.returncode == 1, first.stderr
-    assert [r["status"] for r in rows(out)] == ["fault"] + ["completed"] * 4
+    assert [r["status"] for r in rows(out)] == ["fault", "completed"]
     if link.is_symlink():
         link.unlink()
     with emulator(tmp_path, "--serial", str(link), "--speed", "20"):  # one session per emulator
@@ -187,8 +181,8 @@ def test_resume_can_retry_the_trials_that_faulted(tmp_path: Path) -> None:
         retried = crawler(*args, *SHORT, "--resume", "--retry-failed")
     assert retried.returncode == 0, retried.stderr
     recorded = rows(out)
-    assert [r["status"] for r in recorded] == ["completed"] * 5
-    assert sorted(r["attempt"] for r in recorded) == [1, 1, 1, 1, 2]
+    assert [r["status"] for r in recorded] == ["completed"] * 2
+    assert sorted(r["attempt"] for r in recorded) == [1, 2]
 
 
 def test_an_interrupted_campaign_says_how_to_go_on_and_reports_what_finished(tmp_path: Path) -> None:
