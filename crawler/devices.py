@@ -10,7 +10,10 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from crawler.cli import EXIT_INTERRUPTED, EXIT_OK, DeviceError, UsageError, _emit, _open, _params
+from crawler.common import EXIT_INTERRUPTED, EXIT_OK, DeviceError, UsageError
+from crawler.common import emit as _emit
+from crawler.common import open_robot_for as _open
+from crawler.common import params as _params
 
 __all__ = ["cmd_drive", "cmd_emulate", "cmd_info", "cmd_monitor"]
 

@@ -15,7 +15,7 @@ from typing import Any, Literal
 import numpy as np
 
 from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
-from hal.robot import Robot, Spine, TelemetryBlock, WaveformCommand
+from hal.robot import Robot, SimRobot, Spine, TelemetryBlock, WaveformCommand
 from trials.spec import TrialSpec
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
 
 Status = Literal["completed", "timeout", "fault", "aborted"]
 CHUNK_S = 0.25
+SIM_CHUNK_S = 2.0
 SUPPLY_VOLTAGE_V = 6.0  # the paper holds the supply constant; the servo rail of the robot and the sim
 
 
@@ -178,13 +179,28 @@ def run_trial(
     reason = f"did not cover {spec.distance_mm:g} mm within {spec.timeout_s:g} s"
     crossed: tuple[float, int] | None = None
     robot.place(spine, spec.seed)
+    loss_before = _loss(robot)  # the session counts for its whole life: this trial's share is the difference
     try:
         robot.start(cmd)
         elapsed = 0.0
+        # A device's robot time passes in real time: short chunks keep the finish, Ctrl-C and the
+        # progress prompt. The in-process sim has none of that, and each chunk costs a round of
+        # Python around the physics: long ones, aimed at the finish so as not to run on past it.
+        in_process = isinstance(robot, SimRobot)
+        chunk_s = SIM_CHUNK_S if in_process else CHUNK_S
+        covered = 0.0
         while elapsed < spec.timeout_s:
-            blk = robot.advance(min(CHUNK_S, spec.timeout_s - elapsed))
-            elapsed += CHUNK_S
+            step_s = min(chunk_s, spec.timeout_s - elapsed)
+            blk = robot.advance(step_s)
+            elapsed += step_s if in_process else CHUNK_S
             blocks.append(blk)
+            if in_process and len(blk):
+                last = float(np.nan_to_num(blk.distance_m[-1]))
+                speed = (last - covered) / step_s
+                covered = last
+                if speed > 0.0:
+                    eta_s = 1.05 * (distance_m - last) / speed + 0.05
+                    chunk_s = min(SIM_CHUNK_S, max(0.05, eta_s))
             if len(blk) and on_progress is not None:
                 on_progress(float(blk.time_s[-1]), float(np.nan_to_num(blk.distance_m[-1])))
             before = next(
@@ -199,7 +215,13 @@ def run_trial(
                 crossed = (finish, int(np.searchsorted(blk.time_s, finish, side="right")))
                 status, reason = "completed", ""
                 break
-        robot.stop()
+        if isinstance(robot, SimRobot):
+            # In process there is nothing to protect and nobody reads the wind-down (the next place()
+            # builds a new plant): hold the sliders where they are, instead of simulating the ~1.9 s
+            # soft stop the oscillator needs to settle below 1 µm (11 % of a trial's physics).
+            robot.estop()
+        else:
+            robot.stop()
     except (DeviceFault, LinkError, TelemetryTimeout) as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
         stopped = robot.safe_stop()
@@ -207,8 +229,10 @@ def run_trial(
     except KeyboardInterrupt as exc:
         stopped = robot.safe_stop()
         tel = TelemetryBlock.concat(blocks)
-        reason = f"interrupted ({exc or 'Ctrl-C'}); {stopped}"
-        raise TrialAborted(_summarise(robot, spec, "aborted", reason, math.nan, tel, robot_mass_kg)) from None
+        reason = f"interrupted ({str(exc) or 'Ctrl-C'}); {stopped}"  # an exception is truthy even when blank
+        raise TrialAborted(
+            _summarise(robot, spec, "aborted", reason, math.nan, tel, robot_mass_kg, loss_before)
+        ) from None
     except HalError as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
         robot.safe_stop()
@@ -218,7 +242,26 @@ def run_trial(
         # the crossing is inside the last block: keep the telemetry up to it
         time_s = crossed[0]
         telemetry = telemetry.head(len(telemetry) - len(blocks[-1]) + crossed[1])
-    return _summarise(robot, spec, status, reason, time_s, telemetry, robot_mass_kg)
+    return _summarise(robot, spec, status, reason, time_s, telemetry, robot_mass_kg, loss_before)
+
+
+def _loss(robot: Robot) -> dict[str, Any]:
+    session = getattr(robot, "session", None)
+    return dict(session.loss.as_dict()) if session is not None else {}
+
+
+def _loss_since(before: dict[str, Any], now: dict[str, Any]) -> dict[str, Any]:
+    """The loss counters' growth from `before` to `now` (lists element by element)."""
+    out: dict[str, Any] = {}
+    for key, value in now.items():
+        old = before.get(key)
+        if isinstance(value, list) and isinstance(old, list) and len(old) == len(value):
+            out[key] = [int(v) - int(o) for v, o in zip(value, old, strict=True)]
+        elif isinstance(value, int) and isinstance(old, int):
+            out[key] = value - old
+        else:
+            out[key] = value
+    return out
 
 
 def _summarise(
@@ -229,6 +272,7 @@ def _summarise(
     time_s: float,
     tel: TelemetryBlock,
     robot_mass_kg: float,
+    loss_before: dict[str, Any] | None = None,
 ) -> TrialResult:
     n_servos = tel.position_m.shape[1] if tel.position_m.ndim == 2 else 2
     nan = [math.nan] * n_servos
@@ -250,7 +294,7 @@ def _summarise(
         duration = time_s
     speed = covered / duration * 1e3 if duration > 0 else math.nan
     cot = energy / (robot_mass_kg * 9.81 * covered) if covered and covered > 0 else math.nan
-    session = getattr(robot, "session", None)
+    loss = _loss_since(loss_before or {}, _loss(robot))
     return TrialResult(
         status=status,
         reason=reason,
@@ -265,6 +309,6 @@ def _summarise(
         cost_of_transport=cot,
         slip_mm=slip,
         telemetry=tel,
-        loss=session.loss.as_dict() if session is not None else {},
+        loss=loss,
         device=robot.info.as_dict(),
     )
