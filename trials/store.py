@@ -285,6 +285,10 @@ class ResultsStore:
                 raise ResultsStoreError(f"{db} is not a results database: {exc}") from exc
             if found is None or not str(found[0]).isdigit():
                 raise ResultsStoreError(f"{db} is not a results database (no schema_version in meta)")
+            # A damaged page can still yield rows (with NULLs where data was): check the whole file.
+            check = conn.execute("PRAGMA quick_check").fetchone()
+            if check is None or check[0] != "ok":
+                raise ResultsStoreError(f"{db} is damaged ({check[0] if check else 'no answer'})")
             found_version = int(found[0])
             if found_version > RESULTS_SCHEMA_VERSION:
                 raise ResultsStoreError(
