@@ -1,0 +1,179 @@
+"""The conformance suite: grades any device that claims to speak the firmware protocol, check by
+check, at the frame level (`crawler conformance --device URI`; docs/conformance.md lists the checks).
+
+    from hal.conformance import run_suite
+    report = run_suite("serial:/dev/ttyUSB0")
+    for result in report.checks: print(result.name, result.passed, result.measured)
+
+It needs no VIRTUAL capability: only the ResetPlant check needs PLANT_RESET (skipped otherwise),
+and each check that needs a capability (OSCILLATOR, DIRECT_SETPOINT, ODOMETRY) is skipped, with the
+reason, on a device that does not advertise it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import firmware_protocol as fp
+from hal.conformance.checks import CHECKS, Check, Context, Outcome, SuiteOptions
+from hal.conformance.probe import Probe
+from hal.errors import DeviceUriError, LinkError
+from hal.links import Link, open_link
+from hal.uri import parse_device_uri
+
+__all__ = ["CHECKS", "CheckResult", "Report", "SuiteOptions", "check_names", "run_suite"]
+
+
+@dataclass(frozen=True, slots=True)
+class CheckResult:
+    """One check's verdict: its measured figure beside its limit, and the spec section it enforces."""
+
+    name: str
+    passed: bool
+    measured: float | int | str | None
+    limit: str
+    section: str
+    unit: str = ""
+    skipped: bool = False
+    detail: str = ""
+    duration_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "passed": self.passed,
+            "measured": self.measured,
+            "limit": self.limit,
+            "section": self.section,
+            "unit": self.unit,
+            "skipped": self.skipped,
+            "detail": self.detail,
+            "duration_s": round(self.duration_s, 3),
+        }
+
+
+@dataclass(slots=True)
+class Report:
+    """Every check's result; the device passes when none failed (skipped checks do not fail it)."""
+
+    device: str
+    checks: list[CheckResult] = field(default_factory=list)
+    info: dict[str, Any] | None = None
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.checks) and all(c.passed for c in self.checks)
+
+    def result(self, name: str) -> CheckResult:
+        return next(c for c in self.checks if c.name == name)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "passed": self.passed,
+            "device": self.device,
+            "info": self.info,
+            "checks": [c.as_dict() for c in self.checks],
+        }
+
+
+def check_names() -> list[str]:
+    return [c.name for c in CHECKS]
+
+
+def _run_one(check: Check, ctx: Context) -> CheckResult:
+    t0 = time.monotonic()
+    missing = check.needs & ~ctx.caps if ctx.info is not None else fp.Capability(0)
+    if ctx.abort is not None:
+        out = Outcome(False, None, "", detail=f"not run: {ctx.abort}")
+    elif missing:
+        names = "|".join(f.name or "?" for f in fp.Capability if f & missing)
+        out = Outcome(True, None, "", detail=f"skipped: the device does not advertise {names}", skipped=True)
+    else:
+        try:
+            out = check.run(ctx)
+        except LinkError as exc:
+            ctx.abort = f"the link failed: {exc}"
+            out = Outcome(False, None, "", detail=str(exc))
+        except (
+            Exception
+        ) as exc:  # a device can send anything: a check that chokes on it fails, the suite goes on
+            out = Outcome(False, None, "", detail=f"{type(exc).__name__}: {exc}")
+    return CheckResult(
+        check.name,
+        out.passed,
+        out.measured,
+        out.limit,
+        check.section,
+        out.unit,
+        out.skipped,
+        out.detail,
+        time.monotonic() - t0,
+    )
+
+
+def run_on_link(
+    link: Link,
+    options: SuiteOptions | None = None,
+    *,
+    only: Sequence[str] | None = None,
+    on_result: Callable[[CheckResult], None] | None = None,
+    name: str = "",
+) -> Report:
+    """Run the checks (all, or the handshake and those named in `only`) over an open link; the
+    link is closed at the end, the device left stopped, quiet and IDLE where it can be."""
+    opts = options or SuiteOptions()
+    probe = Probe(link, heartbeat_period_s=opts.heartbeat_period_s)
+    ctx = Context(probe, opts)
+    report = Report(name or link.name)
+    wanted = set(only or ())
+    probe.start()
+    try:
+        for check in CHECKS:
+            if wanted and check.name not in wanted and check.name != "handshake":
+                continue
+            result = _run_one(check, ctx)
+            report.checks.append(result)
+            if on_result is not None:
+                on_result(result)
+        if ctx.info is not None:
+            report.info = ctx.info.fields_dict()
+    finally:
+        _leave(ctx)
+        probe.close()
+    return report
+
+
+def _leave(ctx: Context) -> None:
+    """Leave the device as a host would: stopped, telemetry off, the default watchdog."""
+    p = ctx.probe
+    if p.link.failure is not None or ctx.info is None:
+        return
+    try:
+        p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+        p.command(fp.ConfigureTelemetry, 0.2, rate_hz=0, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
+        p.command(fp.ConfigureWatchdog, 0.2, timeout_ms=500)
+        p.heartbeat(False)
+    except LinkError:
+        pass
+
+
+def run_suite(
+    device: str,
+    options: SuiteOptions | None = None,
+    *,
+    only: Sequence[str] | None = None,
+    on_result: Callable[[CheckResult], None] | None = None,
+) -> Report:
+    """Open the device URI (serial: or can:) and run the suite on it. DeviceUriError for a URI that is
+    not a link; LinkError when it cannot be opened."""
+    unknown = sorted(set(only or ()) - set(check_names()))
+    if unknown:
+        raise ValueError(f"unknown check(s) {unknown}; the checks are: {', '.join(check_names())}")
+    uri = parse_device_uri(device)
+    if uri.kind not in ("serial", "can"):
+        raise DeviceUriError(f"{device}: the conformance suite grades a firmware: give a serial: or can: URI")
+    link = open_link(uri)
+    return run_on_link(link, options, only=only, on_result=on_result, name=device)

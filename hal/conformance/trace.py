@@ -1,0 +1,210 @@
+"""What the suite measures from a stretch of received frames: telemetry samples on the device clock
+(indices unwrapped through SampleClock), loss counts, and least-squares fits of the commanded waves.
+
+Nothing here touches a link: each function takes the received messages and returns numbers, so a
+check reads as "record, then judge".
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+import firmware_protocol as fp
+from hal.conformance.probe import Rx
+
+__all__ = ["Trace", "decode_telemetry", "fit_decay", "fit_phases"]
+
+FloatArray = NDArray[np.float64]
+SEQ_BEHIND = 16  # a frame may arrive at most this many samples late
+
+
+@dataclass(frozen=True, slots=True)
+class Trace:
+    """Telemetry samples, one row per sample index k (NaN / -1 where a servo's frame is missing)."""
+
+    k: NDArray[np.int64]  # (N,)
+    time_s: FloatArray  # (N,) device clock, from the SampleClock before the sample
+    host_s: FloatArray  # (N,) host time the sample's first frame arrived
+    position_mm: FloatArray  # (N, S)
+    command_mm: FloatArray  # (N, S)
+    flags: NDArray[np.int64]  # (N, S)
+    received: list[int]  # frames per servo
+    duplicates: list[int]  # frames of a (k, servo) already seen
+    clocks: list[tuple[int, float]] = field(default_factory=list)  # SampleClock (index, device s)
+    unanchored: int = 0  # frames before any SampleClock
+
+    @property
+    def lost(self) -> list[int]:
+        """Samples missing per servo between the first and the last sample seen."""
+        return [int(np.sum(self.flags[:, s] < 0)) for s in range(self.flags.shape[1])]
+
+    def has(self, s: int, flag: fp.ServoFlags) -> NDArray[np.bool_]:
+        f = self.flags[:, s]
+        out: NDArray[np.bool_] = (f >= 0) & ((f & int(flag)) != 0)
+        return out
+
+    def between(self, t0_s: float, t1_s: float) -> Trace:
+        """The samples with t0 ≤ time < t1."""
+        sel = (self.time_s >= t0_s) & (self.time_s < t1_s)
+        return Trace(
+            self.k[sel],
+            self.time_s[sel],
+            self.host_s[sel],
+            self.position_mm[sel],
+            self.command_mm[sel],
+            self.flags[sel],
+            self.received,
+            self.duplicates,
+            self.clocks,
+            self.unanchored,
+        )
+
+
+def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
+    """The telemetry in `rxs`, indexed by full sample index and timed by the SampleClocks among them."""
+    anchors: list[tuple[int, float]] = []
+    rows: dict[int, list[float]] = {}
+    host: dict[int, float] = {}
+    received = [0] * n_servos
+    duplicates = [0] * n_servos
+    last_k: int | None = None
+    unanchored = 0
+    for rx in rxs:
+        msg = rx.msg
+        if isinstance(msg, fp.SampleClock):
+            if anchors and msg.sample_index < anchors[-1][0]:
+                # telemetry restarted: what came before belongs to another count
+                anchors, rows, host, last_k = [], {}, {}, None
+                received, duplicates = [0] * n_servos, [0] * n_servos
+            anchors.append((msg.sample_index, rx.device_s))
+            if last_k is None or msg.sample_index - 1 > last_k:
+                last_k = msg.sample_index - 1
+        elif isinstance(msg, fp.Telemetry):
+            if last_k is None:
+                unanchored += 1
+                continue
+            if msg.servo >= n_servos:
+                continue
+            delta = (msg.seq - last_k) % 256
+            if delta >= 256 - SEQ_BEHIND:
+                delta -= 256
+            k = last_k + delta
+            last_k = max(last_k, k)
+            row = rows.setdefault(k, [math.nan] * (3 * n_servos))
+            host.setdefault(k, rx.host_s)
+            base = 3 * msg.servo
+            if not math.isnan(row[base + 2]):
+                duplicates[msg.servo] += 1
+                continue
+            row[base : base + 3] = (msg.position_mm, msg.command_mm, float(int(msg.flags)))
+            received[msg.servo] += 1
+    if not rows:
+        empty = np.zeros((0, n_servos))
+        return Trace(
+            np.zeros(0, np.int64),
+            np.zeros(0),
+            np.zeros(0),
+            empty,
+            empty,
+            np.zeros((0, n_servos), np.int64),
+            received,
+            duplicates,
+            anchors,
+            unanchored,
+        )
+    k_arr = np.arange(min(rows), max(rows) + 1, dtype=np.int64)
+    data = np.full((len(k_arr), n_servos, 3), np.nan)
+    host_arr = np.full(len(k_arr), np.nan)
+    for k, row in rows.items():
+        data[k - k_arr[0]] = np.array(row).reshape(n_servos, 3)
+        host_arr[k - k_arr[0]] = host[k]
+    idx = np.array([a[0] for a in anchors], dtype=np.int64)
+    dev = np.array([a[1] for a in anchors])
+    which = np.clip(np.searchsorted(idx, k_arr, side="right") - 1, 0, len(idx) - 1)
+    time_s = dev[which] + (k_arr - idx[which]) / rate_hz
+    flags = np.where(np.isnan(data[:, :, 2]), -1, np.nan_to_num(data[:, :, 2])).astype(np.int64)
+    return Trace(
+        k_arr,
+        time_s,
+        host_arr,
+        data[:, :, 0],
+        data[:, :, 1],
+        flags,
+        received,
+        duplicates,
+        anchors,
+        unanchored,
+    )
+
+
+def fit_phases(
+    trace: Trace, t0_s: float, frequency_hz: float, alpha_per_s: float
+) -> tuple[list[float], list[float]]:
+    """Each servo's phase (degrees) and amplitude (mm) in the commanded positions of `trace`, for an
+    oscillator started from rest at `t0_s`: x = g(τ)·A·cos(2πfτ + p) + u + v·e^(−ατ), g = 1 − e^(−ατ)
+    (the soft start of eq. 12 at D = 0.5), fitted by linear least squares in A·cos p, A·sin p, u, v."""
+    tau = trace.time_s - t0_s
+    w = 2 * math.pi * frequency_hz
+    env = np.exp(-alpha_per_s * tau)
+    g = 1.0 - env
+    phases, amps = [], []
+    for s in range(trace.command_mm.shape[1]):
+        x = trace.command_mm[:, s]
+        ok = np.isfinite(x)
+        if ok.sum() < 8:
+            phases.append(math.nan)
+            amps.append(math.nan)
+            continue
+        basis = np.column_stack([g * np.cos(w * tau), g * np.sin(w * tau), np.ones_like(tau), env])[ok]
+        coef, *_ = np.linalg.lstsq(basis, x[ok], rcond=None)
+        c, sn = float(coef[0]), float(coef[1])
+        phases.append(math.degrees(math.atan2(-sn, c)) % 360.0)
+        amps.append(math.hypot(c, sn))
+    return phases, amps
+
+
+def fit_decay(
+    trace: Trace, t0_s: float, frequency_hz: float, t_ref_s: float, phases_deg: Sequence[float]
+) -> tuple[list[float], list[float]]:
+    """Each servo's decay rate α (1/s) and the fit's RMS residual (mm) in the commanded positions
+    after a Stop at `t0_s`, the oscillator's phase running on from `phases_deg` at `t_ref_s`:
+    x = u + B·e^(−α(t − t0))·cos(2πf(t − t_ref) + p). α is found on a log grid refined by golden
+    section; u and B by linear least squares for each α."""
+    tau = trace.time_s - t0_s
+    w = 2 * math.pi * frequency_hz
+    alphas, residuals = [], []
+    for s in range(trace.command_mm.shape[1]):
+        x = trace.command_mm[:, s]
+        ok = np.isfinite(x)
+        t, xs = tau[ok], x[ok]
+        wave = np.cos(w * (trace.time_s[ok] - t_ref_s) + math.radians(phases_deg[s]))
+        if len(t) < 8:
+            alphas.append(math.nan)
+            residuals.append(math.nan)
+            continue
+
+        def rms(alpha: float, t: FloatArray = t, xs: FloatArray = xs, wave: FloatArray = wave) -> float:
+            basis = np.column_stack([np.exp(-alpha * t) * wave, np.ones_like(t)])
+            coef, *_ = np.linalg.lstsq(basis, xs, rcond=None)
+            return float(np.sqrt(np.mean((basis @ coef - xs) ** 2)))
+
+        grid = np.logspace(-2, 3, 120)
+        errs = [rms(a) for a in grid]
+        i = int(np.argmin(errs))
+        lo, hi = math.log(grid[max(i - 1, 0)]), math.log(grid[min(i + 1, len(grid) - 1)])
+        ratio = (math.sqrt(5) - 1) / 2
+        for _ in range(40):
+            a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+            if rms(math.exp(a)) < rms(math.exp(b)):
+                hi = b
+            else:
+                lo = a
+        best = math.exp((lo + hi) / 2)
+        alphas.append(best)
+        residuals.append(rms(best))
+    return alphas, residuals
