@@ -201,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of stdout")
     p.add_argument("--node", type=int, default=1, help="CAN node id the DBC file is written for (default 1)")
     p.set_defaults(run=_cmd_export)
+    from crawler import conformance_cmd
+
+    conformance_cmd.add_parser(sub, common)
     return parser
 
 

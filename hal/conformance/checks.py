@@ -32,6 +32,7 @@ STATUS_HZ = 50  # the suite asks for Status at 50 Hz, so a state change shows wi
 PHASE_LIMIT_DEG = 0.5
 START_FIT_LIMIT_S = 500e-6
 RATE_TOLERANCE = 0.01
+HOST_JITTER_S = 0.02  # how late the host may see the soak's first or last frame (a busy host)
 ODOMETRY_HZ = 100.0
 ODOMETRY_RATE_TOLERANCE = 0.20  # the host times each message itself; a rate off by a little is harmless
 ODOMETRY_BACKWARD_MM = 0.5
@@ -849,13 +850,15 @@ def check_telemetry_rate(c: Context) -> Outcome:
     if len(clocks) >= 2 and clocks[-1][1] > clocks[0][1]:
         dev_rate = (clocks[-1][0] - clocks[0][0]) / (clocks[-1][1] - clocks[0][1])
     host_rate = _host_rate(soak.trace, rate)
-    worst = max(abs(dev_rate / rate - 1), abs(host_rate / rate - 1))
+    host_tolerance = RATE_TOLERANCE + HOST_JITTER_S / soak.seconds
+    passed = abs(dev_rate / rate - 1) <= RATE_TOLERANCE and abs(host_rate / rate - 1) <= host_tolerance
     return Outcome(
-        bool(worst <= RATE_TOLERANCE),
+        bool(passed),
         round(dev_rate, 2) if math.isfinite(dev_rate) else None,
-        f"{rate} Hz ± {RATE_TOLERANCE:.0%} (device and host clocks)",
+        f"{rate} Hz ± {RATE_TOLERANCE:.0%} on the device clock, ± {host_tolerance:.1%} on the host's",
         unit="Hz",
-        detail=f"device clock {dev_rate:.2f} Hz, host clock {host_rate:.2f} Hz over {soak.seconds:.1f} s",
+        detail=f"device clock {dev_rate:.2f} Hz, host clock {host_rate:.2f} Hz over {soak.seconds:.1f} s "
+        f"(host tolerance: 1 % + {HOST_JITTER_S * 1e3:g} ms of arrival jitter over the soak)",
     )
 
 

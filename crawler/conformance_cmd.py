@@ -1,0 +1,104 @@
+"""`crawler conformance --device URI`: grade a firmware against the protocol, check by check.
+
+Each check prints its measured figure beside its limit and the spec section it enforces (with
+`--json`, one document: `{"passed", "device", "info", "checks": [{"name", "passed", "measured",
+"limit", "section", "unit", "skipped", "detail", "duration_s"}, …]}`). Exit 0 when every check
+passed (skipped ones do not fail), 1 when one failed or the device could not be reached, 2 on bad
+usage. docs/conformance.md lists the checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from crawler.cli import EXIT_FAILED, EXIT_OK, DeviceError, UsageError, _emit
+
+__all__ = ["add_parser", "cmd_conformance"]
+
+QUICK_SOAK_S = 2.0
+
+
+def add_parser(sub: Any, common_parent: argparse.ArgumentParser) -> None:
+    """Register the `conformance` subcommand (`sub` is build_parser's subparsers object)."""
+    p = sub.add_parser(
+        "conformance",
+        parents=[common_parent],
+        help="grade a firmware against the protocol, check by check",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
+    p.add_argument(
+        "--device",
+        required=True,
+        metavar="URI",
+        help="serial:PORT[?baudrate=N] | can:INTERFACE:CHANNEL[?bitrate=N&node=N]",
+    )
+    p.add_argument(
+        "--quick", action="store_true", help=f"a {QUICK_SOAK_S:g} s telemetry soak, not 10 s (for tests)"
+    )
+    p.add_argument("--soak", type=float, metavar="S", help="seconds of the telemetry soak (default 10)")
+    p.add_argument("--only", metavar="NAME[,NAME…]", help="run only these checks (the handshake always runs)")
+    p.add_argument(
+        "--host-allowance",
+        type=float,
+        default=5.0,
+        metavar="MS",
+        help="what the host adds to every round trip, added to the spec's 10 ms (default 5)",
+    )
+    p.set_defaults(run=cmd_conformance)
+
+
+def _format(result: Any) -> str:
+    mark = "SKIP" if result.skipped else ("PASS" if result.passed else "FAIL")
+    unit = f" {result.unit}" if result.unit else ""
+    measured = "" if result.measured is None else f"{result.measured}{unit}"
+    line = f"{mark}  {result.name:<24} {measured:<34} limit: {result.limit or '—'}  [{result.section}]"
+    if result.detail and (not result.passed or result.skipped):
+        line += f"\n      {result.detail}"
+    return line
+
+
+def _summary(doc: dict[str, Any]) -> str:
+    checks = doc["checks"]
+    failed = [c["name"] for c in checks if not c["passed"]]
+    skipped = sum(1 for c in checks if c["skipped"])
+    ran = len(checks) - skipped
+    verdict = "CONFORMS" if doc["passed"] else f"DOES NOT CONFORM (failed: {', '.join(failed)})"
+    return f"{doc['device']}: {ran - len(failed)}/{ran} checks passed, {skipped} skipped — {verdict}"
+
+
+def cmd_conformance(args: argparse.Namespace) -> int:
+    from hal.conformance import SuiteOptions, check_names, run_suite
+    from hal.errors import DeviceUriError, LinkError
+
+    only = [n.strip() for n in (args.only or "").split(",") if n.strip()]
+    unknown = sorted(set(only) - set(check_names()))
+    if unknown:
+        raise UsageError(
+            f"--only {','.join(unknown)}: no such check; the checks are {', '.join(check_names())}"
+        )
+    soak_s = args.soak if args.soak is not None else (QUICK_SOAK_S if args.quick else 10.0)
+    if not 0.5 <= soak_s <= 600:
+        raise UsageError(f"--soak {soak_s:g}: expected 0.5 to 600 seconds")
+    if not 0 <= args.host_allowance <= 100:
+        raise UsageError(f"--host-allowance {args.host_allowance:g}: expected 0 to 100 ms")
+    options = SuiteOptions(soak_s=soak_s, host_allowance_s=args.host_allowance / 1000)
+
+    def progress(result: Any) -> None:
+        if not args.json:
+            print(_format(result), flush=True)
+
+    try:
+        report = run_suite(args.device, options, only=only or None, on_result=progress)
+    except DeviceUriError as exc:
+        raise UsageError(str(exc)) from exc
+    except LinkError as exc:
+        raise DeviceError(str(exc)) from exc
+    doc = report.as_dict()
+    if args.json:
+        _emit(args, doc, _summary)
+    else:
+        print(_summary(doc))
+    sys.stdout.flush()
+    return EXIT_OK if report.passed else EXIT_FAILED
