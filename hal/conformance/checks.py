@@ -36,8 +36,9 @@ HOST_JITTER_S = 0.02  # how late the host may see the soak's first or last frame
 ODOMETRY_HZ = 100.0
 ODOMETRY_RATE_TOLERANCE = 0.20  # the host times each message itself; a rate off by a little is harmless
 ODOMETRY_BACKWARD_MM = 0.5
-ODOMETRY_RESET_AFTER_S = 0.015  # the first message surely sent after the Start committed
+ODOMETRY_RESET_AFTER_S = 0.003  # the first message surely sent after the Start committed
 SAMPLE_CLOCK_EVERY = 128
+MAX_GAP_SAMPLES = 4  # a few lost frames are the link's; a longer gap is a device that stalled
 TRIP_EARLY_S = 0.005  # how well the host maps its Heartbeat's send time onto the device clock
 ALPHA_TOLERANCE = 0.10
 SETPOINT_LIMIT_MM = 0.015  # one raw unit of command_mm (0.01 mm) plus rounding
@@ -622,23 +623,23 @@ def check_start_time(c: Context) -> Outcome:
     period_s = 1.0 / c.wave.frequency_hz
     c.sleep_until_device(run.t0_s + period_s + 0.05)
     tr = c.trace(run.mark)
-    first_k, first_t = [], []
-    for s in range(c.n):
-        osc = np.flatnonzero(tr.has(s, F.OSCILLATING))
-        if len(osc):
-            first_k.append(int(tr.k[osc[0]]))
-            first_t.append(float(tr.time_s[osc[0]]))
     sample_s = 1.0 / c.opts.telemetry_rate_hz
     problems = []
-    if len(first_k) < c.n:
+    switches = [tr.switch(s, F.OSCILLATING, True) for s in range(c.n)]
+    err_flags = math.nan
+    first_k: list[int] = []
+    if any(sw is None for sw in switches):
         problems.append("a servo never showed OSCILLATING")
-        err_flags = math.nan
     else:
-        err_flags = max(first_t) - run.t0_s
-        if len(set(first_k)) > 1:
+        before = max(sw[0] for sw in switches if sw is not None)
+        after = min(sw[1] for sw in switches if sw is not None)
+        first_k = [int(tr.k[sw[1]]) for sw in switches if sw is not None]
+        if before >= after:
             problems.append(f"servos began at different samples {first_k}")
-        if not -1e-4 <= err_flags <= sample_s + 1e-4:
-            problems.append(f"first OSCILLATING sample {err_flags * 1e6:+.0f} µs from the requested time")
+        else:
+            err_flags = float(tr.time_s[before + 1]) - run.t0_s
+            if not -1e-4 <= err_flags <= sample_s + 1e-4:
+                problems.append(f"first OSCILLATING sample {err_flags * 1e6:+.0f} µs from the requested time")
     window = tr.between(run.t0_s, run.t0_s + period_s)
     phases, amps = fit_phases(window, run.t0_s, c.wave.frequency_hz, c.wave.alpha_per_s)
     c.first_fit = (phases, amps)
@@ -801,10 +802,10 @@ def check_garbage(c: Context) -> Outcome:
     shift = max((abs(_wrap_deg(a - b)) for a, b in zip(ph1, ph0, strict=True)), default=math.nan)
     if not shift <= PHASE_LIMIT_DEG:
         problems.append(f"the phase moved by {shift:.2f}°")
-    lost = span.lost
-    if any(lost) or len(span.k) == 0:
-        problems.append(f"samples lost {lost}")
-    not_osc = [int(np.sum(~span.has(s, F.OSCILLATING))) for s in range(c.n)]
+    gaps = span.longest_gap
+    if max(gaps, default=0) > MAX_GAP_SAMPLES or len(span.k) == 0:
+        problems.append(f"telemetry stopped: gaps of {gaps} samples")
+    not_osc = [int(np.sum(span.lacks(s, F.OSCILLATING))) for s in range(c.n)]
     if any(not_osc):
         problems.append(f"samples without OSCILLATING {not_osc}")
     states = {S(rx.msg.state).name for rx in rxs if isinstance(rx.msg, fp.Status)}
@@ -1092,24 +1093,26 @@ def check_estop(c: Context) -> Outcome:
     tr = c.trace(run.mark)
     tr = tr.between(t_e - 0.05, math.inf)
     problems = []
-    k_off = []
+    switches = []
     for s in range(c.n):
-        off = np.flatnonzero((tr.flags[:, s] >= 0) & ((tr.flags[:, s] & int(F.ENABLED)) == 0))
-        if not len(off):
+        sw = tr.switch(s, F.ENABLED, False)
+        if sw is None:
             problems.append(f"servo {s} still powered")
             continue
-        k_off.append(int(off[0]))
-        later = tr.command_mm[off[0] :, s]
+        switches.append(sw)
+        off = sw[1]
+        later = tr.command_mm[off:, s]
         later = later[np.isfinite(later)]
         if len(later) and np.ptp(later) > 0.02:
             problems.append(f"servo {s} command moved {np.ptp(later):.2f} mm after it")
-        if np.any(tr.has(s, F.OSCILLATING)[off[0] :]):
+        if np.any(tr.has(s, F.OSCILLATING)[off:]):
             problems.append(f"servo {s} still OSCILLATING")
     latency = math.nan
-    if len(k_off) == c.n:
-        if len(set(k_off)) > 1:
-            problems.append(f"servos unpowered at different samples {[int(tr.k[i]) for i in k_off]}")
-        latency = float(tr.time_s[max(k_off)]) - t_e
+    if len(switches) == c.n:
+        before, after = max(sw[0] for sw in switches), min(sw[1] for sw in switches)
+        if before >= after:
+            problems.append(f"servos unpowered at different samples {[int(tr.k[sw[1]]) for sw in switches]}")
+        latency = float(tr.time_s[before + 1]) - t_e
         if not latency <= ACK_LIMIT_S + o.host_allowance_s:
             problems.append(f"unpowered {_ms(latency)} after the send")
     faults = [rx.msg for rx in rxs if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.ESTOP]
@@ -1251,10 +1254,10 @@ def check_clear_fault(c: Context) -> Outcome:
         tr = c.trace(run.mark).between(
             p.device_time(p.since(mark)[0].host_s) if p.since(mark) else 0, math.inf
         )
-        not_osc = [int(np.sum(~tr.has(s, F.OSCILLATING))) for s in range(c.n)]
-        if any(not_osc) or any(tr.lost):
+        not_osc = [int(np.sum(tr.lacks(s, F.OSCILLATING))) for s in range(c.n)]
+        if any(not_osc) or max(tr.longest_gap, default=0) > MAX_GAP_SAMPLES:
             problems.append(
-                f"in RUNNING it disturbed the oscillator (not oscillating {not_osc}, lost {tr.lost})"
+                f"in RUNNING it disturbed the oscillator (not oscillating {not_osc}, gaps {tr.longest_gap})"
             )
     return Outcome(
         not problems,
@@ -1302,7 +1305,7 @@ def check_setpoint(c: Context) -> Outcome:
     after = tr.between(t_stop + 0.03, math.inf)
     errs = []
     for s in range(c.n):
-        if not np.all(tail.has(s, F.DIRECT)) or len(tail.k) == 0:
+        if np.any(tail.lacks(s, F.DIRECT)) or not np.any(tail.has(s, F.DIRECT)):
             problems.append(f"servo {s} not flagged DIRECT")
         for part in (tail, after):
             col = part.command_mm[:, s]

@@ -43,10 +43,40 @@ class Trace:
         """Samples missing per servo between the first and the last sample seen."""
         return [int(np.sum(self.flags[:, s] < 0)) for s in range(self.flags.shape[1])]
 
+    def lacks(self, s: int, flag: fp.ServoFlags) -> NDArray[np.bool_]:
+        """Samples of servo `s` received without `flag` (missing samples are neither)."""
+        f = self.flags[:, s]
+        out: NDArray[np.bool_] = (f >= 0) & ((f & int(flag)) == 0)
+        return out
+
     def has(self, s: int, flag: fp.ServoFlags) -> NDArray[np.bool_]:
         f = self.flags[:, s]
         out: NDArray[np.bool_] = (f >= 0) & ((f & int(flag)) != 0)
         return out
+
+    @property
+    def longest_gap(self) -> list[int]:
+        """The longest run of consecutive missing samples per servo (a stall, not a lone lost frame)."""
+        out = []
+        for s in range(self.flags.shape[1]):
+            run = best = 0
+            for missing in self.flags[:, s] < 0:
+                run = run + 1 if missing else 0
+                best = max(best, run)
+            out.append(best)
+        return out
+
+    def switch(self, s: int, flag: fp.ServoFlags, on: bool) -> tuple[int, int] | None:
+        """Rows (last before, first after) around the first sample of servo `s` whose `flag` is set
+        (`on`) or clear (not `on`); None if it never is. A lost frame widens the interval."""
+        valid = self.flags[:, s] >= 0
+        state = ((self.flags[:, s] & int(flag)) != 0) == on
+        hits = np.flatnonzero(valid & state)
+        if not len(hits):
+            return None
+        first = int(hits[0])
+        before = np.flatnonzero(valid[:first])
+        return (int(before[-1]) if len(before) else -1), first
 
     def between(self, t0_s: float, t1_s: float) -> Trace:
         """The samples with t0 ≤ time < t1."""
