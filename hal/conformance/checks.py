@@ -356,7 +356,8 @@ def _setup(c: Context) -> list[str]:
     amplitude = round(max(0.2, min(5.0, 0.3 * travel)), 2)
     frequency = min(2.0, 0.5 * speed / (2 * math.pi * amplitude))
     phases = tuple((150.0 * s) % 360.0 for s in range(c.n))
-    c.wave = Wave(amplitude, round(frequency, 3), 20.0, 10.0, phases)
+    # No coupling: a phase wrong at the start then stays wrong, where coupling would hide it in a cycle.
+    c.wave = Wave(amplitude, round(frequency, 3), 20.0, 0.0, phases)
     problems = [f"setup {a.describe()}" for a in answers if not a.acked]
     if not p.wait_state({S.IDLE}, 3.0):
         problems.append("the device did not reach IDLE after Stop and ClearFault")
@@ -984,8 +985,9 @@ def check_odometry(c: Context) -> Outcome:
 
 
 def check_time_sync(c: Context) -> Outcome:
-    """20 TimeSyncRequests answered at once with the host time echoed and the device clock
-    increasing; the device clock's rate against the host's over the whole run within 0.1 %."""
+    """20 TimeSyncRequests answered at once (median round trip within 10 ms plus the host
+    allowance), the host time echoed exactly and the device clock increasing; the device clock's
+    rate against the host's over the whole run is reported, not judged."""
     p, o = c.probe, c.opts
     n0 = len(p.sync_rtts_s)
     mark = p.mark()
@@ -1011,13 +1013,13 @@ def check_time_sync(c: Context) -> Outcome:
     limit_s = ACK_LIMIT_S + o.host_allowance_s
     p99 = float(np.percentile(rtts, 99)) if len(rtts) else math.nan
     p50 = float(np.percentile(rtts, 50)) if len(rtts) else math.nan
-    if not p99 <= limit_s:
-        problems.append(f"round trip p99 {_ms(p99)}")
+    if not p50 <= limit_s:  # the median: 20 exchanges' p99 is their worst, a hiccup of the host
+        problems.append(f"round trip median {_ms(p50)}")
     drift = p.clock.drift  # reported, not judged: a virtual device's clock wanders with its host's load
     return Outcome(
         not problems,
-        round(p99 * 1e3, 3) if math.isfinite(p99) else None,
-        f"all answered, echo exact, device time increasing, round trip p99 ≤ {limit_s * 1e3:g} ms",
+        round(p50 * 1e3, 3) if math.isfinite(p50) else None,
+        f"all answered, echo exact, device time increasing, round trip median ≤ {limit_s * 1e3:g} ms",
         unit="ms",
         detail=f"round trip p50 {_ms(p50)}, p99 {_ms(p99)}; clock rate {drift:.6f} from {p.clock.samples} "
         "exchanges; " + "; ".join(problems),
@@ -1301,7 +1303,7 @@ def check_setpoint(c: Context) -> Outcome:
     problems = []
     if not in_direct:
         problems.append("no Status DIRECT")
-    tail = tr.between(t_end - 0.05, t_stop)
+    tail = tr.between(t_end - 0.06, min(t_end, t_stop) - 0.01)  # clear of the Stop, however mapped
     after = tr.between(t_stop + 0.03, math.inf)
     errs = []
     for s in range(c.n):

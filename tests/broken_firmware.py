@@ -1,0 +1,106 @@
+"""Virtual firmwares each wrong in one way, for the conformance suite's tests.
+
+    python -m tests.broken_firmware KIND      prints the device URI (a pty) first, serves until killed
+
+Each is the real virtual firmware with one behaviour changed, run in its own process on a real pty
+as `crawler emulate` runs, so the suite meets it exactly as it meets a board.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from typing import Any
+
+import firmware_protocol as fp
+from crawler.wiring import sim_params, stiffness_plant_factory
+from hal.device_ports import PtyPort
+from hal.virtual_firmware import VirtualFirmware
+
+
+class SilentStageShape(VirtualFirmware):
+    """Acts on StageShape but never acknowledges it (a refusal of a malformed one still goes out)."""
+
+    def _send(self, msg: fp.Message) -> None:
+        if isinstance(msg, fp.Ack) and msg.command_id == fp.StageShape.ID:
+            return
+        super()._send(msg)
+
+
+class RetryActsTwice(VirtualFirmware):
+    """Has no retry detection: the very same command received again is carried out again."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        self.last_command = None
+        super()._handle(msg)
+
+
+class LateWatchdog(VirtualFirmware):
+    """Trips its watchdog at four times the configured timeout."""
+
+    def _housekeeping(self, blk: Any) -> None:
+        configured = self.cfg.watchdog_s
+        self.cfg.watchdog_s = 4 * configured
+        try:
+            super()._housekeeping(blk)
+        finally:
+            self.cfg.watchdog_s = configured
+
+
+class IgnoresEStop(VirtualFirmware):
+    """Does nothing on EStop."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        if not isinstance(msg, fp.EStop):
+            super()._handle(msg)
+
+
+class CorruptingPort(PtyPort):
+    """Flips one bit in every 400th Telemetry frame it sends (the CRC then fails at the host)."""
+
+    EVERY = 400
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._telemetry_sent = 0
+
+    def _encode(self, msg: fp.Message) -> bytes:
+        raw = super()._encode(msg)
+        if isinstance(msg, fp.Telemetry):
+            self._telemetry_sent += 1
+            if self._telemetry_sent % self.EVERY == 0:
+                b = bytearray(raw)
+                b[3] ^= 0x10
+                return bytes(b)
+        return raw
+
+
+KINDS: dict[str, type[VirtualFirmware]] = {
+    "silent-stage-shape": SilentStageShape,
+    "retry-acts-twice": RetryActsTwice,
+    "late-watchdog": LateWatchdog,
+    "ignores-estop": IgnoresEStop,
+    "corrupts-telemetry": VirtualFirmware,
+}
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 1 or argv[0] not in KINDS:
+        print(f"usage: python -m tests.broken_firmware {'|'.join(KINDS)}", file=sys.stderr)
+        return 2
+    kind = argv[0]
+    port = CorruptingPort() if kind == "corrupts-telemetry" else PtyPort()
+    firmware = KINDS[kind](port, stiffness_plant_factory(sim_params()), speed=1.0)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    print(port.describe(), flush=True)
+    try:
+        firmware.run(stop)
+    finally:
+        port.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

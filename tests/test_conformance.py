@@ -1,0 +1,135 @@
+"""`crawler conformance` against real devices in other processes, in real time: the virtual firmware
+passes every check; firmwares broken in one way each fail the check that covers it, and only it.
+
+Every run is the whole suite with a short soak (`--soak 1`): a check that fails for the wrong reason
+elsewhere in the table would show here. The host allowance is raised for these runs only (the test
+machine runs several suites at once); none of the broken behaviours is within reach of it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.emulator import emulator
+
+ROOT = Path(__file__).resolve().parents[1]
+SUITE_ARGS = ("--soak", "1", "--host-allowance", "15")
+
+
+def conformance(uri: str, *args: str) -> tuple[int, dict[str, Any]]:
+    proc = subprocess.run(
+        [sys.executable, "-m", "crawler", "conformance", "--device", uri, "--json", *args],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert proc.stdout.strip(), proc.stderr
+    return proc.returncode, json.loads(proc.stdout)
+
+
+def failed(doc: dict[str, Any]) -> set[str]:
+    return {c["name"] for c in doc["checks"] if not c["passed"]}
+
+
+@contextmanager
+def broken(kind: str) -> Iterator[str]:
+    """`python -m tests.broken_firmware KIND` in a subprocess; yields its device URI."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tests.broken_firmware", kind],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        assert proc.stdout is not None
+        uri = proc.stdout.readline().strip()
+        assert uri, proc.stderr.read() if proc.stderr else ""
+        yield uri
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def test_the_virtual_firmware_passes_every_check(tmp_path: Path) -> None:
+    with emulator(tmp_path, "--serial", "--speed", "1") as emu:
+        code, doc = conformance(emu.uri, *SUITE_ARGS)
+    assert code == 0, [c for c in doc["checks"] if not c["passed"]]
+    assert doc["passed"] is True
+    names = [c["name"] for c in doc["checks"]]
+    from hal.conformance import check_names
+
+    assert names == check_names()  # every check ran, in the table's order
+    for c in doc["checks"]:
+        assert {"name", "passed", "measured", "limit", "section"} <= c.keys()
+        assert c["section"]
+    # the virtual firmware advertises PLANT_RESET, so nothing is skipped
+    assert not [c["name"] for c in doc["checks"] if c["skipped"]]
+    by_name = {c["name"]: c for c in doc["checks"]}
+    assert by_name["telemetry_zero_loss"]["measured"] == 0
+    assert 200 <= by_name["watchdog"]["measured"] <= 240
+    assert abs(by_name["phase_first_cycle"]["measured"]) <= 0.5
+
+
+@pytest.mark.parametrize(
+    ("kind", "check"),
+    [
+        ("silent-stage-shape", "acked_within_10ms"),
+        ("retry-acts-twice", "retry_answered_once"),
+        ("late-watchdog", "watchdog"),
+        ("ignores-estop", "estop_both_servos"),
+        ("corrupts-telemetry", "telemetry_zero_loss"),
+    ],
+)
+def test_a_broken_firmware_fails_the_check_that_covers_it(kind: str, check: str) -> None:
+    with broken(kind) as uri:
+        code, doc = conformance(uri, *SUITE_ARGS)
+    assert code == 1
+    assert doc["passed"] is False
+    assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
+
+
+def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
+    # Every frame the device sends leaves 40 ms late (the emulator's own fault injection).
+    with emulator(tmp_path, "--serial", "--speed", "1", "--faults", "delay=0.04") as emu:
+        code, doc = conformance(emu.uri, "--only", "acked_within_10ms,time_sync", "--host-allowance", "15")
+    assert code == 1
+    by_name = {c["name"]: c for c in doc["checks"]}
+    assert by_name["handshake"]["passed"]
+    assert not by_name["acked_within_10ms"]["passed"] and by_name["acked_within_10ms"]["measured"] >= 40
+    assert not by_name["time_sync"]["passed"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--device", "sim"], "give a serial: or can: URI"),
+        (["--device", "serial:/dev/null", "--only", "no_such_check"], "no such check"),
+        (["--device", "serial:/dev/null", "--soak", "0"], "--soak"),
+        (["--device", "bogus"], "expected 'sim'"),
+    ],
+)
+def test_bad_usage_exits_2_before_touching_a_device(args: list[str], message: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "crawler", "conformance", *args], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 2
+    assert message in proc.stderr and proc.stdout == ""
