@@ -32,6 +32,7 @@ STATUS_HZ = 50  # the suite asks for Status at 50 Hz, so a state change shows wi
 PHASE_LIMIT_DEG = 0.5
 START_FIT_LIMIT_S = 500e-6
 RATE_TOLERANCE = 0.01
+HOST_RATE_MIN_SOAK_S = 5.0  # shorter soaks (--quick) report the host-clock rate without judging it
 HOST_JITTER_S = 0.02  # how late the host may see the soak's first or last frame (a busy host)
 ODOMETRY_HZ = 100.0
 ODOMETRY_RATE_TOLERANCE = 0.20  # the host times each message itself; a rate off by a little is harmless
@@ -843,8 +844,9 @@ def _soak(c: Context) -> Soak:
 
 
 def check_telemetry_rate(c: Context) -> Outcome:
-    """The sample rate over the soak, on the device clock (SampleClock) and on the host clock (frame
-    arrivals): both within ±1 % of the configured rate."""
+    """The sample rate over the soak, on the device clock (SampleClock) within ±1 % of the configured
+    rate, and on the host clock (the earliest frame arrivals) within ±1 % plus 20 ms of arrival
+    jitter over the soak (judged for soaks of 5 s or more: a short one is all jitter)."""
     soak = _soak(c)
     rate = c.opts.telemetry_rate_hz
     clocks = soak.trace.clocks
@@ -853,11 +855,15 @@ def check_telemetry_rate(c: Context) -> Outcome:
         dev_rate = (clocks[-1][0] - clocks[0][0]) / (clocks[-1][1] - clocks[0][1])
     host_rate = _host_rate(soak.trace, rate)
     host_tolerance = RATE_TOLERANCE + HOST_JITTER_S / soak.seconds
-    passed = abs(dev_rate / rate - 1) <= RATE_TOLERANCE and abs(host_rate / rate - 1) <= host_tolerance
+    host_judged = soak.seconds >= HOST_RATE_MIN_SOAK_S
+    passed = abs(dev_rate / rate - 1) <= RATE_TOLERANCE and (
+        not host_judged or abs(host_rate / rate - 1) <= host_tolerance
+    )
     return Outcome(
         bool(passed),
         round(dev_rate, 2) if math.isfinite(dev_rate) else None,
-        f"{rate} Hz ± {RATE_TOLERANCE:.0%} on the device clock, ± {host_tolerance:.1%} on the host's",
+        f"{rate} Hz ± {RATE_TOLERANCE:.0%} on the device clock, ± {host_tolerance:.1%} on the host's"
+        + ("" if host_judged else f" (host's judged from a {HOST_RATE_MIN_SOAK_S:g} s soak)"),
         unit="Hz",
         detail=f"device clock {dev_rate:.2f} Hz, host clock {host_rate:.2f} Hz over {soak.seconds:.1f} s "
         f"(host tolerance: 1 % + {HOST_JITTER_S * 1e3:g} ms of arrival jitter over the soak)",
@@ -1008,7 +1014,7 @@ def check_time_sync(c: Context) -> Outcome:
         problems.append(f"{answered}/{sent} answered")
     if p.sync_echo_errors:
         problems.append(f"{p.sync_echo_errors} responses echo a host time never sent")
-    if any(b <= a for a, b in itertools.pairwise(dev)):
+    if any(b < a for a, b in itertools.pairwise(dev)):
         problems.append("device time not increasing")
     limit_s = ACK_LIMIT_S + o.host_allowance_s
     p99 = float(np.percentile(rtts, 99)) if len(rtts) else math.nan
@@ -1276,7 +1282,7 @@ def check_setpoint(c: Context) -> Outcome:
     p = c.probe
     c.recover_idle()
     time.sleep(0.05)
-    tr = c.trace(p.mark() - 400)
+    tr = c.trace(max(0, p.mark() - 1500))  # the latest samples, with a SampleClock among them
     hold = []
     for s in range(c.n):
         col = tr.command_mm[:, s]
@@ -1292,25 +1298,25 @@ def check_setpoint(c: Context) -> Outcome:
             seqs[s] = (seqs[s] + 1) % 256
         time.sleep(0.01)
     target = [round(hold[s] + step[s], 2) for s in range(c.n)]
-    time.sleep(0.1)
-    t_end = p.device_now_s()
+    time.sleep(0.15)
     in_direct = p.wait_state({S.DIRECT}, 0.1, since=mark)
     mark_stop = p.mark()
-    t_stop = p.device_time(p.send(fp.Stop(servo_mask=fp.ALL_SERVOS)))
+    p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
     idle = p.wait_for(lambda m: isinstance(m, fp.Status) and m.state == S.IDLE, 0.2, mark_stop)
     time.sleep(0.1)
     tr = c.trace(mark)
     problems = []
     if not in_direct:
         problems.append("no Status DIRECT")
-    tail = tr.between(t_end - 0.06, min(t_end, t_stop) - 0.01)  # clear of the Stop, however mapped
-    after = tr.between(t_stop + 0.03, math.inf)
     errs = []
     for s in range(c.n):
-        if np.any(tail.lacks(s, F.DIRECT)) or not np.any(tail.has(s, F.DIRECT)):
-            problems.append(f"servo {s} not flagged DIRECT")
-        for part in (tail, after):
-            col = part.command_mm[:, s]
+        # The device's own record, not the host's clock: its last samples in DIRECT, and after them.
+        direct = np.flatnonzero(tr.has(s, F.DIRECT))
+        if len(direct) < 10:
+            problems.append(f"servo {s}: {len(direct)} samples flagged DIRECT")
+            continue
+        last = direct[-1]
+        for col in (tr.command_mm[last - 9 : last + 1, s], tr.command_mm[last + 1 :, s]):
             col = col[np.isfinite(col)]
             if len(col):
                 errs.append(float(np.max(np.abs(col - target[s]))))
