@@ -903,24 +903,17 @@ def check_sample_clock(c: Context) -> Outcome:
     if worst_t > 1.0 + 1.0 / c.opts.telemetry_rate_hz:
         problems.append(f"a gap of {worst_t:.3f} s")
     if c.telemetry_ack_mark is not None:
+        # The restart is where SampleClock(0) appears (its Ack may come before or after it); the
+        # next frame must be sample 0's, or the SampleClock came after the sample it anchors.
         after = p.since(c.telemetry_ack_mark)
-        ack_i = next(
-            (
-                i
-                for i, rx in enumerate(after)
-                if isinstance(rx.msg, fp.Ack) and rx.msg.command_id == fp.ConfigureTelemetry.ID
-            ),
-            None,
-        )
-        if ack_i is None:
-            problems.append("no Ack of ConfigureTelemetry to start from")
+        i0 = next((i for i, rx in enumerate(after) if isinstance(rx.msg, fp.SampleClock)
+                   and rx.msg.sample_index == 0), None)  # fmt: skip
+        if i0 is None:
+            problems.append("no SampleClock(sample_index=0) when telemetry (re)started")
         else:
-            first = next(
-                (rx.msg for rx in after[ack_i + 1 :] if isinstance(rx.msg, fp.SampleClock | fp.Telemetry)),
-                None,
-            )
-            if not (isinstance(first, fp.SampleClock) and first.sample_index == 0):
-                problems.append(f"telemetry started with {first!r}, not SampleClock(sample_index=0)")
+            nxt = next((rx.msg for rx in after[i0 + 1 :] if isinstance(rx.msg, fp.Telemetry)), None)
+            if nxt is not None and nxt.seq != 0:
+                problems.append(f"the first sample after SampleClock(0) has seq {nxt.seq}")
     return Outcome(
         not problems,
         worst_k,
