@@ -227,7 +227,16 @@ class Context:
         return self.run
 
     def trace(self, since: int, until: int | None = None) -> Trace:
-        return decode_telemetry(self.probe.since(since, until), self.opts.telemetry_rate_hz, self.n)
+        """The telemetry received after `since`, decoded from the SampleClock before it (so a window
+        without a SampleClock of its own is still indexed and timed, as far as its seq allows)."""
+        p = self.probe
+        anchor = p.last_index(fp.SampleClock, since)
+        rxs = p.since(since if anchor is None else anchor, until)
+        tr = decode_telemetry(rxs, self.opts.telemetry_rate_hz, self.n)
+        if anchor is None or anchor == since:
+            return tr
+        first = p.since(since, since + 1)
+        return tr.arrived_from(first[0].host_s) if first else tr.between(math.inf, math.inf)
 
     def sleep_until_device(self, t_s: float) -> None:
         left = t_s - self.probe.device_now_s()

@@ -165,6 +165,14 @@ class Probe:
         with self._cond:
             return self.log[mark:until]
 
+    def last_index(self, kind: type[fp.Message], before: int) -> int | None:
+        """Index in the record of the last `kind` message before position `before`."""
+        with self._cond:
+            for i in range(min(before, len(self.log)) - 1, -1, -1):
+                if isinstance(self.log[i].msg, kind):
+                    return i
+        return None
+
     def wait_for(self, pred: Callable[[fp.Message], bool], timeout_s: float, since: int) -> Rx | None:
         """The first message after `since` that satisfies `pred`, waiting up to `timeout_s`."""
         deadline = time.monotonic() + timeout_s

@@ -80,7 +80,13 @@ class Trace:
 
     def between(self, t0_s: float, t1_s: float) -> Trace:
         """The samples with t0 ≤ time < t1."""
-        sel = (self.time_s >= t0_s) & (self.time_s < t1_s)
+        return self._select((self.time_s >= t0_s) & (self.time_s < t1_s))
+
+    def arrived_from(self, host_s: float) -> Trace:
+        """The samples whose first frame arrived at or after host time `host_s`."""
+        return self._select(self.host_s >= host_s)
+
+    def _select(self, sel: NDArray[np.bool_]) -> Trace:
         return Trace(
             self.k[sel],
             self.time_s[sel],
