@@ -1261,9 +1261,7 @@ def check_clear_fault(c: Context) -> Outcome:
             problems.append(f"in RUNNING: {again.describe()}")
         if st is None or st.state != S.RUNNING or st.faults:
             problems.append(f"in RUNNING it changed the state: Status {S(st.state).name if st else 'none'}")
-        tr = c.trace(run.mark).between(
-            p.device_time(p.since(mark)[0].host_s) if p.since(mark) else 0, math.inf
-        )
+        tr = c.trace(mark)
         not_osc = [int(np.sum(tr.lacks(s, F.OSCILLATING))) for s in range(c.n)]
         if any(not_osc) or max(tr.longest_gap, default=0) > MAX_GAP_SAMPLES:
             problems.append(
