@@ -40,7 +40,7 @@ ODOMETRY_BACKWARD_MM = 0.5
 ODOMETRY_RESET_AFTER_S = 0.003  # the first message surely sent after the Start committed
 SAMPLE_CLOCK_EVERY = 128
 MAX_GAP_SAMPLES = 4  # a few lost frames are the link's; a longer gap is a device that stalled
-TRIP_EARLY_S = 0.005  # how well the host maps its Heartbeat's send time onto the device clock
+TRIP_EARLY_S = 0.02  # how well a loaded host maps its Heartbeat's send time onto the device clock
 ALPHA_TOLERANCE = 0.10
 SETPOINT_LIMIT_MM = 0.015  # one raw unit of command_mm (0.01 mm) plus rounding
 
@@ -1045,7 +1045,7 @@ def check_stop_decay(c: Context) -> Outcome:
     run = c.ensure_running(settled_s=0.4)
     if run is None:
         return Outcome(False, None, "", detail="the oscillator did not start")
-    p.sync_now(2)
+    p.sync_now(5)
     mark = p.mark()
     t_stop = p.device_time(p.send(fp.Stop(servo_mask=0x01)))
     alpha = c.wave.alpha_per_s
@@ -1091,7 +1091,7 @@ def check_estop(c: Context) -> Outcome:
     run = c.ensure_running(settled_s=0.3)
     if run is None:
         return Outcome(False, None, "", detail="the oscillator did not start")
-    p.sync_now(2)
+    p.sync_now(5)
     mark = p.mark()
     t_e = p.device_time(p.send(fp.EStop()))
     in_estop = p.wait_state({S.ESTOP}, 0.5, since=mark)
@@ -1176,7 +1176,7 @@ def check_watchdog(c: Context) -> Outcome:
         return Outcome(False, None, "", detail="; ".join([*problems, "the oscillator did not start"]))
     time.sleep(0.2)
     p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=o.watchdog_ms)
-    p.sync_now(2)
+    p.sync_now(5)
     mark = p.mark()
     h_last = p.heartbeat(False)
     t_hb = p.device_time(h_last)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import random
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -107,6 +108,7 @@ class Probe:
         self._cond = threading.Condition()
         self._replies: dict[tuple[int, int], list[tuple[float, fp.Ack | fp.Nack]]] = {}
         self._syncs: dict[int, float] = {}
+        self._exchanges: deque[tuple[float, float, float]] = deque(maxlen=64)  # host mid, device, rtt
         self._unwrap = _Unwrap32()
         self._seq = random.randrange(256)
         self._hb_seq = random.randrange(256)
@@ -154,6 +156,7 @@ class Probe:
                     else:
                         self.sync_rtts_s.append(host_s - sent)
                         self.clock.add(sent, host_s, dev_s)
+                        self._exchanges.append(((sent + host_s) / 2, dev_s, host_s - sent))
                 self._cond.notify_all()
 
     def mark(self) -> int:
@@ -327,9 +330,15 @@ class Probe:
         return self.clock.samples > before
 
     def device_time(self, host_s: float) -> float:
-        """The device clock (unwrapped seconds) at host time `host_s`, from the time syncs."""
+        """The device clock (unwrapped seconds) at host time `host_s`: anchored at the exchange of the
+        last 3 s with the shortest round trip (its midpoint is the best-known instant), the rate from
+        every exchange."""
         with self._cond:
-            return self.clock.device_time(host_s)
+            recent = [x for x in self._exchanges if x[0] >= host_s - 3.0] or list(self._exchanges)[-1:]
+            if not recent:
+                return self.clock.device_time(host_s)
+            mid, dev, _ = min(recent, key=lambda x: x[2])
+            return dev + self.clock.drift * (host_s - mid)
 
     def device_now_s(self) -> float:
         return self.device_time(time.monotonic())
