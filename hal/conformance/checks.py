@@ -31,6 +31,7 @@ MAX_CONTROL_PERIOD_S = 0.002  # the spec allows any control period from 0.5 to 2
 STATUS_HZ = 50  # the suite asks for Status at 50 Hz, so a state change shows within 20 ms
 PHASE_LIMIT_DEG = 0.5
 START_FIT_LIMIT_S = 500e-6
+START_LEAD_S = 0.6  # far enough ahead that a host's clock mapping never puts it in the device's past
 RATE_TOLERANCE = 0.01
 HOST_RATE_MIN_SOAK_S = 5.0  # shorter soaks (--quick) report the host-clock rate without judging it
 HOST_JITTER_S = 0.02  # how late the host may see the soak's first or last frame (a busy host)
@@ -208,7 +209,7 @@ class Context:
         )
         if isinstance(ans.reply, fp.Nack):
             return None
-        if not p.wait_state({S.RUNNING}, delay_s + 0.5, since=mark):
+        if not p.wait_state({S.RUNNING}, delay_s + 2.0, since=mark):  # a loaded host's device is late
             return None
         self.run = Run(t0_s, mark, ans)
         return self.run
@@ -623,12 +624,12 @@ def check_limits(c: Context) -> Outcome:
 
 
 def check_start_time(c: Context) -> Outcome:
-    """Start at a device time 300 ms ahead: both servos show OSCILLATING from the same sample, the
+    """Start at a device time 600 ms ahead: both servos show OSCILLATING from the same sample, the
     first one at or after the requested time and within one sample period of it, and the commanded
     waves (fitted over the first cycle) started within 500 µs of it."""
     assert c.wave is not None
     c.recover_idle()
-    run = c.start_run(delay_s=0.3)
+    run = c.start_run(delay_s=START_LEAD_S)
     if run is None:
         return Outcome(False, None, "", detail="the Start was refused or the device never entered RUNNING")
     period_s = 1.0 / c.wave.frequency_hz

@@ -330,15 +330,16 @@ class Probe:
         return self.clock.samples > before
 
     def device_time(self, host_s: float) -> float:
-        """The device clock (unwrapped seconds) at host time `host_s`: anchored at the exchange of the
-        last 3 s with the shortest round trip (its midpoint is the best-known instant), the rate from
-        every exchange."""
+        """The device clock (unwrapped seconds) at host time `host_s`: anchored at the newest
+        exchange, at the fitted rate held within ±1 %. (A virtual device's clock lags and catches up
+        with its host's load: the newest exchange knows it best, and a rate fitted over seconds says
+        little about the next few hundred ms.)"""
         with self._cond:
-            recent = [x for x in self._exchanges if x[0] >= host_s - 3.0] or list(self._exchanges)[-1:]
-            if not recent:
+            if not self._exchanges:
                 return self.clock.device_time(host_s)
-            mid, dev, _ = min(recent, key=lambda x: x[2])
-            return dev + self.clock.drift * (host_s - mid)
+            mid, dev, _ = self._exchanges[-1]
+            rate = min(1.01, max(0.99, self.clock.drift))
+            return dev + rate * (host_s - mid)
 
     def device_now_s(self) -> float:
         return self.device_time(time.monotonic())
