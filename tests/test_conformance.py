@@ -134,3 +134,13 @@ def test_bad_usage_exits_2_before_touching_a_device(args: list[str], message: st
     )
     assert proc.returncode == 2
     assert message in proc.stderr and proc.stdout == ""
+
+
+def test_over_can_the_frame_level_checks_use_can_frames(tmp_path: Path) -> None:
+    # The virtual firmware as a node behind a socketcand server: unknown ids and bad payloads go out
+    # as CAN frames (no serial garbage on CAN), and a device → host id is ignored, as the spec says.
+    with emulator(tmp_path, "--can", "serve:127.0.0.1:0", "--speed", "1") as emu:
+        code, doc = conformance(emu.uri, "--only", "garbage_and_unknown_ids,retry_answered_once", *SUITE_ARGS)
+    assert code == 0, [c for c in doc["checks"] if not c["passed"]]
+    garbage = next(c for c in doc["checks"] if c["name"] == "garbage_and_unknown_ids")
+    assert garbage["measured"].startswith("5/5 Nacks")
