@@ -13,7 +13,8 @@ import argparse
 import sys
 from typing import Any
 
-from crawler.cli import EXIT_FAILED, EXIT_OK, DeviceError, UsageError, _emit
+from crawler.common import EXIT_FAILED, EXIT_OK, DeviceError, UsageError
+from crawler.common import emit as _emit
 
 __all__ = ["add_parser", "cmd_conformance"]
 

@@ -384,8 +384,9 @@ class VirtualFirmware:
                     )
                 )
                 self._log("finish_line", at=round(at_tick * self.dt, 6))
-        if self.odometry and now >= self.next_odometry_s:
-            self.next_odometry_s = now + ODOMETRY_PERIOD_S
+        if self.odometry and now >= self.next_odometry_s - 1e-9:
+            # on a fixed grid (now + period drifted to ~86 Hz with 2 ms blocks); skip ahead after a gap
+            self.next_odometry_s = max(self.next_odometry_s + ODOMETRY_PERIOD_S, now)
             distance_mm = (float(blk.distance_m[-1]) - self.distance_origin_m) * 1e3
             self._send(
                 fp.Odometry(
