@@ -103,7 +103,10 @@ _CONDITIONS: tuple[tuple[str, str], ...] = (
 def _conditions(case: dict[str, Any], rows: Sequence[dict[str, Any]]) -> frozenset[tuple[Any, ...]] | None:
     """The set of trial conditions a case ran under (from its rows, else from the campaign)."""
     if rows:
-        return frozenset(tuple(round(float(r[col]), 6) for col, _ in _CONDITIONS) for r in rows)
+        return frozenset(
+            tuple(None if r.get(col) is None else round(float(r[col]), 6) for col, _ in _CONDITIONS)
+            for r in rows
+        )
     trial = case.get("trial")
     if not isinstance(trial, dict):
         return None
