@@ -1,0 +1,155 @@
+"""The shared half of the servo emulators: a `Plant` stepped in real or scaled time, each servo
+driving its slider toward a target (or limp), the plant channel (reset, mark, distance), and the
+JSON-lines event log tests read. A family's emulator fills in the bus: `service()` reads and answers
+its wire between plant blocks, `targets()` says where each servo drives, `after_block()` updates
+what the servos report.
+
+Device time is the plant's clock (tick × dt); the loop paces blocks of plant steps so that device
+time runs `speed` times faster than wall time, as the virtual firmware does. Wire times (what a
+packet takes at the bus's bit rate) are wall time: the host on the other end is real.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import IO, Any
+
+import numpy as np
+
+from hal.backends.plant_channel import PlantChannelServer
+from hal.backends.servo_robot import FloatArray
+from hal.plant import Plant, PlantBlock
+
+__all__ = ["ServoEmulator"]
+
+PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
+
+
+class ServoEmulator(ABC):
+    """Run with `run(stop_event)`, or `start()` / `stop()` on a thread of its own."""
+
+    def __init__(
+        self,
+        make_plant: PlantFactory,
+        *,
+        n_servos: int = 2,
+        speed: float = 1.0,
+        events: IO[str] | None = None,
+    ) -> None:
+        if not (speed > 0 and math.isfinite(speed)):
+            raise ValueError(f"a servo emulator runs in real or scaled time: speed must be finite, not {speed}")
+        self.make_plant = make_plant
+        self.n_servos = n_servos
+        self.speed = speed
+        self._events = events
+        self.plant = make_plant(None)
+        self.plant.reset(0)
+        self.dt = self.plant.dt_s
+        self.block_ticks = max(2, round(0.002 * min(speed, 50.0) / self.dt))
+        self.tick = 0
+        self.limp = np.ones(n_servos, dtype=bool)  # torque off: the slider goes where it is pushed
+        self.setpoint_m = self.plant.state().position_m.copy()
+        self.channel = PlantChannelServer()
+        self.origin_m = self.plant.state().distance_m
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def now_s(self) -> float:
+        return self.tick * self.dt
+
+    def log(self, kind: str, **data: Any) -> None:
+        if self._events is not None:
+            self._events.write(
+                json.dumps({"t": round(self.now_s, 6), "wall": time.time(), "event": kind, **data}) + "\n"
+            )
+            self._events.flush()
+
+    # ------------------------------------------------------------------ the family's part
+    @abstractmethod
+    def service(self, timeout_s: float) -> None:
+        """Read the bus for at most `timeout_s` (wall), act on what arrived, send what is due."""
+
+    @abstractmethod
+    def targets(self) -> tuple[FloatArray, FloatArray]:
+        """Per servo: where it drives its slider (m) and its speed cap (m/s, inf for none). Servos
+        marked in `self.limp` are not driven."""
+
+    @abstractmethod
+    def after_block(self, blk: PlantBlock) -> None:
+        """Update what the servos report from the plant; check their watchdogs."""
+
+    def on_reset(self) -> None:
+        """The plant was placed anew: hold where the sliders now are."""
+
+    @abstractmethod
+    def describe(self) -> str:
+        """The device URI the host should use."""
+
+    def close(self) -> None:
+        self.channel.close()
+
+    # ------------------------------------------------------------------ running
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self.run, name="servo-emulator", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        stop = stop or self._stop
+        wall0 = time.monotonic()
+        dev0 = self.now_s
+        self.log("boot", speed=self.speed)
+        try:
+            while not stop.is_set() and not self._stop.is_set():
+                due = wall0 + (self.now_s - dev0) / self.speed
+                while True:
+                    wait = due - time.monotonic()
+                    self.service(max(0.0, min(wait, 0.002)))
+                    if wait <= 0:
+                        break
+                self._plant_requests()
+                self._step(self.block_ticks)
+        finally:
+            self.log("halt")
+
+    def _plant_requests(self) -> None:
+        for req in self.channel.poll():
+            if req.get("op") == "reset":
+                stiffness = req.get("stiffness_n_per_mm") or None
+                self.plant = self.make_plant(stiffness)
+                self.plant.reset(int(req.get("seed", 0)))
+                self.setpoint_m = self.plant.state().position_m.copy()
+                self.origin_m = self.plant.state().distance_m
+                self.on_reset()
+                self.log("reset_plant", seed=req.get("seed"), stiffness_n_per_mm=stiffness)
+                self.channel.reply({"ok": True})
+            elif req.get("op") == "mark":
+                self.origin_m = self.plant.state().distance_m
+                self.channel.mark(self.now_s, int(req.get("run", 0)))
+                self.log("mark", run=req.get("run"))
+
+    def _step(self, n: int) -> None:
+        target, vmax = self.targets()
+        here = self.plant.state().position_m
+        start = np.where(self.limp, here, self.setpoint_m)
+        # Each servo moves its setpoint toward its target at no more than its speed cap.
+        reach = np.where(np.isfinite(vmax), vmax * n * self.dt, np.inf)
+        end = np.where(self.limp, here, start + np.clip(target - start, -reach, reach))
+        frac = np.arange(1, n + 1)[:, None] / n
+        command = start + (end - start) * frac if np.isfinite(reach).any() else np.broadcast_to(end, (n, self.n_servos))
+        blk = self.plant.step_block(np.ascontiguousarray(command, dtype=float))
+        self.setpoint_m = end.copy()
+        self.tick += n
+        times = (self.tick - n + np.arange(1, n + 1)) * self.dt
+        self.channel.send_distance(times, np.asarray(blk.distance_m), self.origin_m)
+        self.after_block(blk)
