@@ -153,6 +153,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="INTERFACE:CHANNEL[?opts] to join a python-can bus, or serve:HOST:PORT for a "
         "socketcand rawmode server other processes reach",
     )
+    where.add_argument(
+        "--dynamixel",
+        nargs="?",
+        const="",
+        metavar="LINK[?opts]",
+        help="two DYNAMIXEL X-series servos on a pty (LINK: also a symlink to it; opts: ids=1,2, "
+        "baudrate=57600, model=XM430-W350|XL430-W250, mm_per_rev, dir, zero); prints the URI first",
+    )
+    where.add_argument(
+        "--odrive",
+        metavar="SPEC",
+        help="two ODrive axes (CANSimple): serve:127.0.0.1:PORT (0: a free one) or INTERFACE:CHANNEL, "
+        "[?nodes=0,1&bitrate=250000&mm_per_rev=40&watchdog_s=0.1]; prints the URI first",
+    )
     p.add_argument("--speed", default="1", help="device time per wall second (default 1; 'max' = flat out)")
     p.add_argument(
         "--faults",

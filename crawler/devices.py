@@ -199,6 +199,21 @@ def _maxima(text: str | None) -> tuple[float, float, float] | None:
     return travel, current, speed
 
 
+def _emulate_servos(args: argparse.Namespace, speed: float) -> int:
+    from crawler.wiring import run_servo_emulator
+    from hal.errors import DeviceUriError
+
+    kind, spec = ("dynamixel", args.dynamixel) if args.dynamixel is not None else ("odrive", args.odrive)
+    events = _open_events(args.events)
+    try:
+        return run_servo_emulator(kind, spec, _params(args), speed=speed, events=events)
+    except (DeviceUriError, ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from exc
+    finally:
+        if events is not None:
+            events.close()
+
+
 def cmd_emulate(args: argparse.Namespace) -> int:
     """The virtual firmware on a pty, TCP port or CAN bus, until killed (exit 130 on Ctrl-C/SIGTERM)."""
     import os
@@ -219,6 +234,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from exc
     except ValueError:
         raise UsageError(f"--speed {args.speed!r}: expected a positive number or 'max'") from None
+    if getattr(args, "dynamixel", None) is not None or getattr(args, "odrive", None) is not None:
+        return _emulate_servos(args, speed)  # off-the-shelf servos (hal.backends)
     if args.tcp is not None:
         _, _, port_text = args.tcp.rpartition(":")
         if port_text.isdigit() and not 0 <= int(port_text) <= 65535:

@@ -27,7 +27,16 @@ from hal.session import DeviceSession, SessionConfig
 from hal.uri import parse_device_uri
 from sim import CrawlerSim, SimParams, load_params
 
-__all__ = ["make_device_port", "open_robot", "plant_factory", "servo_limits", "sim_params"]
+__all__ = [
+    "make_device_port",
+    "make_servo_emulator",
+    "open_robot",
+    "open_servo_robot",
+    "plant_factory",
+    "run_servo_emulator",
+    "servo_limits",
+    "sim_params",
+]
 
 
 def sim_params(config: Path | None = None, overrides: Mapping[str, Any] | None = None) -> SimParams:
@@ -78,6 +87,10 @@ def open_robot(
     uri = parse_device_uri(device)
     if uri.kind == "sim":
         return SimRobot(plant_factory(params or SimParams()), limits)
+    if uri.kind not in ("serial", "can"):
+        return open_servo_robot(uri.text, limits=limits, yes=yes)
+    if uri.log and can_log is None:
+        can_log = Path(uri.log)
     link = open_link(uri, can_log=can_log)
     session = DeviceSession(link, session_config)
     try:
@@ -89,6 +102,44 @@ def open_robot(
         session.estop()
         session.close()
         raise
+
+
+def open_servo_robot(device: str, *, limits: tuple[ServoLimits, ...] | None = None, yes: bool = False) -> Robot:
+    """Off-the-shelf servos (hal.backends: dynamixel:, odrive:, a plugin's kind), connected and still."""
+    from hal.backends.registry import backend_for
+
+    kind = device.partition(":")[0]
+    backend = backend_for(kind)
+    if backend is None:
+        raise DeviceUriError(f"device {device!r}: no servo family {kind!r}")
+    robot: Robot = backend.open_robot(device, limits, operator=_operator_prompt(yes))
+    return robot
+
+
+def make_servo_emulator(kind: str, spec: str, params: SimParams, *, speed: float, events: Any) -> Any:
+    """`crawler emulate --dynamixel/--odrive SPEC`: the family's emulator over the sim crawler."""
+    from hal.backends.registry import emulator_for
+
+    return emulator_for(kind, spec, stiffness_plant_factory(params), speed=speed, events=events)
+
+
+def run_servo_emulator(kind: str, spec: str, params: SimParams, *, speed: float, events: Any) -> int:
+    """Run a servo emulator until Ctrl-C/SIGTERM (exit 130), its device URI first on stdout."""
+    import threading
+
+    from hal.robot import stop_on_signals
+
+    emulator = make_servo_emulator(kind, spec, params, speed=speed, events=events)
+    print(emulator.describe(), flush=True)
+    try:
+        with stop_on_signals():
+            emulator.run(threading.Event())
+    except KeyboardInterrupt:
+        print("crawler: emulator stopped", file=sys.stderr)
+        return 130
+    finally:
+        emulator.close()
+    return 0
 
 
 LIMIT_KEYS = {"travel_mm": "±mm from centre", "current_a": "A", "speed_mm_s": "mm/s"}

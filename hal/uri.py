@@ -1,4 +1,5 @@
-"""Device URIs: `sim`, `serial:PORT[?baudrate=N]`, `can:INTERFACE:CHANNEL[?bitrate=N&node=N&…]`."""
+"""Device URIs: `sim`, `serial:PORT[?baudrate=N]`, `can:INTERFACE:CHANNEL[?bitrate=N&node=N&log=FILE&…]`,
+and the kinds of the servo families in `hal.backends` (`dynamixel:…`, `odrive:…`, plugins)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ DEFAULT_NODE = 1
 class DeviceUri:
     """A parsed device URI. For CAN, `options` are extra keyword arguments for `can.Bus`."""
 
-    kind: str  # "sim" | "serial" | "can"
+    kind: str  # "sim" | "serial" | "can" | a servo family's kind (hal.backends)
     text: str
     port: str = ""  # serial: anything pyserial opens (a path, COM3, socket://…, rfc2217://…)
     baudrate: int = DEFAULT_BAUDRATE
@@ -26,6 +27,17 @@ class DeviceUri:
     channel: str = ""  # can: its channel
     node: int = DEFAULT_NODE
     options: dict[str, Any] = field(default_factory=dict)
+    log: str = ""  # can: record the run's raw bus traffic here (.log candump, .asc, .blf by suffix)
+
+
+LOG_SUFFIXES = (".log", ".asc", ".blf")
+
+
+def _log_option(params: dict[str, str], text: str) -> str:
+    log = params.pop("log", "")
+    if log and not log.lower().endswith(LOG_SUFFIXES):
+        raise DeviceUriError(f"device {text!r}: log={log}: the suffix must be .log (candump), .asc or .blf")
+    return log
 
 
 def _number(key: str, value: str, uri: str) -> int | float | bool | str:
@@ -65,11 +77,12 @@ def parse_device_uri(text: str) -> DeviceUri:
         node_text = params.pop("node", str(DEFAULT_NODE))
         if not node_text.isdigit() or not 1 <= int(node_text) <= 15:
             raise DeviceUriError(f"device {text!r}: node must be 1..15, not {node_text!r}")
+        log = _log_option(params, text)
         options = {k: _number(k, v, text) for k, v in params.items()}
         context = base.partition(":")[2]
         if context:
             options["context"] = context
-        return DeviceUri("can", text, node=int(node_text), options=options)
+        return DeviceUri("can", text, node=int(node_text), options=options, log=log)
     if kind == "can":
         interface, sep, channel = base.partition(":")
         if not interface or not sep or not channel:
@@ -77,8 +90,17 @@ def parse_device_uri(text: str) -> DeviceUri:
         node_text = params.pop("node", str(DEFAULT_NODE))
         if not node_text.isdigit() or not 1 <= int(node_text) <= 15:
             raise DeviceUriError(f"device {text!r}: node must be 1..15, not {node_text!r}")
+        log = _log_option(params, text)
         options = {k: _number(k, v, text) for k, v in params.items()}
         return DeviceUri(
-            "can", text, interface=interface, channel=channel, node=int(node_text), options=options
+            "can", text, interface=interface, channel=channel, node=int(node_text), options=options, log=log
         )
-    raise DeviceUriError(f"device {text!r}: unknown kind {kind!r}; expected sim, serial or can")
+    from hal.backends.registry import backend_for, backend_kinds
+
+    backend = backend_for(kind)
+    if backend is not None:
+        backend.parse_uri(text)  # DeviceUriError naming what is wrong, before anything opens
+        return DeviceUri(kind, text, port=base)
+    raise DeviceUriError(
+        f"device {text!r}: unknown kind {kind!r}; expected sim, serial, can or {', '.join(backend_kinds())}"
+    )

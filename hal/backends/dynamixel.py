@@ -7,9 +7,13 @@ PORT is what pyserial opens (/dev/ttyUSB0 for a U2D2, COM3). Per period one Sync
 Goal Positions (so both servos act on the same packet) and one Fast Sync Read (or Sync Read with
 `fast=0`, for firmware older than v45) brings back Present Current, Velocity and Position
 (126–135). On connect, with torque off: Operating Mode 3 (position), Return Delay Time 0,
-Profile Velocity and Acceleration 0 (the host's oscillator is the trajectory); then Goal Position
-= where each servo is, Torque Enable 1, and the servo's own Bus Watchdog (98) at `watchdog_ms`
-(20 ms units), so a silent host stops the servos. Torque off on every exit.
+Profile Acceleration 0; before the first motion Goal Position = where each servo is, Torque
+Enable 1, and the servo's own Bus Watchdog (98) at `watchdog_ms` (20 ms units), so a silent host
+stops the servos. Each period's Sync Write carries Profile Velocity and Goal Position (112–119):
+the goal is the oscillator three periods ahead and the speed reaches it from where the slider
+should be now just then, so the servo's velocity profile ramps through the host's samples, and
+through a late one (a staircase of goals makes the crawler ratchet differently: 5 ms steps
+made a 400 mm trial 18 % faster in the sim). Torque off on every exit.
 
 The XM430 reports current (2.69 mA units); an XL430 reports Present Load at the same address
 (0.1 % of its maximum torque): its current is NaN and the load goes to `ServoRobot.load_pct`.
@@ -66,6 +70,7 @@ OPTIONS = {
     "config": "a TOML file with these keys",
 }
 FEEDBACK_ADDR, FEEDBACK_LEN = ADDR["present_current"], 10  # current 2 B, velocity 4 B, position 4 B
+TRIES = 3  # attempts at a configuration transaction whose status packet was lost
 WATCHDOG_CHECK_EVERY = 20  # cycles between reads of Bus Watchdog (98), to see a trip
 
 
@@ -99,6 +104,7 @@ class DynamixelBus(ServoBus):
         self._cycles = 0
         self._failures_in_a_row = 0
         self._last: Feedback | None = None
+        self.period_s = 0.01  # device seconds between goals; the robot sets it from its rate
         self._port: Any = None
 
     # -------------------------------------------------------------- sdk calls, errors mapped
@@ -116,22 +122,31 @@ class DynamixelBus(ServoBus):
         if error & 0x7F:
             raise LinkError(f"{self.name}: {what}: {self._ph.getRxPacketError(error)}")
 
+    def _txrx(self, what: str, call: Any) -> tuple[int, int, int]:
+        """(value, result, error) of one transaction, tried again after a lost status packet: a
+        busy host (or bus noise) loses one now and then; a missing servo loses all three."""
+        sdk = self._sdk()
+        for _attempt in range(TRIES):
+            try:
+                out = call()
+            except (OSError, ValueError, TypeError) as exc:
+                raise LinkError(f"{self.name}: {what}: {exc}") from exc
+            value, result, error = out if len(out) == 3 else (0, *out)
+            if result not in (sdk.COMM_RX_TIMEOUT, sdk.COMM_RX_CORRUPT):
+                break
+        return int(value), int(result), int(error)
+
     def _write(self, sid: int, name: str, value: int, size: int) -> None:
         fn = {1: self._ph.write1ByteTxRx, 2: self._ph.write2ByteTxRx, 4: self._ph.write4ByteTxRx}[size]
-        try:
-            result, error = fn(self._port, sid, ADDR[name], value & ((1 << (8 * size)) - 1))
-        except (OSError, ValueError) as exc:
-            raise LinkError(f"{self.name}: write {name}: {exc}") from exc
+        raw = value & ((1 << (8 * size)) - 1)
+        _, result, error = self._txrx(f"write {name}", lambda: fn(self._port, sid, ADDR[name], raw))
         self._check(f"id {sid}: write {name}={value}", result, error)
 
     def _read(self, sid: int, name: str, size: int) -> int:
         fn = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
-        try:
-            value, result, error = fn(self._port, sid, ADDR[name])
-        except (OSError, ValueError) as exc:
-            raise LinkError(f"{self.name}: read {name}: {exc}") from exc
+        value, result, error = self._txrx(f"read {name}", lambda: fn(self._port, sid, ADDR[name]))
         self._check(f"id {sid}: read {name}", result, error)
-        return int(value)
+        return value
 
     # -------------------------------------------------------------- ServoBus
     def open(self) -> BusFacts:
@@ -151,10 +166,7 @@ class DynamixelBus(ServoBus):
         self._port.ser.timeout = 0.002
         models = []
         for sid in self.ids:
-            try:
-                number, result, error = self._ph.ping(self._port, sid)
-            except (OSError, serial.SerialException) as exc:
-                raise LinkError(f"{self.name}: ping id {sid}: {exc}") from exc
+            number, result, error = self._txrx(f"ping id {sid}", lambda sid=sid: self._ph.ping(self._port, sid))
             if result != sdk.COMM_SUCCESS:
                 raise LinkError(
                     f"{self.name}: no servo answers as id {sid} at {self.baudrate} baud "
@@ -186,7 +198,10 @@ class DynamixelBus(ServoBus):
             ilim.append(
                 self._read(sid, "current_limit", 2) * CURRENT_A_PER_UNIT if self.model.senses_current else math.inf
             )
-        sw = sdk.GroupSyncWrite(self._port, self._ph, ADDR["goal_position"], 4)
+        # Profile Velocity (112) and Goal Position (116) in one Sync Write: each goal comes with the
+        # speed that reaches it one period later, so the servo's own velocity profile turns the
+        # host's samples into a continuous ramp instead of a staircase.
+        sw = sdk.GroupSyncWrite(self._port, self._ph, ADDR["profile_velocity"], 8)
         sr = sdk.GroupSyncRead(self._port, self._ph, FEEDBACK_ADDR, FEEDBACK_LEN)
         wd = sdk.GroupSyncRead(self._port, self._ph, ADDR["bus_watchdog"], 1)
         for sid in self.ids:
@@ -207,21 +222,31 @@ class DynamixelBus(ServoBus):
             self._write(sid, "torque_enable", 1, 1)
             self._write(sid, "bus_watchdog", self.watchdog_units, 1)
 
-    def cycle(self, goal_rev: FloatArray | None) -> Feedback:
+    def cycle(
+        self, goal_rev: FloatArray | None, now_rev: FloatArray | None = None, reach_s: float = 0.0
+    ) -> Feedback:
         sdk = self._sdk()
         import serial
 
         try:
             if goal_rev is not None:
                 self._sync_write.clearParam()
-                for sid, rev in zip(self.ids, goal_rev, strict=True):
+                here = now_rev if now_rev is not None else goal_rev
+                reach = reach_s if reach_s > 0 else self.period_s
+                for sid, rev, before in zip(self.ids, goal_rev, here, strict=True):
                     ticks = round(float(rev) * PULSES_PER_REV) & 0xFFFFFFFF
-                    self._sync_write.addParam(sid, list(ticks.to_bytes(4, "little")))
+                    rpm = abs(float(rev) - float(before)) / reach * 60
+                    profile = max(1, min(32767, math.ceil(rpm / RPM_PER_UNIT)))
+                    data = profile.to_bytes(4, "little") + ticks.to_bytes(4, "little")
+                    self._sync_write.addParam(sid, list(data))
                 result = self._sync_write.txPacket()
                 if result != sdk.COMM_SUCCESS:
                     raise LinkError(f"{self.name}: sync write: {self._ph.getTxRxResult(result)}")
             sr = self._sync_read
-            result = sr.fastSyncRead() if self.fast else sr.txRxPacket()
+            try:
+                result = sr.fastSyncRead() if self.fast else sr.txRxPacket()
+            except IndexError:  # the SDK indexes a stray late status packet as if it were ours
+                result = sdk.COMM_RX_CORRUPT
             faults = fp.FaultFlags(0)
             self._cycles += 1
             if result == sdk.COMM_SUCCESS and self._cycles % WATCHDOG_CHECK_EVERY == 0:

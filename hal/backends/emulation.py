@@ -138,17 +138,24 @@ class ServoEmulator(ABC):
                 self.channel.mark(self.now_s, int(req.get("run", 0)))
                 self.log("mark", run=req.get("run"))
 
-    def _step(self, n: int) -> None:
+    def command(self, n: int) -> FloatArray:
+        """The plant's setpoints for the next `n` steps, shape (n, servos): each servo moves its
+        setpoint toward its target no faster than its speed cap (a velocity profile); a limp one
+        follows its slider."""
         target, vmax = self.targets()
         here = self.plant.state().position_m
         start = np.where(self.limp, here, self.setpoint_m)
-        # Each servo moves its setpoint toward its target at no more than its speed cap.
         reach = np.where(np.isfinite(vmax), vmax * n * self.dt, np.inf)
         end = np.where(self.limp, here, start + np.clip(target - start, -reach, reach))
         frac = np.arange(1, n + 1)[:, None] / n
-        command = start + (end - start) * frac if np.isfinite(reach).any() else np.broadcast_to(end, (n, self.n_servos))
+        if np.isfinite(reach).any():
+            return np.asarray(start + (end - start) * frac)
+        return np.asarray(np.broadcast_to(end, (n, self.n_servos)))
+
+    def _step(self, n: int) -> None:
+        command = self.command(n)
         blk = self.plant.step_block(np.ascontiguousarray(command, dtype=float))
-        self.setpoint_m = end.copy()
+        self.setpoint_m = np.array(command[-1], dtype=float)
         self.tick += n
         times = (self.tick - n + np.arange(1, n + 1)) * self.dt
         self.channel.send_distance(times, np.asarray(blk.distance_m), self.origin_m)

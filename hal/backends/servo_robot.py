@@ -153,6 +153,7 @@ class ServoBus(ABC):
 
     name: str = "servo bus"
     n_servos: int = 2
+    period_s: float = 0.01  # device seconds between goals (the robot sets it from its rate and speed)
 
     @abstractmethod
     def open(self) -> BusFacts:
@@ -164,9 +165,12 @@ class ServoBus(ABC):
         """Hold where they are (goal = `hold_rev`), torque on / closed loop, watchdog armed."""
 
     @abstractmethod
-    def cycle(self, goal_rev: FloatArray | None) -> Feedback:
+    def cycle(
+        self, goal_rev: FloatArray | None, now_rev: FloatArray | None = None, reach_s: float = 0.0
+    ) -> Feedback:
         """One period: write both goals together (None: write nothing, the servos hold) and read both
-        feedbacks. LinkError if the bus failed."""
+        feedbacks. Each goal is to be reached `reach_s` device seconds from now, from `now_rev`
+        (where the sliders should be now). LinkError if the bus failed."""
 
     @abstractmethod
     def disable(self) -> None:
@@ -175,6 +179,9 @@ class ServoBus(ABC):
     def estop(self) -> None:
         """Immediate stop; by default the same as disable."""
         self.disable()
+
+    def configure_limits(self, velocity_rev_s: FloatArray, current_a: FloatArray) -> None:
+        """Give the servos the host's limits where they take them (an ODrive's Set_Limits)."""
 
     def clear_faults(self) -> bool:
         """After a fault (a watchdog trip): make the servos usable again. True if they are."""
@@ -377,6 +384,9 @@ class _FinishLine:
 
 
 DEFAULT_RATE_HZ = 100.0
+OSC_STEP_S = 0.001  # the oscillator's integration step, as in the sim
+LOOKAHEAD_PERIODS = 3.0  # goals lead the run's clock by this many stream periods …
+LOOKAHEAD_MIN_S = 0.04  # … and at least this long: a host late by less than this never stops the sliders
 
 
 class ServoRobot(Robot):
@@ -447,10 +457,18 @@ class ServoRobot(Robot):
             caps |= fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET | fp.Capability.ODOMETRY
         self.info = RobotInfo(uri, plant is not None, plant is not None, self.n_servos, facts.firmware, 0, 0, int(caps))
         self._travel_m = np.array([lim.travel_mm * 1e-3 for lim in self.limits])
+        # Their own velocity limit a margin above ours, so the controller never clips the wave.
+        bus.configure_limits(
+            np.array([1.5 * lim.speed_mm_s / mm for lim, mm in zip(self.limits, mapping.mm_per_rev, strict=True)]),
+            np.array([lim.current_a for lim in self.limits]),
+        )
+        bus.period_s = self.speed / self.rate_hz
+        self.lookahead_s = max(LOOKAHEAD_PERIODS * bus.period_s, LOOKAHEAD_MIN_S)
+        self._history: list[tuple[float, FloatArray]] = []
         first = bus.cycle(None)
         self._last_pos_m = self.mapping.to_m(first.position_rev)
         self._last_cmd_m = self._last_pos_m.copy()
-        bus.enable(first.position_rev)
+        self.enabled = False  # torque on (and the watchdog armed) only from the first place()
         self.session = ServoSession(self)
         self._thread = threading.Thread(target=self._loop, name=f"servo-bus {bus.name}", daemon=True)
         self._thread.start()
@@ -474,6 +492,14 @@ class ServoRobot(Robot):
         return (time.perf_counter() - self._t_open) * self.speed
 
     def _loop(self) -> None:
+        try:
+            self._stream()
+        except Exception as exc:  # a bug or a library's surprise: the run must end, not hang
+            self.failure = HalError(f"the bus thread failed: {type(exc).__name__}: {exc}")
+            self.state = fp.DeviceState.FAULT
+            raise
+
+    def _stream(self) -> None:
         period = 1.0 / self.rate_hz
         start = time.perf_counter()
         last = start
@@ -494,11 +520,15 @@ class ServoRobot(Robot):
             self._sent_at.append(now)
             dt_dev = (now - last) * self.speed
             last = now
-            goal = self._next_goal(dt_dev, now)
+            planned = self._next_goal(dt_dev, now)
+            goal, expected = (None, None) if planned is None else planned
             try:
                 with self._bus_lock:
                     t0 = time.perf_counter()
-                    fb = self.bus.cycle(None if goal is None else self.mapping.to_rev(goal))
+                    if goal is None or expected is None:
+                        fb = self.bus.cycle(None)
+                    else:
+                        fb = self.bus.cycle(self.mapping.to_rev(goal), self.mapping.to_rev(expected), self.lookahead_s)
                     self.cycle_s.append(time.perf_counter() - t0)
             except LinkError as exc:
                 self.failed_cycles += 1
@@ -506,9 +536,19 @@ class ServoRobot(Robot):
                 self.state = fp.DeviceState.FAULT
                 self.faults |= fp.FaultFlags.COMM
                 return  # the servos' own watchdog stops them now; close() tries torque off too
-            self._record(now, goal, fb)
+            self._record(now, expected, fb)
 
-    def _next_goal(self, dt_dev: float, now: float) -> FloatArray | None:
+    def _advance_osc(self, dt_s: float) -> FloatArray:
+        """The oscillator `dt_s` further, in steps of at most 1 ms as the sim takes them."""
+        k = max(1, math.ceil(dt_s / OSC_STEP_S - 1e-9))
+        return np.clip(self.osc.run(k, dt_s / k)[-1], -self._travel_m, self._travel_m)
+
+    def _next_goal(self, dt_dev: float, now: float) -> tuple[FloatArray, FloatArray] | None:
+        """(goal, where the slider should be now), or None while nothing runs. The oscillator runs
+        `lookahead_s` ahead of the run's clock: each goal is the position one lookahead from now,
+        to be reached by then, so the servos keep moving smoothly through a late period."""
+        t_dev = (now - self._t_open) * self.speed
+        look = self.lookahead_s
         with self._osc_lock:
             if self._pending is not None:
                 if self.plant is not None:
@@ -517,12 +557,21 @@ class ServoRobot(Robot):
                 self.osc.start(self._pending, self._last_pos_m)
                 self._pending = None
                 self._running = True
-                self.run_t0_s = (now - self._t_open) * self.speed
+                self.run_t0_s = t_dev
                 self.state = fp.DeviceState.DIRECT
-                return np.clip(self.osc.step(0.0), -self._travel_m, self._travel_m)
-            if not self._running:
+                here = np.clip(self._last_pos_m, -self._travel_m, self._travel_m)
+                self._history = [(t_dev, here)]
+                ahead = self._advance_osc(look)
+            elif not self._running:
                 return None
-            return np.clip(self.osc.step(dt_dev), -self._travel_m, self._travel_m)
+            else:
+                ahead = self._advance_osc(dt_dev)
+        self._history.append((t_dev + look, ahead))
+        while len(self._history) > 2 and self._history[1][0] <= t_dev:
+            self._history.pop(0)
+        (t0, x0), (t1, x1) = self._history[0], self._history[1]
+        frac = 1.0 if t1 <= t0 else min(1.0, max(0.0, (t_dev - t0) / (t1 - t0)))
+        return ahead, x0 + (x1 - x0) * frac
 
     def _record(self, now: float, goal: FloatArray | None, fb: Feedback) -> None:
         pos = self.mapping.to_m(fb.position_rev)
@@ -552,8 +601,18 @@ class ServoRobot(Robot):
             raise DeviceFault(f"{self.info.uri}: the servos' watchdog stopped them")
 
     # ------------------------------------------------------------------ Robot
+    def _enable(self) -> None:
+        """Torque on / closed loop, holding where the sliders are, the servos' watchdog armed."""
+        if self.enabled:
+            return
+        with self._bus_lock:
+            rev = self.mapping.to_rev(self._last_pos_m)
+            self.bus.enable(rev)
+        self.enabled = True
+
     def place(self, spine: Spine, seed: int | None) -> None:
         self.check()
+        self._enable()
         if self.plant is not None:
             self.plant.reset((seed or 0) % (1 << 32), spine.stiffness_n_per_mm)
             time.sleep(3.0 / self.rate_hz)  # the next feedback is of the robot placed anew
@@ -564,6 +623,7 @@ class ServoRobot(Robot):
 
     def start(self, cmd: WaveformCommand) -> None:
         self.check()
+        self._enable()
         with self._data_lock:
             self._given = len(self._samples.time_s)
         self.run_t0_s = None
@@ -691,6 +751,7 @@ class ServoRobot(Robot):
                 return False
             fb = self.bus.cycle(None)
             self.bus.enable(fb.position_rev)
+            self.enabled = True
         self.faults = fp.FaultFlags(0)
         self.state = fp.DeviceState.IDLE
         return True
