@@ -10,7 +10,7 @@ Goal Positions (so both servos act on the same packet) and one Fast Sync Read (o
 Profile Acceleration 0; before the first motion Goal Position = where each servo is, Torque
 Enable 1, and the servo's own Bus Watchdog (98) at `watchdog_ms` (20 ms units), so a silent host
 stops the servos. Each period's Sync Write carries Profile Velocity and Goal Position (112–119):
-the goal is the oscillator three periods ahead and the speed reaches it from where the slider
+the goal is the oscillator 2.5 periods (at least 20 ms) ahead and the speed reaches it from where the slider
 should be now just then, so the servo's velocity profile ramps through the host's samples, and
 through a late one (a staircase of goals makes the crawler ratchet differently: 5 ms steps
 made a 400 mm trial 18 % faster in the sim). Torque off on every exit.

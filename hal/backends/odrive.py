@@ -4,11 +4,15 @@
            [&log=FILE][&finish=PORT][&config=FILE][&…any other key goes to can.Bus, e.g. bitrate=]
 
 `nodes` are the two axes' `axis.config.can.node_id` (rear, front); `zero` is in turns. Per period
-the host sends Set_Input_Pos to both axes, one frame right after the other, and reads what the
+the host sends each axis Set_Traj_Vel_Limit and Set_Input_Pos — the goal is the oscillator a
+lookahead ahead and the speed reaches it from where the slider should be now just then, so the
+ODrive's trajectory planner ramps through the host's samples (the same scheme as a DYNAMIXEL's
+profile velocity; a staircase of goals changes how the crawler ratchets) — and reads what the
 ODrives send cyclically: Get_Encoder_Estimates, Get_Iq, Heartbeat (rates are the ODrive's own
 `axis.config.can.encoder_msg_rate_ms`, `iq_msg_rate_ms`, `heartbeat_msg_rate_ms`: set them with
 odrivetool — 10, 10 and 100 ms are what this backend expects). On connect: both Heartbeats seen;
-Clear_Errors, Set_Controller_Mode (POSITION_CONTROL, PASSTHROUGH), Set_Limits from the host's
+Clear_Errors, Set_Controller_Mode (POSITION_CONTROL, TRAP_TRAJ), Set_Traj_Accel_Limits (high),
+Set_Limits from the host's
 limits, Set_Input_Pos where each axis is, Set_Axis_State CLOSED_LOOP_CONTROL, and closed loop
 confirmed by Heartbeat. Every frame to an axis feeds its watchdog (`axis.config.enable_watchdog`,
 `watchdog_timeout`, set with odrivetool): the host keeps sending Set_Input_Pos while it holds, so a
@@ -45,8 +49,10 @@ from hal.robot import ServoLimits
 __all__ = ["DEFAULT_MM_PER_REV", "OdriveBus", "open_robot", "parse_uri"]
 
 DEFAULT_MM_PER_REV = 40.0  # a GT2 belt on a 20-tooth pulley
-DEFAULT_RATE_HZ = 200.0  # two 8-byte frames a period: 4 % of a 250 kbit/s bus
+DEFAULT_RATE_HZ = 100.0  # four 8-byte frames a period: 18 % of a 250 kbit/s bus, the cyclic ones besides
 HEARTBEAT_TIMEOUT_S = 1.0
+TRAJ_ACCEL = 1000.0  # turns/s²: the trapezoid's ramps, far beyond what the wave needs
+MIN_TRAJ_VEL = 1e-3  # turns/s: a zero limit would stop the axis
 OUR_KEYS = {
     "nodes": "two axis node ids, default 0,1",
     "mm_per_rev": "slider mm per motor turn",
@@ -74,7 +80,12 @@ def _number(value: str) -> Any:
 
 class OdriveBus(ServoBus):
     def __init__(
-        self, interface: str, channel: str, nodes: tuple[int, ...], bus_options: dict[str, Any], log: Path | None
+        self,
+        interface: str,
+        channel: str,
+        nodes: tuple[int, ...],
+        bus_options: dict[str, Any],
+        log: Path | None,
     ) -> None:
         self.interface, self.channel, self.nodes = interface, channel, nodes
         self.n_servos = len(nodes)
@@ -150,7 +161,13 @@ class OdriveBus(ServoBus):
         while not ok():
             if time.monotonic() > deadline:
                 raise LinkError(f"{self.name}: {what} within {timeout_s:g} s")
+            self._feed()  # an axis in closed loop must keep hearing from us, or its watchdog trips
             self._drain(0.01)
+
+    def _feed(self) -> None:
+        if self._closed_loop and self._goal is not None:
+            for node, rev in zip(self.nodes, self._goal, strict=True):
+                self._send(node, "Set_Input_Pos", Input_Pos=float(rev))
 
     # -------------------------------------------------------------- ServoBus
     def open(self) -> BusFacts:
@@ -195,29 +212,37 @@ class OdriveBus(ServoBus):
                 node,
                 "Set_Controller_Mode",
                 Control_Mode=int(ControlMode.POSITION_CONTROL),
-                Input_Mode=int(InputMode.PASSTHROUGH),
+                Input_Mode=int(InputMode.TRAP_TRAJ),
             )
+            # Accelerations high enough never to bind: each goal is a constant-speed ramp.
+            self._send(node, "Set_Traj_Accel_Limits", Traj_Accel_Limit=TRAJ_ACCEL, Traj_Decel_Limit=TRAJ_ACCEL)
             self._send(node, "Set_Input_Pos", Input_Pos=float(rev))
             self._send(node, "Set_Axis_State", Axis_Requested_State=int(AxisState.CLOSED_LOOP_CONTROL))
         self._goal = np.array(hold_rev, dtype=float)
-        since = time.monotonic()
-        self._wait(
-            "the axes did not enter CLOSED_LOOP_CONTROL",
-            lambda: all(s == AxisState.CLOSED_LOOP_CONTROL for s in self.state)
-            and bool(np.all(self.heard_at > since)),
-            1.5,
-        )
         self._closed_loop = True
+        since = time.monotonic()
+        try:
+            self._wait(
+                "the axes did not enter CLOSED_LOOP_CONTROL",
+                lambda: all(s == AxisState.CLOSED_LOOP_CONTROL for s in self.state)
+                and bool(np.all(self.heard_at > since)),
+                1.5,
+            )
+        except LinkError:
+            self._idle()
+            raise
 
     def cycle(
         self, goal_rev: FloatArray | None, now_rev: FloatArray | None = None, reach_s: float = 0.0
     ) -> Feedback:
         if goal_rev is not None:
+            here = now_rev if now_rev is not None else goal_rev
+            reach = reach_s if reach_s > 0 else self.period_s
+            for node, rev, before in zip(self.nodes, goal_rev, here, strict=True):
+                speed = max(MIN_TRAJ_VEL, abs(float(rev) - float(before)) / reach)
+                self._send(node, "Set_Traj_Vel_Limit", Traj_Vel_Limit=speed)
             self._goal = np.array(goal_rev, dtype=float)
-        if self._closed_loop and self._goal is not None:
-            # Also while holding: every frame feeds the axis's watchdog.
-            for node, rev in zip(self.nodes, self._goal, strict=True):
-                self._send(node, "Set_Input_Pos", Input_Pos=float(rev))
+        self._feed()  # also while holding: every frame feeds the axis's watchdog
         self._drain(0.0)
         quiet = time.monotonic() - self.heard_at
         if np.any(quiet > HEARTBEAT_TIMEOUT_S):
@@ -325,7 +350,9 @@ def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot
     from hal.backends.plant_channel import PlantChannelClient
 
     cfg = parse_uri(text)
-    bus = OdriveBus(cfg["interface"], cfg["channel"], cfg["nodes"], cfg["bus_options"], cfg["log"])
+    bus = OdriveBus(
+        cfg["interface"], cfg["channel"], cfg["nodes"], cfg["bus_options"], cfg["log"]
+    )
     plant = PlantChannelClient(cfg["plant"]) if cfg["plant"] else None
     try:
         return ServoRobot(

@@ -8,8 +8,10 @@
 
 Each axis does what ODrive's CAN protocol page says of it: Set_Axis_State (IDLE ↔
 CLOSED_LOOP_CONTROL, refused while errors are active; entering closed loop takes the present
-position as input), Set_Controller_Mode, Set_Input_Pos (position control, passthrough; the motion
-capped at the velocity limit), Set_Limits, Clear_Errors, Estop (IDLE with ESTOP_REQUESTED), the
+position as input), Set_Controller_Mode, Set_Input_Pos (position control: PASSTHROUGH, the motion
+capped at the velocity limit; TRAP_TRAJ, a ramp at Set_Traj_Vel_Limit's speed, the acceleration
+limits not modelled; or POS_FILTER, the input through the critically damped 2nd-order filter of
+`filter_hz` bandwidth, default 30), Set_Limits, Clear_Errors, Estop (IDLE with ESTOP_REQUESTED), the
 cyclic Heartbeat, Get_Encoder_Estimates and Get_Iq, RTR requests of any Get_ message (on buses
 that carry RTR frames), and the axis watchdog: fed by every frame addressed to the axis; in closed
 loop, silence beyond `watchdog_s` puts the axis in IDLE with WATCHDOG_TIMER_EXPIRED. Frames leave
@@ -75,6 +77,9 @@ class _Axis:
         self.pos = 0.0
         self.vel = 0.0
         self.iq = 0.0
+        self.traj_vel_limit = 2.0  # turns/s (TRAP_TRAJ)
+        self.filter_pos = 0.0  # POS_FILTER state, in turns
+        self.filter_vel = 0.0
 
 
 def _parse_spec(spec: str) -> tuple[str, dict[str, str]]:
@@ -83,7 +88,7 @@ def _parse_spec(spec: str) -> tuple[str, dict[str, str]]:
         opts = dict(parse_qsl(query, strict_parsing=bool(query)))
     except ValueError:
         raise DeviceUriError(f"--odrive {spec!r}: bad options {query!r}") from None
-    known = {"nodes", "bitrate", "mm_per_rev", "dir", "zero", "watchdog_s", "encoder_ms", "iq_ms", "heartbeat_ms"}
+    known = {"filter_hz", "nodes", "bitrate", "mm_per_rev", "dir", "zero", "watchdog_s", "encoder_ms", "iq_ms", "heartbeat_ms"}
     if set(opts) - known:
         raise DeviceUriError(f"--odrive {spec!r}: unknown option(s) {sorted(set(opts) - known)}; known: {sorted(known)}")
     return where, opts
@@ -107,6 +112,9 @@ class OdriveEmulator(ServoEmulator):
             floats(opts.get("dir", "1"), "dir", 2, label),
             floats(opts.get("zero", "0"), "zero", 2, label),
         )
+        self.filter_hz = floats(opts.get("filter_hz", "30"), "filter_hz", 1, label)[0]
+        if not self.filter_hz > 0:
+            raise DeviceUriError(f"{label}: filter_hz must be positive")
         self.watchdog_s = floats(opts.get("watchdog_s", "0.1"), "watchdog_s", 1, label)[0]
         self.periods_s = {
             "Get_Encoder_Estimates": floats(opts.get("encoder_ms", "10"), "encoder_ms", 1, label)[0] * 1e-3,
@@ -162,12 +170,37 @@ class OdriveEmulator(ServoEmulator):
             axis.pos = float(t)
             axis.input_pos = float(t)
             axis.vel = 0.0
+            axis.filter_pos, axis.filter_vel = float(t), 0.0
 
     def targets(self) -> tuple[FloatArray, FloatArray]:
-        vmax = np.array([a.vel_limit * mm * 1e-3 for a, mm in zip(self.axes, self.mapping.mm_per_rev, strict=True)])
+        vmax = np.array(
+            [
+                (min(a.vel_limit, a.traj_vel_limit) if a.input_mode == InputMode.TRAP_TRAJ else a.vel_limit) * mm * 1e-3
+                for a, mm in zip(self.axes, self.mapping.mm_per_rev, strict=True)
+            ]
+        )
         for i, a in enumerate(self.axes):
             self.limp[i] = a.state != AxisState.CLOSED_LOOP_CONTROL
         return self.mapping.to_m(np.array([a.input_pos for a in self.axes])), vmax
+
+    def command(self, n: int) -> FloatArray:
+        """POS_FILTER axes: the input through ODrive's critically damped 2nd-order filter (bandwidth
+        `filter_hz`), one plant step at a time, its velocity within the velocity limit; the rest
+        as the base class moves them."""
+        out = np.array(super().command(n), dtype=float)
+        w = 2 * np.pi * self.filter_hz
+        for i, a in enumerate(self.axes):
+            if self.limp[i] or a.input_mode != InputMode.POS_FILTER:
+                continue
+            col = np.empty(n)
+            for k in range(n):
+                acc = w * w * (a.input_pos - a.filter_pos) - 2 * w * a.filter_vel
+                a.filter_vel = float(np.clip(a.filter_vel + acc * self.dt, -a.vel_limit, a.vel_limit))
+                a.filter_pos += a.filter_vel * self.dt
+                col[k] = a.filter_pos
+            m = self.mapping
+            out[:, i] = m.direction[i] * (col - m.zero_rev[i]) * m.mm_per_rev[i] * 1e-3
+        return out
 
     def after_block(self, blk: PlantBlock) -> None:
         pos = np.asarray(blk.position_m)[-1]
@@ -275,12 +308,16 @@ class OdriveEmulator(ServoEmulator):
             self._set_state(axis, int(sig["Axis_Requested_State"]))
         elif name == "Set_Controller_Mode":
             axis.control_mode = ControlMode(int(sig["Control_Mode"])) if int(sig["Control_Mode"]) in range(4) else axis.control_mode
-            axis.input_mode = InputMode.PASSTHROUGH if int(sig["Input_Mode"]) == 1 else axis.input_mode
+            mode = int(sig["Input_Mode"])
+            if mode in (InputMode.PASSTHROUGH, InputMode.POS_FILTER, InputMode.TRAP_TRAJ):
+                axis.input_mode = InputMode(mode)
             self.log("controller_mode", node=node, control_mode=int(sig["Control_Mode"]), input_mode=int(sig["Input_Mode"]))
         elif name == "Set_Limits":
             axis.vel_limit = float(sig["Velocity_Limit"])
             axis.current_limit = float(sig["Current_Limit"])
             self.log("limits", node=node, velocity_limit=round(axis.vel_limit, 4), current_limit=round(axis.current_limit, 4))
+        elif name == "Set_Traj_Vel_Limit":
+            axis.traj_vel_limit = float(sig["Traj_Vel_Limit"])
         elif name == "Clear_Errors":
             axis.errors = 0
             self.log("clear_errors", node=node)
@@ -297,6 +334,7 @@ class OdriveEmulator(ServoEmulator):
                 self.log("refused_closed_loop", node=axis.node, errors=axis.errors)
                 return
             axis.input_pos = axis.pos  # entering closed loop holds where it is
+            axis.filter_pos, axis.filter_vel = axis.pos, 0.0
             axis.state = AxisState.CLOSED_LOOP_CONTROL
             axis.heard_s = self.now_s
             self.log("closed_loop", node=axis.node)

@@ -134,6 +134,13 @@ MESSAGES = (
     ),
     OdriveMessage(0x0D, "Set_Input_Vel", "Host", (_S("Input_Vel", "f", 1, "rev/s"), _S("Input_Torque_FF", "f", 1, "Nm"))),
     OdriveMessage(0x0F, "Set_Limits", "Host", (_S("Velocity_Limit", "f", 1, "rev/s"), _S("Current_Limit", "f", 1, "A"))),
+    OdriveMessage(0x11, "Set_Traj_Vel_Limit", "Host", (_S("Traj_Vel_Limit", "f", 1, "rev/s"), _S("Reserved", "I"))),
+    OdriveMessage(
+        0x12,
+        "Set_Traj_Accel_Limits",
+        "Host",
+        (_S("Traj_Accel_Limit", "f", 1, "rev/s^2"), _S("Traj_Decel_Limit", "f", 1, "rev/s^2")),
+    ),
     OdriveMessage(0x14, "Get_Iq", "ODrive", (_S("Iq_Setpoint", "f", 1, "A"), _S("Iq_Measured", "f", 1, "A"))),
     OdriveMessage(
         0x17, "Get_Bus_Voltage_Current", "ODrive", (_S("Bus_Voltage", "f", 1, "V"), _S("Bus_Current", "f", 1, "A"))

@@ -154,6 +154,7 @@ class ServoBus(ABC):
     name: str = "servo bus"
     n_servos: int = 2
     period_s: float = 0.01  # device seconds between goals (the robot sets it from its rate and speed)
+    lookahead_s: float | None = None  # how far ahead of the run's clock goals go (None: the robot's default)
 
     @abstractmethod
     def open(self) -> BusFacts:
@@ -385,8 +386,8 @@ class _FinishLine:
 
 DEFAULT_RATE_HZ = 100.0
 OSC_STEP_S = 0.001  # the oscillator's integration step, as in the sim
-LOOKAHEAD_PERIODS = 3.0  # goals lead the run's clock by this many stream periods …
-LOOKAHEAD_MIN_S = 0.04  # … and at least this long: a host late by less than this never stops the sliders
+LOOKAHEAD_PERIODS = 2.5  # goals lead the run's clock by this many stream periods …
+LOOKAHEAD_MIN_S = 0.02  # … and at least this long (a longer lead rides out longer host stalls but cuts the corners: 40 ms made a 400 mm trial 1.2 % slower in the sim)
 
 
 class ServoRobot(Robot):
@@ -463,7 +464,11 @@ class ServoRobot(Robot):
             np.array([lim.current_a for lim in self.limits]),
         )
         bus.period_s = self.speed / self.rate_hz
-        self.lookahead_s = max(LOOKAHEAD_PERIODS * bus.period_s, LOOKAHEAD_MIN_S)
+        self.lookahead_s = (
+            bus.lookahead_s
+            if bus.lookahead_s is not None
+            else max(LOOKAHEAD_PERIODS * bus.period_s, LOOKAHEAD_MIN_S)
+        )
         self._history: list[tuple[float, FloatArray]] = []
         first = bus.cycle(None)
         self._last_pos_m = self.mapping.to_m(first.position_rev)
