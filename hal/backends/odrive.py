@@ -22,6 +22,7 @@ silent host puts the axes in IDLE with WATCHDOG_TIMER_EXPIRED. IDLE on every exi
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from pathlib import Path
@@ -171,6 +172,9 @@ class OdriveBus(ServoBus):
 
     # -------------------------------------------------------------- ServoBus
     def open(self) -> BusFacts:
+        if self.interface == "socketcand":
+            # python-can's client warns each time a TCP read ends inside a frame, which is normal.
+            logging.getLogger("can.socketcand").setLevel(logging.ERROR)
         opts = {**self.bus_options, "interface": self.interface, "channel": self.channel}
         try:
             self._bus = can.Bus(**opts)

@@ -470,13 +470,23 @@ class ServoRobot(Robot):
             else max(LOOKAHEAD_PERIODS * bus.period_s, LOOKAHEAD_MIN_S)
         )
         self._history: list[tuple[float, FloatArray]] = []
-        first = bus.cycle(None)
+        first = self._first_feedback()
         self._last_pos_m = self.mapping.to_m(first.position_rev)
         self._last_cmd_m = self._last_pos_m.copy()
         self.enabled = False  # torque on (and the watchdog armed) only from the first place()
         self.session = ServoSession(self)
         self._thread = threading.Thread(target=self._loop, name=f"servo-bus {bus.name}", daemon=True)
         self._thread.start()
+
+    def _first_feedback(self) -> Feedback:
+        """Where the sliders are before anything moves (a lost answer is asked for again)."""
+        for attempt in range(3):
+            try:
+                return self.bus.cycle(None)
+            except LinkError:
+                if attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
 
     # ------------------------------------------------------------------ limits
     def _device_limit(self, i: int, facts: BusFacts) -> ServoLimits:

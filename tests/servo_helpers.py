@@ -1,0 +1,39 @@
+"""Shared by the servo tests: run a command, a campaign file of the five Table 3 cases on a short
+course, and the sim's times for it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+TABLE3_ORDER = ["linear, normal", "linear, hard", "linear, soft", "rigid", "linear, very soft"]
+COURSE_MM = 400
+
+
+def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "crawler", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def run_json(*args: str) -> Any:
+    proc = run(*args, "--json")
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+def short_table3(tmp_path: Path) -> Path:
+    """The five cases of Table 3, in the paper's order, one repetition each, 400 mm."""
+    src = (Path(__file__).parent.parent / "trials" / "table3.toml").read_text()
+    text = src.replace('kind = "table3"', 'kind = "campaign"').replace("reps = 3", "reps = 1")
+    text = text.replace("[trial]  # every case's trial parameters, unless a case sets its own\n", f"[trial]\ndistance_mm = {COURSE_MM}\n")
+    path = tmp_path / "short_table3.toml"
+    path.write_text(text)
+    return path
+
+
+def case_times(doc: dict[str, Any]) -> dict[str, float]:
+    return {c["name"]: c["mean_time_s"] for c in doc["cases"]}
