@@ -10,7 +10,7 @@ Goal Positions (so both servos act on the same packet) and one Fast Sync Read (o
 Profile Acceleration 0; before the first motion Goal Position = where each servo is, Torque
 Enable 1, and the servo's own Bus Watchdog (98) at `watchdog_ms` (20 ms units), so a silent host
 stops the servos. Each period's Sync Write carries Profile Velocity and Goal Position (112–119):
-the goal is the oscillator 2.5 periods (at least 20 ms) ahead and the speed reaches it from where the slider
+the goal is the oscillator 2.5 periods (at least 30 ms) ahead and the speed reaches it from where the slider
 should be now just then, so the servo's velocity profile ramps through the host's samples, and
 through a late one (a staircase of goals makes the crawler ratchet differently: 5 ms steps
 made a 400 mm trial 18 % faster in the sim). Torque off on every exit.
@@ -63,7 +63,7 @@ OPTIONS = {
     "zero": "pulses at the slider's centre, default 2048",
     "rate": "streaming rate, Hz",
     "fast": "1: Fast Sync Read (default), 0: Sync Read",
-    "watchdog_ms": "Bus Watchdog, 20..2540 ms, default 100",
+    "watchdog_ms": "Bus Watchdog, 20..2540 ms, default 250",
     "finish": "a finish-line device's serial port",
     "plant": "an emulator's plant channel (virtual only)",
     "speed": "an emulator's time scale (virtual only)",
@@ -348,7 +348,7 @@ def parse_uri(text: str) -> dict[str, Any]:
     mapping = mapping_from(opts, text)
     rate = floats(opts.get("rate", str(default_rate_hz(baud))), "rate", 1, text)[0]
     speed = floats(opts.get("speed", "1"), "speed", 1, text)[0]
-    watchdog_ms = floats(opts.get("watchdog_ms", "100"), "watchdog_ms", 1, text)[0]
+    watchdog_ms = floats(opts.get("watchdog_ms", "250"), "watchdog_ms", 1, text)[0]
     if not 20 <= watchdog_ms <= 2540:
         raise DeviceUriError(f"device {text!r}: watchdog_ms must be 20..2540 (the Bus Watchdog's range)")
     if not speed > 0:

@@ -105,10 +105,13 @@ class ServoEmulator(ABC):
             self._thread.join(5.0)
 
     def run(self, stop: threading.Event | None = None) -> None:
+        from hal.backends.servo_robot import realtime_priority
+
         stop = stop or self._stop
+        self.realtime = realtime_priority()  # a servo keeps its own time whatever else runs
         wall0 = time.monotonic()
         dev0 = self.now_s
-        self.log("boot", speed=self.speed)
+        self.log("boot", speed=self.speed, realtime=self.realtime)
         try:
             while not stop.is_set() and not self._stop.is_set():
                 due = wall0 + (self.now_s - dev0) / self.speed

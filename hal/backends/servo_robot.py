@@ -14,6 +14,7 @@ limit) through the rotation → slider mapping.
 from __future__ import annotations
 
 import math
+import os
 import select
 import sys
 import threading
@@ -227,9 +228,11 @@ class StreamStats:
     cycle_median_us: float
     cycle_p99_us: float
     failed_cycles: int
+    realtime: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "realtime": self.realtime,
             **self.jitter.as_dict(),
             "missed": self.missed,
             "cycle_median_us": self.cycle_median_us,
@@ -384,10 +387,21 @@ class _FinishLine:
             self._ser.close()
 
 
+def realtime_priority() -> bool:
+    """Run the calling thread at a real-time priority (SCHED_FIFO) where the host allows it (root,
+    or CAP_SYS_NICE / an rtprio limit): a stream of goals must not wait behind other processes.
+    False where it may not; the stream then runs at normal priority (see docs/servos.md)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))  # 0: this thread, on Linux
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
 DEFAULT_RATE_HZ = 100.0
 OSC_STEP_S = 0.001  # the oscillator's integration step, as in the sim
 LOOKAHEAD_PERIODS = 2.5  # goals lead the run's clock by this many stream periods …
-LOOKAHEAD_MIN_S = 0.02  # … and at least this long (a longer lead rides out longer host stalls but cuts the corners: 40 ms made a 400 mm trial 1.2 % slower in the sim)
+LOOKAHEAD_MIN_S = 0.03  # … and at least this long (a longer lead rides out longer host stalls but cuts the corners: 40 ms made a 400 mm trial 1.2 % slower in the sim)
 
 
 class ServoRobot(Robot):
@@ -442,6 +456,7 @@ class ServoRobot(Robot):
         self.load_pct = np.full(self.n_servos, math.nan)
         self._stop = threading.Event()
         self._t_open = time.perf_counter()
+        self.realtime = False  # the bus thread got a real-time priority
 
         facts = bus.open()
         self.facts = facts
@@ -507,6 +522,7 @@ class ServoRobot(Robot):
         return (time.perf_counter() - self._t_open) * self.speed
 
     def _loop(self) -> None:
+        self.realtime = realtime_priority()
         try:
             self._stream()
         except Exception as exc:  # a bug or a library's surprise: the run must end, not hang
@@ -794,6 +810,7 @@ class ServoRobot(Robot):
             float(np.median(cyc)) if len(cyc) else nan,
             float(np.percentile(cyc, 99)) if len(cyc) else nan,
             self.failed_cycles,
+            self.realtime,
         )
 
     def close(self) -> None:
