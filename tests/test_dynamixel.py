@@ -17,7 +17,7 @@ from urllib.parse import parse_qsl
 import pytest
 
 from tests.emulator import emulator
-from tests.servo_helpers import TABLE3_ORDER, case_times, run, run_json, short_table3
+from tests.servo_helpers import COURSE_MM, TABLE3_ORDER, case_times, run, run_json, short_table3
 
 sdk = pytest.importorskip("dynamixel_sdk")
 
@@ -116,10 +116,11 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
 def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
     campaign = short_table3(tmp_path)
     sim = case_times(run_json("campaign", str(campaign), "--out", str(tmp_path / "sim"), "--rerun", "off"))
-    with emulator(tmp_path, "--dynamixel", FAST) as emu:
-        device = emu.uri + "&rate=200"
+    # Device time twice wall time; 400 goals a wall second are 200 a device second.
+    with emulator(tmp_path, "--dynamixel", FAST, "--speed", "2") as emu:
+        device = emu.uri + "&rate=400&watchdog_ms=500"
         trial = run_json(
-            "trial", "--spine", "rigid", "--distance", "400", "--device", device, "--out", str(tmp_path / "t"), "--rerun", "off"
+            "trial", "--spine", "rigid", "--distance", str(COURSE_MM), "--device", device, "--out", str(tmp_path / "t"), "--rerun", "off"
         )
         assert trial["status"] == "completed", trial["reason"]
         assert trial["time_s"] == pytest.approx(sim["rigid"], rel=0.03)
