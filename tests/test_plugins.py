@@ -1,0 +1,91 @@
+"""The plugin point: servo families found by URI kind through the `crawler.backends` entry points,
+the two built-in ones declared that way, and a family from a separate package (installed here as
+a distribution on sys.path) reached by its URI and run through a trial, without touching crawler."""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+from collections.abc import Iterator
+from importlib.metadata import entry_points
+from pathlib import Path
+
+import pytest
+
+from hal.backends.registry import ENTRY_POINT_GROUP, Backend, backend_for, backend_kinds
+from hal.errors import DeviceUriError
+from hal.uri import parse_device_uri
+
+
+def test_the_built_in_families_are_declared_as_entry_points() -> None:
+    declared = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    assert declared["dynamixel"] == "hal.backends.dynamixel:BACKEND"
+    assert declared["odrive"] == "hal.backends.odrive:BACKEND"
+    for kind in ("dynamixel", "odrive"):
+        backend = backend_for(kind)
+        assert isinstance(backend, Backend) and backend.kind == kind and backend.make_emulator is not None
+        backend.parse_uri(backend.uri_example)  # the documented example is a valid URI
+
+
+@pytest.fixture
+def toy_package(tmp_path: Path) -> Iterator[Path]:
+    """A separate package `toy_servos` with its own dist-info declaring a `toy` backend."""
+    (tmp_path / "toy_servos.py").write_text(
+        textwrap.dedent(
+            '''
+            """Two pretend servos: the sim crawler behind a URI kind of its own."""
+            from hal.backends.registry import Backend
+            from hal.errors import DeviceUriError
+            from hal.robot import SimRobot, Spine
+
+            def parse_uri(text):
+                if not text.startswith("toy:") or text.partition("?")[0] == "toy:":
+                    raise DeviceUriError(f"device {text!r}: expected toy:NAME")
+                return text[4:]
+
+            def open_robot(text, limits=None, *, operator=None):
+                from sim import CrawlerSim, SimParams
+                parse_uri(text)
+                make = lambda spine: CrawlerSim(SimParams(), spine=spine.kind, stiffness_n_per_mm=spine.stiffness_n_per_mm)
+                return SimRobot(make, limits)
+
+            BACKEND = Backend("toy", "the sim under another name", open_robot, parse_uri, uri_example="toy:one")
+            '''
+        )
+    )
+    info = tmp_path / "toy_servos-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-servos\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{ENTRY_POINT_GROUP}]\ntoy = toy_servos:BACKEND\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        yield tmp_path
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("toy_servos", None)
+
+
+def test_a_family_from_another_package_is_found_by_its_uri_kind(toy_package: Path) -> None:
+    assert "toy" in backend_kinds()
+    assert parse_device_uri("toy:one").kind == "toy"
+    with pytest.raises(DeviceUriError, match="expected toy:NAME"):
+        parse_device_uri("toy:?")
+    from crawler.wiring import open_robot
+    from trials.spec import TrialSpec
+    from trials.trial import run_trial
+
+    with open_robot("toy:one") as robot:
+        result = run_trial(robot, TrialSpec.from_dict({"spine": "rigid", "distance_mm": 100}))
+    assert result.status == "completed"
+
+
+def test_an_unknown_kind_lists_the_known_ones() -> None:
+    with pytest.raises(DeviceUriError, match="expected sim, serial, can or dynamixel, odrive"):
+        parse_device_uri("stepper:/dev/ttyUSB0")
+
+
+def test_a_plugin_cannot_take_our_own_kinds(toy_package: Path) -> None:
+    info = toy_package / "toy_servos-0.1.dist-info" / "entry_points.txt"
+    info.write_text(f"[{ENTRY_POINT_GROUP}]\nserial = toy_servos:BACKEND\n")
+    assert backend_for("serial") is None
+    assert parse_device_uri("serial:/dev/null").kind == "serial"
