@@ -252,7 +252,9 @@ class OdriveBus(ServoBus):
         if np.any(quiet > HEARTBEAT_TIMEOUT_S):
             raise LinkError(f"{self.name}: no Heartbeat for {float(np.max(quiet)):.1f} s")
         faults = fp.FaultFlags(0)
-        for i, err in enumerate(self.errors):
+        # Errors latched before we enabled the axes (a previous host's watchdog trip) are not this
+        # session's: enable() clears them and confirms closed loop by a newer Heartbeat.
+        for i, err in enumerate(self.errors if self._closed_loop else []):
             if err & AxisError.WATCHDOG_TIMER_EXPIRED:
                 faults |= fp.FaultFlags.WATCHDOG
             if err & AxisError.ESTOP_REQUESTED:
