@@ -28,7 +28,10 @@ import numpy as np
 
 def _emulator(*args: str) -> tuple[subprocess.Popen[str], str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "crawler", "emulate", *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+        [sys.executable, "-m", "crawler", "emulate", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
     )
     assert proc.stdout is not None
     return proc, proc.stdout.readline().strip()
@@ -106,12 +109,16 @@ def main() -> None:
             os.kill(proc.pid, signal.SIGTERM)
             proc.wait(10)
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    head = "bus                     wire bound  asked  achieved  ratio  cycle med/p99 ms  goal→pos ms  misfit mm  host CPU  rt"
+    head = (
+        "bus                     wire bound  asked  achieved  ratio  cycle med/p99 ms  goal→pos ms"
+        "  misfit mm  host CPU  rt"
+    )
     print(head)
     for name, bound, m in rows:
         print(
-            f"{name:<24}{bound:>8.0f} Hz {m['asked_hz']:>6.0f} {m['achieved_hz']:>8.0f} {m['achieved_hz'] / bound:>6.2f}"
-            f"  {m['cycle_median_ms']:>6.2f}/{m['cycle_p99_ms']:<6.2f}   {m['latency_ms']:>8.1f}   {m['misfit_mm']:>8.3f}"
+            f"{name:<24}{bound:>8.0f} Hz {m['asked_hz']:>6.0f} {m['achieved_hz']:>8.0f}"
+            f" {m['achieved_hz'] / bound:>6.2f}  {m['cycle_median_ms']:>6.2f}/{m['cycle_p99_ms']:<6.2f}"
+            f"   {m['latency_ms']:>8.1f}   {m['misfit_mm']:>8.3f}"
             f"  {m['cpu_pct']:>6.1f} %  {'y' if m['realtime'] else 'n'}"
         )
 

@@ -104,7 +104,9 @@ def open_robot(
         raise
 
 
-def open_servo_robot(device: str, *, limits: tuple[ServoLimits, ...] | None = None, yes: bool = False) -> Robot:
+def open_servo_robot(
+    device: str, *, limits: tuple[ServoLimits, ...] | None = None, yes: bool = False
+) -> Robot:
     """Off-the-shelf servos (hal.backends: dynamixel:, odrive:, a plugin's kind), connected and still."""
     from hal.backends.registry import backend_for
 

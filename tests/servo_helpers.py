@@ -29,7 +29,10 @@ def short_table3(tmp_path: Path) -> Path:
     """The five cases of Table 3, in the paper's order, one repetition each, 400 mm."""
     src = (Path(__file__).parent.parent / "trials" / "table3.toml").read_text()
     text = src.replace('kind = "table3"', 'kind = "campaign"').replace("reps = 3", "reps = 1")
-    text = text.replace("[trial]  # every case's trial parameters, unless a case sets its own\n", f"[trial]\ndistance_mm = {COURSE_MM}\n")
+    text = text.replace(
+        "[trial]  # every case's trial parameters, unless a case sets its own\n",
+        f"[trial]\ndistance_mm = {COURSE_MM}\n",
+    )
     path = tmp_path / "short_table3.toml"
     path.write_text(text)
     return path

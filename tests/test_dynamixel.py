@@ -120,12 +120,24 @@ def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
     with emulator(tmp_path, "--dynamixel", FAST, "--speed", "2") as emu:
         device = emu.uri + "&rate=400&watchdog_ms=500"
         trial = run_json(
-            "trial", "--spine", "rigid", "--distance", str(COURSE_MM), "--device", device, "--out", str(tmp_path / "t"), "--rerun", "off"
+            "trial",
+            "--spine",
+            "rigid",
+            "--distance",
+            str(COURSE_MM),
+            "--device",
+            device,
+            "--out",
+            str(tmp_path / "t"),
+            "--rerun",
+            "off",
         )
         assert trial["status"] == "completed", trial["reason"]
         assert trial["time_s"] == pytest.approx(sim["rigid"], rel=0.03)
         assert abs(trial["measured_phase_deg"] - 180) < 5
-        doc = run_json("campaign", str(campaign), "--device", device, "--out", str(tmp_path / "d"), "--rerun", "off")
+        doc = run_json(
+            "campaign", str(campaign), "--device", device, "--out", str(tmp_path / "d"), "--rerun", "off"
+        )
     assert [c["name"] for c in doc["cases"]] == TABLE3_ORDER  # in the paper's order
     got = case_times(doc)
     for name in TABLE3_ORDER:
@@ -137,7 +149,16 @@ def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
 def test_killing_the_host_stops_the_servos_by_their_own_watchdog(tmp_path: Path) -> None:
     with emulator(tmp_path, "--dynamixel", FAST) as emu:
         host = subprocess.Popen(
-            [sys.executable, "-m", "crawler", "drive", "--device", emu.uri + "&watchdog_ms=200", "--duration", "60"],
+            [
+                sys.executable,
+                "-m",
+                "crawler",
+                "drive",
+                "--device",
+                emu.uri + "&watchdog_ms=200",
+                "--duration",
+                "60",
+            ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -188,7 +209,7 @@ def test_a_missing_servo_is_named(tmp_path: Path) -> None:
 
 def test_the_printed_uri_says_the_mapping_and_the_plant_channel(tmp_path: Path) -> None:
     with emulator(tmp_path, "--dynamixel", "?ids=3,4&mm_per_rev=200&dir=1,-1") as emu:
-        base, _, query = emu.uri.partition("?")
+        _, _, query = emu.uri.partition("?")
         opts = dict(parse_qsl(query))
         assert opts["ids"] == "3,4" and opts["baudrate"] == "57600"  # the servos' factory baud rate
         assert opts["mm_per_rev"] == "200" and opts["dir"] == "1,-1"

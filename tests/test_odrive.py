@@ -43,8 +43,17 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
     with emulator(tmp_path, "--odrive", "serve:127.0.0.1:0", "--speed", "2") as emu:
         assert emu.uri.startswith("odrive:socketcand:")
         doc = run_json(
-            "trial", "--spine", "rigid", "--distance", str(COURSE_MM), "--device", f"{emu.uri}&rate=400&log={log}",
-            "--out", str(tmp_path / "t"), "--rerun", "off",
+            "trial",
+            "--spine",
+            "rigid",
+            "--distance",
+            str(COURSE_MM),
+            "--device",
+            f"{emu.uri}&rate=400&log={log}",
+            "--out",
+            str(tmp_path / "t"),
+            "--rerun",
+            "off",
         )
     assert doc["status"] == "completed", doc["reason"]
     import can
@@ -77,7 +86,10 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
         # time at --speed 2) earlier, plus the servo's own lag: find the delay, then the misfit
         moving = est[(est[:, 0] > cmd[0, 0] + 0.3) & (est[:, 0] < cmd[-1, 0])]
         lags = np.arange(0.0, 0.06, 0.001)
-        rms = [np.sqrt(np.mean((moving[:, 1] - np.interp(moving[:, 0] - lag, cmd[:, 0], cmd[:, 1])) ** 2)) for lag in lags]
+        rms = [
+            np.sqrt(np.mean((moving[:, 1] - np.interp(moving[:, 0] - lag, cmd[:, 0], cmd[:, 1])) ** 2))
+            for lag in lags
+        ]
         best = int(np.argmin(rms))
         assert 0.010 <= lags[best] <= 0.040, lags[best]
         assert rms[best] * 40 < 1.5, rms[best] * 40  # mm, of a 22 mm stroke (a wrong sign or scale: ~15)
@@ -91,12 +103,23 @@ def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
     with emulator(tmp_path, "--odrive", "serve:127.0.0.1:0", "--speed", "2") as emu:
         device = emu.uri + "&rate=400"
         trial = run_json(
-            "trial", "--spine", "rigid", "--distance", str(COURSE_MM), "--device", device, "--out", str(tmp_path / "t"),
-            "--rerun", "off",
+            "trial",
+            "--spine",
+            "rigid",
+            "--distance",
+            str(COURSE_MM),
+            "--device",
+            device,
+            "--out",
+            str(tmp_path / "t"),
+            "--rerun",
+            "off",
         )
         assert trial["status"] == "completed", trial["reason"]
         assert trial["time_s"] == pytest.approx(sim["rigid"], rel=0.03)
-        doc = run_json("campaign", str(campaign), "--device", device, "--out", str(tmp_path / "d"), "--rerun", "off")
+        doc = run_json(
+            "campaign", str(campaign), "--device", device, "--out", str(tmp_path / "d"), "--rerun", "off"
+        )
     assert [c["name"] for c in doc["cases"]] == TABLE3_ORDER
     got = case_times(doc)
     for name in TABLE3_ORDER:

@@ -46,10 +46,13 @@ def toy_package(tmp_path: Path) -> Iterator[Path]:
             def open_robot(text, limits=None, *, operator=None):
                 from sim import CrawlerSim, SimParams
                 parse_uri(text)
-                make = lambda spine: CrawlerSim(SimParams(), spine=spine.kind, stiffness_n_per_mm=spine.stiffness_n_per_mm)
+                def make(spine):
+                    k = spine.stiffness_n_per_mm
+                    return CrawlerSim(SimParams(), spine=spine.kind, stiffness_n_per_mm=k)
+
                 return SimRobot(make, limits)
 
-            BACKEND = Backend("toy", "the sim under another name", open_robot, parse_uri, uri_example="toy:one")
+            BACKEND = Backend("toy", "the sim, renamed", open_robot, parse_uri, uri_example="toy:one")
             '''
         )
     )

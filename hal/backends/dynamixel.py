@@ -92,7 +92,9 @@ def _signed(value: int, bits: int) -> int:
 
 
 class DynamixelBus(ServoBus):
-    def __init__(self, port: str, ids: tuple[int, ...], baudrate: int, *, fast: bool, watchdog_ms: float) -> None:
+    def __init__(
+        self, port: str, ids: tuple[int, ...], baudrate: int, *, fast: bool, watchdog_ms: float
+    ) -> None:
         self.port_name = port
         self.ids = ids
         self.n_servos = len(ids)
@@ -112,7 +114,9 @@ class DynamixelBus(ServoBus):
         try:
             import dynamixel_sdk
         except ImportError as exc:  # pragma: no cover - a dependency of the package
-            raise DeviceUriError("dynamixel: devices need the dynamixel-sdk package (pip install dynamixel-sdk)") from exc
+            raise DeviceUriError(
+                "dynamixel: devices need the dynamixel-sdk package (pip install dynamixel-sdk)"
+            ) from exc
         return dynamixel_sdk
 
     def _check(self, what: str, result: int, error: int = 0) -> None:
@@ -166,7 +170,9 @@ class DynamixelBus(ServoBus):
         self._port.ser.timeout = 0.002
         models = []
         for sid in self.ids:
-            number, result, error = self._txrx(f"ping id {sid}", lambda sid=sid: self._ph.ping(self._port, sid))
+            number, result, _error = self._txrx(
+                f"ping id {sid}", lambda sid=sid: self._ph.ping(self._port, sid)
+            )
             if result != sdk.COMM_SUCCESS:
                 raise LinkError(
                     f"{self.name}: no servo answers as id {sid} at {self.baudrate} baud "
@@ -196,7 +202,9 @@ class DynamixelBus(ServoBus):
             ranges.append((lo, hi))
             vlim.append(self._read(sid, "velocity_limit", 4) * RPM_PER_UNIT / 60)
             ilim.append(
-                self._read(sid, "current_limit", 2) * CURRENT_A_PER_UNIT if self.model.senses_current else math.inf
+                self._read(sid, "current_limit", 2) * CURRENT_A_PER_UNIT
+                if self.model.senses_current
+                else math.inf
             )
         # Profile Velocity (112) and Goal Position (116) in one Sync Write: each goal comes with the
         # speed that reaches it one period later, so the servo's own velocity profile turns the
@@ -249,10 +257,11 @@ class DynamixelBus(ServoBus):
                 result = sdk.COMM_RX_CORRUPT
             faults = fp.FaultFlags(0)
             self._cycles += 1
-            if result == sdk.COMM_SUCCESS and self._cycles % WATCHDOG_CHECK_EVERY == 0:
-                if self._wd_read.txRxPacket() == sdk.COMM_SUCCESS:
-                    if any(self._wd_read.getData(sid, ADDR["bus_watchdog"], 1) == 0xFF for sid in self.ids):
-                        faults |= fp.FaultFlags.WATCHDOG
+            check = result == sdk.COMM_SUCCESS and self._cycles % WATCHDOG_CHECK_EVERY == 0
+            if check and self._wd_read.txRxPacket() == sdk.COMM_SUCCESS:
+                tripped = [self._wd_read.getData(sid, ADDR["bus_watchdog"], 1) == 0xFF for sid in self.ids]
+                if any(tripped):
+                    faults |= fp.FaultFlags.WATCHDOG
         except (OSError, serial.SerialException, TypeError) as exc:
             raise LinkError(f"{self.name}: {exc}") from exc
         if result != sdk.COMM_SUCCESS:
@@ -263,7 +272,9 @@ class DynamixelBus(ServoBus):
                     f"({self._ph.getTxRxResult(result)})"
                 )
             stale = self._last
-            return Feedback(stale.position_rev, stale.current_a, stale.load_pct, faults, stale.bus_voltage_v, fresh=False)
+            return Feedback(
+                stale.position_rev, stale.current_a, stale.load_pct, faults, stale.bus_voltage_v, fresh=False
+            )
         self._failures_in_a_row = 0
         pos, cur, load = [], [], []
         for sid in self.ids:
@@ -331,7 +342,9 @@ def parse_uri(text: str) -> dict[str, Any]:
     """Check a dynamixel: URI; the settings it names. DeviceUriError naming what is wrong."""
     port, opts = parse_query(text, "dynamixel", OPTIONS)
     if not port:
-        raise DeviceUriError(f"device {text!r}: expected dynamixel:PORT?ids=1,2, e.g. dynamixel:/dev/ttyUSB0?ids=1,2")
+        raise DeviceUriError(
+            f"device {text!r}: expected dynamixel:PORT?ids=1,2, e.g. dynamixel:/dev/ttyUSB0?ids=1,2"
+        )
     try:
         ids = tuple(int(x) for x in opts.get("ids", "1,2").split(","))
     except ValueError:
@@ -372,7 +385,9 @@ def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot
     from hal.backends.plant_channel import PlantChannelClient
 
     cfg = parse_uri(text)
-    bus = DynamixelBus(cfg["port"], cfg["ids"], cfg["baudrate"], fast=cfg["fast"], watchdog_ms=cfg["watchdog_ms"])
+    bus = DynamixelBus(
+        cfg["port"], cfg["ids"], cfg["baudrate"], fast=cfg["fast"], watchdog_ms=cfg["watchdog_ms"]
+    )
     plant = PlantChannelClient(cfg["plant"]) if cfg["plant"] else None
     try:
         return ServoRobot(

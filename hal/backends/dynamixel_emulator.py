@@ -26,6 +26,7 @@ from urllib.parse import parse_qsl
 
 import numpy as np
 
+from hal.backends.dynamixel import mapping_from, mapping_query
 from hal.backends.dynamixel_table import (
     ADDR,
     BAUD_RATES,
@@ -50,14 +51,12 @@ from hal.backends.dynamixel_table import (
     unstuff,
 )
 from hal.backends.emulation import PlantFactory, ServoEmulator
-from hal.backends.dynamixel import mapping_from, mapping_query
 from hal.backends.servo_robot import FloatArray
 from hal.device_ports import PtyPort
 from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
 
 __all__ = ["DynamixelEmulator", "EmulatedServo", "parse_emulator_spec"]
-
 
 
 class EmulatedServo:
@@ -82,7 +81,9 @@ class EmulatedServo:
         self.watchdog_tripped = False
 
     def _put(self, f: Field, value: int) -> None:
-        self.table[f.address : f.address + f.size] = (value & ((1 << (8 * f.size)) - 1)).to_bytes(f.size, "little")
+        self.table[f.address : f.address + f.size] = (value & ((1 << (8 * f.size)) - 1)).to_bytes(
+            f.size, "little"
+        )
 
     def get(self, name: str, signed: bool = True) -> int:
         f = next(f for f in self.model.fields if f.name == name or f.address == ADDR.get(name, -1))
@@ -327,7 +328,9 @@ class DynamixelEmulator(ServoEmulator):
     def _by_id(self, servo_id: int) -> EmulatedServo | None:
         return next((s for s in self.servos if s.servo_id == servo_id), None)
 
-    def _reply(self, servo: EmulatedServo, error: int, params: bytes, end: float, *, is_read: bool = False) -> float:
+    def _reply(
+        self, servo: EmulatedServo, error: int, params: bytes, end: float, *, is_read: bool = False
+    ) -> float:
         """Queue a status packet (if the Status Return Level allows it); returns when it ends."""
         level = servo.table[ADDR["status_return_level"]]
         if level == 0 or (level == 1 and not is_read):
@@ -352,7 +355,11 @@ class DynamixelEmulator(ServoEmulator):
         self.packets_in += 1
         self._heard(servo_id)
         if inst == INST["ping"]:
-            targets = self.servos if servo_id == BROADCAST_ID else [s for s in self.servos if s.servo_id == servo_id]
+            targets = (
+                self.servos
+                if servo_id == BROADCAST_ID
+                else [s for s in self.servos if s.servo_id == servo_id]
+            )
             for s in sorted(targets, key=lambda s: s.servo_id):
                 fw = s.table[ADDR["firmware_version"]]
                 end = self._reply(s, 0, struct.pack("<HB", self.model.number, fw), end, is_read=True)
@@ -364,10 +371,10 @@ class DynamixelEmulator(ServoEmulator):
                     self._sync_write(address, size, params[4:])
                 elif inst == INST["sync_read"]:
                     for sid in params[4:]:
-                        s = self._by_id(sid)
-                        if s is not None:
-                            data = bytes(s.table[address : address + size])
-                            end = self._reply(s, 0, data, end, is_read=True)
+                        member = self._by_id(sid)
+                        if member is not None:
+                            data = bytes(member.table[address : address + size])
+                            end = self._reply(member, 0, data, end, is_read=True)
                 else:
                     self._fast_sync_read(address, size, list(params[4:]), end)
             return
@@ -438,4 +445,3 @@ class DynamixelEmulator(ServoEmulator):
     def close(self) -> None:
         super().close()
         self.port.close()
-

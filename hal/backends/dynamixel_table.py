@@ -56,10 +56,21 @@ RPM_PER_UNIT = 0.229
 CURRENT_A_PER_UNIT = 2.69e-3
 WATCHDOG_S_PER_UNIT = 0.020
 RETURN_DELAY_S_PER_UNIT = 2e-6
-BAUD_RATES = {0: 9600, 1: 57600, 2: 115200, 3: 1_000_000, 4: 2_000_000, 5: 3_000_000, 6: 4_000_000, 7: 4_500_000}
+BAUD_RATES = {
+    0: 9600,
+    1: 57600,
+    2: 115200,
+    3: 1_000_000,
+    4: 2_000_000,
+    5: 3_000_000,
+    6: 4_000_000,
+    7: 4_500_000,
+}
 
 # Status packet error numbers (e-manual, Protocol 2.0, "Status Packet" → Error).
-ERR_RESULT_FAIL, ERR_INSTRUCTION, ERR_CRC, ERR_DATA_RANGE, ERR_DATA_LENGTH, ERR_DATA_LIMIT, ERR_ACCESS = range(1, 8)
+ERR_RESULT_FAIL, ERR_INSTRUCTION, ERR_CRC, ERR_DATA_RANGE, ERR_DATA_LENGTH, ERR_DATA_LIMIT, ERR_ACCESS = (
+    range(1, 8)
+)
 
 INST = {
     "ping": 0x01,
@@ -226,9 +237,9 @@ def unstuff(payload: bytes) -> bytes:
     while i < len(payload):
         b = payload[i]
         out.append(b)
-        if b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF and i + 1 < len(payload):
-            if payload[i + 1] == 0xFD:
-                i += 1  # the stuffed byte
+        header = b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF
+        if header and i + 1 < len(payload) and payload[i + 1] == 0xFD:
+            i += 1  # the stuffed byte
         i += 1
     return bytes(out)
 

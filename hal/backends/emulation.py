@@ -42,7 +42,9 @@ class ServoEmulator(ABC):
         events: IO[str] | None = None,
     ) -> None:
         if not (speed > 0 and math.isfinite(speed)):
-            raise ValueError(f"a servo emulator runs in real or scaled time: speed must be finite, not {speed}")
+            raise ValueError(
+                f"a servo emulator runs in real or scaled time: speed must be finite, not {speed}"
+            )
         self.make_plant = make_plant
         self.n_servos = n_servos
         self.speed = speed
@@ -84,7 +86,7 @@ class ServoEmulator(ABC):
     def after_block(self, blk: PlantBlock) -> None:
         """Update what the servos report from the plant; check their watchdogs."""
 
-    def on_reset(self) -> None:
+    def on_reset(self) -> None:  # noqa: B027 (optional hook)
         """The plant was placed anew: hold where the sliders now are."""
 
     @abstractmethod
@@ -160,6 +162,6 @@ class ServoEmulator(ABC):
         blk = self.plant.step_block(np.ascontiguousarray(command, dtype=float))
         self.setpoint_m = np.array(command[-1], dtype=float)
         self.tick += n
-        times = (self.tick - n + np.arange(1, n + 1)) * self.dt
+        times = np.asarray((self.tick - n + np.arange(1, n + 1)) * self.dt, dtype=np.float64)
         self.channel.send_distance(times, np.asarray(blk.distance_m), self.origin_m)
         self.after_block(blk)

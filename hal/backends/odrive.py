@@ -33,7 +33,15 @@ import can
 import numpy as np
 
 import firmware_protocol as fp
-from hal.backends.odrive_messages import AxisError, AxisState, ControlMode, InputMode, arbitration_id, decode, encode
+from hal.backends.odrive_messages import (
+    AxisError,
+    AxisState,
+    ControlMode,
+    InputMode,
+    arbitration_id,
+    decode,
+    encode,
+)
 from hal.backends.servo_robot import (
     BusFacts,
     Feedback,
@@ -219,7 +227,9 @@ class OdriveBus(ServoBus):
                 Input_Mode=int(InputMode.TRAP_TRAJ),
             )
             # Accelerations high enough never to bind: each goal is a constant-speed ramp.
-            self._send(node, "Set_Traj_Accel_Limits", Traj_Accel_Limit=TRAJ_ACCEL, Traj_Decel_Limit=TRAJ_ACCEL)
+            self._send(
+                node, "Set_Traj_Accel_Limits", Traj_Accel_Limit=TRAJ_ACCEL, Traj_Decel_Limit=TRAJ_ACCEL
+            )
             self._send(node, "Set_Input_Pos", Input_Pos=float(rev))
             self._send(node, "Set_Axis_State", Axis_Requested_State=int(AxisState.CLOSED_LOOP_CONTROL))
         self._goal = np.array(hold_rev, dtype=float)
@@ -228,8 +238,10 @@ class OdriveBus(ServoBus):
         try:
             self._wait(
                 "the axes did not enter CLOSED_LOOP_CONTROL",
-                lambda: all(s == AxisState.CLOSED_LOOP_CONTROL for s in self.state)
-                and bool(np.all(self.heard_at > since)),
+                lambda: (
+                    all(s == AxisState.CLOSED_LOOP_CONTROL for s in self.state)
+                    and bool(np.all(self.heard_at > since))
+                ),
                 1.5,
             )
         except LinkError:
@@ -263,7 +275,9 @@ class OdriveBus(ServoBus):
                 faults |= fp.FaultFlags.OVERCURRENT
             if self._closed_loop and self.state[i] == AxisState.IDLE and not faults:
                 faults |= fp.FaultFlags.INTERNAL  # dropped out of closed loop for a reason of its own
-        return Feedback(self.pos.copy(), self.iq.copy(), np.full(self.n_servos, math.nan), faults, self.bus_voltage_v)
+        return Feedback(
+            self.pos.copy(), self.iq.copy(), np.full(self.n_servos, math.nan), faults, self.bus_voltage_v
+        )
 
     def _idle(self) -> None:
         self._closed_loop = False
@@ -319,7 +333,9 @@ def parse_uri(text: str) -> dict[str, Any]:
     bus_options = {k: _number(v) for k, v in everything.items() if k not in OUR_KEYS}
     interface, sep, channel = base.partition(":")
     if not interface or not sep or not channel:
-        raise DeviceUriError(f"device {text!r}: expected odrive:INTERFACE:CHANNEL, e.g. odrive:socketcan:can0?nodes=0,1")
+        raise DeviceUriError(
+            f"device {text!r}: expected odrive:INTERFACE:CHANNEL, e.g. odrive:socketcan:can0?nodes=0,1"
+        )
     try:
         nodes = tuple(int(x) for x in opts.get("nodes", "0,1").split(","))
     except ValueError:
@@ -356,9 +372,7 @@ def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot
     from hal.backends.plant_channel import PlantChannelClient
 
     cfg = parse_uri(text)
-    bus = OdriveBus(
-        cfg["interface"], cfg["channel"], cfg["nodes"], cfg["bus_options"], cfg["log"]
-    )
+    bus = OdriveBus(cfg["interface"], cfg["channel"], cfg["nodes"], cfg["bus_options"], cfg["log"])
     plant = PlantChannelClient(cfg["plant"]) if cfg["plant"] else None
     try:
         return ServoRobot(

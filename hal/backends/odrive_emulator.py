@@ -88,14 +88,29 @@ def _parse_spec(spec: str) -> tuple[str, dict[str, str]]:
         opts = dict(parse_qsl(query, strict_parsing=bool(query)))
     except ValueError:
         raise DeviceUriError(f"--odrive {spec!r}: bad options {query!r}") from None
-    known = {"filter_hz", "nodes", "bitrate", "mm_per_rev", "dir", "zero", "watchdog_s", "encoder_ms", "iq_ms", "heartbeat_ms"}
+    known = {
+        "filter_hz",
+        "nodes",
+        "bitrate",
+        "mm_per_rev",
+        "dir",
+        "zero",
+        "watchdog_s",
+        "encoder_ms",
+        "iq_ms",
+        "heartbeat_ms",
+    }
     if set(opts) - known:
-        raise DeviceUriError(f"--odrive {spec!r}: unknown option(s) {sorted(set(opts) - known)}; known: {sorted(known)}")
+        raise DeviceUriError(
+            f"--odrive {spec!r}: unknown option(s) {sorted(set(opts) - known)}; known: {sorted(known)}"
+        )
     return where, opts
 
 
 class OdriveEmulator(ServoEmulator):
-    def __init__(self, spec: str, make_plant: PlantFactory, *, speed: float = 1.0, events: IO[str] | None = None) -> None:
+    def __init__(
+        self, spec: str, make_plant: PlantFactory, *, speed: float = 1.0, events: IO[str] | None = None
+    ) -> None:
         where, opts = _parse_spec(spec)
         label = f"--odrive {spec}"
         try:
@@ -106,7 +121,9 @@ class OdriveEmulator(ServoEmulator):
             raise DeviceUriError(f"{label}: nodes must be two different node ids 0..63")
         self.bitrate = int(floats(opts.get("bitrate", str(DEFAULT_BITRATE)), "bitrate", 1, label)[0])
         if self.bitrate not in (125_000, 250_000, 500_000, 1_000_000):
-            raise DeviceUriError(f"{label}: bitrate must be one the ODrive supports: 125000, 250000, 500000, 1000000")
+            raise DeviceUriError(
+                f"{label}: bitrate must be one the ODrive supports: 125000, 250000, 500000, 1000000"
+            )
         self.mapping = SliderMapping(
             floats(opts.get("mm_per_rev", str(DEFAULT_MM_PER_REV)), "mm_per_rev", 2, label),
             floats(opts.get("dir", "1"), "dir", 2, label),
@@ -130,7 +147,8 @@ class OdriveEmulator(ServoEmulator):
             if not port.isdigit() or not 0 <= int(port) <= 65535:
                 raise DeviceUriError(f"{label}: expected serve:127.0.0.1:PORT (0 picks a free port)")
             self._server = _RawSocketcand(host or "127.0.0.1", int(port), channel or "vcan0")
-            self._uri_base = f"odrive:socketcand:{self._server.channel}?host={self._server.address[0]}&port={self._server.address[1]}"
+            host, port_no = self._server.address
+            self._uri_base = f"odrive:socketcand:{self._server.channel}?host={host}&port={port_no}"
         else:
             interface, sep, channel = where.partition(":")
             if not interface or not sep or not channel:
@@ -151,8 +169,12 @@ class OdriveEmulator(ServoEmulator):
     def describe(self) -> str:
         nodes = ",".join(str(a.node) for a in self.axes)
         m = self.mapping
-        parts = [f"nodes={nodes}", f"mm_per_rev={m.mm_per_rev[0]:g}" if len(set(m.mm_per_rev)) == 1 else
-                 "mm_per_rev=" + ",".join(f"{v:g}" for v in m.mm_per_rev)]
+        parts = [
+            f"nodes={nodes}",
+            f"mm_per_rev={m.mm_per_rev[0]:g}"
+            if len(set(m.mm_per_rev)) == 1
+            else "mm_per_rev=" + ",".join(f"{v:g}" for v in m.mm_per_rev),
+        ]
         if any(d != 1 for d in m.direction):
             parts.append("dir=" + ",".join(f"{v:g}" for v in m.direction))
         if any(z != 0 for z in m.zero_rev):
@@ -175,7 +197,9 @@ class OdriveEmulator(ServoEmulator):
     def targets(self) -> tuple[FloatArray, FloatArray]:
         vmax = np.array(
             [
-                (min(a.vel_limit, a.traj_vel_limit) if a.input_mode == InputMode.TRAP_TRAJ else a.vel_limit) * mm * 1e-3
+                (min(a.vel_limit, a.traj_vel_limit) if a.input_mode == InputMode.TRAP_TRAJ else a.vel_limit)
+                * mm
+                * 1e-3
                 for a, mm in zip(self.axes, self.mapping.mm_per_rev, strict=True)
             ]
         )
@@ -210,7 +234,9 @@ class OdriveEmulator(ServoEmulator):
         for i, a in enumerate(self.axes):
             a.vel = (float(turns[i]) - a.pos) / dt
             a.pos = float(turns[i])
-            a.iq = float(cur[i]) * self.mapping.direction[i] if a.state == AxisState.CLOSED_LOOP_CONTROL else 0.0
+            a.iq = (
+                float(cur[i]) * self.mapping.direction[i] if a.state == AxisState.CLOSED_LOOP_CONTROL else 0.0
+            )
             if (
                 self.watchdog_s > 0
                 and a.state == AxisState.CLOSED_LOOP_CONTROL
@@ -229,7 +255,12 @@ class OdriveEmulator(ServoEmulator):
 
     def _payload(self, a: _Axis, name: str) -> dict[str, float]:
         if name == "Heartbeat":
-            return {"Axis_Error": a.errors, "Axis_State": int(a.state), "Procedure_Result": 0, "Trajectory_Done_Flag": 1}
+            return {
+                "Axis_Error": a.errors,
+                "Axis_State": int(a.state),
+                "Procedure_Result": 0,
+                "Trajectory_Done_Flag": 1,
+            }
         if name == "Get_Encoder_Estimates":
             return {"Pos_Estimate": a.pos, "Vel_Estimate": a.vel}
         if name == "Get_Iq":
@@ -262,7 +293,10 @@ class OdriveEmulator(ServoEmulator):
         elif self._bus is not None:
             for f in due:
                 try:
-                    self._bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False), timeout=0.1)
+                    self._bus.send(
+                        can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False),
+                        timeout=0.1,
+                    )
                 except can.CanError:
                     pass
 
@@ -307,15 +341,29 @@ class OdriveEmulator(ServoEmulator):
         elif name == "Set_Axis_State":
             self._set_state(axis, int(sig["Axis_Requested_State"]))
         elif name == "Set_Controller_Mode":
-            axis.control_mode = ControlMode(int(sig["Control_Mode"])) if int(sig["Control_Mode"]) in range(4) else axis.control_mode
+            axis.control_mode = (
+                ControlMode(int(sig["Control_Mode"]))
+                if int(sig["Control_Mode"]) in range(4)
+                else axis.control_mode
+            )
             mode = int(sig["Input_Mode"])
             if mode in (InputMode.PASSTHROUGH, InputMode.POS_FILTER, InputMode.TRAP_TRAJ):
                 axis.input_mode = InputMode(mode)
-            self.log("controller_mode", node=node, control_mode=int(sig["Control_Mode"]), input_mode=int(sig["Input_Mode"]))
+            self.log(
+                "controller_mode",
+                node=node,
+                control_mode=int(sig["Control_Mode"]),
+                input_mode=int(sig["Input_Mode"]),
+            )
         elif name == "Set_Limits":
             axis.vel_limit = float(sig["Velocity_Limit"])
             axis.current_limit = float(sig["Current_Limit"])
-            self.log("limits", node=node, velocity_limit=round(axis.vel_limit, 4), current_limit=round(axis.current_limit, 4))
+            self.log(
+                "limits",
+                node=node,
+                velocity_limit=round(axis.vel_limit, 4),
+                current_limit=round(axis.current_limit, 4),
+            )
         elif name == "Set_Traj_Vel_Limit":
             axis.traj_vel_limit = float(sig["Traj_Vel_Limit"])
         elif name == "Clear_Errors":
@@ -349,4 +397,3 @@ class OdriveEmulator(ServoEmulator):
             self._server.close()
         if self._bus is not None:
             self._bus.shutdown()
-

@@ -123,18 +123,31 @@ MESSAGES = (
     OdriveMessage(0x03, "Get_Error", "ODrive", (_S("Active_Errors", "I"), _S("Disarm_Reason", "I"))),
     OdriveMessage(0x07, "Set_Axis_State", "Host", (_S("Axis_Requested_State", "I"),)),
     OdriveMessage(
-        0x09, "Get_Encoder_Estimates", "ODrive", (_S("Pos_Estimate", "f", 1, "rev"), _S("Vel_Estimate", "f", 1, "rev/s"))
+        0x09,
+        "Get_Encoder_Estimates",
+        "ODrive",
+        (_S("Pos_Estimate", "f", 1, "rev"), _S("Vel_Estimate", "f", 1, "rev/s")),
     ),
     OdriveMessage(0x0B, "Set_Controller_Mode", "Host", (_S("Control_Mode", "I"), _S("Input_Mode", "I"))),
     OdriveMessage(
         0x0C,
         "Set_Input_Pos",
         "Host",
-        (_S("Input_Pos", "f", 1, "rev"), _S("Vel_FF", "h", 0.001, "rev/s"), _S("Torque_FF", "h", 0.001, "Nm")),
+        (
+            _S("Input_Pos", "f", 1, "rev"),
+            _S("Vel_FF", "h", 0.001, "rev/s"),
+            _S("Torque_FF", "h", 0.001, "Nm"),
+        ),
     ),
-    OdriveMessage(0x0D, "Set_Input_Vel", "Host", (_S("Input_Vel", "f", 1, "rev/s"), _S("Input_Torque_FF", "f", 1, "Nm"))),
-    OdriveMessage(0x0F, "Set_Limits", "Host", (_S("Velocity_Limit", "f", 1, "rev/s"), _S("Current_Limit", "f", 1, "A"))),
-    OdriveMessage(0x11, "Set_Traj_Vel_Limit", "Host", (_S("Traj_Vel_Limit", "f", 1, "rev/s"), _S("Reserved", "I"))),
+    OdriveMessage(
+        0x0D, "Set_Input_Vel", "Host", (_S("Input_Vel", "f", 1, "rev/s"), _S("Input_Torque_FF", "f", 1, "Nm"))
+    ),
+    OdriveMessage(
+        0x0F, "Set_Limits", "Host", (_S("Velocity_Limit", "f", 1, "rev/s"), _S("Current_Limit", "f", 1, "A"))
+    ),
+    OdriveMessage(
+        0x11, "Set_Traj_Vel_Limit", "Host", (_S("Traj_Vel_Limit", "f", 1, "rev/s"), _S("Reserved", "I"))
+    ),
     OdriveMessage(
         0x12,
         "Set_Traj_Accel_Limits",
@@ -143,7 +156,10 @@ MESSAGES = (
     ),
     OdriveMessage(0x14, "Get_Iq", "ODrive", (_S("Iq_Setpoint", "f", 1, "A"), _S("Iq_Measured", "f", 1, "A"))),
     OdriveMessage(
-        0x17, "Get_Bus_Voltage_Current", "ODrive", (_S("Bus_Voltage", "f", 1, "V"), _S("Bus_Current", "f", 1, "A"))
+        0x17,
+        "Get_Bus_Voltage_Current",
+        "ODrive",
+        (_S("Bus_Voltage", "f", 1, "V"), _S("Bus_Current", "f", 1, "A")),
     ),
     OdriveMessage(0x18, "Clear_Errors", "Host", (_S("Identify", "B"),), dlc=1),
 )
@@ -168,7 +184,7 @@ def encode(name: str, **values: float) -> tuple[int, bytes]:
     raw = []
     for s in msg.signals:
         v = values.get(s.name, 0)
-        raw.append(float(v) if s.code == "f" else int(round(float(v) / s.factor)))
+        raw.append(float(v) if s.code == "f" else round(float(v) / s.factor))
     data = struct.pack(msg.layout, *raw) if msg.signals else b""
     return msg.cmd_id, data + bytes(msg.dlc - len(data))
 
@@ -182,7 +198,9 @@ def decode(cmd_id: int, data: bytes) -> tuple[str, dict[str, float]] | None:
     if len(data) < size:
         return None
     raw = struct.unpack_from(msg.layout, data) if msg.signals else ()
-    return msg.name, {s.name: (r if s.code == "f" else r * s.factor) for s, r in zip(msg.signals, raw, strict=True)}
+    return msg.name, {
+        s.name: (r if s.code == "f" else r * s.factor) for s, r in zip(msg.signals, raw, strict=True)
+    }
 
 
 def export_dbc(nodes: tuple[int, ...] = (0, 1)) -> str:
@@ -200,7 +218,9 @@ def export_dbc(nodes: tuple[int, ...] = (0, 1)) -> str:
             start = 0
             for s in m.signals:
                 sign = "+" if s.code in "IHB" else "-"
-                lines.append(f' SG_ {s.name} : {start}|{s.bits}@1{sign} ({s.factor:g},0) [0|0] "{s.unit}" {receiver}')
+                lines.append(
+                    f' SG_ {s.name} : {start}|{s.bits}@1{sign} ({s.factor:g},0) [0|0] "{s.unit}" {receiver}'
+                )
                 if s.code == "f":
                     valtypes.append(f"SIG_VALTYPE_ {fid} {s.name} : 1;")
                 start += s.bits

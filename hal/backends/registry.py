@@ -71,7 +71,9 @@ def backend_for(kind: str) -> Backend | None:
     return None if target is None else _load(target)
 
 
-def emulator_for(kind: str, spec: str, make_plant: Callable[..., Any], *, speed: float, events: IO[str] | None) -> Any:
+def emulator_for(
+    kind: str, spec: str, make_plant: Callable[..., Any], *, speed: float, events: IO[str] | None
+) -> Any:
     backend = backend_for(kind)
     if backend is None or backend.make_emulator is None:
         raise DeviceUriError(f"no emulator for {kind!r} devices")

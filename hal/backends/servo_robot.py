@@ -110,16 +110,18 @@ class SliderMapping:
             raise DeviceUriError(f"dir must be 1 or -1 per servo, not {self.direction}")
 
     def to_m(self, rev: FloatArray) -> FloatArray:
-        return (
+        return np.asarray(
             np.asarray(self.direction)
             * (np.asarray(rev, dtype=float) - np.asarray(self.zero_rev))
             * np.asarray(self.mm_per_rev)
-            * 1e-3
+            * 1e-3,
+            dtype=float,
         )
 
     def to_rev(self, position_m: FloatArray) -> FloatArray:
-        return np.asarray(self.zero_rev) + np.asarray(position_m, dtype=float) * 1e3 / (
-            np.asarray(self.direction) * np.asarray(self.mm_per_rev)
+        scale = np.asarray(self.direction) * np.asarray(self.mm_per_rev)
+        return np.asarray(
+            np.asarray(self.zero_rev) + np.asarray(position_m, dtype=float) * 1e3 / scale, dtype=float
         )
 
 
@@ -144,7 +146,7 @@ class Feedback:
     position_rev: FloatArray
     current_a: FloatArray  # NaN where the servo does not measure current
     load_pct: FloatArray  # NaN where the servo reports current instead
-    faults: fp.FaultFlags = fp.FaultFlags(0)
+    faults: fp.FaultFlags = field(default_factory=lambda: fp.FaultFlags(0))
     bus_voltage_v: float = math.nan
     fresh: bool = True  # False: nothing new arrived this cycle (CAN between cyclic messages)
 
@@ -182,7 +184,7 @@ class ServoBus(ABC):
         """Immediate stop; by default the same as disable."""
         self.disable()
 
-    def configure_limits(self, velocity_rev_s: FloatArray, current_a: FloatArray) -> None:
+    def configure_limits(self, velocity_rev_s: FloatArray, current_a: FloatArray) -> None:  # noqa: B027
         """Give the servos the host's limits where they take them (an ODrive's Set_Limits)."""
 
     def clear_faults(self) -> bool:
@@ -401,7 +403,9 @@ def realtime_priority() -> bool:
 DEFAULT_RATE_HZ = 100.0
 OSC_STEP_S = 0.001  # the oscillator's integration step, as in the sim
 LOOKAHEAD_PERIODS = 2.5  # goals lead the run's clock by this many stream periods …
-LOOKAHEAD_MIN_S = 0.03  # … and at least this long (a longer lead rides out longer host stalls but cuts the corners: 40 ms made a 400 mm trial 1.2 % slower in the sim)
+# … and at least this long: a longer lead rides out longer host stalls but cuts the corners (40 ms
+# made a 400 mm trial 1.2 % slower in the sim)
+LOOKAHEAD_MIN_S = 0.03
 
 
 class ServoRobot(Robot):
@@ -463,7 +467,9 @@ class ServoRobot(Robot):
         self.device_limits = tuple(self._device_limit(i, facts) for i in range(self.n_servos))
         requested = limits or tuple(ServoLimits() for _ in range(self.n_servos))
         self.limits = tuple(
-            ServoLimits(min(r.travel_mm, d.travel_mm), min(r.current_a, d.current_a), min(r.speed_mm_s, d.speed_mm_s))
+            ServoLimits(
+                min(r.travel_mm, d.travel_mm), min(r.current_a, d.current_a), min(r.speed_mm_s, d.speed_mm_s)
+            )
             for r, d in zip(requested, self.device_limits, strict=False)
         )
         caps = fp.Capability.DIRECT_SETPOINT
@@ -471,11 +477,15 @@ class ServoRobot(Robot):
             caps |= fp.Capability.CURRENT_SENSE
         if plant is not None:
             caps |= fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET | fp.Capability.ODOMETRY
-        self.info = RobotInfo(uri, plant is not None, plant is not None, self.n_servos, facts.firmware, 0, 0, int(caps))
+        self.info = RobotInfo(
+            uri, plant is not None, plant is not None, self.n_servos, facts.firmware, 0, 0, int(caps)
+        )
         self._travel_m = np.array([lim.travel_mm * 1e-3 for lim in self.limits])
         # Their own velocity limit a margin above ours, so the controller never clips the wave.
         bus.configure_limits(
-            np.array([1.5 * lim.speed_mm_s / mm for lim, mm in zip(self.limits, mapping.mm_per_rev, strict=True)]),
+            np.array(
+                [1.5 * lim.speed_mm_s / mm for lim, mm in zip(self.limits, mapping.mm_per_rev, strict=True)]
+            ),
             np.array([lim.current_a for lim in self.limits]),
         )
         bus.period_s = self.speed / self.rate_hz
@@ -559,7 +569,9 @@ class ServoRobot(Robot):
                     if goal is None or expected is None:
                         fb = self.bus.cycle(None)
                     else:
-                        fb = self.bus.cycle(self.mapping.to_rev(goal), self.mapping.to_rev(expected), self.lookahead_s)
+                        fb = self.bus.cycle(
+                            self.mapping.to_rev(goal), self.mapping.to_rev(expected), self.lookahead_s
+                        )
                     self.cycle_s.append(time.perf_counter() - t0)
             except LinkError as exc:
                 self.failed_cycles += 1
@@ -572,7 +584,8 @@ class ServoRobot(Robot):
     def _advance_osc(self, dt_s: float) -> FloatArray:
         """The oscillator `dt_s` further, in steps of at most 1 ms as the sim takes them."""
         k = max(1, math.ceil(dt_s / OSC_STEP_S - 1e-9))
-        return np.clip(self.osc.run(k, dt_s / k)[-1], -self._travel_m, self._travel_m)
+        x = self.osc.run(k, dt_s / k)[-1]
+        return np.asarray(np.clip(x, -self._travel_m, self._travel_m), dtype=float)
 
     def _next_goal(self, dt_dev: float, now: float) -> tuple[FloatArray, FloatArray] | None:
         """(goal, where the slider should be now), or None while nothing runs. The oscillator runs
@@ -666,7 +679,9 @@ class ServoRobot(Robot):
             time.sleep(0.001)
         self.check()
         if self.plant is None:
-            self._finish = _FinishLine(lambda: self.device_now_s() - (self.run_t0_s or 0.0), self._finish_port)
+            self._finish = _FinishLine(
+                lambda: self.device_now_s() - (self.run_t0_s or 0.0), self._finish_port
+            )
 
     def retarget(self, cmd: WaveformCommand) -> None:
         with self._osc_lock:
