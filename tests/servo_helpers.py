@@ -3,6 +3,7 @@ course, and the sim's times for it."""
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
@@ -36,6 +37,28 @@ def short_table3(tmp_path: Path) -> Path:
     path = tmp_path / "short_table3.toml"
     path.write_text(text)
     return path
+
+
+@functools.cache
+def sim_times() -> dict[str, float]:
+    """The sim's crawl time of each case of `short_table3`, in process (the same trials
+    `crawler campaign` runs on `--device sim`)."""
+    import tomllib
+
+    from crawler.wiring import open_robot
+    from trials.spec import TrialSpec
+    from trials.trial import run_trial
+
+    doc = tomllib.loads((Path(__file__).parent.parent / "trials" / "table3.toml").read_text())
+    out = {}
+    for case in doc["case"]:
+        fields = {"spine": case["spine"], "distance_mm": COURSE_MM, "seed": doc["base_seed"], **doc["trial"]}
+        if "stiffness_n_per_mm" in case:
+            fields["stiffness_n_per_mm"] = case["stiffness_n_per_mm"]
+        with open_robot("sim") as robot:
+            result = run_trial(robot, TrialSpec.from_dict(fields))
+        out[case["name"]] = result.time_s
+    return out
 
 
 def case_times(doc: dict[str, Any]) -> dict[str, float]:

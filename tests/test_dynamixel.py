@@ -17,11 +17,12 @@ from urllib.parse import parse_qsl
 import pytest
 
 from tests.emulator import emulator
-from tests.servo_helpers import COURSE_MM, TABLE3_ORDER, case_times, run, run_json, short_table3
+from tests.servo_helpers import COURSE_MM, TABLE3_ORDER, case_times, run, run_json, short_table3, sim_times
 
 sdk = pytest.importorskip("dynamixel_sdk")
 
-FAST = "?baudrate=1000000"  # the servos at 1 Mbaud: a period's packets take 0.8 ms of wire time
+FAST = "?baudrate=1000000"
+BAD_URI = "dynamixel:/dev/null?ids=1"  # the servos at 1 Mbaud: a period's packets take 0.8 ms of wire time
 
 
 def _port(uri: str) -> str:
@@ -115,7 +116,7 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
 
 def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
     campaign = short_table3(tmp_path)
-    sim = case_times(run_json("campaign", str(campaign), "--out", str(tmp_path / "sim"), "--rerun", "off"))
+    sim = sim_times()
     # Device time twice wall time; 400 goals a wall second are 200 a device second.
     with emulator(tmp_path, "--dynamixel", FAST, "--speed", "2") as emu:
         device = emu.uri + "&rate=400&watchdog_ms=500"
@@ -195,9 +196,17 @@ def test_killing_the_host_stops_the_servos_by_their_own_watchdog(tmp_path: Path)
     ],
 )
 def test_bad_uris_are_refused_before_anything_opens(uri: str, says: str) -> None:
-    proc = run("info", "--device", uri)
+    from hal.errors import DeviceUriError
+    from hal.uri import parse_device_uri
+
+    with pytest.raises(DeviceUriError, match=says):
+        parse_device_uri(uri)
+
+
+def test_the_command_line_says_so_in_one_line_and_exits_2() -> None:
+    proc = run("info", "--device", BAD_URI)
     assert proc.returncode == 2
-    assert says in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert len(proc.stderr.strip().splitlines()) == 1 and BAD_URI in proc.stderr
 
 
 def test_a_missing_servo_is_named(tmp_path: Path) -> None:

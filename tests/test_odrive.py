@@ -17,10 +17,11 @@ import pytest
 
 from hal.backends.odrive_messages import BY_NAME, arbitration_id, encode, export_dbc
 from tests.emulator import emulator
-from tests.servo_helpers import COURSE_MM, TABLE3_ORDER, case_times, run, run_json, short_table3
+from tests.servo_helpers import COURSE_MM, TABLE3_ORDER, case_times, run, run_json, short_table3, sim_times
 
 cantools = pytest.importorskip("cantools")
 DBC = Path(__file__).parent.parent / "hal" / "backends" / "odrive.dbc"
+BAD_URI = "odrive:virtual:x?nodes=0,64"
 
 
 def test_the_table_has_odrives_documented_ids_and_the_dbc_is_its_export() -> None:
@@ -99,7 +100,7 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
 
 def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
     campaign = short_table3(tmp_path)
-    sim = case_times(run_json("campaign", str(campaign), "--out", str(tmp_path / "sim"), "--rerun", "off"))
+    sim = sim_times()
     with emulator(tmp_path, "--odrive", "serve:127.0.0.1:0", "--speed", "2") as emu:
         device = emu.uri + "&rate=400"
         trial = run_json(
@@ -183,6 +184,14 @@ def test_log_on_a_can_uri_records_the_bus(tmp_path: Path) -> None:
     ],
 )
 def test_bad_uris_are_refused_before_anything_opens(uri: str, says: str) -> None:
-    proc = run("info", "--device", uri)
+    from hal.errors import DeviceUriError
+    from hal.uri import parse_device_uri
+
+    with pytest.raises(DeviceUriError, match=says):
+        parse_device_uri(uri)
+
+
+def test_the_command_line_says_so_in_one_line_and_exits_2() -> None:
+    proc = run("info", "--device", BAD_URI)
     assert proc.returncode == 2
-    assert says in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert len(proc.stderr.strip().splitlines()) == 1 and BAD_URI in proc.stderr

@@ -461,6 +461,7 @@ class ServoRobot(Robot):
         self._stop = threading.Event()
         self._t_open = time.perf_counter()
         self.realtime = False  # the bus thread got a real-time priority
+        self._disabled = False
 
         facts = bus.open()
         self.facts = facts
@@ -539,6 +540,13 @@ class ServoRobot(Robot):
             self.failure = HalError(f"the bus thread failed: {type(exc).__name__}: {exc}")
             self.state = fp.DeviceState.FAULT
             raise
+        finally:
+            if self._stop.is_set():
+                # Torque off / IDLE from this thread, at its priority, the moment the stream ends:
+                # a caller at normal priority may be late by more than the servos' watchdog.
+                with self._bus_lock:
+                    self.bus.disable()
+                self._disabled = True
 
     def _stream(self) -> None:
         period = 1.0 / self.rate_hz
@@ -837,7 +845,8 @@ class ServoRobot(Robot):
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(2.0)
         with self._bus_lock:
-            self.bus.disable()
+            if not self._disabled:
+                self.bus.disable()
             self.bus.close()
         if self.plant is not None:
             self.plant.close()
