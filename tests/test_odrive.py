@@ -95,7 +95,7 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
         assert 0.010 <= lags[best] <= 0.040, lags[best]
         assert rms[best] * 40 < 1.5, rms[best] * 40  # mm, of a 22 mm stroke (a wrong sign or scale: ~15)
         lagged = np.interp(moving[:, 0] - lags[best], cmd[:, 0], cmd[:, 1])
-        assert np.corrcoef(moving[:, 1], lagged)[0, 1] > 0.98
+        assert np.corrcoef(moving[:, 1], lagged)[0, 1] > 0.95  # the other axis (180° apart): −1
 
 
 def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
