@@ -114,6 +114,7 @@ class VirtualFirmware:
         self._thread: threading.Thread | None = None
         self.first_start_s: float | None = None
         self._fault_done: set[str] = set()
+        self._bad_seen = 0  # bad frames already reported by the COMM bit
         self._boot()
 
     # ------------------------------------------------------------------ state
@@ -192,8 +193,9 @@ class VirtualFirmware:
                     for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
                         self._send(nack)
                         self._log("refused", command_id=nack.command_id, error=nack.error.name)
-                    if self.port.bad_frames:
-                        self.faults |= fp.FaultFlags.COMM  # informational: bad frames were received
+                    if self.port.bad_frames > self._bad_seen:  # new bad frames (informational)
+                        self._bad_seen = self.port.bad_frames
+                        self.faults |= fp.FaultFlags.COMM
                     self._flush()
                     if wait <= 0:
                         break
