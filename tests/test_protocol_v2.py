@@ -201,3 +201,33 @@ def test_unknown_ids_and_bad_commands_are_answered_as_the_spec_says(tmp_path: Pa
                 assert (n.command_id, n.seq, n.error, n.detail) == (message_id, seq, error, detail)
         finally:
             port.close()
+
+
+@pytest.mark.parametrize(
+    ("faults", "codes"),
+    [
+        ("die=1", (1,)),
+        ("stall=20@1", (1,)),
+        ("overcurrent=1", (1,)),
+        ("reset=1", (1,)),
+        ("drop=0.05,seed=3", (0, 1)),  # a lossy link may complete (saying so) or end the trial
+    ],
+)
+def test_every_fault_path_gives_one_json_document(
+    tmp_path: Path, faults: str, codes: tuple[int, ...]
+) -> None:
+    with emulator(tmp_path, "--serial", "--speed", "10", "--faults", faults) as emu:
+        got = _crawler(
+            "trial", "--spine", "rigid", "--distance", "600", "--device", emu.uri,
+            "--out", str(tmp_path / "run"), "--rerun", "off", "--json",
+        )  # fmt: skip
+    assert got.returncode in codes, got.stderr
+    lines = [line for line in got.stdout.splitlines() if line.strip()]
+    assert len(lines) == 1, got.stdout  # exactly one document, whatever happened
+    doc = json.loads(lines[0])
+    assert doc["status"] in ("completed", "fault", "timeout", "aborted", "error"), doc
+    if got.returncode:  # why: an error that ended the command, or the faulted trial's own reason
+        assert ("error" in doc and doc["error"]["message"]) or (doc["status"] == "fault" and doc["reason"]), (
+            doc
+        )
+        assert doc["out"] == str(tmp_path / "run")
