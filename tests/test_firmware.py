@@ -8,19 +8,16 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import signal
 import subprocess
 import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from tests.c_firmware import FIRMWARE, RUN, firmware
+
 ROOT = Path(__file__).resolve().parent.parent
-FIRMWARE = ROOT / "firmware"
-RUN = FIRMWARE / "run"
 STRICT = "-std=c99 -Wall -Wextra -pedantic -Werror"
 HAVE_ARM = shutil.which("arm-none-eabi-gcc") is not None
 HAVE_QEMU = shutil.which("qemu-system-arm") is not None
@@ -48,28 +45,6 @@ def crawler(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str
 def built() -> None:
     """Build once (firmware/run would build on first use; doing it here keeps timings honest)."""
     subprocess.run(["make", "-s", "-C", str(FIRMWARE)], check=True, capture_output=True, timeout=300)
-
-
-@contextmanager
-def firmware(*args: str) -> Iterator[str]:
-    """`firmware/run ARGS` in its own process; yields the URI from its first stdout line."""
-    proc = subprocess.Popen([str(RUN), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        uri = proc.stdout.readline().strip()
-        if not uri:
-            raise AssertionError(f"firmware/run printed no URI: {proc.stderr.read() if proc.stderr else ''}")
-        yield uri
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
 
 
 def trial(uri: str, out: Path, *extra: str) -> dict[str, Any]:

@@ -13,48 +13,20 @@ from __future__ import annotations
 
 import json
 import shutil
-import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
 
 import pytest
 
 from crawler.wiring import open_robot
 from hal.robot import DeviceRobot, Spine
-
-RUN = Path(__file__).resolve().parents[1] / "firmware" / "run"
+from tests.c_firmware import RUN, firmware
 
 pytestmark = pytest.mark.skipif(
     not RUN.exists() or shutil.which("make") is None or shutil.which("cc") is None,
     reason="needs firmware/ and a C compiler (Debian: build-essential)",
 )
-
-
-@contextmanager
-def c_device(*options: str) -> Iterator[str]:
-    proc = subprocess.Popen(
-        [str(RUN), "posix", *options], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-    try:
-        assert proc.stdout is not None
-        uri = proc.stdout.readline().strip()
-        if not uri.startswith("serial:"):
-            raise RuntimeError(f"the C device printed no URI: {proc.stderr.read() if proc.stderr else ''}")
-        yield uri
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
 
 
 def _crawler(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -64,7 +36,7 @@ def _crawler(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str
 
 
 def test_watchdog_and_clear_fault_across_host_sessions() -> None:
-    with c_device() as uri:
+    with firmware("posix") as uri:
         first = _crawler("info", "--device", uri, "--json")
         assert first.returncode == 0, first.stderr
         assert json.loads(first.stdout)["faults_at_connect"] == ["RESET"]  # fresh from power-on
@@ -88,7 +60,7 @@ def test_watchdog_and_clear_fault_across_host_sessions() -> None:
 
 
 def test_device_maxima_below_the_hosts_defaults() -> None:
-    with c_device("--max-travel", "10", "--max-current", "3", "--max-speed", "300") as uri:
+    with firmware("posix", "--max-travel", "10", "--max-current", "3", "--max-speed", "300") as uri:
         info = _crawler("info", "--device", uri, "--json")
         assert info.returncode == 0, info.stderr
         doc = json.loads(info.stdout)
@@ -106,7 +78,7 @@ def test_device_maxima_below_the_hosts_defaults() -> None:
 def test_fault_values_reach_the_user_in_their_units() -> None:
     # A 200 mA over-current threshold: the bench stand-in holds at 120 mA and draws about 0.4 A
     # at the drive's peak slider speed, so it trips once the sliders move.
-    with c_device("--max-current", "0.2") as uri:
+    with firmware("posix", "--max-current", "0.2") as uri:
         got = _crawler("drive", "--device", uri, "--duration", "5", "--yes")
     assert got.returncode == 1, got.stderr
     assert "OVERCURRENT" in got.stderr and "over-current on servo" in got.stderr
