@@ -3,7 +3,7 @@
     crawler emulate --odrive serve[:HOST]:PORT[/CHANNEL][?opts]   a socketcand rawmode server on
                                                                   127.0.0.1 (port 0 picks a free one)
     crawler emulate --odrive INTERFACE:CHANNEL[?opts]             join a python-can bus
-    opts: nodes=0,1  bitrate=250000  mm_per_rev=40  dir=…  zero=…  watchdog_s=0.1 (0: off)
+    opts: nodes=0,1  bitrate=250000  mm_per_rev=40  dir=…  zero=…  watchdog_s=0.5 (0: off)
           encoder_ms=10  iq_ms=10  heartbeat_ms=100
 
 Each axis does what ODrive's CAN protocol page says of it: Set_Axis_State (IDLE ↔
@@ -132,7 +132,7 @@ class OdriveEmulator(ServoEmulator):
         self.filter_hz = floats(opts.get("filter_hz", "30"), "filter_hz", 1, label)[0]
         if not self.filter_hz > 0:
             raise DeviceUriError(f"{label}: filter_hz must be positive")
-        self.watchdog_s = floats(opts.get("watchdog_s", "0.1"), "watchdog_s", 1, label)[0]
+        self.watchdog_s = floats(opts.get("watchdog_s", "0.5"), "watchdog_s", 1, label)[0]
         self.periods_s = {
             "Get_Encoder_Estimates": floats(opts.get("encoder_ms", "10"), "encoder_ms", 1, label)[0] * 1e-3,
             "Get_Iq": floats(opts.get("iq_ms", "10"), "iq_ms", 1, label)[0] * 1e-3,
