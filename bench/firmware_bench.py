@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from crawler.wiring import open_robot
+from hal.backends.session import SessionConfig
 from hal.robot import DeviceRobot, Spine
-from hal.session import SessionConfig
 
 RUN = Path(__file__).resolve().parent.parent / "firmware" / "run"
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")

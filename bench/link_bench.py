@@ -22,9 +22,9 @@ import numpy as np
 
 import firmware_protocol as fp
 from crawler.wiring import open_robot
+from hal.backends.session import SessionConfig
 from hal.direct import SetpointStreamer
 from hal.robot import DeviceRobot, Spine
-from hal.session import SessionConfig
 
 
 def cpu_s() -> float:

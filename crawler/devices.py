@@ -223,10 +223,10 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     import threading
 
     from crawler.wiring import make_device_port, stiffness_plant_factory
-    from hal.device_ports import parse_faults
+    from hal.backends.device_ports import parse_faults
+    from hal.backends.virtual_firmware import DEFAULT_MAXIMA, VirtualFirmware
     from hal.errors import DeviceUriError
     from hal.robot import stop_on_signals
-    from hal.virtual_firmware import DEFAULT_MAXIMA, VirtualFirmware
 
     try:
         faults = parse_faults(args.faults or "")

@@ -11,7 +11,7 @@ from typing import Any
 
 import can
 
-from hal.device_ports import (
+from hal.backends.device_ports import (
     CanDevicePort,
     DevicePort,
     FaultPlan,
@@ -19,11 +19,11 @@ from hal.device_ports import (
     SocketcandServerPort,
     TcpSerialPort,
 )
+from hal.backends.links import open_link
+from hal.backends.session import DeviceSession, SessionConfig
 from hal.errors import DeviceUriError
-from hal.links import open_link
 from hal.plant import Plant
 from hal.robot import DeviceRobot, Robot, ServoLimits, SimRobot, Spine
-from hal.session import DeviceSession, SessionConfig
 from hal.uri import parse_device_uri
 from sim import SimParams, load_params, make_plant
 

@@ -29,10 +29,10 @@ from numpy.typing import NDArray
 
 import firmware_protocol as fp
 from firmware_protocol.waveform import Oscillator, ServoWave
+from hal.backends.session import DeviceSession, TelemetryFrames
 from hal.direct import SetpointStreamer
 from hal.errors import CommandRefused, DeviceFault, HalError, LimitError, LinkError, TelemetryTimeout
 from hal.plant import Plant
-from hal.session import DeviceSession, TelemetryFrames
 
 __all__ = [
     "DeviceRobot",

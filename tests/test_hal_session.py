@@ -13,10 +13,10 @@ import pytest
 
 import firmware_protocol as fp
 from crawler.wiring import open_robot, sim_params, stiffness_plant_factory
-from hal.device_ports import PtyPort
+from hal.backends.device_ports import PtyPort
+from hal.backends.virtual_firmware import VirtualFirmware
 from hal.errors import CommandRefused, LimitError, ProtocolMismatch
 from hal.robot import DeviceRobot, Spine, TelemetryBlock
-from hal.virtual_firmware import VirtualFirmware
 from trials.trial import crossing_phase_deg
 
 
@@ -137,8 +137,8 @@ def test_telemetry_after_a_long_gap_keeps_its_sample_index_and_counts_the_loss()
     """The 8-bit seq wraps every 256 samples: a shorter gap is told by the seq alone, a longer one
     by the SampleClock the device sends at least every 128 samples. Either way the samples keep their
     indices and device times, and the gap is counted as lost."""
-    from hal.links import SerialLink
-    from hal.session import DeviceSession
+    from hal.backends.links import SerialLink
+    from hal.backends.session import DeviceSession
 
     link = SerialLink.open("loop://", 115200)
     session = DeviceSession(link)

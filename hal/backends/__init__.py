@@ -1,4 +1,5 @@
-"""Ways of reaching a robot that are not our own firmware: off-the-shelf servo families driven from
+"""Ways of reaching a robot. Our own firmware over serial or CAN: `links`, `session`, `can_frames`,
+`device_ports` and the `virtual_firmware` that emulates it. Off-the-shelf servo families driven from
 the host (`dynamixel`, `odrive`), each with its emulator, found by URI kind through a registry that
 other packages extend with Python entry points (group `crawler.backends`, see `registry`).
 

@@ -26,6 +26,7 @@ from urllib.parse import parse_qsl
 
 import numpy as np
 
+from hal.backends.device_ports import PtyPort
 from hal.backends.dynamixel import mapping_from, mapping_query
 from hal.backends.dynamixel_table import (
     ADDR,
@@ -52,7 +53,6 @@ from hal.backends.dynamixel_table import (
 )
 from hal.backends.emulation import PlantFactory, ServoEmulator
 from hal.backends.servo_robot import FloatArray
-from hal.device_ports import PtyPort
 from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
 

@@ -29,6 +29,7 @@ import can
 import numpy as np
 
 from firmware_protocol import CanFrame, Message
+from hal.backends.device_ports import SocketcandServerPort
 from hal.backends.emulation import PlantFactory, ServoEmulator
 from hal.backends.odrive import DEFAULT_MM_PER_REV
 from hal.backends.odrive_messages import (
@@ -42,7 +43,6 @@ from hal.backends.odrive_messages import (
     encode,
 )
 from hal.backends.servo_robot import FloatArray, SliderMapping, floats
-from hal.device_ports import SocketcandServerPort
 from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
 

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from hal.backends.device_ports import _OneClientServer  # the one-client TCP server the virtual firmware uses
 from hal.backends.servo_robot import FloatArray, PlantLink
-from hal.device_ports import _OneClientServer  # the one-client TCP server the virtual firmware uses
 from hal.errors import DeviceUriError, LinkError
 
 __all__ = ["PlantChannelClient", "PlantChannelServer"]

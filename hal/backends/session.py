@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import firmware_protocol as fp
+from hal.backends.links import Link
 from hal.errors import (
     AckTimeout,
     CommandRefused,
@@ -29,7 +30,6 @@ from hal.errors import (
     LinkLost,
     ProtocolMismatch,
 )
-from hal.links import Link
 
 __all__ = ["ClockEstimate", "DeviceSession", "LossCounters", "SessionConfig", "TelemetryFrames"]
 

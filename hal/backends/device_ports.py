@@ -24,7 +24,7 @@ import can
 
 import firmware_protocol as fp
 from firmware_protocol import BadFrame, CanFrame, Direction, Message, RemoteProtocolError, SerialDecoder
-from hal.can_frames import from_can_message, to_can_message
+from hal.backends.can_frames import from_can_message, to_can_message
 from hal.errors import DeviceUriError
 
 __all__ = [

@@ -23,7 +23,7 @@ import numpy as np
 
 import firmware_protocol as fp
 from firmware_protocol.waveform import Oscillator, ServoWave
-from hal.device_ports import DevicePort
+from hal.backends.device_ports import DevicePort
 from hal.plant import Plant
 
 __all__ = ["DEFAULT_MAXIMA", "FIRMWARE_VERSION", "VirtualFirmware"]

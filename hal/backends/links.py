@@ -28,7 +28,7 @@ from firmware_protocol import (
     encode_can,
     encode_frame,
 )
-from hal.can_frames import from_can_message, to_can_message
+from hal.backends.can_frames import from_can_message, to_can_message
 from hal.errors import DeviceUriError, LinkError
 from hal.uri import DeviceUri
 
