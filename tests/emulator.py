@@ -47,23 +47,25 @@ def free_port() -> int:
 
 
 @contextmanager
-def emulator(tmp_path: Path, *args: str) -> Iterator[Emulator]:
-    """`crawler emulate ARGS --events FILE` in a subprocess; yields once it printed its device URI."""
-    events = tmp_path / f"events-{len(list(tmp_path.glob('events-*')))}.jsonl"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+def device_process(
+    argv: list[str], *, cwd: Path | None = None
+) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """A device in a process of its own (an emulator, a firmware build): yields the URI it prints on
+    its first stdout line and the process; SIGTERM (then SIGKILL) and its pipes closed on the way out."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "crawler", "emulate", *args, "--events", str(events)],
+        argv,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=env,
+        cwd=cwd,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     try:
         assert proc.stdout is not None
         uri = proc.stdout.readline().strip()
         if not uri:
-            raise RuntimeError(f"emulator printed no URI: {proc.stderr.read() if proc.stderr else ''}")
-        yield Emulator(uri, proc, events)
+            raise AssertionError(f"{argv[0]} printed no URI: {proc.stderr.read() if proc.stderr else ''}")
+        yield uri, proc
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -75,3 +77,12 @@ def emulator(tmp_path: Path, *args: str) -> Iterator[Emulator]:
         for stream in (proc.stdout, proc.stderr):
             if stream is not None:
                 stream.close()
+
+
+@contextmanager
+def emulator(tmp_path: Path, *args: str) -> Iterator[Emulator]:
+    """`crawler emulate ARGS --events FILE` in a subprocess; yields once it printed its device URI."""
+    events = tmp_path / f"events-{len(list(tmp_path.glob('events-*')))}.jsonl"
+    argv = [sys.executable, "-m", "crawler", "emulate", *args, "--events", str(events)]
+    with device_process(argv) as (uri, proc):
+        yield Emulator(uri, proc, events)

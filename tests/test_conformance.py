@@ -10,8 +10,6 @@ none of the broken behaviours is within reach of it.
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -21,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from tests.emulator import emulator
+from tests.emulator import device_process, emulator
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITE_ARGS = ("--soak", "1", "--host-allowance", "40")
@@ -45,29 +43,8 @@ def failed(doc: dict[str, Any]) -> set[str]:
 @contextmanager
 def broken(kind: str) -> Iterator[str]:
     """`python -m tests.broken_firmware KIND` in a subprocess; yields its device URI."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tests.broken_firmware", kind],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    try:
-        assert proc.stdout is not None
-        uri = proc.stdout.readline().strip()
-        assert uri, proc.stderr.read() if proc.stderr else ""
+    with device_process([sys.executable, "-m", "tests.broken_firmware", kind], cwd=ROOT) as (uri, _):
         yield uri
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
 
 
 def test_the_virtual_firmware_passes_every_check(tmp_path: Path) -> None:
