@@ -1,0 +1,150 @@
+"""Known answers for the statistics a campaign reports: the mean, sd and t interval of a case, and
+the improvement over rigid with its delta-method interval (paper, Table 3; trials/stats.py).
+
+Every expected number is worked out by hand in a comment or computed by scipy.stats, which
+trials/stats.py does not call (it uses scipy.special.stdtrit), so a slip in the formula shows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from scipy import stats as sps
+
+from trials.stats import CaseStats, Improvement, case_stats, improvement
+
+# A spring case and the rigid reference, three repetitions each (seconds).
+CASE_S = [16.0, 16.2, 16.4]  # mean 16.2; deviations −0.2, 0, +0.2 → sd = √(0.08/2) = 0.2
+RIGID_S = [17.0, 17.5, 18.0]  # mean 17.5; deviations −0.5, 0, +0.5 → sd = √(0.5/2) = 0.5
+
+
+def test_case_mean_sd_and_t_interval_match_scipy_t_interval() -> None:
+    s = case_stats(CASE_S)
+    assert s.n == 3
+    assert s.mean_s == pytest.approx(16.2, abs=1e-12)
+    assert s.sd_s == pytest.approx(0.2, abs=1e-12)  # ddof = 1, not the population sd 0.1633
+    assert s.sem_s == pytest.approx(0.2 / math.sqrt(3), abs=1e-12)
+    lo, hi = sps.t.interval(0.95, 3 - 1, loc=16.2, scale=0.2 / math.sqrt(3))
+    assert s.ci_s == pytest.approx((lo, hi), abs=1e-9)
+    # by hand: t(0.975, 2) = 4.302653; half width 4.302653 · 0.2 / √3 = 0.496828
+    assert s.ci_s == pytest.approx((16.2 - 0.496828, 16.2 + 0.496828), abs=1e-6)
+
+
+def test_t_interval_uses_n_minus_1_degrees_of_freedom() -> None:
+    """With n dof (t(0.975, 3) = 3.182) the interval would be 26 % too narrow: half 0.3675 s."""
+    s = case_stats(CASE_S)
+    half = (s.ci_s[1] - s.ci_s[0]) / 2
+    assert half == pytest.approx(4.302653 * 0.2 / math.sqrt(3), rel=1e-6)
+    assert half != pytest.approx(3.182446 * 0.2 / math.sqrt(3), rel=1e-3)
+
+
+def test_t_interval_of_two_and_of_ten_repetitions_match_scipy() -> None:
+    for times in ([10.0, 11.0], [float(x) for x in (3, 1, 4, 1, 5, 9, 2, 6, 5, 3)]):
+        s = case_stats(times)
+        n = len(times)
+        mean = sum(times) / n
+        sd = math.sqrt(sum((x - mean) ** 2 for x in times) / (n - 1))
+        assert (s.n, s.mean_s, s.sd_s) == (n, pytest.approx(mean), pytest.approx(sd))
+        assert s.ci_s == pytest.approx(sps.t.interval(0.95, n - 1, loc=mean, scale=sd / math.sqrt(n)))
+    # two trials 10 and 11 s: sd = √(0.5) = 0.7071, t(0.975, 1) = 12.706; half = 12.706 · 0.5 = 6.353
+    assert case_stats([10.0, 11.0]).ci_s == pytest.approx((10.5 - 6.353102, 10.5 + 6.353102), abs=1e-6)
+
+
+def test_failed_trials_are_left_out_of_the_case() -> None:
+    """NaN (a timeout's time), None and ±inf are not times: the case is the finite ones."""
+    s = case_stats([16.0, math.nan, None, 16.4, math.inf, -math.inf])  # type: ignore[list-item]
+    assert (s.n, s.mean_s) == (2, pytest.approx(16.2))
+    assert s.sd_s == pytest.approx(math.sqrt(0.08))  # deviations ±0.2: √(0.08/1)
+
+
+def test_a_case_of_one_or_no_trials_has_no_spread() -> None:
+    one = case_stats([16.5])
+    assert (one.n, one.mean_s) == (1, 16.5)
+    assert math.isnan(one.sd_s) and all(math.isnan(x) for x in one.ci_s)
+    none = case_stats([math.nan])
+    assert none.n == 0
+    assert all(math.isnan(x) for x in (none.mean_s, none.sd_s, none.sem_s, *none.ci_s))
+    # the standard error is sd/√n, defined for any n ≥ 1 (a single trial with a known sd too)
+    assert CaseStats(1, 16.5, 0.3, (math.nan, math.nan)).sem_s == pytest.approx(0.3)
+    assert CaseStats(4, 16.5, 0.3, (math.nan, math.nan)).sem_s == pytest.approx(0.15)
+
+
+def test_improvement_over_rigid_is_relative_to_the_rigid_time() -> None:
+    """I = (t̄_rigid − t̄)/t̄_rigid = (17.5 − 16.2)/17.5 = 7.428571 %, not (17.5 − 16.2)/16.2 = 8.02 %."""
+    imp = improvement(case_stats(CASE_S), case_stats(RIGID_S))
+    assert imp.pct == pytest.approx(100 * 1.3 / 17.5, abs=1e-9)
+    assert imp.pct == pytest.approx(7.428571, abs=1e-6)
+    # the paper's Table 3 row 1: rigid 17.52 s, normal spring 16.11 s → 8.05 %
+    paper = improvement(case_stats([16.11, 16.11]), case_stats([17.52, 17.52]))
+    assert paper.pct == pytest.approx(8.048, abs=1e-3)
+    # slower than rigid is a negative improvement (row 5: 17.84 s → −1.83 %)
+    assert improvement(case_stats([17.84] * 2), case_stats([17.52] * 2)).pct == pytest.approx(-1.826, abs=1e-3)
+
+
+def test_improvement_interval_by_the_delta_method_with_welch_dof() -> None:
+    """By hand, t̄ = 16.2, t̄_r = 17.5, sem² = 0.04/3 and 0.25/3:
+    g_a = (0.04/3)/17.5²           = 0.0133333/306.25          = 4.353741e-5
+    g_b = 16.2²·(0.25/3)/17.5⁴     = 262.44·0.0833333/93789.06 = 2.331828e-4
+    var(I) = g_a + g_b = 2.767203e-4, sd(I) = 0.01663491
+    dof = var²/(g_a²/2 + g_b²/2) = 7.657410e-8/2.813487e-8 = 2.721679 (Welch–Satterthwaite)
+    t(0.975, 2.721679) = 3.374715 (scipy.stats.t.ppf) → half width 100·3.374715·0.01663491 = 5.613809 pp
+    """
+    imp = improvement(case_stats(CASE_S), case_stats(RIGID_S))
+    ga = (0.04 / 3) / 17.5**2
+    gb = 16.2**2 * (0.25 / 3) / 17.5**4
+    assert (ga, gb) == (pytest.approx(4.353741e-5, rel=1e-6), pytest.approx(2.331828e-4, rel=1e-6))
+    dof = (ga + gb) ** 2 / (ga**2 / 2 + gb**2 / 2)
+    assert dof == pytest.approx(2.721679, rel=1e-6)
+    half = 100 * sps.t.ppf(0.975, dof) * math.sqrt(ga + gb)
+    assert half == pytest.approx(5.613809, rel=1e-6)
+    assert imp.ci_pct == pytest.approx((7.428571 - 5.613809, 7.428571 + 5.613809), abs=1e-5)
+
+
+def test_improvement_interval_with_unequal_repetitions() -> None:
+    """n = 2 against n = 4: each term's dof is its own n − 1 (1 and 3). By hand,
+    case [16, 16.4]: t̄ 16.2, sd² 0.08, sem² 0.04; rigid [17, 17.4, 17.6, 18]: t̄ 17.5,
+    sd² = (0.25 + 0.01 + 0.01 + 0.25)/3 = 0.173333, sem² 0.0433333.
+    g_a = 0.04/306.25 = 1.306122e-4; g_b = 262.44·0.0433333/93789.06 = 1.212551e-4
+    dof = (2.518673e-4)²/(g_a²/1 + g_b²/3) = 6.343715e-8/(1.705956e-8 + 4.900931e-9) = 2.888695
+    """
+    imp = improvement(case_stats([16.0, 16.4]), case_stats([17.0, 17.4, 17.6, 18.0]))
+    ga, gb = 0.04 / 17.5**2, 16.2**2 * (0.52 / 3 / 4) / 17.5**4
+    assert (ga, gb) == (pytest.approx(1.306122e-4, rel=1e-6), pytest.approx(1.212551e-4, rel=1e-6))
+    dof = (ga + gb) ** 2 / (ga**2 / 1 + gb**2 / 3)
+    assert dof == pytest.approx(2.888695, rel=1e-5)
+    half = 100 * sps.t.ppf(0.975, dof) * math.sqrt(ga + gb)
+    assert imp.pct == pytest.approx(100 * 1.3 / 17.5)
+    assert imp.ci_pct == pytest.approx((imp.pct - half, imp.pct + half), abs=1e-9)
+
+
+def test_improvement_without_enough_trials_is_nan_where_it_cannot_be_known() -> None:
+    rigid = case_stats(RIGID_S)
+    nothing = case_stats([])
+    for imp in (improvement(nothing, rigid), improvement(case_stats(CASE_S), nothing)):
+        assert math.isnan(imp.pct) and all(math.isnan(x) for x in imp.ci_pct)
+    # a reference time of zero (or below) has no relative improvement
+    zero = improvement(case_stats(CASE_S), case_stats([0.0, 0.0]))
+    assert math.isnan(zero.pct) and all(math.isnan(x) for x in zero.ci_pct)
+    # one repetition on either side: the improvement is known, its interval is not
+    for case, ref in ((case_stats([16.2]), rigid), (case_stats(CASE_S), case_stats([17.5]))):
+        one = improvement(case, ref)
+        assert one.pct == pytest.approx(100 * 1.3 / 17.5)
+        assert all(math.isnan(x) for x in one.ci_pct)
+
+
+def test_improvement_of_identical_repetitions_has_a_zero_width_interval() -> None:
+    imp = improvement(case_stats([16.2, 16.2, 16.2]), case_stats([17.5, 17.5]))
+    assert imp == Improvement(pytest.approx(100 * 1.3 / 17.5), (imp.pct, imp.pct))  # type: ignore[arg-type]
+    assert imp.ci_pct[0] == imp.ci_pct[1] == imp.pct
+
+
+def test_improvement_interval_when_only_the_reference_scatters() -> None:
+    """The case's variance is zero: var(I) = g_b alone, and Welch's dof is then the reference's
+    n − 1 = 2 exactly: g_b²/(g_b²/2). Half width 100·t(0.975, 2)·√g_b = 100·4.302653·0.01527033."""
+    imp = improvement(case_stats([16.2, 16.2, 16.2]), case_stats(RIGID_S))
+    gb = 16.2**2 * (0.25 / 3) / 17.5**4
+    assert math.sqrt(gb) == pytest.approx(0.01527033, rel=1e-6)
+    half = 100 * sps.t.ppf(0.975, 2) * math.sqrt(gb)
+    assert imp.ci_pct == pytest.approx((imp.pct - half, imp.pct + half), abs=1e-9)
+    assert half == pytest.approx(6.570291, rel=1e-6)
