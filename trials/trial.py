@@ -278,7 +278,8 @@ def _summarise(
     nan = [math.nan] * n_servos
     if len(tel) >= 2:
         dt = np.diff(tel.time_s, prepend=tel.time_s[0])
-        duration = float(tel.time_s[-1] - tel.time_s[0])
+        # the run's clock starts at the start, as the distance does: speed = distance / time since then
+        duration = float(tel.time_s[-1])
         cur = np.nan_to_num(tel.current_a)
         mean_current = [float(np.mean(np.abs(cur[:, i]))) for i in range(n_servos)]
         rms_current = [float(np.sqrt(np.mean(cur[:, i] ** 2))) for i in range(n_servos)]
