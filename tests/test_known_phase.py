@@ -230,7 +230,11 @@ def test_the_bootstrap_seed_is_what_repeats_it() -> None:
 def _fit(center_deg: float, best_deg: float, boot_b: np.ndarray | None) -> PhaseFit:
     """A fit whose bootstrap local fits differ only in slope b: their predictions at u spread by
     |u|·sd(b), so the candidate farthest from the centre disagrees most."""
-    boot_local = None if boot_b is None else np.column_stack([np.full_like(boot_b, 16.0), boot_b, np.full_like(boot_b, 1e-3)])
+    boot_local = (
+        None
+        if boot_b is None
+        else np.column_stack([np.full_like(boot_b, 16.0), boot_b, np.full_like(boot_b, 1e-3)])
+    )
     return PhaseFit(
         order=2,
         coefficients=np.zeros(5),
@@ -404,7 +408,10 @@ def test_phase_source_keys_seeds_and_results() -> None:
     first = source.propose(2)
     assert [t.key for t in first] == ["trial00@0", "trial01@60"]
     assert [t.case for t in first] == ["find-phase", "find-phase"]
-    assert [(t.spec.phase_deg, t.spec.repetition, t.spec.seed) for t in first] == [(0.0, 0, 10), (60.0, 1, 11)]
+    assert [(t.spec.phase_deg, t.spec.repetition, t.spec.seed) for t in first] == [
+        (0.0, 0, 10),
+        (60.0, 1, 11),
+    ]
     rest = source.propose(10)
     assert [t.key for t in rest] == ["trial02@120", "trial03@180", "trial04@240", "trial05@300"]
     assert rest[-1].spec.seed == 15 and rest[-1].spec.stiffness_n_per_mm == 7.54
@@ -428,5 +435,7 @@ def test_phase_source_says_when_too_few_trials_finished() -> None:
         source.tell(t, {"status": "fault", "time_s": None})
     for t in tasks[4:]:
         source.tell(t, {"status": "completed", "time_s": 17.0})
-    with pytest.raises(SourceError, match="^find-phase: a periodic fit needs at least 3 finished trials, got 2$"):
+    with pytest.raises(
+        SourceError, match=r"^find-phase: a periodic fit needs at least 3 finished trials, got 2$"
+    ):
         source.propose(1)

@@ -45,7 +45,7 @@ def test_t_interval_of_two_and_of_ten_repetitions_match_scipy() -> None:
         n = len(times)
         mean = sum(times) / n
         sd = math.sqrt(sum((x - mean) ** 2 for x in times) / (n - 1))
-        assert (s.n, s.mean_s, s.sd_s) == (n, pytest.approx(mean), pytest.approx(sd))
+        assert (s.n, s.mean_s, s.sd_s) == pytest.approx((n, mean, sd))
         assert s.ci_s == pytest.approx(sps.t.interval(0.95, n - 1, loc=mean, scale=sd / math.sqrt(n)))
     # two trials 10 and 11 s: sd = √(0.5) = 0.7071, t(0.975, 1) = 12.706; half = 12.706 · 0.5 = 6.353
     assert case_stats([10.0, 11.0]).ci_s == pytest.approx((10.5 - 6.353102, 10.5 + 6.353102), abs=1e-6)
@@ -54,7 +54,7 @@ def test_t_interval_of_two_and_of_ten_repetitions_match_scipy() -> None:
 def test_failed_trials_are_left_out_of_the_case() -> None:
     """NaN (a timeout's time), None and ±inf are not times: the case is the finite ones."""
     s = case_stats([16.0, math.nan, None, 16.4, math.inf, -math.inf])  # type: ignore[list-item]
-    assert (s.n, s.mean_s) == (2, pytest.approx(16.2))
+    assert (s.n, s.mean_s) == pytest.approx((2, 16.2))
     assert s.sd_s == pytest.approx(math.sqrt(0.08))  # deviations ±0.2: √(0.08/1)
 
 
@@ -79,7 +79,9 @@ def test_improvement_over_rigid_is_relative_to_the_rigid_time() -> None:
     paper = improvement(case_stats([16.11, 16.11]), case_stats([17.52, 17.52]))
     assert paper.pct == pytest.approx(8.048, abs=1e-3)
     # slower than rigid is a negative improvement (row 5: 17.84 s → −1.83 %)
-    assert improvement(case_stats([17.84] * 2), case_stats([17.52] * 2)).pct == pytest.approx(-1.826, abs=1e-3)
+    assert improvement(case_stats([17.84] * 2), case_stats([17.52] * 2)).pct == pytest.approx(
+        -1.826, abs=1e-3
+    )
 
 
 def test_improvement_interval_by_the_delta_method_with_welch_dof() -> None:
@@ -93,7 +95,7 @@ def test_improvement_interval_by_the_delta_method_with_welch_dof() -> None:
     imp = improvement(case_stats(CASE_S), case_stats(RIGID_S))
     ga = (0.04 / 3) / 17.5**2
     gb = 16.2**2 * (0.25 / 3) / 17.5**4
-    assert (ga, gb) == (pytest.approx(4.353741e-5, rel=1e-6), pytest.approx(2.331828e-4, rel=1e-6))
+    assert (ga, gb) == pytest.approx((4.353741e-5, 2.331828e-4), rel=1e-6)
     dof = (ga + gb) ** 2 / (ga**2 / 2 + gb**2 / 2)
     assert dof == pytest.approx(2.721679, rel=1e-6)
     half = 100 * sps.t.ppf(0.975, dof) * math.sqrt(ga + gb)
@@ -110,7 +112,7 @@ def test_improvement_interval_with_unequal_repetitions() -> None:
     """
     imp = improvement(case_stats([16.0, 16.4]), case_stats([17.0, 17.4, 17.6, 18.0]))
     ga, gb = 0.04 / 17.5**2, 16.2**2 * (0.52 / 3 / 4) / 17.5**4
-    assert (ga, gb) == (pytest.approx(1.306122e-4, rel=1e-6), pytest.approx(1.212551e-4, rel=1e-6))
+    assert (ga, gb) == pytest.approx((1.306122e-4, 1.212551e-4), rel=1e-6)
     dof = (ga + gb) ** 2 / (ga**2 / 1 + gb**2 / 3)
     assert dof == pytest.approx(2.888695, rel=1e-5)
     half = 100 * sps.t.ppf(0.975, dof) * math.sqrt(ga + gb)

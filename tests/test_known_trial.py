@@ -120,7 +120,9 @@ def test_measured_phase_skips_missing_samples_and_needs_ten() -> None:
     x[300:310, 0] = np.nan  # one servo's telemetry lost for 10 samples (2 whole... 0.05 s)
     keep = np.ones(len(t), bool)
     keep[300:310] = False
-    assert measured_phase_deg(t, x, 2.0) == pytest.approx(measured_phase_deg(t[keep], x[keep], 2.0), abs=1e-12)
+    assert measured_phase_deg(t, x, 2.0) == pytest.approx(
+        measured_phase_deg(t[keep], x[keep], 2.0), abs=1e-12
+    )
     assert math.isnan(measured_phase_deg(t[:9], x[:9], 2.0))  # fewer than 10 samples
     t10, x10 = traces(30.0, dt_s=0.1, duration_s=2.0)  # 20 samples, 10 of them from 1 s
     assert math.isfinite(measured_phase_deg(t10, x10, 2.3))
@@ -228,7 +230,11 @@ class ScriptedPlant:
     def state(self) -> _State:
         s = self._at(np.array([self.steps]))
         return _State(
-            float(s["time_s"][0]), s["position_m"][0], s["current_a"][0], float(s["distance_m"][0]), 0.0,
+            float(s["time_s"][0]),
+            s["position_m"][0],
+            s["current_a"][0],
+            float(s["distance_m"][0]),
+            0.0,
             s["foot_slip_m"][0],
         )
 
@@ -243,7 +249,7 @@ class Bench:
             self.plants.append(ScriptedPlant(spine, **plant))
             return self.plants[-1]
 
-        self.robot = robot_cls(make)  # type: ignore[arg-type]
+        self.robot = robot_cls(make)
 
     @property
     def plant(self) -> ScriptedPlant:
@@ -337,9 +343,11 @@ def test_measured_phase_comes_from_the_telemetry_not_the_command() -> None:
 
 def test_waveforms_carry_every_field_of_the_spec() -> None:
     robot = Bench().robot
-    s = spec(amplitude_mm=8.0, frequency_hz=1.5, phase_deg=90.0, duty=0.4, coupling_per_s=12.0, alpha_per_s=3.0)
+    s = spec(
+        amplitude_mm=8.0, frequency_hz=1.5, phase_deg=90.0, duty=0.4, coupling_per_s=12.0, alpha_per_s=3.0
+    )
     rear, front = waveforms_for(robot, s).waves
-    assert (rear.amplitude_m, front.amplitude_m) == (pytest.approx(0.008), pytest.approx(0.008))
+    assert (rear.amplitude_m, front.amplitude_m) == pytest.approx((0.008, 0.008))
     assert (rear.frequency_hz, rear.phase_deg, front.phase_deg) == (1.5, 0.0, 90.0)
     assert (rear.duty, front.duty, rear.coupling_per_s, rear.alpha_per_s) == (0.4, 0.4, 12.0, 3.0)
 
@@ -383,7 +391,7 @@ def test_ctrl_c_stops_the_robot_and_records_an_aborted_trial() -> None:
 
     with pytest.raises(TrialAborted) as err:
         run_trial(Bench().robot, spec(), on_progress=interrupt)
-    assert seen == [(pytest.approx(2.002), pytest.approx(0.2002))]
+    assert len(seen) == 1 and seen[0] == pytest.approx((2.002, 0.2002))
     res = err.value.result
     assert (res.status, res.reason) == ("aborted", "interrupted (Ctrl-C); soft stop")
     assert isinstance(err.value, KeyboardInterrupt)
@@ -423,7 +431,9 @@ def test_as_dict_rounds_and_turns_nan_into_null() -> None:
     assert d["mean_current_a"] == [round(res.mean_current_a[0], 6), 0.25]
     assert d["rms_current_a"] == [round(res.rms_current_a[0], 6), 0.25]
     assert d["slip_mm"] == [1.001, 0.5005]
-    assert d["energy_j"] == round(res.energy_j, 6) and d["cost_of_transport"] == round(res.cost_of_transport, 6)
+    assert d["energy_j"] == round(res.energy_j, 6) and d["cost_of_transport"] == round(
+        res.cost_of_transport, 6
+    )
     assert d["measured_phase_deg"] == round(res.measured_phase_deg, 6)
     assert d["spec"] == spec(timeout_s=1.0).as_dict() and d["rrd"] is None
     assert d["reason"] == "did not cover 300 mm within 1 s"
@@ -441,9 +451,9 @@ def block(time_s: list[float], distance_m: list[float]) -> TelemetryBlock:
 
 def test_crossing_interpolates_between_samples() -> None:
     blk = block([1.0, 2.0, 3.0, 4.0], [0.0, 0.1, 0.2, 0.3])
-    assert _crossing(blk, 0.25) == (pytest.approx(3.5), 4)  # halfway from 3 s to 4 s; keep all 4
-    assert _crossing(blk, 0.2) == (pytest.approx(3.0), 3)  # exactly on a sample
-    assert _crossing(blk, 0.125) == (pytest.approx(2.25), 3)
+    assert _crossing(blk, 0.25) == pytest.approx((3.5, 4))  # halfway from 3 s to 4 s; keep all 4
+    assert _crossing(blk, 0.2) == pytest.approx((3.0, 3))  # exactly on a sample
+    assert _crossing(blk, 0.125) == pytest.approx((2.25, 3))
     assert _crossing(blk, 0.31) is None
     # a NaN distance (a lost sample) is not a crossing; the next finite one is, at its own time
     # (no interpolation from an unknown distance: d1 > NaN is false)
@@ -453,14 +463,14 @@ def test_crossing_interpolates_between_samples() -> None:
 
 def test_crossing_in_a_blocks_first_sample_uses_the_previous_block() -> None:
     blk = block([2.0, 3.0], [0.2, 0.3])
-    assert _crossing(blk, 0.15, before=(1.0, 0.1)) == (pytest.approx(1.5), 1)
-    assert _crossing(blk, 0.15, before=(1.0, 0.14)) == (pytest.approx(1.0 + 0.01 / 0.06), 1)
+    assert _crossing(blk, 0.15, before=(1.0, 0.1)) == pytest.approx((1.5, 1))
+    assert _crossing(blk, 0.15, before=(1.0, 0.14)) == pytest.approx((1.0 + 0.01 / 0.06, 1))
     assert _crossing(blk, 0.15) == (2.0, 1)  # nothing before: the first sample
     assert _crossing(blk, 0.15, before=(1.0, math.nan)) == (2.0, 1)
     # the previous block already at or past the line without crossing it (d1 ≤ d0): the sample's time
     assert _crossing(blk, 0.15, before=(1.0, 0.2)) == (2.0, 1)
     flat = block([1.0, 2.0, 3.0], [0.1, 0.2, 0.2])
-    assert _crossing(flat, 0.2) == (pytest.approx(2.0), 2)
+    assert _crossing(flat, 0.2) == pytest.approx((2.0, 2))
     stuck = block([1.0, 2.0], [0.2, 0.2])
     assert _crossing(stuck, 0.2, before=(0.5, 0.2)) == (1.0, 1)
 
@@ -484,7 +494,9 @@ def test_loss_since_is_each_counters_growth() -> None:
         "note": "x",
     }
     # lists of another length (a robot of three servos later) cannot be subtracted: kept as they are
-    assert _loss_since({"telemetry_lost": [1, 1]}, {"telemetry_lost": [4, 4, 4]}) == {"telemetry_lost": [4, 4, 4]}
+    assert _loss_since({"telemetry_lost": [1, 1]}, {"telemetry_lost": [4, 4, 4]}) == {
+        "telemetry_lost": [4, 4, 4]
+    }
     assert _loss_since({}, {"status_lost": 7}) == {"status_lost": 7}
     assert _loss_since({"status_lost": 2}, {"status_lost": [1, 2]}) == {"status_lost": [1, 2]}
 
@@ -498,12 +510,14 @@ class CountingRobot(SimRobot):
 def test_a_trials_loss_is_its_own_share_of_the_sessions_counters() -> None:
     """The session had lost 7 rear, 3 front samples and 4 Status before; the trial's two blocks
     (286 + 157 steps) lose 2 + 1 samples and 1 Status each: its share is 4 rear, 2 front, 2 Status."""
-    counters = LossCounters(telemetry_lost=[7, 3], telemetry_received=[1000, 1000], status_lost=4, bad_frames=9)
+    counters = LossCounters(
+        telemetry_lost=[7, 3], telemetry_received=[1000, 1000], status_lost=4, bad_frames=9
+    )
 
     def make(spine: Spine) -> ScriptedPlant:
         return ScriptedPlant(spine, loss=counters)
 
-    robot = CountingRobot(make)  # type: ignore[arg-type]
+    robot = CountingRobot(make)
     robot.session = type("Session", (), {"loss": counters})()
     res = run_trial(robot, spec())
     assert res.loss == {
