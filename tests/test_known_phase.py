@@ -312,10 +312,14 @@ def test_next_phase_without_a_local_fit_fills_the_window_far_from_the_tried() ->
 # -- PhaseSearch --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("best_deg", [150.0, 210.0])
-def test_search_finds_the_minimum(best_deg: float) -> None:
+@pytest.mark.parametrize(
+    ("best_deg", "spread_fastest_deg"), [(150.0, 120.0), (210.0, 180.0), (152.5, 180.0), (208.5, 180.0)]
+)
+def test_search_finds_the_minimum(best_deg: float, spread_fastest_deg: float) -> None:
     """Twelve trials on an exact parabola: the local fit is exact once four distinct trials lie
-    within 45° of the fastest, so the answer is the minimum itself (a sign slip: 2·centre − best)."""
+    within 45° of the fastest, so the answer is the minimum itself. Off the 5° grid (152.5°, 208.5°)
+    the fastest trial is 2.5° or 1.5° from it, so a sign slip in the vertex would answer 147.5° or
+    211.5°; on it (150°, 210°) the search also lands on the minimum."""
     search = PhaseSearch(budget=12)
     fit, points = search.run(lambda phase, i: parabola(phase, best_deg))
     assert fit.best_phase_deg == pytest.approx(best_deg, abs=1e-6)
@@ -323,9 +327,12 @@ def test_search_finds_the_minimum(best_deg: float) -> None:
     assert len(points) == 12 and search.finished
     phases = [p for p, _ in points]
     assert phases[:6] == [0.0, 60.0, 120.0, 180.0, 240.0, 300.0]
-    # the spread's fastest ties (30° either side of the best) go to the lower: 120° for 150° and
-    # 180° for 210°; no local fit yet, so the window's point farthest from the tried: 30° below
-    assert phases[6] == best_deg - 60.0
+    # the spread's fastest (for 150° a tie of 120° and 180° goes to the lower; 152.5° is nearer 180°);
+    # no local fit yet, so the window's point farthest from the tried, first of ±30°: 30° below it
+    assert (
+        fit.center_deg == pytest.approx(round(best_deg / 5.0) * 5.0) or abs(fit.center_deg - best_deg) <= 2.5
+    )
+    assert phases[6] == spread_fastest_deg - 30.0
     assert all(abs(float(_wrap(p - best_deg))) <= 60.0 for p in phases[6:])
 
 

@@ -150,3 +150,10 @@ def test_improvement_interval_when_only_the_reference_scatters() -> None:
     half = 100 * sps.t.ppf(0.975, 2) * math.sqrt(gb)
     assert imp.ci_pct == pytest.approx((imp.pct - half, imp.pct + half), abs=1e-9)
     assert half == pytest.approx(6.570291, rel=1e-6)
+
+
+def test_improvement_on_a_short_course_of_under_a_second() -> None:
+    """Any positive reference time counts: 0.8 s rigid, 0.5 s spring → (0.8 − 0.5)/0.8 = 37.5 %."""
+    imp = improvement(case_stats([0.5, 0.5]), case_stats([0.8, 0.8]))
+    assert imp.pct == pytest.approx(37.5)
+    assert imp.ci_pct == pytest.approx((37.5, 37.5))
