@@ -9,9 +9,13 @@ in, not one the code computed.
 from __future__ import annotations
 
 import csv
+import ctypes
 import json
 import math
+import os
 import sqlite3
+import subprocess
+from collections.abc import Callable
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
@@ -598,3 +602,90 @@ def test_claim_a_default_folder_takes_the_next_free_name(tmp_path: Path) -> None
     (tmp_path / "file").write_text("")
     with pytest.raises(ResultsStoreError, match=r"^cannot make the results folder .*file/x: "):
         claim_folder(tmp_path / "file" / "x", exact=False)
+
+
+# -- a folder the reader cannot write (report on someone else's results, a read-only mount) -------------
+
+
+def in_read_only(folder: Path, job: Callable[[], Any]) -> Any:
+    """`job()` in a forked child that sees `folder` mounted read-only (its own mount namespace), so
+    even root cannot write there; its answer (or its error) comes back as JSON. The child runs the
+    same code as this process, so whatever this process runs, the child runs too."""
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never return into pytest
+        try:
+            os.close(read)
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.unshare(0x00020000) != 0:  # CLONE_NEWNS
+                raise OSError(ctypes.get_errno(), "unshare(CLONE_NEWNS)")
+            for cmd in (
+                ["mount", "--make-rprivate", "/"],
+                ["mount", "--bind", str(folder), str(folder)],
+                ["mount", "-o", "remount,bind,ro", str(folder), str(folder)],
+            ):
+                subprocess.run(cmd, check=True, capture_output=True)
+            payload = {"answer": job()}
+        except BaseException as exc:
+            payload = {"error": f"{type(exc).__name__}: {exc}"}
+        os.write(write, json.dumps(payload).encode())
+        os._exit(0)
+    os.close(write)
+    with os.fdopen(read, "rb") as fh:
+        data = fh.read()
+    os.waitpid(pid, 0)
+    answer = json.loads(data)
+    if "error" in answer and answer["error"].startswith(("OSError: [Errno 1]", "CalledProcessError")):
+        pytest.skip(f"needs a private read-only mount: {answer['error']}")
+    return answer
+
+
+def test_a_folder_that_cannot_be_written_is_read_but_not_continued(tmp_path: Path) -> None:
+    folder = tmp_path / "run"
+    with ResultsStore.create(folder, CAMPAIGN) as store:
+        record(store, "a/0", result())
+        record(store, "a/1", result("fault"))
+    ResultsStore.open(folder, readonly=True).close()  # the same calls, where it can be written
+    files = sorted(p.name for p in folder.iterdir())
+
+    def read() -> Any:
+        assert not os.access(folder, os.W_OK)
+        with ResultsStore.open(folder, readonly=True) as store:
+            return {
+                "keys": [r["key"] for r in store.rows()],
+                "done": sorted(store.done_keys()),
+                "campaign": store.campaign,
+                "version": store.meta["schema_version"],
+            }
+
+    assert in_read_only(folder, read) == {
+        "answer": {"keys": ["a/0", "a/1"], "done": ["a/0", "a/1"], "campaign": CAMPAIGN, "version": "1"}
+    }
+    assert sorted(p.name for p in folder.iterdir()) == files  # nothing left behind
+
+    def resume() -> Any:
+        ResultsStore.open(folder)
+
+    assert in_read_only(folder, resume) == {
+        "error": f"ResultsStoreError: {folder}: cannot write there (permission denied), "
+        "so it cannot be continued"
+    }
+
+    def newer() -> Any:
+        ResultsStore.open(folder, readonly=True)
+
+    _set_version(folder, "2")
+    assert "has results schema version 2" in in_read_only(folder, newer)["error"]
+
+
+def test_a_results_folder_is_not_claimed_where_it_cannot_be_written(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    folder.mkdir()
+    assert claim_folder(folder, exact=True) == folder  # writable: taken
+
+    def claim() -> Any:
+        claim_folder(folder, exact=True)
+
+    assert in_read_only(folder, claim) == {
+        "error": f"ResultsStoreError: {folder}: cannot write there (permission denied)"
+    }
