@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from hal.backends.session import LossCounters
+from hal.errors import CommandRefused
 from hal.robot import SimRobot, Spine, TelemetryBlock
 from trials.spec import TrialSpec
 from trials.trial import (
@@ -25,6 +26,7 @@ from trials.trial import (
     TrialResult,
     _crossing,
     _loss_since,
+    _summarise,
     crossing_phase_deg,
     measured_phase_deg,
     run_trial,
@@ -115,6 +117,23 @@ def test_measured_phase_ignores_the_offset_and_the_soft_start() -> None:
     assert crossing_phase_deg(t, x, 2.0, offset_m=0.002) == pytest.approx(150.0, abs=0.05)
 
 
+def test_a_crossing_exactly_on_a_sample_counts() -> None:
+    """Period 4 s sampled each second: rear −1, 0, 1, 0, … crosses upward on the samples at 1, 5,
+    9 s; the front, one sample ahead (90° at 0.25 Hz), at 4 and 8 s: rear − nearest front = 1 s → 90°."""
+    t = np.arange(12.0)
+    rear = np.array([-1.0, 0.0, 1.0, 0.0] * 3)
+    front = np.roll(rear, -1)
+    assert crossing_phase_deg(t, np.column_stack([rear, front]), 0.25) == pytest.approx(90.0, abs=1e-9)
+
+
+def test_crossing_phase_pairs_each_rear_crossing_with_the_nearest_front_one() -> None:
+    """Sliders really at 2.02 Hz, read at a nominal 2 Hz over 16 cycles: paired with the nearest
+    front crossing the lag is 90° · 2/2.02 = 89.11°; paired with the first one, k cycles away, it
+    would be off by 360° · k · (1 − 2/2.02) = 3.56° · k."""
+    t, x = traces(90.0, frequency_hz=2.02, dt_s=0.0031, duration_s=8.0)
+    assert crossing_phase_deg(t, x, 2.0) == pytest.approx(90.0 * 2 / 2.02, abs=0.1)
+
+
 def test_measured_phase_skips_missing_samples_and_needs_ten() -> None:
     t, x = traces(30.0)
     x[300:310, 0] = np.nan  # one servo's telemetry lost for 10 samples (2 whole... 0.05 s)
@@ -126,11 +145,13 @@ def test_measured_phase_skips_missing_samples_and_needs_ten() -> None:
     assert math.isnan(measured_phase_deg(t[:9], x[:9], 2.0))  # fewer than 10 samples
     t10, x10 = traces(30.0, dt_s=0.1, duration_s=2.0)  # 20 samples, 10 of them from 1 s
     assert math.isfinite(measured_phase_deg(t10, x10, 2.3))
+    assert math.isfinite(measured_phase_deg(t10[:10], x10[:10], 2.3, after_s=0.0))  # ten: enough
     x10[-1, 1] = np.nan  # now 9 usable from 1 s
     assert math.isnan(measured_phase_deg(t10, x10, 2.3))
     still = np.zeros_like(x)
     still[:, 1] = x[:, 1]
     assert math.isnan(measured_phase_deg(t, still, 2.0))  # the rear never moved: no phase
+    assert math.isnan(measured_phase_deg(t, still[:, ::-1], 2.0))  # nor the front
     assert math.isnan(crossing_phase_deg(t, still, 2.0))
     assert math.isnan(crossing_phase_deg(t, still[:, ::-1], 2.0))
 
@@ -171,6 +192,9 @@ class ScriptedPlant:
     phase_deg: float = 90.0
     frequency_hz: float = 2.0
     overcurrent_after_s: float | None = None  # 6 A on the front for 0.1 s from then
+    refuse_after_s: float | None = None  # a HalError (CommandRefused) from the first step past then
+    speed_m_s: float | None = None  # instead of 0.1 m/s × seed
+    accel_m_s2: float = 0.0  # distance = v·t + a·t²/2
     loss: LossCounters | None = None  # drops it counts while stepping
     n_servos: int = 2
     dt_s: float = DT_S
@@ -195,18 +219,24 @@ class ScriptedPlant:
         if self.overcurrent_after_s is not None:
             hot = (t >= self.overcurrent_after_s) & (t < self.overcurrent_after_s + 0.1)
             cur[hot, 1] = 6.0
-        v = 0.1 * (self.seed if self.seed is not None else 1)
+        v = (
+            self.speed_m_s
+            if self.speed_m_s is not None
+            else 0.1 * (self.seed if self.seed is not None else 1)
+        )
         return {
             "time_s": t,
             "position_m": pos,
             "current_a": cur,
-            "distance_m": v * t,
+            "distance_m": v * t + 0.5 * self.accel_m_s2 * t * t,
             "foot_slip_m": np.column_stack([1e-3 * t, 0.5e-3 * t]),
         }
 
     def step_block(self, setpoint_m: np.ndarray) -> _Block:
         n = len(setpoint_m)
         k = np.arange(self.steps + 1, self.steps + n + 1)
+        if self.refuse_after_s is not None and k[-1] * self.dt_s > self.refuse_after_s:
+            raise CommandRefused("SetWaveform refused: BAD_STATE")
         self.steps += n
         if self.loss is not None:  # two rear samples and one front lost per block, one Status
             self.loss.telemetry_lost[0] += 2
@@ -279,13 +309,19 @@ def test_crawl_time_is_interpolated_at_the_finish_line() -> None:
     assert bench.plant.seed == 1 and bench.plant.spine == Spine("rigid")
 
 
-def test_the_sim_runs_aimed_chunks_and_holds_at_the_finish() -> None:
-    """In process: a first 2 s chunk (286 steps, to 2.002 s, 200.2 mm), speed 200.2 mm/2.0 s =
-    100.1 mm/s, so the next chunk aims at 1.05 · 99.8/100.1 + 0.05 = 1.096853 s → 157 steps (to
-    3.101 s, past the line); then an e-stop holds the sliders where they are: no soft stop steps."""
+@pytest.mark.parametrize(("course_mm", "steps"), [(300.0, 286 + 157), (210.0, 286 + 22), (600.0, 3 * 286)])
+def test_the_sim_runs_aimed_chunks_and_holds_at_the_finish(course_mm: float, steps: int) -> None:
+    """In process, chunks of at most 2 s aimed at the finish: 1.05 × the time left at the last
+    chunk's speed, + 0.05 s. A first chunk of 286 steps (2.002 s, 200.2 mm; 100.1 mm/s), then:
+    300 mm: 1.05 · 99.8/100.1 + 0.05 = 1.096853 s → 157 steps (to 3.101 s, past the line);
+    210 mm: 1.05 · 9.8/100.1 + 0.05 = 0.152797 s → 22 steps (to 2.156 s);
+    600 mm: 4.24 s → 2 s (286 steps, to 400.4 mm), then speed (400.4 − 200.2)/2.0 s, 1.05 · 199.6/100.1
+    + 0.05 = 2.14 s → 2 s again: 286 more, to 600.6 mm.
+    Then an e-stop holds the sliders where they are: no soft-stop steps."""
     bench = Bench()
-    run_trial(bench.robot, spec())
-    assert bench.plant.steps == 286 + 157
+    res = run_trial(bench.robot, spec(distance_mm=course_mm))
+    assert res.status == "completed"
+    assert bench.plant.steps == steps
     assert len(bench.plant.setpoints) == 1  # the e-stop's hold, at the positions then
 
 
@@ -295,6 +331,60 @@ def test_finish_in_the_first_sample_of_a_block_interpolates_from_the_block_befor
     res = run_trial(Bench().robot, spec(distance_mm=200.5))
     assert res.time_s == pytest.approx(2.005, abs=1e-9)
     assert len(res.telemetry) == 287
+
+
+def test_finish_in_the_first_sample_of_a_third_block_interpolates_from_the_second() -> None:
+    """Accelerating (d = 0.1t + 0.005t²), 2 s chunks: block 2 ends at step 572 (4.004 s), block 3
+    starts at step 573 (4.011 s); a line halfway between their distances is crossed at 4.0075 s,
+    which only the second block's last sample gives (the first block's would not: the motion is
+    not linear). Block 3 is aimed at the 0.49 mm left: 1.05 · 0.49/130.2 + 0.05 s → 8 steps."""
+
+    def d(t: float) -> float:
+        return 0.1 * t + 0.005 * t * t
+
+    course_m = (d(572 * DT_S) + d(573 * DT_S)) / 2
+    bench = Bench(accel_m_s2=0.01)
+    res = run_trial(bench.robot, spec(distance_mm=course_m * 1e3))
+    assert bench.plant.steps == 2 * 286 + 8
+    assert res.time_s == pytest.approx(4.0075, abs=1e-9)
+    assert len(res.telemetry) == 573
+
+
+def test_a_trial_of_two_samples_has_all_its_figures() -> None:
+    """A 1 mm course: sample 1 (7 ms, 0.7 mm), sample 2 (14 ms, 1.4 mm): crossed at
+    7 + (1.0 − 0.7)/0.7 · 7 = 10 ms, speed 1 mm / 0.01 s = 100 mm/s; energy over the one interval:
+    6 V · (0.7 + 0.25) A · 0.007 s = 0.0399 J; mean rear current (0.3 + 0.7)/2 = 0.5 A."""
+    res = run_trial(Bench().robot, spec(distance_mm=1.0))
+    assert res.time_s == pytest.approx(0.01, abs=1e-12) and len(res.telemetry) == 2
+    assert res.mean_speed_mm_s == pytest.approx(100.0, abs=1e-9)
+    assert res.energy_j == pytest.approx(6.0 * 0.95 * 0.007, abs=1e-12)
+    assert res.mean_current_a == pytest.approx([0.5, 0.25])
+    assert res.cost_of_transport == pytest.approx(0.0399 / (5.2 * G * 0.001))
+
+
+def test_a_robot_that_does_not_move_times_out_without_dividing_by_zero() -> None:
+    res = run_trial(Bench(speed_m_s=0.0).robot, spec(timeout_s=2.5))
+    assert res.status == "timeout" and res.distance_mm == 0.0 and res.mean_speed_mm_s == 0.0
+    assert math.isnan(res.cost_of_transport)  # no distance: no cost per distance
+    assert res.energy_j > 0
+
+
+def test_a_robot_that_went_backwards_has_no_cost_of_transport() -> None:
+    res = run_trial(Bench(speed_m_s=-0.01).robot, spec(timeout_s=1.0))
+    assert res.status == "timeout"
+    assert res.distance_mm == pytest.approx(-10.01, abs=1e-9)  # 143 steps to 1.001 s at −10 mm/s
+    assert res.mean_speed_mm_s == pytest.approx(-10.0, abs=1e-9)
+    assert math.isnan(res.cost_of_transport)
+
+
+def test_the_timeout_counts_the_robots_time() -> None:
+    """Timeout 2.5 s: a 2 s chunk, then only the 0.5 s left (71 steps, to 2.499 s and 249.9 mm),
+    although the finish would need 1.1 s more: timed out, not run on to the line."""
+    bench = Bench()
+    res = run_trial(bench.robot, spec(timeout_s=2.5))
+    assert (res.status, res.reason) == ("timeout", "did not cover 300 mm within 2.5 s")
+    assert bench.plant.steps == 286 + 71
+    assert res.distance_mm == pytest.approx(249.9, abs=1e-9)
 
 
 def test_the_seed_and_spine_reach_the_plant() -> None:
@@ -382,6 +472,24 @@ def test_a_fault_stops_the_robot_and_keeps_the_telemetry_before_it() -> None:
     assert res.mean_speed_mm_s == pytest.approx(100.0, abs=1e-9)  # 200.2 mm / 2.002 s
 
 
+def test_a_fault_in_the_first_block_leaves_nothing_measured() -> None:
+    res = run_trial(Bench(overcurrent_after_s=0.5).robot, spec())
+    assert res.status == "fault" and res.reason.startswith("DeviceFault: servo 1: current 6.00 A")
+    assert len(res.telemetry) == 0
+    for x in (res.time_s, res.distance_mm, res.mean_speed_mm_s, res.energy_j, res.cost_of_transport):
+        assert math.isnan(x)
+    assert all(math.isnan(x) for x in (*res.mean_current_a, *res.rms_current_a, *res.slip_mm))
+    assert len(res.mean_current_a) == len(res.slip_mm) == 2
+
+
+def test_any_other_robot_error_ends_the_trial_as_a_fault() -> None:
+    """A HalError that is not a fault or a lost link (here the device refusing a command) still
+    stops the robot and records the trial as faulted, keeping what was measured before it."""
+    res = run_trial(Bench(refuse_after_s=2.5).robot, spec())
+    assert (res.status, res.reason) == ("fault", "CommandRefused: SetWaveform refused: BAD_STATE")
+    assert len(res.telemetry) == 286 and res.distance_mm == pytest.approx(200.2)
+
+
 def test_ctrl_c_stops_the_robot_and_records_an_aborted_trial() -> None:
     seen: list[tuple[float, float]] = []
 
@@ -409,9 +517,15 @@ def test_ctrl_c_stops_the_robot_and_records_an_aborted_trial() -> None:
 class FinishLineRobot(SimRobot):
     """A finish-line sensor that reports 1.5 s once the run has passed it."""
 
+    finish_s = 1.5
+
     def finish_time_s(self) -> float | None:
         plant = self.plant
-        return 1.5 if plant is not None and plant.state().time_s >= 1.5 else None
+        return self.finish_s if plant is not None and plant.state().time_s >= self.finish_s else None
+
+
+class OnASampleRobot(FinishLineRobot):
+    finish_s = float(np.arange(1, 300)[214] * DT_S)  # step 215's own time, as the plant makes it
 
 
 def test_a_finish_line_sensor_ends_the_trial_at_its_time() -> None:
@@ -421,6 +535,9 @@ def test_a_finish_line_sensor_ends_the_trial_at_its_time() -> None:
     assert len(res.telemetry) == 214 and res.telemetry.time_s[-1] <= 1.5
     assert res.distance_mm == pytest.approx(300.0)  # the course, as the sensor says it was covered
     assert res.mean_speed_mm_s == pytest.approx(200.0)
+    # a sensor time that is a sample's own time keeps that sample (k ≤ 215)
+    on = run_trial(Bench(OnASampleRobot).robot, spec())
+    assert on.time_s == OnASampleRobot.finish_s and len(on.telemetry) == 215
 
 
 def test_as_dict_rounds_and_turns_nan_into_null() -> None:
@@ -438,6 +555,8 @@ def test_as_dict_rounds_and_turns_nan_into_null() -> None:
     assert d["spec"] == spec(timeout_s=1.0).as_dict() and d["rrd"] is None
     assert d["reason"] == "did not cover 300 mm within 1 s"
     assert d["device"]["uri"] == "sim" and d["loss"] == {}
+    done = run_trial(Bench().robot, spec()).as_dict()
+    assert done["time_s"] == 3.0 and done["distance_mm"] == 300.0 and done["status"] == "completed"
 
 
 # -- _crossing and the loss counters ----------------------------------------------------------------------
@@ -531,7 +650,46 @@ def test_a_trials_loss_is_its_own_share_of_the_sessions_counters() -> None:
     again = run_trial(robot, spec())
     assert again.loss["telemetry_lost"] == [4, 2] and again.loss["status_lost"] == 2
 
+    def interrupt(time_s: float, distance_m: float) -> None:
+        raise KeyboardInterrupt
+
+    lost_before, status_before = list(counters.telemetry_lost), counters.status_lost
+    with pytest.raises(TrialAborted) as err:  # aborted: its share (the block and the soft stop's)
+        run_trial(robot, spec(), on_progress=interrupt)
+    share = err.value.result.loss
+    assert share["telemetry_lost"] == [
+        n - o for n, o in zip(counters.telemetry_lost, lost_before, strict=True)
+    ]
+    assert share["status_lost"] == counters.status_lost - status_before > 0
+    assert share["telemetry_lost"][0] < counters.telemetry_lost[0]  # not the session's whole count
+
 
 def test_result_type() -> None:
     res = run_trial(Bench().robot, spec())
     assert isinstance(res, TrialResult) and res.rrd is None and res.spec == spec()
+
+
+def test_the_summary_has_one_figure_per_servo_the_telemetry_has() -> None:
+    """Three servos, two samples 0.1 s apart: currents (1, −2, 3) A then (3, −2, 1) A → mean |I|
+    2, 2, 2 A; rms √5, 2, √5 A; energy 6 V · (3 + 2 + 1) A · 0.1 s = 3.6 J (the first sample has no
+    interval before it); slips the last row, in mm."""
+    n = 2
+    z3 = np.zeros((n, 3))
+    tel = TelemetryBlock(
+        np.array([0.1, 0.2]),
+        z3,
+        z3,
+        np.array([[1.0, -2.0, 3.0], [3.0, -2.0, 1.0]]),
+        np.array([0.01, 0.02]),
+        np.array([[0.0, 0.0, 0.0], [1e-3, 2e-3, 3e-3]]),
+        np.zeros(n),
+        np.zeros((n, 2)),
+    )
+    res = _summarise(Bench().robot, spec(), "timeout", "why", math.nan, tel, 2.0)
+    assert res.mean_current_a == pytest.approx([2.0, 2.0, 2.0])
+    assert res.rms_current_a == pytest.approx([math.sqrt(5), 2.0, math.sqrt(5)])
+    assert res.energy_j == pytest.approx(3.6)
+    assert res.slip_mm == pytest.approx([1.0, 2.0, 3.0])
+    assert res.distance_mm == pytest.approx(20.0) and res.mean_speed_mm_s == pytest.approx(100.0)
+    empty = _summarise(Bench().robot, spec(), "fault", "why", math.nan, TelemetryBlock.empty(3), 2.0)
+    assert len(empty.mean_current_a) == len(empty.slip_mm) == 3

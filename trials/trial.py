@@ -274,7 +274,7 @@ def _summarise(
     robot_mass_kg: float,
     loss_before: dict[str, Any] | None = None,
 ) -> TrialResult:
-    n_servos = tel.position_m.shape[1] if tel.position_m.ndim == 2 else 2
+    n_servos = tel.position_m.shape[1]  # (N, S), also when N = 0
     nan = [math.nan] * n_servos
     if len(tel) >= 2:
         dt = np.diff(tel.time_s, prepend=tel.time_s[0])
@@ -286,7 +286,7 @@ def _summarise(
         # electrical energy drawn from the constant supply: V·∫Σ|I| dt
         energy = float(SUPPLY_VOLTAGE_V * np.sum(np.abs(cur).sum(axis=1) * dt))
         dist = np.nan_to_num(tel.distance_m)
-        covered = float(dist[-1]) if len(dist) else math.nan
+        covered = float(dist[-1])
         slip = [float(tel.foot_slip_m[-1, i] * 1e3) for i in range(n_servos)]
     else:
         duration, mean_current, rms_current, energy, covered, slip = 0.0, nan, nan, math.nan, math.nan, nan
