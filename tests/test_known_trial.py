@@ -693,3 +693,37 @@ def test_the_summary_has_one_figure_per_servo_the_telemetry_has() -> None:
     assert res.distance_mm == pytest.approx(20.0) and res.mean_speed_mm_s == pytest.approx(100.0)
     empty = _summarise(Bench().robot, spec(), "fault", "why", math.nan, TelemetryBlock.empty(3), 2.0)
     assert len(empty.mean_current_a) == len(empty.slip_mm) == 3
+
+
+def test_a_device_trial_advances_in_quarter_seconds_and_counts_its_own_losses() -> None:
+    """The scripted plant behind the virtual firmware on a real pty (device end on a thread, 10×
+    device speed): a device's time passes in real time, so the trial advances 0.25 s at a time
+    (the progress prompt, Ctrl-C and the finish stay responsive), soft-stops at the end, and its
+    loss counters are the session's growth over the trial."""
+    from crawler.wiring import open_robot
+    from hal.backends.device_ports import PtyPort
+    from hal.backends.virtual_firmware import VirtualFirmware
+    from hal.robot import DeviceRobot
+
+    port = PtyPort()
+    fw = VirtualFirmware(port, lambda spine: ScriptedPlant(spine, dt_s=0.001), speed=10.0)  # type: ignore[arg-type]
+    fw.start()
+    try:
+        with open_robot(port.describe()) as robot:
+            assert isinstance(robot, DeviceRobot)
+            seen: list[float] = []
+            before = robot.session.loss.as_dict()
+            res = run_trial(robot, spec(), on_progress=lambda t, d: seen.append(t))
+            after = robot.session.loss.as_dict()
+    finally:
+        fw.stop()
+        port.close()
+    assert res.status == "completed"
+    assert res.time_s == pytest.approx(3.0, abs=0.01)  # 300 mm at 0.1 m/s
+    gaps = np.diff([0.0, *seen])
+    assert len(seen) >= 10 and gaps.max() < 0.5  # quarter-second steps, not the sim's 2 s chunks
+    assert res.loss["telemetry_received"] == [
+        int(a) - int(b)
+        for a, b in zip(after["telemetry_received"], before["telemetry_received"], strict=True)  # type: ignore[call-overload]
+    ]
+    assert res.loss["telemetry_received"][0] > 0
