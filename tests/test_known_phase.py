@@ -446,3 +446,163 @@ def test_phase_source_says_when_too_few_trials_finished() -> None:
         SourceError, match=r"^find-phase: a periodic fit needs at least 3 finished trials, got 2$"
     ):
         source.propose(1)
+
+
+# -- the edges: more known answers ------------------------------------------------------------------
+
+
+def test_vertex_at_the_curvature_threshold_is_no_curvature() -> None:
+    assert _vertex(np.array([0.0, 0.0, 1e-12])) == 45.0  # c ≤ 1e-12: flat → the upper edge
+    assert _vertex(np.array([0.0, 0.0, 2e-12])) == 0.0  # just above: −0/(2c) = 0
+
+
+def test_four_trials_spanning_exactly_the_window_make_a_local_fit() -> None:
+    """Fastest 150°; 105° and 195° are exactly 45° from it and count; with 135° that is 4 distinct
+    trials, enough for the quadratic: its vertex is the parabola's 152.5° (the Fourier fallback's
+    1° grid could not say 152.5)."""
+    phases = np.array([0.0, 60.0, 105.0, 135.0, 150.0, 195.0, 270.0])
+    fit = fit_response(phases, [parabola(p, 152.5) for p in phases])
+    assert fit.center_deg == 150.0 and fit.local is not None
+    assert fit.best_phase_deg == pytest.approx(152.5, abs=1e-6)
+
+
+def test_the_minimum_across_zero_is_reported_in_0_to_360() -> None:
+    """Fastest trial at 350°, parabola minimum at 5°: 350 + 15 = 365 → 5° (and the bootstrap minima
+    too, every one in [0, 360))."""
+    phases = np.arange(0.0, 360.0, 20.0) + 10.0  # 10, 30, … 350
+    rng = np.random.default_rng(9)
+    times = np.array([parabola(p, 2.0) for p in phases]) + rng.normal(0.0, 0.002, phases.size)
+    fit = fit_response(phases, times)
+    assert fit.center_deg == 10.0
+    clean = fit_response(phases - 10.0, [parabola(p, 355.0) for p in phases - 10.0])
+    assert clean.center_deg == 0.0 and clean.best_phase_deg == pytest.approx(355.0, abs=1e-6)
+    assert np.all((fit.boot_minima_deg >= 0.0) & (fit.boot_minima_deg < 360.0))
+    noisy = rng.normal(0.0, 0.05, 18)
+    straddle = fit_response(
+        phases - 10.0, [parabola(p, 359.8) + e for p, e in zip(phases - 10.0, noisy, strict=True)]
+    )
+    m = straddle.boot_minima_deg
+    assert np.all((m >= 0.0) & (m < 360.0)) and (m < 10.0).any() and (m > 350.0).any()
+    wrapped = _wrap(m - straddle.best_phase_deg)
+    assert np.abs(wrapped).max() < 10.0
+    # no trials between 350° and 30°: the fastest is 350° (18° from the minimum at 8°), the window
+    # 305…35° holds 320, 335, 350 and 30: the vertex u = +18 → 368° → 8°
+    gap = np.array([320.0, 335.0, 350.0, 30.0, *np.arange(60.0, 330.0, 30.0)])
+    shifted = fit_response(gap, [parabola(p, 8.0) for p in gap])
+    assert shifted.center_deg == 350.0 and shifted.best_phase_deg == pytest.approx(8.0, abs=1e-6)
+
+
+def _skewed() -> tuple[np.ndarray, np.ndarray]:
+    """Every 10°, a parabola at 152° with small noise and one slow trial (+0.3 s) at 170°: the
+    residuals are skewed to the slow side, in the local window and in the whole-circle fit."""
+    phases = np.arange(0.0, 360.0, 10.0)
+    rng = np.random.default_rng(11)
+    times = np.array([parabola(p, 152.0) for p in phases]) + rng.normal(0.0, 0.02, phases.size)
+    times[phases == 170.0] += 0.3
+    return phases, times
+
+
+def test_bootstrap_adds_resampled_residuals_to_the_fit() -> None:
+    """y* = ŷ + r*: the mean of the fitted values over the trials moves by mean(r*) (the design has
+    a constant column), so it is skewed as the residuals are; ŷ − r* would mirror it."""
+    phases, times = _skewed()
+    fit = fit_response(phases, times)
+    # the whole-circle fit: 36 equally spaced trials, so c₀* − c₀ = mean(r*)
+    d0 = fit.boot_coefficients[:, 0] - fit.coefficients[0]
+    assert np.mean(d0**3) > 0
+    # the local window's trials: mean fitted value = mean(ŷ) + mean(r*)
+    assert fit.local is not None and fit.boot_local is not None
+    u = _wrap(phases - fit.center_deg)
+    q = np.column_stack([np.ones(int((np.abs(u) <= 45).sum())), u[np.abs(u) <= 45], u[np.abs(u) <= 45] ** 2])
+    shift = (q @ fit.boot_local.T).mean(axis=0) - (q @ fit.local).mean()
+    assert np.mean(shift**3) > 0
+
+
+def test_interval_is_the_bootstraps_own_quantiles_and_rounded_to_a_thousandth() -> None:
+    phases, times = _skewed()
+    fit = fit_response(phases, times)
+    lo, hi = np.quantile(fit.boot_minima_deg, [0.025, 0.975])
+    assert fit.ci_deg == pytest.approx((lo, hi), abs=1e-3)
+    assert np.median(fit.boot_minima_deg) == pytest.approx(fit.best_phase_deg, abs=0.2)
+    assert fit.local is not None
+    c, b = fit.local[2], fit.local[1]
+    vertex = fit.center_deg - b / (2 * c)
+    assert fit.best_phase_deg == round(vertex, 3) != vertex
+    assert fit.ci_deg == (round(fit.ci_deg[0], 3), round(fit.ci_deg[1], 3))
+    assert (
+        fit_response(phases, times).ci_deg == fit_response(phases, times, seed=0).ci_deg
+    )  # seed 0 by default
+
+
+def test_bootstrap_scale_with_one_degree_of_freedom_left() -> None:
+    """Six trials for five Fourier coefficients: one dof, residuals rescaled by √(6/1); the spread
+    of the bootstrap c₀ (= the mean of 6 resampled residuals) is √(RSS/1/6). Four trials in the
+    window for three quadratic coefficients: likewise √(RSS_local/1/4) for the window's mean."""
+    phases = np.arange(0.0, 360.0, 60.0)
+    rng = np.random.default_rng(2)
+    times = cosine(phases) + rng.normal(0.0, 0.05, 6)
+    fit = fit_response(phases, times, n_boot=2000)
+    rss = fit.residual_sd_s**2 * 1  # residual_sd is √(RSS/dof), dof = 1
+    assert np.std(fit.boot_coefficients[:, 0]) == pytest.approx(math.sqrt(rss / 6), rel=0.1)
+    window = np.array([0.0, 60.0, 120.0, 135.0, 150.0, 165.0, 240.0, 300.0])
+    times = np.array([parabola(p, 152.0) for p in window]) + rng.normal(0.0, 0.05, window.size)
+    times[window == 150.0] = 15.0  # the fastest by far: window 105…195 holds 120, 135, 150, 165
+    fit = fit_response(window, times, n_boot=2000)
+    assert fit.center_deg == 150.0 and fit.local is not None and fit.boot_local is not None
+    u = _wrap(window - 150.0)
+    near = np.abs(u) <= 45
+    assert near.sum() == 4
+    q = np.column_stack([np.ones(4), u[near], u[near] ** 2])
+    rss_local = float(np.sum((times[near] - q @ fit.local) ** 2))
+    means = (q @ fit.boot_local.T).mean(axis=0)
+    assert np.std(means) == pytest.approx(math.sqrt(rss_local / 1 / 4), rel=0.1)
+
+
+def test_next_phase_ties_go_to_the_lower_flank_and_the_middle_is_the_best() -> None:
+    # best = centre (u = 0): flanks −20 and +20 spread equally (20): the lower, 160°, first
+    assert next_phase(_fit(180.0, 180.0, SLOPES), [180.0]) == 160.0
+    # bootstrap fits that differ only in their constant: every candidate spreads alike, so the
+    # least tried wins; the flanks tried, the middle candidate is the best phase itself (190°)
+    fit = _fit(180.0, 192.0, SLOPES)
+    flat = np.column_stack([16.0 + SLOPES, np.zeros(4), np.full(4, 1e-3)])
+    fit = PhaseFit(**{**{f: getattr(fit, f) for f in PhaseFit.__slots__}, "boot_local": flat})
+    assert next_phase(fit, [170.0, 210.0]) == 190.0  # 192 rounded to the 5° step
+    # exactly half a step away is not "tried": 212.5° does not count for 210°
+    assert next_phase(_fit(180.0, 190.0, SLOPES), [190.0, 212.5, 212.5, 212.5]) == 210.0
+
+
+def test_next_phase_fills_only_the_window_whatever_the_step() -> None:
+    # centre 0, tried 0 and 300: with 0.5° steps the farthest inside ±45° is +45°, not 45.5 or 46
+    assert next_phase(_fit(0.0, 0.0, None), [0.0, 300.0], step_deg=0.5) == 45.0
+
+
+def test_search_of_order_1_fits_order_1() -> None:
+    search = PhaseSearch(budget=5, initial=3, order=1)
+    fit, _ = search.run(lambda p, i: float(cosine(np.array([p]))[0]))
+    assert fit.order == 1 and fit.coefficients.shape == (3,)
+
+
+def test_search_with_batches_never_proposes_past_the_budget() -> None:
+    search = PhaseSearch(budget=8, batch=3)
+    for i, p in enumerate(search.propose(10)):
+        search.tell(i, parabola(p))
+    assert len(search.propose(5)) == 2  # the budget's last two, not a batch of three
+    assert search.propose(5) == []
+
+
+def test_a_spent_budget_proposes_nothing_even_when_nothing_can_be_fitted() -> None:
+    search = PhaseSearch(budget=6)
+    for i, _ in enumerate(search.propose()):
+        search.tell(i, 16.0 if i < 2 else math.nan)  # only two finished: no fit is possible
+    assert search.finished and search.propose() == [] and search.propose(3) == []
+
+
+def test_search_run_passes_each_trial_its_index() -> None:
+    seen: list[int] = []
+
+    def measure(phase: float, index: int) -> float:
+        seen.append(index)
+        return parabola(phase)
+
+    PhaseSearch(budget=8).run(measure)
+    assert seen == list(range(8))
