@@ -723,8 +723,11 @@ def test_a_device_trial_advances_in_quarter_seconds_and_counts_its_own_losses() 
     gaps = np.diff([0.0, *seen])
     # quarter-second steps, not the sim's 2 s chunks (the median: a loaded machine may delay one)
     assert len(seen) >= 8 and float(np.median(gaps)) < 0.5
-    assert res.loss["telemetry_received"] == [
-        int(a) - int(b)
-        for a, b in zip(after["telemetry_received"], before["telemetry_received"], strict=True)  # type: ignore[call-overload]
-    ]
-    assert res.loss["telemetry_received"][0] > 0
+    # telemetry keeps coming between the trial's end and this line: the share is at most the
+    # growth seen here, and far more than nothing (3 s of samples), not the session's whole count
+    now_rx: list[int] = after["telemetry_received"]  # type: ignore[assignment]
+    then_rx: list[int] = before["telemetry_received"]  # type: ignore[assignment]
+    grown = [a - b for a, b in zip(now_rx, then_rx, strict=True)]
+    share = res.loss["telemetry_received"]
+    assert all(0 < s <= g for s, g in zip(share, grown, strict=True))
+    assert share[0] > 0.9 * grown[0]
