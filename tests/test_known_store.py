@@ -15,6 +15,8 @@ import math
 import os
 import sqlite3
 import subprocess
+import threading
+import time
 from collections.abc import Callable
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
@@ -689,3 +691,109 @@ def test_a_results_folder_is_not_claimed_where_it_cannot_be_written(tmp_path: Pa
     assert in_read_only(folder, claim) == {
         "error": f"ResultsStoreError: {folder}: cannot write there (permission denied)"
     }
+
+
+# -- more edges: time zones, threads, WAL, failures while making a folder -----------------------------
+
+
+def test_times_are_utc_whatever_the_local_zone(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """In Tokyo (UTC+9) a naive 21:00 start is 12:00 UTC, and the recorded and created times are
+    written in UTC too (+00:00), not in the local zone."""
+    monkeypatch.setenv("TZ", "Asia/Tokyo")
+    time.tzset()
+    try:
+        with ResultsStore.create(tmp_path / "run", CAMPAIGN) as store:
+            row = record(store, "a/0", result(), started_at=datetime(2026, 3, 1, 21, 0, 0))
+            meta = store.meta
+    finally:
+        monkeypatch.delenv("TZ")
+        time.tzset()
+    assert row["started_at"] == "2026-03-01T12:00:00.000+00:00"
+    assert row["recorded_at"].endswith("+00:00") and meta["created_at"].endswith("+00:00")
+
+
+def test_a_campaign_records_from_a_callback_thread(tmp_path: Path) -> None:
+    """The campaign runner records from a future's callback thread: the connection is shared."""
+    with ResultsStore.create(tmp_path / "run", CAMPAIGN) as store:
+        errors: list[BaseException] = []
+
+        def work() -> None:
+            try:
+                record(store, "a/0", result())
+            except BaseException as exc:  # pragma: no cover - the failure is what is asserted
+                errors.append(exc)
+
+        worker = threading.Thread(target=work)
+        worker.start()
+        worker.join()
+        assert errors == [] and store.done_keys() == {"a/0"}
+
+
+def test_a_resumed_store_is_durable(tmp_path: Path) -> None:
+    """synchronous = FULL in WAL mode, on the connection that continues a folder too."""
+    folder = tmp_path / "run"
+    ResultsStore.create(folder, CAMPAIGN).close()
+    with ResultsStore.open(folder) as store:
+        assert store.folder == folder
+        assert store._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        assert store._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_closing_checkpoints_the_wal_even_with_a_reader_open(tmp_path: Path) -> None:
+    """With a report still reading, SQLite cannot delete the WAL at close; the writer's checkpoint
+    still moves its trials into results.sqlite and empties the WAL (TRUNCATE)."""
+    folder = tmp_path / "run"
+    writer = ResultsStore.create(folder, CAMPAIGN)
+    reader = ResultsStore.open(folder, readonly=True)
+    try:
+        record(writer, "a/0", result())
+        assert (folder / "results.sqlite-wal").stat().st_size > 0
+        writer.close()
+        assert (folder / "results.sqlite-wal").stat().st_size == 0
+        assert [r["key"] for r in reader.rows()] == ["a/0"]
+    finally:
+        reader.close()
+
+
+def test_resume_without_retry_failed_keeps_a_faulted_trial(tmp_path: Path) -> None:
+    with ResultsStore.create(tmp_path / "run", CAMPAIGN) as store:
+        record(store, "a/0", result("fault"))
+        with pytest.raises(ResultsStoreError, match="already recorded as fault"):
+            store.record("a/0", "a", result(), started_at=STARTED, wall_s=1.0, rrd=None)
+
+
+def test_device_provenance_with_nan_is_refused(tmp_path: Path) -> None:
+    store = ResultsStore.create(tmp_path / "run", CAMPAIGN)
+    with store, pytest.raises(ResultsStoreError, match="provenance is not JSON-serialisable"):
+        record(store, "a/0", result(device={"uri": "x", "temperature_c": math.nan}))
+
+
+def test_create_into_an_empty_folder_that_was_claimed(tmp_path: Path) -> None:
+    folder = claim_folder(tmp_path / "out", exact=True)
+    with ResultsStore.create(folder, CAMPAIGN) as store:
+        assert store.folder == folder
+
+
+def test_failures_while_making_a_folder_say_what_and_why(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ResultsStoreError) as err:
+        ResultsStore.create(tmp_path / "file" / "run", CAMPAIGN)
+    assert str(err.value) == f"cannot make the results folder {tmp_path / 'file' / 'run'}: Not a directory"
+    folder = tmp_path / "run"
+    (folder / (CAMPAIGN_FILE + ".tmp")).mkdir(parents=True)  # where campaign.json is written first
+    with pytest.raises(ResultsStoreError) as err:
+        ResultsStore.create(folder, CAMPAIGN)
+    assert str(err.value) == f"cannot write {folder / CAMPAIGN_FILE}: Is a directory"
+    with pytest.raises(ResultsStoreError) as err:
+        claim_folder(tmp_path / "file" / "x", exact=True)
+    assert str(err.value) == f"cannot make the results folder {tmp_path / 'file' / 'x'}: Not a directory"
+
+
+def test_claim_a_default_folder_makes_its_parents_and_gives_up_after_10000(tmp_path: Path) -> None:
+    base = tmp_path / "a" / "b" / "trial"
+    assert claim_folder(base, exact=False) == base  # a and b made too
+    for n in range(2, 10_000):
+        (base.parent / f"trial-{n}").mkdir()
+    with pytest.raises(ResultsStoreError) as err:  # trial, trial-2 … trial-9999 all taken
+        claim_folder(base, exact=False)
+    assert str(err.value) == f"{base}: 10,000 results folders of that name already exist"
