@@ -542,7 +542,8 @@ def test_bootstrap_scale_with_one_degree_of_freedom_left() -> None:
     rng = np.random.default_rng(2)
     times = cosine(phases) + rng.normal(0.0, 0.05, 6)
     fit = fit_response(phases, times, n_boot=2000)
-    rss = fit.residual_sd_s**2 * 1  # residual_sd is √(RSS/dof), dof = 1
+    rss = float(np.sum((times - fit.predict(phases)) ** 2))
+    assert fit.residual_sd_s == pytest.approx(math.sqrt(rss / 1))  # √(RSS/dof), dof = 6 − 5 = 1
     assert np.std(fit.boot_coefficients[:, 0]) == pytest.approx(math.sqrt(rss / 6), rel=0.1)
     window = np.array([0.0, 60.0, 120.0, 135.0, 150.0, 165.0, 240.0, 300.0])
     times = np.array([parabola(p, 152.0) for p in window]) + rng.normal(0.0, 0.05, window.size)
