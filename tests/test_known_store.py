@@ -736,6 +736,7 @@ def test_a_resumed_store_is_durable(tmp_path: Path) -> None:
     with ResultsStore.open(folder) as store:
         assert store.folder == folder
         assert store._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        assert store._db.execute("PRAGMA foreign_keys").fetchone()[0] == 1  # configured, as create's is
         assert store._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
