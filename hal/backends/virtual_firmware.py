@@ -48,6 +48,7 @@ ODOMETRY_PERIOD_S = 0.01
 SAMPLE_CLOCK_PERIOD_S = 1.0
 SAMPLE_CLOCK_EVERY = 128  # samples: the 8-bit seq is re-anchored well before it can alias
 S = fp.DeviceState
+ARMED = (S.RUNNING, S.STOPPING, S.DIRECT)  # the states in which the watchdog runs
 PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
 
 
@@ -82,6 +83,7 @@ class VirtualFirmware:
         events: IO[str] | None = None,
         on_die: Callable[[], None] | None = None,
         schema_hash: int = fp.SCHEMA_HASH,
+        protocol_version: int = fp.PROTOCOL_VERSION,
         odometry: bool = True,
         finish_line_mm: float | None = None,
         maxima: tuple[float, float, float] = DEFAULT_MAXIMA,
@@ -89,7 +91,9 @@ class VirtualFirmware:
         if not speed > 0:
             raise ValueError(f"speed must be positive, not {speed}")
         self.port = port
-        self.schema_hash = schema_hash  # what it claims to be built against (tests of a mismatch)
+        # What it claims to be built against and to speak (tests of a mismatch).
+        self.schema_hash = schema_hash
+        self.protocol_version = protocol_version
         # A robot that measures its distance sends Odometry; one with a finish-line sensor says when
         # it crosses the line (this far from where the run started); one with neither needs an operator.
         self.odometry = odometry
@@ -106,6 +110,7 @@ class VirtualFirmware:
         self.plant = make_plant(None)
         self.plant.reset(0)
         self.dt = self.plant.dt_s
+        self.dt_us = round(self.dt * 1e6)  # the watchdog counts whole µs: no float edge at its timeout
         self.block_ticks = max(2, round(0.002 * min(speed, 50.0) / self.dt))
         self._events = events
         self._on_die = on_die
@@ -131,7 +136,7 @@ class VirtualFirmware:
         self.pending_start: tuple[float, int] | None = None  # device time, servo mask
         self.hold = self.plant.state().position_m.copy()  # where the servos are held when not moving
         self.direct = self.hold.copy()
-        self.last_heartbeat_s = self.now_s
+        self._restart_watchdog()  # power-on
         self.status_seq = 0
         self.heartbeat_seq = 0
         self.sample_k = 0
@@ -188,15 +193,7 @@ class VirtualFirmware:
                 due = wall0 + (self.now_s - dev0) / self.speed if math.isfinite(self.speed) else 0.0
                 while True:
                     wait = due - time.monotonic()
-                    for msg in self.port.read(max(0.0, min(wait, 0.005))):
-                        self._handle(msg)
-                    for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
-                        self._send(nack)
-                        self._log("refused", command_id=nack.command_id, error=nack.error.name)
-                    if self.port.bad_frames > self._bad_seen:  # new bad frames (informational)
-                        self._bad_seen = self.port.bad_frames
-                        self.faults |= fp.FaultFlags.COMM
-                    self._flush()
+                    self._serve(max(0.0, min(wait, 0.005)))
                     if wait <= 0:
                         break
                 if self._inject_faults():
@@ -206,21 +203,52 @@ class VirtualFirmware:
         finally:
             self._log("halt")
 
+    def _serve(self, wait_s: float) -> None:
+        """Read and answer what the host sent within `wait_s` (one pass of the main loop's I/O)."""
+        for msg in self.port.read(wait_s):
+            self._handle(msg)
+        for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
+            self._send(nack)
+            self._log("refused", command_id=nack.command_id, error=nack.error.name)
+        if self.port.bad_frames > self._bad_seen:  # new bad frames (informational)
+            self._bad_seen = self.port.bad_frames
+            self.faults |= fp.FaultFlags.COMM
+        self._flush()
+
+    # ------------------------------------------------------------------ watchdog
+    def _restart_watchdog(self) -> None:
+        """Restart the watchdog window now (power-on, Heartbeat, accepted ClearFault and
+        ConfigureWatchdog, entering RUNNING or DIRECT: docs/protocol.md lists them)."""
+        self.watchdog_tick = self.tick
+
+    @property
+    def last_heartbeat_s(self) -> float:
+        """Device time of the last watchdog restart."""
+        return self.watchdog_tick * self.dt
+
+    def _watchdog_quiet_us(self) -> int:
+        return (self.tick - self.watchdog_tick) * self.dt_us
+
+    def _watchdog_trip_tick(self) -> int:
+        """The first tick at which more than the timeout has passed since the window restarted."""
+        timeout_us = round(self.cfg.watchdog_s * 1e6)
+        return self.watchdog_tick + timeout_us // self.dt_us + 1
+
     # ------------------------------------------------------------------ faults (injected)
     def _inject_faults(self) -> bool:
         plan = self.port.faults
         if self.first_start_s is None:
             return False
-        t = self.now_s - self.first_start_s
+        t_us = round((self.now_s - self.first_start_s) * 1e6)  # whole µs: no float edge at a fault's time
 
         def due(name: str, at: float | None) -> bool:
-            if at is not None and t >= at and name not in self._fault_done:
+            if at is not None and t_us >= round(at * 1e6) and name not in self._fault_done:
                 self._fault_done.add(name)
                 return True
             return False
 
         if plan.stall_at_s is not None:
-            stalled = plan.stall_at_s <= t < plan.stall_at_s + plan.stall_for_s
+            stalled = round(plan.stall_at_s * 1e6) <= t_us < round((plan.stall_at_s + plan.stall_for_s) * 1e6)
             if stalled != self.port.stalled:
                 self.port.stalled = stalled
                 self._log("stall_begin" if stalled else "stall_end")
@@ -262,19 +290,20 @@ class VirtualFirmware:
 
     # ------------------------------------------------------------------ the control loop
     def _advance(self, n: int) -> None:
-        # A deferred Start inside this block: run up to it, commit, run the rest.
-        if self.pending_start is not None:
-            at_tick = math.ceil(self.pending_start[0] / self.dt - 1e-9)
-            if self.tick <= at_tick < self.tick + n:
-                first = at_tick - self.tick
-                if first:
-                    self._step(first)
-                self._commit_start()
-                n -= first
-            elif at_tick < self.tick:
-                self._commit_start()
-        if n > 0:
-            self._step(n)
+        """Run `n` control periods. A block is split at a deferred Start (committed at its tick) and
+        at the watchdog's deadline (checked at the very tick it passes, whatever the block size)."""
+        end = self.tick + n
+        while self.tick < end:
+            stop_at = end
+            if self.pending_start is not None:
+                at_tick = math.ceil(self.pending_start[0] / self.dt - 1e-9)
+                if at_tick <= self.tick:
+                    self._commit_start()
+                    continue
+                stop_at = min(stop_at, at_tick)
+            if self.state in ARMED:
+                stop_at = min(stop_at, max(self._watchdog_trip_tick(), self.tick + 1))
+            self._step(stop_at - self.tick)
 
     def _step(self, n: int) -> None:
         if self.state in (S.RUNNING, S.STOPPING):
@@ -348,11 +377,8 @@ class VirtualFirmware:
             if peak[s] > self.cfg.current_a[s] and self.state not in (S.FAULT, S.ESTOP):
                 self._fault(fp.FaultCode.OVERCURRENT, fp.FaultFlags.OVERCURRENT, s, int(peak[s] * 1000))
         # watchdog: only while something moves or could
-        if (
-            self.state in (S.RUNNING, S.STOPPING, S.DIRECT)
-            and now - self.last_heartbeat_s > self.cfg.watchdog_s
-        ):
-            quiet_ms = int((now - self.last_heartbeat_s) * 1000)
+        if self.state in ARMED and self._watchdog_quiet_us() > round(self.cfg.watchdog_s * 1e6):
+            quiet_ms = self._watchdog_quiet_us() // 1000
             self._log("watchdog_trip", last_heartbeat=round(self.last_heartbeat_s, 6), quiet_ms=quiet_ms)
             self._fault(fp.FaultCode.WATCHDOG, fp.FaultFlags.WATCHDOG, 0xFF, quiet_ms)
         if self.state == S.STOPPING and self.osc.settled:
@@ -426,7 +452,7 @@ class VirtualFirmware:
             self.osc.start(waves, self.plant.state().position_m)
             self.distance_origin_m = self.plant.state().distance_m
             self._finished = False
-            self.last_heartbeat_s = self.now_s  # entering RUNNING restarts the watchdog window
+            self._restart_watchdog()  # entering RUNNING
         self.state = S.RUNNING
         if self.first_start_s is None:
             self.first_start_s = self.now_s
@@ -465,7 +491,7 @@ class VirtualFirmware:
                 firmware_major=major,
                 firmware_minor=minor,
                 firmware_patch=patch,
-                protocol_version=fp.PROTOCOL_VERSION,
+                protocol_version=self.protocol_version,
                 schema_hash=self.schema_hash,
                 servo_count=N_SERVOS,
                 capabilities=self.capabilities,
@@ -475,7 +501,7 @@ class VirtualFirmware:
             self._send(fp.DeviceLimits(servo=servo, travel_mm=travel, current_a=current, speed_mm_s=speed))
 
     def _on_heartbeat(self, msg: fp.Heartbeat) -> None:
-        self.last_heartbeat_s = self.now_s
+        self._restart_watchdog()
         self.heartbeat_seq = msg.seq
 
     def _on_time_sync(self, msg: fp.TimeSyncRequest) -> None:
@@ -504,12 +530,12 @@ class VirtualFirmware:
         self.faults = fp.FaultFlags(0)
         if self.state in (S.FAULT, S.ESTOP):
             self.state = S.IDLE
-        self.last_heartbeat_s = self.now_s
+        self._restart_watchdog()
         return None
 
     def _on_watchdog(self, msg: fp.ConfigureWatchdog) -> Refusal:
         self.cfg.watchdog_s = msg.timeout_ms / 1000
-        self.last_heartbeat_s = self.now_s
+        self._restart_watchdog()
         return None
 
     def _on_telemetry_cfg(self, msg: fp.ConfigureTelemetry) -> Refusal:
@@ -573,7 +599,7 @@ class VirtualFirmware:
         if self.state == S.IDLE:
             self.direct = self.hold.copy()
             self.state = S.DIRECT
-            self.last_heartbeat_s = self.now_s  # entering DIRECT restarts the watchdog window
+            self._restart_watchdog()  # entering DIRECT
             if self.first_start_s is None:
                 self.first_start_s = self.now_s
         self.direct[msg.servo] = msg.position_mm * 1e-3

@@ -1,0 +1,853 @@
+"""Known answers for the virtual firmware, on its own clock: the watchdog at its edges, the retry
+rule, Start's time rules and limits, the streams' rates and contents — what docs/protocol.md asks of
+every firmware, pinned by exact tick counts and values worked out by hand in each test.
+
+The firmware runs on a real pty (nothing reads the host end here) and is stepped from the test:
+`_handle` takes a decoded command as the main loop would, `_advance(n)` runs n control periods of
+1 ms. What it sends is read where it leaves the firmware (the port's `write`). The plant is an exact
+one written for these tests: each slider is where it was commanded, its current is proportional
+to its position, and the robot travels 1 mm per tick, so every number sent is known in advance.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from hal.backends.device_ports import FaultPlan, PtyPort
+from hal.backends.virtual_firmware import (
+    DEFAULT_MAXIMA,
+    FIRMWARE_VERSION,
+    VirtualFirmware,
+    _clip_i16,
+    _unwrap_near,
+)
+
+S = fp.DeviceState
+M = TypeVar("M", bound=fp.Message)
+DT_S = 0.001
+AMPS_PER_M = 200.0  # the exact plant's current: 10 mm → 2 A
+METRES_PER_TICK = 0.001  # the exact plant's travel: 1 mm per tick, 1 m/s
+
+
+@dataclass
+class _State:
+    time_s: float
+    position_m: np.ndarray
+    current_a: np.ndarray
+    distance_m: float
+    spring_deflection_m: float = 0.0
+    foot_slip_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+@dataclass
+class _Block:
+    time_s: np.ndarray
+    setpoint_m: np.ndarray
+    position_m: np.ndarray
+    current_a: np.ndarray
+    force_n: np.ndarray
+    body_x_m: np.ndarray
+    distance_m: np.ndarray
+    spring_deflection_m: np.ndarray
+    foot_slip_m: np.ndarray
+
+
+class ExactPlant:
+    """Sliders exactly where commanded, current = 200 A/m × position, travel 1 mm per tick."""
+
+    n_servos = 2
+    dt_s = DT_S
+
+    def __init__(self, stiffness_n_per_mm: float | None = None) -> None:
+        self.stiffness_n_per_mm = stiffness_n_per_mm
+        self.steps = 0
+        self.seed: int | None = None
+        self.position_m = np.zeros(2)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.seed, self.steps, self.position_m = seed, 0, np.zeros(2)
+
+    def set_setpoints(self, position_m: np.ndarray) -> None:
+        self.position_m = np.array(position_m, dtype=float)
+
+    def step(self, n: int = 1) -> None:
+        self.steps += n
+
+    def step_block(self, setpoint_m: np.ndarray) -> _Block:
+        n = len(setpoint_m)
+        ticks = self.steps + 1 + np.arange(n)
+        self.steps += n
+        self.position_m = np.array(setpoint_m[-1], dtype=float)
+        zeros = np.zeros((n, 2))
+        return _Block(
+            time_s=ticks * DT_S,
+            setpoint_m=np.array(setpoint_m),
+            position_m=np.array(setpoint_m),
+            current_a=AMPS_PER_M * np.array(setpoint_m),
+            force_n=zeros,
+            body_x_m=zeros,
+            distance_m=ticks * METRES_PER_TICK,
+            spring_deflection_m=np.zeros(n),
+            foot_slip_m=zeros,
+        )
+
+    def state(self) -> _State:
+        return _State(
+            self.steps * DT_S, self.position_m.copy(), AMPS_PER_M * self.position_m, self.steps * METRES_PER_TICK
+        )
+
+
+class RecordingPort(PtyPort):
+    """A real pty; every message the firmware sends is also kept, in order, in `out`."""
+
+    def __init__(self, faults: FaultPlan | None = None) -> None:
+        super().__init__(faults)
+        self.out: list[fp.Message] = []
+
+    def write(self, msgs: list[fp.Message]) -> None:
+        self.out += msgs
+        super().write(msgs)
+
+
+class Device:
+    """The virtual firmware driven tick by tick."""
+
+    def __init__(self, faults: FaultPlan | None = None, **kwargs: Any) -> None:
+        self.port = RecordingPort(faults)
+        self.plants: list[ExactPlant] = []
+
+        def make(stiffness: float | None) -> ExactPlant:
+            self.plants.append(ExactPlant(stiffness))
+            return self.plants[-1]
+
+        self.fw = VirtualFirmware(self.port, make, speed=1.0, **kwargs)
+        self.fw._flush()
+        self.seq = 100
+        self.mark = 0
+
+    def send(self, msg: fp.Message) -> list[fp.Message]:
+        """Hand the firmware one message; what it answered."""
+        self.mark = len(self.port.out)
+        self.fw._handle(msg)
+        self.fw._flush()
+        return self.port.out[self.mark :]
+
+    def cmd(self, kind: type[fp.Message], **fields: Any) -> fp.Message:
+        """An acked command with the next seq; its one answer (Ack or Nack)."""
+        self.seq += 1
+        answers = [m for m in self.send(kind(seq=self.seq, **fields)) if isinstance(m, fp.Ack | fp.Nack)]
+        assert len(answers) == 1, answers
+        assert answers[0].seq == self.seq and answers[0].command_id == kind.ID
+        return answers[0]
+
+    def ack(self, kind: type[fp.Message], **fields: Any) -> None:
+        reply = self.cmd(kind, **fields)
+        assert isinstance(reply, fp.Ack), reply
+
+    def nack(self, kind: type[fp.Message], **fields: Any) -> tuple[fp.NackCode, int]:
+        reply = self.cmd(kind, **fields)
+        assert isinstance(reply, fp.Nack), reply
+        return fp.NackCode(reply.error), reply.detail
+
+    def run(self, ticks: int, block: int = 1) -> list[fp.Message]:
+        """Advance `ticks` control periods in blocks of `block`; what was sent meanwhile."""
+        self.mark = len(self.port.out)
+        while ticks > 0:
+            self.fw._advance(min(block, ticks))
+            self.fw._flush()
+            ticks -= block
+        return self.port.out[self.mark :]
+
+    def sent(self, kind: type[M], since: int = 0) -> list[M]:
+        return [m for m in self.port.out[since:] if isinstance(m, kind)]
+
+    def stage(self, amplitude_mm: float = 5.0, frequency_hz: float = 1.0, duty: float = 0.5,
+              offset_mm: float = 0.0, alpha_per_s: float = 1.0, servos: tuple[int, ...] = (0, 1)) -> None:
+        for servo in servos:
+            self.ack(fp.StageWaveform, servo=servo, amplitude_mm=amplitude_mm, frequency_hz=frequency_hz,
+                     phase_deg=180.0 * servo)
+            self.ack(fp.StageShape, servo=servo, offset_mm=offset_mm, duty=duty, coupling_per_s=0.0,
+                     alpha_per_s=alpha_per_s)
+
+    def start_running(self) -> None:
+        """Stage both servos and Start now; RUNNING after the next tick."""
+        self.stage()
+        self.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+        self.run(1)
+        assert self.fw.state is S.RUNNING
+
+    def close(self) -> None:
+        self.port.close()
+
+
+@pytest.fixture
+def dev() -> Iterator[Device]:
+    d = Device()
+    yield d
+    d.close()
+
+
+def _watchdog_faults(dev: Device, since: int = 0) -> list[fp.Fault]:
+    return [f for f in dev.sent(fp.Fault, since) if f.code == fp.FaultCode.WATCHDOG]
+
+
+# ---------------------------------------------------------------------------------- watchdog
+
+
+@pytest.mark.parametrize("block", [1, 2, 700])
+def test_watchdog_trips_one_tick_after_its_500_ms_timeout_never_before(dev: Device, block: int) -> None:
+    """At power-on the timeout is 500 ms. 'More than the timeout' since the window restarted: at
+    exactly 500 ticks of 1 ms the device still runs, at 501 it trips (Fault WATCHDOG, value 501 ms,
+    the WATCHDOG bit, FAULT) — and a block of 700 ticks is split at the deadline, not checked late."""
+    dev.start_running()
+    dev.send(fp.Heartbeat(seq=7))
+    restart = dev.fw.tick
+    if block == 700:
+        dev.run(700, block=700)
+        (trip,) = _watchdog_faults(dev)
+        assert trip.value == 501 and trip.servo == 0xFF
+        # the servos were stopped at the trip: the last Telemetry-free block holds where tick 501 left them
+        assert dev.fw.state is S.FAULT
+        return
+    dev.run(500, block=block)
+    assert dev.fw.tick - restart == 500
+    assert dev.fw.state is S.RUNNING and not _watchdog_faults(dev)
+    dev.run(1)
+    (trip,) = _watchdog_faults(dev)
+    assert trip.value == 501  # ms since the last restart (the FaultCode's unit)
+    assert dev.fw.state is S.FAULT
+    assert dev.fw.faults & fp.FaultFlags.WATCHDOG
+
+
+def test_watchdog_at_the_configured_timeout_250_ms(dev: Device) -> None:
+    """ConfigureWatchdog 250 ms (what the crawler host sets): runs at 250 ms, trips at 251 ms; a
+    watchdog 50 % late (375 ms) or early fails here."""
+    dev.ack(fp.ConfigureWatchdog, timeout_ms=250)
+    dev.start_running()  # entering RUNNING restarted the window one tick ago, at the Start
+    dev.run(249)
+    assert dev.fw.state is S.RUNNING
+    dev.run(1)
+    (trip,) = _watchdog_faults(dev)
+    assert trip.value == 251 and dev.fw.state is S.FAULT
+
+
+def test_watchdog_is_disarmed_in_idle_estop_and_fault(dev: Device) -> None:
+    """Armed only in RUNNING, STOPPING and DIRECT: 3 s alone in IDLE, then in ESTOP, then in FAULT
+    (after one trip) never trip it again."""
+    dev.run(3000, block=100)
+    assert dev.fw.state is S.IDLE and not _watchdog_faults(dev)
+    dev.send(fp.EStop())
+    dev.run(3000, block=100)
+    assert dev.fw.state is S.ESTOP and not _watchdog_faults(dev)
+    dev.ack(fp.ClearFault)
+    dev.start_running()
+    dev.run(3000, block=100)
+    assert dev.fw.state is S.FAULT and len(_watchdog_faults(dev)) == 1
+
+
+def test_watchdog_is_armed_while_stopping(dev: Device) -> None:
+    """STOPPING (amplitudes decaying at α = 1/s: seconds) is armed: 501 ms after the last
+    Heartbeat it trips though the robot is only coming to rest."""
+    dev.start_running()
+    dev.send(fp.Heartbeat(seq=1))
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    dev.run(500)
+    assert dev.fw.state is S.STOPPING
+    dev.run(1)
+    assert [f.value for f in _watchdog_faults(dev)] == [501]
+
+
+def test_watchdog_is_armed_in_direct_from_the_first_setpoint(dev: Device) -> None:
+    """The first Setpoint enters DIRECT and restarts the window; later Setpoints do not."""
+    dev.run(300)  # IDLE: whatever time passes here does not count
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=1.0))
+    assert dev.fw.state is S.DIRECT
+    dev.run(400)
+    dev.send(fp.Setpoint(servo=0, seq=1, position_mm=2.0))
+    dev.run(100)
+    assert dev.fw.state is S.DIRECT
+    dev.run(1)
+    assert [f.value for f in _watchdog_faults(dev)] == [501]
+
+
+RESTARTS = {
+    "Heartbeat": lambda d: d.send(fp.Heartbeat(seq=3)),
+    "ClearFault": lambda d: d.ack(fp.ClearFault),
+    "ConfigureWatchdog": lambda d: d.ack(fp.ConfigureWatchdog, timeout_ms=500),
+}
+DOES_NOT_RESTART = {
+    "TimeSyncRequest": lambda d: d.send(fp.TimeSyncRequest(host_time_us=5)),
+    "GetInfo": lambda d: d.send(fp.GetInfo()),
+    "StageWaveform": lambda d: d.ack(fp.StageWaveform, servo=0, amplitude_mm=4.0, frequency_hz=1.0, phase_deg=0.0),
+    "Start while running": lambda d: d.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0),
+    "Stop": lambda d: d.send(fp.Stop(servo_mask=fp.ALL_SERVOS)),
+    "a refused ConfigureLimits": lambda d: d.nack(fp.ConfigureLimits, servo=0, travel_mm=99.0, current_a=1.0,
+                                                  speed_mm_s=1.0),
+}
+
+
+@pytest.mark.parametrize("event", list(RESTARTS))
+def test_these_restart_the_watchdog_window(dev: Device, event: str) -> None:
+    """Restarted 400 ms into the window, the watchdog trips 501 ms after that restart."""
+    dev.start_running()
+    dev.send(fp.Heartbeat(seq=1))
+    dev.run(400)
+    RESTARTS[event](dev)
+    dev.run(500)
+    assert dev.fw.state is S.RUNNING, event
+    dev.run(1)
+    assert [f.value for f in _watchdog_faults(dev)] == [501]
+
+
+@pytest.mark.parametrize("event", list(DOES_NOT_RESTART))
+def test_these_do_not_restart_the_watchdog_window(dev: Device, event: str) -> None:
+    """Anything else 400 ms into the window leaves the deadline where it was: 501 ms after the
+    Heartbeat."""
+    dev.start_running()
+    dev.send(fp.Heartbeat(seq=1))
+    dev.run(400)
+    DOES_NOT_RESTART[event](dev)
+    dev.run(100)
+    assert not _watchdog_faults(dev), event
+    dev.run(1)
+    assert [f.value for f in _watchdog_faults(dev)] == [501]
+
+
+def test_a_retried_configure_watchdog_does_not_restart_the_window(dev: Device) -> None:
+    """The very same ConfigureWatchdog again is answered, not acted on: no second restart."""
+    dev.start_running()
+    dev.send(fp.Heartbeat(seq=1))
+    dev.run(100)
+    (ack,) = dev.send(fp.ConfigureWatchdog(seq=50, timeout_ms=300))  # acted: restarts the window
+    assert ack == fp.Ack(command_id=fp.ConfigureWatchdog.ID, seq=50)
+    dev.run(200)
+    (again,) = dev.send(fp.ConfigureWatchdog(seq=50, timeout_ms=300))  # its retry: answered only
+    assert again == ack
+    dev.run(100)
+    assert dev.fw.state is S.RUNNING
+    dev.run(1)
+    assert [f.value for f in _watchdog_faults(dev)] == [301]  # 301 ms after the first one
+
+
+# ---------------------------------------------------------------------------------- retries
+
+
+def test_a_retry_is_answered_again_and_not_acted_on(dev: Device) -> None:
+    """ConfigureTelemetry restarts telemetry at sample 0 with a SampleClock. Its retry (same id, seq,
+    payload) gets the identical Ack and the stream runs on: no second SampleClock(0)."""
+    dev.seq = 41
+    (ack,) = dev.send(fp.ConfigureTelemetry(seq=42, rate_hz=500, servo_mask=0xFF, status_rate_hz=10))
+    assert ack == fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=42)
+    dev.run(100)  # 500 Hz at 1 ms ticks: a sample every 2 ticks, 50 samples
+    (retry,) = dev.send(fp.ConfigureTelemetry(seq=42, rate_hz=500, servo_mask=0xFF, status_rate_hz=10))
+    assert retry == ack
+    dev.run(10)
+    clocks = dev.sent(fp.SampleClock)
+    assert [c.sample_index for c in clocks] == [0]
+    assert [t.seq for t in dev.sent(fp.Telemetry) if t.servo == 0] == list(range(55))
+
+
+def test_the_same_seq_with_another_payload_is_a_new_command(dev: Device) -> None:
+    """Same id and seq but another rate: not a retry, so it acts (telemetry restarts at 250 Hz)."""
+    dev.send(fp.ConfigureTelemetry(seq=42, rate_hz=500, servo_mask=0xFF, status_rate_hz=10))
+    dev.run(100)
+    mark = len(dev.port.out)
+    (ack,) = dev.send(fp.ConfigureTelemetry(seq=42, rate_hz=250, servo_mask=0xFF, status_rate_hz=10))
+    assert ack == fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=42)
+    dev.run(40)  # 250 Hz: every 4 ticks, 10 samples from 0
+    assert [c.sample_index for c in dev.sent(fp.SampleClock, mark)] == [0]
+    assert [t.seq for t in dev.sent(fp.Telemetry, mark) if t.servo == 1] == list(range(10))
+
+
+def test_the_same_seq_and_payload_of_another_command_is_a_new_command(dev: Device) -> None:
+    """ClearFault(seq=9) after an acted Heartbeat-less EStop: a ClearFault is acted on even though the
+    last command answered had seq 9 too (another id)."""
+    dev.send(fp.ConfigureWatchdog(seq=9, timeout_ms=500))
+    dev.send(fp.EStop())
+    (ack,) = [m for m in dev.send(fp.ClearFault(seq=9)) if isinstance(m, fp.Ack)]
+    assert dev.fw.state is S.IDLE
+
+
+def test_a_retried_clear_fault_does_not_clear_a_later_estop(dev: Device) -> None:
+    """Acting twice would clear what the host never cleared: the repeat is answered with the first
+    Ack, and the ESTOP that came between stays latched."""
+    dev.send(fp.EStop())
+    (ack,) = dev.send(fp.ClearFault(seq=5))
+    assert isinstance(ack, fp.Ack) and dev.fw.state is S.IDLE
+    dev.send(fp.EStop())
+    (again,) = [m for m in dev.send(fp.ClearFault(seq=5)) if isinstance(m, fp.Ack | fp.Nack)]
+    assert again == ack
+    assert dev.fw.state is S.ESTOP and dev.fw.faults & fp.FaultFlags.ESTOP
+
+
+def test_a_retried_refusal_is_refused_the_same_way(dev: Device) -> None:
+    dev.seq = 0
+    code, detail = dev.nack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    assert (code, detail) == (fp.NackCode.BAD_VALUE, 0)  # servo 0 has nothing staged
+    first = dev.port.out[-1]
+    dev.stage()
+    dev.seq = 0
+    (again,) = dev.send(fp.Start(seq=1, servo_mask=fp.ALL_SERVOS, start_time_us=0))
+    assert isinstance(again, fp.Ack)  # the staging came between: it is not the last command any more
+    assert first != again
+
+
+# ---------------------------------------------------------------------------------- Start
+
+
+def test_a_start_in_the_future_commits_at_its_exact_tick(dev: Device) -> None:
+    """Start at device time now + 100 ms: IDLE until that tick, RUNNING from it; the Ack comes at
+    once (staged, not yet in effect)."""
+    dev.run(1000)
+    dev.stage()
+    at_us = dev.fw.tick * 1000 + 100_000
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=at_us)
+    dev.run(100)
+    assert dev.fw.state is S.IDLE and dev.fw.tick * 1000 == at_us
+    dev.run(1)
+    assert dev.fw.state is S.RUNNING
+    assert dev.fw.first_start_s == pytest.approx(at_us * 1e-6)
+
+
+def test_a_start_up_to_one_second_late_commits_at_once_later_is_time_past(dev: Device) -> None:
+    """d = start − now on the wrapping clock: −1 000 000 µs ≤ d < 0 commits at once; d < −1 s is
+    refused TIME_PAST; the device clock is at 2.000 s here."""
+    dev.run(2000, block=500)
+    dev.stage()
+    assert dev.nack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=999_999) == (fp.NackCode.TIME_PAST, 0)
+    assert dev.fw.pending_start is None
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=1_000_000)
+    dev.run(1)
+    assert dev.fw.state is S.RUNNING
+
+
+def test_a_start_across_the_32_bit_wrap_of_the_device_clock(dev: Device) -> None:
+    """At device time 2^32 µs − 50 ms (just before the wrap), a Start for 2^32 + 50 ms arrives as
+    50 000 µs (wrapped): it is 100 ms ahead, not 71 minutes in the past."""
+    wrap_ticks = (1 << 32) // 1000
+    dev.fw.tick = wrap_ticks - 50  # the clock about to wrap (time is injectable: the tick counter)
+    dev.stage()
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=(wrap_ticks + 50) * 1000 % (1 << 32))
+    dev.run(100)
+    assert dev.fw.state is S.IDLE
+    dev.run(1)
+    assert dev.fw.state is S.RUNNING
+
+
+def test_start_refusals_name_the_servo_and_the_reason(dev: Device) -> None:
+    # nothing staged on servo 1 (servo 0 staged): BAD_VALUE, detail 1
+    dev.stage(servos=(0,))
+    assert dev.nack(fp.Start, servo_mask=0b11, start_time_us=0) == (fp.NackCode.BAD_VALUE, 1)
+    dev.ack(fp.Start, servo_mask=0b01, start_time_us=0)  # only servo 0 selected: fine
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    dev.run(1)
+    # from DIRECT: BAD_STATE with the state (4)
+    dev.fw.state = S.IDLE
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=0.0))
+    assert dev.nack(fp.Start, servo_mask=0b01, start_time_us=0) == (fp.NackCode.BAD_STATE, 4)
+
+
+@pytest.mark.parametrize(
+    ("amplitude_mm", "offset_mm", "refused"),
+    [(10.0, 5.0, False), (10.0, 5.01, True), (10.0, -5.01, True), (15.0, 0.0, False), (15.01, 0.0, True)],
+)
+def test_start_travel_check_at_its_boundary(dev: Device, amplitude_mm: float, offset_mm: float, refused: bool) -> None:
+    """|O| + A ≤ travel (15 mm, the maxima) is accepted; 0.01 mm more is refused LIMIT, servo 0."""
+    dev.stage(amplitude_mm=amplitude_mm, offset_mm=offset_mm, frequency_hz=0.5)
+    reply = dev.cmd(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    if refused:
+        assert isinstance(reply, fp.Nack) and (reply.error, reply.detail) == (fp.NackCode.LIMIT, 0)
+    else:
+        assert isinstance(reply, fp.Ack)
+
+
+@pytest.mark.parametrize(
+    ("duty", "refused"),
+    # peak speed 2π·f·A / (2·min(D, 1 − D)) with f 2 Hz, A 10 mm: D 0.5 → 125.66 mm/s;
+    # D 0.3 → 209.4; D 0.7 → min(0.7, 0.3) = 0.3 → 209.4 too (the faster half of the stroke)
+    [(0.5, False), (0.3, True), (0.7, True), (0.36, False)],  # D 0.36 → 174.5
+)
+def test_start_speed_check_uses_the_duty_factor(dev: Device, duty: float, refused: bool) -> None:
+    for servo in (0, 1):
+        dev.ack(fp.ConfigureLimits, servo=servo, travel_mm=15.0, current_a=10.0, speed_mm_s=200.0)
+    dev.stage(amplitude_mm=10.0, frequency_hz=2.0, duty=duty)
+    reply = dev.cmd(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    assert isinstance(reply, fp.Nack) is refused
+    if refused:
+        assert (reply.error, reply.detail) == (fp.NackCode.LIMIT, 0)  # type: ignore[union-attr]
+
+
+def test_start_speed_check_boundary_is_inclusive(dev: Device) -> None:
+    """2π·2·10 / (2·0.5) = 125.66 mm/s: a limit of 125.7 accepts it, 125.6 refuses it (servo 1's)."""
+    dev.ack(fp.ConfigureLimits, servo=1, travel_mm=15.0, current_a=10.0, speed_mm_s=125.6)
+    dev.stage(amplitude_mm=10.0, frequency_hz=2.0)
+    assert dev.nack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0) == (fp.NackCode.LIMIT, 1)
+    dev.ack(fp.ConfigureLimits, servo=1, travel_mm=15.0, current_a=10.0, speed_mm_s=125.7)
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+
+
+def test_stop_cancels_a_start_not_yet_committed(dev: Device) -> None:
+    dev.stage()
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=50_000)
+    dev.send(fp.Stop(servo_mask=0))  # whatever its mask
+    dev.run(200)
+    assert dev.fw.state is S.IDLE and dev.fw.first_start_s is None
+
+
+def test_running_waveform_and_soft_stop(dev: Device) -> None:
+    """From IDLE a servo starts at a = 0 and its measured position; a Start while running retargets
+    (the amplitude moves towards the new target at α); Stop decays to < 1 µm, then IDLE, holding."""
+    dev.ack(fp.ConfigureWatchdog, timeout_ms=10000)  # no heartbeats here
+    dev.stage(amplitude_mm=10.0, frequency_hz=1.0, alpha_per_s=10.0)
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    dev.run(1)
+    assert dev.fw.state is S.RUNNING
+    # a(t) = A (1 − e^(−α t)): after 1 s, 10 mm × (1 − e^−10) = 9.99955 mm
+    dev.run(999)
+    assert dev.fw.osc.amplitude_m[0] == pytest.approx(10e-3 * (1 - np.exp(-10.0)), rel=1e-9)
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    assert dev.fw.state is S.STOPPING
+    # 10 mm → 1 µm at α = 10/s: ln(10⁴)/10 = 0.92 s
+    dev.run(900, block=2)
+    assert dev.fw.state is S.STOPPING
+    dev.run(40, block=2)
+    assert dev.fw.state is S.IDLE
+    held = dev.fw.hold.copy()
+    dev.run(100)
+    assert np.array_equal(dev.plants[-1].position_m, held)
+
+
+# ---------------------------------------------------------------------------------- e-stop, faults
+
+
+def test_estop_latches_sends_one_fault_and_refuses_commands(dev: Device) -> None:
+    dev.start_running()
+    dev.send(fp.EStop())
+    dev.send(fp.EStop())
+    assert [f for f in dev.sent(fp.Fault) if f.code == fp.FaultCode.ESTOP] == [
+        fp.Fault(code=fp.FaultCode.ESTOP, servo=0xFF, value=0)
+    ]
+    assert dev.fw.state is S.ESTOP and dev.fw.faults & fp.FaultFlags.ESTOP
+    # only ESTOP latched (RESET is informational): the detail is FaultCode ESTOP = 8
+    assert dev.nack(fp.StageWaveform, servo=0, amplitude_mm=1.0, frequency_hz=1.0, phase_deg=0.0) == (
+        fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.ESTOP))
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=3.0))  # ignored
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))  # changes nothing
+    assert dev.fw.state is S.ESTOP
+    dev.fw.faults |= fp.FaultFlags.OVERCURRENT  # two stopping faults: detail 0
+    assert dev.nack(fp.ConfigureWatchdog, timeout_ms=100) == (fp.NackCode.FAULT_LATCHED, 0)
+    dev.ack(fp.ClearFault)
+    assert dev.fw.state is S.IDLE and dev.fw.faults == fp.FaultFlags(0)
+
+
+def test_telemetry_flags_in_each_state(dev: Device) -> None:
+    dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
+    flags = []
+    for step in ("idle", "running", "estop", "direct"):
+        if step == "running":
+            dev.start_running()
+        elif step == "estop":
+            dev.send(fp.EStop())
+        elif step == "direct":
+            dev.ack(fp.ClearFault)
+            dev.send(fp.Setpoint(servo=0, seq=0, position_mm=20.0))  # beyond the 15 mm travel
+        out = dev.run(2)
+        flags.append(fp.ServoFlags([t for t in out if isinstance(t, fp.Telemetry) and t.servo == 0][-1].flags))
+    F = fp.ServoFlags
+    assert flags == [F.ENABLED, F.ENABLED | F.OSCILLATING, F(0), F.ENABLED | F.DIRECT | F.LIMITED]
+
+
+def test_overcurrent_faults_with_the_current_in_ma(dev: Device) -> None:
+    """Current limit 1 A; the exact plant draws 200 A/m: a 6 mm setpoint is 1.2 A → Fault
+    OVERCURRENT, servo 0, value 1200 mA; FAULT; the FAULT flag in later Telemetry."""
+    dev.ack(fp.ConfigureLimits, servo=0, travel_mm=15.0, current_a=1.0, speed_mm_s=100.0)
+    dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=0b01, status_rate_hz=10)
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=4.0))  # 0.8 A: fine
+    dev.run(5)
+    assert dev.fw.state is S.DIRECT
+    assert dev.sent(fp.Telemetry)[-1].current_a == pytest.approx(0.8)
+    dev.send(fp.Setpoint(servo=0, seq=1, position_mm=6.0))
+    dev.run(1)
+    assert dev.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=0, value=1200)
+    assert dev.fw.state is S.FAULT
+    dev.run(1)
+    flags = fp.ServoFlags(dev.sent(fp.Telemetry)[-1].flags)
+    assert flags & fp.ServoFlags.FAULT and flags & fp.ServoFlags.OVERCURRENT
+    assert all(t.servo == 0 for t in dev.sent(fp.Telemetry))  # mask 0b01: servo 0 only
+
+
+def test_clear_fault_from_fault_and_while_running(dev: Device) -> None:
+    dev.start_running()
+    dev.ack(fp.ClearFault)  # while RUNNING: accepted, clears RESET, changes nothing else
+    assert dev.fw.state is S.RUNNING and dev.fw.faults == fp.FaultFlags(0)
+
+
+# ---------------------------------------------------------------------------------- streams
+
+
+def test_telemetry_samples_and_sample_clock_on_the_device_clock(dev: Device) -> None:
+    """At 500 Hz (every 2 ticks) from tick T: sample k is taken after tick T + 1 + 2k and carries
+    seq k mod 256; a SampleClock at k = 0 and every 128 samples ties k to device time
+    (T + 1 + 2k) ms; commands and positions in mm (the exact plant is where it was commanded)."""
+    dev.run(10)
+    t0 = dev.fw.tick
+    dev.ack(fp.ConfigureTelemetry, rate_hz=500, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
+    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=-3.21))
+    dev.send(fp.Heartbeat(seq=1))
+    frames: list[fp.Telemetry] = []
+    clocks: list[fp.SampleClock] = []
+    for _ in range(30):  # 600 ms, under the watchdog; heartbeats as a host sends them
+        out = dev.run(20, block=2)
+        dev.send(fp.Heartbeat(seq=1))
+        frames += [m for m in out if isinstance(m, fp.Telemetry)]
+        clocks += [m for m in out if isinstance(m, fp.SampleClock)]
+    assert [(c.sample_index, c.device_time_us) for c in clocks] == [
+        (k, (t0 + 1 + 2 * k) * 1000) for k in (0, 128, 256)
+    ]
+    rear = [f for f in frames if f.servo == 0]
+    front = [f for f in frames if f.servo == 1]
+    assert len(rear) == len(front) == 300
+    assert [f.seq for f in rear] == [k % 256 for k in range(300)]
+    assert all(f.position_mm == pytest.approx(-3.21) and f.command_mm == pytest.approx(-3.21) for f in front)
+    assert all(f.current_a == pytest.approx(-0.642) for f in front)  # 200 A/m × −3.21 mm
+
+
+def test_sample_clock_at_least_once_a_second_at_low_rates(dev: Device) -> None:
+    """At 50 Hz, 128 samples would be 2.56 s: the once-a-second rule sends one every 50 samples."""
+    dev.ack(fp.ConfigureTelemetry, rate_hz=50, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
+    dev.run(2100, block=100)
+    assert [c.sample_index for c in dev.sent(fp.SampleClock)] == [0, 50, 100]
+
+
+def test_telemetry_rate_must_divide_the_control_rate(dev: Device) -> None:
+    """1 kHz control: 300 Hz (3.33 ticks) is refused BAD_VALUE, detail 1 (the rate_hz field);
+    250 Hz (4 ticks) and 0 (off) are accepted; off sends no telemetry."""
+    assert dev.nack(fp.ConfigureTelemetry, rate_hz=300, servo_mask=3, status_rate_hz=10) == (fp.NackCode.BAD_VALUE, 1)
+    dev.ack(fp.ConfigureTelemetry, rate_hz=250, servo_mask=3, status_rate_hz=10)
+    dev.ack(fp.ConfigureTelemetry, rate_hz=0, servo_mask=3, status_rate_hz=10)
+    dev.run(100)
+    assert not dev.sent(fp.Telemetry)
+
+
+def test_status_at_its_rate_with_its_fields(dev: Device) -> None:
+    """10 Hz from boot: one Status every 100 ms, seq counting from 1; 25 Hz once configured (40 ms).
+    Each carries state, latched faults, 6 V, the schema hash and the last Heartbeat's seq."""
+    dev.run(1000, block=2)
+    first = dev.sent(fp.Status)
+    assert len(first) == 10 and [s.seq for s in first] == list(range(1, 11))
+    assert first[0] == fp.Status(state=S.IDLE, faults=fp.FaultFlags.RESET, bus_voltage_v=6.0,
+                                 schema_hash=fp.SCHEMA_HASH, heartbeat_seq=0, seq=1)
+    dev.ack(fp.ConfigureTelemetry, rate_hz=0, servo_mask=3, status_rate_hz=25)
+    dev.send(fp.Heartbeat(seq=77))
+    out = dev.run(1000, block=2)
+    statuses = [m for m in out if isinstance(m, fp.Status)]
+    assert len(statuses) == 25
+    assert statuses[-1].heartbeat_seq == 77 and statuses[-1].seq == 35
+
+
+def test_odometry_at_100_hz_counts_from_the_start(dev: Device) -> None:
+    """PERIODIC Odometry every 10 ms: 100 in a second; its distance is since the last Start from IDLE
+    (the exact plant: 1 mm per tick), and a Start while running does not reset it."""
+    dev.run(500, block=2)
+    dev.start_running()  # commits at tick 501
+    start_tick = dev.fw.tick - 1
+    dev.send(fp.Heartbeat(seq=1))
+    out = dev.run(400, block=2)
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    dev.send(fp.Heartbeat(seq=2))
+    out += dev.run(200, block=2)
+    odo = [m for m in out if isinstance(m, fp.Odometry)]
+    assert len(odo) == 60
+    for o in odo:
+        assert o.event == fp.OdometryEvent.PERIODIC
+        assert o.distance_mm == pytest.approx(o.device_time_us / 1000 - start_tick, abs=0.05)
+
+
+def test_finish_line_event_once_at_the_tick_it_is_crossed() -> None:
+    """A finish line 250 mm out: the exact plant crosses it 250 ticks after the Start."""
+    d = Device(finish_line_mm=250.0)
+    try:
+        assert d.fw.capabilities & fp.Capability.FINISH_LINE
+        d.start_running()
+        start_tick = d.fw.tick - 1
+        d.run(400, block=7)
+        finish = [o for o in d.sent(fp.Odometry) if o.event == fp.OdometryEvent.FINISH_LINE]
+        assert finish == [fp.Odometry(device_time_us=(start_tick + 250) * 1000, distance_mm=250.0,
+                                      event=fp.OdometryEvent.FINISH_LINE)]
+    finally:
+        d.close()
+
+
+def test_no_odometry_on_a_device_without_it() -> None:
+    d = Device(odometry=False)
+    try:
+        d.run(100, block=2)
+        assert not d.sent(fp.Odometry)
+        assert not d.fw.capabilities & fp.Capability.ODOMETRY
+    finally:
+        d.close()
+
+
+def test_device_info_limits_and_time_sync(dev: Device) -> None:
+    out = dev.send(fp.GetInfo())
+    major, minor, patch = FIRMWARE_VERSION
+    caps = (fp.Capability.OSCILLATOR | fp.Capability.DIRECT_SETPOINT | fp.Capability.CURRENT_SENSE
+            | fp.Capability.ODOMETRY | fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET)
+    travel, current, speed = DEFAULT_MAXIMA
+    assert out == [
+        fp.DeviceInfo(firmware_major=major, firmware_minor=minor, firmware_patch=patch,
+                      protocol_version=fp.PROTOCOL_VERSION, schema_hash=fp.SCHEMA_HASH, servo_count=2,
+                      capabilities=caps),
+        fp.DeviceLimits(servo=0, travel_mm=travel, current_a=current, speed_mm_s=speed),
+        fp.DeviceLimits(servo=1, travel_mm=travel, current_a=current, speed_mm_s=speed),
+    ]
+    dev.run(1234)
+    assert dev.send(fp.TimeSyncRequest(host_time_us=4242)) == [
+        fp.TimeSyncResponse(host_time_us=4242, device_time_us=1_234_000)
+    ]
+
+
+def test_configure_limits_lowers_never_raises(dev: Device) -> None:
+    travel, current, speed = DEFAULT_MAXIMA
+    for fields in ({"travel_mm": travel + 0.01}, {"current_a": current + 0.001}, {"speed_mm_s": speed + 0.1}):
+        limits = {"travel_mm": travel, "current_a": current, "speed_mm_s": speed, **fields}
+        assert dev.nack(fp.ConfigureLimits, servo=1, **limits) == (fp.NackCode.LIMIT, 1), fields
+    assert dev.nack(fp.ConfigureLimits, servo=2, travel_mm=1.0, current_a=1.0, speed_mm_s=1.0) == (
+        fp.NackCode.BAD_SERVO, 2)
+    dev.ack(fp.ConfigureLimits, servo=1, travel_mm=travel, current_a=current, speed_mm_s=speed)  # equal: fine
+    dev.ack(fp.ConfigureLimits, servo=0, travel_mm=2.0, current_a=5.0, speed_mm_s=50.0)
+    assert (dev.fw.cfg.travel_mm, dev.fw.cfg.current_a, dev.fw.cfg.speed_mm_s) == (
+        [2.0, travel], [5.0, current], [50.0, speed])
+    # commands are clipped to ±travel
+    dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=1, status_rate_hz=10)
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=-3.0))
+    dev.run(2)
+    last = dev.sent(fp.Telemetry)[-1]
+    assert last.command_mm == pytest.approx(-2.0) and last.flags & fp.ServoFlags.LIMITED
+    for kind in (fp.StageWaveform, fp.StageShape):
+        fields = ({"amplitude_mm": 1.0, "frequency_hz": 1.0, "phase_deg": 0.0} if kind is fp.StageWaveform
+                  else {"offset_mm": 0.0, "duty": 0.5, "coupling_per_s": 0.0, "alpha_per_s": 1.0})
+        assert dev.nack(kind, servo=3, **fields) == (fp.NackCode.BAD_SERVO, 3)
+
+
+def test_reset_plant_only_in_idle_and_the_clock_runs_on(dev: Device) -> None:
+    dev.run(700)
+    dev.ack(fp.ResetPlant, seed=9, stiffness_n_per_mm=7.54)
+    assert dev.fw.tick == 700 and dev.plants[-1].seed == 9
+    assert dev.plants[-1].stiffness_n_per_mm == pytest.approx(7.54)
+    dev.ack(fp.ResetPlant, seed=1, stiffness_n_per_mm=0.0)
+    assert dev.plants[-1].stiffness_n_per_mm is None  # 0 = a rigid spine
+    dev.start_running()
+    assert dev.nack(fp.ResetPlant, seed=1, stiffness_n_per_mm=0.0) == (fp.NackCode.BAD_STATE, int(S.RUNNING))
+
+
+def test_a_device_claiming_another_protocol_says_so() -> None:
+    d = Device(protocol_version=1, schema_hash=0x1234)
+    try:
+        (info, *_) = d.send(fp.GetInfo())
+        assert isinstance(info, fp.DeviceInfo) and (info.protocol_version, info.schema_hash) == (1, 0x1234)
+        d.run(100, block=2)
+        assert d.sent(fp.Status)[0].schema_hash == 0x1234
+    finally:
+        d.close()
+
+
+def test_bad_frames_set_the_comm_bit_and_unknown_ids_are_refused(dev: Device) -> None:
+    """Bytes the host sends down the pty: a frame with a bad CRC sets COMM (informational); a
+    host-bound id sent to the device is refused UNKNOWN_COMMAND with seq = its first payload byte
+    (here the Ack's command_id, 3)."""
+    host = os.open(dev.port.slave_name, os.O_RDWR | os.O_NOCTTY)
+    try:
+        good = fp.encode_frame(fp.Heartbeat(seq=9))
+        bad = bytearray(fp.encode_frame(fp.Heartbeat(seq=9)))
+        bad[2] ^= 0x01
+        os.write(host, bytes(bad) + fp.encode_frame(fp.Ack(command_id=3, seq=0x55)) + good)
+        for _ in range(50):
+            dev.mark = len(dev.port.out)
+            dev.fw._serve(0.05)
+            if dev.fw.heartbeat_seq == 9 and dev.sent(fp.Nack):
+                break
+        assert dev.fw.faults & fp.FaultFlags.COMM
+        assert dev.sent(fp.Nack) == [fp.Nack(command_id=fp.Ack.ID, seq=3, error=fp.NackCode.UNKNOWN_COMMAND,
+                                             detail=0)]
+        assert dev.fw.state is S.IDLE
+    finally:
+        os.close(host)
+
+
+def test_injected_faults_after_the_first_start() -> None:
+    """Fault times count from the first Start: over-current at 0.1 s reports 1.5 × servo 0's limit
+    (mA); a reset at 0.2 s reboots (IDLE, RESET bit, Fault RESET, limits back to the maxima)."""
+    d = Device(FaultPlan(overcurrent_at_s=0.1, reset_at_s=0.2))
+    try:
+        d.ack(fp.ConfigureLimits, servo=0, travel_mm=15.0, current_a=2.0, speed_mm_s=500.0)
+        assert not d.fw._inject_faults()
+        d.start_running()
+        d.send(fp.Heartbeat(seq=1))
+        for _ in range(150):
+            assert not d.fw._inject_faults()
+            d.run(1)
+        assert d.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=0, value=3000)
+        assert d.fw.state is S.FAULT
+        for _ in range(100):
+            d.fw._inject_faults()
+            d.run(1)
+        assert d.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0)
+        assert d.fw.state is S.IDLE and d.fw.faults == fp.FaultFlags.RESET
+        assert d.fw.cfg.current_a == [DEFAULT_MAXIMA[1]] * 2
+    finally:
+        d.close()
+
+
+def test_injected_die_closes_the_port_and_calls_back() -> None:
+    died: list[bool] = []
+    d = Device(FaultPlan(die_at_s=0.05), on_die=lambda: died.append(True))
+    try:
+        d.start_running()  # committed at tick 0, now tick 1
+        d.run(48)
+        assert not d.fw._inject_faults()  # 49 ms after the first Start
+        d.run(1)
+        assert d.fw._inject_faults() and died == [True]
+    finally:
+        d.close()
+
+
+def test_injected_stall_silences_the_link_for_its_span() -> None:
+    d = Device(FaultPlan(stall_at_s=0.1, stall_for_s=0.05))
+    try:
+        d.start_running()
+        seen = []
+        for _ in range(200):
+            d.fw._inject_faults()
+            seen.append(d.port.stalled)
+            d.run(1)
+        # stalled while 0.1 ≤ t < 0.15, t = (i + 1) ms since the first Start (committed at tick 0)
+        assert seen.index(True) == 99 and seen.count(True) == 50
+    finally:
+        d.close()
+
+
+def test_helpers_clip_and_unwrap() -> None:
+    assert _clip_i16(1000.0, 0.01) == pytest.approx(327.67)  # i16 max × scale
+    assert _clip_i16(-1000.0, 0.01) == pytest.approx(-327.67)
+    assert _clip_i16(1.234, 0.01) == pytest.approx(1.23)
+    span = (1 << 32) * 1e-6  # 4294.967296 s
+    assert _unwrap_near(0.05, span - 0.05) == pytest.approx(span + 0.05)
+    assert _unwrap_near(span - 0.05, 0.05) == pytest.approx(-0.05)
+    assert _unwrap_near(100.0, 100.5) == pytest.approx(100.0)
+
+
+def test_speed_must_be_positive() -> None:
+    port = PtyPort()
+    try:
+        with pytest.raises(ValueError, match="speed must be positive, not 0"):
+            VirtualFirmware(port, ExactPlant, speed=0.0)
+    finally:
+        port.close()
