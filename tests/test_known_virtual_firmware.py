@@ -100,7 +100,10 @@ class ExactPlant:
 
     def state(self) -> _State:
         return _State(
-            self.steps * DT_S, self.position_m.copy(), AMPS_PER_M * self.position_m, self.steps * METRES_PER_TICK
+            self.steps * DT_S,
+            self.position_m.copy(),
+            AMPS_PER_M * self.position_m,
+            self.steps * METRES_PER_TICK,
         )
 
 
@@ -168,13 +171,31 @@ class Device:
     def sent(self, kind: type[M], since: int = 0) -> list[M]:
         return [m for m in self.port.out[since:] if isinstance(m, kind)]
 
-    def stage(self, amplitude_mm: float = 5.0, frequency_hz: float = 1.0, duty: float = 0.5,
-              offset_mm: float = 0.0, alpha_per_s: float = 1.0, servos: tuple[int, ...] = (0, 1)) -> None:
+    def stage(
+        self,
+        amplitude_mm: float = 5.0,
+        frequency_hz: float = 1.0,
+        duty: float = 0.5,
+        offset_mm: float = 0.0,
+        alpha_per_s: float = 1.0,
+        servos: tuple[int, ...] = (0, 1),
+    ) -> None:
         for servo in servos:
-            self.ack(fp.StageWaveform, servo=servo, amplitude_mm=amplitude_mm, frequency_hz=frequency_hz,
-                     phase_deg=180.0 * servo)
-            self.ack(fp.StageShape, servo=servo, offset_mm=offset_mm, duty=duty, coupling_per_s=0.0,
-                     alpha_per_s=alpha_per_s)
+            self.ack(
+                fp.StageWaveform,
+                servo=servo,
+                amplitude_mm=amplitude_mm,
+                frequency_hz=frequency_hz,
+                phase_deg=180.0 * servo,
+            )
+            self.ack(
+                fp.StageShape,
+                servo=servo,
+                offset_mm=offset_mm,
+                duty=duty,
+                coupling_per_s=0.0,
+                alpha_per_s=alpha_per_s,
+            )
 
     def start_running(self) -> None:
         """Stage both servos and Start now; RUNNING after the next tick."""
@@ -285,11 +306,14 @@ RESTARTS = {
 DOES_NOT_RESTART = {
     "TimeSyncRequest": lambda d: d.send(fp.TimeSyncRequest(host_time_us=5)),
     "GetInfo": lambda d: d.send(fp.GetInfo()),
-    "StageWaveform": lambda d: d.ack(fp.StageWaveform, servo=0, amplitude_mm=4.0, frequency_hz=1.0, phase_deg=0.0),
+    "StageWaveform": lambda d: d.ack(
+        fp.StageWaveform, servo=0, amplitude_mm=4.0, frequency_hz=1.0, phase_deg=0.0
+    ),
     "Start while running": lambda d: d.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0),
     "Stop": lambda d: d.send(fp.Stop(servo_mask=fp.ALL_SERVOS)),
-    "a refused ConfigureLimits": lambda d: d.nack(fp.ConfigureLimits, servo=0, travel_mm=99.0, current_a=1.0,
-                                                  speed_mm_s=1.0),
+    "a refused ConfigureLimits": lambda d: d.nack(
+        fp.ConfigureLimits, servo=0, travel_mm=99.0, current_a=1.0, speed_mm_s=1.0
+    ),
 }
 
 
@@ -367,11 +391,11 @@ def test_the_same_seq_with_another_payload_is_a_new_command(dev: Device) -> None
 
 
 def test_the_same_seq_and_payload_of_another_command_is_a_new_command(dev: Device) -> None:
-    """ClearFault(seq=9) after an acted Heartbeat-less EStop: a ClearFault is acted on even though the
-    last command answered had seq 9 too (another id)."""
+    """The last command answered was ConfigureWatchdog seq 9; a ClearFault with seq 9 is another
+    command (another id), so it acts: the EStop between is cleared."""
     dev.send(fp.ConfigureWatchdog(seq=9, timeout_ms=500))
     dev.send(fp.EStop())
-    (ack,) = [m for m in dev.send(fp.ClearFault(seq=9)) if isinstance(m, fp.Ack)]
+    assert dev.send(fp.ClearFault(seq=9)) == [fp.Ack(command_id=fp.ClearFault.ID, seq=9)]
     assert dev.fw.state is S.IDLE
 
 
@@ -458,7 +482,9 @@ def test_start_refusals_name_the_servo_and_the_reason(dev: Device) -> None:
     ("amplitude_mm", "offset_mm", "refused"),
     [(10.0, 5.0, False), (10.0, 5.01, True), (10.0, -5.01, True), (15.0, 0.0, False), (15.01, 0.0, True)],
 )
-def test_start_travel_check_at_its_boundary(dev: Device, amplitude_mm: float, offset_mm: float, refused: bool) -> None:
+def test_start_travel_check_at_its_boundary(
+    dev: Device, amplitude_mm: float, offset_mm: float, refused: bool
+) -> None:
     """|O| + A ≤ travel (15 mm, the maxima) is accepted; 0.01 mm more is refused LIMIT, servo 0."""
     dev.stage(amplitude_mm=amplitude_mm, offset_mm=offset_mm, frequency_hz=0.5)
     reply = dev.cmd(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
@@ -537,7 +563,9 @@ def test_estop_latches_sends_one_fault_and_refuses_commands(dev: Device) -> None
     assert dev.fw.state is S.ESTOP and dev.fw.faults & fp.FaultFlags.ESTOP
     # only ESTOP latched (RESET is informational): the detail is FaultCode ESTOP = 8
     assert dev.nack(fp.StageWaveform, servo=0, amplitude_mm=1.0, frequency_hz=1.0, phase_deg=0.0) == (
-        fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.ESTOP))
+        fp.NackCode.FAULT_LATCHED,
+        int(fp.FaultCode.ESTOP),
+    )
     dev.send(fp.Setpoint(servo=0, seq=0, position_mm=3.0))  # ignored
     dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))  # changes nothing
     assert dev.fw.state is S.ESTOP
@@ -559,7 +587,9 @@ def test_telemetry_flags_in_each_state(dev: Device) -> None:
             dev.ack(fp.ClearFault)
             dev.send(fp.Setpoint(servo=0, seq=0, position_mm=20.0))  # beyond the 15 mm travel
         out = dev.run(2)
-        flags.append(fp.ServoFlags([t for t in out if isinstance(t, fp.Telemetry) and t.servo == 0][-1].flags))
+        flags.append(
+            fp.ServoFlags([t for t in out if isinstance(t, fp.Telemetry) and t.servo == 0][-1].flags)
+        )
     F = fp.ServoFlags
     assert flags == [F.ENABLED, F.ENABLED | F.OSCILLATING, F(0), F.ENABLED | F.DIRECT | F.LIMITED]
 
@@ -629,7 +659,10 @@ def test_sample_clock_at_least_once_a_second_at_low_rates(dev: Device) -> None:
 def test_telemetry_rate_must_divide_the_control_rate(dev: Device) -> None:
     """1 kHz control: 300 Hz (3.33 ticks) is refused BAD_VALUE, detail 1 (the rate_hz field);
     250 Hz (4 ticks) and 0 (off) are accepted; off sends no telemetry."""
-    assert dev.nack(fp.ConfigureTelemetry, rate_hz=300, servo_mask=3, status_rate_hz=10) == (fp.NackCode.BAD_VALUE, 1)
+    assert dev.nack(fp.ConfigureTelemetry, rate_hz=300, servo_mask=3, status_rate_hz=10) == (
+        fp.NackCode.BAD_VALUE,
+        1,
+    )
     dev.ack(fp.ConfigureTelemetry, rate_hz=250, servo_mask=3, status_rate_hz=10)
     dev.ack(fp.ConfigureTelemetry, rate_hz=0, servo_mask=3, status_rate_hz=10)
     dev.run(100)
@@ -642,8 +675,14 @@ def test_status_at_its_rate_with_its_fields(dev: Device) -> None:
     dev.run(1000, block=2)
     first = dev.sent(fp.Status)
     assert len(first) == 10 and [s.seq for s in first] == list(range(1, 11))
-    assert first[0] == fp.Status(state=S.IDLE, faults=fp.FaultFlags.RESET, bus_voltage_v=6.0,
-                                 schema_hash=fp.SCHEMA_HASH, heartbeat_seq=0, seq=1)
+    assert first[0] == fp.Status(
+        state=S.IDLE,
+        faults=fp.FaultFlags.RESET,
+        bus_voltage_v=6.0,
+        schema_hash=fp.SCHEMA_HASH,
+        heartbeat_seq=0,
+        seq=1,
+    )
     dev.ack(fp.ConfigureTelemetry, rate_hz=0, servo_mask=3, status_rate_hz=25)
     dev.send(fp.Heartbeat(seq=77))
     out = dev.run(1000, block=2)
@@ -679,8 +718,13 @@ def test_finish_line_event_once_at_the_tick_it_is_crossed() -> None:
         start_tick = d.fw.tick - 1
         d.run(400, block=7)
         finish = [o for o in d.sent(fp.Odometry) if o.event == fp.OdometryEvent.FINISH_LINE]
-        assert finish == [fp.Odometry(device_time_us=(start_tick + 250) * 1000, distance_mm=250.0,
-                                      event=fp.OdometryEvent.FINISH_LINE)]
+        assert finish == [
+            fp.Odometry(
+                device_time_us=(start_tick + 250) * 1000,
+                distance_mm=250.0,
+                event=fp.OdometryEvent.FINISH_LINE,
+            )
+        ]
     finally:
         d.close()
 
@@ -698,13 +742,25 @@ def test_no_odometry_on_a_device_without_it() -> None:
 def test_device_info_limits_and_time_sync(dev: Device) -> None:
     out = dev.send(fp.GetInfo())
     major, minor, patch = FIRMWARE_VERSION
-    caps = (fp.Capability.OSCILLATOR | fp.Capability.DIRECT_SETPOINT | fp.Capability.CURRENT_SENSE
-            | fp.Capability.ODOMETRY | fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET)
+    caps = (
+        fp.Capability.OSCILLATOR
+        | fp.Capability.DIRECT_SETPOINT
+        | fp.Capability.CURRENT_SENSE
+        | fp.Capability.ODOMETRY
+        | fp.Capability.VIRTUAL
+        | fp.Capability.PLANT_RESET
+    )
     travel, current, speed = DEFAULT_MAXIMA
     assert out == [
-        fp.DeviceInfo(firmware_major=major, firmware_minor=minor, firmware_patch=patch,
-                      protocol_version=fp.PROTOCOL_VERSION, schema_hash=fp.SCHEMA_HASH, servo_count=2,
-                      capabilities=caps),
+        fp.DeviceInfo(
+            firmware_major=major,
+            firmware_minor=minor,
+            firmware_patch=patch,
+            protocol_version=fp.PROTOCOL_VERSION,
+            schema_hash=fp.SCHEMA_HASH,
+            servo_count=2,
+            capabilities=caps,
+        ),
         fp.DeviceLimits(servo=0, travel_mm=travel, current_a=current, speed_mm_s=speed),
         fp.DeviceLimits(servo=1, travel_mm=travel, current_a=current, speed_mm_s=speed),
     ]
@@ -720,11 +776,16 @@ def test_configure_limits_lowers_never_raises(dev: Device) -> None:
         limits = {"travel_mm": travel, "current_a": current, "speed_mm_s": speed, **fields}
         assert dev.nack(fp.ConfigureLimits, servo=1, **limits) == (fp.NackCode.LIMIT, 1), fields
     assert dev.nack(fp.ConfigureLimits, servo=2, travel_mm=1.0, current_a=1.0, speed_mm_s=1.0) == (
-        fp.NackCode.BAD_SERVO, 2)
+        fp.NackCode.BAD_SERVO,
+        2,
+    )
     dev.ack(fp.ConfigureLimits, servo=1, travel_mm=travel, current_a=current, speed_mm_s=speed)  # equal: fine
     dev.ack(fp.ConfigureLimits, servo=0, travel_mm=2.0, current_a=5.0, speed_mm_s=50.0)
     assert (dev.fw.cfg.travel_mm, dev.fw.cfg.current_a, dev.fw.cfg.speed_mm_s) == (
-        [2.0, travel], [5.0, current], [50.0, speed])
+        [2.0, travel],
+        [5.0, current],
+        [50.0, speed],
+    )
     # commands are clipped to ±travel
     dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=1, status_rate_hz=10)
     dev.send(fp.Setpoint(servo=0, seq=0, position_mm=-3.0))
@@ -732,8 +793,11 @@ def test_configure_limits_lowers_never_raises(dev: Device) -> None:
     last = dev.sent(fp.Telemetry)[-1]
     assert last.command_mm == pytest.approx(-2.0) and last.flags & fp.ServoFlags.LIMITED
     for kind in (fp.StageWaveform, fp.StageShape):
-        fields = ({"amplitude_mm": 1.0, "frequency_hz": 1.0, "phase_deg": 0.0} if kind is fp.StageWaveform
-                  else {"offset_mm": 0.0, "duty": 0.5, "coupling_per_s": 0.0, "alpha_per_s": 1.0})
+        fields = (
+            {"amplitude_mm": 1.0, "frequency_hz": 1.0, "phase_deg": 0.0}
+            if kind is fp.StageWaveform
+            else {"offset_mm": 0.0, "duty": 0.5, "coupling_per_s": 0.0, "alpha_per_s": 1.0}
+        )
         assert dev.nack(kind, servo=3, **fields) == (fp.NackCode.BAD_SERVO, 3)
 
 
@@ -775,8 +839,9 @@ def test_bad_frames_set_the_comm_bit_and_unknown_ids_are_refused(dev: Device) ->
             if dev.fw.heartbeat_seq == 9 and dev.sent(fp.Nack):
                 break
         assert dev.fw.faults & fp.FaultFlags.COMM
-        assert dev.sent(fp.Nack) == [fp.Nack(command_id=fp.Ack.ID, seq=3, error=fp.NackCode.UNKNOWN_COMMAND,
-                                             detail=0)]
+        assert dev.sent(fp.Nack) == [
+            fp.Nack(command_id=fp.Ack.ID, seq=3, error=fp.NackCode.UNKNOWN_COMMAND, detail=0)
+        ]
         assert dev.fw.state is S.IDLE
     finally:
         os.close(host)
