@@ -175,17 +175,18 @@ class DeviceSession:
         self._seq = random.randrange(256)  # a new session's commands never look like an old one's retries
         self._hb_seq = 0
         self._last_status_host = time.monotonic()
-        self._status_seq: int | None = None
+        self._status_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)  # a repeated or late Status is not a loss
         self.status_count = 0  # Status messages received (a fresh one is proof of the state)
         self._sync_sent: dict[int, float] = {}
         # telemetry
         self._rate_hz = 0
         self._rows: dict[int, list[float]] = {}
         self._row_host: dict[int, float] = {}
-        self._next_k = [0] * n_servos
-        self._seen_k = [False] * n_servos
+        self._next_k = [0] * n_servos  # per servo: the sample index expected next
+        self._from_k: list[int | None] = [None] * n_servos  # losses are counted from this index on
         self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
         self._clock_ref: tuple[int, float] | None = None  # (sample index, device time s)
+        self._telemetry_cfg_seq: int | None = None  # the ConfigureTelemetry whose Ack restarted the count
         self._dev_unwrap = _Unwrapper(32)
         self._newest_k = -1
         self._taken_k = -1
@@ -432,17 +433,22 @@ class DeviceSession:
                 row = self._rows[k] = [math.nan] * (4 * self.n_servos)
                 self._row_host[k] = host_s
             base = 4 * s
+            if not math.isnan(row[base + 3]):
+                return  # the same frame twice: received once
+            first = self._from_k[s]
+            if first is None:
+                self._from_k[s] = self._next_k[s] = first = k
+            if first <= k < self._next_k[s]:
+                self.loss.telemetry_lost[s] -= 1  # late, not lost: it was counted when a later one came
             row[base : base + 4] = (
                 msg.position_mm * 1e-3,
                 msg.command_mm * 1e-3,
                 msg.current_a,
                 int(msg.flags),
             )
-            if self._seen_k[s] and k > self._next_k[s]:
+            if k >= self._next_k[s]:
                 self.loss.telemetry_lost[s] += k - self._next_k[s]
-            if k >= self._next_k[s] or not self._seen_k[s]:
                 self._next_k[s] = k + 1
-            self._seen_k[s] = True
             self.loss.telemetry_received[s] += 1
             self._newest_k = max(self._newest_k, k)
             self._cond.notify_all()
@@ -450,7 +456,9 @@ class DeviceSession:
     def _on_sample_clock(self, host_s: float, msg: fp.SampleClock) -> None:
         with self._cond:
             dev_s = self._dev_unwrap(msg.device_time_us) * US
-            if self._clock_ref is None or msg.sample_index < (self._clock_ref[0]):
+            ref = self._clock_ref
+            restarted = ref is not None and msg.sample_index < ref[0]
+            if (ref is None and self._k_unwrap.last is None) or restarted:
                 # telemetry (re)started: indices count from here
                 self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
                 self._k_unwrap(msg.sample_index % 256, msg.sample_index)
@@ -459,6 +467,7 @@ class DeviceSession:
                 self._taken_k = msg.sample_index - 1
                 self._newest_k = msg.sample_index - 1
                 self._next_k = [msg.sample_index] * self.n_servos
+                self._from_k = [msg.sample_index] * self.n_servos
             elif self._k_unwrap.last is not None and msg.sample_index > self._k_unwrap.last:
                 # re-anchor after a gap in telemetry longer than the seq can tell
                 self._k_unwrap.last = msg.sample_index
@@ -467,9 +476,10 @@ class DeviceSession:
     def _on_status(self, host_s: float, msg: fp.Status) -> None:
         with self._cond:
             self._last_status_host = host_s
-            if self._status_seq is not None:
-                self.loss.status_lost += (msg.seq - self._status_seq - 1) % 256
-            self._status_seq = msg.seq
+            newest = self._status_unwrap.last
+            index = self._status_unwrap(msg.seq)
+            if newest is not None and index > newest:
+                self.loss.status_lost += index - newest - 1
             self.status_count += 1
             self.state = fp.DeviceState(msg.state)
             self.faults = fp.FaultFlags(msg.faults)
@@ -495,7 +505,23 @@ class DeviceSession:
     def _on_ack(self, host_s: float, msg: fp.Ack | fp.Nack) -> None:
         with self._cond:
             self._acks[(msg.command_id, msg.seq)] = msg
+            accepted_telemetry = isinstance(msg, fp.Ack) and msg.command_id == fp.ConfigureTelemetry.ID
+            if accepted_telemetry and msg.seq != self._telemetry_cfg_seq:  # not a retry's second Ack
+                self._telemetry_cfg_seq = msg.seq
+                self._restart_telemetry()
             self._cond.notify_all()
+
+    def _restart_telemetry(self) -> None:
+        """The device restarts telemetry at sample 0 on an accepted ConfigureTelemetry: count from
+        there, so the samples are indexed even if the SampleClock that opens the stream is lost."""
+        self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
+        self._k_unwrap.last = -1  # the next sample is index 0
+        self._clock_ref = None
+        self._rows.clear()
+        self._row_host.clear()
+        self._taken_k = self._newest_k = -1
+        self._next_k = [0] * self.n_servos
+        self._from_k = [0] * self.n_servos
 
     def _on_info(self, host_s: float, msg: fp.DeviceInfo) -> None:
         with self._cond:
@@ -582,8 +608,14 @@ class DeviceSession:
 def _nack_detail(kind: type[fp.Message], code: fp.NackCode, detail: int) -> str:
     """A Nack's detail in words, as the spec gives it per code."""
     try:
-        if code is fp.NackCode.FAULT_LATCHED and detail:
+        if code is fp.NackCode.FAULT_LATCHED:
+            if not detail:
+                return "a fault is latched: clear it first"
             return f"{fp.FaultCode(detail).name} is latched or persists"
+        if code is fp.NackCode.TIME_PAST:
+            return "its start time is more than 1 s in the past"
+        if code is fp.NackCode.UNKNOWN_COMMAND:
+            return "the device does not know this command"
         if code is fp.NackCode.BAD_STATE:
             return f"the device is in {fp.DeviceState(detail).name}"
         if code in (fp.NackCode.LIMIT, fp.NackCode.BAD_SERVO):
@@ -591,6 +623,8 @@ def _nack_detail(kind: type[fp.Message], code: fp.NackCode, detail: int) -> str:
         if code is fp.NackCode.BAD_VALUE:
             if detail == 0xFF:
                 return "wrong payload length"
+            if kind is fp.Start:
+                return f"servo {detail} has nothing staged"
             return f"field {kind.FIELDS[detail].name}" if detail < len(kind.FIELDS) else f"detail {detail}"
         if code is fp.NackCode.UNSUPPORTED:
             return f"no capability {fp.Capability(1 << detail).name}"

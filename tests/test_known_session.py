@@ -1,0 +1,634 @@
+"""Known answers for the host session: loss counters against drops of known size, retries, the
+clock estimate, Nack reasons in words, the handshake and its checks, the heartbeat, and a device
+that goes to ESTOP while a run is armed.
+
+Two ways in, both through real parts. Exact counting is driven with frames we encode ourselves:
+the session's own dispatch is fed decoded messages, as its reader thread feeds it. End to end, the
+virtual firmware runs on a thread behind a real pty, and a port of ours between it and the wire drops
+exactly the frames a test names (or slips in a message the device "received", such as a hardware
+e-stop), so every counter has an answer known before the run.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from crawler.wiring import sim_params, stiffness_plant_factory
+from hal.backends.device_ports import PtyPort
+from hal.backends.links import SerialLink
+from hal.backends.session import (
+    ClockEstimate,
+    DeviceSession,
+    LossCounters,
+    SessionConfig,
+    _nack_detail,
+    _Unwrapper,
+)
+from hal.backends.virtual_firmware import VirtualFirmware
+from hal.errors import AckTimeout, CommandRefused, DeviceFault, LinkLost, ProtocolMismatch
+
+S = fp.DeviceState
+Drop = Callable[[fp.Message], bool]
+
+
+# ---------------------------------------------------------------------------------- helpers
+
+
+class ScriptedPort(PtyPort):
+    """The firmware's pty, with a script between it and the wire: `drop` decides, message by
+    message, what never reaches the host; `inject` hands the firmware messages as if received."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.drop: Drop = lambda m: False
+        self.heard: list[tuple[float, fp.Message]] = []  # what the host sent, with arrival times
+        self._inject: list[fp.Message] = []
+        self._lock = threading.Lock()
+
+    def write(self, msgs: list[fp.Message]) -> None:
+        super().write([m for m in msgs if not self.drop(m)])
+
+    def read(self, timeout_s: float) -> list[fp.Message]:
+        msgs = super().read(timeout_s)
+        now = time.monotonic()
+        with self._lock:
+            self.heard += [(now, m) for m in msgs]
+            extra, self._inject = self._inject, []
+        return msgs + extra
+
+    def inject(self, msg: fp.Message) -> None:
+        with self._lock:
+            self._inject.append(msg)
+
+    def heard_kinds(self) -> list[type[fp.Message]]:
+        with self._lock:
+            return [type(m) for _, m in self.heard]
+
+
+class DropNext:
+    """Drop the next `count` messages matching `match` (once `armed`), and count them."""
+
+    def __init__(self, count: int, match: Callable[[fp.Message], bool]) -> None:
+        self.count, self.match = count, match
+        self.dropped: list[fp.Message] = []
+        self.armed = False
+
+    def __call__(self, msg: fp.Message) -> bool:
+        if self.armed and len(self.dropped) < self.count and self.match(msg):
+            self.dropped.append(msg)
+            return True
+        return False
+
+
+@contextmanager
+def device(**kwargs: Any) -> Iterator[tuple[VirtualFirmware, ScriptedPort, str]]:
+    port = ScriptedPort()
+    fw = VirtualFirmware(port, stiffness_plant_factory(sim_params()), speed=1.0, **kwargs)
+    fw.start()
+    try:
+        yield fw, port, port.describe()
+    finally:
+        fw.stop()
+        port.close()
+
+
+@contextmanager
+def session(
+    uri: str, config: SessionConfig | None = None, *, open_it: bool = True
+) -> Iterator[DeviceSession]:
+    link = SerialLink.open(uri.removeprefix("serial:"), 1_000_000)
+    s = DeviceSession(link, config)
+    try:
+        if open_it:
+            s.open()
+        yield s
+    finally:
+        s.close()
+
+
+def wait_until(what: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if what():
+            return True
+        time.sleep(0.005)
+    return what()
+
+
+@pytest.fixture
+def bare() -> Iterator[DeviceSession]:
+    """A session whose dispatch we feed by hand (its link is loop://, nothing else reads it)."""
+    s = DeviceSession(SerialLink.open("loop://", 115200))
+    yield s
+    s.close()
+
+
+def telemetry(seq: int, servo: int, position_mm: float = 0.0) -> fp.Telemetry:
+    return fp.Telemetry(
+        seq=seq % 256,
+        servo=servo,
+        flags=fp.ServoFlags.ENABLED,
+        position_mm=position_mm,
+        command_mm=0.0,
+        current_a=0.0,
+    )
+
+
+def status(seq: int, state: S = S.IDLE, schema_hash: int = fp.SCHEMA_HASH) -> fp.Status:
+    return fp.Status(
+        state=state,
+        faults=fp.FaultFlags(0),
+        bus_voltage_v=6.0,
+        schema_hash=schema_hash,
+        heartbeat_seq=0,
+        seq=seq % 256,
+    )
+
+
+# ---------------------------------------------------------------------------------- loss counting, exact
+
+
+def test_status_loss_counts_exactly_the_gap(bare: DeviceSession) -> None:
+    """Status seq 250…255, then 3 (wrapped; 0, 1, 2 lost), 4, then 9 (5…8 lost): 3 + 4 = 7 lost.
+    A repeated Status (the same seq twice) and a late one (seq 2 after 9) are no loss."""
+    for seq in [250, 251, 252, 253, 254, 255, 3, 4, 4, 9, 2, 10]:
+        bare._dispatch(0.0, status(seq))
+    assert bare.loss.status_lost == 7
+    assert bare.status_count == 12
+
+
+def test_telemetry_loss_per_servo_and_a_late_frame_is_not_lost(bare: DeviceSession) -> None:
+    """Samples 0…19 on both servos, with servo 0's frames 5, 6, 7 dropped and servo 1's 12 arriving
+    after 15 (late): servo 0 lost 3, servo 1 lost 0; a duplicated frame counts once."""
+    bare._rate_hz = 100
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=2_000_000))
+    for k in range(20):
+        if k not in (5, 6, 7):
+            bare._dispatch(0.0, telemetry(k, 0, position_mm=k))
+        if k == 12:
+            continue
+        bare._dispatch(0.0, telemetry(k, 1))
+        if k == 15:
+            bare._dispatch(0.0, telemetry(12, 1))
+    bare._dispatch(0.0, telemetry(19, 1))  # the same frame again
+    assert bare.loss.telemetry_lost == [3, 0]
+    assert bare.loss.telemetry_received == [17, 20]
+    frames = bare.take_telemetry(until_complete=False)
+    assert list(frames.sample_index) == list(range(20))
+    # t_k = device_time + (k − sample_index) / rate = 2.0 + k / 100
+    assert frames.time_s == pytest.approx(2.0 + np.arange(20) / 100)
+    assert np.isnan(frames.position_m[5:8, 0]).all() and list(frames.flags[5:8, 0]) == [-1, -1, -1]
+    assert frames.position_m[8, 0] == pytest.approx(8e-3)
+    assert int(frames.flags[8, 0]) == int(fp.ServoFlags.ENABLED)
+
+
+def test_frames_lost_right_after_the_sample_clock_are_counted(bare: DeviceSession) -> None:
+    """The first sample after SampleClock(k = 40) is 40: if 40, 41 of servo 0 never arrive, that
+    is 2 lost, not a late start."""
+    bare._rate_hz = 100
+    bare._dispatch(0.0, fp.SampleClock(sample_index=40, device_time_us=0))
+    for k in range(40, 50):
+        if k >= 42:
+            bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+    assert bare.loss.telemetry_lost == [2, 0]
+
+
+def test_a_sample_already_delivered_is_not_taken_again(bare: DeviceSession) -> None:
+    bare._rate_hz = 100
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=0))
+    for k in range(5):
+        bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+    first = bare.take_telemetry()  # holds back the newest (4): its other frame may be on the wire
+    assert list(first.sample_index) == [0, 1, 2, 3]
+    bare._dispatch(0.0, telemetry(2, 0))  # a straggler of a delivered sample
+    bare._dispatch(0.0, telemetry(5, 0))
+    rest = bare.take_telemetry(until_complete=False)
+    assert list(rest.sample_index) == [4, 5]
+    assert bare.newest_sample_s() == pytest.approx(0.05)
+
+
+def test_the_device_clock_wrap_does_not_break_sample_times(bare: DeviceSession) -> None:
+    """SampleClock at 2^32 − 1000 µs, then after the wrap (sample 128 at 500 Hz, 256 ms later) at
+    255 000 µs: times run on, 4294.966296 s + k / 500."""
+    bare._rate_hz = 500
+    t0_us = (1 << 32) - 1000
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=t0_us))
+    for k in range(200):
+        if k == 128:
+            bare._dispatch(
+                0.0, fp.SampleClock(sample_index=128, device_time_us=(t0_us + 256_000) % (1 << 32))
+            )
+        bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+    frames = bare.take_telemetry(until_complete=False)
+    assert frames.time_s == pytest.approx(t0_us * 1e-6 + np.arange(200) / 500, abs=1e-9)
+    assert bare.wait_for_sample(t0_us * 1e-6 + 199 / 500, 0.0)
+    assert not bare.wait_for_sample(t0_us * 1e-6 + 200 / 500, 0.0)
+
+
+def test_an_accepted_configure_telemetry_restarts_the_count_even_if_its_sample_clock_is_lost(
+    bare: DeviceSession,
+) -> None:
+    """Old telemetry (samples 5000…) is forgotten at the Ack; the new stream counts from 0 though
+    SampleClock(0) never came, and SampleClock(128) gives every sample its time: 7.0 + (k − 128)/500."""
+    bare._rate_hz = 500
+    bare._dispatch(0.0, fp.SampleClock(sample_index=5000, device_time_us=1_000_000))
+    for k in range(5000, 5010):
+        bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+    bare._dispatch(0.0, fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=17))
+    for k in range(200):
+        if k == 128:
+            bare._dispatch(0.0, fp.SampleClock(sample_index=128, device_time_us=7_000_000))
+        bare._dispatch(0.0, telemetry(k, 0))
+        if k == 150:
+            bare._dispatch(0.0, fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=17))  # a retry's Ack
+        bare._dispatch(0.0, telemetry(k, 1))
+    frames = bare.take_telemetry(until_complete=False)
+    assert list(frames.sample_index) == list(range(200))
+    assert frames.time_s == pytest.approx(7.0 + (np.arange(200) - 128) / 500)
+    assert bare.loss.telemetry_lost == [0, 0]
+
+
+def test_a_lost_periodic_sample_clock_changes_nothing(bare: DeviceSession) -> None:
+    bare._rate_hz = 500
+    bare._dispatch(0.0, fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=1))
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=3_000_000))
+    for k in range(300):  # the SampleClock at 128 and 256 lost
+        bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+    frames = bare.take_telemetry(until_complete=False)
+    assert list(frames.sample_index) == list(range(300))
+    assert frames.time_s[-1] == pytest.approx(3.0 + 299 / 500)
+    assert bare.loss.telemetry_lost == [0, 0]
+
+
+def test_telemetry_for_a_servo_the_device_does_not_have_is_ignored(bare: DeviceSession) -> None:
+    bare._dispatch(0.0, telemetry(0, 3))
+    assert bare.loss.telemetry_received == [0, 0]
+
+
+def test_loss_counters_as_a_dict() -> None:
+    loss = LossCounters(
+        telemetry_lost=[1, 2], telemetry_received=[3, 4], status_lost=5, bad_frames=6, ack_retries=7
+    )
+    assert loss.as_dict() == {
+        "telemetry_lost": [1, 2],
+        "telemetry_received": [3, 4],
+        "status_lost": 5,
+        "bad_frames": 6,
+        "ack_retries": 7,
+    }
+
+
+# ---------------------------------------------------------------------------------- unwrapping, clock
+
+
+def test_unwrapper_edges() -> None:
+    """8 bits, 16 behind: 250, 255, 3 → 250, 255, 259; 16 behind the newest is late (243), 17
+    behind is taken as ahead (242 → 498); the newest never goes back."""
+    u = _Unwrapper(8, behind=16)
+    assert [u(v) for v in (250, 255, 3)] == [250, 255, 259]
+    assert u((259 - 16) % 256) == 243 and u.last == 259
+    assert u((259 - 17) % 256) == 498 and u.last == 498
+    hinted = _Unwrapper(8, behind=16)
+    assert hinted(650 % 256, 650) == 650  # the hint places the first value
+    assert hinted(651 % 256) == 651
+    wide = _Unwrapper(32)  # behind defaults to half the range
+    assert wide.behind == 1 << 31
+    assert wide((1 << 32) - 10) == (1 << 32) - 10
+    assert wide(5) == (1 << 32) + 5
+
+
+def test_clock_estimate_fits_offset_and_drift_exactly() -> None:
+    """Exchanges at host 10.0, 10.1 … 10.5 s (round trip 2 ms) of a device at 5 + 2·host: drift 2,
+    offset 5, and the device time at host 11 s is 27 s (anchored at the latest exchange)."""
+    c = ClockEstimate()
+    assert c.device_time(3.0) == 3.0 and math.isnan(c.best_rtt_s)
+    for i in range(6):
+        mid = 10.0 + 0.1 * i
+        c.add(mid - 0.001, mid + 0.001, 5.0 + 2.0 * mid)
+    assert c.samples == 6
+    assert c.drift == pytest.approx(2.0, abs=1e-9)
+    assert c.offset_s == pytest.approx(5.0, abs=1e-7)
+    assert c.device_time(11.0) == pytest.approx(27.0, abs=1e-9)
+    assert c.best_rtt_s == pytest.approx(0.002)
+
+
+def test_clock_estimate_with_exchanges_too_close_keeps_the_drift() -> None:
+    """Two exchanges 10 ms apart (≤ 50 ms) say nothing of drift: it stays 1, the offset follows
+    the latest (device 100.02 at host 0.02: offset 100.0)."""
+    c = ClockEstimate()
+    c.add(0.0, 0.0, 100.0)
+    c.add(0.01, 0.03, 100.02)
+    assert c.drift == 1.0
+    assert c.offset_s == pytest.approx(100.0)
+    assert c.device_time(1.02) == pytest.approx(101.02)
+
+
+def test_clock_estimate_drops_exchanges_delayed_on_the_way() -> None:
+    """Four exchanges with a 1 ms round trip on device = host + 7, plus two whose round trip
+    (6 ms, more than 3 × 1 ms + 2 ms) hid a 40 ms error: the fit ignores them. One at exactly
+    3 × best + 2 ms is kept, and pulls the fit."""
+    c = ClockEstimate()
+    best = 2.0**-10  # a round trip exact in binary, so the threshold is exact too
+    for i in range(4):
+        send = 1.0 + 0.25 * i
+        c.add(send, send + best, send + best / 2 + 7.0)
+    c.add(3.0, 3.006, 3.003 + 7.04)
+    c.add(3.25, 3.256, 3.253 + 7.04)
+    assert c.drift == pytest.approx(1.0, abs=1e-9)
+    assert c.offset_s == pytest.approx(7.0, abs=1e-9)
+    kept = ClockEstimate()
+    for i in range(4):
+        send = 1.0 + 0.25 * i
+        kept.add(send, send + best, send + best / 2 + 7.0)
+    limit = 3 * best + 2e-3
+    kept.add(0.0, limit, limit / 2 + 7.5)  # on the limit: kept
+    assert kept.drift != pytest.approx(1.0, abs=1e-6)
+
+
+def test_clock_estimate_falls_back_to_every_exchange_when_too_few_are_good() -> None:
+    """Three exchanges: one quick, two slow (20 ms). Only one is 'good': too few, so all three are
+    fitted — device = 2·host exactly."""
+    c = ClockEstimate()
+    c.add(0.0, 0.001, 2 * 0.0005)
+    c.add(0.1, 0.12, 2 * 0.11)
+    c.add(0.2, 0.22, 2 * 0.21)
+    assert c.drift == pytest.approx(2.0, abs=1e-9)
+    assert c.offset_s == pytest.approx(0.0, abs=1e-9)
+
+
+# ---------------------------------------------------------------------------------- refusals in words
+
+
+@pytest.mark.parametrize(
+    ("kind", "code", "detail", "words"),
+    [
+        (fp.ConfigureTelemetry, fp.NackCode.BAD_VALUE, 1, "field rate_hz"),
+        (fp.StageShape, fp.NackCode.BAD_VALUE, 0xFF, "wrong payload length"),
+        (fp.StageShape, fp.NackCode.BAD_VALUE, 9, "detail 9"),
+        (fp.Start, fp.NackCode.BAD_VALUE, 1, "servo 1 has nothing staged"),
+        (fp.Start, fp.NackCode.BAD_STATE, 4, "the device is in DIRECT"),
+        (fp.Start, fp.NackCode.LIMIT, 1, "servo 1"),
+        (fp.StageWaveform, fp.NackCode.BAD_SERVO, 3, "servo 3"),
+        (fp.ResetPlant, fp.NackCode.UNSUPPORTED, 6, "no capability PLANT_RESET"),
+        (fp.Start, fp.NackCode.FAULT_LATCHED, 1, "WATCHDOG is latched or persists"),
+        (fp.Start, fp.NackCode.FAULT_LATCHED, 0, "a fault is latched: clear it first"),
+        (fp.Start, fp.NackCode.TIME_PAST, 0, "its start time is more than 1 s in the past"),
+        (fp.Start, fp.NackCode.UNKNOWN_COMMAND, 0, "the device does not know this command"),
+        (fp.Start, fp.NackCode.BAD_STATE, 99, "detail 99"),  # no such state: the number
+    ],
+)
+def test_each_refusal_reason_in_words(
+    kind: type[fp.Message], code: fp.NackCode, detail: int, words: str
+) -> None:
+    assert _nack_detail(kind, code, detail) == words
+
+
+# ---------------------------------------------------------------------------------- faults, status
+
+
+def test_a_device_fault_ends_the_run_only_once_the_session_is_armed(bare: DeviceSession) -> None:
+    bare._dispatch(0.0, fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=1, value=2500))
+    bare._dispatch(0.0, status(1, S.FAULT))
+    assert bare.failure is None and len(bare.fault_reports) == 1  # before the handshake: recorded only
+    bare._armed = True
+    bare._dispatch(0.0, fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=1, value=2500))
+    assert isinstance(bare.failure, DeviceFault)
+    what = fp.describe_fault(fp.FaultCode.OVERCURRENT, 1, 2500)
+    assert str(bare.failure) == f"device fault OVERCURRENT: {what}"
+    with pytest.raises(DeviceFault):
+        bare.check()
+
+
+def test_a_reset_during_the_run_says_so(bare: DeviceSession) -> None:
+    bare._armed = True
+    bare._dispatch(0.0, fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0))
+    assert str(bare.failure) == "the device reset during the run (state lost)"
+
+
+@pytest.mark.parametrize("state", [S.ESTOP, S.FAULT])
+def test_status_alone_says_the_device_stopped(bare: DeviceSession, state: S) -> None:
+    """The Fault message may be lost: a Status in ESTOP or FAULT while armed ends the run, naming
+    the state and the latched bits; RUNNING or STOPPING do not."""
+    bare._armed = True
+    for seq, ok in enumerate((S.RUNNING, S.STOPPING, S.IDLE)):
+        bare._dispatch(0.0, status(seq, ok))
+    assert bare.failure is None
+    bare._dispatch(
+        0.0,
+        fp.Status(
+            state=state,
+            faults=fp.FaultFlags.ESTOP | fp.FaultFlags.RESET,
+            bus_voltage_v=6.0,
+            schema_hash=fp.SCHEMA_HASH,
+            heartbeat_seq=0,
+            seq=9,
+        ),
+    )
+    assert isinstance(bare.failure, DeviceFault)
+    assert str(bare.failure) == f"device is in {state.name} (faults: ESTOP, RESET)"
+    assert bare.state is state and bare.bus_voltage_v == pytest.approx(6.0)
+
+
+def test_a_status_with_another_schema_is_a_mismatch(bare: DeviceSession) -> None:
+    bare._dispatch(0.0, status(1, schema_hash=0x1234))
+    assert isinstance(bare.failure, ProtocolMismatch)
+    assert str(bare.failure) == "device Status carries schema 0x1234"
+
+
+def test_the_first_failure_is_kept(bare: DeviceSession) -> None:
+    bare._armed = True
+    bare._dispatch(0.0, fp.Fault(code=fp.FaultCode.ESTOP, servo=0xFF, value=0))
+    bare._dispatch(0.0, fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0))
+    assert "ESTOP" in str(bare.failure)
+
+
+def test_odometry_and_limits_and_info_are_stored(bare: DeviceSession) -> None:
+    bare._dispatch(
+        0.0, fp.Odometry(device_time_us=1_500_000, distance_mm=12.3, event=fp.OdometryEvent.PERIODIC)
+    )
+    assert list(bare.odometry) == [(1.5, pytest.approx(0.0123), 0)]
+    limits = fp.DeviceLimits(servo=1, travel_mm=10.0, current_a=2.0, speed_mm_s=300.0)
+    bare._dispatch(0.0, limits)
+    assert bare.device_limits == {1: limits}
+
+
+# ---------------------------------------------------------------------------------- end to end
+
+
+def test_handshake_order_and_configuration_values() -> None:
+    """docs/protocol.md, 'For the host': GetInfo, a Heartbeat, Stop, ClearFault, time syncs, then
+    ConfigureWatchdog (250 ms: at least 10 heartbeats of 20 ms) and ConfigureTelemetry (500 Hz,
+    every servo, Status at 20 Hz); heartbeats keep coming."""
+    with device() as (fw, port, uri), session(uri) as s:
+        assert s.info is not None and s.info.servo_count == 2 and s.n_servos == 2
+        assert s.state_at_connect is S.IDLE and s.faults_at_connect & fp.FaultFlags.RESET
+        assert len(s.device_limits) == 2
+        kinds = port.heard_kinds()
+        first = [k for i, k in enumerate(kinds) if k not in kinds[:i]]
+        assert first[:4] == [fp.GetInfo, fp.Heartbeat, fp.Stop, fp.ClearFault]
+        assert (
+            kinds.index(fp.ClearFault) < kinds.index(fp.TimeSyncRequest) < kinds.index(fp.ConfigureWatchdog)
+        )
+        assert kinds.count(fp.TimeSyncRequest) >= 7
+        heard = [m for _, m in port.heard]
+        (wd,) = [m for m in heard if isinstance(m, fp.ConfigureWatchdog)]
+        (tm,) = [m for m in heard if isinstance(m, fp.ConfigureTelemetry)]
+        assert wd.timeout_ms == 250 and s.watchdog_ms == 250
+        assert (tm.rate_hz, tm.servo_mask, tm.status_rate_hz) == (500, 0xFF, 20)
+        assert fw.cfg.watchdog_s == 0.25 and fw.cfg.telemetry_hz == 500
+        assert s.clock.samples >= 5 and s.clock.drift == pytest.approx(1.0, abs=0.05)
+        assert abs(s.device_now_s(fresh=True) - fw.now_s) < 0.1
+        assert s._armed
+
+
+def test_heartbeat_every_20_ms_with_consecutive_seqs() -> None:
+    """Over 1 s, a heartbeat every 20 ms is 50; however loaded the machine, the loop cannot send
+    more than 51, and a host that sent fewer than 20 would let a 250 ms watchdog trip. Each seq is
+    the last one + 1 (mod 256)."""
+    with device() as (_, port, uri), session(uri):
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        t1 = time.monotonic()
+        with port._lock:
+            beats = [m for t, m in port.heard if isinstance(m, fp.Heartbeat) and t0 <= t < t1]
+        assert 20 <= len(beats) <= 51, len(beats)
+        seqs = [b.seq for b in beats]
+        assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False)), seqs
+
+
+def test_another_protocol_version_is_refused_naming_both() -> None:
+    with device(protocol_version=1) as (_, _, uri), session(uri, open_it=False) as s:
+        with pytest.raises(ProtocolMismatch) as err:
+            s.open()
+    assert str(err.value).endswith(
+        f"device speaks protocol v1 schema 0x{fp.SCHEMA_HASH:04X}; this host speaks v{fp.PROTOCOL_VERSION} "
+        f"schema 0x{fp.SCHEMA_HASH:04X}. Update the firmware or the host so they match."
+    )
+
+
+def test_dropped_status_and_telemetry_are_counted_exactly() -> None:
+    """Drop 3 Status frames and 5 of servo 1's Telemetry frames once the session is open: the
+    counters say 3 and [0, 5]; nothing else was lost."""
+    status_drop = DropNext(3, lambda m: isinstance(m, fp.Status))
+    tele_drop = DropNext(5, lambda m: isinstance(m, fp.Telemetry) and m.servo == 1)
+    with device() as (_, port, uri):
+        port.drop = lambda m: status_drop(m) or tele_drop(m)
+        with session(uri) as s:
+            base_status = s.loss.status_lost
+            base_tele = list(s.loss.telemetry_lost)
+            status_drop.armed = tele_drop.armed = True
+            assert wait_until(lambda: len(status_drop.dropped) == 3 and len(tele_drop.dropped) == 5)
+            seen = s.status_count
+            received = list(s.loss.telemetry_received)
+            assert wait_until(
+                lambda: s.status_count >= seen + 3 and s.loss.telemetry_received[1] > received[1] + 50
+            )
+            assert s.loss.status_lost - base_status == 3
+            assert [a - b for a, b in zip(s.loss.telemetry_lost, base_tele, strict=True)] == [0, 5]
+            assert s.loss.bad_frames == 0 and s.loss.ack_retries == 0
+
+
+def test_a_lost_ack_is_retried_and_the_device_acts_once() -> None:
+    """The first Ack of ConfigureWatchdog is dropped: the host resends the same command byte for
+    byte (one retry counted), the device answers again without acting twice."""
+    drop = DropNext(1, lambda m: isinstance(m, fp.Ack) and m.command_id == fp.ConfigureLimits.ID)
+    cfg = SessionConfig(ack_timeout_s=0.1)
+    with device() as (fw, port, uri):
+        port.drop = drop
+        with session(uri, cfg) as s:
+            drop.armed = True
+            ack = s.command(fp.ConfigureLimits, servo=0, travel_mm=10.0, current_a=5.0, speed_mm_s=500.0)
+            assert isinstance(ack, fp.Ack) and len(drop.dropped) == 1
+            assert s.loss.ack_retries == 1
+            sent = [m for _, m in port.heard if isinstance(m, fp.ConfigureLimits)]
+            assert len(sent) == 2 and sent[0] == sent[1]
+            assert fw.cfg.travel_mm[0] == 10.0
+
+
+def test_no_answer_at_all_is_an_ack_timeout_after_every_try() -> None:
+    drop = DropNext(99, lambda m: isinstance(m, fp.Ack | fp.Nack) and m.command_id == fp.StageWaveform.ID)
+    cfg = SessionConfig(ack_timeout_s=0.05, ack_retries=3)
+    with device() as (_, port, uri):
+        port.drop = drop
+        with session(uri, cfg) as s:
+            drop.armed = True
+            with pytest.raises(AckTimeout) as err:
+                s.command(fp.StageWaveform, servo=0, amplitude_mm=1.0, frequency_hz=1.0, phase_deg=0.0)
+            assert str(err.value).endswith("no answer to StageWaveform after 4 tries")
+            assert s.loss.ack_retries == 3
+            assert len([m for _, m in port.heard if isinstance(m, fp.StageWaveform)]) == 4
+
+
+def test_a_refusal_is_raised_in_words() -> None:
+    with device() as (_, _, uri), session(uri) as s:
+        with pytest.raises(CommandRefused) as err:
+            s.command(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+        assert str(err.value) == "device refused Start: BAD_VALUE (servo 0 has nothing staged)"
+        with pytest.raises(CommandRefused) as err:
+            s.configure_limits(1, travel_mm=50.0, current_a=1.0, speed_mm_s=100.0)
+        assert str(err.value) == "device refused ConfigureLimits: LIMIT (servo 1)"
+
+
+def test_estop_while_a_start_is_armed_ends_the_run_at_once() -> None:
+    """Start staged for 3 s ahead; before it commits the device is e-stopped (its own input) and its
+    Fault ESTOP frame is lost. The Status that says ESTOP ends the run well before the start time:
+    the host does not wait for a start that will never come."""
+    drop = DropNext(1, lambda m: isinstance(m, fp.Fault) and m.code == fp.FaultCode.ESTOP)
+    with device() as (fw, port, uri):
+        port.drop = drop
+        with session(uri) as s:
+            for servo in (0, 1):
+                s.command(fp.StageWaveform, servo=servo, amplitude_mm=5.0, frequency_hz=1.0, phase_deg=0.0)
+                s.command(
+                    fp.StageShape, servo=servo, offset_mm=0.0, duty=0.5, coupling_per_s=0.0, alpha_per_s=5.0
+                )
+            at_s = s.device_now_s(fresh=True) + 3.0
+            s.command(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=int(at_s * 1e6) % (1 << 32))
+            drop.armed = True
+            t0 = time.monotonic()
+            port.inject(fp.EStop())
+            assert s.wait_for_sample(at_s + 1.0, 2.5)  # woken by the failure, not by a sample
+            waited = time.monotonic() - t0
+            assert isinstance(s.failure, DeviceFault) and "ESTOP" in str(s.failure)
+            assert len(drop.dropped) == 1 and not any(f.code == fp.FaultCode.ESTOP for f in s.fault_reports)
+            assert waited < 2.5
+            with pytest.raises(DeviceFault):
+                s.check()
+            assert fw.state is S.ESTOP and fw.first_start_s is None  # the Start never committed
+
+
+def test_a_device_gone_quiet_is_e_stopped_and_the_link_declared_lost() -> None:
+    """Every Status dropped after the handshake: after link_timeout_s (0.3 s) with none, the host
+    sends EStop first, then fails with LinkLost."""
+    drop = DropNext(10**9, lambda m: isinstance(m, fp.Status))
+    cfg = SessionConfig(link_timeout_s=0.3)
+    with device() as (fw, port, uri):
+        port.drop = drop
+        with session(uri, cfg) as s:
+            drop.armed = True
+            assert wait_until(lambda: s.failure is not None, 3.0)
+            assert isinstance(s.failure, LinkLost)
+            assert str(s.failure).endswith("s; e-stop sent")
+            assert wait_until(lambda: fw.state is S.ESTOP, 2.0)
+
+
+def test_clear_faults_returns_to_idle_and_forgets_the_failure() -> None:
+    with device() as (fw, port, uri), session(uri) as s:
+        port.inject(fp.EStop())
+        assert wait_until(lambda: isinstance(s.failure, DeviceFault))
+        assert s.clear_faults()
+        assert s.failure is None and s.state is S.IDLE and s._armed
