@@ -11,6 +11,7 @@ e-stop), so every counter has an answer known before the run.
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -507,13 +508,16 @@ def test_heartbeat_every_20_ms_with_consecutive_seqs() -> None:
             beats = [m for t, m in port.heard if isinstance(m, fp.Heartbeat) and t0 <= t < t1]
         assert 20 <= len(beats) <= 51, len(beats)
         seqs = [b.seq for b in beats]
-        assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False)), seqs
+        assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs)), seqs
 
 
 def test_another_protocol_version_is_refused_naming_both() -> None:
-    with device(protocol_version=1) as (_, _, uri), session(uri, open_it=False) as s:
-        with pytest.raises(ProtocolMismatch) as err:
-            s.open()
+    with (
+        device(protocol_version=1) as (_, _, uri),
+        session(uri, open_it=False) as s,
+        pytest.raises(ProtocolMismatch) as err,
+    ):
+        s.open()
     assert str(err.value).endswith(
         f"device speaks protocol v1 schema 0x{fp.SCHEMA_HASH:04X}; this host speaks v{fp.PROTOCOL_VERSION} "
         f"schema 0x{fp.SCHEMA_HASH:04X}. Update the firmware or the host so they match."
@@ -627,7 +631,7 @@ def test_a_device_gone_quiet_is_e_stopped_and_the_link_declared_lost() -> None:
 
 
 def test_clear_faults_returns_to_idle_and_forgets_the_failure() -> None:
-    with device() as (fw, port, uri), session(uri) as s:
+    with device() as (_, port, uri), session(uri) as s:
         port.inject(fp.EStop())
         assert wait_until(lambda: isinstance(s.failure, DeviceFault))
         assert s.clear_faults()
