@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import threading
 import time
+import tty
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -35,7 +37,7 @@ from hal.backends.session import (
     _Unwrapper,
 )
 from hal.backends.virtual_firmware import VirtualFirmware
-from hal.errors import AckTimeout, CommandRefused, DeviceFault, LinkLost, ProtocolMismatch
+from hal.errors import AckTimeout, CommandRefused, DeviceFault, LinkError, LinkLost, ProtocolMismatch
 
 S = fp.DeviceState
 Drop = Callable[[fp.Message], bool]
@@ -636,3 +638,57 @@ def test_clear_faults_returns_to_idle_and_forgets_the_failure() -> None:
         assert wait_until(lambda: isinstance(s.failure, DeviceFault))
         assert s.clear_faults()
         assert s.failure is None and s.state is S.IDLE and s._armed
+
+
+def test_telemetry_before_any_sample_clock_counts_from_the_first_frame(bare: DeviceSession) -> None:
+    """No SampleClock yet: indices come from the seq (the first frame seen is 7), losses count from
+    there (8 lost on servo 0), and no time is invented — NaN, nothing to wait for."""
+    bare._rate_hz = 100
+    for k in (7, 8, 9, 18):
+        bare._dispatch(0.0, telemetry(k, 0))
+    bare._dispatch(0.0, telemetry(6, 0))  # before the first: not a late frame of the count
+    assert bare.loss.telemetry_lost == [8, 0]
+    assert bare.newest_sample_s() is None
+    assert not bare.wait_for_sample(0.0, 0.0)
+    frames = bare.take_telemetry(until_complete=False)
+    assert list(frames.sample_index) == [6, 7, 8, 9, 18]  # nothing was delivered yet: 6 is kept
+    assert np.isnan(frames.time_s).all()
+
+
+def test_no_device_info_is_a_link_error_after_five_requests() -> None:
+    """Nobody at the other end of the pty: five GetInfo, 0.4 s apart, then a LinkError that says
+    what to check."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+    try:
+        with session("serial:" + name, open_it=False) as s:
+            with pytest.raises(LinkError) as err:
+                s.open()
+            assert str(err.value) == (
+                f"{name}: no DeviceInfo from the device (is it powered, is this the right port, "
+                "baud rate or CAN bitrate and node?)"
+            )
+            time.sleep(0.05)
+            decoder = fp.SerialDecoder()
+            decoder.feed(os.read(master, 65536))
+            assert [type(m) for m in decoder.messages()] == [fp.GetInfo] * 5
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_link_that_fails_under_the_session_is_its_failure() -> None:
+    """The device end of the pty goes away: the host's reads fail, the session's failure is that
+    LinkError, check() raises it, and estop() (best effort) does not."""
+    with device() as (fw, port, uri), session(uri) as s:
+        fw.stop()
+        os.close(port._slave_keepalive)
+        os.close(port.master)
+        assert wait_until(lambda: s.failure is not None, 3.0)
+        assert isinstance(s.failure, LinkError)
+        with pytest.raises(LinkError):
+            s.check()
+        s.estop()
+        with pytest.raises(LinkError):
+            s.send(fp.Heartbeat(seq=1))

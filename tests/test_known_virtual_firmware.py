@@ -11,7 +11,10 @@ to its position, and the robot travels 1 mm per tick, so every number sent is kn
 
 from __future__ import annotations
 
+import io
+import json
 import os
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -916,3 +919,68 @@ def test_speed_must_be_positive() -> None:
             VirtualFirmware(port, ExactPlant, speed=0.0)
     finally:
         port.close()
+
+
+def test_stop_in_direct_holds_the_last_setpoint_and_idles_at_once(dev: Device) -> None:
+    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=4.0))
+    dev.run(3)
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    assert dev.fw.state is S.IDLE
+    dev.run(50)
+    assert dev.plants[-1].position_m == pytest.approx([0.0, 4e-3])
+
+
+def test_start_of_one_servo_leaves_the_other_holding(dev: Device) -> None:
+    dev.ack(fp.ConfigureWatchdog, timeout_ms=10000)
+    dev.stage(amplitude_mm=5.0, alpha_per_s=50.0)
+    dev.ack(fp.Start, servo_mask=0b01, start_time_us=0)
+    dev.run(300)
+    assert dev.fw.state is S.RUNNING
+    assert abs(dev.plants[-1].position_m[0]) > 1e-3 and dev.plants[-1].position_m[1] == 0.0
+
+
+def test_messages_without_a_handler_are_ignored(dev: Device) -> None:
+    assert dev.send(fp.Ack(command_id=3, seq=1)) == []
+    assert dev.fw.state is S.IDLE and dev.fw.last_command is None
+
+
+def test_events_log_says_what_happened_on_the_device_clock() -> None:
+    """The JSON-lines log a test reads from the device side: the Start, the watchdog trip with its
+    quiet time, the fault and where the servos stopped, each stamped with device time."""
+    log = io.StringIO()
+    d = Device(events=log)
+    try:
+        d.start_running()
+        d.run(501)
+    finally:
+        d.close()
+    events = [json.loads(line) for line in log.getvalue().splitlines()]
+    kinds = [e["event"] for e in events]
+    assert kinds == ["start", "watchdog_trip", "servos_stopped", "fault"]
+    start, trip, stopped, fault = events
+    assert start["t"] == 0.0 and start["phases"] == [0.0, 180.0]
+    assert trip == {**trip, "t": 0.501, "last_heartbeat": 0.0, "quiet_ms": 501}
+    assert fault == {**fault, "code": "WATCHDOG", "servo": 255, "value": 501}
+    assert stopped["t"] == 0.501
+
+
+def test_the_main_loop_paces_device_time_and_ends_on_die() -> None:
+    """run() on its own thread at speed 1: a die fault 50 ms after the first Start ends the loop
+    (the port closed, on_die called, 'halt' logged) after about 50 ticks of device time."""
+    log = io.StringIO()
+    died = threading.Event()
+    d = Device(FaultPlan(die_at_s=0.05), events=log, on_die=died.set)
+    d.stage()
+    d.fw._handle(fp.Start(seq=1, servo_mask=fp.ALL_SERVOS, start_time_us=0))
+    d.fw.start()
+    try:
+        assert died.wait(5.0)
+        assert d.fw._thread is not None
+        d.fw._thread.join(5.0)
+        assert not d.fw._thread.is_alive()
+    finally:
+        d.fw.stop()
+        d.close()
+    kinds = [json.loads(line)["event"] for line in log.getvalue().splitlines()]
+    assert kinds[0] == "boot" and kinds[-2:] == ["die", "halt"]
+    assert 50 <= d.fw.tick <= 50 + d.fw.block_ticks
