@@ -59,13 +59,13 @@ MODULES: dict[str, Module] = {
             "tests/test_known_protocol.py",
         ),
     ),
-    "session": Module(
-        ("hal/backends/session.py",),
-        ("tests/test_hal_session.py", "tests/test_known_session.py"),
-    ),
+    # session, virtual_firmware: their known-answer files only. tests/test_hal_session.py runs the
+    # firmware at speed with a streaming host (12 s, and its direct-mode phase check fails on a
+    # loaded machine, which makes mutmut's clean run fail and check nothing); its guards are
+    # repeated here as exact tests. `--tests tests/test_hal_session.py` still measures it.
+    "session": Module(("hal/backends/session.py",), ("tests/test_known_session.py",)),
     "virtual_firmware": Module(
-        ("hal/backends/virtual_firmware.py",),
-        ("tests/test_hal_session.py", "tests/test_known_virtual_firmware.py"),
+        ("hal/backends/virtual_firmware.py",), ("tests/test_known_virtual_firmware.py",)
     ),
     "stats": Module(("trials/stats.py",), ("tests/test_known_stats.py",)),
     "phase": Module(("trials/phase.py",), ("tests/test_known_phase.py",)),
