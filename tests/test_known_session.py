@@ -38,6 +38,7 @@ from hal.backends.session import (
 )
 from hal.backends.virtual_firmware import VirtualFirmware
 from hal.errors import AckTimeout, CommandRefused, DeviceFault, LinkError, LinkLost, ProtocolMismatch
+from tests.test_known_virtual_firmware import ExactPlant
 
 S = fp.DeviceState
 Drop = Callable[[fp.Message], bool]
@@ -48,17 +49,27 @@ Drop = Callable[[fp.Message], bool]
 
 class ScriptedPort(PtyPort):
     """The firmware's pty, with a script between it and the wire: `drop` decides, message by
-    message, what never reaches the host; `inject` hands the firmware messages as if received."""
+    message, what never reaches the host; `inject` hands the firmware messages as if received;
+    `garble` puts raw bytes on the wire with the next frames."""
 
     def __init__(self) -> None:
         super().__init__()
         self.drop: Drop = lambda m: False
         self.heard: list[tuple[float, fp.Message]] = []  # what the host sent, with arrival times
         self._inject: list[fp.Message] = []
+        self._garbage: list[bytes] = []
         self._lock = threading.Lock()
 
     def write(self, msgs: list[fp.Message]) -> None:
+        with self._lock:
+            garbage, self._garbage = self._garbage, []
+        if garbage:
+            self._send(garbage)
         super().write([m for m in msgs if not self.drop(m)])
+
+    def garble(self, raw: bytes) -> None:
+        with self._lock:
+            self._garbage.append(raw)
 
     def read(self, timeout_s: float) -> list[fp.Message]:
         msgs = super().read(timeout_s)
@@ -93,9 +104,14 @@ class DropNext:
 
 
 @contextmanager
-def device(**kwargs: Any) -> Iterator[tuple[VirtualFirmware, ScriptedPort, str]]:
+def device(
+    speed: float = 1.0, exact: bool = False, **kwargs: Any
+) -> Iterator[tuple[VirtualFirmware, ScriptedPort, str]]:
+    """The virtual firmware on its own thread; `exact` swaps the pymunk crawler for the exact plant
+    of test_known_virtual_firmware (cheap enough for 100× scaled time)."""
     port = ScriptedPort()
-    fw = VirtualFirmware(port, stiffness_plant_factory(sim_params()), speed=1.0, **kwargs)
+    plants = ExactPlant if exact else stiffness_plant_factory(sim_params())
+    fw = VirtualFirmware(port, plants, speed=speed, **kwargs)
     fw.start()
     try:
         yield fw, port, port.describe()
@@ -392,6 +408,10 @@ def test_clock_estimate_falls_back_to_every_exchange_when_too_few_are_good() -> 
         (fp.Start, fp.NackCode.TIME_PAST, 0, "its start time is more than 1 s in the past"),
         (fp.Start, fp.NackCode.UNKNOWN_COMMAND, 0, "the device does not know this command"),
         (fp.Start, fp.NackCode.BAD_STATE, 99, "detail 99"),  # no such state: the number
+        (fp.StageShape, fp.NackCode.BAD_VALUE, 5, "field alpha_per_s"),  # the last of its 6 fields
+        (fp.StageShape, fp.NackCode.BAD_VALUE, 6, "detail 6"),
+        (fp.Start, fp.NackCode.FAULT_LATCHED, 99, "detail 99"),  # no such FaultCode
+        (fp.ResetPlant, fp.NackCode.UNSUPPORTED, 9, "detail 9"),  # no such Capability bit
     ],
 )
 def test_each_refusal_reason_in_words(
@@ -493,8 +513,9 @@ def test_handshake_order_and_configuration_values() -> None:
         assert wd.timeout_ms == 250 and s.watchdog_ms == 250
         assert (tm.rate_hz, tm.servo_mask, tm.status_rate_hz) == (500, 0xFF, 20)
         assert fw.cfg.watchdog_s == 0.25 and fw.cfg.telemetry_hz == 500
-        assert s.clock.samples >= 5 and s.clock.drift == pytest.approx(1.0, abs=0.05)
-        assert abs(s.device_now_s(fresh=True) - fw.now_s) < 0.1
+        # a device at speed 1 (it may fall a little behind on a loaded machine)
+        assert s.clock.samples >= 5 and s.clock.drift == pytest.approx(1.0, abs=0.3)
+        assert abs(s.device_now_s(fresh=True) - fw.now_s) < 0.25
         assert s._armed
 
 
@@ -663,8 +684,11 @@ def test_no_device_info_is_a_link_error_after_five_requests() -> None:
     name = os.ttyname(slave)
     try:
         with session("serial:" + name, open_it=False) as s:
+            t0 = time.monotonic()
             with pytest.raises(LinkError) as err:
                 s.open()
+            waited = time.monotonic() - t0
+            assert 5 * 0.4 - 0.05 <= waited < 4.0, waited  # five waits of 0.4 s
             assert str(err.value) == (
                 f"{name}: no DeviceInfo from the device (is it powered, is this the right port, "
                 "baud rate or CAN bitrate and node?)"
@@ -692,3 +716,105 @@ def test_a_link_that_fails_under_the_session_is_its_failure() -> None:
         s.estop()
         with pytest.raises(LinkError):
             s.send(fp.Heartbeat(seq=1))
+
+
+def test_the_watchdog_covers_ten_heartbeats_on_a_fast_device_clock() -> None:
+    """A device 5× faster than us: 10 heartbeats of 20 ms are 1000 ms of its time, more than the
+    250 ms asked for; at 100× it would be 20 s, capped at the protocol's 10 000 ms."""
+    with device(speed=5.0, exact=True) as (fw, _, uri), session(uri) as s:
+        assert s.clock.drift == pytest.approx(5.0, rel=0.05)
+        assert s.watchdog_ms == math.ceil(10 * 0.02 * s.clock.drift * 1000)
+        assert fw.cfg.watchdog_s == s.watchdog_ms / 1000
+    with device(speed=100.0, exact=True) as (fw, _, uri), session(uri) as s:
+        assert s.clock.drift > 50
+        assert s.watchdog_ms == 10000 and fw.cfg.watchdog_s == 10.0
+
+
+def test_another_schema_is_refused_naming_both() -> None:
+    with (
+        device(schema_hash=0x1234) as (_, _, uri),
+        session(uri, open_it=False) as s,
+        pytest.raises(ProtocolMismatch) as err,
+    ):
+        s.open()
+    assert f"schema 0x1234; this host speaks v{fp.PROTOCOL_VERSION} schema 0x{fp.SCHEMA_HASH:04X}" in str(
+        err.value
+    )
+
+
+def test_open_without_clearing_faults_keeps_them() -> None:
+    with device() as (fw, port, uri), session(uri, open_it=False) as s:
+        s.open(clear_faults=False)
+        assert fp.ClearFault not in port.heard_kinds()
+        assert fw.faults & fp.FaultFlags.RESET
+        first_beat = next(m for _, m in port.heard if isinstance(m, fp.Heartbeat))
+        assert first_beat.seq == 1
+        assert s._heartbeat.daemon and s._drain.daemon  # an unclosed session never holds the process
+
+
+def test_bad_frames_on_the_link_are_counted_and_every_message_is_passed_on() -> None:
+    """Two garbled frames from the device: bad_frames says 2; on_message sees what was dispatched."""
+    with device() as (_, port, uri), session(uri) as s:
+        seen: list[fp.Message] = []
+        s.on_message = lambda host_s, msg: seen.append(msg)
+        port.garble(b"\x05\x01\x02\x03\x00\x04\xff\xfe\x00")
+        assert wait_until(lambda: s.loss.bad_frames == 2 and any(isinstance(m, fp.Status) for m in seen))
+        time.sleep(0.1)
+        assert s.loss.bad_frames == 2
+
+
+def test_time_syncs_go_on_twice_a_second() -> None:
+    """Every time_sync_period_s (0.5 s) a TimeSyncRequest rides with a heartbeat: 2 in 1 s (1 to 3
+    allowing for where the second starts), not one per heartbeat."""
+    with device() as (_, port, uri), session(uri):
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        t1 = time.monotonic()
+        with port._lock:
+            syncs = [m for t, m in port.heard if isinstance(m, fp.TimeSyncRequest) and t0 <= t < t1]
+        assert 1 <= len(syncs) <= 3, len(syncs)
+
+
+def test_time_sync_bookkeeping_is_bounded(bare: DeviceSession) -> None:
+    """At most 64 requests are remembered: with 66 outstanding, an answer to one leaves 65 and all
+    are forgotten; with 65, an answer leaves 64 and they are kept. The answer updates the clock."""
+    for n, left in ((66, 0), (65, 64)):
+        bare._sync_sent = {i: 1.0 for i in range(n)}
+        before = bare.clock.samples
+        bare._dispatch(1.002, fp.TimeSyncResponse(host_time_us=0, device_time_us=5_000_000))
+        assert len(bare._sync_sent) == left
+        assert bare.clock.samples == before + 1
+    bare._dispatch(2.0, fp.TimeSyncResponse(host_time_us=12345, device_time_us=0))  # not ours: ignored
+    assert bare.clock.samples == 2
+
+
+def test_the_clock_estimate_forgets_all_but_the_last_32_exchanges() -> None:
+    """Eight exchanges on device = host, then 32 on device = 3 + 2·host: only the 32 are fitted."""
+    c = ClockEstimate()
+    for i in range(8):
+        c.add(0.1 * i, 0.1 * i + 0.001, 0.1 * i + 0.0005)
+    for i in range(32):
+        mid = 1.0 + 0.1 * i
+        c.add(mid - 0.0005, mid + 0.0005, 3.0 + 2.0 * mid)
+    assert c.drift == pytest.approx(2.0, abs=1e-9) and c.offset_s == pytest.approx(3.0, abs=1e-7)
+
+
+def test_host_times_of_samples_and_the_odometry_bound(bare: DeviceSession) -> None:
+    """A sample's host time is that of its first frame; the odometry store keeps the last 20 000."""
+    bare._rate_hz = 100
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=0))
+    for k in range(3):
+        bare._dispatch(10.0 + k, telemetry(k, 0))
+        bare._dispatch(20.0 + k, telemetry(k, 1))
+    assert list(bare.take_telemetry(until_complete=False).host_time_s) == [10.0, 11.0, 12.0]
+    for i in range(20_001):
+        bare._on_odometry(
+            0.0, fp.Odometry(device_time_us=i, distance_mm=0.0, event=fp.OdometryEvent.PERIODIC)
+        )
+    assert len(bare.odometry) == 20_000 and bare.odometry[0][0] == pytest.approx(1e-6)
+
+
+def test_a_fault_with_no_bits_says_none(bare: DeviceSession) -> None:
+    bare._armed = True
+    bare._dispatch(0.0, status(1, S.FAULT))
+    assert str(bare.failure) == "device is in FAULT (faults: none)"

@@ -626,7 +626,7 @@ def _nack_detail(kind: type[fp.Message], code: fp.NackCode, detail: int) -> str:
             if kind is fp.Start:
                 return f"servo {detail} has nothing staged"
             return f"field {kind.FIELDS[detail].name}" if detail < len(kind.FIELDS) else f"detail {detail}"
-        if code is fp.NackCode.UNSUPPORTED:
+        if code is fp.NackCode.UNSUPPORTED and fp.Capability(1 << detail).name:
             return f"no capability {fp.Capability(1 << detail).name}"
     except (ValueError, IndexError):
         pass
