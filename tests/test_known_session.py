@@ -151,14 +151,16 @@ def bare() -> Iterator[DeviceSession]:
     s.close()
 
 
-def telemetry(seq: int, servo: int, position_mm: float = 0.0) -> fp.Telemetry:
+def telemetry(
+    seq: int, servo: int, position_mm: float = 0.0, command_mm: float = 0.0, current_a: float = 0.0
+) -> fp.Telemetry:
     return fp.Telemetry(
         seq=seq % 256,
         servo=servo,
         flags=fp.ServoFlags.ENABLED,
         position_mm=position_mm,
-        command_mm=0.0,
-        current_a=0.0,
+        command_mm=command_mm,
+        current_a=current_a,
     )
 
 
@@ -230,10 +232,14 @@ def test_a_sample_already_delivered_is_not_taken_again(bare: DeviceSession) -> N
         bare._dispatch(0.0, telemetry(k, 1))
     first = bare.take_telemetry()  # holds back the newest (4): its other frame may be on the wire
     assert list(first.sample_index) == [0, 1, 2, 3]
-    bare._dispatch(0.0, telemetry(2, 0))  # a straggler of a delivered sample
+    bare._dispatch(0.0, telemetry(3, 1))  # a straggler of the last sample delivered
     bare._dispatch(0.0, telemetry(5, 0))
     rest = bare.take_telemetry(until_complete=False)
     assert list(rest.sample_index) == [4, 5]
+    assert np.isnan(rest.position_m[1, 1]) and rest.flags[1, 1] == -1  # 5 of servo 1: not (yet) received
+    empty = bare.take_telemetry()
+    assert len(empty.sample_index) == 0 and empty.sample_index.dtype == np.int64
+    assert empty.position_m.shape == (0, 2)
     assert bare.newest_sample_s() == pytest.approx(0.05)
 
 
@@ -656,7 +662,7 @@ def test_a_device_gone_quiet_is_e_stopped_and_the_link_declared_lost() -> None:
 def test_clear_faults_returns_to_idle_and_forgets_the_failure() -> None:
     with device() as (_, port, uri), session(uri) as s:
         port.inject(fp.EStop())
-        assert wait_until(lambda: isinstance(s.failure, DeviceFault))
+        assert wait_until(lambda: s.state is S.ESTOP and isinstance(s.failure, DeviceFault))
         assert s.clear_faults()
         assert s.failure is None and s.state is S.IDLE and s._armed
 
@@ -818,3 +824,113 @@ def test_a_fault_with_no_bits_says_none(bare: DeviceSession) -> None:
     bare._armed = True
     bare._dispatch(0.0, status(1, S.FAULT))
     assert str(bare.failure) == "device is in FAULT (faults: none)"
+
+
+def test_samples_carry_position_command_and_current_in_si(bare: DeviceSession) -> None:
+    """Telemetry in mm and A becomes metres and amperes, per servo column."""
+    bare._rate_hz = 100
+    bare._dispatch(0.0, fp.SampleClock(sample_index=40, device_time_us=1_000_000))
+    for k in range(40, 46):
+        bare._dispatch(0.0, telemetry(k, 0, position_mm=1.5, command_mm=2.5, current_a=0.125))
+        bare._dispatch(0.0, telemetry(k, 1, position_mm=-1.5, command_mm=-2.5, current_a=-0.25))
+    # the newest sample, 45, is 5 samples after the clock's: 1.0 s + 5 / 100 Hz
+    assert bare.newest_sample_s() == pytest.approx(1.05)
+    assert bare.wait_for_sample(1.05, 0.0) and not bare.wait_for_sample(1.0500001, 0.0)
+    f = bare.take_telemetry(until_complete=False)
+    assert f.position_m[0] == pytest.approx([1.5e-3, -1.5e-3])
+    assert f.command_m[0] == pytest.approx([2.5e-3, -2.5e-3])
+    assert f.current_a[0] == pytest.approx([0.125, -0.25])
+    assert f.time_s == pytest.approx(1.0 + np.arange(6) / 100)
+
+
+def test_the_newest_sample_at_index_zero_and_without_a_rate(bare: DeviceSession) -> None:
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=2_000_000))
+    bare._dispatch(0.0, telemetry(0, 0))
+    assert bare.newest_sample_s() is None  # no rate configured: no time
+    assert not bare.wait_for_sample(0.0, 0.0)
+    bare._rate_hz = 50
+    assert bare.newest_sample_s() == pytest.approx(2.0)  # sample 0 is the clock's own instant
+    assert bare.wait_for_sample(2.0, 0.0)
+
+
+def test_clock_estimate_is_anchored_at_the_latest_exchange() -> None:
+    """Drift from the fit (2.0), position from the latest exchange: a device clock that wandered
+    10 ms off the line at its last exchange is followed, 27.01 s at host 11 s."""
+    c = ClockEstimate()
+    for i in range(5):
+        mid = 10.0 + 0.1 * i
+        c.add(mid - 0.001, mid + 0.001, 5.0 + 2.0 * mid)
+    c.add(10.5 - 0.001, 10.5 + 0.001, 5.0 + 2.0 * 10.5 + 0.01)
+    assert c.device_time(11.0) == pytest.approx(26.0 + 0.01 + c.drift * 0.5, abs=1e-9)
+    assert c.device_time(10.5) == pytest.approx(26.01, abs=1e-9)
+
+
+def test_check_wait_and_fresh_clock_on_a_quiet_session(bare: DeviceSession) -> None:
+    """No failure: check() is silent, waiting for a state not reached times out (False); a link
+    failure not yet seen becomes the session's; a fresh clock reading with nobody answering waits
+    its 0.5 s and no more."""
+    bare.check()
+    assert not bare.wait_for_state({S.RUNNING}, 0.01)
+    t0 = time.monotonic()
+    bare.device_now_s(fresh=True)
+    waited = time.monotonic() - t0
+    assert 0.45 <= waited < 1.4, waited
+    bare.link.failure = LinkError("loop://: gone")
+    with pytest.raises(LinkError, match="gone"):
+        bare.check()
+    assert bare.failure is bare.link.failure
+    assert bare.wait_for_state({S.RUNNING}, 0.01)  # a failure ends every wait
+
+
+def test_a_fresh_clock_reading_waits_for_its_answer() -> None:
+    with device() as (_, _, uri), session(uri) as s:
+        before = s.clock.samples
+        t0 = time.monotonic()
+        s.device_now_s(fresh=True)
+        assert s.clock.samples > before
+        assert time.monotonic() - t0 < 0.4
+
+
+def test_clear_faults_ignores_a_stale_fault_status_and_waits_for_idle() -> None:
+    """A Status still saying ESTOP arrives after the ClearFault (it was on its way): it is not a
+    new failure, and clear_faults waits for the IDLE that follows."""
+    with device() as (_, port, uri), session(uri) as s:
+        port.inject(fp.EStop())
+        assert wait_until(lambda: s.state is S.ESTOP and isinstance(s.failure, DeviceFault))
+        stale = {"left": 1}
+
+        original_write = port.write
+
+        def write(msgs: list[fp.Message]) -> None:
+            out = []
+            for m in msgs:
+                if isinstance(m, fp.Status) and fp.ClearFault in port.heard_kinds() and stale["left"]:
+                    stale["left"] -= 1
+                    m = fp.Status(
+                        state=S.ESTOP,
+                        faults=fp.FaultFlags.ESTOP,
+                        bus_voltage_v=m.bus_voltage_v,
+                        schema_hash=m.schema_hash,
+                        heartbeat_seq=m.heartbeat_seq,
+                        seq=m.seq,
+                    )
+                out.append(m)
+            original_write(out)
+
+        port.write = write  # type: ignore[method-assign]
+        assert s.clear_faults()
+        assert stale["left"] == 0 and s.failure is None and s.state is S.IDLE
+
+
+def test_clear_faults_gives_up_after_its_timeout() -> None:
+    """The device never says IDLE (its Status lost): False after timeout_s, not a hang."""
+    drop = DropNext(10**9, lambda m: isinstance(m, fp.Status))
+    with device() as (_, port, uri):
+        port.drop = drop
+        with session(uri, SessionConfig(link_timeout_s=30.0)) as s:
+            port.inject(fp.EStop())
+            assert wait_until(lambda: s.state is S.ESTOP and isinstance(s.failure, DeviceFault))
+            drop.armed = True
+            t0 = time.monotonic()
+            assert not s.clear_faults(timeout_s=0.3)
+            assert time.monotonic() - t0 < 2.0
