@@ -220,8 +220,15 @@ def test_frames_lost_right_after_the_sample_clock_are_counted(bare: DeviceSessio
     for k in range(40, 50):
         if k >= 42:
             bare._dispatch(0.0, telemetry(k, 0))
-        bare._dispatch(0.0, telemetry(k, 1))
+        if k == 41:
+            bare._dispatch(0.0, telemetry(41, 1))
+            bare._dispatch(0.0, telemetry(40, 1))  # the first one, late: not lost
+        elif k != 40:
+            bare._dispatch(0.0, telemetry(k, 1))
     assert bare.loss.telemetry_lost == [2, 0]
+    bare._dispatch(0.0, telemetry(39, 0))  # from before the clock: too late, and no loss of the count
+    assert bare.loss.telemetry_lost == [2, 0]
+    assert list(bare.take_telemetry(until_complete=False).sample_index) == list(range(40, 50))
 
 
 def test_a_sample_already_delivered_is_not_taken_again(bare: DeviceSession) -> None:
@@ -300,6 +307,7 @@ def test_a_lost_periodic_sample_clock_changes_nothing(bare: DeviceSession) -> No
 
 
 def test_telemetry_for_a_servo_the_device_does_not_have_is_ignored(bare: DeviceSession) -> None:
+    bare._dispatch(0.0, telemetry(0, 2))  # two servos: 0 and 1
     bare._dispatch(0.0, telemetry(0, 3))
     assert bare.loss.telemetry_received == [0, 0]
 
@@ -934,3 +942,77 @@ def test_clear_faults_gives_up_after_its_timeout() -> None:
             t0 = time.monotonic()
             assert not s.clear_faults(timeout_s=0.3)
             assert time.monotonic() - t0 < 2.0
+
+
+def test_a_first_sample_clock_places_the_count_and_a_repeat_changes_nothing(bare: DeviceSession) -> None:
+    """The first SampleClock says sample 650: seq 650 mod 256 = 138 is sample 650. The same
+    SampleClock again (a repeated frame) is not a restart: nothing is forgotten."""
+    bare._rate_hz = 500
+    clock = fp.SampleClock(sample_index=650, device_time_us=4_000_000)
+    bare._dispatch(0.0, clock)
+    assert bare.newest_sample_s() is None  # no sample yet
+    for k in range(650, 660):
+        bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+        if k == 655:
+            bare._dispatch(0.0, clock)
+    frames = bare.take_telemetry(until_complete=False)
+    assert list(frames.sample_index) == list(range(650, 660))
+    assert frames.time_s == pytest.approx(4.0 + np.arange(10) / 500)
+
+
+def test_a_device_that_restarts_its_telemetry_is_followed(bare: DeviceSession) -> None:
+    """A SampleClock whose index is below the last one: the device restarted the stream. What was
+    not yet taken is dropped, and counting (over more than one wrap of the seq) starts again."""
+    bare._rate_hz = 500
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=1_000_000))
+    for k in range(1000):
+        if k and k % 128 == 0:
+            bare._dispatch(0.0, fp.SampleClock(sample_index=k, device_time_us=1_000_000 + 2000 * k))
+        bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+    bare._dispatch(0.0, fp.SampleClock(sample_index=3, device_time_us=9_000_000))
+    assert bare.newest_sample_s() is None and not bare.wait_for_sample(0.0, 0.0)
+    for k in range(3, 303):  # the 128-sample SampleClocks of the new stream lost: the seq carries it
+        bare._dispatch(0.0, telemetry(k, 0))
+        if k == 10:
+            bare._dispatch(0.0, telemetry(2, 0))  # from before the restart (8 behind): dropped
+        bare._dispatch(0.0, telemetry(k, 1))
+    frames = bare.take_telemetry(until_complete=False)
+    assert list(frames.sample_index) == list(range(3, 303))
+    assert frames.time_s == pytest.approx(9.0 + (np.arange(3, 303) - 3) / 500)
+    assert bare.loss.telemetry_lost == [0, 0]
+
+
+def test_frames_more_than_16_behind_are_taken_as_ahead(bare: DeviceSession) -> None:
+    """The seq can only say so much: a frame 16 samples behind the newest is late (kept), one 17
+    behind is read as 239 ahead — the design's bound on reordering (SEQ_BEHIND)."""
+    bare._rate_hz = 100
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=0))
+    for k in range(41):
+        if k not in (24, 23):
+            bare._dispatch(0.0, telemetry(k, 0))
+    bare._dispatch(0.0, telemetry(24, 0))  # 16 behind 40
+    assert bare.loss.telemetry_lost == [1, 0]
+    bare._dispatch(0.0, telemetry(23, 0))  # 17 behind: sample 279
+    assert bare.loss.telemetry_lost == [1 + 279 - 41, 0]
+
+
+def test_a_long_gap_is_counted_through_the_sample_clock(bare: DeviceSession) -> None:
+    """300 samples lost (more than the seq tells): the SampleClock at 650 re-anchors the count."""
+    bare._rate_hz = 500
+    bare._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=0))
+    for k in [*range(100), *range(650, 700)]:
+        if k == 650:
+            bare._dispatch(0.0, fp.SampleClock(sample_index=650, device_time_us=1_300_000))
+        bare._dispatch(0.0, telemetry(k, 0))
+        bare._dispatch(0.0, telemetry(k, 1))
+    assert bare.loss.telemetry_lost == [550, 550]
+    frames = bare.take_telemetry(until_complete=False)
+    assert list(frames.sample_index) == [*range(100), *range(650, 700)]
+
+
+def test_fault_reports_keep_every_fault_message(bare: DeviceSession) -> None:
+    fault = fp.Fault(code=fp.FaultCode.WATCHDOG, servo=0xFF, value=251)
+    bare._dispatch(0.0, fault)
+    assert bare.fault_reports == [fault]

@@ -458,19 +458,13 @@ class DeviceSession:
             dev_s = self._dev_unwrap(msg.device_time_us) * US
             ref = self._clock_ref
             restarted = ref is not None and msg.sample_index < ref[0]
-            if (ref is None and self._k_unwrap.last is None) or restarted:
+            last = self._k_unwrap.last
+            if (ref is None and last is None) or restarted:
                 # telemetry (re)started: indices count from here
-                self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
-                self._k_unwrap(msg.sample_index % 256, msg.sample_index)
-                self._rows.clear()
-                self._row_host.clear()
-                self._taken_k = msg.sample_index - 1
-                self._newest_k = msg.sample_index - 1
-                self._next_k = [msg.sample_index] * self.n_servos
-                self._from_k = [msg.sample_index] * self.n_servos
-            elif self._k_unwrap.last is not None and msg.sample_index > self._k_unwrap.last:
+                self._restart_telemetry(msg.sample_index)
+            elif last is not None:
                 # re-anchor after a gap in telemetry longer than the seq can tell
-                self._k_unwrap.last = msg.sample_index
+                self._k_unwrap.last = max(last, msg.sample_index)
             self._clock_ref = (msg.sample_index, dev_s)
 
     def _on_status(self, host_s: float, msg: fp.Status) -> None:
@@ -508,20 +502,22 @@ class DeviceSession:
             accepted_telemetry = isinstance(msg, fp.Ack) and msg.command_id == fp.ConfigureTelemetry.ID
             if accepted_telemetry and msg.seq != self._telemetry_cfg_seq:  # not a retry's second Ack
                 self._telemetry_cfg_seq = msg.seq
-                self._restart_telemetry()
+                self._restart_telemetry(0)
+                self._clock_ref = None  # its SampleClock(0) is on its way (or lost)
             self._cond.notify_all()
 
-    def _restart_telemetry(self) -> None:
-        """The device restarts telemetry at sample 0 on an accepted ConfigureTelemetry: count from
-        there, so the samples are indexed even if the SampleClock that opens the stream is lost."""
+    def _restart_telemetry(self, first_k: int) -> None:
+        """Telemetry (re)starts at sample `first_k`: forget what came before and count from there.
+        The device restarts at 0 on an accepted ConfigureTelemetry, so the count starts at its Ack
+        and the samples are indexed even if the SampleClock that opens the stream is lost."""
         self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
-        self._k_unwrap.last = -1  # the next sample is index 0
-        self._clock_ref = None
+        self._k_unwrap.last = first_k - 1  # the next sample is first_k
         self._rows.clear()
         self._row_host.clear()
-        self._taken_k = self._newest_k = -1
-        self._next_k = [0] * self.n_servos
-        self._from_k = [0] * self.n_servos
+        self._taken_k = first_k - 1
+        self._newest_k = -1  # none received yet
+        self._next_k = [first_k] * self.n_servos
+        self._from_k = [first_k] * self.n_servos
 
     def _on_info(self, host_s: float, msg: fp.DeviceInfo) -> None:
         with self._cond:
