@@ -1016,3 +1016,16 @@ def test_fault_reports_keep_every_fault_message(bare: DeviceSession) -> None:
     fault = fp.Fault(code=fp.FaultCode.WATCHDOG, servo=0xFF, value=251)
     bare._dispatch(0.0, fault)
     assert bare.fault_reports == [fault]
+
+
+def test_acked_commands_count_their_seq_up_by_one_and_wrap() -> None:
+    """The host increments seq per command (from a random start): ClearFault, ConfigureWatchdog and
+    ConfigureTelemetry of the handshake are consecutive; after 255 comes 0."""
+    with device() as (_, port, uri), session(uri) as s:
+        acked = [m for _, m in port.heard if m.ACKED]
+        seqs = [m.seq for m in acked]  # type: ignore[attr-defined]
+        assert [type(m) for m in acked] == [fp.ClearFault, fp.ConfigureWatchdog, fp.ConfigureTelemetry]
+        assert [(b - a) % 256 for a, b in itertools.pairwise(seqs)] == [1, 1]
+        s._seq = 254
+        assert s.command(fp.ConfigureWatchdog, timeout_ms=250).seq == 255
+        assert s.command(fp.ConfigureWatchdog, timeout_ms=250).seq == 0
