@@ -520,7 +520,9 @@ def test_handshake_order_and_configuration_values() -> None:
         assert (
             kinds.index(fp.ClearFault) < kinds.index(fp.TimeSyncRequest) < kinds.index(fp.ConfigureWatchdog)
         )
-        assert kinds.count(fp.TimeSyncRequest) >= 7
+        # open() syncs 7 times; the heartbeat's own syncs start 0.5 s later (one may slip in on a
+        # loaded machine before the ConfigureWatchdog)
+        assert 7 <= kinds[: kinds.index(fp.ConfigureWatchdog)].count(fp.TimeSyncRequest) <= 8
         heard = [m for _, m in port.heard]
         (wd,) = [m for m in heard if isinstance(m, fp.ConfigureWatchdog)]
         (tm,) = [m for m in heard if isinstance(m, fp.ConfigureTelemetry)]
@@ -537,12 +539,14 @@ def test_heartbeat_every_20_ms_with_consecutive_seqs() -> None:
     """Over 1 s, a heartbeat every 20 ms is 50; however loaded the machine, the loop cannot send
     more than 51, and a host that sent fewer than 20 would let a 250 ms watchdog trip. Each seq is
     the last one + 1 (mod 256)."""
-    with device() as (_, port, uri), session(uri):
+    with device() as (_, port, uri), session(uri) as s:
+        s._hb_seq = 240  # so that the window sees the seq wrap
         t0 = time.monotonic()
         time.sleep(1.0)
         t1 = time.monotonic()
         with port._lock:
             beats = [m for t, m in port.heard if isinstance(m, fp.Heartbeat) and t0 <= t < t1]
+        assert s._heartbeat.is_alive()
         assert 20 <= len(beats) <= 51, len(beats)
         seqs = [b.seq for b in beats]
         assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs)), seqs
