@@ -541,6 +541,7 @@ def test_heartbeat_every_20_ms_with_consecutive_seqs() -> None:
     the last one + 1 (mod 256)."""
     with device() as (_, port, uri), session(uri) as s:
         s._hb_seq = 240  # so that the window sees the seq wrap
+        time.sleep(0.1)  # the beat in flight when it was set is not in the window
         t0 = time.monotonic()
         time.sleep(1.0)
         t1 = time.monotonic()
