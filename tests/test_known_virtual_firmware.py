@@ -15,6 +15,7 @@ import io
 import json
 import os
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -984,3 +985,63 @@ def test_the_main_loop_paces_device_time_and_ends_on_die() -> None:
     kinds = [json.loads(line)["event"] for line in log.getvalue().splitlines()]
     assert kinds[0] == "boot" and kinds[-2:] == ["die", "halt"]
     assert 50 <= d.fw.tick <= 50 + d.fw.block_ticks
+
+
+class StuckPort(RecordingPort):
+    """A port whose read blocks until released (a driver hung in the kernel, say)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stuck = threading.Event()
+        self.release = threading.Event()
+
+    def read(self, timeout_s: float) -> list[fp.Message]:
+        if self.stuck.is_set():
+            self.release.wait(10.0)
+        return super().read(timeout_s)
+
+
+def test_the_main_loop_runs_on_a_named_daemon_thread_and_stops_on_either_event() -> None:
+    """start() runs the loop on 'virtual-firmware' (a daemon: a forgotten firmware never holds the
+    process); stop() ends it; run(event) ends when that event is set; stop() before start() is fine."""
+    log = io.StringIO()
+    d = Device(events=log)
+    try:
+        d.fw.stop()  # never started
+        d.fw._stop.clear()
+        d.fw.start()
+        thread = d.fw._thread
+        assert thread is not None and thread.name == "virtual-firmware" and thread.daemon
+        time.sleep(0.05)
+        d.fw.stop()
+        assert not thread.is_alive()
+        d.fw._stop.clear()
+        outer = threading.Event()
+        runner = threading.Thread(target=d.fw.run, args=(outer,))
+        runner.start()
+        time.sleep(0.05)
+        outer.set()
+        runner.join(2.0)
+        assert not runner.is_alive()
+    finally:
+        d.close()
+    boots = [json.loads(line) for line in log.getvalue().splitlines() if '"boot"' in line]
+    assert [b["speed"] for b in boots] == [1.0, 1.0]
+
+
+def test_stop_does_not_hang_on_a_stuck_loop() -> None:
+    port = StuckPort()
+    fw = VirtualFirmware(port, ExactPlant, speed=1.0)
+    fw.start()
+    try:
+        time.sleep(0.02)
+        port.stuck.set()
+        time.sleep(0.05)
+        t0 = time.monotonic()
+        fw.stop(timeout_s=0.2)
+        assert 0.19 <= time.monotonic() - t0 < 1.5
+        assert fw._thread is not None and fw._thread.is_alive()
+    finally:
+        port.release.set()
+        fw.stop()
+        port.close()

@@ -177,10 +177,12 @@ class VirtualFirmware:
         self._thread = threading.Thread(target=self.run, name="virtual-firmware", daemon=True)
         self._thread.start()
 
-    def stop(self) -> None:
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Ask the main loop to end and wait for its thread up to `timeout_s` (a loop stuck in a
+        port's read must not hang whoever stops it)."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(5.0)
+            self._thread.join(timeout_s)
 
     def run(self, stop: threading.Event | None = None) -> None:
         """The firmware's main loop, until `stop` (or `self.stop()`) or a `die` fault."""
