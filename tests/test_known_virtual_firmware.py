@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import threading
 import time
@@ -126,7 +127,7 @@ class RecordingPort(PtyPort):
 class Device:
     """The virtual firmware driven tick by tick."""
 
-    def __init__(self, faults: FaultPlan | None = None, **kwargs: Any) -> None:
+    def __init__(self, faults: FaultPlan | None = None, speed: float = 1.0, **kwargs: Any) -> None:
         self.port = RecordingPort(faults)
         self.plants: list[ExactPlant] = []
 
@@ -134,7 +135,7 @@ class Device:
             self.plants.append(ExactPlant(stiffness))
             return self.plants[-1]
 
-        self.fw = VirtualFirmware(self.port, make, speed=1.0, **kwargs)
+        self.fw = VirtualFirmware(self.port, make, speed=speed, **kwargs)
         self.fw._flush()
         self.seq = 100
         self.mark = 0
@@ -1045,3 +1046,29 @@ def test_stop_does_not_hang_on_a_stuck_loop() -> None:
         port.release.set()
         fw.stop()
         port.close()
+
+
+@pytest.mark.parametrize("speed", [2.0, math.inf])
+def test_the_main_loop_keeps_device_time_at_speed_times_wall_time(speed: float) -> None:
+    """From device time 1.0 s, 0.5 s of wall time at speed 2 is 1.0 s of device time: never more
+    (paced: at most one 4 ms block ahead), and not much less (the exact plant costs nothing). As
+    fast as it can at speed inf: far more."""
+    d = Device(speed=speed)
+    try:
+        d.run(1000, block=100)
+        d.fw.start()
+        t0 = time.monotonic()
+        time.sleep(0.5)
+        d.fw.stop()
+        wall = time.monotonic() - t0
+        device_s = d.fw.now_s - 1.0
+        if math.isinf(speed):
+            assert device_s > 5.0
+        else:
+            # ahead by at most the block in progress and the one that follows a stop
+            assert 0.6 * speed * wall <= device_s <= speed * wall + 2 * d.fw.block_ticks * DT_S, (
+                device_s,
+                wall,
+            )
+    finally:
+        d.close()
