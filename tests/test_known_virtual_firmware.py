@@ -560,12 +560,12 @@ def test_running_waveform_and_soft_stop(dev: Device) -> None:
 
 def test_estop_latches_sends_one_fault_and_refuses_commands(dev: Device) -> None:
     dev.start_running()
-    dev.send(fp.EStop())
-    dev.send(fp.EStop())
+    assert fp.Fault(code=fp.FaultCode.ESTOP, servo=0xFF, value=0) in dev.send(fp.EStop())
+    assert not dev.send(fp.EStop())  # already e-stopped: no second Fault
     assert [f for f in dev.sent(fp.Fault) if f.code == fp.FaultCode.ESTOP] == [
         fp.Fault(code=fp.FaultCode.ESTOP, servo=0xFF, value=0)
     ]
-    assert dev.fw.state is S.ESTOP and dev.fw.faults & fp.FaultFlags.ESTOP
+    assert dev.fw.state is S.ESTOP and dev.fw.faults == fp.FaultFlags.RESET | fp.FaultFlags.ESTOP
     # only ESTOP latched (RESET is informational): the detail is FaultCode ESTOP = 8
     assert dev.nack(fp.StageWaveform, servo=0, amplitude_mm=1.0, frequency_hz=1.0, phase_deg=0.0) == (
         fp.NackCode.FAULT_LATCHED,
@@ -843,7 +843,22 @@ def test_bad_frames_set_the_comm_bit_and_unknown_ids_are_refused(dev: Device) ->
             dev.fw._serve(0.05)
             if dev.fw.heartbeat_seq == 9 and dev.sent(fp.Nack):
                 break
-        assert dev.fw.faults & fp.FaultFlags.COMM
+        assert dev.fw.heartbeat_seq == 9  # the good frame after the bad one was read
+        assert dev.fw.faults == fp.FaultFlags.RESET | fp.FaultFlags.COMM
+        dev.ack(fp.ClearFault)
+        os.write(host, fp.encode_frame(fp.Heartbeat(seq=10)))
+        for _ in range(50):
+            dev.fw._serve(0.05)
+            if dev.fw.heartbeat_seq == 10:
+                break
+        assert dev.fw.faults == fp.FaultFlags(0)  # no new bad frame: COMM stays clear
+        bad[3] ^= 0x01
+        os.write(host, bytes(bad))
+        for _ in range(50):
+            dev.fw._serve(0.05)
+            if dev.fw.faults:
+                break
+        assert dev.fw.faults == fp.FaultFlags.COMM  # a second bad frame sets it again
         assert dev.sent(fp.Nack) == [
             fp.Nack(command_id=fp.Ack.ID, seq=3, error=fp.NackCode.UNKNOWN_COMMAND, detail=0)
         ]
@@ -852,28 +867,42 @@ def test_bad_frames_set_the_comm_bit_and_unknown_ids_are_refused(dev: Device) ->
         os.close(host)
 
 
-def test_injected_faults_after_the_first_start() -> None:
-    """Fault times count from the first Start: over-current at 0.1 s reports 1.5 × servo 0's limit
-    (mA); a reset at 0.2 s reboots (IDLE, RESET bit, Fault RESET, limits back to the maxima)."""
-    d = Device(FaultPlan(overcurrent_at_s=0.1, reset_at_s=0.2))
+def _first_start_at_tick_500(d: Device) -> None:
+    d.ack(fp.ConfigureWatchdog, timeout_ms=10000)
+    d.run(500, block=100)
+    d.stage()
+    d.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)  # commits at tick 500
+
+
+def test_injected_faults_count_from_the_first_start() -> None:
+    """Fault times are device seconds after the first Start (tick 500 here): over-current at 1.0 s
+    fires at tick 1500 exactly, reporting 1.5 × servo 0's 2 A limit = 3000 mA; a reset at 1.2 s
+    reboots at tick 1700 (IDLE, RESET bit, Fault RESET, limits back to the maxima)."""
+    log = io.StringIO()
+    d = Device(FaultPlan(overcurrent_at_s=1.0, reset_at_s=1.2), events=log)
     try:
         d.ack(fp.ConfigureLimits, servo=0, travel_mm=15.0, current_a=2.0, speed_mm_s=500.0)
-        assert not d.fw._inject_faults()
-        d.start_running()
-        d.send(fp.Heartbeat(seq=1))
-        for _ in range(150):
+        _first_start_at_tick_500(d)
+        assert not d.fw._inject_faults()  # not started yet: nothing
+        states: dict[int, S] = {}
+        for _ in range(1300):
             assert not d.fw._inject_faults()
+            states[d.fw.tick] = d.fw.state
             d.run(1)
-        assert d.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=0, value=3000)
-        assert d.fw.state is S.FAULT
-        for _ in range(100):
-            d.fw._inject_faults()
-            d.run(1)
-        assert d.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0)
+        assert min(t for t, st in states.items() if st is S.FAULT) == 1500
+        assert min(t for t, st in states.items() if st is S.IDLE and t > 1500) == 1700
+        faults = d.sent(fp.Fault)
+        assert faults[-2:] == [
+            fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=0, value=3000),
+            fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0),
+        ]
         assert d.fw.state is S.IDLE and d.fw.faults == fp.FaultFlags.RESET
         assert d.fw.cfg.current_a == [DEFAULT_MAXIMA[1]] * 2
     finally:
         d.close()
+    events = [json.loads(line) for line in log.getvalue().splitlines()]
+    tail = [(e["event"], e["t"]) for e in events if e["event"] in ("fault", "reset", "servos_stopped")]
+    assert tail == [("servos_stopped", 1.5), ("fault", 1.5), ("reset", 1.7), ("servos_stopped", 1.7)]
 
 
 def test_injected_die_closes_the_port_and_calls_back() -> None:
@@ -890,18 +919,26 @@ def test_injected_die_closes_the_port_and_calls_back() -> None:
 
 
 def test_injected_stall_silences_the_link_for_its_span() -> None:
-    d = Device(FaultPlan(stall_at_s=0.1, stall_for_s=0.05))
+    """stall=0.5@1.0: the link is quiet while 1.0 s ≤ t < 1.5 s after the first Start (tick 500):
+    ticks 1500 to 1999, 500 of them, logged where it begins and ends."""
+    log = io.StringIO()
+    d = Device(FaultPlan(stall_at_s=1.0, stall_for_s=0.5), events=log)
     try:
-        d.start_running()
-        seen = []
-        for _ in range(200):
+        _first_start_at_tick_500(d)
+        stalled = []
+        for _ in range(2000):
             d.fw._inject_faults()
-            seen.append(d.port.stalled)
+            if d.port.stalled:
+                stalled.append(d.fw.tick)
             d.run(1)
-        # stalled while 0.1 ≤ t < 0.15, t = (i + 1) ms since the first Start (committed at tick 0)
-        assert seen.index(True) == 99 and seen.count(True) == 50
+        assert stalled == list(range(1500, 2000))
     finally:
         d.close()
+    events = [json.loads(line) for line in log.getvalue().splitlines()]
+    assert [(e["event"], e["t"]) for e in events if e["event"].startswith("stall")] == [
+        ("stall_begin", 1.5),
+        ("stall_end", 2.0),
+    ]
 
 
 def test_helpers_clip_and_unwrap() -> None:
@@ -1072,3 +1109,25 @@ def test_the_main_loop_keeps_device_time_at_speed_times_wall_time(speed: float) 
             )
     finally:
         d.close()
+
+
+def test_events_log_of_commands_and_refusals(dev: Device) -> None:
+    log = io.StringIO()
+    dev.fw._events = log
+    dev.ack(fp.ResetPlant, seed=3, stiffness_n_per_mm=7.5)
+    dev.port.refusals.append(fp.Nack(command_id=0x11, seq=4, error=fp.NackCode.UNKNOWN_COMMAND, detail=0))
+    dev.fw._serve(0.0)
+    dev.start_running()
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    dev.send(fp.EStop())
+    events = [json.loads(line) for line in log.getvalue().splitlines()]
+    for e in events:
+        assert isinstance(e.pop("wall"), float) and e.pop("t") == pytest.approx(dev.fw.now_s, abs=0.0011)
+    assert events == [
+        {"event": "reset_plant", "seed": 3, "stiffness_n_per_mm": 7.5},
+        {"event": "refused", "command_id": 0x11, "error": "UNKNOWN_COMMAND"},
+        {"event": "start", "phases": [0.0, 180.0]},
+        {"event": "stop"},
+        {"event": "servos_stopped"},
+        {"event": "estop"},
+    ]
