@@ -600,21 +600,24 @@ def test_telemetry_flags_in_each_state(dev: Device) -> None:
 
 
 def test_overcurrent_faults_with_the_current_in_ma(dev: Device) -> None:
-    """Current limit 1 A; the exact plant draws 200 A/m: a 6 mm setpoint is 1.2 A → Fault
-    OVERCURRENT, servo 0, value 1200 mA; FAULT; the FAULT flag in later Telemetry."""
+    """Current limit 1 A; the exact plant draws 200 A/m: 5 mm is 1.0 A, at the limit (only above it
+    is over); 6 mm is 1.2 A → Fault OVERCURRENT, servo 0, value 1200 mA; FAULT; the FAULT flag in
+    later Telemetry."""
     dev.ack(fp.ConfigureLimits, servo=0, travel_mm=15.0, current_a=1.0, speed_mm_s=100.0)
     dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=0b01, status_rate_hz=10)
-    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=4.0))  # 0.8 A: fine
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=5.0))  # 200 A/m × 5 mm = 1.0 A: at the limit, fine
     dev.run(5)
     assert dev.fw.state is S.DIRECT
-    assert dev.sent(fp.Telemetry)[-1].current_a == pytest.approx(0.8)
+    assert dev.sent(fp.Telemetry)[-1].current_a == pytest.approx(1.0)
+    assert fp.ServoFlags(dev.sent(fp.Telemetry)[-1].flags) == fp.ServoFlags.ENABLED | fp.ServoFlags.DIRECT
     dev.send(fp.Setpoint(servo=0, seq=1, position_mm=6.0))
     dev.run(1)
     assert dev.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=0, value=1200)
     assert dev.fw.state is S.FAULT
+    assert dev.fw.faults == fp.FaultFlags.RESET | fp.FaultFlags.OVERCURRENT
     dev.run(1)
     flags = fp.ServoFlags(dev.sent(fp.Telemetry)[-1].flags)
-    assert flags & fp.ServoFlags.FAULT and flags & fp.ServoFlags.OVERCURRENT
+    assert flags == fp.ServoFlags.ENABLED | fp.ServoFlags.OVERCURRENT | fp.ServoFlags.FAULT
     assert all(t.servo == 0 for t in dev.sent(fp.Telemetry))  # mask 0b01: servo 0 only
 
 
@@ -634,7 +637,7 @@ def test_telemetry_samples_and_sample_clock_on_the_device_clock(dev: Device) -> 
     dev.run(10)
     t0 = dev.fw.tick
     dev.ack(fp.ConfigureTelemetry, rate_hz=500, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
-    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=-3.21))
+    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=-12.34))
     dev.send(fp.Heartbeat(seq=1))
     frames: list[fp.Telemetry] = []
     clocks: list[fp.SampleClock] = []
@@ -650,8 +653,10 @@ def test_telemetry_samples_and_sample_clock_on_the_device_clock(dev: Device) -> 
     front = [f for f in frames if f.servo == 1]
     assert len(rear) == len(front) == 300
     assert [f.seq for f in rear] == [k % 256 for k in range(300)]
-    assert all(f.position_mm == pytest.approx(-3.21) and f.command_mm == pytest.approx(-3.21) for f in front)
-    assert all(f.current_a == pytest.approx(-0.642) for f in front)  # 200 A/m × −3.21 mm
+    assert all(
+        f.position_mm == pytest.approx(-12.34) and f.command_mm == pytest.approx(-12.34) for f in front
+    )
+    assert all(f.current_a == pytest.approx(-2.468) for f in front)  # 200 A/m × −12.34 mm
 
 
 def test_sample_clock_at_least_once_a_second_at_low_rates(dev: Device) -> None:
@@ -1131,3 +1136,70 @@ def test_events_log_of_commands_and_refusals(dev: Device) -> None:
         {"event": "servos_stopped"},
         {"event": "estop"},
     ]
+
+
+def test_a_setpoint_from_idle_enters_direct_and_counts_as_the_first_start(dev: Device) -> None:
+    dev.run(250)
+    dev.send(fp.Setpoint(servo=2, seq=0, position_mm=1.0))  # no servo 2: ignored
+    assert dev.fw.state is S.IDLE and dev.fw.first_start_s is None
+    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=1.0))
+    assert dev.fw.state is S.DIRECT and dev.fw.first_start_s == pytest.approx(0.25)
+    dev.send(fp.Setpoint(servo=2, seq=1, position_mm=1.0))  # in DIRECT too
+    dev.run(10)
+    dev.send(fp.Setpoint(servo=0, seq=1, position_mm=2.0))
+    dev.run(1)
+    assert dev.plants[-1].position_m == pytest.approx([2e-3, 1e-3])
+    assert dev.fw.first_start_s == pytest.approx(0.25)  # the first one only
+
+
+def test_the_staged_shape_is_the_waveform_that_runs(dev: Device) -> None:
+    """A 5 mm, 1 Hz wave with offset 2 mm and duty 0.3 (α 50/s: settled within the first second).
+    At t = 1.25 s, φ = 2π·1.25 mod 2π = π/2 ≤ 2πD, so θ = φ / (2D) = (π/2) / 0.6 = 150°, and
+    x = 5 cos 150° + 2 = −2.3301 mm; servo 1 (p = 180°): φ = 3π/2 > 2πD, so
+    θ = (φ + 2π(1 − 2D)) / (2(1 − D)) = (1.5π + 0.8π) / 1.4 = 295.71°, x = 5 cos θ + 2 = 4.1695 mm."""
+    dev.ack(fp.ConfigureWatchdog, timeout_ms=10000)
+    dev.stage(amplitude_mm=5.0, frequency_hz=1.0, duty=0.3, offset_mm=2.0, alpha_per_s=50.0)
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    dev.run(1250, block=50)
+    theta1 = (1.5 * math.pi + 2 * math.pi * (1 - 0.6)) / (2 * 0.7)
+    assert dev.plants[-1].position_m * 1e3 == pytest.approx(
+        [5 * math.cos(math.radians(150)) + 2, 5 * math.cos(theta1) + 2], abs=1e-6
+    )
+
+
+def test_a_start_of_servo_1_alone(dev: Device) -> None:
+    dev.ack(fp.ConfigureWatchdog, timeout_ms=10000)
+    dev.stage(servos=(1,), alpha_per_s=50.0)
+    dev.ack(fp.Start, servo_mask=0b10, start_time_us=0)
+    dev.run(300)
+    assert dev.plants[-1].position_m[0] == 0.0 and abs(dev.plants[-1].position_m[1]) > 1e-3
+
+
+def test_zero_coupling_keeps_each_phase_where_it_was_after_a_retarget(dev: Device) -> None:
+    """Staged coupling 0: a retarget from 180° to 90° apart changes nothing of the phases (nothing
+    pulls them), so after 2 s they are still exactly π apart."""
+    dev.ack(fp.ConfigureWatchdog, timeout_ms=10000)
+    dev.stage(alpha_per_s=5.0)
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    dev.run(500, block=50)
+    dev.ack(fp.StageWaveform, servo=1, amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0)
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    dev.run(2000, block=50)
+    phase = dev.fw.osc.phase_rad
+    assert math.remainder(phase[1] - phase[0], 2 * math.pi) == pytest.approx(
+        math.pi, abs=1e-9
+    ) or math.remainder(phase[1] - phase[0], 2 * math.pi) == pytest.approx(-math.pi, abs=1e-9)
+
+
+@pytest.mark.parametrize("stop", ["EStop", "fault"])
+def test_an_estop_or_fault_cancels_a_start_not_yet_committed(dev: Device, stop: str) -> None:
+    dev.stage()
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=200_000)
+    dev.run(100)
+    if stop == "EStop":
+        dev.send(fp.EStop())
+    else:
+        dev.fw._fault(fp.FaultCode.STALL, fp.FaultFlags.STALL, 0, 7)
+    dev.ack(fp.ClearFault)
+    dev.run(300)
+    assert dev.fw.state is S.IDLE and dev.fw.first_start_s is None

@@ -285,7 +285,7 @@ class VirtualFirmware:
         return int(codes[0]) if len(codes) == 1 else 0
 
     def _hold_here(self) -> None:
-        self.osc = Oscillator(N_SERVOS)
+        # (the oscillator is left as it is: it drives nothing until a Start from IDLE makes a new one)
         self.pending_start = None
         self.hold = self.plant.state().position_m.copy()
         self._log("servos_stopped")
