@@ -808,7 +808,7 @@ def test_configure_limits_lowers_never_raises(dev: Device) -> None:
             if kind is fp.StageWaveform
             else {"offset_mm": 0.0, "duty": 0.5, "coupling_per_s": 0.0, "alpha_per_s": 1.0}
         )
-        assert dev.nack(kind, servo=3, **fields) == (fp.NackCode.BAD_SERVO, 3)
+        assert dev.nack(kind, servo=2, **fields) == (fp.NackCode.BAD_SERVO, 2)  # servos 0 and 1 only
 
 
 def test_reset_plant_only_in_idle_and_the_clock_runs_on(dev: Device) -> None:
@@ -1203,3 +1203,30 @@ def test_an_estop_or_fault_cancels_a_start_not_yet_committed(dev: Device, stop: 
     dev.ack(fp.ClearFault)
     dev.run(300)
     assert dev.fw.state is S.IDLE and dev.fw.first_start_s is None
+
+
+def test_start_checks_only_the_selected_servos_and_both_halves_of_the_staging(dev: Device) -> None:
+    assert dev.nack(fp.Start, servo_mask=0b10, start_time_us=0) == (fp.NackCode.BAD_VALUE, 1)
+    dev.ack(fp.StageWaveform, servo=1, amplitude_mm=1.0, frequency_hz=1.0, phase_deg=0.0)
+    assert dev.nack(fp.Start, servo_mask=0b10, start_time_us=0) == (fp.NackCode.BAD_VALUE, 1)  # no shape
+    dev.ack(fp.StageShape, servo=1, offset_mm=0.0, duty=0.5, coupling_per_s=0.0, alpha_per_s=1.0)
+    dev.ack(fp.Start, servo_mask=0b10, start_time_us=0)
+
+
+def test_commands_are_clipped_to_the_travel_and_flagged_only_beyond_it(dev: Device) -> None:
+    dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=15.0))  # exactly the travel: not clipped
+    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=20.0))
+    dev.run(2)
+    rear, front = dev.sent(fp.Telemetry)[-2:]
+    assert rear.command_mm == pytest.approx(15.0) and not rear.flags & fp.ServoFlags.LIMITED
+    assert front.command_mm == pytest.approx(15.0) and front.flags & fp.ServoFlags.LIMITED
+
+
+def test_an_overdue_watchdog_trips_at_the_next_tick(dev: Device) -> None:
+    """Should a deadline already be past (nothing in the firmware does this; a restart's window
+    is always ahead), the next control period trips it rather than stepping nothing forever."""
+    dev.start_running()
+    dev.fw.watchdog_tick = dev.fw.tick - 1000
+    dev.run(50, block=50)
+    assert [f.value for f in _watchdog_faults(dev)] == [1001]
