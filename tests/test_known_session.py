@@ -11,6 +11,7 @@ e-stop), so every counter has an answer known before the run.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import os
@@ -1034,3 +1035,116 @@ def test_acked_commands_count_their_seq_up_by_one_and_wrap() -> None:
         s._seq = 254
         assert s.command(fp.ConfigureWatchdog, timeout_ms=250).seq == 255
         assert s.command(fp.ConfigureWatchdog, timeout_ms=250).seq == 0
+
+
+class BootingFirmware(VirtualFirmware):
+    """A device in BOOT for its first `boot_s` of device time: its Status says BOOT and it answers
+    every acked command with Nack BAD_STATE (detail 0), as docs/protocol.md says."""
+
+    boot_s = 0.4
+
+    def _booting(self) -> bool:
+        return self.now_s < self.boot_s
+
+    def _handle(self, msg: fp.Message) -> None:
+        if msg.ACKED and self._booting():
+            self._send(fp.Nack(command_id=msg.ID, seq=msg.seq, error=fp.NackCode.BAD_STATE, detail=0))  # type: ignore[attr-defined]
+            return
+        super()._handle(msg)
+
+    def _send(self, msg: fp.Message) -> None:
+        if isinstance(msg, fp.Status) and self._booting():
+            msg = fp.Status(
+                state=S.BOOT,
+                faults=msg.faults,
+                bus_voltage_v=msg.bus_voltage_v,
+                schema_hash=msg.schema_hash,
+                heartbeat_seq=msg.heartbeat_seq,
+                seq=msg.seq,
+            )
+        super()._send(msg)
+
+
+class OneServoFirmware(VirtualFirmware):
+    """Says it has one servo (its info and limits); the second's frames still go out."""
+
+    def _send(self, msg: fp.Message) -> None:
+        if isinstance(msg, fp.DeviceInfo):
+            msg = dataclasses.replace(msg, servo_count=1)
+        if isinstance(msg, fp.DeviceLimits) and msg.servo == 1:
+            return
+        super()._send(msg)
+
+
+@contextmanager
+def firmware_of(kind: type[VirtualFirmware]) -> Iterator[tuple[VirtualFirmware, ScriptedPort, str]]:
+    port = ScriptedPort()
+    fw = kind(port, ExactPlant, speed=1.0)
+    fw.start()
+    try:
+        yield fw, port, port.describe()
+    finally:
+        fw.stop()
+        port.close()
+
+
+def test_the_host_waits_out_a_device_in_boot() -> None:
+    """The first Status says BOOT (for 0.4 s): the host sends no acked command until a Status shows
+    another state, so nothing is refused; it remembers the device said BOOT when it connected."""
+    with firmware_of(BootingFirmware) as (fw, port, uri), session(uri) as s:
+        assert s.state_at_connect is S.BOOT
+        clear_at = next(t for t, m in port.heard if isinstance(m, fp.ClearFault))
+        assert fw.now_s >= 0.4 and s.state is S.IDLE
+        assert not [m for _, m in port.heard if isinstance(m, fp.StageWaveform)]
+        assert clear_at > 0  # it was sent, and acknowledged (open() returned)
+
+
+def test_a_device_stuck_in_boot_is_waited_for_1_5_s_then_refuses() -> None:
+    """BOOT lasts at most 1 s, the spec says: the host waits 1.5 s, then its ClearFault is
+    refused in words."""
+
+    class StuckInBoot(BootingFirmware):
+        boot_s = 1e9
+
+    with firmware_of(StuckInBoot) as (_, _, uri), session(uri, open_it=False) as s:
+        t0 = time.monotonic()
+        with pytest.raises(CommandRefused) as err:
+            s.open()
+        waited = time.monotonic() - t0
+    assert str(err.value) == "device refused ClearFault: BAD_STATE (the device is in BOOT)"
+    assert 1.5 <= waited < 2.4, waited
+
+
+def test_a_one_servo_device_gives_one_column() -> None:
+    with firmware_of(OneServoFirmware) as (_, _, uri), session(uri) as s:
+        assert s.n_servos == 1
+        assert wait_until(lambda: s.loss.telemetry_received[0] > 20)
+        frames = s.take_telemetry()
+        assert frames.position_m.shape[1] == 1
+        assert s.loss.telemetry_received[1] == 0  # the device's servo 1 frames are not ours
+
+
+def test_what_arrived_before_the_session_is_discarded() -> None:
+    """A stale DeviceInfo waiting in the link (a device that spoke before anyone listened) is not
+    taken for the answer to our GetInfo."""
+    with device() as (_, _, uri), session(uri, open_it=False) as s:
+        stale = fp.DeviceInfo(
+            firmware_major=9,
+            firmware_minor=9,
+            firmware_patch=9,
+            protocol_version=1,
+            schema_hash=0x1234,
+            servo_count=2,
+            capabilities=fp.Capability(0),
+        )
+        s.link.inbox.put((0.0, stale))
+        s.open()
+        assert s.info is not None and s.info.schema_hash == fp.SCHEMA_HASH
+
+
+def test_open_syncs_the_clock_exactly_seven_times() -> None:
+    """Seven exchanges 20 ms apart (> 100 ms, so a scaled clock's drift shows); with the periodic
+    sync 10 s away none of the heartbeat's own syncs can mix in."""
+    with device() as (_, port, uri), session(uri, SessionConfig(time_sync_period_s=10.0)):
+        kinds = port.heard_kinds()
+        assert kinds.count(fp.TimeSyncRequest) == 7
