@@ -536,7 +536,7 @@ def test_handshake_order_and_configuration_values() -> None:
         assert s._armed
 
 
-def test_heartbeat_every_20_ms_with_consecutive_seqs() -> None:
+def test_heartbeat_every_20_ms_with_consecutive_seqs_and_a_time_sync_every_half_second() -> None:
     """Over 1 s, a heartbeat every 20 ms is 50; however loaded the machine, the loop cannot send
     more than 51, and a host that sent fewer than 20 would let a 250 ms watchdog trip. Each seq is
     the last one + 1 (mod 256)."""
@@ -548,7 +548,11 @@ def test_heartbeat_every_20_ms_with_consecutive_seqs() -> None:
         t1 = time.monotonic()
         with port._lock:
             beats = [m for t, m in port.heard if isinstance(m, fp.Heartbeat) and t0 <= t < t1]
+            syncs = [m for t, m in port.heard if isinstance(m, fp.TimeSyncRequest) and t0 <= t < t1]
         assert s._heartbeat.is_alive()
+        # every time_sync_period_s (0.5 s) a TimeSyncRequest rides with a heartbeat: 2 in 1 s (1 to
+        # 3 allowing for where the window starts), not one per heartbeat
+        assert 1 <= len(syncs) <= 3, len(syncs)
         assert 20 <= len(beats) <= 51, len(beats)
         seqs = [b.seq for b in beats]
         assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs)), seqs
@@ -781,18 +785,6 @@ def test_bad_frames_on_the_link_are_counted_and_every_message_is_passed_on() -> 
         assert wait_until(lambda: s.loss.bad_frames == 2 and any(isinstance(m, fp.Status) for m in seen))
         time.sleep(0.1)
         assert s.loss.bad_frames == 2
-
-
-def test_time_syncs_go_on_twice_a_second() -> None:
-    """Every time_sync_period_s (0.5 s) a TimeSyncRequest rides with a heartbeat: 2 in 1 s (1 to 3
-    allowing for where the second starts), not one per heartbeat."""
-    with device() as (_, port, uri), session(uri):
-        t0 = time.monotonic()
-        time.sleep(1.0)
-        t1 = time.monotonic()
-        with port._lock:
-            syncs = [m for t, m in port.heard if isinstance(m, fp.TimeSyncRequest) and t0 <= t < t1]
-        assert 1 <= len(syncs) <= 3, len(syncs)
 
 
 def test_time_sync_bookkeeping_is_bounded(bare: DeviceSession) -> None:
