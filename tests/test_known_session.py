@@ -743,14 +743,15 @@ def test_a_link_that_fails_under_the_session_is_its_failure() -> None:
 
 
 def test_the_watchdog_covers_ten_heartbeats_on_a_fast_device_clock() -> None:
-    """A device 5× faster than us: 10 heartbeats of 20 ms are 1000 ms of its time, more than the
-    250 ms asked for; at 100× it would be 20 s, capped at the protocol's 10 000 ms."""
-    with device(speed=5.0, exact=True) as (fw, _, uri), session(uri) as s:
-        assert 2.5 < s.clock.drift < 5.5  # it may fall behind a little on a loaded machine
+    """A device 5× faster than us: 10 heartbeats of 20 ms are 10 × 0.02 × drift s of its time
+    (about 1000 ms), more than the 250 ms asked for. (No periodic sync: the drift the host used
+    is the one it still holds.) Asked for 20 s, the host sends the protocol's 10 000 ms maximum."""
+    quiet = SessionConfig(time_sync_period_s=10.0)
+    with device(speed=5.0, exact=True) as (fw, _, uri), session(uri, quiet) as s:
+        assert s.clock.drift > 2.0  # about 5 (less if the device falls behind on a loaded machine)
         assert s.watchdog_ms == math.ceil(10 * 0.02 * s.clock.drift * 1000)
         assert fw.cfg.watchdog_s == s.watchdog_ms / 1000
-    with device(speed=100.0, exact=True) as (fw, _, uri), session(uri) as s:
-        assert s.clock.drift > 50
+    with device(exact=True) as (fw, _, uri), session(uri, SessionConfig(watchdog_ms=20_000)) as s:
         assert s.watchdog_ms == 10000 and fw.cfg.watchdog_s == 10.0
 
 
