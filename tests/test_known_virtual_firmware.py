@@ -1093,14 +1093,17 @@ def test_stop_does_not_hang_on_a_stuck_loop() -> None:
 @pytest.mark.parametrize("speed", [2.0, math.inf])
 def test_the_main_loop_keeps_device_time_at_speed_times_wall_time(speed: float) -> None:
     """From device time 1.0 s, 0.5 s of wall time at speed 2 is 1.0 s of device time: never more
-    (paced: at most one 4 ms block ahead), and not much less (the exact plant costs nothing). As
+    (paced: at most two 4 ms blocks ahead), and not much less (the exact plant costs nothing). As
     fast as it can at speed inf: far more."""
     d = Device(speed=speed)
+    host = os.open(d.port.slave_name, os.O_RDWR | os.O_NOCTTY)
     try:
         d.run(1000, block=100)
+        t0 = time.monotonic()  # before the loop takes its own start time
         d.fw.start()
-        t0 = time.monotonic()
-        time.sleep(0.5)
+        while time.monotonic() - t0 < 0.5:  # a host talking all the while: each frame wakes the loop early
+            os.write(host, fp.encode_frame(fp.Heartbeat(seq=1)))
+            time.sleep(0.001)
         d.fw.stop()
         wall = time.monotonic() - t0
         device_s = d.fw.now_s - 1.0
@@ -1108,11 +1111,10 @@ def test_the_main_loop_keeps_device_time_at_speed_times_wall_time(speed: float) 
             assert device_s > 5.0
         else:
             # ahead by at most the block in progress and the one that follows a stop
-            assert 0.6 * speed * wall <= device_s <= speed * wall + 2 * d.fw.block_ticks * DT_S, (
-                device_s,
-                wall,
-            )
+            ahead_s = 2 * d.fw.block_ticks * DT_S
+            assert 0.6 * speed * wall <= device_s <= speed * wall + ahead_s, (device_s, wall)
     finally:
+        os.close(host)
         d.close()
 
 
@@ -1125,6 +1127,9 @@ def test_events_log_of_commands_and_refusals(dev: Device) -> None:
     dev.start_running()
     dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
     dev.send(fp.EStop())
+    dev.ack(fp.ClearFault)
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=1.0))
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))  # from DIRECT: held at once
     events = [json.loads(line) for line in log.getvalue().splitlines()]
     for e in events:
         assert isinstance(e.pop("wall"), float) and e.pop("t") == pytest.approx(dev.fw.now_s, abs=0.0011)
@@ -1135,6 +1140,7 @@ def test_events_log_of_commands_and_refusals(dev: Device) -> None:
         {"event": "stop"},
         {"event": "servos_stopped"},
         {"event": "estop"},
+        {"event": "servos_stopped"},
     ]
 
 
@@ -1230,3 +1236,18 @@ def test_an_overdue_watchdog_trips_at_the_next_tick(dev: Device) -> None:
     dev.fw.watchdog_tick = dev.fw.tick - 1000
     dev.run(50, block=50)
     assert [f.value for f in _watchdog_faults(dev)] == [1001]
+
+
+def test_a_reset_plant_holds_the_new_robot_where_it_is_and_measures_from_it(dev: Device) -> None:
+    """Held at 4 mm, then ResetPlant: the new robot (its sliders at 0) is held at 0, not driven to
+    the old 4 mm, and odometry counts from the new robot's start (1 mm a tick)."""
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=4.0))
+    dev.run(5)
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    dev.ack(fp.ResetPlant, seed=2, stiffness_n_per_mm=0.0)
+    mark = len(dev.port.out)
+    dev.run(20, block=2)
+    assert dev.plants[-1].position_m == pytest.approx([0.0, 0.0])
+    odo = dev.sent(fp.Odometry, mark)
+    # reset at tick 5: the odometry at tick n says n − 5 mm
+    assert odo and all(o.distance_mm == pytest.approx(o.device_time_us / 1000 - 5) for o in odo)
