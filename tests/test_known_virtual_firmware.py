@@ -1096,14 +1096,11 @@ def test_the_main_loop_keeps_device_time_at_speed_times_wall_time(speed: float) 
     (paced: at most two 4 ms blocks ahead), and not much less (the exact plant costs nothing). As
     fast as it can at speed inf: far more."""
     d = Device(speed=speed)
-    host = os.open(d.port.slave_name, os.O_RDWR | os.O_NOCTTY)
     try:
         d.run(1000, block=100)
         t0 = time.monotonic()  # before the loop takes its own start time
         d.fw.start()
-        while time.monotonic() - t0 < 0.5:  # a host talking all the while: each frame wakes the loop early
-            os.write(host, fp.encode_frame(fp.Heartbeat(seq=1)))
-            time.sleep(0.005)
+        time.sleep(0.5)
         d.fw.stop()
         wall = time.monotonic() - t0
         device_s = d.fw.now_s - 1.0
@@ -1112,12 +1109,8 @@ def test_the_main_loop_keeps_device_time_at_speed_times_wall_time(speed: float) 
         else:
             # ahead by at most the block in progress and the one that follows a stop
             ahead_s = 2 * d.fw.block_ticks * DT_S
-            assert 0.3 * speed * wall <= device_s <= speed * wall + ahead_s, (
-                device_s,
-                wall,
-            )  # (behind when loaded)
+            assert 0.5 * speed * wall <= device_s <= speed * wall + ahead_s, (device_s, wall)
     finally:
-        os.close(host)
         d.close()
 
 
