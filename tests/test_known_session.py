@@ -245,6 +245,7 @@ def test_a_sample_already_delivered_is_not_taken_again(bare: DeviceSession) -> N
     rest = bare.take_telemetry(until_complete=False)
     assert list(rest.sample_index) == [4, 5]
     assert np.isnan(rest.position_m[1, 1]) and rest.flags[1, 1] == -1  # 5 of servo 1: not (yet) received
+    assert rest.flags.dtype == np.int64 and rest.sample_index.dtype == np.int64
     empty = bare.take_telemetry()
     assert len(empty.sample_index) == 0 and empty.sample_index.dtype == np.int64
     assert empty.position_m.shape == (0, 2)
@@ -427,6 +428,7 @@ def test_clock_estimate_falls_back_to_every_exchange_when_too_few_are_good() -> 
         (fp.StageShape, fp.NackCode.BAD_VALUE, 6, "detail 6"),
         (fp.Start, fp.NackCode.FAULT_LATCHED, 99, "detail 99"),  # no such FaultCode
         (fp.ResetPlant, fp.NackCode.UNSUPPORTED, 9, "detail 9"),  # no such Capability bit
+        (fp.Start, fp.NackCode.UNSUPPORTED, 7, "no capability CAN_FD"),  # the highest bit
     ],
 )
 def test_each_refusal_reason_in_words(
@@ -879,6 +881,9 @@ def test_check_wait_and_fresh_clock_on_a_quiet_session(bare: DeviceSession) -> N
     its 0.5 s and no more."""
     bare.check()
     assert not bare.wait_for_state({S.RUNNING}, 0.01)
+    t0 = time.monotonic()
+    bare.device_now_s()  # not fresh: the estimate as it is, no exchange, no wait
+    assert time.monotonic() - t0 < 0.2 and not bare._sync_sent
     t0 = time.monotonic()
     bare.device_now_s(fresh=True)
     waited = time.monotonic() - t0
