@@ -374,15 +374,15 @@ def test_clock_estimate_with_exchanges_too_close_keeps_the_drift() -> None:
 
 def test_clock_estimate_drops_exchanges_delayed_on_the_way() -> None:
     """Four exchanges with a 1 ms round trip on device = host + 7, plus two whose round trip
-    (6 ms, more than 3 × 1 ms + 2 ms) hid a 40 ms error: the fit ignores them. One at exactly
+    (5.5 ms, more than 3 × 1 ms + 2 ms) hid a 40 ms error: the fit ignores them. One at exactly
     3 × best + 2 ms is kept, and pulls the fit."""
     c = ClockEstimate()
     best = 2.0**-10  # a round trip exact in binary, so the threshold is exact too
     for i in range(4):
         send = 1.0 + 0.25 * i
         c.add(send, send + best, send + best / 2 + 7.0)
-    c.add(3.0, 3.006, 3.003 + 7.04)
-    c.add(3.25, 3.256, 3.253 + 7.04)
+    c.add(3.0, 3.0055, 3.00275 + 7.04)  # 5.5 ms: above 3 × 0.98 + 2 = 4.93 ms (below 4 × 0.98 + 2)
+    c.add(3.25, 3.2555, 3.25275 + 7.04)
     assert c.drift == pytest.approx(1.0, abs=1e-9)
     assert c.offset_s == pytest.approx(7.0, abs=1e-9)
     kept = ClockEstimate()
@@ -1120,6 +1120,7 @@ def test_a_one_servo_device_gives_one_column() -> None:
         assert wait_until(lambda: s.loss.telemetry_received[0] > 20)
         frames = s.take_telemetry()
         assert frames.position_m.shape[1] == 1
+        assert np.diff(frames.time_s) == pytest.approx(1 / 500)  # 500 Hz on the device clock
         assert s.loss.telemetry_received[1] == 0  # the device's servo 1 frames are not ours
 
 
@@ -1147,3 +1148,23 @@ def test_open_syncs_the_clock_exactly_seven_times() -> None:
     with device() as (_, port, uri), session(uri, SessionConfig(time_sync_period_s=10.0)):
         kinds = port.heard_kinds()
         assert kinds.count(fp.TimeSyncRequest) == 7
+
+
+def test_clock_estimate_edges_of_the_fit() -> None:
+    """Three good exchanges are enough to leave a slow one out; two exchanges 0.1 s apart already
+    give the drift (device = 2·host); two whose host times are only 40 ms apart do not (the device
+    span, 80 ms, is not what counts)."""
+    three = ClockEstimate()
+    for i in range(3):
+        send = 1.0 + 0.25 * i
+        three.add(send, send + 0.001, send + 0.0005 + 7.0)
+    three.add(2.0, 2.0055, 2.00275 + 7.04)
+    assert three.drift == pytest.approx(1.0, abs=1e-9) and three.offset_s == pytest.approx(7.0, abs=1e-9)
+    two = ClockEstimate()
+    two.add(1.0, 1.001, 2 * 1.0005)
+    two.add(1.1, 1.101, 2 * 1.1005)
+    assert two.drift == pytest.approx(2.0, abs=1e-9)
+    close = ClockEstimate()
+    close.add(1.0, 1.001, 2 * 1.0005)
+    close.add(1.04, 1.041, 2 * 1.0405)
+    assert close.drift == 1.0
