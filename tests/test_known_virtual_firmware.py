@@ -1247,3 +1247,15 @@ def test_a_reset_plant_holds_the_new_robot_where_it_is_and_measures_from_it(dev:
     odo = dev.sent(fp.Odometry, mark)
     # reset at tick 5: the odometry at tick n says n − 5 mm
     assert odo and all(o.distance_mm == pytest.approx(o.device_time_us / 1000 - 5) for o in odo)
+
+
+def test_telemetry_of_servo_1_alone_and_a_sample_clock_after_the_clock_wraps(dev: Device) -> None:
+    """Mask 0b10: only servo 1's frames. Past the 32-bit wrap of the µs clock (2^32 µs = 4294.967 s),
+    SampleClock carries the wrapped time."""
+    wrap_ticks = (1 << 32) // 1000 + 1
+    dev.fw.tick = wrap_ticks + 5
+    dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=0b10, status_rate_hz=10)
+    dev.run(4)
+    (clock,) = dev.sent(fp.SampleClock)
+    assert clock.device_time_us == (wrap_ticks + 6) * 1000 % (1 << 32)
+    assert [t.servo for t in dev.sent(fp.Telemetry)] == [1, 1, 1, 1]

@@ -141,7 +141,7 @@ class VirtualFirmware:
         self.heartbeat_seq = 0
         self.sample_k = 0
         self.next_sample_tick: int | None = None
-        self.next_sample_clock_s = math.inf
+        self.next_sample_clock_tick: float = math.inf  # the tick of the next SampleClock
         self.next_status_s = self.now_s
         self.next_odometry_s = self.now_s
         self.distance_origin_m = self.plant.state().distance_m
@@ -331,7 +331,8 @@ class VirtualFirmware:
         while self.next_sample_tick <= end_tick:
             row = self.next_sample_tick - start_tick - 1  # state after tick next_sample_tick
             if row >= 0:
-                if self.sample_k == 0 or self.now_s >= self.next_sample_clock_s:
+                # by the sample's own tick (not the block's end): exactly every 128 samples, or 1 s
+                if self.sample_k == 0 or self.next_sample_tick >= self.next_sample_clock_tick:
                     self._send(
                         fp.SampleClock(
                             sample_index=self.sample_k,
@@ -339,7 +340,7 @@ class VirtualFirmware:
                         )
                     )
                     period_s = min(SAMPLE_CLOCK_PERIOD_S, SAMPLE_CLOCK_EVERY / self.cfg.telemetry_hz)
-                    self.next_sample_clock_s = self.next_sample_tick * self.dt + period_s
+                    self.next_sample_clock_tick = self.next_sample_tick + round(period_s / self.dt)
                 for s in range(N_SERVOS):
                     if not self.cfg.telemetry_mask & (1 << s):
                         continue
