@@ -1,0 +1,502 @@
+"""Known answers for the limits the host enforces before anything moves (hal/robot.py's
+`make_waveforms`, `Spine`, the sim robot's clip and over-current guard, the device robot's
+lower-of-user-and-device limits) and for `crawler/wiring.py` (`--set limits.*`, the device ports'
+argument checks, the operator prompt).
+
+Every boundary is pinned on both sides: exactly at a limit passes, just above it fails. The peak
+slider speed of a duty-factor-D wave is 2π·f·A / (2·min(D, 1−D)) (the fastest half of the period
+lasts min(D, 1−D)/f instead of 1/(2f)); it is checked for several D so that a check that forgot
+the duty term, or took max instead of min, fails here.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import signal
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from crawler.wiring import (
+    _operator_prompt,
+    make_device_port,
+    open_robot,
+    open_servo_robot,
+    plant_factory,
+    servo_limits,
+    sim_params,
+    stiffness_plant_factory,
+)
+from firmware_protocol.waveform import ServoWave
+from hal.backends.device_ports import FaultPlan, PtyPort
+from hal.backends.virtual_firmware import VirtualFirmware
+from hal.errors import DeviceFault, DeviceUriError, HalError, LimitError
+from hal.robot import (
+    DeviceRobot,
+    RobotInfo,
+    ServoLimits,
+    SimRobot,
+    Spine,
+    TelemetryBlock,
+    WaveformCommand,
+    stop_on_signals,
+)
+
+PARAMS = sim_params()
+
+
+def sim_robot(*limits: ServoLimits) -> SimRobot:
+    return SimRobot(plant_factory(PARAMS), limits or None)
+
+
+# ------------------------------------------------------------------------------ peak slider speed
+
+# (D, peak speed in mm/s of A = 10 mm at f = 1 Hz): 2π·1·10 / (2·min(D, 1−D)) = 20π / (2·min(D, 1−D))
+PEAKS = [
+    (0.5, 62.83185307179586),  # 20π / 1.0
+    (0.25, 125.66370614359172),  # 20π / 0.5 = 40π
+    (0.75, 125.66370614359172),  # min(0.75, 0.25) = 0.25: the same as D = 0.25
+    (0.1, 314.1592653589793),  # 20π / 0.2 = 100π
+    (0.9, 314.1592653589793),  # min(0.9, 0.1) = 0.1
+]
+
+
+@pytest.mark.parametrize(("duty", "peak_mm_s"), PEAKS)
+def test_peak_speed_check_passes_at_the_limit_and_fails_just_above_for_each_duty(
+    duty: float, peak_mm_s: float
+) -> None:
+    # The limit is the documented formula itself, evaluated here: the boundary must be exact.
+    limit = 2 * math.pi * 1.0 * 10.0 / (2 * min(duty, 1 - duty))
+    assert limit == pytest.approx(peak_mm_s, rel=1e-12)  # the hand-computed figure above
+    robot = sim_robot(ServoLimits(speed_mm_s=limit), ServoLimits(speed_mm_s=limit))
+    cmd = robot.make_waveforms(amplitude_mm=10.0, frequency_hz=1.0, phase_deg=180.0, duty=duty)
+    assert cmd.waves[0].duty == duty
+    with pytest.raises(LimitError) as err:
+        robot.make_waveforms(amplitude_mm=10.0, frequency_hz=1.0 + 1e-9, phase_deg=180.0, duty=duty)
+    assert str(err.value) == (
+        f"servo 0: peak slider speed {peak_mm_s:.0f} mm/s (2π·f·A / 2min(D, 1−D)) exceeds the "
+        f"speed limit of {limit:g} mm/s"
+    )
+
+
+def test_peak_speed_check_uses_the_duty_term_against_the_default_limit() -> None:
+    # Default speed limit 400 mm/s. A = 10 mm, f = 3 Hz: a sine (D = 0.5) peaks at 2π·3·10 = 188.5
+    # mm/s and passes; at D = 0.2 the fast half is 2.5× shorter: 188.5 / 0.4 = 471.2 mm/s > 400.
+    robot = sim_robot()
+    robot.make_waveforms(amplitude_mm=10.0, frequency_hz=3.0, phase_deg=0.0, duty=0.5)
+    with pytest.raises(LimitError, match=r"peak slider speed 471 mm/s .* speed limit of 400 mm/s"):
+        robot.make_waveforms(amplitude_mm=10.0, frequency_hz=3.0, phase_deg=0.0, duty=0.2)
+    with pytest.raises(LimitError, match=r"peak slider speed 471 mm/s"):
+        robot.make_waveforms(amplitude_mm=10.0, frequency_hz=3.0, phase_deg=0.0, duty=0.8)
+
+
+def test_each_servo_is_checked_against_its_own_speed_limit() -> None:
+    # 2π·1·10 = 62.8 mm/s: inside the rear's 100 mm/s, outside the front's 50 mm/s.
+    robot = sim_robot(ServoLimits(speed_mm_s=100.0), ServoLimits(speed_mm_s=50.0))
+    with pytest.raises(LimitError, match=r"^servo 1: peak slider speed 63 mm/s .* of 50 mm/s$"):
+        robot.make_waveforms(amplitude_mm=10.0, frequency_hz=1.0, phase_deg=0.0)
+
+
+def test_a_still_wave_has_no_speed() -> None:
+    # f = 0: the peak speed is 0, which passes even a 0.001 mm/s limit.
+    robot = sim_robot(ServoLimits(speed_mm_s=0.001), ServoLimits(speed_mm_s=0.001))
+    cmd = robot.make_waveforms(amplitude_mm=10.0, frequency_hz=0.0, phase_deg=0.0)
+    assert cmd.waves[0].frequency_hz == 0.0
+
+
+@pytest.mark.parametrize("duty", [0.0, 1.0, -0.25, 1.5])
+def test_a_duty_outside_0_to_1_is_refused_as_a_duty_not_as_a_speed(duty: float) -> None:
+    # Outside 0 < D < 1 the speed formula has no meaning (min(D, 1−D) ≤ 0): the wave's own check
+    # names the duty, even when the speed limit is tiny.
+    robot = sim_robot(ServoLimits(speed_mm_s=0.5), ServoLimits(speed_mm_s=0.5))
+    with pytest.raises(LimitError) as err:
+        robot.make_waveforms(amplitude_mm=1.0, frequency_hz=1.0, phase_deg=0.0, duty=duty)
+    assert str(err.value) == f"ServoWave.duty = {duty!r} is not allowed"
+    assert isinstance(err.value.__cause__, fp.LocalProtocolError)
+
+
+def test_a_bad_wave_value_is_a_limit_error_naming_it() -> None:
+    with pytest.raises(LimitError, match=r"^ServoWave.frequency_hz = -1.0 is not allowed$"):
+        sim_robot().make_waveforms(amplitude_mm=1.0, frequency_hz=-1.0, phase_deg=0.0)
+    with pytest.raises(LimitError, match=r"^ServoWave.alpha_per_s = 0.0 is not allowed$"):
+        sim_robot().make_waveforms(amplitude_mm=1.0, frequency_hz=1.0, phase_deg=0.0, alpha_per_s=0.0)
+
+
+# ------------------------------------------------------------------------------------- travel
+
+
+@pytest.mark.parametrize(
+    ("amplitude_mm", "offset_mm"),
+    [(15.0, 0.0), (10.0, 5.0), (10.0, -5.0), (0.0, -15.0), (7.5, 7.5)],
+)
+def test_travel_check_passes_when_amplitude_plus_offset_is_exactly_the_travel(
+    amplitude_mm: float, offset_mm: float
+) -> None:
+    # default travel 15 mm: |offset| + A = 15 in every row
+    cmd = sim_robot().make_waveforms(amplitude_mm=amplitude_mm, frequency_hz=0.5, phase_deg=0.0, offset_mm=offset_mm)
+    assert cmd.waves[0].offset_m == pytest.approx(offset_mm * 1e-3)
+
+
+@pytest.mark.parametrize(
+    ("amplitude_mm", "offset_mm", "text"),
+    [
+        (15.5, 0.0, "amplitude 15.5 mm + |offset| 0 mm = 15.5 mm"),
+        (10.0, 5.5, "amplitude 10 mm + |offset| 5.5 mm = 15.5 mm"),
+        # a negative offset counts by its size: 10 + |−5.5| = 15.5 (not 10 − 5.5 = 4.5)
+        (10.0, -5.5, "amplitude 10 mm + |offset| 5.5 mm = 15.5 mm"),
+    ],
+)
+def test_travel_check_fails_just_beyond_the_travel_and_says_the_sum(
+    amplitude_mm: float, offset_mm: float, text: str
+) -> None:
+    with pytest.raises(LimitError) as err:
+        sim_robot().make_waveforms(amplitude_mm=amplitude_mm, frequency_hz=0.5, phase_deg=0.0, offset_mm=offset_mm)
+    assert str(err.value) == f"servo 0: {text} exceeds the travel limit of 15 mm"
+
+
+def test_travel_check_is_exact_at_a_hair_above_the_limit() -> None:
+    with pytest.raises(LimitError, match="exceeds the travel limit of 15 mm"):
+        sim_robot().make_waveforms(amplitude_mm=15.0 + 1e-9, frequency_hz=0.5, phase_deg=0.0)
+
+
+def test_each_servo_is_checked_against_its_own_travel() -> None:
+    robot = sim_robot(ServoLimits(travel_mm=12.0), ServoLimits(travel_mm=8.0))
+    with pytest.raises(LimitError, match=r"^servo 1: amplitude 9 mm .* = 9 mm exceeds the travel limit of 8 mm$"):
+        robot.make_waveforms(amplitude_mm=9.0, frequency_hz=0.5, phase_deg=0.0)
+    robot.make_waveforms(amplitude_mm=8.0, frequency_hz=0.5, phase_deg=0.0)
+
+
+def test_travel_is_checked_before_speed() -> None:
+    # both exceeded (20 mm > 15 mm; 2π·10·20 = 1257 mm/s > 400 mm/s): travel is the one reported
+    with pytest.raises(LimitError, match="travel limit"):
+        sim_robot().make_waveforms(amplitude_mm=20.0, frequency_hz=10.0, phase_deg=0.0)
+
+
+# ------------------------------------------------------------------- which limit binds, the waves
+
+
+def test_the_device_maximum_is_named_when_it_is_the_limit_that_binds() -> None:
+    robot = sim_robot(ServoLimits(travel_mm=10.0, speed_mm_s=300.0), ServoLimits(travel_mm=10.0, speed_mm_s=300.0))
+    # the device allows exactly the user's travel (a tie names the device) but more speed
+    robot.device_limits = (ServoLimits(travel_mm=10.0, speed_mm_s=500.0),)
+    with pytest.raises(LimitError) as err:
+        robot.make_waveforms(amplitude_mm=11.0, frequency_hz=0.5, phase_deg=0.0)
+    assert str(err.value).endswith("exceeds the travel limit of 10 mm (the device's maximum)")
+    with pytest.raises(LimitError) as err:
+        robot.make_waveforms(amplitude_mm=10.0, frequency_hz=5.0, phase_deg=0.0)  # 314 mm/s
+    assert str(err.value).endswith("exceeds the speed limit of 300 mm/s")
+    # servo 1 has no device limits reported: nothing to name
+    robot2 = sim_robot(ServoLimits(travel_mm=20.0), ServoLimits(travel_mm=10.0))
+    robot2.device_limits = (ServoLimits(travel_mm=5.0),)
+    with pytest.raises(LimitError) as err:
+        robot2.make_waveforms(amplitude_mm=11.0, frequency_hz=0.5, phase_deg=0.0)
+    assert str(err.value) == (
+        "servo 1: amplitude 11 mm + |offset| 0 mm = 11 mm exceeds the travel limit of 10 mm"
+    )
+
+
+def test_waves_carry_every_value_asked_in_si_units() -> None:
+    cmd = sim_robot().make_waveforms(
+        amplitude_mm=8.0, frequency_hz=2.5, phase_deg=-90.0, duty=0.4, offset_mm=-3.0,
+        coupling_per_s=7.0, alpha_per_s=3.0,
+    )  # fmt: skip
+    rear, front = cmd.waves
+    assert rear == ServoWave(
+        amplitude_m=0.008, frequency_hz=2.5, phase_deg=0.0, offset_m=-0.003, duty=0.4,
+        coupling_per_s=7.0, alpha_per_s=3.0,
+    )  # fmt: skip
+    assert front.phase_deg == 270.0  # −90 mod 360
+    assert (front.amplitude_m, front.offset_m, front.duty) == (0.008, -0.003, 0.4)
+    assert cmd.phase_deg == 270.0
+    # front minus rear, mod 360: 30 − 300 = −270 → 90
+    assert WaveformCommand((ServoWave(amplitude_m=0, frequency_hz=1, phase_deg=300.0),
+                            ServoWave(amplitude_m=0, frequency_hz=1, phase_deg=30.0))).phase_deg == 90.0  # fmt: skip
+
+
+def test_default_limits_are_the_documented_ones() -> None:
+    assert ServoLimits() == ServoLimits(travel_mm=15.0, current_a=5.0, speed_mm_s=400.0)
+    robot = sim_robot()
+    assert robot.limits == (ServoLimits(), ServoLimits())
+    assert robot.info.servo_count == 2 and robot.info.uri == "sim" and robot.info.virtual and robot.info.can_reset
+
+
+# -------------------------------------------------------------------------------------- spine
+
+
+@pytest.mark.parametrize("k", [0.1, 1000.0, 7.54])
+def test_spring_stiffness_range_includes_its_ends(k: float) -> None:
+    assert Spine("spring", k).describe() == f"{k:g} N/mm spring"
+
+
+@pytest.mark.parametrize("k", [0.0999, 1000.001, math.nan, math.inf, None, -5.0])
+def test_spring_stiffness_outside_0_1_to_1000_is_refused(k: float | None) -> None:
+    with pytest.raises(ValueError) as err:
+        Spine("spring", k)
+    assert str(err.value) == f"a spring spine needs a stiffness of 0.1 to 1000 N/mm, not {k!r}"
+
+
+def test_rigid_spine_has_no_stiffness_and_unknown_kinds_are_refused() -> None:
+    assert Spine("rigid").describe() == "rigid plate"
+    with pytest.raises(ValueError, match="^a rigid spine has no stiffness$"):
+        Spine("rigid", 5.0)
+    with pytest.raises(ValueError, match="^spine must be 'rigid' or 'spring', not 'bent'$"):
+        Spine("bent")  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------ robot info, telemetry
+
+
+def test_robot_info_as_dict_formats_hash_and_capabilities() -> None:
+    caps = int(fp.Capability.OSCILLATOR | fp.Capability.ODOMETRY)
+    info = RobotInfo("serial:/dev/x", False, False, 2, "1.2.3", 2, 0x0A5F, caps)
+    assert info.as_dict() == {
+        "uri": "serial:/dev/x",
+        "virtual": False,
+        "can_reset": False,
+        "servo_count": 2,
+        "firmware": "1.2.3",
+        "protocol_version": 2,
+        "schema_hash": "0x0A5F",
+        "capabilities": ["OSCILLATOR", "ODOMETRY"],
+    }
+
+
+def test_telemetry_blocks_are_empty_concatenated_and_cut_by_rows() -> None:
+    e = TelemetryBlock.empty(3)
+    assert len(e) == 0 and e.position_m.shape == (0, 3) and e.body_x_m.shape == (0, 2)
+    assert e.body_pose.shape == (0, 2, 2)
+    assert len(TelemetryBlock.concat([])) == 0 and TelemetryBlock.concat([]).position_m.shape == (0, 2)
+
+    def block(t0: float, n: int) -> TelemetryBlock:
+        t = t0 + np.arange(n, dtype=float)
+        two = np.stack([t, -t], axis=1)
+        return TelemetryBlock(t, two, two, two, t, two, t, two)
+
+    both = TelemetryBlock.concat([block(0.0, 2), block(10.0, 3)])
+    assert both.time_s.tolist() == [0.0, 1.0, 10.0, 11.0, 12.0]
+    assert both.position_m[:, 1].tolist() == [0.0, -1.0, -10.0, -11.0, -12.0]
+    assert both.body_pose.shape == (5, 2, 2) and np.isnan(both.body_pose).all()
+    first = both.head(3)
+    assert len(first) == 3 and first.distance_m.tolist() == [0.0, 1.0, 10.0]
+    assert first.body_pose.shape == (3, 2, 2)
+
+
+# ------------------------------------------------------------------------------ the sim robot
+
+
+def test_sim_robot_runs_from_its_start_and_clips_commands_to_the_travel() -> None:
+    robot = sim_robot(ServoLimits(travel_mm=5.0), ServoLimits(travel_mm=5.0))
+    with pytest.raises(HalError, match="^place the robot first$"):
+        robot.advance(0.1)
+    robot.place(Spine("rigid"), seed=1)
+    robot.advance(0.05)  # time passes before the start: the run's clock starts at the start
+    # 20 mm asked directly (past make_waveforms): the sim robot's clip keeps it within ±5 mm
+    wave = ServoWave(amplitude_m=0.020, frequency_hz=2.0, alpha_per_s=50.0)
+    robot.start(WaveformCommand((wave, wave)))
+    blk = robot.advance(1.0)
+    dt = PARAMS.dt_s
+    assert len(blk) == round(1.0 / dt)
+    assert blk.time_s[0] == pytest.approx(dt) and blk.time_s[-1] == pytest.approx(1.0)
+    assert np.max(np.abs(blk.command_m)) == pytest.approx(0.005)
+    assert abs(blk.distance_m[0]) < 1e-3  # distance since the start, not since the reset
+    assert blk.body_pose.shape == (len(blk), 2, 2)
+    tail = robot.stop(timeout_s=5.0)
+    assert robot.osc.settled and len(tail) > 0
+    assert len(tail) * dt <= 5.0 + 0.1 + 1e-9
+    robot.close()
+    assert robot.plant is None
+    assert len(robot.stop()) == 0  # nothing placed: nothing to stop
+
+
+def test_sim_robot_over_current_estops_and_names_servo_and_current() -> None:
+    robot = sim_robot(ServoLimits(current_a=1e-6), ServoLimits(current_a=5.0))
+    robot.place(Spine("rigid"), seed=1)
+    robot.start(robot.make_waveforms(amplitude_mm=10.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=50.0))
+    with pytest.raises(DeviceFault, match=r"^servo 0: current \d+\.\d\d A above the limit 1e-06 A$"):
+        for _ in range(20):
+            robot.advance(0.1)
+    # e-stopped: no oscillator drives the sliders any more
+    assert not robot.osc.running.any()
+    assert robot.plant is not None
+
+
+def test_a_robot_left_by_an_exception_is_stopped_then_closed() -> None:
+    robot = sim_robot()
+    with pytest.raises(RuntimeError), robot:
+        robot.place(Spine("rigid"), seed=1)
+        robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=0.0))
+        robot.advance(0.2)
+        assert robot.safe_stop() == "soft stop"
+        raise RuntimeError
+    assert robot.plant is None
+
+
+def test_stop_on_signals_turns_sigterm_into_an_interrupt_and_restores_handlers() -> None:
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt, match="^signal SIGTERM$"), stop_on_signals():
+        os.kill(os.getpid(), signal.SIGTERM)
+        threading.Event().wait(2.0)  # the handler raises here, at once
+    assert signal.getsignal(signal.SIGTERM) is before
+    seen: list[object] = []
+
+    def elsewhere() -> None:
+        with stop_on_signals():
+            seen.append(signal.getsignal(signal.SIGTERM))
+
+    t = threading.Thread(target=elsewhere)
+    t.start()
+    t.join()
+    assert seen == [before]  # off the main thread it changes nothing
+
+
+# ------------------------------------------------------------------ device limits, the lower wins
+
+
+@contextmanager
+def firmware(**kwargs: object) -> Iterator[str]:
+    port = PtyPort()
+    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=10.0, **kwargs)  # type: ignore[arg-type]
+    fw.start()
+    try:
+        yield port.describe()
+    finally:
+        fw.stop()
+        port.close()
+
+
+def test_device_robot_applies_the_lower_of_user_and_device_limits() -> None:
+    asked = (ServoLimits(travel_mm=12.0, current_a=2.0, speed_mm_s=500.0),) * 2
+    with firmware(maxima=(10.0, 3.0, 300.0)) as uri, open_robot(uri, limits=asked) as robot:
+        assert isinstance(robot, DeviceRobot)
+        assert robot.device_limits == (ServoLimits(10.0, 3.0, 300.0),) * 2
+        assert robot.limits == (ServoLimits(10.0, 2.0, 300.0),) * 2
+        with pytest.raises(LimitError) as err:
+            robot.make_waveforms(amplitude_mm=10.5, frequency_hz=0.5, phase_deg=0.0)
+        assert str(err.value).endswith("travel limit of 10 mm (the device's maximum)")
+        # 2π·5·10 = 314 mm/s > 300 mm/s, the device's
+        with pytest.raises(LimitError, match=r"peak slider speed 314 mm/s .* 300 mm/s \(the device's maximum\)$"):
+            robot.make_waveforms(amplitude_mm=10.0, frequency_hz=5.0, phase_deg=0.0)
+        robot.make_waveforms(amplitude_mm=10.0, frequency_hz=4.7, phase_deg=0.0)  # 295 mm/s
+        assert robot.info.uri == uri and robot.info.virtual and robot.info.can_reset
+        assert robot.info.servo_count == 2 and robot.info.firmware == "0.1.0"
+
+
+def test_device_robot_without_asked_limits_takes_the_device_maxima_below_the_defaults() -> None:
+    # defaults 15 mm, 5 A, 400 mm/s; the device's 15 mm, 10 A, 1000 mm/s: the defaults bind
+    with firmware() as uri, open_robot(uri) as robot:
+        assert robot.limits == (ServoLimits(15.0, 5.0, 400.0),) * 2
+        assert robot.device_limits == (ServoLimits(15.0, 10.0, 1000.0),) * 2
+        with pytest.raises(LimitError) as err:
+            robot.make_waveforms(amplitude_mm=15.5, frequency_hz=0.5, phase_deg=0.0)
+        # travel ties (15 = 15): the device's maximum is named
+        assert str(err.value).endswith("travel limit of 15 mm (the device's maximum)")
+        with pytest.raises(LimitError) as err:
+            robot.make_waveforms(amplitude_mm=10.0, frequency_hz=7.0, phase_deg=0.0)  # 440 mm/s
+        assert str(err.value).endswith("speed limit of 400 mm/s")
+
+
+# ------------------------------------------------------------------------ wiring: --set limits.*
+
+
+def test_servo_limits_none_when_nothing_is_asked() -> None:
+    assert servo_limits(None) is None
+    assert servo_limits({}) is None
+
+
+def test_servo_limits_override_only_the_keys_given_for_every_servo() -> None:
+    assert servo_limits({"current_a": "3"}) == (ServoLimits(15.0, 3.0, 400.0),) * 2
+    assert servo_limits({"travel_mm": "12.5", "speed_mm_s": "250"}, n_servos=3) == (
+        ServoLimits(12.5, 5.0, 250.0),
+    ) * 3
+
+
+def test_servo_limits_refuse_an_unknown_key_naming_the_known_ones() -> None:
+    with pytest.raises(DeviceUriError) as err:
+        servo_limits({"torque": "1"})
+    assert str(err.value) == "--set limits.torque: unknown limit; expected one of travel_mm, current_a, speed_mm_s"
+
+
+@pytest.mark.parametrize(
+    ("key", "text", "unit"),
+    [
+        ("travel_mm", "0", "±mm from centre"),
+        ("current_a", "-1", "A"),
+        ("speed_mm_s", "fast", "mm/s"),
+        ("speed_mm_s", "nan", "mm/s"),
+        ("travel_mm", "inf", "±mm from centre"),
+    ],
+)
+def test_servo_limits_refuse_a_value_that_is_not_a_positive_number(key: str, text: str, unit: str) -> None:
+    with pytest.raises(DeviceUriError) as err:
+        servo_limits({key: text})
+    assert str(err.value) == f"--set limits.{key}={text}: expected a positive number ({unit})"
+
+
+def test_the_smallest_positive_limit_is_accepted() -> None:
+    assert servo_limits({"current_a": "1e-300"}) == (ServoLimits(15.0, 1e-300, 400.0),) * 2
+
+
+# ---------------------------------------------------------------- wiring: ports, prompt, robots
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"tcp": "127.0.0.1:http"}, "--tcp '127.0.0.1:http': expected HOST:PORT, e.g. 127.0.0.1:7000"),
+        ({"tcp": "127.0.0.1:"}, "--tcp '127.0.0.1:': expected HOST:PORT, e.g. 127.0.0.1:7000"),
+        ({"can_spec": "serve:127.0.0.1:x"}, "--can 'serve:127.0.0.1:x': expected serve:HOST:PORT, e.g. serve:127.0.0.1:29536"),
+        ({}, "emulate needs one of --serial, --tcp or --can"),
+    ],
+)
+def test_device_port_arguments_are_checked_naming_the_bad_one(kwargs: dict[str, str], message: str) -> None:
+    with pytest.raises(DeviceUriError) as err:
+        make_device_port(faults=FaultPlan(), **kwargs)  # type: ignore[arg-type]
+    assert str(err.value) == message
+
+
+def test_a_can_port_on_an_unknown_interface_names_it() -> None:
+    with pytest.raises(DeviceUriError, match=r"^--can nosuchbus:x: "):
+        make_device_port(can_spec="nosuchbus:x", faults=FaultPlan())
+
+
+def test_a_pty_port_is_made_for_serial() -> None:
+    port = make_device_port(serial="", faults=FaultPlan())
+    try:
+        assert isinstance(port, PtyPort) and port.describe().startswith("serial:/dev/pts/")
+    finally:
+        port.close()
+
+
+def test_operator_prompt_yes_skips_and_says_so(capsys: pytest.CaptureFixture[str]) -> None:
+    _operator_prompt(True)("Fit the spring")
+    assert capsys.readouterr().err == "[--yes] Fit the spring\n"
+
+
+@pytest.mark.parametrize(("answer", "reason"), [("a\n", "operator aborted"), (" Quit \n", "operator aborted"),
+                                               ("", "no operator at the prompt")])  # fmt: skip
+def test_operator_prompt_abort_and_end_of_input_interrupt(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], answer: str, reason: str
+) -> None:
+    monkeypatch.setattr("sys.stdin", io.StringIO(answer))
+    with pytest.raises(KeyboardInterrupt, match=f"^{reason}$"):
+        _operator_prompt(False)("Place the robot")
+    assert capsys.readouterr().err == "Place the robot "
+
+
+def test_operator_prompt_enter_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n"))
+    _operator_prompt(False)("Place the robot")  # returns: the operator pressed Enter
+
+
+def test_open_robot_sim_takes_the_limits_given() -> None:
+    lim = (ServoLimits(travel_mm=9.0), ServoLimits(travel_mm=8.0))
+    robot = open_robot("sim", limits=lim)
+    assert isinstance(robot, SimRobot) and robot.limits == lim
+    with pytest.raises(DeviceUriError, match="no servo family 'nosuch'"):
+        open_servo_robot("nosuch:x")
