@@ -236,8 +236,8 @@ class Message:
     def _out_of_range(cls, name: str, raw: int) -> str:
         spec = next(s for s in cls.FIELDS if s.name == name)
         value = raw if spec.is_integer else raw * spec.scale
-        return (
-            f"{cls.__name__}.{name} = {value!r} is out of range {_fmt(spec.lo)}..{_fmt(spec.hi)} {spec.unit}"
+        return f"{cls.__name__}.{name} = {value!r} is out of range {_fmt(spec.lo)}..{_fmt(spec.hi)}" + (
+            f" {spec.unit}" if spec.unit else ""
         )
 
     @classmethod

@@ -139,7 +139,9 @@ def test_travel_check_passes_when_amplitude_plus_offset_is_exactly_the_travel(
     amplitude_mm: float, offset_mm: float
 ) -> None:
     # default travel 15 mm: |offset| + A = 15 in every row
-    cmd = sim_robot().make_waveforms(amplitude_mm=amplitude_mm, frequency_hz=0.5, phase_deg=0.0, offset_mm=offset_mm)
+    cmd = sim_robot().make_waveforms(
+        amplitude_mm=amplitude_mm, frequency_hz=0.5, phase_deg=0.0, offset_mm=offset_mm
+    )
     assert cmd.waves[0].offset_m == pytest.approx(offset_mm * 1e-3)
 
 
@@ -156,7 +158,9 @@ def test_travel_check_fails_just_beyond_the_travel_and_says_the_sum(
     amplitude_mm: float, offset_mm: float, text: str
 ) -> None:
     with pytest.raises(LimitError) as err:
-        sim_robot().make_waveforms(amplitude_mm=amplitude_mm, frequency_hz=0.5, phase_deg=0.0, offset_mm=offset_mm)
+        sim_robot().make_waveforms(
+            amplitude_mm=amplitude_mm, frequency_hz=0.5, phase_deg=0.0, offset_mm=offset_mm
+        )
     assert str(err.value) == f"servo 0: {text} exceeds the travel limit of 15 mm"
 
 
@@ -167,7 +171,9 @@ def test_travel_check_is_exact_at_a_hair_above_the_limit() -> None:
 
 def test_each_servo_is_checked_against_its_own_travel() -> None:
     robot = sim_robot(ServoLimits(travel_mm=12.0), ServoLimits(travel_mm=8.0))
-    with pytest.raises(LimitError, match=r"^servo 1: amplitude 9 mm .* = 9 mm exceeds the travel limit of 8 mm$"):
+    with pytest.raises(
+        LimitError, match=r"^servo 1: amplitude 9 mm .* = 9 mm exceeds the travel limit of 8 mm$"
+    ):
         robot.make_waveforms(amplitude_mm=9.0, frequency_hz=0.5, phase_deg=0.0)
     robot.make_waveforms(amplitude_mm=8.0, frequency_hz=0.5, phase_deg=0.0)
 
@@ -182,7 +188,9 @@ def test_travel_is_checked_before_speed() -> None:
 
 
 def test_the_device_maximum_is_named_when_it_is_the_limit_that_binds() -> None:
-    robot = sim_robot(ServoLimits(travel_mm=10.0, speed_mm_s=300.0), ServoLimits(travel_mm=10.0, speed_mm_s=300.0))
+    robot = sim_robot(
+        ServoLimits(travel_mm=10.0, speed_mm_s=300.0), ServoLimits(travel_mm=10.0, speed_mm_s=300.0)
+    )
     # the device allows exactly the user's travel (a tie names the device) but more speed
     robot.device_limits = (ServoLimits(travel_mm=10.0, speed_mm_s=500.0),)
     with pytest.raises(LimitError) as err:
@@ -215,15 +223,21 @@ def test_waves_carry_every_value_asked_in_si_units() -> None:
     assert (front.amplitude_m, front.offset_m, front.duty) == (0.008, -0.003, 0.4)
     assert cmd.phase_deg == 270.0
     # front minus rear, mod 360: 30 − 300 = −270 → 90
-    assert WaveformCommand((ServoWave(amplitude_m=0, frequency_hz=1, phase_deg=300.0),
-                            ServoWave(amplitude_m=0, frequency_hz=1, phase_deg=30.0))).phase_deg == 90.0  # fmt: skip
+    rear_300 = ServoWave(amplitude_m=0, frequency_hz=1, phase_deg=300.0)
+    front_30 = ServoWave(amplitude_m=0, frequency_hz=1, phase_deg=30.0)
+    assert WaveformCommand((rear_300, front_30)).phase_deg == 90.0
 
 
 def test_default_limits_are_the_documented_ones() -> None:
     assert ServoLimits() == ServoLimits(travel_mm=15.0, current_a=5.0, speed_mm_s=400.0)
     robot = sim_robot()
     assert robot.limits == (ServoLimits(), ServoLimits())
-    assert robot.info.servo_count == 2 and robot.info.uri == "sim" and robot.info.virtual and robot.info.can_reset
+    assert (
+        robot.info.servo_count == 2
+        and robot.info.uri == "sim"
+        and robot.info.virtual
+        and robot.info.can_reset
+    )
 
 
 # -------------------------------------------------------------------------------------- spine
@@ -243,9 +257,9 @@ def test_spring_stiffness_outside_0_1_to_1000_is_refused(k: float | None) -> Non
 
 def test_rigid_spine_has_no_stiffness_and_unknown_kinds_are_refused() -> None:
     assert Spine("rigid").describe() == "rigid plate"
-    with pytest.raises(ValueError, match="^a rigid spine has no stiffness$"):
+    with pytest.raises(ValueError, match=r"^a rigid spine has no stiffness$"):
         Spine("rigid", 5.0)
-    with pytest.raises(ValueError, match="^spine must be 'rigid' or 'spring', not 'bent'$"):
+    with pytest.raises(ValueError, match=r"^spine must be 'rigid' or 'spring', not 'bent'$"):
         Spine("bent")  # type: ignore[arg-type]
 
 
@@ -292,7 +306,7 @@ def test_telemetry_blocks_are_empty_concatenated_and_cut_by_rows() -> None:
 
 def test_sim_robot_runs_from_its_start_and_clips_commands_to_the_travel() -> None:
     robot = sim_robot(ServoLimits(travel_mm=5.0), ServoLimits(travel_mm=5.0))
-    with pytest.raises(HalError, match="^place the robot first$"):
+    with pytest.raises(HalError, match=r"^place the robot first$"):
         robot.advance(0.1)
     robot.place(Spine("rigid"), seed=1)
     robot.advance(0.05)  # time passes before the start: the run's clock starts at the start
@@ -339,7 +353,7 @@ def test_a_robot_left_by_an_exception_is_stopped_then_closed() -> None:
 
 def test_stop_on_signals_turns_sigterm_into_an_interrupt_and_restores_handlers() -> None:
     before = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(KeyboardInterrupt, match="^signal SIGTERM$"), stop_on_signals():
+    with pytest.raises(KeyboardInterrupt, match=r"^signal SIGTERM$"), stop_on_signals():
         os.kill(os.getpid(), signal.SIGTERM)
         threading.Event().wait(2.0)  # the handler raises here, at once
     assert signal.getsignal(signal.SIGTERM) is before
@@ -380,7 +394,9 @@ def test_device_robot_applies_the_lower_of_user_and_device_limits() -> None:
             robot.make_waveforms(amplitude_mm=10.5, frequency_hz=0.5, phase_deg=0.0)
         assert str(err.value).endswith("travel limit of 10 mm (the device's maximum)")
         # 2π·5·10 = 314 mm/s > 300 mm/s, the device's
-        with pytest.raises(LimitError, match=r"peak slider speed 314 mm/s .* 300 mm/s \(the device's maximum\)$"):
+        with pytest.raises(
+            LimitError, match=r"peak slider speed 314 mm/s .* 300 mm/s \(the device's maximum\)$"
+        ):
             robot.make_waveforms(amplitude_mm=10.0, frequency_hz=5.0, phase_deg=0.0)
         robot.make_waveforms(amplitude_mm=10.0, frequency_hz=4.7, phase_deg=0.0)  # 295 mm/s
         assert robot.info.uri == uri and robot.info.virtual and robot.info.can_reset
@@ -411,15 +427,19 @@ def test_servo_limits_none_when_nothing_is_asked() -> None:
 
 def test_servo_limits_override_only_the_keys_given_for_every_servo() -> None:
     assert servo_limits({"current_a": "3"}) == (ServoLimits(15.0, 3.0, 400.0),) * 2
-    assert servo_limits({"travel_mm": "12.5", "speed_mm_s": "250"}, n_servos=3) == (
-        ServoLimits(12.5, 5.0, 250.0),
-    ) * 3
+    assert (
+        servo_limits({"travel_mm": "12.5", "speed_mm_s": "250"}, n_servos=3)
+        == (ServoLimits(12.5, 5.0, 250.0),) * 3
+    )
 
 
 def test_servo_limits_refuse_an_unknown_key_naming_the_known_ones() -> None:
     with pytest.raises(DeviceUriError) as err:
         servo_limits({"torque": "1"})
-    assert str(err.value) == "--set limits.torque: unknown limit; expected one of travel_mm, current_a, speed_mm_s"
+    assert (
+        str(err.value)
+        == "--set limits.torque: unknown limit; expected one of travel_mm, current_a, speed_mm_s"
+    )
 
 
 @pytest.mark.parametrize(
@@ -450,13 +470,16 @@ def test_the_smallest_positive_limit_is_accepted() -> None:
     [
         ({"tcp": "127.0.0.1:http"}, "--tcp '127.0.0.1:http': expected HOST:PORT, e.g. 127.0.0.1:7000"),
         ({"tcp": "127.0.0.1:"}, "--tcp '127.0.0.1:': expected HOST:PORT, e.g. 127.0.0.1:7000"),
-        ({"can_spec": "serve:127.0.0.1:x"}, "--can 'serve:127.0.0.1:x': expected serve:HOST:PORT, e.g. serve:127.0.0.1:29536"),
+        (
+            {"can_spec": "serve:127.0.0.1:x"},
+            "--can 'serve:127.0.0.1:x': expected serve:HOST:PORT, e.g. serve:127.0.0.1:29536",
+        ),
         ({}, "emulate needs one of --serial, --tcp or --can"),
     ],
 )
 def test_device_port_arguments_are_checked_naming_the_bad_one(kwargs: dict[str, str], message: str) -> None:
     with pytest.raises(DeviceUriError) as err:
-        make_device_port(faults=FaultPlan(), **kwargs)  # type: ignore[arg-type]
+        make_device_port(faults=FaultPlan(), **kwargs)
     assert str(err.value) == message
 
 
