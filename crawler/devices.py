@@ -101,6 +101,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not math.isfinite(value):
             raise UsageError(f"--{name} {value}: expected a finite number")
+    if not 0 < args.duty < 1:
+        raise UsageError(f"--duty {args.duty:g}: expected a duty factor between 0 and 1 (not either end)")
     if args.duration <= 0:
         raise UsageError(f"--duration {args.duration:g}: expected a positive number of seconds")
     robot = _open(args)

@@ -105,6 +105,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 def _one_case(args: argparse.Namespace, kind: str, name: str, fields: dict[str, Any], reps: int) -> Any:
     from trials.campaign import Campaign, CampaignError
 
+    top = 2**32 - 1 - reps
+    if args.seed is not None and not 0 <= args.seed <= top:  # named as the user typed it
+        raise UsageError(f"--seed {args.seed}: must be from 0 to {top}")
     doc = {
         "name": name,
         "kind": kind,
@@ -289,14 +292,18 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
         rows = store.rows()
     out = store.folder
     write_report(out)
-    fit = search.fit()
     points = search.points
     failed = [r for r in rows if r["status"] != "completed"]
     _warn_failed(failed)
+    try:
+        fit = search.fit()
+    except ValueError as exc:  # too few trials finished to fit a response: no best phase to give
+        print(f"crawler: find-phase: no best phase: {exc}", file=sys.stderr)
+        fit = None
     doc = {
         "status": "failed" if failed else "ok",
-        "best_phase_deg": fit.best_phase_deg,
-        "ci_deg": [fit.ci_deg[0], fit.ci_deg[1]],
+        "best_phase_deg": fit.best_phase_deg if fit is not None else None,
+        "ci_deg": [fit.ci_deg[0], fit.ci_deg[1]] if fit is not None else [None, None],
         "trials": len(points),
         "points": [{"phase_deg": p, "time_s": None if math.isnan(t) else t} for p, t in points],
         "failed": [
@@ -309,8 +316,13 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
         args,
         doc,
         lambda d: (
-            f"best phase {d['best_phase_deg']:g}° (95 % interval {d['ci_deg'][0]:g}° to "
-            f"{d['ci_deg'][1]:g}°) from {d['trials']} trials"
+            (
+                f"best phase {d['best_phase_deg']:g}° (95 % interval {d['ci_deg'][0]:g}° to "
+                f"{d['ci_deg'][1]:g}°)"
+                if d["best_phase_deg"] is not None
+                else "no best phase"
+            )
+            + f" from {d['trials']} trials"
             + (f", {len(d['failed'])} of them did not complete" if d["failed"] else "")
             + f"\nresults: {d['out']}"
         ),
