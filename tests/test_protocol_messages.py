@@ -139,4 +139,5 @@ def test_public_api_is_exported() -> None:
     for name in fp.__all__:
         assert hasattr(fp, name), name
     public = {n for n in dir(fp) if not n.startswith("_") and n[0].isupper()}
+    public.discard("MutantDict")  # what mutmut's trampolines add to a mutated module (bench/mutation.py)
     assert public <= set(fp.__all__) | {"MEANINGS"}
