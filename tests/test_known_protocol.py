@@ -9,8 +9,10 @@ the code's output.
 
 from __future__ import annotations
 
+import enum
 import hashlib
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -611,3 +613,54 @@ def test_oscillator_locked_block_equals_steps_and_unlocked_couples() -> None:
     omega = 2 * math.pi * 2.0
     assert c.phase_rad[0] - before[0] == pytest.approx(0.001 * (omega + 10.0 * math.sin(1e-3)), rel=1e-9)
     assert c.phase_rad[1] - before[1] == pytest.approx(0.001 * (omega - 10.0 * math.sin(1e-3)), rel=1e-9)
+
+
+# ------------------------------------------------------------------------------------ exports
+
+
+def test_dbc_signals_carry_each_field_s_layout_scale_range_and_unit() -> None:
+    # Read back through cantools (an independent DBC parser), field by field against the schema.
+    import cantools
+
+    from firmware_protocol.export.dbc import export_dbc
+
+    db = cantools.database.load_string(export_dbc(node=3), "dbc")
+    for msg in fp.MESSAGES:
+        m = db.get_message_by_name(msg.__name__)
+        assert m.frame_id == (msg.ID << 4) | 3 and m.length == msg.SIZE
+        sender = "HOST" if msg.DIRECTION is fp.Direction.HOST_TO_DEVICE else "DEVICE"
+        assert m.senders == [sender], msg.__name__
+        assert m.comment == (msg.__doc__ or "").strip().splitlines()[0].replace('"', "'")
+        assert [s.name for s in m.signals] == [f.name for f in msg.FIELDS]
+        for spec in msg.FIELDS:
+            s = m.get_signal_by_name(spec.name)
+            where = f"{msg.__name__}.{spec.name}"
+            assert (s.start, s.length, s.byte_order) == (spec.shift, spec.wire.bits, "little_endian"), where
+            assert s.is_signed is spec.wire.signed and s.offset == 0, where
+            assert s.scale == pytest.approx(spec.scale, rel=1e-12), where
+            assert s.minimum == pytest.approx(spec.raw_range[0] * spec.scale, abs=1e-9), where
+            assert s.maximum == pytest.approx(spec.raw_range[1] * spec.scale, abs=1e-9), where
+            assert (s.unit or "") == spec.unit and s.comment == spec.doc, where
+            assert s.receivers == ["DEVICE" if sender == "HOST" else "HOST"], where
+            if spec.enum is not None and not issubclass(spec.enum, enum.IntFlag):
+                assert {int(k): str(v) for k, v in s.choices.items()} == {int(e): e.name for e in spec.enum}
+            else:
+                assert not s.choices, where
+    assert f"schema 0x{fp.SCHEMA_HASH:04X}" in export_dbc(node=3).splitlines()[0]
+
+
+C_HEADER_SHA256 = "938d0aa3720ccaeda2145a71b1619fc47c2dd298ffcad2192141bea8d0530f36"
+
+
+def test_c_header_is_the_one_firmware_is_built_from() -> None:
+    # firmware/include/crawler_protocol.h is what the C firmware compiles; its digest is pinned here
+    # so that the header's text is checked where that folder is not at hand (bench/mutation.py's
+    # copy). A deliberate change: regenerate the header (`crawler export c-header -o …`) and this.
+    from firmware_protocol.export.c_header import export_c_header
+
+    text = export_c_header()
+    assert hashlib.sha256(text.encode()).hexdigest() == C_HEADER_SHA256
+    committed = Path(__file__).resolve().parents[1] / "firmware" / "include" / "crawler_protocol.h"
+    if committed.exists():
+        assert committed.read_text() == text
+    assert f"#define CRAWLER_SCHEMA_HASH 0x{fp.SCHEMA_HASH:04X}u " in text
