@@ -643,7 +643,9 @@ def test_dbc_signals_carry_each_field_s_layout_scale_range_and_unit() -> None:
             assert (s.unit or "") == spec.unit and s.comment == spec.doc, where
             assert s.receivers == ["DEVICE" if sender == "HOST" else "HOST"], where
             if spec.enum is not None and not issubclass(spec.enum, enum.IntFlag):
-                assert {int(k): str(v) for k, v in s.choices.items()} == {int(e): e.name for e in spec.enum}
+                assert {int(k): str(v) for k, v in (s.choices or {}).items()} == {
+                    int(e): e.name for e in spec.enum
+                }
             else:
                 assert not s.choices, where
     assert f"schema 0x{fp.SCHEMA_HASH:04X}" in export_dbc(node=3).splitlines()[0]
