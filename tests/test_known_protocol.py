@@ -625,6 +625,7 @@ def test_dbc_signals_carry_each_field_s_layout_scale_range_and_unit() -> None:
     from firmware_protocol.export.dbc import export_dbc
 
     db = cantools.database.load_string(export_dbc(node=3), "dbc")
+    assert isinstance(db, cantools.database.can.Database)
     for msg in fp.MESSAGES:
         m = db.get_message_by_name(msg.__name__)
         assert m.frame_id == (msg.ID << 4) | 3 and m.length == msg.SIZE
