@@ -29,6 +29,9 @@ from tests.emulator import Emulator, emulator
 PY = sys.executable
 TINY = ["--distance", "20", "--rerun", "off"]  # a sim trial of 20 mm: about a third of a second
 TIMEOUT = ["--set", "trial.timeout_s=0.1", "--set", "trial.distance_mm=500", "--rerun", "off"]
+# A device that cannot be reached: an argument check that went missing fails fast (exit 1) on it
+# instead of running trials.
+NOWHERE = ["--device", "serial:/dev/no-such-port"]
 STATUS = {0: "ok", 1: "failed", 2: "error", 130: "interrupted"}
 
 
@@ -231,33 +234,39 @@ def test_an_interrupted_command_exits_130(work: Path, device: Emulator, argv: li
 
 # Bad values: exit 2, and the last line of stderr names the option (or field) and what is wrong.
 BAD: list[tuple[list[str], list[str]]] = [
-    (["trial", "--spine", "rigid", "--stiffness", "5"], ["stiffness", "rigid"]),
-    (["trial", "--spine", "spring"], ["stiffness", "0.1 to 1000 N/mm"]),
-    (["trial", "--spine", "rigid", "--frequency", "30"], ["frequency_hz", "30", "0.05..20 Hz"]),
+    (["trial", "--spine", "rigid", "--stiffness", "5", *NOWHERE], ["stiffness", "rigid"]),
+    (["trial", "--spine", "spring", *NOWHERE], ["stiffness", "0.1 to 1000 N/mm"]),
+    (["trial", "--spine", "rigid", "--frequency", "30", *NOWHERE], ["frequency_hz", "30", "0.05..20 Hz"]),
     (["trial", "--spine", "rigid", "--amplitude", "50"], ["amplitude 50 mm", "travel limit of 15 mm"]),
     (
         ["trial", "--spine", "rigid", "--frequency", "10", "--amplitude", "10"],
         ["peak slider speed", "400 mm/s"],
     ),
-    (["trial", "--spine", "rigid", "--distance", "0"], ["distance_mm", "1..1e+06 mm"]),
-    (["trial", "--spine", "rigid", "--timeout", "nan"], ["timeout_s", "nan"]),
-    (["trial", "--spine", "rigid", "--seed", "-1"], ["--seed -1", "0 to"]),
-    (["trial", "--spine", "rigid", "--rerun", "maybe"], ["--rerun 'maybe'", "off, save or live"]),
-    (["trial", "--spine", "rigid", "--resume"], ["--resume", "--out"]),
-    (["trial", "--spine", "rigid", "--set", "sim.nosuch=1"], ["nosuch", "sim parameter"]),
-    (["trial", "--spine", "rigid", "--set", "nodot=1"], ["--set 'nodot=1'", "SECTION.KEY=VALUE"]),
-    (["trial", "--spine", "rigid", "--set", "limits.current_a=x"], ["limits.current_a=x", "positive number"]),
-    (["trial", "--spine", "rigid", "--set", "limits.torque=1"], ["limits.torque", "unknown limit"]),
+    (["trial", "--spine", "rigid", "--distance", "0", *NOWHERE], ["distance_mm", "1..1e+06 mm"]),
+    (["trial", "--spine", "rigid", "--timeout", "nan", *NOWHERE], ["timeout_s", "nan"]),
+    (["trial", "--spine", "rigid", "--seed", "-1", *NOWHERE], ["--seed -1", "0 to"]),
+    (["trial", "--spine", "rigid", "--rerun", "maybe", *NOWHERE], ["--rerun 'maybe'", "off, save or live"]),
+    (["trial", "--spine", "rigid", "--resume", *NOWHERE], ["--resume", "--out"]),
+    (["trial", "--spine", "rigid", "--set", "sim.nosuch=1", *NOWHERE], ["nosuch", "sim parameter"]),
+    (["trial", "--spine", "rigid", "--set", "nodot=1", *NOWHERE], ["--set 'nodot=1'", "SECTION.KEY=VALUE"]),
+    (
+        ["trial", "--spine", "rigid", "--set", "limits.current_a=x", *NOWHERE],
+        ["limits.current_a=x", "positive number"],
+    ),
+    (["trial", "--spine", "rigid", "--set", "limits.torque=1", *NOWHERE], ["limits.torque", "unknown limit"]),
     (["trial", "--spine", "rigid", "--device", "bogus"], ["'bogus'", "sim"]),
-    (["table3", "--reps", "0"], ["--reps 0", "1 to 1000"]),
-    (["table3", "--workers", "0"], ["--workers 0", "at least 1"]),
-    (["table3", "--seed", "-4"], ["--seed -4"]),
-    (["table3", "--retry-failed"], ["--retry-failed", "--resume"]),
-    (["sweep-phase", "--spine", "rigid", "--phases", "10:5:1"], ["--phases '10:5:1'", "START < STOP"]),
-    (["find-phase", "--spine", "rigid", "--budget", "1001"], ["--budget 1001", "at most 1000"]),
-    (["find-phase", "--spine", "rigid", "--workers", "0"], ["--workers 0", "at least 1"]),
-    (["drive", "--duration", "nan"], ["--duration nan", "finite"]),
-    (["drive", "--duty", "0"], ["--duty 0", "between 0 and 1"]),
+    (["table3", "--reps", "0", *NOWHERE], ["--reps 0", "1 to 1000"]),
+    (["table3", "--workers", "0", *NOWHERE], ["--workers 0", "at least 1"]),
+    (["table3", "--seed", "-4", *NOWHERE], ["--seed -4"]),
+    (["table3", "--retry-failed", *NOWHERE], ["--retry-failed", "--resume"]),
+    (
+        ["sweep-phase", "--spine", "rigid", "--phases", "10:5:1", *NOWHERE],
+        ["--phases '10:5:1'", "START < STOP"],
+    ),
+    (["find-phase", "--spine", "rigid", "--budget", "1001", *NOWHERE], ["--budget 1001", "at most 1000"]),
+    (["find-phase", "--spine", "rigid", "--workers", "0", *NOWHERE], ["--workers 0", "at least 1"]),
+    (["drive", "--duration", "nan", *NOWHERE], ["--duration nan", "finite"]),
+    (["drive", "--duty", "0", *NOWHERE], ["--duty 0", "between 0 and 1"]),
     (["drive", "--amplitude", "40"], ["amplitude 40 mm", "travel limit"]),
     (["emulate", "--serial", "--speed", "fast"], ["--speed 'fast'", "positive number or 'max'"]),
     (["emulate", "--tcp", "127.0.0.1:99999"], ["--tcp 127.0.0.1:99999", "0–65535"]),
