@@ -16,6 +16,7 @@ import math
 import os
 import signal
 import threading
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -35,6 +36,7 @@ from crawler.wiring import (
 )
 from firmware_protocol.waveform import ServoWave
 from hal.backends.device_ports import FaultPlan, PtyPort
+from hal.backends.session import TelemetryFrames
 from hal.backends.virtual_firmware import VirtualFirmware
 from hal.errors import DeviceFault, DeviceUriError, HalError, LimitError
 from hal.robot import (
@@ -45,6 +47,7 @@ from hal.robot import (
     Spine,
     TelemetryBlock,
     WaveformCommand,
+    _Run,
     stop_on_signals,
 )
 
@@ -523,3 +526,110 @@ def test_open_robot_sim_takes_the_limits_given() -> None:
     assert isinstance(robot, SimRobot) and robot.limits == lim
     with pytest.raises(DeviceUriError, match="no servo family 'nosuch'"):
         open_servo_robot("nosuch:x")
+
+
+# ------------------------------------------------------- the device robot's run bookkeeping
+
+
+def frames_of(time_s: list[float], flags: list[list[int]]) -> TelemetryFrames:
+    n = len(time_s)
+    pos = np.array([[0.001 * i, -0.001 * i] for i in range(n)])
+    return TelemetryFrames(
+        sample_index=np.arange(n, dtype=np.int64),
+        time_s=np.array(time_s, dtype=float),
+        position_m=pos,
+        command_m=pos * 2,
+        current_a=pos * 3,
+        flags=np.array(flags, dtype=np.int64),
+        host_time_s=np.array(time_s, dtype=float),
+    )
+
+
+OSC = int(fp.ServoFlags.OSCILLATING | fp.ServoFlags.ENABLED)
+
+
+def test_start_is_confirmed_at_the_first_sample_oscillating_on_every_servo() -> None:
+    with firmware() as uri, open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        t = [10.000, 10.004, 10.008, 10.012, 10.016]
+        # servo 1 starts one sample after servo 0; a lost frame (−1) counts as not oscillating
+        flags = [[1, 1], [OSC, -1], [OSC, 1], [OSC, OSC], [OSC, OSC]]
+        run = _Run(start_device_s=10.010, cursor_s=10.010)  # asked for within (10.008, 10.012]: kept
+        robot._confirm_start(frames_of(t, flags), run)
+        assert run.confirmed and run.start_device_s == 10.010
+        run = _Run(start_device_s=10.012, cursor_s=10.012)  # exactly the first running sample: kept
+        robot._confirm_start(frames_of(t, flags), run)
+        assert run.start_device_s == 10.012
+        run = _Run(start_device_s=10.002, cursor_s=10.002)  # a late start: the first running sample
+        robot._confirm_start(frames_of(t, flags), run)
+        assert run.confirmed and run.start_device_s == 10.012
+        run = _Run(start_device_s=10.0, cursor_s=10.0)
+        robot._confirm_start(frames_of(t[:3], flags[:3]), run)  # not yet running on both
+        assert not run.confirmed and run.start_device_s == 10.0
+        # running from the very first sample seen: nothing before it bounds the start, so the
+        # time asked for stands (it may have committed before these samples)
+        run = _Run(start_device_s=9.0, cursor_s=9.0)
+        robot._confirm_start(frames_of(t[3:], flags[3:]), run)
+        assert run.confirmed and run.start_device_s == 9.0
+        run = _Run(start_device_s=10.5, cursor_s=10.5)  # but not one after the first running sample
+        robot._confirm_start(frames_of(t[3:], flags[3:]), run)
+        assert run.start_device_s == 10.012
+
+
+def test_run_blocks_are_cut_at_the_start_and_take_distance_from_periodic_odometry() -> None:
+    with firmware() as uri, open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        t = [10.000, 10.004, 10.008, 10.012, 10.016]
+        flags = [[OSC, OSC]] * 5
+        run = _Run(start_device_s=10.004, cursor_s=10.004, confirmed=True)
+        periodic, finish = int(fp.OdometryEvent.PERIODIC), int(fp.OdometryEvent.FINISH_LINE)
+        robot.session.odometry = deque(
+            [
+                (10.000, 0.5, periodic),
+                (10.004, 0.0, periodic),
+                (10.014, 0.010, periodic),
+                (10.010, 9.0, finish),
+            ]
+        )
+        blk = robot._to_block(frames_of(t, flags), run)
+        assert blk.time_s == pytest.approx([0.0, 0.004, 0.008, 0.012])
+        assert blk.position_m[:, 0] == pytest.approx([0.001, 0.002, 0.003, 0.004])
+        assert blk.command_m[:, 1] == pytest.approx([-0.002, -0.004, -0.006, -0.008])
+        assert blk.current_a[:, 0] == pytest.approx([0.003, 0.006, 0.009, 0.012])
+        # odometry at 10.004 → 0 m and 10.014 → 10 mm, linear between, held after (the finish-line
+        # event and the one before the start are not part of the distance series)
+        assert blk.distance_m == pytest.approx([0.0, 0.004, 0.008, 0.010])
+        assert np.isnan(blk.foot_slip_m).all() and np.isnan(blk.body_x_m).all()
+        assert blk.foot_slip_m.shape == (4, 2) and blk.body_x_m.shape == (4, 2)
+        # a finish-line event after the start gives the finish time on the run's clock
+        robot._run = run
+        assert robot.finish_time_s() == pytest.approx(0.006)
+        robot._run = _Run(start_device_s=10.012, cursor_s=10.012, confirmed=True)
+        assert robot.finish_time_s() is None  # that event came before this run started
+        robot._run = _Run(start_device_s=10.004, cursor_s=10.004)
+        assert robot.finish_time_s() is None  # not confirmed yet
+        robot.session.odometry = deque()
+        blk = robot._to_block(frames_of(t, flags), run)
+        assert np.isnan(blk.distance_m).all() and len(blk) == 4  # no odometry: distance unknown
+        unconfirmed = _Run(start_device_s=10.0, cursor_s=10.0)
+        assert len(robot._to_block(frames_of(t, [[1, 1]] * 5), unconfirmed)) == 0  # not moving yet
+        assert robot.needs_operator_finish is False  # it measures its distance (ODOMETRY)
+
+
+def test_device_robot_runs_places_and_recovers_on_the_virtual_firmware() -> None:
+    with firmware() as uri, open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        with pytest.raises(HalError, match=r"^start the robot first$"):
+            robot.advance(0.1)
+        assert len(robot.stop()) == 0  # nothing started: nothing to report
+        robot.place(Spine("spring", 7.54), seed=3)
+        robot.start(robot.make_waveforms(amplitude_mm=8.0, frequency_hz=2.0, phase_deg=180.0))
+        blk = TelemetryBlock.concat([robot.advance(0.25) for _ in range(4)])
+        assert len(blk) > 100 and blk.time_s[0] >= 0.0 and blk.time_s[-1] <= 1.0 + 0.05
+        assert np.all(np.diff(blk.time_s) > 0)
+        assert np.nanmax(blk.distance_m) > 0.0  # the virtual robot crawls, by its odometry
+        tail = robot.stop()
+        assert robot.session.state is fp.DeviceState.IDLE
+        assert len(tail) == 0 or tail.time_s[0] > blk.time_s[-1]  # what came after, on the same clock
+        assert robot.recover("test") is True  # a virtual device: clear and configure again
+        assert robot.session.state is fp.DeviceState.IDLE
