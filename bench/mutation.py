@@ -71,10 +71,10 @@ MODULES: dict[str, Module] = {
     "phase": Module(("trials/phase.py",), ("tests/test_known_phase.py",)),
     "trial": Module(("trials/trial.py",), ("tests/test_known_trial.py",)),
     "store": Module(("trials/store.py",), ("tests/test_store.py", "tests/test_known_store.py")),
-    "limits": Module(
-        ("hal/robot.py", "crawler/wiring.py"),
-        ("tests/test_hal_session.py", "tests/test_known_limits.py"),
-    ),
+    # Not tests/test_hal_session.py: two of its tests time the device clock and fail on a loaded
+    # machine, and then mutmut cannot run at all; test_known_limits drives the same virtual firmware
+    # on a pty without timing assertions.
+    "limits": Module(("hal/robot.py", "crawler/wiring.py"), ("tests/test_known_limits.py",)),
 }
 
 STRING_MUTATIONS = ["string.wrap", "string.upper", "string.lower", "string.method.swap"]
