@@ -30,6 +30,7 @@ from crawler.wiring import (
     open_robot,
     open_servo_robot,
     plant_factory,
+    run_servo_emulator,
     servo_limits,
     sim_params,
     stiffness_plant_factory,
@@ -38,7 +39,7 @@ from firmware_protocol.waveform import ServoWave
 from hal.backends.device_ports import FaultPlan, PtyPort
 from hal.backends.session import TelemetryFrames
 from hal.backends.virtual_firmware import VirtualFirmware
-from hal.errors import DeviceFault, DeviceUriError, HalError, LimitError
+from hal.errors import DeviceFault, DeviceUriError, HalError, LimitError, ProtocolMismatch
 from hal.robot import (
     DeviceRobot,
     RobotInfo,
@@ -633,3 +634,28 @@ def test_device_robot_runs_places_and_recovers_on_the_virtual_firmware() -> None
         assert len(tail) == 0 or tail.time_s[0] > blk.time_s[-1]  # what came after, on the same clock
         assert robot.recover("test") is True  # a virtual device: clear and configure again
         assert robot.session.state is fp.DeviceState.IDLE
+
+
+def test_a_servo_emulator_prints_its_uri_runs_until_sigterm_and_returns_130(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM))
+    timer.start()
+    try:
+        code = run_servo_emulator("dynamixel", "", PARAMS, speed=1.0, events=None)
+    finally:
+        timer.join()
+    out = capsys.readouterr()
+    assert code == 130
+    assert out.out.splitlines()[0].startswith("dynamixel:/dev/pts/")
+    assert out.err == "crawler: emulator stopped\n"
+
+
+def test_open_robot_passes_direct_mode_on_and_refuses_a_mismatched_schema() -> None:
+    with firmware() as uri:
+        with open_robot(uri) as robot:
+            assert isinstance(robot, DeviceRobot) and robot.direct_rate_hz is None  # it has an oscillator
+        with open_robot(uri, direct_rate_hz=100.0) as robot:
+            assert isinstance(robot, DeviceRobot) and robot.direct_rate_hz == 100.0
+    with firmware(schema_hash=0x1234) as uri, pytest.raises(ProtocolMismatch, match="0x1234"):
+        open_robot(uri)
