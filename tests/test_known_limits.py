@@ -19,6 +19,7 @@ import threading
 from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -659,3 +660,38 @@ def test_open_robot_passes_direct_mode_on_and_refuses_a_mismatched_schema() -> N
             assert isinstance(robot, DeviceRobot) and robot.direct_rate_hz == 100.0
     with firmware(schema_hash=0x1234) as uri, pytest.raises(ProtocolMismatch, match="0x1234"):
         open_robot(uri)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "uri_start", "node"),
+    [
+        ({"tcp": ":0"}, "serial:socket://127.0.0.1:", None),  # no host: loopback
+        ({"tcp": "127.0.0.1:0"}, "serial:socket://127.0.0.1:", None),
+        ({"can_spec": "serve:0"}, "can:socketcand:vcan0?host=127.0.0.1&port=", 1),  # default channel
+        ({"can_spec": "serve:127.0.0.1:0/vcan7"}, "can:socketcand:vcan7?host=127.0.0.1&port=", 1),
+        ({"can_spec": "virtual:h3-ports?node=5"}, "can:virtual:h3-ports", 5),
+    ],
+)
+def test_device_ports_are_made_where_the_arguments_say(
+    kwargs: dict[str, str], uri_start: str, node: int | None
+) -> None:
+    plan = FaultPlan(drop=0.25)
+    port = make_device_port(faults=plan, **kwargs)
+    try:
+        uri = port.describe()
+        assert uri.startswith(uri_start), uri
+        if "port=" in uri_start or "socket://" in uri_start:
+            assert int(uri.rsplit("=" if "port=" in uri_start else ":", 1)[1]) > 0  # a free port was taken
+        assert port.faults is plan
+        assert getattr(port, "node", None) == node
+    finally:
+        port.close()
+
+
+def test_a_pty_port_can_be_named_by_a_link(tmp_path: Path) -> None:
+    link = tmp_path / "robot"
+    port = make_device_port(serial=str(link), faults=FaultPlan())
+    try:
+        assert port.describe() == f"serial:{link}" and os.readlink(link).startswith("/dev/pts/")
+    finally:
+        port.close()
