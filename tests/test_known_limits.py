@@ -28,6 +28,7 @@ import firmware_protocol as fp
 from crawler.wiring import (
     _operator_prompt,
     make_device_port,
+    make_servo_emulator,
     open_robot,
     open_servo_robot,
     plant_factory,
@@ -695,3 +696,20 @@ def test_a_pty_port_can_be_named_by_a_link(tmp_path: Path) -> None:
         assert port.describe() == f"serial:{link}" and os.readlink(link).startswith("/dev/pts/")
     finally:
         port.close()
+
+
+def test_a_servo_family_uri_opens_that_family_s_robot_with_the_limits_asked() -> None:
+    emu = make_servo_emulator("dynamixel", "", PARAMS, speed=1.0, events=None)
+    stop = threading.Event()
+    runner = threading.Thread(target=emu.run, args=(stop,))
+    runner.start()
+    try:
+        uri = emu.describe()
+        asked = (ServoLimits(travel_mm=9.0), ServoLimits(travel_mm=9.0))
+        with open_robot(uri, limits=asked) as robot:
+            assert type(robot).__name__ == "ServoRobot" and robot.info.uri == uri
+            assert [lim.travel_mm for lim in robot.limits] == [9.0, 9.0]
+    finally:
+        stop.set()
+        runner.join(5.0)
+        emu.close()
