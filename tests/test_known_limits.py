@@ -16,6 +16,7 @@ import math
 import os
 import signal
 import threading
+import time
 from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -379,9 +380,9 @@ def test_stop_on_signals_turns_sigterm_into_an_interrupt_and_restores_handlers()
 
 
 @contextmanager
-def firmware(**kwargs: object) -> Iterator[str]:
+def firmware(speed: float = 10.0, **kwargs: object) -> Iterator[str]:
     port = PtyPort()
-    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=10.0, **kwargs)  # type: ignore[arg-type]
+    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=speed, **kwargs)  # type: ignore[arg-type]
     fw.start()
     try:
         yield port.describe()
@@ -713,3 +714,106 @@ def test_a_servo_family_uri_opens_that_family_s_robot_with_the_limits_asked() ->
         stop.set()
         runner.join(5.0)
         emu.close()
+
+
+def amplitude_of(blk: TelemetryBlock, servo: int = 0) -> float:
+    """Half the commanded stroke over the block (m)."""
+    c = blk.command_m[:, servo]
+    return float((np.nanmax(c) - np.nanmin(c)) / 2)
+
+
+def test_sim_robot_retargets_through_the_oscillator_and_recovers() -> None:
+    robot = sim_robot()
+    robot.place(Spine("rigid"), seed=1)
+    robot.start(robot.make_waveforms(amplitude_mm=8.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=20.0))
+    robot.advance(1.0)
+    assert amplitude_of(robot.advance(1.0)) == pytest.approx(0.008, rel=0.01)
+    # to 4 mm at α = 20/s: after 1 s the amplitude is 4 mm + 4 mm·e^−20, i.e. 4 mm
+    robot.retarget(
+        robot.make_waveforms(amplitude_mm=4.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=20.0)
+    )
+    robot.advance(1.0)
+    assert amplitude_of(robot.advance(1.0)) == pytest.approx(0.004, rel=0.01)
+    assert robot.recover("anything") is True  # the sim can always go on
+    robot.estop()
+    assert not robot.osc.running.any()
+
+
+def test_device_robot_retargets_estops_and_drives_in_direct_mode() -> None:
+    # 3× device speed, not 10×: direct mode streams every setpoint from here, and a busy host at
+    # 10× leaves the device's 500 ms watchdog only 50 ms of wall time.
+    with firmware(speed=3.0) as uri:
+        with open_robot(uri) as robot:
+            assert isinstance(robot, DeviceRobot)
+            robot.place(Spine("rigid"), seed=1)
+            robot.start(
+                robot.make_waveforms(amplitude_mm=8.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=20.0)
+            )
+            robot.advance(1.0)
+            assert amplitude_of(robot.advance(1.0)) == pytest.approx(0.008, rel=0.03)
+            robot.retarget(
+                robot.make_waveforms(amplitude_mm=4.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=20.0)
+            )
+            robot.advance(2.0)  # the acked round trips of a retarget take device time
+            assert amplitude_of(robot.advance(1.0)) == pytest.approx(0.004, rel=0.03)
+            robot.estop()
+            deadline = time.monotonic() + 5.0
+            while robot.session.state is not fp.DeviceState.ESTOP and time.monotonic() < deadline:
+                time.sleep(0.02)  # the next Status says so
+            assert robot.session.state is fp.DeviceState.ESTOP
+        with open_robot(uri, direct_rate_hz=200.0) as robot:
+            assert isinstance(robot, DeviceRobot)
+            robot.session.clear_faults()
+            robot.place(Spine("rigid"), seed=1)
+            robot.start(
+                robot.make_waveforms(amplitude_mm=6.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=20.0)
+            )
+            assert robot.streamer is not None
+            robot.advance(1.0)
+            # streamed from this busy host, a setpoint may miss a crest: at most 2 %, at least 85 %
+            assert 0.85 * 0.006 < amplitude_of(robot.advance(1.0)) <= 1.02 * 0.006
+            robot.retarget(
+                robot.make_waveforms(amplitude_mm=3.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=20.0)
+            )
+            robot.advance(2.0)
+            assert 0.85 * 0.003 < amplitude_of(robot.advance(1.0)) <= 1.02 * 0.003
+            robot.stop()
+            assert robot.session.state is fp.DeviceState.IDLE
+
+
+@pytest.mark.parametrize("enter", [True, False])
+def test_without_odometry_the_operator_s_enter_marks_the_finish(
+    monkeypatch: pytest.MonkeyPatch, enter: bool
+) -> None:
+    r, w = os.pipe()
+    stdin = os.fdopen(r, "r")
+    monkeypatch.setattr("sys.stdin", stdin)
+    prompts: list[str] = []
+    try:
+        with firmware(odometry=False) as uri:
+            session_robot = open_robot(uri)
+            assert isinstance(session_robot, DeviceRobot)
+            robot = DeviceRobot(session_robot.session, uri, operator=prompts.append)
+            with robot:
+                assert robot.needs_operator_finish
+                robot.place(Spine("rigid"), seed=1)
+                robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=2.0, phase_deg=180.0))
+                robot.advance(0.5)
+                assert robot.finish_time_s() is None  # not pressed yet
+                os.write(w, b"\n" if enter else b"")
+                os.close(w)
+                w = -1
+                robot.advance(0.5)
+                deadline = time.monotonic() + 5.0
+                while enter and robot.finish_time_s() is None and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                finish = robot.finish_time_s()
+                if enter:
+                    assert finish is not None and 0.4 < finish < 5.0  # pressed after 0.5 s of the run
+                else:
+                    assert finish is None  # end of input: nobody pressed Enter
+                robot.stop()
+    finally:
+        if w >= 0:
+            os.close(w)
+        stdin.close()
