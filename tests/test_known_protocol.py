@@ -667,3 +667,111 @@ def test_c_header_is_the_one_firmware_is_built_from() -> None:
     if committed.exists():
         assert committed.read_text() == text
     assert f"#define CRAWLER_SCHEMA_HASH 0x{fp.SCHEMA_HASH:04X}u " in text
+
+
+# ------------------------------------------------------------------- edges the survivors showed
+
+
+def test_c_integer_literals_at_the_int32_edge() -> None:
+    from firmware_protocol.export.c_header import _int_literal, c_type
+    from firmware_protocol.schema import WireType
+
+    # −2³¹ has no literal in C (2147483648 does not fit an int): it is written as (−2³¹ + 1) − 1
+    assert _int_literal(-(2**31)) == "(-2147483647LL - 1)"
+    assert _int_literal(-(2**31) + 1) == "(-2147483647)"
+    assert (_int_literal(0), _int_literal(-1), _int_literal(4294967295)) == ("0", "(-1)", "4294967295")
+    assert (c_type(fp.schema.U2), c_type(I16), c_type(fp.schema.U24)) == ("uint8_t", "int16_t", "uint32_t")
+    with pytest.raises(ValueError, match=r"^no C type for u40$"):
+        c_type(WireType(40, False))
+
+
+def test_dbc_is_written_for_node_1_unless_asked() -> None:
+    from firmware_protocol.export.dbc import export_dbc
+
+    assert export_dbc() == export_dbc(node=1) != export_dbc(node=2)
+
+
+def test_integer_range_messages_write_whole_numbers_in_full() -> None:
+    # u32: 0..4294967295, not 0..4.29497e+09
+    with pytest.raises(
+        fp.LocalProtocolError, match=r"^SampleClock.sample_index = 4294967296 is out of range 0..4294967295$"
+    ):
+        fp.SampleClock(sample_index=2**32, device_time_us=0)
+
+
+def test_an_undefined_enumeration_value_from_the_device_names_field_and_value() -> None:
+    with pytest.raises(fp.FieldValueError) as err:
+        fp.Nack.decode(bytes([0x25, 1, 200, 0]))  # error code 200
+    assert err.value.field == "error" and str(err.value).startswith("Nack.error: 200 is not a valid NackCode")
+    assert fp.Nack.first_invalid_field(bytes([0x25, 1, 200, 0])) == 2
+    with pytest.raises(fp.FieldValueError) as err:
+        fp.Status.decode(bytes.fromhex("01 40 00 00 00 00 00 00"))  # faults bit 10: not a FaultFlags bit
+    assert (
+        err.value.field == "faults"
+        and str(err.value) == "Status.faults: 0x400 sets bits FaultFlags does not define"
+    )
+
+
+def test_flag_masks_and_enum_decoders_work_from_a_cold_start() -> None:
+    from firmware_protocol.schema import _FLAG_MASKS, _EnumDecoder, _flag_mask
+
+    _FLAG_MASKS.clear()  # as in a process that has not used them yet
+    assert _flag_mask(fp.FaultFlags) == 0x3FF and _FLAG_MASKS[fp.FaultFlags] == 0x3FF  # ten bits
+    assert _flag_mask(fp.ServoFlags) == 0x3F and _flag_mask(fp.FaultFlags) == 0x3FF
+    dec = _EnumDecoder(fp.NackCode)
+    assert dec(4) is fp.NackCode.LIMIT and dec(4) is fp.NackCode.LIMIT and dec.cache == {4: fp.NackCode.LIMIT}
+    flags = _EnumDecoder(fp.ServoFlags)
+    assert flags(3) == fp.ServoFlags.ENABLED | fp.ServoFlags.OSCILLATING
+    with pytest.raises(ValueError, match="sets bits ServoFlags does not define"):
+        flags(0x40)
+
+
+def test_serial_decoder_keeps_100_errors_by_default_and_counts_offsets_over_many_feeds() -> None:
+    d = fp.SerialDecoder()
+    d.feed(b"\x01\x00" * 101)
+    assert d.frames_bad == 101 and len(d.errors) == 100 and d.errors[0].offset == 2
+    d = fp.SerialDecoder()
+    d.feed(b"\x00\x00\x00")  # 3 bytes of idle fill
+    d.feed(b"\x00" * 4)  # 4 more
+    d.feed(fp.encode_frame(fp.Heartbeat(seq=1)))  # a frame starting at byte 7
+    (ev,) = list(d.events())
+    assert isinstance(ev, fp.Decoded) and ev.offset == 7
+
+
+def test_oscillator_of_one_servo_and_a_start_that_skips_one() -> None:
+    osc = Oscillator(1)
+    osc.start([ServoWave(amplitude_m=0.01, frequency_hz=1.0)], [0.0])
+    assert osc.running.tolist() == [True]
+    two = Oscillator(2)
+    two.start([None, ServoWave(amplitude_m=0.01, frequency_hz=1.0, phase_deg=90.0)], [0.0, 0.003])
+    assert two.running.tolist() == [False, True]
+    assert two.phase_rad[1] == pytest.approx(math.pi / 2) and two.offset_m[1] == 0.003
+
+
+def test_offset_moves_to_its_target_from_where_the_servo_was() -> None:
+    # from 0 towards O = 2 mm at α = 10/s: o = O + (0 − O)·e^(−α t) = 2 mm·(1 − e^(−α t))
+    w = ServoWave(amplitude_m=0.0, frequency_hz=1.0, offset_m=0.002, alpha_per_s=10.0)
+    a, b = Oscillator(1), Oscillator(1)
+    a.start([w], [0.0])
+    b.start([w], [0.0])
+    a.step(0.1)
+    assert a.offset_m[0] == pytest.approx(0.002 * (1 - math.exp(-1.0)))
+    b.run(100, 0.001)  # the same 0.1 s as a block
+    assert b.offset_m[0] == pytest.approx(0.002 * (1 - math.exp(-1.0)))
+
+
+def test_a_block_at_unequal_frequencies_is_stepped_with_its_coupling() -> None:
+    # 2 Hz and 2.5 Hz pulled together at k = 10/s: a block must equal one period at a time
+    waves = [
+        ServoWave(amplitude_m=0.01, frequency_hz=2.0, coupling_per_s=10.0),
+        ServoWave(amplitude_m=0.01, frequency_hz=2.5, coupling_per_s=10.0, phase_deg=180.0),
+    ]
+    a, b = Oscillator(2), Oscillator(2)
+    a.start(waves, [0.0, 0.0])
+    b.start(waves, [0.0, 0.0])
+    block = a.run(200, 0.001)
+    steps = np.stack([b.step(0.001) for _ in range(200)])
+    np.testing.assert_allclose(block, steps, atol=1e-12)
+    # and the coupling acted: the front's phase rate is below 2π·2.5 (pulled towards the rear's)
+    free = math.radians(180.0) + 2 * math.pi * 2.5 * 0.2
+    assert (a.phase_rad[1] - free) % (2 * math.pi) > math.pi  # behind where it would be unpulled
