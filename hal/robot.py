@@ -370,10 +370,12 @@ class SimRobot(Robot):
             return TelemetryBlock.empty(len(self.limits))
         self.osc.stop()
         blocks = []
-        t = 0.0
-        while not self.osc.settled and t < timeout_s:
+        # Whole 0.1 s blocks, counted, not summed: 0.1 added fifty times is just under 5, which
+        # ran one block past the timeout.
+        for _ in range(math.ceil(timeout_s / 0.1 - 1e-9)):
+            if self.osc.settled:
+                break
             blocks.append(self.advance(0.1))
-            t += 0.1
         return TelemetryBlock.concat(blocks)
 
     def estop(self) -> None:

@@ -817,3 +817,77 @@ def test_without_odometry_the_operator_s_enter_marks_the_finish(
         if w >= 0:
             os.close(w)
         stdin.close()
+
+
+def test_sim_robot_says_what_it_is_and_counts_time_and_distance_from_each_start() -> None:
+    robot = sim_robot()
+    caps = int(fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET)
+    assert robot.info == RobotInfo(
+        "sim", True, True, 2, "in-process sim", fp.PROTOCOL_VERSION, fp.SCHEMA_HASH, caps
+    )
+    robot.place(Spine("rigid"), seed=1)
+    dt = PARAMS.dt_s
+    assert robot.advance(0.05).time_s[-1] == pytest.approx(0.05)  # before any start: from the reset
+    assert len(robot.advance(dt * 0.4)) == 1  # at least one step, however short the stretch
+    cmd = robot.make_waveforms(amplitude_mm=10.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=20.0)
+    robot.start(cmd)
+    first = robot.advance(2.0)
+    assert first.distance_m[-1] > 0.02  # it crawled
+    robot.start(cmd)  # a new start: the clock and the distance count from here
+    again = robot.advance(0.01)
+    assert again.time_s[0] == pytest.approx(dt) and abs(again.distance_m[0]) < 1e-3
+
+
+def test_sim_robot_clips_both_ways_and_names_the_first_servo_over_its_current() -> None:
+    robot = sim_robot(ServoLimits(travel_mm=5.0), ServoLimits(travel_mm=5.0))
+    robot.place(Spine("rigid"), seed=1)
+    wave = ServoWave(amplitude_m=0.020, frequency_hz=2.0, alpha_per_s=50.0)
+    robot.start(WaveformCommand((wave, wave)))
+    blk = robot.advance(1.0)
+    assert np.min(blk.command_m) == pytest.approx(-0.005) and np.max(blk.command_m) == pytest.approx(0.005)
+    both = sim_robot(ServoLimits(current_a=1e-9), ServoLimits(current_a=1e-9))
+    both.place(Spine("rigid"), seed=1)
+    both.start(both.make_waveforms(amplitude_mm=10.0, frequency_hz=2.0, phase_deg=180.0, alpha_per_s=50.0))
+    with pytest.raises(DeviceFault, match=r"^servo 0: "):  # the first row over, and in it servo 0
+        for _ in range(20):
+            both.advance(0.1)
+
+
+def test_soft_stops_give_up_after_their_timeouts_of_sim_time() -> None:
+    # α = 0.2/s takes ~50 s to settle below 1 µm: the stop ends at its timeout instead
+    robot = sim_robot()
+    robot.place(Spine("rigid"), seed=1)
+    robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=0.0, alpha_per_s=0.2))
+    robot.advance(0.5)
+    tail = robot.stop()
+    assert len(tail) * PARAMS.dt_s == pytest.approx(5.0)  # the default 5 s, in 0.1 s blocks
+    assert not robot.osc.settled
+    assert plant_time(robot, lambda: robot.safe_stop()) == pytest.approx(3.0)  # safe_stop: 3 s
+
+
+def plant_time(robot: SimRobot, action: object) -> float:
+    assert robot.plant is not None and callable(action)
+    before = robot.plant.state().time_s
+    action()
+    return float(robot.plant.state().time_s - before)
+
+
+def test_leaving_a_robot_by_an_exception_stops_it_softly_first() -> None:
+    robot = sim_robot()
+    robot.place(Spine("rigid"), seed=1)
+    robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=0.0))
+    robot.advance(0.2)
+    plant = robot.plant
+    assert plant is not None
+    before = plant.state().time_s
+    with pytest.raises(RuntimeError), robot:
+        raise RuntimeError
+    assert plant.state().time_s > before + 0.5  # the soft stop ran the sliders down
+    quiet = sim_robot()
+    quiet.place(Spine("rigid"), seed=1)
+    plant = quiet.plant
+    assert plant is not None
+    with quiet:
+        pass
+    assert plant.state().time_s == 0.0  # a normal exit does not stop (nothing moved): it closes
+    assert quiet.plant is None
