@@ -891,3 +891,12 @@ def test_leaving_a_robot_by_an_exception_stops_it_softly_first() -> None:
         pass
     assert plant.state().time_s == 0.0  # a normal exit does not stop (nothing moved): it closes
     assert quiet.plant is None
+
+
+def test_sim_params_take_the_file_then_the_overrides(tmp_path: Path) -> None:
+    config = tmp_path / "c.toml"
+    config.write_text("[sim]\nmu_forward = 0.07\nmu_back = 1.2\n")
+    p = sim_params(config, {"mu_forward": "0.06"})
+    assert (p.mu_forward, p.mu_back) == (0.06, 1.2)  # the override wins over the file
+    assert sim_params(config).mu_forward == 0.07
+    assert sim_params().mu_forward == PARAMS.mu_forward
