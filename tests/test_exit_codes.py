@@ -188,7 +188,20 @@ def test_each_command_exits_with_its_documented_code(work: Path, device: Emulato
 # Commands that run until stopped, and those that can be caught mid-run: SIGTERM → 130.
 INTERRUPTIBLE: list[tuple[list[str], str]] = [
     (
-        ["trial", "--spine", "rigid", "--distance", "100000", "--rerun", "off", "--out", "i-trial", "--json"],
+        [
+            "trial",
+            "--spine",
+            "rigid",
+            "--distance",
+            "100000",
+            "--timeout",
+            "3600",
+            "--rerun",
+            "off",
+            "--out",
+            "i-trial",
+            "--json",
+        ],
         "i-trial/results.sqlite",
     ),
     (["drive", "--duration", "600", "--json"], ""),

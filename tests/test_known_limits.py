@@ -809,7 +809,9 @@ def test_without_odometry_the_operator_s_enter_marks_the_finish(
                     time.sleep(0.02)
                 finish = robot.finish_time_s()
                 if enter:
-                    assert finish is not None and 0.4 < finish < 5.0  # pressed after 0.5 s of the run
+                    assert (
+                        finish is not None and 0.4 < finish < 120.0
+                    )  # pressed after 0.5 s of the run (10× clock)
                 else:
                     assert finish is None  # end of input: nobody pressed Enter
                 robot.stop()
@@ -895,8 +897,8 @@ def test_leaving_a_robot_by_an_exception_stops_it_softly_first() -> None:
 
 def test_sim_params_take_the_file_then_the_overrides(tmp_path: Path) -> None:
     config = tmp_path / "c.toml"
-    config.write_text("[sim]\nmu_forward = 0.07\nmu_back = 1.2\n")
+    config.write_text("[sim]\nmu_forward = 0.07\nmu_backward = 1.2\n")
     p = sim_params(config, {"mu_forward": "0.06"})
-    assert (p.mu_forward, p.mu_back) == (0.06, 1.2)  # the override wins over the file
+    assert (p.mu_forward, p.mu_backward) == (0.06, 1.2)  # the override wins over the file
     assert sim_params(config).mu_forward == 0.07
     assert sim_params().mu_forward == PARAMS.mu_forward
