@@ -266,10 +266,12 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         finish_line_mm=args.finish_line,
         maxima=maxima or DEFAULT_MAXIMA,
     )
-    print(port.describe(), flush=True)
     stop = threading.Event()
     try:
+        # SIGTERM is an interrupt from before the URI is printed: a supervisor may stop us as soon
+        # as it has read it, and must then get 130 (port closed), not death by the signal.
         with stop_on_signals():
+            print(port.describe(), flush=True)
             firmware.run(stop)
     except KeyboardInterrupt:
         print("crawler: emulator stopped", file=sys.stderr)

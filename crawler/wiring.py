@@ -132,9 +132,9 @@ def run_servo_emulator(kind: str, spec: str, params: SimParams, *, speed: float,
     from hal.robot import stop_on_signals
 
     emulator = make_servo_emulator(kind, spec, params, speed=speed, events=events)
-    print(emulator.describe(), flush=True)
     try:
-        with stop_on_signals():
+        with stop_on_signals():  # from before the URI is printed (see cmd_emulate)
+            print(emulator.describe(), flush=True)
             emulator.run(threading.Event())
     except KeyboardInterrupt:
         print("crawler: emulator stopped", file=sys.stderr)

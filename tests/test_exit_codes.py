@@ -231,7 +231,7 @@ def test_an_interrupted_command_exits_130(work: Path, device: Emulator, argv: li
                 time.sleep(0.05)
             time.sleep(0.5)
         else:
-            time.sleep(1.5)  # the sim robot is moving by now
+            time.sleep(5.0)  # started up and moving by now (drive prints nothing until it ends)
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
