@@ -380,7 +380,9 @@ def test_stop_on_signals_turns_sigterm_into_an_interrupt_and_restores_handlers()
 
 
 @contextmanager
-def firmware(speed: float = 10.0, **kwargs: object) -> Iterator[str]:
+def firmware(speed: float = 4.0, **kwargs: object) -> Iterator[str]:
+    """The virtual firmware on a pty, on a thread here. 4× device time: faster, and a busy host
+    leaves the device's 500 ms watchdog too little wall time."""
     port = PtyPort()
     fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=speed, **kwargs)  # type: ignore[arg-type]
     fw.start()
