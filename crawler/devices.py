@@ -101,6 +101,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not math.isfinite(value):
             raise UsageError(f"--{name} {value}: expected a finite number")
+    if not 0 < args.duty < 1:
+        raise UsageError(f"--duty {args.duty:g}: expected a duty factor between 0 and 1 (not either end)")
     if args.duration <= 0:
         raise UsageError(f"--duration {args.duration:g}: expected a positive number of seconds")
     robot = _open(args)
@@ -264,10 +266,12 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         finish_line_mm=args.finish_line,
         maxima=maxima or DEFAULT_MAXIMA,
     )
-    print(port.describe(), flush=True)
     stop = threading.Event()
     try:
+        # SIGTERM is an interrupt from before the URI is printed: a supervisor may stop us as soon
+        # as it has read it, and must then get 130 (port closed), not death by the signal.
         with stop_on_signals():
+            print(port.describe(), flush=True)
             firmware.run(stop)
     except KeyboardInterrupt:
         print("crawler: emulator stopped", file=sys.stderr)
