@@ -204,7 +204,7 @@ INTERRUPTIBLE: list[tuple[list[str], str]] = [
         ],
         "i-trial/results.sqlite",
     ),
-    (["drive", "--duration", "600", "--json"], ""),
+    (["drive", "--device", "{dev}", "--yes", "--duration", "600", "--json"], ""),  # the sim would finish first
     (["monitor", "--device", "{dev}", "--duration", "600"], ""),
     (["emulate", "--serial"], ""),
 ]
