@@ -1,10 +1,14 @@
 """`crawler conformance` against real devices in other processes, in real time: the virtual firmware
 passes every check; firmwares broken in one way each fail the check that covers it, and only it.
 
-Every run is the whole suite with a short soak (`--soak 1`): a check that fails for the wrong reason
-elsewhere in the table would show here. The host allowance is raised to 40 ms for these runs (the
-test machine runs several suites at once, and a virtual firmware on a loaded host answers late);
-none of the broken behaviours is within reach of it.
+The virtual firmware runs the whole table with a short soak (`--soak 1`). Each broken firmware runs
+the check that covers it together with the checks that share what it breaks (the state it leaves
+behind, the commands it mishandles, the stream it spoils), `--only`: where a wrong verdict could
+come from, it would show here. The whole table on every broken firmware takes a minute:
+`python bench/conformance_bench.py` runs it and fails unless each fails exactly its own check. The
+host allowance is raised to 40 ms for these runs (the test machine runs several suites at once,
+and a virtual firmware on a loaded host answers late); none of the broken behaviours is within
+reach of it.
 """
 
 from __future__ import annotations
@@ -67,32 +71,43 @@ def test_the_virtual_firmware_passes_every_check(tmp_path: Path) -> None:
     assert abs(by_name["phase_first_cycle"]["measured"]) <= 0.5
 
 
-@pytest.mark.parametrize(
-    ("kind", "check"),
-    [
-        ("silent-stage-shape", "acked_within_10ms"),
-        ("retry-acts-twice", "retry_answered_once"),
-        ("late-watchdog", "watchdog"),
-        ("ignores-estop", "estop_both_servos"),
-        ("corrupts-telemetry", "telemetry_zero_loss"),
-    ],
-)
-def test_a_broken_firmware_fails_the_check_that_covers_it(kind: str, check: str) -> None:
+# Each broken firmware: the check that covers it, and the checks beside it that meet the same fault.
+BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
+    # StageShape is never acked: the checks that stage an oscillator must still run it and judge it
+    ("silent-stage-shape", "acked_within_10ms", ("start_at_device_time", "phase_first_cycle")),
+    # a repeat is carried out again: only the retry can tell; fresh commands are answered as ever
+    ("retry-acts-twice", "retry_answered_once", ("acked_within_10ms",)),
+    # the watchdog trips late: ClearFault from the FAULT it leaves latched still works
+    ("late-watchdog", "watchdog", ("clear_fault",)),
+    # EStop ignored: the watchdog's latch and its ClearFault are not the EStop's
+    ("ignores-estop", "estop_both_servos", ("watchdog", "clear_fault")),
+    # one bad Telemetry frame in 400: the soak's rate and SampleClock cadence stay right
+    ("corrupts-telemetry", "telemetry_zero_loss", ("telemetry_rate", "sample_clock_cadence")),
+]
+
+
+@pytest.mark.parametrize(("kind", "check", "beside"), BROKEN, ids=[b[0] for b in BROKEN])
+def test_a_broken_firmware_fails_the_check_that_covers_it(
+    kind: str, check: str, beside: tuple[str, ...]
+) -> None:
     with broken(kind) as uri:
-        code, doc = conformance(uri, *SUITE_ARGS)
+        code, doc = conformance(uri, "--only", ",".join((check, *beside)), *SUITE_ARGS)
     assert code == 1
     assert doc["passed"] is False
+    assert {c["name"] for c in doc["checks"]} == {"handshake", check, *beside}  # each ran, none skipped
+    assert not [c["name"] for c in doc["checks"] if c["skipped"]]
     assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
 
 
 def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
-    # Every frame the device sends leaves 100 ms late (the emulator's own fault injection).
-    with emulator(tmp_path, "--serial", "--speed", "1", "--faults", "delay=0.1") as emu:
+    # Every frame the device sends leaves 50 ms late (the emulator's own fault injection), twice the
+    # 10 ms + 15 ms allowed: 60 acked commands wait that long each.
+    with emulator(tmp_path, "--serial", "--speed", "1", "--faults", "delay=0.05") as emu:
         code, doc = conformance(emu.uri, "--only", "acked_within_10ms,time_sync", "--host-allowance", "15")
     assert code == 1
     by_name = {c["name"]: c for c in doc["checks"]}
     assert by_name["handshake"]["passed"]
-    assert not by_name["acked_within_10ms"]["passed"] and by_name["acked_within_10ms"]["measured"] >= 100
+    assert not by_name["acked_within_10ms"]["passed"] and by_name["acked_within_10ms"]["measured"] >= 50
     assert not by_name["time_sync"]["passed"]
 
 

@@ -1,0 +1,61 @@
+"""The whole conformance table on every broken virtual firmware (the full run of a suite check).
+
+    python bench/conformance_bench.py [--soak S]
+
+tests/test_conformance.py grades each broken firmware of tests/broken_firmware.py on the check that
+covers it and the checks beside it (`--only`, a few seconds each). This runs the whole table on
+each of them, in real time, one after another as the tests do, and exits 1 unless every one fails
+exactly the check that covers it and the virtual firmware passes them all. It prints each run's
+wall time against the virtual firmware's whole-table run, measured first in the same run. Run it on
+a quiet machine: the whole table holds timing checks that a host loaded several times over fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the devices and the table of broken firmwares live with the tests
+
+from tests.emulator import emulator  # noqa: E402
+from tests.test_conformance import BROKEN, broken, conformance, failed  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--soak", type=float, default=1.0, help="seconds of telemetry soak (default 1)")
+    soak = parser.parse_args().soak
+    args = ("--soak", f"{soak:g}", "--host-allowance", "40")
+    ok = True
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.monotonic()
+        with emulator(Path(tmp), "--serial", "--speed", "1") as emu:
+            code, doc = conformance(emu.uri, *args)
+        base_s = time.monotonic() - t0
+    bad = sorted(failed(doc))
+    print(f"{'virtual firmware':<20} exit {code}  failed {bad or 'none'}  {base_s:5.1f} s (baseline)")
+    ok &= code == 0 and not bad
+    for kind, check, _ in BROKEN:
+        t0 = time.monotonic()
+        with broken(kind) as uri:
+            code, doc = conformance(uri, *args)
+        wall_s = time.monotonic() - t0
+        got = failed(doc)
+        verdict = "ok" if code == 1 and got == {check} else f"WRONG: expected only {check}"
+        ok &= verdict == "ok"
+        ratio = wall_s / base_s
+        print(f"{kind:<20} exit {code}  failed {sorted(got)}  {wall_s:5.1f} s ({ratio:.2f}×)  {verdict}")
+        for c in doc["checks"]:
+            if not c["passed"] and c["name"] != check:
+                print(f"    {c['name']}: {c['detail']}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
