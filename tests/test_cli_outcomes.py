@@ -23,9 +23,16 @@ SHORT = ["--set", "trial.distance_mm=300"]
 PY = sys.executable
 
 
-def crawler(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+def crawler(
+    *args: str, cwd: Path | None = None, timeout: float = 300, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [PY, "-m", "crawler", *args], capture_output=True, text=True, timeout=timeout, cwd=cwd
+        [PY, "-m", "crawler", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+        env=None if env is None else {**os.environ, **env},
     )
 
 
@@ -264,7 +271,11 @@ def test_bad_input_is_one_line_and_makes_nothing(
 
 
 def test_an_unreachable_dask_scheduler_is_one_line(tmp_path: Path) -> None:
-    result = crawler("table3", "--reps", "1", "--dask", "tcp://127.0.0.1:9", "--out", str(tmp_path / "d"))
+    # Dask's own connect timeout, 1 s instead of the 10 s the command waits by default.
+    result = crawler(
+        "table3", "--reps", "1", "--dask", "tcp://127.0.0.1:9", "--out", str(tmp_path / "d"),
+        env={"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "1s"},
+    )  # fmt: skip
     one_line_error(result, 1, "--dask", "127.0.0.1:9")
     assert not (tmp_path / "d").exists()
 

@@ -140,8 +140,11 @@ def executor_for(workers: int, dask: str | None = None) -> Iterator[Executor | N
     if dask:
         from distributed import Client
 
+        # How long to keep trying a scheduler that does not answer: 10 s, unless Dask's own setting
+        # for it is in the environment (the tests of an unreachable scheduler use 1 s).
+        timeout = os.environ.get("DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT", "10s")
         try:
-            client = Client(dask, timeout="10s")  # type: ignore[no-untyped-call]
+            client = Client(dask, timeout=timeout)  # type: ignore[no-untyped-call]
         except (OSError, ValueError, TypeError) as exc:
             raise ConnectionError(f"--dask {dask}: cannot reach the scheduler: {exc}") from exc
         try:
