@@ -63,3 +63,11 @@ def sim_times() -> dict[str, float]:
 
 def case_times(doc: dict[str, Any]) -> dict[str, float]:
     return {c["name"]: c["mean_time_s"] for c in doc["cases"]}
+
+
+def measured_phases_deg(folder: Path) -> dict[str, float]:
+    """Each case's measured phase difference, from the results folder's stored trials."""
+    from trials.store import ResultsStore
+
+    with ResultsStore.open(folder, readonly=True) as store:
+        return {r["case_name"]: r["measured_phase_deg"] for r in store.rows()}

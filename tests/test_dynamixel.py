@@ -1,5 +1,5 @@
 """DYNAMIXEL X-series: the emulator judged by ROBOTIS's own client, the framing by an independent
-CRC, and the backend end to end: info, monitor, a trial and the five Table 3 cases against the sim,
+CRC, and the backend end to end: info, monitor, the five Table 3 cases against the sim,
 the servos' own watchdog when the host is killed, bad URIs refused before anything opens."""
 
 from __future__ import annotations
@@ -17,7 +17,15 @@ from urllib.parse import parse_qsl
 import pytest
 
 from tests.emulator import emulator
-from tests.servo_helpers import COURSE_MM, TABLE3_ORDER, case_times, run, run_json, short_table3, sim_times
+from tests.servo_helpers import (
+    TABLE3_ORDER,
+    case_times,
+    measured_phases_deg,
+    run,
+    run_json,
+    short_table3,
+    sim_times,
+)
 
 sdk = pytest.importorskip("dynamixel_sdk")
 
@@ -29,7 +37,13 @@ def _port(uri: str) -> str:
     return uri.removeprefix("dynamixel:").partition("?")[0]
 
 
-def test_the_official_sdk_pings_reads_and_moves_the_emulated_servos(tmp_path: Path) -> None:
+def test_the_official_sdk_pings_reads_and_moves_the_emulated_servos(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The SDK gives an answer 2 × LATENCY_TIMER + 2 ms (34 ms) to arrive, a USB adapter's latency; an
+    # emulator in another process on a loaded test machine can take longer. 200 ms: the answers are
+    # judged here, not their timing.
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 99)
     with emulator(tmp_path, "--dynamixel", FAST) as emu:
         assert emu.uri.startswith("dynamixel:/dev/pts/")
         port = sdk.PortHandler(_port(emu.uri))
@@ -114,28 +128,12 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
     assert not [e for e in emu.events() if e["event"] == "torque_on"]
 
 
-def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
+def test_the_five_cases_crawl_as_in_the_sim_at_the_commanded_phase(tmp_path: Path) -> None:
     campaign = short_table3(tmp_path)
     sim = sim_times()
     # Device time twice wall time; 400 goals a wall second are 200 a device second.
     with emulator(tmp_path, "--dynamixel", FAST, "--speed", "2") as emu:
         device = emu.uri + "&rate=400&watchdog_ms=500"
-        trial = run_json(
-            "trial",
-            "--spine",
-            "rigid",
-            "--distance",
-            str(COURSE_MM),
-            "--device",
-            device,
-            "--out",
-            str(tmp_path / "t"),
-            "--rerun",
-            "off",
-        )
-        assert trial["status"] == "completed", trial["reason"]
-        assert trial["time_s"] == pytest.approx(sim["rigid"], rel=0.03)
-        assert abs(trial["measured_phase_deg"] - 180) < 5
         doc = run_json(
             "campaign", str(campaign), "--device", device, "--out", str(tmp_path / "d"), "--rerun", "off"
         )
@@ -143,8 +141,10 @@ def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
     got = case_times(doc)
     for name in TABLE3_ORDER:
         assert got[name] == pytest.approx(sim[name], rel=0.03), (name, got[name], sim[name])
+    phases = measured_phases_deg(tmp_path / "d")
+    assert all(abs(phases[name] - 180) < 5 for name in TABLE3_ORDER), phases
     resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
-    assert resets[-5:] == [7.54, 16.42, 3.6, None, 0.51]  # each case placed anew with its spine
+    assert resets == [7.54, 16.42, 3.6, None, 0.51]  # each case placed anew with its spine
 
 
 def test_killing_the_host_stops_the_servos_by_their_own_watchdog(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 """ODrive over CANSimple: the message table against ODrive's documented ids and a DBC reader
-(cantools), a trial's candump log decoded with it (positions match the commands), a trial and the
-five Table 3 cases against the sim, the axes' own watchdog when the host is killed, `log=` on a
+(cantools), a trial's candump log decoded with it (positions match the commands), the five
+Table 3 cases against the sim, the axes' own watchdog when the host is killed, `log=` on a
 today's `can:` URI too."""
 
 from __future__ import annotations
@@ -17,7 +17,16 @@ import pytest
 
 from hal.backends.odrive_messages import BY_NAME, arbitration_id, encode, export_dbc
 from tests.emulator import emulator
-from tests.servo_helpers import COURSE_MM, TABLE3_ORDER, case_times, run, run_json, short_table3, sim_times
+from tests.servo_helpers import (
+    COURSE_MM,
+    TABLE3_ORDER,
+    case_times,
+    measured_phases_deg,
+    run,
+    run_json,
+    short_table3,
+    sim_times,
+)
 
 cantools = pytest.importorskip("cantools")
 DBC = Path(__file__).parent.parent / "hal" / "backends" / "odrive.dbc"
@@ -57,6 +66,7 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
             "off",
         )
     assert doc["status"] == "completed", doc["reason"]
+    assert doc["time_s"] == pytest.approx(sim_times()["rigid"], rel=0.03)  # as the sim crawls it
     import can
 
     db = cantools.database.load_file(str(DBC))
@@ -98,26 +108,11 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
         assert np.corrcoef(moving[:, 1], lagged)[0, 1] > 0.95  # the other axis (180° apart): −1
 
 
-def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
+def test_the_five_cases_crawl_as_in_the_sim_at_the_commanded_phase(tmp_path: Path) -> None:
     campaign = short_table3(tmp_path)
     sim = sim_times()
     with emulator(tmp_path, "--odrive", "serve:127.0.0.1:0", "--speed", "2") as emu:
         device = emu.uri + "&rate=400"
-        trial = run_json(
-            "trial",
-            "--spine",
-            "rigid",
-            "--distance",
-            str(COURSE_MM),
-            "--device",
-            device,
-            "--out",
-            str(tmp_path / "t"),
-            "--rerun",
-            "off",
-        )
-        assert trial["status"] == "completed", trial["reason"]
-        assert trial["time_s"] == pytest.approx(sim["rigid"], rel=0.03)
         doc = run_json(
             "campaign", str(campaign), "--device", device, "--out", str(tmp_path / "d"), "--rerun", "off"
         )
@@ -125,6 +120,10 @@ def test_a_trial_and_the_five_cases_crawl_as_in_the_sim(tmp_path: Path) -> None:
     got = case_times(doc)
     for name in TABLE3_ORDER:
         assert got[name] == pytest.approx(sim[name], rel=0.03), (name, got[name], sim[name])
+    phases = measured_phases_deg(tmp_path / "d")
+    assert all(abs(phases[name] - 180) < 5 for name in TABLE3_ORDER), phases
+    resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
+    assert resets == [7.54, 16.42, 3.6, None, 0.51]  # each case placed anew with its spine
 
 
 def test_killing_the_host_idles_the_axes_by_their_own_watchdog(tmp_path: Path) -> None:
