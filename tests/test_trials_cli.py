@@ -42,9 +42,23 @@ def rows(folder: Path) -> list[dict[str, Any]]:
         con.close()
 
 
-def test_table3_on_the_sim(tmp_path: Path) -> None:
-    out = tmp_path / "t3"
-    doc = run_json("table3", "--out", str(out), "--rerun", "off")
+@pytest.fixture(scope="module")
+def table3_sim(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    """`crawler table3` on the sim as it comes (3 repetitions, the full course): its folder and JSON.
+    Each repetition has its own seed, so the first is what `--reps 1` gives (tests compare with it)."""
+    out = tmp_path_factory.mktemp("table3") / "t3"
+    return out, run_json("table3", "--out", str(out), "--rerun", "off")
+
+
+@pytest.fixture(scope="module")
+def short_in_order(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """`table3 --reps 1 --workers 1` on a short course: the trials one after another, in process."""
+    out = tmp_path_factory.mktemp("short") / "a"
+    return run_json("table3", "--reps", "1", "--workers", "1", "--out", str(out), "--rerun", "off", *SHORT)
+
+
+def test_table3_on_the_sim(table3_sim: tuple[Path, dict[str, Any]]) -> None:
+    out, doc = table3_sim
     assert doc["device"] == "sim" and doc["out"] == str(out)
     cases = {c["name"]: c for c in doc["cases"]}
     assert list(cases) == PAPER_ORDER
@@ -73,17 +87,17 @@ def test_table3_on_the_sim(tmp_path: Path) -> None:
     assert len(rows(out)) == 15
 
 
-def test_workers_do_not_change_results(tmp_path: Path) -> None:
-    one = run_json(
-        "table3", "--reps", "1", "--workers", "1", "--out", str(tmp_path / "a"), "--rerun", "off", *SHORT
-    )
+def test_workers_do_not_change_results(tmp_path: Path, short_in_order: dict[str, Any]) -> None:
+    one = short_in_order
     two = run_json(
         "table3", "--reps", "1", "--workers", "2", "--out", str(tmp_path / "b"), "--rerun", "off", *SHORT
     )
     assert [c["times_s"] for c in one["cases"]] == [c["times_s"] for c in two["cases"]]
 
 
-def test_dask_cluster_on_loopback_runs_the_same_campaign(tmp_path: Path) -> None:
+def test_dask_cluster_on_loopback_runs_the_same_campaign(
+    tmp_path: Path, short_in_order: dict[str, Any]
+) -> None:
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(
         host="127.0.0.1", n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
@@ -101,9 +115,7 @@ def test_dask_cluster_on_loopback_runs_the_same_campaign(tmp_path: Path) -> None
             "off",
             *SHORT,
         )
-    local = run_json(
-        "table3", "--reps", "1", "--workers", "1", "--out", str(tmp_path / "l"), "--rerun", "off", *SHORT
-    )
+    local = short_in_order
     assert [c["times_s"] for c in remote["cases"]] == [c["times_s"] for c in local["cases"]]
 
 
@@ -115,7 +127,7 @@ def test_kill_9_then_resume_keeps_every_finished_trial_and_repeats_none(tmp_path
         "crawler",
         "table3",
         "--reps",
-        "8",
+        "4",
         "--workers",
         "1",
         "--out",
@@ -139,18 +151,18 @@ def test_kill_9_then_resume_keeps_every_finished_trial_and_repeats_none(tmp_path
     proc.kill()  # SIGKILL: no cleanup at all
     proc.wait()
     before = rows(out)
-    assert 5 <= len(before) < 40, "the campaign must be killed mid-way"
+    assert 5 <= len(before) < 20, "the campaign must be killed mid-way"
     doc = run_json(
-        "table3", "--reps", "8", "--workers", "1", "--out", str(out), "--resume", "--rerun", "save", *SHORT
+        "table3", "--reps", "4", "--workers", "1", "--out", str(out), "--resume", "--rerun", "save", *SHORT
     )
     after = rows(out)
-    assert len(after) == 40 and len({r["key"] for r in after}) == 40
+    assert len(after) == 20 and len({r["key"] for r in after}) == 20
     kept = {r["key"]: r for r in after}
     for r in before:
         if r["status"] != "aborted":
             assert kept[r["key"]]["started_at"] == r["started_at"]  # not run again
             assert kept[r["key"]]["time_s"] == r["time_s"]
-    assert all(len(c["times_s"]) == 8 for c in doc["cases"])
+    assert all(len(c["times_s"]) == 4 for c in doc["cases"])
 
 
 def test_find_phase_lands_near_the_grid_optimum_with_a_third_of_the_trials(tmp_path: Path) -> None:
@@ -166,6 +178,7 @@ def test_find_phase_lands_near_the_grid_optimum_with_a_third_of_the_trials(tmp_p
         str(tmp_path / "grid"),
         "--rerun",
         "off",
+        *SHORT,  # the phase response of 500 mm is that of the full course (best 180°, 170° and 190° next)
     )
     assert len(grid["points"]) == 36
     found = run_json(
@@ -180,6 +193,7 @@ def test_find_phase_lands_near_the_grid_optimum_with_a_third_of_the_trials(tmp_p
         str(tmp_path / "find"),
         "--rerun",
         "off",
+        *SHORT,
     )
     assert found["trials"] <= 12 and len(found["points"]) == found["trials"]
     assert abs(math.remainder(found["best_phase_deg"] - grid["best_phase_deg"], 360.0)) <= 10.0
@@ -255,8 +269,10 @@ def test_a_campaign_of_ones_own(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ on the virtual firmware
 
 
-def test_table3_on_the_virtual_firmware_matches_the_sim(tmp_path: Path) -> None:
-    sim = run_json("table3", "--reps", "1", "--out", str(tmp_path / "sim"), "--rerun", "off")
+def test_table3_on_the_virtual_firmware_matches_the_sim(
+    tmp_path: Path, table3_sim: tuple[Path, dict[str, Any]]
+) -> None:
+    _, sim = table3_sim  # its first repetition is `--reps 1`
     with emulator(tmp_path, "--serial", "--speed", "20") as emu:
         dev = run_json(
             "table3", "--reps", "1", "--device", emu.uri, "--out", str(tmp_path / "dev"), "--rerun", "save"
@@ -264,12 +280,13 @@ def test_table3_on_the_virtual_firmware_matches_the_sim(tmp_path: Path) -> None:
     assert dev["device"] == emu.uri
     for s, d in zip(sim["cases"], dev["cases"], strict=True):
         assert s["name"] == d["name"] and d["status"] == "ok"
-        assert d["mean_time_s"] == pytest.approx(s["mean_time_s"], rel=0.02), s["name"]
+        assert d["mean_time_s"] == pytest.approx(s["times_s"][0], rel=0.02), s["name"]
     assert len(list((tmp_path / "dev" / "rrd").glob("*.rrd"))) == 5
 
 
 def test_a_fault_the_device_can_clear_is_marked_and_the_campaign_carries_on(tmp_path: Path) -> None:
-    with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "overcurrent=3") as emu:
+    # 2 s after the first Start: within the first trial (3.7 s of crawl on the short course)
+    with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "overcurrent=2") as emu:
         doc = run_json(
             "table3",
             "--reps",
@@ -280,6 +297,7 @@ def test_a_fault_the_device_can_clear_is_marked_and_the_campaign_carries_on(tmp_
             str(tmp_path / "f"),
             "--rerun",
             "off",
+            *SHORT,
             ok=(1,),
         )
     statuses = [r["status"] for r in rows(tmp_path / "f")]
@@ -394,7 +412,8 @@ def test_the_operator_marks_the_finish_when_the_robot_cannot(tmp_path: Path) -> 
 
 
 def test_after_a_device_reset_the_campaign_configures_it_again_and_carries_on(tmp_path: Path) -> None:
-    with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "reset=3") as emu:
+    # 2 s after the first Start: within the first trial (3.7 s of crawl on the short course)
+    with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "reset=2") as emu:
         run_json(
             "table3",
             "--reps",
@@ -405,6 +424,7 @@ def test_after_a_device_reset_the_campaign_configures_it_again_and_carries_on(tm
             str(tmp_path / "r"),
             "--rerun",
             "off",
+            *SHORT,
             ok=(1,),
         )
     recorded = rows(tmp_path / "r")
