@@ -121,6 +121,12 @@ def scalars(entity: Entity) -> np.ndarray:
 # ------------------------------------------------------------------------------------ contents
 
 
+def test_streaming_live_still_writes_the_whole_file(live_stream: LiveStream) -> None:
+    # First in the module, so that the receiver's idle wait (see live_stream) overlaps the rest.
+    path = live_stream.path
+    assert path is not None and set(read(path)) - {"__properties"} == set(ENTITY_PATHS)
+
+
 def test_every_entity_path_is_recorded_and_documented(spring: TrialResult, tmp_path: Path) -> None:
     path = record_trial(spring, tmp_path / "t.rrd")
     assert path == tmp_path / "t.rrd"
@@ -307,9 +313,20 @@ def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float =
     pytest.fail("the receiver never listened")
 
 
-@pytest.fixture
-def receiver() -> Iterator[tuple[subprocess.Popen[bytes], int]]:
-    """`rerun --test-receive` on 127.0.0.1: a headless viewer that exits 0 once it has ingested a stream."""
+@dataclasses.dataclass
+class LiveStream:
+    """A trial streamed live to a headless receiver while its file was written."""
+
+    receiver: subprocess.Popen[bytes]
+    path: Path | None
+
+
+@pytest.fixture(scope="module")
+def live_stream(spring: TrialResult, tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveStream]:
+    """`rerun --test-receive` on 127.0.0.1 (a headless viewer that exits 0 once it has ingested a
+    stream), and the spring trial recorded to a file and streamed to it. The receiver cannot tell
+    that a client has gone (rerun's RR-3373): it exits a dozen seconds after the last message. The
+    module's other tests run meanwhile; the test that waits for its verdict comes last."""
     exe = viewer_binary()
     if exe is None:
         pytest.skip("no rerun viewer binary in this environment")
@@ -326,26 +343,16 @@ def receiver() -> Iterator[tuple[subprocess.Popen[bytes], int]]:
     )
     try:
         _wait_listening(port, proc)
-        yield proc, port
+        path = record_trial(
+            spring, tmp_path_factory.mktemp("live") / "t.rrd", live_uri=f"rerun+http://127.0.0.1:{port}/proxy"
+        )
+        yield LiveStream(proc, path)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait()
         if proc.stdout is not None:
             proc.stdout.close()
-
-
-def test_live_stream_reaches_a_viewer_and_the_file_is_written(
-    spring: TrialResult, tmp_path: Path, receiver: tuple[subprocess.Popen[bytes], int]
-) -> None:
-    proc, port = receiver
-    path = record_trial(spring, tmp_path / "t.rrd", live_uri=f"rerun+http://127.0.0.1:{port}/proxy")
-    # The receiver quits some seconds after the stream ends, having checked what it ingested.
-    out, _ = proc.communicate(timeout=60)
-    log = out.decode(errors="replace")
-    assert proc.returncode == 0, log
-    assert "Received first message" in log
-    assert path is not None and set(read(path)) - {"__properties"} == set(ENTITY_PATHS)
 
 
 def test_a_viewer_that_is_not_there_is_warned_about_and_skipped(spring: TrialResult, tmp_path: Path) -> None:
@@ -656,3 +663,17 @@ def test_a_damaged_trial_recording_warns_instead_of_stopping_the_campaign(
     ]
     with pytest.warns(RuntimeWarning, match="overview was not written: .*b.rrd.*Not an RRD file"):
         assert record_campaign_overview(tmp_path, rows, {}) is None
+
+
+# ------------------------------------------------------------------------- last: the live stream
+
+
+def test_live_stream_reaches_a_viewer_and_the_file_is_written(live_stream: LiveStream) -> None:
+    # Last in the module: the receiver has been waiting out its idle timeout meanwhile.
+    proc = live_stream.receiver
+    out, _ = proc.communicate(timeout=60)
+    log = out.decode(errors="replace")
+    assert proc.returncode == 0, log
+    assert "Received first message" in log
+    path = live_stream.path
+    assert path is not None and set(read(path)) - {"__properties"} == set(ENTITY_PATHS)
