@@ -60,8 +60,12 @@ def test_device_refuses_limits_above_its_own_maxima() -> None:
 def test_clock_estimate_finds_the_scaled_device_clock() -> None:
     with firmware(speed=5.0) as (_, uri), open_robot(uri) as robot:
         assert isinstance(robot, DeviceRobot)
-        time.sleep(1.2)
-        assert robot.session.clock.drift == pytest.approx(5.0, rel=0.03)
+        # The virtual firmware's clock is its simulated time: a thread starved of the CPU for 50 ms
+        # falls 0.25 s of device time behind, then catches up, and answers meanwhile from the lagging
+        # clock with a short round trip. Over 2 s of exchanges (about 10 s of device time) such a lag
+        # moves the fitted drift by 2.5 %; a drift not fitted at all stays 1.0.
+        time.sleep(2.0)
+        assert robot.session.clock.drift == pytest.approx(5.0, rel=0.05)
 
 
 def _run(robot: DeviceRobot, seconds: float, phase_deg: float = 180.0) -> TelemetryBlock:
@@ -113,8 +117,11 @@ def test_direct_setpoint_mode_drives_the_sliders_from_the_host() -> None:
     late = blk.time_s > 1.0
     stroke = np.ptp(blk.command_m[late], axis=0)
     assert np.all(stroke > 2 * 8e-3 * 0.8)  # the device followed the streamed oscillator
+    # The device takes each setpoint when it arrives: a host stalled for 20 ms near one of the late
+    # second's two crossings per slider moves the mean by 7°. A phase not applied would be 180° off.
     assert (
-        abs(math.remainder(crossing_phase_deg(blk.time_s[late], blk.command_m[late], 2.0) - 180.0, 360)) < 5.0
+        abs(math.remainder(crossing_phase_deg(blk.time_s[late], blk.command_m[late], 2.0) - 180.0, 360))
+        < 10.0
     )
 
 
