@@ -61,7 +61,9 @@ def test_frequency_robustness(factor: float) -> None:
 
 @pytest.mark.parametrize("k", [None, 7.54])
 def test_phase_sweep_best_at_180(k: float | None) -> None:
-    phases = np.arange(0.0, 360.0, 15.0)
+    # Every 30°: the best must be 180° itself (150° and 210° are outside the ±15°); the 15° sweep
+    # is bench/sim_plots.py's.
+    phases = np.arange(0.0, 360.0, 30.0)
     times = np.array([_time(k, phase_deg=float(ph), timeout_s=40.0) for ph in phases])
     best = float(phases[int(np.argmin(times))])
     assert abs(best - 180.0) <= 15.0, dict(zip(phases.tolist(), times.tolist(), strict=True))
