@@ -14,6 +14,7 @@ import pytest
 import firmware_protocol as fp
 from crawler.wiring import open_robot, sim_params, stiffness_plant_factory
 from hal.backends.device_ports import PtyPort
+from hal.backends.session import SessionConfig
 from hal.backends.virtual_firmware import VirtualFirmware
 from hal.errors import CommandRefused, LimitError, ProtocolMismatch
 from hal.robot import DeviceRobot, Spine, TelemetryBlock
@@ -108,7 +109,13 @@ def test_retarget_moves_the_phase_smoothly_while_running() -> None:
 
 
 def test_direct_setpoint_mode_drives_the_sliders_from_the_host() -> None:
-    with firmware(speed=1.0) as (_, uri), open_robot(uri, direct_rate_hz=250.0) as robot:
+    # A 1 s watchdog, not 250 ms: a test machine running several suites starves the host's threads
+    # for a quarter second now and then, and the device rightly stops (not what this test is about).
+    relaxed = SessionConfig(watchdog_ms=1000)
+    with (
+        firmware(speed=1.0) as (_, uri),
+        open_robot(uri, direct_rate_hz=250.0, session_config=relaxed) as robot,
+    ):
         assert isinstance(robot, DeviceRobot)
         blk = _run(robot, 2.0, phase_deg=180.0)
         robot.stop()

@@ -279,7 +279,9 @@ def test_table3_on_the_virtual_firmware_matches_the_sim(
         )
     assert dev["device"] == emu.uri
     for s, d in zip(sim["cases"], dev["cases"], strict=True):
-        assert s["name"] == d["name"] and d["status"] == "ok"
+        # at --speed 20 the pty carries 40,000 Telemetry frames a second: a host starved by other
+        # suites on the machine may miss some, and the case then says so ("ok, 1 with telemetry loss")
+        assert s["name"] == d["name"] and d["status"].startswith("ok"), d["status"]
         assert d["mean_time_s"] == pytest.approx(s["times_s"][0], rel=0.02), s["name"]
     assert len(list((tmp_path / "dev" / "rrd").glob("*.rrd"))) == 5
 
