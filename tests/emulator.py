@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -47,27 +46,14 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-# util-linux's setpriv sets the parent-death signal, then execs the command (the same pid): a device
-# gets SIGTERM when the test process dies, even by SIGKILL (a mutation run's timeout, a killed CI
-# job), instead of running on, unattended and at `--speed max`, on a machine others share.
-SETPRIV = shutil.which("setpriv") if sys.platform.startswith("linux") else None
-
-
-def dies_with_the_tests(argv: list[str]) -> list[str]:
-    """`argv`, run so that the process gets SIGTERM when this (the test) process dies, where the
-    platform can say so (Linux with setpriv); `argv` unchanged elsewhere."""
-    return [SETPRIV, "--pdeathsig", "TERM", "--", *argv] if SETPRIV else argv
-
-
 @contextmanager
 def device_process(
     argv: list[str], *, cwd: Path | None = None
 ) -> Iterator[tuple[str, subprocess.Popen[str]]]:
     """A device in a process of its own (an emulator, a firmware build): yields the URI it prints on
-    its first stdout line and the process; SIGTERM (then SIGKILL) and its pipes closed on the way out,
-    and SIGTERM from the kernel should the test process die first."""
+    its first stdout line and the process; SIGTERM (then SIGKILL) and its pipes closed on the way out."""
     proc = subprocess.Popen(
-        dies_with_the_tests(argv),
+        argv,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -26,7 +26,6 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from crawler.wiring import open_robot
-from tests.emulator import dies_with_the_tests
 from trials.recording import (
     CAMPAIGN_APPLICATION_ID,
     CAMPAIGN_PATHS,
@@ -336,7 +335,7 @@ def live_stream(spring: TrialResult, tmp_path_factory: pytest.TempPathFactory) -
         pytest.skip(f"the rerun viewer binary cannot run here: {exc}")
     port = _free_port()
     proc = subprocess.Popen(
-        dies_with_the_tests([exe, "--test-receive", "--bind", "127.0.0.1", "--port", str(port)]),
+        [exe, "--test-receive", "--bind", "127.0.0.1", "--port", str(port)],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         env={**os.environ, "RUST_LOG": "info"},
