@@ -204,7 +204,7 @@ INTERRUPTIBLE: list[tuple[list[str], str]] = [
         ],
         "i-trial/results.sqlite",
     ),
-    (["drive", "--device", "{dev}", "--yes", "--duration", "600", "--json"], ""),  # the sim would finish first
+    (["drive", "--device", "{dev}", "--yes", "--duration", "600", "--json"], ""),  # the sim: done in 3 s
     (["monitor", "--device", "{dev}", "--duration", "600"], ""),
     (["emulate", "--serial"], ""),
 ]
