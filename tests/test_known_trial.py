@@ -19,6 +19,7 @@ import pytest
 from hal.backends.session import LossCounters
 from hal.errors import CommandRefused
 from hal.robot import SimRobot, Spine, TelemetryBlock
+from tests.plant_records import Block, State
 from trials.spec import TrialSpec
 from trials.trial import (
     SUPPLY_VOLTAGE_V,
@@ -160,29 +161,6 @@ def test_measured_phase_skips_missing_samples_and_needs_ten() -> None:
 
 
 @dataclass
-class _State:
-    time_s: float
-    position_m: np.ndarray
-    current_a: np.ndarray
-    distance_m: float
-    spring_deflection_m: float
-    foot_slip_m: np.ndarray
-
-
-@dataclass
-class _Block:
-    time_s: np.ndarray
-    setpoint_m: np.ndarray
-    position_m: np.ndarray
-    current_a: np.ndarray
-    force_n: np.ndarray
-    body_x_m: np.ndarray
-    distance_m: np.ndarray
-    spring_deflection_m: np.ndarray
-    foot_slip_m: np.ndarray
-
-
-@dataclass
 class ScriptedPlant:
     """Moves at 0.1 m/s × seed; rear current 0.3 A on odd steps and 0.7 A on even ones, front ±0.25 A
     alternating; sliders 10 mm at `frequency_hz`, front leading by `phase_deg`; feet slip back
@@ -232,7 +210,7 @@ class ScriptedPlant:
             "foot_slip_m": np.column_stack([1e-3 * t, 0.5e-3 * t]),
         }
 
-    def step_block(self, setpoint_m: np.ndarray) -> _Block:
+    def step_block(self, setpoint_m: np.ndarray) -> Block:
         n = len(setpoint_m)
         k = np.arange(self.steps + 1, self.steps + n + 1)
         if self.refuse_after_s is not None and k[-1] * self.dt_s > self.refuse_after_s:
@@ -245,7 +223,7 @@ class ScriptedPlant:
             self.loss.telemetry_received[1] += n - 1
             self.loss.status_lost += 1
         s = self._at(k)
-        return _Block(
+        return Block(
             time_s=s["time_s"],
             setpoint_m=np.asarray(setpoint_m),
             position_m=s["position_m"],
@@ -257,9 +235,9 @@ class ScriptedPlant:
             foot_slip_m=s["foot_slip_m"],
         )
 
-    def state(self) -> _State:
+    def state(self) -> State:
         s = self._at(np.array([self.steps]))
-        return _State(
+        return State(
             float(s["time_s"][0]),
             s["position_m"][0],
             s["current_a"][0],

@@ -18,7 +18,6 @@ import os
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
@@ -33,35 +32,13 @@ from hal.backends.virtual_firmware import (
     _clip_i16,
     _unwrap_near,
 )
+from tests.plant_records import Block, State
 
 S = fp.DeviceState
 M = TypeVar("M", bound=fp.Message)
 DT_S = 0.001
 AMPS_PER_M = 200.0  # the exact plant's current: 10 mm → 2 A
 METRES_PER_TICK = 0.001  # the exact plant's travel: 1 mm per tick, 1 m/s
-
-
-@dataclass
-class _State:
-    time_s: float
-    position_m: np.ndarray
-    current_a: np.ndarray
-    distance_m: float
-    spring_deflection_m: float = 0.0
-    foot_slip_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
-
-
-@dataclass
-class _Block:
-    time_s: np.ndarray
-    setpoint_m: np.ndarray
-    position_m: np.ndarray
-    current_a: np.ndarray
-    force_n: np.ndarray
-    body_x_m: np.ndarray
-    distance_m: np.ndarray
-    spring_deflection_m: np.ndarray
-    foot_slip_m: np.ndarray
 
 
 class ExactPlant:
@@ -85,13 +62,13 @@ class ExactPlant:
     def step(self, n: int = 1) -> None:
         self.steps += n
 
-    def step_block(self, setpoint_m: np.ndarray) -> _Block:
+    def step_block(self, setpoint_m: np.ndarray) -> Block:
         n = len(setpoint_m)
         ticks = self.steps + 1 + np.arange(n)
         self.steps += n
         self.position_m = np.array(setpoint_m[-1], dtype=float)
         zeros = np.zeros((n, 2))
-        return _Block(
+        return Block(
             time_s=ticks * DT_S,
             setpoint_m=np.array(setpoint_m),
             position_m=np.array(setpoint_m),
@@ -103,8 +80,8 @@ class ExactPlant:
             foot_slip_m=zeros,
         )
 
-    def state(self) -> _State:
-        return _State(
+    def state(self) -> State:
+        return State(
             self.steps * DT_S,
             self.position_m.copy(),
             AMPS_PER_M * self.position_m,
