@@ -5,7 +5,6 @@ interrupt that lands just after a trial was committed, and the package layering 
 from __future__ import annotations
 
 import ast
-import json
 import math
 import os
 import signal
@@ -20,6 +19,7 @@ from typing import Any
 import pytest
 
 from crawler.wiring import open_robot
+from tests.commands import crawler, run_json
 from trials.phase import PhaseSearch
 from trials.spec import TrialSpec
 from trials.store import ResultsStore
@@ -28,17 +28,6 @@ from trials.trial import run_trial
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "trial.distance_mm=400"]
 
-
-def crawler(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "crawler", *args], capture_output=True, text=True, timeout=timeout
-    )
-
-
-def run_json(*args: str, ok: tuple[int, ...] = (0,)) -> dict[str, Any]:
-    result = crawler(*args, "--json")
-    assert result.returncode in ok, result.stderr
-    return json.loads(result.stdout)
 
 
 def rows(folder: Path) -> list[dict[str, Any]]:

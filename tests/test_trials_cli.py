@@ -15,22 +15,12 @@ from typing import Any
 
 import pytest
 
+from tests.commands import crawler, run_json
 from tests.emulator import emulator
 
 SHORT = ["--set", "trial.distance_mm=500"]
 PAPER_ORDER = ["linear, normal", "linear, hard", "linear, soft", "rigid", "linear, very soft"]
 
-
-def crawler(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "crawler", *args], capture_output=True, text=True, timeout=timeout
-    )
-
-
-def run_json(*args: str, ok: tuple[int, ...] = (0,)) -> dict[str, Any]:
-    result = crawler(*args, "--json")
-    assert result.returncode in ok, result.stderr
-    return json.loads(result.stdout)  # --json: one document on stdout, nothing else
 
 
 def rows(folder: Path) -> list[dict[str, Any]]:
