@@ -21,6 +21,7 @@ from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -42,7 +43,7 @@ from firmware_protocol.waveform import ServoWave
 from hal.backends.device_ports import FaultPlan, PtyPort
 from hal.backends.session import TelemetryFrames
 from hal.backends.virtual_firmware import VirtualFirmware
-from hal.errors import DeviceFault, DeviceUriError, HalError, LimitError, ProtocolMismatch
+from hal.errors import DeviceFault, DeviceUriError, HalError, LimitError, LinkError, ProtocolMismatch
 from hal.robot import (
     DeviceRobot,
     RobotInfo,
@@ -380,17 +381,25 @@ def test_stop_on_signals_turns_sigterm_into_an_interrupt_and_restores_handlers()
 
 
 @contextmanager
-def firmware(speed: float = 4.0, **kwargs: object) -> Iterator[str]:
-    """The virtual firmware on a pty, on a thread here. 4× device time: faster, and a busy host
-    leaves the device's 500 ms watchdog too little wall time."""
+def device(speed: float = 4.0, **kwargs: Any) -> Iterator[tuple[str, VirtualFirmware, io.StringIO]]:
+    """`firmware()`, with the firmware itself and its event log at hand."""
+    events = io.StringIO()
     port = PtyPort()
-    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=speed, **kwargs)  # type: ignore[arg-type]
+    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=speed, events=events, **kwargs)
     fw.start()
     try:
-        yield port.describe()
+        yield port.describe(), fw, events
     finally:
         fw.stop()
         port.close()
+
+
+@contextmanager
+def firmware(speed: float = 4.0, **kwargs: Any) -> Iterator[str]:
+    """The virtual firmware on a pty, on a thread here. 4× device time: faster, and a busy host
+    leaves the device's 500 ms watchdog too little wall time."""
+    with device(speed, **kwargs) as (uri, _fw, _events):
+        yield uri
 
 
 def test_device_robot_applies_the_lower_of_user_and_device_limits() -> None:
@@ -580,6 +589,15 @@ def test_start_is_confirmed_at_the_first_sample_oscillating_on_every_servo() -> 
         run = _Run(start_device_s=10.5, cursor_s=10.5)  # but not one after the first running sample
         robot._confirm_start(frames_of(t[3:], flags[3:]), run)
         assert run.start_device_s == 10.012
+        # the window is (the sample before, the first running one]: at the sample before, or earlier,
+        # it would have been running there already; so it started late, at the first running sample
+        for asked in (10.008, 10.006):
+            run = _Run(start_device_s=asked, cursor_s=asked)
+            robot._confirm_start(frames_of(t, flags), run)
+            assert run.start_device_s == 10.012, asked
+        run = _Run(start_device_s=10.005, cursor_s=10.005)  # the second sample seen is the first running
+        robot._confirm_start(frames_of(t[2:], flags[2:]), run)
+        assert run.start_device_s == 10.012
 
 
 def test_run_blocks_are_cut_at_the_start_and_take_distance_from_periodic_odometry() -> None:
@@ -619,6 +637,14 @@ def test_run_blocks_are_cut_at_the_start_and_take_distance_from_periodic_odometr
         assert np.isnan(blk.distance_m).all() and len(blk) == 4  # no odometry: distance unknown
         unconfirmed = _Run(start_device_s=10.0, cursor_s=10.0)
         assert len(robot._to_block(frames_of(t, [[1, 1]] * 5), unconfirmed)) == 0  # not moving yet
+        # before the first odometry sample the distance is the first one's, after the last the last's
+        robot.session.odometry = deque(
+            [(10.006, 0.002, periodic), (10.010, 0.004, periodic), (10.014, 0.010, periodic)]
+        )
+        blk = robot._to_block(frames_of(t, flags), run)
+        assert blk.distance_m == pytest.approx([0.002, 0.003, 0.007, 0.010])
+        assert all(getattr(blk, name).dtype == np.float64 for name in TelemetryBlock.__slots__)
+        assert np.isnan(blk.spring_deflection_m).all() and blk.spring_deflection_m.shape == (4,)
         assert robot.needs_operator_finish is False  # it measures its distance (ODOMETRY)
 
 
@@ -641,19 +667,51 @@ def test_device_robot_runs_places_and_recovers_on_the_virtual_firmware() -> None
         assert robot.session.state is fp.DeviceState.IDLE
 
 
-def test_a_servo_emulator_prints_its_uri_runs_until_sigterm_and_returns_130(
-    capsys: pytest.CaptureFixture[str],
+def test_a_servo_emulator_prints_its_uri_at_once_serves_a_host_and_returns_130_on_sigterm(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM))
-    timer.start()
+    # Its stdout a pipe, block-buffered as it is under a parent process: the URI line must be flushed.
+    r, w = os.pipe()
+    monkeypatch.setattr("sys.stdout", io.TextIOWrapper(os.fdopen(w, "wb", buffering=65536)))
+    events = io.StringIO()
+    seen: dict[str, object] = {}
+    returned = threading.Event()  # the emulator ended by itself: no signal must follow
+
+    def host() -> None:
+        # Reads the URI, drives the emulator a little, then stops it as a parent would: SIGTERM.
+        try:
+            deadline = time.monotonic() + 10.0
+            while not returned.is_set() and time.monotonic() < deadline:
+                ready, _, _ = __import__("select").select([r], [], [], 0.05)
+                if ready:
+                    seen["uri"] = os.read(r, 4096).decode().splitlines()[0]
+                    with open_robot(str(seen["uri"]), yes=True) as robot:
+                        robot.place(Spine("spring", 3.6), seed=4)
+                    break
+        except Exception as exc:  # reported below, from the main thread
+            seen["error"] = exc
+        finally:
+            if not returned.is_set():
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    driver = threading.Thread(target=host)
+    driver.start()
     try:
-        code = run_servo_emulator("dynamixel", "", PARAMS, speed=1.0, events=None)
+        code = run_servo_emulator("dynamixel", "", PARAMS, speed=2.0, events=events)
     finally:
-        timer.join()
-    out = capsys.readouterr()
+        returned.set()
+        driver.join(15.0)
+        os.close(r)
+    assert "error" not in seen, seen
     assert code == 130
-    assert out.out.splitlines()[0].startswith("dynamixel:/dev/pts/")
-    assert out.err == "crawler: emulator stopped\n"
+    assert str(seen.get("uri", "")).startswith("dynamixel:/dev/pts/")
+    assert capsys.readouterr().err.endswith("crawler: emulator stopped\n")
+    [reset] = [
+        e
+        for e in map(__import__("json").loads, events.getvalue().splitlines())
+        if e["event"] == "reset_plant"
+    ]
+    assert reset["stiffness_n_per_mm"] == pytest.approx(3.6) and reset["seed"] == 4
 
 
 def test_open_robot_passes_direct_mode_on_and_refuses_a_mismatched_schema() -> None:
@@ -783,9 +841,13 @@ def test_device_robot_retargets_estops_and_drives_in_direct_mode() -> None:
             assert robot.session.state is fp.DeviceState.IDLE
 
 
-@pytest.mark.parametrize("enter", [True, False])
+def finish_watchers() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == "finish-line-enter"]
+
+
+@pytest.mark.parametrize("stdin_does", ["enter", "end", "nothing"])
 def test_without_odometry_the_operator_s_enter_marks_the_finish(
-    monkeypatch: pytest.MonkeyPatch, enter: bool
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], stdin_does: str
 ) -> None:
     r, w = os.pipe()
     stdin = os.fdopen(r, "r")
@@ -799,24 +861,35 @@ def test_without_odometry_the_operator_s_enter_marks_the_finish(
             with robot:
                 assert robot.needs_operator_finish
                 robot.place(Spine("rigid"), seed=1)
+                capsys.readouterr()
                 robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=2.0, phase_deg=180.0))
+                assert capsys.readouterr().err == "Press Enter when the robot crosses the finish line.\n"
+                # a daemon thread waits for the Enter: a host whose operator never comes can still exit
+                assert [t.daemon for t in finish_watchers()] == [True]
                 robot.advance(0.5)
                 assert robot.finish_time_s() is None  # not pressed yet
-                os.write(w, b"\n" if enter else b"")
-                os.close(w)
-                w = -1
+                if stdin_does != "nothing":
+                    os.write(w, b"\n" if stdin_does == "enter" else b"")
+                    os.close(w)
+                    w = -1
                 robot.advance(0.5)
                 deadline = time.monotonic() + 5.0
-                while enter and robot.finish_time_s() is None and time.monotonic() < deadline:
+                while stdin_does == "enter" and robot.finish_time_s() is None and time.monotonic() < deadline:
                     time.sleep(0.02)
                 finish = robot.finish_time_s()
-                if enter:
+                run = robot._run
+                assert run is not None
+                if stdin_does == "enter":
+                    # pressed after 0.5 s of the run, and before now (both on the run's clock)
                     assert (
-                        finish is not None and 0.4 < finish < 120.0
-                    )  # pressed after 0.5 s of the run (10× clock)
+                        finish is not None
+                        and 0.5 <= finish <= robot.session.device_now_s() - run.start_device_s
+                    )
                 else:
-                    assert finish is None  # end of input: nobody pressed Enter
+                    assert finish is None  # end of input, or no input: nobody pressed Enter
                 robot.stop()
+                assert finish_watchers() == []  # the stop ends the wait, within its 0.1 s poll
+                robot.stop()  # and a second stop finds nothing left to end
     finally:
         if w >= 0:
             os.close(w)
@@ -904,3 +977,629 @@ def test_sim_params_take_the_file_then_the_overrides(tmp_path: Path) -> None:
     assert (p.mu_forward, p.mu_backward) == (0.06, 1.2)  # the override wins over the file
     assert sim_params(config).mu_forward == 0.07
     assert sim_params().mu_forward == PARAMS.mu_forward
+
+
+# ------------------------------------------------- the device robot's start, by what it sends
+
+
+def logged(events: io.StringIO, kind: str) -> list[dict[str, object]]:
+    import json
+
+    return [e for e in map(json.loads, events.getvalue().splitlines()) if e["event"] == kind]
+
+
+class Spy:
+    """Wraps a session's `device_now_s` (optionally `late_s` behind, for the first `stale` reads) and
+    `command`, recording what each returned and sent."""
+
+    def __init__(
+        self, robot: DeviceRobot, monkeypatch: pytest.MonkeyPatch, *, late_s: float = 0.0, stale: int = 0
+    ) -> None:
+        s = robot.session
+        self.reads: list[tuple[bool, float]] = []
+        self.sent: list[tuple[type[fp.Message], dict[str, object]]] = []
+        real_now, real_command = s.device_now_s, s.command
+
+        def device_now_s(*, fresh: bool = False) -> float:
+            t = real_now(fresh=fresh) - (late_s if len(self.reads) < stale else 0.0)
+            self.reads.append((fresh, t))
+            return t
+
+        def command(kind: type[fp.Message], **fields: object) -> fp.Ack:
+            self.sent.append((kind, fields))
+            return real_command(kind, **fields)
+
+        monkeypatch.setattr(s, "device_now_s", device_now_s)
+        monkeypatch.setattr(s, "command", command)
+
+    def starts(self) -> list[int]:
+        return [int(f["start_time_us"]) for k, f in self.sent if k is fp.Start]  # type: ignore[call-overload]
+
+
+# A link whose best round trip is 0.1 ms (the 20 ms floor binds) or 5 ms (20 round trips bind); at 4×
+# device speed the clock's drift is 4, so the lead in device time is 4 × max(20 ms, 20 × rtt).
+@pytest.mark.parametrize(("rtt_s", "lead_s"), [(1e-4, 0.08), (5e-3, 0.4)])
+def test_a_start_is_committed_one_lead_time_ahead_of_a_fresh_device_clock(
+    monkeypatch: pytest.MonkeyPatch, rtt_s: float, lead_s: float
+) -> None:
+    from hal.backends.session import ClockEstimate
+
+    with device() as (uri, _fw, events), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        monkeypatch.setattr(ClockEstimate, "best_rtt_s", property(lambda self: rtt_s))
+        spy = Spy(robot, monkeypatch)
+        robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+        run = robot._run
+        assert run is not None and not run.confirmed
+        drift = robot.session.clock.drift
+        assert drift == pytest.approx(4.0, rel=0.05)
+        [(fresh, now)] = spy.reads  # one read of the clock, made fresh by a time-sync exchange
+        assert fresh is True
+        # (the drift as refitted by that exchange: within a part in a thousand of the one used)
+        assert run.start_device_s - now == pytest.approx(lead_s * drift / 4.0, rel=0.01)
+        assert spy.starts() == [int(run.start_device_s * 1e6) % (1 << 32)]
+        robot.advance(0.2)
+        assert logged(events, "start")  # the device took it
+
+
+def test_a_start_refused_as_past_its_time_is_asked_again_four_times_further_ahead(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from hal.backends.session import ClockEstimate
+
+    with device() as (uri, _fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        monkeypatch.setattr(ClockEstimate, "best_rtt_s", property(lambda self: 1e-4))  # lead: 20 ms
+        spy = Spy(robot, monkeypatch, late_s=2.0, stale=1)  # the first read 2 s behind: TIME_PAST
+        robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+        assert [fresh for fresh, _ in spy.reads] == [True, True]
+        run = robot._run
+        assert run is not None
+        lead = 0.02 * robot.session.clock.drift
+        assert run.start_device_s - spy.reads[1][1] == pytest.approx(4 * lead, rel=0.01)
+        assert len(spy.starts()) == 2
+        assert len(robot.advance(0.3)) > 0  # and it runs
+
+
+def test_a_start_past_its_time_three_times_is_refused_and_nothing_runs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from hal.errors import CommandRefused
+
+    with device() as (uri, _fw, events), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        spy = Spy(robot, monkeypatch, late_s=30.0, stale=99)
+        with pytest.raises(CommandRefused, match=r"Start: TIME_PAST"):
+            robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+        assert len(spy.reads) == 3 and len(spy.starts()) == 3
+        assert robot._run is None
+        assert robot.session.state is fp.DeviceState.IDLE and not logged(events, "start")
+
+
+def test_a_run_that_starts_after_the_device_clock_wraps_is_timed_across_the_wrap() -> None:
+    # The device's 32-bit µs clock wraps at 4294.967296 s; boot it 2 s before (0.5 s of wall time).
+    wrap_s = (1 << 32) * 1e-6
+    port = PtyPort()
+    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
+    fw.tick = round((wrap_s - 2.0) / fw.dt)
+    fw.start()
+    try:
+        with open_robot(port.describe()) as robot:
+            assert isinstance(robot, DeviceRobot)
+            assert robot.session.device_now_s() > wrap_s - 2.0  # the host's clock counts on from boot
+            robot.place(Spine("rigid"), seed=1)
+            deadline = time.monotonic() + 5.0
+            while robot.session.device_now_s() < wrap_s + 0.1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+            run = robot._run
+            assert run is not None and run.start_device_s > wrap_s
+            blk = TelemetryBlock.concat([robot.advance(0.25) for _ in range(3)])
+            assert len(blk) > 100 and 0.0 <= blk.time_s[0] < 0.01 and blk.time_s[-1] <= 0.8
+            assert fw.first_start_s is not None and fw.first_start_s > wrap_s
+    finally:
+        fw.stop()
+        port.close()
+
+
+def sent_messages(robot: DeviceRobot, monkeypatch: pytest.MonkeyPatch) -> list[fp.Message]:
+    """Every unacked message the robot sends from now on (a streamer made later sends through it)."""
+    sent: list[fp.Message] = []
+    real = robot.session.send
+
+    def send(msg: fp.Message) -> None:
+        sent.append(msg)
+        real(msg)
+
+    monkeypatch.setattr(robot.session, "send", send)
+    return sent
+
+
+def test_a_direct_run_streams_from_where_the_sliders_rest_at_the_rate_asked(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    with device() as (uri, fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        # a run with a 6 mm offset, stopped: the sliders rest at 6 mm
+        robot.start(robot.make_waveforms(amplitude_mm=2.0, frequency_hz=1.0, phase_deg=90.0, offset_mm=6.0))
+        robot.advance(1.5)
+        robot.stop()
+        assert fw.hold == pytest.approx([0.006, 0.006], abs=2e-4)
+        direct = DeviceRobot(robot.session, uri, direct_rate_hz=100.0)
+        sent = sent_messages(direct, monkeypatch)
+        direct.start(direct.make_waveforms(amplitude_mm=2.0, frequency_hz=1.0, phase_deg=90.0))
+        assert direct.streamer is not None and direct.streamer.rate_hz == 100.0
+        assert direct.streamer.drift == robot.session.clock.drift
+        direct.advance(0.5)
+        first = [m for m in sent if isinstance(m, fp.Setpoint)][:2]
+        # one 10 ms period (40 ms of device time) on from 6 mm at α = 5/s: still above 4 mm, not from 0
+        assert [m.servo for m in first] == [0, 1] and all(m.position_mm > 4.0 for m in first), first
+        assert direct.finish_time_s() is None  # neither a finish-line event nor an operator's Enter
+
+
+def test_a_direct_soft_stop_that_has_not_settled_by_its_timeout_halts_the_stream() -> None:
+    # α = 0.5/s needs ~15 s of device time (4 s here) to bring 4 mm below 1 µm: the stop ends at 0.3 s
+    with device() as (uri, _fw, _), open_robot(uri, direct_rate_hz=100.0) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        robot.start(robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=0.5))
+        robot.advance(0.5)
+        t0 = time.monotonic()
+        robot.stop(timeout_s=0.3)
+        took = time.monotonic() - t0
+        assert robot.streamer is not None and not robot.streamer.settled
+        assert took < 2.0, took  # the streamer's 0.3 s and the device's Stop, not the 4 s to settle
+        assert robot.session.state is fp.DeviceState.IDLE
+
+
+@pytest.mark.parametrize(
+    ("spine", "seed", "device_seed", "stiffness"),
+    [
+        (Spine("rigid"), None, 0, None),  # rigid goes as stiffness 0, "no spring"
+        (Spine("spring", 7.54), 7, 7, 7.54),
+        (Spine("spring", 0.51), (1 << 32) + 5, 5, 0.51),  # the seed is a u32: taken mod 2³²
+    ],
+)
+def test_placing_a_resettable_device_resets_its_plant_with_the_spine_and_seed(
+    spine: Spine, seed: int | None, device_seed: int, stiffness: float | None
+) -> None:
+    with device() as (uri, _fw, events), open_robot(uri) as robot:
+        robot.place(spine, seed=seed)
+        [reset] = logged(events, "reset_plant")
+        assert reset["seed"] == device_seed
+        assert reset["stiffness_n_per_mm"] == (
+            None if stiffness is None else pytest.approx(stiffness, abs=0.01)
+        )
+
+
+def test_placing_anew_forgets_the_run() -> None:
+    with device() as (uri, _fw, _), open_robot(uri) as robot:
+        robot.place(Spine("rigid"), seed=1)
+        robot.start(robot.make_waveforms(amplitude_mm=2.0, frequency_hz=1.0, phase_deg=90.0))
+        robot.advance(0.2)
+        robot.stop()
+        robot.place(Spine("rigid"), seed=2)
+        with pytest.raises(HalError, match=r"^start the robot first$"):
+            robot.advance(0.1)
+        assert robot.finish_time_s() is None
+
+
+def test_staging_sends_each_servo_s_wave_in_the_protocol_s_units() -> None:
+    with device() as (uri, fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        cmd = robot.make_waveforms(
+            amplitude_mm=3.25,
+            frequency_hz=1.5,
+            phase_deg=-90.0,
+            offset_mm=-2.5,
+            duty=0.4,
+            coupling_per_s=8.0,
+            alpha_per_s=6.0,
+        )
+        robot.start(cmd)
+        got = [(st.wave, st.shape) for st in fw.staged]
+        for servo, (wave, shape) in enumerate(got):
+            assert wave is not None and shape is not None
+            assert wave.servo == shape.servo == servo
+            assert wave.amplitude_mm == pytest.approx(3.25, abs=1e-3)
+            assert wave.frequency_hz == pytest.approx(1.5, abs=1e-3)
+            assert shape.offset_mm == pytest.approx(-2.5, abs=1e-3)
+            assert shape.duty == pytest.approx(0.4, abs=1e-3)
+            assert shape.coupling_per_s == pytest.approx(8.0, abs=1e-2)
+            assert shape.alpha_per_s == pytest.approx(6.0, abs=1e-2)
+        rear, front = got[0][0], got[1][0]
+        assert rear is not None and front is not None
+        assert [rear.phase_deg, front.phase_deg] == [0.0, pytest.approx(270.0, abs=0.01)]
+        # a wave given beyond a turn goes as its phase within [0, 360)
+        turned = WaveformCommand(
+            (cmd.waves[0], ServoWave(**{**_wave_fields(cmd.waves[1]), "phase_deg": 725.0}))
+        )
+        robot.retarget(turned)
+        assert fw.staged[1].wave is not None and fw.staged[1].wave.phase_deg == pytest.approx(5.0, abs=0.01)
+        robot.stop()
+
+
+def _wave_fields(w: ServoWave) -> dict[str, float]:
+    import dataclasses
+
+    return {f.name: getattr(w, f.name) for f in dataclasses.fields(w)}
+
+
+@contextmanager
+def real_robot_device() -> Iterator[tuple[str, VirtualFirmware]]:
+    """The virtual firmware claiming to be a real robot: not VIRTUAL, no PLANT_RESET."""
+    port = PtyPort()
+    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
+    fw.capabilities &= ~(fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET)
+    fw.start()
+    try:
+        yield port.describe(), fw
+    finally:
+        fw.stop()
+        port.close()
+
+
+def test_a_real_robot_is_placed_and_recovered_by_the_operator_and_not_without_one() -> None:
+    with real_robot_device() as (uri, fw), open_robot(uri) as opened:
+        assert isinstance(opened, DeviceRobot)
+        assert not opened.info.virtual and not opened.info.can_reset
+        prompts: list[str] = []
+        robot = DeviceRobot(opened.session, uri, operator=prompts.append)
+        robot.place(Spine("spring", 3.6), seed=1)
+        assert prompts == ["Fit the 3.6 N/mm spring, put the robot at the start line, then press Enter"]
+        assert robot.recover("servo 0 over current") is True
+        assert prompts[1] == (
+            "The trial faulted (servo 0 over current). Check the robot, then press Enter to clear the fault"
+        )
+        alone = DeviceRobot(opened.session, uri)  # nobody at the robot
+        with pytest.raises(
+            HalError, match=r"^this robot must be placed by an operator, and no operator prompt was given$"
+        ):
+            alone.place(Spine("rigid"), seed=1)
+        assert alone.recover("anything") is False  # a real robot's fault is not cleared unseen
+        assert fw.state == 1  # IDLE: nothing was reset behind the operator's back
+
+
+def test_a_device_gone_silent_is_not_recovered_noticed_or_not() -> None:
+    with device() as (uri, fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        fw.stop()
+        assert robot.recover("before the host noticed") is False  # its ClearFault goes unanswered
+        # The 1 s without Status ran out during the ClearFault's 1.5 s of retries: the link is lost,
+        # and clearing the device's faults does not clear that.
+        assert isinstance(robot.session.failure, LinkError)
+        assert robot.recover("after") is False
+
+
+# ---------------------------------------------------------------- the sim robot's block, by field
+
+
+def test_an_empty_block_has_every_field_with_no_rows() -> None:
+    e = TelemetryBlock.empty(3)
+    shapes = {name: getattr(e, name).shape for name in TelemetryBlock.__slots__}
+    assert shapes == {
+        "time_s": (0,),
+        "position_m": (0, 3),
+        "command_m": (0, 3),
+        "current_a": (0, 3),
+        "distance_m": (0,),
+        "foot_slip_m": (0, 3),
+        "spring_deflection_m": (0,),
+        "body_x_m": (0, 2),
+        "body_pose": (0, 2, 2),
+    }
+    assert all(getattr(e, name).dtype == np.float64 for name in TelemetryBlock.__slots__)
+
+
+def test_the_sim_robot_reports_the_2d_plant_s_body_poses_and_nan_for_the_line_model() -> None:
+    line = sim_robot()
+    line.place(Spine("rigid"), seed=3)
+    assert line.plant is not None and getattr(line.plant, "seed", None) == 3  # the repetition's scatter
+    line.start(line.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+    pose = line.advance(0.1).body_pose
+    assert (
+        pose.shape == (round(0.1 / PARAMS.dt_s), 2, 2) and pose.dtype == np.float64 and np.isnan(pose).all()
+    )
+    flat = SimRobot(plant_factory(sim_params(overrides={"model": "2d"})))
+    flat.place(Spine("rigid"), seed=None)
+    flat.start(flat.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+    blk = flat.advance(0.1)
+    assert blk.body_pose.shape == (len(blk), 2, 2) and np.isfinite(blk.body_pose).all()
+
+
+def test_the_sim_robot_s_current_guard_trips_above_the_limit_not_at_it() -> None:
+    from tests.test_known_trial import ScriptedPlant  # rear servo: 0.3 A and 0.7 A on alternate steps
+
+    at = SimRobot(lambda spine: ScriptedPlant(spine), (ServoLimits(current_a=0.7), ServoLimits()))
+    at.place(Spine("rigid"), seed=1)
+    at.start(at.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+    assert len(at.advance(0.5)) > 0  # 0.7 A is within a 0.7 A limit
+    above = SimRobot(lambda spine: ScriptedPlant(spine), (ServoLimits(current_a=0.6999), ServoLimits()))
+    above.place(Spine("rigid"), seed=1)
+    above.start(above.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+    with pytest.raises(DeviceFault, match=r"^servo 0: current 0\.70 A above the limit 0\.6999 A$"):
+        above.advance(0.5)
+
+
+# --------------------------------------------------------------------- wiring: servos and ports
+
+
+def test_a_servo_robot_s_operator_prompt_follows_yes(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    events = io.StringIO()
+    emu = make_servo_emulator("dynamixel", "", PARAMS, speed=1.0, events=events)
+    stop = threading.Event()
+    runner = threading.Thread(target=emu.run, args=(stop,))
+    runner.start()
+    try:
+        with open_servo_robot(emu.describe(), yes=True) as robot:
+            robot._operator("Fit the rigid plate")  # type: ignore[attr-defined]
+            assert capsys.readouterr().err == "[--yes] Fit the rigid plate\n"
+            robot.place(Spine("spring", 7.54), seed=2)  # the emulator's plant, from these params
+        resets = [
+            e
+            for e in map(__import__("json").loads, events.getvalue().splitlines())
+            if e["event"] == "reset_plant"
+        ]
+        assert [e["stiffness_n_per_mm"] for e in resets] == [pytest.approx(7.54)]
+        monkeypatch.setattr("sys.stdin", io.StringIO("abort\n"))
+        # without --yes the operator answers
+        with open_servo_robot(emu.describe()) as robot, pytest.raises(KeyboardInterrupt, match="aborted"):
+            robot._operator("Fit the rigid plate")  # type: ignore[attr-defined]
+    finally:
+        stop.set()
+        runner.join(5.0)
+        emu.close()
+
+
+def test_a_serial_port_carries_its_fault_plan() -> None:
+    plan = FaultPlan(drop=0.5, seed=3)
+    port = make_device_port(serial="", faults=plan)
+    try:
+        assert port.describe().startswith("serial:/dev/pts/") and port.faults is plan
+    finally:
+        port.close()
+
+
+def test_a_can_port_opens_its_bus_on_the_channel_and_with_the_options_named() -> None:
+    port = make_device_port(can_spec="virtual:h3-own?node=5&receive_own_messages=1", faults=FaultPlan())
+    try:
+        bus = port.bus  # type: ignore[attr-defined]
+        assert bus.channel_info == "Virtual bus channel h3-own"
+        bus.send(__import__("can").Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        echo = bus.recv(1.0)  # receive_own_messages reached the bus
+        assert echo is not None and echo.arbitration_id == 0x123
+    finally:
+        port.close()
+
+
+# ------------------------------------------------------------ wiring: what open_robot passes on
+
+
+def test_open_robot_builds_the_sim_from_the_params_given_or_the_defaults() -> None:
+    custom = sim_params(overrides={"mu_forward": "0.061"})
+    robot = open_robot("sim", params=custom)
+    assert isinstance(robot, SimRobot)
+    robot.place(Spine("spring", 7.54), seed=None)
+    plant = robot.plant
+    assert plant is not None and getattr(plant, "params", None) == custom
+    assert (getattr(plant, "spine", None), getattr(plant, "stiffness_n_per_mm", None)) == ("spring", 7.54)
+    default = open_robot("sim")
+    assert isinstance(default, SimRobot)
+    default.place(Spine("rigid"), seed=None)
+    assert (
+        default.plant is not None and getattr(default.plant, "params", None) == __import__("sim").SimParams()
+    )
+
+
+def test_the_virtual_firmware_s_plants_take_the_params_and_the_stiffness() -> None:
+    custom = sim_params(overrides={"mu_forward": "0.061"})
+    make = stiffness_plant_factory(custom)
+    spring, rigid = make(3.6), make(None)
+    assert [getattr(p, "params", None) == custom for p in (spring, rigid)] == [True, True]
+    assert (getattr(spring, "spine", None), getattr(spring, "stiffness_n_per_mm", None)) == ("spring", 3.6)
+    assert getattr(rigid, "spine", None) == "rigid"
+
+
+def test_open_robot_gives_a_real_robot_the_operator_prompt_and_yes_answers_it(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with real_robot_device() as (uri, _fw):
+        with open_robot(uri, yes=True) as robot:
+            robot.place(Spine("rigid"), seed=1)
+            assert capsys.readouterr().err.startswith("[--yes] Fit the rigid plate, put the robot")
+        monkeypatch.setattr("sys.stdin", io.StringIO("quit\n"))
+        with open_robot(uri) as robot, pytest.raises(KeyboardInterrupt, match="operator aborted"):
+            robot.place(Spine("rigid"), seed=1)  # without --yes the operator answers, here "quit"
+
+
+def test_open_robot_passes_yes_to_a_servo_family(capsys: pytest.CaptureFixture[str]) -> None:
+    emu = make_servo_emulator("dynamixel", "", PARAMS, speed=1.0, events=None)
+    stop = threading.Event()
+    runner = threading.Thread(target=emu.run, args=(stop,))
+    runner.start()
+    try:
+        with open_robot(emu.describe(), yes=True) as robot:
+            robot._operator("Check the robot")  # type: ignore[attr-defined]
+            assert capsys.readouterr().err == "[--yes] Check the robot\n"
+    finally:
+        stop.set()
+        runner.join(5.0)
+        emu.close()
+
+
+def test_open_robot_logs_can_traffic_where_the_uri_or_the_caller_says(tmp_path: Path) -> None:
+    from hal.backends.session import SessionConfig
+
+    port = make_device_port(can_spec="virtual:h3-log?node=3", faults=FaultPlan())
+    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
+    fw.start()
+    try:
+        by_uri, by_caller = tmp_path / "uri.asc", tmp_path / "caller.asc"
+        config = SessionConfig(telemetry_rate_hz=250)
+        with open_robot(f"can:virtual:h3-log?node=3&log={by_uri}", session_config=config) as robot:
+            assert (
+                isinstance(robot, DeviceRobot) and robot.session.config is config
+            )  # (its handshake is logged)
+        assert by_uri.stat().st_size > 0
+        other = tmp_path / "other.asc"
+        with open_robot(f"can:virtual:h3-log?node=3&log={other}", can_log=by_caller):
+            pass
+        assert by_caller.stat().st_size > 0 and not other.exists()  # the caller's wins
+        with open_robot("can:virtual:h3-log?node=3") as robot:  # no log asked: none written
+            assert isinstance(robot, DeviceRobot) and robot.session.config == SessionConfig()
+    finally:
+        fw.stop()
+        port.close()
+
+
+# --------------------------------------------------- the device robot: what it is and how it waits
+
+
+def test_a_device_robot_says_what_the_device_reported() -> None:
+    from hal.backends.links import open_link
+    from hal.backends.session import DeviceSession
+    from hal.uri import parse_device_uri
+
+    with device() as (uri, _fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        assert (robot.info.protocol_version, robot.info.schema_hash) == (fp.PROTOCOL_VERSION, fp.SCHEMA_HASH)
+        # a firmware that reports no maxima: the limits asked (or the defaults) apply as they are
+        robot.session.device_limits.clear()
+        asked = (ServoLimits(travel_mm=12.0), ServoLimits(travel_mm=11.0))
+        unreported = DeviceRobot(robot.session, uri, asked)
+        assert unreported.limits == asked and unreported.device_limits is None
+        unopened = DeviceSession(open_link(parse_device_uri(uri)))
+        try:
+            with pytest.raises(HalError, match=r"^open the session first$"):
+                DeviceRobot(unopened, uri)
+        finally:
+            unopened.close()
+
+
+def test_a_device_without_an_oscillator_is_driven_in_direct_mode_at_250_hz() -> None:
+    port = PtyPort()
+    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
+    fw.capabilities &= ~fp.Capability.OSCILLATOR
+    fw.start()
+    try:
+        with open_robot(port.describe()) as robot:
+            assert isinstance(robot, DeviceRobot) and robot.direct_rate_hz == 250.0
+    finally:
+        fw.stop()
+        port.close()
+
+
+def test_telemetry_that_stops_while_status_goes_on_ends_the_run_naming_the_gap() -> None:
+    from hal.errors import TelemetryTimeout
+
+    with device() as (uri, _fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        s = robot.session
+        robot.place(Spine("rigid"), seed=1)
+        robot.start(robot.make_waveforms(amplitude_mm=3.0, frequency_hz=1.0, phase_deg=90.0))
+        robot.advance(0.4)
+        s.command(fp.ConfigureTelemetry, rate_hz=0, servo_mask=fp.ALL_SERVOS, status_rate_hz=20)
+        drift = s.clock.drift
+        wall = 0.4 / drift + s.config.link_timeout_s + 1.0  # its device time, and the link's margins
+        t0 = time.monotonic()
+        with pytest.raises(TelemetryTimeout) as err:
+            robot.advance(0.4)
+        took = time.monotonic() - t0
+        assert took == pytest.approx(wall, abs=0.5)
+        text = str(err.value)
+        assert text.endswith(f"while the robot ran (the host waited {wall:.1f} s)"), text
+        gap = float(text.split("no telemetry for ")[1].split(" s")[0])
+        assert gap == pytest.approx(took * drift, abs=0.25 * drift + 0.2)  # device time since the last
+
+
+def test_make_waveforms_defaults_are_the_paper_s_coupling_and_decay() -> None:
+    cmd = sim_robot().make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0)
+    assert [(w.coupling_per_s, w.alpha_per_s, w.duty, w.offset_m) for w in cmd.waves] == [
+        (10.0, 5.0, 0.5, 0.0)
+    ] * 2
+    assert cmd.waves[0].phase_deg == 0.0 and cmd.waves[1].phase_deg == 90.0
+
+
+# --------------------------------------------------------------- the device robot's soft stop
+
+
+def stops_sent(
+    robot: DeviceRobot, monkeypatch: pytest.MonkeyPatch, *, lose_first: bool = False
+) -> list[float]:
+    """When each Stop went out (host clock); with `lose_first`, the first one is lost on the way."""
+    sent: list[float] = []
+    real = robot.session.send
+
+    def send(msg: fp.Message) -> None:
+        if isinstance(msg, fp.Stop):
+            sent.append(time.monotonic())
+            if lose_first and len(sent) == 1:
+                return
+        real(msg)
+
+    monkeypatch.setattr(robot.session, "send", send)
+    return sent
+
+
+def test_a_soft_stop_sends_one_stop_and_returns_once_the_device_rests(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    with device() as (uri, _fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        # α = 20/s: 4 mm decays below 1 µm in 0.4 s of device time, 0.1 s here
+        robot.start(
+            robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=20.0)
+        )
+        robot.advance(0.4)
+        sent = stops_sent(robot, monkeypatch)
+        t0 = time.monotonic()
+        robot.stop()
+        took = time.monotonic() - t0
+        assert robot.session.state is fp.DeviceState.IDLE and len(sent) == 1
+        assert took < 0.9, took  # the decay and two Status, not the 5 s timeout
+        # α = 5/s takes 0.43 s here, past the 0.25 s after which a Stop still RUNNING is resent: a
+        # device that says STOPPING got it, and is not sent another
+        robot.start(robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=5.0))
+        robot.advance(0.4)
+        robot.stop()
+        assert robot.session.state is fp.DeviceState.IDLE and len(sent) == 2
+
+
+def test_a_stop_lost_on_the_way_is_sent_again_a_quarter_second_later(monkeypatch: pytest.MonkeyPatch) -> None:
+    with device() as (uri, _fw, events), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        robot.start(
+            robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=20.0)
+        )
+        robot.advance(0.4)
+        sent = stops_sent(robot, monkeypatch, lose_first=True)
+        robot.stop()
+        assert robot.session.state is fp.DeviceState.IDLE
+        assert len(sent) == 2, sent  # the lost one and its resend; STOPPING then, so no third
+        assert 0.2 < sent[1] - sent[0] < 0.6
+        assert len(logged(events, "stop")) == 1  # the device saw one Stop
+
+
+def test_a_direct_soft_stop_streams_the_decay_to_rest_before_the_device_stops() -> None:
+    with device() as (uri, _fw, _), open_robot(uri, direct_rate_hz=100.0) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        robot.start(
+            robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=20.0)
+        )
+        robot.advance(0.4)
+        t0 = time.monotonic()
+        robot.stop()
+        took = time.monotonic() - t0
+        assert robot.streamer is not None and robot.streamer.settled  # streamed down to rest, not cut
+        assert took < 0.9, took
+        assert robot.session.state is fp.DeviceState.IDLE

@@ -335,7 +335,8 @@ class DeviceSession:
             idle = self.wait_for_state({fp.DeviceState.IDLE}, timeout_s)
         finally:
             with self._cond:
-                self.failure = None
+                if not isinstance(self.failure, LinkError):  # a link lost meanwhile stays lost
+                    self.failure = None
                 self._armed = True
         return idle and self.state is fp.DeviceState.IDLE
 
