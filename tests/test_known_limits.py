@@ -880,11 +880,10 @@ def test_without_odometry_the_operator_s_enter_marks_the_finish(
                 run = robot._run
                 assert run is not None
                 if stdin_does == "enter":
-                    # pressed after 0.5 s of the run, and before now (both on the run's clock)
-                    assert (
-                        finish is not None
-                        and 0.5 <= finish <= robot.session.device_now_s() - run.start_device_s
-                    )
+                    # pressed after 0.5 s of the run, and before now (both on the run's clock, as
+                    # the host estimates the device's: within a few ms)
+                    now = robot.session.device_now_s() - run.start_device_s
+                    assert finish is not None and 0.45 <= finish <= now + 0.05, (finish, now)
                 else:
                     assert finish is None  # end of input, or no input: nobody pressed Enter
                 robot.stop()
