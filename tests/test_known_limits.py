@@ -1498,24 +1498,44 @@ def test_a_device_without_an_oscillator_is_driven_in_direct_mode_at_250_hz() -> 
 def test_telemetry_that_stops_while_status_goes_on_ends_the_run_naming_the_gap() -> None:
     from hal.errors import TelemetryTimeout
 
-    with device() as (uri, _fw, _), open_robot(uri) as robot:
+    with device() as (uri, fw, _), open_robot(uri) as robot:
         assert isinstance(robot, DeviceRobot)
         s = robot.session
         robot.place(Spine("rigid"), seed=1)
         robot.start(robot.make_waveforms(amplitude_mm=3.0, frequency_hz=1.0, phase_deg=90.0))
-        robot.advance(0.4)
-        s.command(fp.ConfigureTelemetry, rate_hz=0, servo_mask=fp.ALL_SERVOS, status_rate_hz=20)
+        # 0.15 s into a 1.2 s stretch (0.6 s of device time) the firmware's telemetry stops (a fault
+        # of the firmware: nothing the host asked for), its Status goes on
+        off = threading.Timer(0.15, lambda: setattr(fw.cfg, "telemetry_hz", 0))
         drift = s.clock.drift
-        wall = 0.4 / drift + s.config.link_timeout_s + 1.0  # its device time, and the link's margins
+        wall = 1.2 / drift + s.config.link_timeout_s + 1.0  # its device time, and the link's margins
         t0 = time.monotonic()
+        off.start()
         with pytest.raises(TelemetryTimeout) as err:
-            robot.advance(0.4)
+            robot.advance(1.2)
         took = time.monotonic() - t0
+        off.join()
         assert took == pytest.approx(wall, abs=0.5)
         text = str(err.value)
         assert text.endswith(f"while the robot ran (the host waited {wall:.1f} s)"), text
+        # the gap counts from the last sample that came, not from the start of the stretch
         gap = float(text.split("no telemetry for ")[1].split(" s")[0])
-        assert gap == pytest.approx(took * drift, abs=0.25 * drift + 0.2)  # device time since the last
+        newest = s.newest_sample_s()
+        run = robot._run
+        assert newest is not None and run is not None and newest - run.cursor_s > 0.3
+        assert gap == pytest.approx(s.device_now_s() - newest, abs=0.1 + 0.02 * drift)
+
+
+def test_a_direct_run_never_streams_a_setpoint_beyond_the_travel(monkeypatch: pytest.MonkeyPatch) -> None:
+    with device() as (uri, _fw, _), open_robot(uri, direct_rate_hz=100.0) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        sent = sent_messages(robot, monkeypatch)
+        wave = ServoWave(amplitude_m=0.020, frequency_hz=1.0, alpha_per_s=50.0)  # 20 mm, past make_waveforms
+        robot.start(WaveformCommand((wave, wave)))
+        robot.advance(1.0)
+        robot.stop()
+        mm = [abs(m.position_mm) for m in sent if isinstance(m, fp.Setpoint)]
+        assert len(mm) > 20 and max(mm) == pytest.approx(15.0)  # clipped at the 15 mm travel
 
 
 def test_make_waveforms_defaults_are_the_paper_s_coupling_and_decay() -> None:
