@@ -213,6 +213,7 @@ INTERRUPTIBLE: list[tuple[list[str], str]] = [
 @pytest.mark.parametrize(("argv", "ready"), INTERRUPTIBLE, ids=lambda x: x[0] if isinstance(x, list) else "")
 def test_an_interrupted_command_exits_130(work: Path, device: Emulator, argv: list[str], ready: str) -> None:
     args = [a.replace("{dev}", device.uri) for a in argv]
+    starts = len([e for e in device.events() if e["event"] == "start"])
     proc = subprocess.Popen(
         [PY, "-m", "crawler", *args],
         cwd=work,
@@ -222,16 +223,20 @@ def test_an_interrupted_command_exits_130(work: Path, device: Emulator, argv: li
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     try:
+        deadline = time.monotonic() + 60
         if args[0] in ("emulate", "monitor"):
             assert proc.stdout is not None
             assert proc.stdout.readline().strip(), "no first line"
         elif ready:
-            deadline = time.monotonic() + 60
             while not (work / ready).exists() and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.5)
-        else:
-            time.sleep(5.0)  # started up and moving by now (drive prints nothing until it ends)
+        else:  # drive prints nothing until it ends: the device says when its sliders started
+            while time.monotonic() < deadline:
+                if len([e for e in device.events() if e["event"] == "start"]) > starts:
+                    break
+                time.sleep(0.05)
+            time.sleep(0.3)
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
