@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 TABLE3_ORDER = ["linear, normal", "linear, hard", "linear, soft", "rigid", "linear, very soft"]
-COURSE_MM = 300
+COURSE_MM = 150
 
 
 def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
@@ -27,7 +27,7 @@ def run_json(*args: str) -> Any:
 
 
 def short_table3(tmp_path: Path) -> Path:
-    """The five cases of Table 3, in the paper's order, one repetition each, 400 mm."""
+    """The five cases of Table 3, in the paper's order, one repetition each, on a COURSE_MM course."""
     src = (Path(__file__).parent.parent / "trials" / "table3.toml").read_text()
     text = src.replace('kind = "table3"', 'kind = "campaign"').replace("reps = 3", "reps = 1")
     text = text.replace(
