@@ -47,13 +47,16 @@ def built() -> None:
     subprocess.run(["make", "-s", "-C", str(FIRMWARE)], check=True, capture_output=True, timeout=300)
 
 
+COURSE_MM = 150  # in real time: about 2 s of crawling after the 1 s soft start
+
+
 def trial(uri: str, out: Path, *extra: str) -> dict[str, Any]:
     result = crawler(
         "trial",
         "--spine",
         "rigid",
         "--distance",
-        "300",
+        str(COURSE_MM),
         "--device",
         uri,
         "--yes",
@@ -141,12 +144,12 @@ def test_trials_on_the_posix_firmware_by_odometry_and_by_finish_line(tmp_path: P
         assert re.fullmatch(r"serial:/dev/pts/\d+", uri)
         by_odometry = trial(uri, tmp_path / "a")
     assert by_odometry["status"] == "completed", by_odometry["reason"]
-    assert by_odometry["distance_mm"] == pytest.approx(300.0)
+    assert by_odometry["distance_mm"] == pytest.approx(COURSE_MM)
     assert abs(by_odometry["measured_phase_deg"] - 180.0) < 1.0
     # the stand-in's odometry: about 4·A·f, after the soft start
     assert 0.5 * 4 * 11.0 * 2.18 < by_odometry["mean_speed_mm_s"] < 1.2 * 4 * 11.0 * 2.18
-    # a robot without odometry, with a finish-line sensor at 300 mm: the same crossing, timed by it
-    with firmware("posix", "--no-odometry", "--finish-line", "300") as uri:
+    # a robot without odometry, with a finish-line sensor at the finish: the same crossing, timed by it
+    with firmware("posix", "--no-odometry", "--finish-line", str(COURSE_MM)) as uri:
         by_sensor = trial(uri, tmp_path / "b")
     assert by_sensor["status"] == "completed", by_sensor["reason"]
     assert by_sensor["time_s"] == pytest.approx(by_odometry["time_s"], abs=0.02)
@@ -194,5 +197,5 @@ def test_trial_on_the_qemu_cortex_m3_image_completes_at_the_commanded_phase(tmp_
         assert re.fullmatch(r"serial:socket://127\.0\.0\.1:\d+", uri)
         doc = trial(uri, tmp_path / "runs")
     assert doc["status"] == "completed", doc["reason"]
-    assert doc["distance_mm"] == pytest.approx(300.0)
+    assert doc["distance_mm"] == pytest.approx(COURSE_MM)
     assert abs(doc["measured_phase_deg"] - 180.0) < 1.0
