@@ -90,7 +90,9 @@ def tracked_files(root: Path) -> list[str]:
     return [f for f in out.splitlines() if (root / f).is_file() and not f.startswith(("runs/", "firmware/"))]
 
 
-def prepare(name: str, module: Module, tests: tuple[str, ...], work: Path, strings: bool) -> None:
+def prepare(
+    name: str, module: Module, tests: tuple[str, ...], work: Path, strings: bool, timeout_multiplier: float
+) -> None:
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
@@ -112,6 +114,9 @@ def prepare(name: str, module: Module, tests: tuple[str, ...], work: Path, strin
         "pytest_add_cli_args_test_selection": list(tests),
         "pytest_add_cli_args": ["-p", "no:cacheprovider", "-q", "-x"],
         "disable_mutation_types": [] if strings else STRING_MUTATIONS,
+        # A mutant that hangs (a wait without its timeout) is stopped after this many times its
+        # tests' own duration (mutmut's default, 15×, waits minutes on each one of the device tests).
+        "timeout_multiplier": timeout_multiplier,
     }
     lines = ["", "[tool.mutmut]"] + [f"{k} = {json.dumps(v)}" for k, v in config.items()]
     (work / "pyproject.toml").write_text(text + "\n".join(lines) + "\n")
@@ -150,7 +155,7 @@ def run_module(name: str, args: argparse.Namespace) -> dict[str, object]:
     module = MODULES[name]
     tests = tuple(args.tests) if args.tests else module.tests
     work = Path(args.workdir) / name
-    prepare(name, module, tests, work, args.strings)
+    prepare(name, module, tests, work, args.strings, args.timeout_multiplier)
     env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
     t0 = time.monotonic()
     run = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.jobs)]
@@ -206,6 +211,10 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2, help="mutants run at once")
     ap.add_argument("--workdir", default=f"/tmp/crawler-mutation-{ROOT.name}", help="scratch folder")
     ap.add_argument("--strings", action="store_true", help="also mutate string literals")
+    ap.add_argument(
+        "--timeout-multiplier", type=float, default=4.0, metavar="X",
+        help="a mutant whose tests run X times longer than unmutated counts as a timeout (killed)",
+    )
     ap.add_argument("--show", action="store_true", help="print each survivor's diff")
     ap.add_argument("--sample", type=int, metavar="N", help="run only N mutants drawn at random")
     ap.add_argument("--seed", type=int, default=14, help="of the --sample draw")
