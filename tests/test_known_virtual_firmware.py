@@ -696,6 +696,15 @@ def test_odometry_at_100_hz_counts_from_the_start(dev: Device) -> None:
         assert o.distance_mm == pytest.approx(o.device_time_us / 1000 - start_tick, abs=0.05)
 
 
+def test_odometry_from_boot_is_on_its_10_ms_grid_with_no_burst(dev: Device) -> None:
+    """From boot: one at the first block (t = 2 ms, the grid's 0 ms being due), then one every 10 ms:
+    11 in the first 100 ms, each at its grid time or at most one 2 ms block after it."""
+    out = dev.run(100, block=2)
+    times = [m.device_time_us for m in out if isinstance(m, fp.Odometry)]
+    assert len(times) == 11, times
+    assert all(0 <= t - 10_000 * k <= 2_000 for k, t in enumerate(times)), times
+
+
 def test_finish_line_event_once_at_the_tick_it_is_crossed() -> None:
     """A finish line 250 mm out: the exact plant crosses it 250 ticks after the Start."""
     d = Device(finish_line_mm=250.0)
