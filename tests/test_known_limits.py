@@ -1188,14 +1188,15 @@ def test_placing_anew_forgets_the_run() -> None:
 
 
 def test_staging_sends_each_servo_s_wave_in_the_protocol_s_units() -> None:
+    # 7.25 and −7.5 mm: a unit slip of 0.1 % (7.257, −7.508) shows in the fields' 0.01 mm steps
     with device() as (uri, fw, _), open_robot(uri) as robot:
         assert isinstance(robot, DeviceRobot)
         robot.place(Spine("rigid"), seed=1)
         cmd = robot.make_waveforms(
-            amplitude_mm=3.25,
+            amplitude_mm=7.25,
             frequency_hz=1.5,
             phase_deg=-90.0,
-            offset_mm=-2.5,
+            offset_mm=-7.5,
             duty=0.4,
             coupling_per_s=8.0,
             alpha_per_s=6.0,
@@ -1205,9 +1206,9 @@ def test_staging_sends_each_servo_s_wave_in_the_protocol_s_units() -> None:
         for servo, (wave, shape) in enumerate(got):
             assert wave is not None and shape is not None
             assert wave.servo == shape.servo == servo
-            assert wave.amplitude_mm == pytest.approx(3.25, abs=1e-3)
+            assert wave.amplitude_mm == pytest.approx(7.25, abs=1e-3)
             assert wave.frequency_hz == pytest.approx(1.5, abs=1e-3)
-            assert shape.offset_mm == pytest.approx(-2.5, abs=1e-3)
+            assert shape.offset_mm == pytest.approx(-7.5, abs=1e-3)
             assert shape.duty == pytest.approx(0.4, abs=1e-3)
             assert shape.coupling_per_s == pytest.approx(8.0, abs=1e-2)
             assert shape.alpha_per_s == pytest.approx(6.0, abs=1e-2)
@@ -1243,7 +1244,9 @@ def real_robot_device() -> Iterator[tuple[str, VirtualFirmware]]:
         port.close()
 
 
-def test_a_real_robot_is_placed_and_recovered_by_the_operator_and_not_without_one() -> None:
+def test_a_real_robot_is_placed_and_recovered_by_the_operator_and_not_without_one(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     with real_robot_device() as (uri, fw), open_robot(uri) as opened:
         assert isinstance(opened, DeviceRobot)
         assert not opened.info.virtual and not opened.info.can_reset
@@ -1251,6 +1254,11 @@ def test_a_real_robot_is_placed_and_recovered_by_the_operator_and_not_without_on
         robot = DeviceRobot(opened.session, uri, operator=prompts.append)
         robot.place(Spine("spring", 3.6), seed=1)
         assert prompts == ["Fit the 3.6 N/mm spring, put the robot at the start line, then press Enter"]
+        # it measures its distance (ODOMETRY): the operator is not asked to mark the finish
+        robot.start(robot.make_waveforms(amplitude_mm=3.0, frequency_hz=1.0, phase_deg=90.0))
+        assert finish_watchers() == [] and len(prompts) == 1
+        assert "Press Enter" not in capsys.readouterr().err
+        robot.stop()
         assert robot.recover("servo 0 over current") is True
         assert prompts[1] == (
             "The trial faulted (servo 0 over current). Check the robot, then press Enter to clear the fault"
@@ -1326,6 +1334,15 @@ def test_the_sim_robot_s_current_guard_trips_above_the_limit_not_at_it() -> None
 
 
 # --------------------------------------------------------------------- wiring: servos and ports
+
+
+def test_a_servo_emulator_s_plants_take_the_params_given() -> None:
+    custom = sim_params(overrides={"mu_forward": "0.061"})
+    emu = make_servo_emulator("dynamixel", "", custom, speed=1.0, events=None)
+    try:
+        assert getattr(emu.make_plant(3.6), "params", None) == custom
+    finally:
+        emu.close()
 
 
 def test_a_servo_robot_s_operator_prompt_follows_yes(
