@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 TABLE3_ORDER = ["linear, normal", "linear, hard", "linear, soft", "rigid", "linear, very soft"]
-COURSE_MM = 150
+COURSE_MM = 300
 
 
 def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:

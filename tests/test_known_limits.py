@@ -996,10 +996,12 @@ class Spy:
     ) -> None:
         s = robot.session
         self.reads: list[tuple[bool, float]] = []
+        self.drifts: list[float] = []
         self.sent: list[tuple[type[fp.Message], dict[str, object]]] = []
         real_now, real_command = s.device_now_s, s.command
 
         def device_now_s(*, fresh: bool = False) -> float:
+            self.drifts.append(s.clock.drift)  # as it was before this read's time-sync exchange
             t = real_now(fresh=fresh) - (late_s if len(self.reads) < stale else 0.0)
             self.reads.append((fresh, t))
             return t
@@ -1031,12 +1033,11 @@ def test_a_start_is_committed_one_lead_time_ahead_of_a_fresh_device_clock(
         robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
         run = robot._run
         assert run is not None and not run.confirmed
-        drift = robot.session.clock.drift
-        assert drift == pytest.approx(4.0, rel=0.05)
         [(fresh, now)] = spy.reads  # one read of the clock, made fresh by a time-sync exchange
         assert fresh is True
-        # (the drift as refitted by that exchange: within a part in a thousand of the one used)
-        assert run.start_device_s - now == pytest.approx(lead_s * drift / 4.0, rel=0.01)
+        [drift] = spy.drifts  # the clock's drift when the lead was worked out
+        assert drift == pytest.approx(4.0, rel=0.05)
+        assert run.start_device_s - now == pytest.approx(lead_s * drift / 4.0, abs=1e-9)
         assert spy.starts() == [int(run.start_device_s * 1e6) % (1 << 32)]
         robot.advance(0.2)
         assert logged(events, "start")  # the device took it
@@ -1056,8 +1057,8 @@ def test_a_start_refused_as_past_its_time_is_asked_again_four_times_further_ahea
         assert [fresh for fresh, _ in spy.reads] == [True, True]
         run = robot._run
         assert run is not None
-        lead = 0.02 * robot.session.clock.drift
-        assert run.start_device_s - spy.reads[1][1] == pytest.approx(4 * lead, rel=0.01)
+        lead = 0.02 * spy.drifts[0]  # worked out once, before the first read, then multiplied
+        assert run.start_device_s - spy.reads[1][1] == pytest.approx(4 * lead, abs=1e-9)
         assert len(spy.starts()) == 2
         assert len(robot.advance(0.3)) > 0  # and it runs
 

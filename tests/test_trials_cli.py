@@ -263,13 +263,15 @@ def test_table3_on_the_virtual_firmware_matches_the_sim(
     tmp_path: Path, table3_sim: tuple[Path, dict[str, Any]]
 ) -> None:
     _, sim = table3_sim  # its first repetition is `--reps 1`
-    with emulator(tmp_path, "--serial", "--speed", "20") as emu:
+    # 10× device time: five full trials in about 9 s, and a host busy with other tests beside it
+    # still has 25 ms of wall time for each 250 ms of the device's watchdog
+    with emulator(tmp_path, "--serial", "--speed", "10") as emu:
         dev = run_json(
             "table3", "--reps", "1", "--device", emu.uri, "--out", str(tmp_path / "dev"), "--rerun", "save"
         )
     assert dev["device"] == emu.uri
     for s, d in zip(sim["cases"], dev["cases"], strict=True):
-        # at --speed 20 the pty carries 40,000 Telemetry frames a second: a host starved by other
+        # at --speed 10 the pty carries 20,000 Telemetry frames a second: a host starved by other
         # suites on the machine may miss some, and the case then says so ("ok, 1 with telemetry loss")
         assert s["name"] == d["name"] and d["status"].startswith("ok"), d["status"]
         assert d["mean_time_s"] == pytest.approx(s["times_s"][0], rel=0.02), s["name"]

@@ -391,10 +391,11 @@ class DeviceSession:
                 return
             quiet = time.monotonic() - self._last_status_host
             if quiet > cfg.link_timeout_s:
-                self.estop()  # first: the robot stops before anyone hears why
-                self._fail(
-                    LinkLost(f"{self.link.name}: no Status from the device for {quiet:.1f} s; e-stop sent")
-                )
+                # Under the lock: the Fault ESTOP the device answers with must not be taken for the cause.
+                lost = LinkLost(f"{self.link.name}: no Status from the device for {quiet:.1f} s; e-stop sent")
+                with self._cond:
+                    self.estop()  # first: the robot stops before anyone hears why
+                    self._fail(lost)
                 return
 
     def _drain_loop(self) -> None:
