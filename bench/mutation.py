@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import random
+import re
 import shutil
 import subprocess
 import sys
@@ -106,7 +107,8 @@ def prepare(
         print(f"{name}: no such test file yet: {', '.join(missing)}", file=sys.stderr)
     if not tests:
         raise SystemExit(f"{name}: no tests to select from")
-    text = (work / "pyproject.toml").read_text()
+    # mutmut runs the tests in its own forked processes and traces calls in them: no xdist workers.
+    text = re.sub(r"^addopts = .*$", 'addopts = "-ra"', (work / "pyproject.toml").read_text(), flags=re.M)
     config = {
         "source_paths": PACKAGES,
         "only_mutate": list(module.files),

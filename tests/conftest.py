@@ -39,3 +39,32 @@ def no_leaked_threads() -> Iterator[None]:
         t.join(deadline)
     still = [t.name for t in leaked if t.is_alive()]
     assert not still, f"threads left running: {still}"
+
+
+# The test files whose devices are paced in real time and judged on their timing (servo emulators
+# streaming goals, conformance deadlines, campaigns at 10–20× device speed, the C firmware in real
+# time). Under pytest-xdist (addopts) they share one group: they run one after another on one worker,
+# never two at once, as on a one-process run. Every other file is a group of its own (whole files to
+# one worker, so a module's shared fixtures are made once).
+REALTIME = {
+    "test_compare.py",
+    "test_conformance.py",
+    "test_conformance_c_firmware.py",
+    "test_dynamixel.py",
+    "test_firmware.py",
+    "test_firmware_wire.py",
+    "test_hal_faults.py",
+    "test_hal_session.py",
+    "test_known_limits.py",
+    "test_known_session.py",
+    "test_odrive.py",
+    "test_protocol_v2.py",
+    "test_protocol_v2_c_device.py",
+    "test_trials_cli.py",
+}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("realtime" if name in REALTIME else name))

@@ -41,9 +41,9 @@ def test_the_official_sdk_pings_reads_and_moves_the_emulated_servos(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # The SDK gives an answer 2 × LATENCY_TIMER + 2 ms (34 ms) to arrive, a USB adapter's latency; an
-    # emulator in another process on a loaded test machine can take longer. 200 ms: the answers are
+    # emulator in another process on a loaded test machine can take longer. 500 ms: the answers are
     # judged here, not their timing.
-    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 99)
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 249)
     with emulator(tmp_path, "--dynamixel", FAST) as emu:
         assert emu.uri.startswith("dynamixel:/dev/pts/")
         port = sdk.PortHandler(_port(emu.uri))
