@@ -680,6 +680,19 @@ def test_a_device_gone_quiet_is_e_stopped_and_the_link_declared_lost() -> None:
             assert wait_until(lambda: fw.state is S.ESTOP, 2.0)
 
 
+def test_a_link_lost_while_clearing_faults_stays_lost() -> None:
+    """The firmware stops while a ClearFault waits for its Ack (5 tries of 0.3 s): the link is
+    declared lost 0.3 s in, and clearing the device's faults does not clear that."""
+    cfg = SessionConfig(link_timeout_s=0.3)
+    with device() as (fw, _, uri), session(uri, cfg) as s:
+        fw.stop()
+        with pytest.raises(AckTimeout):
+            s.clear_faults()
+        assert isinstance(s.failure, LinkLost)
+        with pytest.raises(LinkLost):
+            s.check()
+
+
 def test_clear_faults_returns_to_idle_and_forgets_the_failure() -> None:
     with device() as (_, port, uri), session(uri) as s:
         port.inject(fp.EStop())
