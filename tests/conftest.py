@@ -1,4 +1,5 @@
-"""Shared fixtures: an isolated HOME (no ~/.canrc or rerun config leaks in) and a leak check."""
+"""Shared fixtures: an isolated HOME (no ~/.canrc or rerun config leaks in), a leak check, and the
+xdist groups that keep the real-time test files from running at once."""
 
 from __future__ import annotations
 
