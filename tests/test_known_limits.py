@@ -381,11 +381,16 @@ def test_stop_on_signals_turns_sigterm_into_an_interrupt_and_restores_handlers()
 
 
 @contextmanager
-def device(speed: float = 4.0, **kwargs: Any) -> Iterator[tuple[str, VirtualFirmware, io.StringIO]]:
-    """`firmware()`, with the firmware itself and its event log at hand."""
+def device(
+    speed: float = 4.0, *, lacks: int = 0, boot_at_s: float = 0.0, **kwargs: Any
+) -> Iterator[tuple[str, VirtualFirmware, io.StringIO]]:
+    """`firmware()`, with the firmware itself and its event log at hand; `lacks` takes capabilities
+    away (a real robot has no VIRTUAL), `boot_at_s` starts its clock there."""
     events = io.StringIO()
     port = PtyPort()
     fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=speed, events=events, **kwargs)
+    fw.capabilities &= ~lacks
+    fw.tick = round(boot_at_s / fw.dt)
     fw.start()
     try:
         yield port.describe(), fw, events
@@ -1082,27 +1087,19 @@ def test_a_start_past_its_time_three_times_is_refused_and_nothing_runs(
 def test_a_run_that_starts_after_the_device_clock_wraps_is_timed_across_the_wrap() -> None:
     # The device's 32-bit µs clock wraps at 4294.967296 s; boot it 2 s before (0.5 s of wall time).
     wrap_s = (1 << 32) * 1e-6
-    port = PtyPort()
-    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
-    fw.tick = round((wrap_s - 2.0) / fw.dt)
-    fw.start()
-    try:
-        with open_robot(port.describe()) as robot:
-            assert isinstance(robot, DeviceRobot)
-            assert robot.session.device_now_s() > wrap_s - 2.0  # the host's clock counts on from boot
-            robot.place(Spine("rigid"), seed=1)
-            deadline = time.monotonic() + 5.0
-            while robot.session.device_now_s() < wrap_s + 0.1 and time.monotonic() < deadline:
-                time.sleep(0.01)
-            robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
-            run = robot._run
-            assert run is not None and run.start_device_s > wrap_s
-            blk = TelemetryBlock.concat([robot.advance(0.25) for _ in range(3)])
-            assert len(blk) > 100 and 0.0 <= blk.time_s[0] < 0.01 and blk.time_s[-1] <= 0.8
-            assert fw.first_start_s is not None and fw.first_start_s > wrap_s
-    finally:
-        fw.stop()
-        port.close()
+    with device(boot_at_s=wrap_s - 2.0) as (uri, fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        assert robot.session.device_now_s() > wrap_s - 2.0  # the host's clock counts on from boot
+        robot.place(Spine("rigid"), seed=1)
+        deadline = time.monotonic() + 5.0
+        while robot.session.device_now_s() < wrap_s + 0.1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
+        run = robot._run
+        assert run is not None and run.start_device_s > wrap_s
+        blk = TelemetryBlock.concat([robot.advance(0.25) for _ in range(3)])
+        assert len(blk) > 100 and 0.0 <= blk.time_s[0] < 0.01 and blk.time_s[-1] <= 0.8
+        assert fw.first_start_s is not None and fw.first_start_s > wrap_s
 
 
 def sent_messages(robot: DeviceRobot, monkeypatch: pytest.MonkeyPatch) -> list[fp.Message]:
@@ -1234,15 +1231,8 @@ def _wave_fields(w: ServoWave) -> dict[str, float]:
 @contextmanager
 def real_robot_device() -> Iterator[tuple[str, VirtualFirmware]]:
     """The virtual firmware claiming to be a real robot: not VIRTUAL, no PLANT_RESET."""
-    port = PtyPort()
-    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
-    fw.capabilities &= ~(fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET)
-    fw.start()
-    try:
-        yield port.describe(), fw
-    finally:
-        fw.stop()
-        port.close()
+    with device(lacks=fp.Capability.VIRTUAL | fp.Capability.PLANT_RESET) as (uri, fw, _events):
+        yield uri, fw
 
 
 def test_a_real_robot_is_placed_and_recovered_by_the_operator_and_not_without_one(
@@ -1501,16 +1491,8 @@ def test_a_device_robot_says_what_the_device_reported() -> None:
 
 
 def test_a_device_without_an_oscillator_is_driven_in_direct_mode_at_250_hz() -> None:
-    port = PtyPort()
-    fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
-    fw.capabilities &= ~fp.Capability.OSCILLATOR
-    fw.start()
-    try:
-        with open_robot(port.describe()) as robot:
-            assert isinstance(robot, DeviceRobot) and robot.direct_rate_hz == 250.0
-    finally:
-        fw.stop()
-        port.close()
+    with device(lacks=fp.Capability.OSCILLATOR) as (uri, _fw, _), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot) and robot.direct_rate_hz == 250.0
 
 
 def test_telemetry_that_stops_while_status_goes_on_ends_the_run_naming_the_gap() -> None:
