@@ -21,7 +21,7 @@ from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -1102,13 +1102,22 @@ def test_a_run_that_starts_after_the_device_clock_wraps_is_timed_across_the_wrap
         assert fw.first_start_s is not None and fw.first_start_s > wrap_s
 
 
-def sent_messages(robot: DeviceRobot, monkeypatch: pytest.MonkeyPatch) -> list[fp.Message]:
-    """Every unacked message the robot sends from now on (a streamer made later sends through it)."""
-    sent: list[fp.Message] = []
+M = TypeVar("M", bound=fp.Message)
+
+
+def sent_messages(
+    robot: DeviceRobot, monkeypatch: pytest.MonkeyPatch, kind: type[M], *, lose_first: bool = False
+) -> list[tuple[float, M]]:
+    """Each unacked message of `kind` the robot sends from now on, with when it went (host clock); a
+    streamer made later sends through it too. With `lose_first`, the first one is lost on the way."""
+    sent: list[tuple[float, M]] = []
     real = robot.session.send
 
     def send(msg: fp.Message) -> None:
-        sent.append(msg)
+        if isinstance(msg, kind):
+            sent.append((time.monotonic(), msg))
+            if lose_first and len(sent) == 1:
+                return
         real(msg)
 
     monkeypatch.setattr(robot.session, "send", send)
@@ -1127,12 +1136,12 @@ def test_a_direct_run_streams_from_where_the_sliders_rest_at_the_rate_asked(
         robot.stop()
         assert fw.hold == pytest.approx([0.006, 0.006], abs=2e-4)
         direct = DeviceRobot(robot.session, uri, direct_rate_hz=100.0)
-        sent = sent_messages(direct, monkeypatch)
+        sent = sent_messages(direct, monkeypatch, fp.Setpoint)
         direct.start(direct.make_waveforms(amplitude_mm=2.0, frequency_hz=1.0, phase_deg=90.0))
         assert direct.streamer is not None and direct.streamer.rate_hz == 100.0
         assert direct.streamer.drift == robot.session.clock.drift
         direct.advance(0.5)
-        first = [m for m in sent if isinstance(m, fp.Setpoint)][:2]
+        first = [m for _, m in sent][:2]
         # one 10 ms period (40 ms of device time) on from 6 mm at α = 5/s: still above 4 mm, not from 0
         assert [m.servo for m in first] == [0, 1] and all(m.position_mm > 4.0 for m in first), first
         assert direct.finish_time_s() is None  # neither a finish-line event nor an operator's Enter
@@ -1529,12 +1538,12 @@ def test_a_direct_run_never_streams_a_setpoint_beyond_the_travel(monkeypatch: py
     with device() as (uri, _fw, _), open_robot(uri, direct_rate_hz=100.0) as robot:
         assert isinstance(robot, DeviceRobot)
         robot.place(Spine("rigid"), seed=1)
-        sent = sent_messages(robot, monkeypatch)
+        sent = sent_messages(robot, monkeypatch, fp.Setpoint)
         wave = ServoWave(amplitude_m=0.020, frequency_hz=1.0, alpha_per_s=50.0)  # 20 mm, past make_waveforms
         robot.start(WaveformCommand((wave, wave)))
         robot.advance(1.0)
         robot.stop()
-        mm = [abs(m.position_mm) for m in sent if isinstance(m, fp.Setpoint)]
+        mm = [abs(m.position_mm) for _, m in sent]
         assert len(mm) > 20 and max(mm) == pytest.approx(15.0)  # clipped at the 15 mm travel
 
 
@@ -1549,24 +1558,6 @@ def test_make_waveforms_defaults_are_the_paper_s_coupling_and_decay() -> None:
 # --------------------------------------------------------------- the device robot's soft stop
 
 
-def stops_sent(
-    robot: DeviceRobot, monkeypatch: pytest.MonkeyPatch, *, lose_first: bool = False
-) -> list[float]:
-    """When each Stop went out (host clock); with `lose_first`, the first one is lost on the way."""
-    sent: list[float] = []
-    real = robot.session.send
-
-    def send(msg: fp.Message) -> None:
-        if isinstance(msg, fp.Stop):
-            sent.append(time.monotonic())
-            if lose_first and len(sent) == 1:
-                return
-        real(msg)
-
-    monkeypatch.setattr(robot.session, "send", send)
-    return sent
-
-
 def test_a_soft_stop_sends_one_stop_and_returns_once_the_device_rests(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -1578,7 +1569,7 @@ def test_a_soft_stop_sends_one_stop_and_returns_once_the_device_rests(
             robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=20.0)
         )
         robot.advance(0.4)
-        sent = stops_sent(robot, monkeypatch)
+        sent = sent_messages(robot, monkeypatch, fp.Stop)
         t0 = time.monotonic()
         robot.stop()
         took = time.monotonic() - t0
@@ -1600,11 +1591,11 @@ def test_a_stop_lost_on_the_way_is_sent_again_a_quarter_second_later(monkeypatch
             robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=20.0)
         )
         robot.advance(0.4)
-        sent = stops_sent(robot, monkeypatch, lose_first=True)
+        sent = sent_messages(robot, monkeypatch, fp.Stop, lose_first=True)
         robot.stop()
         assert robot.session.state is fp.DeviceState.IDLE
         assert len(sent) == 2, sent  # the lost one and its resend; STOPPING then, so no third
-        assert 0.2 < sent[1] - sent[0] < 0.6
+        assert 0.2 < sent[1][0] - sent[0][0] < 0.6
         assert len(logged(events, "stop")) == 1  # the device saw one Stop
 
 
