@@ -400,6 +400,15 @@ def device(
 
 
 @contextmanager
+def placed() -> Iterator[tuple[DeviceRobot, VirtualFirmware, io.StringIO]]:
+    """A device robot on `device()`, opened and placed with the rigid plate (seed 1)."""
+    with device() as (uri, fw, events), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        robot.place(Spine("rigid"), seed=1)
+        yield robot, fw, events
+
+
+@contextmanager
 def firmware(speed: float = 4.0, **kwargs: Any) -> Iterator[str]:
     """The virtual firmware on a pty, on a thread here. 4× device time: faster, and a busy host
     leaves the device's 500 ms watchdog too little wall time."""
@@ -1030,9 +1039,7 @@ def test_a_start_is_committed_one_lead_time_ahead_of_a_fresh_device_clock(
 ) -> None:
     from hal.backends.session import ClockEstimate
 
-    with device() as (uri, _fw, events), open_robot(uri) as robot:
-        assert isinstance(robot, DeviceRobot)
-        robot.place(Spine("rigid"), seed=1)
+    with placed() as (robot, _fw, events):
         monkeypatch.setattr(ClockEstimate, "best_rtt_s", property(lambda self: rtt_s))
         spy = Spy(robot, monkeypatch)
         robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
@@ -1053,9 +1060,7 @@ def test_a_start_refused_as_past_its_time_is_asked_again_four_times_further_ahea
 ) -> None:
     from hal.backends.session import ClockEstimate
 
-    with device() as (uri, _fw, _), open_robot(uri) as robot:
-        assert isinstance(robot, DeviceRobot)
-        robot.place(Spine("rigid"), seed=1)
+    with placed() as (robot, _fw, _):
         monkeypatch.setattr(ClockEstimate, "best_rtt_s", property(lambda self: 1e-4))  # lead: 20 ms
         spy = Spy(robot, monkeypatch, late_s=2.0, stale=1)  # the first read 2 s behind: TIME_PAST
         robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
@@ -1073,9 +1078,7 @@ def test_a_start_past_its_time_three_times_is_refused_and_nothing_runs(
 ) -> None:
     from hal.errors import CommandRefused
 
-    with device() as (uri, _fw, events), open_robot(uri) as robot:
-        assert isinstance(robot, DeviceRobot)
-        robot.place(Spine("rigid"), seed=1)
+    with placed() as (robot, _fw, events):
         spy = Spy(robot, monkeypatch, late_s=30.0, stale=99)
         with pytest.raises(CommandRefused, match=r"Start: TIME_PAST"):
             robot.start(robot.make_waveforms(amplitude_mm=5.0, frequency_hz=1.0, phase_deg=90.0))
@@ -1127,15 +1130,13 @@ def sent_messages(
 def test_a_direct_run_streams_from_where_the_sliders_rest_at_the_rate_asked(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    with device() as (uri, fw, _), open_robot(uri) as robot:
-        assert isinstance(robot, DeviceRobot)
-        robot.place(Spine("rigid"), seed=1)
+    with placed() as (robot, fw, _):
         # a run with a 6 mm offset, stopped: the sliders rest at 6 mm
         robot.start(robot.make_waveforms(amplitude_mm=2.0, frequency_hz=1.0, phase_deg=90.0, offset_mm=6.0))
         robot.advance(1.5)
         robot.stop()
         assert fw.hold == pytest.approx([0.006, 0.006], abs=2e-4)
-        direct = DeviceRobot(robot.session, uri, direct_rate_hz=100.0)
+        direct = DeviceRobot(robot.session, robot.info.uri, direct_rate_hz=100.0)
         sent = sent_messages(direct, monkeypatch, fp.Setpoint)
         direct.start(direct.make_waveforms(amplitude_mm=2.0, frequency_hz=1.0, phase_deg=90.0))
         assert direct.streamer is not None and direct.streamer.rate_hz == 100.0
@@ -1196,9 +1197,7 @@ def test_placing_anew_forgets_the_run() -> None:
 
 def test_staging_sends_each_servo_s_wave_in_the_protocol_s_units() -> None:
     # 7.25 and −7.5 mm: a unit slip of 0.1 % (7.257, −7.508) shows in the fields' 0.01 mm steps
-    with device() as (uri, fw, _), open_robot(uri) as robot:
-        assert isinstance(robot, DeviceRobot)
-        robot.place(Spine("rigid"), seed=1)
+    with placed() as (robot, fw, _):
         cmd = robot.make_waveforms(
             amplitude_mm=7.25,
             frequency_hz=1.5,
@@ -1561,9 +1560,7 @@ def test_make_waveforms_defaults_are_the_paper_s_coupling_and_decay() -> None:
 def test_a_soft_stop_sends_one_stop_and_returns_once_the_device_rests(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    with device() as (uri, _fw, _), open_robot(uri) as robot:
-        assert isinstance(robot, DeviceRobot)
-        robot.place(Spine("rigid"), seed=1)
+    with placed() as (robot, _fw, _):
         # α = 20/s: 4 mm decays below 1 µm in 0.4 s of device time, 0.1 s here
         robot.start(
             robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=20.0)
@@ -1584,9 +1581,7 @@ def test_a_soft_stop_sends_one_stop_and_returns_once_the_device_rests(
 
 
 def test_a_stop_lost_on_the_way_is_sent_again_a_quarter_second_later(monkeypatch: pytest.MonkeyPatch) -> None:
-    with device() as (uri, _fw, events), open_robot(uri) as robot:
-        assert isinstance(robot, DeviceRobot)
-        robot.place(Spine("rigid"), seed=1)
+    with placed() as (robot, _fw, events):
         robot.start(
             robot.make_waveforms(amplitude_mm=4.0, frequency_hz=1.0, phase_deg=90.0, alpha_per_s=20.0)
         )
