@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from crawler.wiring import open_robot
-from hal.backends.session import SessionConfig
-from hal.robot import DeviceRobot, Spine
+from hal.firmware.robot import DeviceRobot
+from hal.firmware.session import SessionConfig
+from hal.robot import Spine
 
 RUN = Path(__file__).resolve().parent.parent / "firmware" / "run"
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")

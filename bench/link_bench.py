@@ -22,9 +22,10 @@ import numpy as np
 
 import firmware_protocol as fp
 from crawler.wiring import open_robot
-from hal.backends.session import SessionConfig
 from hal.direct import SetpointStreamer
-from hal.robot import DeviceRobot, Spine
+from hal.firmware.robot import DeviceRobot
+from hal.firmware.session import SessionConfig
+from hal.robot import Spine
 
 
 def cpu_s() -> float:

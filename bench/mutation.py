@@ -64,18 +64,21 @@ MODULES: dict[str, Module] = {
     # firmware at speed with a streaming host (12 s, and its direct-mode phase check fails on a
     # loaded machine, which makes mutmut's clean run fail and check nothing); its guards are
     # repeated here as exact tests. `--tests tests/test_hal_session.py` still measures it.
-    "session": Module(("hal/backends/session.py",), ("tests/test_known_session.py",)),
+    "session": Module(("hal/firmware/session.py",), ("tests/test_known_session.py",)),
     "virtual_firmware": Module(
-        ("hal/backends/virtual_firmware.py",), ("tests/test_known_virtual_firmware.py",)
+        ("hal/firmware/virtual_firmware.py",), ("tests/test_known_virtual_firmware.py",)
     ),
     "stats": Module(("trials/stats.py",), ("tests/test_known_stats.py",)),
-    "phase": Module(("trials/phase.py",), ("tests/test_known_phase.py",)),
+    "phase": Module(("trials/phase_fit.py", "trials/phase.py"), ("tests/test_known_phase.py",)),
     "trial": Module(("trials/trial.py",), ("tests/test_known_trial.py",)),
     "store": Module(("trials/store.py",), ("tests/test_store.py", "tests/test_known_store.py")),
     # Not tests/test_hal_session.py: two of its tests time the device clock and fail on a loaded
     # machine, and then mutmut cannot run at all; test_known_limits drives the same virtual firmware
     # on a pty without timing assertions.
-    "limits": Module(("hal/robot.py", "crawler/wiring.py"), ("tests/test_known_limits.py",)),
+    "limits": Module(
+        ("hal/robot.py", "hal/sim_robot.py", "hal/firmware/robot.py", "crawler/wiring.py"),
+        ("tests/test_known_limits.py",),
+    ),
 }
 
 STRING_MUTATIONS = ["string.wrap", "string.upper", "string.lower", "string.method.swap"]

@@ -18,13 +18,8 @@ from pathlib import Path
 import rerun as rr
 
 from crawler.wiring import open_robot
-from trials.recording import (
-    APPLICATION_ID,
-    DEFAULT_MAX_RATE_HZ,
-    Geometry,
-    _set_sinks_with_layout,
-    record_trial,
-)
+from trials.layout import Geometry, set_sinks_with_layout
+from trials.recording import APPLICATION_ID, DEFAULT_MAX_RATE_HZ, record_trial
 from trials.spec import TrialSpec
 from trials.trial import TrialResult, run_trial
 
@@ -77,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             stream = rr.RecordingStream(APPLICATION_ID)
             t0 = time.perf_counter()
             sink = [rr.FileSink(out / f"layout-{i}.rrd")]
-            _set_sinks_with_layout(
+            set_sinks_with_layout(
                 stream, sink, APPLICATION_ID, Geometry(), 1.0 / spec.frequency_hz, spec.amplitude_mm
             )
             layout_s.append(time.perf_counter() - t0)

@@ -83,7 +83,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0)
     args = ap.parse_args()
-    from hal.backends.dynamixel import default_rate_hz, wire_cycle_s
+    from hal.dynamixel.bus import default_rate_hz, wire_cycle_s
 
     rows = []
     for baud in (57600, 1_000_000, 4_000_000):

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_protocol import BadFrame, RemoteProtocolError, SerialDecoder, decode_can
-from hal.backends.can_frames import from_can_message, read_can_log
+from hal.firmware.can_frames import from_can_message, read_can_log
 
 __all__ = ["decode_can_log", "decode_serial_capture", "format_report"]
 

@@ -225,9 +225,9 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     import threading
 
     from crawler.wiring import make_device_port, stiffness_plant_factory
-    from hal.backends.device_ports import parse_faults
-    from hal.backends.virtual_firmware import DEFAULT_MAXIMA, VirtualFirmware
     from hal.errors import DeviceUriError
+    from hal.firmware.device_ports import parse_faults
+    from hal.firmware.virtual_firmware import DEFAULT_MAXIMA, VirtualFirmware
     from hal.robot import stop_on_signals
 
     try:
@@ -240,7 +240,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     except ValueError:
         raise UsageError(f"--speed {args.speed!r}: expected a positive number or 'max'") from None
     if getattr(args, "dynamixel", None) is not None or getattr(args, "odrive", None) is not None:
-        return _emulate_servos(args, speed)  # off-the-shelf servos (hal.backends)
+        return _emulate_servos(args, speed)  # off-the-shelf servos (hal.servo.registry)
     if args.tcp is not None:
         _, _, port_text = args.tcp.rpartition(":")
         if port_text.isdigit() and not 0 <= int(port_text) <= 65535:

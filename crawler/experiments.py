@@ -72,8 +72,8 @@ def _width() -> int | None:
 
 
 def _cmd_table3(args: argparse.Namespace, builtin: str | None = "table3") -> int:
-    from trials.engine import FixedList
     from trials.report import case_table, markdown_table, write_report
+    from trials.tasks import FixedList
 
     campaign = _load_campaign(args, builtin)
     store = run(args, campaign, FixedList(campaign.tasks()), retry_failed=args.retry_failed)
@@ -176,8 +176,8 @@ def _trial_text(d: dict[str, Any]) -> str:
 
 
 def _cmd_trial(args: argparse.Namespace) -> int:
-    from trials.engine import FixedList
     from trials.store import ResultsStore, ResultsStoreError
+    from trials.tasks import FixedList
 
     fields = _trial_fields(args)
     name = "rigid" if fields.get("spine") == "rigid" else f"spring {fields.get('stiffness_n_per_mm')} N/mm"
@@ -228,8 +228,8 @@ def _parse_phases(text: str) -> list[float]:
 
 def _cmd_sweep_phase(args: argparse.Namespace) -> int:
     from trials.campaign import CampaignError, summary_points
-    from trials.engine import FixedList
     from trials.report import write_report
+    from trials.tasks import FixedList
 
     phases = _parse_phases(args.phases)
     fields = {k: v for k, v in _trial_fields(args).items() if k != "phase_deg"}
@@ -352,7 +352,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    from trials.recording import view
+    from trials.viewer import view
 
     return view(args.paths)
 

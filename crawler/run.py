@@ -20,7 +20,8 @@ from hal.robot import Robot, ServoLimits
 from hal.uri import parse_device_uri
 from sim import SimParamError, SimParams
 from trials.campaign import Campaign
-from trials.engine import CampaignRun, TrialSource
+from trials.engine import CampaignRun
+from trials.tasks import TrialSource
 
 __all__ = ["DeviceFactory", "SimFactory", "campaign_doc", "default_out", "rerun_mode", "run"]
 
@@ -109,8 +110,8 @@ def run(
     folder if one was made; an interrupt KeyboardInterrupt, after the report of what finished."""
     from hal.errors import HalError, LimitError
     from trials.campaign import CampaignError, CampaignStopped
-    from trials.engine import SourceError
     from trials.store import ResultsStoreError
+    from trials.tasks import SourceError
 
     mode, live = rerun_mode(args)
     if args.resume and not args.out:

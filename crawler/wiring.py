@@ -11,7 +11,8 @@ from typing import Any
 
 import can
 
-from hal.backends.device_ports import (
+from hal.errors import DeviceUriError
+from hal.firmware.device_ports import (
     CanDevicePort,
     DevicePort,
     FaultPlan,
@@ -19,11 +20,12 @@ from hal.backends.device_ports import (
     SocketcandServerPort,
     TcpSerialPort,
 )
-from hal.backends.links import open_link
-from hal.backends.session import DeviceSession, SessionConfig
-from hal.errors import DeviceUriError
+from hal.firmware.links import open_link
+from hal.firmware.robot import DeviceRobot
+from hal.firmware.session import DeviceSession, SessionConfig
 from hal.plant import Plant
-from hal.robot import DeviceRobot, Robot, ServoLimits, SimRobot, Spine
+from hal.robot import Robot, ServoLimits, Spine
+from hal.sim_robot import SimRobot
 from hal.uri import parse_device_uri
 from sim import SimParams, load_params, make_plant
 
@@ -107,8 +109,8 @@ def open_robot(
 def open_servo_robot(
     device: str, *, limits: tuple[ServoLimits, ...] | None = None, yes: bool = False
 ) -> Robot:
-    """Off-the-shelf servos (hal.backends: dynamixel:, odrive:, a plugin's kind), connected and still."""
-    from hal.backends.registry import backend_for
+    """Off-the-shelf servos (by URI kind: dynamixel:, odrive:, a plugin's), connected and still."""
+    from hal.servo.registry import backend_for
 
     kind = device.partition(":")[0]
     backend = backend_for(kind)
@@ -120,7 +122,7 @@ def open_servo_robot(
 
 def make_servo_emulator(kind: str, spec: str, params: SimParams, *, speed: float, events: Any) -> Any:
     """`crawler emulate --dynamixel/--odrive SPEC`: the family's emulator over the sim crawler."""
-    from hal.backends.registry import emulator_for
+    from hal.servo.registry import emulator_for
 
     return emulator_for(kind, spec, stiffness_plant_factory(params), speed=speed, events=events)
 

@@ -1,5 +1,5 @@
 """Device URIs: `sim`, `serial:PORT[?baudrate=N]`, `can:INTERFACE:CHANNEL[?bitrate=N&node=N&log=FILE&…]`,
-and the kinds of the servo families in `hal.backends` (`dynamixel:…`, `odrive:…`, plugins)."""
+and the kinds of the servo families (`hal.servo.registry`: `dynamixel:…`, `odrive:…`, plugins)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ DEFAULT_NODE = 1
 class DeviceUri:
     """A parsed device URI. For CAN, `options` are extra keyword arguments for `can.Bus`."""
 
-    kind: str  # "sim" | "serial" | "can" | a servo family's kind (hal.backends)
+    kind: str  # "sim" | "serial" | "can" | a servo family's kind (hal.servo.registry)
     text: str
     port: str = ""  # serial: anything pyserial opens (a path, COM3, socket://…, rfc2217://…)
     baudrate: int = DEFAULT_BAUDRATE
@@ -95,7 +95,7 @@ def parse_device_uri(text: str) -> DeviceUri:
         return DeviceUri(
             "can", text, interface=interface, channel=channel, node=int(node_text), options=options, log=log
         )
-    from hal.backends.registry import backend_for, backend_kinds
+    from hal.servo.registry import backend_for, backend_kinds
 
     backend = backend_for(kind)
     if backend is not None:

@@ -15,8 +15,8 @@ from typing import Any
 
 import firmware_protocol as fp
 from crawler.wiring import sim_params, stiffness_plant_factory
-from hal.backends.device_ports import PtyPort
-from hal.backends.virtual_firmware import VirtualFirmware
+from hal.firmware.device_ports import PtyPort
+from hal.firmware.virtual_firmware import VirtualFirmware
 
 
 class SilentStageShape(VirtualFirmware):

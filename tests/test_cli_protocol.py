@@ -11,7 +11,7 @@ import can
 import pytest
 
 import firmware_protocol as fp
-from hal.backends.can_frames import to_can_message
+from hal.firmware.can_frames import to_can_message
 
 MESSAGES = [
     fp.Heartbeat(seq=1),

@@ -98,7 +98,7 @@ def test_the_official_sdk_pings_reads_and_moves_the_emulated_servos(
 def test_the_crc_is_protocol_2s_by_an_independent_implementation() -> None:
     from crc import Calculator, Configuration
 
-    from hal.backends.dynamixel_table import crc16, stuff, unstuff
+    from hal.dynamixel.table import crc16, stuff, unstuff
 
     # CRC-16/BUYPASS: polynomial 0x8005, initial 0, not reflected (the e-manual's "CRC" page)
     independent = Calculator(Configuration(16, 0x8005, 0, 0, False, False))

@@ -29,7 +29,6 @@ ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "trial.distance_mm=400"]
 
 
-
 def rows(folder: Path) -> list[dict[str, Any]]:
     con = sqlite3.connect(folder / "results.sqlite")
     con.row_factory = sqlite3.Row

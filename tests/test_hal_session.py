@@ -13,11 +13,12 @@ import pytest
 
 import firmware_protocol as fp
 from crawler.wiring import open_robot, sim_params, stiffness_plant_factory
-from hal.backends.device_ports import PtyPort
-from hal.backends.session import SessionConfig
-from hal.backends.virtual_firmware import VirtualFirmware
 from hal.errors import CommandRefused, LimitError, ProtocolMismatch
-from hal.robot import DeviceRobot, Spine, TelemetryBlock
+from hal.firmware.device_ports import PtyPort
+from hal.firmware.robot import DeviceRobot
+from hal.firmware.session import SessionConfig
+from hal.firmware.virtual_firmware import VirtualFirmware
+from hal.robot import Spine, TelemetryBlock
 from trials.trial import crossing_phase_deg
 
 
@@ -151,8 +152,8 @@ def test_telemetry_after_a_long_gap_keeps_its_sample_index_and_counts_the_loss()
     """The 8-bit seq wraps every 256 samples: a shorter gap is told by the seq alone, a longer one
     by the SampleClock the device sends at least every 128 samples. Either way the samples keep their
     indices and device times, and the gap is counted as lost."""
-    from hal.backends.links import SerialLink
-    from hal.backends.session import DeviceSession
+    from hal.firmware.links import SerialLink
+    from hal.firmware.session import DeviceSession
 
     link = SerialLink.open("loop://", 115200)
     session = DeviceSession(link)

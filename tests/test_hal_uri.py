@@ -58,7 +58,7 @@ def test_python_can_config_file_is_honoured() -> None:
     import os
     from pathlib import Path
 
-    from hal.backends.links import CanLink
+    from hal.firmware.links import CanLink
 
     rc = Path(os.environ["HOME"]) / ".canrc"
     rc.write_text("[default]\ninterface = virtual\nchannel = from-canrc\nreceive_own_messages = False\n")

@@ -40,21 +40,13 @@ from crawler.wiring import (
     stiffness_plant_factory,
 )
 from firmware_protocol.waveform import ServoWave
-from hal.backends.device_ports import FaultPlan, PtyPort
-from hal.backends.session import TelemetryFrames
-from hal.backends.virtual_firmware import VirtualFirmware
 from hal.errors import DeviceFault, DeviceUriError, HalError, LimitError, LinkError, ProtocolMismatch
-from hal.robot import (
-    DeviceRobot,
-    RobotInfo,
-    ServoLimits,
-    SimRobot,
-    Spine,
-    TelemetryBlock,
-    WaveformCommand,
-    _Run,
-    stop_on_signals,
-)
+from hal.firmware.device_ports import FaultPlan, PtyPort
+from hal.firmware.robot import DeviceRobot, _Run
+from hal.firmware.session import TelemetryFrames
+from hal.firmware.virtual_firmware import VirtualFirmware
+from hal.robot import RobotInfo, ServoLimits, Spine, TelemetryBlock, WaveformCommand, stop_on_signals
+from hal.sim_robot import SimRobot
 
 PARAMS = sim_params()
 
@@ -1037,7 +1029,7 @@ class Spy:
 def test_a_start_is_committed_one_lead_time_ahead_of_a_fresh_device_clock(
     monkeypatch: pytest.MonkeyPatch, rtt_s: float, lead_s: float
 ) -> None:
-    from hal.backends.session import ClockEstimate
+    from hal.firmware.session import ClockEstimate
 
     with placed() as (robot, _fw, events):
         monkeypatch.setattr(ClockEstimate, "best_rtt_s", property(lambda self: rtt_s))
@@ -1058,7 +1050,7 @@ def test_a_start_is_committed_one_lead_time_ahead_of_a_fresh_device_clock(
 def test_a_start_refused_as_past_its_time_is_asked_again_four_times_further_ahead(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from hal.backends.session import ClockEstimate
+    from hal.firmware.session import ClockEstimate
 
     with placed() as (robot, _fw, _):
         monkeypatch.setattr(ClockEstimate, "best_rtt_s", property(lambda self: 1e-4))  # lead: 20 ms
@@ -1450,7 +1442,7 @@ def test_open_robot_passes_yes_to_a_servo_family(capsys: pytest.CaptureFixture[s
 
 
 def test_open_robot_logs_can_traffic_where_the_uri_or_the_caller_says(tmp_path: Path) -> None:
-    from hal.backends.session import SessionConfig
+    from hal.firmware.session import SessionConfig
 
     port = make_device_port(can_spec="virtual:h3-log?node=3", faults=FaultPlan())
     fw = VirtualFirmware(port, stiffness_plant_factory(PARAMS), speed=4.0)
@@ -1478,8 +1470,8 @@ def test_open_robot_logs_can_traffic_where_the_uri_or_the_caller_says(tmp_path: 
 
 
 def test_a_device_robot_says_what_the_device_reported() -> None:
-    from hal.backends.links import open_link
-    from hal.backends.session import DeviceSession
+    from hal.firmware.links import open_link
+    from hal.firmware.session import DeviceSession
     from hal.uri import parse_device_uri
 
     with device() as (uri, _fw, _), open_robot(uri) as robot:

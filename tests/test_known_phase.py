@@ -1,5 +1,6 @@
-"""Known answers for find-phase (trials/phase.py): the local quadratic's vertex, the Fourier fit,
-the bootstrap intervals, where the search puts its next trial, and the search as a trial source.
+"""Known answers for find-phase (trials/phase_fit.py, trials/phase.py): the local quadratic's vertex,
+the Fourier fit, the bootstrap intervals, where the search puts its next trial, and the search as a
+trial source.
 
 Synthetic responses with a known optimum (150° and 210°, so a sign slip shows as 130° or 190°);
 intervals are checked against normal theory (OLS covariance and the delta method, computed here
@@ -13,20 +14,10 @@ import math
 import numpy as np
 import pytest
 
-from trials.campaign import Task
-from trials.engine import SourceError
-from trials.phase import (
-    SPREAD_DEG,
-    WINDOW_DEG,
-    PhaseFit,
-    PhaseSearch,
-    PhaseSource,
-    _vertex,
-    _wrap,
-    fit_response,
-    next_phase,
-)
+from trials.phase import PhaseSearch, PhaseSource
+from trials.phase_fit import SPREAD_DEG, WINDOW_DEG, PhaseFit, _vertex, _wrap, fit_response, next_phase
 from trials.spec import TrialSpec
+from trials.tasks import SourceError, Task
 
 
 def parabola(phase_deg: float, best_deg: float = 150.0) -> float:

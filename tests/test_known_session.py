@@ -27,9 +27,10 @@ import pytest
 
 import firmware_protocol as fp
 from crawler.wiring import sim_params, stiffness_plant_factory
-from hal.backends.device_ports import PtyPort
-from hal.backends.links import SerialLink
-from hal.backends.session import (
+from hal.errors import AckTimeout, CommandRefused, DeviceFault, LinkError, LinkLost, ProtocolMismatch
+from hal.firmware.device_ports import PtyPort
+from hal.firmware.links import SerialLink
+from hal.firmware.session import (
     ClockEstimate,
     DeviceSession,
     LossCounters,
@@ -37,8 +38,7 @@ from hal.backends.session import (
     _nack_detail,
     _Unwrapper,
 )
-from hal.backends.virtual_firmware import VirtualFirmware
-from hal.errors import AckTimeout, CommandRefused, DeviceFault, LinkError, LinkLost, ProtocolMismatch
+from hal.firmware.virtual_firmware import VirtualFirmware
 from tests.test_known_virtual_firmware import ExactPlant
 
 S = fp.DeviceState

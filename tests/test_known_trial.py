@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hal.backends.session import LossCounters
 from hal.errors import CommandRefused
-from hal.robot import SimRobot, Spine, TelemetryBlock
+from hal.firmware.session import LossCounters
+from hal.robot import Spine, TelemetryBlock
+from hal.sim_robot import SimRobot
 from tests.plant_records import Block, State
 from trials.spec import TrialSpec
 from trials.trial import (
@@ -679,9 +680,9 @@ def test_a_device_trial_advances_in_quarter_seconds_and_counts_its_own_losses() 
     (the progress prompt, Ctrl-C and the finish stay responsive), soft-stops at the end, and its
     loss counters are the session's growth over the trial."""
     from crawler.wiring import open_robot
-    from hal.backends.device_ports import PtyPort
-    from hal.backends.virtual_firmware import VirtualFirmware
-    from hal.robot import DeviceRobot
+    from hal.firmware.device_ports import PtyPort
+    from hal.firmware.robot import DeviceRobot
+    from hal.firmware.virtual_firmware import VirtualFirmware
 
     port = PtyPort()
     fw = VirtualFirmware(port, lambda spine: ScriptedPlant(spine, dt_s=0.001), speed=10.0)  # type: ignore[arg-type]

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 import firmware_protocol as fp
-from hal.backends.device_ports import FaultPlan, PtyPort
-from hal.backends.virtual_firmware import (
+from hal.firmware.device_ports import FaultPlan, PtyPort
+from hal.firmware.virtual_firmware import (
     DEFAULT_MAXIMA,
     FIRMWARE_VERSION,
     VirtualFirmware,
@@ -831,7 +831,7 @@ def test_bad_frames_set_the_comm_bit_and_unknown_ids_are_refused(dev: Device) ->
         os.write(host, bytes(bad) + fp.encode_frame(fp.Ack(command_id=3, seq=0x55)) + good)
         for _ in range(50):
             dev.mark = len(dev.port.out)
-            dev.fw._serve(0.05)
+            dev.fw.service(0.05)
             if dev.fw.heartbeat_seq == 9 and dev.sent(fp.Nack):
                 break
         assert dev.fw.heartbeat_seq == 9  # the good frame after the bad one was read
@@ -839,14 +839,14 @@ def test_bad_frames_set_the_comm_bit_and_unknown_ids_are_refused(dev: Device) ->
         dev.ack(fp.ClearFault)
         os.write(host, fp.encode_frame(fp.Heartbeat(seq=10)))
         for _ in range(50):
-            dev.fw._serve(0.05)
+            dev.fw.service(0.05)
             if dev.fw.heartbeat_seq == 10:
                 break
         assert dev.fw.faults == fp.FaultFlags(0)  # no new bad frame: COMM stays clear
         bad[3] ^= 0x01
         os.write(host, bytes(bad))
         for _ in range(50):
-            dev.fw._serve(0.05)
+            dev.fw.service(0.05)
             if dev.fw.faults:
                 break
         assert dev.fw.faults == fp.FaultFlags.COMM  # a second bad frame sets it again
@@ -1105,7 +1105,7 @@ def test_events_log_of_commands_and_refusals(dev: Device) -> None:
     dev.fw._events = log
     dev.ack(fp.ResetPlant, seed=3, stiffness_n_per_mm=7.5)
     dev.port.refusals.append(fp.Nack(command_id=0x11, seq=4, error=fp.NackCode.UNKNOWN_COMMAND, detail=0))
-    dev.fw._serve(0.0)
+    dev.fw.service(0.0)
     dev.start_running()
     dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
     dev.send(fp.EStop())

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hal.backends.odrive_messages import BY_NAME, arbitration_id, encode, export_dbc
+from hal.odrive.messages import BY_NAME, arbitration_id, encode, export_dbc
 from tests.emulator import emulator
 from tests.servo_helpers import (
     COURSE_MM,
@@ -29,7 +29,7 @@ from tests.servo_helpers import (
 )
 
 cantools = pytest.importorskip("cantools")
-DBC = Path(__file__).parent.parent / "hal" / "backends" / "odrive.dbc"
+DBC = Path(__file__).parent.parent / "hal" / "odrive" / "odrive.dbc"
 BAD_URI = "odrive:virtual:x?nodes=0,64"
 
 

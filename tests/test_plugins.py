@@ -12,15 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from hal.backends.registry import ENTRY_POINT_GROUP, Backend, backend_for, backend_kinds
 from hal.errors import DeviceUriError
+from hal.servo.registry import ENTRY_POINT_GROUP, Backend, backend_for, backend_kinds
 from hal.uri import parse_device_uri
 
 
 def test_the_built_in_families_are_declared_as_entry_points() -> None:
     declared = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
-    assert declared["dynamixel"] == "hal.backends.dynamixel:BACKEND"
-    assert declared["odrive"] == "hal.backends.odrive:BACKEND"
+    assert declared["dynamixel"] == "hal.dynamixel:BACKEND"
+    assert declared["odrive"] == "hal.odrive:BACKEND"
     for kind in ("dynamixel", "odrive"):
         backend = backend_for(kind)
         assert isinstance(backend, Backend) and backend.kind == kind and backend.make_emulator is not None
@@ -34,9 +34,10 @@ def toy_package(tmp_path: Path) -> Iterator[Path]:
         textwrap.dedent(
             '''
             """Two pretend servos: the sim crawler behind a URI kind of its own."""
-            from hal.backends.registry import Backend
+            from hal.servo.registry import Backend
             from hal.errors import DeviceUriError
-            from hal.robot import SimRobot, Spine
+            from hal.robot import Spine
+            from hal.sim_robot import SimRobot
 
             def parse_uri(text):
                 if not text.startswith("toy:") or text.partition("?")[0] == "toy:":

@@ -20,7 +20,8 @@ import time
 import pytest
 
 from crawler.wiring import open_robot
-from hal.robot import DeviceRobot, Spine
+from hal.firmware.robot import DeviceRobot
+from hal.robot import Spine
 from tests.c_firmware import RUN, firmware
 
 pytestmark = pytest.mark.skipif(

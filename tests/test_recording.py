@@ -26,31 +26,26 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from crawler.wiring import open_robot
-from trials.recording import (
+from trials.layout import CURSOR_CYCLES_AFTER, CURSOR_CYCLES_BEFORE, TIMELINE, Geometry, default_blueprint
+from trials.overview import (
     CAMPAIGN_APPLICATION_ID,
     CAMPAIGN_PATHS,
     CAMPAIGN_RRD,
-    CURSOR_CYCLES_AFTER,
-    CURSOR_CYCLES_BEFORE,
+    _slug,
+    record_campaign_overview,
+)
+from trials.recording import (
     DEFAULT_MAX_RATE_HZ,
     ENTITY_PATHS,
     SLOW_RATE_HZ,
-    TIMELINE,
-    VIEWER_OPTIONS,
-    Geometry,
-    _slug,
     case_application_id,
-    default_blueprint,
     read_series,
-    record_campaign_overview,
     record_trial,
-    rrd_files,
-    view,
-    viewer_binary,
 )
 from trials.spec import TrialSpec
 from trials.store import ResultsStore
 from trials.trial import TrialResult, run_trial
+from trials.viewer import VIEWER_OPTIONS, rrd_files, view, viewer_binary
 
 SHORT_MM = 800.0  # a third of the course: every figure is there, in a third of the time
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from crawler.wiring import open_robot
-from trials.phase import fit_response
+from trials.phase_fit import fit_response
 from trials.report import _arc_spans, case_table, phase_fits, phase_table, write_report
 from trials.spec import TrialSpec
 from trials.stats import case_stats, improvement

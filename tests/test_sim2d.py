@@ -252,7 +252,8 @@ def test_a_bump_course_is_crossed_with_pitch() -> None:
 def test_recording_draws_the_bodies_with_their_height_and_pitch(tmp_path: Path) -> None:
     from crawler.wiring import open_robot
     from tests.test_recording import read
-    from trials.recording import Geometry, record_trial
+    from trials.layout import Geometry
+    from trials.recording import record_trial
     from trials.spec import TrialSpec
     from trials.trial import run_trial
 

@@ -22,7 +22,6 @@ SHORT = ["--set", "trial.distance_mm=500"]
 PAPER_ORDER = ["linear, normal", "linear, hard", "linear, soft", "rigid", "linear, very soft"]
 
 
-
 def rows(folder: Path) -> list[dict[str, Any]]:
     con = sqlite3.connect(folder / "results.sqlite")
     con.row_factory = sqlite3.Row

@@ -12,7 +12,7 @@ import math
 import re
 import time
 import tomllib
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import resources
@@ -24,6 +24,7 @@ import numpy as np
 from hal.errors import LimitError
 from hal.robot import Robot, TelemetryBlock
 from trials.spec import TrialSpec, TrialSpecError
+from trials.tasks import RobotFactory, Task, TaskOutcome
 from trials.trial import TrialResult, run_trial, waveforms_for
 
 __all__ = [
@@ -35,8 +36,6 @@ __all__ = [
     "CampaignStopped",
     "Case",
     "Recorder",
-    "Task",
-    "TaskOutcome",
     "aborted_result",
     "builtin_campaign",
     "preflight",
@@ -44,7 +43,6 @@ __all__ = [
     "summary_points",
 ]
 
-RobotFactory = Callable[[], Robot]
 KINDS = ("table3", "campaign", "sweep-phase", "find-phase", "trial")
 # The same caps for a campaign file and for the options: a campaign past them is a typo, and its
 # task list alone would take seconds and hundreds of MB before the first trial.
@@ -69,15 +67,6 @@ class Case:
     trial: dict[str, Any]
     paper_time_s: float | None = None
     paper_improvement_pct: float | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class Task:
-    """One trial to run: its unique key in the results store, its case, and its spec."""
-
-    key: str
-    case: str
-    spec: TrialSpec
 
 
 def _slug(text: str) -> str:
@@ -308,15 +297,6 @@ class Recorder:
         if written is None or self.folder is None:
             return None
         return str(Path(written).relative_to(self.folder))
-
-
-@dataclass(slots=True)
-class TaskOutcome:
-    task: Task
-    result: TrialResult
-    started_at: datetime
-    wall_s: float
-    rrd: str | None
 
 
 def run_task(factory: RobotFactory, task: Task, recorder: Recorder) -> TaskOutcome:

@@ -1,9 +1,9 @@
 """The one campaign engine: whatever proposes the trials, this runs them.
 
-A `TrialSource` proposes trials and is told how each ended. A fixed list (`FixedList`: Table 3, a
-campaign file, a phase sweep, one trial) proposes everything at once; an adaptive source (the
-phase search in `trials.phase`) proposes its next trial(s) from the results so far. The engine does
-the rest, once, for every kind of campaign:
+A `TrialSource` (`trials.tasks`) proposes trials and is told how each ended. A fixed list
+(`FixedList`: Table 3, a campaign file, a phase sweep, one trial) proposes everything at once; an
+adaptive source (the phase search in `trials.phase`) proposes its next trial(s) from the results so
+far. The engine does the rest, once, for every kind of campaign:
 
 - in order on one open robot (hardware, or the sim with one worker), or in parallel through any
   `concurrent.futures.Executor` (local processes, or a Dask cluster's executor) with a picklable
@@ -29,8 +29,7 @@ import signal
 import sys
 import threading
 import time
-from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -42,71 +41,19 @@ from trials.campaign import (
     CampaignError,
     CampaignStopped,
     Recorder,
-    Task,
-    TaskOutcome,
     aborted_result,
     preflight,
     run_task,
 )
 from trials.store import ResultsStore, ResultsStoreError, claim_folder
+from trials.tasks import RobotFactory, Task, TaskOutcome, TrialSource
 from trials.trial import TrialAborted, run_trial
 
 __all__ = [
     "CampaignRun",
-    "FixedList",
-    "RobotFactory",
-    "SourceError",
-    "TrialSource",
     "executor_for",
     "run_source",
 ]
-
-RobotFactory = Callable[[], Robot]
-
-
-class SourceError(RuntimeError):
-    """An adaptive source cannot go on (e.g. too few trials finished to fit anything)."""
-
-
-class TrialSource(ABC):
-    """Proposes the trials of a campaign and hears how each one ended."""
-
-    @abstractmethod
-    def propose(self, slots: int) -> list[Task]:
-        """Up to `slots` trials that may start now. [] means: wait for the trials in hand (or,
-        with none in hand, the campaign is done)."""
-
-    def tell(self, task: Task, row: Mapping[str, Any]) -> None:  # noqa: B027 (optional hook)
-        """How `task` ended: its row as the results store holds it."""
-
-    @abstractmethod
-    def planned(self) -> list[Task]:
-        """Every trial known before the first runs (checked against the robot's limits up front)."""
-
-    @property
-    @abstractmethod
-    def total(self) -> int:
-        """How many trials the campaign runs in all (for the progress bar)."""
-
-
-class FixedList(TrialSource):
-    """A list of trials known in advance, proposed in order."""
-
-    def __init__(self, tasks: Sequence[Task]) -> None:
-        self.tasks = list(tasks)
-        self._next = 0
-
-    def propose(self, slots: int) -> list[Task]:
-        batch = self.tasks[self._next : self._next + slots]
-        self._next += len(batch)
-        return batch
-
-    def planned(self) -> list[Task]:
-        return list(self.tasks)
-
-    @property
-    def total(self) -> int:
-        return len(self.tasks)
 
 
 # ------------------------------------------------------------------------------- workers
@@ -312,7 +259,7 @@ def run_source(
         if own_bar:
             bar.close()
         if recorder.mode != "off" and recorder.folder is not None:  # one view of all its trials
-            from trials.recording import record_campaign_overview
+            from trials.overview import record_campaign_overview
 
             record_campaign_overview(recorder.folder, store.rows(), store.campaign)
     return outcomes

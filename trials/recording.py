@@ -8,10 +8,10 @@ capped at `DEFAULT_MAX_RATE_HZ` (slow ones at `SLOW_RATE_HZ`): the sim samples a
 than a 2.2 Hz drive and its ~11 Hz spring ringing need. A capped series keeps every k-th sample,
 exact; `max_rate_hz=None` records every one. Each trial has its own `RecordingStream` and sink.
 
-Every file carries its layout (`default_blueprint`, written first, as the default blueprint), so `rerun
-FILE.rrd` opens with it as `crawler view` does; a campaign adds `campaign.rrd`, one recording that
-compares its trials (`record_campaign_overview`), under an application of its own because the
-viewer keeps one layout per application.
+Every file carries its layout (`trials.layout.default_blueprint`, written first, as the default
+blueprint), so `rerun FILE.rrd` opens with it as `crawler view` (`trials.viewer`) does; a campaign
+adds `campaign.rrd`, one recording that compares its trials (`trials.overview`), under an
+application of its own because the viewer keeps one layout per application.
 
 Units are those users think in (mm, mm/s, A), and each entity path names its unit. The 2D scene
 is a side view in mm, x forward and y down (rerun's 2D convention, so heights are negative), in a
@@ -24,16 +24,11 @@ from __future__ import annotations
 import functools
 import json
 import math
-import os
 import re
-import shutil
 import socket
-import subprocess
-import sys
-import tempfile
 import uuid
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,76 +37,36 @@ from urllib.parse import urlsplit
 import numpy as np
 import pyarrow as pa
 import rerun as rr
-import rerun.blueprint as rrb
 from numpy.typing import NDArray
 from rerun.chunk import Chunk, RrdReader
 
 from hal.robot import TelemetryBlock
+from trials.layout import TIMELINE, Geometry, axis_bound, set_sinks_with_layout
 from trials.spec import TrialSpec
 from trials.trial import TrialResult
 
 __all__ = [
     "APPLICATION_ID",
-    "CAMPAIGN_APPLICATION_ID",
-    "CAMPAIGN_PATHS",
-    "CAMPAIGN_RRD",
     "DEFAULT_MAX_RATE_HZ",
     "ENTITY_PATHS",
     "SLOW_RATE_HZ",
-    "TIMELINE",
-    "VIEWER_OPTIONS",
-    "Geometry",
-    "RecordingError",
-    "campaign_blueprint",
     "case_application_id",
-    "default_blueprint",
     "default_recording_name",
     "read_series",
-    "record_campaign_overview",
+    "readable_id",
     "record_trial",
-    "rrd_files",
     "summary_markdown",
-    "view",
-    "viewer_binary",
 ]
 
 FloatArray = NDArray[np.float64]
 APPLICATION_ID = "crawler"  # trials' recordings are "crawler: CASE": the viewer keeps one layout per
 # application, and the trials of one case share their axes' ranges (spine deflection differs 10×
 # between Table 3's springs); the viewer also lists recordings grouped by application, so by case.
-TIMELINE = "trial_time"  # a duration timeline: seconds since the trial's start, on the robot's clock
 # Series sampled faster are thinned to every k-th sample. At 100 Hz (Nyquist 50 Hz) a default sim
 # trial keeps all of the spine deflection's and slider positions' power (ringing peaks near 11 Hz)
 # and 98 % of the currents'.
 DEFAULT_MAX_RATE_HZ = 100.0
 SLOW_RATE_HZ = 25.0  # the cap for series that change over a drive period (distance, speed)
-
-
-class RecordingError(RuntimeError):
-    """A recording that cannot be shown: a path that is not there or not an .rrd file."""
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class Geometry:
-    """Sizes for drawing the robot in the 2D scene (m), and the scene's frame rate.
-
-    The defaults are the built-in sim's (sim/params.py, sim/model.py): trials never import the sim,
-    so whoever draws another robot passes its numbers here."""
-
-    body_spacing_m: float = 0.12  # centre to centre of the two bodies at rest
-    body_length_m: float = 0.06  # the paper's half-body length (Table 2)
-    body_height_m: float = 0.025
-    wheel_radius_m: float = 0.010
-    wheel_base_m: float = 0.05  # between the two wheels of one body
-    wedge_width_m: float = 0.010
-    ground_mark_m: float = 0.1  # spacing of the marks on the ground
-    scene_rate_hz: float = 30.0  # the scene is a film: 30 frames/s is smooth and costs little
-
-    def view_range_mm(self) -> tuple[tuple[float, float], tuple[float, float]]:
-        """Visual bounds of the 2D view: the robot and a margin, (x range, y range) in mm."""
-        half = (self.body_spacing_m + self.body_length_m) / 2 * 1e3 + 40.0
-        top = (self.wheel_radius_m + self.body_height_m) * 1e3 + 20.0
-        return (-half, half), (-top, 12.0)
 
 
 # --------------------------------------------------------------------------------- the series
@@ -559,13 +514,13 @@ def record_trial(
     spec = result.spec
     period_s = 1.0 / spec.frequency_hz if spec.frequency_hz > 0 else 0.5
     app_id = application_id or case_application_id(case_name or spec.case_name)
-    deflection_mm = _axis_bound(float(np.nanmax(np.abs(tel.spring_deflection_m), initial=0.0)) * 1e3)
+    deflection_mm = axis_bound(float(np.nanmax(np.abs(tel.spring_deflection_m), initial=0.0)) * 1e3)
     name = recording_name or default_recording_name(result, case_name)
     rec = rr.RecordingStream(
         app_id, recording_id=readable_id(f"{case_name or spec.case_name} · rep {spec.repetition}")
     )
     try:
-        _set_sinks_with_layout(rec, sinks, app_id, geo, period_s, spec.amplitude_mm, deflection_mm)
+        set_sinks_with_layout(rec, sinks, app_id, geo, period_s, spec.amplitude_mm, deflection_mm)
         rec.send_recording_name(name)
         # Each chunk goes as soon as it is built: rerun encodes it on its own thread meanwhile.
         if len(tel):
@@ -577,216 +532,6 @@ def record_trial(
     finally:
         rec.disconnect()  # writes the file's footer and closes it, ends the live stream
     return path
-
-
-# --------------------------------------------------------------------------------- blueprint
-
-CURSOR_CYCLES_BEFORE, CURSOR_CYCLES_AFTER = 3.0, 1.0  # the window that follows the time cursor
-CURRENT_SIGN = "+ pushes the slider forward, − pulls it back; the tables give mean |I|"
-
-
-def _axis_bound(peak: float) -> float:
-    """A symmetric axis bound for a signal of amplitude `peak`: the smallest of 1, 1.5, 2 × 10^k at
-    or above 1.15 × peak. The viewer labels its y axis at powers of ten only, so a bound of 1 to 2
-    of them keeps two labels in even a short plot (±0.9 mm autoscaled was labelled "0" alone)."""
-    if not math.isfinite(peak) or peak <= 0:
-        return 1.0
-    x = 1.15 * peak
-    k = math.floor(math.log10(x))
-    return next(m * 10.0**e for e in (k, k + 1) for m in (1.0, 1.5, 2.0) if m * 10.0**e >= x * (1 - 1e-9))
-
-
-def _nice_ceil(x: float) -> float:
-    """The smallest of 1, 2, 2.5, 5 × 10^k at or above x (an axis end that reads well)."""
-    if not math.isfinite(x) or x <= 0:
-        return 1.0
-    base = 10.0 ** math.floor(math.log10(x))
-    return next(m * base for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * base >= x * (1 - 1e-9))
-
-
-@dataclass(frozen=True, slots=True)
-class _Window:
-    """What a time series view shows along time: everything (the default), or the drive cycles
-    around the time cursor, scrolling with it (the data queried, and the x axis drawn)."""
-
-    title: str
-    time_ranges: rrb.VisibleTimeRange | None = None
-    axis_x: rrb.TimeAxis | None = None
-
-    @classmethod
-    def at_cursor(cls, period_s: float) -> _Window:
-        start = rrb.TimeRangeBoundary.cursor_relative(seconds=-CURSOR_CYCLES_BEFORE * period_s)
-        end = rrb.TimeRangeBoundary.cursor_relative(seconds=CURSOR_CYCLES_AFTER * period_s)
-        return cls(
-            f"{CURSOR_CYCLES_BEFORE + CURSOR_CYCLES_AFTER:g} cycles at the cursor",
-            rrb.VisibleTimeRange(TIMELINE, start=start, end=end),
-            rrb.TimeAxis(view_range=rrb.TimeRange(start=start, end=end)),
-        )
-
-    def plot(self, origin: str, name: str, axis_y: rrb.ScalarAxis | None = None) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(
-            origin=origin,
-            name=f"{name} — {self.title}",
-            axis_y=axis_y,
-            axis_x=self.axis_x,
-            time_ranges=self.time_ranges,
-        )
-
-
-def default_blueprint(
-    geometry: Geometry | None = None,
-    *,
-    period_s: float | None = None,
-    amplitude_mm: float | None = None,
-    deflection_mm: float | None = None,
-) -> rrb.Blueprint:
-    """The layout every trial's recording opens with.
-
-    Left, in two tabs: the slider positions (commanded vs measured), the currents (their sign stated)
-    and the spine's deflection over the few drive cycles around the time cursor, scrolling with it
-    (the default tab), or over the whole trial; under them, always the whole trial, distance, crawl
-    speed and foot slip, each on its own axes. Right: the robot's side view and the trial's summary.
-    `period_s` (one drive cycle) sizes the cursor window, `amplitude_mm` the position axis, and
-    `deflection_mm` the deflection axis (±); the speed axis runs from 0 to a round figure above
-    2.5 × the stroke speed 4·A·f."""
-    (x0, x1), (y0, y1) = (geometry or Geometry()).view_range_mm()
-    period = period_s if period_s and period_s > 0 else 1.0 / 2.18
-    amplitude = amplitude_mm if amplitude_mm and amplitude_mm > 0 else None
-    pos_axis = rrb.ScalarAxis(range=(-1.3 * amplitude, 1.3 * amplitude)) if amplitude else None
-    speed_axis = rrb.ScalarAxis(range=(0.0, _nice_ceil(10 * amplitude / period))) if amplitude else None
-    deflection_axis = rrb.ScalarAxis(range=(-deflection_mm, deflection_mm)) if deflection_mm else None
-
-    def motion(window: _Window) -> rrb.Vertical:
-        return rrb.Vertical(
-            window.plot("position_mm", "Slider position on its slide (mm), commanded vs measured", pos_axis),
-            window.plot("current_a", f"Motor current (A; {CURRENT_SIGN})"),
-            window.plot("deflection_mm", "Spine deflection, front minus rear (mm)", deflection_axis),
-            row_shares=[3, 2, 2],
-            name=window.title[0].upper() + window.title[1:],
-        )
-
-    left = rrb.Vertical(
-        rrb.Tabs(motion(_Window.at_cursor(period)), motion(_Window("whole trial")), active_tab=0),
-        rrb.Horizontal(
-            rrb.TimeSeriesView(origin="distance_mm", name="Distance (mm)"),
-            rrb.TimeSeriesView(origin="speed_mm_s", name="Crawl speed (mm/s)", axis_y=speed_axis),
-            rrb.TimeSeriesView(origin="slip_mm", name="Foot slip, cumulative (mm)"),
-        ),
-        row_shares=[5, 2],
-    )
-    side = rrb.Vertical(
-        rrb.Spatial2DView(
-            origin="scene",
-            name="Robot, side view (mm)",
-            visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[y0, y1]),
-        ),
-        rrb.TextDocumentView(origin="trial", name="Trial"),
-        row_shares=[2, 3],
-    )
-    # The panels stay: the recordings list says which trial is which, the time panel drives the cursor.
-    return rrb.Blueprint(
-        rrb.Horizontal(left, side, column_shares=[3, 2]),
-        rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed", timeline=TIMELINE),
-        auto_views=False,
-    )
-
-
-@functools.cache
-def _trial_blueprint(
-    geometry: Geometry, period_s: float, amplitude_mm: float, deflection_mm: float | None = None
-) -> rrb.Blueprint:
-    return default_blueprint(
-        geometry, period_s=period_s, amplitude_mm=amplitude_mm, deflection_mm=deflection_mm
-    )
-
-
-@functools.cache
-def _layout_chunks(
-    app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float, deflection_mm: float
-) -> tuple[Chunk, ...]:
-    """The trial layout as rerun chunks, made once per process: building a blueprint in Python
-    costs about 5 ms, half what the rest of a recording does, while sending ready chunks costs 2."""
-    with tempfile.TemporaryDirectory(prefix="crawler-layout-") as tmp:
-        path = Path(tmp) / "layout.rbl"
-        _trial_blueprint(geometry, period_s, amplitude_mm, deflection_mm).save(app_id, path)
-        reader = RrdReader(path)
-        (store,) = reader.blueprints()
-        return tuple(reader.stream(store=store))
-
-
-def _layout_storage(
-    app_id: str, geometry: Geometry, period_s: float, amplitude_mm: float, deflection_mm: float
-) -> Any:
-    """The trial layout as the blueprint storage rerun's sinks take, from the ready chunks (rerun's
-    bindings, as its own `set_sinks` builds it; None where those have changed)."""
-    try:
-        import rerun_bindings as bindings  # what rerun.bindings is
-
-        stream = rr.RecordingStream._from_native(
-            bindings.new_blueprint(
-                application_id=app_id, make_default=False, make_thread_default=False, default_enabled=True
-            )
-        )
-        for chunk in _layout_chunks(app_id, geometry, period_s, amplitude_mm, deflection_mm):
-            stream.send_chunks(chunk)
-        return stream.memory_recording().storage
-    except (AttributeError, TypeError, ImportError):
-        return None
-
-
-def _set_sinks_with_layout(
-    rec: rr.RecordingStream,
-    sinks: Sequence[rr.FileSink | rr.GrpcSink],
-    app_id: str,
-    geometry: Geometry,
-    period_s: float,
-    amplitude_mm: float,
-    deflection_mm: float = 1.0,
-) -> None:
-    """Attach `sinks` to `rec` with the trial layout as the default blueprint of `app_id`: the sinks
-    write it before anything of the recording, so a viewer has the layout before it has any data
-    to guess a layout for (sent after the data's first message instead, the viewer showed its own
-    guess in about 1 launch in 10 of a campaign's files)."""
-    storage = _layout_storage(app_id, geometry, period_s, amplitude_mm, deflection_mm)
-    if storage is not None:
-        try:
-            import rerun_bindings as bindings
-
-            bindings.set_sinks(list(sinks), default_blueprint=storage, recording=rec.to_native())
-            return
-        except (AttributeError, TypeError):
-            pass
-    rec.set_sinks(*sinks, default_blueprint=_trial_blueprint(geometry, period_s, amplitude_mm, deflection_mm))
-
-
-# ------------------------------------------------------------------------- campaign overview
-
-CAMPAIGN_APPLICATION_ID = "crawler campaign"  # its own layout: the viewer keeps one per application
-CAMPAIGN_RRD = "campaign.rrd"
-CASE_COLORS: tuple[Rgb, ...] = (
-    (31, 119, 180),
-    (255, 127, 14),
-    (44, 160, 44),
-    (214, 39, 40),
-    (148, 103, 189),
-    (140, 86, 75),
-    (227, 119, 194),
-    (127, 127, 127),
-    (188, 189, 34),
-    (23, 190, 207),
-)
-CAMPAIGN_PATHS: dict[str, str] = {
-    "crawl_time_s/<n>_<case>": "one bar per case, centred on its number n in the campaign: the mean "
-    "crawl time of its completed repetitions (s; static bar chart)",
-    "improvement_pct/<n>_<case>": "one bar per case, centred on its number n: its improvement over "
-    "rigid as the results table gives it (%; static bar chart)",
-    "distance_mm/<n>_<case>/rep<r>": "distance against time of every recorded trial, read back from its own "
-    "recording; the colour is the case's (mm, on trial_time)",
-    "cases": "the case table (number, name, repetitions, mean and interval, improvement, the paper's "
-    "figures) and which colour is which case (static Markdown)",
-}
-"""The entity paths of a campaign's overview recording (`record_campaign_overview`)."""
 
 
 def read_series(path: Path, entity: str) -> tuple[FloatArray, FloatArray]:
@@ -810,262 +555,3 @@ def read_series(path: Path, entity: str) -> tuple[FloatArray, FloatArray]:
     t_ns = np.concatenate(times)
     order = np.argsort(t_ns, kind="stable")
     return t_ns[order] * 1e-9, np.concatenate(values)[order]
-
-
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9.-]+", "_", text).strip("_") or "case"
-
-
-def record_campaign_overview(
-    folder: Path, rows: Sequence[dict[str, Any]], campaign: dict[str, Any] | None = None
-) -> Path | None:
-    """Write `folder/campaign.rrd`: one recording that compares the trials of a campaign — crawl
-    time per case, distance against time for every trial (read back from each trial's recording,
-    the `rrd` column of `rows`), and the case table — with its own layout. `rows` are the results
-    store's rows, `campaign` its campaign.json. Returns the path, or None (nothing written) when
-    fewer than two trials have a recording. Call it when a campaign ends (or stops): it never
-    raises, so that it cannot hide why a campaign stopped; a failure is a RuntimeWarning."""
-    try:
-        return _write_overview(Path(folder), rows, campaign)
-    except Exception as exc:  # a damaged trial recording, a full disk: the results are intact
-        warnings.warn(f"{folder}: the campaign overview was not written: {exc}", RuntimeWarning, stacklevel=2)
-        return None
-
-
-def _write_overview(
-    folder: Path, rows: Sequence[dict[str, Any]], campaign: dict[str, Any] | None
-) -> Path | None:
-    recorded = [r for r in rows if r.get("rrd") and (folder / str(r["rrd"])).is_file()]
-    if len(recorded) < 2:
-        return None
-    campaign = campaign or {}
-    order = [str(c["name"]) for c in campaign.get("cases") or []]
-    order += [n for n in dict.fromkeys(str(r["case_name"]) for r in rows) if n not in order]
-    number = {name: i + 1 for i, name in enumerate(order)}
-    color = {name: CASE_COLORS[i % len(CASE_COLORS)] for i, name in enumerate(order)}
-    slugs: dict[str, str] = {}
-    for name in order:  # numbered: the bars' x, and distinct even where two names slug alike
-        slugs[name] = f"{number[name]}_{_slug(name)}"
-    cases = {str(e["name"]): e for e in _case_table(rows, campaign)}
-
-    path = folder / CAMPAIGN_RRD
-    title = str(campaign.get("name") or folder.name)
-    rec = rr.RecordingStream(CAMPAIGN_APPLICATION_ID, recording_id=readable_id(f"{title} overview"))
-    try:
-        rec.set_sinks(rr.FileSink(path), default_blueprint=campaign_blueprint())  # the layout first
-        rec.send_recording_name(f"{title} · {len(rows)} trials · overview")
-        for name in order:  # a bar centred on the case's number
-            e = cases.get(name, {})
-            for root, value in (
-                ("crawl_time_s", e.get("mean_time_s")),
-                ("improvement_pct", e.get("improvement_pct")),
-            ):
-                if value is not None:
-                    bar = rr.BarChart([value], abscissa=[number[name] - 0.4], widths=[0.8], color=color[name])
-                    rec.log(f"{root}/{slugs[name]}", bar, static=True)
-        for r in recorded:
-            name = str(r["case_name"])
-            t_s, dist = read_series(folder / str(r["rrd"]), "distance_mm")
-            if not len(t_s):
-                continue
-            entity = f"distance_mm/{slugs[name]}/rep{int(r['repetition'])}"
-            rec.log(
-                entity,
-                rr.SeriesLines(names=f"{name} · rep {int(r['repetition'])}", colors=color[name], widths=1.5),
-                static=True,
-            )
-            rec.send_columns(
-                entity,
-                indexes=[rr.TimeColumn(TIMELINE, duration=t_s)],
-                columns=rr.Scalars.columns(scalars=dist[:, 0]),
-            )
-        text = _cases_markdown(rows, campaign, [cases[n] for n in order if n in cases], color)
-        rec.log("cases", rr.TextDocument(text, media_type="text/markdown"), static=True)
-    finally:
-        rec.disconnect()
-    return path
-
-
-def _case_table(rows: Sequence[dict[str, Any]], campaign: dict[str, Any]) -> list[dict[str, Any]]:
-    from trials.report import case_table  # the results table's own figures (it imports scipy)
-
-    return case_table(rows, campaign)
-
-
-def _cases_markdown(
-    rows: Sequence[dict[str, Any]],
-    campaign: dict[str, Any],
-    entries: Sequence[dict[str, Any]],
-    color: dict[str, Rgb],
-) -> str:
-    def num(x: Any, spec: str = ".2f") -> str:
-        return "—" if x is None or not math.isfinite(float(x)) else format(float(x), spec)
-
-    def interval(pair: Sequence[Any]) -> str:
-        lo, hi = pair
-        return "—" if lo is None or hi is None else f"{num(lo)} to {num(hi)}"
-
-    lines = [
-        f"# {campaign.get('name') or 'campaign'}: {len(rows)} trials on {campaign.get('device', '?')}",
-        "",
-        "Bars: each case's mean crawl time, and its improvement over rigid, at the case's number (#). "
-        "Lines: distance against time of every trial, in its case's colour; a line ends when its trial "
-        "does.",
-        "",
-        "| # | case | colour | n | mean ± sd (s) | 95 % CI (s) | improvement (%) | 95 % CI (%) "
-        "| paper (s) | status |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for i, e in enumerate(entries):
-        name = str(e["name"])
-        r, g, b = color[name]
-        lines.append(
-            f"| {i + 1} | {name} | #{r:02x}{g:02x}{b:02x} | {e['n']} | "
-            f"{num(e['mean_time_s'])} ± {num(e['sd_time_s'])} | {interval(e['ci_time_s'])} | "
-            f"{num(e['improvement_pct'])} | {interval(e['improvement_ci_pct'])} | "
-            f"{num(e.get('paper_time_s'))} | {e['status']} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
-def campaign_blueprint() -> rrb.Blueprint:
-    """The layout of a campaign's overview: crawl time per case and the case table above, distance
-    against time of every trial below, on the trial_time timeline."""
-    return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.Horizontal(
-                rrb.Vertical(
-                    rrb.BarChartView(
-                        origin="crawl_time_s",
-                        name="Mean crawl time (s) per case #",
-                        plot_legend=rrb.PlotLegend(visible=False),  # the case table says which # is which
-                    ),
-                    rrb.BarChartView(
-                        origin="improvement_pct",
-                        name="Improvement over rigid (%) per case #",
-                        plot_legend=rrb.PlotLegend(visible=False),
-                    ),
-                ),
-                rrb.TextDocumentView(origin="cases", name="Cases"),
-                column_shares=[2, 3],
-            ),
-            rrb.TimeSeriesView(origin="distance_mm", name="Distance (mm) against time, every trial"),
-            row_shares=[2, 3],
-        ),
-        rrb.TimePanel(state="collapsed", timeline=TIMELINE),
-        rrb.SelectionPanel(state="collapsed"),
-        auto_views=False,
-    )
-
-
-# -------------------------------------------------------------------------------------- view
-
-
-def rrd_files(paths: Sequence[Path]) -> list[Path]:
-    """The .rrd files named, folders searched recursively (each sorted, a campaign's overview last:
-    the viewer shows the last it loads); RecordingError for a path that does not exist or a file
-    that is not .rrd."""
-    out: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(p.rglob("*.rrd"))
-            out += sorted(found, key=lambda f: f.name == CAMPAIGN_RRD)
-        elif p.is_file() and p.suffix == ".rrd":
-            out.append(p)
-        elif p.exists():
-            raise RecordingError(f"{p}: not an .rrd file")
-        else:
-            raise RecordingError(f"{p}: no such file or folder")
-    return out
-
-
-def viewer_binary() -> str | None:
-    """The rerun viewer that ships in the rerun-sdk wheel (RERUN_CLI_PATH overrides it, as rerun's
-    own launcher allows), else one on PATH."""
-    override = os.environ.get("RERUN_CLI_PATH")
-    if override:
-        return override
-    import importlib.util
-
-    spec = importlib.util.find_spec("rerun_cli")
-    if spec is not None and spec.origin:
-        folder = Path(spec.origin).parent
-        exe = ".exe" if sys.platform.startswith("win") else ""
-        for candidate in (folder / "Rerun.app" / "Contents" / "MacOS" / "Rerun", folder / f"rerun{exe}"):
-            if candidate.is_file():
-                return str(candidate)
-    return shutil.which("rerun")
-
-
-def _has_display() -> bool:
-    if sys.platform == "darwin" or sys.platform.startswith("win"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def _blueprint_files(files: list[Path], folder: Path) -> list[Path]:
-    """For recordings made before the layout went into each file: one .rbl of `default_blueprint`
-    per application id that no file given brings a blueprint for."""
-    have: set[str] = set()
-    need: set[str] = set()
-    for f in files:
-        try:
-            reader = RrdReader(f)
-            have.update(b.application_id for b in reader.blueprints())
-            need.update(r.application_id for r in reader.recordings())
-        except Exception:  # an unreadable file: the viewer will say what is wrong with it
-            continue
-    out = []
-    for i, app_id in enumerate(sorted(need - have)):
-        rbl = folder / f"layout-{i}.rbl"
-        default_blueprint().save(app_id, rbl)
-        out.append(rbl)
-    return out
-
-
-VIEWER_OPTIONS = (
-    # The viewer also serves gRPC for SDKs to connect to: keep that on this machine.
-    "--bind",
-    "127.0.0.1",
-    # A viewer of its own, even where something (another viewer, a test's receiver) holds the
-    # default port: a second `rerun` would hand the files to that and exit.
-    "--port",
-    "auto",
-)
-
-
-def view(paths: Sequence[Path | str]) -> int:
-    """`crawler view PATH...`: open the .rrd files (for a folder, every .rrd under it) in the rerun
-    viewer, each with the layout it carries, and wait for the viewer to close. Returns its exit
-    code; 2, with a one-line message on stderr, for paths that hold no recording; 1 where no viewer
-    can open (no display, no viewer binary); 130 on Ctrl-C."""
-    try:
-        files = rrd_files([Path(p) for p in paths])
-    except RecordingError as exc:
-        print(f"crawler view: {exc}", file=sys.stderr)
-        return 2
-    if not files:
-        print(f"crawler view: no .rrd files in {', '.join(map(str, paths))}", file=sys.stderr)
-        return 2
-    if not _has_display():
-        print(
-            "crawler view: no display here (neither DISPLAY nor WAYLAND_DISPLAY is set), so the rerun "
-            f"viewer cannot open. Copy the {len(files)} .rrd file(s) to a machine with a display and run "
-            "`crawler view` (or `rerun FILE...`) there.",
-            file=sys.stderr,
-        )
-        return 1
-    exe = viewer_binary()
-    if exe is None:
-        print("crawler view: the rerun viewer was not found (it comes with rerun-sdk)", file=sys.stderr)
-        return 1
-    with tempfile.TemporaryDirectory(prefix="crawler-view-") as tmp:
-        layouts = _blueprint_files(files, Path(tmp))
-        argv = [exe, *VIEWER_OPTIONS, *map(str, files), *map(str, layouts)]
-        try:
-            return subprocess.call(argv)
-        except KeyboardInterrupt:
-            return 130
-        except OSError as exc:
-            print(f"crawler view: cannot start {exe}: {exc}", file=sys.stderr)
-            return 1

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from trials.phase import WINDOW_DEG, PhaseFit, fit_response
+from trials.phase_fit import WINDOW_DEG, PhaseFit, fit_response
 from trials.stats import CaseStats, Improvement, case_stats, improvement
 from trials.store import RESULTS_SCHEMA_VERSION, ResultsStore
 

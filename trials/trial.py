@@ -15,7 +15,8 @@ from typing import Any, Literal
 import numpy as np
 
 from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
-from hal.robot import Robot, SimRobot, Spine, TelemetryBlock, WaveformCommand
+from hal.robot import Robot, Spine, TelemetryBlock, WaveformCommand
+from hal.sim_robot import SimRobot
 from trials.spec import TrialSpec
 
 __all__ = [

@@ -1,14 +1,22 @@
-"""Ways of reaching a robot. Our own firmware over serial or CAN: `links`, `session`, `can_frames`,
-`device_ports` and the `virtual_firmware` that emulates it. Off-the-shelf servo families driven from
-the host (`dynamixel`, `odrive`), each with its emulator, found by URI kind through a registry that
-other packages extend with Python entry points (group `crawler.backends`, see `registry`).
+"""Deprecated: where the servo families' plugin API lived before `hal` became a folder per way of
+reaching a robot. A plugin written against it keeps working; import from the new homes instead:
 
-The robot interface itself is `hal.robot.Robot`; `servo_robot.ServoRobot` is that interface over
-any `ServoBus`.
+    hal.backends.Backend, backend_for, backend_kinds   →  hal.servo.registry
+    hal.backends.servo_robot (ServoBus, ServoRobot, …)  →  hal.servo.bus, hal.servo.robot
+    hal.backends.emulation.ServoEmulator               →  hal.servo.emulator
 """
 
 from __future__ import annotations
 
-from hal.backends.registry import Backend, backend_for, backend_kinds
+import warnings
+
+from hal.servo.registry import Backend, backend_for, backend_kinds
 
 __all__ = ["Backend", "backend_for", "backend_kinds"]
+
+warnings.warn(
+    "hal.backends is deprecated: import Backend from hal.servo.registry, the servo layer from "
+    "hal.servo.bus, hal.servo.robot and hal.servo.emulator",
+    DeprecationWarning,
+    stacklevel=2,
+)

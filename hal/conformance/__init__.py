@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import firmware_protocol as fp
-from hal.backends.links import Link, open_link
-from hal.conformance.checks import CHECKS, Check, Context, Outcome, SuiteOptions
+from hal.conformance.checks import CHECKS
+from hal.conformance.context import Check, Context, Outcome, SuiteOptions
 from hal.conformance.probe import Probe
 from hal.errors import DeviceUriError, LinkError
+from hal.firmware.links import Link, open_link
 from hal.uri import parse_device_uri
 
 __all__ = ["CHECKS", "CheckResult", "Report", "SuiteOptions", "check_names", "run_suite"]

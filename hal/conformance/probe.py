@@ -19,9 +19,9 @@ from typing import Any
 import can
 
 import firmware_protocol as fp
-from hal.backends.links import CanLink, Link, SerialLink
-from hal.backends.session import ClockEstimate
 from hal.errors import LinkError
+from hal.firmware.links import CanLink, Link, SerialLink
+from hal.firmware.session import ClockEstimate
 
 __all__ = ["Answer", "Probe", "Rx"]
 

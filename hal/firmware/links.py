@@ -28,8 +28,8 @@ from firmware_protocol import (
     encode_can,
     encode_frame,
 )
-from hal.backends.can_frames import from_can_message, to_can_message
 from hal.errors import DeviceUriError, LinkError
+from hal.firmware.can_frames import from_can_message, to_can_message
 from hal.uri import DeviceUri
 
 __all__ = ["CanLink", "Link", "SerialLink", "open_link"]

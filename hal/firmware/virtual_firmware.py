@@ -4,17 +4,14 @@ It does what docs/protocol.md asks of a firmware — state machine, acked comman
 committed at a device time, the reference oscillator, direct setpoints, limits, watchdog, telemetry
 on a sample clock, status, time sync, odometry — and reports itself as VIRTUAL with PLANT_RESET.
 
-Device time is the plant's clock. The loop advances the plant in short blocks and paces them so
-that device time runs `speed` times faster than wall time (as fast as it can when `speed` is inf).
-Every notable event goes to an optional JSON-lines log, so tests can check from the device side.
+Device time is the plant's clock, paced against wall time by the loop every emulated device shares
+(`hal.pacing.PacedDevice`: `speed` times faster than wall time, as fast as it can when `speed` is
+inf). Every notable event goes to an optional JSON-lines log, so tests can check from the device side.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import IO, Any
@@ -23,8 +20,8 @@ import numpy as np
 
 import firmware_protocol as fp
 from firmware_protocol.waveform import Oscillator, ServoWave
-from hal.backends.device_ports import DevicePort
-from hal.plant import Plant
+from hal.firmware.device_ports import DevicePort
+from hal.pacing import PacedDevice, PlantFactory
 
 __all__ = ["DEFAULT_MAXIMA", "FIRMWARE_VERSION", "VirtualFirmware"]
 
@@ -49,7 +46,6 @@ SAMPLE_CLOCK_PERIOD_S = 1.0
 SAMPLE_CLOCK_EVERY = 128  # samples: the 8-bit seq is re-anchored well before it can alias
 S = fp.DeviceState
 ARMED = (S.RUNNING, S.STOPPING, S.DIRECT)  # the states in which the watchdog runs
-PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
 
 
 @dataclass(slots=True)
@@ -71,8 +67,10 @@ class _Config:
     speed_mm_s: list[float] = field(default_factory=list)
 
 
-class VirtualFirmware:
+class VirtualFirmware(PacedDevice):
     """Run with `run(stop_event)` (blocks) or `start()`/`stop()` on a thread of its own."""
+
+    thread_name = "virtual-firmware"
 
     def __init__(
         self,
@@ -88,8 +86,7 @@ class VirtualFirmware:
         finish_line_mm: float | None = None,
         maxima: tuple[float, float, float] = DEFAULT_MAXIMA,
     ) -> None:
-        if not speed > 0:
-            raise ValueError(f"speed must be positive, not {speed}")
+        super().__init__(make_plant, speed=speed, events=events)
         self.port = port
         # What it claims to be built against and to speak (tests of a mismatch).
         self.schema_hash = schema_hash
@@ -102,21 +99,11 @@ class VirtualFirmware:
         if finish_line_mm is not None:
             self.capabilities |= fp.Capability.FINISH_LINE
         self._finished = False
-        self.make_plant = make_plant
         # The firmware's own maxima per servo (travel mm, current A, speed mm/s): the limits at boot,
         # reported in DeviceLimits; ConfigureLimits may lower them, not raise them.
         self.maxima = [maxima] * N_SERVOS
-        self.speed = speed
-        self.plant = make_plant(None)
-        self.plant.reset(0)
-        self.dt = self.plant.dt_s
         self.dt_us = round(self.dt * 1e6)  # the watchdog counts whole µs: no float edge at its timeout
-        self.block_ticks = max(2, round(0.002 * min(speed, 50.0) / self.dt))
-        self._events = events
         self._on_die = on_die
-        self.tick = 0  # device time = tick × dt
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self.first_start_s: float | None = None
         self._fault_done: set[str] = set()
         self._bad_seen = 0  # bad frames already reported by the COMM bit
@@ -149,19 +136,8 @@ class VirtualFirmware:
         self._pending_out: list[fp.Message] = []
         self._send(fp.Fault(code=fp.FaultCode.RESET, servo=0xFF, value=0))
 
-    @property
-    def now_s(self) -> float:
-        return self.tick * self.dt
-
     def _now_us(self) -> int:
         return round(self.now_s * 1e6) % (1 << 32)
-
-    def _log(self, kind: str, **data: Any) -> None:
-        if self._events is not None:
-            self._events.write(
-                json.dumps({"t": round(self.now_s, 6), "wall": time.time(), "event": kind, **data}) + "\n"
-            )
-            self._events.flush()
 
     def _send(self, msg: fp.Message) -> None:
         self._pending_out.append(msg)
@@ -172,46 +148,21 @@ class VirtualFirmware:
             self._pending_out = []
         self.port.flush_delayed()
 
-    # ------------------------------------------------------------------ running
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self.run, name="virtual-firmware", daemon=True)
-        self._thread.start()
+    # ------------------------------------------------------------------ running (hal.pacing)
+    def block(self) -> bool:
+        if self._inject_faults():
+            return True
+        self._advance(self.block_ticks)
+        self._flush()
+        return False
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """Ask the main loop to end and wait for its thread up to `timeout_s` (a loop stuck in a
-        port's read must not hang whoever stops it)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-
-    def run(self, stop: threading.Event | None = None) -> None:
-        """The firmware's main loop, until `stop` (or `self.stop()`) or a `die` fault."""
-        stop = stop or self._stop
-        wall0 = time.monotonic()
-        dev0 = self.now_s
-        self._log("boot", speed=self.speed)
-        try:
-            while not stop.is_set() and not self._stop.is_set():
-                due = wall0 + (self.now_s - dev0) / self.speed if math.isfinite(self.speed) else 0.0
-                while True:
-                    wait = due - time.monotonic()
-                    self._serve(max(0.0, min(wait, 0.005)))
-                    if wait <= 0:
-                        break
-                if self._inject_faults():
-                    return
-                self._advance(self.block_ticks)
-                self._flush()
-        finally:
-            self._log("halt")
-
-    def _serve(self, wait_s: float) -> None:
+    def service(self, wait_s: float) -> None:
         """Read and answer what the host sent within `wait_s` (one pass of the main loop's I/O)."""
         for msg in self.port.read(wait_s):
             self._handle(msg)
         for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
             self._send(nack)
-            self._log("refused", command_id=nack.command_id, error=nack.error.name)
+            self.log("refused", command_id=nack.command_id, error=nack.error.name)
         if self.port.bad_frames > self._bad_seen:  # new bad frames (informational)
             self._bad_seen = self.port.bad_frames
             self.faults |= fp.FaultFlags.COMM
@@ -253,17 +204,17 @@ class VirtualFirmware:
             stalled = round(plan.stall_at_s * 1e6) <= t_us < round((plan.stall_at_s + plan.stall_for_s) * 1e6)
             if stalled != self.port.stalled:
                 self.port.stalled = stalled
-                self._log("stall_begin" if stalled else "stall_end")
+                self.log("stall_begin" if stalled else "stall_end")
         if due("die", plan.die_at_s):
-            self._log("die")
+            self.log("die")
             self.port.close()
             if self._on_die is not None:
                 self._on_die()
             return True
         if due("reset", plan.reset_at_s):
-            self._log("reset")
+            self.log("reset")
             self._boot()  # the oscillator is gone: the servos hold where they are
-            self._log("servos_stopped")
+            self.log("servos_stopped")
         if due("overcurrent", plan.overcurrent_at_s):
             self._fault(
                 fp.FaultCode.OVERCURRENT, fp.FaultFlags.OVERCURRENT, 0, int(self.cfg.current_a[0] * 1500)
@@ -276,7 +227,7 @@ class VirtualFirmware:
         self.state = S.FAULT
         self._hold_here()
         self._send(fp.Fault(code=code, servo=servo, value=value))
-        self._log("fault", code=code.name, servo=servo, value=value)
+        self.log("fault", code=code.name, servo=servo, value=value)
 
     def _latched_code(self) -> int:
         """The FaultCode that latched FAULT or ESTOP (Nack FAULT_LATCHED's detail), 0 if several."""
@@ -288,7 +239,7 @@ class VirtualFirmware:
         # (the oscillator is left as it is: it drives nothing until a Start from IDLE makes a new one)
         self.pending_start = None
         self.hold = self.plant.state().position_m.copy()
-        self._log("servos_stopped")
+        self.log("servos_stopped")
 
     # ------------------------------------------------------------------ the control loop
     def _advance(self, n: int) -> None:
@@ -382,12 +333,12 @@ class VirtualFirmware:
         # watchdog: only while something moves or could
         if self.state in ARMED and self._watchdog_quiet_us() > round(self.cfg.watchdog_s * 1e6):
             quiet_ms = self._watchdog_quiet_us() // 1000
-            self._log("watchdog_trip", last_heartbeat=round(self.last_heartbeat_s, 6), quiet_ms=quiet_ms)
+            self.log("watchdog_trip", last_heartbeat=round(self.last_heartbeat_s, 6), quiet_ms=quiet_ms)
             self._fault(fp.FaultCode.WATCHDOG, fp.FaultFlags.WATCHDOG, 0xFF, quiet_ms)
         if self.state == S.STOPPING and self.osc.settled:
             self.state = S.IDLE
             self.hold = self.plant.state().position_m.copy()
-            self._log("servos_stopped")
+            self.log("servos_stopped")
         if now >= self.next_status_s:
             self.next_status_s = now + 1.0 / self.cfg.status_hz
             self.status_seq = (self.status_seq + 1) % 256
@@ -414,7 +365,7 @@ class VirtualFirmware:
                         event=fp.OdometryEvent.FINISH_LINE,
                     )
                 )
-                self._log("finish_line", at=round(at_tick * self.dt, 6))
+                self.log("finish_line", at=round(at_tick * self.dt, 6))
         if self.odometry and now >= self.next_odometry_s - 1e-9:
             # on a fixed grid (now + period drifted to ~86 Hz with 2 ms blocks); skip ahead after a gap
             self.next_odometry_s = max(self.next_odometry_s + ODOMETRY_PERIOD_S, now)
@@ -459,7 +410,7 @@ class VirtualFirmware:
         self.state = S.RUNNING
         if self.first_start_s is None:
             self.first_start_s = self.now_s
-        self._log("start", phases=[w.phase_deg if w else None for w in waves])
+        self.log("start", phases=[w.phase_deg if w else None for w in waves])
 
     # ------------------------------------------------------------------ messages
     def _handle(self, msg: fp.Message) -> None:
@@ -516,17 +467,17 @@ class VirtualFirmware:
         self.faults |= fp.FaultFlags.ESTOP
         self.state = S.ESTOP
         self._hold_here()
-        self._log("estop")
+        self.log("estop")
 
     def _on_stop(self, msg: fp.Stop) -> None:
         if self.state == S.RUNNING:
             self.osc.stop()
             self.state = S.STOPPING
-            self._log("stop")
+            self.log("stop")
         elif self.state == S.DIRECT:
             self.state = S.IDLE
             self.hold = self.direct.copy()
-            self._log("servos_stopped")
+            self.log("servos_stopped")
         self.pending_start = None
 
     def _on_clear_fault(self, msg: fp.ClearFault) -> Refusal:
@@ -617,7 +568,7 @@ class VirtualFirmware:
         self.tick = tick  # the device clock runs on; only the robot is placed anew
         self.hold = self.plant.state().position_m.copy()
         self.distance_origin_m = self.plant.state().distance_m
-        self._log("reset_plant", seed=msg.seed, stiffness_n_per_mm=stiffness)
+        self.log("reset_plant", seed=msg.seed, stiffness_n_per_mm=stiffness)
         return None
 
 

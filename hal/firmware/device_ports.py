@@ -12,9 +12,7 @@ import math
 import os
 import random
 import select
-import socket
 import time
-import tty
 from abc import ABC, abstractmethod
 from collections import deque
 from dataclasses import dataclass
@@ -24,8 +22,9 @@ import can
 
 import firmware_protocol as fp
 from firmware_protocol import BadFrame, CanFrame, Direction, Message, RemoteProtocolError, SerialDecoder
-from hal.backends.can_frames import from_can_message, to_can_message
+from hal.device_io import OneClientServer, Pty, SocketcandServer
 from hal.errors import DeviceUriError
+from hal.firmware.can_frames import from_can_message, to_can_message
 
 __all__ = [
     "CanDevicePort",
@@ -235,26 +234,9 @@ class PtyPort(_SerialStreamPort):
 
     def __init__(self, faults: FaultPlan | None = None, link: str | None = None) -> None:
         super().__init__(faults)
-        self.master, slave = os.openpty()
-        tty.setraw(slave)
-        self.slave_name = os.ttyname(slave)
-        # Keep a slave fd open ourselves, so the master never sees a hang-up between host sessions.
-        self._slave_keepalive = slave
-        os.set_blocking(self.master, False)
-        self.link = link
-        if link:
-            if os.path.lexists(link):
-                # Only ever replace a link of our own (a symlink to a pty), never a user's file.
-                target = os.readlink(link) if os.path.islink(link) else ""
-                if not target.startswith("/dev/pts/"):
-                    os.close(self.master)
-                    os.close(slave)
-                    raise DeviceUriError(
-                        f"--serial {link}: exists and is not a link to a pseudo-terminal; "
-                        "choose another name (nothing was changed)"
-                    )
-                os.unlink(link)
-            os.symlink(self.slave_name, link)
+        self.pty = Pty(link)
+        self.master, self.slave_name, self.link = self.pty.master, self.pty.slave_name, self.pty.link
+        self._slave_keepalive = self.pty.slave_keepalive
         self._out = bytearray()
         self._heard_at = -math.inf  # when the host last sent anything
 
@@ -302,67 +284,7 @@ class PtyPort(_SerialStreamPort):
         return self._decode(data)
 
     def close(self) -> None:
-        for fd in (self.master, self._slave_keepalive):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        if self.link and os.path.islink(self.link):
-            os.unlink(self.link)
-
-
-class _OneClientServer:
-    """A TCP server on one address serving one client at a time (a new connection replaces the old
-    one). A client that stops reading is dropped after 0.5 s, so it never blocks the firmware."""
-
-    def __init__(self, host: str, port: int) -> None:
-        self.server = socket.create_server((host, port))
-        self.server.setblocking(False)
-        self.address: tuple[str, int] = self.server.getsockname()[:2]
-        self.client: socket.socket | None = None
-
-    def poll(self, timeout_s: float) -> tuple[str, bytes]:
-        """What happened within `timeout_s`: ("accepted", b""), ("data", bytes), ("closed", b"")
-        or ("", b"") for nothing."""
-        socks = [self.server] + ([self.client] if self.client else [])
-        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
-        if self.server in r:
-            conn, _ = self.server.accept()
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn.settimeout(0.5)
-            self.drop()
-            self.client = conn
-            return "accepted", b""
-        if self.client is None or self.client not in r:
-            return "", b""
-        try:
-            data = self.client.recv(65536)
-        except OSError:
-            data = b""
-        if not data:
-            self.drop()
-            return "closed", b""
-        return "data", data
-
-    def send(self, data: bytes) -> bool:
-        """Send to the client; False (and the client dropped) if there is none or it failed."""
-        if self.client is None:
-            return False
-        try:
-            self.client.sendall(data)
-            return True
-        except OSError:
-            self.drop()
-            return False
-
-    def drop(self) -> None:
-        if self.client is not None:
-            self.client.close()
-            self.client = None
-
-    def close(self) -> None:
-        self.drop()
-        self.server.close()
+        self.pty.close()
 
 
 class TcpSerialPort(_SerialStreamPort):
@@ -370,7 +292,7 @@ class TcpSerialPort(_SerialStreamPort):
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, faults: FaultPlan | None = None) -> None:
         super().__init__(faults)
-        self.tcp = _OneClientServer(host, port)
+        self.tcp = OneClientServer(host, port)
         self.address = self.tcp.address
 
     def describe(self) -> str:
@@ -456,8 +378,9 @@ class CanDevicePort(_CanFramePort):
 
 
 class SocketcandServerPort(_CanFramePort):
-    """A socketcand rawmode server on 127.0.0.1: a CAN bus across processes, for python-can's
-    `socketcand` client (`can:socketcand:CHANNEL?host=127.0.0.1&port=N`). One client at a time."""
+    """A socketcand rawmode server on 127.0.0.1 (`hal.device_io.SocketcandServer`) carrying our
+    protocol: a CAN bus across processes, for python-can's `socketcand` client
+    (`can:socketcand:CHANNEL?host=127.0.0.1&port=N`). One client at a time."""
 
     def __init__(
         self,
@@ -468,74 +391,24 @@ class SocketcandServerPort(_CanFramePort):
         faults: FaultPlan | None = None,
     ) -> None:
         super().__init__(node, faults)
-        self.tcp = _OneClientServer(host, port)
-        self.address = self.tcp.address
+        self.server = SocketcandServer(host, port, channel)
+        self.address = self.server.address
         self.channel = channel
-        self._buf = ""
-        self._phase = "closed"  # closed → hello → open → raw
-        self._hold_until = 0.0
 
     def describe(self) -> str:
         host, port = self.address
         query = f"host={host}&port={port}" + (f"&node={self.node}" if self.node != 1 else "")
         return f"can:socketcand:{self.channel}?{query}"
 
-    def _send_text(self, text: str) -> None:
-        if not self.tcp.send(text.encode("ascii")):
-            self._buf, self._phase = "", "closed"
-
     def _send(self, raws: list[CanFrame]) -> None:
-        # The client reads "< ok >" with a bare recv(): frames must not share that read, so hold
-        # them briefly after the handshake (they are lost, as on a bus nobody listened to yet).
-        if self._phase != "raw" or time.monotonic() < self._hold_until:
-            return
-        ts = time.time()
-        self._send_text(
-            "".join(f"< frame {f.arbitration_id:03X} {ts:.6f} {f.data.hex().upper()} >" for f in raws)
-        )
+        self.server.send(raws)
 
     def _receive(self, timeout_s: float) -> list[Message]:
-        what, data = self.tcp.poll(timeout_s)
-        if what == "accepted":
-            self._buf, self._phase = "", "hello"
-            self._send_text("< hi >")
-        elif what == "closed":
-            self._buf, self._phase = "", "closed"
-        if what != "data":
-            return []
-        self._buf += data.decode("ascii", "replace")
         out: list[Message] = []
-        while True:
-            start, end = self._buf.find("<"), self._buf.find(">")
-            if start < 0 or end < 0:
-                self._buf = self._buf[-200:] if start < 0 else self._buf[start:]
-                break
-            command, self._buf = self._buf[start + 1 : end].split(), self._buf[end + 1 :]
-            out += self._command(command)
+        for frame in self.server.receive(timeout_s):
+            out += self._accept(frame)
+        self.bad_frames += self.server.take_bad()
         return out
 
-    def _command(self, words: list[str]) -> list[Message]:
-        if not words:
-            return []
-        if words[0] == "open" and self._phase == "hello":
-            self._phase = "open"
-            self._send_text("< ok >")
-        elif words[0] == "rawmode" and self._phase == "open":
-            self._phase = "raw"
-            self._hold_until = time.monotonic() + 0.2
-            self._send_text("< ok >")
-        elif words[0] == "send" and self._phase == "raw" and len(words) >= 3:
-            try:
-                ident, length = int(words[1], 16), int(words[2], 16)
-                data = bytes(int(b, 16) for b in words[3 : 3 + length])
-            except ValueError:
-                self.bad_frames += 1
-                return []
-            self._hold_until = 0.0  # the client is reading frames now
-            return self._accept(CanFrame(ident, data, is_extended_id=len(words[1]) > 3))
-        else:
-            self.bad_frames += 1
-        return []
-
     def close(self) -> None:
-        self.tcp.close()
+        self.server.close()

@@ -28,11 +28,11 @@ from urllib.parse import parse_qsl
 import can
 import numpy as np
 
-from firmware_protocol import CanFrame, Message
-from hal.backends.device_ports import SocketcandServerPort
-from hal.backends.emulation import PlantFactory, ServoEmulator
-from hal.backends.odrive import DEFAULT_MM_PER_REV
-from hal.backends.odrive_messages import (
+from firmware_protocol import CanFrame
+from hal.device_io import SocketcandServer
+from hal.errors import DeviceUriError
+from hal.odrive.bus import DEFAULT_MM_PER_REV
+from hal.odrive.messages import (
     BY_ID,
     AxisError,
     AxisState,
@@ -42,25 +42,13 @@ from hal.backends.odrive_messages import (
     decode,
     encode,
 )
-from hal.backends.servo_robot import FloatArray, SliderMapping, floats
-from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
+from hal.servo.bus import FloatArray, SliderMapping, floats
+from hal.servo.emulator import PlantFactory, ServoEmulator
 
 __all__ = ["OdriveEmulator"]
 
 DEFAULT_BITRATE = 250_000  # the ODrive's factory CAN baud rate
-
-
-class _RawSocketcand(SocketcandServerPort):
-    """The virtual firmware's socketcand server, carrying raw frames instead of our protocol."""
-
-    def __init__(self, host: str, port: int, channel: str) -> None:
-        super().__init__(host, port, channel)
-        self.frames: list[CanFrame] = []
-
-    def _accept(self, frame: CanFrame) -> list[Message]:
-        self.frames.append(frame)
-        return []
 
 
 class _Axis:
@@ -138,7 +126,7 @@ class OdriveEmulator(ServoEmulator):
             "Get_Iq": floats(opts.get("iq_ms", "10"), "iq_ms", 1, label)[0] * 1e-3,
             "Heartbeat": floats(opts.get("heartbeat_ms", "100"), "heartbeat_ms", 1, label)[0] * 1e-3,
         }
-        self._server: _RawSocketcand | None = None
+        self._server: SocketcandServer | None = None
         self._bus: can.BusABC | None = None
         if where.startswith("serve"):
             rest = where[len("serve") :].lstrip(":")
@@ -146,7 +134,7 @@ class OdriveEmulator(ServoEmulator):
             host, _, port = rest.rpartition(":")
             if not port.isdigit() or not 0 <= int(port) <= 65535:
                 raise DeviceUriError(f"{label}: expected serve:127.0.0.1:PORT (0 picks a free port)")
-            self._server = _RawSocketcand(host or "127.0.0.1", int(port), channel or "vcan0")
+            self._server = SocketcandServer(host or "127.0.0.1", int(port), channel or "vcan0")
             host, port_no = self._server.address
             self._uri_base = f"odrive:socketcand:{self._server.channel}?host={host}&port={port_no}"
         else:
@@ -289,7 +277,7 @@ class OdriveEmulator(ServoEmulator):
         if not due:
             return
         if self._server is not None:
-            self._server._send(due)
+            self._server.send(due)
         elif self._bus is not None:
             for f in due:
                 try:
@@ -305,9 +293,7 @@ class OdriveEmulator(ServoEmulator):
         wait = timeout_s if not self._out else max(0.0, min(timeout_s, self._out[0][0] - time.monotonic()))
         frames: list[tuple[CanFrame, bool]] = []
         if self._server is not None:
-            self._server._receive(wait)
-            frames = [(f, False) for f in self._server.frames]
-            self._server.frames = []
+            frames = [(f, False) for f in self._server.receive(wait)]
         elif self._bus is not None:
             raw = self._bus.recv(timeout=wait)
             while raw is not None:

@@ -20,7 +20,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 import firmware_protocol as fp
-from hal.backends.links import Link
 from hal.errors import (
     AckTimeout,
     CommandRefused,
@@ -30,6 +29,7 @@ from hal.errors import (
     LinkLost,
     ProtocolMismatch,
 )
+from hal.firmware.links import Link
 
 __all__ = ["ClockEstimate", "DeviceSession", "LossCounters", "SessionConfig", "TelemetryFrames"]
 

@@ -1,6 +1,6 @@
 """Two emulated DYNAMIXEL X-series servos on a pseudo-terminal, moving the plant's sliders.
 
-Each servo has the model's control table (hal.backends.dynamixel_table, from ROBOTIS's e-manual)
+Each servo has the model's control table (hal.dynamixel.table, from ROBOTIS's e-manual)
 and answers Protocol 2.0 as the servo does: Ping, Read, Write, Reboot, Sync Read, Fast Sync Read,
 Sync Write; EEPROM writable only with torque off; range checks; Status Return Level; the Bus
 Watchdog (98, 20 ms units, armed while torque is on; when it trips the servo stops where it is,
@@ -26,9 +26,9 @@ from urllib.parse import parse_qsl
 
 import numpy as np
 
-from hal.backends.device_ports import PtyPort
-from hal.backends.dynamixel import mapping_from, mapping_query
-from hal.backends.dynamixel_table import (
+from hal.device_io import Pty
+from hal.dynamixel.bus import mapping_from, mapping_query
+from hal.dynamixel.table import (
     ADDR,
     BAUD_RATES,
     BROADCAST_ID,
@@ -51,10 +51,10 @@ from hal.backends.dynamixel_table import (
     status_packet,
     unstuff,
 )
-from hal.backends.emulation import PlantFactory, ServoEmulator
-from hal.backends.servo_robot import FloatArray
 from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
+from hal.servo.bus import FloatArray
+from hal.servo.emulator import PlantFactory, ServoEmulator
 
 __all__ = ["DynamixelEmulator", "EmulatedServo", "parse_emulator_spec"]
 
@@ -180,7 +180,7 @@ class DynamixelEmulator(ServoEmulator):
         self.servos = [EmulatedServo(self.model, i) for i in ids]
         for s in self.servos:
             s.set("baud_rate", by_rate[int(baud)])
-        self.port = PtyPort(None, link=link or None)  # the pty; we speak DYNAMIXEL on its master
+        self.port = Pty(link or None)  # we speak DYNAMIXEL on its master
         self.fd = self.port.master
         self._rx = bytearray()
         self._out: list[tuple[float, bytes]] = []  # (wall time the last byte arrives, bytes)

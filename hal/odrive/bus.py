@@ -33,7 +33,8 @@ import can
 import numpy as np
 
 import firmware_protocol as fp
-from hal.backends.odrive_messages import (
+from hal.errors import DeviceUriError, LinkError
+from hal.odrive.messages import (
     AxisError,
     AxisState,
     ControlMode,
@@ -42,18 +43,9 @@ from hal.backends.odrive_messages import (
     decode,
     encode,
 )
-from hal.backends.servo_robot import (
-    BusFacts,
-    Feedback,
-    FloatArray,
-    ServoBus,
-    ServoRobot,
-    SliderMapping,
-    floats,
-    parse_query,
-)
-from hal.errors import DeviceUriError, LinkError
 from hal.robot import ServoLimits
+from hal.servo.bus import BusFacts, Feedback, FloatArray, ServoBus, SliderMapping, floats, parse_query
+from hal.servo.robot import ServoRobot
 
 __all__ = ["DEFAULT_MM_PER_REV", "OdriveBus", "open_robot", "parse_uri"]
 
@@ -369,7 +361,7 @@ def parse_uri(text: str) -> dict[str, Any]:
 
 def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot_options: Any) -> ServoRobot:
     """The robot an odrive: URI names: both axes in closed loop, holding where they are."""
-    from hal.backends.plant_channel import PlantChannelClient
+    from hal.servo.plant_channel import PlantChannelClient
 
     cfg = parse_uri(text)
     bus = OdriveBus(cfg["interface"], cfg["channel"], cfg["nodes"], cfg["bus_options"], cfg["log"])
@@ -393,25 +385,3 @@ def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot
         if plant is not None:
             plant.close()
         raise
-
-
-def _emulator(spec: str, make_plant: Any, *, speed: float, events: Any) -> Any:
-    from hal.backends.odrive_emulator import OdriveEmulator
-
-    return OdriveEmulator(spec, make_plant, speed=speed, events=events)
-
-
-def _backend() -> Any:
-    from hal.backends.registry import Backend
-
-    return Backend(
-        kind="odrive",
-        summary="two ODrive axes over CANSimple on any python-can bus",
-        open_robot=open_robot,
-        parse_uri=parse_uri,
-        make_emulator=_emulator,
-        uri_example="odrive:socketcan:can0?nodes=0,1",
-    )
-
-
-BACKEND = _backend()

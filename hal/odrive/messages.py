@@ -3,7 +3,7 @@
 standard 11-bit ids `(node_id << 5) | cmd_id`, node ids 0..63, little-endian, IEEE 754 floats.
 `Get_*` messages come from the ODrive, cyclically (rates set in its `axis.config.can.*_msg_rate_ms`)
 or on request (an RTR frame with the same id). No I/O; `export_dbc()` writes the same table as a DBC
-file (hal/backends/odrive.dbc is its output for nodes 0 and 1).
+file (hal/odrive/odrive.dbc is its output for nodes 0 and 1).
 """
 
 from __future__ import annotations

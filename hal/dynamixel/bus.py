@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 import firmware_protocol as fp
-from hal.backends.dynamixel_table import (
+from hal.dynamixel.table import (
     ADDR,
     BAUD_RATES,
     CURRENT_A_PER_UNIT,
@@ -37,18 +37,10 @@ from hal.backends.dynamixel_table import (
     WATCHDOG_S_PER_UNIT,
     ModelSpec,
 )
-from hal.backends.servo_robot import (
-    BusFacts,
-    Feedback,
-    FloatArray,
-    ServoBus,
-    ServoRobot,
-    SliderMapping,
-    floats,
-    parse_query,
-)
 from hal.errors import DeviceUriError, LinkError
 from hal.robot import ServoLimits
+from hal.servo.bus import BusFacts, Feedback, FloatArray, ServoBus, SliderMapping, floats, parse_query
+from hal.servo.robot import ServoRobot
 
 __all__ = ["DEFAULT_MM_PER_REV", "DynamixelBus", "default_rate_hz", "open_robot", "parse_uri"]
 
@@ -382,7 +374,7 @@ def parse_uri(text: str) -> dict[str, Any]:
 
 def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot_options: Any) -> ServoRobot:
     """The robot a dynamixel: URI names, connected, configured and holding still."""
-    from hal.backends.plant_channel import PlantChannelClient
+    from hal.servo.plant_channel import PlantChannelClient
 
     cfg = parse_uri(text)
     bus = DynamixelBus(
@@ -407,25 +399,3 @@ def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot
         if plant is not None:
             plant.close()
         raise
-
-
-def _emulator(spec: str, make_plant: Any, *, speed: float, events: Any) -> Any:
-    from hal.backends.dynamixel_emulator import DynamixelEmulator
-
-    return DynamixelEmulator(spec, make_plant, speed=speed, events=events)
-
-
-def _backend() -> Any:
-    from hal.backends.registry import Backend
-
-    return Backend(
-        kind="dynamixel",
-        summary="two DYNAMIXEL X-series servos on one serial bus (Protocol 2.0, dynamixel-sdk)",
-        open_robot=open_robot,
-        parse_uri=parse_uri,
-        make_emulator=_emulator,
-        uri_example="dynamixel:/dev/ttyUSB0?ids=1,2&baudrate=57600",
-    )
-
-
-BACKEND = _backend()

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from hal.backends.device_ports import _OneClientServer  # the one-client TCP server the virtual firmware uses
-from hal.backends.servo_robot import FloatArray, PlantLink
+from hal.device_io import OneClientServer
 from hal.errors import DeviceUriError, LinkError
+from hal.servo.bus import FloatArray, PlantLink
 
 __all__ = ["PlantChannelClient", "PlantChannelServer"]
 
@@ -34,7 +34,7 @@ class PlantChannelServer:
     streams the distance after a mark."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
-        self.tcp = _OneClientServer(host, port)
+        self.tcp = OneClientServer(host, port)
         self.address = self.tcp.address
         self._buf = b""
         self.marked_at_s: float | None = None

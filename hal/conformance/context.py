@@ -1,0 +1,261 @@
+"""What every check shares: the spec's numbers each is judged by and the section it checks, the
+suite's options, a check's `Outcome`, and the `Context` (the probe, what the handshake learnt, the
+oscillator run in progress) with the helpers that bring the device to the state a check needs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import firmware_protocol as fp
+from hal.conformance.probe import Answer, Probe, Rx
+from hal.conformance.trace import Trace, decode_telemetry
+
+__all__ = ["Check", "Context", "Outcome", "Run", "Soak", "SuiteOptions", "Wave", "skip"]
+
+S = fp.DeviceState
+F = fp.ServoFlags
+ACK_LIMIT_S = 0.010  # the spec's number: an acked command is answered within 10 ms
+MAX_CONTROL_PERIOD_S = 0.002  # the spec allows any control period from 0.5 to 2 ms
+STATUS_HZ = 50  # the suite asks for Status at 50 Hz, so a state change shows within 20 ms
+PHASE_LIMIT_DEG = 0.5
+START_FIT_LIMIT_S = 500e-6
+START_LEAD_S = 0.6  # far enough ahead that a host's clock mapping never puts it in the device's past
+RATE_TOLERANCE = 0.01
+HOST_RATE_MIN_SOAK_S = 5.0  # shorter soaks (--quick) report the host-clock rate without judging it
+HOST_JITTER_S = 0.02  # how late the host may see the soak's first or last frame (a busy host)
+ODOMETRY_HZ = 100.0
+ODOMETRY_RATE_TOLERANCE = 0.20  # the host times each message itself; a rate off by a little is harmless
+ODOMETRY_BACKWARD_MM = 0.5
+ODOMETRY_RESET_AFTER_S = 0.003  # the first message surely sent after the Start committed
+SAMPLE_CLOCK_EVERY = 128
+MAX_GAP_SAMPLES = 4  # a few lost frames are the link's; a longer gap is a device that stalled
+TRIP_EARLY_S = 0.02  # how well a loaded host maps its Heartbeat's send time onto the device clock
+ALPHA_TOLERANCE = 0.10
+SETPOINT_LIMIT_MM = 0.015  # one raw unit of command_mm (0.01 mm) plus rounding
+
+NO_CAPABILITY = fp.Capability(0)
+SEC_INFO = "DeviceInfo — 0x21, DeviceLimits — 0x29; For the host"
+SEC_ACKS = "Sequence numbers, acknowledgements and timing"
+SEC_LIMITS = "Limits; States (Start)"
+SEC_START = "States (Start); Start — 0x27"
+SEC_STREAMS = "Sequence numbers, acknowledgements and timing (Telemetry, SampleClock)"
+SEC_SYNC = "Sequence numbers, acknowledgements and timing (TimeSyncRequest)"
+SEC_WATCHDOG = "The watchdog"
+SEC_ESTOP = "States (EStop)"
+SEC_STOP = "States (Stop); The waveform (discretisation)"
+SEC_CLEAR = "States (ClearFault)"
+SEC_DIRECT = "States (IDLE: the first Setpoint enters DIRECT; Stop in DIRECT)"
+SEC_ODOMETRY = "Streams and timing (Odometry)"
+SEC_GARBAGE = "Answers to what a device does not expect"
+SEC_RESET = "States (ResetPlant)"
+
+
+@dataclass(frozen=True, slots=True)
+class SuiteOptions:
+    """How the suite runs. `host_allowance_s` is added to the spec's 10 ms for what the host itself
+    adds to every round trip (a Python reader thread on a pty or USB-serial link); see
+    docs/conformance.md."""
+
+    soak_s: float = 10.0
+    telemetry_rate_hz: int = 1000
+    watchdog_ms: int = 200
+    heartbeat_period_s: float = 0.02
+    host_allowance_s: float = 0.005
+    ack_wait_s: float = 0.25
+    latency_rounds: int = 20
+
+
+@dataclass(frozen=True, slots=True)
+class Outcome:
+    """What one check found."""
+
+    passed: bool
+    measured: float | int | str | None
+    limit: str
+    unit: str = ""
+    detail: str = ""
+    skipped: bool = False
+
+
+def skip(reason: str) -> Outcome:
+    return Outcome(True, None, "", detail=reason, skipped=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Wave:
+    """The oscillator the suite runs: one amplitude and frequency, a phase per servo."""
+
+    amplitude_mm: float
+    frequency_hz: float
+    alpha_per_s: float
+    coupling_per_s: float
+    phases_deg: tuple[float, ...]
+
+
+@dataclass(slots=True)
+class Run:
+    """An oscillator run the suite started: the requested device start time and where it began in
+    the record."""
+
+    t0_s: float
+    mark: int
+    start: Answer
+
+
+@dataclass(slots=True)
+class Soak:
+    rxs: list[Rx]
+    trace: Trace
+    bad_frames: int
+    seconds: float
+
+
+@dataclass(slots=True)
+class Context:
+    """What the checks share."""
+
+    probe: Probe
+    opts: SuiteOptions
+    info: fp.DeviceInfo | None = None
+    limits: dict[int, fp.DeviceLimits] = field(default_factory=dict)
+    wave: Wave | None = None
+    run: Run | None = None
+    first_fit: tuple[list[float], list[float]] | None = None  # phases and amplitudes, first cycle
+    first_run: Run | None = None  # the run they were fitted in
+    soak: Soak | None = None
+    telemetry_ack_mark: int | None = None  # where the setup's ConfigureTelemetry was acked
+    abort: str | None = None  # set when nothing after this can be judged (no device, wrong protocol)
+
+    @property
+    def n(self) -> int:
+        return self.info.servo_count if self.info is not None else 2
+
+    @property
+    def caps(self) -> fp.Capability:
+        return fp.Capability(self.info.capabilities) if self.info is not None else fp.Capability(0)
+
+    # ------------------------------------------------------------------ state helpers
+    def status(self) -> fp.Status | None:
+        return self.probe.fresh_status(0.5)
+
+    def recover_idle(self, timeout_s: float = 3.0) -> bool:
+        """Bring the device to IDLE: Stop, and ClearFault if something is latched."""
+        p = self.probe
+        p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+        st = self.status()
+        if st is not None and st.state in (S.FAULT, S.ESTOP):
+            p.command(fp.ClearFault, self.opts.ack_wait_s)
+        if p.wait_state({S.IDLE}, timeout_s):
+            self.run = None
+            return True
+        return False
+
+    def stage(self, wave: Wave | None = None) -> list[Answer]:
+        """Stage every servo's waveform and shape."""
+        w = wave or self.wave
+        assert w is not None
+        p, wait = self.probe, self.opts.ack_wait_s
+        out = []
+        for s in range(self.n):
+            out.append(
+                p.command(
+                    fp.StageWaveform,
+                    wait,
+                    servo=s,
+                    amplitude_mm=w.amplitude_mm,
+                    frequency_hz=w.frequency_hz,
+                    phase_deg=w.phases_deg[s % len(w.phases_deg)],
+                )
+            )
+            out.append(
+                p.command(
+                    fp.StageShape,
+                    wait,
+                    servo=s,
+                    offset_mm=0.0,
+                    duty=0.5,
+                    coupling_per_s=w.coupling_per_s,
+                    alpha_per_s=w.alpha_per_s,
+                )
+            )
+        return out
+
+    def start_run(self, delay_s: float = 0.15) -> Run | None:
+        """Stage the suite's wave and Start it `delay_s` ahead on the device clock (on a whole
+        millisecond, where the reference firmware's ticks fall); None if it did not start."""
+        p = self.probe
+        self.stage()
+        p.sync_now()
+        t0_us = round((p.device_now_s() + delay_s) * 1e3) * 1000
+        t0_s = t0_us * 1e-6
+        mark = p.mark()
+        ans = p.command(
+            fp.Start,
+            self.opts.ack_wait_s,
+            servo_mask=fp.ALL_SERVOS,
+            start_time_us=(t0_us % (1 << 32)) or 1000,
+        )
+        if isinstance(ans.reply, fp.Nack):
+            return None
+        if not p.wait_state({S.RUNNING}, delay_s + 2.0, since=mark):  # a loaded host's device is late
+            return None
+        self.run = Run(t0_s, mark, ans)
+        return self.run
+
+    def ensure_running(self, settled_s: float = 0.3) -> Run | None:
+        """The oscillator run in progress, or a new one; waits until it is `settled_s` old."""
+        st = self.status()
+        if self.run is None or st is None or st.state != S.RUNNING:
+            self.recover_idle()
+            if self.start_run() is None:
+                return None
+        assert self.run is not None
+        left = self.run.t0_s + settled_s - self.probe.device_now_s()
+        if left > 0:
+            time.sleep(left)
+        return self.run
+
+    def trace(self, since: int, until: int | None = None) -> Trace:
+        """The telemetry received after `since`, decoded from the SampleClock before it (so a window
+        without a SampleClock of its own is still indexed and timed, as far as its seq allows)."""
+        p = self.probe
+        anchor = p.last_index(fp.SampleClock, since)
+        rxs = p.since(since if anchor is None else anchor, until)
+        tr = decode_telemetry(rxs, self.opts.telemetry_rate_hz, self.n)
+        if anchor is None or anchor == since:
+            return tr
+        first = p.since(since, since + 1)
+        return tr.arrived_from(first[0].host_s) if first else tr.between(math.inf, math.inf)
+
+    def sleep_until_device(self, t_s: float) -> None:
+        left = t_s - self.probe.device_now_s()
+        if left > 0:
+            time.sleep(left)
+
+
+Runner = Callable[[Context], Outcome]
+
+
+@dataclass(frozen=True, slots=True)
+class Check:
+    name: str
+    section: str
+    run: Runner
+    needs: fp.Capability = NO_CAPABILITY
+    doc: str = ""
+
+
+def ms(x_s: float | None) -> str:
+    return "—" if x_s is None or not math.isfinite(x_s) else f"{x_s * 1e3:.2f} ms"
+
+
+def wrap_deg(x: float) -> float:
+    return (x + 180.0) % 360.0 - 180.0
+
+
+def nacked(ans: Answer) -> str:
+    return ans.describe()

@@ -1,0 +1,319 @@
+"""The drive: commands beyond the limits refused, the Start at its device time, the phase difference
+from the first cycle, the soft stop's decay at α, and direct setpoints.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+import firmware_protocol as fp
+from hal.conformance.context import (
+    ALPHA_TOLERANCE,
+    PHASE_LIMIT_DEG,
+    SETPOINT_LIMIT_MM,
+    START_FIT_LIMIT_S,
+    START_LEAD_S,
+    Context,
+    F,
+    Outcome,
+    S,
+    wrap_deg,
+)
+from hal.conformance.probe import Answer
+from hal.conformance.trace import fit_decay, fit_phases
+
+__all__ = ["check_limits", "check_phase", "check_setpoint", "check_start_time", "check_stop_decay"]
+
+
+def check_limits(c: Context) -> Outcome:
+    """Start beyond a servo's travel or speed, and ConfigureLimits above DeviceLimits, are refused with
+    Nack LIMIT naming the servo, and nothing moves."""
+    p, o = c.probe, c.opts
+    assert c.wave is not None
+    c.recover_idle()
+    c.stage()
+    mark = p.mark()
+    results: list[tuple[str, Answer, int]] = []
+    notes = []
+    # Beyond travel, on the last servo (so the detail must name it, not servo 0).
+    s_t = c.n - 1
+    lim_t = c.limits[s_t]
+    reach = lim_t.travel_mm + 1.0
+    if reach <= 200.0:
+        amp = min(100.0, reach)
+        off = round(reach - amp, 2)
+        f_slow = round(max(0.001, min(c.wave.frequency_hz, 0.25 * lim_t.speed_mm_s / (2 * math.pi * amp))), 3)
+        p.command(
+            fp.StageWaveform, o.ack_wait_s, servo=s_t, amplitude_mm=amp, frequency_hz=f_slow, phase_deg=0.0
+        )
+        p.command(
+            fp.StageShape,
+            o.ack_wait_s,
+            servo=s_t,
+            offset_mm=off,
+            duty=0.5,
+            coupling_per_s=0.0,
+            alpha_per_s=c.wave.alpha_per_s,
+        )
+        results.append(
+            ("travel", p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=0), s_t)
+        )
+        c.recover_idle(1.0)
+        c.stage()
+    else:
+        notes.append(
+            f"travel {lim_t.travel_mm:g} mm cannot be exceeded by one command (|O|+A ≤ 200 mm): not tried"
+        )
+    # Beyond speed, on servo 0.
+    lim_s = c.limits[0]
+    amp = round(
+        min(max(c.wave.amplitude_mm, 1.5 * lim_s.speed_mm_s / (2 * math.pi * 18.0)), 0.9 * lim_s.travel_mm), 2
+    )
+    f_fast = 1.5 * lim_s.speed_mm_s / (2 * math.pi * amp)
+    if f_fast <= 20.0:
+        p.command(
+            fp.StageWaveform,
+            o.ack_wait_s,
+            servo=0,
+            amplitude_mm=amp,
+            frequency_hz=round(f_fast, 3),
+            phase_deg=0.0,
+        )
+        results.append(
+            ("speed", p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=0), 0)
+        )
+        c.recover_idle(1.0)
+        c.stage()
+    else:
+        notes.append(f"speed {lim_s.speed_mm_s:g} mm/s cannot be exceeded within 20 Hz: not tried")
+    # ConfigureLimits above the device's own maxima.
+    above = fp.ConfigureLimits.FIELDS[2].hi
+    if lim_s.travel_mm + 1.0 <= above:
+        results.append(
+            (
+                "ConfigureLimits",
+                p.command(
+                    fp.ConfigureLimits,
+                    o.ack_wait_s,
+                    servo=0,
+                    travel_mm=lim_s.travel_mm + 1.0,
+                    current_a=lim_s.current_a,
+                    speed_mm_s=lim_s.speed_mm_s,
+                ),
+                0,
+            )
+        )
+    time.sleep(0.15)
+    rxs = p.since(mark)
+    moved_state = [
+        rx.msg.state
+        for rx in rxs
+        if isinstance(rx.msg, fp.Status) and rx.msg.state in (S.RUNNING, S.STOPPING)
+    ]
+    tr = c.trace(mark)
+    oscillating = int(sum(np.sum(tr.has(s, F.OSCILLATING)) for s in range(c.n)))
+    problems = [
+        f"{what}: {a.describe()} (expected Nack LIMIT detail {servo})"
+        for what, a, servo in results
+        if not a.nack(fp.NackCode.LIMIT, servo)
+    ]
+    if moved_state or oscillating:
+        problems.append(
+            f"it moved: {len(moved_state)} Status RUNNING/STOPPING, {oscillating} samples OSCILLATING"
+        )
+    refused = sum(1 for _, a, s in results if a.nack(fp.NackCode.LIMIT, s))
+    c.recover_idle()
+    return Outcome(
+        bool(results) and not problems,
+        f"{refused}/{len(results)} refused with Nack LIMIT (servo named); "
+        f"moved: {'yes' if moved_state or oscillating else 'no'}",
+        "every one refused, nothing moves",
+        detail="; ".join(problems + notes) or ", ".join(f"{w}: {a.describe()}" for w, a, _ in results),
+    )
+
+
+def check_start_time(c: Context) -> Outcome:
+    """Start at a device time 600 ms ahead: both servos show OSCILLATING from the same sample, the
+    first one at or after the requested time and within one sample period of it, and the commanded
+    waves (fitted over the first cycle) started within 500 µs of it."""
+    assert c.wave is not None
+    c.recover_idle()
+    run = c.start_run(delay_s=START_LEAD_S)
+    if run is None:
+        return Outcome(False, None, "", detail="the Start was refused or the device never entered RUNNING")
+    period_s = 1.0 / c.wave.frequency_hz
+    c.sleep_until_device(run.t0_s + period_s + 0.05)
+    tr = c.trace(run.mark)
+    sample_s = 1.0 / c.opts.telemetry_rate_hz
+    problems = []
+    switches = [tr.switch(s, F.OSCILLATING, True) for s in range(c.n)]
+    err_flags = math.nan
+    first_k: list[int] = []
+    if any(sw is None for sw in switches):
+        problems.append("a servo never showed OSCILLATING")
+    else:
+        before = max(sw[0] for sw in switches if sw is not None)
+        after = min(sw[1] for sw in switches if sw is not None)
+        first_k = [int(tr.k[sw[1]]) for sw in switches if sw is not None]
+        if before >= after:
+            problems.append(f"servos began at different samples {first_k}")
+        else:
+            err_flags = float(tr.time_s[before + 1]) - run.t0_s
+            if not -1e-4 <= err_flags <= sample_s + 1e-4:
+                problems.append(f"first OSCILLATING sample {err_flags * 1e6:+.0f} µs from the requested time")
+    window = tr.between(run.t0_s, run.t0_s + period_s)
+    phases, amps = fit_phases(window, run.t0_s, c.wave.frequency_hz, c.wave.alpha_per_s)
+    c.first_fit = (phases, amps)
+    c.first_run = run
+    lags = [wrap_deg(c.wave.phases_deg[s] - phases[s]) / (360.0 * c.wave.frequency_hz) for s in range(c.n)]
+    worst = max((abs(x) for x in lags), default=math.nan)
+    if not worst <= START_FIT_LIMIT_S:
+        problems.append(f"the commanded waves started {', '.join(f'{x * 1e6:+.0f}' for x in lags)} µs off")
+    return Outcome(
+        not problems,
+        round(worst * 1e6, 1) if math.isfinite(worst) else None,
+        f"|start error| ≤ {START_FIT_LIMIT_S * 1e6:g} µs (from the commanded waves); "
+        "first OSCILLATING sample "
+        f"of both servos the same, 0…{sample_s * 1e6:g} µs after the requested time",
+        unit="µs",
+        detail=f"first OSCILLATING sample {err_flags * 1e6:+.0f} µs after the requested time "
+        f"(samples {first_k}); " + "; ".join(problems),
+    )
+
+
+def check_phase(c: Context) -> Outcome:
+    """The phase difference of the commanded waves over the first cycle equals the staged one."""
+    assert c.wave is not None
+    if c.first_fit is None or c.run is None:
+        c.recover_idle()
+        run = c.start_run()
+        if run is None:
+            return Outcome(False, None, "", detail="the oscillator did not start")
+        period_s = 1.0 / c.wave.frequency_hz
+        c.sleep_until_device(run.t0_s + period_s + 0.05)
+        window = c.trace(run.mark).between(run.t0_s, run.t0_s + period_s)
+        c.first_fit = fit_phases(window, run.t0_s, c.wave.frequency_hz, c.wave.alpha_per_s)
+    phases, amps = c.first_fit
+    errors = [
+        wrap_deg((phases[s] - phases[0]) - (c.wave.phases_deg[s] - c.wave.phases_deg[0]))
+        for s in range(1, c.n)
+    ]
+    worst = max((abs(e) for e in errors), default=math.nan)
+    return Outcome(
+        worst <= PHASE_LIMIT_DEG,
+        round(worst, 3) if math.isfinite(worst) else None,
+        f"≤ {PHASE_LIMIT_DEG}° over the first cycle",
+        unit="°",
+        detail="fitted phases "
+        + ", ".join(f"{x:.2f}°" for x in phases)
+        + f" (staged {', '.join(f'{x:g}°' for x in c.wave.phases_deg)}), amplitudes "
+        + ", ".join(f"{a:.3f} mm" for a in amps),
+    )
+
+
+def check_stop_decay(c: Context) -> Outcome:
+    """Stop (sent with servo_mask 0x01: a v2 device stops every servo whatever the mask) makes every
+    commanded amplitude decay at the staged α (±10 %, fitted), then IDLE once below 1 µm."""
+    p = c.probe
+    assert c.wave is not None
+    run = c.ensure_running(settled_s=0.4)
+    if run is None:
+        return Outcome(False, None, "", detail="the oscillator did not start")
+    p.sync_now(5)
+    mark = p.mark()
+    t_stop = p.device_time(p.send(fp.Stop(servo_mask=0x01)))
+    alpha = c.wave.alpha_per_s
+    settle_s = math.log(c.wave.amplitude_mm / 1e-3) / alpha
+    idle = p.wait_for(lambda m: isinstance(m, fp.Status) and m.state == S.IDLE, settle_s + 0.5, mark)
+    time.sleep(0.05)
+    window = c.trace(mark).between(t_stop + 0.02, t_stop + min(settle_s, 3.0 / alpha) + 0.02)
+    phases = c.first_fit[0] if c.first_fit is not None and c.run is c.first_run else list(c.wave.phases_deg)
+    alphas, res = fit_decay(window, t_stop, c.wave.frequency_hz, run.t0_s, phases)
+    errors = [abs(a / alpha - 1) for a in alphas]
+    worst_i = int(np.argmax(errors)) if errors else 0
+    problems = []
+    if not max(errors, default=math.inf) <= ALPHA_TOLERANCE:
+        problems.append("decay rate off")
+    states = {S(rx.msg.state).name for rx in p.since(mark) if isinstance(rx.msg, fp.Status)}
+    if "STOPPING" not in states:
+        problems.append("no Status STOPPING")
+    if idle is None:
+        problems.append(f"not IDLE within {settle_s + 0.5:.2f} s")
+    c.run = None
+    return Outcome(
+        not problems,
+        round(alphas[worst_i], 3) if alphas and math.isfinite(alphas[worst_i]) else None,
+        f"{alpha:g} /s ± {ALPHA_TOLERANCE:.0%}; IDLE within {settle_s + 0.5:.2f} s",
+        unit="1/s",
+        detail="fitted α "
+        + ", ".join(f"{a:.2f}" for a in alphas)
+        + " /s (RMS residual "
+        + ", ".join(f"{r:.3f}" for r in res)
+        + " mm); states "
+        + ", ".join(sorted(states))
+        + "; "
+        + "; ".join(problems),
+    )
+
+
+def check_setpoint(c: Context) -> Outcome:
+    """From IDLE, Setpoints streamed at 100 Hz ramp both servos by 1 mm: the device enters DIRECT, the
+    commanded position (Telemetry.command_mm) is the last setpoint, and Stop returns to IDLE at once
+    holding it."""
+    p = c.probe
+    c.recover_idle()
+    time.sleep(0.05)
+    tr = c.trace(max(0, p.mark() - 1500))  # the latest samples, with a SampleClock among them
+    hold = []
+    for s in range(c.n):
+        col = tr.command_mm[:, s]
+        col = col[np.isfinite(col)]
+        hold.append(float(col[-1]) if len(col) else 0.0)
+    step = [min(1.0, 0.1 * c.limits[s].travel_mm) * (1 if hold[s] <= 0 else -1) for s in range(c.n)]
+    mark = p.mark()
+    seqs = [0] * c.n
+    steps = 30
+    for i in range(1, steps + 1):
+        for s in range(c.n):
+            p.send(fp.Setpoint(servo=s, seq=seqs[s], position_mm=round(hold[s] + step[s] * i / steps, 2)))
+            seqs[s] = (seqs[s] + 1) % 256
+        time.sleep(0.01)
+    target = [round(hold[s] + step[s], 2) for s in range(c.n)]
+    time.sleep(0.15)
+    in_direct = p.wait_state({S.DIRECT}, 0.1, since=mark)
+    mark_stop = p.mark()
+    p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    idle = p.wait_for(lambda m: isinstance(m, fp.Status) and m.state == S.IDLE, 0.2, mark_stop)
+    time.sleep(0.1)
+    tr = c.trace(mark)
+    problems = []
+    if not in_direct:
+        problems.append("no Status DIRECT")
+    errs = []
+    for s in range(c.n):
+        # The device's own record, not the host's clock: its last samples in DIRECT, and after them.
+        direct = np.flatnonzero(tr.has(s, F.DIRECT))
+        if len(direct) < 10:
+            problems.append(f"servo {s}: {len(direct)} samples flagged DIRECT")
+            continue
+        last = direct[-1]
+        for col in (tr.command_mm[last - 9 : last + 1, s], tr.command_mm[last + 1 :, s]):
+            col = col[np.isfinite(col)]
+            if len(col):
+                errs.append(float(np.max(np.abs(col - target[s]))))
+    if idle is None:
+        problems.append("not IDLE within 0.2 s of Stop")
+    worst = max(errs, default=math.nan)
+    if not worst <= SETPOINT_LIMIT_MM:
+        problems.append(f"command {worst:.3f} mm from the last setpoint")
+    return Outcome(
+        not problems,
+        round(worst, 4) if math.isfinite(worst) else None,
+        f"|command − last setpoint| ≤ {SETPOINT_LIMIT_MM} mm, DIRECT, IDLE at once on Stop",
+        unit="mm",
+        detail=f"ramped {', '.join(f'{h:.2f}→{t:.2f}' for h, t in zip(hold, target, strict=True))} mm; "
+        + "; ".join(problems),
+    )

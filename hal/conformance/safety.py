@@ -1,0 +1,242 @@
+"""What stops the robot: EStop on both servos, the watchdog, ClearFault after a fault, and ResetPlant
+(a virtual device's) refused while running.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+import firmware_protocol as fp
+from hal.conformance.context import (
+    ACK_LIMIT_S,
+    MAX_GAP_SAMPLES,
+    TRIP_EARLY_S,
+    Context,
+    F,
+    Outcome,
+    S,
+    ms,
+)
+
+__all__ = ["check_clear_fault", "check_estop", "check_reset_plant", "check_watchdog"]
+
+
+def check_estop(c: Context) -> Outcome:
+    """EStop while running: every servo unpowered (ENABLED clear) in the same sample, within 10 ms
+    plus the host allowance of the send, their commands still from then on; one Fault ESTOP (servo
+    0xFF, value 0), also for a second EStop; Status ESTOP with the ESTOP bit; acked commands then
+    Nacked FAULT_LATCHED. Cleared afterwards."""
+    p, o = c.probe, c.opts
+    run = c.ensure_running(settled_s=0.3)
+    if run is None:
+        return Outcome(False, None, "", detail="the oscillator did not start")
+    p.sync_now(5)
+    mark = p.mark()
+    t_e = p.device_time(p.send(fp.EStop()))
+    in_estop = p.wait_state({S.ESTOP}, 0.5, since=mark)
+    time.sleep(0.1)
+    p.send(fp.EStop())  # already e-stopped: no second Fault
+    time.sleep(0.15)
+    refused = p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=500)
+    rxs = p.since(mark)
+    tr = c.trace(run.mark)
+    tr = tr.between(t_e - 0.05, math.inf)
+    problems = []
+    switches = []
+    for s in range(c.n):
+        sw = tr.switch(s, F.ENABLED, False)
+        if sw is None:
+            problems.append(f"servo {s} still powered")
+            continue
+        switches.append(sw)
+        off = sw[1]
+        later = tr.command_mm[off:, s]
+        later = later[np.isfinite(later)]
+        if len(later) and np.ptp(later) > 0.02:
+            problems.append(f"servo {s} command moved {np.ptp(later):.2f} mm after it")
+        if np.any(tr.has(s, F.OSCILLATING)[off:]):
+            problems.append(f"servo {s} still OSCILLATING")
+    latency = math.nan
+    if len(switches) == c.n:
+        before, after = max(sw[0] for sw in switches), min(sw[1] for sw in switches)
+        if before >= after:
+            problems.append(f"servos unpowered at different samples {[int(tr.k[sw[1]]) for sw in switches]}")
+        latency = float(tr.time_s[before + 1]) - t_e
+        if not latency <= ACK_LIMIT_S + o.host_allowance_s:
+            problems.append(f"unpowered {ms(latency)} after the send")
+    faults = [rx.msg for rx in rxs if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.ESTOP]
+    if len(faults) != 1:
+        problems.append(f"{len(faults)} Fault ESTOP for two EStops (one expected)")
+    elif (faults[0].servo, faults[0].value) != (0xFF, 0):
+        problems.append(f"Fault ESTOP servo {faults[0].servo} value {faults[0].value}")
+    last = next((rx.msg for rx in reversed(rxs) if isinstance(rx.msg, fp.Status)), None)
+    if not in_estop or last is None or last.state != S.ESTOP or not last.faults & fp.FaultFlags.ESTOP:
+        problems.append("no Status ESTOP with the ESTOP bit")
+    if not (
+        refused.nack(fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.ESTOP))
+        or refused.nack(fp.NackCode.FAULT_LATCHED, 0)
+    ):
+        problems.append(f"in ESTOP {refused.describe()} (expected Nack FAULT_LATCHED)")
+    c.recover_idle()
+    return Outcome(
+        not problems,
+        round(latency * 1e3, 2) if math.isfinite(latency) else None,
+        f"both unpowered in one sample ≤ {(ACK_LIMIT_S + o.host_allowance_s) * 1e3:g} ms after the send; "
+        "one Fault ESTOP; latched",
+        unit="ms",
+        detail="; ".join(problems),
+    )
+
+
+def check_watchdog(c: Context) -> Outcome:
+    """With the watchdog at 200 ms: not armed in IDLE (no trip with the heartbeat paused for three
+    timeouts); while running, the heartbeat paused trips it within timeout + two heartbeat periods
+    (the servos stop, Fault WATCHDOG with the quiet ms); latched until cleared (still FAULT with the
+    heartbeat back, acked commands Nacked FAULT_LATCHED). Leaves the device in FAULT."""
+    p, o = c.probe, c.opts
+    timeout_s = o.watchdog_ms / 1000
+    hb_s = o.heartbeat_period_s
+    limit_hi = timeout_s + 2 * hb_s
+    problems: list[str] = []
+    notes: list[str] = []
+    c.recover_idle()
+    p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=o.watchdog_ms)
+    mark = p.mark()
+    p.heartbeat(False)
+    time.sleep(3 * timeout_s + 0.1)
+    idle_rxs = p.since(mark)
+    p.heartbeat(True)
+    if any(isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.WATCHDOG for rx in idle_rxs) or any(
+        isinstance(rx.msg, fp.Status) and rx.msg.state != S.IDLE for rx in idle_rxs
+    ):
+        problems.append("tripped in IDLE")
+    run = c.start_run()
+    if run is None:
+        return Outcome(False, None, "", detail="; ".join([*problems, "the oscillator did not start"]))
+    time.sleep(0.2)
+    p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=o.watchdog_ms)
+    p.sync_now(5)
+    mark = p.mark()
+    h_last = p.heartbeat(False)
+    t_hb = p.device_time(h_last)
+    fault_rx = p.wait_for(
+        lambda m: isinstance(m, fp.Fault) and m.code == fp.FaultCode.WATCHDOG, 4 * timeout_s + 0.5, mark
+    )
+    time.sleep(0.05)
+    tr = c.trace(run.mark).between(t_hb, math.inf)
+    stopped = np.ones(len(tr.k), dtype=bool)
+    for s in range(c.n):
+        stopped &= (tr.flags[:, s] >= 0) & ((tr.flags[:, s] & int(F.OSCILLATING)) == 0)
+    idx = np.flatnonzero(stopped)
+    trip_s = math.nan
+    if len(idx):
+        trip_s = float(tr.time_s[idx[0]]) - t_hb
+    elif fault_rx is not None:
+        trip_s = fault_rx.host_s - h_last  # no telemetry: the Fault's arrival
+    if fault_rx is None:
+        problems.append("no Fault WATCHDOG")
+    elif isinstance(fault_rx.msg, fp.Fault):
+        problems_value = not o.watchdog_ms <= fault_rx.msg.value <= limit_hi * 1e3 + 5
+        notes.append(f"Fault WATCHDOG value {fault_rx.msg.value} ms")
+        if problems_value:
+            problems.append(f"Fault value {fault_rx.msg.value} ms")
+    if not timeout_s - TRIP_EARLY_S <= trip_s <= limit_hi:
+        problems.append(f"tripped {ms(trip_s)} after the last Heartbeat")
+    p.heartbeat(True)
+    time.sleep(2 * timeout_s)
+    st = c.status()
+    if st is None or st.state != S.FAULT or not st.faults & fp.FaultFlags.WATCHDOG:
+        problems.append(f"not latched: Status {S(st.state).name if st else 'none'} with the heartbeat back")
+    refused = p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=500)
+    if not (
+        refused.nack(fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.WATCHDOG))
+        or refused.nack(fp.NackCode.FAULT_LATCHED, 0)
+    ):
+        problems.append(f"latched: {refused.describe()} (expected Nack FAULT_LATCHED)")
+    c.run = None
+    return Outcome(
+        not problems,
+        round(trip_s * 1e3, 1) if math.isfinite(trip_s) else None,
+        f"{timeout_s * 1e3:g}…{limit_hi * 1e3:g} ms (timeout + 2 heartbeat periods); "
+        "latched; not armed in IDLE",
+        unit="ms",
+        detail="; ".join(notes + problems),
+    )
+
+
+def check_clear_fault(c: Context) -> Outcome:
+    """From a latched state (the watchdog's FAULT, or an EStop's): ClearFault is Acked, the device is
+    IDLE with no fault bit; in RUNNING it is Acked, clears the bits and the oscillator runs on."""
+    p, o = c.probe, c.opts
+    st = c.status()
+    latched = st is not None and st.state in (S.FAULT, S.ESTOP)
+    if not latched:
+        p.send(fp.EStop())
+        latched = p.wait_state({S.ESTOP}, 0.5)
+    if not latched:
+        return Outcome(
+            False, None, "", detail="could not latch a fault to clear (no watchdog trip, EStop ignored)"
+        )
+    problems = []
+    clear = p.command(fp.ClearFault, o.ack_wait_s)
+    if not clear.acked:
+        problems.append(f"from FAULT/ESTOP: {clear.describe()}")
+    st = c.status()
+    st = c.status()  # the second is certainly after the ClearFault
+    if st is None or st.state != S.IDLE or st.faults:
+        problems.append(
+            f"then Status {S(st.state).name if st else 'none'} faults 0x{st.faults if st else 0:X}"
+        )
+    run = c.start_run()
+    if run is None:
+        problems.append("would not start afterwards")
+    else:
+        time.sleep(0.3)
+        mark = p.mark()
+        again = p.command(fp.ClearFault, o.ack_wait_s)
+        time.sleep(0.3)
+        st = c.status()
+        if not again.acked:
+            problems.append(f"in RUNNING: {again.describe()}")
+        if st is None or st.state != S.RUNNING or st.faults:
+            problems.append(f"in RUNNING it changed the state: Status {S(st.state).name if st else 'none'}")
+        tr = c.trace(mark)
+        not_osc = [int(np.sum(tr.lacks(s, F.OSCILLATING))) for s in range(c.n)]
+        if any(not_osc) or max(tr.longest_gap, default=0) > MAX_GAP_SAMPLES:
+            problems.append(
+                f"in RUNNING it disturbed the oscillator (not oscillating {not_osc}, gaps {tr.longest_gap})"
+            )
+    return Outcome(
+        not problems,
+        f"latched → {clear.describe()}; running → {'Ack' if run and again.acked else '—'}",
+        "Ack, IDLE with no fault bit; in RUNNING Ack and nothing else changes",
+        detail="; ".join(problems),
+    )
+
+
+def check_reset_plant(c: Context) -> Outcome:
+    """ResetPlant (PLANT_RESET only) is Acked in IDLE and refused with Nack BAD_STATE (detail RUNNING)
+    while running."""
+    p, o = c.probe, c.opts
+    c.recover_idle()
+    idle = p.command(fp.ResetPlant, o.ack_wait_s, seed=1, stiffness_n_per_mm=0.0)
+    problems = []
+    if not idle.acked:
+        problems.append(f"in IDLE: {idle.describe()}")
+    running = None
+    if c.start_run() is None:
+        problems.append("would not start")
+    else:
+        running = p.command(fp.ResetPlant, o.ack_wait_s, seed=1, stiffness_n_per_mm=0.0)
+        if not running.nack(fp.NackCode.BAD_STATE, int(S.RUNNING)):
+            problems.append(f"in RUNNING: {running.describe()} (expected Nack BAD_STATE detail 2)")
+    c.recover_idle()
+    return Outcome(
+        not problems,
+        f"IDLE: {idle.describe()}; RUNNING: {running.describe() if running else '—'}",
+        "Ack in IDLE; Nack BAD_STATE detail 2 in RUNNING",
+        detail="; ".join(problems),
+    )

@@ -1,0 +1,235 @@
+"""The streams: telemetry at its rate with no loss, the SampleClock's cadence, odometry, and time sync,
+judged over the soak (a long run of the oscillator).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+
+import numpy as np
+
+import firmware_protocol as fp
+from hal.conformance.context import (
+    ACK_LIMIT_S,
+    HOST_JITTER_S,
+    HOST_RATE_MIN_SOAK_S,
+    ODOMETRY_BACKWARD_MM,
+    ODOMETRY_HZ,
+    ODOMETRY_RATE_TOLERANCE,
+    ODOMETRY_RESET_AFTER_S,
+    RATE_TOLERANCE,
+    SAMPLE_CLOCK_EVERY,
+    Context,
+    Outcome,
+    Soak,
+    ms,
+)
+from hal.conformance.trace import Trace, decode_telemetry
+
+__all__ = [
+    "check_odometry",
+    "check_sample_clock",
+    "check_telemetry_rate",
+    "check_time_sync",
+    "check_zero_loss",
+]
+
+
+def _soak(c: Context) -> Soak:
+    """The oscillator running, telemetry at the suite's rate, for `soak_s`: shared by the stream checks."""
+    if c.soak is not None:
+        return c.soak
+    p = c.probe
+    c.ensure_running()
+    mark, bad0, t0 = p.mark(), p.frames_bad, time.monotonic()
+    time.sleep(c.opts.soak_s)
+    mark1, bad1 = p.mark(), p.frames_bad
+    rxs = p.since(mark, mark1)
+    c.soak = Soak(
+        rxs, decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n), bad1 - bad0, time.monotonic() - t0
+    )
+    return c.soak
+
+
+def check_telemetry_rate(c: Context) -> Outcome:
+    """The sample rate over the soak, on the device clock (SampleClock) within ±1 % of the configured
+    rate, and on the host clock (the earliest frame arrivals) within ±1 % plus 20 ms of arrival
+    jitter over the soak (judged for soaks of 5 s or more: a short one is all jitter)."""
+    soak = _soak(c)
+    rate = c.opts.telemetry_rate_hz
+    clocks = soak.trace.clocks
+    dev_rate = host_rate = math.nan
+    if len(clocks) >= 2 and clocks[-1][1] > clocks[0][1]:
+        dev_rate = (clocks[-1][0] - clocks[0][0]) / (clocks[-1][1] - clocks[0][1])
+    host_rate = _host_rate(soak.trace, rate)
+    host_tolerance = RATE_TOLERANCE + HOST_JITTER_S / soak.seconds
+    host_judged = soak.seconds >= HOST_RATE_MIN_SOAK_S
+    passed = abs(dev_rate / rate - 1) <= RATE_TOLERANCE and (
+        not host_judged or abs(host_rate / rate - 1) <= host_tolerance
+    )
+    return Outcome(
+        bool(passed),
+        round(dev_rate, 2) if math.isfinite(dev_rate) else None,
+        f"{rate} Hz ± {RATE_TOLERANCE:.0%} on the device clock, ± {host_tolerance:.1%} on the host's"
+        + ("" if host_judged else f" (host's judged from a {HOST_RATE_MIN_SOAK_S:g} s soak)"),
+        unit="Hz",
+        detail=f"device clock {dev_rate:.2f} Hz, host clock {host_rate:.2f} Hz over {soak.seconds:.1f} s "
+        f"(host tolerance: 1 % + {HOST_JITTER_S * 1e3:g} ms of arrival jitter over the soak)",
+    )
+
+
+def _host_rate(tr: Trace, rate_hz: float) -> float:
+    """The sample rate on the host clock, from the least-delayed arrivals in the first and the last
+    fifth of the soak (frames bunch up after a host stall; the earliest arrivals show the sampling)."""
+    ok = np.isfinite(tr.host_s)
+    k, h = tr.k[ok], tr.host_s[ok]
+    if len(k) < 10:
+        return math.nan
+    lag = h - k / rate_hz
+    n = max(1, len(k) // 5)
+    i0, i1 = int(np.argmin(lag[:n])), len(k) - n + int(np.argmin(lag[-n:]))
+    if h[i1] <= h[i0]:
+        return math.nan
+    return float((k[i1] - k[i0]) / (h[i1] - h[i0]))
+
+
+def check_sample_clock(c: Context) -> Outcome:
+    """SampleClock when telemetry starts (index 0 before the first sample), then at least every 128
+    samples and once a second."""
+    soak = _soak(c)
+    p = c.probe
+    clocks = soak.trace.clocks
+    problems = []
+    gaps_k = [b[0] - a[0] for a, b in itertools.pairwise(clocks)]
+    gaps_t = [b[1] - a[1] for a, b in itertools.pairwise(clocks)]
+    worst_k = max(gaps_k, default=0)
+    worst_t = max(gaps_t, default=0.0)
+    if len(clocks) < 2:
+        problems.append(f"{len(clocks)} SampleClock in {soak.seconds:.1f} s")
+    if worst_k > SAMPLE_CLOCK_EVERY:
+        problems.append(f"a gap of {worst_k} samples")
+    if worst_t > 1.0 + 1.0 / c.opts.telemetry_rate_hz:
+        problems.append(f"a gap of {worst_t:.3f} s")
+    if c.telemetry_ack_mark is not None:
+        # The restart is where SampleClock(0) appears (its Ack may come before or after it); the
+        # next frame must be sample 0's, or the SampleClock came after the sample it anchors.
+        after = p.since(c.telemetry_ack_mark)
+        i0 = next((i for i, rx in enumerate(after) if isinstance(rx.msg, fp.SampleClock)
+                   and rx.msg.sample_index == 0), None)  # fmt: skip
+        if i0 is None:
+            problems.append("no SampleClock(sample_index=0) when telemetry (re)started")
+        else:
+            nxt = next((rx.msg for rx in after[i0 + 1 :] if isinstance(rx.msg, fp.Telemetry)), None)
+            if nxt is not None and nxt.seq != 0:
+                problems.append(f"the first sample after SampleClock(0) has seq {nxt.seq}")
+    return Outcome(
+        not problems,
+        worst_k,
+        f"≤ {SAMPLE_CLOCK_EVERY} samples and ≤ 1 s apart; index 0 first",
+        unit="samples",
+        detail=f"{len(clocks)} SampleClock over {soak.seconds:.1f} s, largest gap {worst_t * 1e3:.1f} ms; "
+        + "; ".join(problems),
+    )
+
+
+def check_zero_loss(c: Context) -> Outcome:
+    """Over the soak every sample of every servo arrived, once, and no frame was bad."""
+    soak = _soak(c)
+    tr = soak.trace
+    lost = tr.lost
+    total = sum(lost) + sum(tr.duplicates) + soak.bad_frames
+    return Outcome(
+        total == 0 and len(tr.k) > 0,
+        total,
+        "0 lost, 0 duplicated, 0 bad frames",
+        unit="frames",
+        detail=f"{len(tr.k)} samples × {c.n} servos over {soak.seconds:.1f} s; lost {lost}, duplicated "
+        f"{tr.duplicates}, bad frames {soak.bad_frames}",
+    )
+
+
+def check_odometry(c: Context) -> Outcome:
+    """Odometry PERIODIC at 100 Hz (±5 %) on an increasing device clock, its distance never going back
+    by more than 0.5 mm, and reset at the Start from IDLE."""
+    soak = _soak(c)
+    od = [
+        (rx.device_s, rx.msg.distance_mm)
+        for rx in soak.rxs
+        if isinstance(rx.msg, fp.Odometry) and rx.msg.event == fp.OdometryEvent.PERIODIC
+    ]
+    problems = []
+    if len(od) < 3:
+        return Outcome(False, None, "", detail=f"{len(od)} Odometry PERIODIC in {soak.seconds:.1f} s")
+    t = np.array([x[0] for x in od])
+    d = np.array([x[1] for x in od])
+    if np.any(np.diff(t) <= 0):
+        problems.append("device time not increasing")
+    rate = (len(t) - 1) / (t[-1] - t[0]) if t[-1] > t[0] else math.nan
+    if not abs(rate / ODOMETRY_HZ - 1) <= ODOMETRY_RATE_TOLERANCE:
+        problems.append(f"rate {rate:.1f} Hz")
+    back = float(np.max(np.maximum.accumulate(d) - d))
+    if back > ODOMETRY_BACKWARD_MM:
+        problems.append(f"went back by {back:.1f} mm")
+    if c.run is not None:
+        first = next(
+            (
+                rx
+                for rx in c.probe.since(c.run.mark)
+                if isinstance(rx.msg, fp.Odometry) and rx.device_s >= c.run.t0_s + ODOMETRY_RESET_AFTER_S
+            ),
+            None,
+        )
+        if first is not None and isinstance(first.msg, fp.Odometry) and abs(first.msg.distance_mm) > 1.0:
+            problems.append(f"not reset at Start: {first.msg.distance_mm:.1f} mm just after it")
+    return Outcome(
+        not problems,
+        round(back, 2),
+        f"≤ {ODOMETRY_BACKWARD_MM} mm backwards; {ODOMETRY_HZ:g} Hz ± {ODOMETRY_RATE_TOLERANCE:.0%}; "
+        "reset at Start",
+        unit="mm",
+        detail=f"{len(od)} messages at {rate:.1f} Hz, {d[0]:.1f} → {d[-1]:.1f} mm; " + "; ".join(problems),
+    )
+
+
+def check_time_sync(c: Context) -> Outcome:
+    """20 TimeSyncRequests answered at once (median round trip within 10 ms plus the host
+    allowance), the host time echoed exactly and the device clock increasing; the device clock's
+    rate against the host's over the whole run is reported, not judged."""
+    p, o = c.probe, c.opts
+    n0 = len(p.sync_rtts_s)
+    mark = p.mark()
+    sent = 20
+    for _ in range(sent):
+        before = len(p.sync_rtts_s)
+        p.sync()
+        deadline = time.monotonic() + 0.1
+        while len(p.sync_rtts_s) == before and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        time.sleep(0.005)
+    time.sleep(0.05)
+    rtts = np.array(p.sync_rtts_s[n0:])
+    dev = [rx.device_s for rx in p.since(mark) if isinstance(rx.msg, fp.TimeSyncResponse)]
+    problems = []
+    answered = len(dev)
+    if answered < sent:
+        problems.append(f"{answered}/{sent} answered")
+    if p.sync_echo_errors:
+        problems.append(f"{p.sync_echo_errors} responses echo a host time never sent")
+    if any(b < a for a, b in itertools.pairwise(dev)):
+        problems.append("device time not increasing")
+    limit_s = ACK_LIMIT_S + o.host_allowance_s
+    p99 = float(np.percentile(rtts, 99)) if len(rtts) else math.nan
+    p50 = float(np.percentile(rtts, 50)) if len(rtts) else math.nan
+    if not p50 <= limit_s:  # the median: 20 exchanges' p99 is their worst, a hiccup of the host
+        problems.append(f"round trip median {ms(p50)}")
+    drift = p.clock.drift  # reported, not judged: a virtual device's clock wanders with its host's load
+    return Outcome(
+        not problems,
+        round(p50 * 1e3, 3) if math.isfinite(p50) else None,
+        f"all answered, echo exact, device time increasing, round trip median ≤ {limit_s * 1e3:g} ms",
+        unit="ms",
+        detail=f"round trip p50 {ms(p50)}, p99 {ms(p99)}; clock rate {drift:.6f} from {p.clock.samples} "
+        "exchanges; " + "; ".join(problems),
+    )

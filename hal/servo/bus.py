@@ -1,0 +1,209 @@
+"""What a servo family fills in, and what every family shares to do it: `ServoBus` (one bus cycle:
+write both goals in one packet or frame burst, read both feedbacks; enable, disable, e-stop), the
+facts a bus reports when it opens (`BusFacts`) and each cycle's readings (`Feedback`); the rotation
+→ slider mapping (`SliderMapping`); the virtual-only plant link of an emulator (`PlantLink`); and
+the parsing of a family's URI options (`parse_query`, `floats`). `hal.servo.robot.ServoRobot` is the
+robot interface over any `ServoBus`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+import firmware_protocol as fp
+from hal.errors import DeviceUriError
+
+__all__ = [
+    "BusFacts",
+    "Feedback",
+    "FloatArray",
+    "PlantLink",
+    "ServoBus",
+    "SliderMapping",
+    "floats",
+    "parse_query",
+    "per_servo",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+# ------------------------------------------------------------------------------ URI options
+
+
+def parse_query(text: str, kind: str, allowed: Mapping[str, str]) -> tuple[str, dict[str, str]]:
+    """`kind:BASE?k=v&…` → (BASE, options); `config=FILE` (TOML, same keys) fills what the query
+    leaves out. DeviceUriError naming an unknown key, listing the known ones."""
+    from urllib.parse import parse_qsl
+
+    prefix = f"{kind}:"
+    if not text.startswith(prefix):
+        raise DeviceUriError(f"device {text!r}: expected {kind}:…")
+    base, _, query = text[len(prefix) :].partition("?")
+    try:
+        opts = dict(parse_qsl(query, keep_blank_values=False, strict_parsing=bool(query)))
+    except ValueError as exc:
+        raise DeviceUriError(f"device {text!r}: bad query {query!r}") from exc
+    if "config" in opts:
+        path = Path(opts.pop("config"))
+        try:
+            table = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise DeviceUriError(f"device {text!r}: config {path}: {exc}") from exc
+        for key, value in table.items():
+            if isinstance(value, list):
+                value = ",".join(str(v) for v in value)
+            opts.setdefault(str(key), str(value))
+    unknown = sorted(set(opts) - set(allowed))
+    if unknown:
+        known = ", ".join(f"{k} ({v})" for k, v in allowed.items())
+        raise DeviceUriError(f"device {text!r}: unknown option(s) {unknown}; known: {known}")
+    return base, opts
+
+
+def floats(text: str, name: str, n: int, uri: str) -> tuple[float, ...]:
+    """'1.5' or '1.5,-2' → n floats (one value is used for every servo)."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise DeviceUriError(f"device {uri!r}: {name}={text!r} is not a number (or a comma list)") from None
+    if len(values) == 1:
+        values = values * n
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise DeviceUriError(f"device {uri!r}: {name}={text!r}: expected 1 or {n} finite numbers")
+    return values
+
+
+@dataclass(frozen=True, slots=True)
+class SliderMapping:
+    """Servo rotation → slider millimetres: a rack and pinion or lead screw (mm per revolution),
+    a direction (+1 or −1) and the rotation, in revolutions, where the slider is at its centre."""
+
+    mm_per_rev: tuple[float, ...]
+    direction: tuple[float, ...]
+    zero_rev: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if any(not m > 0 for m in self.mm_per_rev):
+            raise DeviceUriError(f"mm_per_rev must be positive, not {self.mm_per_rev}")
+        if any(d not in (1.0, -1.0) for d in self.direction):
+            raise DeviceUriError(f"dir must be 1 or -1 per servo, not {self.direction}")
+
+    def to_m(self, rev: FloatArray) -> FloatArray:
+        return np.asarray(
+            np.asarray(self.direction)
+            * (np.asarray(rev, dtype=float) - np.asarray(self.zero_rev))
+            * np.asarray(self.mm_per_rev)
+            * 1e-3,
+            dtype=float,
+        )
+
+    def to_rev(self, position_m: FloatArray) -> FloatArray:
+        scale = np.asarray(self.direction) * np.asarray(self.mm_per_rev)
+        return np.asarray(
+            np.asarray(self.zero_rev) + np.asarray(position_m, dtype=float) * 1e3 / scale, dtype=float
+        )
+
+
+# ----------------------------------------------------------------------------------- the bus
+
+
+@dataclass(frozen=True, slots=True)
+class BusFacts:
+    """What the servos told us when we connected, in their own units."""
+
+    firmware: str  # model and firmware, e.g. "XM430-W350 fw 52"
+    position_range_rev: tuple[tuple[float, float], ...]  # per servo, the positions it accepts
+    velocity_limit_rev_s: tuple[float, ...]  # the servo's own velocity limit (inf if none)
+    current_limit_a: tuple[float, ...]  # its own current limit (inf if none)
+    senses_current: bool  # False: the feedback's current is NaN (an XL430 reports load instead)
+
+
+@dataclass(slots=True)
+class Feedback:
+    """One bus cycle's readings."""
+
+    position_rev: FloatArray
+    current_a: FloatArray  # NaN where the servo does not measure current
+    load_pct: FloatArray  # NaN where the servo reports current instead
+    faults: fp.FaultFlags = field(default_factory=lambda: fp.FaultFlags(0))
+    bus_voltage_v: float = math.nan
+    fresh: bool = True  # False: nothing new arrived this cycle (CAN between cyclic messages)
+
+
+class ServoBus(ABC):
+    """Two servos on one bus; every method is called from one thread at a time (the robot's lock)."""
+
+    name: str = "servo bus"
+    n_servos: int = 2
+    period_s: float = 0.01  # device seconds between goals (the robot sets it from its rate and speed)
+    lookahead_s: float | None = None  # how far ahead of the run's clock goals go (None: the robot's default)
+
+    @abstractmethod
+    def open(self) -> BusFacts:
+        """Find both servos, check what they are, configure them (mode, profile, return delay, the
+        watchdog). Nothing moves. DeviceUriError/LinkError naming what is wrong."""
+
+    @abstractmethod
+    def enable(self, hold_rev: FloatArray) -> None:
+        """Hold where they are (goal = `hold_rev`), torque on / closed loop, watchdog armed."""
+
+    @abstractmethod
+    def cycle(
+        self, goal_rev: FloatArray | None, now_rev: FloatArray | None = None, reach_s: float = 0.0
+    ) -> Feedback:
+        """One period: write both goals together (None: write nothing, the servos hold) and read both
+        feedbacks. Each goal is to be reached `reach_s` device seconds from now, from `now_rev`
+        (where the sliders should be now). LinkError if the bus failed."""
+
+    @abstractmethod
+    def disable(self) -> None:
+        """Torque off / IDLE on both. Best effort: never raises (it runs on every exit path)."""
+
+    def estop(self) -> None:
+        """Immediate stop; by default the same as disable."""
+        self.disable()
+
+    def configure_limits(self, velocity_rev_s: FloatArray, current_a: FloatArray) -> None:  # noqa: B027
+        """Give the servos the host's limits where they take them (an ODrive's Set_Limits)."""
+
+    def clear_faults(self) -> bool:
+        """After a fault (a watchdog trip): make the servos usable again. True if they are."""
+        return True
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+
+# ----------------------------------------------------------------------------------- plant link
+
+
+class PlantLink(ABC):
+    """A virtual-only side channel to an emulator's plant: reset it, mark a run's start, and read the
+    distance travelled (real servos have no odometry)."""
+
+    @abstractmethod
+    def reset(self, seed: int, stiffness_n_per_mm: float | None) -> None: ...
+
+    @abstractmethod
+    def mark(self) -> None:
+        """A run starts now: distances from here, times from here (device seconds)."""
+
+    @abstractmethod
+    def distance_samples(self) -> tuple[FloatArray, FloatArray]:
+        """(time_s since the mark, distance_m since the mark) so far."""
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+
+def per_servo(values: Sequence[float]) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)

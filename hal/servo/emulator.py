@@ -1,0 +1,121 @@
+"""The shared half of the servo emulators: a `Plant` stepped in real or scaled time, each servo
+driving its slider toward a target (or limp), the plant channel (reset, mark, distance), and the
+JSON-lines event log tests read. A family's emulator fills in the bus: `service()` reads and answers
+its wire between plant blocks, `targets()` says where each servo drives, `after_block()` updates
+what the servos report.
+
+Device time is the plant's clock (tick × dt), paced against wall time by the loop the virtual
+firmware uses too (`hal.pacing.PacedDevice`: `speed` times faster than wall time). Wire times (what
+a packet takes at the bus's bit rate) are wall time: the host on the other end is real.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import abstractmethod
+from typing import IO, Any
+
+import numpy as np
+
+from hal.pacing import PacedDevice, PlantFactory, realtime_priority
+from hal.plant import PlantBlock
+from hal.servo.bus import FloatArray
+from hal.servo.plant_channel import PlantChannelServer
+
+__all__ = ["PlantFactory", "ServoEmulator"]
+
+
+class ServoEmulator(PacedDevice):
+    """Run with `run(stop_event)`, or `start()` / `stop()` on a thread of its own."""
+
+    thread_name = "servo-emulator"
+    poll_s = 0.002
+
+    def __init__(
+        self,
+        make_plant: PlantFactory,
+        *,
+        n_servos: int = 2,
+        speed: float = 1.0,
+        events: IO[str] | None = None,
+    ) -> None:
+        if not (speed > 0 and math.isfinite(speed)):
+            raise ValueError(
+                f"a servo emulator runs in real or scaled time: speed must be finite, not {speed}"
+            )
+        super().__init__(make_plant, speed=speed, events=events)
+        self.n_servos = n_servos
+        self.limp = np.ones(n_servos, dtype=bool)  # torque off: the slider goes where it is pushed
+        self.setpoint_m = self.plant.state().position_m.copy()
+        self.channel = PlantChannelServer()
+        self.origin_m = self.plant.state().distance_m
+
+    # ------------------------------------------------------------------ the family's part
+    # (and `service(timeout_s)`: read and answer the bus, from hal.pacing.PacedDevice)
+    @abstractmethod
+    def targets(self) -> tuple[FloatArray, FloatArray]:
+        """Per servo: where it drives its slider (m) and its speed cap (m/s, inf for none). Servos
+        marked in `self.limp` are not driven."""
+
+    @abstractmethod
+    def after_block(self, blk: PlantBlock) -> None:
+        """Update what the servos report from the plant; check their watchdogs."""
+
+    def on_reset(self) -> None:
+        """The plant was placed anew: hold where the sliders now are."""
+
+    @abstractmethod
+    def describe(self) -> str:
+        """The device URI the host should use."""
+
+    def close(self) -> None:
+        self.channel.close()
+
+    # ------------------------------------------------------------------ running (hal.pacing)
+    def on_boot(self) -> dict[str, Any]:
+        self.realtime = realtime_priority()  # a servo keeps its own time whatever else runs
+        return {"speed": self.speed, "realtime": self.realtime}
+
+    def block(self) -> bool:
+        self._plant_requests()
+        self._step(self.block_ticks)
+        return False
+
+    def _plant_requests(self) -> None:
+        for req in self.channel.poll():
+            if req.get("op") == "reset":
+                stiffness = req.get("stiffness_n_per_mm") or None
+                self.plant = self.make_plant(stiffness)
+                self.plant.reset(int(req.get("seed", 0)))
+                self.setpoint_m = self.plant.state().position_m.copy()
+                self.origin_m = self.plant.state().distance_m
+                self.on_reset()
+                self.log("reset_plant", seed=req.get("seed"), stiffness_n_per_mm=stiffness)
+                self.channel.reply({"ok": True})
+            elif req.get("op") == "mark":
+                self.origin_m = self.plant.state().distance_m
+                self.channel.mark(self.now_s, int(req.get("run", 0)))
+                self.log("mark", run=req.get("run"))
+
+    def command(self, n: int) -> FloatArray:
+        """The plant's setpoints for the next `n` steps, shape (n, servos): each servo moves its
+        setpoint toward its target no faster than its speed cap (a velocity profile); a limp one
+        follows its slider."""
+        target, vmax = self.targets()
+        here = self.plant.state().position_m
+        start = np.where(self.limp, here, self.setpoint_m)
+        reach = np.where(np.isfinite(vmax), vmax * n * self.dt, np.inf)
+        end = np.where(self.limp, here, start + np.clip(target - start, -reach, reach))
+        frac = np.arange(1, n + 1)[:, None] / n
+        if np.isfinite(reach).any():
+            return np.asarray(start + (end - start) * frac)
+        return np.asarray(np.broadcast_to(end, (n, self.n_servos)))
+
+    def _step(self, n: int) -> None:
+        command = self.command(n)
+        blk = self.plant.step_block(np.ascontiguousarray(command, dtype=float))
+        self.setpoint_m = np.array(command[-1], dtype=float)
+        self.tick += n
+        times = np.asarray((self.tick - n + np.arange(1, n + 1)) * self.dt, dtype=np.float64)
+        self.channel.send_distance(times, np.asarray(blk.distance_m), self.origin_m)
+        self.after_block(blk)
