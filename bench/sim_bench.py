@@ -5,7 +5,9 @@
 Bare stepping steps the very scene a trial builds (same bodies, joints and solver iterations) with
 ``space.step`` and nothing else. The trial loop is `sim.run_crawl`: setpoints from the waveform, stepping
 with the servos' constant-voltage limits applied, every step recorded into numpy arrays, and the
-trial's summary. Best of N repeats for each, so the ratio compares like with like on a noisy machine.
+trial's summary. Best of N repeats for each, interleaved (bare, trial, block, bare, …), so that a
+change in the machine's load during the run falls on every figure alike and the ratio compares like
+with like on a noisy machine.
 Targets (issue 3): trial loop ≤ 1.2 × bare stepping; one ~17 s trial at 1 ms steps under 0.3 s.
 """
 
@@ -22,11 +24,17 @@ import sim
 
 
 def _best(fn: Callable[[], object], repeats: int) -> float:
-    best = float("inf")
+    return _best_interleaved({"fn": fn}, repeats)["fn"]
+
+
+def _best_interleaved(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Best of `repeats` for each, run in turn (a, b, c, a, b, c, …)."""
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
     return best
 
 
@@ -66,9 +74,8 @@ def main() -> None:
 
     for fn in (bare, trial, block):  # warm up
         fn()
-    t_bare = _best(bare, args.repeats)
-    t_trial = _best(trial, args.repeats)
-    t_block = _best(block, args.repeats)
+    best = _best_interleaved({"bare": bare, "trial": trial, "block": block}, args.repeats)
+    t_bare, t_trial, t_block = best["bare"], best["trial"], best["block"]
     rigid = sim.run_crawl(params, spine="rigid")
     t_rigid = _best(lambda: sim.run_crawl(params, spine="rigid"), args.repeats)
     out = {

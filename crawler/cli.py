@@ -318,6 +318,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             EXIT_INTERRUPTED,
             ("KeyboardInterrupt", "Ctrl-C", getattr(args, "interrupted_out", None)),
         )
+    finally:
+        from crawler.run import close_report_worker
+
+        close_report_worker(args)  # one no report was asked of
     # A command that ended well printed its own output (its document, or emulate's URI line); one
     # that failed before printing its document gets this one.
     if wants_json and not getattr(args, "emitted", False) and (failure is not None or code != EXIT_OK):

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from crawler.common import EXIT_FAILED, EXIT_OK, DeviceError, UsageError, config_trial, emit
-from crawler.run import rerun_mode, run
+from crawler.run import report, rerun_mode, run
 
 __all__ = ["add_parsers"]
 
@@ -72,15 +72,15 @@ def _width() -> int | None:
 
 
 def _cmd_table3(args: argparse.Namespace, builtin: str | None = "table3") -> int:
-    from trials.report import case_table, markdown_table, write_report
+    from trials.report import case_table, markdown_table
     from trials.tasks import FixedList
 
     campaign = _load_campaign(args, builtin)
     store = run(args, campaign, FixedList(campaign.tasks()), retry_failed=args.retry_failed)
+    report(args, store.folder)
     with store:
         rows = store.rows()
         cases = case_table(rows, store.campaign)
-    write_report(store.folder)
     _warn_failed(rows)
     doc = {
         "status": "failed" if _failed(rows) else "ok",
@@ -183,7 +183,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
     name = "rigid" if fields.get("spine") == "rigid" else f"spring {fields.get('stiffness_n_per_mm')} N/mm"
     campaign = _one_case(args, "trial", name, fields, 1)
     try:
-        store = run(args, campaign, FixedList(campaign.tasks()))
+        store = run(args, campaign, FixedList(campaign.tasks()), with_report=False)
     except DeviceError as exc:
         # The trial ended in a fault the robot could not recover from: it is in the store; show it.
         if exc.out is None:
@@ -228,7 +228,6 @@ def _parse_phases(text: str) -> list[float]:
 
 def _cmd_sweep_phase(args: argparse.Namespace) -> int:
     from trials.campaign import CampaignError, summary_points
-    from trials.report import write_report
     from trials.tasks import FixedList
 
     phases = _parse_phases(args.phases)
@@ -245,7 +244,7 @@ def _cmd_sweep_phase(args: argparse.Namespace) -> int:
     store = run(args, campaign, FixedList(tasks), retry_failed=args.retry_failed)
     with store:
         rows = store.rows()
-    write_report(store.folder)
+    report(args, store.folder)
     _warn_failed(rows)
     points = summary_points(rows)
     best = min(points, key=lambda p: p["mean_time_s"])["phase_deg"] if points else None
@@ -270,7 +269,6 @@ def _cmd_sweep_phase(args: argparse.Namespace) -> int:
 
 def _cmd_find_phase(args: argparse.Namespace) -> int:
     from trials.phase import PhaseSearch, PhaseSource
-    from trials.report import write_report
 
     if args.budget < 6:
         raise UsageError(f"--budget {args.budget}: at least 6 trials (the first six spread the phases)")
@@ -291,7 +289,7 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
     with store:
         rows = store.rows()
     out = store.folder
-    write_report(out)
+    report(args, out)
     points = search.points
     failed = [r for r in rows if r["status"] != "completed"]
     _warn_failed(failed)

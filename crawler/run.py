@@ -23,7 +23,16 @@ from trials.campaign import Campaign
 from trials.engine import CampaignRun
 from trials.tasks import TrialSource
 
-__all__ = ["DeviceFactory", "SimFactory", "campaign_doc", "default_out", "rerun_mode", "run"]
+__all__ = [
+    "DeviceFactory",
+    "SimFactory",
+    "campaign_doc",
+    "close_report_worker",
+    "default_out",
+    "report",
+    "rerun_mode",
+    "run",
+]
 
 LIVE_DEFAULT = "rerun+http://127.0.0.1:9876/proxy"
 
@@ -86,6 +95,26 @@ def _resume_hint(folder: Path) -> str:
     return "crawler " + shlex.join(argv)
 
 
+def report(args: argparse.Namespace, folder: Path) -> list[Path]:
+    """Write `folder`'s report (table.md, results.csv, plots): by the report worker `run` started for
+    a sim campaign, which has loaded the plotting libraries meanwhile, or here."""
+    worker = getattr(args, "report_worker", None)
+    args.report_worker = None
+    if worker is not None:
+        return list(worker.write(folder))
+    from trials.report import write_report
+
+    return write_report(folder)
+
+
+def close_report_worker(args: argparse.Namespace) -> None:
+    """Stop a report worker that no report was asked of (the command ended another way)."""
+    worker = getattr(args, "report_worker", None)
+    args.report_worker = None
+    if worker is not None:
+        worker.close()
+
+
 def _what_finished(folder: Path) -> None:
     """After an interrupt: redraw the report of what finished, and say how to go on."""
     from trials.report import write_report
@@ -104,10 +133,12 @@ def run(
     source: TrialSource,
     *,
     retry_failed: bool = False,
+    with_report: bool = True,
 ) -> Any:
     """Run `source`'s trials for `campaign` as the command's options say; the open results store.
     Bad input raises UsageError before anything moves; a failure DeviceError naming the results
-    folder if one was made; an interrupt KeyboardInterrupt, after the report of what finished."""
+    folder if one was made; an interrupt KeyboardInterrupt, after the report of what finished.
+    `with_report`: the command writes the folder's report next (`report`)."""
     from hal.errors import HalError, LimitError
     from trials.campaign import CampaignError, CampaignStopped
     from trials.store import ResultsStoreError
@@ -158,20 +189,28 @@ def run(
     def so_far() -> str:
         return f" (the results so far are in {job.folder})" if job.folder is not None else ""
 
+    if with_report and kind == "sim":  # the report's libraries load on another core meanwhile
+        from trials.report_worker import ReportWorker
+
+        args.report_worker = ReportWorker()
     try:
-        return job.run()
-    except (DeviceUriError, LimitError, CampaignError) as exc:
-        raise UsageError(str(exc)) from exc
-    except SimParamError as exc:  # a parameter that a repetition's scatter took out of its range
-        raise UsageError(f"{exc}{so_far()}", out=job.folder) from exc
-    except ResultsStoreError as exc:
-        raise UsageError(str(exc), out=job.folder if args.resume else None) from exc
-    except (HalError, CampaignStopped, SourceError) as exc:
-        raise DeviceError(f"{exc}{so_far()}", out=job.folder) from exc
-    except ConnectionError as exc:  # an unreachable Dask scheduler
-        raise DeviceError(str(exc)) from exc
-    except KeyboardInterrupt:
-        if job.folder is not None:
-            _what_finished(job.folder)
-            args.interrupted_out = job.folder
+        try:
+            return job.run()
+        except (DeviceUriError, LimitError, CampaignError) as exc:
+            raise UsageError(str(exc)) from exc
+        except SimParamError as exc:  # a parameter that a repetition's scatter took out of its range
+            raise UsageError(f"{exc}{so_far()}", out=job.folder) from exc
+        except ResultsStoreError as exc:
+            raise UsageError(str(exc), out=job.folder if args.resume else None) from exc
+        except (HalError, CampaignStopped, SourceError) as exc:
+            raise DeviceError(f"{exc}{so_far()}", out=job.folder) from exc
+        except ConnectionError as exc:  # an unreachable Dask scheduler
+            raise DeviceError(str(exc)) from exc
+        except KeyboardInterrupt:
+            if job.folder is not None:
+                _what_finished(job.folder)
+                args.interrupted_out = job.folder
+            raise
+    except BaseException:
+        close_report_worker(args)  # no report to draw: the command says why it ended
         raise

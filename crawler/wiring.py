@@ -1,4 +1,8 @@
-"""Wiring device URIs to backends: the only place that knows both `hal` and `sim`."""
+"""Wiring device URIs to backends: the only place that knows both `hal` and `sim`.
+
+What a device needs (python-can, our firmware's links and session, the device ports) is imported
+where a device is opened or emulated: a command on the sim never loads it (a tenth of a second).
+"""
 
 from __future__ import annotations
 
@@ -7,27 +11,18 @@ import math
 import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
-
-import can
+from typing import TYPE_CHECKING, Any
 
 from hal.errors import DeviceUriError
-from hal.firmware.device_ports import (
-    CanDevicePort,
-    DevicePort,
-    FaultPlan,
-    PtyPort,
-    SocketcandServerPort,
-    TcpSerialPort,
-)
-from hal.firmware.links import open_link
-from hal.firmware.robot import DeviceRobot
-from hal.firmware.session import DeviceSession, SessionConfig
 from hal.plant import Plant
 from hal.robot import Robot, ServoLimits, Spine
 from hal.sim_robot import SimRobot
 from hal.uri import parse_device_uri
 from sim import SimParams, load_params, make_plant
+
+if TYPE_CHECKING:
+    from hal.firmware.device_ports import DevicePort, FaultPlan
+    from hal.firmware.session import SessionConfig
 
 __all__ = [
     "make_device_port",
@@ -91,6 +86,10 @@ def open_robot(
         return SimRobot(plant_factory(params or SimParams()), limits)
     if uri.kind not in ("serial", "can"):
         return open_servo_robot(uri.text, limits=limits, yes=yes)
+    from hal.firmware.links import open_link
+    from hal.firmware.robot import DeviceRobot
+    from hal.firmware.session import DeviceSession
+
     if uri.log and can_log is None:
         can_log = Path(uri.log)
     link = open_link(uri, can_log=can_log)
@@ -174,6 +173,8 @@ def make_device_port(
     *, serial: str | None = None, tcp: str | None = None, can_spec: str | None = None, faults: FaultPlan
 ) -> DevicePort:
     """The device end `crawler emulate` serves: a pty (LINK symlink optional), TCP, or CAN."""
+    from hal.firmware.device_ports import CanDevicePort, PtyPort, SocketcandServerPort, TcpSerialPort
+
     if serial is not None:
         return PtyPort(faults, link=serial or None)
     if tcp is not None:
@@ -192,6 +193,8 @@ def make_device_port(
                     f"--can {can_spec!r}: expected serve:HOST:PORT, e.g. serve:127.0.0.1:29536"
                 )
             return SocketcandServerPort(host or "127.0.0.1", int(port), channel or "vcan0", faults=faults)
+        import can
+
         uri = parse_device_uri(f"can:{can_spec}")
         try:
             bus = can.Bus(interface=uri.interface, channel=uri.channel, **uri.options)

@@ -12,9 +12,8 @@ Constraints (all pymunk/Chipmunk joints):
 - wedge: a velocity-only pin to the ground capped at μ_low·N (isotropic friction) plus a one-sided
   rope (a slide joint that can only pull) capped at |μ_back − μ_fwd|·N, which resists motion only
   in the high-friction direction;
-- servo: a pin between chassis and slider whose length is the setpoint, ``max_force`` = stall force,
-  ``max_bias`` = no-load speed, in parallel with a damper c = F_stall / v0 (the motor's back-EMF), which
-  together realise the constant-voltage torque–speed line F ∈ [−F_s − c·v, F_s − c·v];
+- servo: `sim.servo.ServoLine`, a pin between chassis and slider whose length is the setpoint, its
+  force capped each step by the constant-voltage torque–speed line F ∈ [−F_s − c·v, F_s − c·v];
 - spine: a pin (rigid) or a damped spring with end stops (spring).
 """
 
@@ -22,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import pymunk
@@ -30,6 +29,7 @@ from numpy.typing import NDArray
 from pymunk import batch as pm_batch
 
 from sim.params import SimParams
+from sim.servo import FAST, SERVO_ARM_M, FastLoop, ServoLine, backward_travel
 
 __all__ = ["CrawlerSim", "SimBlock", "SimState", "Spine"]
 
@@ -37,7 +37,6 @@ FloatArray = NDArray[np.float64]
 Spine = Literal["rigid", "spring"]
 
 _FAR_M = 1000.0  # ground anchors of the friction joints: far ahead, so their lines stay horizontal
-_SERVO_ARM_M = 0.1  # servo anchor this far behind the slide centre (pin lengths stay positive)
 _REC = 4  # floats recorded per body per step: x, y, vx, vy
 
 
@@ -68,57 +67,6 @@ class SimBlock:
     foot_slip_m: FloatArray
 
 
-class _Fast:
-    """Direct field access to Chipmunk pin joints (dist, signed jnAcc) and the raw step function.
-
-    The layout is found by probing live joints and checked against pymunk's own getters; if the
-    probe fails (another Chipmunk build) every access falls back to the public pymunk API.
-    """
-
-    def __init__(self) -> None:
-        self.ok = False
-        self.dist_ix = -1
-        self.jn_ix = -1
-        self.max_force_ix = -1
-        self.vel_ix = -1
-        try:
-            from pymunk._chipmunk_cffi import ffi, lib
-
-            self.ffi: Any = ffi
-            self.lib: Any = lib
-            self._probe()
-        except Exception:
-            self.ok = False
-
-    def _probe(self) -> None:
-        space = pymunk.Space()
-        a = pymunk.Body(1.0, math.inf)
-        b = pymunk.Body(0.25, math.inf)
-        b.position = (0.123456789, 0.0)
-        b.velocity = (0.7, 0.0)
-        pin = pymunk.PinJoint(a, b)
-        pin.max_force = 3.0
-        space.add(a, b, pin)
-        space.step(0.001)
-        p = self.ffi.cast("double *", pin._constraint)
-        dist = [i for i in range(4, 40) if p[i] == 0.123456789]
-        jn = [i for i in range(4, 40) if abs(p[i]) == pin.impulse and p[i] != 0.0]
-        mf = [i for i in range(4, 40) if p[i] == 3.0]
-        pb = self.ffi.cast("double *", b._body)
-        b.velocity = (0.654321, 0.0)
-        vel = [i for i in range(2, 40) if pb[i] == 0.654321]
-        if len(dist) != 1 or len(jn) != 1 or len(mf) != 1 or len(vel) != 1:
-            return
-        self.dist_ix, self.jn_ix, self.max_force_ix, self.vel_ix = dist[0], jn[0], mf[0], vel[0]
-        p[self.dist_ix] = 0.2
-        p[self.max_force_ix] = 2.5
-        # pulled back, so the sign is meaningful; writes land where pymunk reads
-        self.ok = pin.distance == 0.2 and pin.max_force == 2.5 and p[self.jn_ix] < 0.0
-
-
-_FAST = _Fast()
-
-
 class CrawlerSim:
     """The crawler plant: ``reset(seed)``, ``set_setpoints``, ``step``/``step_block``, ``state``.
 
@@ -144,7 +92,7 @@ class CrawlerSim:
         self.params = params if params is not None else SimParams()
         self.spine: Spine = spine
         self.stiffness_n_per_mm = stiffness_n_per_mm if spine == "spring" else None
-        self.fast = _FAST.ok
+        self.fast = FAST.ok
         self.reset(seed)
 
     # ----------------------------------------------------------------- Plant shape
@@ -218,10 +166,7 @@ class CrawlerSim:
         space.add(*chassis, *sliders)
         joints: list[pymunk.Constraint] = []
         servos: list[pymunk.PinJoint] = []
-        f_stall = p.servo_stall_force_n
-        c_emf = f_stall / p.servo_no_load_speed_m_per_s
-        # error_bias is the fraction of error left after one second: exp(-1/τ) gives a first-order loop.
-        servo_error_bias = math.exp(-1.0 / p.servo_time_constant_s)
+        line = ServoLine.from_params(p)
         mu_lo = min(p.mu_forward, p.mu_backward)
         mu_extra = abs(p.mu_backward - p.mu_forward)
         # the rope's anchor sits on the side it pulls toward: ahead resists backward motion
@@ -242,10 +187,7 @@ class CrawlerSim:
                 rope.max_bias = 0.0
                 rope.max_force = mu_extra * p.foot_preload_n
                 joints.append(rope)
-            servo = pymunk.PinJoint(c, s, (-_SERVO_ARM_M, 0.0), (0.0, 0.0))
-            servo.max_force = f_stall
-            servo.max_bias = p.servo_no_load_speed_m_per_s
-            servo.error_bias = servo_error_bias
+            servo = line.joint(c, s, (-SERVO_ARM_M, 0.0))
             joints.append(servo)
             servos.append(servo)
         if self.spine == "rigid":
@@ -272,8 +214,7 @@ class CrawlerSim:
         self._chassis = chassis
         self._sliders = sliders
         self._servos = servos
-        self._c_emf = c_emf
-        self._k_force_n_per_a = f_stall / p.servo_stall_current_a
+        self._line = line
         self._x0 = np.array([xs[0], xs[1], xs[0], xs[1]])
         # the order cpSpaceEachBody reports bodies in, mapped to (rear, front, rear slider, front slider)
         probe = pm_batch.Buffer()
@@ -282,89 +223,37 @@ class CrawlerSim:
         wanted = [b.id for b in (*chassis, *sliders)]
         self._body_cols = np.array([ids.index(w) for w in wanted])
         self._n_rec = len(ids)  # the ground's static body is reported too
-        self._batch_buf = pm_batch.Buffer()
-        fields = pm_batch.BodyFields.POSITION | pm_batch.BodyFields.VELOCITY
-        self._batch_fields = fields
-        if _FAST.ok:
-            ffi = _FAST.ffi
-            self._batch_data = ffi.new("pmBatchedData *")
-            self._batch_data.fields = fields.value
-            self._batch_data.floatArray = self._batch_buf._float_arr
-            self._batch_data.intArray = self._batch_buf._int_arr
+        if self.fast:
+            fields = pm_batch.BodyFields.POSITION | pm_batch.BodyFields.VELOCITY
+            self._loop = FastLoop(space, servos, chassis, sliders, fields, self._n_rec, _REC)
 
     def _run(self, sp: FloatArray, n: int) -> tuple[FloatArray, FloatArray]:
         """Step `n` times; returns the raw body records (n, bodies, x y vx vy) and servo impulses (n, 2)."""
         p = self.effective_params
-        dt = p.dt_s
-        lim = p.slide_travel_m
-        dist = (np.clip(sp, -lim, lim) + _SERVO_ARM_M).tolist()
-        # one spare record: Chipmunk's array push must never need to grow (realloc) numpy memory
-        raw = np.empty((n + 1, self._n_rec * _REC))
-        jr = np.empty(n)
-        jf = np.empty(n)
         if self.fast and n > 0:
-            ffi, lib = _FAST.ffi, _FAST.lib
-            farr = self._batch_buf._float_arr
-            saved = farr.arr, farr.max, farr.num
-            target = ffi.cast("cpFloat *", ffi.from_buffer(raw))
-            farr.arr = target
-            farr.max = raw.size
-            farr.num = 0
-            space_ptr = self._space._space
-            step = lib.cpSpaceStep
-            each = lib.cpSpaceEachBody
-            fn = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
-            data = self._batch_data
-            pr = ffi.cast("double *", self._servos[0]._constraint)
-            pf = ffi.cast("double *", self._servos[1]._constraint)
-            cr = ffi.cast("double *", self._chassis[0]._body)
-            cf = ffi.cast("double *", self._chassis[1]._body)
-            sr = ffi.cast("double *", self._sliders[0]._body)
-            sf = ffi.cast("double *", self._sliders[1]._body)
-            di, ji, mi, vi = _FAST.dist_ix, _FAST.jn_ix, _FAST.max_force_ix, _FAST.vel_ix
-            f_stall = p.servo_stall_force_n
-            c_emf = self._c_emf  # back-EMF slope of the line F_s − c·v (N per m/s)
-            jr_mv = memoryview(jr)  # type: ignore[arg-type]  # numpy arrays export the buffer protocol
-            jf_mv = memoryview(jf)  # type: ignore[arg-type]
-            j_r, j_f = self._last_jn
-            try:
-                for i in range(n):
-                    pr[di], pf[di] = dist[i]
-                    # the drive can give F_s − c·v along its push and F_s + c·v against it (braking)
-                    drop = c_emf * (sr[vi] - cr[vi])
-                    cap = f_stall - drop if j_r >= 0.0 else f_stall + drop
-                    pr[mi] = cap if cap > 0.0 else 0.0
-                    drop = c_emf * (sf[vi] - cf[vi])
-                    cap = f_stall - drop if j_f >= 0.0 else f_stall + drop
-                    pf[mi] = cap if cap > 0.0 else 0.0
-                    step(space_ptr, dt)
-                    each(space_ptr, fn, data)
-                    j_r = jr_mv[i] = pr[ji]
-                    j_f = jf_mv[i] = pf[ji]
-            finally:
-                grown = farr.arr != target or farr.num != n * self._n_rec * _REC
-                farr.arr, farr.max, farr.num = saved
-            if grown:  # pragma: no cover - the spare record makes this impossible
-                raise RuntimeError("pymunk batch buffer was reallocated during a block")
-        else:
-            sr, sf = self._servos
-            bodies = (*self._chassis, *self._sliders)
-            j_last = list(self._last_jn)
-            for i in range(n):
-                sr.distance, sf.distance = dist[i]
-                for j, s in enumerate((sr, sf)):
-                    v = bodies[2 + j].velocity.x - bodies[j].velocity.x
-                    push = 1.0 if j_last[j] >= 0 else -1.0
-                    s.max_force = max(p.servo_stall_force_n - self._c_emf * v * push, 0.0)
-                self._space.step(dt)
-                for k, b in enumerate(bodies):
-                    base = int(self._body_cols[k]) * _REC
-                    raw[i, base : base + 4] = (b.position.x, b.position.y, b.velocity.x, b.velocity.y)
-                # pymunk reports |impulse| only: estimate the sign from the slider's side of the setpoint
-                for j, (s, arr) in enumerate(((sr, jr), (sf, jf))):
-                    ahead = (bodies[2 + j].position.x - bodies[j].position.x + _SERVO_ARM_M) > s.distance
-                    arr[i] = j_last[j] = -s.impulse if ahead else s.impulse
-        return raw[:n].reshape(n, self._n_rec, _REC), np.column_stack([jr, jf])
+            raw, jn = self._loop.run(sp, p.slide_travel_m, self._line, p.dt_s, self._last_jn)
+            return raw.reshape(n, self._n_rec, _REC), jn
+        # the public-API path, for a Chipmunk build whose fields the probe could not find
+        dist = (np.clip(sp, -p.slide_travel_m, p.slide_travel_m) + SERVO_ARM_M).tolist()
+        raw = np.empty((n, self._n_rec * _REC))
+        jn = np.empty((n, 2))
+        sr, sf = self._servos
+        bodies = (*self._chassis, *self._sliders)
+        j_last = list(self._last_jn)
+        for i in range(n):
+            sr.distance, sf.distance = dist[i]
+            for j, s in enumerate((sr, sf)):
+                v = bodies[2 + j].velocity.x - bodies[j].velocity.x
+                s.max_force = self._line.cap(v, j_last[j] >= 0)
+            self._space.step(p.dt_s)
+            for k, b in enumerate(bodies):
+                base = int(self._body_cols[k]) * _REC
+                raw[i, base : base + 4] = (b.position.x, b.position.y, b.velocity.x, b.velocity.y)
+            # pymunk reports |impulse| only: estimate the sign from the slider's side of the setpoint
+            for j, s in enumerate((sr, sf)):
+                ahead = (bodies[2 + j].position.x - bodies[j].position.x + SERVO_ARM_M) > s.distance
+                jn[i, j] = j_last[j] = -s.impulse if ahead else s.impulse
+        return raw.reshape(n, self._n_rec, _REC), jn
 
     def _record(self, sp: FloatArray, raw: FloatArray, jn: FloatArray, n: int) -> SimBlock:
         p = self.effective_params
@@ -373,12 +262,9 @@ class CrawlerSim:
         x = raw[:, cols, 0]  # (n, 4) absolute x: rear, front, rear slider, front slider
         body_x = x[:, 0:2] - self._x0[0:2]
         position = x[:, 2:4] - x[:, 0:2]
-        force = jn / dt  # the servo's force on its slider (positive forward)
-        current = force / self._k_force_n_per_a
+        force, current = self._line.force_current(jn, dt)
         foot_x = x[:, 2:4]
-        prev = np.vstack([self._last_foot_x[None, :], foot_x[:-1]])
-        back = np.maximum(prev - foot_x, 0.0)
-        slip = self._slip[None, :] + np.cumsum(back, axis=0)
+        slip = backward_travel(self._last_foot_x, foot_x, self._slip)
         deflection = np.zeros(n) if self.spine == "rigid" else body_x[:, 1] - body_x[:, 0]
         time = (self._steps + 1 + np.arange(n, dtype=np.float64)) * dt
         self._steps += n

@@ -4,10 +4,10 @@ What the line model (`sim.model`) reduces away is here as bodies and shapes, so 
 measured: each half is a chassis box with mass and moment of inertia on two wheel bodies (circle
 shapes on pivot joints, rolling on the floor with friction and a rolling resistance); the slider is a
 body on a prismatic slide of its chassis (a groove joint and a gear joint), driven by the same servo
-constraint and torque–speed line as the line model; the wedge foot is a polygon body on a prismatic
-guide of its slider, pressed on the floor by a damped preload spring. Normal forces come from the
-contacts: the floor pushes back on the wheels and feet, and load moves between them as the servos'
-thrust and the spine's force act at their heights.
+as the line model (`sim.servo.ServoLine`: the constraint and its torque–speed line); the wedge foot
+is a polygon body on a prismatic guide of its slider, pressed on the floor by a damped preload
+spring. Normal forces come from the contacts: the floor pushes back on the wheels and feet, and load
+moves between them as the servos' thrust and the spine's force act at their heights.
 
 The wedge's direction-dependent friction is the one-sided constraint DESIGN.md measured: the foot's
 contact has the low friction μ_low (so the isotropic part of its friction follows the real contact
@@ -22,7 +22,7 @@ capped at c_rr·N·r, N read from each wheel's contact impulse every `rolling_up
 
 The floor is static segments in the slope's frame (x along the incline, y normal to it); a slope
 tilts gravity. No Python collision callbacks: each step is one ``cpSpaceStep`` and a handful of field
-reads and writes through cffi, as in the line model.
+reads and writes, in the step loop the line model uses too (`sim.servo.FastLoop`).
 """
 
 from __future__ import annotations
@@ -35,8 +35,9 @@ import pymunk
 from numpy.typing import NDArray
 from pymunk import batch as pm_batch
 
-from sim.model import _FAST, SimState, Spine, _scatter
+from sim.model import SimState, Spine, _scatter
 from sim.params import SimParams, check_2d
+from sim.servo import FAST, SERVO_ARM_M, FastLoop, ServoLine, backward_travel, float_view
 from sim.terrain import Terrain
 
 __all__ = ["FOOT_VERTICES_M", "CrawlerSim2D", "Sim2DBlock"]
@@ -44,7 +45,6 @@ __all__ = ["FOOT_VERTICES_M", "CrawlerSim2D", "Sim2DBlock"]
 FloatArray = NDArray[np.float64]
 
 _FAR_M = 1000.0  # the wedge ropes' anchors: 1 km ahead along the floor, so their lines stay parallel to it
-_SERVO_ARM_M = 0.1  # servo anchor this far behind the slide centre (pin lengths stay positive)
 _SLIDE_MARGIN_M = 0.005  # the slide's hard ends lie this far beyond the setpoint clip
 _REC = 6  # floats recorded per body per step: angle, x, y, vx, vy, angular velocity
 # The carriage's and the foot's own moments of inertia are raised to m·(20 mm)² (about 10× a
@@ -68,7 +68,7 @@ _FEET = (8, 9)
 
 def _probe_pivot_impulse() -> int:
     """Index (in doubles) of a pivot joint's accumulated impulse vector jAcc; -1 if not found."""
-    if not _FAST.ok:
+    if not FAST.ok:
         return -1
     try:
         space = pymunk.Space()
@@ -79,7 +79,7 @@ def _probe_pivot_impulse() -> int:
         pivot = pymunk.PivotJoint(space.static_body, b, (0.0, 0.0), (-0.3, 0.0))
         space.add(b, pivot)
         space.step(0.01)
-        p = _FAST.ffi.cast("double *", pivot._constraint)
+        p = FAST.ffi.cast("double *", pivot._constraint)
         hits = [
             i
             for i in range(4, 40)
@@ -92,7 +92,7 @@ def _probe_pivot_impulse() -> int:
 
 def _probe_spring_impulse() -> int:
     """Index (in doubles) of a damped spring's accumulated impulse jAcc; -1 if not found."""
-    if not _FAST.ok:
+    if not FAST.ok:
         return -1
     try:
         space = pymunk.Space()
@@ -102,7 +102,7 @@ def _probe_spring_impulse() -> int:
         spring = pymunk.DampedSpring(a, b, (0.0, 0.0), (0.0, 0.0), 0.2, 100.0, 0.7)
         space.add(a, b, spring)
         space.step(0.001)
-        p = _FAST.ffi.cast("double *", spring._constraint)
+        p = FAST.ffi.cast("double *", spring._constraint)
         hits = [i for i in range(4, 40) if p[i] == spring.impulse and p[i] != 0.0]
         return hits[0] if len(hits) == 1 else -1
     except Exception:  # pragma: no cover
@@ -180,7 +180,7 @@ class CrawlerSim2D:
         self.spine: Spine = spine
         self.stiffness_n_per_mm = stiffness_n_per_mm if spine == "spring" else None
         self.terrain = terrain if terrain is not None else Terrain.from_params(p)
-        self.fast = _FAST.ok and _PIVOT_J_IX >= 0 and _SPRING_J_IX >= 0
+        self.fast = FAST.ok and _PIVOT_J_IX >= 0 and _SPRING_J_IX >= 0
         self.reset(seed)
 
     # ----------------------------------------------------------------- Plant shape
@@ -266,8 +266,7 @@ class CrawlerSim2D:
         xs = (0.0, spacing)
         masses = (p.rear_mass_kg, p.front_mass_kg)
         carriage_mass = p.slider_mass_kg - p.foot_mass_kg
-        f_stall = p.servo_stall_force_n
-        servo_error_bias = math.exp(-1.0 / p.servo_time_constant_s)
+        line = ServoLine.from_params(p)
         mu_lo = min(p.mu_forward, p.mu_backward)
         self._mu_extra = abs(p.mu_backward - p.mu_forward)
         rope_side = _FAR_M if p.mu_backward > p.mu_forward else -_FAR_M
@@ -311,11 +310,7 @@ class CrawlerSim2D:
             end = p.slide_travel_m + _SLIDE_MARGIN_M
             joints.append(pymunk.GrooveJoint(c, s, (-end, slide_y), (end, slide_y), (0.0, 0.0)))
             joints.append(pymunk.GearJoint(c, s, 0.0, 1.0))
-            servo = pymunk.PinJoint(c, s, (-_SERVO_ARM_M, slide_y), (0.0, 0.0))
-            servo.max_force = f_stall
-            servo.max_bias = p.servo_no_load_speed_m_per_s
-            servo.error_bias = servo_error_bias
-            servos.append(servo)
+            servos.append(line.joint(c, s, (-SERVO_ARM_M, slide_y)))
             f = pymunk.Body(p.foot_mass_kg, p.foot_mass_kg * _GYRATION_M**2)
             f.position = (x0, lift)
             feet.append(f)
@@ -367,8 +362,7 @@ class CrawlerSim2D:
         self._wheel_weight_n = p.wheel_mass_kg * g * cos_slope
         self._servos = servos
         self._ropes = ropes
-        self._c_emf = f_stall / p.servo_no_load_speed_m_per_s
-        self._k_force_n_per_a = f_stall / p.servo_stall_current_a
+        self._line = line
         self._x0 = np.array([b.position.x for b in bodies])
         self._y0 = np.array([b.position.y for b in bodies])
         self._rolling_every = max(1, round(p.rolling_update_s / p.dt_s))
@@ -378,7 +372,6 @@ class CrawlerSim2D:
         ids = list(memoryview(probe.int_buf()).cast("P"))
         self._body_cols = np.array([ids.index(b.id) for b in bodies])
         self._n_rec = len(ids)
-        self._batch_buf = pm_batch.Buffer()
         self._batch_fields = (
             pm_batch.BodyFields.ANGLE
             | pm_batch.BodyFields.POSITION
@@ -386,11 +379,17 @@ class CrawlerSim2D:
             | pm_batch.BodyFields.ANGULAR_VELOCITY
         )
         if self.fast:
-            ffi = _FAST.ffi
-            self._batch_data = ffi.new("pmBatchedData *")
-            self._batch_data.fields = self._batch_fields.value
-            self._batch_data.floatArray = self._batch_buf._float_arr
-            self._batch_data.intArray = self._batch_buf._int_arr
+            self._loop = FastLoop(space, servos, chassis, sliders, self._batch_fields, self._n_rec, _REC)
+            # the wedges' and wheels' fields the step hook reads and writes (see _run)
+            n_body = FAST.vel_ix + 1
+            self._fast_sliders = [FAST.doubles(b, n_body) for b in sliders]
+            self._fast_feet = [FAST.doubles(b, n_body) for b in feet]
+            self._fast_ropes = [FAST.doubles(r, FAST.max_force_ix + 1) for r in ropes]
+            self._fast_preloads = [FAST.doubles(s, _SPRING_J_IX + 1) for s in preloads]
+            self._fast_axles = [
+                (FAST.doubles(a, _PIVOT_J_IX + 2), FAST.doubles(m, FAST.max_force_ix + 1))
+                for a, m in zip(axles, motors, strict=True)
+            ]
 
     # ----------------------------------------------------------------- stepping
     def _update_rolling(self) -> None:
@@ -406,135 +405,94 @@ class CrawlerSim2D:
         """Step `n` times; returns raw body records (n, bodies, 6), servo impulses (n, 2), foot N (n, 2)."""
         p = self.effective_params
         dt = p.dt_s
-        lim = p.slide_travel_m
-        dist = (np.clip(sp, -lim, lim) + _SERVO_ARM_M).tolist()
-        raw = np.empty((n + 1, self._n_rec * _REC))  # one spare record: Chipmunk never reallocates it
-        jr = np.empty(n)
-        jf = np.empty(n)
         nr = np.empty(n)
         nf = np.empty(n)
-        f_stall = p.servo_stall_force_n
-        c_emf = self._c_emf
-        free = self._foot_free_m
         inv_dt = 1.0 / dt
         w_foot = self._foot_weight_n
         extra = self._mu_extra
-        free_tol = free - 2e-4  # within 0.2 mm of the guide's bottom stop: the foot hangs, no contact
+        free_tol = self._foot_free_m - 2e-4  # within 0.2 mm of the guide's bottom stop: the foot hangs
         every = self._rolling_every
-        since = self._since_rolling
-        j_r, j_f = self._last_jn
         if self.fast and n > 0:
-            ffi, lib = _FAST.ffi, _FAST.lib
-            farr = self._batch_buf._float_arr
-            saved = farr.arr, farr.max, farr.num
-            target = ffi.cast("cpFloat *", ffi.from_buffer(raw))
-            farr.arr = target
-            farr.max = raw.size
-            farr.num = 0
-            space_ptr = self._space._space
-            step = lib.cpSpaceStep
-            each = lib.cpSpaceEachBody
-            fn = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
-            data = self._batch_data
-            pr, pf = (ffi.cast("double *", s._constraint) for s in self._servos)
-            rr_, rf_ = (ffi.cast("double *", r._constraint) for r in self._ropes)
-            cr, cf = (ffi.cast("double *", self._bodies[i]._body) for i in _CHASSIS)
-            sr, sf = (ffi.cast("double *", self._bodies[i]._body) for i in _SLIDERS)
-            fr, ff = (ffi.cast("double *", self._bodies[i]._body) for i in _FEET)
-            di, ji, mi = _FAST.dist_ix, _FAST.jn_ix, _FAST.max_force_ix
-            vx = _FAST.vel_ix
-            py = vx - 1  # cpBody: p (x, y) just before v (x, y)
-            spr, spf = (ffi.cast("double *", s._constraint) for s in self._preloads)
-            sj = _SPRING_J_IX
-            jr_mv = memoryview(jr)  # type: ignore[arg-type]  # numpy arrays export the buffer protocol
-            jf_mv = memoryview(jf)  # type: ignore[arg-type]
-            nr_mv = memoryview(nr)  # type: ignore[arg-type]
-            nf_mv = memoryview(nf)  # type: ignore[arg-type]
-            pj = _PIVOT_J_IX
-            axle_ptrs = [
-                (ffi.cast("double *", a._constraint), ffi.cast("double *", m._constraint))
-                for a, m in zip(self._axles, self._motors, strict=True)
-            ]
+            sr, sf = self._fast_sliders
+            fr, ff = self._fast_feet
+            rr_, rf_ = self._fast_ropes
+            spr, spf = self._fast_preloads
+            axle_views = self._fast_axles
+            mi = FAST.max_force_ix
+            py = FAST.vel_ix - 1  # cpBody: p (x, y) just before v (x, y)
+            sj, pj = _SPRING_J_IX, _PIVOT_J_IX
+            nr_mv = float_view(nr)
+            nf_mv = float_view(nf)
             w_wheel = self._wheel_weight_n
             k_roll = p.rolling_resistance * p.wheel_radius_m
-            try:
-                for i in range(n):
-                    pr[di], pf[di] = dist[i]
-                    # servo: the torque–speed line, as in the line model; the slide's velocity is
-                    # taken along x (the pitch is a degree or two: cos > 0.999)
-                    drop = c_emf * (sr[vx] - cr[vx])
-                    cap = f_stall - drop if j_r >= 0.0 else f_stall + drop
-                    pr[mi] = cap if cap > 0.0 else 0.0
-                    drop = c_emf * (sf[vx] - cf[vx])
-                    cap = f_stall - drop if j_f >= 0.0 else f_stall + drop
-                    pf[mi] = cap if cap > 0.0 else 0.0
-                    # wedge: the rope's cap from the preload spring's last force plus the foot's
-                    # weight, unless the foot hangs at the bottom of its guide (no contact)
-                    if sr[py] - fr[py] < free_tol:
-                        nn = spr[sj] * inv_dt + w_foot
-                        nn = nn if nn > 0.0 else 0.0
-                    else:
-                        nn = 0.0
-                    nr_mv[i] = nn
-                    rr_[mi] = extra * nn
-                    if sf[py] - ff[py] < free_tol:
-                        nn = spf[sj] * inv_dt + w_foot
-                        nn = nn if nn > 0.0 else 0.0
-                    else:
-                        nn = 0.0
-                    nf_mv[i] = nn
-                    rf_[mi] = extra * nn
-                    step(space_ptr, dt)
-                    each(space_ptr, fn, data)
-                    j_r = jr_mv[i] = pr[ji]
-                    j_f = jf_mv[i] = pf[ji]
-                    since += 1
-                    if since >= every:
-                        # rolling caps from each wheel's normal force: the axle's push on the wheel
-                        # (normal to the floor) plus the wheel's weight, i.e. the contact's load
-                        since = 0
-                        for ax, mo in axle_ptrs:
-                            load = w_wheel - ax[pj + 1] * inv_dt
-                            mo[mi] = k_roll * load if load > 0.0 else 0.0
-            finally:
-                grown = farr.arr != target or farr.num != n * self._n_rec * _REC
-                farr.arr, farr.max, farr.num = saved
-            if grown:  # pragma: no cover - the spare record makes this impossible
-                raise RuntimeError("pymunk batch buffer was reallocated during a block")
-        else:
-            bodies = self._bodies
-            buf = pm_batch.Buffer()
-            for i in range(n):
-                for j in range(2):
-                    c, s, f = bodies[_CHASSIS[j]], bodies[_SLIDERS[j]], bodies[_FEET[j]]
-                    servo, rope = self._servos[j], self._ropes[j]
-                    servo.distance = dist[i][j]
-                    drop = c_emf * (s.velocity.x - c.velocity.x)
-                    push = (j_r if j == 0 else j_f) >= 0.0
-                    servo.max_force = max(f_stall - drop if push else f_stall + drop, 0.0)
-                    nn = 0.0
-                    if s.position.y - f.position.y < free_tol:
-                        nn = max(self._preloads[j].impulse * inv_dt + w_foot, 0.0)
-                    (nr if j == 0 else nf)[i] = nn
-                    rope.max_force = extra * nn
-                self._space.step(dt)
-                buf.clear()
-                pm_batch.get_space_bodies(self._space, self._batch_fields, buf)
-                raw[i] = np.frombuffer(buf.float_buf(), dtype=np.float64)
-                # pymunk reports |impulse| only: the sign from the slider's side of the setpoint
-                for j, arr in ((0, jr), (1, jf)):
-                    c, s = bodies[_CHASSIS[j]], bodies[_SLIDERS[j]]
-                    local_x = c.world_to_local(s.position).x + _SERVO_ARM_M
-                    ahead = local_x > self._servos[j].distance
-                    arr[i] = -self._servos[j].impulse if ahead else self._servos[j].impulse
-                j_r, j_f = float(jr[i]), float(jf[i])
-                since += 1
+            since = self._since_rolling
+
+            def before_step(i: int) -> None:
+                nonlocal since
                 if since >= every:
+                    # rolling caps from each wheel's normal force: the axle's push on the wheel
+                    # (normal to the floor) plus the wheel's weight, i.e. the contact's load (read
+                    # from the step that made them due: nothing moves them between the two steps)
                     since = 0
-                    self._update_rolling()
+                    for ax, mo in axle_views:
+                        load = w_wheel - ax[pj + 1] * inv_dt
+                        mo[mi] = k_roll * load if load > 0.0 else 0.0
+                since += 1
+                # wedge: the rope's cap from the preload spring's last force plus the foot's
+                # weight, unless the foot hangs at the bottom of its guide (no contact)
+                if sr[py] - fr[py] < free_tol:
+                    nn = spr[sj] * inv_dt + w_foot
+                    nn = nn if nn > 0.0 else 0.0
+                else:
+                    nn = 0.0
+                nr_mv[i] = nn
+                rr_[mi] = extra * nn
+                if sf[py] - ff[py] < free_tol:
+                    nn = spf[sj] * inv_dt + w_foot
+                    nn = nn if nn > 0.0 else 0.0
+                else:
+                    nn = 0.0
+                nf_mv[i] = nn
+                rf_[mi] = extra * nn
+
+            raw, jn = self._loop.run(sp, p.slide_travel_m, self._line, dt, self._last_jn, before_step)
+            self._since_rolling = since
+            return raw.reshape(n, self._n_rec, _REC), jn, np.column_stack([nr, nf])
+        # the public-API path, for a Chipmunk build whose fields the probe could not find
+        dist = (np.clip(sp, -p.slide_travel_m, p.slide_travel_m) + SERVO_ARM_M).tolist()
+        raw = np.empty((n, self._n_rec * _REC))
+        jn = np.empty((n, 2))
+        j_last = list(self._last_jn)
+        since = self._since_rolling
+        bodies = self._bodies
+        buf = pm_batch.Buffer()
+        for i in range(n):
+            for j in range(2):
+                c, s, f = bodies[_CHASSIS[j]], bodies[_SLIDERS[j]], bodies[_FEET[j]]
+                servo, rope = self._servos[j], self._ropes[j]
+                servo.distance = dist[i][j]
+                servo.max_force = self._line.cap(s.velocity.x - c.velocity.x, j_last[j] >= 0.0)
+                nn = 0.0
+                if s.position.y - f.position.y < free_tol:
+                    nn = max(self._preloads[j].impulse * inv_dt + w_foot, 0.0)
+                (nr if j == 0 else nf)[i] = nn
+                rope.max_force = extra * nn
+            self._space.step(dt)
+            buf.clear()
+            pm_batch.get_space_bodies(self._space, self._batch_fields, buf)
+            raw[i] = np.frombuffer(buf.float_buf(), dtype=np.float64)
+            # pymunk reports |impulse| only: the sign from the slider's side of the setpoint
+            for j in range(2):
+                c, s = bodies[_CHASSIS[j]], bodies[_SLIDERS[j]]
+                local_x = c.world_to_local(s.position).x + SERVO_ARM_M
+                ahead = local_x > self._servos[j].distance
+                jn[i, j] = j_last[j] = -self._servos[j].impulse if ahead else self._servos[j].impulse
+            since += 1
+            if since >= every:
+                since = 0
+                self._update_rolling()
         self._since_rolling = since
-        recs = raw[:n].reshape(n, self._n_rec, _REC)
-        return recs, np.column_stack([jr, jf]), np.column_stack([nr, nf])
+        return raw.reshape(n, self._n_rec, _REC), jn, np.column_stack([nr, nf])
 
     def _record(
         self, sp: FloatArray, raw: FloatArray, jn: FloatArray, normal: FloatArray, n: int
@@ -550,11 +508,9 @@ class CrawlerSim2D:
         position = dx * ca + dy * sa  # the slider along its chassis' slide, from the slide's centre
         body_x = x[:, 0:2] - self._x0[0:2]
         body_y = y[:, 0:2] - self._y0[0:2]
-        force = jn / dt
-        current = force / self._k_force_n_per_a
+        force, current = self._line.force_current(jn, dt)
         foot_x = x[:, 8:10]
-        prev = np.vstack([self._last_foot_x[None, :], foot_x[:-1]])
-        slip = self._slip[None, :] + np.cumsum(np.maximum(prev - foot_x, 0.0), axis=0)
+        slip = backward_travel(self._last_foot_x, foot_x, self._slip)
         # a wheel's contact point moves at v + ω·r along the floor (ω counter-clockwise positive);
         # counted only while the wheel touches it (centre within 0.2 mm of r above the floor)
         skid = np.abs(rec[:, 2:6, 3] + rec[:, 2:6, 5] * p.wheel_radius_m) * dt
