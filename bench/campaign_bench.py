@@ -5,7 +5,7 @@ against the same 60 crawls through `sim.run_crawl` in one process, and on 2 work
 
 Prints the wall times and two ratios, each measured in this run:
   campaign / physics   `crawler sweep-phase --workers 1 --rerun off` over `python -c <60 run_crawl>`
-                       (both whole processes: start-up, imports and the report included); goal ≤ 1.25
+                       (both whole processes: start-up, imports and the report included); goal ≤ 1.2
   1 worker / 2 workers the same sweep on `--workers 2` (goal near 2 on a machine with 2 free cores;
                        beside it, the same crawls as two plain processes side by side, which is
                        what the machine can give two processes during this run)
@@ -106,7 +106,7 @@ def main() -> None:
     for name, t in best.items():
         print(f"  {name:<24} {t:6.2f} s")
     physics, one, two = best["physics"], best["sweep, 1 worker"], best["sweep, 2 workers"]
-    print(f"campaign / physics (goal ≤ 1.25):        {one / physics:.2f}")
+    print(f"campaign / physics (goal ≤ 1.2):         {one / physics:.2f}")
     print(f"1 worker / 2 workers (goal near 2):       {one / two:.2f}")
     print(f"  what the machine gives 2 processes now: {physics / best['physics, 2 processes']:.2f}")
     print(

@@ -1,5 +1,5 @@
 """Known answers for the limits the host enforces before anything moves (hal/robot.py's
-`make_waveforms`, `Spine`, the sim robot's clip and over-current guard, the device robot's
+`make_waveforms`, `Spine`, hal/sim_robot.py's clip and over-current guard, hal/firmware/robot.py's
 lower-of-user-and-device limits) and for `crawler/wiring.py` (`--set limits.*`, the device ports'
 argument checks, the operator prompt).
 

@@ -4,6 +4,7 @@ a distribution on sys.path) reached by its URI and run through a trial, without 
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import textwrap
 from collections.abc import Iterator
@@ -93,3 +94,48 @@ def test_a_plugin_cannot_take_our_own_kinds(toy_package: Path) -> None:
     info.write_text(f"[{ENTRY_POINT_GROUP}]\nserial = toy_servos:BACKEND\n")
     assert backend_for("serial") is None
     assert parse_device_uri("serial:/dev/null").kind == "serial"
+
+
+def test_a_family_names_its_emulator_and_imports_it_only_when_one_is_asked_for() -> None:
+    """Using a family (its declaration, its bus) never loads its emulator; asking for an emulator
+    does, by the name the declaration gives."""
+    code = (
+        "import sys\n"
+        "from hal.servo.registry import backend_for, _attr\n"
+        "for kind in ('dynamixel', 'odrive'):\n"
+        "    b = backend_for(kind)\n"
+        "    b.parse_uri(b.uri_example)\n"
+        "    assert isinstance(b.make_emulator, str), b.make_emulator\n"
+        "    assert f'hal.{kind}.emulator' not in sys.modules, kind\n"
+        "    cls = _attr(b.make_emulator)\n"
+        "    assert cls.__module__ == f'hal.{kind}.emulator' and f'hal.{kind}.emulator' in sys.modules\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
+def test_the_plugin_paths_before_the_move_still_import_with_a_warning() -> None:
+    """A family written against `hal.backends` (the layout before hal had a folder per family) keeps
+    working: the same objects, and a DeprecationWarning that names the new homes."""
+    code = (
+        "import warnings\n"
+        "warnings.simplefilter('error', DeprecationWarning)\n"
+        "try:\n"
+        "    import hal.backends\n"
+        "except DeprecationWarning as w:\n"
+        "    print(w)\n"
+        "warnings.simplefilter('ignore', DeprecationWarning)\n"
+        "import hal.backends, hal.backends.registry, hal.backends.servo_robot, hal.backends.emulation\n"
+        "import hal.servo.registry, hal.servo.bus, hal.servo.robot, hal.servo.emulator\n"
+        "assert hal.backends.Backend is hal.servo.registry.Backend\n"
+        "assert hal.backends.registry.backend_for is hal.servo.registry.backend_for\n"
+        "assert hal.backends.servo_robot.ServoBus is hal.servo.bus.ServoBus\n"
+        "assert hal.backends.servo_robot.ServoRobot is hal.servo.robot.ServoRobot\n"
+        "assert hal.backends.emulation.ServoEmulator is hal.servo.emulator.ServoEmulator\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    warning, ok = done.stdout.strip().splitlines()
+    assert "hal.backends is deprecated" in warning and "hal.servo.registry" in warning and ok == "ok"

@@ -38,6 +38,7 @@ __all__ = [
     "Recorder",
     "aborted_result",
     "builtin_campaign",
+    "keep_summary_only",
     "preflight",
     "run_task",
     "summary_points",
@@ -305,10 +306,15 @@ def run_task(factory: RobotFactory, task: Task, recorder: Recorder) -> TaskOutco
     with factory() as robot:
         result = run_trial(robot, task.spec)
     rrd = recorder.record(result, task.key, task.case)
-    # The parent stores the summary only; the telemetry (about 2 MB a trial) stays here, recorded.
+    keep_summary_only(result)  # the parent stores the summary; the telemetry stays here, recorded
+    return TaskOutcome(task, result, started, time.monotonic() - t0, rrd)
+
+
+def keep_summary_only(result: TrialResult) -> None:
+    """Drop a recorded trial's telemetry (about 2 MB a trial): the store keeps its summary, the
+    recording its traces, and a campaign that held every trial's would grow without bound."""
     n_servos = result.telemetry.position_m.shape[1] if len(result.telemetry) else 2
     result.telemetry = TelemetryBlock.empty(n_servos)
-    return TaskOutcome(task, result, started, time.monotonic() - t0, rrd)
 
 
 def aborted_result(spec: TrialSpec, reason: str) -> TrialResult:

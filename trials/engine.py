@@ -42,6 +42,7 @@ from trials.campaign import (
     CampaignStopped,
     Recorder,
     aborted_result,
+    keep_summary_only,
     preflight,
     run_task,
 )
@@ -221,6 +222,7 @@ def run_source(
             commit(TaskOutcome(task, stop.result, started, time.monotonic() - t0, None))
             raise
         rrd = recorder.record(result, task.key, task.case)
+        keep_summary_only(result)  # recorded, and stored next: as a worker does
         commit(TaskOutcome(task, result, started, time.monotonic() - t0, rrd))
         if result.status == "fault" and not robot.recover(result.reason):
             raise CampaignStopped(f"{_label(task)}: {result.reason}")

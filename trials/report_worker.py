@@ -32,13 +32,22 @@ WRITE_TIMEOUT_S = 120.0  # far beyond any report's drawing time: a hung child, n
 
 
 def _warm() -> None:
-    """Import what drawing a report needs (the plots' Agg canvas, scipy's t quantile)."""
-    import matplotlib.figure  # noqa: F401
-    import scipy.special  # noqa: F401
-    from matplotlib.backends import backend_agg  # noqa: F401
-    from matplotlib.font_manager import fontManager
+    """Import what drawing a report needs (the plots' Agg canvas, scipy's t quantile), and draw a
+    small figure once: a process's first drawing also loads the fonts and fills the text caches."""
+    import io
 
-    fontManager.findfont("DejaVu Sans")  # the font list, loaded once per process
+    import scipy.special  # noqa: F401
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(2, 1.5), layout="constrained")
+    ax = fig.subplots()
+    ax.plot([0, 1], [0, 1], label="warm")
+    ax.fill_between([0, 1], [0, 0], [1, 1], alpha=0.2)
+    ax.scatter([0.5], [0.5])
+    ax.set_xlabel("phase difference (°)")
+    ax.set_title("warm")
+    ax.legend()
+    fig.savefig(io.BytesIO(), format="png")
 
 
 class ReportWorker:

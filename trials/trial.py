@@ -100,7 +100,8 @@ def measured_phase_deg(
     if sel.sum() < 10:
         return math.nan
     ph = np.exp(-2j * math.pi * frequency_hz * time_s[sel])
-    centred = position_m[sel] - position_m[sel].mean(axis=0)
+    kept = position_m[sel]
+    centred = kept - kept.mean(axis=0)
     rear, front = complex(np.sum(centred[:, 0] * ph)), complex(np.sum(centred[:, 1] * ph))
     if abs(rear) == 0 or abs(front) == 0:
         return math.nan
