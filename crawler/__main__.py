@@ -4,6 +4,6 @@ from __future__ import annotations
 
 import sys
 
-from crawler.cli import main
+from crawler.cli import run
 
-sys.exit(main())
+sys.exit(run())

@@ -7,6 +7,7 @@ Exit codes: 0 done, 1 a trial failed or faulted, 2 bad usage or bad input, 130 i
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import warnings
@@ -266,11 +267,33 @@ STATUS_OF_EXIT = {
 }
 
 
+def run() -> int:
+    """The `crawler` command (and `python -m crawler`): `main()` on the process's arguments, for a
+    process that ends next. Its objects are frozen out of the garbage collector first, so that the
+    interpreter's teardown does not collect, one by one, everything the command made (about 0.1 s
+    after a campaign, for memory the process is about to give back anyway)."""
+    code = main()
+    gc.freeze()
+    return code
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; its exit code. With --json, exactly one JSON document reaches stdout on every
     exit path: the command's own, or {"status", "error": {"kind", "message"}, "out"} when it ended
     in an error before printing one. (A command that prints its own JSON calls `emit`, or sets
-    `args.emitted`.)"""
+    `args.emitted`.) Ctrl-C, SIGTERM and SIGHUP are stop requests for the whole command
+    (`hal.signals`): an interrupt, exit 130, whatever the command was doing when one came."""
+    from hal.signals import stop_on_signals
+
+    try:
+        with stop_on_signals():
+            return _main(argv)
+    except KeyboardInterrupt:  # one that came after the command's last safe point: it is done
+        print("crawler: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from hal.errors import HalError
 
     argv = list(sys.argv[1:] if argv is None else argv)

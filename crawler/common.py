@@ -131,7 +131,11 @@ def open_robot_for(args: argparse.Namespace) -> Any:
 
 def emit(args: argparse.Namespace, doc: dict[str, Any], as_text: Callable[[dict[str, Any]], str]) -> None:
     """Print `doc` as the one JSON document on stdout (--json) or as text. Marks `args` so that an
-    error after this point does not print a second document."""
+    error after this point does not print a second document. A stop signal that has come meanwhile
+    is raised first: the command reports an interrupt, not a result it did not finish standing by."""
+    from hal.signals import check_stop
+
+    check_stop()
     if getattr(args, "json", False):
         if getattr(args, "emitted", False):
             return

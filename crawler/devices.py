@@ -95,7 +95,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
     import numpy as np
 
     from hal.errors import HalError
-    from hal.robot import Spine, TelemetryBlock, stop_on_signals
+    from hal.robot import Spine, TelemetryBlock
+    from hal.signals import check_stop, stop_on_signals
 
     for name in ("phase", "frequency", "amplitude", "duty", "duration"):
         value = getattr(args, name)
@@ -120,6 +121,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         t = 0.0
         while t < args.duration:
             blocks.append(robot.advance(min(0.25, args.duration - t)))
+            check_stop()
             t += 0.25
         robot.stop()
     blk = TelemetryBlock.concat(blocks)
@@ -138,7 +140,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
 def cmd_monitor(args: argparse.Namespace) -> int:
     """Print the device's state and telemetry without moving anything (with --json: JSON lines)."""
-    from hal.robot import stop_on_signals
+    from hal.signals import check_stop, stop_on_signals
 
     robot = _open(args)
     session = getattr(robot, "session", None)
@@ -149,6 +151,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     with stop_on_signals(), robot:
         while time.monotonic() < end:
             time.sleep(0.2)
+            check_stop()
             frames = session.take_telemetry()
             have = len(frames.time_s) > 0
             servos = range(frames.position_m.shape[1]) if have else range(0)
@@ -228,7 +231,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     from hal.errors import DeviceUriError
     from hal.firmware.device_ports import parse_faults
     from hal.firmware.virtual_firmware import DEFAULT_MAXIMA, VirtualFirmware
-    from hal.robot import stop_on_signals
+    from hal.signals import stop_on_signals
 
     try:
         faults = parse_faults(args.faults or "")

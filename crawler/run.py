@@ -115,13 +115,22 @@ def close_report_worker(args: argparse.Namespace) -> None:
         worker.close()
 
 
-def _what_finished(folder: Path) -> None:
-    """After an interrupt: redraw the report of what finished, and say how to go on."""
+def _what_finished(args: argparse.Namespace, folder: Path) -> None:
+    """After an interrupt: redraw the report of what finished, and say how to go on. At once: by the
+    report worker if it is ready, else here without the plots (matplotlib alone takes half a
+    second to load; `crawler report DIR` draws them)."""
     from trials.report import write_report
     from trials.store import ResultsStoreError
 
+    worker = getattr(args, "report_worker", None)
+    args.report_worker = None
     with contextlib.suppress(ResultsStoreError, OSError, ValueError):
-        write_report(folder)
+        if worker is not None and worker.ready():
+            worker.write(folder)
+        else:
+            if worker is not None:
+                worker.close()
+            write_report(folder, plots=False)
     print(
         f"crawler: the results so far are in {folder}; to continue: {_resume_hint(folder)}", file=sys.stderr
     )
@@ -208,7 +217,7 @@ def run(
             raise DeviceError(str(exc)) from exc
         except KeyboardInterrupt:
             if job.folder is not None:
-                _what_finished(job.folder)
+                _what_finished(args, job.folder)
                 args.interrupted_out = job.folder
             raise
     except BaseException:

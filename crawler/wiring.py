@@ -130,7 +130,7 @@ def run_servo_emulator(kind: str, spec: str, params: SimParams, *, speed: float,
     """Run a servo emulator until Ctrl-C/SIGTERM (exit 130), its device URI first on stdout."""
     import threading
 
-    from hal.robot import stop_on_signals
+    from hal.signals import stop_on_signals
 
     emulator = make_servo_emulator(kind, spec, params, speed=speed, events=events)
     try:

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import IO, Any
 
 from hal.plant import Plant
+from hal.signals import check_stop
 
 __all__ = ["PacedDevice", "PlantFactory", "realtime_priority"]
 
@@ -99,11 +100,14 @@ class PacedDevice(ABC):
     def run(self, stop: threading.Event | None = None) -> None:
         """The device's main loop, until `stop` (or `self.stop()`), or until it dies."""
         stop = stop or self._stop
+        on_main = threading.current_thread() is threading.main_thread()  # where signals arrive
         wall0 = time.monotonic()
         dev0 = self.now_s
         self.log("boot", **self.on_boot())
         try:
             while not stop.is_set() and not self._stop.is_set():
+                if on_main:
+                    check_stop()  # `crawler emulate`: a signal that arrived inside the plant's C code
                 due = wall0 + (self.now_s - dev0) / self.speed if math.isfinite(self.speed) else 0.0
                 while True:
                     wait = due - time.monotonic()

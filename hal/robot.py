@@ -14,12 +14,8 @@ servos — softly where the link works, by e-stop otherwise — before the error
 from __future__ import annotations
 
 import math
-import signal
-import threading
-import types
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
@@ -30,6 +26,7 @@ import firmware_protocol as fp
 from firmware_protocol.waveform import ServoWave
 from hal.errors import HalError, LimitError
 from hal.plant import Plant
+from hal.signals import stop_on_signals
 
 __all__ = [
     "PlantFactory",
@@ -271,25 +268,6 @@ class Robot(ABC):
                 self.safe_stop()
         finally:
             self.close()
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[None]:
-    """While inside, SIGTERM (and SIGHUP) raise KeyboardInterrupt as Ctrl-C does, so every exit
-    path runs the robot's stop. Only in the main thread; elsewhere it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum: int, frame: types.FrameType | None) -> None:
-        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
-
-    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 PlantFactory = Callable[[Spine], Plant]

@@ -191,3 +191,44 @@ def test_telemetry_after_a_long_gap_keeps_its_sample_index_and_counts_the_loss()
     assert frames.time_s[-1] == pytest.approx(1.0 + 699 / rate)
     assert frames.position_m[-1, 0] == pytest.approx(6.99e-3)
     assert session.loss.telemetry_lost == [500, 500]
+
+
+def test_a_pty_nobody_reads_keeps_a_bounded_backlog_of_whole_frames() -> None:
+    """A real device drops what nobody reads: with no host, the pty's kernel buffer fills and the
+    port keeps at most its idle backlog, dropping the oldest whole frames (never half of one)."""
+    from hal.firmware.device_ports import IDLE_BACKLOG_BYTES
+
+    port = PtyPort()
+    try:
+        status = fp.Status(
+            state=fp.DeviceState.IDLE,
+            faults=fp.FaultFlags(0),
+            bus_voltage_v=6.0,
+            schema_hash=0,
+            heartbeat_seq=0,
+            seq=0,
+        )
+        one = len(fp.encode_frame(status))
+        for _ in range(200):  # 200 × 100 frames: far beyond any pty buffer
+            port.write([status] * 100)
+        assert len(port._out) <= IDLE_BACKLOG_BYTES + one
+        decoder = fp.SerialDecoder()
+        decoder.feed(bytes(port._out))
+        kept = list(decoder.events())
+        assert kept and all(isinstance(e, fp.Decoded) for e in kept) and decoder.frames_bad == 0
+    finally:
+        port.close()
+
+
+def test_a_device_left_unread_after_a_session_still_answers_the_next_host() -> None:
+    """After a host configured telemetry and left, the device streams into an unread pty; the next
+    host's handshake must not have to wade through what piled up (at 20×, 5 s is 100 device s)."""
+    with firmware(speed=20.0) as (fw, uri):
+        with open_robot(uri) as robot:
+            assert robot.info.virtual
+        time.sleep(5.0)
+        from hal.firmware.device_ports import IDLE_BACKLOG_BYTES
+
+        assert isinstance(fw.port, PtyPort) and len(fw.port._out) <= 2 * IDLE_BACKLOG_BYTES
+        with open_robot(uri) as again:
+            assert again.info.virtual

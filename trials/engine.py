@@ -36,7 +36,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from hal.robot import Robot, stop_on_signals
+from hal.robot import Robot
+from hal.signals import check_stop, deferred_stops, stop_on_signals
 from trials.campaign import (
     CampaignError,
     CampaignStopped,
@@ -214,6 +215,7 @@ def run_source(
 
     def run_here(task: Task) -> None:
         assert robot is not None
+        check_stop()  # between trials: a stop signal that arrived where it could not be raised
         bar.set_postfix_str(_label(task))
         started, t0 = datetime.now(UTC), time.monotonic()
         try:
@@ -241,7 +243,8 @@ def run_source(
                             running[run_there(task)] = task
                     if not running:
                         break
-                    finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                    finished, _ = wait(running, timeout=0.2, return_when=FIRST_COMPLETED)
+                    check_stop()
                     for fut in [f for f in running if f in finished]:  # in submission order
                         task = running.pop(fut)
                         commit(fut.result())
@@ -330,7 +333,8 @@ class CampaignRun:
                 if executor is not None:
                     with self.factory() as probe:
                         preflight(probe, self.source.planned())
-                    self.store = self._open_store()
+                    with deferred_stops():  # a folder is made whole or not at all
+                        self.store = self._open_store()
                     run_source(
                         self.source,
                         self.store,
@@ -343,7 +347,8 @@ class CampaignRun:
                 else:
                     with self.factory() as robot:
                         preflight(robot, self.source.planned())  # before the folder is made or anything moves
-                        self.store = self._open_store()
+                        with deferred_stops():  # a folder is made whole or not at all
+                            self.store = self._open_store()
                         run_source(
                             self.source,
                             self.store,

@@ -613,8 +613,10 @@ def plot_phase_response(
 # -- the report ------------------------------------------------------------------------------------
 
 
-def write_report(folder: Path) -> list[Path]:
-    """Redraw table.md, results.csv and the PNG plots of a results folder; returns the files written."""
+def write_report(folder: Path, *, plots: bool = True) -> list[Path]:
+    """Redraw table.md, results.csv and the PNG plots of a results folder; returns the files written.
+    `plots=False` (an interrupted campaign that must exit at once) leaves the plots as they were,
+    and table.md says how to draw them (`crawler report DIR`)."""
     folder = Path(folder)
     with ResultsStore.open(folder, readonly=True) as store:  # reading needs no write access
         campaign = store.campaign
@@ -654,16 +656,20 @@ def write_report(folder: Path) -> list[Path]:
             *(f"| {r['key']} | {r['status']} | {loss_of(r)['summary'][6:]} |" for r in lossy),
             "",
         ]
+    if not plots:
+        md += [f"Plots not drawn (the campaign was interrupted): `crawler report {folder}` draws them.", ""]
     # The case plot compares cases; a one-case phase sweep has nothing to compare.
-    if any(e["mean_time_s"] is not None for e in entries) and (len(entries) > 1 or not fits):
+    elif any(e["mean_time_s"] is not None for e in entries) and (len(entries) > 1 or not fits):
         written.append(plot_table3(entries, campaign, folder / "table3.png"))
         md += ["![crawl time and improvement per case](table3.png)", ""]
     if fits:
-        written.append(plot_phase_response(rows, fits, campaign, folder / "phase_response.png"))
+        if plots:
+            written.append(plot_phase_response(rows, fits, campaign, folder / "phase_response.png"))
         md += ["## Phase response", ""]
         for name, fit in fits.items():
             md += [_phase_markdown(name, fit, phase_table(rows, name))]
-        md += ["![crawl time against phase difference](phase_response.png)", ""]
+        if plots:
+            md += ["![crawl time against phase difference](phase_response.png)", ""]
     table_md = folder / "table.md"
     table_md.write_text("\n".join(md), encoding="utf-8")
     return [table_md, *written]

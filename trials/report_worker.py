@@ -3,12 +3,13 @@ its libraries while the campaign runs.
 
 matplotlib and scipy take about a second to import: a tenth of a 60-trial sim campaign, paid after
 the last trial. A campaign on the sim starts a `ReportWorker` before its first trial: a child process
-of the same Python that imports them on another core, then waits for one line on its stdin (the
-folder, as JSON), writes that folder's report, answers with one line on its stdout (the files
-written) and exits. `ReportWorker.write(folder)` returns what `write_report(folder)` would; where the
-worker cannot do it (it did not start, died, timed out or failed), the report is written in this
-process instead, so that an error is raised here as `write_report` raises it. Ctrl-C is left to the
-parent (the child ignores SIGINT); a child whose parent is gone sees its stdin close and exits.
+of the same Python that imports them on another core and says so (a line "ready" on its stdout,
+which `ready()` looks for without waiting), then waits for one line on its stdin (the folder, as
+JSON), writes that folder's report, answers with one line on its stdout (the files written) and
+exits. `ReportWorker.write(folder)` returns what `write_report(folder)` would; where the worker
+cannot do it (it did not start, died, timed out or failed), the report is written in this process
+instead, so that an error is raised here as `write_report` raises it. Ctrl-C is left to the parent
+(the child ignores SIGINT); a child whose parent is gone sees its stdin close and exits.
 
     python -m trials.report_worker     the child's side (started by ReportWorker, not by hand)
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -29,6 +31,7 @@ from trials.report import write_report
 __all__ = ["ReportWorker"]
 
 WRITE_TIMEOUT_S = 120.0  # far beyond any report's drawing time: a hung child, not a slow one
+READY = "ready"  # the child's first line: its libraries are loaded
 
 
 def _warm() -> None:
@@ -67,6 +70,20 @@ class ReportWorker:
             )
         except OSError:  # no process to be had: the report is drawn here
             self._proc = None
+        self._ready = False
+
+    def ready(self) -> bool:
+        """Whether the helper has loaded its libraries (it can draw a report in a fraction of a
+        second); never waits."""
+        if self._ready:
+            return True
+        proc = self._proc
+        if proc is None or proc.stdout is None or proc.poll() is not None:
+            return False
+        fd = proc.stdout.fileno()
+        if select.select([fd], [], [], 0)[0]:
+            self._ready = os.read(fd, len(READY) + 1).decode(errors="replace").strip() == READY
+        return self._ready
 
     def write(self, folder: Path | str) -> list[Path]:
         """The report of `folder`, as `write_report(folder)` writes it; the files written."""
@@ -116,6 +133,7 @@ def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what an interrupt means
     warnings.formatwarning = _one_line_warning
     _warm()
+    print(READY, flush=True)
     line = sys.stdin.readline()
     if not line.strip():
         return 0  # the parent went without a report

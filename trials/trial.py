@@ -16,6 +16,7 @@ import numpy as np
 
 from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
 from hal.robot import Robot, Spine, TelemetryBlock, WaveformCommand
+from hal.signals import check_stop
 from hal.sim_robot import SimRobot
 from trials.spec import TrialSpec
 
@@ -194,6 +195,7 @@ def run_trial(
         while elapsed < spec.timeout_s:
             step_s = min(chunk_s, spec.timeout_s - elapsed)
             blk = robot.advance(step_s)
+            check_stop()  # a stop signal that arrived where it could not be raised
             elapsed += step_s if in_process else CHUNK_S
             blocks.append(blk)
             if in_process and len(blk):

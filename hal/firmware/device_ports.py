@@ -248,24 +248,35 @@ class PtyPort(_SerialStreamPort):
         self._pump_out()
 
     def _pump_out(self) -> None:
-        while self._out:
-            try:
+        try:
+            while self._out:
                 n = os.write(self.master, self._out)
-            except BlockingIOError:
-                return  # the pty's buffer is full: the host is not reading; keep the rest
-            except OSError as exc:
-                if exc.errno == errno.EIO:
-                    self._out.clear()
-                    return
+                del self._out[:n]
+        except BlockingIOError:
+            pass  # the pty's buffer is full: the host is not reading; keep the rest, within bounds
+        except OSError as exc:
+            if exc.errno != errno.EIO:
                 raise
-            del self._out[:n]
+            self._out.clear()
+            return
         # Bounded, as a UART sends into the void when nobody listens: with no host (nothing heard
         # for a second, where a host heartbeats every 20 ms) an idle device must not pile up minutes
         # of Status and Odometry for the next host to wade through before its DeviceInfo. While a
         # host talks, a larger backlog rides out its hiccups (scaled time sends 20× as much).
         limit = IDLE_BACKLOG_BYTES if time.monotonic() - self._heard_at > 1.0 else SESSION_BACKLOG_BYTES
         if len(self._out) > limit:
-            del self._out[: len(self._out) - limit]
+            self._drop_oldest(len(self._out) - limit)
+
+    def _drop_oldest(self, n_bytes: int) -> None:
+        """Drop at least `n_bytes` of the oldest whole frames waiting to go out. The first frame is
+        kept (the pty may have taken part of it), so the host never sees half a frame."""
+        first_end = self._out.find(0)
+        if first_end < 0:
+            return
+        cut = self._out.find(0, first_end + n_bytes)
+        if cut < 0:  # less than that after the first frame: keep the first frame only
+            cut = len(self._out) - 1
+        del self._out[first_end + 1 : cut + 1]
 
     def _receive(self, timeout_s: float) -> list[Message]:
         self._pump_out()
