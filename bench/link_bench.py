@@ -2,7 +2,8 @@
 
     python bench/link_bench.py [--seconds 60] [--rate 1000]
 
-Prints: telemetry at RATE Hz per servo for SECONDS with its loss and the host process's CPU use;
+Prints: telemetry at RATE Hz per servo for SECONDS with its loss and the host process's CPU use, and
+the heartbeat's gaps over that stretch (the largest and the 99th percentile, against its period);
 the command-to-telemetry latency (a Setpoint sent until the first telemetry sample showing it),
 median and 99th percentile, beside the protocol's bare round trip (TimeSync) measured in the same
 run; and the direct-setpoint stream's timing jitter at 250 and 500 Hz.
@@ -50,6 +51,13 @@ def telemetry_soak(robot: DeviceRobot, seconds: float, rate: int) -> None:
         f"{got}, lost {loss.telemetry_lost}, bad frames {loss.bad_frames}"
     )
     print(f"  host CPU: {cpu:.2f} s over {wall:.1f} s = {cpu / wall:.1%} of one core")
+    hb = robot.session.heartbeat.as_dict()
+    print(
+        f"  heartbeat (period {robot.session.config.heartbeat_period_s * 1e3:.0f} ms, watchdog "
+        f"{robot.session.watchdog_ms} ms): {hb['heartbeats']} sent, largest gap "
+        f"{hb['heartbeat_max_gap_ms']} ms, p99 {hb['heartbeat_p99_gap_ms']} ms, "
+        f"{hb['heartbeat_late']} over twice the period, real-time priority {hb['heartbeat_realtime']}"
+    )
 
 
 def latency(robot: DeviceRobot, n: int) -> None:

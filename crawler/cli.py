@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--faults",
         default="",
         metavar="SPEC",
-        help="drop=P,corrupt=P,delay=S,stall=S@T,die=T,reset=T,overcurrent=T (T: s after Start)",
+        help="drop=P,corrupt=P,delay=S,latency=MS,stall=S@T,die=T,reset=T,overcurrent=T (T: s after Start)",
     )
     p.add_argument("--events", metavar="FILE", help="append the firmware's events as JSON lines")
     p.add_argument("--no-odometry", action="store_true", help="a robot that does not measure its distance")

@@ -37,6 +37,11 @@ def _flag_names(flags: Any) -> list[str]:
     return [f.name for f in type(flags) if f & flags]
 
 
+def _heartbeat_doc(session: Any) -> dict[str, Any]:
+    """How well this host kept its heartbeat, and the device watchdog it configured."""
+    return {"watchdog_ms": session.watchdog_ms, **session.heartbeat.as_dict()}
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     """Who is on the other end: what it had latched when we connected, its own limits beside the ones
     applied, its state now, and whether telemetry flows."""
@@ -64,6 +69,10 @@ def cmd_info(args: argparse.Namespace) -> int:
                 "best_round_trip_ms": round(session.clock.best_rtt_s * 1e3, 3),
             }
             doc["loss"] = session.loss.as_dict()
+            doc["heartbeat"] = _heartbeat_doc(session)
+            latency = getattr(session.link, "latency_timer_ms", None)
+            if latency is not None:  # a USB-serial adapter's latency timer (docs/hardware.md)
+                doc["latency_timer_ms"] = latency
             received = session.loss.telemetry_received
             if not all(received):
                 silent = ", ".join(str(i) for i, n in enumerate(received) if not n)
@@ -134,6 +143,9 @@ def cmd_drive(args: argparse.Namespace) -> int:
         "stroke_mm": [round(float(np.ptp(pos[:, i]) * 1e3), 3) for i in range(n)],
         "mean_abs_current_a": [round(float(np.nanmean(np.abs(blk.current_a[:, i]))), 4) for i in range(n)],
     }
+    session = getattr(robot, "session", None)
+    if session is not None:
+        doc["heartbeat"] = _heartbeat_doc(session)
     _emit(args, doc, lambda d: "\n".join(f"{k.replace('_', ' ')}: {v}" for k, v in d.items()))
     return EXIT_OK
 

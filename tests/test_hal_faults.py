@@ -30,7 +30,12 @@ def _trial(emu: Emulator) -> tuple[TrialResult, float]:
 
 @pytest.mark.parametrize(
     ("faults", "loss_key"),
-    [("drop=0.03,seed=4", "telemetry_lost"), ("corrupt=0.03,seed=5", "bad_frames"), ("delay=0.005", None)],
+    [
+        ("drop=0.03,seed=4", "telemetry_lost"),
+        ("corrupt=0.03,seed=5", "bad_frames"),
+        ("delay=0.005", None),
+        ("latency=16", None),  # an FTDI adapter at its default latency timer
+    ],
 )
 def test_lossy_links_still_complete_and_count_the_loss(
     tmp_path: Path, faults: str, loss_key: str | None

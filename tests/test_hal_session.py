@@ -4,9 +4,12 @@ end through pyserial on the pty's slave): handshake, refusals, e-stop, retargeti
 from __future__ import annotations
 
 import math
+import os
 import time
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -212,10 +215,24 @@ def test_a_pty_nobody_reads_keeps_a_bounded_backlog_of_whole_frames() -> None:
         for _ in range(200):  # 200 × 100 frames: far beyond any pty buffer
             port.write([status] * 100)
         assert len(port._out) <= IDLE_BACKLOG_BYTES + one
+        # A host opens the port now: all it reads (the pty's buffer, then the backlog) is whole frames.
+        host = os.open(port.slave_name, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+        seen = bytearray()
+        try:
+            for _ in range(1000):
+                try:
+                    seen += os.read(host, 65536)
+                except BlockingIOError:
+                    if not port._out:
+                        break
+                port._pump_out()
+        finally:
+            os.close(host)
         decoder = fp.SerialDecoder()
-        decoder.feed(bytes(port._out))
-        kept = list(decoder.events())
-        assert kept and all(isinstance(e, fp.Decoded) for e in kept) and decoder.frames_bad == 0
+        decoder.feed(bytes(seen))
+        events = list(decoder.events())
+        assert len(events) > 100 and decoder.frames_bad == 0
+        assert all(isinstance(e, fp.Decoded) and e.message == status for e in events)
     finally:
         port.close()
 
@@ -232,3 +249,104 @@ def test_a_device_left_unread_after_a_session_still_answers_the_next_host() -> N
         assert isinstance(fw.port, PtyPort) and len(fw.port._out) <= 2 * IDLE_BACKLOG_BYTES
         with open_robot(uri) as again:
             assert again.info.virtual
+
+
+def test_the_host_measures_its_heartbeat_and_keeps_the_watchdog_ahead_of_its_gaps() -> None:
+    """The heartbeat's gaps are measured; a gap that comes near the watchdog (a busy host) raises the
+    device's watchdog to three times it, in steps of at least half again, never past 1 s."""
+    from hal.firmware.session import HeartbeatStats
+
+    stats = HeartbeatStats(period_s=0.02)
+    for gap in (0.02, 0.021, 0.05, 0.019):
+        stats.record(gap)
+    assert (stats.sent, stats.late, stats.max_gap_s) == (4, 1, 0.05)
+    assert stats.as_dict()["heartbeat_max_gap_ms"] == 50.0 and stats.as_dict()["heartbeat_late"] == 1
+    with firmware(speed=1.0) as (fw, uri), open_robot(uri) as robot:
+        assert isinstance(robot, DeviceRobot)
+        s = robot.session
+        time.sleep(0.3)
+        assert s.heartbeat.sent >= 10 and s.heartbeat.max_gap_s < 0.25
+        assert s.watchdog_ms == 250 and fw.cfg.watchdog_s == pytest.approx(0.25)
+        assert s.keep_watchdog_ahead() is None  # this host keeps its period: nothing to do
+        s.heartbeat.max_gap_s = 0.2  # as if the host had stalled for 200 ms
+        with pytest.warns(RuntimeWarning, match="left 200 ms between two heartbeats.*raised from 250 to"):
+            raised = s.keep_watchdog_ahead()
+        assert raised == max(math.ceil(3 * 0.2 * s.clock.drift * 1000), 375)  # 3 × 200 ms, device ms
+        time.sleep(0.05)
+        assert s.watchdog_ms == raised and fw.cfg.watchdog_s == pytest.approx(raised / 1000)
+        s.heartbeat.max_gap_s = 0.26  # 30 % more: a step of half again, not of 30 %
+        with pytest.warns(RuntimeWarning):
+            again = s.keep_watchdog_ahead()
+        assert again == math.ceil(1.5 * raised)
+        s.heartbeat.max_gap_s = 0.28  # within that step: no reconfiguration each stretch
+        assert s.keep_watchdog_ahead() is None
+        s.heartbeat.max_gap_s = 5.0  # a host that stalls for seconds: the watchdog stops at 1 s
+        with pytest.warns(RuntimeWarning):
+            assert s.keep_watchdog_ahead() == max(math.ceil(1000 * max(s.clock.drift, 1.0)), 250)
+
+
+def test_a_latency_timer_holds_what_the_device_sends_as_an_ftdi_adapter_does() -> None:
+    """`--faults latency=MS`: bytes to the host go in USB packets of 62 at once, and fewer only once
+    the oldest has waited the latency timer."""
+    from hal.firmware.device_ports import FaultPlan, parse_faults
+
+    assert parse_faults("latency=16").latency_s == pytest.approx(0.016)
+    port = PtyPort(FaultPlan(latency_s=0.05))
+    host = os.open(port.slave_name, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+
+    def readable() -> int:
+        try:
+            return len(os.read(host, 65536))
+        except BlockingIOError:
+            return 0
+
+    try:
+        hb = fp.Heartbeat(seq=1)  # a short frame, well under a packet
+        port.write([hb])
+        port.flush_delayed()
+        assert readable() == 0  # held
+        time.sleep(0.06)
+        port.flush_delayed()
+        assert readable() == len(fp.encode_frame(hb))  # the timer ran out: sent
+        port.write([hb] * 40)  # more than three packets' worth
+        got = readable()
+        assert got == 62 * (40 * len(fp.encode_frame(hb)) // 62)  # the full packets, at once
+        time.sleep(0.06)
+        port.flush_delayed()
+        assert got + readable() == 40 * len(fp.encode_frame(hb))  # and the rest, after the timer
+    finally:
+        os.close(host)
+        port.close()
+
+
+def test_the_host_reads_a_usb_serial_adapter_s_latency_timer_and_says_how_to_lower_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On Linux the adapter's latency timer is in sysfs; above 2 ms the host says how to lower it.
+    The sysfs here is a folder standing in for /sys/bus/usb-serial/devices, the port a real pty."""
+    from hal.firmware import links
+
+    adapter = tmp_path / "ttyUSB0"
+    adapter.mkdir()
+    (adapter / "latency_timer").write_text("16\n")
+    link = tmp_path / "by-id"
+    link.symlink_to(tmp_path / "ttyUSB0")  # a /dev/serial/by-id/… name resolves to the tty
+    assert links.usb_latency_timer_ms(str(link), tmp_path) == 16
+    assert links.usb_latency_timer_ms("/dev/null", tmp_path) is None
+    assert links.usb_latency_timer_ms("socket://127.0.0.1:7", tmp_path) is None
+    with firmware() as (_, uri):
+        pty = uri.removeprefix("serial:")
+        (tmp_path / Path(pty).name).mkdir()
+        (tmp_path / Path(pty).name / "latency_timer").write_text("16\n")
+        monkeypatch.setattr(links, "USB_SERIAL_SYSFS", tmp_path)
+        with pytest.warns(RuntimeWarning, match=r"up to 16 ms \(its latency timer\).*echo 1 \| sudo tee"):
+            opened = links.SerialLink.open(pty, 115200)
+        try:
+            assert opened.latency_timer_ms == 16
+        finally:
+            opened.close()
+        (tmp_path / Path(pty).name / "latency_timer").write_text("1\n")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # at 1 ms: nothing to say
+            quiet = links.SerialLink.open(pty, 115200)
+        quiet.close()

@@ -251,7 +251,13 @@ def run_trial(
 
 def _loss(robot: Robot) -> dict[str, Any]:
     session = getattr(robot, "session", None)
-    return dict(session.loss.as_dict()) if session is not None else {}
+    if session is None:
+        return {}
+    out = dict(session.loss.as_dict())
+    heartbeat = getattr(session, "heartbeat", None)
+    if heartbeat is not None:  # late ones are counted per trial; the largest gap is the session's so far
+        out.update(heartbeat.as_dict())
+    return out
 
 
 def _loss_since(before: dict[str, Any], now: dict[str, Any]) -> dict[str, Any]:
@@ -261,7 +267,7 @@ def _loss_since(before: dict[str, Any], now: dict[str, Any]) -> dict[str, Any]:
         old = before.get(key)
         if isinstance(value, list) and isinstance(old, list) and len(old) == len(value):
             out[key] = [int(v) - int(o) for v, o in zip(value, old, strict=True)]
-        elif isinstance(value, int) and isinstance(old, int):
+        elif isinstance(value, int) and isinstance(old, int) and not isinstance(value, bool):
             out[key] = value - old
         else:
             out[key] = value

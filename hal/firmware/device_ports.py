@@ -47,6 +47,9 @@ class FaultPlan:
         0.0  # fraction of serial frames with one bit flipped (on CAN: lost, the bus CRC drops them)
     )
     delay_s: float = 0.0  # extra latency of every frame the device sends (wall seconds)
+    # A USB-serial adapter's latency timer (serial only; FTDI's default is 16 ms): bytes to the host
+    # are held until a USB packet's 62 have gathered or the oldest has waited this long (wall s).
+    latency_s: float = 0.0
     stall_at_s: float | None = None  # the link goes quiet (nothing in or out) at this time …
     stall_for_s: float = 0.0  # … for this long
     die_at_s: float | None = None  # the firmware stops dead
@@ -63,6 +66,7 @@ _FAULT_KEYS = {
     "drop": "drop",
     "corrupt": "corrupt",
     "delay": "delay_s",
+    "latency": "latency_s",
     "die": "die_at_s",
     "reset": "reset_at_s",
     "overcurrent": "overcurrent_at_s",
@@ -71,7 +75,8 @@ _FAULT_KEYS = {
 
 
 def parse_faults(text: str) -> FaultPlan:
-    """`drop=0.05,corrupt=0.01,delay=0.01,stall=2@3,die=5,reset=4,overcurrent=3,seed=1`."""
+    """`drop=0.05,corrupt=0.01,delay=0.01,latency=16,stall=2@3,die=5,reset=4,overcurrent=3,seed=1`
+    (latency in ms, as an adapter's latency timer is set; the other times in seconds)."""
     values: dict[str, Any] = {}
     for item in filter(None, (p.strip() for p in text.split(","))):
         key, sep, value = item.partition("=")
@@ -82,14 +87,23 @@ def parse_faults(text: str) -> FaultPlan:
                 continue
             if not sep or key not in _FAULT_KEYS:
                 raise KeyError(key)
-            values[_FAULT_KEYS[key]] = int(value) if key == "seed" else float(value)
+            number = int(value) if key == "seed" else float(value)
+            values[_FAULT_KEYS[key]] = number / 1000 if key == "latency" else number
         except KeyError:
             raise DeviceUriError(
-                f"fault {item!r}: expected one of drop=P, corrupt=P, delay=S, stall=S@T, die=T, reset=T, "
-                "overcurrent=T, seed=N"
+                f"fault {item!r}: expected one of drop=P, corrupt=P, delay=S, latency=MS, stall=S@T, die=T, "
+                "reset=T, overcurrent=T, seed=N"
             ) from None
         except ValueError:
             raise DeviceUriError(f"fault {item!r}: {value!r} is not a number") from None
+    names = {v: k for k, v in _FAULT_KEYS.items()} | {"stall_for_s": "stall", "stall_at_s": "stall"}
+    for key, name in names.items():
+        if (
+            key not in ("seed", "drop", "corrupt")
+            and key in values
+            and not (math.isfinite(values[key]) and values[key] >= 0)
+        ):
+            raise DeviceUriError(f"fault {name}: {values[key]:g} is not a time (a finite number, 0 or more)")
     for key in ("drop", "corrupt"):
         if not 0.0 <= values.get(key, 0.0) <= 1.0:
             raise DeviceUriError(f"fault {key}={values[key]}: a fraction must be between 0 and 1")
@@ -200,11 +214,44 @@ class DevicePort(ABC):
 
 
 class _SerialStreamPort(DevicePort):
-    """Serial framing over a file descriptor (a pty master, a TCP socket)."""
+    """Serial framing over a file descriptor (a pty master, a TCP socket). With the `latency` fault,
+    the bytes to the host go as a USB-serial adapter sends them: in packets of 62, or, when fewer
+    have gathered, once the oldest has waited the latency timer."""
+
+    USB_PACKET = 62  # an FTDI chip's bulk packet: 64 bytes, two of them its status
 
     def __init__(self, faults: FaultPlan | None) -> None:
         super().__init__(faults)
         self.decoder = SerialDecoder(max_errors_kept=10)
+        self._held = bytearray()
+        self._held_since = 0.0
+
+    @abstractmethod
+    def _send_now(self, raws: list[bytes]) -> None:
+        """Write to the transport."""
+
+    def _send(self, raws: list[bytes]) -> None:
+        if not self.faults.latency_s:
+            self._send_now(raws)
+            return
+        if not self._held:
+            self._held_since = time.monotonic()
+        self._held += b"".join(raws)
+        self._release_held()
+
+    def _release_held(self) -> None:
+        n = len(self._held) // self.USB_PACKET * self.USB_PACKET  # full packets go at once
+        if self._held and time.monotonic() - self._held_since >= self.faults.latency_s:
+            n = len(self._held)  # the timer ran out: whatever is there
+        if n:
+            chunk, self._held = bytes(self._held[:n]), self._held[n:]
+            self._held_since = time.monotonic()  # the timer restarts with each packet sent
+            self._send_now([chunk])
+
+    def flush_delayed(self) -> None:
+        super().flush_delayed()
+        if self._held and not self.stalled:
+            self._release_held()
 
     def _encode(self, msg: Message) -> bytes:
         return fp.encode_frame(msg)
@@ -243,7 +290,7 @@ class PtyPort(_SerialStreamPort):
     def describe(self) -> str:
         return f"serial:{self.link or self.slave_name}"
 
-    def _send(self, raws: list[bytes]) -> None:
+    def _send_now(self, raws: list[bytes]) -> None:
         self._out += b"".join(raws)
         self._pump_out()
 
@@ -309,7 +356,7 @@ class TcpSerialPort(_SerialStreamPort):
     def describe(self) -> str:
         return f"serial:socket://{self.address[0]}:{self.address[1]}"
 
-    def _send(self, raws: list[bytes]) -> None:
+    def _send_now(self, raws: list[bytes]) -> None:
         if not self.tcp.send(b"".join(raws)):
             self._fresh_decoder()
 

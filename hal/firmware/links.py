@@ -8,10 +8,12 @@ translated into `LinkError` here, at the boundary.
 
 from __future__ import annotations
 
+import os
 import queue
 import select
 import threading
 import time
+import warnings
 from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Any
@@ -32,7 +34,24 @@ from hal.errors import DeviceUriError, LinkError
 from hal.firmware.can_frames import from_can_message, to_can_message
 from hal.uri import DeviceUri
 
-__all__ = ["CanLink", "Link", "SerialLink", "open_link"]
+__all__ = ["CanLink", "Link", "SerialLink", "open_link", "usb_latency_timer_ms"]
+
+USB_SERIAL_SYSFS = Path("/sys/bus/usb-serial/devices")
+LATENCY_TIMER_OK_MS = 2  # above this, an adapter holds the device's answers noticeably long
+
+
+def usb_latency_timer_ms(port: str, sysfs: Path | None = None) -> int | None:
+    """The latency timer (ms) of the USB-serial adapter behind `port` (`/dev/ttyUSB0`, or a link to
+    it such as `/dev/serial/by-id/…`), read from Linux's sysfs; None where there is none to read (not
+    Linux, not a USB-serial adapter, a pty, a URL). FTDI-style adapters hold received bytes up to
+    this long before sending them on: 16 ms by default."""
+    if "://" in port:
+        return None
+    name = Path(os.path.realpath(port)).name
+    try:
+        return int(((sysfs or USB_SERIAL_SYSFS) / name / "latency_timer").read_text().strip())
+    except (OSError, ValueError):
+        return None
 
 
 class Link(ABC):
@@ -44,6 +63,7 @@ class Link(ABC):
         self.frames_sent = 0
         self.frames_received = 0
         self.frames_bad = 0
+        self.latency_timer_ms: int | None = None  # a USB-serial adapter's, where one is read
         self.failure: LinkError | None = None
         self._closing = threading.Event()
         self._send_lock = threading.Lock()
@@ -138,6 +158,17 @@ class SerialLink(Link):
         except (serial.SerialException, ValueError, OSError) as exc:
             raise LinkError(f"serial:{port}: {exc}") from exc
         link = cls(ser)
+        link.latency_timer_ms = usb_latency_timer_ms(port)
+        if link.latency_timer_ms is not None and link.latency_timer_ms > LATENCY_TIMER_OK_MS:
+            name = Path(os.path.realpath(port)).name
+            warnings.warn(
+                f"serial:{port}: the USB-serial adapter holds what the device sends for up to "
+                f"{link.latency_timer_ms} ms (its latency timer); acks and time syncs wait that long. "
+                f"Lower it: echo 1 | sudo tee {USB_SERIAL_SYSFS / name / 'latency_timer'} "
+                "(docs/hardware.md)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         link.start()
         return link
 

@@ -216,6 +216,7 @@ class DeviceRobot(Robot):
             )
         block = self._to_block(s.take_telemetry(), run)
         run.cursor_s = target
+        s.keep_watchdog_ahead()  # a host too busy to keep its heartbeat's period: a longer watchdog
         return block
 
     @property

@@ -11,6 +11,7 @@ import math
 import random
 import threading
 import time
+import warnings
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,8 +31,16 @@ from hal.errors import (
     ProtocolMismatch,
 )
 from hal.firmware.links import Link
+from hal.pacing import realtime_priority
 
-__all__ = ["ClockEstimate", "DeviceSession", "LossCounters", "SessionConfig", "TelemetryFrames"]
+__all__ = [
+    "ClockEstimate",
+    "DeviceSession",
+    "HeartbeatStats",
+    "LossCounters",
+    "SessionConfig",
+    "TelemetryFrames",
+]
 
 FloatArray = NDArray[np.float64]
 US = 1e-6
@@ -46,6 +55,10 @@ class SessionConfig:
     status_rate_hz: int = 20
     heartbeat_period_s: float = 0.02
     watchdog_ms: int = 250  # on the device clock
+    # The watchdog is kept at least this many times the largest heartbeat gap measured (a host too
+    # busy to keep its heartbeat's period gets a longer one, up to `watchdog_max_ms`, and says so).
+    watchdog_margin: float = 3.0
+    watchdog_max_ms: int = 1000
     link_timeout_s: float = 1.0  # no Status for this long: the link is lost
     ack_timeout_s: float = 0.3
     ack_retries: int = 4
@@ -69,6 +82,38 @@ class LossCounters:
             "status_lost": self.status_lost,
             "bad_frames": self.bad_frames,
             "ack_retries": self.ack_retries,
+        }
+
+
+@dataclass(slots=True)
+class HeartbeatStats:
+    """How well the host kept its heartbeat's period: the gaps between consecutive Heartbeats sent
+    (wall seconds), the largest, how many were late (over twice the period), and whether the
+    heartbeat thread runs at a real-time priority."""
+
+    period_s: float
+    sent: int = 0
+    late: int = 0
+    max_gap_s: float = 0.0
+    realtime: bool = False
+    recent: deque[float] = field(default_factory=lambda: deque(maxlen=3000))  # a minute at 50 Hz
+
+    def record(self, gap_s: float) -> None:
+        self.sent += 1
+        self.recent.append(gap_s)
+        if gap_s > 2 * self.period_s:
+            self.late += 1
+        if gap_s > self.max_gap_s:
+            self.max_gap_s = gap_s
+
+    def as_dict(self) -> dict[str, object]:
+        gaps = np.array(self.recent) if self.recent else np.zeros(1)
+        return {
+            "heartbeats": self.sent,
+            "heartbeat_late": self.late,
+            "heartbeat_max_gap_ms": round(self.max_gap_s * 1e3, 1),
+            "heartbeat_p99_gap_ms": round(float(np.percentile(gaps, 99)) * 1e3, 1),
+            "heartbeat_realtime": self.realtime,
         }
 
 
@@ -192,6 +237,9 @@ class DeviceSession:
         self._taken_k = -1
         self.odometry: deque[tuple[float, float, int]] = deque(maxlen=20_000)  # device s, m, event
         self.watchdog_ms = self.config.watchdog_ms
+        self.heartbeat = HeartbeatStats(self.config.heartbeat_period_s)
+        self._hb_sent_at = 0.0
+        self._watchdog_lock = threading.Lock()  # one reconfiguration at a time
         self._armed = False  # faults end the run only once the handshake is over
         self.on_message: Callable[[float, fp.Message], None] | None = None
         self._stop_threads = threading.Event()
@@ -226,21 +274,62 @@ class DeviceSession:
             self._cond.wait_for(lambda: self.state is not fp.DeviceState.BOOT, timeout=1.5)
         self._hb_seq = (self._hb_seq + 1) % 256
         self.send(fp.Heartbeat(seq=self._hb_seq))
+        self._hb_sent_at = time.monotonic()
         self._heartbeat.start()
         self.send(fp.Stop(servo_mask=fp.ALL_SERVOS))  # whatever it was doing, it stops
         if clear_faults:
             self.command(fp.ClearFault)
-        cfg = self.config
         for _ in range(7):  # spread over > 100 ms, so the drift of a scaled-time device is known
             self.sync_clock()
             time.sleep(0.02)
         # The watchdog runs on the device clock: it must cover several heartbeats however fast
-        # that clock runs against ours (a virtual device in scaled time).
-        watchdog_ms = max(cfg.watchdog_ms, math.ceil(10 * cfg.heartbeat_period_s * self.clock.drift * 1000))
-        self.watchdog_ms = min(watchdog_ms, 10000)
+        # that clock runs against ours (a virtual device in scaled time), and the largest gap this
+        # host has left between two heartbeats so far (a busy host: `keep_watchdog_ahead`).
+        self.watchdog_ms = min(max(self._watchdog_floor_ms(), self._watchdog_for_gaps_ms()), 10000)
         self.configure()
         self._armed = True
         return info
+
+    def _watchdog_floor_ms(self) -> int:
+        cfg = self.config
+        return max(cfg.watchdog_ms, math.ceil(10 * cfg.heartbeat_period_s * self.clock.drift * 1000))
+
+    def _watchdog_for_gaps_ms(self) -> int:
+        """The watchdog the measured heartbeat gaps call for (device ms), within the cap (wall
+        `watchdog_max_ms` on the device clock: a dead host is still caught within it)."""
+        cfg = self.config
+        drift = self.clock.drift
+        wanted = math.ceil(cfg.watchdog_margin * self.heartbeat.max_gap_s * drift * 1000)
+        return min(wanted, self._watchdog_cap_ms())
+
+    def _watchdog_cap_ms(self) -> int:
+        cap = math.ceil(self.config.watchdog_max_ms * max(self.clock.drift, 1.0))
+        return min(max(cap, self._watchdog_floor_ms()), 10_000)  # the protocol's largest timeout
+
+    def keep_watchdog_ahead(self) -> int | None:
+        """Raise the device's watchdog if this host's heartbeat has left a gap that comes near it
+        (a loaded laptop), within `watchdog_max_ms`; the new timeout, or None if it was enough.
+        Called from the caller's thread between stretches of a run (never the heartbeat's)."""
+        if self._watchdog_for_gaps_ms() <= self.watchdog_ms:
+            return None
+        with self._watchdog_lock:
+            wanted = self._watchdog_for_gaps_ms()
+            if wanted <= self.watchdog_ms:
+                return None
+            old = self.watchdog_ms
+            # in steps of at least half again, so that a slowly growing gap does not reconfigure it
+            # every stretch; never past the cap
+            wanted = max(wanted, min(math.ceil(1.5 * old), self._watchdog_cap_ms()))
+            self.command(fp.ConfigureWatchdog, timeout_ms=wanted)
+            self.watchdog_ms = wanted
+        warnings.warn(
+            f"{self.link.name}: this host left {self.heartbeat.max_gap_s * 1e3:.0f} ms between two "
+            f"heartbeats (period {self.config.heartbeat_period_s * 1e3:.0f} ms; the computer is busy); "
+            f"the device's watchdog is raised from {old} to {wanted} ms",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return wanted
 
     def configure(self) -> None:
         """The watchdog and telemetry configuration (again, after a device restarted)."""
@@ -377,12 +466,19 @@ class DeviceSession:
 
     # ------------------------------------------------------------------ threads
     def _heartbeat_loop(self) -> None:
+        """Every period: a Heartbeat first, then the time sync that is due, then the link watch.
+        At a real-time priority where the host allows it: the heartbeat is the host's one promise
+        to the device's watchdog, and must not wait behind other processes."""
         cfg = self.config
+        self.heartbeat.realtime = realtime_priority()
         next_sync = time.monotonic() + cfg.time_sync_period_s
         while not self._stop_threads.wait(cfg.heartbeat_period_s):
             self._hb_seq = (self._hb_seq + 1) % 256
             try:
                 self.link.send(fp.Heartbeat(seq=self._hb_seq))
+                now = time.monotonic()
+                self.heartbeat.record(now - self._hb_sent_at)
+                self._hb_sent_at = now
                 if time.monotonic() >= next_sync:
                     next_sync += cfg.time_sync_period_s
                     self.sync_clock()
