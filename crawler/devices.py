@@ -69,8 +69,9 @@ def cmd_info(args: argparse.Namespace) -> int:
                 "best_round_trip_ms": round(session.clock.best_rtt_s * 1e3, 3),
             }
             doc["loss"] = session.loss.as_dict()
-            doc["heartbeat"] = _heartbeat_doc(session)
-            latency = getattr(session.link, "latency_timer_ms", None)
+            if hasattr(session, "heartbeat"):  # our firmware's session (a servo bus has none)
+                doc["heartbeat"] = _heartbeat_doc(session)
+            latency = getattr(getattr(session, "link", None), "latency_timer_ms", None)
             if latency is not None:  # a USB-serial adapter's latency timer (docs/hardware.md)
                 doc["latency_timer_ms"] = latency
             received = session.loss.telemetry_received
@@ -144,7 +145,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         "mean_abs_current_a": [round(float(np.nanmean(np.abs(blk.current_a[:, i]))), 4) for i in range(n)],
     }
     session = getattr(robot, "session", None)
-    if session is not None:
+    if session is not None and hasattr(session, "heartbeat"):
         doc["heartbeat"] = _heartbeat_doc(session)
     _emit(args, doc, lambda d: "\n".join(f"{k.replace('_', ' ')}: {v}" for k, v in d.items()))
     return EXIT_OK

@@ -216,7 +216,11 @@ def test_an_interrupted_campaign_says_how_to_go_on_and_reports_what_finished(tmp
     assert "--resume" in stderr and str(out) in stderr
     doc = json.loads(stdout)
     assert doc["status"] == "interrupted" and doc["out"] == str(out)
-    assert (out / "table.md").is_file() and (out / "table3.png").is_file()
+    # the table of what finished at once; its plots too if the report's helper process had loaded
+    # matplotlib by then (else, within the second an interrupt has, table.md says how to draw them)
+    table = (out / "table.md").read_text()
+    assert (out / "table3.png").is_file() or f"`crawler report {out}` draws them" in table
+    assert "| case" in table or "| #" in table or "|---" in table
     aborted = [r for r in rows(out) if r["status"] == "aborted"]
     assert all("interrupted ()" not in r["reason"] for r in aborted)
 
