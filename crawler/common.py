@@ -79,8 +79,8 @@ def _config_doc(args: argparse.Namespace) -> dict[str, Any]:
     if not getattr(args, "config", None):
         return {}
     try:
-        with open(args.config, "rb") as f:
-            doc = tomllib.load(f)
+        with open(args.config, "rb") as f:  # utf-8-sig: a byte-order mark is no TOML error
+            doc = tomllib.loads(f.read().decode("utf-8-sig"))
     except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UsageError(f"--config {args.config}: {getattr(exc, 'strerror', None) or exc}") from exc
     unknown = sorted(set(doc) - set(SET_SECTIONS))

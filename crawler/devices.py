@@ -20,17 +20,25 @@ __all__ = ["cmd_drive", "cmd_emulate", "cmd_info", "cmd_monitor"]
 INFO_SETTLE_S = 0.5  # how long `info` listens before it reports: 250 samples at the host's rate
 
 
-def _limits_doc(limits: Any) -> list[dict[str, float]] | None:
+def _limits_doc(limits: Any) -> list[dict[str, float | None]] | None:
+    """Each servo's limits; None for one the device does not report (an ODrive's travel)."""
     if limits is None:
         return None
+
+    def r(x: float, digits: int) -> float | None:
+        return round(x, digits) if math.isfinite(x) else None
+
     return [
-        {
-            "travel_mm": round(lim.travel_mm, 2),
-            "current_a": round(lim.current_a, 3),
-            "speed_mm_s": round(lim.speed_mm_s, 1),
-        }
+        dict(travel_mm=r(lim.travel_mm, 2), current_a=r(lim.current_a, 3), speed_mm_s=r(lim.speed_mm_s, 1))
         for lim in limits
     ]
+
+
+def _limit_text(value: float | None, unit: str, sign: str = "") -> str:
+    return "not reported" if value is None else f"{sign}{value:g} {unit}"
+
+
+MAX_DRIVE_S = 3600.0  # `drive`'s longest run (robot seconds)
 
 
 def _flag_names(flags: Any) -> list[str]:
@@ -88,7 +96,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         for key in ("limits", "device_limits"):
             if d.get(key):
                 rows = "; ".join(
-                    f"servo {i}: ±{lim['travel_mm']:g} mm, {lim['current_a']:g} A, {lim['speed_mm_s']:g} mm/s"
+                    f"servo {i}: travel {_limit_text(lim['travel_mm'], 'mm', '±')}, current "
+                    f"{_limit_text(lim['current_a'], 'A')}, speed {_limit_text(lim['speed_mm_s'], 'mm/s')}"
                     for i, lim in enumerate(d[key])
                 )
                 lines.append(f"{key.replace('_', ' ')}: {rows}")
@@ -114,8 +123,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
             raise UsageError(f"--{name} {value}: expected a finite number")
     if not 0 < args.duty < 1:
         raise UsageError(f"--duty {args.duty:g}: expected a duty factor between 0 and 1 (not either end)")
-    if args.duration <= 0:
-        raise UsageError(f"--duration {args.duration:g}: expected a positive number of seconds")
+    if not 0 < args.duration <= MAX_DRIVE_S:
+        raise UsageError(
+            f"--duration {args.duration:g}: expected seconds above 0, at most {MAX_DRIVE_S:g} (drive keeps "
+            "every sample for its summary; a longer run is a trial)"
+        )
+    if not args.frequency > 0:  # f = 0 is no wave: the sliders would step to a position and sit
+        raise UsageError(f"--frequency {args.frequency:g}: expected a drive frequency above 0 Hz")
+    if not args.amplitude > 0:
+        raise UsageError(f"--amplitude {args.amplitude:g}: expected a stroke amplitude above 0 mm")
     robot = _open(args)
     try:
         cmd = robot.make_waveforms(
@@ -162,6 +178,18 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         raise UsageError("monitor needs a serial: or can: device")
     end = time.monotonic() + args.duration
     with stop_on_signals(), robot:
+        # What the device had latched when we connected (opening clears it, as for every command):
+        # a watchdog trip or a fault must not read as "faults=none" (crawler info shows it too).
+        at_state, at_faults = session.state_at_connect, _flag_names(session.faults_at_connect)
+        at_connect = {"state_at_connect": at_state.name if at_state is not None else None}
+        at_connect["faults_at_connect"] = at_faults
+        if not args.json:
+            state = at_connect["state_at_connect"] or "unknown"
+            print(
+                f"at connect: {state} faults={','.join(at_faults) or 'none'}"
+                + (" (latched; cleared on connect)" if at_faults else ""),
+                flush=True,
+            )
         while time.monotonic() < end:
             time.sleep(0.2)
             check_stop()
@@ -179,6 +207,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                     "position_mm": [round(float(frames.position_m[-1, i]) * 1e3, 2) for i in servos],
                     "current_a": [round(float(frames.current_a[-1, i]), 3) for i in servos],
                     "samples": len(frames.time_s),
+                    **at_connect,
                 }
                 print(json.dumps(line), flush=True)
                 continue
@@ -217,6 +246,14 @@ def _maxima(text: str | None) -> tuple[float, float, float] | None:
         ) from None
     if not all(math.isfinite(v) and v > 0 for v in (travel, current, speed)):
         raise UsageError(f"--maxima {text!r}: every limit must be a positive number")
+    from hal.firmware.virtual_firmware import DEFAULT_MAXIMA
+
+    # the virtual firmware's plant is one crawler: a firmware may allow less than it can, not more
+    over = [f"{name} {v:g} > {top:g}" for name, v, top in zip(("travel", "current", "speed"),
+            (travel, current, speed), DEFAULT_MAXIMA, strict=True) if v > top]  # fmt: skip
+    if over:
+        tops = ",".join(f"{v:g}" for v in DEFAULT_MAXIMA)
+        raise UsageError(f"--maxima {text!r}: at most {tops}, the virtual firmware's own ({'; '.join(over)})")
     return travel, current, speed
 
 
@@ -264,6 +301,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     if args.serial and Path(args.serial).parent != Path() and not Path(args.serial).parent.is_dir():
         raise UsageError(f"--serial {args.serial}: no folder {Path(args.serial).parent}")
     maxima = _maxima(args.maxima)
+    if args.finish_line is not None and not (math.isfinite(args.finish_line) and args.finish_line > 0):
+        raise UsageError(f"--finish-line {args.finish_line:g}: a distance ahead of the start, in mm (> 0)")
     params = _params(args)
     events = _open_events(args.events)  # before the port exists: a bad --events changes nothing
     try:

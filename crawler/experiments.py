@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import shutil
+import sqlite3
 import sys
 from pathlib import Path
 from typing import Any
@@ -336,13 +337,21 @@ def _cmd_report(args: argparse.Namespace) -> int:
     try:
         with ResultsStore.open(folder, readonly=True) as store:
             cases = case_table(store.rows(), store.campaign)
-        try:
-            paths = write_report(folder)
-        except OSError as exc:  # a folder we may read but not write: the table still prints
-            print(f"crawler: {folder}: tables and plots not written ({exc.strerror or exc})", file=sys.stderr)
-            paths = []
     except ResultsStoreError as exc:
         raise UsageError(str(exc)) from exc
+    except (OSError, sqlite3.Error) as exc:  # a folder we may not read
+        why = getattr(exc, "strerror", None) or exc
+        raise UsageError(f"{folder}: cannot read its results ({why})") from exc
+    except (TypeError, ValueError) as exc:  # a row edited by hand: a time that is not a number
+        raise UsageError(f"{folder}: a trial's row is damaged ({exc})") from exc
+    try:
+        paths = write_report(folder)
+    except OSError as exc:  # nothing written is not a report: say what could not be
+        raise UsageError(
+            f"{folder}: tables and plots not written ({exc.strerror or exc}"
+            + (f": {exc.filename}" if exc.filename else "")
+            + ")"
+        ) from exc
     doc = {"out": str(folder), "files": [str(p) for p in paths], "cases": cases}
     width = _width()
     _emit_doc(args, doc, lambda d: "\n".join([markdown_table(d["cases"], width=width), *d["files"]]).rstrip())

@@ -154,6 +154,8 @@ def run(
     from trials.tasks import SourceError
 
     mode, live = rerun_mode(args)
+    if args.out is not None and not args.out.strip():  # `--out ''` (an unset variable): not the default
+        raise UsageError("--out '': an empty folder name; give a folder, or leave --out out for runs/…")
     if args.resume and not args.out:
         raise UsageError("--resume needs --out DIR (the folder to continue)")
     if retry_failed and not args.resume:
@@ -171,10 +173,20 @@ def run(
         if dask:
             raise UsageError("--dask runs sim campaigns only; hardware campaigns run one trial at a time")
         workers = 1
-    elif workers is None:
+    else:
         import os
 
-        workers = os.cpu_count() or 1
+        cores = os.cpu_count() or 1
+        if workers is None:
+            workers = cores
+        elif workers > cores and not dask:
+            # a sim trial is one core's work: more processes than cores only share them, and cost
+            # a process start and their memory each
+            print(
+                f"crawler: --workers {workers}: running {cores}, one per core of this computer",
+                file=sys.stderr,
+            )
+            workers = cores
     try:
         limits = servo_limits(set_overrides(args.set).get("limits"))
     except DeviceUriError as exc:

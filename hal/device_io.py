@@ -2,21 +2,43 @@
 family's emulator, the plant channel) opens for a host to reach it, before any protocol. A
 pseudo-terminal (`Pty`), a TCP server for one client at a time (`OneClientServer`), and a
 socketcand rawmode server carrying raw CAN frames (`SocketcandServer`). Every server binds the
-address it is given; the callers give 127.0.0.1 unless a user asks otherwise.
+address it is given; the callers give 127.0.0.1 unless a user asks otherwise, and a server bound
+to anything but loopback says so on stderr, naming the address (`warn_if_exposed`).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import select
 import socket
+import sys
 import time
 import tty
 
 from firmware_protocol import CanFrame
 from hal.errors import DeviceUriError
 
-__all__ = ["OneClientServer", "Pty", "SocketcandServer"]
+__all__ = ["OneClientServer", "Pty", "SocketcandServer", "warn_if_exposed"]
+
+
+def warn_if_exposed(host: str, port: int) -> bool:
+    """Say on stderr when a server listens beyond this computer (not loopback): whoever can reach
+    the address can drive the emulated robot. True when it warned."""
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to any interface
+        loopback = False
+    if loopback:
+        return False
+    where = "every network interface" if host in ("0.0.0.0", "::", "") else "a network interface"
+    print(
+        f"crawler: warning: listening on {host}:{port}, {where}: anyone who can reach this computer "
+        "can connect and drive it (127.0.0.1 keeps it to this computer)",
+        file=sys.stderr,
+        flush=True,
+    )
+    return True
 
 
 class Pty:
@@ -35,14 +57,18 @@ class Pty:
             if os.path.lexists(link):
                 # Only ever replace a link of our own (a symlink to a pty), never a user's file.
                 target = os.readlink(link) if os.path.islink(link) else ""
+                problem = None
                 if not target.startswith("/dev/pts/"):
+                    problem = "exists and is not a link to a pseudo-terminal; choose another name"
+                elif os.path.exists(target):  # its pty is alive: another emulator serves this link
+                    problem = (
+                        f"is the link of a running emulator ({target}); stop it first, or choose another name"
+                    )
+                if problem:
                     os.close(self.master)
                     os.close(slave)
-                    raise DeviceUriError(
-                        f"--serial {link}: exists and is not a link to a pseudo-terminal; "
-                        "choose another name (nothing was changed)"
-                    )
-                os.unlink(link)
+                    raise DeviceUriError(f"--serial {link}: {problem} (nothing was changed)")
+                os.unlink(link)  # a link left by an emulator that is gone (its pty with it)
             os.symlink(self.slave_name, link)
 
     def close(self) -> None:
@@ -51,7 +77,8 @@ class Pty:
                 os.close(fd)
             except OSError:
                 pass
-        if self.link and os.path.islink(self.link):
+        # Only our own link: another emulator may have made LINK its own since (after ours was gone).
+        if self.link and os.path.islink(self.link) and os.readlink(self.link) == self.slave_name:
             os.unlink(self.link)
 
 
@@ -63,6 +90,7 @@ class OneClientServer:
         self.server = socket.create_server((host, port))
         self.server.setblocking(False)
         self.address: tuple[str, int] = self.server.getsockname()[:2]
+        warn_if_exposed(host, self.address[1])
         self.client: socket.socket | None = None
 
     def poll(self, timeout_s: float) -> tuple[str, bytes]:

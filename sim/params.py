@@ -487,9 +487,9 @@ def load_params(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     params = SimParams()
     if path is not None:
         try:
-            with open(path, "rb") as fh:
-                doc = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
+            with open(path, "rb") as fh:  # utf-8-sig: a byte-order mark is no TOML error
+                doc = tomllib.loads(fh.read().decode("utf-8-sig"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise SimParamError(f"{path}: {exc}") from exc
         table = doc.get("sim", doc)
         if not isinstance(table, dict):

@@ -30,14 +30,14 @@ class Emulator:
     def first(self, kind: str) -> dict[str, Any] | None:
         return next((e for e in self.events() if e["event"] == kind), None)
 
-    def wait_for(self, kind: str, timeout_s: float = 30.0) -> dict[str, Any]:
-        """The first event of `kind`, once the device has logged it."""
+    def wait_for(self, kind: str, timeout_s: float = 30.0, *, nth: int = 1) -> dict[str, Any]:
+        """The `nth` event of `kind` (the first by default), once the device has logged it."""
         deadline = time.monotonic() + timeout_s
-        while (event := self.first(kind)) is None:
+        while len(seen := [e for e in self.events() if e["event"] == kind]) < nth:
             if time.monotonic() > deadline:
-                raise AssertionError(f"the virtual firmware logged no {kind!r} within {timeout_s:g} s")
+                raise AssertionError(f"the virtual firmware logged no {kind!r} #{nth} within {timeout_s:g} s")
             time.sleep(0.05)
-        return event
+        return seen[nth - 1]
 
 
 def free_port() -> int:

@@ -161,6 +161,34 @@ def test_trials_only_one_side_has_are_listed_not_matched(folders: tuple[Path, Pa
     assert doc["matched"] == 3 and doc["a_only"] == ["rigid rep 1"] and doc["b_only"] == []
     rigid = next(c for c in doc["cases"] if c["name"] == "rigid")
     assert rigid["pairs"] == 1 and rigid["measures"]["time_s"]["diff_ci"] == [None, None]
+    # improvement over rigid on both sides from the matched trials only: A's rigid rep 1, which B
+    # lacks, enters neither A's nor B's figure
+    _, rows_a = _rows(a)
+    _, rows_p = _rows(partial)
+
+    def time(rows: list[dict[str, Any]], case: str, rep: int) -> float:
+        return next(float(r["time_s"]) for r in rows if r["case_name"] == case and r["repetition"] == rep)
+
+    spring = next(c for c in doc["cases"] if c["name"] == "linear, normal")["measures"]["improvement_pct"]
+    assert spring["n"] == 2 and spring["n_reference"] == 1 and spring["reference"] == "rigid"
+    for side, rows in (("a", rows_a), ("b", rows_p)):
+        case_mean = (time(rows, "linear, normal", 0) + time(rows, "linear, normal", 1)) / 2
+        want = 100 * (1 - case_mean / time(rows, "rigid", 0))
+        assert spring[f"{side}_mean"] == pytest.approx(want, rel=1e-9)
+    assert spring["diff"] == pytest.approx(spring["b_mean"] - spring["a_mean"], abs=1e-9)
+    assert spring["diff_ci"] == [None, None]  # one reference pair: no spread to measure
+
+
+def test_a_folder_compared_with_itself_differs_by_nothing(folders: tuple[Path, Path]) -> None:
+    a, _ = folders
+    done = crawler("compare", str(a), str(a), "--json", "--plot", "off")
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    for case in doc["cases"]:
+        for key in ("time_s", "energy_j", "improvement_pct"):
+            s = case["measures"][key]
+            assert s["diff"] == 0.0 and s["diff_ci"] == [0.0, 0.0], (case["name"], key, s)
+            assert s["a_mean"] == s["b_mean"]
 
 
 def test_the_device_and_its_sim_parameters_are_not_the_campaign() -> None:

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 from urllib.parse import parse_qsl
 
 import pytest
@@ -31,6 +32,13 @@ sdk = pytest.importorskip("dynamixel_sdk")
 
 FAST = "?baudrate=1000000"
 BAD_URI = "dynamixel:/dev/null?ids=1"  # the servos at 1 Mbaud: a period's packets take 0.8 ms of wire time
+
+
+def _rows(folder: Path) -> list[dict[str, Any]]:
+    from trials.store import ResultsStore
+
+    with ResultsStore.open(folder) as store:
+        return store.rows()
 
 
 def _port(uri: str) -> str:
@@ -124,6 +132,17 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
         lines = [json.loads(line) for line in proc.stdout.splitlines()]
         assert lines and all(line["position_mm"] == [0.0, 0.0] for line in lines)
         assert all(line["samples"] > 0 for line in lines)
+        # an XL430 measures no current: a trial's current, energy and cost of transport are unknown
+        # (null), not 0.0; its bus statistics stand where a firmware link's loss would
+        trial = run_json(
+            "trial", "--spine", "rigid", "--distance", "20", "--device", emu.uri,
+            "--out", str(tmp_path / "t"), "--rerun", "off",
+        )  # fmt: skip
+        assert trial["status"] == "completed", trial["reason"]
+        assert trial["mean_current_a"] == [None, None] and trial["energy_j"] is None
+        (row,) = _rows(tmp_path / "t")
+        assert row["cost_of_transport"] is None and row["rms_current_rear_a"] is None
+        assert trial["loss"]["bus"]["cycles"] > 0 and trial["loss"]["summary"].startswith("servo bus: ")
     # nothing was energized: info and monitor never turn the torque on
     assert not [e for e in emu.events() if e["event"] == "torque_on"]
 

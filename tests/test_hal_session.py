@@ -271,7 +271,7 @@ def test_the_host_measures_its_heartbeat_and_keeps_the_watchdog_ahead_of_its_gap
         s.heartbeat.max_gap_s = 0.2  # as if the host had stalled for 200 ms
         with pytest.warns(RuntimeWarning, match="left 200 ms between two heartbeats.*raised from 250 to"):
             raised = s.keep_watchdog_ahead()
-        assert raised == max(math.ceil(3 * 0.2 * s.clock.drift * 1000), 375)  # 3 × 200 ms, device ms
+        assert 590 <= raised <= 612, raised  # 3 × 200 ms on the device clock (drift 1 ± 0.2 %)
         time.sleep(0.05)
         assert s.watchdog_ms == raised and fw.cfg.watchdog_s == pytest.approx(raised / 1000)
         s.heartbeat.max_gap_s = 0.26  # 30 % more: a step of half again, not of 30 %
@@ -282,7 +282,10 @@ def test_the_host_measures_its_heartbeat_and_keeps_the_watchdog_ahead_of_its_gap
         assert s.keep_watchdog_ahead() is None
         s.heartbeat.max_gap_s = 5.0  # a host that stalls for seconds: the watchdog stops at 1 s
         with pytest.warns(RuntimeWarning):
-            assert s.keep_watchdog_ahead() == max(math.ceil(1000 * max(s.clock.drift, 1.0)), 250)
+            capped = s.keep_watchdog_ahead()
+        # 1 s of wall time on the device clock (the drift estimate, 1 within a few 0.1 % on a busy
+        # host at real speed, may move between that call and this line)
+        assert 1000 <= capped <= 1020, capped
 
 
 def test_a_latency_timer_holds_what_the_device_sends_as_an_ftdi_adapter_does() -> None:

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from scipy import stats as sps
 
-from trials.stats import CaseStats, Improvement, case_stats, improvement
+from trials.stats import CaseStats, Improvement, case_stats, improvement, paired_improvement_difference
 
 # A spring case and the rigid reference, three repetitions each (seconds).
 CASE_S = [16.0, 16.2, 16.4]  # mean 16.2; deviations −0.2, 0, +0.2 → sd = √(0.08/2) = 0.2
@@ -157,3 +158,66 @@ def test_improvement_on_a_short_course_of_under_a_second() -> None:
     imp = improvement(case_stats([0.5, 0.5]), case_stats([0.8, 0.8]))
     assert imp.pct == pytest.approx(37.5)
     assert imp.ci_pct == pytest.approx((37.5, 37.5))
+
+
+# ------------------------------------------------------------------ two campaigns, paired (compare)
+
+
+def test_a_campaign_compared_with_itself_differs_by_exactly_zero() -> None:
+    d = paired_improvement_difference(CASE_S, CASE_S, RIGID_S, RIGID_S)
+    assert d.pct == 0.0 and d.ci_pct == (0.0, 0.0)  # unpaired, this would be ±(two intervals)
+
+
+def test_paired_difference_when_b_is_a_shifted_by_a_constant() -> None:
+    """B's case runs 0.3 s slower in every repetition, its rigid reference the same as A's.
+    D = 100·(x̄_A − x̄_B)/r̄ = 100·(−0.3)/17.5 = −1.714286 pp. The case's pair terms g_k are all
+    −100·0.3/17.5 (no spread); the reference's h_j = 100·0.3·r_j/17.5² spread with sd
+    100·0.3·0.5/306.25 = 0.0489796, so the half width is t(0.975, 2)·0.0489796/√3 = 0.121672."""
+    d = paired_improvement_difference(CASE_S, [t + 0.3 for t in CASE_S], RIGID_S, RIGID_S)
+    assert d.pct == pytest.approx(-1.714286, abs=1e-6)
+    half = sps.t.ppf(0.975, 2) * (100 * 0.3 * 0.5 / 17.5**2) / math.sqrt(3)
+    assert half == pytest.approx(0.121672, abs=1e-6)
+    assert d.ci_pct == pytest.approx((d.pct - half, d.pct + half), abs=1e-9)
+
+
+def test_the_difference_is_the_difference_of_the_two_improvements() -> None:
+    case_b, rigid_b = [15.1, 15.6, 15.2], [17.4, 17.2, 17.9]
+    d = paired_improvement_difference(CASE_S, case_b, RIGID_S, rigid_b)
+    ia = improvement(case_stats(CASE_S), case_stats(RIGID_S))
+    ib = improvement(case_stats(case_b), case_stats(rigid_b))
+    assert d.pct == pytest.approx(ib.pct - ia.pct, abs=1e-12)
+    lo, hi = d.ci_pct
+    assert lo < d.pct < hi
+
+
+def test_paired_interval_covers_the_true_difference_95_times_in_100() -> None:
+    """Two devices measure the same trials with a shared trial-to-trial scatter (the pairing) and
+    a small device noise of their own; B is 4 % faster on the spring case. Over 4000 campaigns of 8
+    repetitions, the interval covers the true difference 93–97 % of the time, and is narrower than
+    the unpaired one (the two intervals' half-widths in quadrature) by far."""
+    rng = np.random.default_rng(7)
+    true_a, true_b = 100 * (1 - 16.2 / 17.5), 100 * (1 - 0.96 * 16.2 / 17.5)
+    covered, paired_w, unpaired_w = 0, [], []
+    for _ in range(4000):
+        shared_x, shared_r = rng.normal(0, 0.4, 8), rng.normal(0, 0.4, 8)
+        xa = 16.2 + shared_x + rng.normal(0, 0.05, 8)
+        xb = 0.96 * 16.2 + shared_x + rng.normal(0, 0.05, 8)
+        ra = 17.5 + shared_r + rng.normal(0, 0.05, 8)
+        rb = 17.5 + shared_r + rng.normal(0, 0.05, 8)
+        d = paired_improvement_difference(xa, xb, ra, rb)
+        covered += d.ci_pct[0] <= true_b - true_a <= d.ci_pct[1]
+        paired_w.append(d.ci_pct[1] - d.ci_pct[0])
+        ia = improvement(case_stats(xa), case_stats(ra))
+        ib = improvement(case_stats(xb), case_stats(rb))
+        unpaired_w.append(2 * math.hypot(ia.ci_pct[1] - ia.pct, ib.ci_pct[1] - ib.pct))
+    assert 0.93 <= covered / 4000 <= 0.97, covered / 4000
+    assert np.median(paired_w) < 0.3 * np.median(unpaired_w)
+
+
+def test_paired_difference_needs_two_pairs_of_each_for_an_interval() -> None:
+    d = paired_improvement_difference([16.0], [15.0], RIGID_S, RIGID_S)
+    assert math.isfinite(d.pct) and all(math.isnan(x) for x in d.ci_pct)
+    d = paired_improvement_difference([], [], RIGID_S, RIGID_S)
+    assert math.isnan(d.pct)
+    with pytest.raises(ValueError, match="as many"):
+        paired_improvement_difference([16.0, 16.1], [15.0], RIGID_S, RIGID_S)

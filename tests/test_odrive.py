@@ -67,6 +67,10 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
         )
     assert doc["status"] == "completed", doc["reason"]
     assert doc["time_s"] == pytest.approx(sim_times()["rigid"], rel=0.03)  # as the sim crawls it
+    bus = doc["loss"]["bus"]  # the servo bus's own statistics, where our firmware has its link's
+    assert bus["rate_hz"] == 400 and bus["cycles"] > 0.5 * 400 * doc["time_s"] / 2  # device time 2× wall
+    assert bus["failed_cycles"] == 0 and doc["loss"]["clean"]
+    assert doc["loss"]["summary"].startswith(f"servo bus: {bus['cycles']} cycles at 400 Hz, none failed")
     import can
 
     db = cantools.database.load_file(str(DBC))
@@ -154,6 +158,10 @@ def test_killing_the_host_idles_the_axes_by_their_own_watchdog(tmp_path: Path) -
 
 def test_closing_idles_the_axes(tmp_path: Path) -> None:
     with emulator(tmp_path, "--odrive", "serve:127.0.0.1:0", "--speed", "2") as emu:
+        info = run("info", "--device", emu.uri)
+        assert info.returncode == 0, info.stderr
+        (limits,) = [line for line in info.stdout.splitlines() if line.startswith("device limits:")]
+        assert "travel not reported" in limits and "e+06" not in limits, limits  # an ODrive has no travel
         proc = run("drive", "--device", emu.uri, "--duration", "1")
         assert proc.returncode == 0, proc.stderr
         time.sleep(0.3)

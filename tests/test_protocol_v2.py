@@ -88,13 +88,28 @@ def test_info_after_a_killed_drive_reports_the_watchdog_fault_it_found(tmp_path:
         assert "WATCHDOG" in doc["faults_at_connect"]
         assert doc["state_at_connect"] == "FAULT"
         assert doc["state"] == "IDLE" and doc["faults"] == []  # cleared by this session, after reading
+        # the same after a drive killed again, seen through monitor: what it cleared is shown first
+        drive = subprocess.Popen(
+            [sys.executable, "-m", "crawler", "drive", "--device", emu.uri, "--duration", "600"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        emu.wait_for("start", nth=2)
+        drive.kill()
+        drive.wait()
+        emu.wait_for("watchdog_trip", nth=2)
+        seen = _crawler("monitor", "--device", emu.uri, "--duration", "0.5")
+        assert seen.returncode == 0, seen.stderr
+        head, *readings = seen.stdout.splitlines()
+        assert head == "at connect: FAULT faults=WATCHDOG (latched; cleared on connect)", seen.stdout
+        assert readings and all(line.startswith("IDLE     faults=none") for line in readings), readings
         # a second session in a row finds nothing latched: the device sat IDLE, watchdog disarmed
         time.sleep(1.5)  # several watchdog timeouts with no host at all
         second = _crawler("info", "--device", emu.uri, "--json")
         assert second.returncode == 0, second.stderr
         assert json.loads(second.stdout)["faults_at_connect"] == []
     trips = [e for e in emu.events() if e["event"] == "watchdog_trip"]
-    assert len(trips) == 1, trips
+    assert len(trips) == 2, trips
 
 
 def test_device_maxima_below_the_hosts_defaults(tmp_path: Path) -> None:

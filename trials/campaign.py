@@ -12,6 +12,7 @@ import math
 import re
 import time
 import tomllib
+import unicodedata
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -70,8 +71,13 @@ class Case:
     paper_improvement_pct: float | None = None
 
 
+MAX_SLUG_BYTES = 120  # a case's file names carry its slug, a phase and a repetition: under 255 bytes
+
+
 def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9.=+-]+", "_", text).strip("_")
+    """The case name as it keys trials and names their files: letters and digits of any script
+    (NFC, so one "é" is one however it was typed), `.`, `=`, `+`, `-`; anything else one `_`."""
+    return re.sub(r"[^\w.=+-]+", "_", unicodedata.normalize("NFC", text)).strip("_")
 
 
 def _number(value: Any) -> bool:
@@ -134,6 +140,11 @@ class Campaign:
             slug = _slug(name)
             if not slug:
                 raise CampaignError(f"{source}: case name {name!r} needs a letter or digit")
+            if len(slug.encode()) > MAX_SLUG_BYTES:
+                raise CampaignError(
+                    f"{source}: case name {name[:40]!r}…: {len(slug.encode())} bytes in UTF-8, at most "
+                    f"{MAX_SLUG_BYTES} (it names the case's files); shorten it"
+                )
             if slug in slugs:
                 raise CampaignError(
                     f"{source}: case names {slugs[slug]!r} and {name!r} are too alike (both become "
@@ -165,8 +176,8 @@ class Campaign:
     @classmethod
     def from_toml(cls, path: Path) -> Campaign:
         try:
-            with open(path, "rb") as f:
-                doc = tomllib.load(f)
+            with open(path, "rb") as f:  # utf-8-sig: a byte-order mark (Windows editors) is not TOML
+                doc = tomllib.loads(f.read().decode("utf-8-sig"))
         except OSError as exc:
             raise CampaignError(f"{path}: {exc.strerror or exc}") from exc
         except UnicodeDecodeError as exc:

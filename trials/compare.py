@@ -8,13 +8,15 @@ B's means over the matched, completed pairs and the difference B − A with its 
 
 - crawl time, measured phase, current and energy: the paired differences of matched trials, a
   t interval on their mean (phase differences wrapped to ±180°);
-- improvement over rigid, a case-level figure: the two improvements as the results table gives them
-  (trials.report.case_table) and their difference, its interval from the two intervals' half-widths
-  added in quadrature (independent campaigns, near-normal estimates).
+- improvement over rigid, a case-level figure: each side's improvement by the results table's
+  estimator (trials.stats.improvement) on the matched pairs of the case and of its rigid reference
+  only (a repetition one side lacks enters neither), and B − A with a paired interval
+  (trials.stats.paired_improvement_difference): a folder compared with itself gives +0.00 (0 to 0).
 """
 
 from __future__ import annotations
 
+import io
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -25,6 +27,7 @@ from typing import Any
 import numpy as np
 from scipy import stats as scipy_stats
 
+from trials.stats import case_stats, improvement, paired_improvement_difference
 from trials.store import ResultsStore, ResultsStoreError
 
 __all__ = [
@@ -92,7 +95,7 @@ def _load(folder: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     if not folder.is_dir():
         raise CompareError(f"{folder}: no such results folder")
     try:
-        with ResultsStore.open(folder) as store:
+        with ResultsStore.open(folder, readonly=True) as store:  # while a campaign may write it
             return store.campaign, store.rows()
     except ResultsStoreError as exc:
         raise CompareError(str(exc)) from exc
@@ -187,22 +190,38 @@ def _measure_summary(m: Measure, pairs: Sequence[tuple[dict[str, Any], dict[str,
     }
 
 
-def _improvement_summary(ea: dict[str, Any] | None, eb: dict[str, Any] | None) -> dict[str, Any]:
-    a = ea.get("improvement_pct") if ea else None
-    b = eb.get("improvement_pct") if eb else None
-    out: dict[str, Any] = {"a_mean": a, "b_mean": b, "diff": None, "diff_ci": [None, None]}
-    out["a_ci"] = list(ea.get("improvement_ci_pct", [None, None])) if ea else [None, None]
-    out["b_ci"] = list(eb.get("improvement_ci_pct", [None, None])) if eb else [None, None]
-    if a is None or b is None:
+def _improvement_summary(
+    name: str,
+    reference: str | None,
+    pairs: dict[str, list[tuple[dict[str, Any], dict[str, Any]]]],
+) -> dict[str, Any]:
+    """Improvement over rigid on A and on B from the matched, completed pairs only (the results
+    table's estimator, trials.stats.improvement, on the trials both sides have), and B − A with its
+    paired interval (trials.stats.paired_improvement_difference)."""
+    out: dict[str, Any] = {"n": 0, "n_reference": 0, "reference": reference}
+    out.update({"a_mean": None, "b_mean": None, "a_ci": [None, None], "b_ci": [None, None]})
+    out.update({"diff": None, "diff_ci": [None, None], "diff_pct": None})
+    if reference is None:
         return out
-    out["diff"] = b - a
-    halves = []
-    for ci, mid in ((out["a_ci"], a), (out["b_ci"], b)):
-        if ci[0] is None or ci[1] is None:
-            return out
-        halves.append(max(mid - ci[0], ci[1] - mid))
-    half = math.hypot(*halves)
-    out["diff_ci"] = [b - a - half, b - a + half]
+
+    def times(case: str, side: int) -> list[float]:
+        return [float(p[side]["time_s"]) for p in pairs.get(case, [])]
+
+    xa, xb, ra, rb = times(name, 0), times(name, 1), times(reference, 0), times(reference, 1)
+    out["n"], out["n_reference"] = len(xa), len(ra)
+    if not xa or not ra:
+        return out
+    if name == reference:  # the reference itself: exactly zero on both sides
+        out.update({"a_mean": 0.0, "b_mean": 0.0, "a_ci": [0.0, 0.0], "b_ci": [0.0, 0.0]})
+        out.update({"diff": 0.0, "diff_ci": [0.0, 0.0]})
+        return out
+    for side, case_t, ref_t in (("a", xa, ra), ("b", xb, rb)):
+        imp = improvement(case_stats(case_t), case_stats(ref_t))
+        out[f"{side}_mean"] = _finite(imp.pct)
+        out[f"{side}_ci"] = [_finite(imp.ci_pct[0]), _finite(imp.ci_pct[1])]
+    d = paired_improvement_difference(xa, xb, ra, rb)
+    out["diff"] = _finite(d.pct)
+    out["diff_ci"] = [_finite(d.ci_pct[0]), _finite(d.ci_pct[1])]
     return out
 
 
@@ -244,11 +263,10 @@ def compare_folders(dir_a: Path, dir_b: Path) -> dict[str, Any]:
     ia, ib = index(rows_a), index(rows_b)
     order = [str(c["name"]) for c in camp_a.get("cases") or []]
     order += [n for n in dict.fromkeys(k[0] for k in [*ia, *ib]) if n not in order]
-    table_a = {str(e["name"]): e for e in case_table(rows_a, camp_a)}
-    table_b = {str(e["name"]): e for e in case_table(rows_b, camp_b)}
+    table_a = {str(e["name"]): e for e in case_table(rows_a, camp_a)}  # each case's reference
 
     trials: list[dict[str, Any]] = []
-    cases: list[dict[str, Any]] = []
+    matched: dict[str, list[tuple[dict[str, Any], dict[str, Any]]]] = {}
     for name in order:
         reps = sorted({r for (c, r) in [*ia, *ib] if c == name})
         pairs = []
@@ -262,11 +280,16 @@ def compare_folders(dir_a: Path, dir_b: Path) -> dict[str, Any]:
                     "b": _pick(rb) if rb else None,
                 }
             )
-            if ra and rb and ra["status"] == "completed" and rb["status"] == "completed":
+            done = ra and rb and ra["status"] == "completed" and rb["status"] == "completed"
+            if done and _finite(ra.get("time_s")) is not None and _finite(rb.get("time_s")) is not None:
                 pairs.append((ra, rb))
-        measures = {m.key: _measure_summary(m, pairs) for m in MEASURES}
-        measures[IMPROVEMENT[0]] = _improvement_summary(table_a.get(name), table_b.get(name))
-        cases.append({"name": name, "pairs": len(pairs), "measures": measures})
+        matched[name] = pairs
+    cases: list[dict[str, Any]] = []
+    for name in order:
+        measures = {m.key: _measure_summary(m, matched[name]) for m in MEASURES}
+        reference = (table_a.get(name) or {}).get("reference")
+        measures[IMPROVEMENT[0]] = _improvement_summary(name, reference, matched)
+        cases.append({"name": name, "pairs": len(matched[name]), "measures": measures})
 
     return {
         "a": {"dir": str(dir_a), "device": camp_a.get("device"), "trials": len(rows_a)},
@@ -318,6 +341,7 @@ def text_report(doc: dict[str, Any]) -> str:
 
 
 PLOT_MEASURES = TEXT_MEASURES
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")  # what `--plot` may be drawn as (matplotlib's formats)
 
 
 def plot_comparison(doc: dict[str, Any], path: Path) -> Path:
@@ -375,7 +399,10 @@ def plot_comparison(doc: dict[str, Any], path: Path) -> Path:
         fontsize=11,
     )
     path = Path(path)
-    fig.savefig(path, dpi=120)
+    image = io.BytesIO()
+    fig.savefig(image, dpi=120, format=path.suffix.lower().lstrip("."))
+    with open(path, "wb") as f:  # closed here, so a full disk is an OSError, not a silent half file
+        f.write(image.getvalue())
     return path
 
 
@@ -384,15 +411,18 @@ def compare_command(dir_a: str, dir_b: str, *, as_json: bool, plot: str | None) 
     it to `plot` (a PNG path; None or "off" for none). Returns the exit code; CompareError for bad input."""
     import json
 
-    doc = compare_folders(Path(dir_a), Path(dir_b))
-    if plot is not None and plot != "off":
+    if plot is not None and plot != "off":  # checked before anything is read or drawn
         target = Path(plot)
+        if target.suffix.lower() not in PLOT_SUFFIXES:
+            raise CompareError(f"--plot {plot}: must end in {', '.join(PLOT_SUFFIXES)} (or be off)")
         if target.is_dir() or not target.parent.is_dir():
             raise CompareError(f"--plot {plot}: not a file in an existing folder")
+    doc = compare_folders(Path(dir_a), Path(dir_b))
+    if plot is not None and plot != "off":
         try:
-            doc["plot"] = str(plot_comparison(doc, target))
+            doc["plot"] = str(plot_comparison(doc, Path(plot)))
         except OSError as exc:
-            raise CompareError(f"--plot {plot}: {exc.strerror or exc}") from exc
+            raise CompareError(f"--plot {plot}: cannot write it ({exc.strerror or exc})") from exc
     else:
         doc["plot"] = None
     if as_json:

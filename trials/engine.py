@@ -270,6 +270,17 @@ def run_source(
     return outcomes
 
 
+PAPER_KEYS = ("paper_time_s", "paper_improvement_pct")  # what a case says of the paper, not of its trials
+
+
+def _cases_run(cases: Any) -> Any:
+    """A campaign's cases as far as they decide its trials: without the paper's figures, which
+    only the report reads (so correcting one does not stop a --resume)."""
+    if not isinstance(cases, list):
+        return cases
+    return [{k: v for k, v in c.items() if k not in PAPER_KEYS} if isinstance(c, dict) else c for c in cases]
+
+
 @dataclass(slots=True)
 class CampaignRun:
     """One campaign into one results folder: limits checked, the folder made (or continued), the
@@ -308,13 +319,23 @@ class CampaignRun:
                 "search",
             )
             # a folder from before the search was kept in campaign.json: its search was the default one
-            differs = [k for k in same if old.get(k) != new.get(k) and not (k == "search" and k not in old)]
+            differs = [k for k in same if k != "cases" and old.get(k) != new.get(k)]
+            differs = [k for k in differs if not (k == "search" and k not in old)]
+            if _cases_run(old.get("cases")) != _cases_run(new.get("cases")):
+                differs.insert(0, "cases")
             if differs:
                 store.close()
                 raise ResultsStoreError(
                     f"{self.out}: --resume needs the same campaign as the one started there "
                     f"(it differs in {', '.join(differs)})"
                 )
+            if old.get("cases") != new.get("cases"):  # only the paper's figures: a typo corrected
+                try:
+                    store.replace_campaign({**old, "cases": new.get("cases")})
+                except ResultsStoreError:
+                    store.close()
+                    raise
+                print(f"crawler: {self.out}: the paper's figures in campaign.json updated", file=sys.stderr)
             self.folder = self.out
             return store
         folder = claim_folder(

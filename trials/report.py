@@ -8,6 +8,7 @@ under whoever imported us.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -67,7 +68,11 @@ def loss_of(row: dict[str, Any]) -> dict[str, Any]:
     bad = int(row.get("bad_frames") or 0)
     measured = any(x is not None for x in (*lost, *received))  # the sim has no link to lose anything on
     clean = n_lost == 0 and status_lost == 0 and bad == 0
-    if not measured:
+    bus = _servo_bus(row) if not measured else None
+    if bus is not None:  # a servo family's trial: its bus's cycles, the failed ones and missed slots
+        clean = bus["failed_cycles"] == 0
+        summary = _bus_summary(bus)
+    elif not measured:
         summary = "no link (in-process sim)"
     elif clean:
         summary = f"clean ({n_all} samples, none lost)"
@@ -83,8 +88,41 @@ def loss_of(row: dict[str, Any]) -> dict[str, Any]:
         "telemetry_lost_pct": round(pct, 3),
         "status_lost": status_lost,
         "bad_frames": bad,
+        "bus": bus,
         "summary": summary,
     }
+
+
+def _loss_cell(row: dict[str, Any]) -> str:
+    return str(loss_of(row)["summary"]).removeprefix("LOSS: ")
+
+
+def _servo_bus(row: dict[str, Any]) -> dict[str, Any] | None:
+    """The servo bus's statistics a servo family's trial keeps in its loss (hal.servo.robot), or None."""
+    try:
+        loss = json.loads(row.get("loss_json") or "{}")
+    except (TypeError, ValueError):
+        return None
+    if not isinstance(loss, dict) or not isinstance(loss.get("cycles"), int):
+        return None
+    keys = ("cycles", "failed_cycles", "missed_slots", "rate_hz", "cycle_median_us", "cycle_p99_us")
+    bus = {k: loss.get(k) for k in (*keys, "realtime")}
+    bus["failed_cycles"] = int(bus["failed_cycles"] or 0)
+    bus["missed_slots"] = int(bus["missed_slots"] or 0)
+    return bus
+
+
+def _bus_summary(bus: dict[str, Any]) -> str:
+    """ "servo bus: 3120 cycles at 200 Hz, none failed, 0 slots missed, cycle 1.9 ms (p99 2.4 ms)"."""
+    failed = bus["failed_cycles"]
+    rate = f" at {bus['rate_hz']:g} Hz" if isinstance(bus.get("rate_hz"), (int, float)) else ""
+    text = f"servo bus: {bus['cycles']} cycles{rate}, "
+    text += "none failed" if not failed else f"LOSS: {failed} failed"
+    text += f", {bus['missed_slots']} slot{'s' if bus['missed_slots'] != 1 else ''} missed"
+    med, p99 = bus.get("cycle_median_us"), bus.get("cycle_p99_us")
+    if isinstance(med, (int, float)) and isinstance(p99, (int, float)):
+        text += f", cycle {med / 1e3:.1f} ms (p99 {p99 / 1e3:.1f} ms)"
+    return text
 
 
 # The conditions a case's crawl time depends on besides its spine: improvement over rigid compares
@@ -643,7 +681,7 @@ def write_report(folder: Path, *, plots: bool = True) -> list[Path]:
         "",
         markdown_table(entries),
     ]
-    lossy = [r for r in rows if not loss_of(r)["clean"] and loss_of(r)["summary"].startswith("LOSS")]
+    lossy = [r for r in rows if not loss_of(r)["clean"]]
     if lossy:
         md += [
             "## Trials with telemetry loss",
@@ -653,7 +691,7 @@ def write_report(folder: Path, *, plots: bool = True) -> list[Path]:
             "",
             "| trial | status | loss |",
             "|---|---|---|",
-            *(f"| {r['key']} | {r['status']} | {loss_of(r)['summary'][6:]} |" for r in lossy),
+            *(f"| {r['key']} | {r['status']} | {_loss_cell(r)} |" for r in lossy),
             "",
         ]
     if not plots:

@@ -35,7 +35,8 @@ class TrialSpec:
     stiffness_n_per_mm: float | None = None
     phase_deg: float = _f(180.0, "°", 0.0, 360.0, "front minus rear slider phase")
     frequency_hz: float = _f(DEFAULT_FREQUENCY_HZ, "Hz", 0.05, 20.0, "drive frequency")
-    amplitude_mm: float = _f(DEFAULT_AMPLITUDE_MM, "mm", 0.0, 100.0, "slider stroke amplitude")
+    # above 0: a still slider never crawls (the trial would only run to its timeout)
+    amplitude_mm: float = _f(DEFAULT_AMPLITUDE_MM, "mm", 0.1, 100.0, "slider stroke amplitude")
     duty: float = _f(0.5, "", 0.1, 0.9, "duty factor D of the oscillator")
     distance_mm: float = _f(DEFAULT_DISTANCE_MM, "mm", 1.0, 1e6, "course length, from where the trial starts")
     timeout_s: float = _f(60.0, "s", 0.1, 3600.0, "give up after this long")

@@ -3,6 +3,10 @@
 Improvement over rigid is I = (t̄_rigid − t̄) / t̄_rigid. Its interval comes from the delta method,
 var(I) ≈ var(t̄)/t̄_r² + t̄²·var(t̄_r)/t̄_r⁴, with Welch–Satterthwaite degrees of freedom, so that a
 three-repetition campaign reports honestly how little three repetitions can tell.
+
+Between two campaigns whose trials are matched by repetition (`crawler compare`), the difference of
+their improvements I_B − I_A is paired the same way: the delta method on the matched pairs of the
+case and, independently, on the matched pairs of its reference (see paired_improvement_difference).
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CaseStats", "Improvement", "case_stats", "improvement"]
+__all__ = ["CaseStats", "Improvement", "case_stats", "improvement", "paired_improvement_difference"]
 
 
 def _t975(dof: float) -> float:
@@ -74,3 +78,35 @@ def improvement(case: CaseStats, reference: CaseStats) -> Improvement:
     dof = (ga + gb) ** 2 / (ga**2 / (case.n - 1) + gb**2 / (reference.n - 1))
     half = 100.0 * _t975(dof) * math.sqrt(var)
     return Improvement(pct, (pct - half, pct + half))
+
+
+def paired_improvement_difference(
+    case_a: Sequence[float], case_b: Sequence[float], ref_a: Sequence[float], ref_b: Sequence[float]
+) -> Improvement:
+    """I_B − I_A in percentage points with a paired 95 % interval, from matched crawl times:
+    `case_a[k]` and `case_b[k]` are one repetition of the case on A and on B, `ref_a[j]` and `ref_b[j]`
+    one of its reference. With x̄, r̄ the means, D = 100·(x̄_A/r̄_A − x̄_B/r̄_B); the delta method
+    linearises it per pair, g_k = 100·(x_A,k/r̄_A − x_B,k/r̄_B) over the case's pairs and
+    h_j = 100·(x̄_B·r_B,j/r̄_B² − x̄_A·r_A,j/r̄_A²) over the reference's, so var(D) ≈ s²_g/n + s²_h/m
+    (case and reference are different trials), with Welch–Satterthwaite degrees of freedom. A device
+    compared with itself gives exactly 0 (0 to 0). NaN where there are no pairs; the interval NaN
+    where either side has fewer than two."""
+    xa, xb = np.asarray(case_a, dtype=float), np.asarray(case_b, dtype=float)
+    ra, rb = np.asarray(ref_a, dtype=float), np.asarray(ref_b, dtype=float)
+    if len(xa) != len(xb) or len(ra) != len(rb):
+        raise ValueError("paired times: A and B must have as many of each")
+    if not (len(xa) and len(ra)) or ra.mean() <= 0 or rb.mean() <= 0:
+        return Improvement(math.nan, (math.nan, math.nan))
+    mra, mrb, mxa, mxb = ra.mean(), rb.mean(), xa.mean(), xb.mean()
+    diff = 100.0 * (mxa / mra - mxb / mrb)
+    n, m = len(xa), len(ra)
+    if n < 2 or m < 2:
+        return Improvement(diff, (math.nan, math.nan))
+    g = 100.0 * (xa / mra - xb / mrb)
+    h = 100.0 * (mxb * rb / mrb**2 - mxa * ra / mra**2)
+    vg, vh = float(g.var(ddof=1)) / n, float(h.var(ddof=1)) / m
+    if vg + vh == 0:
+        return Improvement(diff, (diff, diff))
+    dof = (vg + vh) ** 2 / ((vg**2 / (n - 1) if vg else 0.0) + (vh**2 / (m - 1) if vh else 0.0))
+    half = _t975(dof) * math.sqrt(vg + vh)
+    return Improvement(diff, (diff - half, diff + half))

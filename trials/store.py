@@ -17,6 +17,7 @@ on the next open (copy the whole folder, not the .sqlite alone).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -156,6 +157,44 @@ def _why(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
 
+def _lock_writer(db: Path) -> int | None:
+    """Make this process the folder's one writer: an exclusive `flock` on results.sqlite (apart
+    from SQLite's own locks, and released by the kernel when the process ends, even by kill -9).
+    Returns the descriptor that holds it; ResultsStoreError if another process writes the folder."""
+    try:
+        import fcntl
+    except ImportError:  # not a POSIX system: one writer at a time is the user's to keep
+        return None
+    fd = os.open(db, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ResultsStoreError(
+            f"{db.parent} is being written by another crawler (a campaign, or a --resume of it): "
+            "wait for it to end, or choose another --out"
+        ) from None
+    return fd
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise ResultsStoreError(f"cannot write {path}: {_why(exc)}") from exc
+
+
+def _unlock(fd: int | None) -> None:
+    if fd is not None:
+        with contextlib.suppress(OSError):
+            os.close(fd)  # closing the descriptor releases the flock
+
+
 def claim_folder(folder: Path, *, exact: bool) -> Path:
     """Make the results folder a campaign writes into, and only then (so nothing exists before the
     first check passed). `exact`: `folder` itself, which may exist if it is empty; otherwise the first
@@ -198,6 +237,7 @@ class ResultsStore:
         self._lock = threading.Lock()  # the campaign runner may record from a future's callback thread
         self._software_version = software_version()
         self._readonly = False
+        self._writer_fd: int | None = None  # this process's flock on the database: the one writer
 
     # -- opening -----------------------------------------------------------------------------------
 
@@ -224,6 +264,11 @@ class ResultsStore:
             why = _why(exc) if isinstance(exc, OSError) else str(exc)
             raise ResultsStoreError(f"cannot make the results folder {folder}: {why}") from exc
         try:
+            writer = _lock_writer(folder / DATABASE_FILE)
+        except BaseException:
+            conn.close()
+            raise
+        try:
             cls._configure(conn)
             conn.execute("BEGIN IMMEDIATE")
             for statement in _SCHEMA:
@@ -237,22 +282,22 @@ class ResultsStore:
             conn.execute("COMMIT")
         except sqlite3.Error as exc:
             conn.close()
+            _unlock(writer)
             raise ResultsStoreError(f"cannot make the results folder {folder}: {exc}") from exc
         except BaseException:
             conn.close()
+            _unlock(writer)
             raise
         # campaign.json last and atomically: a folder with it is a complete, openable results folder.
-        tmp = folder / (CAMPAIGN_FILE + ".tmp")
         try:
-            with open(tmp, "w", encoding="utf-8") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, folder / CAMPAIGN_FILE)
-        except OSError as exc:
+            _write_atomically(folder / CAMPAIGN_FILE, text)
+        except ResultsStoreError:
             conn.close()
-            raise ResultsStoreError(f"cannot write {folder / CAMPAIGN_FILE}: {_why(exc)}") from exc
-        return cls(folder, conn, json.loads(text))
+            _unlock(writer)
+            raise
+        store = cls(folder, conn, json.loads(text))
+        store._writer_fd = writer
+        return store
 
     @classmethod
     def open(cls, folder: Path, *, readonly: bool = False) -> ResultsStore:
@@ -277,7 +322,12 @@ class ResultsStore:
             raise ResultsStoreError(
                 f"{folder}: cannot write there (permission denied), so it cannot be continued"
             )
-        conn = cls._connect_to(db, readonly)
+        writer = None if readonly else _lock_writer(db)  # before anything is read: one writer
+        try:
+            conn = cls._connect_to(db, readonly)
+        except BaseException:
+            _unlock(writer)
+            raise
         try:
             try:
                 found = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
@@ -299,12 +349,15 @@ class ResultsStore:
                 cls._configure(conn)
         except sqlite3.Error as exc:
             conn.close()
+            _unlock(writer)
             raise ResultsStoreError(f"{db}: {exc}") from exc
         except BaseException:
             conn.close()
+            _unlock(writer)
             raise
         store = cls(folder, conn, campaign)
         store._readonly = readonly
+        store._writer_fd = writer
         return store
 
     @staticmethod
@@ -333,6 +386,18 @@ class ResultsStore:
             conn.execute("PRAGMA journal_mode = DELETE")
         conn.execute("PRAGMA synchronous = FULL")
         conn.execute("PRAGMA foreign_keys = ON")
+
+    def replace_campaign(self, campaign: dict[str, Any]) -> None:
+        """Write a corrected campaign.json (atomically: the old one stays until the new is whole).
+        For what does not decide a trial (the paper's figures); the caller checks that."""
+        if self._readonly:
+            raise ResultsStoreError(f"{self.folder}: opened to read only")
+        try:
+            text = json.dumps(campaign, indent=2, allow_nan=False) + "\n"
+        except (TypeError, ValueError) as exc:
+            raise ResultsStoreError(f"campaign is not JSON-serialisable: {exc}") from exc
+        _write_atomically(self.folder / CAMPAIGN_FILE, text)
+        self._campaign = json.loads(text)
 
     # -- reading and writing -----------------------------------------------------------------------
 
@@ -523,6 +588,8 @@ class ResultsStore:
                 pass  # a reader still holds the WAL: SQLite checkpoints it later
             self._conn.close()
             self._conn = None
+            _unlock(self._writer_fd)
+            self._writer_fd = None
 
     def __enter__(self) -> ResultsStore:
         return self

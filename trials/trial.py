@@ -274,6 +274,34 @@ def _loss_since(before: dict[str, Any], now: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _current_and_energy(current_a: np.ndarray, dt: np.ndarray) -> tuple[list[float], list[float], float]:
+    """Per servo the mean and RMS of |current| over the samples that carry one, and the electrical
+    energy drawn from the constant supply, V·∫Σ|I| dt. A servo that reports no current (an XL430
+    reports load, docs/servos.md) has NaN for all three, not 0: nothing was measured. Samples lost
+    on the way (NaN) leave the means of the rest, and the energy counts them at each servo's mean."""
+    cur = np.abs(np.asarray(current_a, dtype=float))
+    finite = np.isfinite(cur)
+    if finite.all():
+        mean = [float(np.mean(cur[:, i])) for i in range(cur.shape[1])]
+        rms = [float(np.sqrt(np.mean(cur[:, i] ** 2))) for i in range(cur.shape[1])]
+        return mean, rms, float(SUPPLY_VOLTAGE_V * np.sum(cur.sum(axis=1) * dt))
+    mean, rms, energy = [], [], 0.0
+    total = float(np.sum(dt))
+    for i in range(cur.shape[1]):
+        ok = finite[:, i]
+        if not ok.any():
+            mean.append(math.nan)
+            rms.append(math.nan)
+            energy = math.nan
+            continue
+        mean.append(float(np.mean(cur[ok, i])))
+        rms.append(float(np.sqrt(np.mean(cur[ok, i] ** 2))))
+        covered = float(np.sum(dt[ok]))
+        drawn = float(np.sum(cur[ok, i] * dt[ok]))
+        energy += SUPPLY_VOLTAGE_V * (drawn + mean[-1] * (total - covered))
+    return mean, rms, float(energy)
+
+
 def _summarise(
     robot: Robot,
     spec: TrialSpec,
@@ -290,11 +318,7 @@ def _summarise(
         dt = np.diff(tel.time_s, prepend=tel.time_s[0])
         # the run's clock starts at the start, as the distance does: speed = distance / time since then
         duration = float(tel.time_s[-1])
-        cur = np.nan_to_num(tel.current_a)
-        mean_current = [float(np.mean(np.abs(cur[:, i]))) for i in range(n_servos)]
-        rms_current = [float(np.sqrt(np.mean(cur[:, i] ** 2))) for i in range(n_servos)]
-        # electrical energy drawn from the constant supply: V·∫Σ|I| dt
-        energy = float(SUPPLY_VOLTAGE_V * np.sum(np.abs(cur).sum(axis=1) * dt))
+        mean_current, rms_current, energy = _current_and_energy(tel.current_a, dt)
         dist = np.nan_to_num(tel.distance_m)
         covered = float(dist[-1])
         slip = [float(tel.foot_slip_m[-1, i] * 1e3) for i in range(n_servos)]

@@ -308,6 +308,8 @@ class DynamixelBus(ServoBus):
 def mapping_from(opts: dict[str, str], text: str) -> SliderMapping:
     """mm_per_rev, dir, and zero in pulses (4096 a revolution; 2048 is the middle of the range)."""
     zero = floats(opts.get("zero", str(CENTRE_PULSES)), "zero", 2, text)
+    if not all(0 <= z < PULSES_PER_REV for z in zero):  # a position the servo can report (one turn)
+        raise DeviceUriError(f"{text}: zero={opts['zero']!r}: a position 0..{PULSES_PER_REV - 1} in pulses")
     return SliderMapping(
         floats(opts.get("mm_per_rev", str(DEFAULT_MM_PER_REV)), "mm_per_rev", 2, text),
         floats(opts.get("dir", "1"), "dir", 2, text),

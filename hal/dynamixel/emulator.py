@@ -53,7 +53,7 @@ from hal.dynamixel.table import (
 )
 from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
-from hal.servo.bus import FloatArray
+from hal.servo.bus import FloatArray, refuse_blank
 from hal.servo.emulator import PlantFactory, ServoEmulator
 
 __all__ = ["DynamixelEmulator", "EmulatedServo", "parse_emulator_spec"]
@@ -132,9 +132,10 @@ def parse_emulator_spec(spec: str) -> tuple[str, dict[str, str]]:
     """`[LINK][?ids=1,2&baudrate=N&model=XM430-W350&mm_per_rev=…&dir=…&zero=…]`."""
     link, _, query = spec.partition("?")
     try:
-        opts = dict(parse_qsl(query, strict_parsing=bool(query)))
+        opts = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
     except ValueError:
         raise DeviceUriError(f"--dynamixel {spec!r}: bad options {query!r}") from None
+    refuse_blank(opts, f"--dynamixel {spec!r}")
     known = {"ids", "baudrate", "model", "mm_per_rev", "dir", "zero"}
     if set(opts) - known:
         raise DeviceUriError(

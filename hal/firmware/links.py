@@ -30,6 +30,7 @@ from firmware_protocol import (
     encode_can,
     encode_frame,
 )
+from hal.can_bus import open_can_bus
 from hal.errors import DeviceUriError, LinkError
 from hal.firmware.can_frames import from_can_message, to_can_message
 from hal.uri import DeviceUri
@@ -224,12 +225,7 @@ class CanLink(Link):
         options: dict[str, Any] = dict(uri.options)
         if uri.interface:
             options.update(interface=uri.interface, channel=uri.channel)
-        try:
-            bus = can.Bus(**options)
-        except can.exceptions.CanInterfaceNotImplementedError as exc:  # a CanError: check it first
-            raise DeviceUriError(f"{uri.text}: {exc}") from exc
-        except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
-            raise LinkError(f"{uri.text}: cannot open the CAN bus: {exc}") from exc
+        bus = open_can_bus(options, uri.text)
         link = cls(bus, uri.node, log_path=log_path, name=uri.text)
         link.start()
         return link

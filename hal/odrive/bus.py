@@ -22,7 +22,6 @@ silent host puts the axes in IDLE with WATCHDOG_TIMER_EXPIRED. IDLE on every exi
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from pathlib import Path
@@ -33,6 +32,7 @@ import can
 import numpy as np
 
 import firmware_protocol as fp
+from hal.can_bus import open_can_bus
 from hal.errors import DeviceUriError, LinkError
 from hal.odrive.messages import (
     AxisError,
@@ -172,16 +172,8 @@ class OdriveBus(ServoBus):
 
     # -------------------------------------------------------------- ServoBus
     def open(self) -> BusFacts:
-        if self.interface == "socketcand":
-            # python-can's client warns each time a TCP read ends inside a frame, which is normal.
-            logging.getLogger("can.socketcand").setLevel(logging.ERROR)
         opts = {**self.bus_options, "interface": self.interface, "channel": self.channel}
-        try:
-            self._bus = can.Bus(**opts)
-        except can.exceptions.CanInterfaceNotImplementedError as exc:
-            raise DeviceUriError(f"{self.name}: {exc}") from exc
-        except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
-            raise LinkError(f"{self.name}: cannot open the CAN bus: {exc}") from exc
+        self._bus = open_can_bus(opts, self.name)
         if self.log_path is not None:
             self._logger = can.Logger(str(self.log_path))
         self._wait(

@@ -121,11 +121,18 @@ class OdriveEmulator(ServoEmulator):
         if not self.filter_hz > 0:
             raise DeviceUriError(f"{label}: filter_hz must be positive")
         self.watchdog_s = floats(opts.get("watchdog_s", "0.5"), "watchdog_s", 1, label)[0]
-        self.periods_s = {
-            "Get_Encoder_Estimates": floats(opts.get("encoder_ms", "10"), "encoder_ms", 1, label)[0] * 1e-3,
-            "Get_Iq": floats(opts.get("iq_ms", "10"), "iq_ms", 1, label)[0] * 1e-3,
-            "Heartbeat": floats(opts.get("heartbeat_ms", "100"), "heartbeat_ms", 1, label)[0] * 1e-3,
-        }
+        if self.watchdog_s < 0:
+            raise DeviceUriError(f"{label}: watchdog_s={self.watchdog_s:g}: seconds, 0 or more (0: off)")
+        self.periods_s = {}
+        for message, key, default_ms in (
+            ("Get_Encoder_Estimates", "encoder_ms", "10"),
+            ("Get_Iq", "iq_ms", "10"),
+            ("Heartbeat", "heartbeat_ms", "100"),
+        ):
+            period_ms = floats(opts.get(key, default_ms), key, 1, label)[0]
+            if not period_ms > 0:  # 0 would send it without pause, the bus flooded
+                raise DeviceUriError(f"{label}: {key}={period_ms:g}: a period in ms, more than 0")
+            self.periods_s[message] = period_ms * 1e-3
         self._server: SocketcandServer | None = None
         self._bus: can.BusABC | None = None
         if where.startswith("serve"):

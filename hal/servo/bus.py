@@ -49,13 +49,14 @@ def parse_query(text: str, kind: str, allowed: Mapping[str, str]) -> tuple[str, 
         raise DeviceUriError(f"device {text!r}: expected {kind}:…")
     base, _, query = text[len(prefix) :].partition("?")
     try:
-        opts = dict(parse_qsl(query, keep_blank_values=False, strict_parsing=bool(query)))
+        opts = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
     except ValueError as exc:
         raise DeviceUriError(f"device {text!r}: bad query {query!r}") from exc
+    refuse_blank(opts, f"device {text!r}")
     if "config" in opts:
         path = Path(opts.pop("config"))
         try:
-            table = tomllib.loads(path.read_text(encoding="utf-8"))
+            table = tomllib.loads(path.read_text(encoding="utf-8-sig"))
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise DeviceUriError(f"device {text!r}: config {path}: {exc}") from exc
         for key, value in table.items():
@@ -67,6 +68,13 @@ def parse_query(text: str, kind: str, allowed: Mapping[str, str]) -> tuple[str, 
         known = ", ".join(f"{k} ({v})" for k, v in allowed.items())
         raise DeviceUriError(f"device {text!r}: unknown option(s) {unknown}; known: {known}")
     return base, opts
+
+
+def refuse_blank(opts: Mapping[str, str], where: str) -> None:
+    """`ids=` with nothing after it is a mistake, not a request for the default: say so."""
+    blank = sorted(k for k, v in opts.items() if not v.strip())
+    if blank:
+        raise DeviceUriError(f"{where}: {', '.join(f'{k}=' for k in blank)} has no value")
 
 
 def floats(text: str, name: str, n: int, uri: str) -> tuple[float, ...]:

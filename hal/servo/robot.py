@@ -79,8 +79,16 @@ class _Loss:
         return [self._robot.samples_taken] * self._robot.n_servos
 
     def as_dict(self) -> dict[str, Any]:
+        """The bus's counters (a trial keeps their growth over it: trials.trial._loss_since) and its
+        cycle time over the session so far: the share of the stream's period one bus cycle takes."""
         r = self._robot
-        return {"cycles": r.samples_taken, "failed_cycles": r.failed_cycles, "missed_slots": r.missed}
+        cyc = r.cycle_s[-4096:]  # the latest cycles: a long session's median without its whole history
+        out: dict[str, Any] = {"cycles": r.samples_taken, "failed_cycles": r.failed_cycles}
+        out["missed_slots"], out["rate_hz"] = r.missed, r.rate_hz
+        out["cycle_median_us"] = round(float(np.median(cyc)) * 1e6, 1) if cyc else None
+        out["cycle_p99_us"] = round(float(np.percentile(cyc, 99)) * 1e6, 1) if cyc else None
+        out["realtime"] = bool(r.realtime)
+        return out
 
 
 class _Clock:
@@ -326,10 +334,11 @@ class ServoRobot(Robot):
         zero, mm = self.mapping.zero_rev[i], self.mapping.mm_per_rev[i]
         travel = max(0.0, min(zero - lo, hi - zero)) * mm
         speed = facts.velocity_limit_rev_s[i] * mm
+        # A limit the servo does not report is infinite: it never binds, and `info` says "not reported".
         return ServoLimits(
-            travel_mm=travel if math.isfinite(travel) else 1e6,
-            current_a=facts.current_limit_a[i] if math.isfinite(facts.current_limit_a[i]) else 1e6,
-            speed_mm_s=speed if math.isfinite(speed) else 1e6,
+            travel_mm=travel if math.isfinite(travel) else math.inf,
+            current_a=facts.current_limit_a[i] if math.isfinite(facts.current_limit_a[i]) else math.inf,
+            speed_mm_s=speed if math.isfinite(speed) else math.inf,
         )
 
     # ------------------------------------------------------------------ the bus thread
