@@ -132,6 +132,8 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
         lines = [json.loads(line) for line in proc.stdout.splitlines()]
         assert lines and all(line["position_mm"] == [0.0, 0.0] for line in lines)
         assert all(line["samples"] > 0 for line in lines)
+        # nothing was energized: info and monitor never turn the torque on
+        assert not [e for e in emu.events() if e["event"] == "torque_on"]
         # an XL430 measures no current: a trial's current, energy and cost of transport are unknown
         # (null), not 0.0; its bus statistics stand where a firmware link's loss would
         trial = run_json(
@@ -143,8 +145,6 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
         (row,) = _rows(tmp_path / "t")
         assert row["cost_of_transport"] is None and row["rms_current_rear_a"] is None
         assert trial["loss"]["bus"]["cycles"] > 0 and trial["loss"]["summary"].startswith("servo bus: ")
-    # nothing was energized: info and monitor never turn the torque on
-    assert not [e for e in emu.events() if e["event"] == "torque_on"]
 
 
 def test_the_five_cases_crawl_as_in_the_sim_at_the_commanded_phase(tmp_path: Path) -> None:
