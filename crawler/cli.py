@@ -56,6 +56,7 @@ EXPORTERS: dict[str, str] = {
     "c-header": "firmware_protocol.export.c_header:export_c_header",
     "vectors": "firmware_protocol.export.vectors:export_vectors",
     "spec": "firmware_protocol.export.spec:export_spec",
+    "cli": "crawler.cli_doc:export_cli_doc",  # docs/cli.md
 }
 
 
@@ -92,7 +93,24 @@ class _ArgError(Exception):
         self.parser = parser
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Help as argparse writes it, and `--device` listing the servo families installed now
+    (plugins included): looked up only when help is printed, not on every start."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help
+        if text and "{families}" in text:
+            from hal.servo.registry import backend_kinds
+
+            text = text.replace("{families}", " | ".join(f"{k}:…" for k in backend_kinds()))
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> NoReturn:
         raise _ArgError(self, message)
 
@@ -108,9 +126,7 @@ docs/ the protocol, the hardware, the sim and the results folder."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="crawler", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = _Parser(prog="crawler", description=DESCRIPTION)
     from crawler import __version__
 
     parser.add_argument("--version", action="version", version=f"crawler {__version__}")
@@ -132,7 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--device",
         default="sim",
         metavar="URI",
-        help="sim | serial:PORT[?baudrate=N] | can:INTERFACE:CHANNEL[?bitrate=N&node=N]",
+        help="sim | serial:PORT[?baudrate=N] | can:INTERFACE:CHANNEL[?bitrate=N&node=N] | {families} "
+        "(the servo families installed; docs/servos.md); default sim",
     )
     device.add_argument("--yes", action="store_true", help="skip operator prompts (scripted bench runs)")
 
@@ -216,8 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON document on stdout")
     p.set_defaults(run=_cmd_decode)
 
-    p = sub.add_parser("export", help="write the protocol spec, DBC, C header or test vectors")
-    p.add_argument("what", choices=sorted(EXPORTERS))
+    p = sub.add_parser(
+        "export", help="write the protocol spec, DBC, C header, test vectors or the command-line reference"
+    )
+    p.add_argument("what", choices=sorted(EXPORTERS), help="what to write: %(choices)s")
     p.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of stdout")
     p.add_argument("--json", action="store_true", help="one JSON document on stdout (the text, or the file)")
     p.add_argument("--node", type=int, default=1, help="CAN node id the DBC file is written for (default 1)")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import json
 import math
 import shutil
@@ -344,15 +345,18 @@ def _cmd_report(args: argparse.Namespace) -> int:
         raise UsageError(f"{folder}: cannot read its results ({why})") from exc
     except (TypeError, ValueError) as exc:  # a row edited by hand: a time that is not a number
         raise UsageError(f"{folder}: a trial's row is damaged ({exc})") from exc
+    not_written = None
     try:
         paths = write_report(folder)
-    except OSError as exc:  # nothing written is not a report: say what could not be
-        raise UsageError(
-            f"{folder}: tables and plots not written ({exc.strerror or exc}"
-            + (f": {exc.filename}" if exc.filename else "")
-            + ")"
-        ) from exc
-    doc = {"out": str(folder), "files": [str(p) for p in paths], "cases": cases}
+    except OSError as exc:
+        why = f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else "")
+        if exc.errno not in (errno.EROFS, errno.EACCES, errno.EPERM):  # a damaged folder: no report
+            raise UsageError(f"{folder}: tables and plots not written ({why})") from exc
+        # a folder we may read but not write (archived, read-only media): the table still prints,
+        # and both the text and the JSON say that nothing was written
+        print(f"crawler: {folder}: tables and plots not written ({why})", file=sys.stderr)
+        paths, not_written = [], why
+    doc = {"out": str(folder), "files": [str(p) for p in paths], "not_written": not_written, "cases": cases}
     width = _width()
     _emit_doc(args, doc, lambda d: "\n".join([markdown_table(d["cases"], width=width), *d["files"]]).rstrip())
     return EXIT_OK
@@ -371,6 +375,27 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         return compare_command(args.dir_a, args.dir_b, as_json=args.json, plot=args.plot)
     except CompareError as exc:
         raise UsageError(str(exc)) from exc
+
+
+# The trial options and the TrialSpec fields they set (units, ranges and defaults from TrialSpec).
+TRIAL_FLAGS = (
+    ("--frequency", "frequency_hz", "HZ"),
+    ("--amplitude", "amplitude_mm", "MM"),
+    ("--duty", "duty", "D"),
+    ("--distance", "distance_mm", "MM"),
+    ("--timeout", "timeout_s", "S"),
+)
+
+
+def _trial_help(name: str) -> str:
+    """ "drive frequency, Hz (0.05..20; default 2.18)": from the TrialSpec field's own metadata. A
+    campaign file's or --config's [trial] table changes the default; the option wins over both."""
+    from trials.spec import TrialSpec
+
+    f = next(f for f in dataclasses.fields(TrialSpec) if f.name == name)
+    lo, hi = f.metadata["range"]
+    unit = f", {f.metadata['unit']}" if f.metadata["unit"] else ""
+    return f"{f.metadata['doc']}{unit} ({lo:g}..{hi:g}; default {f.default:g})"
 
 
 def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
@@ -398,13 +423,17 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
         help="with --resume: run again the trials that ended in a fault",
     )
     trial_opts = argparse.ArgumentParser(add_help=False)
-    trial_opts.add_argument("--spine", choices=["rigid", "spring"], required=True)
-    trial_opts.add_argument("--stiffness", type=float, metavar="N_PER_MM", help="spring stiffness, N/mm")
-    trial_opts.add_argument("--frequency", type=float, metavar="HZ")
-    trial_opts.add_argument("--amplitude", type=float, metavar="MM")
-    trial_opts.add_argument("--duty", type=float, metavar="D")
-    trial_opts.add_argument("--distance", type=float, metavar="MM")
-    trial_opts.add_argument("--timeout", type=float, metavar="S")
+    trial_opts.add_argument(
+        "--spine", choices=["rigid", "spring"], required=True, help="rigid plate or spring"
+    )
+    trial_opts.add_argument(
+        "--stiffness",
+        type=float,
+        metavar="N_PER_MM",
+        help="spring stiffness, N/mm (0.1..1000; a spring needs it)",
+    )
+    for flag, name, metavar in TRIAL_FLAGS:
+        trial_opts.add_argument(flag, type=float, metavar=metavar, help=_trial_help(name))
 
     p = sub.add_parser(
         "table3", parents=[campaign_opts], help="the paper's Table 3: five cases × 3 repetitions"
@@ -414,7 +443,7 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="campaign TOML (see trials/table3.toml)")
     p.set_defaults(run=_cmd_campaign)
     p = sub.add_parser("trial", parents=[run_opts, trial_opts], help="one crawl trial")
-    p.add_argument("--phase", type=float, metavar="DEG")
+    p.add_argument("--phase", type=float, metavar="DEG", help=_trial_help("phase_deg"))
     p.set_defaults(run=_cmd_trial)
     p = sub.add_parser(
         "sweep-phase", parents=[campaign_opts, trial_opts], help="crawl time over a grid of phases"

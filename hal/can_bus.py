@@ -37,7 +37,7 @@ def open_can_bus(options: dict[str, Any], name: str) -> can.BusABC:
     """`can.Bus(**options)`, with its failures said in one line naming `name` (the device URI)."""
     if options.get("interface") == "socketcand":
         # python-can's client warns each time a TCP read ends inside a frame, which is normal
-        logging.getLogger("can.socketcand").setLevel(logging.ERROR)
+        logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)  # its module logger
         _reach_socketcand(name, options.get("host", "localhost"), options.get("port", 29536))
     try:
         return can.Bus(**options)

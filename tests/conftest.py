@@ -47,8 +47,8 @@ def no_leaked_threads() -> Iterator[None]:
 # time). Under pytest-xdist (addopts) they share one group: they run one after another on one worker,
 # never two at once, as on a one-process run. Every other file is a group of its own (whole files to
 # one worker, so a module's shared fixtures are made once).
-# (test_compare.py and test_known_limits.py use devices but judge no timing: they run beside these.)
 REALTIME = {
+    "test_compare.py",
     "test_conformance.py",
     "test_conformance_c_firmware.py",
     "test_dynamixel.py",
@@ -56,6 +56,7 @@ REALTIME = {
     "test_firmware_wire.py",
     "test_hal_faults.py",
     "test_hal_session.py",
+    "test_known_limits.py",
     "test_known_session.py",
     "test_odrive.py",
     "test_protocol_v2.py",

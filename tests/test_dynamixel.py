@@ -136,11 +136,12 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
         assert not [e for e in emu.events() if e["event"] == "torque_on"]
         # an XL430 measures no current: a trial's current, energy and cost of transport are unknown
         # (null), not 0.0; its bus statistics stand where a firmware link's loss would
-        trial = run_json(
+        proc = run(
             "trial", "--spine", "rigid", "--distance", "20", "--device", emu.uri,
-            "--out", str(tmp_path / "t"), "--rerun", "off",
+            "--out", str(tmp_path / "t"), "--rerun", "off", "--json",
         )  # fmt: skip
-        assert trial["status"] == "completed", trial["reason"]
+        trial = json.loads(proc.stdout)
+        assert trial["status"] == "completed", (trial["reason"], proc.stderr)
         assert trial["mean_current_a"] == [None, None] and trial["energy_j"] is None
         (row,) = _rows(tmp_path / "t")
         assert row["cost_of_transport"] is None and row["rms_current_rear_a"] is None

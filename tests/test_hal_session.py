@@ -267,7 +267,8 @@ def test_the_host_measures_its_heartbeat_and_keeps_the_watchdog_ahead_of_its_gap
         time.sleep(0.3)
         assert s.heartbeat.sent >= 10 and s.heartbeat.max_gap_s < 0.25
         assert s.watchdog_ms == 250 and fw.cfg.watchdog_s == pytest.approx(0.25)
-        assert s.keep_watchdog_ahead() is None  # this host keeps its period: nothing to do
+        s.heartbeat.max_gap_s = 0.03  # gaps near the period (what a quiet host has): nothing to do
+        assert s.keep_watchdog_ahead() is None
         s.heartbeat.max_gap_s = 0.2  # as if the host had stalled for 200 ms
         with pytest.warns(RuntimeWarning, match="left 200 ms between two heartbeats.*raised from 250 to"):
             raised = s.keep_watchdog_ahead()

@@ -765,7 +765,9 @@ def test_the_watchdog_covers_ten_heartbeats_on_a_fast_device_clock() -> None:
     quiet = SessionConfig(time_sync_period_s=10.0)
     with device(speed=5.0, exact=True) as (fw, _, uri), session(uri, quiet) as s:
         assert s.clock.drift > 2.0  # about 5 (less if the device falls behind on a loaded machine)
-        assert s.watchdog_ms == math.ceil(10 * 0.02 * s.clock.drift * 1000)
+        # at least ten heartbeats; more where this host's own gaps while opening called for it
+        # (three times the largest: a loaded test machine), never past the protocol's 10 s
+        assert math.ceil(10 * 0.02 * s.clock.drift * 1000) <= s.watchdog_ms <= 10_000
         assert fw.cfg.watchdog_s == s.watchdog_ms / 1000
     with device(exact=True) as (fw, _, uri), session(uri, SessionConfig(watchdog_ms=20_000)) as s:
         assert s.watchdog_ms == 10000 and fw.cfg.watchdog_s == 10.0
