@@ -22,6 +22,7 @@ from crawler.common import (
     EXIT_OK,
     DeviceError,
     UsageError,
+    check_schema,
     error_document,
 )
 from crawler.common import emit as _emit
@@ -322,7 +323,9 @@ def _main(argv: Sequence[str] | None) -> int:
         args = parser.parse_args(argv)
     except _ArgError as exc:
         if "--json" in argv:
-            json.dump(error_document("error", "UsageError", str(exc), None), sys.stdout)
+            doc = error_document("error", "UsageError", str(exc), None)
+            check_schema(next((a for a in argv if not a.startswith("-")), None), doc)
+            json.dump(doc, sys.stdout)
             sys.stdout.write("\n")
         exc.parser.print_usage(sys.stderr)
         print(f"{exc.parser.prog}: error: {exc}", file=sys.stderr)
@@ -372,6 +375,7 @@ def _main(argv: Sequence[str] | None) -> int:
             if failure is not None
             else {"status": STATUS_OF_EXIT.get(code, "failed"), "exit_code": code}
         )
+        check_schema(getattr(args, "command", None), doc)
         try:
             json.dump(doc, sys.stdout, ensure_ascii=False)
             sys.stdout.write("\n")

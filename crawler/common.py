@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tomllib
 from collections.abc import Callable
@@ -115,18 +116,38 @@ def params(args: argparse.Namespace) -> Any:
         raise UsageError(str(exc)) from exc
 
 
+def limit_overrides(args: argparse.Namespace) -> dict[str, str] | None:
+    """The servo limits asked for: --config's [limits] table, then --set limits.KEY=VALUE over it."""
+    table = _config_doc(args).get("limits", {})
+    if not isinstance(table, dict):
+        raise UsageError(
+            f"--config {args.config}: [limits] must be a table of travel_mm, current_a, speed_mm_s"
+        )
+    asked = {str(k): str(v) for k, v in table.items()}
+    asked.update(set_overrides(args.set).get("limits", {}))
+    return asked or None
+
+
 def open_robot_for(args: argparse.Namespace) -> Any:
     """The robot `--device` names, connected (UsageError for a bad URI, DeviceError if unreachable)."""
     from crawler.wiring import open_robot, servo_limits
     from hal.errors import DeviceUriError, HalError
 
     try:
-        limits = servo_limits(set_overrides(args.set).get("limits"))
+        limits = servo_limits(limit_overrides(args))
         return open_robot(args.device, params=params(args), limits=limits, yes=getattr(args, "yes", False))
     except DeviceUriError as exc:
         raise UsageError(str(exc)) from exc
     except HalError as exc:
         raise DeviceError(str(exc)) from exc
+
+
+def check_schema(command: str | None, doc: Any) -> None:
+    """Validate a --json document against docs/schemas/ when the test suite asks (crawler.schemas)."""
+    if os.environ.get("CRAWLER_CHECK_SCHEMAS"):
+        from crawler.schemas import check
+
+        check(command, doc)
 
 
 def emit(args: argparse.Namespace, doc: dict[str, Any], as_text: Callable[[dict[str, Any]], str]) -> None:
@@ -139,6 +160,7 @@ def emit(args: argparse.Namespace, doc: dict[str, Any], as_text: Callable[[dict[
     if getattr(args, "json", False):
         if getattr(args, "emitted", False):
             return
+        check_schema(getattr(args, "command", None), doc)
         json.dump(doc, sys.stdout, ensure_ascii=False)
         sys.stdout.write("\n")
         sys.stdout.flush()

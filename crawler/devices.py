@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from crawler.common import EXIT_INTERRUPTED, EXIT_OK, DeviceError, UsageError
+from crawler.common import EXIT_INTERRUPTED, EXIT_OK, DeviceError, UsageError, check_schema
 from crawler.common import emit as _emit
 from crawler.common import open_robot_for as _open
 from crawler.common import params as _params
@@ -209,6 +209,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                     "samples": len(frames.time_s),
                     **at_connect,
                 }
+                check_schema("monitor", line)
                 print(json.dumps(line), flush=True)
                 continue
             last = (

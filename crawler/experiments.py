@@ -369,12 +369,14 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from trials.compare import CompareError, compare_command
+    from trials.compare import CompareError, compare_document, compare_text
 
     try:
-        return compare_command(args.dir_a, args.dir_b, as_json=args.json, plot=args.plot)
+        doc = compare_document(args.dir_a, args.dir_b, plot=args.plot)
     except CompareError as exc:
         raise UsageError(str(exc)) from exc
+    emit(args, doc, compare_text)
+    return EXIT_OK
 
 
 # The trial options and the TrialSpec fields they set (units, ranges and defaults from TrialSpec).
@@ -473,6 +475,9 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
     p.add_argument("dir_b", metavar="DIR_B")
     p.add_argument("--json", action="store_true", help="one JSON document on stdout")
     p.add_argument(
-        "--plot", metavar="PNG", default="compare.png", help="where to draw it, or off (default compare.png)"
+        "--plot",
+        metavar="FILE",
+        default="compare.png",
+        help="where to draw it: a .png, .svg or .pdf file, or off (default compare.png)",
     )
     p.set_defaults(run=_cmd_compare)

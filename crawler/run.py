@@ -13,7 +13,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from crawler.common import DeviceError, UsageError, params, set_overrides
+from crawler.common import DeviceError, UsageError, limit_overrides, params
 from crawler.wiring import open_robot, servo_limits
 from hal.errors import DeviceUriError
 from hal.robot import Robot, ServoLimits
@@ -188,7 +188,7 @@ def run(
             )
             workers = cores
     try:
-        limits = servo_limits(set_overrides(args.set).get("limits"))
+        limits = servo_limits(limit_overrides(args))
     except DeviceUriError as exc:
         raise UsageError(str(exc)) from exc
     factory = SimFactory(sim, limits) if kind == "sim" else DeviceFactory(args.device, sim, args.yes, limits)

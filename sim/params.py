@@ -491,7 +491,9 @@ def load_params(path: str | Path | None = None, overrides: Mapping[str, Any] | N
                 doc = tomllib.loads(fh.read().decode("utf-8-sig"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise SimParamError(f"{path}: {exc}") from exc
-        table = doc.get("sim", doc)
+        # a [sim] table, or the top-level keys (a file of sim parameters only); the command line's
+        # --config file also has [trial] and [limits] tables, which are not the sim's
+        table = doc.get("sim", {k: v for k, v in doc.items() if k not in ("trial", "limits")})
         if not isinstance(table, dict):
             raise SimParamError(f"{path}: [sim] must be a table")
         params = params.with_overrides(table)

@@ -19,6 +19,11 @@ atexit.register(shutil.rmtree, _HOME, ignore_errors=True)  # leave no test home 
 os.environ.pop("CAN_INTERFACE", None)
 os.environ.pop("CAN_CHANNEL", None)
 os.environ.pop("CAN_CONFIG", None)
+# Every --json document a command prints in this run, in this process or any it starts, is checked
+# against docs/schemas/ (crawler/schemas.py) into one log; the run fails on a bad one. The first
+# process to load this file (the xdist controller) names the log; its workers inherit it.
+os.environ.setdefault("CRAWLER_CHECK_SCHEMAS", os.path.join(_HOME, "schema-checks.log"))
+SCHEMA_LOG = os.environ["CRAWLER_CHECK_SCHEMAS"]
 
 
 # Process-wide pools that libraries keep for the life of the process, by design (not ours to close).
@@ -69,3 +74,23 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         name = item.path.name
         item.add_marker(pytest.mark.xdist_group("realtime" if name in REALTIME else name))
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """On the controller (or a run without xdist): fail the run if any --json document broke its
+    schema, and say how many were checked."""
+    if hasattr(session.config, "workerinput"):  # an xdist worker: the controller reports
+        return
+    try:
+        with open(SCHEMA_LOG, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+    except FileNotFoundError:
+        return
+    bad = [line for line in lines if line.startswith("BAD ")]
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None:
+        reporter.write_line(f"JSON documents checked against docs/schemas/: {len(lines)}, {len(bad)} bad")
+        for line in bad[:20]:
+            reporter.write_line(line, red=True)
+    if bad:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

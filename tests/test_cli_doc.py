@@ -55,3 +55,19 @@ def test_device_help_lists_every_installed_family() -> None:
     text = _help("info")
     for kind in backend_kinds():
         assert f"{kind}:…" in text, kind
+
+
+def test_docs_campaigns_md_gives_every_trial_field_its_unit_range_and_default() -> None:
+    import dataclasses
+
+    from trials.spec import TrialSpec
+
+    text = (ROOT / "docs" / "campaigns.md").read_text(encoding="utf-8")
+    for f in dataclasses.fields(TrialSpec):
+        if "range" not in f.metadata or f.name in ("repetition", "seed"):  # set by the campaign
+            continue
+        lo, hi = f.metadata["range"]
+        row = f"| `{f.name}` | number | {f.metadata['unit'] or '–'} | {lo:g} to {hi:g} | {f.default:g} |"
+        assert row in text, row
+    for key in ("name", "kind", "description", "reps", "base_seed", "fit_order"):
+        assert f"| `{key}` |" in text, key

@@ -265,3 +265,26 @@ def test_a_corrected_paper_figure_does_not_stop_resume(tmp_path: Path) -> None:
     other = _campaign(tmp_path, ["a"], paper=16.1)
     other.write_text(other.read_text().replace("distance_mm = 20", "distance_mm = 30"))
     refused(crawler("campaign", str(other), "--out", str(out), "--resume"), "same campaign")
+
+
+def test_config_limits_table_is_applied_and_set_wins_over_it(tmp_path: Path) -> None:
+    config = tmp_path / "c.toml"
+    config.write_text("[trial]\ndistance_mm = 20\n[limits]\ncurrent_a = 0.0001\n")  # no [sim] table
+    tight = crawler("drive", "--config", str(config), "--duration", "0.3", "--json")
+    assert tight.returncode == 1, tight.stderr  # the sim's guard trips at the limit the file asked
+    assert "above the limit 0.0001 A" in json.loads(tight.stdout)["error"]["message"]
+    loose = crawler(
+        "drive", "--config", str(config), "--set", "limits.current_a=5", "--duration", "0.3", "--json"
+    )
+    assert loose.returncode == 0, loose.stderr
+
+
+def test_a_campaign_file_sets_the_report_s_fit_order(tmp_path: Path) -> None:
+    path = _campaign(tmp_path, ["a"])
+    path.write_text(path.read_text().replace("reps = 1\n", "reps = 1\nfit_order = 3\n"))
+    out = tmp_path / "o"
+    assert crawler("campaign", str(path), "--out", str(out), "--rerun", "off").returncode == 0
+    assert json.loads((out / "campaign.json").read_text())["fit_order"] == 3
+    bad = tmp_path / "bad.toml"
+    bad.write_text(path.read_text().replace("fit_order = 3", "fit_order = 9"))
+    refused(crawler("campaign", str(bad), "--out", str(tmp_path / "b")), "fit_order", "1 to 4")

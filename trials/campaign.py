@@ -71,6 +71,7 @@ class Case:
     paper_improvement_pct: float | None = None
 
 
+MAX_FIT_ORDER = 4  # a Fourier series of order k needs 2k + 1 phases: 4 already wants nine
 MAX_SLUG_BYTES = 120  # a case's file names carry its slug, a phase and a repetition: under 255 bytes
 
 
@@ -97,7 +98,7 @@ class Campaign:
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any], *, source: str = "campaign") -> Campaign:
-        known = {"name", "kind", "reps", "base_seed", "trial", "case", "description"}
+        known = {"name", "kind", "reps", "base_seed", "trial", "case", "description", "fit_order"}
         unknown = sorted(set(doc) - known)
         if unknown:
             raise CampaignError(f"{source}: unknown key(s) {unknown}; expected {sorted(known)}")
@@ -164,6 +165,14 @@ class Campaign:
         kind = str(doc.get("kind", "campaign"))
         if kind not in KINDS:
             raise CampaignError(f"{source}: kind {kind!r} is not one of {', '.join(KINDS)}")
+        extra: dict[str, Any] = {}
+        if "fit_order" in doc:  # the report's phase-response fit (trials.phase_fit): its Fourier order
+            order = doc["fit_order"]
+            if not isinstance(order, int) or isinstance(order, bool) or not 1 <= order <= MAX_FIT_ORDER:
+                raise CampaignError(
+                    f"{source}: fit_order must be an integer from 1 to {MAX_FIT_ORDER}, not {order!r}"
+                )
+            extra["fit_order"] = order
         return cls(
             name=str(doc.get("name", "campaign")),
             kind=kind,
@@ -171,6 +180,7 @@ class Campaign:
             cases=tuple(cases),
             trial_defaults=dict(defaults),
             base_seed=base_seed,
+            extra=extra,
         )
 
     @classmethod

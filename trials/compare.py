@@ -36,7 +36,9 @@ __all__ = [
     "CompareError",
     "campaign_differences",
     "compare_command",
+    "compare_document",
     "compare_folders",
+    "compare_text",
     "plot_comparison",
     "text_report",
 ]
@@ -406,11 +408,9 @@ def plot_comparison(doc: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def compare_command(dir_a: str, dir_b: str, *, as_json: bool, plot: str | None) -> int:
-    """`crawler compare`: print the comparison (text, or one JSON document with `as_json`), and draw
-    it to `plot` (a PNG path; None or "off" for none). Returns the exit code; CompareError for bad input."""
-    import json
-
+def compare_document(dir_a: str, dir_b: str, *, plot: str | None) -> dict[str, Any]:
+    """The comparison (compare_folders), drawn to `plot` (a .png, .svg or .pdf path; None or "off"
+    for none) and named in its "plot". CompareError for bad input, before anything is drawn."""
     if plot is not None and plot != "off":  # checked before anything is read or drawn
         target = Path(plot)
         if target.suffix.lower() not in PLOT_SUFFIXES:
@@ -418,16 +418,28 @@ def compare_command(dir_a: str, dir_b: str, *, as_json: bool, plot: str | None) 
         if target.is_dir() or not target.parent.is_dir():
             raise CompareError(f"--plot {plot}: not a file in an existing folder")
     doc = compare_folders(Path(dir_a), Path(dir_b))
+    doc["plot"] = None
     if plot is not None and plot != "off":
         try:
             doc["plot"] = str(plot_comparison(doc, Path(plot)))
         except OSError as exc:
             raise CompareError(f"--plot {plot}: cannot write it ({exc.strerror or exc})") from exc
-    else:
-        doc["plot"] = None
+    return doc
+
+
+def compare_text(doc: dict[str, Any]) -> str:
+    return text_report(doc) + (f"\n\nplot: {doc['plot']}" if doc["plot"] else "")
+
+
+def compare_command(dir_a: str, dir_b: str, *, as_json: bool, plot: str | None) -> int:
+    """`crawler compare`: print the comparison (text, or one JSON document with `as_json`), and draw
+    it to `plot`. Returns the exit code; CompareError for bad input."""
+    import json
+
+    doc = compare_document(dir_a, dir_b, plot=plot)
     if as_json:
         json.dump(doc, sys.stdout, ensure_ascii=False)
         sys.stdout.write("\n")
     else:
-        print(text_report(doc) + (f"\n\nplot: {doc['plot']}" if doc["plot"] else ""))
+        print(compare_text(doc))
     return 0
