@@ -305,6 +305,17 @@ class DynamixelBus(ServoBus):
             self._port.closePort()
 
 
+def parse_ids(opts: dict[str, str], where: str) -> tuple[int, int]:
+    """`ids=REAR,FRONT` (default 1,2): two different servo ids 0..252."""
+    try:
+        ids = tuple(int(x) for x in opts.get("ids", "1,2").split(","))
+    except ValueError:
+        raise DeviceUriError(f"{where}: ids must be integers, e.g. ids=1,2") from None
+    if len(ids) != 2 or len(set(ids)) != 2 or not all(0 <= i <= 252 for i in ids):
+        raise DeviceUriError(f"{where}: ids must be two different ids 0..252 (rear, front)")
+    return ids[0], ids[1]
+
+
 def mapping_from(opts: dict[str, str], text: str) -> SliderMapping:
     """mm_per_rev, dir, and zero in pulses (4096 a revolution; 2048 is the middle of the range)."""
     zero = floats(opts.get("zero", str(CENTRE_PULSES)), "zero", 2, text)
@@ -339,12 +350,7 @@ def parse_uri(text: str) -> dict[str, Any]:
         raise DeviceUriError(
             f"device {text!r}: expected dynamixel:PORT?ids=1,2, e.g. dynamixel:/dev/ttyUSB0?ids=1,2"
         )
-    try:
-        ids = tuple(int(x) for x in opts.get("ids", "1,2").split(","))
-    except ValueError:
-        raise DeviceUriError(f"device {text!r}: ids must be integers, e.g. ids=1,2") from None
-    if len(ids) != 2 or len(set(ids)) != 2 or not all(0 <= i <= 252 for i in ids):
-        raise DeviceUriError(f"device {text!r}: ids must be two different ids 0..252 (rear, front)")
+    ids = parse_ids(opts, f"device {text!r}")
     baud_text = opts.get("baudrate", str(DEFAULT_BAUDRATE))
     if not baud_text.isdigit() or int(baud_text) not in BAUD_RATES.values():
         raise DeviceUriError(

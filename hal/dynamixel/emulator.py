@@ -27,7 +27,7 @@ from urllib.parse import parse_qsl
 import numpy as np
 
 from hal.device_io import Pty
-from hal.dynamixel.bus import mapping_from, mapping_query
+from hal.dynamixel.bus import mapping_from, mapping_query, parse_ids
 from hal.dynamixel.table import (
     ADDR,
     BAUD_RATES,
@@ -157,12 +157,7 @@ class DynamixelEmulator(ServoEmulator):
         on_die: Callable[[], None] | None = None,
     ) -> None:
         link, opts = parse_emulator_spec(spec)
-        try:
-            ids = tuple(int(x) for x in opts.get("ids", "1,2").split(","))
-        except ValueError:
-            raise DeviceUriError(f"--dynamixel {spec!r}: ids must be two integers, e.g. ids=1,2") from None
-        if len(ids) != 2 or len(set(ids)) != 2 or not all(0 <= i <= 252 for i in ids):
-            raise DeviceUriError(f"--dynamixel {spec!r}: ids must be two different ids 0..252")
+        ids = parse_ids(opts, f"--dynamixel {spec!r}")
         model_name = opts.get("model", "XM430-W350").upper()
         if model_name not in MODELS:
             raise DeviceUriError(f"--dynamixel {spec!r}: model must be one of {', '.join(MODELS)}")
