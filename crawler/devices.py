@@ -175,7 +175,10 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     session = getattr(robot, "session", None)
     if session is None:
         robot.close()
-        raise UsageError("monitor needs a serial: or can: device")
+        raise UsageError(
+            f"monitor --device {args.device}: the in-process sim has no device to watch; give a device "
+            "URI (serial:, can:, a servo family's), e.g. an emulator's"
+        )
     end = time.monotonic() + args.duration
     with stop_on_signals(), robot:
         # What the device had latched when we connected (opening clears it, as for every command):
