@@ -420,8 +420,11 @@ def compare_document(dir_a: str, dir_b: str, *, plot: str | None) -> dict[str, A
     doc = compare_folders(Path(dir_a), Path(dir_b))
     doc["plot"] = None
     if plot is not None and plot != "off":
+        from trials.report import missing_glyphs_quiet
+
         try:
-            doc["plot"] = str(plot_comparison(doc, Path(plot)))
+            with missing_glyphs_quiet():
+                doc["plot"] = str(plot_comparison(doc, Path(plot)))
         except OSError as exc:
             raise CompareError(f"--plot {plot}: cannot write it ({exc.strerror or exc})") from exc
     return doc

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -651,11 +653,24 @@ def plot_phase_response(
 # -- the report ------------------------------------------------------------------------------------
 
 
+@contextmanager
+def missing_glyphs_quiet() -> Iterator[None]:
+    """Plots of case names in a script matplotlib's default font lacks (柔らかい) draw those letters as
+    boxes; the names are whole in table.md and the JSON. Say nothing of it per letter on stderr."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"Glyph \d+ .* missing from font")
+        yield
+
+
 def write_report(folder: Path, *, plots: bool = True) -> list[Path]:
     """Redraw table.md, results.csv and the PNG plots of a results folder; returns the files written.
     `plots=False` (an interrupted campaign that must exit at once) leaves the plots as they were,
     and table.md says how to draw them (`crawler report DIR`)."""
-    folder = Path(folder)
+    with missing_glyphs_quiet():
+        return _write_report(Path(folder), plots=plots)
+
+
+def _write_report(folder: Path, *, plots: bool) -> list[Path]:
     with ResultsStore.open(folder, readonly=True) as store:  # reading needs no write access
         campaign = store.campaign
         rows = store.rows()
