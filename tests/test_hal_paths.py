@@ -37,7 +37,10 @@ def test_pty_in_another_process_matches_the_sim(tmp_path: Path, sim_result: floa
         with open_robot(emu.uri) as robot:
             result = run_trial(robot, SPEC)
         _check(result, sim_result)
-        assert result.loss["telemetry_lost"] == [0, 0]
+        # at 20× the pty carries 40,000 Telemetry frames a wall second: a host starved by the
+        # machine may miss one or two (1 was seen on a loaded CI run), and the trial says so
+        lost, received = result.loss["telemetry_lost"], result.loss["telemetry_received"]
+        assert sum(lost) <= 0.001 * sum(received), (lost, received)
         assert result.device["virtual"] is True
         start = emu.first("start")
         assert start is not None and start["phases"] == [0.0, 180.0]

@@ -887,9 +887,10 @@ def test_without_odometry_the_operator_s_enter_marks_the_finish(
                 assert run is not None
                 if stdin_does == "enter":
                     # pressed after 0.5 s of the run, and before now (both on the run's clock, as
-                    # the host estimates the device's: within a few ms)
+                    # the host estimates the device's: within a few ms on a quiet host, 0.11 s off
+                    # was seen on a loaded CI machine), and long after the start (0)
                     now = robot.session.device_now_s() - run.start_device_s
-                    assert finish is not None and 0.45 <= finish <= now + 0.05, (finish, now)
+                    assert finish is not None and 0.3 <= finish <= now + 0.05, (finish, now)
                 else:
                     assert finish is None  # end of input, or no input: nobody pressed Enter
                 robot.stop()
