@@ -45,9 +45,13 @@ def _flag_names(flags: Any) -> list[str]:
     return [f.name for f in type(flags) if f & flags]
 
 
-def _heartbeat_doc(session: Any) -> dict[str, Any]:
-    """How well this host kept its heartbeat, and the device watchdog it configured."""
-    return {"watchdog_ms": session.watchdog_ms, **session.heartbeat.as_dict()}
+def _heartbeat_doc(session: Any) -> dict[str, Any] | None:
+    """How well this host kept its heartbeat, and the device watchdog it configured; None for a
+    session that keeps none (a servo bus: its servos' own watchdogs, docs/servos.md)."""
+    heartbeat = getattr(session, "heartbeat", None)
+    if heartbeat is None:
+        return None
+    return {"watchdog_ms": session.watchdog_ms, **heartbeat.as_dict()}
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -77,8 +81,8 @@ def cmd_info(args: argparse.Namespace) -> int:
                 "best_round_trip_ms": round(session.clock.best_rtt_s * 1e3, 3),
             }
             doc["loss"] = session.loss.as_dict()
-            if hasattr(session, "heartbeat"):  # our firmware's session (a servo bus has none)
-                doc["heartbeat"] = _heartbeat_doc(session)
+            if (heartbeat := _heartbeat_doc(session)) is not None:
+                doc["heartbeat"] = heartbeat
             latency = getattr(getattr(session, "link", None), "latency_timer_ms", None)
             if latency is not None:  # a USB-serial adapter's latency timer (docs/hardware.md)
                 doc["latency_timer_ms"] = latency
@@ -160,9 +164,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
         "stroke_mm": [round(float(np.ptp(pos[:, i]) * 1e3), 3) for i in range(n)],
         "mean_abs_current_a": [round(float(np.nanmean(np.abs(blk.current_a[:, i]))), 4) for i in range(n)],
     }
-    session = getattr(robot, "session", None)
-    if session is not None and hasattr(session, "heartbeat"):
-        doc["heartbeat"] = _heartbeat_doc(session)
+    if (heartbeat := _heartbeat_doc(getattr(robot, "session", None))) is not None:
+        doc["heartbeat"] = heartbeat
     _emit(args, doc, lambda d: "\n".join(f"{k.replace('_', ' ')}: {v}" for k, v in d.items()))
     return EXIT_OK
 
@@ -183,16 +186,15 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     with stop_on_signals(), robot:
         # What the device had latched when we connected (opening clears it, as for every command):
         # a watchdog trip or a fault must not read as "faults=none" (crawler info shows it too).
-        at_state, at_faults = session.state_at_connect, _flag_names(session.faults_at_connect)
-        at_connect = {"state_at_connect": at_state.name if at_state is not None else None}
-        at_connect["faults_at_connect"] = at_faults
+        state = session.state_at_connect
+        at_connect = {
+            "state_at_connect": state.name if state is not None else None,
+            "faults_at_connect": _flag_names(session.faults_at_connect),
+        }
         if not args.json:
-            state = at_connect["state_at_connect"] or "unknown"
-            print(
-                f"at connect: {state} faults={','.join(at_faults) or 'none'}"
-                + (" (latched; cleared on connect)" if at_faults else ""),
-                flush=True,
-            )
+            found, faults = at_connect["state_at_connect"] or "unknown", at_connect["faults_at_connect"]
+            latched = " (latched; cleared on connect)" if faults else ""
+            print(f"at connect: {found} faults={','.join(faults) or 'none'}{latched}", flush=True)
         while time.monotonic() < end:
             time.sleep(0.2)
             check_stop()
@@ -253,8 +255,12 @@ def _maxima(text: str | None) -> tuple[float, float, float] | None:
     from hal.firmware.virtual_firmware import DEFAULT_MAXIMA
 
     # the virtual firmware's plant is one crawler: a firmware may allow less than it can, not more
-    over = [f"{name} {v:g} > {top:g}" for name, v, top in zip(("travel", "current", "speed"),
-            (travel, current, speed), DEFAULT_MAXIMA, strict=True) if v > top]  # fmt: skip
+    asked = {"travel": travel, "current": current, "speed": speed}
+    over = [
+        f"{name} {v:g} > {top:g}"
+        for (name, v), top in zip(asked.items(), DEFAULT_MAXIMA, strict=True)
+        if v > top
+    ]
     if over:
         tops = ",".join(f"{v:g}" for v in DEFAULT_MAXIMA)
         raise UsageError(f"--maxima {text!r}: at most {tops}, the virtual firmware's own ({'; '.join(over)})")

@@ -15,8 +15,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from crawler.cli import main
 from tests.emulator import emulator
-from trials.compare import compare_command, compare_folders
+from trials.compare import compare_folders
 from trials.report import case_table
 from trials.store import ResultsStore
 
@@ -108,7 +109,7 @@ def test_the_text_fits_a_terminal_and_names_every_measure(
     folders: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
     a, b = folders
-    assert compare_command(str(a), str(b), as_json=False, plot="off") == 0
+    assert main(["compare", str(a), str(b), "--plot", "off"]) == 0
     out = capsys.readouterr().out
     for text in (
         "linear, normal",

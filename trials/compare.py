@@ -1,4 +1,5 @@
-"""The same campaign on two devices, side by side: `crawler compare DIR_A DIR_B [--json]`.
+"""The same campaign on two devices, side by side: `crawler compare DIR_A DIR_B [--json]`
+(`compare_document`, printed by crawler.experiments through the common emitter).
 
 The users' workflow is a campaign on the sim, then the same campaign on the robot, then this. Two
 results folders are comparable when their campaigns (campaign.json) agree in everything but the
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import io
 import math
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +35,6 @@ __all__ = [
     "MEASURES",
     "CompareError",
     "campaign_differences",
-    "compare_command",
     "compare_document",
     "compare_folders",
     "compare_text",
@@ -411,7 +410,8 @@ def plot_comparison(doc: dict[str, Any], path: Path) -> Path:
 def compare_document(dir_a: str, dir_b: str, *, plot: str | None) -> dict[str, Any]:
     """The comparison (compare_folders), drawn to `plot` (a .png, .svg or .pdf path; None or "off"
     for none) and named in its "plot". CompareError for bad input, before anything is drawn."""
-    if plot is not None and plot != "off":  # checked before anything is read or drawn
+    drawn = plot is not None and plot != "off"
+    if drawn:  # checked before anything is read or drawn
         target = Path(plot)
         if target.suffix.lower() not in PLOT_SUFFIXES:
             raise CompareError(f"--plot {plot}: must end in {', '.join(PLOT_SUFFIXES)} (or be off)")
@@ -419,12 +419,12 @@ def compare_document(dir_a: str, dir_b: str, *, plot: str | None) -> dict[str, A
             raise CompareError(f"--plot {plot}: not a file in an existing folder")
     doc = compare_folders(Path(dir_a), Path(dir_b))
     doc["plot"] = None
-    if plot is not None and plot != "off":
+    if drawn:
         from trials.report import missing_glyphs_quiet
 
         try:
             with missing_glyphs_quiet():
-                doc["plot"] = str(plot_comparison(doc, Path(plot)))
+                doc["plot"] = str(plot_comparison(doc, target))
         except OSError as exc:
             raise CompareError(f"--plot {plot}: cannot write it ({exc.strerror or exc})") from exc
     return doc
@@ -432,17 +432,3 @@ def compare_document(dir_a: str, dir_b: str, *, plot: str | None) -> dict[str, A
 
 def compare_text(doc: dict[str, Any]) -> str:
     return text_report(doc) + (f"\n\nplot: {doc['plot']}" if doc["plot"] else "")
-
-
-def compare_command(dir_a: str, dir_b: str, *, as_json: bool, plot: str | None) -> int:
-    """`crawler compare`: print the comparison (text, or one JSON document with `as_json`), and draw
-    it to `plot`. Returns the exit code; CompareError for bad input."""
-    import json
-
-    doc = compare_document(dir_a, dir_b, plot=plot)
-    if as_json:
-        json.dump(doc, sys.stdout, ensure_ascii=False)
-        sys.stdout.write("\n")
-    else:
-        print(compare_text(doc))
-    return 0

@@ -273,12 +273,13 @@ def run_source(
 PAPER_KEYS = ("paper_time_s", "paper_improvement_pct")  # what a case says of the paper, not of its trials
 
 
-def _cases_run(cases: Any) -> Any:
-    """A campaign's cases as far as they decide its trials: without the paper's figures, which
+def _decides(key: str, campaign: dict[str, Any]) -> Any:
+    """`campaign[key]` as far as it decides the trials: the cases without the paper's figures, which
     only the report reads (so correcting one does not stop a --resume)."""
-    if not isinstance(cases, list):
-        return cases
-    return [{k: v for k, v in c.items() if k not in PAPER_KEYS} if isinstance(c, dict) else c for c in cases]
+    value = campaign.get(key)
+    if key != "cases" or not isinstance(value, list):
+        return value
+    return [{k: v for k, v in c.items() if k not in PAPER_KEYS} if isinstance(c, dict) else c for c in value]
 
 
 @dataclass(slots=True)
@@ -319,10 +320,11 @@ class CampaignRun:
                 "search",
             )
             # a folder from before the search was kept in campaign.json: its search was the default one
-            differs = [k for k in same if k != "cases" and old.get(k) != new.get(k)]
-            differs = [k for k in differs if not (k == "search" and k not in old)]
-            if _cases_run(old.get("cases")) != _cases_run(new.get("cases")):
-                differs.insert(0, "cases")
+            differs = [
+                k
+                for k in same
+                if _decides(k, old) != _decides(k, new) and not (k == "search" and k not in old)
+            ]
             if differs:
                 store.close()
                 raise ResultsStoreError(

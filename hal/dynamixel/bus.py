@@ -39,7 +39,16 @@ from hal.dynamixel.table import (
 )
 from hal.errors import DeviceUriError, LinkError
 from hal.robot import ServoLimits
-from hal.servo.bus import BusFacts, Feedback, FloatArray, ServoBus, SliderMapping, floats, parse_query
+from hal.servo.bus import (
+    BusFacts,
+    Feedback,
+    FloatArray,
+    ServoBus,
+    SliderMapping,
+    floats,
+    parse_query,
+    two_ids,
+)
 from hal.servo.robot import ServoRobot
 
 __all__ = ["DEFAULT_MM_PER_REV", "DynamixelBus", "default_rate_hz", "open_robot", "parse_uri"]
@@ -307,13 +316,7 @@ class DynamixelBus(ServoBus):
 
 def parse_ids(opts: dict[str, str], where: str) -> tuple[int, int]:
     """`ids=REAR,FRONT` (default 1,2): two different servo ids 0..252."""
-    try:
-        ids = tuple(int(x) for x in opts.get("ids", "1,2").split(","))
-    except ValueError:
-        raise DeviceUriError(f"{where}: ids must be integers, e.g. ids=1,2") from None
-    if len(ids) != 2 or len(set(ids)) != 2 or not all(0 <= i <= 252 for i in ids):
-        raise DeviceUriError(f"{where}: ids must be two different ids 0..252 (rear, front)")
-    return ids[0], ids[1]
+    return two_ids(opts, "ids", "1,2", 252, "ids", where)
 
 
 def mapping_from(opts: dict[str, str], text: str) -> SliderMapping:

@@ -44,7 +44,16 @@ from hal.odrive.messages import (
     encode,
 )
 from hal.robot import ServoLimits
-from hal.servo.bus import BusFacts, Feedback, FloatArray, ServoBus, SliderMapping, floats, parse_query
+from hal.servo.bus import (
+    BusFacts,
+    Feedback,
+    FloatArray,
+    ServoBus,
+    SliderMapping,
+    floats,
+    parse_query,
+    two_ids,
+)
 from hal.servo.robot import ServoRobot
 
 __all__ = ["DEFAULT_MM_PER_REV", "OdriveBus", "open_robot", "parse_uri"]
@@ -303,6 +312,11 @@ class OdriveBus(ServoBus):
             self._bus = None
 
 
+def parse_nodes(opts: dict[str, str], where: str) -> tuple[int, int]:
+    """`nodes=REAR,FRONT` (default 0,1): two different CANSimple node ids 0..63."""
+    return two_ids(opts, "nodes", "0,1", 63, "node ids", where)
+
+
 def parse_uri(text: str) -> dict[str, Any]:
     """Check an odrive: URI; the settings it names (DeviceUriError naming what is wrong)."""
     if not text.startswith("odrive:"):
@@ -320,12 +334,7 @@ def parse_uri(text: str) -> dict[str, Any]:
         raise DeviceUriError(
             f"device {text!r}: expected odrive:INTERFACE:CHANNEL, e.g. odrive:socketcan:can0?nodes=0,1"
         )
-    try:
-        nodes = tuple(int(x) for x in opts.get("nodes", "0,1").split(","))
-    except ValueError:
-        raise DeviceUriError(f"device {text!r}: nodes must be integers, e.g. nodes=0,1") from None
-    if len(nodes) != 2 or len(set(nodes)) != 2 or not all(0 <= n <= 63 for n in nodes):
-        raise DeviceUriError(f"device {text!r}: nodes must be two different node ids 0..63 (rear, front)")
+    nodes = parse_nodes(opts, f"device {text!r}")
     mapping = SliderMapping(
         floats(opts.get("mm_per_rev", str(DEFAULT_MM_PER_REV)), "mm_per_rev", 2, text),
         floats(opts.get("dir", "1"), "dir", 2, text),

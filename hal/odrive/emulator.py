@@ -31,7 +31,7 @@ import numpy as np
 from firmware_protocol import CanFrame
 from hal.device_io import SocketcandServer
 from hal.errors import DeviceUriError
-from hal.odrive.bus import DEFAULT_MM_PER_REV
+from hal.odrive.bus import DEFAULT_MM_PER_REV, parse_nodes
 from hal.odrive.messages import (
     BY_ID,
     AxisError,
@@ -101,12 +101,7 @@ class OdriveEmulator(ServoEmulator):
     ) -> None:
         where, opts = _parse_spec(spec)
         label = f"--odrive {spec}"
-        try:
-            nodes = tuple(int(x) for x in opts.get("nodes", "0,1").split(","))
-        except ValueError:
-            raise DeviceUriError(f"{label}: nodes must be integers") from None
-        if len(nodes) != 2 or len(set(nodes)) != 2 or not all(0 <= n <= 63 for n in nodes):
-            raise DeviceUriError(f"{label}: nodes must be two different node ids 0..63")
+        nodes = parse_nodes(opts, label)
         self.bitrate = int(floats(opts.get("bitrate", str(DEFAULT_BITRATE)), "bitrate", 1, label)[0])
         if self.bitrate not in (125_000, 250_000, 500_000, 1_000_000):
             raise DeviceUriError(

@@ -77,6 +77,20 @@ def refuse_blank(opts: Mapping[str, str], where: str) -> None:
         raise DeviceUriError(f"{where}: {', '.join(f'{k}=' for k in blank)} has no value")
 
 
+def two_ids(
+    opts: Mapping[str, str], key: str, default: str, top: int, what: str, where: str
+) -> tuple[int, int]:
+    """`KEY=REAR,FRONT` (`default` when absent): two different bus addresses 0..`top` (`what`:
+    "ids", "node ids"), for a family's host URI and its emulator's spec alike."""
+    try:
+        ids = tuple(int(x) for x in opts.get(key, default).split(","))
+    except ValueError:
+        raise DeviceUriError(f"{where}: {key} must be integers, e.g. {key}={default}") from None
+    if len(ids) != 2 or len(set(ids)) != 2 or not all(0 <= i <= top for i in ids):
+        raise DeviceUriError(f"{where}: {key} must be two different {what} 0..{top} (rear, front)")
+    return ids[0], ids[1]
+
+
 def floats(text: str, name: str, n: int, uri: str) -> tuple[float, ...]:
     """'1.5' or '1.5,-2' → n floats (one value is used for every servo)."""
     try:
