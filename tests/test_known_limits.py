@@ -663,7 +663,9 @@ def test_device_robot_runs_places_and_recovers_on_the_virtual_firmware() -> None
         robot.place(Spine("spring", 7.54), seed=3)
         robot.start(robot.make_waveforms(amplitude_mm=8.0, frequency_hz=2.0, phase_deg=180.0))
         blk = TelemetryBlock.concat([robot.advance(0.25) for _ in range(4)])
-        assert len(blk) > 100 and blk.time_s[0] >= 0.0 and blk.time_s[-1] <= 1.0 + 0.05
+        # advance hands over all that has arrived, which on a busy host can run past the 1 s asked
+        # (1.066 s seen with a core kept busy): within one more chunk
+        assert len(blk) > 100 and blk.time_s[0] >= 0.0 and blk.time_s[-1] <= 1.0 + 0.25
         assert np.all(np.diff(blk.time_s) > 0)
         assert np.nanmax(blk.distance_m) > 0.0  # the virtual robot crawls, by its odometry
         tail = robot.stop()

@@ -164,7 +164,9 @@ def test_closing_idles_the_axes(tmp_path: Path) -> None:
         assert "travel not reported" in limits and "e+06" not in limits, limits  # an ODrive has no travel
         proc = run("drive", "--device", emu.uri, "--duration", "1")
         assert proc.returncode == 0, proc.stderr
-        time.sleep(0.3)
+        # the emulator logs the host's last requests as it handles them: on a busy machine that can
+        # be after the host has gone (0.3 s of sleep was once too little)
+        emu.wait_for("idle", 10.0, nth=2)
         kinds = [(e["event"], e.get("node")) for e in emu.events()]
     assert ("closed_loop", 0) in kinds and ("closed_loop", 1) in kinds
     assert kinds.index(("idle", 0)) > kinds.index(("closed_loop", 0))

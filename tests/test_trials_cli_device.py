@@ -46,8 +46,9 @@ def test_table3_on_the_virtual_firmware_matches_the_sim(
 
 
 def test_a_fault_the_device_can_clear_is_marked_and_the_campaign_carries_on(tmp_path: Path) -> None:
-    # 2 s after the first Start: within the first trial (3.7 s of crawl on the short course)
-    with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "overcurrent=2") as emu:
+    # 2 s after the first Start: within the first trial (3.7 s of crawl on the short course). At
+    # 10×, not 20×: with the whole suite beside it a 20× link was once lost in a later trial
+    with emulator(tmp_path, "--serial", "--speed", "10", "--faults", "overcurrent=2") as emu:
         doc = run_json(
             "table3",
             "--reps",
