@@ -196,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--faults",
         default="",
         metavar="SPEC",
-        help="drop=P,corrupt=P,delay=S,latency=MS,stall=S@T,die=T,reset=T,overcurrent=T (T: s after Start)",
+        help="drop=P,corrupt=P,delay=S,latency=MS,stall=S@T,die=T,reset=T,overcurrent=T (T: s after "
+        "Start),odometry_noise=MM (sd of each Odometry reading's error)",
     )
     p.add_argument("--events", metavar="FILE", help="append the firmware's events as JSON lines")
     p.add_argument("--no-odometry", action="store_true", help="a robot that does not measure its distance")

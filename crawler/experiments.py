@@ -1,4 +1,5 @@
-"""The experiment commands: trial, table3, campaign, sweep-phase, find-phase, report, view.
+"""The experiment commands: trial, table3, campaign, sweep-phase, find-phase, seek-phase (its own
+module, crawler.seek_cmd), report, view, compare.
 
 Each one parses its options into a campaign and a source of trials, hands them to the engine
 (through `crawler.run`), and prints what came back. No trial runs here.
@@ -463,6 +464,9 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
         help="sim trials at a time (default 1, the sequential search; N > 1 proposes N trials at once)",
     )
     p.set_defaults(run=_cmd_find_phase)
+    from crawler.seek_cmd import add_parser as add_seek_phase
+
+    add_seek_phase(sub, run_opts, _trial_help)
     p = sub.add_parser("report", help="redraw tables and plots of a results folder")
     p.add_argument("dir")
     p.add_argument("--json", action="store_true", help="one JSON document on stdout")

@@ -31,6 +31,7 @@ __all__ = [
     "default_out",
     "report",
     "rerun_mode",
+    "resume_hint",
     "run",
 ]
 
@@ -85,7 +86,7 @@ def rerun_mode(args: argparse.Namespace) -> tuple[str, str | None]:
     return mode, ((uri or LIVE_DEFAULT) if mode == "live" else None)
 
 
-def _resume_hint(folder: Path) -> str:
+def resume_hint(folder: Path) -> str:
     """The command line that continues an interrupted campaign in `folder`."""
     argv = list(sys.argv[1:])
     if "--out" not in argv and not any(a.startswith("--out=") for a in argv):
@@ -131,9 +132,7 @@ def _what_finished(args: argparse.Namespace, folder: Path) -> None:
             if worker is not None:
                 worker.close()
             write_report(folder, plots=False)
-    print(
-        f"crawler: the results so far are in {folder}; to continue: {_resume_hint(folder)}", file=sys.stderr
-    )
+    print(f"crawler: the results so far are in {folder}; to continue: {resume_hint(folder)}", file=sys.stderr)
 
 
 def run(

@@ -24,6 +24,7 @@ SCHEMA_OF = {
     "campaign": "table3",
     "sweep-phase": "sweep-phase",
     "find-phase": "find-phase",
+    "seek-phase": "seek-phase",
     "report": "report",
     "compare": "compare",
     "drive": "drive",

@@ -149,6 +149,10 @@ class TelemetryBlock:
     def head(self, n: int) -> TelemetryBlock:
         return TelemetryBlock(*(getattr(self, name)[:n] for name in TelemetryBlock.__slots__))
 
+    def take(self, rows: slice | np.ndarray) -> TelemetryBlock:
+        """The samples `rows` selects (a slice, indices or a mask), every field alike."""
+        return TelemetryBlock(*(getattr(self, name)[rows] for name in TelemetryBlock.__slots__))
+
 
 class Robot(ABC):
     """A crawler that can be placed, started, advanced, stopped and e-stopped."""

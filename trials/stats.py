@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CaseStats", "Improvement", "case_stats", "improvement", "paired_improvement_difference"]
+__all__ = ["CaseStats", "Improvement", "case_stats", "improvement", "paired_improvement_difference", "t975"]
 
 
-def _t975(dof: float) -> float:
+def t975(dof: float) -> float:
     """Student's t 97.5 % quantile (real degrees of freedom: Welch's are not whole). scipy.special's
     `stdtrit` is the same function scipy.stats.t.ppf calls, without the second that importing
     scipy.stats adds to every command that prints a table."""
@@ -57,7 +57,7 @@ def case_stats(times_s: Sequence[float]) -> CaseStats:
     if n == 1:
         return CaseStats(1, mean, math.nan, (math.nan, math.nan))
     sd = float(t.std(ddof=1))
-    half = _t975(n - 1) * sd / math.sqrt(n)
+    half = t975(n - 1) * sd / math.sqrt(n)
     return CaseStats(n, mean, sd, (mean - half, mean + half))
 
 
@@ -76,7 +76,7 @@ def improvement(case: CaseStats, reference: CaseStats) -> Improvement:
     # Welch–Satterthwaite for the two contributions
     ga, gb = va / tr**2, (tc**2) * vb / tr**4
     dof = (ga + gb) ** 2 / (ga**2 / (case.n - 1) + gb**2 / (reference.n - 1))
-    half = 100.0 * _t975(dof) * math.sqrt(var)
+    half = 100.0 * t975(dof) * math.sqrt(var)
     return Improvement(pct, (pct - half, pct + half))
 
 
@@ -108,5 +108,5 @@ def paired_improvement_difference(
     if vg + vh == 0:
         return Improvement(diff, (diff, diff))
     dof = (vg + vh) ** 2 / ((vg**2 / (n - 1) if vg else 0.0) + (vh**2 / (m - 1) if vh else 0.0))
-    half = _t975(dof) * math.sqrt(vg + vh)
+    half = t975(dof) * math.sqrt(vg + vh)
     return Improvement(diff, (diff - half, diff + half))

@@ -55,6 +55,8 @@ class FaultPlan:
     die_at_s: float | None = None  # the firmware stops dead
     reset_at_s: float | None = None  # the firmware restarts, losing its state
     overcurrent_at_s: float | None = None  # servo 0 reports an over-current
+    # the robot's odometry scatters: each Odometry reading off by a normal error of this sd (mm)
+    odometry_noise_mm: float = 0.0
     seed: int = 0
 
     @property
@@ -70,13 +72,15 @@ _FAULT_KEYS = {
     "die": "die_at_s",
     "reset": "reset_at_s",
     "overcurrent": "overcurrent_at_s",
+    "odometry_noise": "odometry_noise_mm",
     "seed": "seed",
 }
 
 
 def parse_faults(text: str) -> FaultPlan:
-    """`drop=0.05,corrupt=0.01,delay=0.01,latency=16,stall=2@3,die=5,reset=4,overcurrent=3,seed=1`
-    (latency in ms, as an adapter's latency timer is set; the other times in seconds)."""
+    """`drop=0.05,corrupt=0.01,delay=0.01,latency=16,stall=2@3,die=5,reset=4,overcurrent=3,
+    odometry_noise=2,seed=1` (latency in ms, as an adapter's latency timer is set; the other times
+    in seconds; odometry_noise the sd of each Odometry reading's error, mm)."""
     values: dict[str, Any] = {}
     for item in filter(None, (p.strip() for p in text.split(","))):
         key, sep, value = item.partition("=")
@@ -92,7 +96,7 @@ def parse_faults(text: str) -> FaultPlan:
         except KeyError:
             raise DeviceUriError(
                 f"fault {item!r}: expected one of drop=P, corrupt=P, delay=S, latency=MS, stall=S@T, die=T, "
-                "reset=T, overcurrent=T, seed=N"
+                "reset=T, overcurrent=T, odometry_noise=MM, seed=N"
             ) from None
         except ValueError:
             raise DeviceUriError(f"fault {item!r}: {value!r} is not a number") from None
@@ -103,7 +107,8 @@ def parse_faults(text: str) -> FaultPlan:
             and key in values
             and not (math.isfinite(values[key]) and values[key] >= 0)
         ):
-            raise DeviceUriError(f"fault {name}: {values[key]:g} is not a time (a finite number, 0 or more)")
+            what = "a distance" if key == "odometry_noise_mm" else "a time"
+            raise DeviceUriError(f"fault {name}: {values[key]:g} is not {what} (a finite number, 0 or more)")
     for key in ("drop", "corrupt"):
         if not 0.0 <= values.get(key, 0.0) <= 1.0:
             raise DeviceUriError(f"fault {key}={values[key]}: a fraction must be between 0 and 1")

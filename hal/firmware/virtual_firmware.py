@@ -12,6 +12,7 @@ inf). Every notable event goes to an optional JSON-lines log, so tests can check
 from __future__ import annotations
 
 import math
+import random
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import IO, Any
@@ -107,6 +108,7 @@ class VirtualFirmware(PacedDevice):
         self.first_start_s: float | None = None
         self._fault_done: set[str] = set()
         self._bad_seen = 0  # bad frames already reported by the COMM bit
+        self._odometry_rng = random.Random(port.faults.seed + 1)  # apart from the link faults' draws
         self._boot()
 
     # ------------------------------------------------------------------ state
@@ -370,6 +372,8 @@ class VirtualFirmware(PacedDevice):
             # on a fixed grid (now + period drifted to ~86 Hz with 2 ms blocks); skip ahead after a gap
             self.next_odometry_s = max(self.next_odometry_s + ODOMETRY_PERIOD_S, now)
             distance_mm = (float(blk.distance_m[-1]) - self.distance_origin_m) * 1e3
+            if self.port.faults.odometry_noise_mm > 0.0:  # an odometer that scatters (--faults)
+                distance_mm += self._odometry_rng.gauss(0.0, self.port.faults.odometry_noise_mm)
             self._send(
                 fp.Odometry(
                     device_time_us=self._now_us(),

@@ -1,0 +1,481 @@
+"""The best phase in one run: extremum seeking of the phase difference while the robot crawls.
+
+The seeker holds an estimate of the best phase (the centre) and dithers the commanded phase around
+it in a square wave of three levels, centre, centre + a, centre − a. At each level it waits
+`settle_cycles` drive cycles for the gait to follow the new phase (the oscillator's coupling moves
+the phase without a jump), then measures the crawl speed over `hold_cycles` whole cycles from the
+robot's own distance (odometry): the mean distance over the last cycle minus the mean over the
+first, over the time between them, which a periodic gait leaves unbiased. From the three speeds
+it takes the response's slope g and curvature h at the centre and steps the centre by Newton's
+−g/h where the response bends down, uphill by a where it does not, never further than a (the
+span it measured). The dither starts wide (`dither_deg`: a wide dither sees past the ripples of a
+spring spine's response) and halves whenever a step is under half of it, down to
+`dither_min_deg`. The run has settled when `settled_iterations` iterations in a row at the
+smallest dither step by less than a quarter of it; two more levels at centre ± a/2 then survey the
+top. The answer, the settled phase and its 95 % interval, is the vertex of one quadratic fitted to
+the speeds of that last stretch (the calm iterations and the survey), with the interval from the
+scatter of those speeds about the fit; where the fit shows no maximum inside the span, the verdict
+is that the speed signal is too noisy to place one.
+
+Everything here but `run_seek` is arithmetic on measured speeds (no I/O): a resumed run replays
+the levels its folder recorded through a new seeker and carries on from the same state.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+import firmware_protocol as fp
+from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
+from hal.robot import Robot, Spine, TelemetryBlock
+from hal.signals import check_stop
+from hal.sim_robot import SimRobot
+from trials.spec import TrialSpec
+from trials.stats import t975
+from trials.trial import waveforms_for
+
+__all__ = [
+    "Iteration",
+    "Level",
+    "PhaseSeeker",
+    "SeekError",
+    "SeekOutcome",
+    "SeekRun",
+    "SeekSettings",
+    "measures_distance",
+    "run_seek",
+]
+
+Status = Literal["settled", "not settled", "too noisy", "fault", "aborted"]
+PATTERN = (0, 1, -1)  # the dither's levels, in units of its amplitude
+WARMUP_S = 1.0  # the soft start (α = 5/s) before the first level's settling cycles
+DEVICE_CHUNK_S = 0.25  # a device's robot time passes in real time: Ctrl-C and faults between chunks
+RECORD_RATE_HZ = 200.0  # the telemetry kept for the recording: plenty for a 2 Hz gait
+
+
+class SeekError(ValueError):
+    """A seek that cannot start as asked (its settings, or a robot without odometry)."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SeekSettings:
+    """How the seeker dithers, waits and averages (docs/seek.md measures the trade-offs)."""
+
+    start_deg: float = 180.0
+    dither_deg: float = 40.0
+    dither_min_deg: float = 10.0
+    settle_cycles: int = 2
+    hold_cycles: int = 3
+    settled_iterations: int = 2
+
+    def __post_init__(self) -> None:
+        checks = [
+            (
+                math.isfinite(self.start_deg) and 0.0 <= self.start_deg < 360.0,
+                "start_deg",
+                "0 ≤ start < 360°",
+            ),
+            (math.isfinite(self.dither_deg) and 1.0 <= self.dither_deg <= 90.0, "dither_deg", "1 to 90°"),
+            (
+                math.isfinite(self.dither_min_deg) and 1.0 <= self.dither_min_deg <= self.dither_deg,
+                "dither_min_deg",
+                f"1° to the dither ({self.dither_deg:g}°)",
+            ),
+            (1 <= self.settle_cycles <= 50, "settle_cycles", "1 to 50 cycles"),
+            (2 <= self.hold_cycles <= 100, "hold_cycles", "2 to 100 cycles (speed is a difference of two)"),
+            (1 <= self.settled_iterations <= 20, "settled_iterations", "1 to 20"),
+        ]
+        for ok, name, allowed in checks:
+            if not ok:
+                raise SeekError(f"{name} = {getattr(self, name)!r}: expected {allowed}")
+
+    @property
+    def level_cycles(self) -> int:
+        return self.settle_cycles + self.hold_cycles
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True, slots=True)
+class Level:
+    """One phase held: where, around which centre, and the speed measured there."""
+
+    iteration: int
+    phase_deg: float  # unwrapped: the centre plus the dither, not reduced to 0..360
+    centre_deg: float
+    dither_deg: float
+    kind: Literal["seek", "survey"]
+    start_s: float  # the hold window on the run's clock (the settling cycles come before it)
+    end_s: float
+    speed_mm_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True, slots=True)
+class Iteration:
+    """One round of the three levels and the step it led to."""
+
+    index: int
+    centre_deg: float
+    dither_deg: float
+    speeds_mm_s: tuple[float, float, float]  # at centre, centre + a, centre − a
+    gradient: float  # mm/s per degree
+    curvature: float  # mm/s per degree²
+    step_deg: float
+    end_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True, slots=True)
+class SeekOutcome:
+    """The answer: the settled phase and its interval, or why there is none."""
+
+    status: Status
+    phase_deg: float  # the settled phase (0..360); where the centre was left when not settled
+    ci_deg: tuple[float, float] | None  # an arc around it: may run below 0 or past 360
+    speed_mm_s: float  # measured over the last stretch at the phase held nearest the centre
+    reason: str = ""
+    fit: dict[str, float] = field(default_factory=dict)
+
+
+def _fit_top(levels: Sequence[Level]) -> tuple[float, float, dict[str, float]] | None:
+    """The vertex of a quadratic through (phase, speed) and its standard error by the delta
+    method, from the scatter about the fit; None where it cannot be fitted (too few phases)."""
+    phases = np.array([lv.phase_deg for lv in levels])
+    speeds = np.array([lv.speed_mm_s for lv in levels])
+    if len(set(np.round(phases, 9))) < 3 or len(levels) < 4:
+        return None
+    x0 = float(np.mean(phases))
+    x = phases - x0
+    design = np.column_stack([np.ones_like(x), x, x * x])
+    coef, *_ = np.linalg.lstsq(design, speeds, rcond=None)
+    dof = len(levels) - 3
+    resid = speeds - design @ coef
+    s2 = float(resid @ resid) / dof
+    cov = s2 * np.linalg.inv(design.T @ design)
+    _, b1, b2 = (float(c) for c in coef)
+    if b2 == 0.0:
+        return None
+    vertex = -b1 / (2.0 * b2)
+    grad = np.array([0.0, -1.0 / (2.0 * b2), b1 / (2.0 * b2 * b2)])
+    se = float(math.sqrt(max(0.0, grad @ cov @ grad)))
+    info = {
+        "curvature": b2,
+        "curvature_se": float(math.sqrt(max(0.0, cov[2, 2]))),
+        "residual_sd_mm_s": math.sqrt(s2),
+        "dof": float(dof),
+        "t": t975(dof),
+    }
+    return x0 + vertex, se, info
+
+
+class PhaseSeeker:
+    """The seeking loop's arithmetic: asks for a phase (`next_phase`), is told the speed measured
+    there (`record`), and says when it has settled and where (`outcome`)."""
+
+    def __init__(self, settings: SeekSettings) -> None:
+        self.settings = settings
+        self.centre = settings.start_deg
+        self.dither = settings.dither_deg
+        self.levels: list[Level] = []
+        self.iterations: list[Iteration] = []
+        self._round: list[Level] = []
+        self._calm = 0
+        self._survey: list[float] = []
+        self._stretch_from = 0  # the first level of the last stretch (once calm)
+        self.state: Literal["seeking", "surveying", "done"] = "seeking"
+        self.settled_after_levels: int | None = None  # levels held until the calm iterations ended
+        self.rounds = 0  # survey rounds the answer took (more where the speed scatters)
+
+    def next_phase(self) -> float | None:
+        """The next phase to hold (unwrapped degrees), or None when the run is done."""
+        if self.state == "done":
+            return None
+        if self.state == "surveying":
+            return self.centre + self._survey[0]
+        return self.centre + PATTERN[len(self._round)] * self.dither
+
+    def record(self, speed_mm_s: float, start_s: float, end_s: float) -> Level:
+        """The speed held at `next_phase()` from `start_s` to `end_s`; moves the seeker on."""
+        phase = self.next_phase()
+        if phase is None:
+            raise SeekError("the seek is done: nothing more to record")
+        if not math.isfinite(speed_mm_s):
+            raise SeekError(
+                f"no speed measured at {phase % 360:.1f}° (the robot's distance was not measured)"
+            )
+        kind: Literal["seek", "survey"] = "survey" if self.state == "surveying" else "seek"
+        level = Level(len(self.iterations), phase, self.centre, self.dither, kind, start_s, end_s, speed_mm_s)
+        self.levels.append(level)
+        if kind == "survey":
+            self._survey.pop(0)
+            if not self._survey:
+                self._judge()
+            return level
+        self._round.append(level)
+        if len(self._round) == len(PATTERN):
+            self._step()
+        return level
+
+    def _step(self) -> None:
+        a = self.dither
+        v0, vp, vm = (lv.speed_mm_s for lv in self._round)
+        g = (vp - vm) / (2.0 * a)
+        h = (vp + vm - 2.0 * v0) / (a * a)
+        step = -g / h if h < 0.0 else math.copysign(a, g)
+        step = max(-a, min(a, step))
+        self.iterations.append(
+            Iteration(len(self.iterations), self.centre, a, (v0, vp, vm), g, h, step, self._round[-1].end_s)
+        )
+        self._round = []
+        self.centre += step
+        s = self.settings
+        if abs(step) >= a and a < s.dither_deg:
+            self.dither = min(s.dither_deg, 2.0 * a)  # pushing at the span's edge: look wider again
+            self._calm = 0
+        elif abs(step) < a / 2.0 and a > s.dither_min_deg:
+            self.dither = max(s.dither_min_deg, a / 2.0)
+            self._calm = 0
+        elif a <= s.dither_min_deg and abs(step) < a / 2.0:
+            self._calm += 1  # at rest, as far as one round can tell: the surveys judge the rest
+        else:
+            self._calm = 0
+        if self._calm >= s.settled_iterations:
+            self.state = "surveying"
+            self.settled_after_levels = len(self.levels)
+            self._stretch_from = len(self.levels) - s.settled_iterations * len(PATTERN)
+            self._survey = [self.dither / 2.0, -self.dither / 2.0]
+
+    def _judge(self) -> None:
+        """After a survey: done if the last stretch places the top; else look again, around the
+        fit's vertex if it lies off the centre, or around the same centre with more data."""
+        self.rounds += 1
+        verdict = self._verdict()
+        if verdict.status == "settled":
+            self.state = "done"
+            return
+        a = self.dither
+        top = _fit_top(self.last_stretch())
+        if top is not None and top[2]["curvature"] < 0.0 and abs(top[0] - self.centre) > a / 2.0:
+            self.centre += max(-a, min(a, top[0] - self.centre))  # the top is elsewhere: a new stretch
+            self._stretch_from = len(self.levels)
+        self._survey = [0.0, a, -a, a / 2.0, -a / 2.0]
+
+    def last_stretch(self) -> list[Level]:
+        """The levels since the centre came to rest (the calm iterations, the surveys): what the
+        answer is fitted to."""
+        return [] if self.state == "seeking" else self.levels[self._stretch_from :]
+
+    def outcome(self) -> SeekOutcome:
+        """The settled phase with its interval, or the verdict that there is none (yet)."""
+        if self.state == "seeking":
+            at = [lv.speed_mm_s for lv in self.levels if lv.kind == "seek" and lv.phase_deg == lv.centre_deg]
+            return SeekOutcome(
+                "not settled",
+                self.centre % 360.0,
+                None,
+                at[-1] if at else math.nan,
+                f"the budget ended after {len(self.iterations)} iterations, before the phase settled "
+                f"(dither {self.dither:g}°); the centre was left at {self.centre % 360.0:.1f}°",
+            )
+        return self._verdict()
+
+    def _verdict(self) -> SeekOutcome:
+        stretch = self.last_stretch()
+        # the speed there: measured at the phase held nearest the centre, over the last stretch
+        nearest = min((abs(lv.phase_deg - self.centre) for lv in stretch), default=math.inf)
+        at_centre = [lv.speed_mm_s for lv in stretch if abs(lv.phase_deg - self.centre) <= nearest + 1e-9]
+        speed = float(np.mean(at_centre)) if at_centre else math.nan
+        top = _fit_top(stretch)
+        span = self.dither
+        if top is None:
+            return SeekOutcome(
+                "too noisy", self.centre % 360.0, None, speed, "the last stretch has no fit yet"
+            )
+        vertex, se, info = top
+        half = info["t"] * se
+        fit = {**info, "vertex_se_deg": se, "levels": float(len(stretch)), "rounds": float(self.rounds)}
+        shows_top = info["curvature"] + info["t"] * info["curvature_se"] < 0.0
+        if not shows_top or not (half <= span and abs(vertex - self.centre) <= span):
+            return SeekOutcome(
+                "too noisy",
+                self.centre % 360.0,
+                None,
+                speed,
+                f"the speed signal is too noisy to place the best phase: over the last stretch "
+                f"({len(stretch)} levels around {self.centre % 360.0:.1f}°) the speed's curvature is "
+                f"{info['curvature']:.2e} ± {info['t'] * info['curvature_se']:.2e} mm/s per deg² and the "
+                f"vertex ±{half:.1f}° against a ±{span:g}° dither (scatter {info['residual_sd_mm_s']:.3g} "
+                f"mm/s); give it longer (--duration), hold more cycles (--hold) or dither wider "
+                f"(--dither-min)",
+                fit,
+            )
+        best = vertex % 360.0
+        return SeekOutcome("settled", best, (best - half, best + half), speed, "", fit)
+
+
+@dataclass(slots=True)
+class SeekRun:
+    """A whole seek: the seeker's record, the outcome, and the telemetry kept for the recording."""
+
+    spec: TrialSpec
+    settings: SeekSettings
+    seeker: PhaseSeeker
+    outcome: SeekOutcome
+    telemetry: TelemetryBlock
+    cycles: float  # drive cycles of this run's crawl (a resumed run's own)
+    settled_after_cycles: float | None  # from the first start: the warm-up and every level before
+    distance_mm: float
+    duration_s: float
+    device: dict[str, Any]
+    resumed_levels: int = 0
+
+
+def measures_distance(robot: Robot) -> bool:
+    """Whether the robot reports the distance it has crawled (the sim, or a device with odometry)."""
+    return isinstance(robot, SimRobot) or bool(robot.info.capabilities & fp.Capability.ODOMETRY)
+
+
+def _cycle_speed(tel: TelemetryBlock, start_s: float, period_s: float, cycles: int) -> float:
+    """Speed over `cycles` whole drive cycles from `start_s`: the last cycle's mean distance minus
+    the first's, over the cycles between them (mm/s). NaN where a cycle has no distance."""
+    means = []
+    d = tel.distance_m
+    for k in (0, cycles - 1):
+        lo, hi = start_s + k * period_s, start_s + (k + 1) * period_s
+        sel = (tel.time_s >= lo) & (tel.time_s < hi) & np.isfinite(d)
+        if not sel.any():
+            return math.nan
+        means.append(float(np.mean(d[sel])))
+    return (means[1] - means[0]) / ((cycles - 1) * period_s) * 1e3
+
+
+def run_seek(
+    robot: Robot,
+    spec: TrialSpec,
+    settings: SeekSettings,
+    *,
+    duration_s: float,
+    distance_mm: float = math.inf,
+    replay: Sequence[dict[str, Any]] = (),
+    on_level: Callable[[Level, PhaseSeeker], None] | None = None,
+) -> SeekRun:
+    """Seek the best phase on `robot` within `duration_s` of crawl and `distance_mm` of course.
+    `replay`: the levels a folder recorded before an interruption, fed to the seeker first. The
+    robot is stopped on every way out; a fault ends the run with status "fault", Ctrl-C re-raises
+    after `on_level` has seen every finished level."""
+    seeker = PhaseSeeker(settings)
+    for i, row in enumerate(replay):
+        want = seeker.next_phase()
+        if want is None or not math.isclose(want, float(row["phase_deg"]), abs_tol=1e-6):
+            raise SeekError(
+                f"level {i} of the folder was held at {row['phase_deg']}°, where these settings ask for "
+                f"{want}°: it was recorded with other settings"
+            )
+        seeker.record(float(row["speed_mm_s"]), float(row["start_s"]), float(row["end_s"]))
+    if not measures_distance(robot):
+        raise SeekError(
+            f"{robot.info.uri} reports no odometry: seek-phase steers by the distance the robot "
+            "measures while it crawls; find-phase times whole trials instead"
+        )
+    period = 1.0 / spec.frequency_hz
+    first = seeker.next_phase()
+    waveforms_for(robot, spec.replace(phase_deg=(first if first is not None else settings.start_deg) % 360.0))
+    spine = Spine("rigid") if spec.spine == "rigid" else Spine("spring", spec.stiffness_n_per_mm)
+    in_process = isinstance(robot, SimRobot)
+    kept: list[TelemetryBlock] = []
+    status: Status | None = None
+    reason = ""
+    clock = [0.0]  # the run's clock: the end of the last telemetry received
+    covered = [0.0]
+
+    def advance(seconds: float) -> TelemetryBlock:
+        blocks = []
+        left = seconds
+        while left > 1e-9:
+            step = seconds if in_process else min(DEVICE_CHUNK_S, left)
+            blk = robot.advance(step)
+            check_stop()
+            left -= step
+            if len(blk):
+                blocks.append(blk)
+                clock[0] = float(blk.time_s[-1])
+                if np.isfinite(blk.distance_m[-1]):
+                    covered[0] = float(blk.distance_m[-1]) * 1e3
+        tel = TelemetryBlock.concat(blocks)
+        if len(tel):
+            stride = max(1, round(1.0 / (RECORD_RATE_HZ * max(float(np.median(np.diff(tel.time_s))), 1e-6))))
+            kept.append(tel.take(slice(None, None, stride)) if len(tel) > 1 else tel)
+        return tel
+
+    def until(end_s: float) -> TelemetryBlock:
+        """Advance until the telemetry reaches `end_s` on the run's clock: a device hands over what
+        has arrived, which may stop short of the time asked, and a cycle measured in part is biased."""
+        parts = []
+        for _ in range(1000):
+            if clock[0] >= end_s - 1e-3:
+                break
+            parts.append(advance(max(end_s - clock[0], 0.01)))
+        return TelemetryBlock.concat(parts)
+
+    level_s = settings.level_cycles * period
+    robot.place(spine, spec.seed)
+    try:
+        robot.start(waveforms_for(robot, spec.replace(phase_deg=(first or 0.0) % 360.0)))
+        advance(WARMUP_S)
+        last_speed = 0.0
+        while (phase := seeker.next_phase()) is not None:
+            spent = clock[0] + level_s
+            projected = covered[0] + 1.1 * max(last_speed, 0.0) * level_s
+            if spent > duration_s or projected > distance_mm:
+                break
+            robot.retarget(waveforms_for(robot, spec.replace(phase_deg=phase % 360.0)))
+            settling = advance(settings.settle_cycles * period)
+            start = clock[0]
+            held = TelemetryBlock.concat([settling, until(start + settings.hold_cycles * period)])
+            speed = _cycle_speed(held, start, period, settings.hold_cycles)
+            if not math.isfinite(speed):
+                raise TelemetryTimeout(f"no distance from the robot while it held {phase % 360:.1f}°")
+            level = seeker.record(speed, start, clock[0])
+            last_speed = speed * 1e-3
+            if on_level is not None:
+                on_level(level, seeker)
+        if in_process:
+            robot.estop()  # nothing to protect in process, and nobody reads the wind-down
+        else:
+            robot.stop()
+    except (DeviceFault, LinkError, TelemetryTimeout) as exc:
+        status, reason = "fault", f"{type(exc).__name__}: {exc} ({robot.safe_stop()})"
+    except HalError as exc:
+        status, reason = "fault", f"{type(exc).__name__}: {exc}"
+        robot.safe_stop()
+    except KeyboardInterrupt:
+        robot.safe_stop()
+        raise
+    outcome = seeker.outcome()
+    if status is not None:
+        outcome = SeekOutcome(status, outcome.phase_deg, None, outcome.speed_mm_s, reason)
+    settled = seeker.settled_after_levels
+    return SeekRun(
+        spec=spec,
+        settings=settings,
+        seeker=seeker,
+        outcome=outcome,
+        telemetry=TelemetryBlock.concat(kept),
+        cycles=clock[0] / period,
+        settled_after_cycles=None if settled is None else WARMUP_S / period + settled * settings.level_cycles,
+        distance_mm=covered[0],
+        duration_s=clock[0],
+        device=robot.info.as_dict(),
+        resumed_levels=len(replay),
+    )
