@@ -193,7 +193,7 @@ def _doc(run: Any, header: dict[str, Any], out: Path, rrd: Path | None, wall_s: 
             for it in run.seeker.iterations
         ],
         **header,
-        "device": run.device,
+        "device_info": run.device,
         "rrd": None if rrd is None else str(rrd.relative_to(out)),
         "out": str(out),
     }

@@ -56,6 +56,7 @@ PATTERN = (0, 1, -1)  # the dither's levels, in units of its amplitude
 WARMUP_S = 1.0  # the soft start (α = 5/s) before the first level's settling cycles
 DEVICE_CHUNK_S = 0.25  # a device's robot time passes in real time: Ctrl-C and faults between chunks
 RECORD_RATE_HZ = 200.0  # the telemetry kept for the recording: plenty for a 2 Hz gait
+MIN_STRETCH = 8  # levels a verdict is drawn from: five degrees of freedom for the scatter at least
 
 
 class SeekError(ValueError):
@@ -148,9 +149,12 @@ class SeekOutcome:
     fit: dict[str, float] = field(default_factory=dict)
 
 
-def _fit_top(levels: Sequence[Level]) -> tuple[float, float, dict[str, float]] | None:
-    """The vertex of a quadratic through (phase, speed) and its standard error by the delta
-    method, from the scatter about the fit; None where it cannot be fitted (too few phases)."""
+def _fit_top(levels: Sequence[Level]) -> tuple[float, tuple[float, float] | None, dict[str, float]] | None:
+    """The vertex of a quadratic fitted to (phase, speed), and its 95 % interval by Fieller's
+    method: the phases x where the fitted slope b1 + 2·b2·x is not told from zero, given the
+    coefficients' covariance from the scatter about the fit. Unlike a standard error of −b1/2b2
+    (the delta method), it widens, and opens (None), as the bend b2 fades into the scatter. None
+    where no quadratic can be fitted (fewer than three phases, or no residual to judge by)."""
     phases = np.array([lv.phase_deg for lv in levels])
     speeds = np.array([lv.speed_mm_s for lv in levels])
     if len(set(np.round(phases, 9))) < 3 or len(levels) < 4:
@@ -166,17 +170,25 @@ def _fit_top(levels: Sequence[Level]) -> tuple[float, float, dict[str, float]] |
     _, b1, b2 = (float(c) for c in coef)
     if b2 == 0.0:
         return None
-    vertex = -b1 / (2.0 * b2)
-    grad = np.array([0.0, -1.0 / (2.0 * b2), b1 / (2.0 * b2 * b2)])
-    se = float(math.sqrt(max(0.0, grad @ cov @ grad)))
+    t = t975(dof)
+    v11, v12, v22 = float(cov[1, 1]), float(cov[1, 2]), float(cov[2, 2])
+    # (b1 + 2 b2 x)² ≤ t² (v11 + 4 x v12 + 4 x² v22): a x² + b x + c ≤ 0
+    a = 4.0 * (b2 * b2 - t * t * v22)
+    b = 4.0 * (b1 * b2 - t * t * v12)
+    c = b1 * b1 - t * t * v11
+    disc = b * b - 4.0 * a * c
+    interval = None
+    if a > 0.0 and disc >= 0.0:
+        root = math.sqrt(disc)
+        interval = (x0 + (-b - root) / (2.0 * a), x0 + (-b + root) / (2.0 * a))
     info = {
         "curvature": b2,
-        "curvature_se": float(math.sqrt(max(0.0, cov[2, 2]))),
+        "curvature_se": math.sqrt(max(0.0, v22)),
         "residual_sd_mm_s": math.sqrt(s2),
         "dof": float(dof),
-        "t": t975(dof),
+        "t": t,
     }
-    return x0 + vertex, se, info
+    return x0 - b1 / (2.0 * b2), interval, info
 
 
 class PhaseSeeker:
@@ -259,16 +271,30 @@ class PhaseSeeker:
     def _judge(self) -> None:
         """After a survey: done if the last stretch places the top; else look again, around the
         fit's vertex if it lies off the centre, or around the same centre with more data."""
+        if len(self.last_stretch()) < MIN_STRETCH:  # too few levels to judge the scatter by: more
+            a = self.dither
+            self._survey = [0.0, a, -a, a / 2.0, -a / 2.0]
+            return
         self.rounds += 1
         verdict = self._verdict()
+        a = self.dither
+        top = _fit_top(self.last_stretch())
+        off = math.inf if top is None else top[0] - self.centre
         if verdict.status == "settled":
             self.state = "done"
             return
-        a = self.dither
-        top = _fit_top(self.last_stretch())
-        if top is not None and top[2]["curvature"] < 0.0 and abs(top[0] - self.centre) > a / 2.0:
-            self.centre += max(-a, min(a, top[0] - self.centre))  # the top is elsewhere: a new stretch
+        if verdict.status == "settled" or (
+            top is not None and top[2]["curvature"] < 0.0 and abs(off) > a / 2.0
+        ):
+            # the top is off the centre: a quadratic fitted off-centre is biased by the response's
+            # skew there, so look again centred on it (a new stretch)
+            self.centre += max(-a, min(a, off))
             self._stretch_from = len(self.levels)
+        elif a < self.settings.dither_deg:
+            # the top's bend is lost in the scatter: the bend grows as a², the scatter does not
+            self.dither = min(self.settings.dither_deg, 1.5 * a)
+            self._stretch_from = len(self.levels)
+        a = self.dither
         self._survey = [0.0, a, -a, a / 2.0, -a / 2.0]
 
     def last_stretch(self) -> list[Level]:
@@ -302,10 +328,11 @@ class PhaseSeeker:
             return SeekOutcome(
                 "too noisy", self.centre % 360.0, None, speed, "the last stretch has no fit yet"
             )
-        vertex, se, info = top
-        half = info["t"] * se
-        fit = {**info, "vertex_se_deg": se, "levels": float(len(stretch)), "rounds": float(self.rounds)}
-        shows_top = info["curvature"] + info["t"] * info["curvature_se"] < 0.0
+        vertex, interval, info = top
+        lo, hi = interval if interval is not None else (-math.inf, math.inf)
+        half = max(vertex - lo, hi - vertex)
+        fit = {**info, "levels": float(len(stretch)), "rounds": float(self.rounds)}
+        shows_top = info["curvature"] < 0.0 and interval is not None
         if not shows_top or not (half <= span and abs(vertex - self.centre) <= span):
             return SeekOutcome(
                 "too noisy",
@@ -315,13 +342,13 @@ class PhaseSeeker:
                 f"the speed signal is too noisy to place the best phase: over the last stretch "
                 f"({len(stretch)} levels around {self.centre % 360.0:.1f}°) the speed's curvature is "
                 f"{info['curvature']:.2e} ± {info['t'] * info['curvature_se']:.2e} mm/s per deg² and the "
-                f"vertex ±{half:.1f}° against a ±{span:g}° dither (scatter {info['residual_sd_mm_s']:.3g} "
-                f"mm/s); give it longer (--duration), hold more cycles (--hold) or dither wider "
-                f"(--dither-min)",
+                f"top within ±{half:.1f}° against a ±{span:g}° dither (scatter "
+                f"{info['residual_sd_mm_s']:.3g} mm/s); give it longer (--duration), hold more cycles "
+                f"(--hold) or dither wider (--dither-min)",
                 fit,
             )
         best = vertex % 360.0
-        return SeekOutcome("settled", best, (best - half, best + half), speed, "", fit)
+        return SeekOutcome("settled", best, (best - (vertex - lo), best + (hi - vertex)), speed, "", fit)
 
 
 @dataclass(slots=True)
