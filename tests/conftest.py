@@ -66,6 +66,7 @@ REALTIME = {
     "test_odrive.py",
     "test_protocol_v2.py",
     "test_protocol_v2_c_device.py",
+    "test_seek_device.py",
     "test_trials_cli_device.py",
 }
 
