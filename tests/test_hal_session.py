@@ -273,8 +273,8 @@ def test_the_host_measures_its_heartbeat_and_keeps_the_watchdog_ahead_of_its_gap
         with pytest.warns(RuntimeWarning, match="left 200 ms between two heartbeats.*raised from 250 to"):
             raised = s.keep_watchdog_ahead()
         # 3 × 200 ms on the device clock (its drift estimate: 1 within 0.2 % on a quiet host, 2.7 %
-        # off seen on a loaded CI machine)
-        assert 560 <= raised <= 640, raised
+        # and once 12 % off seen on a loaded CI machine, early in a session)
+        assert 560 <= raised <= 700, raised
         time.sleep(0.05)
         assert s.watchdog_ms == raised and fw.cfg.watchdog_s == pytest.approx(raised / 1000)
         s.heartbeat.max_gap_s = 0.26  # 30 % more: a step of half again, not of 30 %

@@ -31,7 +31,7 @@ from firmware_protocol import (
     encode_frame,
 )
 from hal.can_bus import open_can_bus
-from hal.errors import DeviceUriError, LinkError
+from hal.errors import DeviceUriError, LinkError, LinkLost
 from hal.firmware.can_frames import from_can_message, to_can_message
 from hal.uri import DeviceUri
 
@@ -177,7 +177,8 @@ class SerialLink(Link):
         try:
             self.port.write(data)
         except (serial.SerialException, OSError) as exc:
-            raise LinkError(f"serial:{self.port.port}: write failed: {exc}") from exc
+            # the other end is gone (a pty's device closed it, an adapter unplugged): the link is lost
+            raise LinkLost(f"serial:{self.port.port}: Link lost: a write failed ({exc})") from exc
 
     def _write(self, msg: Message) -> None:
         self._write_bytes(encode_frame(msg))
