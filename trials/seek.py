@@ -56,7 +56,10 @@ PATTERN = (0, 1, -1)  # the dither's levels, in units of its amplitude
 WARMUP_S = 1.0  # the soft start (α = 5/s) before the first level's settling cycles
 DEVICE_CHUNK_S = 0.25  # a device's robot time passes in real time: Ctrl-C and faults between chunks
 RECORD_RATE_HZ = 200.0  # the telemetry kept for the recording: plenty for a 2 Hz gait
-MIN_STRETCH = 8  # levels a verdict is drawn from: five degrees of freedom for the scatter at least
+MIN_STRETCH = 8  # levels an answer is drawn from: five degrees of freedom for the scatter at least
+MAX_STRETCH = 40  # … and at most (about 90 s of crawl on the default drive)
+TARGET = 0.5  # the answer's stretch is sized to place the top within ± this much of the dither
+MAX_ROUNDS = 4  # answer stretches at most, each planned by the one before
 
 
 class SeekError(ValueError):
@@ -181,9 +184,12 @@ def _fit_top(levels: Sequence[Level]) -> tuple[float, tuple[float, float] | None
     if a > 0.0 and disc >= 0.0:
         root = math.sqrt(disc)
         interval = (x0 + (-b - root) / (2.0 * a), x0 + (-b + root) / (2.0 * a))
+    grad = (-1.0 / (2.0 * b2), b1 / (2.0 * b2 * b2))  # of the vertex −b1/2b2, by b1 and b2
+    var = grad[0] ** 2 * v11 + 2.0 * grad[0] * grad[1] * v12 + grad[1] ** 2 * v22
     info = {
         "curvature": b2,
         "curvature_se": math.sqrt(max(0.0, v22)),
+        "vertex_se_deg": math.sqrt(max(0.0, var)),  # the delta method's: a guide to sizing only
         "residual_sd_mm_s": math.sqrt(s2),
         "dof": float(dof),
         "t": t,
@@ -263,39 +269,48 @@ class PhaseSeeker:
         else:
             self._calm = 0
         if self._calm >= s.settled_iterations:
+            # At rest: the calm iterations say where the top is; the answer comes from a fresh
+            # stretch centred there, of a size fixed in advance, whose scatter never chose it.
             self.state = "surveying"
             self.settled_after_levels = len(self.levels)
-            self._stretch_from = len(self.levels) - s.settled_iterations * len(PATTERN)
-            self._survey = [self.dither / 2.0, -self.dither / 2.0]
+            self._plan(self.levels[len(self.levels) - s.settled_iterations * len(PATTERN) :])
+
+    def _plan(self, decision: Sequence[Level]) -> None:
+        """Stein's two stages: from the levels just measured (`decision`), where to centre the
+        answer's stretch and how many levels it needs to place the top within ±TARGET of the
+        dither; the answer then comes from that fresh stretch alone, whatever it shows, so that its
+        scatter never chose when to stop."""
+        a = self.dither
+        top = _fit_top(decision)
+        if top is None or top[2]["curvature"] >= 0.0:
+            n = MAX_STRETCH  # no bend seen: spend the most, wider if it may be
+            self.dither = min(self.settings.dither_deg, 1.5 * a)
+        else:
+            vertex, _, info = top
+            if abs(vertex - self.centre) <= a:
+                self.centre = vertex
+            need = len(decision) * (info["t"] * info["vertex_se_deg"] / (TARGET * a)) ** 2
+            n = min(MAX_STRETCH, max(MIN_STRETCH, math.ceil(need)))
+        a = self.dither
+        self._stretch_from = len(self.levels)
+        ring = (0.0, a, -a, a / 2.0, -a / 2.0)
+        self._survey = [ring[i % len(ring)] for i in range(n)]
 
     def _judge(self) -> None:
-        """After a survey: done if the last stretch places the top; else look again, around the
-        fit's vertex if it lies off the centre, or around the same centre with more data."""
-        if len(self.last_stretch()) < MIN_STRETCH:  # too few levels to judge the scatter by: more
-            a = self.dither
-            self._survey = [0.0, a, -a, a / 2.0, -a / 2.0]
-            return
+        """After the answer's stretch: its verdict stands, unless its top lies off the centre (a
+        quadratic fitted off the top is biased by the response's skew there) or it could not place
+        the top (the stretch was sized on too little): then that stretch plans another, from
+        which alone the answer comes, up to MAX_ROUNDS."""
         self.rounds += 1
-        verdict = self._verdict()
+        stretch = self.last_stretch()
+        top = _fit_top(stretch)
         a = self.dither
-        top = _fit_top(self.last_stretch())
-        off = math.inf if top is None else top[0] - self.centre
-        if verdict.status == "settled":
-            self.state = "done"
+        off_centre = top is not None and top[2]["curvature"] < 0.0 and abs(top[0] - self.centre) > a / 2.0
+        unsure = self._verdict().status != "settled"  # sized on too little: this one sizes the next
+        if (off_centre or unsure) and self.rounds < MAX_ROUNDS:
+            self._plan(stretch)
             return
-        if verdict.status == "settled" or (
-            top is not None and top[2]["curvature"] < 0.0 and abs(off) > a / 2.0
-        ):
-            # the top is off the centre: a quadratic fitted off-centre is biased by the response's
-            # skew there, so look again centred on it (a new stretch)
-            self.centre += max(-a, min(a, off))
-            self._stretch_from = len(self.levels)
-        elif a < self.settings.dither_deg:
-            # the top's bend is lost in the scatter: the bend grows as a², the scatter does not
-            self.dither = min(self.settings.dither_deg, 1.5 * a)
-            self._stretch_from = len(self.levels)
-        a = self.dither
-        self._survey = [0.0, a, -a, a / 2.0, -a / 2.0]
+        self.state = "done"
 
     def last_stretch(self) -> list[Level]:
         """The levels since the centre came to rest (the calm iterations, the surveys): what the
