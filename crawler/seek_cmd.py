@@ -239,7 +239,7 @@ def _cmd_seek_phase(args: argparse.Namespace) -> int:
         if args.distance is None and not robot.info.virtual:
             raise UsageError(
                 "--distance MM: on a real robot give the length of course it can crawl (a seek on the "
-                "default drive crawls about 7 m: a long course or a treadmill); nothing has moved"
+                "default drive crawls about 8.5 m: a long course or a treadmill); nothing has moved"
             )
         out, replay = _folder(args, header)
         _write_json(out / SETTINGS_FILE, {**header, "status": "running"})

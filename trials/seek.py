@@ -10,12 +10,13 @@ it takes the response's slope g and curvature h at the centre and steps the cent
 −g/h where the response bends down, uphill by a where it does not, never further than a (the
 span it measured). The dither starts wide (`dither_deg`: a wide dither sees past the ripples of a
 spring spine's response) and halves whenever a step is under half of it, down to
-`dither_min_deg`. The run has settled when `settled_iterations` iterations in a row at the
-smallest dither step by less than a quarter of it; two more levels at centre ± a/2 then survey the
-top. The answer, the settled phase and its 95 % interval, is the vertex of one quadratic fitted to
-the speeds of that last stretch (the calm iterations and the survey), with the interval from the
-scatter of those speeds about the fit; where the fit shows no maximum inside the span, the verdict
-is that the speed signal is too noisy to place one.
+`dither_min_deg`. The run is at rest when `settled_iterations` iterations in a row at the
+smallest dither step by less than half of it. Those levels decided to stop, so the answer does
+not come from them: they say where to centre a fresh stretch (centre, ±a, ±a/2) and how many
+levels it needs (Stein's two stages), and one quadratic fitted to that stretch alone gives the
+settled phase (its vertex) and its 95 % interval (Fieller's). A stretch that cannot place the
+top, or whose top lies off its centre, plans the next one; a budget that ends first leaves the
+verdict "not settled" or "too noisy", not a phase.
 
 Everything here but `run_seek` is arithmetic on measured speeds (no I/O): a resumed run replays
 the levels its folder recorded through a new seeker and carries on from the same state.
