@@ -5,7 +5,8 @@ against the same 60 crawls through `sim.run_crawl` in one process, and on 2 work
 
 Prints the wall times and two ratios, each measured in this run:
   campaign / physics   `crawler sweep-phase --workers 1 --rerun off` over `python -c <60 run_crawl>`
-                       (both whole processes: start-up, imports and the report included); goal ≤ 1.2
+                       (both whole processes: start-up, imports and the report included); goal ≤ 1.2;
+                       and the same in CPU time, which a busy host's steal does not inflate
   1 worker / 2 workers the same sweep on `--workers 2` (goal near 2 on a machine with 2 free cores;
                        beside it, the same crawls as two plain processes side by side, which is
                        what the machine can give two processes during this run)
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sqlite3
 import subprocess
 import sys
@@ -55,12 +57,20 @@ def _side_by_side(cmd: list[str], cwd: Path) -> float:
     return time.perf_counter() - t0
 
 
-def _wall(cmd: list[str], cwd: Path) -> float:
+CPU: dict[str, list[float]] = {}  # CPU seconds of each run (the process and every child it waited for)
+
+
+def _wall(cmd: list[str], cwd: Path, name: str = "") -> float:
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(cmd[:6])}…: exit {done.returncode}\n{done.stderr[-2000:]}")
+    if name:
+        used = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        CPU.setdefault(name, []).append(used)
     return wall
 
 
@@ -96,7 +106,7 @@ def main() -> None:
                 "find-phase, 2 workers": [*find, "--workers", "2", "--out", str(work / f"f2-{i}")],
             }
             for name, cmd in runs.items():
-                times.setdefault(name, []).append(_wall(cmd, work))
+                times.setdefault(name, []).append(_wall(cmd, work, name))
             # the machine's own parallelism: half the crawls in each of two processes at once
             times.setdefault("physics, 2 processes", []).append(_side_by_side(half_cmd, work))
             for w in (1, 2):
@@ -117,7 +127,18 @@ def main() -> None:
         f"find-phase 1 / 2 workers, budget {a.budget}:  "
         f"{best['find-phase, 1 worker'] / best['find-phase, 2 workers']:.2f}"
     )
-    summary = {"seconds": best, "campaign_over_physics": one / physics, "speedup_2_workers": one / two}
+    # CPU time is what steal from a busy hypervisor or a neighbour does not inflate (the campaign's
+    # includes its report worker, which runs beside it on another core)
+    cpu = {k: min(v) for k, v in CPU.items()}
+    cpu_ratio = cpu["sweep, 1 worker"] / cpu["physics"]
+    print(f"  the same in CPU time (best of {a.repeat}):   {cpu_ratio:.2f}")
+    summary = {
+        "seconds": best,
+        "cpu_seconds": cpu,
+        "campaign_over_physics": one / physics,
+        "campaign_over_physics_cpu": cpu_ratio,
+        "speedup_2_workers": one / two,
+    }
     print(json.dumps(summary))
 
 

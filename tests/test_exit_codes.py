@@ -108,6 +108,9 @@ CASES: list[tuple[list[str], int]] = [
     (["find-phase", "--spine", "rigid", "--budget", "6", *TINY, "--out", "f0"], 0),
     (["find-phase", "--spine", "rigid", "--budget", "6", *TIMEOUT, "--out", "f1"], 1),
     (["find-phase", "--spine", "rigid", "--budget", "5"], 2),
+    (["seek-phase", "--spine", "rigid", "--rerun", "off", "--out", "k0"], 0),  # settled
+    (["seek-phase", "--spine", "rigid", "--start", "60", "--duration", "5", "--out", "k1"], 1),  # not settled
+    (["seek-phase", "--spine", "rigid", "--dither", "0"], 2),
     (["report", "done"], 0),
     (["report", "nothing"], 2),
     (["compare", "done", "done", "--plot", "off"], 0),
