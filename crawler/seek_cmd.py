@@ -137,7 +137,20 @@ def _folder(args: argparse.Namespace, header: dict[str, Any]) -> tuple[Path, lis
             )
         levels_path = out / LEVELS_FILE
         lines = levels_path.read_text(encoding="utf-8").splitlines() if levels_path.exists() else []
-        return out, [json.loads(line) for line in lines if line.strip()]
+        rows = []
+        for i, line in enumerate(lines):
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                if i < len(lines) - 1:
+                    raise UsageError(f"--resume {out}: {LEVELS_FILE} line {i + 1} is not JSON") from None
+                # the last line cut short by a kill mid-write: that level is held again
+                print(
+                    f"crawler: warning: {levels_path}: its last line is incomplete; dropped", file=sys.stderr
+                )
+        if len(lines) > len(rows):
+            levels_path.write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")
+        return out, rows
     out = Path(args.out) if args.out else default_out("seek-phase")
     if args.out and out.exists():
         raise UsageError(
@@ -241,12 +254,29 @@ def _cmd_seek_phase(args: argparse.Namespace) -> int:
                 "--distance MM: on a real robot give the length of course it can crawl (a seek on the "
                 "default drive crawls about 8.5 m: a long course or a treadmill); nothing has moved"
             )
+        from trials.seek import measures_distance
+        from trials.trial import waveforms_for
+
+        if not measures_distance(robot):  # refused before a folder is made or anything moves
+            raise UsageError(
+                f"{args.device} reports no odometry: seek-phase steers by the distance the robot "
+                "measures while it crawls; find-phase times whole trials instead"
+            )
+        try:
+            waveforms_for(robot, spec.replace(phase_deg=settings.start_deg))
+        except LimitError as exc:
+            raise UsageError(str(exc)) from exc
         out, replay = _folder(args, header)
-        _write_json(out / SETTINGS_FILE, {**header, "status": "running"})
+        if not replay:  # a new run; a resumed one keeps its document until it has a level to add
+            _write_json(out / SETTINGS_FILE, {**header, "status": "running"})
         levels_file = (out / LEVELS_FILE).open("a", encoding="utf-8")
         progress = not args.json and sys.stderr.isatty()
+        running = [not replay]
 
         def on_level(level: Any, seeker: Any) -> None:
+            if not running[0]:
+                _write_json(out / SETTINGS_FILE, {**header, "status": "running"})
+                running[0] = True
             levels_file.write(json.dumps(level.as_dict()) + "\n")
             levels_file.flush()
             if progress:

@@ -195,9 +195,21 @@ def test_a_short_budget_says_not_settled_and_resume_carries_on(tmp_path: Path) -
     assert "before the phase settled" in first["reason"]
     other = crawler("seek-phase", "--spine", "rigid", "--start", "90", "--out", str(out), "--resume")
     assert other.returncode == 2 and "other settings" in other.stderr
+    # a kill mid-write leaves half a line: that level is dropped (and held again), with a warning
+    levels = out / "levels.jsonl"
+    levels.write_text(levels.read_text() + '{"iteration": 3, "phase_de')
     done = run_json("seek-phase", "--spine", "rigid", "--start", "60", "--out", str(out), "--resume")
     assert done["outcome"] == "settled" and arc_error(done["phase_deg"], 180.0) < 5.0
     assert done["resumed_levels"] == first["levels"] and done["levels"] > first["levels"]
+    again = crawler("seek-phase", "--spine", "rigid", "--start", "60", "--out", str(out), "--resume")
+    assert again.returncode == 2 and "already finished" in again.stderr
+    assert json.loads((out / "seek.json").read_text())["outcome"] == "settled"  # the answer kept
+
+
+def test_the_course_length_is_never_overrun(tmp_path: Path) -> None:
+    doc = run_json("seek-phase", "--spine", "rigid", "--start", "60", "--distance", "3000",
+                   "--out", str(tmp_path / "d"), ok=(1,))  # fmt: skip
+    assert doc["outcome"] == "not settled" and 2000 < doc["distance_mm"] <= 3000
 
 
 def test_sigterm_stops_the_run_keeps_its_levels_and_says_how_to_go_on(tmp_path: Path) -> None:

@@ -15,8 +15,8 @@ smallest dither step by less than half of it. Those levels decided to stop, so t
 not come from them: they say where to centre a fresh stretch (centre, ±a, ±a/2) and how many
 levels it needs (Stein's two stages), and one quadratic fitted to that stretch alone gives the
 settled phase (its vertex) and its 95 % interval (Fieller's). A stretch that cannot place the
-top, or whose top lies off its centre, plans the next one; a budget that ends first leaves the
-verdict "not settled" or "too noisy", not a phase.
+top, or whose top lies off its centre, plans the next one (at most four: then the verdict is "too
+noisy"); a budget that ends before an answer's stretch is whole leaves "not settled", not a phase.
 
 Everything here but `run_seek` is arithmetic on measured speeds (no I/O): a resumed run replays
 the levels its folder recorded through a new seeker and carries on from the same state.
@@ -52,7 +52,7 @@ __all__ = [
     "run_seek",
 ]
 
-Status = Literal["settled", "not settled", "too noisy", "fault", "aborted"]
+Status = Literal["settled", "not settled", "too noisy", "fault"]
 PATTERN = (0, 1, -1)  # the dither's levels, in units of its amplitude
 WARMUP_S = 1.0  # the soft start (α = 5/s) before the first level's settling cycles
 DEVICE_CHUNK_S = 0.25  # a device's robot time passes in real time: Ctrl-C and faults between chunks
@@ -320,6 +320,16 @@ class PhaseSeeker:
 
     def outcome(self) -> SeekOutcome:
         """The settled phase with its interval, or the verdict that there is none (yet)."""
+        if self.state == "surveying":  # the budget ended inside the answer's stretch: no answer
+            stretch = self.last_stretch()
+            return SeekOutcome(
+                "not settled",
+                self.centre % 360.0,
+                None,
+                stretch[0].speed_mm_s if stretch else math.nan,
+                f"the budget ended {len(stretch)} levels into the answer's stretch of "
+                f"{len(stretch) + len(self._survey)}, around {self.centre % 360.0:.1f}°",
+            )
         if self.state == "seeking":
             at = [lv.speed_mm_s for lv in self.levels if lv.kind == "seek" and lv.phase_deg == lv.centre_deg]
             return SeekOutcome(
@@ -363,7 +373,7 @@ class PhaseSeeker:
                 f"(--hold) or dither wider (--dither-min)",
                 fit,
             )
-        best = vertex % 360.0
+        best = vertex % 360.0 if round(vertex % 360.0, 3) < 360.0 else 0.0
         return SeekOutcome("settled", best, (best - (vertex - lo), best + (hi - vertex)), speed, "", fit)
 
 
@@ -426,6 +436,8 @@ def run_seek(
                 f"{want}°: it was recorded with other settings"
             )
         seeker.record(float(row["speed_mm_s"]), float(row["start_s"]), float(row["end_s"]))
+    if seeker.state == "done":
+        raise SeekError("that run has already finished: its answer is in its folder's seek.json")
     if not measures_distance(robot):
         raise SeekError(
             f"{robot.info.uri} reports no odometry: seek-phase steers by the distance the robot "
@@ -456,9 +468,11 @@ def run_seek(
                 if np.isfinite(blk.distance_m[-1]):
                     covered[0] = float(blk.distance_m[-1]) * 1e3
         tel = TelemetryBlock.concat(blocks)
-        if len(tel):
-            stride = max(1, round(1.0 / (RECORD_RATE_HZ * max(float(np.median(np.diff(tel.time_s))), 1e-6))))
-            kept.append(tel.take(slice(None, None, stride)) if len(tel) > 1 else tel)
+        if len(tel) > 1:
+            step_s = max(float(np.median(np.diff(tel.time_s))), 1e-6)
+            kept.append(tel.take(slice(None, None, max(1, round(1.0 / (RECORD_RATE_HZ * step_s))))))
+        elif len(tel):
+            kept.append(tel)
         return tel
 
     def until(end_s: float) -> TelemetryBlock:
@@ -467,16 +481,16 @@ def run_seek(
         parts = []
         for _ in range(1000):
             if clock[0] >= end_s - 1e-3:
-                break
+                return TelemetryBlock.concat(parts)
             parts.append(advance(max(end_s - clock[0], 0.01)))
-        return TelemetryBlock.concat(parts)
+        raise TelemetryTimeout(f"the robot's telemetry did not reach {end_s:.2f} s of the run")
 
     level_s = settings.level_cycles * period
     robot.place(spine, spec.seed)
     try:
         robot.start(waveforms_for(robot, spec.replace(phase_deg=(first or 0.0) % 360.0)))
         advance(WARMUP_S)
-        last_speed = 0.0
+        last_speed = covered[0] / clock[0] if clock[0] > 0 else 0.0  # mm/s, until a level measures it
         while (phase := seeker.next_phase()) is not None:
             spent = clock[0] + level_s
             projected = covered[0] + 1.1 * max(last_speed, 0.0) * level_s
@@ -490,7 +504,7 @@ def run_seek(
             if not math.isfinite(speed):
                 raise TelemetryTimeout(f"no distance from the robot while it held {phase % 360:.1f}°")
             level = seeker.record(speed, start, clock[0])
-            last_speed = speed * 1e-3
+            last_speed = speed
             if on_level is not None:
                 on_level(level, seeker)
         if in_process:
@@ -502,7 +516,7 @@ def run_seek(
     except HalError as exc:
         status, reason = "fault", f"{type(exc).__name__}: {exc}"
         robot.safe_stop()
-    except KeyboardInterrupt:
+    except BaseException:  # Ctrl-C, or anything else (a full disk under on_level): stop, then go on out
         robot.safe_stop()
         raise
     outcome = seeker.outcome()

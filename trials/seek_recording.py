@@ -114,7 +114,7 @@ def record_seek(run: SeekRun, path: Path | None, *, live_uri: str | None = None)
         levels = run.seeker.levels
         its = run.seeker.iterations
         end = run.duration_s
-        # the phase held: a step line through each level's settling and hold
+        # the phase held: a step line through each level's hold (its settling cycles come before it)
         if levels:
             t = np.array([x for lv in levels for x in (lv.start_s, lv.end_s)])
             held = np.array([lv.phase_deg % 360.0 for lv in levels for _ in range(2)])
