@@ -466,7 +466,7 @@ def add_parsers(sub: Any, device: argparse.ArgumentParser) -> None:
     p.set_defaults(run=_cmd_find_phase)
     from crawler.seek_cmd import add_parser as add_seek_phase
 
-    add_seek_phase(sub, run_opts, _trial_help)
+    add_seek_phase(sub, run_opts, TRIAL_FLAGS, _trial_help)
     p = sub.add_parser("report", help="redraw tables and plots of a results folder")
     p.add_argument("dir")
     p.add_argument("--json", action="store_true", help="one JSON document on stdout")

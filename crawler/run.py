@@ -27,6 +27,7 @@ __all__ = [
     "DeviceFactory",
     "SimFactory",
     "campaign_doc",
+    "check_out",
     "close_report_worker",
     "default_out",
     "report",
@@ -84,6 +85,14 @@ def rerun_mode(args: argparse.Namespace) -> tuple[str, str | None]:
     if mode != "live" and uri:
         raise UsageError(f"--rerun {args.rerun!r}: only live takes a URI")
     return mode, ((uri or LIVE_DEFAULT) if mode == "live" else None)
+
+
+def check_out(args: argparse.Namespace) -> None:
+    """--out and --resume as given: UsageError for an empty folder name or --resume without one."""
+    if args.out is not None and not args.out.strip():  # `--out ''` (an unset variable): not the default
+        raise UsageError("--out '': an empty folder name; give a folder, or leave --out out for runs/…")
+    if args.resume and not args.out:
+        raise UsageError("--resume needs --out DIR (the folder to continue)")
 
 
 def resume_hint(folder: Path) -> str:
@@ -153,10 +162,7 @@ def run(
     from trials.tasks import SourceError
 
     mode, live = rerun_mode(args)
-    if args.out is not None and not args.out.strip():  # `--out ''` (an unset variable): not the default
-        raise UsageError("--out '': an empty folder name; give a folder, or leave --out out for runs/…")
-    if args.resume and not args.out:
-        raise UsageError("--resume needs --out DIR (the folder to continue)")
+    check_out(args)
     if retry_failed and not args.resume:
         raise UsageError("--retry-failed goes with --resume (it runs again a folder's faulted trials)")
     sim = params(args)

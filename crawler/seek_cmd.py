@@ -10,24 +10,23 @@ import json
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from crawler.common import EXIT_FAILED, EXIT_OK, UsageError, config_trial, emit, open_robot_for
-from crawler.run import default_out, rerun_mode, resume_hint
+from crawler.run import check_out, default_out, rerun_mode, resume_hint
 
 __all__ = ["add_parser"]
 
 SETTINGS_FILE, LEVELS_FILE, RRD = "seek.json", "levels.jsonl", "rrd/seek.rrd"
 DEFAULT_DURATION_S = 120.0
-TRIAL_FLAGS = (
-    ("--frequency", "frequency_hz", "HZ"),
-    ("--amplitude", "amplitude_mm", "MM"),
-    ("--duty", "duty", "D"),
-)
+TRIAL_FIELDS = ("frequency_hz", "amplitude_mm", "duty")  # the drive; the seek sets phase and course
 
 
-def add_parser(sub: Any, run_opts: argparse.ArgumentParser, trial_help: Any) -> None:
+def add_parser(
+    sub: Any, run_opts: argparse.ArgumentParser, trial_flags: Sequence[tuple[str, str, str]], trial_help: Any
+) -> None:
     from trials.seek import SeekSettings
 
     d = SeekSettings()
@@ -40,8 +39,9 @@ def add_parser(sub: Any, run_opts: argparse.ArgumentParser, trial_help: Any) -> 
     p.add_argument(
         "--stiffness", type=float, metavar="N_PER_MM", help="spring stiffness, N/mm (a spring needs it)"
     )
-    for flag, name, metavar in TRIAL_FLAGS:
-        p.add_argument(flag, type=float, metavar=metavar, help=trial_help(name))
+    for flag, name, metavar in trial_flags:
+        if name in TRIAL_FIELDS:
+            p.add_argument(flag, dest=name, type=float, metavar=metavar, help=trial_help(name))
     p.add_argument(
         "--start",
         type=float,
@@ -86,10 +86,7 @@ def _spec(args: argparse.Namespace) -> Any:
     fields["spine"] = args.spine
     if args.stiffness is not None:
         fields["stiffness_n_per_mm"] = args.stiffness
-    for flag, name, _ in TRIAL_FLAGS:
-        value = getattr(args, flag.lstrip("-"))
-        if value is not None:
-            fields[name] = value
+    fields.update({name: getattr(args, name) for name in TRIAL_FIELDS if getattr(args, name) is not None})
     if args.seed is not None:
         fields["seed"] = args.seed
     fields.setdefault("timeout_s", 3600.0)
@@ -119,11 +116,8 @@ def _settings(args: argparse.Namespace) -> Any:
 
 def _folder(args: argparse.Namespace, header: dict[str, Any]) -> tuple[Path, list[dict[str, Any]]]:
     """The results folder, made (or, with --resume, read back: the levels it recorded)."""
-    if args.out is not None and not args.out.strip():
-        raise UsageError("--out '': an empty folder name; give a folder, or leave --out out for runs/…")
+    check_out(args)
     if args.resume:
-        if not args.out:
-            raise UsageError("--resume needs --out DIR (the folder to continue)")
         out = Path(args.out)
         try:
             before = json.loads((out / SETTINGS_FILE).read_text(encoding="utf-8"))
@@ -151,16 +145,12 @@ def _folder(args: argparse.Namespace, header: dict[str, Any]) -> tuple[Path, lis
         if len(lines) > len(rows):
             levels_path.write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")
         return out, rows
-    out = Path(args.out) if args.out else default_out("seek-phase")
-    if args.out and out.exists():
-        raise UsageError(
-            f"--out {out}: already exists (a new run needs a new folder; --resume continues one)"
-        )
-    n = 2
-    base = out
-    while out.exists():
-        out, n = base.with_name(f"{base.name}-{n}"), n + 1
-    out.mkdir(parents=True)
+    from trials.store import ResultsStoreError, claim_folder
+
+    try:
+        out = claim_folder(Path(args.out) if args.out else default_out("seek-phase"), exact=bool(args.out))
+    except ResultsStoreError as exc:
+        raise UsageError(str(exc)) from exc
     return out, []
 
 
@@ -237,7 +227,7 @@ def _text(d: dict[str, Any]) -> str:
 
 def _cmd_seek_phase(args: argparse.Namespace) -> int:
     from hal.errors import LimitError
-    from trials.seek import SeekError, run_seek
+    from trials.seek import SeekError, check_robot, run_seek
 
     mode, live = rerun_mode(args)
     spec = _spec(args)
@@ -254,17 +244,9 @@ def _cmd_seek_phase(args: argparse.Namespace) -> int:
                 "--distance MM: on a real robot give the length of course it can crawl (a seek on the "
                 "default drive crawls about 8.5 m: a long course or a treadmill); nothing has moved"
             )
-        from trials.seek import measures_distance
-        from trials.trial import waveforms_for
-
-        if not measures_distance(robot):  # refused before a folder is made or anything moves
-            raise UsageError(
-                f"{args.device} reports no odometry: seek-phase steers by the distance the robot "
-                "measures while it crawls; find-phase times whole trials instead"
-            )
-        try:
-            waveforms_for(robot, spec.replace(phase_deg=settings.start_deg))
-        except LimitError as exc:
+        try:  # refused before a folder is made or anything moves
+            check_robot(robot, spec, settings.start_deg)
+        except (SeekError, LimitError) as exc:
             raise UsageError(str(exc)) from exc
         out, replay = _folder(args, header)
         if not replay:  # a new run; a resumed one keeps its document until it has a level to add

@@ -52,6 +52,7 @@ __all__ = [
     "SLOW_RATE_HZ",
     "case_application_id",
     "default_recording_name",
+    "open_sinks",
     "read_series",
     "readable_id",
     "record_trial",
@@ -449,6 +450,28 @@ def _listening(uri: str, timeout_s: float = 0.5) -> bool:
         return False
 
 
+def open_sinks(path: Path | None, live_uri: str | None, what: str) -> list[rr.FileSink | rr.GrpcSink]:
+    """Where a recording goes: the file at `path` (its folder made) and a viewer at `live_uri`; a
+    viewer that is not listening is warned about and skipped, so that a run does not stall on it."""
+    sinks: list[rr.FileSink | rr.GrpcSink] = []
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(path))
+    if live_uri is not None:
+        if _listening(live_uri):
+            sinks.append(rr.GrpcSink(live_uri))
+        else:
+            warnings.warn(
+                f"no rerun viewer listens at {live_uri} (start one with `rerun --bind 127.0.0.1`); "
+                + (
+                    f"the {what} goes to its file only" if path is not None else f"the {what} is not recorded"
+                ),
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    return sinks
+
+
 def case_application_id(case_name: str) -> str:
     """The application id of a case's recordings, `crawler: CASE` in the letters, digits, spaces,
     `_` and `-` that rerun takes as they are ("linear, hard" -> `crawler: linear hard`, "spring 7.54
@@ -493,21 +516,8 @@ def record_trial(
     warned about and skipped (the file is still written), so a campaign does not stall when its
     viewer is closed."""
     geo = geometry or Geometry()
-    sinks: list[rr.FileSink | rr.GrpcSink] = []
-    if path is not None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(path))
-    live = live_uri is not None and _listening(live_uri)
-    if live_uri is not None and not live:
-        warnings.warn(
-            f"no rerun viewer listens at {live_uri} (start one with `rerun --bind 127.0.0.1`); "
-            + ("the trial goes to its file only" if path is not None else "the trial is not recorded"),
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    if live_uri is not None and live:
-        sinks.append(rr.GrpcSink(live_uri))
+    path = Path(path) if path is not None else None
+    sinks = open_sinks(path, live_uri, "trial")
     if not sinks:
         return None
     tel = result.telemetry

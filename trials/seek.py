@@ -32,8 +32,8 @@ from typing import Any, Literal
 import numpy as np
 
 import firmware_protocol as fp
-from hal.errors import DeviceFault, HalError, LinkError, TelemetryTimeout
-from hal.robot import Robot, Spine, TelemetryBlock
+from hal.errors import HalError, TelemetryTimeout
+from hal.robot import Robot, Spine, TelemetryBlock, WaveformCommand
 from hal.signals import check_stop
 from hal.sim_robot import SimRobot
 from trials.spec import TrialSpec
@@ -48,6 +48,7 @@ __all__ = [
     "SeekOutcome",
     "SeekRun",
     "SeekSettings",
+    "check_robot",
     "measures_distance",
     "run_seek",
 ]
@@ -61,6 +62,8 @@ MIN_STRETCH = 8  # levels an answer is drawn from: five degrees of freedom for t
 MAX_STRETCH = 40  # … and at most (about 90 s of crawl on the default drive)
 TARGET = 0.5  # the answer's stretch is sized to place the top within ± this much of the dither
 MAX_ROUNDS = 4  # answer stretches at most, each planned by the one before
+# a fitted top: its vertex (unwrapped °), Fieller's 95 % interval (None: open), the fit's figures
+Fit = tuple[float, tuple[float, float] | None, dict[str, float]]
 
 
 class SeekError(ValueError):
@@ -137,9 +140,6 @@ class Iteration:
     step_deg: float
     end_s: float
 
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
 
 @dataclass(frozen=True, slots=True)
 class SeekOutcome:
@@ -153,7 +153,7 @@ class SeekOutcome:
     fit: dict[str, float] = field(default_factory=dict)
 
 
-def _fit_top(levels: Sequence[Level]) -> tuple[float, tuple[float, float] | None, dict[str, float]] | None:
+def _fit_top(levels: Sequence[Level]) -> Fit | None:
     """The vertex of a quadratic fitted to (phase, speed), and its 95 % interval by Fieller's
     method: the phases x where the fitted slope b1 + 2·b2·x is not told from zero, given the
     coefficients' covariance from the scatter about the fit. Unlike a standard error of −b1/2b2
@@ -307,7 +307,7 @@ class PhaseSeeker:
         top = _fit_top(stretch)
         a = self.dither
         off_centre = top is not None and top[2]["curvature"] < 0.0 and abs(top[0] - self.centre) > a / 2.0
-        unsure = self._verdict().status != "settled"  # sized on too little: this one sizes the next
+        unsure = self._verdict(top).status != "settled"  # sized on too little: this one sizes the next
         if (off_centre or unsure) and self.rounds < MAX_ROUNDS:
             self._plan(stretch)
             return
@@ -340,15 +340,15 @@ class PhaseSeeker:
                 f"the budget ended after {len(self.iterations)} iterations, before the phase settled "
                 f"(dither {self.dither:g}°); the centre was left at {self.centre % 360.0:.1f}°",
             )
-        return self._verdict()
+        return self._verdict(_fit_top(self.last_stretch()))
 
-    def _verdict(self) -> SeekOutcome:
+    def _verdict(self, top: Fit | None) -> SeekOutcome:
+        """The answer the last stretch gives, from its fit `top` (`_fit_top`)."""
         stretch = self.last_stretch()
         # the speed there: measured at the phase held nearest the centre, over the last stretch
         nearest = min((abs(lv.phase_deg - self.centre) for lv in stretch), default=math.inf)
         at_centre = [lv.speed_mm_s for lv in stretch if abs(lv.phase_deg - self.centre) <= nearest + 1e-9]
         speed = float(np.mean(at_centre)) if at_centre else math.nan
-        top = _fit_top(stretch)
         span = self.dither
         if top is None:
             return SeekOutcome(
@@ -399,6 +399,17 @@ def measures_distance(robot: Robot) -> bool:
     return isinstance(robot, SimRobot) or bool(robot.info.capabilities & fp.Capability.ODOMETRY)
 
 
+def check_robot(robot: Robot, spec: TrialSpec, phase_deg: float) -> WaveformCommand:
+    """What a seek asks of `robot` before anything moves: odometry (SeekError) and the drive within
+    its limits (LimitError); the drive at `phase_deg`."""
+    if not measures_distance(robot):
+        raise SeekError(
+            f"{robot.info.uri} reports no odometry: seek-phase steers by the distance the robot "
+            "measures while it crawls; find-phase times whole trials instead"
+        )
+    return waveforms_for(robot, spec.replace(phase_deg=phase_deg % 360.0))
+
+
 def _cycle_speed(tel: TelemetryBlock, start_s: float, period_s: float, cycles: int) -> float:
     """Speed over `cycles` whole drive cycles from `start_s`: the last cycle's mean distance minus
     the first's, over the cycles between them (mm/s). NaN where a cycle has no distance."""
@@ -436,16 +447,11 @@ def run_seek(
                 f"{want}°: it was recorded with other settings"
             )
         seeker.record(float(row["speed_mm_s"]), float(row["start_s"]), float(row["end_s"]))
-    if seeker.state == "done":
-        raise SeekError("that run has already finished: its answer is in its folder's seek.json")
-    if not measures_distance(robot):
-        raise SeekError(
-            f"{robot.info.uri} reports no odometry: seek-phase steers by the distance the robot "
-            "measures while it crawls; find-phase times whole trials instead"
-        )
-    period = 1.0 / spec.frequency_hz
     first = seeker.next_phase()
-    waveforms_for(robot, spec.replace(phase_deg=(first if first is not None else settings.start_deg) % 360.0))
+    if first is None:
+        raise SeekError("that run has already finished: its answer is in its folder's seek.json")
+    start_cmd = check_robot(robot, spec, first)
+    period = 1.0 / spec.frequency_hz
     spine = Spine("rigid") if spec.spine == "rigid" else Spine("spring", spec.stiffness_n_per_mm)
     in_process = isinstance(robot, SimRobot)
     kept: list[TelemetryBlock] = []
@@ -478,7 +484,7 @@ def run_seek(
     def until(end_s: float) -> TelemetryBlock:
         """Advance until the telemetry reaches `end_s` on the run's clock: a device hands over what
         has arrived, which may stop short of the time asked, and a cycle measured in part is biased."""
-        parts = []
+        parts: list[TelemetryBlock] = []
         for _ in range(1000):
             if clock[0] >= end_s - 1e-3:
                 return TelemetryBlock.concat(parts)
@@ -488,7 +494,7 @@ def run_seek(
     level_s = settings.level_cycles * period
     robot.place(spine, spec.seed)
     try:
-        robot.start(waveforms_for(robot, spec.replace(phase_deg=(first or 0.0) % 360.0)))
+        robot.start(start_cmd)
         advance(WARMUP_S)
         last_speed = covered[0] / clock[0] if clock[0] > 0 else 0.0  # mm/s, until a level measures it
         while (phase := seeker.next_phase()) is not None:
@@ -511,11 +517,8 @@ def run_seek(
             robot.estop()  # nothing to protect in process, and nobody reads the wind-down
         else:
             robot.stop()
-    except (DeviceFault, LinkError, TelemetryTimeout) as exc:
+    except HalError as exc:  # a fault, a lost link, telemetry that stopped: the run ends here
         status, reason = "fault", f"{type(exc).__name__}: {exc} ({robot.safe_stop()})"
-    except HalError as exc:
-        status, reason = "fault", f"{type(exc).__name__}: {exc}"
-        robot.safe_stop()
     except BaseException:  # Ctrl-C, or anything else (a full disk under on_level): stop, then go on out
         robot.safe_stop()
         raise

@@ -5,7 +5,6 @@ each iteration, distance, and the sliders, on the run's clock (`trials.layout.TI
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from trials.layout import TIMELINE
-from trials.recording import _listening, readable_id
+from trials.recording import open_sinks, readable_id
 from trials.seek import SeekRun
 
 __all__ = ["APPLICATION_ID", "record_seek", "seek_blueprint"]
@@ -88,19 +87,7 @@ def summary_markdown(run: SeekRun) -> str:
 def record_seek(run: SeekRun, path: Path | None, *, live_uri: str | None = None) -> Path | None:
     """Write the run's recording to `path` and/or stream it to a viewer at `live_uri` (one that is
     not listening is warned about and skipped). Returns `path`, or None if nothing was recorded."""
-    sinks: list[rr.FileSink | rr.GrpcSink] = []
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(path))
-    if live_uri is not None:
-        if _listening(live_uri):
-            sinks.append(rr.GrpcSink(live_uri))
-        else:
-            warnings.warn(
-                f"no rerun viewer listens at {live_uri}; the run goes to its file only",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+    sinks = open_sinks(path, live_uri, "run")
     if not sinks:
         return None
     rec = rr.RecordingStream(
