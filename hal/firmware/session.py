@@ -479,7 +479,7 @@ class DeviceSession:
                 now = time.monotonic()
                 self.heartbeat.record(now - self._hb_sent_at)
                 self._hb_sent_at = now
-                if time.monotonic() >= next_sync:
+                if now >= next_sync:
                     next_sync += cfg.time_sync_period_s
                     self.sync_clock()
             except LinkError as exc:
