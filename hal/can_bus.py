@@ -5,19 +5,25 @@ LinkError naming it.
 socketcand first: python-can's client retries a refused connection in a busy loop for 10 s, logging
 a warning on each try (56,000 lines in 10 s). The server is asked once here, within a timeout,
 and a refusal is one error at once.
+
+`FrameLog` is the raw traffic written to a python-can log file (`.blf`, `.asc`, `.log`, …) from
+any number of threads.
 """
 
 from __future__ import annotations
 
 import logging
 import socket
+import threading
+import warnings
+from pathlib import Path
 from typing import Any
 
 import can
 
 from hal.errors import DeviceUriError, LinkError
 
-__all__ = ["SOCKETCAND_CONNECT_TIMEOUT_S", "open_can_bus"]
+__all__ = ["SOCKETCAND_CONNECT_TIMEOUT_S", "FrameLog", "open_can_bus"]
 
 SOCKETCAND_CONNECT_TIMEOUT_S = 3.0
 
@@ -45,3 +51,48 @@ def open_can_bus(options: dict[str, Any], name: str) -> can.BusABC:
         raise DeviceUriError(f"{name}: {exc}") from exc
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         raise LinkError(f"{name}: cannot open the CAN bus: {exc}") from exc
+
+
+class FrameLog:
+    """Frames written to a python-can log file, safely from several threads (a link's reader and its
+    senders): python-can's writers are not thread-safe, and two threads appending to a BLF writer's
+    buffer at once interleave the objects' headers and lose frames at a flush, leaving a file its
+    reader stops in ("Could not find next object"). Frames offered after `stop` are dropped (a reader
+    thread still finishing a receive as its link closes). A log that cannot be written (a full disk,
+    a frame the format cannot hold) is closed with a warning and the link goes on: the log is a
+    record of the run, and the run's own safety must not hang on it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._writer = can.Logger(str(path))
+        self._lock = threading.Lock()
+        self._stopped = False
+
+    def __call__(self, msg: can.Message) -> None:
+        with self._lock:
+            if self._stopped:
+                return
+            try:
+                self._writer(msg)
+            except Exception as exc:  # python-can's writers raise struct's, OSError, their own
+                self._stopped = True
+                warnings.warn(
+                    f"{self.path}: the CAN log stopped here ({type(exc).__name__}: {exc}); "
+                    "the frames before it are kept",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                self._close_quietly()
+
+    def _close_quietly(self) -> None:
+        try:
+            self._writer.stop()
+        except Exception:
+            pass  # the warning has said the log is cut short
+
+    def stop(self) -> None:
+        """Write out what is buffered and close the file (idempotent)."""
+        with self._lock:
+            if not self._stopped:
+                self._stopped = True
+                self._writer.stop()

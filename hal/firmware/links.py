@@ -30,7 +30,7 @@ from firmware_protocol import (
     encode_can,
     encode_frame,
 )
-from hal.can_bus import open_can_bus
+from hal.can_bus import FrameLog, open_can_bus
 from hal.errors import DeviceUriError, LinkError, LinkLost
 from hal.firmware.can_frames import from_can_message, to_can_message
 from hal.uri import DeviceUri
@@ -219,7 +219,7 @@ class CanLink(Link):
         super().__init__(name or str(bus.channel_info))
         self.bus = bus
         self.node = node
-        self._logger: can.Listener | None = can.Logger(str(log_path)) if log_path else None
+        self._logger = FrameLog(log_path) if log_path else None
 
     @classmethod
     def open(cls, uri: DeviceUri, log_path: Path | None = None) -> CanLink:

@@ -32,7 +32,7 @@ import can
 import numpy as np
 
 import firmware_protocol as fp
-from hal.can_bus import open_can_bus
+from hal.can_bus import FrameLog, open_can_bus
 from hal.errors import DeviceUriError, LinkError
 from hal.odrive.messages import (
     AxisError,
@@ -103,7 +103,7 @@ class OdriveBus(ServoBus):
         self.log_path = log
         self.name = f"odrive:{interface}:{channel}"
         self._bus: can.BusABC | None = None
-        self._logger: Any = None
+        self._logger: FrameLog | None = None
         n = len(nodes)
         self.pos = np.full(n, math.nan)
         self.iq = np.full(n, math.nan)
@@ -184,7 +184,7 @@ class OdriveBus(ServoBus):
         opts = {**self.bus_options, "interface": self.interface, "channel": self.channel}
         self._bus = open_can_bus(opts, self.name)
         if self.log_path is not None:
-            self._logger = can.Logger(str(self.log_path))
+            self._logger = FrameLog(self.log_path)
         self._wait(
             f"no Heartbeat from node(s) {self.nodes} (check nodes=, the bit rate and heartbeat_msg_rate_ms)",
             lambda: bool(np.all(np.isfinite(self.heard_at))),
