@@ -191,6 +191,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="two ODrive axes (CANSimple): serve:127.0.0.1:PORT (0: a free one) or INTERFACE:CHANNEL, "
         "[?nodes=0,1&bitrate=250000&mm_per_rev=40&watchdog_s=0.5]; prints the URI first",
     )
+    where.add_argument(
+        "--kind",
+        nargs="+",
+        metavar=("KIND", "SPEC"),
+        help="the emulator of any installed servo family, plugins included (`crawler emulate --kind "
+        "dynamixel` is --dynamixel; SPEC as that family documents it); prints the URI first",
+    )
     p.add_argument("--speed", default="1", help="device time per wall second (default 1; 'max' = flat out)")
     p.add_argument(
         "--faults",

@@ -54,6 +54,17 @@ def _heartbeat_doc(session: Any) -> dict[str, Any] | None:
     return {"watchdog_ms": session.watchdog_ms, **heartbeat.as_dict()}
 
 
+def _servo_watchdog_doc(watchdog: Any) -> dict[str, Any]:
+    """What stops the servos when this host falls silent: their watchdog's period, or why there is
+    none to rely on (docs/servos.md)."""
+    from hal.servo.bus import NO_WATCHDOG_WARNING
+
+    if watchdog is None:
+        return {"present": False, "period_ms": None, "meaning": NO_WATCHDOG_WARNING}
+    period = None if watchdog.period_s is None else round(watchdog.period_s * 1e3, 1)
+    return {"present": True, "period_ms": period, "meaning": watchdog.describe()}
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     """Who is on the other end: what it had latched when we connected, its own limits beside the ones
     applied, its state now, and whether telemetry flows."""
@@ -86,6 +97,9 @@ def cmd_info(args: argparse.Namespace) -> int:
             latency = getattr(getattr(session, "link", None), "latency_timer_ms", None)
             if latency is not None:  # a USB-serial adapter's latency timer (docs/hardware.md)
                 doc["latency_timer_ms"] = latency
+            facts = getattr(robot, "facts", None)
+            if facts is not None:  # a servo bus: the servos' own watchdog, not a heartbeat's
+                doc["servo_watchdog"] = _servo_watchdog_doc(facts.watchdog)
             received = session.loss.telemetry_received
             if not all(received):
                 silent = ", ".join(str(i) for i, n in enumerate(received) if not n)
@@ -105,7 +119,10 @@ def cmd_info(args: argparse.Namespace) -> int:
                     for i, lim in enumerate(d[key])
                 )
                 lines.append(f"{key.replace('_', ' ')}: {rows}")
-        skip = ("info", "device", "limits", "device_limits")
+        if (wd := d.get("servo_watchdog")) is not None:
+            period = "" if wd["period_ms"] is None else f" {wd['period_ms']:g} ms"
+            lines.append(f"servo watchdog: {'yes' if wd['present'] else 'none'}{period} ({wd['meaning']})")
+        skip = ("info", "device", "limits", "device_limits", "servo_watchdog")
         lines += [f"{k.replace('_', ' ')}: {v}" for k, v in d.items() if k not in skip]
         return "\n".join(lines)
 
@@ -267,11 +284,29 @@ def _maxima(text: str | None) -> tuple[float, float, float] | None:
     return travel, current, speed
 
 
+def _servo_kind(args: argparse.Namespace) -> tuple[str, str]:
+    """(kind, spec) of `--kind KIND [SPEC]`, `--dynamixel [SPEC]` or `--odrive SPEC`; UsageError
+    naming a kind no installed family declares, or one whose family has no emulator."""
+    from hal.servo.registry import backend_for, backend_kinds
+
+    if args.kind is None:
+        return ("dynamixel", args.dynamixel) if args.dynamixel is not None else ("odrive", args.odrive)
+    if len(args.kind) > 2:
+        raise UsageError(f"--kind {' '.join(args.kind)}: expected KIND and at most one SPEC")
+    kind, spec = args.kind[0], (args.kind[1] if len(args.kind) == 2 else "")
+    backend = backend_for(kind)
+    if backend is None:
+        raise UsageError(f"--kind {kind}: no servo family {kind!r}; installed: {', '.join(backend_kinds())}")
+    if backend.make_emulator is None:
+        raise UsageError(f"--kind {kind}: the {kind} family has no emulator")
+    return kind, spec
+
+
 def _emulate_servos(args: argparse.Namespace, speed: float) -> int:
     from crawler.wiring import run_servo_emulator
     from hal.errors import DeviceUriError
 
-    kind, spec = ("dynamixel", args.dynamixel) if args.dynamixel is not None else ("odrive", args.odrive)
+    kind, spec = _servo_kind(args)
     events = _open_events(args.events)
     try:
         return run_servo_emulator(kind, spec, _params(args), speed=speed, events=events)
@@ -302,7 +337,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from exc
     except ValueError:
         raise UsageError(f"--speed {args.speed!r}: expected a positive number or 'max'") from None
-    if getattr(args, "dynamixel", None) is not None or getattr(args, "odrive", None) is not None:
+    if any(getattr(args, key, None) is not None for key in ("dynamixel", "odrive", "kind")):
         return _emulate_servos(args, speed)  # off-the-shelf servos (hal.servo.registry)
     if args.tcp is not None:
         _, _, port_text = args.tcp.rpartition(":")

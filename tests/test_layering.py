@@ -16,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("firmware_protocol", "hal", "sim", "trials", "crawler")
-FAMILIES = ("hal.dynamixel", "hal.odrive")
+FAMILIES = ("hal.dynamixel", "hal.feetech", "hal.odrive")
 MAX_LINES = 800
 
 

@@ -21,8 +21,9 @@ from hal.uri import parse_device_uri
 def test_the_built_in_families_are_declared_as_entry_points() -> None:
     declared = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
     assert declared["dynamixel"] == "hal.dynamixel:BACKEND"
+    assert declared["feetech"] == "hal.feetech:BACKEND"
     assert declared["odrive"] == "hal.odrive:BACKEND"
-    for kind in ("dynamixel", "odrive"):
+    for kind in ("dynamixel", "feetech", "odrive"):
         backend = backend_for(kind)
         assert isinstance(backend, Backend) and backend.kind == kind and backend.make_emulator is not None
         backend.parse_uri(backend.uri_example)  # the documented example is a valid URI
@@ -85,7 +86,7 @@ def test_a_family_from_another_package_is_found_by_its_uri_kind(toy_package: Pat
 
 
 def test_an_unknown_kind_lists_the_known_ones() -> None:
-    with pytest.raises(DeviceUriError, match="expected sim, serial, can or dynamixel, odrive"):
+    with pytest.raises(DeviceUriError, match="expected sim, serial, can or dynamixel, feetech, odrive"):
         parse_device_uri("stepper:/dev/ttyUSB0")
 
 
@@ -102,7 +103,7 @@ def test_a_family_names_its_emulator_and_imports_it_only_when_one_is_asked_for()
     code = (
         "import sys\n"
         "from hal.servo.registry import backend_for, _attr\n"
-        "for kind in ('dynamixel', 'odrive'):\n"
+        "for kind in ('dynamixel', 'feetech', 'odrive'):\n"
         "    b = backend_for(kind)\n"
         "    b.parse_uri(b.uri_example)\n"
         "    assert isinstance(b.make_emulator, str), b.make_emulator\n"

@@ -45,11 +45,12 @@ from hal.servo.bus import (
     FloatArray,
     ServoBus,
     SliderMapping,
+    Watchdog,
     floats,
     parse_query,
     two_ids,
 )
-from hal.servo.robot import ServoRobot
+from hal.servo.robot import ServoRobot, connect
 
 __all__ = ["DEFAULT_MM_PER_REV", "DynamixelBus", "default_rate_hz", "open_robot", "parse_uri"]
 
@@ -223,6 +224,9 @@ class DynamixelBus(ServoBus):
             velocity_limit_rev_s=tuple(vlim),
             current_limit_a=tuple(ilim),
             senses_current=self.model.senses_current,
+            watchdog=Watchdog(
+                self.watchdog_units * WATCHDOG_S_PER_UNIT
+            ),  # Bus Watchdog (98), armed in enable()
         )
 
     def enable(self, hold_rev: FloatArray) -> None:
@@ -385,28 +389,18 @@ def parse_uri(text: str) -> dict[str, Any]:
 
 def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot_options: Any) -> ServoRobot:
     """The robot a dynamixel: URI names, connected, configured and holding still."""
-    from hal.servo.plant_channel import PlantChannelClient
-
     cfg = parse_uri(text)
     bus = DynamixelBus(
         cfg["port"], cfg["ids"], cfg["baudrate"], fast=cfg["fast"], watchdog_ms=cfg["watchdog_ms"]
     )
-    plant = PlantChannelClient(cfg["plant"]) if cfg["plant"] else None
-    try:
-        return ServoRobot(
-            bus,
-            text,
-            cfg["mapping"],
-            limits,
-            plant=plant,
-            speed=cfg["speed"],
-            rate_hz=cfg["rate_hz"],
-            finish_port=cfg["finish"],
-            **robot_options,
-        )
-    except BaseException:
-        bus.disable()
-        bus.close()
-        if plant is not None:
-            plant.close()
-        raise
+    return connect(
+        bus,
+        text,
+        cfg["mapping"],
+        limits,
+        plant=cfg["plant"],
+        speed=cfg["speed"],
+        rate_hz=cfg["rate_hz"],
+        finish=cfg["finish"],
+        **robot_options,
+    )

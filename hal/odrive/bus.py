@@ -50,11 +50,12 @@ from hal.servo.bus import (
     FloatArray,
     ServoBus,
     SliderMapping,
+    Watchdog,
     floats,
     parse_query,
     two_ids,
 )
-from hal.servo.robot import ServoRobot
+from hal.servo.robot import ServoRobot, connect
 
 __all__ = ["DEFAULT_MM_PER_REV", "OdriveBus", "open_robot", "parse_uri"]
 
@@ -202,6 +203,11 @@ class OdriveBus(ServoBus):
             velocity_limit_rev_s=tuple(math.inf for _ in range(n)),
             current_limit_a=tuple(math.inf for _ in range(n)),
             senses_current=True,
+            watchdog=Watchdog(
+                None,
+                "on each axis, axis.config.enable_watchdog = True and watchdog_timeout (s), with "
+                "odrivetool (off by default); a trip shows as WATCHDOG_TIMER_EXPIRED",
+            ),
         )
 
     def configure_limits(self, velocity_rev_s: FloatArray, current_a: FloatArray) -> None:
@@ -362,27 +368,16 @@ def parse_uri(text: str) -> dict[str, Any]:
 
 def open_robot(text: str, limits: tuple[ServoLimits, ...] | None = None, **robot_options: Any) -> ServoRobot:
     """The robot an odrive: URI names: both axes in closed loop, holding where they are."""
-    from hal.servo.plant_channel import PlantChannelClient
-
     cfg = parse_uri(text)
     bus = OdriveBus(cfg["interface"], cfg["channel"], cfg["nodes"], cfg["bus_options"], cfg["log"])
-    plant = PlantChannelClient(cfg["plant"]) if cfg["plant"] else None
-    try:
-        return ServoRobot(
-            bus,
-            text,
-            cfg["mapping"],
-            limits,
-            plant=plant,
-            speed=cfg["speed"],
-            rate_hz=cfg["rate_hz"],
-            finish_port=cfg["finish"],
-            **robot_options,
-        )
-    except BaseException:
-        if bus._bus is not None:
-            bus.disable()
-        bus.close()
-        if plant is not None:
-            plant.close()
-        raise
+    return connect(
+        bus,
+        text,
+        cfg["mapping"],
+        limits,
+        plant=cfg["plant"],
+        speed=cfg["speed"],
+        rate_hz=cfg["rate_hz"],
+        finish=cfg["finish"],
+        **robot_options,
+    )

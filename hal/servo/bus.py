@@ -22,12 +22,14 @@ import firmware_protocol as fp
 from hal.errors import DeviceUriError
 
 __all__ = [
+    "NO_WATCHDOG_WARNING",
     "BusFacts",
     "Feedback",
     "FloatArray",
     "PlantLink",
     "ServoBus",
     "SliderMapping",
+    "Watchdog",
     "floats",
     "parse_query",
     "per_servo",
@@ -139,6 +141,30 @@ class SliderMapping:
 
 
 @dataclass(frozen=True, slots=True)
+class Watchdog:
+    """The servos' own guard against a silent host: they stop when no packet has come for a while.
+
+    `period_s` is how long, where the host set it (a DYNAMIXEL's Bus Watchdog); None where it is set
+    on the device by other means and the host cannot read it (an ODrive's `watchdog_timeout`, set
+    with odrivetool): `note` then says how to check it is on."""
+
+    period_s: float | None
+    note: str = ""
+
+    def describe(self) -> str:
+        if self.period_s is not None:
+            return f"the servos stop {self.period_s * 1e3:g} ms after the host falls silent"
+        return f"set on the device, not by this host: {self.note or 'check that it is on'}"
+
+
+NO_WATCHDOG_WARNING = (
+    "these servos have no watchdog of their own: if this host stops while they move (a crash, a kill, "
+    "a pulled USB cable), they stay powered, holding their last goal. Wire an emergency stop into the "
+    "servos' supply (docs/servos.md, 'Servos without a watchdog')"
+)
+
+
+@dataclass(frozen=True, slots=True)
 class BusFacts:
     """What the servos told us when we connected, in their own units."""
 
@@ -147,6 +173,9 @@ class BusFacts:
     velocity_limit_rev_s: tuple[float, ...]  # the servo's own velocity limit (inf if none)
     current_limit_a: tuple[float, ...]  # its own current limit (inf if none)
     senses_current: bool  # False: the feedback's current is NaN (an XL430 reports load instead)
+    # None: the servos have none (a Feetech STS), and every device command warns what that means
+    # (NO_WATCHDOG_WARNING). A family that says nothing is taken to have none.
+    watchdog: Watchdog | None = None
 
 
 @dataclass(slots=True)

@@ -12,6 +12,7 @@ a packet takes at the bus's bit rate) are wall time: the host on the other end i
 from __future__ import annotations
 
 import math
+import threading
 from abc import abstractmethod
 from typing import IO, Any
 
@@ -49,6 +50,7 @@ class ServoEmulator(PacedDevice):
         self.setpoint_m = self.plant.state().position_m.copy()
         self.channel = PlantChannelServer()
         self.origin_m = self.plant.state().distance_m
+        self._next_plant: tuple[threading.Thread, dict[str, Any], float | None, int] | None = None
 
     # ------------------------------------------------------------------ the family's part
     # (and `service(timeout_s)`: read and answer the bus, from hal.pacing.PacedDevice)
@@ -82,20 +84,47 @@ class ServoEmulator(PacedDevice):
         return False
 
     def _plant_requests(self) -> None:
+        if self._next_plant is not None and not self._next_plant[0].is_alive():
+            self._swap_plant()
         for req in self.channel.poll():
             if req.get("op") == "reset":
-                stiffness = req.get("stiffness_n_per_mm") or None
-                self.plant = self.make_plant(stiffness)
-                self.plant.reset(int(req.get("seed", 0)))
-                self.setpoint_m = self.plant.state().position_m.copy()
-                self.origin_m = self.plant.state().distance_m
-                self.on_reset()
-                self.log("reset_plant", seed=req.get("seed"), stiffness_n_per_mm=stiffness)
-                self.channel.reply({"ok": True})
+                self._build_plant(req.get("stiffness_n_per_mm") or None, int(req.get("seed", 0)))
             elif req.get("op") == "mark":
                 self.origin_m = self.plant.state().distance_m
                 self.channel.mark(self.now_s, int(req.get("run", 0)))
                 self.log("mark", run=req.get("run"))
+
+    def _build_plant(self, stiffness: float | None, seed: int) -> None:
+        """A new plant is built on a thread of its own (a pymunk crawler takes ~0.25 s to make): the
+        servos go on answering the bus and stepping the old plant meanwhile, as a real servo answers
+        whatever its slider does, and the new one takes over at the next block once it is ready."""
+        made: dict[str, Any] = {}
+
+        def build() -> None:
+            try:
+                plant = self.make_plant(stiffness)
+                plant.reset(seed)
+                made["plant"] = plant
+            except Exception as exc:  # reported to the host through the channel's reply
+                made["error"] = f"{type(exc).__name__}: {exc}"
+
+        thread = threading.Thread(target=build, name="plant-reset", daemon=True)
+        thread.start()
+        self._next_plant = (thread, made, stiffness, seed)
+
+    def _swap_plant(self) -> None:
+        assert self._next_plant is not None
+        _, made, stiffness, seed = self._next_plant
+        self._next_plant = None
+        if "plant" not in made:
+            self.channel.reply({"ok": False, "error": made.get("error", "the plant was not made")})
+            return
+        self.plant = made["plant"]
+        self.setpoint_m = self.plant.state().position_m.copy()
+        self.origin_m = self.plant.state().distance_m
+        self.on_reset()
+        self.log("reset_plant", seed=seed, stiffness_n_per_mm=stiffness)
+        self.channel.reply({"ok": True})
 
     def command(self, n: int) -> FloatArray:
         """The plant's setpoints for the next `n` steps, shape (n, servos): each servo moves its

@@ -6,8 +6,8 @@ used. A separate package adds a family by declaring, in its pyproject.toml,
     mykind = "my_package.crawler_backend:BACKEND"
 
 where BACKEND is a `Backend`; then `--device mykind:…` reaches it (and `crawler emulate` can run
-its emulator, if it has one). The two built-in families are declared the same way, in their
-folders' `__init__` (`hal.dynamixel`, `hal.odrive`), naming their emulators as "module:attr" so
+its emulator, if it has one). The built-in families are declared the same way, in their
+folders' `__init__` (`hal.dynamixel`, `hal.feetech`, `hal.odrive`), naming their emulators as "module:attr" so
 that importing a family does not import its emulator.
 """
 
@@ -26,6 +26,7 @@ __all__ = ["BUILTIN", "ENTRY_POINT_GROUP", "Backend", "backend_for", "backend_ki
 ENTRY_POINT_GROUP = "crawler.backends"
 BUILTIN = {
     "dynamixel": "hal.dynamixel:BACKEND",
+    "feetech": "hal.feetech:BACKEND",
     "odrive": "hal.odrive:BACKEND",
 }
 RESERVED = ("sim", "serial", "can")  # our own kinds: a plugin cannot take them

@@ -18,6 +18,7 @@ import select
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,9 +31,17 @@ from hal.direct import JitterStats
 from hal.errors import DeviceUriError, HalError, LinkError, LinkLost, TelemetryTimeout
 from hal.pacing import realtime_priority
 from hal.robot import Robot, RobotInfo, ServoLimits, Spine, TelemetryBlock, WaveformCommand
-from hal.servo.bus import BusFacts, Feedback, FloatArray, PlantLink, ServoBus, SliderMapping
+from hal.servo.bus import (
+    NO_WATCHDOG_WARNING,
+    BusFacts,
+    Feedback,
+    FloatArray,
+    PlantLink,
+    ServoBus,
+    SliderMapping,
+)
 
-__all__ = ["ServoRobot", "StreamStats"]
+__all__ = ["ServoRobot", "StreamStats", "connect"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -277,6 +286,8 @@ class ServoRobot(Robot):
 
         facts = bus.open()
         self.facts = facts
+        if facts.watchdog is None:
+            warnings.warn(f"{uri}: {NO_WATCHDOG_WARNING}", RuntimeWarning, stacklevel=2)
         self.device_limits = tuple(self._device_limit(i, facts) for i in range(self.n_servos))
         requested = limits or tuple(ServoLimits() for _ in range(self.n_servos))
         self.limits = tuple(
@@ -663,3 +674,44 @@ class ServoRobot(Robot):
             self.bus.close()
         if self.plant is not None:
             self.plant.close()
+
+
+def connect(
+    bus: ServoBus,
+    uri: str,
+    mapping: SliderMapping,
+    limits: tuple[ServoLimits, ...] | None = None,
+    *,
+    plant: str | None = None,
+    speed: float = 1.0,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    finish: str | None = None,
+    operator: Callable[[str], None] | None = None,
+) -> ServoRobot:
+    """A family's `open_robot` in one call: a `ServoRobot` over `bus`, which opens the bus itself
+    (`bus.open()`: find the servos, check and configure them; nothing moves). `plant` is an
+    emulator's plant channel `HOST:PORT` (the URI's `plant=`, virtual only) and `speed` its time
+    scale (`speed=`); `finish` a finish-line device's serial port. If anything fails on the way
+    (the bus, the channel, a limit), the servos are disabled, the bus and the channel closed, and the
+    error raised: nothing is left open or torqued."""
+    from hal.servo.plant_channel import PlantChannelClient
+
+    channel = PlantChannelClient(plant) if plant else None
+    try:
+        return ServoRobot(
+            bus,
+            uri,
+            mapping,
+            limits,
+            operator=operator,
+            plant=channel,
+            speed=speed,
+            rate_hz=rate_hz,
+            finish_port=finish,
+        )
+    except BaseException:
+        bus.disable()  # a bus that never opened ignores it
+        bus.close()
+        if channel is not None:
+            channel.close()
+        raise

@@ -1,0 +1,263 @@
+"""Feetech STS3215: the emulator judged by Feetech's own client (feetech-servo-sdk), and the family
+end to end: info (and what it says of the missing watchdog), a trial and the five Table 3 cases
+against the sim, the host killed mid-trial, late answers, bad URIs refused before anything opens."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.emulator import emulator
+from tests.servo_helpers import COURSE_MM, run
+
+sdk = pytest.importorskip("scservo_sdk")
+
+
+def _port(uri: str) -> str:
+    return uri.removeprefix("feetech:").partition("?")[0]
+
+
+def _sdk_port(uri: str, monkeypatch: pytest.MonkeyPatch) -> Any:
+    # The SDK waits 2 × LATENCY_TIMER + 2 ms (34 ms) for an answer, a USB adapter's latency; an emulator
+    # in another process on a loaded test machine can take longer. The answers are judged here.
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 249)
+    port = sdk.PortHandler(_port(uri))
+    assert port.setBaudRate(1_000_000)
+    return port
+
+
+def test_the_official_sdk_pings_reads_and_moves_the_emulated_servos(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with emulator(tmp_path, "--kind", "feetech") as emu:
+        assert emu.uri.startswith("feetech:/dev/pts/") and "baudrate=1000000" in emu.uri
+        port = _sdk_port(emu.uri, monkeypatch)
+        ph = sdk.PacketHandler(0)
+        try:
+            for sid in (1, 2):
+                model, result, error = ph.ping(port, sid)  # a Ping, then a Read of Model Number (3)
+                assert (result, error) == (sdk.COMM_SUCCESS, 0), ph.getTxRxResult(result)
+                assert model == 777  # STS3215
+            _, result, _ = ph.ping(port, 3)
+            assert result == sdk.COMM_RX_TIMEOUT  # nobody is id 3
+            start, result, _ = ph.read2ByteTxRx(port, 1, 56)  # Present Position
+            assert result == sdk.COMM_SUCCESS and start == 2048  # the slider at its centre
+            limit, result, _ = ph.read2ByteTxRx(port, 1, 28)  # Protection Current, 6.5 mA units
+            assert (limit, result) == (500, sdk.COMM_SUCCESS)
+            assert ph.write1ByteTxRx(port, 1, 40, 1) == (sdk.COMM_SUCCESS, 0)  # Torque Enable
+            assert ph.write2ByteTxRx(port, 1, 46, 400) == (sdk.COMM_SUCCESS, 0)  # Goal Speed, steps/s
+            assert ph.write2ByteTxRx(port, 1, 42, 2148) == (sdk.COMM_SUCCESS, 0)  # Goal Position
+            goal, result, _ = ph.read2ByteTxRx(port, 1, 42)
+            assert (goal, result) == (2148, sdk.COMM_SUCCESS)
+            seen = []
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                pos, result, _ = ph.read2ByteTxRx(port, 1, 56)
+                if result == sdk.COMM_SUCCESS:
+                    seen.append(pos)
+                    if abs(pos - 2148) <= 2:
+                        break
+                time.sleep(0.01)
+            assert seen and abs(seen[-1] - 2148) <= 2, seen[-5:]
+            assert any(2060 < p < 2140 for p in seen), "it moved there at 400 steps/s, not jumped"
+            # Sync Write both goals in one packet (Feetech's SyncWritePosEx layout), Sync Read both back
+            assert ph.write1ByteTxRx(port, 2, 40, 1) == (sdk.COMM_SUCCESS, 0)
+            sw = sdk.GroupSyncWrite(port, ph, 41, 7)
+            for sid, goal in ((1, 2000), (2, 2100)):
+                sw.addParam(sid, [0, goal & 0xFF, goal >> 8, 0, 0, 0, 0])  # speed 0: flat out
+            assert sw.txPacket() == sdk.COMM_SUCCESS
+            time.sleep(0.5)
+            sr = sdk.GroupSyncRead(port, ph, 56, 15)
+            sr.addParam(1)
+            sr.addParam(2)
+            assert sr.txRxPacket() == sdk.COMM_SUCCESS
+            assert abs(sr.getData(1, 56, 2) - 2000) <= 2 and abs(sr.getData(2, 56, 2) - 2100) <= 2
+            assert sr.getData(1, 62, 1) == 74  # Present Voltage, 0.1 V
+        finally:
+            port.closePort()
+
+
+def test_info_says_the_servos_have_no_watchdog_and_what_that_means(tmp_path: Path) -> None:
+    with emulator(tmp_path, "--kind", "feetech") as emu:
+        proc = run("info", "--device", emu.uri, "--json")
+        assert proc.returncode == 0, proc.stderr
+        doc = json.loads(proc.stdout)
+        assert doc["info"]["firmware"] == "STS3215 fw 3.6"
+        assert "CURRENT_SENSE" in doc["info"]["capabilities"]
+        assert doc["servo_watchdog"]["present"] is False and doc["servo_watchdog"]["period_ms"] is None
+        assert "stay powered" in doc["servo_watchdog"]["meaning"]
+        assert "no watchdog of their own" in proc.stderr and "emergency stop" in proc.stderr
+        assert doc["device_limits"][0]["current_a"] == pytest.approx(3.25)
+        assert doc["device_limits"][0]["speed_mm_s"] == pytest.approx(52 / 60 * 250, rel=1e-3)
+        text = run("info", "--device", emu.uri)
+        assert "servo watchdog: none (these servos have no watchdog" in text.stdout
+        # nothing was energized: info never turns the torque on
+        assert not [e for e in emu.events() if e["event"] == "torque_on"]
+
+
+def test_a_trial_crawls_as_in_the_sim(tmp_path: Path) -> None:
+    """`crawler trial` through feetech: at the paper's 7.54 N/mm, within 3 % of the sim's time, at
+    the commanded phase. (The five Table 3 cases, in the paper's order, are run by
+    `python bench/servo_table3_bench.py`: 0.3–1.1 % off the sim, docs/servos.md.)"""
+    from crawler.wiring import open_robot
+    from trials.spec import TrialSpec
+    from trials.trial import run_trial
+
+    spec = {"spine": "spring", "stiffness_n_per_mm": 7.54, "distance_mm": COURSE_MM, "seed": 1}
+    with open_robot("sim") as sim:
+        expected = run_trial(sim, TrialSpec.from_dict(spec)).time_s
+    with emulator(tmp_path, "--kind", "feetech", "--speed", "2") as emu:
+        proc = run(
+            "trial", "--spine", "spring", "--stiffness", "7.54", "--distance", str(COURSE_MM), "--seed", "1",
+            "--device", emu.uri + "&rate=400", "--out", str(tmp_path / "t"), "--rerun", "off", "--json",
+        )  # fmt: skip
+        resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
+    doc = json.loads(proc.stdout)
+    assert doc["status"] == "completed", (doc.get("reason"), proc.stderr)
+    assert doc["time_s"] == pytest.approx(expected, rel=0.03), (doc["time_s"], expected)
+    assert abs(doc["measured_phase_deg"] - 180) < 5
+    assert doc["loss"]["bus"]["cycles"] > 0 and doc["loss"]["bus"]["failed"] == 0
+    assert resets == [7.54]  # placed anew with the case's spring
+    assert "no watchdog of their own" in proc.stderr
+
+
+def test_a_killed_host_leaves_the_servos_torqued_at_their_last_goals(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What the STS3215 does, emulated: no watchdog, so nothing stops it."""
+    with emulator(tmp_path, "--kind", "feetech") as emu:
+        host = subprocess.Popen(
+            [sys.executable, "-m", "crawler", "drive", "--device", emu.uri, "--duration", "60"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            emu.wait_for("mark", 60)  # the run started
+            time.sleep(0.5)
+            os.kill(host.pid, signal.SIGKILL)  # no stop, no torque off
+            _, stderr = host.communicate(timeout=10)
+        finally:
+            if host.poll() is None:
+                host.kill()
+                host.wait()
+        assert "no watchdog of their own" in stderr  # it was said before anything moved
+        time.sleep(0.3)
+        port = _sdk_port(emu.uri, monkeypatch)
+        ph = sdk.PacketHandler(0)
+        try:
+            for sid in (1, 2):
+                torque, result, _ = ph.read1ByteTxRx(port, sid, 40)
+                assert (torque, result) == (1, sdk.COMM_SUCCESS)  # still powered
+                goal, _, _ = ph.read2ByteTxRx(port, sid, 42)
+                pos, _, _ = ph.read2ByteTxRx(port, sid, 56)
+                assert abs(pos - goal) <= 3, (sid, pos, goal)  # holding the last goal it was sent
+        finally:
+            port.closePort()
+    assert not [e for e in emu.events() if e["event"] == "torque_off"]
+
+
+def test_late_answers_are_dropped_not_taken_for_the_next_cycles(tmp_path: Path) -> None:
+    """A host that gave up on an answer (the SDK's timeout) finds it in its buffer at the next
+    question, and the SDK takes the first packet with a matching id: the bus drops what is waiting
+    before each question, so every cycle reads its own answers. The bus alone, no robot thread."""
+    from hal.feetech.bus import FeetechBus
+
+    with emulator(tmp_path, "--kind", "feetech") as emu:
+        bus = FeetechBus(_port(emu.uri), (1, 2), 1_000_000)
+        try:
+            bus.open()
+            bus.enable(np.array([0.5, 0.5]))  # hold at 2048 steps
+            first = bus.cycle(None)
+            assert first.fresh and abs(first.position_rev - 0.5).max() < 2 / 4096
+            # stale answers: both servos' feedback asked for and left unread, then a move
+            bus._sync_read.txPacket()
+            bus._port.is_using = False  # as the SDK's reader leaves it when it gives up waiting
+            time.sleep(0.05)
+            assert bus._port.ser.in_waiting == 2 * (6 + 15)
+            goal = np.array([0.5 + 100 / 4096, 0.5 - 100 / 4096])
+            bus.cycle(goal, np.array([0.5, 0.5]), 0.05)  # 100 steps in 50 ms
+            time.sleep(0.3)
+            fb = bus.cycle(None)
+            assert fb.fresh
+            assert abs(fb.position_rev - goal).max() < 3 / 4096, fb.position_rev * 4096  # today's, not stale
+            assert bus.late_bytes == 2 * (6 + 15)
+        finally:
+            bus.disable()
+            bus.close()
+
+
+def test_the_servos_answer_throughout_a_slow_plant_reset(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A plant that takes 0.4 s to make (a heavier model, a plugin's own) is made on a thread of the
+    emulator's own: every read the SDK makes meanwhile is answered within its default timeout."""
+    from crawler.wiring import stiffness_plant_factory
+    from hal.feetech.emulator import FeetechEmulator
+    from hal.servo.plant_channel import PlantChannelClient
+    from sim import SimParams
+
+    quick = stiffness_plant_factory(SimParams())
+    slow_ones: list[float | None] = []
+
+    def slow(stiffness: float | None) -> Any:
+        if slow_ones or stiffness is not None:  # the emulator's own first plant is quick
+            slow_ones.append(stiffness)
+            time.sleep(0.4)
+        return quick(stiffness)
+
+    emu = FeetechEmulator("", slow)
+    emu.start()
+    client = PlantChannelClient(emu.channel.describe())
+    port = sdk.PortHandler(emu.port.slave_name)  # the SDK's own timeouts, unpatched (34 ms)
+    try:
+        assert port.setBaudRate(1_000_000)
+        ph = sdk.PacketHandler(0)
+        done = threading.Event()
+        resetter = threading.Thread(target=lambda: (client.reset(3, 7.54), done.set()))
+        resetter.start()
+        answered = lost = 0
+        while not done.is_set():
+            _, result, _ = ph.read2ByteTxRx(port, 1, 56)
+            answered += result == sdk.COMM_SUCCESS
+            lost += result != sdk.COMM_SUCCESS
+        resetter.join()
+        assert slow_ones == [7.54] and lost == 0 and answered > 20, (answered, lost)
+    finally:
+        port.closePort()
+        client.close()
+        emu.stop()
+        emu.close()
+
+
+@pytest.mark.parametrize(
+    ("uri", "says"),
+    [
+        ("feetech:/dev/null?ids=1", "two different ids"),
+        ("feetech:/dev/null?ids=1,2&baudrate=76800", "the SDK cannot open it"),
+        ("feetech:/dev/null?speeed=2", "unknown option"),
+        ("feetech:/dev/null?mm_per_rev=-3", "mm_per_rev must be positive"),
+        ("feetech:?ids=1,2", "expected feetech:PORT"),
+    ],
+)
+def test_bad_uris_are_refused_before_anything_opens(uri: str, says: str) -> None:
+    from hal.errors import DeviceUriError
+    from hal.uri import parse_device_uri
+
+    with pytest.raises(DeviceUriError, match=says):
+        parse_device_uri(uri)
+
+
+def test_a_missing_servo_is_named(tmp_path: Path) -> None:
+    with emulator(tmp_path, "--kind", "feetech") as emu:
+        proc = run("info", "--device", emu.uri.replace("ids=1,2", "ids=1,7"))
+    assert proc.returncode == 1
+    assert "no servo answers as id 7" in proc.stderr
