@@ -116,17 +116,20 @@ def test_a_trial_crawls_as_in_the_sim(tmp_path: Path) -> None:
     spec = {"spine": "spring", "stiffness_n_per_mm": 7.54, "distance_mm": COURSE_MM, "seed": 1}
     with open_robot("sim") as sim:
         expected = run_trial(sim, TrialSpec.from_dict(spec)).time_s
-    with emulator(tmp_path, "--kind", "feetech", "--speed", "2") as emu:
+    # In real time at 100 goals a second: no slot missed on a host slowed to a third of its speed,
+    # 0.5-0.6 % off the sim; at 200 (--speed 2, rate=400) the emulator fell behind (4-5 ms cycles)
+    # and the crawl was 1-5 % slower.
+    with emulator(tmp_path, "--kind", "feetech") as emu:
         proc = run(
             "trial", "--spine", "spring", "--stiffness", "7.54", "--distance", str(COURSE_MM), "--seed", "1",
-            "--device", emu.uri + "&rate=400", "--out", str(tmp_path / "t"), "--rerun", "off", "--json",
+            "--device", emu.uri + "&rate=100", "--out", str(tmp_path / "t"), "--rerun", "off", "--json",
         )  # fmt: skip
         resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
     doc = json.loads(proc.stdout)
     assert doc["status"] == "completed", (doc.get("reason"), proc.stderr)
     assert doc["time_s"] == pytest.approx(expected, rel=0.03), (doc["time_s"], expected)
     assert abs(doc["measured_phase_deg"] - 180) < 5
-    assert doc["loss"]["bus"]["cycles"] > 0 and doc["loss"]["bus"]["failed"] == 0
+    assert doc["loss"]["bus"]["cycles"] > 0 and doc["loss"]["bus"]["failed_cycles"] == 0
     assert resets == [7.54]  # placed anew with the case's spring
     assert "no watchdog of their own" in proc.stderr
 

@@ -394,15 +394,15 @@ class ServoRobot(Robot):
             dt_dev = (now - last) * self.speed
             last = now
             planned = self._next_goal(dt_dev, now)
-            goal, expected = (None, None) if planned is None else planned
+            goal, expected, speed_from = (None, None, None) if planned is None else planned
             try:
                 with self._bus_lock:
                     t0 = time.perf_counter()
-                    if goal is None or expected is None:
+                    if goal is None or speed_from is None:
                         fb = self.bus.cycle(None)
                     else:
                         fb = self.bus.cycle(
-                            self.mapping.to_rev(goal), self.mapping.to_rev(expected), self.lookahead_s
+                            self.mapping.to_rev(goal), self.mapping.to_rev(speed_from), self.lookahead_s
                         )
                     self.cycle_s.append(time.perf_counter() - t0)
             except LinkError as exc:
@@ -419,10 +419,17 @@ class ServoRobot(Robot):
         x = self.osc.run(k, dt_s / k)[-1]
         return np.asarray(np.clip(x, -self._travel_m, self._travel_m), dtype=float)
 
-    def _next_goal(self, dt_dev: float, now: float) -> tuple[FloatArray, FloatArray] | None:
-        """(goal, where the slider should be now), or None while nothing runs. The oscillator runs
-        `lookahead_s` ahead of the run's clock: each goal is the position one lookahead from now,
-        to be reached by then, so the servos keep moving smoothly through a late period."""
+    def _next_goal(self, dt_dev: float, now: float) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """(goal, where the slider should be now, where the goal's speed is measured from), or None
+        while nothing runs. The oscillator runs `lookahead_s` ahead of the run's clock: each goal is
+        the position one lookahead from now, so the servos keep moving through a late period.
+
+        The speed each servo is given is the reference's over the next period, not over the whole
+        lookahead: a speed averaged over 2.5 periods is a moving average of the gait's velocity that
+        cuts its amplitude by 1 − sinc(ωL/2) (3 % at 2.18 Hz and 40 Hz, and the crawl 3–4 % slower at
+        DYNAMIXEL's factory 57,600 baud); over one period it cuts 0.5 %. The bus interface takes a
+        goal, a point and a time (`ServoBus.cycle`: speed = |goal − point| / reach_s), so the third
+        value is the point one lookahead behind the goal at that speed."""
         t_dev = (now - self._t_open) * self.speed
         look = self.lookahead_s
         with self._osc_lock:
@@ -445,9 +452,20 @@ class ServoRobot(Robot):
         self._history.append((t_dev + look, ahead))
         while len(self._history) > 2 and self._history[1][0] <= t_dev:
             self._history.pop(0)
-        (t0, x0), (t1, x1) = self._history[0], self._history[1]
+        here = self._reference_at(t_dev)
+        period = min(self.bus.period_s, look)
+        step = self._reference_at(t_dev + period) - here
+        return ahead, here, ahead - step * (look / period)
+
+    def _reference_at(self, t_dev: float) -> FloatArray:
+        """The reference at device time `t_dev`, between the goals sent (each one lookahead ahead)."""
+        hist = self._history
+        k = 1
+        while k < len(hist) - 1 and hist[k][0] < t_dev:
+            k += 1
+        (t0, x0), (t1, x1) = hist[k - 1], hist[k]
         frac = 1.0 if t1 <= t0 else min(1.0, max(0.0, (t_dev - t0) / (t1 - t0)))
-        return ahead, x0 + (x1 - x0) * frac
+        return np.asarray(x0 + (x1 - x0) * frac, dtype=float)
 
     def _record(self, now: float, goal: FloatArray | None, fb: Feedback) -> None:
         pos = self.mapping.to_m(fb.position_rev)
