@@ -1,0 +1,91 @@
+"""How `ServoRobot` plans each period's goal and speed, judged on servos that do exactly what they
+are told (an in-memory bus: each servo moves toward its goal at the speed it was given)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from hal.robot import Spine
+from hal.servo.bus import BusFacts, Feedback, FloatArray, ServoBus, SliderMapping, Watchdog
+from hal.servo.robot import ServoRobot
+
+RATE_HZ = 40.0  # DYNAMIXEL's default at its factory 57,600 baud: a lookahead of 62.5 ms
+
+
+class IdealServos(ServoBus):
+    """Two servos with no dynamics of their own, on a bus that takes no time."""
+
+    name = "ideal"
+
+    def __init__(self) -> None:
+        self.pos = np.zeros(2)
+        self.goal = np.zeros(2)
+        self.speed = np.zeros(2)
+        self.sent: list[tuple[float, FloatArray]] = []  # (host time, speed rev/s) per cycle with goals
+        self.last = time.perf_counter()
+
+    def open(self) -> BusFacts:
+        inf = (math.inf, math.inf)
+        return BusFacts("ideal", ((-10.0, 10.0),) * 2, inf, inf, False, Watchdog(0.5))
+
+    def enable(self, hold_rev: FloatArray) -> None:
+        self.goal = np.array(hold_rev, dtype=float)
+
+    def cycle(
+        self, goal_rev: FloatArray | None, now_rev: FloatArray | None = None, reach_s: float = 0.0
+    ) -> Feedback:
+        now = time.perf_counter()
+        step = self.speed * (now - self.last)
+        self.pos = self.pos + np.clip(self.goal - self.pos, -step, step)
+        self.last = now
+        if goal_rev is not None and now_rev is not None:
+            self.goal = np.array(goal_rev, dtype=float)
+            self.speed = np.abs(self.goal - np.asarray(now_rev)) / reach_s
+            self.sent.append((now, self.speed.copy()))
+        nan = np.full(2, math.nan)
+        return Feedback(self.pos.copy(), nan, nan)
+
+    def disable(self) -> None:
+        self.speed = np.zeros(2)
+
+    def close(self) -> None:
+        pass
+
+
+def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
+    """Over whole gait cycles the distance the speeds given would cover in their periods equals the
+    reference's own path length: a speed averaged over the 2.5-period lookahead instead would be a
+    moving average of the gait's velocity, 3 % short at 2.18 Hz and 40 Hz."""
+    bus = IdealServos()
+    mm_per_rev = 250.0
+    robot = ServoRobot(
+        bus, "ideal:", SliderMapping((mm_per_rev,) * 2, (1.0, 1.0), (0.0, 0.0)), operator=lambda _: None,
+        rate_hz=RATE_HZ,
+    )  # fmt: skip
+    try:
+        robot.place(Spine("rigid"), 0)
+        cmd = robot.make_waveforms(amplitude_mm=11.0, frequency_hz=2.18, phase_deg=180.0)
+        robot.start(cmd)
+        blocks = [robot.advance(0.25) for _ in range(12)]  # 3 s: 6.5 gait cycles
+        robot.estop()  # (no soft stop to wait for: nothing here to protect)
+    finally:
+        robot.close()
+    assert robot.run_t0_s is not None
+    # on the host's clock (device time = host time since the robot opened, at speed 1)
+    t = np.concatenate([b.time_s for b in blocks]) + robot.run_t0_s + robot._t_open
+    ref_m = np.concatenate([b.command_m for b in blocks])  # the reference at each cycle
+    period = 1.0 / RATE_HZ
+    sent_t = np.array([s[0] for s in bus.sent])
+    sent_v = np.array([s[1] for s in bus.sent]) * mm_per_rev  # mm/s
+    # the periods that start after the oscillator's start has settled and end within the record
+    steady = (sent_t > t[0] + 1.5) & (sent_t + period < t[-1])
+    ahead = np.stack([np.interp(sent_t[steady] + period, t, ref_m[:, i]) for i in range(2)], axis=1)
+    now = np.stack([np.interp(sent_t[steady], t, ref_m[:, i]) for i in range(2)], axis=1)
+    path_mm = np.abs(ahead - now).sum(axis=0) * 1e3  # the reference's own path, period by period
+    covered_mm = (sent_v[steady] * period).sum(axis=0)
+    ratio = covered_mm / path_mm
+    # 1.0012-1.0016 seen (a speed is never below one unit); the lookahead's average speed gave 0.964
+    assert np.all(np.abs(ratio - 1) < 0.005), ratio
