@@ -48,7 +48,7 @@ def free_port() -> int:
 
 @contextmanager
 def device_process(
-    argv: list[str], *, cwd: Path | None = None
+    argv: list[str], *, cwd: Path | None = None, env: dict[str, str] | None = None
 ) -> Iterator[tuple[str, subprocess.Popen[str]]]:
     """A device in a process of its own (an emulator, a firmware build): yields the URI it prints on
     its first stdout line and the process; SIGTERM (then SIGKILL) and its pipes closed on the way out."""
@@ -58,7 +58,7 @@ def device_process(
         stderr=subprocess.PIPE,
         text=True,
         cwd=cwd,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        env={**(env or os.environ), "PYTHONUNBUFFERED": "1"},
     )
     try:
         assert proc.stdout is not None
