@@ -3,6 +3,7 @@ are told (an in-memory bus: each servo moves toward its goal at the speed it was
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -89,3 +90,43 @@ def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
     ratio = covered_mm / path_mm
     # 1.0012-1.0016 seen (a speed is never below one unit); the lookahead's average speed gave 0.964
     assert np.all(np.abs(ratio - 1) < 0.005), ratio
+
+
+class LossyServos(IdealServos):
+    """Every fifth answer lost: the bus returns the last readings, not fresh."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.n = 0
+        self.stale = 0
+        self.kept: Feedback | None = None
+
+    def cycle(
+        self, goal_rev: FloatArray | None, now_rev: FloatArray | None = None, reach_s: float = 0.0
+    ) -> Feedback:
+        fb = super().cycle(goal_rev, now_rev, reach_s)
+        self.n += 1
+        if self.n % 5 == 0 and self.kept is not None:
+            self.stale += 1
+            return Feedback(self.kept.position_rev, self.kept.current_a, self.kept.load_pct, fresh=False)
+        self.kept = fb
+        return fb
+
+
+def test_cycles_with_no_new_reading_are_counted_and_said() -> None:
+    from trials.report import loss_of
+
+    bus = LossyServos()
+    robot = ServoRobot(bus, "lossy:", SliderMapping((250.0,) * 2, (1.0, 1.0), (0.0, 0.0)), rate_hz=200.0)
+    try:
+        time.sleep(0.5)
+        loss = robot.session.loss.as_dict()
+    finally:
+        robot.close()
+    assert loss["stale_cycles"] == loss["cycles"] // 5 or loss["stale_cycles"] == (loss["cycles"] + 1) // 5, (
+        loss
+    )
+    assert loss["failed_cycles"] == 0
+    row = {"loss_json": json.dumps(loss)}
+    summary = loss_of(row)["summary"]
+    assert f"{loss['stale_cycles']} with no new reading" in summary and "none failed" in summary

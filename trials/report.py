@@ -111,6 +111,7 @@ def _servo_bus(row: dict[str, Any]) -> dict[str, Any] | None:
     bus = {k: loss.get(k) for k in (*keys, "realtime")}
     bus["failed_cycles"] = int(bus["failed_cycles"] or 0)
     bus["missed_slots"] = int(bus["missed_slots"] or 0)
+    bus["stale_cycles"] = int(loss.get("stale_cycles") or 0)  # None in rows stored before it was counted
     return bus
 
 
@@ -121,6 +122,8 @@ def _bus_summary(bus: dict[str, Any]) -> str:
     text = f"servo bus: {bus['cycles']} cycles{rate}, "
     text += "none failed" if not failed else f"LOSS: {failed} failed"
     text += f", {bus['missed_slots']} slot{'s' if bus['missed_slots'] != 1 else ''} missed"
+    if bus.get("stale_cycles"):  # answers lost (a polled bus) or none due yet (CAN between messages)
+        text += f", {bus['stale_cycles']} with no new reading"
     med, p99 = bus.get("cycle_median_us"), bus.get("cycle_p99_us")
     if isinstance(med, (int, float)) and isinstance(p99, (int, float)):
         text += f", cycle {med / 1e3:.1f} ms (p99 {p99 / 1e3:.1f} ms)"

@@ -180,14 +180,20 @@ class BusFacts:
 
 @dataclass(slots=True)
 class Feedback:
-    """One bus cycle's readings."""
+    """One bus cycle's readings (docs/servos.md, "Writing a family").
 
-    position_rev: FloatArray
+    `faults`: what the servos reported this cycle, mapped from their own error bits; WATCHDOG,
+    OVERCURRENT and INTERNAL put the robot in FAULT (the run ends, the servos are stopped), the
+    others are recorded. `fresh` False: nothing new arrived this cycle (a polled bus's lost answer,
+    CAN between two cyclic messages); the values are the last ones, and the robot counts the cycle
+    in its `stale_cycles`."""
+
+    position_rev: FloatArray  # the servos' own rotation; the SliderMapping turns it into mm
     current_a: FloatArray  # NaN where the servo does not measure current
     load_pct: FloatArray  # NaN where the servo reports current instead
     faults: fp.FaultFlags = field(default_factory=lambda: fp.FaultFlags(0))
     bus_voltage_v: float = math.nan
-    fresh: bool = True  # False: nothing new arrived this cycle (CAN between cyclic messages)
+    fresh: bool = True
 
 
 class ServoBus(ABC):

@@ -93,6 +93,7 @@ class _Loss:
         r = self._robot
         cyc = r.cycle_s[-4096:]  # the latest cycles: a long session's median without its whole history
         out: dict[str, Any] = {"cycles": r.samples_taken, "failed_cycles": r.failed_cycles}
+        out["stale_cycles"] = r.stale_cycles  # feedback not fresh (Feedback.fresh, docs/servos.md)
         out["missed_slots"], out["rate_hz"] = r.missed, r.rate_hz
         out["cycle_median_us"] = round(float(np.median(cyc)) * 1e6, 1) if cyc else None
         out["cycle_p99_us"] = round(float(np.percentile(cyc, 99)) * 1e6, 1) if cyc else None
@@ -270,6 +271,7 @@ class ServoRobot(Robot):
         self._given = 0  # samples handed out by advance()
         self.samples_taken = 0
         self.failed_cycles = 0
+        self.stale_cycles = 0  # cycles whose feedback held no new reading (the last ones, repeated)
         self.missed = 0
         self.cycle_s: list[float] = []
         self._late: list[float] = []
@@ -468,6 +470,8 @@ class ServoRobot(Robot):
         return np.asarray(x0 + (x1 - x0) * frac, dtype=float)
 
     def _record(self, now: float, goal: FloatArray | None, fb: Feedback) -> None:
+        if not fb.fresh:
+            self.stale_cycles += 1
         pos = self.mapping.to_m(fb.position_rev)
         if goal is not None:
             self._last_cmd_m = goal
