@@ -57,7 +57,7 @@ REALTIME = {
     "test_conformance.py",
     "test_conformance_c_firmware.py",
     "test_dynamixel.py",
-    "test_feetech.py",
+    "test_feetech_device.py",
     "test_firmware.py",
     "test_firmware_wire.py",
     "test_hal_faults.py",

@@ -5,20 +5,15 @@ against the sim, the host killed mid-trial, late answers, bad URIs refused befor
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from tests.emulator import emulator
-from tests.servo_helpers import COURSE_MM, run
+from tests.servo_helpers import run
 
 sdk = pytest.importorskip("scservo_sdk")
 
@@ -103,101 +98,6 @@ def test_info_says_the_servos_have_no_watchdog_and_what_that_means(tmp_path: Pat
         assert "servo watchdog: none (these servos have no watchdog" in text.stdout
         # nothing was energized: info never turns the torque on
         assert not [e for e in emu.events() if e["event"] == "torque_on"]
-
-
-def test_a_trial_crawls_as_in_the_sim(tmp_path: Path) -> None:
-    """`crawler trial` through feetech: at the paper's 7.54 N/mm, within 3 % of the sim's time, at
-    the commanded phase. (The five Table 3 cases, in the paper's order, are run by
-    `python bench/servo_table3_bench.py`: 0.3–1.1 % off the sim, docs/servos.md.)"""
-    from crawler.wiring import open_robot
-    from trials.spec import TrialSpec
-    from trials.trial import run_trial
-
-    spec = {"spine": "spring", "stiffness_n_per_mm": 7.54, "distance_mm": COURSE_MM, "seed": 1}
-    with open_robot("sim") as sim:
-        expected = run_trial(sim, TrialSpec.from_dict(spec)).time_s
-    # In real time at 100 goals a second: no slot missed on a host slowed to a third of its speed,
-    # 0.5-0.6 % off the sim; at 200 (--speed 2, rate=400) the emulator fell behind (4-5 ms cycles)
-    # and the crawl was 1-5 % slower.
-    with emulator(tmp_path, "--kind", "feetech") as emu:
-        proc = run(
-            "trial", "--spine", "spring", "--stiffness", "7.54", "--distance", str(COURSE_MM), "--seed", "1",
-            "--device", emu.uri + "&rate=100", "--out", str(tmp_path / "t"), "--rerun", "off", "--json",
-        )  # fmt: skip
-        resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
-    doc = json.loads(proc.stdout)
-    assert doc["status"] == "completed", (doc.get("reason"), proc.stderr)
-    assert doc["time_s"] == pytest.approx(expected, rel=0.03), (doc["time_s"], expected)
-    assert abs(doc["measured_phase_deg"] - 180) < 5
-    assert doc["loss"]["bus"]["cycles"] > 0 and doc["loss"]["bus"]["failed_cycles"] == 0
-    assert resets == [7.54]  # placed anew with the case's spring
-    assert "no watchdog of their own" in proc.stderr
-
-
-def test_a_killed_host_leaves_the_servos_torqued_at_their_last_goals(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """What the STS3215 does, emulated: no watchdog, so nothing stops it."""
-    with emulator(tmp_path, "--kind", "feetech") as emu:
-        host = subprocess.Popen(
-            [sys.executable, "-m", "crawler", "drive", "--device", emu.uri, "--duration", "60"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        try:
-            emu.wait_for("mark", 60)  # the run started
-            time.sleep(0.5)
-            os.kill(host.pid, signal.SIGKILL)  # no stop, no torque off
-            _, stderr = host.communicate(timeout=10)
-        finally:
-            if host.poll() is None:
-                host.kill()
-                host.wait()
-        assert "no watchdog of their own" in stderr  # it was said before anything moved
-        time.sleep(0.3)
-        port = _sdk_port(emu.uri, monkeypatch)
-        ph = sdk.PacketHandler(0)
-        try:
-            for sid in (1, 2):
-                torque, result, _ = ph.read1ByteTxRx(port, sid, 40)
-                assert (torque, result) == (1, sdk.COMM_SUCCESS)  # still powered
-                goal, _, _ = ph.read2ByteTxRx(port, sid, 42)
-                pos, _, _ = ph.read2ByteTxRx(port, sid, 56)
-                assert abs(pos - goal) <= 3, (sid, pos, goal)  # holding the last goal it was sent
-        finally:
-            port.closePort()
-    assert not [e for e in emu.events() if e["event"] == "torque_off"]
-
-
-def test_late_answers_are_dropped_not_taken_for_the_next_cycles(tmp_path: Path) -> None:
-    """A host that gave up on an answer (the SDK's timeout) finds it in its buffer at the next
-    question, and the SDK takes the first packet with a matching id: the bus drops what is waiting
-    before each question, so every cycle reads its own answers. The bus alone, no robot thread."""
-    from hal.feetech.bus import FeetechBus
-
-    with emulator(tmp_path, "--kind", "feetech") as emu:
-        bus = FeetechBus(_port(emu.uri), (1, 2), 1_000_000)
-        try:
-            bus.open()
-            bus.enable(np.array([0.5, 0.5]))  # hold at 2048 steps
-            first = bus.cycle(None)
-            assert first.fresh and abs(first.position_rev - 0.5).max() < 2 / 4096
-            # stale answers: both servos' feedback asked for and left unread, then a move
-            bus._sync_read.txPacket()
-            bus._port.is_using = False  # as the SDK's reader leaves it when it gives up waiting
-            time.sleep(0.05)
-            assert bus._port.ser.in_waiting == 2 * (6 + 15)
-            goal = np.array([0.5 + 100 / 4096, 0.5 - 100 / 4096])
-            bus.cycle(goal, np.array([0.5, 0.5]), 0.05)  # 100 steps in 50 ms
-            time.sleep(0.3)
-            fb = bus.cycle(None)
-            assert fb.fresh
-            assert abs(fb.position_rev - goal).max() < 3 / 4096, fb.position_rev * 4096  # today's, not stale
-            assert bus.late_bytes == 2 * (6 + 15)
-        finally:
-            bus.disable()
-            bus.close()
 
 
 def test_the_servos_answer_throughout_a_slow_plant_reset(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -61,6 +61,7 @@ from hal.servo.bus import (
     FloatArray,
     ServoBus,
     SliderMapping,
+    drop_waiting,
     floats,
     parse_query,
     two_ids,
@@ -172,13 +173,7 @@ class FeetechBus(ServoBus):
         return value
 
     def _drop_late(self) -> None:
-        """Answers that arrive after the SDK stopped waiting for them stay in the port's buffer,
-        and its reader takes the first packet with a matching id: drop them before each question."""
-        ser = self._port.ser
-        waiting = ser.in_waiting
-        if waiting:
-            self.late_bytes += waiting
-            ser.reset_input_buffer()
+        self.late_bytes += drop_waiting(self._port.ser)
 
     # -------------------------------------------------------------- ServoBus
     def open(self) -> BusFacts:

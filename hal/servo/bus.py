@@ -14,6 +14,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,6 +31,7 @@ __all__ = [
     "ServoBus",
     "SliderMapping",
     "Watchdog",
+    "drop_waiting",
     "floats",
     "parse_query",
     "per_servo",
@@ -260,6 +262,16 @@ class PlantLink(ABC):
 
     @abstractmethod
     def close(self) -> None: ...
+
+
+def drop_waiting(port: Any) -> int:
+    """Drop what waits in a pyserial port's input; the bytes dropped. Call it before each question
+    on a polled bus: an answer that came after the SDK gave up waiting stays in the buffer, and the
+    vendors' SDKs take the first packet with a matching id for the answer to the next question."""
+    waiting = int(port.in_waiting)
+    if waiting:
+        port.reset_input_buffer()
+    return waiting
 
 
 def per_servo(values: Sequence[float]) -> tuple[float, ...]:

@@ -13,6 +13,7 @@ The host side
 
 The URI
     `parse_query` (`kind:BASE?k=v&…` and `config=FILE`), `floats`, `two_ids`, `refuse_blank`;
+    `drop_waiting` (empty a polled port's input before each question);
     `DeviceUriError` for a URI that is wrong, `LinkError` for a bus that failed.
 
 The emulator side
@@ -35,6 +36,7 @@ from hal.servo.bus import (
     ServoBus,
     SliderMapping,
     Watchdog,
+    drop_waiting,
     floats,
     parse_query,
     refuse_blank,
@@ -63,6 +65,7 @@ __all__ = [
     "SliderMapping",
     "Watchdog",
     "connect",
+    "drop_waiting",
     "floats",
     "parse_query",
     "refuse_blank",

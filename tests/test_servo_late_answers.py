@@ -1,0 +1,76 @@
+"""Late answers on the polled serial buses: an answer that came after its question gave up on it
+must not be taken for the next one's. Each family's bus alone against its emulator."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.emulator import emulator
+
+pytest.importorskip("scservo_sdk")
+pytest.importorskip("dynamixel_sdk")
+
+
+def _port(uri: str) -> str:
+    return uri.partition(":")[2].partition("?")[0]
+
+
+def test_feetech_drops_late_answers_before_each_question(tmp_path: Path) -> None:
+    """A host that gave up on an answer (the SDK's timeout) finds it in its buffer at the next
+    question, and the SDK takes the first packet with a matching id: the bus drops what is waiting
+    before each question, so every cycle reads its own answers. The bus alone, no robot thread."""
+    from hal.feetech.bus import FeetechBus
+
+    with emulator(tmp_path, "--kind", "feetech") as emu:
+        bus = FeetechBus(_port(emu.uri), (1, 2), 1_000_000)
+        try:
+            bus.open()
+            bus.enable(np.array([0.5, 0.5]))  # hold at 2048 steps
+            first = bus.cycle(None)
+            assert first.fresh and abs(first.position_rev - 0.5).max() < 2 / 4096
+            # stale answers: both servos' feedback asked for and left unread, then a move
+            bus._sync_read.txPacket()
+            bus._port.is_using = False  # as the SDK's reader leaves it when it gives up waiting
+            time.sleep(0.05)
+            assert bus._port.ser.in_waiting == 2 * (6 + 15)
+            goal = np.array([0.5 + 100 / 4096, 0.5 - 100 / 4096])
+            bus.cycle(goal, np.array([0.5, 0.5]), 0.05)  # 100 steps in 50 ms
+            time.sleep(0.3)
+            fb = bus.cycle(None)
+            assert fb.fresh
+            assert abs(fb.position_rev - goal).max() < 3 / 4096, fb.position_rev * 4096  # today's, not stale
+            assert bus.late_bytes == 2 * (6 + 15)
+        finally:
+            bus.disable()
+            bus.close()
+
+
+def test_dynamixel_takes_no_late_answer_for_the_next(tmp_path: Path) -> None:
+    """An answer that came after the SDK gave up waiting for it is not taken for the next question's:
+    ROBOTIS's SDK empties the port's input before every packet it sends (PortHandler.clearPort;
+    Feetech's only flushes its output, and hal.feetech drops the input itself). The bus alone."""
+    from hal.dynamixel.bus import DynamixelBus
+
+    with emulator(tmp_path, "--dynamixel", "?baudrate=1000000") as emu:
+        bus = DynamixelBus(_port(emu.uri), (1, 2), 1_000_000, fast=True, watchdog_ms=250)
+        try:
+            bus.open()
+            bus.enable(np.array([0.5, 0.5]))  # hold at 2048 pulses
+            assert bus.cycle(None).fresh
+            bus._sync_read.txPacket()  # both servos' feedback asked for and left unread
+            bus._port.is_using = False  # as the SDK's reader leaves it when it gives up waiting
+            time.sleep(0.05)
+            assert bus._port.ser.in_waiting > 0
+            goal = np.array([0.5 + 100 / 4096, 0.5 - 100 / 4096])
+            bus.cycle(goal, np.array([0.5, 0.5]), 0.05)  # 100 pulses in 50 ms
+            time.sleep(0.3)
+            fb = bus.cycle(None)
+            assert fb.fresh
+            assert abs(fb.position_rev - goal).max() < 3 / 4096, fb.position_rev * 4096  # today's, not stale
+        finally:
+            bus.disable()
+            bus.close()
