@@ -1,6 +1,6 @@
-"""Feetech STS3215: the emulator judged by Feetech's own client (feetech-servo-sdk), and the family
-end to end: info (and what it says of the missing watchdog), a trial and the five Table 3 cases
-against the sim, the host killed mid-trial, late answers, bad URIs refused before anything opens."""
+"""Feetech STS3215: the emulator judged by Feetech's own client (feetech-servo-sdk), `info` and what it
+says of the missing watchdog, the servos answering through a slow plant reset, a missing servo
+named, bad URIs refused before anything opens. The real-time ones are in test_feetech_device.py."""
 
 from __future__ import annotations
 
