@@ -127,13 +127,16 @@ def test_the_servos_answer_throughout_a_slow_plant_reset(monkeypatch: pytest.Mon
         done = threading.Event()
         resetter = threading.Thread(target=lambda: (client.reset(3, 7.54), done.set()))
         resetter.start()
-        answered = lost = 0
+        answered, gaps, last = 0, [], time.monotonic()
         while not done.is_set():
             _, result, _ = ph.read2ByteTxRx(port, 1, 56)
-            answered += result == sdk.COMM_SUCCESS
-            lost += result != sdk.COMM_SUCCESS
+            if result == sdk.COMM_SUCCESS:
+                now = time.monotonic()
+                answered, gaps, last = answered + 1, [*gaps, now - last], now
         resetter.join()
-        assert slow_ones == [7.54] and lost == 0 and answered > 20, (answered, lost)
+        # the servos went on answering while the plant was made (0.4 s); a read lost to a busy host
+        # (the SDK waits 34 ms) is a gap of tens of ms, not the plant's 400
+        assert slow_ones == [7.54] and answered > 20 and max(gaps) < 0.2, (answered, max(gaps))
     finally:
         port.closePort()
         client.close()

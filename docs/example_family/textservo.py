@@ -15,8 +15,6 @@ servos (torque off) when no line has come for 200 ms while they are on: its watc
 from __future__ import annotations
 
 import math
-import os
-import select
 from typing import Any
 
 import numpy as np
@@ -127,20 +125,22 @@ def open_robot(text: str, limits: Any = None, **robot_options: Any) -> Any:
     )
 
 
-class TextServoEmulator(servo.ServoEmulator):
-    """Two servos and their board on a pty, over the sim crawler (`crawler emulate --kind textservo`)."""
+class TextServoEmulator(servo.SerialServoEmulator):
+    """Two servos and their board on a pty, over the sim crawler (`crawler emulate --kind textservo`);
+    the base carries the pty and the wire's timing at `baudrate`."""
+
+    baudrate = 115200
 
     def __init__(self, spec: str, make_plant: Any, *, speed: float = 1.0, events: Any = None) -> None:
         if spec:
             raise servo.DeviceUriError(f"--kind textservo {spec!r}: this emulator takes no options")
-        super().__init__(make_plant, n_servos=2, speed=speed, events=events)
-        self.pty, self.rx = servo.Pty(), b""
+        super().__init__(make_plant, link=None, n_servos=2, speed=speed, events=events)
         self.mapping = servo.SliderMapping((250.0, 250.0), (1.0, 1.0), (0.0, 0.0))
         self.goal_rev, self.speed_rev_s = np.zeros(2), np.full(2, np.inf)
         self.pos_rev, self.current_a, self.heard_s = np.zeros(2), np.zeros(2), 0.0
 
     def describe(self) -> str:  # the URI carries the plant channel and the time scale
-        return f"textservo:{self.pty.slave_name}?plant={self.channel.describe()}&speed={self.speed:g}"
+        return f"textservo:{self.port.slave_name}?plant={self.channel.describe()}&speed={self.speed:g}"
 
     def targets(self) -> tuple[servo.FloatArray, servo.FloatArray]:
         return self.mapping.to_m(self.goal_rev), self.speed_rev_s * 0.25  # rev/s × 250 mm/rev in m/s
@@ -155,17 +155,13 @@ class TextServoEmulator(servo.ServoEmulator):
             self.limp[:] = True  # the board's watchdog: torque off
             self.log("watchdog_trip", quiet_ms=round((self.now_s - self.heard_s) * 1e3, 1))
 
-    def service(self, timeout_s: float) -> None:
-        if select.select([self.pty.master], [], [], timeout_s)[0]:
-            try:
-                self.rx += os.read(self.pty.master, 4096)
-            except OSError:
-                return
+    def parse(self, arrived: float) -> None:  # each whole line, answered at the wire's pace
         while b"\n" in self.rx:
-            line, self.rx = self.rx.split(b"\n", 1)
+            line, _, rest = bytes(self.rx).partition(b"\n")
+            self.rx[:] = rest
+            end = self.receive(arrived, len(line) + 1)
             self.heard_s = self.now_s
-            answer = self.answer(line.decode(errors="replace").split())
-            os.write(self.pty.master, answer.encode() + b"\n")
+            self.send(self.answer(line.decode(errors="replace").split()).encode() + b"\n", end)
 
     def answer(self, words: list[str]) -> str:
         if words == ["I"]:
@@ -179,10 +175,6 @@ class TextServoEmulator(servo.ServoEmulator):
             self.speed_rev_s = np.array([float(w) / 1000 for w in words[3:5]])
         mA = np.round(self.current_a * 1000).astype(int)
         return "P " + " ".join(str(round(x * 1000)) for x in self.pos_rev) + f" {mA[0]} {mA[1]} 0"
-
-    def close(self) -> None:
-        super().close()
-        self.pty.close()
 
 
 BACKEND = servo.Backend(

@@ -46,6 +46,8 @@ from hal.servo.bus import (
     ServoBus,
     SliderMapping,
     Watchdog,
+    encoder_mapping,
+    encoder_mapping_query,
     floats,
     parse_query,
     two_ids,
@@ -325,29 +327,18 @@ def parse_ids(opts: dict[str, str], where: str) -> tuple[int, int]:
 
 def mapping_from(opts: dict[str, str], text: str) -> SliderMapping:
     """mm_per_rev, dir, and zero in pulses (4096 a revolution; 2048 is the middle of the range)."""
-    zero = floats(opts.get("zero", str(CENTRE_PULSES)), "zero", 2, text)
-    if not all(0 <= z < PULSES_PER_REV for z in zero):  # a position the servo can report (one turn)
-        raise DeviceUriError(f"{text}: zero={opts['zero']!r}: a position 0..{PULSES_PER_REV - 1} in pulses")
-    return SliderMapping(
-        floats(opts.get("mm_per_rev", str(DEFAULT_MM_PER_REV)), "mm_per_rev", 2, text),
-        floats(opts.get("dir", "1"), "dir", 2, text),
-        tuple(z / PULSES_PER_REV for z in zero),
+    return encoder_mapping(
+        opts,
+        text,
+        counts_per_rev=PULSES_PER_REV,
+        centre=CENTRE_PULSES,
+        unit="pulses",
+        mm_per_rev=DEFAULT_MM_PER_REV,
     )
 
 
 def mapping_query(mapping: SliderMapping) -> str:
-    """The URI keys that say `mapping` (dir and zero only where they differ from the defaults)."""
-
-    def join(values: tuple[float, ...]) -> str:
-        return f"{values[0]:g}" if len(set(values)) == 1 else ",".join(f"{v:g}" for v in values)
-
-    parts = [f"mm_per_rev={join(mapping.mm_per_rev)}"]
-    if any(d != 1.0 for d in mapping.direction):
-        parts.append(f"dir={join(mapping.direction)}")
-    zero = tuple(z * PULSES_PER_REV for z in mapping.zero_rev)
-    if any(z != CENTRE_PULSES for z in zero):
-        parts.append(f"zero={join(zero)}")
-    return "&".join(parts)
+    return encoder_mapping_query(mapping, counts_per_rev=PULSES_PER_REV, centre=CENTRE_PULSES)
 
 
 def parse_uri(text: str) -> dict[str, Any]:

@@ -14,19 +14,15 @@ sliders move as the plant's servos do), and current in any mode but position con
 
 from __future__ import annotations
 
-import errno
 import math
 import os
-import select
 import struct
-import time
 from collections.abc import Callable
 from typing import IO
 from urllib.parse import parse_qsl
 
 import numpy as np
 
-from hal.device_io import Pty
 from hal.dynamixel.bus import mapping_from, mapping_query, parse_ids
 from hal.dynamixel.table import (
     ADDR,
@@ -54,7 +50,7 @@ from hal.dynamixel.table import (
 from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
 from hal.servo.bus import FloatArray, refuse_blank
-from hal.servo.emulator import PlantFactory, ServoEmulator
+from hal.servo.emulator import PlantFactory, SerialServoEmulator
 
 __all__ = ["DynamixelEmulator", "EmulatedServo", "parse_emulator_spec"]
 
@@ -144,7 +140,7 @@ def parse_emulator_spec(spec: str) -> tuple[str, dict[str, str]]:
     return link, opts
 
 
-class DynamixelEmulator(ServoEmulator):
+class DynamixelEmulator(SerialServoEmulator):
     """`crawler emulate --dynamixel [LINK][?ids=1,2&baudrate=57600&model=XM430-W350]`."""
 
     def __init__(
@@ -171,16 +167,11 @@ class DynamixelEmulator(ServoEmulator):
         self.mapping = mapping_from(opts, f"--dynamixel {spec}")
         if link and os.path.dirname(link) and not os.path.isdir(os.path.dirname(link)):
             raise DeviceUriError(f"--dynamixel {link}: no folder {os.path.dirname(link)}")
-        super().__init__(make_plant, n_servos=2, speed=speed, events=events)
+        super().__init__(make_plant, link=link, n_servos=2, speed=speed, events=events)
         self.model = MODELS[model_name]
         self.servos = [EmulatedServo(self.model, i) for i in ids]
         for s in self.servos:
             s.set("baud_rate", by_rate[int(baud)])
-        self.port = Pty(link or None)  # we speak DYNAMIXEL on its master
-        self.fd = self.port.master
-        self._rx = bytearray()
-        self._out: list[tuple[float, bytes]] = []  # (wall time the last byte arrives, bytes)
-        self._bus_free = 0.0
         self._on_die = on_die
         self.packets_in = 0
         self._prev_pos = self.plant.state().position_m.copy()
@@ -189,10 +180,6 @@ class DynamixelEmulator(ServoEmulator):
     @property
     def baudrate(self) -> int:
         return BAUD_RATES[self.servos[0].table[ADDR["baud_rate"]]]
-
-    def wire_s(self, n_bytes: int) -> float:
-        """8N1: ten bits a byte."""
-        return n_bytes * 10 / self.baudrate
 
     def describe(self) -> str:
         ids = ",".join(str(s.servo_id) for s in self.servos)
@@ -255,40 +242,8 @@ class DynamixelEmulator(ServoEmulator):
                     self.log("servos_stopped", id=s.servo_id)
 
     # ------------------------------------------------------------------ the wire
-    def service(self, timeout_s: float) -> None:
-        self._flush()
-        wait = timeout_s
-        if self._out:
-            wait = max(0.0, min(wait, self._out[0][0] - time.monotonic()))
-        r, _, _ = select.select([self.fd], [], [], wait)
-        if r:
-            try:
-                data = os.read(self.fd, 65536)
-            except (BlockingIOError, InterruptedError):
-                data = b""
-            except OSError as exc:
-                if exc.errno != errno.EIO:
-                    raise
-                data = b""
-            if data:
-                self._rx += data
-                self._parse(time.monotonic())
-        self._flush()
-
-    def _flush(self) -> None:
-        now = time.monotonic()
-        while self._out and self._out[0][0] <= now:
-            _, data = self._out.pop(0)
-            try:
-                os.write(self.fd, data)
-            except BlockingIOError:
-                pass  # nobody reads: the bytes are lost, as on a wire
-            except OSError as exc:
-                if exc.errno != errno.EIO:
-                    raise
-
-    def _parse(self, arrived: float) -> None:
-        buf = self._rx
+    def parse(self, arrived: float) -> None:
+        buf = self.rx
         while True:
             start = buf.find(HEADER)
             if start < 0:
@@ -307,8 +262,7 @@ class DynamixelEmulator(ServoEmulator):
             packet = bytes(buf[:total])
             del buf[:total]
             # The instruction's last byte reaches the servos this long after the host wrote it.
-            end = max(arrived, self._bus_free) + self.wire_s(total)
-            self._bus_free = end
+            end = self.receive(arrived, total)  # its last byte reaches the servos
             crc = packet[-2] | (packet[-1] << 8)
             if crc16(packet[:-2]) != crc:
                 self._answer_crc_error(packet, end)
@@ -335,12 +289,7 @@ class DynamixelEmulator(ServoEmulator):
         return self._queue(servo, packet, end)
 
     def _queue(self, servo: EmulatedServo, packet: bytes, end: float) -> float:
-        start = max(end, self._bus_free) + servo.table[ADDR["return_delay_time"]] * RETURN_DELAY_S_PER_UNIT
-        done = start + self.wire_s(len(packet))
-        self._bus_free = done
-        self._out.append((done, packet))
-        self._out.sort(key=lambda item: item[0])
-        return done
+        return self.send(packet, end, servo.table[ADDR["return_delay_time"]] * RETURN_DELAY_S_PER_UNIT)
 
     def _heard(self, servo_id: int) -> None:
         for s in self.servos:
@@ -437,7 +386,3 @@ class DynamixelEmulator(ServoEmulator):
             crc = crc16(packet)
             packet += bytes([crc & 0xFF, crc >> 8])
         self._queue(servos[0], bytes(packet), end)
-
-    def close(self) -> None:
-        super().close()
-        self.port.close()

@@ -62,6 +62,8 @@ from hal.servo.bus import (
     ServoBus,
     SliderMapping,
     drop_waiting,
+    encoder_mapping,
+    encoder_mapping_query,
     floats,
     parse_query,
     two_ids,
@@ -318,14 +320,18 @@ def parse_ids(opts: dict[str, str], where: str) -> tuple[int, int]:
 
 def mapping_from(opts: dict[str, str], text: str) -> SliderMapping:
     """mm_per_rev, dir, and zero in steps (4096 a revolution; 2048 is the middle of the range)."""
-    zero = floats(opts.get("zero", str(CENTRE_STEPS)), "zero", 2, text)
-    if not all(0 <= z < STEPS_PER_REV for z in zero):
-        raise DeviceUriError(f"{text}: zero={opts['zero']!r}: a position 0..{STEPS_PER_REV - 1} in steps")
-    return SliderMapping(
-        floats(opts.get("mm_per_rev", str(DEFAULT_MM_PER_REV)), "mm_per_rev", 2, text),
-        floats(opts.get("dir", "1"), "dir", 2, text),
-        tuple(z / STEPS_PER_REV for z in zero),
+    return encoder_mapping(
+        opts,
+        text,
+        counts_per_rev=STEPS_PER_REV,
+        centre=CENTRE_STEPS,
+        unit="steps",
+        mm_per_rev=DEFAULT_MM_PER_REV,
     )
+
+
+def mapping_query(mapping: SliderMapping) -> str:
+    return encoder_mapping_query(mapping, counts_per_rev=STEPS_PER_REV, centre=CENTRE_STEPS)
 
 
 def parse_uri(text: str) -> dict[str, Any]:

@@ -20,20 +20,16 @@ overheat: Status stays 0) and the Lock's flash persistence.
 
 from __future__ import annotations
 
-import errno
 import math
 import os
-import select
-import time
 from collections.abc import Callable
 from typing import IO
 from urllib.parse import parse_qsl
 
 import numpy as np
 
-from hal.device_io import Pty
 from hal.errors import DeviceUriError
-from hal.feetech.bus import DEFAULT_BAUDRATE, mapping_from, parse_ids
+from hal.feetech.bus import DEFAULT_BAUDRATE, mapping_from, mapping_query, parse_ids
 from hal.feetech.table import (
     ADDR,
     BAUD_RATES,
@@ -56,7 +52,7 @@ from hal.feetech.table import (
 )
 from hal.plant import PlantBlock
 from hal.servo.bus import FloatArray, refuse_blank
-from hal.servo.emulator import PlantFactory, ServoEmulator
+from hal.servo.emulator import PlantFactory, SerialServoEmulator
 
 __all__ = ["EmulatedServo", "FeetechEmulator", "parse_emulator_spec"]
 
@@ -140,7 +136,7 @@ def parse_emulator_spec(spec: str) -> tuple[str, dict[str, str]]:
     return link, opts
 
 
-class FeetechEmulator(ServoEmulator):
+class FeetechEmulator(SerialServoEmulator):
     """`crawler emulate --kind feetech [LINK][?ids=1,2&baudrate=1000000]`."""
 
     def __init__(
@@ -166,16 +162,11 @@ class FeetechEmulator(ServoEmulator):
         self.mapping = mapping_from(opts, where)
         if link and os.path.dirname(link) and not os.path.isdir(os.path.dirname(link)):
             raise DeviceUriError(f"{where}: no folder {os.path.dirname(link)}")
-        super().__init__(make_plant, n_servos=2, speed=speed, events=events)
+        super().__init__(make_plant, link=link, n_servos=2, speed=speed, events=events)
         self.model = MODELS[model_name]
         self.servos = [EmulatedServo(self.model, i) for i in ids]
         for s in self.servos:
             s.set("baud_rate", by_rate[int(baud)])
-        self.port = Pty(link or None)  # we speak the STS protocol on its master
-        self.fd = self.port.master
-        self._rx = bytearray()
-        self._out: list[tuple[float, bytes]] = []  # (wall time the last byte arrives, bytes)
-        self._bus_free = 0.0
         self._on_die = on_die
         self.packets_in = 0
         self._prev_pos = self.plant.state().position_m.copy()
@@ -185,19 +176,9 @@ class FeetechEmulator(ServoEmulator):
     def baudrate(self) -> int:
         return BAUD_RATES[self.servos[0].table[ADDR["baud_rate"]]]
 
-    def wire_s(self, n_bytes: int) -> float:
-        """8N1: ten bits a byte."""
-        return n_bytes * 10 / self.baudrate
-
     def describe(self) -> str:
         ids = ",".join(str(s.servo_id) for s in self.servos)
-        m = self.mapping
-        parts = [f"ids={ids}", f"baudrate={self.baudrate}", f"mm_per_rev={m.mm_per_rev[0]:g}"]
-        if any(d != 1.0 for d in m.direction):
-            parts.append("dir=" + ",".join(f"{d:g}" for d in m.direction))
-        zero = [round(z * STEPS_PER_REV) for z in m.zero_rev]
-        if any(z != 2048 for z in zero):
-            parts.append("zero=" + ",".join(map(str, zero)))
+        parts = [f"ids={ids}", f"baudrate={self.baudrate}", mapping_query(self.mapping)]
         parts.append(f"plant={self.channel.describe()}")
         if self.speed != 1.0:
             parts.append(f"speed={self.speed:g}")
@@ -244,40 +225,8 @@ class FeetechEmulator(ServoEmulator):
             s.set("moving", int(abs(rate) > 4))
 
     # ------------------------------------------------------------------ the wire
-    def service(self, timeout_s: float) -> None:
-        self._flush()
-        wait = timeout_s
-        if self._out:
-            wait = max(0.0, min(wait, self._out[0][0] - time.monotonic()))
-        r, _, _ = select.select([self.fd], [], [], wait)
-        if r:
-            try:
-                data = os.read(self.fd, 65536)
-            except (BlockingIOError, InterruptedError):
-                data = b""
-            except OSError as exc:
-                if exc.errno != errno.EIO:
-                    raise
-                data = b""
-            if data:
-                self._rx += data
-                self._parse(time.monotonic())
-        self._flush()
-
-    def _flush(self) -> None:
-        now = time.monotonic()
-        while self._out and self._out[0][0] <= now:
-            _, data = self._out.pop(0)
-            try:
-                os.write(self.fd, data)
-            except BlockingIOError:
-                pass  # nobody reads: the bytes are lost, as on a wire
-            except OSError as exc:
-                if exc.errno != errno.EIO:
-                    raise
-
-    def _parse(self, arrived: float) -> None:
-        buf = self._rx
+    def parse(self, arrived: float) -> None:
+        buf = self.rx
         while True:
             start = buf.find(HEADER)
             if start < 0:
@@ -295,8 +244,7 @@ class FeetechEmulator(ServoEmulator):
                 return
             packet = bytes(buf[:total])
             del buf[:total]
-            end = max(arrived, self._bus_free) + self.wire_s(total)  # its last byte reaches the servos
-            self._bus_free = end
+            end = self.receive(arrived, total)  # its last byte reaches the servos
             if checksum(packet[2:-1]) != packet[-1]:
                 continue  # a corrupt instruction gets no answer
             self._handle(packet[2], packet[4], packet[5:-1], end)
@@ -309,12 +257,7 @@ class FeetechEmulator(ServoEmulator):
         if servo.table[ADDR["response_status_level"]] == 0 and not is_read:
             return end
         packet = status_packet(servo.servo_id, servo.table[ADDR["status"]], params)
-        start = max(end, self._bus_free) + servo.table[ADDR["return_delay_time"]] * RETURN_DELAY_S_PER_UNIT
-        done = start + self.wire_s(len(packet))
-        self._bus_free = done
-        self._out.append((done, packet))
-        self._out.sort(key=lambda item: item[0])
-        return done
+        return self.send(packet, end, servo.table[ADDR["return_delay_time"]] * RETURN_DELAY_S_PER_UNIT)
 
     def _handle(self, servo_id: int, inst: int, params: bytes, end: float) -> None:
         self.packets_in += 1
@@ -358,7 +301,3 @@ class FeetechEmulator(ServoEmulator):
             self.log("torque_on", id=servo.servo_id)
         elif was_on and not servo.torque:
             self.log("torque_off", id=servo.servo_id)
-
-    def close(self) -> None:
-        super().close()
-        self.port.close()

@@ -32,6 +32,8 @@ __all__ = [
     "SliderMapping",
     "Watchdog",
     "drop_waiting",
+    "encoder_mapping",
+    "encoder_mapping_query",
     "floats",
     "parse_query",
     "per_servo",
@@ -137,6 +139,37 @@ class SliderMapping:
         return np.asarray(
             np.asarray(self.zero_rev) + np.asarray(position_m, dtype=float) * 1e3 / scale, dtype=float
         )
+
+
+def encoder_mapping(
+    opts: Mapping[str, str], text: str, *, counts_per_rev: int, centre: int, unit: str, mm_per_rev: float
+) -> SliderMapping:
+    """A servo with an absolute encoder of `counts_per_rev` counts a turn (DYNAMIXEL's pulses,
+    Feetech's steps): `mm_per_rev` (default given), `dir`, and `zero` in counts (default `centre`,
+    the middle of the range) from the URI's options."""
+    zero = floats(opts.get("zero", str(centre)), "zero", 2, text)
+    if not all(0 <= z < counts_per_rev for z in zero):  # a position the servo can report (one turn)
+        raise DeviceUriError(f"{text}: zero={opts['zero']!r}: a position 0..{counts_per_rev - 1} in {unit}")
+    return SliderMapping(
+        floats(opts.get("mm_per_rev", f"{mm_per_rev:g}"), "mm_per_rev", 2, text),
+        floats(opts.get("dir", "1"), "dir", 2, text),
+        tuple(z / counts_per_rev for z in zero),
+    )
+
+
+def encoder_mapping_query(mapping: SliderMapping, *, counts_per_rev: int, centre: int) -> str:
+    """The URI keys that say `mapping` (dir and zero only where they differ from the defaults)."""
+
+    def join(values: tuple[float, ...]) -> str:
+        return f"{values[0]:g}" if len(set(values)) == 1 else ",".join(f"{v:g}" for v in values)
+
+    parts = [f"mm_per_rev={join(mapping.mm_per_rev)}"]
+    if any(d != 1.0 for d in mapping.direction):
+        parts.append(f"dir={join(mapping.direction)}")
+    zero = tuple(z * counts_per_rev for z in mapping.zero_rev)
+    if any(z != centre for z in zero):
+        parts.append(f"zero={join(zero)}")
+    return "&".join(parts)
 
 
 # ----------------------------------------------------------------------------------- the bus

@@ -11,19 +11,24 @@ a packet takes at the bus's bit rate) are wall time: the host on the other end i
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import select
 import threading
+import time
 from abc import abstractmethod
 from typing import IO, Any
 
 import numpy as np
 
+from hal.device_io import Pty
 from hal.pacing import PacedDevice, PlantFactory, realtime_priority
 from hal.plant import PlantBlock
 from hal.servo.bus import FloatArray
 from hal.servo.plant_channel import PlantChannelServer
 
-__all__ = ["PlantFactory", "ServoEmulator"]
+__all__ = ["PlantFactory", "SerialServoEmulator", "ServoEmulator"]
 
 
 class ServoEmulator(PacedDevice):
@@ -148,3 +153,93 @@ class ServoEmulator(PacedDevice):
         times = np.asarray((self.tick - n + np.arange(1, n + 1)) * self.dt, dtype=np.float64)
         self.channel.send_distance(times, np.asarray(blk.distance_m), self.origin_m)
         self.after_block(blk)
+
+
+class SerialServoEmulator(ServoEmulator):
+    """A servo bus on a pseudo-terminal, with the wire's timing: what every serial family's
+    emulator shares. The family fills in `baudrate`, `parse(arrived)` (take whole packets from
+    `self.rx`, act on them, answer with `send`) and the `ServoEmulator` part.
+
+    An instruction's last byte reaches the servos `wire_s(len)` after the later of when it arrived
+    and when the bus was last free (`receive`); an answer leaves after a servo's return delay once
+    the bus is free and reaches the host when its own last byte would (`send`). The bytes go out
+    in that order from `service`, at those times (wall time: the host on the other end is real)."""
+
+    def __init__(
+        self,
+        make_plant: PlantFactory,
+        *,
+        link: str | None,
+        n_servos: int = 2,
+        speed: float = 1.0,
+        events: IO[str] | None = None,
+    ) -> None:
+        super().__init__(make_plant, n_servos=n_servos, speed=speed, events=events)
+        self.port = Pty(link or None)  # we speak the family's protocol on its master
+        self.fd = self.port.master
+        self.rx = bytearray()
+        self._out: list[tuple[float, bytes]] = []  # (wall time the last byte arrives, bytes)
+        self._bus_free = 0.0
+
+    @property
+    @abstractmethod
+    def baudrate(self) -> int: ...
+
+    @abstractmethod
+    def parse(self, arrived: float) -> None:
+        """Act on the whole packets in `self.rx` (received at wall time `arrived`); keep the rest."""
+
+    def wire_s(self, n_bytes: int) -> float:
+        """8N1: ten bits a byte."""
+        return n_bytes * 10 / self.baudrate
+
+    def receive(self, arrived: float, n_bytes: int) -> float:
+        """When an instruction of `n_bytes` that arrived at `arrived` has reached the servos."""
+        end = max(arrived, self._bus_free) + self.wire_s(n_bytes)
+        self._bus_free = end
+        return end
+
+    def send(self, packet: bytes, end: float, delay_s: float = 0.0) -> float:
+        """Queue an answer to an instruction that ended at `end`, after `delay_s` (a servo's return
+        delay); returns when its last byte reaches the host."""
+        done = max(end, self._bus_free) + delay_s + self.wire_s(len(packet))
+        self._bus_free = done
+        self._out.append((done, packet))
+        self._out.sort(key=lambda item: item[0])
+        return done
+
+    def service(self, timeout_s: float) -> None:
+        self._flush()
+        wait = timeout_s
+        if self._out:
+            wait = max(0.0, min(wait, self._out[0][0] - time.monotonic()))
+        r, _, _ = select.select([self.fd], [], [], wait)
+        if r:
+            try:
+                data = os.read(self.fd, 65536)
+            except (BlockingIOError, InterruptedError):
+                data = b""
+            except OSError as exc:
+                if exc.errno != errno.EIO:
+                    raise
+                data = b""
+            if data:
+                self.rx += data
+                self.parse(time.monotonic())
+        self._flush()
+
+    def _flush(self) -> None:
+        now = time.monotonic()
+        while self._out and self._out[0][0] <= now:
+            _, data = self._out.pop(0)
+            try:
+                os.write(self.fd, data)
+            except BlockingIOError:
+                pass  # nobody reads: the bytes are lost, as on a wire
+            except OSError as exc:
+                if exc.errno != errno.EIO:
+                    raise
+
+    def close(self) -> None:
+        super().close()
+        self.port.close()

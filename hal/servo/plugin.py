@@ -9,17 +9,18 @@ The host side
     `Watchdog` (what `open` reports), `Feedback` (what each `cycle` reads), `SliderMapping`
     (rotation → slider mm), `connect` (a family's `open_robot` in one call: the `ServoRobot`, the
     plant channel of an emulator, cleanup on failure), `ServoLimits` (the `limits` a caller asks
-    for), `ServoRobot` and `FloatArray`.
+    for), `ServoRobot`, `FloatArray`, and `drop_waiting` (empty a polled port's input before each
+    question).
 
 The URI
     `parse_query` (`kind:BASE?k=v&…` and `config=FILE`), `floats`, `two_ids`, `refuse_blank`;
-    `drop_waiting` (empty a polled port's input before each question);
     `DeviceUriError` for a URI that is wrong, `LinkError` for a bus that failed.
 
 The emulator side
     `ServoEmulator` (the shared half: the plant in real or scaled time, the plant channel, the
-    event log), `PlantFactory`, `Plant` and `PlantBlock` (what the emulator steps and reads back),
-    `Pty` (the device end of a pseudo-terminal).
+    event log), `SerialServoEmulator` (that on a pty, with the wire's timing), `PlantFactory`,
+    `Plant` and `PlantBlock` (what the emulator steps and reads back), `Pty` (the device end of a
+    pseudo-terminal).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from hal.servo.bus import (
     refuse_blank,
     two_ids,
 )
-from hal.servo.emulator import PlantFactory, ServoEmulator
+from hal.servo.emulator import PlantFactory, SerialServoEmulator, ServoEmulator
 from hal.servo.registry import Backend
 from hal.servo.robot import ServoRobot, connect
 
@@ -58,6 +59,7 @@ __all__ = [
     "PlantBlock",
     "PlantFactory",
     "Pty",
+    "SerialServoEmulator",
     "ServoBus",
     "ServoEmulator",
     "ServoLimits",
