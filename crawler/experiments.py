@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 from crawler.common import EXIT_FAILED, EXIT_OK, DeviceError, UsageError, config_trial, emit
-from crawler.run import report, rerun_mode, run
 
 __all__ = ["add_parsers"]
 
@@ -75,6 +74,7 @@ def _width() -> int | None:
 
 
 def _cmd_table3(args: argparse.Namespace, builtin: str | None = "table3") -> int:
+    from crawler.run import report, run
     from trials.report import case_table, markdown_table
     from trials.tasks import FixedList
 
@@ -179,6 +179,7 @@ def _trial_text(d: dict[str, Any]) -> str:
 
 
 def _cmd_trial(args: argparse.Namespace) -> int:
+    from crawler.run import run
     from trials.store import ResultsStore, ResultsStoreError
     from trials.tasks import FixedList
 
@@ -230,6 +231,7 @@ def _parse_phases(text: str) -> list[float]:
 
 
 def _cmd_sweep_phase(args: argparse.Namespace) -> int:
+    from crawler.run import report, run
     from trials.campaign import CampaignError, summary_points
     from trials.tasks import FixedList
 
@@ -271,6 +273,7 @@ def _cmd_sweep_phase(args: argparse.Namespace) -> int:
 
 
 def _cmd_find_phase(args: argparse.Namespace) -> int:
+    from crawler.run import report, rerun_mode, run
     from trials.phase import PhaseSearch, PhaseSource
 
     if args.budget < 6:

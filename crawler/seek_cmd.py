@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 from crawler.common import EXIT_FAILED, EXIT_OK, UsageError, config_trial, emit, open_robot_for
-from crawler.run import check_out, default_out, rerun_mode, resume_hint
 
 __all__ = ["add_parser"]
 
@@ -27,7 +26,7 @@ TRIAL_FIELDS = ("frequency_hz", "amplitude_mm", "duty")  # the drive; the seek s
 def add_parser(
     sub: Any, run_opts: argparse.ArgumentParser, trial_flags: Sequence[tuple[str, str, str]], trial_help: Any
 ) -> None:
-    from trials.seek import SeekSettings
+    from trials.seek_settings import SeekSettings
 
     d = SeekSettings()
     p = sub.add_parser(
@@ -116,6 +115,8 @@ def _settings(args: argparse.Namespace) -> Any:
 
 def _folder(args: argparse.Namespace, header: dict[str, Any]) -> tuple[Path, list[dict[str, Any]]]:
     """The results folder, made (or, with --resume, read back: the levels it recorded)."""
+    from crawler.run import check_out, default_out
+
     check_out(args)
     if args.resume:
         out = Path(args.out)
@@ -226,6 +227,7 @@ def _text(d: dict[str, Any]) -> str:
 
 
 def _cmd_seek_phase(args: argparse.Namespace) -> int:
+    from crawler.run import rerun_mode, resume_hint
     from hal.errors import LimitError
     from trials.seek import SeekError, check_robot, run_seek
 

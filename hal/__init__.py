@@ -10,6 +10,16 @@ robot: `firmware/` (our protocol: links, session, device ports, the virtual firm
 
 from __future__ import annotations
 
-from hal.plant import Plant, PlantBlock, PlantState
+from typing import Any
 
 __all__ = ["Plant", "PlantBlock", "PlantState"]
+
+
+def __getattr__(name: str) -> Any:
+    """`hal.Plant` and its kin, imported when first asked for: importing `hal` itself (as every
+    command's start does, for `hal.signals`) does not import numpy."""
+    if name in __all__:
+        from hal import plant
+
+        return getattr(plant, name)
+    raise AttributeError(f"module 'hal' has no attribute {name!r}")

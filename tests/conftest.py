@@ -24,6 +24,14 @@ os.environ.pop("CAN_CONFIG", None)
 # process to load this file (the xdist controller) names the log; its workers inherit it.
 os.environ.setdefault("CRAWLER_CHECK_SCHEMAS", os.path.join(_HOME, "schema-checks.log"))
 SCHEMA_LOG = os.environ["CRAWLER_CHECK_SCHEMAS"]
+# The suite starts `python -m crawler` a few hundred times. Where the environment forbids bytecode
+# caches (PYTHONDONTWRITEBYTECODE), each start compiles the project and its libraries again: 0.58 s
+# a start against 0.41 s with caches, measured here. The suite's processes keep theirs in a folder
+# of their own, outside the source tree (PYTHONPYCACHEPREFIX), which a later run reuses.
+if os.environ.pop("PYTHONDONTWRITEBYTECODE", None):
+    os.environ.setdefault(
+        "PYTHONPYCACHEPREFIX", os.path.join(tempfile.gettempdir(), f"crawler-tests-pycache-{os.getuid()}")
+    )
 
 
 # Process-wide pools that libraries keep for the life of the process, by design (not ours to close).

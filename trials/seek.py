@@ -36,6 +36,7 @@ from hal.errors import HalError, TelemetryTimeout
 from hal.robot import Robot, Spine, TelemetryBlock, WaveformCommand
 from hal.signals import check_stop
 from hal.sim_robot import SimRobot
+from trials.seek_settings import SeekError, SeekSettings
 from trials.spec import TrialSpec
 from trials.stats import t975
 from trials.trial import waveforms_for
@@ -64,50 +65,6 @@ TARGET = 0.5  # the answer's stretch is sized to place the top within ± this mu
 MAX_ROUNDS = 4  # answer stretches at most, each planned by the one before
 # a fitted top: its vertex (unwrapped °), Fieller's 95 % interval (None: open), the fit's figures
 Fit = tuple[float, tuple[float, float] | None, dict[str, float]]
-
-
-class SeekError(ValueError):
-    """A seek that cannot start as asked (its settings, or a robot without odometry)."""
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class SeekSettings:
-    """How the seeker dithers, waits and averages (docs/seek.md measures the trade-offs)."""
-
-    start_deg: float = 180.0
-    dither_deg: float = 40.0
-    dither_min_deg: float = 10.0
-    settle_cycles: int = 2
-    hold_cycles: int = 3
-    settled_iterations: int = 2
-
-    def __post_init__(self) -> None:
-        checks = [
-            (
-                math.isfinite(self.start_deg) and 0.0 <= self.start_deg < 360.0,
-                "start_deg",
-                "0 ≤ start < 360°",
-            ),
-            (math.isfinite(self.dither_deg) and 1.0 <= self.dither_deg <= 90.0, "dither_deg", "1 to 90°"),
-            (
-                math.isfinite(self.dither_min_deg) and 1.0 <= self.dither_min_deg <= self.dither_deg,
-                "dither_min_deg",
-                f"1° to the dither ({self.dither_deg:g}°)",
-            ),
-            (1 <= self.settle_cycles <= 50, "settle_cycles", "1 to 50 cycles"),
-            (2 <= self.hold_cycles <= 100, "hold_cycles", "2 to 100 cycles (speed is a difference of two)"),
-            (1 <= self.settled_iterations <= 20, "settled_iterations", "1 to 20"),
-        ]
-        for ok, name, allowed in checks:
-            if not ok:
-                raise SeekError(f"{name} = {getattr(self, name)!r}: expected {allowed}")
-
-    @property
-    def level_cycles(self) -> int:
-        return self.settle_cycles + self.hold_cycles
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass(frozen=True, slots=True)
