@@ -58,13 +58,14 @@ def test_the_installed_example_runs_its_emulator_info_and_a_trial(
         result = json.loads(trial.stdout)
         assert result["status"] == "completed", (result.get("reason"), trial.stderr)
         assert abs(result["measured_phase_deg"] - 180) < 5
-    with_sim = _crawler(
-        installed, "trial", "--spine", "rigid", "--distance", "150", "--out", str(tmp_path / "s"),
-        "--rerun", "off", "--json",
-    )  # fmt: skip
+    from crawler.wiring import open_robot
+    from trials.spec import TrialSpec
+    from trials.trial import run_trial
+
+    with open_robot("sim") as sim:
+        sim_s = run_trial(sim, TrialSpec(spine="rigid", distance_mm=150.0)).time_s
     # a text line each way per period at 100 Hz: 1.345-1.348 s against the sim's 1.346 s, also with
     # a core kept busy; 5 %, as for the built-in families, beside the rest of the suite
-    sim_s = json.loads(with_sim.stdout)["time_s"]
     assert result["time_s"] == pytest.approx(sim_s, rel=0.05)
 
 

@@ -82,7 +82,7 @@ def test_the_official_sdk_pings_reads_and_moves_the_emulated_servos(
             port.closePort()
 
 
-def test_info_says_the_servos_have_no_watchdog_and_what_that_means(tmp_path: Path) -> None:
+def test_info_says_the_servos_have_no_watchdog_and_names_a_missing_one(tmp_path: Path) -> None:
     with emulator(tmp_path, "--kind", "feetech") as emu:
         proc = run("info", "--device", emu.uri, "--json")
         assert proc.returncode == 0, proc.stderr
@@ -98,6 +98,8 @@ def test_info_says_the_servos_have_no_watchdog_and_what_that_means(tmp_path: Pat
         assert "servo watchdog: none (these servos have no watchdog" in text.stdout
         # nothing was energized: info never turns the torque on
         assert not [e for e in emu.events() if e["event"] == "torque_on"]
+        missing = run("info", "--device", emu.uri.replace("ids=1,2", "ids=1,7"))
+        assert missing.returncode == 1 and "no servo answers as id 7" in missing.stderr
 
 
 def test_the_servos_answer_throughout_a_slow_plant_reset(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -160,10 +162,3 @@ def test_bad_uris_are_refused_before_anything_opens(uri: str, says: str) -> None
 
     with pytest.raises(DeviceUriError, match=says):
         parse_device_uri(uri)
-
-
-def test_a_missing_servo_is_named(tmp_path: Path) -> None:
-    with emulator(tmp_path, "--kind", "feetech") as emu:
-        proc = run("info", "--device", emu.uri.replace("ids=1,2", "ids=1,7"))
-    assert proc.returncode == 1
-    assert "no servo answers as id 7" in proc.stderr

@@ -1096,7 +1096,9 @@ def test_a_run_that_starts_after_the_device_clock_wraps_is_timed_across_the_wrap
         run = robot._run
         assert run is not None and run.start_device_s > wrap_s
         blk = TelemetryBlock.concat([robot.advance(0.25) for _ in range(3)])
-        assert len(blk) > 100 and 0.0 <= blk.time_s[0] < 0.01 and blk.time_s[-1] <= 0.8
+        # run times from 0, not 4294 s: a wrap mishandled is thousands of seconds off; a host late on
+        # a loaded machine takes what has arrived by then (0.802 s seen for 0.75 s asked)
+        assert len(blk) > 100 and 0.0 <= blk.time_s[0] < 0.01 and blk.time_s[-1] <= 1.0
         assert fw.first_start_s is not None and fw.first_start_s > wrap_s
 
 

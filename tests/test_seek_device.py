@@ -11,8 +11,10 @@ from tests.emulator import emulator
 
 
 def test_on_the_virtual_firmware_it_settles_near_the_sims_answer(tmp_path: Path) -> None:
-    # 10× device time: about 60 s of crawl in 7 s; the sim's answer is 178.6° (docs/seek.md)
-    with emulator(tmp_path, "--serial", "--speed", "10") as emu:
+    # 6× device time: about 60 s of crawl in 10 s; the sim's answer is 178.6° (docs/seek.md). At 10×
+    # the device's watchdog (ten heartbeats of its clock) is 200 ms of wall time, and twice a host
+    # starved by the whole suite beside it on two cores left a gap that long (WATCHDOG latched).
+    with emulator(tmp_path, "--serial", "--speed", "6") as emu:
         doc = run_json(
             "seek-phase", "--spine", "spring", "--stiffness", "7.54", "--start", "90",
             "--device", emu.uri, "--out", str(tmp_path / "s"), "--rerun", "off",

@@ -88,8 +88,9 @@ def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
     path_mm = np.abs(ahead - now).sum(axis=0) * 1e3  # the reference's own path, period by period
     covered_mm = (sent_v[steady] * period).sum(axis=0)
     ratio = covered_mm / path_mm
-    # 1.0012-1.0016 seen (a speed is never below one unit); the lookahead's average speed gave 0.964
-    assert np.all(np.abs(ratio - 1) < 0.005), ratio
+    # 1.0012-1.0016 on a quiet host, 1.011 beside the whole suite on two cores (late cycles); the
+    # lookahead's average speed gave 0.964
+    assert np.all(np.abs(ratio - 1) < 0.02), ratio
 
 
 class LossyServos(IdealServos):
