@@ -19,7 +19,6 @@ import os
 import struct
 from collections.abc import Callable
 from typing import IO
-from urllib.parse import parse_qsl
 
 import numpy as np
 
@@ -49,8 +48,9 @@ from hal.dynamixel.table import (
 )
 from hal.errors import DeviceUriError
 from hal.plant import PlantBlock
-from hal.servo.bus import FloatArray, refuse_blank
+from hal.servo.bus import FloatArray
 from hal.servo.emulator import PlantFactory, SerialServoEmulator
+from hal.servo.emulator import parse_emulator_spec as shared_parse_spec
 
 __all__ = ["DynamixelEmulator", "EmulatedServo", "parse_emulator_spec"]
 
@@ -126,18 +126,8 @@ class EmulatedServo:
 
 def parse_emulator_spec(spec: str) -> tuple[str, dict[str, str]]:
     """`[LINK][?ids=1,2&baudrate=N&model=XM430-W350&mm_per_rev=…&dir=…&zero=…]`."""
-    link, _, query = spec.partition("?")
-    try:
-        opts = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
-    except ValueError:
-        raise DeviceUriError(f"--dynamixel {spec!r}: bad options {query!r}") from None
-    refuse_blank(opts, f"--dynamixel {spec!r}")
     known = {"ids", "baudrate", "model", "mm_per_rev", "dir", "zero"}
-    if set(opts) - known:
-        raise DeviceUriError(
-            f"--dynamixel {spec!r}: unknown option(s) {sorted(set(opts) - known)}; known: {sorted(known)}"
-        )
-    return link, opts
+    return shared_parse_spec(spec, "--dynamixel", known)
 
 
 class DynamixelEmulator(SerialServoEmulator):

@@ -24,7 +24,6 @@ import math
 import os
 from collections.abc import Callable
 from typing import IO
-from urllib.parse import parse_qsl
 
 import numpy as np
 
@@ -51,8 +50,9 @@ from hal.feetech.table import (
     to_sign_magnitude,
 )
 from hal.plant import PlantBlock
-from hal.servo.bus import FloatArray, refuse_blank
+from hal.servo.bus import FloatArray
 from hal.servo.emulator import PlantFactory, SerialServoEmulator
+from hal.servo.emulator import parse_emulator_spec as shared_parse_spec
 
 __all__ = ["EmulatedServo", "FeetechEmulator", "parse_emulator_spec"]
 
@@ -122,18 +122,9 @@ class EmulatedServo:
 
 def parse_emulator_spec(spec: str) -> tuple[str, dict[str, str]]:
     """`[LINK][?ids=1,2&baudrate=N&mm_per_rev=…&dir=…&zero=…]`."""
-    link, _, query = spec.partition("?")
-    try:
-        opts = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
-    except ValueError:
-        raise DeviceUriError(f"--kind feetech {spec!r}: bad options {query!r}") from None
-    refuse_blank(opts, f"--kind feetech {spec!r}")
-    known = {"ids", "baudrate", "model", "mm_per_rev", "dir", "zero"}
-    if set(opts) - known:
-        raise DeviceUriError(
-            f"--kind feetech {spec!r}: unknown option(s) {sorted(set(opts) - known)}; known: {sorted(known)}"
-        )
-    return link, opts
+    return shared_parse_spec(
+        spec, "--kind feetech", {"ids", "baudrate", "model", "mm_per_rev", "dir", "zero"}
+    )
 
 
 class FeetechEmulator(SerialServoEmulator):

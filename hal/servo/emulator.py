@@ -28,7 +28,28 @@ from hal.plant import PlantBlock
 from hal.servo.bus import FloatArray
 from hal.servo.plant_channel import PlantChannelServer
 
-__all__ = ["PlantFactory", "SerialServoEmulator", "ServoEmulator"]
+__all__ = ["PlantFactory", "SerialServoEmulator", "ServoEmulator", "parse_emulator_spec"]
+
+
+def parse_emulator_spec(spec: str, where: str, known: set[str]) -> tuple[str, dict[str, str]]:
+    """An emulator's `[LINK][?key=value&…]`: (LINK, options); DeviceUriError naming a bad query, a
+    blank value or a key not in `known` (`where` begins each message: the flag as typed)."""
+    from urllib.parse import parse_qsl
+
+    from hal.errors import DeviceUriError
+    from hal.servo.bus import refuse_blank
+
+    link, _, query = spec.partition("?")
+    try:
+        opts = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
+    except ValueError:
+        raise DeviceUriError(f"{where} {spec!r}: bad options {query!r}") from None
+    refuse_blank(opts, f"{where} {spec!r}")
+    if set(opts) - known:
+        raise DeviceUriError(
+            f"{where} {spec!r}: unknown option(s) {sorted(set(opts) - known)}; known: {sorted(known)}"
+        )
+    return link, opts
 
 
 class ServoEmulator(PacedDevice):
