@@ -1,5 +1,5 @@
-"""Shared by the servo tests: run a command, a campaign file of the five Table 3 cases on a short
-course, and the sim's times for it."""
+"""Shared by the servo tests: run a command, the sim's time of each Table 3 case on a short course,
+and one trial through a family's emulator beside the sim's."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-TABLE3_ORDER = ["linear, normal", "linear, hard", "linear, soft", "rigid", "linear, very soft"]
 COURSE_MM = 300
 
 
@@ -26,23 +25,10 @@ def run_json(*args: str) -> Any:
     return json.loads(proc.stdout)
 
 
-def short_table3(tmp_path: Path) -> Path:
-    """The five cases of Table 3, in the paper's order, one repetition each, on a COURSE_MM course."""
-    src = (Path(__file__).parent.parent / "trials" / "table3.toml").read_text()
-    text = src.replace('kind = "table3"', 'kind = "campaign"').replace("reps = 3", "reps = 1")
-    text = text.replace(
-        "[trial]  # every case's trial parameters, unless a case sets its own\n",
-        f"[trial]\ndistance_mm = {COURSE_MM}\n",
-    )
-    path = tmp_path / "short_table3.toml"
-    path.write_text(text)
-    return path
-
-
 @functools.cache
 def sim_times() -> dict[str, float]:
-    """The sim's crawl time of each case of `short_table3`, in process (the same trials
-    `crawler campaign` runs on `--device sim`)."""
+    """The sim's crawl time of each Table 3 case on a COURSE_MM course, one repetition, in process
+    (the trials `crawler campaign` runs on `--device sim`)."""
     import tomllib
 
     from crawler.wiring import open_robot
@@ -61,13 +47,24 @@ def sim_times() -> dict[str, float]:
     return out
 
 
-def case_times(doc: dict[str, Any]) -> dict[str, float]:
-    return {c["name"]: c["mean_time_s"] for c in doc["cases"]}
+def trial_beside_the_sim(tmp_path: Path, emulate: list[str], *, rate_hz: int = 100) -> dict[str, Any]:
+    """`crawler trial` at the paper's 7.54 N/mm on a COURSE_MM course through an emulator started
+    with `emulate` (in real time, `rate=rate_hz`), and the same trial's time on the sim. The
+    five Table 3 cases of each family are `python bench/servo_table3_bench.py`'s."""
+    from crawler.wiring import open_robot
+    from tests.emulator import emulator
+    from trials.spec import TrialSpec
+    from trials.trial import run_trial
 
-
-def measured_phases_deg(folder: Path) -> dict[str, float]:
-    """Each case's measured phase difference, from the results folder's stored trials."""
-    from trials.store import ResultsStore
-
-    with ResultsStore.open(folder, readonly=True) as store:
-        return {r["case_name"]: r["measured_phase_deg"] for r in store.rows()}
+    spec = {"spine": "spring", "stiffness_n_per_mm": 7.54, "distance_mm": COURSE_MM, "seed": 1}
+    with open_robot("sim") as sim:
+        expected = run_trial(sim, TrialSpec.from_dict(spec)).time_s
+    with emulator(tmp_path, *emulate) as emu:
+        proc = run(
+            "trial", "--spine", "spring", "--stiffness", "7.54", "--distance", str(COURSE_MM), "--seed", "1",
+            "--device", f"{emu.uri}&rate={rate_hz}", "--out", str(tmp_path / "t"), "--rerun", "off", "--json",
+        )  # fmt: skip
+        resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
+    doc = json.loads(proc.stdout)
+    assert doc["status"] == "completed", (doc.get("reason"), proc.stderr)
+    return {"doc": doc, "sim_s": expected, "resets": resets, "stderr": proc.stderr}

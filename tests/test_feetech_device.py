@@ -3,7 +3,6 @@ killed mid-run (what servos without a watchdog do)."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -14,37 +13,23 @@ from pathlib import Path
 import pytest
 
 from tests.emulator import emulator
-from tests.servo_helpers import COURSE_MM, run
+from tests.servo_helpers import trial_beside_the_sim
 from tests.test_feetech import _sdk_port, sdk
 
 
 def test_a_trial_crawls_as_in_the_sim(tmp_path: Path) -> None:
-    """`crawler trial` through feetech: at the paper's 7.54 N/mm, within 3 % of the sim's time, at
-    the commanded phase. (The five Table 3 cases, in the paper's order, are run by
-    `python bench/servo_table3_bench.py`: 0.3–1.1 % off the sim, docs/servos.md.)"""
-    from crawler.wiring import open_robot
-    from trials.spec import TrialSpec
-    from trials.trial import run_trial
-
-    spec = {"spine": "spring", "stiffness_n_per_mm": 7.54, "distance_mm": COURSE_MM, "seed": 1}
-    with open_robot("sim") as sim:
-        expected = run_trial(sim, TrialSpec.from_dict(spec)).time_s
-    # In real time at 100 goals a second: no slot missed on a host slowed to a third of its speed,
-    # 0.5-0.6 % off the sim; at 200 (--speed 2, rate=400) the emulator fell behind (4-5 ms cycles)
-    # and the crawl was 1-5 % slower.
-    with emulator(tmp_path, "--kind", "feetech") as emu:
-        proc = run(
-            "trial", "--spine", "spring", "--stiffness", "7.54", "--distance", str(COURSE_MM), "--seed", "1",
-            "--device", emu.uri + "&rate=100", "--out", str(tmp_path / "t"), "--rerun", "off", "--json",
-        )  # fmt: skip
-        resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
-    doc = json.loads(proc.stdout)
-    assert doc["status"] == "completed", (doc.get("reason"), proc.stderr)
-    assert doc["time_s"] == pytest.approx(expected, rel=0.03), (doc["time_s"], expected)
+    """`crawler trial` through feetech at the paper's 7.54 N/mm: within 3 % of the sim's time, at the
+    commanded phase. In real time at 100 goals a second: no slot missed on a host slowed to a third
+    of its speed, 0.5-0.6 % off the sim; at 200 (--speed 2, rate=400) the emulator fell behind
+    (4-5 ms cycles) and the crawl was 1-5 % slower. The five Table 3 cases, in the paper's order,
+    are `python bench/servo_table3_bench.py`'s (0.2-1 % off the sim in real time, docs/servos.md)."""
+    got = trial_beside_the_sim(tmp_path, ["--kind", "feetech"])
+    doc = got["doc"]
+    assert doc["time_s"] == pytest.approx(got["sim_s"], rel=0.03), (doc["time_s"], got["sim_s"])
     assert abs(doc["measured_phase_deg"] - 180) < 5
     assert doc["loss"]["bus"]["cycles"] > 0 and doc["loss"]["bus"]["failed_cycles"] == 0
-    assert resets == [7.54]  # placed anew with the case's spring
-    assert "no watchdog of their own" in proc.stderr
+    assert got["resets"] == [7.54]  # placed anew with the case's spring
+    assert "no watchdog of their own" in got["stderr"]
 
 
 def test_a_killed_host_leaves_the_servos_torqued_at_their_last_goals(

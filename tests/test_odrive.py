@@ -19,13 +19,10 @@ from hal.odrive.messages import BY_NAME, arbitration_id, encode, export_dbc
 from tests.emulator import emulator
 from tests.servo_helpers import (
     COURSE_MM,
-    TABLE3_ORDER,
-    case_times,
-    measured_phases_deg,
     run,
     run_json,
-    short_table3,
     sim_times,
+    trial_beside_the_sim,
 )
 
 cantools = pytest.importorskip("cantools")
@@ -112,24 +109,15 @@ def test_a_trial_log_decodes_against_the_table_and_positions_follow_commands(tmp
         assert np.corrcoef(moving[:, 1], lagged)[0, 1] > 0.95  # the other axis (180° apart): −1
 
 
-def test_the_five_cases_crawl_as_in_the_sim_at_the_commanded_phase(tmp_path: Path) -> None:
-    campaign = short_table3(tmp_path)
-    sim = sim_times()
-    with emulator(tmp_path, "--odrive", "serve:127.0.0.1:0", "--speed", "2") as emu:
-        device = emu.uri + "&rate=400"
-        doc = run_json(
-            "campaign", str(campaign), "--device", device, "--out", str(tmp_path / "d"), "--rerun", "off"
-        )
-    assert [c["name"] for c in doc["cases"]] == TABLE3_ORDER
-    got = case_times(doc)
-    for name in TABLE3_ORDER:
-        # a host that falls behind its goal stream slows the sliders: 3.07 % seen on a loaded CI
-        # machine, under 3 % on a quiet one
-        assert got[name] == pytest.approx(sim[name], rel=0.05), (name, got[name], sim[name])
-    phases = measured_phases_deg(tmp_path / "d")
-    assert all(abs(phases[name] - 180) < 5 for name in TABLE3_ORDER), phases
-    resets = [e["stiffness_n_per_mm"] for e in emu.events() if e["event"] == "reset_plant"]
-    assert resets == [7.54, 16.42, 3.6, None, 0.51]  # each case placed anew with its spine
+def test_a_trial_crawls_as_in_the_sim_at_the_commanded_phase(tmp_path: Path) -> None:
+    """In real time at 100 goals a second, the paper's 7.54 N/mm: within 3 % of the sim (0.2-0.8 %
+    measured). The five Table 3 cases, in the paper's order, are `python bench/servo_table3_bench.py`'s."""
+    got = trial_beside_the_sim(tmp_path, ["--odrive", "serve:127.0.0.1:0"])
+    doc = got["doc"]
+    assert doc["time_s"] == pytest.approx(got["sim_s"], rel=0.03), (doc["time_s"], got["sim_s"])
+    assert abs(doc["measured_phase_deg"] - 180) < 5
+    assert doc["loss"]["bus"]["failed_cycles"] == 0
+    assert got["resets"] == [7.54]  # placed anew with the case's spring
 
 
 def test_killing_the_host_idles_the_axes_by_their_own_watchdog(tmp_path: Path) -> None:
