@@ -47,6 +47,10 @@ US = 1e-6
 SEQ_BEHIND = 16  # telemetry frames arrive at most this many samples out of order
 
 
+SCALED_CLOCK = 1.5  # a device clock this many times faster than ours is a virtual device's
+VIRTUAL_FLOOR_S = 0.5  # its watchdog's floor, in our seconds
+
+
 @dataclass(frozen=True, slots=True)
 class SessionConfig:
     """How the host runs the link (wall-clock seconds unless a name says otherwise)."""
@@ -291,8 +295,16 @@ class DeviceSession:
         return info
 
     def _watchdog_floor_ms(self) -> int:
+        """At least `watchdog_ms` and ten heartbeats, on the device's clock. A device whose clock runs
+        several times faster than ours is a virtual one in scaled time: ten heartbeats of its clock
+        are then 200 ms of ours whatever the speed, less than a host sharing two busy cores was seen
+        to leave between two heartbeats (116-163 ms, and a trip at 10× and 20×); it gets at least
+        VIRTUAL_FLOOR_S of our time. A real device (drift ≈ 1) keeps the 250 ms."""
         cfg = self.config
-        return max(cfg.watchdog_ms, math.ceil(10 * cfg.heartbeat_period_s * self.clock.drift * 1000))
+        floor = max(cfg.watchdog_ms, math.ceil(10 * cfg.heartbeat_period_s * self.clock.drift * 1000))
+        if self.clock.drift > SCALED_CLOCK:
+            floor = max(floor, math.ceil(VIRTUAL_FLOOR_S * self.clock.drift * 1000))
+        return min(floor, 10_000)  # the protocol's largest timeout
 
     def _watchdog_for_gaps_ms(self) -> int:
         """The watchdog the measured heartbeat gaps call for (device ms), within the cap (wall
