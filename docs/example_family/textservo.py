@@ -139,8 +139,8 @@ class TextServoEmulator(servo.SerialServoEmulator):
         self.goal_rev, self.speed_rev_s = np.zeros(2), np.full(2, np.inf)
         self.pos_rev, self.current_a, self.heard_s = np.zeros(2), np.zeros(2), 0.0
 
-    def describe(self) -> str:  # the URI carries the plant channel and the time scale
-        return f"textservo:{self.port.slave_name}?plant={self.channel.describe()}&speed={self.speed:g}"
+    def describe(self) -> str:  # the base adds the plant channel and the time scale
+        return self.device_uri("textservo")
 
     def targets(self) -> tuple[servo.FloatArray, servo.FloatArray]:
         return self.mapping.to_m(self.goal_rev), self.speed_rev_s * 0.25  # rev/s × 250 mm/rev in m/s

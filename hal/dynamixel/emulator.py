@@ -173,11 +173,9 @@ class DynamixelEmulator(SerialServoEmulator):
 
     def describe(self) -> str:
         ids = ",".join(str(s.servo_id) for s in self.servos)
-        parts = [f"ids={ids}", f"baudrate={self.baudrate}", mapping_query(self.mapping)]
-        parts += [f"plant={self.channel.describe()}"]
-        if self.speed != 1.0:
-            parts.append(f"speed={self.speed:g}")
-        return f"dynamixel:{self.port.link or self.port.slave_name}?{'&'.join(parts)}"
+        return self.device_uri(
+            "dynamixel", f"ids={ids}", f"baudrate={self.baudrate}", mapping_query(self.mapping)
+        )
 
     # ------------------------------------------------------------------ mapping
     def _ticks(self, position_m: FloatArray) -> FloatArray:

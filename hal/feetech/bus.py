@@ -23,7 +23,7 @@ watchdog").
 
 Each status packet's error byte and the Status item (65) carry the servo's protections:
 overcurrent → OVERCURRENT, overload (stall protection) → STALL, input voltage out of range →
-UNDERVOLTAGE or OVERVOLTAGE (by Present Voltage against the voltage limits 14–15), overheat and
+UNDERVOLTAGE or OVERVOLTAGE (OVER where Present Voltage reaches Max Voltage Limit 14), overheat and
 angle-sensor faults → INTERNAL.
 """
 
@@ -106,7 +106,7 @@ def default_rate_hz(baudrate: int) -> float:
     return float(max(10, min(200, int(0.6 / wire_cycle_s(baudrate) / 10) * 10)))
 
 
-def faults_of(status: int, voltage_v: float, limits_v: tuple[float, float]) -> fp.FaultFlags:
+def faults_of(status: int, voltage_v: float, max_voltage_v: float) -> fp.FaultFlags:
     """The host's fault flags from a servo's error bits (its status byte or Status item)."""
     faults = fp.FaultFlags(0)
     if status & ERR_OVERCURRENT:
@@ -114,8 +114,7 @@ def faults_of(status: int, voltage_v: float, limits_v: tuple[float, float]) -> f
     if status & ERR_OVERLOAD:
         faults |= fp.FaultFlags.STALL
     if status & ERR_VOLTAGE:
-        _low, high = limits_v
-        faults |= fp.FaultFlags.OVERVOLTAGE if voltage_v >= high else fp.FaultFlags.UNDERVOLTAGE
+        faults |= fp.FaultFlags.OVERVOLTAGE if voltage_v >= max_voltage_v else fp.FaultFlags.UNDERVOLTAGE
     if status & (ERR_OVERHEAT | ERR_ANGLE):
         faults |= fp.FaultFlags.INTERNAL
     return faults
@@ -134,7 +133,7 @@ class FeetechBus(ServoBus):
         self.late_bytes = 0  # answers that came after their cycle gave up on them, dropped
         self.period_s = 0.01
         self._port: Any = None
-        self._voltage_limits: list[tuple[float, float]] = []
+        self._max_voltage_v: list[float] = []  # Max Voltage Limit (14): above it, OVERVOLTAGE
 
     # -------------------------------------------------------------- sdk calls, errors mapped
     def _sdk(self) -> Any:
@@ -223,12 +222,7 @@ class FeetechBus(ServoBus):
                 (-math.inf, math.inf) if lo == hi == 0 else (lo / STEPS_PER_REV, hi / STEPS_PER_REV)
             )
             ilim.append(self._read(sid, "protection_current", 2) * CURRENT_A_PER_UNIT)
-            self._voltage_limits.append(
-                (
-                    self._read(sid, "min_voltage_limit", 1) * VOLT_PER_UNIT,
-                    self._read(sid, "max_voltage_limit", 1) * VOLT_PER_UNIT,
-                )
-            )
+            self._max_voltage_v.append(self._read(sid, "max_voltage_limit", 1) * VOLT_PER_UNIT)
         self._sync_write = sdk.GroupSyncWrite(self._port, self._ph, GOAL_ADDR, GOAL_LEN)
         self._sync_read = sdk.GroupSyncRead(self._port, self._ph, FEEDBACK_ADDR, FEEDBACK_LEN)
         for sid in self.ids:
@@ -293,7 +287,7 @@ class FeetechBus(ServoBus):
             )
             volt = sr.getData(sid, ADDR["present_voltage"], 1) * VOLT_PER_UNIT
             volts.append(volt)
-            faults |= faults_of(sr.getData(sid, ADDR["status"], 1), volt, self._voltage_limits[i])
+            faults |= faults_of(sr.getData(sid, ADDR["status"], 1), volt, self._max_voltage_v[i])
         nan = np.full(self.n_servos, math.nan)
         fb = Feedback(np.array(pos), np.array(cur), nan, faults, float(min(volts)))
         self._last = fb

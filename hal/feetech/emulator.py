@@ -169,11 +169,9 @@ class FeetechEmulator(SerialServoEmulator):
 
     def describe(self) -> str:
         ids = ",".join(str(s.servo_id) for s in self.servos)
-        parts = [f"ids={ids}", f"baudrate={self.baudrate}", mapping_query(self.mapping)]
-        parts.append(f"plant={self.channel.describe()}")
-        if self.speed != 1.0:
-            parts.append(f"speed={self.speed:g}")
-        return f"feetech:{self.port.link or self.port.slave_name}?{'&'.join(parts)}"
+        return self.device_uri(
+            "feetech", f"ids={ids}", f"baudrate={self.baudrate}", mapping_query(self.mapping)
+        )
 
     # ------------------------------------------------------------------ the plant
     def _steps(self, position_m: FloatArray) -> FloatArray:

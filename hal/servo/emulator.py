@@ -19,13 +19,15 @@ import threading
 import time
 from abc import abstractmethod
 from typing import IO, Any
+from urllib.parse import parse_qsl
 
 import numpy as np
 
 from hal.device_io import Pty
+from hal.errors import DeviceUriError
 from hal.pacing import PacedDevice, PlantFactory, realtime_priority
 from hal.plant import PlantBlock
-from hal.servo.bus import FloatArray
+from hal.servo.bus import FloatArray, refuse_blank
 from hal.servo.plant_channel import PlantChannelServer
 
 __all__ = ["PlantFactory", "SerialServoEmulator", "ServoEmulator", "parse_emulator_spec"]
@@ -34,11 +36,6 @@ __all__ = ["PlantFactory", "SerialServoEmulator", "ServoEmulator", "parse_emulat
 def parse_emulator_spec(spec: str, where: str, known: set[str]) -> tuple[str, dict[str, str]]:
     """An emulator's `[LINK][?key=value&…]`: (LINK, options); DeviceUriError naming a bad query, a
     blank value or a key not in `known` (`where` begins each message: the flag as typed)."""
-    from urllib.parse import parse_qsl
-
-    from hal.errors import DeviceUriError
-    from hal.servo.bus import refuse_blank
-
     link, _, query = spec.partition("?")
     try:
         opts = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
@@ -209,6 +206,14 @@ class SerialServoEmulator(ServoEmulator):
     @abstractmethod
     def parse(self, arrived: float) -> None:
         """Act on the whole packets in `self.rx` (received at wall time `arrived`); keep the rest."""
+
+    def device_uri(self, kind: str, *options: str) -> str:
+        """The URI the host uses: `kind:` the pty (or its link), the family's `options`, then the
+        plant channel and, in scaled time, the speed, which every emulator's URI must carry."""
+        parts = [*options, f"plant={self.channel.describe()}"]
+        if self.speed != 1.0:
+            parts.append(f"speed={self.speed:g}")
+        return f"{kind}:{self.port.link or self.port.slave_name}?{'&'.join(parts)}"
 
     def wire_s(self, n_bytes: int) -> float:
         """8N1: ten bits a byte."""
