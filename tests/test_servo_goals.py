@@ -13,7 +13,7 @@ from hal.robot import Spine
 from hal.servo.bus import BusFacts, Feedback, FloatArray, ServoBus, SliderMapping, Watchdog
 from hal.servo.robot import ServoRobot
 
-RATE_HZ = 40.0  # DYNAMIXEL's default at its factory 57,600 baud: a lookahead of 62.5 ms
+RATE_HZ = 20.0  # a lookahead of 125 ms: the old rule's moving average is then 12 % short
 
 
 class IdealServos(ServoBus):
@@ -59,7 +59,7 @@ class IdealServos(ServoBus):
 def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
     """Over whole gait cycles the distance the speeds given would cover in their periods equals the
     reference's own path length: a speed averaged over the 2.5-period lookahead instead would be a
-    moving average of the gait's velocity, 3 % short at 2.18 Hz and 40 Hz."""
+    moving average of the gait's velocity, 12 % short at 2.18 Hz and 20 Hz."""
     bus = IdealServos()
     mm_per_rev = 250.0
     robot = ServoRobot(
@@ -88,9 +88,10 @@ def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
     path_mm = np.abs(ahead - now).sum(axis=0) * 1e3  # the reference's own path, period by period
     covered_mm = (sent_v[steady] * period).sum(axis=0)
     ratio = covered_mm / path_mm
-    # 1.0012-1.0016 on a quiet host, 1.011 beside the whole suite on two cores (late cycles); the
-    # lookahead's average speed gave 0.964
-    assert np.all(np.abs(ratio - 1) < 0.02), ratio
+    # at 20 Hz: 1.002-1.003, also with three processes keeping both cores busy; the lookahead's
+    # average speed gave 0.920. (At 40 Hz the two were 1.001 and 0.964, and the suite beside it on
+    # two cores pushed the first to 1.039: too close to tell apart.)
+    assert np.all(np.abs(ratio - 1) < 0.05), ratio
 
 
 class LossyServos(IdealServos):
