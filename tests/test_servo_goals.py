@@ -25,7 +25,8 @@ class IdealServos(ServoBus):
         self.pos = np.zeros(2)
         self.goal = np.zeros(2)
         self.speed = np.zeros(2)
-        self.sent: list[tuple[float, FloatArray]] = []  # (host time, speed rev/s) per cycle with goals
+        # (host time, speed rev/s, goal rev) per cycle with goals
+        self.sent: list[tuple[float, FloatArray, FloatArray]] = []
         self.last = time.perf_counter()
 
     def open(self) -> BusFacts:
@@ -45,7 +46,7 @@ class IdealServos(ServoBus):
         if goal_rev is not None and now_rev is not None:
             self.goal = np.array(goal_rev, dtype=float)
             self.speed = np.abs(self.goal - np.asarray(now_rev)) / reach_s
-            self.sent.append((now, self.speed.copy()))
+            self.sent.append((now, self.speed.copy(), self.goal.copy()))
         nan = np.full(2, math.nan)
         return Feedback(self.pos.copy(), nan, nan)
 
@@ -57,9 +58,9 @@ class IdealServos(ServoBus):
 
 
 def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
-    """Over whole gait cycles the distance the speeds given would cover in their periods equals the
-    reference's own path length: a speed averaged over the 2.5-period lookahead instead would be a
-    moving average of the gait's velocity, 12 % short at 2.18 Hz and 20 Hz."""
+    """Period by period, the distance the speed given would cover in its period equals the gait's own
+    path over that period: a speed averaged over the 2.5-period lookahead instead would be a
+    moving average of the gait's velocity, 8 % short at 2.18 Hz and 20 Hz."""
     bus = IdealServos()
     mm_per_rev = 250.0
     robot = ServoRobot(
@@ -74,24 +75,34 @@ def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
         robot.estop()  # (no soft stop to wait for: nothing here to protect)
     finally:
         robot.close()
-    assert robot.run_t0_s is not None
-    # on the host's clock (device time = host time since the robot opened, at speed 1)
-    t = np.concatenate([b.time_s for b in blocks]) + robot.run_t0_s + robot._t_open
-    ref_m = np.concatenate([b.command_m for b in blocks])  # the reference at each cycle
+    # Judged against the gait itself, on the bus's clock: the goal sent at host time t is the
+    # reference at t + lookahead, and once its amplitude has settled the reference is a sinusoid at
+    # the gait's frequency. Fitted to the goals (a least-squares fit, so a late or skipped period of
+    # a busy host leaves a hole in the goals, not an error), it gives each period's true path. (This
+    # test first judged by the reference the robot records, which shared the robot's own error below
+    # and, interpolated across the holes a busy CI host left, read 1.058.)
     period = 1.0 / RATE_HZ
     sent_t = np.array([s[0] for s in bus.sent])
     sent_v = np.array([s[1] for s in bus.sent]) * mm_per_rev  # mm/s
-    # the periods that start after the oscillator's start has settled and end within the record
-    steady = (sent_t > t[0] + 1.5) & (sent_t + period < t[-1])
-    ahead = np.stack([np.interp(sent_t[steady] + period, t, ref_m[:, i]) for i in range(2)], axis=1)
-    now = np.stack([np.interp(sent_t[steady], t, ref_m[:, i]) for i in range(2)], axis=1)
-    path_mm = np.abs(ahead - now).sum(axis=0) * 1e3  # the reference's own path, period by period
+    goal_mm = np.array([s[2] for s in bus.sent]) * mm_per_rev
+    steady = sent_t > sent_t[0] + 1.5  # the oscillator's amplitude settled
+    omega = 2 * math.pi * 2.18
+    t_goal = sent_t[steady] + robot.lookahead_s
+    basis = np.stack([np.ones_like(t_goal), np.sin(omega * t_goal), np.cos(omega * t_goal)], axis=1)
+    coef, *_ = np.linalg.lstsq(basis, goal_mm[steady], rcond=None)
+    residual = goal_mm[steady] - basis @ coef
+    assert np.max(np.abs(residual)) < 0.01 * 11.0, "the goals are not yet the settled sinusoid"
+
+    def gait(t: FloatArray) -> FloatArray:
+        return np.stack([np.ones_like(t), np.sin(omega * t), np.cos(omega * t)], axis=1) @ coef
+
+    path_mm = np.abs(gait(sent_t[steady] + period) - gait(sent_t[steady])).sum(axis=0)
     covered_mm = (sent_v[steady] * period).sum(axis=0)
     ratio = covered_mm / path_mm
-    # at 20 Hz: 1.002-1.003, also with three processes keeping both cores busy; the lookahead's
-    # average speed gave 0.920. (At 40 Hz the two were 1.001 and 0.964, and the suite beside it on
-    # two cores pushed the first to 1.039: too close to tell apart.)
-    assert np.all(np.abs(ratio - 1) < 0.05), ratio
+    # 0.9998-1.0001, also with three processes keeping both cores busy. The lookahead's average speed
+    # gives 0.916; a reference interpolated between the goals sent (a period apart, each query half-way
+    # between two) gave 0.942, the cos(ωT/2) its chords cut from the gait's amplitude.
+    assert np.all(np.abs(ratio - 1) < 0.02), ratio
 
 
 class LossyServos(IdealServos):

@@ -320,7 +320,9 @@ class ServoRobot(Robot):
             if bus.lookahead_s is not None
             else max(LOOKAHEAD_PERIODS * bus.period_s, LOOKAHEAD_MIN_S)
         )
-        self._history: list[tuple[float, FloatArray]] = []
+        # the reference from one period behind now to one lookahead ahead, at the oscillator's step
+        self._hist_t = np.zeros(0)
+        self._hist_x = np.zeros((0, self.n_servos))
         first = self._first_feedback()
         self._last_pos_m = self.mapping.to_m(first.position_rev)
         self._last_cmd_m = self._last_pos_m.copy()
@@ -415,11 +417,14 @@ class ServoRobot(Robot):
                 return  # the servos' own watchdog stops them now; close() tries torque off too
             self._record(now, expected, fb)
 
-    def _advance_osc(self, dt_s: float) -> FloatArray:
-        """The oscillator `dt_s` further, in steps of at most 1 ms as the sim takes them."""
+    def _advance_osc(self, t_dev: float, dt_s: float) -> FloatArray:
+        """The oscillator `dt_s` further, in steps of at most 1 ms as the sim takes them, from device
+        time `t_dev` (where it stands now): every step joins the history; the last one is returned."""
         k = max(1, math.ceil(dt_s / OSC_STEP_S - 1e-9))
-        x = self.osc.run(k, dt_s / k)[-1]
-        return np.asarray(np.clip(x, -self._travel_m, self._travel_m), dtype=float)
+        x = np.clip(self.osc.run(k, dt_s / k), -self._travel_m, self._travel_m)
+        self._hist_t = np.concatenate([self._hist_t, t_dev + dt_s * np.arange(1, k + 1) / k])
+        self._hist_x = np.concatenate([self._hist_x, x])
+        return np.asarray(x[-1], dtype=float)
 
     def _next_goal(self, dt_dev: float, now: float) -> tuple[FloatArray, FloatArray, FloatArray] | None:
         """(goal, where the slider should be now, where the goal's speed is measured from), or None
@@ -445,29 +450,25 @@ class ServoRobot(Robot):
                 self.run_t0_s = t_dev
                 self.state = fp.DeviceState.DIRECT
                 here = np.clip(self._last_pos_m, -self._travel_m, self._travel_m)
-                self._history = [(t_dev, here)]
-                ahead = self._advance_osc(look)
+                self._hist_t, self._hist_x = np.array([t_dev]), here[None, :]
+                ahead = self._advance_osc(t_dev, look)
             elif not self._running:
                 return None
             else:
-                ahead = self._advance_osc(dt_dev)
-        self._history.append((t_dev + look, ahead))
-        while len(self._history) > 2 and self._history[1][0] <= t_dev:
-            self._history.pop(0)
+                ahead = self._advance_osc(float(self._hist_t[-1]), dt_dev)
+        keep = max(0, int(np.searchsorted(self._hist_t, t_dev, side="right")) - 1)
+        self._hist_t, self._hist_x = self._hist_t[keep:], self._hist_x[keep:]
         here = self._reference_at(t_dev)
         period = min(self.bus.period_s, look)
         step = self._reference_at(t_dev + period) - here
         return ahead, here, ahead - step * (look / period)
 
     def _reference_at(self, t_dev: float) -> FloatArray:
-        """The reference at device time `t_dev`, between the goals sent (each one lookahead ahead)."""
-        hist = self._history
-        k = 1
-        while k < len(hist) - 1 and hist[k][0] < t_dev:
-            k += 1
-        (t0, x0), (t1, x1) = hist[k - 1], hist[k]
-        frac = 1.0 if t1 <= t0 else min(1.0, max(0.0, (t_dev - t0) / (t1 - t0)))
-        return np.asarray(x0 + (x1 - x0) * frac, dtype=float)
+        """The reference at device time `t_dev`, from the oscillator's own steps (1 ms apart). An
+        interpolation between the goals sent instead (a period apart, a query half-way between two)
+        would cut the gait's amplitude by cos(ωT/2): 6 % at 2.18 Hz and 20 goals a second."""
+        t, x = self._hist_t, self._hist_x
+        return np.array([np.interp(t_dev, t, x[:, i]) for i in range(x.shape[1])])
 
     def _record(self, now: float, goal: FloatArray | None, fb: Feedback) -> None:
         if not fb.fresh:
