@@ -58,8 +58,8 @@ def no_leaked_threads() -> Iterator[None]:
 # The test files whose devices are paced in real time and judged on their timing (servo emulators,
 # the worked example's among them, streaming goals; conformance deadlines; campaigns at 10–20× device
 # speed; the C firmware in real time). Under pytest-xdist (addopts) they share one group: they run
-# one after another on one worker, never two at once, as on a one-process run. Every other file is a group of its own (whole files to
-# one worker, so a module's shared fixtures are made once).
+# one after another on one worker, never two at once, as on a one-process run. Every other file is
+# a group of its own (whole files to one worker, so a module's shared fixtures are made once).
 REALTIME = {
     "test_compare.py",
     "test_conformance.py",

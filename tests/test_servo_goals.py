@@ -103,6 +103,12 @@ def test_each_goal_carries_the_references_speed_over_the_next_period() -> None:
     # gives 0.916; a reference interpolated between the goals sent (a period apart, each query half-way
     # between two) gave 0.942, the cos(ωT/2) its chords cut from the gait's amplitude.
     assert np.all(np.abs(ratio - 1) < 0.02), ratio
+    # and the reference the robot records (what the run's log shows as commanded) is that sinusoid
+    assert robot.run_t0_s is not None
+    t_rec = np.concatenate([b.time_s for b in blocks]) + robot.run_t0_s + robot._t_open
+    ref_mm = np.concatenate([b.command_m for b in blocks]) * 1e3
+    late = t_rec > t_goal[0]
+    assert np.max(np.abs(ref_mm[late] - gait(t_rec[late]))) < 0.02 * 11.0
 
 
 class LossyServos(IdealServos):
