@@ -4,7 +4,11 @@ LinkError naming it.
 
 socketcand first: python-can's client retries a refused connection in a busy loop for 10 s, logging
 a warning on each try (56,000 lines in 10 s). The server is asked once here, within a timeout,
-and a refusal is one error at once.
+and a refusal is one error at once. And its `tcp_tune` (TCP_NODELAY and TCP_QUICKACK) is on unless
+the URI says otherwise: without it Nagle's algorithm holds every frame written while an earlier one
+is unacknowledged, so of the frames a host sends in one period only the first leaves at once (the
+ODrive family's second axis took its goals 1-6 ms after the first, and the phase measured between
+two sliders driven 180° apart read 172.6-179.5° through the emulator).
 
 `FrameLog` is the raw traffic written to a python-can log file (`.blf`, `.asc`, `.log`, …) from
 any number of threads.
@@ -13,6 +17,7 @@ any number of threads.
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import threading
 import warnings
@@ -45,6 +50,8 @@ def open_can_bus(options: dict[str, Any], name: str) -> can.BusABC:
         # python-can's client warns each time a TCP read ends inside a frame, which is normal
         logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)  # its module logger
         _reach_socketcand(name, options.get("host", "localhost"), options.get("port", 29536))
+        if os.name != "nt":  # (python-can refuses it there)
+            options = {"tcp_tune": True, **options}  # see the module's docstring
     try:
         return can.Bus(**options)
     except can.exceptions.CanInterfaceNotImplementedError as exc:  # a CanError: check it first
