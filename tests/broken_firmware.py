@@ -11,6 +11,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+import time
 from typing import Any
 
 import firmware_protocol as fp
@@ -76,13 +77,34 @@ class CorruptingPort(PtyPort):
         return raw
 
 
+class MutingPort(PtyPort):
+    """Sends no Telemetry or SampleClock once the stream has run MUTE_AFTER_S (wall) from its first
+    sample; Status, Acks and all else go on (a stream that stops while the device lives)."""
+
+    MUTE_AFTER_S = 1.5
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._first: float | None = None
+
+    def _encode(self, msg: fp.Message) -> bytes:
+        if isinstance(msg, fp.Telemetry | fp.SampleClock):
+            now = time.monotonic()
+            self._first = now if self._first is None else self._first
+            if now - self._first > self.MUTE_AFTER_S:
+                return b""
+        return super()._encode(msg)
+
+
 KINDS: dict[str, type[VirtualFirmware]] = {
     "silent-stage-shape": SilentStageShape,
     "retry-acts-twice": RetryActsTwice,
     "late-watchdog": LateWatchdog,
     "ignores-estop": IgnoresEStop,
     "corrupts-telemetry": VirtualFirmware,
+    "mutes-telemetry": VirtualFirmware,
 }
+PORTS: dict[str, type[PtyPort]] = {"corrupts-telemetry": CorruptingPort, "mutes-telemetry": MutingPort}
 
 
 def main(argv: list[str]) -> int:
@@ -90,7 +112,7 @@ def main(argv: list[str]) -> int:
         print(f"usage: python -m tests.broken_firmware {'|'.join(KINDS)}", file=sys.stderr)
         return 2
     kind = argv[0]
-    port = CorruptingPort() if kind == "corrupts-telemetry" else PtyPort()
+    port = PORTS.get(kind, PtyPort)()
     firmware = KINDS[kind](port, stiffness_plant_factory(sim_params()), speed=1.0)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -101,6 +101,26 @@ def test_a_broken_firmware_fails_the_check_that_covers_it(
     assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
 
 
+def test_a_stream_that_stops_part_way_through_the_soak_fails_the_stream_checks() -> None:
+    """Telemetry and SampleClock cease 1.5 s into the stream while the device lives (Status and
+    Acks go on). Judged between the first and the last sample received, rate and loss looked
+    perfect (the issue's 991 of 10,000 samples passed as 1000.0 Hz, 0 lost); judged over the soak's
+    window, each stream check fails, saying how much of the soak was missing."""
+    with broken("mutes-telemetry") as uri:
+        code, doc = conformance(
+            uri, "--only", "telemetry_rate,telemetry_zero_loss,sample_clock_cadence", "--soak", "2",
+            "--host-allowance", "40",
+        )  # fmt: skip
+    assert code == 1
+    by_name = {c["name"]: c for c in doc["checks"]}
+    assert failed(doc) == {"telemetry_rate", "telemetry_zero_loss", "sample_clock_cadence"}
+    rate = by_name["telemetry_rate"]
+    assert rate["measured"] < 0.9 * 1000, rate  # the soak's own rate, not the device clock's 1000.0
+    assert "samples due arrived" in rate["detail"]
+    assert by_name["telemetry_zero_loss"]["measured"] > 2 * 200, by_name["telemetry_zero_loss"]
+    assert "none in the soak's last" in by_name["sample_clock_cadence"]["detail"]
+
+
 def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
     # Every frame the device sends leaves 50 ms late (the emulator's own fault injection), twice the
     # 10 ms + 15 ms allowed: 60 acked commands wait that long each.

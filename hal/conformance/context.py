@@ -108,10 +108,24 @@ class Run:
 
 @dataclass(slots=True)
 class Soak:
+    """What arrived over the soak: the window `end_host_s - seconds` .. `end_host_s` of the host's
+    monotonic clock (the clock of `Rx.host_s`)."""
+
     rxs: list[Rx]
     trace: Trace
     bad_frames: int
     seconds: float
+    end_host_s: float = math.nan
+
+    def due(self, rate_hz: float) -> int:
+        """Samples per servo the window should hold at `rate_hz`."""
+        return round(rate_hz * self.seconds)
+
+    @staticmethod
+    def slack(rate_hz: float) -> int:
+        """Samples the window may lack through where its edges fall: a frame the host sees up to
+        HOST_JITTER_S late at either end (a busy host), and one in flight."""
+        return math.ceil(2 * HOST_JITTER_S * rate_hz) + 1
 
 
 @dataclass(slots=True)

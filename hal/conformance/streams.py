@@ -45,18 +45,29 @@ def _soak(c: Context) -> Soak:
     c.ensure_running()
     mark, bad0, t0 = p.mark(), p.frames_bad, time.monotonic()
     time.sleep(c.opts.soak_s)
-    mark1, bad1 = p.mark(), p.frames_bad
+    mark1, bad1, t1 = p.mark(), p.frames_bad, time.monotonic()
     rxs = p.since(mark, mark1)
-    c.soak = Soak(
-        rxs, decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n), bad1 - bad0, time.monotonic() - t0
-    )
+    c.soak = Soak(rxs, decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n), bad1 - bad0, t1 - t0, t1)
     return c.soak
+
+
+def _arrived(soak: Soak, n_servos: int) -> list[int]:
+    """Telemetry frames per servo over the soak, duplicates aside (those before its first SampleClock
+    too, which the trace cannot place)."""
+    got = [0] * n_servos
+    for rx in soak.rxs:
+        if isinstance(rx.msg, fp.Telemetry) and rx.msg.servo < n_servos:
+            got[rx.msg.servo] += 1
+    return [g - d for g, d in zip(got, soak.trace.duplicates, strict=True)]
 
 
 def check_telemetry_rate(c: Context) -> Outcome:
     """The sample rate over the soak, on the device clock (SampleClock) within ±1 % of the configured
     rate, and on the host clock (the earliest frame arrivals) within ±1 % plus 20 ms of arrival
-    jitter over the soak (judged for soaks of 5 s or more: a short one is all jitter)."""
+    jitter over the soak (judged for soaks of 5 s or more: a short one is all jitter); and the
+    samples that arrived over the whole soak window, per servo, what that rate owes it (less
+    `Soak.slack` for where the window's edges fall). Rates measured between the first and the last
+    sample received alone would pass a stream that stopped part-way through the soak."""
     soak = _soak(c)
     rate = c.opts.telemetry_rate_hz
     clocks = soak.trace.clocks
@@ -66,17 +77,25 @@ def check_telemetry_rate(c: Context) -> Outcome:
     host_rate = _host_rate(soak.trace, rate)
     host_tolerance = RATE_TOLERANCE + HOST_JITTER_S / soak.seconds
     host_judged = soak.seconds >= HOST_RATE_MIN_SOAK_S
-    passed = abs(dev_rate / rate - 1) <= RATE_TOLERANCE and (
-        not host_judged or abs(host_rate / rate - 1) <= host_tolerance
+    due, slack = soak.due(rate), Soak.slack(rate)
+    arrived = min(_arrived(soak, c.n), default=0)
+    passed = (
+        abs(dev_rate / rate - 1) <= RATE_TOLERANCE
+        and (not host_judged or abs(host_rate / rate - 1) <= host_tolerance)
+        and arrived >= due - slack
     )
+    # the figure shown: the device clock's rate, or the soak's own where too few samples came
+    shown = dev_rate if arrived >= due - slack else arrived / soak.seconds
     return Outcome(
         bool(passed),
-        round(dev_rate, 2) if math.isfinite(dev_rate) else None,
+        round(shown, 2) if math.isfinite(shown) else None,
         f"{rate} Hz ± {RATE_TOLERANCE:.0%} on the device clock, ± {host_tolerance:.1%} on the host's"
-        + ("" if host_judged else f" (host's judged from a {HOST_RATE_MIN_SOAK_S:g} s soak)"),
+        + ("" if host_judged else f" (host's judged from a {HOST_RATE_MIN_SOAK_S:g} s soak)")
+        + f"; ≥ {due - slack} of {due} samples per servo over the soak",
         unit="Hz",
         detail=f"device clock {dev_rate:.2f} Hz, host clock {host_rate:.2f} Hz over {soak.seconds:.1f} s "
-        f"(host tolerance: 1 % + {HOST_JITTER_S * 1e3:g} ms of arrival jitter over the soak)",
+        f"(host tolerance: 1 % + {HOST_JITTER_S * 1e3:g} ms of arrival jitter over the soak); "
+        f"{arrived} of {due} samples due arrived for the servo with fewest",
     )
 
 
@@ -112,6 +131,12 @@ def check_sample_clock(c: Context) -> Outcome:
         problems.append(f"a gap of {worst_k} samples")
     if worst_t > 1.0 + 1.0 / c.opts.telemetry_rate_hz:
         problems.append(f"a gap of {worst_t:.3f} s")
+    # and from the last SampleClock to the soak's end, on the host's clock: a stream that stopped
+    last_clock = max((rx.host_s for rx in soak.rxs if isinstance(rx.msg, fp.SampleClock)), default=math.nan)
+    tail_s = soak.end_host_s - last_clock
+    if math.isfinite(tail_s) and tail_s > 1.0 + 1.0 / c.opts.telemetry_rate_hz + HOST_JITTER_S:
+        problems.append(f"none in the soak's last {tail_s:.3f} s")
+        worst_t = max(worst_t, tail_s)
     if c.telemetry_ack_mark is not None:
         # The restart is where SampleClock(0) appears (its Ack may come before or after it); the
         # next frame must be sample 0's, or the SampleClock came after the sample it anchors.
@@ -135,18 +160,21 @@ def check_sample_clock(c: Context) -> Outcome:
 
 
 def check_zero_loss(c: Context) -> Outcome:
-    """Over the soak every sample of every servo arrived, once, and no frame was bad."""
+    """Over the soak every sample of every servo arrived, once, and no frame was bad. Lost counts
+    the samples the soak's window owed a servo and did not bring (less `Soak.slack` for its
+    edges), not only the holes between the first and the last sample that arrived."""
     soak = _soak(c)
     tr = soak.trace
-    lost = tr.lost
+    due, slack = soak.due(c.opts.telemetry_rate_hz), Soak.slack(c.opts.telemetry_rate_hz)
+    lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, _arrived(soak, c.n), strict=True)]
     total = sum(lost) + sum(tr.duplicates) + soak.bad_frames
     return Outcome(
         total == 0 and len(tr.k) > 0,
         total,
         "0 lost, 0 duplicated, 0 bad frames",
         unit="frames",
-        detail=f"{len(tr.k)} samples × {c.n} servos over {soak.seconds:.1f} s; lost {lost}, duplicated "
-        f"{tr.duplicates}, bad frames {soak.bad_frames}",
+        detail=f"{len(tr.k)} samples × {c.n} servos over {soak.seconds:.1f} s ({due} due); lost {lost}, "
+        f"duplicated {tr.duplicates}, bad frames {soak.bad_frames}",
     )
 
 
