@@ -8,6 +8,7 @@ as `crawler emulate` runs, so the suite meets it exactly as it meets a board.
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 import threading
@@ -96,6 +97,16 @@ class MutingPort(PtyPort):
         return super()._encode(msg)
 
 
+class EarlyClockPort(PtyPort):
+    """Stamps every SampleClock 50 ms early against its own TimeSync clock: the samples' times, read
+    through it, put an EStop's effect before the EStop was sent (the issue's −43.9 ms)."""
+
+    def _encode(self, msg: fp.Message) -> bytes:
+        if isinstance(msg, fp.SampleClock):
+            msg = dataclasses.replace(msg, device_time_us=(msg.device_time_us - 50_000) % 2**32)
+        return super()._encode(msg)
+
+
 KINDS: dict[str, type[VirtualFirmware]] = {
     "silent-stage-shape": SilentStageShape,
     "retry-acts-twice": RetryActsTwice,
@@ -103,8 +114,13 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "ignores-estop": IgnoresEStop,
     "corrupts-telemetry": VirtualFirmware,
     "mutes-telemetry": VirtualFirmware,
+    "early-sample-clock": VirtualFirmware,
 }
-PORTS: dict[str, type[PtyPort]] = {"corrupts-telemetry": CorruptingPort, "mutes-telemetry": MutingPort}
+PORTS: dict[str, type[PtyPort]] = {
+    "corrupts-telemetry": CorruptingPort,
+    "mutes-telemetry": MutingPort,
+    "early-sample-clock": EarlyClockPort,
+}
 
 
 def main(argv: list[str]) -> int:

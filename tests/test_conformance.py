@@ -121,6 +121,18 @@ def test_a_stream_that_stops_part_way_through_the_soak_fails_the_stream_checks()
     assert "none in the soak's last" in by_name["sample_clock_cadence"]["detail"]
 
 
+def test_an_estop_that_took_effect_before_it_was_sent_is_not_a_pass() -> None:
+    """SampleClock stamped 50 ms early against the device's own TimeSync clock: read through it, the
+    servos went unpowered before the EStop left the host. That passed (−47 ms is within 10 ms +
+    the allowance); a latency that cannot be is a measurement error, and fails naming it."""
+    with broken("early-sample-clock") as uri:
+        code, doc = conformance(uri, "--only", "estop_both_servos", *SUITE_ARGS)
+    assert code == 1
+    (estop,) = [c for c in doc["checks"] if c["name"] == "estop_both_servos"]
+    assert not estop["passed"] and estop["measured"] < -40, estop
+    assert "before the send" in estop["detail"], estop
+
+
 def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
     # Every frame the device sends leaves 50 ms late (the emulator's own fault injection), twice the
     # 10 ms + 15 ms allowed: 60 acked commands wait that long each.

@@ -13,6 +13,7 @@ import firmware_protocol as fp
 from hal.conformance.context import (
     ACK_LIMIT_S,
     MAX_GAP_SAMPLES,
+    START_FIT_LIMIT_S,
     TRIP_EARLY_S,
     Context,
     F,
@@ -67,6 +68,12 @@ def check_estop(c: Context) -> Outcome:
         latency = float(tr.time_s[before + 1]) - t_e
         if not latency <= ACK_LIMIT_S + o.host_allowance_s:
             problems.append(f"unpowered {ms(latency)} after the send")
+        elif latency < -(1.0 / o.telemetry_rate_hz + START_FIT_LIMIT_S):
+            # before it was sent: no device does that; its sample times or its clock are wrong
+            problems.append(
+                f"unpowered {ms(-latency)} before the send: the samples' times (SampleClock) and the "
+                "device clock (TimeSync) disagree"
+            )
     faults = [rx.msg for rx in rxs if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.ESTOP]
     if len(faults) != 1:
         problems.append(f"{len(faults)} Fault ESTOP for two EStops (one expected)")
