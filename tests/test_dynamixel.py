@@ -147,7 +147,7 @@ def test_info_and_monitor_on_the_emulated_servos(tmp_path: Path) -> None:
 def test_a_trial_crawls_as_in_the_sim_at_the_commanded_phase(tmp_path: Path) -> None:
     """In real time at 100 goals a second, the paper's 7.54 N/mm: within 3 % of the sim (0.2-0.8 %
     measured). The five Table 3 cases, in the paper's order, are `python bench/servo_table3_bench.py`'s."""
-    got = trial_beside_the_sim(tmp_path, ["--dynamixel", FAST])
+    got = trial_beside_the_sim(tmp_path, ["--dynamixel", FAST], family="dynamixel")
     doc = got["doc"]
     assert doc["time_s"] == pytest.approx(got["sim_s"], rel=0.03), (doc["time_s"], got["sim_s"])
     assert abs(doc["measured_phase_deg"] - 180) < 5

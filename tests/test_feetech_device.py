@@ -23,7 +23,7 @@ def test_a_trial_crawls_as_in_the_sim(tmp_path: Path) -> None:
     of its speed, 0.5-0.6 % off the sim; at 200 (--speed 2, rate=400) the emulator fell behind
     (4-5 ms cycles) and the crawl was 1-5 % slower. The five Table 3 cases, in the paper's order,
     are `python bench/servo_table3_bench.py`'s (0.2-1 % off the sim in real time, docs/servos.md)."""
-    got = trial_beside_the_sim(tmp_path, ["--kind", "feetech"])
+    got = trial_beside_the_sim(tmp_path, ["--kind", "feetech"], family="feetech")
     doc = got["doc"]
     assert doc["time_s"] == pytest.approx(got["sim_s"], rel=0.03), (doc["time_s"], got["sim_s"])
     assert abs(doc["measured_phase_deg"] - 180) < 5
