@@ -8,6 +8,7 @@ import math
 import time
 
 import numpy as np
+import pytest
 
 from hal.robot import Spine
 from hal.servo.bus import BusFacts, Feedback, FloatArray, ServoBus, SliderMapping, Watchdog
@@ -150,3 +151,56 @@ def test_cycles_with_no_new_reading_are_counted_and_said() -> None:
     row = {"loss_json": json.dumps(loss)}
     summary = loss_of(row)["summary"]
     assert f"{loss['stale_cycles']} with no new reading" in summary and "none failed" in summary
+
+
+class ReportingServos(IdealServos):
+    """Servos that report limits of their own: positions −0.08..0.1 rev, 2 rev/s, 1.5 A."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.configured: tuple[FloatArray, FloatArray] | None = None
+
+    def open(self) -> BusFacts:
+        return BusFacts("reporting", ((-0.08, 0.1),) * 2, (2.0, 2.0), (1.5, 1.5), True, Watchdog(0.5))
+
+    def configure_limits(self, velocity_rev_s: FloatArray, current_a: FloatArray) -> None:
+        self.configured = (np.asarray(velocity_rev_s), np.asarray(current_a))
+
+
+def test_the_limits_are_the_lower_of_those_asked_and_those_the_servos_report() -> None:
+    """At 100 mm a turn: the servos allow 8 mm of travel (the nearer end, 0.08 rev from the zero),
+    200 mm/s and 1.5 A; asked 15 mm, 400 mm/s and 1 A, the robot keeps 8 mm, 200 mm/s and 1 A, and
+    gives the servos its speed limit 1.5× over (so their own controller never clips the wave) and
+    its current limit."""
+    from hal.robot import ServoLimits
+
+    bus = ReportingServos()
+    asked = (ServoLimits(15.0, 1.0, 400.0),) * 2
+    robot = ServoRobot(bus, "reporting:", SliderMapping((100.0,) * 2, (1.0, 1.0), (0.0, 0.0)), asked)
+    try:
+        assert [(lim.travel_mm, lim.current_a, lim.speed_mm_s) for lim in robot.device_limits] == [
+            pytest.approx((8.0, 1.5, 200.0))
+        ] * 2
+        assert [(lim.travel_mm, lim.current_a, lim.speed_mm_s) for lim in robot.limits] == [
+            pytest.approx((8.0, 1.0, 200.0))
+        ] * 2
+        assert bus.configured is not None
+        velocity, current = bus.configured
+        assert velocity == pytest.approx([3.0, 3.0]) and current == pytest.approx([1.0, 1.0])  # rev/s, A
+    finally:
+        robot.close()
+
+
+@pytest.mark.parametrize(("rate_hz", "lookahead_s"), [(20.0, 0.125), (50.0, 0.05), (400.0, 0.030)])
+def test_goals_lead_by_two_and_a_half_periods_and_never_less_than_30_ms(
+    rate_hz: float, lookahead_s: float
+) -> None:
+    """docs/servos.md: each goal is the oscillator a lookahead ahead, 2.5 periods and at least
+    30 ms (at 400 Hz 2.5 periods would be 6.25 ms: a late period would leave the servo no goal)."""
+    robot = ServoRobot(
+        IdealServos(), "ideal:", SliderMapping((250.0,) * 2, (1.0, 1.0), (0.0, 0.0)), rate_hz=rate_hz
+    )
+    try:
+        assert robot.lookahead_s == pytest.approx(lookahead_s)
+    finally:
+        robot.close()
