@@ -1,5 +1,6 @@
-"""How `ServoRobot` plans each period's goal and speed, judged on servos that do exactly what they
-are told (an in-memory bus: each servo moves toward its goal at the speed it was given)."""
+"""How `ServoRobot` plans each period's goal and speed, and the limits and lookahead it works
+within, judged on servos that do exactly what they are told (an in-memory bus: each servo moves
+toward its goal at the speed it was given)."""
 
 from __future__ import annotations
 
