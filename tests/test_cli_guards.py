@@ -288,3 +288,39 @@ def test_a_campaign_file_sets_the_report_s_fit_order(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text(path.read_text().replace("fit_order = 3", "fit_order = 9"))
     refused(crawler("campaign", str(bad), "--out", str(tmp_path / "b")), "fit_order", "1 to 4")
+
+
+def _trial_count(folder: Path) -> int:
+    con = sqlite3.connect(folder / "results.sqlite")
+    try:
+        return int(con.execute("SELECT COUNT(*) FROM trials").fetchone()[0])
+    finally:
+        con.close()
+
+
+def test_resume_refuses_another_phase_grid_and_adds_nothing(tmp_path: Path) -> None:
+    """A sweep resumed with another grid would mix two sweeps' trials in one folder (and one
+    answer): refused, naming what differs; the folder keeps its four trials; the same grid resumes."""
+    out = tmp_path / "s"
+    grid = ["sweep-phase", "--spine", "rigid", "--out", str(out), *TINY]
+    assert crawler(*grid, "--phases", "0:360:90").returncode == 0
+    assert _trial_count(out) == 4
+    refused(crawler(*grid, "--phases", "0:360:45", "--resume"), "same campaign", "phases_deg")
+    assert _trial_count(out) == 4
+    again = crawler(*grid, "--phases", "0:360:90", "--resume", "--json")
+    assert again.returncode == 0, again.stderr
+    assert _trial_count(out) == 4  # nothing left to run
+
+
+def test_the_default_results_folder_is_named_by_the_date_and_time_it_started(tmp_path: Path) -> None:
+    """runs/<date-time>-<kind> (docs/cli.md): YYYYMMDD-HHMMSS of the local clock, to the second."""
+    from datetime import datetime
+
+    before = datetime.now().replace(microsecond=0)
+    done = crawler("trial", "--spine", "rigid", *TINY, cwd=tmp_path)
+    after = datetime.now()
+    assert done.returncode == 0, done.stderr
+    (folder,) = (tmp_path / "runs").iterdir()
+    stamp, _, kind = folder.name.rpartition("-")
+    assert kind == "trial"
+    assert before <= datetime.strptime(stamp, "%Y%m%d-%H%M%S") <= after, folder.name
