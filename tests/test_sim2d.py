@@ -136,6 +136,22 @@ def test_normal_forces_come_from_the_contacts() -> None:
     np.testing.assert_allclose(n[:2], p.foot_preload_n, rtol=0.1)
 
 
+def test_at_rest_each_foot_carries_its_preload_and_the_wheels_the_rest() -> None:
+    """Hand statics on a flat floor, the servos holding still for 3 s: the contacts carry the
+    robot's weight (m_rear + m_front)·g, each foot exactly its preload (the spring's rest force plus
+    the foot's own weight: 9.3 N, where the foot is 0.118 N, 1.3 % of it, so a spring set to the
+    whole preload reads 1.013), and the four wheels the weight less both preloads. Measured:
+    feet 1.0006 and 1.0015 of the preload."""
+    model = CrawlerSim2D(P2)
+    model.step_block(np.zeros((3000, 2)))
+    n = model.contact_normal_n()  # feet (2), wheels (4)
+    p = model.effective_params
+    weight = (p.rear_mass_kg + p.front_mass_kg) * p.gravity_m_per_s2
+    assert n.sum() == pytest.approx(weight, rel=1e-3)
+    np.testing.assert_allclose(n[:2], p.foot_preload_n, rtol=0.005)
+    assert n[2:].sum() == pytest.approx(weight - 2 * p.foot_preload_n, rel=0.005)
+
+
 def test_wheels_roll_without_slipping_at_nominal_load() -> None:
     res = _crawl(P2, distance_m=0.6)
     skid = res.block.wheel_slip_m[-1]
