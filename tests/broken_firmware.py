@@ -50,6 +50,19 @@ class LateWatchdog(VirtualFirmware):
             self.cfg.watchdog_s = configured
 
 
+class NoDirectWatchdog(VirtualFirmware):
+    """Arms its watchdog in RUNNING and STOPPING but not in DIRECT (streamed Setpoints)."""
+
+    def _housekeeping(self, blk: Any) -> None:
+        configured = self.cfg.watchdog_s
+        if self.state == fp.DeviceState.DIRECT:
+            self.cfg.watchdog_s = 1e9
+        try:
+            super()._housekeeping(blk)
+        finally:
+            self.cfg.watchdog_s = configured
+
+
 class IgnoresEStop(VirtualFirmware):
     """Does nothing on EStop."""
 
@@ -112,6 +125,7 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "retry-acts-twice": RetryActsTwice,
     "late-watchdog": LateWatchdog,
     "ignores-estop": IgnoresEStop,
+    "no-direct-watchdog": NoDirectWatchdog,
     "corrupts-telemetry": VirtualFirmware,
     "mutes-telemetry": VirtualFirmware,
     "early-sample-clock": VirtualFirmware,

@@ -83,6 +83,8 @@ BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
     ("late-watchdog", "watchdog", ("clear_fault",)),
     # EStop ignored: the watchdog's latch and its ClearFault are not the EStop's
     ("ignores-estop", "estop_both_servos", ("watchdog", "clear_fault")),
+    # no watchdog in DIRECT: the RUNNING watchdog and the Setpoints themselves are fine
+    ("no-direct-watchdog", "watchdog_direct", ("direct_setpoints", "watchdog")),
     # one bad Telemetry frame in 400: the soak's rate and SampleClock cadence stay right
     ("corrupts-telemetry", "telemetry_zero_loss", ("telemetry_rate", "sample_clock_cadence")),
 ]

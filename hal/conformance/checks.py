@@ -40,7 +40,13 @@ from hal.conformance.drive import (
     check_stop_decay,
 )
 from hal.conformance.handshake import check_acked_latency, check_garbage, check_handshake, check_retry
-from hal.conformance.safety import check_clear_fault, check_estop, check_reset_plant, check_watchdog
+from hal.conformance.safety import (
+    check_clear_fault,
+    check_estop,
+    check_reset_plant,
+    check_watchdog,
+    check_watchdog_direct,
+)
 from hal.conformance.streams import (
     check_odometry,
     check_sample_clock,
@@ -57,6 +63,7 @@ CHECKS: tuple[Check, ...] = (
     Check("retry_answered_once", SEC_ACKS, check_retry),
     Check("limits_refused", SEC_LIMITS, check_limits, fp.Capability.OSCILLATOR),
     Check("direct_setpoints", SEC_DIRECT, check_setpoint, fp.Capability.DIRECT_SETPOINT),
+    Check("watchdog_direct", SEC_WATCHDOG, check_watchdog_direct, fp.Capability.DIRECT_SETPOINT),
     Check("start_at_device_time", SEC_START, check_start_time, fp.Capability.OSCILLATOR),
     Check("phase_first_cycle", SEC_START, check_phase, fp.Capability.OSCILLATOR),
     Check("garbage_and_unknown_ids", SEC_GARBAGE, check_garbage, fp.Capability.OSCILLATOR),

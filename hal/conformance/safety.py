@@ -22,7 +22,7 @@ from hal.conformance.context import (
     ms,
 )
 
-__all__ = ["check_clear_fault", "check_estop", "check_reset_plant", "check_watchdog"]
+__all__ = ["check_clear_fault", "check_estop", "check_reset_plant", "check_watchdog", "check_watchdog_direct"]
 
 
 def check_estop(c: Context) -> Outcome:
@@ -93,6 +93,70 @@ def check_estop(c: Context) -> Outcome:
         round(latency * 1e3, 2) if math.isfinite(latency) else None,
         f"both unpowered in one sample ≤ {(ACK_LIMIT_S + o.host_allowance_s) * 1e3:g} ms after the send; "
         "one Fault ESTOP; latched",
+        unit="ms",
+        detail="; ".join(problems),
+    )
+
+
+def check_watchdog_direct(c: Context) -> Outcome:
+    """With the watchdog at 200 ms, in DIRECT (Setpoints at 100 Hz holding where the servos are):
+    the heartbeat paused while the Setpoints go on trips it within timeout + two heartbeat periods
+    of the last Heartbeat (by the Fault's arrival, plus the host allowance; a Setpoint is not among
+    what restarts the window), Fault WATCHDOG, FAULT latched. Leaves the device IDLE."""
+    p, o = c.probe, c.opts
+    timeout_s = o.watchdog_ms / 1000
+    limit_hi = timeout_s + 2 * o.heartbeat_period_s + o.host_allowance_s
+    c.recover_idle()
+    p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=o.watchdog_ms)
+    tr = c.trace(max(0, p.mark() - 1500))  # the latest samples: where the servos are commanded now
+    hold = []
+    for s in range(c.n):
+        col = tr.command_mm[:, s]
+        col = col[np.isfinite(col)]
+        hold.append(round(float(col[-1]), 2) if len(col) else 0.0)
+    seqs = [0] * c.n
+
+    def setpoints() -> None:
+        for s in range(c.n):
+            p.send(fp.Setpoint(servo=s, seq=seqs[s], position_mm=hold[s]))
+            seqs[s] = (seqs[s] + 1) % 256
+        time.sleep(0.01)
+
+    mark = p.mark()
+    for _ in range(20):
+        setpoints()
+    in_direct = p.wait_state({S.DIRECT}, 0.1, since=mark)
+    mark = p.mark()
+    h_last = p.heartbeat(False)
+    fault_rx = None
+    deadline = time.monotonic() + 4 * timeout_s + 0.5
+    while fault_rx is None and time.monotonic() < deadline:
+        setpoints()
+        fault_rx = next(
+            (
+                rx
+                for rx in p.since(mark)
+                if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.WATCHDOG
+            ),
+            None,
+        )
+    p.heartbeat(True)
+    problems = []
+    if not in_direct:
+        problems.append("no Status DIRECT")
+    trip_s = math.nan if fault_rx is None else fault_rx.host_s - h_last
+    if fault_rx is None:
+        problems.append(f"no Fault WATCHDOG in DIRECT within {4 * timeout_s + 0.5:g} s, Setpoints streaming")
+    elif not timeout_s - TRIP_EARLY_S <= trip_s <= limit_hi:
+        problems.append(f"tripped {ms(trip_s)} after the last Heartbeat")
+    st = c.status()
+    if fault_rx is not None and (st is None or st.state != S.FAULT or not st.faults & fp.FaultFlags.WATCHDOG):
+        problems.append(f"not latched: Status {S(st.state).name if st else 'none'}")
+    c.recover_idle()
+    return Outcome(
+        not problems,
+        round(trip_s * 1e3, 1) if math.isfinite(trip_s) else None,
+        f"tripped in DIRECT {timeout_s * 1e3:g}–{limit_hi * 1e3:g} ms after the last Heartbeat; latched",
         unit="ms",
         detail="; ".join(problems),
     )
