@@ -100,12 +100,27 @@ def _campaign_rows(folder: Path) -> int:
         con.close()
 
 
+def _rows_so_far(folder: Path) -> int:
+    """The trials recorded so far, while the campaign may still be making its store."""
+    try:
+        return _campaign_rows(folder)
+    except sqlite3.OperationalError:  # the file is there, its tables not yet
+        return 0
+
+
 def sigterm_campaigns(
-    tmp_path: Path, n: int, seed: int, window_s: tuple[float, float] = (0.0, 1.5)
+    tmp_path: Path,
+    n: int,
+    seed: int,
+    window_s: tuple[float, float] = (0.0, 1.5),
+    *,
+    after_first_trial: bool = False,
 ) -> list[dict[str, float | int | bool | str]]:
     """`crawler table3` on the sim, one worker, each sent SIGTERM at a random moment `window_s`
-    after its results store appeared (0 to 1.5 s: in its trials; 0 to 30 ms: while the folder is
-    being made); what each did. Also the figures of bench/signal_bench.py."""
+    after its results store appeared (0 to 30 ms: while the folder is being made), or with
+    `after_first_trial` after its first trial was recorded (in its trials, however long a loaded
+    host took to start them); what each did, and the rows recorded before the signal. Also the
+    figures of bench/signal_bench.py."""
     rng = random.Random(seed)
     out = []
     for i in range(n):
@@ -121,7 +136,10 @@ def sigterm_campaigns(
         deadline = time.monotonic() + 60
         while not (folder / "results.sqlite").exists() and time.monotonic() < deadline:
             time.sleep(0.0005)
+        while after_first_trial and _rows_so_far(folder) == 0 and time.monotonic() < deadline:
+            time.sleep(0.005)
         time.sleep(rng.uniform(*window_s))
+        before = _rows_so_far(folder) if after_first_trial else 0
         sent = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
@@ -132,6 +150,7 @@ def sigterm_campaigns(
                 "exit_s": took,
                 "report": (folder / "table.md").exists() and (folder / "campaign.json").exists(),
                 "rows": _campaign_rows(folder),
+                "rows_before": before,
                 "dropped": "Exception ignored" in err,
                 "stderr": err[-500:],
             }
@@ -143,10 +162,13 @@ def test_a_campaign_sent_sigterm_at_random_moments_exits_130_and_reports(tmp_pat
     # How fast it stops is bench/signal_bench.py's to measure (within 1 s on a quiet machine, 100 of
     # 100); here, that the request is honoured: long before the campaign's 250 trials would end (a
     # lost one ran them all, once 43 s after the signal), and on a host with a core kept busy.
-    for run in sigterm_campaigns(tmp_path, 4, seed=24):
+    # (From the first trial recorded: a signal 0.27 s after the store appeared once came, on a
+    # loaded CI host, before any trial had started, and 0 rows was then the right answer.)
+    for run in sigterm_campaigns(tmp_path, 4, seed=24, after_first_trial=True):
         assert run["code"] == 130, run["stderr"]
         assert run["exit_s"] < 10.0, run
-        assert run["report"] and 1 <= int(run["rows"]) < 250, run
+        # nothing recorded before the signal is lost, and the campaign did not run on to its end
+        assert run["report"] and 1 <= int(run["rows_before"]) <= int(run["rows"]) < 250, run
         assert not run["dropped"], run["stderr"]
 
 
