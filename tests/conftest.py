@@ -58,8 +58,9 @@ def no_leaked_threads() -> Iterator[None]:
 # The test files whose devices are paced in real time and judged on their timing (servo emulators,
 # the worked example's among them, streaming goals; conformance deadlines; campaigns at 10–20× device
 # speed; the C firmware in real time). Under pytest-xdist (addopts) they share one group: they run
-# one after another on one worker, never two at once, as on a one-process run. Every other file is
-# a group of its own (whole files to one worker, so a module's shared fixtures are made once).
+# one after another on one worker, never two at once, as on a one-process run; a test of theirs
+# marked `anywhere` (its verdict does not hang on timing) runs beside them instead. Every other file
+# is a group of its own (whole files to one worker, so a module's shared fixtures are made once).
 REALTIME = {
     "test_compare.py",
     "test_conformance.py",
@@ -84,7 +85,10 @@ REALTIME = {
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         name = item.path.name
-        item.add_marker(pytest.mark.xdist_group("realtime" if name in REALTIME else name))
+        if name in REALTIME and item.get_closest_marker("anywhere") is None:
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+        else:  # (a real-time file's `anywhere` tests: a group of their own, beside the rest)
+            item.add_marker(pytest.mark.xdist_group(name))
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

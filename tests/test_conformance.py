@@ -103,6 +103,7 @@ def test_a_broken_firmware_fails_the_check_that_covers_it(
     assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
 
 
+@pytest.mark.anywhere  # 862 of 2000 samples: far from any host's jitter
 def test_a_stream_that_stops_part_way_through_the_soak_fails_the_stream_checks() -> None:
     """Telemetry and SampleClock cease 1.5 s into the stream while the device lives (Status and
     Acks go on). Judged between the first and the last sample received, rate and loss looked
@@ -123,6 +124,7 @@ def test_a_stream_that_stops_part_way_through_the_soak_fails_the_stream_checks()
     assert "none in the soak's last" in by_name["sample_clock_cadence"]["detail"]
 
 
+@pytest.mark.anywhere  # −47 ms: far from any host's jitter
 def test_an_estop_that_took_effect_before_it_was_sent_is_not_a_pass() -> None:
     """SampleClock stamped 50 ms early against the device's own TimeSync clock: read through it, the
     servos went unpowered before the EStop left the host. That passed (−47 ms is within 10 ms +

@@ -237,6 +237,7 @@ def test_a_pty_nobody_reads_keeps_a_bounded_backlog_of_whole_frames() -> None:
         port.close()
 
 
+@pytest.mark.anywhere  # a bounded backlog and a handshake that works: no timing judged
 def test_a_device_left_unread_after_a_session_still_answers_the_next_host() -> None:
     """After a host configured telemetry and left, the device streams into an unread pty; the next
     host's handshake must not have to wade through what piled up (at 20×, 5 s is 100 device s)."""

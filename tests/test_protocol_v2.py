@@ -71,6 +71,7 @@ def test_odometry_range_is_printed_at_its_resolution() -> None:
     assert "838860.7000000001" not in spec and "838861" not in spec
 
 
+@pytest.mark.anywhere  # a watchdog trip and what info reads of it afterwards: no timing judged
 def test_info_after_a_killed_drive_reports_the_watchdog_fault_it_found(tmp_path: Path) -> None:
     with emulator(tmp_path, "--serial", "--speed", "2") as emu:
         drive = subprocess.Popen(
@@ -112,6 +113,7 @@ def test_info_after_a_killed_drive_reports_the_watchdog_fault_it_found(tmp_path:
     assert len(trips) == 2, trips
 
 
+@pytest.mark.anywhere  # limits and refusals
 def test_device_maxima_below_the_hosts_defaults(tmp_path: Path) -> None:
     # A firmware that allows 10 mm, 3 A and 300 mm/s where the host would ask 15 mm, 5 A, 400 mm/s.
     with emulator(tmp_path, "--serial", "--speed", "5", "--maxima", "10,3,300") as emu:
