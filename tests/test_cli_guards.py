@@ -290,17 +290,11 @@ def test_a_campaign_file_sets_the_report_s_fit_order(tmp_path: Path) -> None:
     refused(crawler("campaign", str(bad), "--out", str(tmp_path / "b")), "fit_order", "1 to 4")
 
 
-def _trial_count(folder: Path) -> int:
-    con = sqlite3.connect(folder / "results.sqlite")
-    try:
-        return int(con.execute("SELECT COUNT(*) FROM trials").fetchone()[0])
-    finally:
-        con.close()
-
-
 def test_resume_refuses_another_phase_grid_and_adds_nothing(tmp_path: Path) -> None:
     """A sweep resumed with another grid would mix two sweeps' trials in one folder (and one
     answer): refused, naming what differs; the folder keeps its four trials; the same grid resumes."""
+    from tests.test_signals import _campaign_rows as _trial_count
+
     out = tmp_path / "s"
     grid = ["sweep-phase", "--spine", "rigid", "--out", str(out), *TINY]
     assert crawler(*grid, "--phases", "0:360:90").returncode == 0
