@@ -62,6 +62,7 @@ __all__ = ["DEFAULT_MM_PER_REV", "OdriveBus", "open_robot", "parse_uri"]
 DEFAULT_MM_PER_REV = 40.0  # a GT2 belt on a 20-tooth pulley
 DEFAULT_RATE_HZ = 100.0  # four 8-byte frames a period: 18 % of a 250 kbit/s bus, the cyclic ones besides
 HEARTBEAT_TIMEOUT_S = 1.0
+IDLE_CONFIRM_S = 0.35  # 3.5 Heartbeat periods at the 100 ms this backend expects
 TRAJ_ACCEL = 1000.0  # turns/s²: the trapezoid's ramps, far beyond what the wave needs
 MIN_TRAJ_VEL = 1e-3  # turns/s: a zero limit would stop the axis
 OUR_KEYS = {
@@ -279,12 +280,31 @@ class OdriveBus(ServoBus):
         )
 
     def _idle(self) -> None:
+        """Set_Axis_State IDLE to every axis, confirmed by a Heartbeat from each that says IDLE, and
+        sent once more where none came within IDLE_CONFIRM_S: a frame lost on the way (in CI, one
+        axis of two now and then logged no IDLE from a host that had sent it) leaves that axis
+        holding in closed loop until its own watchdog. A bus that is gone ends the wait at once."""
         self._closed_loop = False
-        for node in self.nodes:
+        for _ in range(2):
+            asked = time.monotonic()
+            for node in self.nodes:
+                try:
+                    self._send(node, "Set_Axis_State", Axis_Requested_State=int(AxisState.IDLE))
+                except LinkError:
+                    pass
+            if self._heard_idle_since(asked):
+                return
+
+    def _heard_idle_since(self, since: float) -> bool:
+        deadline = since + IDLE_CONFIRM_S
+        while time.monotonic() < deadline:
             try:
-                self._send(node, "Set_Axis_State", Axis_Requested_State=int(AxisState.IDLE))
+                self._drain(0.02)
             except LinkError:
-                pass
+                return False
+            if all(st == AxisState.IDLE for st in self.state) and bool(np.all(self.heard_at > since)):
+                return True
+        return False
 
     def disable(self) -> None:
         if self._bus is not None:
