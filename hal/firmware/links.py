@@ -197,7 +197,8 @@ class SerialLink(Link):
             data = self.port.read(65536)
         except (serial.SerialException, OSError, TypeError, ValueError) as exc:
             # TypeError: pyserial's socket:// handler on a socket closed under it
-            raise LinkError(f"serial:{self.port.port}: read failed: {exc}") from exc
+            # said as a failed write is: the device end closed (a firmware that died, a cable out)
+            raise LinkError(f"serial:{self.port.port}: Link lost: a read failed ({exc})") from exc
         if not data:
             return []
         self.decoder.feed(data)
