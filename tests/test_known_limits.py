@@ -1043,7 +1043,9 @@ def test_a_start_is_committed_one_lead_time_ahead_of_a_fresh_device_clock(
         [(fresh, now)] = spy.reads  # one read of the clock, made fresh by a time-sync exchange
         assert fresh is True
         [drift] = spy.drifts  # the clock's drift when the lead was worked out
-        assert drift == pytest.approx(4.0, rel=0.05)
+        # the host's estimate from a few fresh exchanges: 3.76 and 4.20 on loaded CI hosts; the lead
+        # below is judged against the estimate itself, exactly
+        assert drift == pytest.approx(4.0, rel=0.15)
         assert run.start_device_s - now == pytest.approx(lead_s * drift / 4.0, abs=1e-9)
         assert spy.starts() == [int(run.start_device_s * 1e6) % (1 << 32)]
         robot.advance(0.2)
