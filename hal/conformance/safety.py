@@ -13,7 +13,6 @@ import firmware_protocol as fp
 from hal.conformance.context import (
     ACK_LIMIT_S,
     MAX_GAP_SAMPLES,
-    START_FIT_LIMIT_S,
     TRIP_EARLY_S,
     Context,
     F,
@@ -68,7 +67,9 @@ def check_estop(c: Context) -> Outcome:
         latency = float(tr.time_s[before + 1]) - t_e
         if not latency <= ACK_LIMIT_S + o.host_allowance_s:
             problems.append(f"unpowered {ms(latency)} after the send")
-        elif latency < -(1.0 / o.telemetry_rate_hz + START_FIT_LIMIT_S):
+        elif latency < -(1.0 / o.telemetry_rate_hz + TRIP_EARLY_S):
+            # (the send's device time comes through the time syncs: on a loaded host that mapping
+            # may put it up to TRIP_EARLY_S late, as the watchdog check allows; −3.1 ms was seen)
             # before it was sent: no device does that; its sample times or its clock are wrong
             problems.append(
                 f"unpowered {ms(-latency)} before the send: the samples' times (SampleClock) and the "
