@@ -320,7 +320,7 @@ class ServoRobot(Robot):
             if bus.lookahead_s is not None
             else max(LOOKAHEAD_PERIODS * bus.period_s, LOOKAHEAD_MIN_S)
         )
-        # the reference from one period behind now to one lookahead ahead, at the oscillator's step
+        # the reference from the last step at or before now to one lookahead ahead, 1 ms apart
         self._hist_t = np.zeros(0)
         self._hist_x = np.zeros((0, self.n_servos))
         first = self._first_feedback()
