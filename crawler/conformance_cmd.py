@@ -1,10 +1,13 @@
 """`crawler conformance --device URI`: grade a firmware against the protocol, check by check.
 
 Each check prints its measured figure beside its limit and the spec section it enforces (with
-`--json`, one document: `{"passed", "device", "info", "checks": [{"name", "passed", "measured",
-"limit", "section", "unit", "skipped", "detail", "duration_s"}, …]}`). Exit 0 when every check
-passed (skipped ones do not fail), 1 when one failed or the device could not be reached, 2 on bad
-usage. docs/conformance.md lists the checks.
+`--json`, one document: `{"passed", "verdict", "device", "info", "host", "checks": [{"name",
+"passed", "measured", "limit", "section", "unit", "skipped", "detail", "duration_s",
+"inconclusive", "host_stall"}, …]}`). The verdict is "conforms", "does not conform", or
+"inconclusive" when the only failures are timing checks the host itself was too busy to time (it
+measures its own timers and a loopback round trip throughout; `host`). Exit 0 when every check
+passed (skipped ones do not fail), 1 when one failed, the verdict is inconclusive, or the device
+could not be reached, 2 on bad usage. docs/conformance.md lists the checks.
 """
 
 from __future__ import annotations
@@ -51,7 +54,9 @@ def add_parser(sub: Any, common_parent: argparse.ArgumentParser) -> None:
 
 
 def _format(result: Any) -> str:
-    mark = "SKIP" if result.skipped else ("PASS" if result.passed else "FAIL")
+    mark = "SKIP" if result.skipped else "PASS" if result.passed else "FAIL"
+    if result.inconclusive:
+        mark = "BUSY"  # failed by no more than the host itself lost
     unit = f" {result.unit}" if result.unit else ""
     measured = "" if result.measured is None else f"{result.measured}{unit}"
     line = f"{mark}  {result.name:<24} {measured:<34} limit: {result.limit or '—'}  [{result.section}]"
@@ -62,11 +67,30 @@ def _format(result: Any) -> str:
 
 def _summary(doc: dict[str, Any]) -> str:
     checks = doc["checks"]
-    failed = [c["name"] for c in checks if not c["passed"]]
+    failed = [c["name"] for c in checks if not c["passed"] and not c["inconclusive"]]
+    busy = [c["name"] for c in checks if c["inconclusive"]]
     skipped = sum(1 for c in checks if c["skipped"])
     ran = len(checks) - skipped
-    verdict = "CONFORMS" if doc["passed"] else f"DOES NOT CONFORM (failed: {', '.join(failed)})"
-    return f"{doc['device']}: {ran - len(failed)}/{ran} checks passed, {skipped} skipped — {verdict}"
+    passed = ran - len(failed) - len(busy)
+    if doc["verdict"] == "conforms":
+        verdict = "CONFORMS"
+    elif doc["verdict"] == "inconclusive":
+        verdict = f"INCONCLUSIVE (the host was too busy to time: {', '.join(busy)}; rerun on a quiet host)"
+    else:
+        verdict = f"DOES NOT CONFORM (failed: {', '.join(failed)})"
+        if busy:
+            verdict += f"; the host was too busy to time {', '.join(busy)}"
+    host = doc.get("host") or {}
+    line = f"{doc['device']}: {passed}/{ran} checks passed, {skipped} skipped — {verdict}"
+    if host.get("samples"):
+        line += (
+            f"\nhost: timers late {host['timer_late_p99_ms']} ms (p99), {host['timer_late_max_ms']} ms "
+            f"(worst); loopback round trip {host['loopback_rtt_p99_ms']} ms (p99), "
+            f"{host['loopback_rtt_max_ms']} ms (worst); {host['stalled_ms']} ms stalled in all"
+        )
+    elif host.get("error"):
+        line += f"\nhost: {host['error']}"
+    return line
 
 
 def cmd_conformance(args: argparse.Namespace) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,5 +16,13 @@ RUN = FIRMWARE / "run"
 @contextmanager
 def firmware(*args: str) -> Iterator[str]:
     """`firmware/run ARGS` in its own process; yields the URI from its first stdout line."""
-    with device_process([str(RUN), *args]) as (uri, _):
+    with firmware_process(*args) as (uri, _):
         yield uri
+
+
+@contextmanager
+def firmware_process(*args: str) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """`firmware/run ARGS` in its own process (the firmware itself: the script execs it); yields
+    the URI and the process."""
+    with device_process([str(RUN), *args]) as (uri, proc):
+        yield uri, proc

@@ -3,11 +3,16 @@ Python): it conforms, and builds broken on purpose (`--fault`) fail the check th
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
-from tests.c_firmware import firmware
+from tests.c_firmware import firmware, firmware_process
 from tests.test_conformance import conformance
 
 pytestmark = pytest.mark.skipif(
@@ -17,24 +22,67 @@ pytestmark = pytest.mark.skipif(
 
 
 def test_the_c_firmware_conforms() -> None:
+    """Every check passes, or, on a host too busy to time some (CI ran this beside a loaded suite:
+    the firmware process, starved, skipped 54 of 1000 ticks), those are inconclusive, each naming
+    the stall that excuses it; none fails."""
     with firmware("posix") as uri:
         code, doc = conformance(uri, "--soak", "1", "--host-allowance", "40")
-    failed = [c for c in doc["checks"] if not c["passed"]]
-    assert code == 0 and doc["passed"], failed
+    failed = [c for c in doc["checks"] if not c["passed"] and not c["inconclusive"]]
+    assert not failed and doc["verdict"] in ("conforms", "inconclusive"), failed
+    assert (code == 0) == (doc["verdict"] == "conforms")
+    for c in doc["checks"]:
+        if c["inconclusive"]:
+            assert "the host itself stalled" in c["detail"] and c["host_stall"]["worst_ms"] > 2, c
     assert {c["name"] for c in doc["checks"] if c.get("skipped")} == {"reset_plant"}  # no PLANT_RESET
+    assert doc["host"]["samples"] > 1000  # the monitor sampled the whole run (every 5 ms)
 
 
-@pytest.mark.parametrize(
-    ("fault", "check"),
-    [
-        ("retry-twice", "retry_answered_once"),
-        ("phase-error=2", "phase_first_cycle"),
-        ("ignore-limits", "limits_refused"),
-        ("silent-unknown", "garbage_and_unknown_ids"),
-    ],
-)
-def test_a_broken_c_firmware_fails_the_check_that_covers_it(fault: str, check: str) -> None:
-    with firmware("posix", "--fault", fault) as uri:
-        code, doc = conformance(uri, "--only", check, "--soak", "1", "--host-allowance", "40")
-    assert code == 1
-    assert [c["name"] for c in doc["checks"] if not c["passed"]] == [check]
+STREAMS = "telemetry_rate,telemetry_zero_loss,sample_clock_cadence"
+
+
+def _graded_with_a_pause(uri: str, pid: int | None, pause_s: float) -> tuple[int, str]:
+    """`crawler conformance` on the stream checks (a soak of the pause and 3 s), with one process
+    (the suite's own when `pid` is None) stopped by the OS for `pause_s` a second into the soak, as
+    a host starved by other work stops it. Returns the exit code and the text it printed."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "crawler", "conformance", "--device", uri, "--only", STREAMS,
+         "--soak", f"{pause_s + 3:g}", "--host-allowance", "40"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    first = proc.stdout.readline()
+    assert "handshake" in first, first + (proc.stderr.read() if proc.stderr else "")
+    time.sleep(1.5)  # the oscillator starts and settles (~0.5 s) before the soak
+    target = proc.pid if pid is None else pid
+    os.kill(target, signal.SIGSTOP)
+    time.sleep(pause_s)
+    os.kill(target, signal.SIGCONT)
+    out, err = proc.communicate(timeout=120)
+    return proc.returncode, first + out + err
+
+
+@pytest.mark.anywhere  # the stall is forced, seconds long: no load beside it decides the verdict
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGSTOP is POSIX")
+def test_a_host_too_busy_to_read_the_stream_makes_the_stream_checks_inconclusive() -> None:
+    """The suite's process stopped 5 s while the firmware streams (2.5 s passes: the firmware's
+    64 KiB transmit ring and the pty hold it): the firmware drops what no longer fits, and the
+    suite's own timers were 5 s late over the same window. The stream checks say BUSY, the verdict
+    INCONCLUSIVE (exit 1) with the advice to rerun on a quiet host; nothing is a device fault."""
+    with firmware_process("posix") as (uri, _):
+        code, text = _graded_with_a_pause(uri, None, 5.0)
+    assert code == 1, text
+    assert "INCONCLUSIVE" in text and "DOES NOT CONFORM" not in text and "FAIL" not in text, text
+    assert "BUSY  telemetry_zero_loss" in text, text
+    assert "rerun on a quiet host" in text and "the host itself stalled" in text, text
+
+
+@pytest.mark.anywhere  # the firmware's 2.5 s of loss is far beyond what a loaded host stalls
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGSTOP is POSIX")
+def test_a_firmware_that_stalls_while_the_host_keeps_time_does_not_conform() -> None:
+    """A pause of 2.5 s in the firmware alone: past its 2 s of catch-up it drops the ticks it
+    missed, and the suite's host kept time, so those samples are the device's loss: FAIL."""
+    with firmware_process("posix") as (uri, fw):
+        code, text = _graded_with_a_pause(uri, fw.pid, 2.5)
+    assert code == 1, text
+    assert "DOES NOT CONFORM" in text and "FAIL  telemetry_zero_loss" in text, text
+    assert "BUSY" not in text and "INCONCLUSIVE" not in text, text

@@ -15,17 +15,20 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import firmware_protocol as fp
 from hal.conformance.checks import CHECKS
 from hal.conformance.context import Check, Context, Outcome, SuiteOptions
+from hal.conformance.host import NO_STALLS, HostMonitor, HostStalls
 from hal.conformance.probe import Probe
 from hal.errors import DeviceUriError, LinkError
 from hal.firmware.links import Link, open_link
 from hal.uri import parse_device_uri
 
-__all__ = ["CHECKS", "CheckResult", "Report", "SuiteOptions", "check_names", "run_suite"]
+__all__ = ["CHECKS", "CheckResult", "Report", "SuiteOptions", "Verdict", "check_names", "run_suite"]
+
+Verdict = Literal["conforms", "inconclusive", "does not conform"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,6 +44,8 @@ class CheckResult:
     skipped: bool = False
     detail: str = ""
     duration_s: float = 0.0
+    inconclusive: bool = False  # failed, by no more than the host itself lost while it ran
+    host: HostStalls = NO_STALLS  # what the host lost over the window the check was judged on
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -53,6 +58,8 @@ class CheckResult:
             "skipped": self.skipped,
             "detail": self.detail,
             "duration_s": round(self.duration_s, 3),
+            "inconclusive": self.inconclusive,
+            "host_stall": self.host.as_dict(),
         }
 
 
@@ -63,10 +70,21 @@ class Report:
     device: str
     checks: list[CheckResult] = field(default_factory=list)
     info: dict[str, Any] | None = None
+    host: dict[str, Any] = field(default_factory=dict)  # HostMonitor.summary() over the whole run
 
     @property
     def passed(self) -> bool:
         return bool(self.checks) and all(c.passed for c in self.checks)
+
+    @property
+    def verdict(self) -> Verdict:
+        """ "conforms" when every check passed; "inconclusive" when the only failures are timing
+        checks the host was too busy to time; "does not conform" otherwise."""
+        if self.passed:
+            return "conforms"
+        if self.checks and all(c.passed or c.inconclusive for c in self.checks):
+            return "inconclusive"
+        return "does not conform"
 
     def result(self, name: str) -> CheckResult:
         return next(c for c in self.checks if c.name == name)
@@ -74,8 +92,10 @@ class Report:
     def as_dict(self) -> dict[str, Any]:
         return {
             "passed": self.passed,
+            "verdict": self.verdict,
             "device": self.device,
             "info": self.info,
+            "host": self.host,
             "checks": [c.as_dict() for c in self.checks],
         }
 
@@ -86,6 +106,41 @@ def check_names() -> list[str]:
 
 def _run_one(check: Check, ctx: Context) -> CheckResult:
     t0 = time.monotonic()
+    out = _outcome(check, ctx)
+    t1 = time.monotonic()
+    window = out.window or (t0, t1)
+    stalls = ctx.host.stalls(*window) if ctx.host is not None else NO_STALLS
+    inconclusive = (
+        not out.passed
+        and not out.skipped
+        and out.host is not None
+        and ctx.host is not None
+        and out.host.explained_by(ctx.host, window)
+    )
+    detail = out.detail
+    if inconclusive:
+        assert out.host is not None
+        detail = (
+            f"inconclusive: the host itself stalled {stalls.worst_s * 1e3:.1f} ms at worst, "
+            f"{stalls.total_s * 1e3:.1f} ms in all, while this was measured, and this failure takes "
+            f"{out.host.need_s * 1e3:.1f} ms of host stall to cause; rerun on a quiet host. {detail}"
+        )
+    return CheckResult(
+        check.name,
+        out.passed,
+        out.measured,
+        out.limit,
+        check.section,
+        out.unit,
+        out.skipped,
+        detail,
+        t1 - t0,
+        inconclusive,
+        stalls,
+    )
+
+
+def _outcome(check: Check, ctx: Context) -> Outcome:
     missing = check.needs & ~ctx.caps if ctx.info is not None else fp.Capability(0)
     if ctx.abort is not None:
         out = Outcome(False, None, "", detail=f"not run: {ctx.abort}")
@@ -102,17 +157,7 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
             Exception
         ) as exc:  # a device can send anything: a check that chokes on it fails, the suite goes on
             out = Outcome(False, None, "", detail=f"{type(exc).__name__}: {exc}")
-    return CheckResult(
-        check.name,
-        out.passed,
-        out.measured,
-        out.limit,
-        check.section,
-        out.unit,
-        out.skipped,
-        out.detail,
-        time.monotonic() - t0,
-    )
+    return out
 
 
 def run_on_link(
@@ -127,7 +172,8 @@ def run_on_link(
     link is closed at the end, the device left stopped, quiet and IDLE where it can be."""
     opts = options or SuiteOptions()
     probe = Probe(link, heartbeat_period_s=opts.heartbeat_period_s)
-    ctx = Context(probe, opts)
+    host = HostMonitor().start()
+    ctx = Context(probe, opts, host=host)
     report = Report(name or link.name)
     wanted = set(only or ())
     probe.start()
@@ -144,6 +190,8 @@ def run_on_link(
     finally:
         _leave(ctx)
         probe.close()
+        host.close()
+        report.host = host.summary()
     return report
 
 

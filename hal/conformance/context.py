@@ -11,10 +11,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import firmware_protocol as fp
+from hal.conformance.host import HostDemand, HostMonitor, Problems
 from hal.conformance.probe import Answer, Probe, Rx
 from hal.conformance.trace import Trace, decode_telemetry
 
-__all__ = ["Check", "Context", "Outcome", "Run", "Soak", "SuiteOptions", "Wave", "skip"]
+__all__ = ["Check", "Context", "Outcome", "Problems", "Run", "Soak", "SuiteOptions", "Wave", "skip"]
 
 S = fp.DeviceState
 F = fp.ServoFlags
@@ -71,7 +72,10 @@ class SuiteOptions:
 
 @dataclass(frozen=True, slots=True)
 class Outcome:
-    """What one check found."""
+    """What one check found. A failed timing check carries `host`, what the host would have had to
+    lose for the failure to be its doing, and `window`, the span of host time (time.monotonic())
+    it was measured over when that is not the check's own run (the soak's, shared by the stream
+    checks); the suite marks it inconclusive when the host did lose that much there."""
 
     passed: bool
     measured: float | int | str | None
@@ -79,6 +83,8 @@ class Outcome:
     unit: str = ""
     detail: str = ""
     skipped: bool = False
+    host: HostDemand | None = None
+    window: tuple[float, float] | None = None
 
 
 def skip(reason: str) -> Outcome:
@@ -117,6 +123,10 @@ class Soak:
     seconds: float
     end_host_s: float = math.nan
 
+    @property
+    def window(self) -> tuple[float, float]:
+        return (self.end_host_s - self.seconds, self.end_host_s)
+
     def due(self, rate_hz: float) -> int:
         """Samples per servo the window should hold at `rate_hz`."""
         return round(rate_hz * self.seconds)
@@ -134,6 +144,7 @@ class Context:
 
     probe: Probe
     opts: SuiteOptions
+    host: HostMonitor | None = None  # the host's own scheduling, measured beside the suite
     info: fp.DeviceInfo | None = None
     limits: dict[int, fp.DeviceLimits] = field(default_factory=dict)
     wave: Wave | None = None

@@ -25,6 +25,7 @@ from hal.conformance.context import (
     ms,
     wrap_deg,
 )
+from hal.conformance.host import HostDemand
 from hal.conformance.trace import fit_phases
 
 __all__ = ["check_acked_latency", "check_garbage", "check_handshake", "check_retry"]
@@ -250,6 +251,18 @@ def check_acked_latency(c: Context) -> Outcome:
         else (math.nan,) * 3
     )
     passed = not missing and len(lat) > 0 and p99 <= limit_s
+    # each answer over the limit (or none in the wait) is the host's doing only if the host stalled
+    # by the excess between that command's send and its answer
+    host = None
+    if not passed and len(lat):
+        host = HostDemand(
+            events=tuple(
+                (a.sent_s, a.sent_s + (o.ack_wait_s if a.latency_s is None else a.latency_s),
+                 o.ack_wait_s if a.latency_s is None else a.latency_s - limit_s)
+                for a in answers
+                if a.latency_s is None or a.latency_s > limit_s
+            )
+        )  # fmt: skip
     detail = f"{len(answers)} commands, p50 {ms(p50)}, p99 {ms(p99)}, max {ms(worst)}"
     if missing:
         detail += "; never answered: " + ", ".join(f"{k} ×{v}" for k, v in missing.items())
@@ -262,6 +275,7 @@ def check_acked_latency(c: Context) -> Outcome:
         f"p99 ≤ {limit_s * 1e3:g} ms, none unanswered",
         unit="ms",
         detail=detail,
+        host=host,
     )
 
 

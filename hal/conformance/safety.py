@@ -20,6 +20,7 @@ from hal.conformance.context import (
     S,
     ms,
 )
+from hal.conformance.host import Problems
 
 __all__ = ["check_clear_fault", "check_estop", "check_reset_plant", "check_watchdog", "check_watchdog_direct"]
 
@@ -35,7 +36,8 @@ def check_estop(c: Context) -> Outcome:
         return Outcome(False, None, "", detail="the oscillator did not start")
     p.sync_now(5)
     mark = p.mark()
-    t_e = p.device_time(p.send(fp.EStop()))
+    sent_e = p.send(fp.EStop())
+    t_e = p.device_time(sent_e)
     in_estop = p.wait_state({S.ESTOP}, 0.5, since=mark)
     time.sleep(0.1)
     p.send(fp.EStop())  # already e-stopped: no second Fault
@@ -44,7 +46,7 @@ def check_estop(c: Context) -> Outcome:
     rxs = p.since(mark)
     tr = c.trace(run.mark)
     tr = tr.between(t_e - 0.05, math.inf)
-    problems = []
+    problems = Problems()
     switches = []
     for s in range(c.n):
         sw = tr.switch(s, F.ENABLED, False)
@@ -66,7 +68,11 @@ def check_estop(c: Context) -> Outcome:
             problems.append(f"servos unpowered at different samples {[int(tr.k[sw[1]]) for sw in switches]}")
         latency = float(tr.time_s[before + 1]) - t_e
         if not latency <= ACK_LIMIT_S + o.host_allowance_s:
-            problems.append(f"unpowered {ms(latency)} after the send")
+            limit_s = ACK_LIMIT_S + o.host_allowance_s
+            problems.append(
+                f"unpowered {ms(latency)} after the send",
+                during=(sent_e, sent_e + latency, latency - limit_s),
+            )
         elif latency < -(1.0 / o.telemetry_rate_hz + TRIP_EARLY_S):
             # (the send's device time comes through the time syncs: on a loaded host that mapping
             # may put it up to TRIP_EARLY_S late, as the watchdog check allows; −3.1 ms was seen)
@@ -96,6 +102,7 @@ def check_estop(c: Context) -> Outcome:
         "one Fault ESTOP; latched",
         unit="ms",
         detail="; ".join(problems),
+        host=problems.demand(),
     )
 
 
@@ -142,14 +149,17 @@ def check_watchdog_direct(c: Context) -> Outcome:
             None,
         )
     p.heartbeat(True)
-    problems = []
+    problems = Problems()
     if not in_direct:
         problems.append("no Status DIRECT")
     trip_s = math.nan if fault_rx is None else fault_rx.host_s - h_last
     if fault_rx is None:
         problems.append(f"no Fault WATCHDOG in DIRECT within {4 * timeout_s + 0.5:g} s, Setpoints streaming")
     elif not timeout_s - TRIP_EARLY_S <= trip_s <= limit_hi:
-        problems.append(f"tripped {ms(trip_s)} after the last Heartbeat")
+        problems.append(
+            f"tripped {ms(trip_s)} after the last Heartbeat",
+            during=_trip_stall(h_last, trip_s, timeout_s, limit_hi, o.heartbeat_period_s),
+        )
     st = c.status()
     if fault_rx is not None and (st is None or st.state != S.FAULT or not st.faults & fp.FaultFlags.WATCHDOG):
         problems.append(f"not latched: Status {S(st.state).name if st else 'none'}")
@@ -160,7 +170,19 @@ def check_watchdog_direct(c: Context) -> Outcome:
         f"tripped in DIRECT {timeout_s * 1e3:g}–{limit_hi * 1e3:g} ms after the last Heartbeat; latched",
         unit="ms",
         detail="; ".join(problems),
+        host=problems.demand(),
     )
+
+
+def _trip_stall(
+    h_last: float, trip_s: float, timeout_s: float, limit_hi_s: float, heartbeat_s: float
+) -> tuple[float, float, float]:
+    """The host stall that would explain a watchdog trip outside its window (from, to, at least): a
+    late one, a stall by the excess between the last Heartbeat and the trip seen; an early one, a
+    Heartbeat sent a timeout less a period late in the timeout before the last."""
+    if trip_s > limit_hi_s:
+        return (h_last, h_last + trip_s, trip_s - limit_hi_s)
+    return (h_last - 2 * timeout_s, h_last, timeout_s - heartbeat_s)
 
 
 def check_watchdog(c: Context) -> Outcome:
@@ -172,7 +194,7 @@ def check_watchdog(c: Context) -> Outcome:
     timeout_s = o.watchdog_ms / 1000
     hb_s = o.heartbeat_period_s
     limit_hi = timeout_s + 2 * hb_s
-    problems: list[str] = []
+    problems = Problems()
     notes: list[str] = []
     c.recover_idle()
     p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=o.watchdog_ms)
@@ -216,7 +238,10 @@ def check_watchdog(c: Context) -> Outcome:
         if problems_value:
             problems.append(f"Fault value {fault_rx.msg.value} ms")
     if not timeout_s - TRIP_EARLY_S <= trip_s <= limit_hi:
-        problems.append(f"tripped {ms(trip_s)} after the last Heartbeat")
+        problems.append(
+            f"tripped {ms(trip_s)} after the last Heartbeat",
+            during=_trip_stall(h_last, trip_s, timeout_s, limit_hi, hb_s),
+        )
     p.heartbeat(True)
     time.sleep(2 * timeout_s)
     st = c.status()
@@ -235,7 +260,8 @@ def check_watchdog(c: Context) -> Outcome:
         f"{timeout_s * 1e3:g}…{limit_hi * 1e3:g} ms (timeout + 2 heartbeat periods); "
         "latched; not armed in IDLE",
         unit="ms",
-        detail="; ".join(notes + problems),
+        detail="; ".join([*notes, *problems]),
+        host=problems.demand(),
     )
 
 

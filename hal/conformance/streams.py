@@ -26,6 +26,7 @@ from hal.conformance.context import (
     Soak,
     ms,
 )
+from hal.conformance.host import HostDemand, Problems
 from hal.conformance.trace import Trace, decode_telemetry
 
 __all__ = [
@@ -79,11 +80,15 @@ def check_telemetry_rate(c: Context) -> Outcome:
     host_judged = soak.seconds >= HOST_RATE_MIN_SOAK_S
     due, slack = soak.due(rate), Soak.slack(rate)
     arrived = min(_arrived(soak, c.n), default=0)
-    passed = (
-        abs(dev_rate / rate - 1) <= RATE_TOLERANCE
-        and (not host_judged or abs(host_rate / rate - 1) <= host_tolerance)
-        and arrived >= due - slack
-    )
+    # each shortfall as the seconds of stream a host that did not read in time would have cost
+    problems = Problems()
+    if not abs(dev_rate / rate - 1) <= RATE_TOLERANCE:
+        problems.append("device clock rate", total_s=abs(dev_rate / rate - 1) * soak.seconds)
+    if host_judged and not abs(host_rate / rate - 1) <= host_tolerance:
+        problems.append("host clock rate", total_s=abs(host_rate / rate - 1) * soak.seconds)
+    if not arrived >= due - slack:
+        problems.append("samples short", total_s=(due - slack - arrived) / rate)
+    passed = not problems
     # the figure shown: the device clock's rate, or the soak's own where too few samples came
     shown = dev_rate if arrived >= due - slack else arrived / soak.seconds
     return Outcome(
@@ -96,6 +101,8 @@ def check_telemetry_rate(c: Context) -> Outcome:
         detail=f"device clock {dev_rate:.2f} Hz, host clock {host_rate:.2f} Hz over {soak.seconds:.1f} s "
         f"(host tolerance: 1 % + {HOST_JITTER_S * 1e3:g} ms of arrival jitter over the soak); "
         f"{arrived} of {due} samples due arrived for the servo with fewest",
+        host=problems.demand(),
+        window=soak.window,
     )
 
 
@@ -120,22 +127,23 @@ def check_sample_clock(c: Context) -> Outcome:
     soak = _soak(c)
     p = c.probe
     clocks = soak.trace.clocks
-    problems = []
+    problems = Problems()
     gaps_k = [b[0] - a[0] for a, b in itertools.pairwise(clocks)]
     gaps_t = [b[1] - a[1] for a, b in itertools.pairwise(clocks)]
     worst_k = max(gaps_k, default=0)
     worst_t = max(gaps_t, default=0.0)
     if len(clocks) < 2:
         problems.append(f"{len(clocks)} SampleClock in {soak.seconds:.1f} s")
-    if worst_k > SAMPLE_CLOCK_EVERY:
-        problems.append(f"a gap of {worst_k} samples")
-    if worst_t > 1.0 + 1.0 / c.opts.telemetry_rate_hz:
-        problems.append(f"a gap of {worst_t:.3f} s")
+    rate = c.opts.telemetry_rate_hz
+    if worst_k > SAMPLE_CLOCK_EVERY:  # (or a SampleClock frame the host let a buffer drop)
+        problems.append(f"a gap of {worst_k} samples", total_s=(worst_k - SAMPLE_CLOCK_EVERY) / rate)
+    if worst_t > 1.0 + 1.0 / rate:
+        problems.append(f"a gap of {worst_t:.3f} s", total_s=worst_t - 1.0)
     # and from the last SampleClock to the soak's end, on the host's clock: a stream that stopped
     last_clock = max((rx.host_s for rx in soak.rxs if isinstance(rx.msg, fp.SampleClock)), default=math.nan)
     tail_s = soak.end_host_s - last_clock
     if math.isfinite(tail_s) and tail_s > 1.0 + 1.0 / c.opts.telemetry_rate_hz + HOST_JITTER_S:
-        problems.append(f"none in the soak's last {tail_s:.3f} s")
+        problems.append(f"none in the soak's last {tail_s:.3f} s", worst_s=tail_s - 1.0)
         worst_t = max(worst_t, tail_s)
     if c.telemetry_ack_mark is not None:
         # The restart is where SampleClock(0) appears (its Ack may come before or after it); the
@@ -156,6 +164,8 @@ def check_sample_clock(c: Context) -> Outcome:
         unit="samples",
         detail=f"{len(clocks)} SampleClock over {soak.seconds:.1f} s, largest gap {worst_t * 1e3:.1f} ms; "
         + "; ".join(problems),
+        host=problems.demand(),
+        window=soak.window,
     )
 
 
@@ -168,6 +178,10 @@ def check_zero_loss(c: Context) -> Outcome:
     due, slack = soak.due(c.opts.telemetry_rate_hz), Soak.slack(c.opts.telemetry_rate_hz)
     lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, _arrived(soak, c.n), strict=True)]
     total = sum(lost) + sum(tr.duplicates) + soak.bad_frames
+    # lost samples may be a host that did not read them in time; duplicates and bad frames are not
+    host = None
+    if total and not sum(tr.duplicates) and not soak.bad_frames and len(tr.k):
+        host = HostDemand(total_s=max(lost) / c.opts.telemetry_rate_hz)
     return Outcome(
         total == 0 and len(tr.k) > 0,
         total,
@@ -175,6 +189,8 @@ def check_zero_loss(c: Context) -> Outcome:
         unit="frames",
         detail=f"{len(tr.k)} samples × {c.n} servos over {soak.seconds:.1f} s ({due} due); lost {lost}, "
         f"duplicated {tr.duplicates}, bad frames {soak.bad_frames}",
+        host=host,
+        window=soak.window,
     )
 
 
@@ -187,7 +203,7 @@ def check_odometry(c: Context) -> Outcome:
         for rx in soak.rxs
         if isinstance(rx.msg, fp.Odometry) and rx.msg.event == fp.OdometryEvent.PERIODIC
     ]
-    problems = []
+    problems = Problems()
     if len(od) < 3:
         return Outcome(False, None, "", detail=f"{len(od)} Odometry PERIODIC in {soak.seconds:.1f} s")
     t = np.array([x[0] for x in od])
@@ -196,7 +212,7 @@ def check_odometry(c: Context) -> Outcome:
         problems.append("device time not increasing")
     rate = (len(t) - 1) / (t[-1] - t[0]) if t[-1] > t[0] else math.nan
     if not abs(rate / ODOMETRY_HZ - 1) <= ODOMETRY_RATE_TOLERANCE:
-        problems.append(f"rate {rate:.1f} Hz")
+        problems.append(f"rate {rate:.1f} Hz", total_s=abs(1 - rate / ODOMETRY_HZ) * (t[-1] - t[0]))
     back = float(np.max(np.maximum.accumulate(d) - d))
     if back > ODOMETRY_BACKWARD_MM:
         problems.append(f"went back by {back:.1f} mm")
@@ -218,6 +234,8 @@ def check_odometry(c: Context) -> Outcome:
         "reset at Start",
         unit="mm",
         detail=f"{len(od)} messages at {rate:.1f} Hz, {d[0]:.1f} → {d[-1]:.1f} mm; " + "; ".join(problems),
+        host=problems.demand(),
+        window=soak.window,
     )
 
 
@@ -239,10 +257,10 @@ def check_time_sync(c: Context) -> Outcome:
     time.sleep(0.05)
     rtts = np.array(p.sync_rtts_s[n0:])
     dev = [rx.device_s for rx in p.since(mark) if isinstance(rx.msg, fp.TimeSyncResponse)]
-    problems = []
+    problems = Problems()
     answered = len(dev)
-    if answered < sent:
-        problems.append(f"{answered}/{sent} answered")
+    if answered < sent:  # each waited for 100 ms: a host stalled that long misses its answer
+        problems.append(f"{answered}/{sent} answered", worst_s=0.1)
     if p.sync_echo_errors:
         problems.append(f"{p.sync_echo_errors} responses echo a host time never sent")
     if any(b < a for a, b in itertools.pairwise(dev)):
@@ -251,7 +269,7 @@ def check_time_sync(c: Context) -> Outcome:
     p99 = float(np.percentile(rtts, 99)) if len(rtts) else math.nan
     p50 = float(np.percentile(rtts, 50)) if len(rtts) else math.nan
     if not p50 <= limit_s:  # the median: 20 exchanges' p99 is their worst, a hiccup of the host
-        problems.append(f"round trip median {ms(p50)}")
+        problems.append(f"round trip median {ms(p50)}", worst_s=p50 - limit_s)
     drift = p.clock.drift  # reported, not judged: a virtual device's clock wanders with its host's load
     return Outcome(
         not problems,
@@ -260,4 +278,5 @@ def check_time_sync(c: Context) -> Outcome:
         unit="ms",
         detail=f"round trip p50 {ms(p50)}, p99 {ms(p99)}; clock rate {drift:.6f} from {p.clock.samples} "
         "exchanges; " + "; ".join(problems),
+        host=problems.demand(),
     )
