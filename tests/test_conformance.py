@@ -149,6 +149,9 @@ def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
     assert by_name["handshake"]["passed"]
     assert not by_name["acked_within_10ms"]["passed"] and by_name["acked_within_10ms"]["measured"] >= 50
     assert not by_name["time_sync"]["passed"]
+    # every answer late: no host stalls once per answer by 25 ms, so the device is blamed, not the host
+    assert not by_name["acked_within_10ms"]["inconclusive"] and not by_name["time_sync"]["inconclusive"]
+    assert doc["verdict"] == "does not conform"
 
 
 @pytest.mark.parametrize(

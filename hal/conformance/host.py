@@ -20,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,12 +122,18 @@ class Problems:
         worst_s: float | None = None,
         total_s: float | None = None,
         during: Event | None = None,
+        events: Sequence[Event] | None = None,
     ) -> None:
-        """`worst_s`, `total_s`: over the check's window; `during`: one stall within a span."""
+        """`worst_s`, `total_s`: over the check's window; `during`: one stall within a span;
+        `events`: one within each span."""
         demand = None
-        if worst_s is not None or total_s is not None or during is not None:
-            events = () if during is None else ((during[0], during[1], max(during[2], 0.0)),)
-            demand = HostDemand(max(worst_s or 0.0, 0.0), max(total_s or 0.0, 0.0), events)
+        if worst_s is not None or total_s is not None or during is not None or events is not None:
+            spans = [*(events or ()), *(() if during is None else (during,))]
+            demand = HostDemand(
+                max(worst_s or 0.0, 0.0),
+                max(total_s or 0.0, 0.0),
+                tuple((t0, t1, max(need, 0.0)) for t0, t1, need in spans),
+            )
         self._items.append((text, demand))
 
     def __iter__(self) -> Iterator[str]:

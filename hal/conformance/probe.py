@@ -103,6 +103,7 @@ class Probe:
         self.clock = ClockEstimate()
         self.sync_rtts_s: list[float] = []
         self.sync_echo_errors = 0
+        self.sync_spans: list[tuple[float, float]] = []  # (sent, answered), host times, as sync_rtts_s
         self.heartbeats_sent: list[float] = []  # host times
         self.status: fp.Status | None = None
         self._cond = threading.Condition()
@@ -155,6 +156,7 @@ class Probe:
                         self.sync_echo_errors += 1
                     else:
                         self.sync_rtts_s.append(host_s - sent)
+                        self.sync_spans.append((sent, host_s))
                         self.clock.add(sent, host_s, dev_s)
                         self._exchanges.append(((sent + host_s) / 2, dev_s, host_s - sent))
                 self._cond.notify_all()

@@ -269,7 +269,9 @@ def check_time_sync(c: Context) -> Outcome:
     p99 = float(np.percentile(rtts, 99)) if len(rtts) else math.nan
     p50 = float(np.percentile(rtts, 50)) if len(rtts) else math.nan
     if not p50 <= limit_s:  # the median: 20 exchanges' p99 is their worst, a hiccup of the host
-        problems.append(f"round trip median {ms(p50)}", worst_s=p50 - limit_s)
+        # the host's doing only if it stalled, by the excess, in every exchange over the limit
+        late = [(t0, t1, t1 - t0 - limit_s) for t0, t1 in p.sync_spans[n0:] if t1 - t0 > limit_s]
+        problems.append(f"round trip median {ms(p50)}", events=late)
     drift = p.clock.drift  # reported, not judged: a virtual device's clock wanders with its host's load
     return Outcome(
         not problems,
