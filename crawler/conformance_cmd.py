@@ -86,7 +86,7 @@ def _summary(doc: dict[str, Any]) -> str:
         line += (
             f"\nhost: timers late {host['timer_late_p99_ms']} ms (p99), {host['timer_late_max_ms']} ms "
             f"(worst); loopback round trip {host['loopback_rtt_p99_ms']} ms (p99), "
-            f"{host['loopback_rtt_max_ms']} ms (worst); {host['stalled_ms']} ms stalled in all"
+            f"{host['loopback_rtt_max_ms']} ms (worst); {host['stalled_ms']} ms in stalls of 20 ms or more"
         )
     elif host.get("error"):
         line += f"\nhost: {host['error']}"

@@ -69,7 +69,11 @@ def test_a_fault_the_device_can_clear_is_marked_and_the_campaign_carries_on(tmp_
 
 
 def test_a_lost_link_stops_the_campaign_keeping_what_was_done(tmp_path: Path) -> None:
-    with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "die=20") as emu:
+    # The device dies 27 s (device time) after the first Start: the rigid trial crawls 17.5 s, so
+    # it dies during the second. At 10x that leaves the host about 0.9 s of wall time either side
+    # to end the first trial and start the second (at 20x with death at 20 s, 0.12 s: a loaded CI
+    # host once took longer, and the first trial was the one that died).
+    with emulator(tmp_path, "--serial", "--speed", "10", "--faults", "die=27") as emu:
         result = crawler(
             "table3", "--reps", "1", "--device", emu.uri, "--out", str(tmp_path / "g"), "--rerun", "off"
         )

@@ -20,7 +20,7 @@ from typing import Any, Literal
 import firmware_protocol as fp
 from hal.conformance.checks import CHECKS
 from hal.conformance.context import Check, Context, Outcome, SuiteOptions
-from hal.conformance.host import NO_STALLS, HostMonitor, HostStalls
+from hal.conformance.host import LONG_STALL_S, NO_STALLS, HostMonitor, HostStalls
 from hal.conformance.probe import Probe
 from hal.errors import DeviceUriError, LinkError
 from hal.firmware.links import Link, open_link
@@ -122,7 +122,8 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
         assert out.host is not None
         detail = (
             f"inconclusive: the host itself stalled {stalls.worst_s * 1e3:.1f} ms at worst, "
-            f"{stalls.total_s * 1e3:.1f} ms in all, while this was measured, and this failure takes "
+            f"{stalls.total_s * 1e3:.1f} ms in stalls of {LONG_STALL_S * 1e3:g} ms or more, while this was "
+            "measured, and this failure takes "
             f"{out.host.need_s * 1e3:.1f} ms of host stall to cause; rerun on a quiet host. {detail}"
         )
     return CheckResult(

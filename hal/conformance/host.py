@@ -25,10 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["STALL_FLOOR_S", "HostDemand", "HostMonitor", "HostStalls", "Problems"]
+__all__ = ["LONG_STALL_S", "STALL_FLOOR_S", "HostDemand", "HostMonitor", "HostStalls", "Problems"]
 
 PERIOD_S = 0.005  # one wake and one round trip every 5 ms
 STALL_FLOOR_S = 0.002  # lateness below this is a healthy host's scheduling, not a stall
+# Only stalls this long add up to samples lost: shorter ones are latency a buffer absorbs, not time
+# the host lost (a loaded host's thousands of 3-10 ms delays summed to 2.7 s over a 5.5 s soak in
+# CI, and excused a firmware's own 2.5 s of loss). The suite's arrival jitter, HOST_JITTER_S.
+LONG_STALL_S = 0.020
 ECHO_TIMEOUT_S = 1.0  # a round trip longer than this is recorded as this (and the echo is re-asked)
 
 # The echo process: binds loopback only, prints its port, echoes every datagram until stdin closes.
@@ -47,7 +51,8 @@ while True:
 @dataclass(frozen=True, slots=True)
 class HostStalls:
     """What the host lost over a window: the worst single stall, the sum of those above
-    `STALL_FLOOR_S`, and how many samples the window held (0: the monitor was not running)."""
+    `LONG_STALL_S` (what can have overflowed a buffer), and how many samples the window held (0:
+    the monitor was not running)."""
 
     worst_s: float
     total_s: float
@@ -257,7 +262,7 @@ class HostMonitor:
         if not inside.any():
             return HostStalls(0.0, 0.0, 0)
         s = stall[inside]
-        return HostStalls(float(s.max()), float(s[s > STALL_FLOOR_S].sum()), int(inside.sum()))
+        return HostStalls(float(s.max()), float(s[s >= LONG_STALL_S].sum()), int(inside.sum()))
 
     def summary(self) -> dict[str, float | int | str]:
         """The whole run: timer lateness and the loopback round trip, median, 99th percentile and
@@ -279,5 +284,5 @@ class HostMonitor:
             "loopback_rtt_p50_ms": ms(float(np.median(rtt))),
             "loopback_rtt_p99_ms": ms(float(np.percentile(rtt, 99))),
             "loopback_rtt_max_ms": ms(float(rtt.max())),
-            "stalled_ms": ms(float(stall[stall > STALL_FLOOR_S].sum())),
+            "stalled_ms": ms(float(stall[stall >= LONG_STALL_S].sum())),
         }
