@@ -65,6 +65,33 @@ def _servo_watchdog_doc(watchdog: Any) -> dict[str, Any]:
     return {"present": True, "period_ms": period, "meaning": watchdog.describe()}
 
 
+def _clock_doc(clock: Any) -> dict[str, Any]:
+    """The device clock's rate against the host's (the fit over the time-sync exchanges) with the
+    range the exchanges' round trips allow (`ClockEstimate.drift_bounds`; null where they cannot
+    bound it, or no device clock), and the best round trip."""
+    lo, hi = getattr(clock, "drift_bounds", (math.nan, math.nan))
+    bounded = math.isfinite(lo) and math.isfinite(hi)
+    return {
+        "drift": round(clock.drift, 6),
+        "drift_range": [float(f"{lo:.6f}"), float(f"{hi:.6f}")] if bounded else None,
+        "exchanges": getattr(clock, "samples", None),
+        "best_round_trip_ms": round(clock.best_rtt_s * 1e3, 3),
+    }
+
+
+def _clock_text(c: dict[str, Any]) -> str:
+    """'1.0008 (0.9981–1.0035 from 8 exchanges)': the drift to the digits its range allows."""
+    rng = c.get("drift_range")
+    if not rng:
+        drift = f"{c['drift']:.4f} (no steady rate fits every time-sync exchange: the device clock wanders)"
+    else:
+        width = max(rng[1] - rng[0], 1e-6)
+        digits = max(0, min(6, 1 - math.floor(math.log10(width / 2))))
+        lo, hi = (f"{x:.{digits}f}" for x in rng)
+        drift = f"{c['drift']:.{digits}f} ({lo}–{hi} from {c.get('exchanges')} exchanges)"
+    return f"drift {drift}, best round trip {c['best_round_trip_ms']:g} ms"
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     """Who is on the other end: what it had latched when we connected, its own limits beside the ones
     applied, its state now, and whether telemetry flows."""
@@ -87,10 +114,7 @@ def cmd_info(args: argparse.Namespace) -> int:
             doc["bus_voltage_v"] = (
                 round(session.bus_voltage_v, 2) if math.isfinite(session.bus_voltage_v) else None
             )
-            doc["clock"] = {
-                "drift": round(session.clock.drift, 6),
-                "best_round_trip_ms": round(session.clock.best_rtt_s * 1e3, 3),
-            }
+            doc["clock"] = _clock_doc(session.clock)
             doc["loss"] = session.loss.as_dict()
             if (heartbeat := _heartbeat_doc(session)) is not None:
                 doc["heartbeat"] = heartbeat
@@ -122,7 +146,9 @@ def cmd_info(args: argparse.Namespace) -> int:
         if (wd := d.get("servo_watchdog")) is not None:
             period = "" if wd["period_ms"] is None else f" {wd['period_ms']:g} ms"
             lines.append(f"servo watchdog: {'yes' if wd['present'] else 'none'}{period} ({wd['meaning']})")
-        skip = ("info", "device", "limits", "device_limits", "servo_watchdog")
+        if (clock := d.get("clock")) is not None:
+            lines.append(f"clock: {_clock_text(clock)}")
+        skip = ("info", "device", "limits", "device_limits", "servo_watchdog", "clock")
         lines += [f"{k.replace('_', ' ')}: {v}" for k, v in d.items() if k not in skip]
         return "\n".join(lines)
 

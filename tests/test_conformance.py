@@ -57,7 +57,10 @@ def test_the_virtual_firmware_passes_every_check(tmp_path: Path) -> None:
     # every check passes, or (on a host too busy to time it) is inconclusive naming the stall; none fails
     assert not [c for c in doc["checks"] if not c["passed"] and not c["inconclusive"]], doc["checks"]
     assert doc["verdict"] in ("conforms", "inconclusive") and (code == 0) == (doc["verdict"] == "conforms")
-    assert doc["passed"] is True
+    assert doc["passed"] is (doc["verdict"] == "conforms")
+    for c in doc["checks"]:
+        if c["inconclusive"]:  # each names the stall that excuses it
+            assert "the host itself stalled" in c["detail"] and c["host_stall"]["worst_ms"] > 2, c
     names = [c["name"] for c in doc["checks"]]
     from hal.conformance import check_names
 

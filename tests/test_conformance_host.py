@@ -36,7 +36,8 @@ def test_another_process_held_off_the_cpu_shows_as_one_stall_of_its_length() -> 
         during = host.stalls(t0, t1)
         summary = host.summary()
     assert during.samples > 0 and 0.25 <= during.worst_s <= 0.6, during
-    assert before.samples > 50 and before.worst_s < 0.25, before  # ~80 samples at 5 ms
+    # ~80 samples at 5 ms on a quiet host (50 with a 100 ms stall on a loaded CI host)
+    assert before.samples > 20 and before.worst_s < 0.25, before
     assert summary["loopback_rtt_max_ms"] >= 250, summary
 
 

@@ -165,6 +165,11 @@ def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
     assert [lim["current_a"] for lim in doc["device_limits"]] == [3.0, 3.0]
     assert [lim["current_a"] for lim in doc["limits"]] == [3.0, 3.0]  # the lower of asked and allowed
     assert set(doc["info"]["capabilities"]) >= {"OSCILLATOR", "DIRECT_SETPOINT", "ODOMETRY"}
+    # the C firmware's clock is the host's monotonic clock: 1 lies in the range the round trips
+    # allow (a fit's standard error said 1.0018 ± 0.0004 here: too narrow by five times)
+    clock = doc["clock"]
+    lo, hi = clock["drift_range"]
+    assert clock["exchanges"] >= 7 and lo <= 1 <= hi and hi - lo < 0.05, clock
 
 
 @pytest.mark.parametrize(

@@ -163,6 +163,7 @@ def test_telemetry_after_a_long_gap_keeps_its_sample_index_and_counts_the_loss()
     try:
         rate = 500
         session._rate_hz = rate
+        session._dispatch(0.0, fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=1))  # the stream is ours
         session._dispatch(0.0, fp.SampleClock(sample_index=0, device_time_us=1_000_000))
 
         def sample(k: int, host_s: float) -> None:

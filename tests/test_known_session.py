@@ -146,8 +146,10 @@ def wait_until(what: Callable[[], bool], timeout_s: float = 5.0) -> bool:
 
 @pytest.fixture
 def bare() -> Iterator[DeviceSession]:
-    """A session whose dispatch we feed by hand (its link is loop://, nothing else reads it)."""
+    """A session whose dispatch we feed by hand (its link is loop://, nothing else reads it),
+    counting telemetry as it does once its ConfigureTelemetry is acked, before any stream."""
     s = DeviceSession(SerialLink.open("loop://", 115200))
+    s._counting = True
     yield s
     s.close()
 
@@ -230,6 +232,34 @@ def test_frames_lost_right_after_the_sample_clock_are_counted(bare: DeviceSessio
     bare._dispatch(0.0, telemetry(39, 0))  # from before the clock: too late, and no loss of the count
     assert bare.loss.telemetry_lost == [2, 0]
     assert list(bare.take_telemetry(until_complete=False).sample_index) == list(range(40, 50))
+
+
+def test_the_stream_a_previous_host_left_running_is_not_counted() -> None:
+    """A device still streams what the last host configured (seq 50…, a SampleClock at 384) while
+    this session opens: none of it is this session's. From its ConfigureTelemetry's Ack the count
+    starts at 0, and its SampleClock(0), even one that came before the Ack, anchors the samples.
+    (Counted from the stale stream, `crawler info` reported 256 lost in five of nine later
+    sessions on `crawler emulate`.)"""
+    s = DeviceSession(SerialLink.open("loop://", 115200))
+    try:
+        s._rate_hz = 100
+        for k in (50, 51, 52):
+            s._dispatch(0.0, telemetry(k, 0))
+            s._dispatch(0.0, telemetry(k, 1))
+        s._dispatch(0.0, fp.SampleClock(sample_index=384, device_time_us=9_000_000))
+        s._dispatch(0.0, telemetry(128, 0))  # k = 384 of the old stream
+        s._telemetry_cfg_sent_s = 1.0  # our ConfigureTelemetry leaves at host time 1.0 …
+        s._dispatch(1.001, fp.SampleClock(sample_index=0, device_time_us=3_000_000))  # … its clock first
+        s._dispatch(1.002, fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=7))
+        for k in range(10):
+            s._dispatch(1.003, telemetry(k, 0))
+            s._dispatch(1.003, telemetry(k, 1))
+        assert s.loss.telemetry_lost == [0, 0] and s.loss.telemetry_received == [10, 10]
+        frames = s.take_telemetry(until_complete=False)
+        assert list(frames.sample_index) == list(range(10))
+        assert frames.time_s == pytest.approx(3.0 + np.arange(10) / 100)  # from the new SampleClock(0)
+    finally:
+        s.close()
 
 
 def test_a_sample_already_delivered_is_not_taken_again(bare: DeviceSession) -> None:
@@ -1136,7 +1166,7 @@ def test_a_one_servo_device_gives_one_column() -> None:
         frames = s.take_telemetry()
         assert frames.position_m.shape[1] == 1
         assert np.diff(frames.time_s) == pytest.approx(1 / 500)  # 500 Hz on the device clock
-        assert s.loss.telemetry_received[1] == 0  # the device's servo 1 frames are not ours
+        assert len(s.loss.telemetry_received) == 1  # one counter: the device's servo 1 frames are not ours
 
 
 def test_what_arrived_before_the_session_is_discarded() -> None:
@@ -1163,6 +1193,26 @@ def test_open_syncs_the_clock_exactly_seven_times() -> None:
     with device() as (_, port, uri), session(uri, SessionConfig(time_sync_period_s=10.0)):
         kinds = port.heard_kinds()
         assert kinds.count(fp.TimeSyncRequest) == 7
+
+
+def test_the_drift_range_is_what_the_round_trips_allow() -> None:
+    """A device clock at exactly 2 × the host's, stamped anywhere within each 1 ms round trip:
+    the range holds 2, and is no wider than the two exchanges 0.3 s apart allow with 1 ms of
+    reach between them; a clock that jumps 10 ms between exchanges fits no steady rate
+    at any stamp resolution the spec allows (NaN)."""
+    est = ClockEstimate()
+    for i, where in enumerate((0.0, 1.0, 0.5, 0.2)):  # where in the round trip the device stamped
+        send = 10.0 + 0.1 * i
+        est.add(send, send + 0.001, 2.0 * (send + where * 0.001))
+    lo, hi = est.drift_bounds
+    assert lo <= 2.0 <= hi
+    # no wider than the first and last exchange alone allow: 0.6004 / 0.301 … 0.6004 / 0.299
+    assert 0.6004 / 0.301 - 1e-9 <= lo and hi <= 0.6004 / 0.299 + 1e-9, (lo, hi)
+    jumpy = ClockEstimate()
+    for i in range(4):
+        send = 10.0 + 0.1 * i
+        jumpy.add(send, send + 0.001, send + 0.0005 + (0.010 if i == 2 else 0.0))
+    assert all(math.isnan(x) for x in jumpy.drift_bounds)
 
 
 def test_clock_estimate_edges_of_the_fit() -> None:

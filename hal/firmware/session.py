@@ -148,6 +148,32 @@ class ClockEstimate:
             last = good[-1]
             self.offset_s = float(last[1] - self.drift * last[0])
 
+    @property
+    def drift_bounds(self) -> tuple[float, float]:
+        """The rates the exchanges allow, whatever the delays were: each device time was stamped
+        between its request's send and its answer's receipt (less the stamp's resolution `q`: a
+        device may stamp the start of its control tick), so for exchanges i before j the rate lies
+        within (dev_j − dev_i) / (recv_j − send_i + q) … (dev_j − dev_i) / (send_j − recv_i − q);
+        the intersection over every pair, for the finest q of 0, 1 and 2 ms (the spec's control
+        periods) the exchanges agree with. (NaN, NaN) with no two exchanges 50 ms apart, or where
+        none agrees (a device whose clock jumped or wanders)."""
+        pts = sorted(self._points)
+        for q in (0.0, 0.001, 0.002):
+            lo, hi = -math.inf, math.inf
+            for i, (mid_i, dev_i, rtt_i) in enumerate(pts):
+                for mid_j, dev_j, rtt_j in pts[i + 1 :]:
+                    if mid_j - mid_i < 0.05:
+                        continue
+                    reach = (rtt_i + rtt_j) / 2 + q
+                    lo = max(lo, (dev_j - dev_i) / (mid_j - mid_i + reach))
+                    if mid_j - mid_i > reach:
+                        hi = min(hi, (dev_j - dev_i) / (mid_j - mid_i - reach))
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                return (math.nan, math.nan)
+            if lo <= hi:
+                return (lo, hi)
+        return (math.nan, math.nan)
+
     def device_time(self, host_s: float) -> float:
         """The device clock at host time `host_s`: the fit, anchored at the latest exchange (a device
         whose clock wanders, like a virtual one falling behind its pace, stays close)."""
@@ -236,6 +262,11 @@ class DeviceSession:
         self._k_unwrap = _Unwrapper(8, behind=SEQ_BEHIND)
         self._clock_ref: tuple[int, float] | None = None  # (sample index, device time s)
         self._telemetry_cfg_seq: int | None = None  # the ConfigureTelemetry whose Ack restarted the count
+        # Telemetry is this session's from the Ack of its first ConfigureTelemetry on: before it, a
+        # device may still stream what the previous host configured (its indices, its SampleClocks)
+        self._counting = False
+        self._telemetry_cfg_sent_s = math.inf  # host time the latest ConfigureTelemetry went out
+        self._opening_clock: tuple[int, float] | None = None  # a SampleClock(0) that beat its Ack
         self._dev_unwrap = _Unwrapper(32)
         self._newest_k = -1
         self._taken_k = -1
@@ -405,6 +436,8 @@ class DeviceSession:
 
     def configure_telemetry(self, rate_hz: int) -> None:
         cfg = self.config
+        with self._cond:
+            self._telemetry_cfg_sent_s = time.monotonic()
         self.command(
             fp.ConfigureTelemetry,
             rate_hz=rate_hz,
@@ -532,6 +565,8 @@ class DeviceSession:
         if s >= self.n_servos:
             return
         with self._cond:
+            if not self._counting:
+                return  # the stream a previous host configured: not this session's samples
             # The 8-bit seq tells gaps of up to 256 − SEQ_BEHIND samples; the SampleClock the device
             # sends at least every 128 samples re-anchors the count after anything longer. (The
             # host clock cannot: frames read after a stall of the host arrive bunched together.)
@@ -566,6 +601,12 @@ class DeviceSession:
     def _on_sample_clock(self, host_s: float, msg: fp.SampleClock) -> None:
         with self._cond:
             dev_s = self._dev_unwrap(msg.device_time_us) * US
+            if not self._counting:
+                # a previous host's stream, or (sent after our ConfigureTelemetry) our own opening
+                # SampleClock(0) ahead of its Ack: kept for the Ack
+                if msg.sample_index == 0 and host_s >= self._telemetry_cfg_sent_s:
+                    self._opening_clock = (0, dev_s)
+                return
             ref = self._clock_ref
             restarted = ref is not None and msg.sample_index < ref[0]
             last = self._k_unwrap.last
@@ -614,6 +655,11 @@ class DeviceSession:
                 self._telemetry_cfg_seq = msg.seq
                 self._restart_telemetry(0)
                 self._clock_ref = None  # its SampleClock(0) is on its way (or lost)
+                if not self._counting:  # the session's own stream begins: count from here
+                    self._counting = True
+                    self.loss.telemetry_lost = [0] * self.n_servos
+                    self.loss.telemetry_received = [0] * self.n_servos
+                    self._clock_ref, self._opening_clock = self._opening_clock, None
             self._cond.notify_all()
 
     def _restart_telemetry(self, first_k: int) -> None:

@@ -109,6 +109,8 @@ class _Clock:
     def drift(self) -> float:
         return self._robot.speed
 
+    drift_bounds = (math.nan, math.nan)  # a servo bus has no device clock: the drift is a declared speed
+
     @property
     def best_rtt_s(self) -> float:
         c = self._robot.cycle_s
