@@ -1207,7 +1207,7 @@ def test_the_drift_range_is_what_the_round_trips_allow() -> None:
     lo, hi = est.drift_bounds
     assert lo <= 2.0 <= hi
     # no wider than the first and last exchange alone allow: 0.6004 / 0.301 … 0.6004 / 0.299
-    assert 0.6004 / 0.301 - 1e-9 <= lo and hi <= 0.6004 / 0.299 + 1e-9, (lo, hi)
+    assert lo >= 0.6004 / 0.301 - 1e-9 and hi <= 0.6004 / 0.299 + 1e-9, (lo, hi)
     jumpy = ClockEstimate()
     for i in range(4):
         send = 10.0 + 0.1 * i
