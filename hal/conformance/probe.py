@@ -21,7 +21,7 @@ import can
 import firmware_protocol as fp
 from hal.errors import LinkError
 from hal.firmware.links import CanLink, Link, SerialLink
-from hal.firmware.session import ClockEstimate
+from hal.firmware.clock import ClockEstimate
 
 __all__ = ["Answer", "Probe", "Rx"]
 
