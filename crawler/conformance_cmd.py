@@ -114,8 +114,12 @@ def cmd_conformance(args: argparse.Namespace) -> int:
         if not args.json:
             print(_format(result), flush=True)
 
+    def waiting(text: str) -> None:
+        if not args.json:
+            print(f"      … {text}", flush=True)
+
     try:
-        report = run_suite(args.device, options, only=only or None, on_result=progress)
+        report = run_suite(args.device, options, only=only or None, on_result=progress, on_progress=waiting)
     except DeviceUriError as exc:
         raise UsageError(str(exc)) from exc
     except LinkError as exc:

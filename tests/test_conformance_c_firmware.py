@@ -41,24 +41,27 @@ STREAMS = "telemetry_rate,telemetry_zero_loss,sample_clock_cadence"
 
 
 def _graded_with_a_pause(uri: str, pid: int | None, pause_s: float) -> tuple[int, str]:
-    """`crawler conformance` on the stream checks (a soak of the pause and 3 s), with one process
-    (the suite's own when `pid` is None) stopped by the OS for `pause_s` a second into the soak, as
-    a host starved by other work stops it. Returns the exit code and the text it printed."""
+    """`crawler conformance` on the stream checks (a soak of the pause and 2 s), with one process
+    (the suite's own when `pid` is None) stopped by the OS for `pause_s` half a second into the soak
+    (from the line it prints as the soak begins), as a host starved by other work stops it.
+    Returns the exit code and the text it printed."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "crawler", "conformance", "--device", uri, "--only", STREAMS,
-         "--soak", f"{pause_s + 3:g}", "--host-allowance", "40"],
+         "--soak", f"{pause_s + 2:g}", "--host-allowance", "40"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert proc.stdout is not None
     first = proc.stdout.readline()
     assert "handshake" in first, first + (proc.stderr.read() if proc.stderr else "")
-    time.sleep(1.5)  # the oscillator starts and settles (~0.5 s) before the soak
+    soak = proc.stdout.readline()  # "… soak: …", printed as the soak begins
+    assert "soak:" in soak, first + soak + (proc.stderr.read() if proc.stderr else "")
+    time.sleep(0.5)
     target = proc.pid if pid is None else pid
     os.kill(target, signal.SIGSTOP)
     time.sleep(pause_s)
     os.kill(target, signal.SIGCONT)
     out, err = proc.communicate(timeout=120)
-    return proc.returncode, first + out + err
+    return proc.returncode, first + soak + out + err
 
 
 @pytest.mark.anywhere  # the stall is forced, seconds long: no load beside it decides the verdict

@@ -168,13 +168,15 @@ def run_on_link(
     only: Sequence[str] | None = None,
     on_result: Callable[[CheckResult], None] | None = None,
     name: str = "",
+    on_progress: Callable[[str], None] | None = None,
 ) -> Report:
     """Run the checks (all, or the handshake and those named in `only`) over an open link; the
-    link is closed at the end, the device left stopped, quiet and IDLE where it can be."""
+    link is closed at the end, the device left stopped, quiet and IDLE where it can be.
+    `on_result` gets each result as it comes, `on_progress` a line on a long wait (the soak)."""
     opts = options or SuiteOptions()
     probe = Probe(link, heartbeat_period_s=opts.heartbeat_period_s)
     host = HostMonitor().start()
-    ctx = Context(probe, opts, host=host)
+    ctx = Context(probe, opts, host=host, on_progress=on_progress)
     report = Report(name or link.name)
     wanted = set(only or ())
     probe.start()
@@ -216,6 +218,7 @@ def run_suite(
     *,
     only: Sequence[str] | None = None,
     on_result: Callable[[CheckResult], None] | None = None,
+    on_progress: Callable[[str], None] | None = None,
 ) -> Report:
     """Open the device URI (serial: or can:) and run the suite on it. DeviceUriError for a URI that is
     not a link; LinkError when it cannot be opened."""
@@ -226,4 +229,4 @@ def run_suite(
     if uri.kind not in ("serial", "can"):
         raise DeviceUriError(f"{device}: the conformance suite grades a firmware: give a serial: or can: URI")
     link = open_link(uri)
-    return run_on_link(link, options, only=only, on_result=on_result, name=device)
+    return run_on_link(link, options, only=only, on_result=on_result, name=device, on_progress=on_progress)

@@ -145,6 +145,7 @@ class Context:
     probe: Probe
     opts: SuiteOptions
     host: HostMonitor | None = None  # the host's own scheduling, measured beside the suite
+    on_progress: Callable[[str], None] | None = None  # what the suite is doing, for a waiting user
     info: fp.DeviceInfo | None = None
     limits: dict[int, fp.DeviceLimits] = field(default_factory=dict)
     wave: Wave | None = None
@@ -162,6 +163,10 @@ class Context:
     @property
     def caps(self) -> fp.Capability:
         return fp.Capability(self.info.capabilities) if self.info is not None else fp.Capability(0)
+
+    def progress(self, text: str) -> None:
+        if self.on_progress is not None:
+            self.on_progress(text)
 
     # ------------------------------------------------------------------ state helpers
     def status(self) -> fp.Status | None:

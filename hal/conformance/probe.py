@@ -20,8 +20,8 @@ import can
 
 import firmware_protocol as fp
 from hal.errors import LinkError
-from hal.firmware.links import CanLink, Link, SerialLink
 from hal.firmware.clock import ClockEstimate
+from hal.firmware.links import CanLink, Link, SerialLink
 
 __all__ = ["Answer", "Probe", "Rx"]
 

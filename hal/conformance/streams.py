@@ -45,6 +45,9 @@ def _soak(c: Context) -> Soak:
     p = c.probe
     c.ensure_running()
     mark, bad0, t0 = p.mark(), p.frames_bad, time.monotonic()
+    c.progress(
+        f"soak: {c.opts.soak_s:g} s of telemetry at {c.opts.telemetry_rate_hz} Hz, the oscillator running"
+    )
     time.sleep(c.opts.soak_s)
     mark1, bad1, t1 = p.mark(), p.frames_bad, time.monotonic()
     rxs = p.since(mark, mark1)
