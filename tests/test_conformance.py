@@ -138,7 +138,8 @@ def test_an_estop_that_took_effect_before_it_was_sent_is_not_a_pass() -> None:
         code, doc = conformance(uri, "--only", "estop_both_servos", *SUITE_ARGS)
     assert code == 1
     (estop,) = [c for c in doc["checks"] if c["name"] == "estop_both_servos"]
-    assert not estop["passed"] and estop["measured"] < -40, estop
+    # 50 ms early less what the EStop really took (11 ms on a loaded CI host): beyond the −21 ms bound
+    assert not estop["passed"] and estop["measured"] < -21, estop
     assert "before the send" in estop["detail"], estop
 
 

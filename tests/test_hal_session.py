@@ -358,3 +358,33 @@ def test_the_host_reads_a_usb_serial_adapter_s_latency_timer_and_says_how_to_low
             warnings.simplefilter("error")  # at 1 ms: nothing to say
             quiet = links.SerialLink.open(pty, 115200)
         quiet.close()
+
+
+def test_a_serial_link_over_tcp_sends_each_command_at_once() -> None:
+    """socket:// (a TCP serial bridge: ser2net, the POSIX build's --tcp, QEMU's UART): pyserial
+    leaves Nagle's algorithm on, so a small command waited for the ACK of the one before it (the
+    QEMU image's acks: p99 15–49 ms on a quiet host, 3.6–10 ms with it off). The link's own socket
+    has TCP_NODELAY set, and a frame written arrives while the previous is still unread."""
+    import socket
+
+    from hal.firmware.links import SerialLink
+
+    server = socket.create_server(("127.0.0.1", 0))
+    try:
+        port = server.getsockname()[1]
+        link = SerialLink.open(f"socket://127.0.0.1:{port}", 1_000_000)
+        peer, _ = server.accept()
+        try:
+            sock = link.port._socket
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+            link.send(fp.Heartbeat(seq=1))
+            link.send(fp.Heartbeat(seq=2))  # Nagle would hold this one until the first is ACKed
+            peer.settimeout(1.0)
+            got = b""
+            while got.count(b"\x00") < 3:  # the opening delimiter and two frames
+                got += peer.recv(256)
+        finally:
+            link.close()
+            peer.close()
+    finally:
+        server.close()

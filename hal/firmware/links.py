@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import queue
 import select
+import socket
 import threading
 import time
 import warnings
@@ -158,6 +159,11 @@ class SerialLink(Link):
             ser = serial.serial_for_url(port, baudrate=baudrate, timeout=0, write_timeout=1.0)
         except (serial.SerialException, ValueError, OSError) as exc:
             raise LinkError(f"serial:{port}: {exc}") from exc
+        sock = getattr(ser, "_socket", None)  # pyserial's socket:// handler keeps its socket here
+        if sock is not None:
+            # pyserial leaves Nagle's algorithm on: a small command then waits for the ACK of the
+            # one before it (measured on the QEMU image, below in docs/firmware.md)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         link = cls(ser)
         link.latency_timer_ms = usb_latency_timer_ms(port)
         if link.latency_timer_ms is not None and link.latency_timer_ms > LATENCY_TIMER_OK_MS:
