@@ -54,13 +54,17 @@ def _graded_with_a_pause(uri: str, pid: int | None, pause_s: float) -> tuple[int
     first = proc.stdout.readline()
     assert "handshake" in first, first + (proc.stderr.read() if proc.stderr else "")
     soak = proc.stdout.readline()  # "… soak: …", printed as the soak begins
+    read_at = time.monotonic()
     assert "soak:" in soak, first + soak + (proc.stderr.read() if proc.stderr else "")
     time.sleep(0.5)
     target = proc.pid if pid is None else pid
     os.kill(target, signal.SIGSTOP)
+    stopped_at = time.monotonic()
     time.sleep(pause_s)
     os.kill(target, signal.SIGCONT)
     out, err = proc.communicate(timeout=120)
+    if stopped_at - read_at > 1.5:  # this test itself was held off the CPU: the stop may miss the soak
+        pytest.skip(f"the test process was {stopped_at - read_at - 0.5:.1f} s late to stop its target")
     return proc.returncode, first + soak + out + err
 
 

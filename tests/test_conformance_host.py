@@ -45,18 +45,19 @@ def test_a_failure_is_excused_only_by_a_stall_as_large_and_where_it_was() -> Non
     with HostMonitor() as host:
         time.sleep(0.2)
         assert host._echo is not None
-        t0, t1 = _stop(host._echo.pid, 0.2)
+        t0, t1 = _stop(host._echo.pid, 0.4)
         time.sleep(0.2)
         window = (t0 - 0.2, t1 + 0.2)
-        # an answer 0.1 s late between the stop's start and end: the stall explains it
-        assert HostDemand(events=((t0, t1, 0.1),)).explained_by(host, window)
-        # 0.5 s late: more than the host lost
-        assert not HostDemand(events=((t0, t1, 0.5),)).explained_by(host, window)
-        # 0.1 s late, but before the stall: not explained
-        assert not HostDemand(events=((t0 - 0.2, t0 - 0.05, 0.1),)).explained_by(host, window)
-        # 0.15 s of samples lost over the window: the host lost 0.2 s
-        assert HostDemand(total_s=0.15).explained_by(host, window)
-        assert not HostDemand(total_s=0.5).explained_by(host, window)
+        # an answer 0.3 s late between the stop's start and end: the stall explains it
+        assert HostDemand(events=((t0, t1, 0.3),)).explained_by(host, window)
+        # 0.8 s late: more than the host lost
+        assert not HostDemand(events=((t0, t1, 0.8),)).explained_by(host, window)
+        # 0.3 s late, but in the 0.15 s before the stall: not explained (a loaded CI host once
+        # stalled ~0.1 s there, so the figure is well above what a host loses unforced)
+        assert not HostDemand(events=((t0 - 0.2, t0 - 0.05, 0.3),)).explained_by(host, window)
+        # 0.3 s of samples lost over the window: the host lost 0.4 s
+        assert HostDemand(total_s=0.3).explained_by(host, window)
+        assert not HostDemand(total_s=1.0).explained_by(host, window)
 
 
 def test_a_check_with_one_problem_no_host_causes_is_not_excused() -> None:

@@ -109,8 +109,9 @@ def check_estop(c: Context) -> Outcome:
 def check_watchdog_direct(c: Context) -> Outcome:
     """With the watchdog at 200 ms, in DIRECT (Setpoints at 100 Hz holding where the servos are):
     the heartbeat paused while the Setpoints go on trips it within timeout + two heartbeat periods
-    of the last Heartbeat (by the Fault's arrival, plus the host allowance; a Setpoint is not among
-    what restarts the window), Fault WATCHDOG, FAULT latched. Leaves the device IDLE."""
+    of the last Heartbeat (on the device clock where the telemetry shows the servos leave DIRECT,
+    else by the Fault's arrival; plus the host allowance; a Setpoint is not among what restarts
+    the window), Fault WATCHDOG, FAULT latched. Leaves the device IDLE."""
     p, o = c.probe, c.opts
     timeout_s = o.watchdog_ms / 1000
     limit_hi = timeout_s + 2 * o.heartbeat_period_s + o.host_allowance_s
@@ -134,8 +135,10 @@ def check_watchdog_direct(c: Context) -> Outcome:
     for _ in range(20):
         setpoints()
     in_direct = p.wait_state({S.DIRECT}, 0.1, since=mark)
+    p.sync_now(5)
     mark = p.mark()
     h_last = p.heartbeat(False)
+    t_hb = p.device_time(h_last)
     fault_rx = None
     deadline = time.monotonic() + 4 * timeout_s + 0.5
     while fault_rx is None and time.monotonic() < deadline:
@@ -152,7 +155,17 @@ def check_watchdog_direct(c: Context) -> Outcome:
     problems = Problems()
     if not in_direct:
         problems.append("no Status DIRECT")
+    # On the device clock where the telemetry shows it (the first sample with no servo DIRECT), as
+    # the RUNNING watchdog check does: by the Fault's arrival, a virtual device running behind real
+    # time on a loaded host seemed to trip 149 ms after the last Heartbeat (its clock 51 ms behind)
     trip_s = math.nan if fault_rx is None else fault_rx.host_s - h_last
+    tr = c.trace(mark).between(t_hb, math.inf)
+    left = np.ones(len(tr.k), dtype=bool)
+    for s in range(c.n):
+        left &= (tr.flags[:, s] >= 0) & ((tr.flags[:, s] & int(F.DIRECT)) == 0)
+    idx = np.flatnonzero(left)
+    if fault_rx is not None and len(idx):
+        trip_s = float(tr.time_s[idx[0]]) - t_hb
     if fault_rx is None:
         problems.append(f"no Fault WATCHDOG in DIRECT within {4 * timeout_s + 0.5:g} s, Setpoints streaming")
     elif not timeout_s - TRIP_EARLY_S <= trip_s <= limit_hi:
