@@ -69,7 +69,7 @@ def _clock_doc(clock: Any) -> dict[str, Any]:
     """The device clock's rate against the host's (the fit over the time-sync exchanges) with the
     range the exchanges' round trips allow (`ClockEstimate.drift_bounds`; null where they cannot
     bound it, or no device clock), and the best round trip."""
-    lo, hi = getattr(clock, "drift_bounds", (math.nan, math.nan))
+    lo, hi = clock.drift_bounds
     bounded = math.isfinite(lo) and math.isfinite(hi)
     return {
         "drift": round(clock.drift, 6),

@@ -9,7 +9,7 @@ scheduled: the POSIX or virtual firmware on the same host, or the driver stack o
 `HostMonitor.stalls(t0, t1)` gives what the host lost over a window of `time.monotonic()`: its worst
 single stall and all of them together. The suite (`run_on_link`) marks a failed timing check
 `inconclusive` when the host lost at least as much time as the failure's size in host time
-(`Outcome.host_demand_s`); see docs/conformance.md, "A busy host".
+(`Outcome.host`, a `HostDemand`); see docs/conformance.md, "A busy host".
 """
 
 from __future__ import annotations
@@ -126,18 +126,15 @@ class Problems:
         *,
         worst_s: float | None = None,
         total_s: float | None = None,
-        during: Event | None = None,
         events: Sequence[Event] | None = None,
     ) -> None:
-        """`worst_s`, `total_s`: over the check's window; `during`: one stall within a span;
-        `events`: one within each span."""
+        """`worst_s`, `total_s`: over the check's window; `events`: one stall within each span."""
         demand = None
-        if worst_s is not None or total_s is not None or during is not None or events is not None:
-            spans = [*(events or ()), *(() if during is None else (during,))]
+        if worst_s is not None or total_s is not None or events is not None:
             demand = HostDemand(
                 max(worst_s or 0.0, 0.0),
                 max(total_s or 0.0, 0.0),
-                tuple((t0, t1, max(need, 0.0)) for t0, t1, need in spans),
+                tuple((t0, t1, max(need, 0.0)) for t0, t1, need in events or ()),
             )
         self._items.append((text, demand))
 
@@ -260,7 +257,7 @@ class HostMonitor:
             return NO_STALLS
         inside = (end >= t0) & (end - stall <= t1)
         if not inside.any():
-            return HostStalls(0.0, 0.0, 0)
+            return NO_STALLS
         s = stall[inside]
         return HostStalls(float(s.max()), float(s[s >= LONG_STALL_S].sum()), int(inside.sum()))
 
@@ -273,9 +270,8 @@ class HostMonitor:
             return {"samples": 0, "error": self.error or "no samples"}
 
         def ms(x: float) -> float:
-            return round(x * 1e3, 2) if math.isfinite(x) else math.nan
+            return round(x * 1e3, 2)
 
-        _, stall = self._arrays()
         return {
             "samples": len(late),
             "timer_late_p50_ms": ms(float(np.median(late))),
@@ -284,5 +280,5 @@ class HostMonitor:
             "loopback_rtt_p50_ms": ms(float(np.median(rtt))),
             "loopback_rtt_p99_ms": ms(float(np.percentile(rtt, 99))),
             "loopback_rtt_max_ms": ms(float(rtt.max())),
-            "stalled_ms": ms(float(stall[stall >= LONG_STALL_S].sum())),
+            "stalled_ms": ms(self.stalls(-math.inf, math.inf).total_s),
         }

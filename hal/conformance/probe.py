@@ -101,9 +101,8 @@ class Probe:
         self.log: list[Rx] = []
         self.answers: list[Answer] = []  # every acked command sent, in order
         self.clock = ClockEstimate()
-        self.sync_rtts_s: list[float] = []
         self.sync_echo_errors = 0
-        self.sync_spans: list[tuple[float, float]] = []  # (sent, answered), host times, as sync_rtts_s
+        self.sync_spans: list[tuple[float, float]] = []  # each answered TimeSyncRequest: (sent, answered)
         self.heartbeats_sent: list[float] = []  # host times
         self.status: fp.Status | None = None
         self._cond = threading.Condition()
@@ -155,7 +154,6 @@ class Probe:
                     if sent is None:
                         self.sync_echo_errors += 1
                     else:
-                        self.sync_rtts_s.append(host_s - sent)
                         self.sync_spans.append((sent, host_s))
                         self.clock.add(sent, host_s, dev_s)
                         self._exchanges.append(((sent + host_s) / 2, dev_s, host_s - sent))

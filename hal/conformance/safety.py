@@ -67,11 +67,11 @@ def check_estop(c: Context) -> Outcome:
         if before >= after:
             problems.append(f"servos unpowered at different samples {[int(tr.k[sw[1]]) for sw in switches]}")
         latency = float(tr.time_s[before + 1]) - t_e
-        if not latency <= ACK_LIMIT_S + o.host_allowance_s:
-            limit_s = ACK_LIMIT_S + o.host_allowance_s
+        limit_s = ACK_LIMIT_S + o.host_allowance_s
+        if not latency <= limit_s:
             problems.append(
                 f"unpowered {ms(latency)} after the send",
-                during=(sent_e, sent_e + latency, latency - limit_s),
+                events=[(sent_e, sent_e + latency, latency - limit_s)],
             )
         elif latency < -(1.0 / o.telemetry_rate_hz + TRIP_EARLY_S):
             # (the send's device time comes through the time syncs: on a loaded host that mapping
@@ -160,10 +160,7 @@ def check_watchdog_direct(c: Context) -> Outcome:
     # time on a loaded host seemed to trip 149 ms after the last Heartbeat (its clock 51 ms behind)
     trip_s = math.nan if fault_rx is None else fault_rx.host_s - h_last
     tr = c.trace(mark).between(t_hb, math.inf)
-    left = np.ones(len(tr.k), dtype=bool)
-    for s in range(c.n):
-        left &= (tr.flags[:, s] >= 0) & ((tr.flags[:, s] & int(F.DIRECT)) == 0)
-    idx = np.flatnonzero(left)
+    idx = np.flatnonzero(np.logical_and.reduce([tr.lacks(s, F.DIRECT) for s in range(c.n)]))
     if fault_rx is not None and len(idx):
         trip_s = float(tr.time_s[idx[0]]) - t_hb
     if fault_rx is None:
@@ -171,7 +168,7 @@ def check_watchdog_direct(c: Context) -> Outcome:
     elif not timeout_s - TRIP_EARLY_S <= trip_s <= limit_hi:
         problems.append(
             f"tripped {ms(trip_s)} after the last Heartbeat",
-            during=_trip_stall(h_last, trip_s, timeout_s, limit_hi, o.heartbeat_period_s),
+            events=[_trip_stall(h_last, trip_s, timeout_s, limit_hi, o.heartbeat_period_s)],
         )
     st = c.status()
     if fault_rx is not None and (st is None or st.state != S.FAULT or not st.faults & fp.FaultFlags.WATCHDOG):
@@ -234,10 +231,7 @@ def check_watchdog(c: Context) -> Outcome:
     )
     time.sleep(0.05)
     tr = c.trace(run.mark).between(t_hb, math.inf)
-    stopped = np.ones(len(tr.k), dtype=bool)
-    for s in range(c.n):
-        stopped &= (tr.flags[:, s] >= 0) & ((tr.flags[:, s] & int(F.OSCILLATING)) == 0)
-    idx = np.flatnonzero(stopped)
+    idx = np.flatnonzero(np.logical_and.reduce([tr.lacks(s, F.OSCILLATING) for s in range(c.n)]))
     trip_s = math.nan
     if len(idx):
         trip_s = float(tr.time_s[idx[0]]) - t_hb
@@ -253,7 +247,7 @@ def check_watchdog(c: Context) -> Outcome:
     if not timeout_s - TRIP_EARLY_S <= trip_s <= limit_hi:
         problems.append(
             f"tripped {ms(trip_s)} after the last Heartbeat",
-            during=_trip_stall(h_last, trip_s, timeout_s, limit_hi, hb_s),
+            events=[_trip_stall(h_last, trip_s, timeout_s, limit_hi, hb_s)],
         )
     p.heartbeat(True)
     time.sleep(2 * timeout_s)

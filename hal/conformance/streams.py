@@ -145,7 +145,7 @@ def check_sample_clock(c: Context) -> Outcome:
     # and from the last SampleClock to the soak's end, on the host's clock: a stream that stopped
     last_clock = max((rx.host_s for rx in soak.rxs if isinstance(rx.msg, fp.SampleClock)), default=math.nan)
     tail_s = soak.end_host_s - last_clock
-    if math.isfinite(tail_s) and tail_s > 1.0 + 1.0 / c.opts.telemetry_rate_hz + HOST_JITTER_S:
+    if math.isfinite(tail_s) and tail_s > 1.0 + 1.0 / rate + HOST_JITTER_S:
         problems.append(f"none in the soak's last {tail_s:.3f} s", worst_s=tail_s - 1.0)
         worst_t = max(worst_t, tail_s)
     if c.telemetry_ack_mark is not None:
@@ -247,18 +247,18 @@ def check_time_sync(c: Context) -> Outcome:
     allowance), the host time echoed exactly and the device clock increasing; the device clock's
     rate against the host's over the whole run is reported, not judged."""
     p, o = c.probe, c.opts
-    n0 = len(p.sync_rtts_s)
+    n0 = len(p.sync_spans)
     mark = p.mark()
     sent = 20
     for _ in range(sent):
-        before = len(p.sync_rtts_s)
+        before = len(p.sync_spans)
         p.sync()
         deadline = time.monotonic() + 0.1
-        while len(p.sync_rtts_s) == before and time.monotonic() < deadline:
+        while len(p.sync_spans) == before and time.monotonic() < deadline:
             time.sleep(0.0005)
         time.sleep(0.005)
     time.sleep(0.05)
-    rtts = np.array(p.sync_rtts_s[n0:])
+    rtts = np.array([t1 - t0 for t0, t1 in p.sync_spans[n0:]])
     dev = [rx.device_s for rx in p.since(mark) if isinstance(rx.msg, fp.TimeSyncResponse)]
     problems = Problems()
     answered = len(dev)
