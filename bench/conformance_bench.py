@@ -5,7 +5,7 @@
 tests/test_conformance.py grades each broken firmware of tests/broken_firmware.py on the check that
 covers it and the checks beside it (`--only`, a few seconds each). This runs the whole table on
 each of them, in real time, one after another as the tests do, and exits 1 unless every one fails
-exactly the check that covers it and the virtual firmware passes them all. It prints each run's
+exactly the checks that cover it and the virtual firmware passes them all. It prints each run's
 wall time against the virtual firmware's whole-table run, measured first in the same run. Run it on
 a quiet machine: the whole table holds timing checks that a host loaded several times over fails.
 """
@@ -23,6 +23,10 @@ sys.path.insert(0, str(ROOT))  # the devices and the table of broken firmwares l
 
 from tests.emulator import emulator  # noqa: E402
 from tests.test_conformance import BROKEN, broken, conformance, failed  # noqa: E402
+
+# A fault that two checks cover: the late watchdog is late in DIRECT too (801 ms after the last
+# Heartbeat, against 200 configured), which watchdog_direct judges since it reads the device clock.
+ALSO = {"late-watchdog": ("watchdog_direct",)}
 
 
 def main() -> int:
@@ -47,12 +51,13 @@ def main() -> int:
             code, doc = conformance(uri, *args)
         wall_s = time.monotonic() - t0
         got = failed(doc)
-        verdict = "ok" if code == 1 and got == {check} else f"WRONG: expected only {check}"
+        want = {check, *ALSO.get(kind, ())}
+        verdict = "ok" if code == 1 and got == want else f"WRONG: expected only {sorted(want)}"
         ok &= verdict == "ok"
         ratio = wall_s / base_s
         print(f"{kind:<20} exit {code}  failed {sorted(got)}  {wall_s:5.1f} s ({ratio:.2f}×)  {verdict}")
         for c in doc["checks"]:
-            if not c["passed"] and c["name"] != check:
+            if not c["passed"] and c["name"] not in want:
                 print(f"    {c['name']}: {c['detail']}")
     return 0 if ok else 1
 

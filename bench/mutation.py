@@ -89,7 +89,10 @@ def tracked_files(root: Path) -> list[str]:
     """The working tree as git sees it: committed and new files, not ignored ones."""
     out = subprocess.run(
         ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
-        cwd=root, check=True, capture_output=True, text=True,
+        cwd=root,
+        check=True,
+        capture_output=True,
+        text=True,
     ).stdout
     return [f for f in out.splitlines() if (root / f).is_file() and not f.startswith(("runs/", "firmware/"))]
 
@@ -131,7 +134,10 @@ def results(work: Path) -> dict[str, str]:
     """Mutant name → mutmut's status, from `mutmut results --all true`."""
     out = subprocess.run(
         [sys.executable, "-m", "mutmut", "results", "--all", "true"],
-        cwd=work, check=True, capture_output=True, text=True,
+        cwd=work,
+        check=True,
+        capture_output=True,
+        text=True,
     ).stdout
     status = {}
     for line in out.splitlines():
@@ -217,7 +223,10 @@ def main() -> None:
     ap.add_argument("--workdir", default=f"/tmp/crawler-mutation-{ROOT.name}", help="scratch folder")
     ap.add_argument("--strings", action="store_true", help="also mutate string literals")
     ap.add_argument(
-        "--timeout-multiplier", type=float, default=4.0, metavar="X",
+        "--timeout-multiplier",
+        type=float,
+        default=4.0,
+        metavar="X",
         help="a mutant whose tests run X times longer than unmutated counts as a timeout (killed)",
     )
     ap.add_argument("--show", action="store_true", help="print each survivor's diff")

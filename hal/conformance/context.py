@@ -10,6 +10,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 import firmware_protocol as fp
 from hal.conformance.host import HostDemand, HostMonitor, Problems
 from hal.conformance.probe import Answer, Probe, Rx
@@ -27,7 +29,8 @@ START_FIT_LIMIT_S = 500e-6
 START_LEAD_S = 0.6  # far enough ahead that a host's clock mapping never puts it in the device's past
 RATE_TOLERANCE = 0.01
 HOST_RATE_MIN_SOAK_S = 5.0  # shorter soaks (--quick) report the host-clock rate without judging it
-HOST_JITTER_S = 0.02  # how late the host may see the soak's first or last frame (a busy host)
+HOST_JITTER_S = 0.02  # how far off a busy host may time the soak's first or last moment
+SOAK_TAIL_WAIT_S = 0.25  # how long after the soak the host waits for the samples its window owes
 ODOMETRY_HZ = 100.0
 ODOMETRY_RATE_TOLERANCE = 0.20  # the host times each message itself; a rate off by a little is harmless
 ODOMETRY_BACKWARD_MM = 0.5
@@ -115,26 +118,42 @@ class Run:
 @dataclass(slots=True)
 class Soak:
     """What arrived over the soak: the window `end_host_s - seconds` .. `end_host_s` of the host's
-    monotonic clock (the clock of `Rx.host_s`)."""
+    monotonic clock (the clock of `Rx.host_s`), and the same moments on the device's clock
+    (`device_window`, from a time sync at each end). The samples the device owed are those its own
+    clock put in `device_window`; `rxs` and `trace` run on to `until_host_s`, when the window's last
+    sample had arrived (or the host stopped waiting for it)."""
 
     rxs: list[Rx]
     trace: Trace
     bad_frames: int
     seconds: float
-    end_host_s: float = math.nan
+    end_host_s: float
+    device_window: tuple[float, float]
+    until_host_s: float
 
     @property
     def window(self) -> tuple[float, float]:
-        return (self.end_host_s - self.seconds, self.end_host_s)
+        """The host's span the stream was watched over (its last samples' wait included)."""
+        return (self.end_host_s - self.seconds, self.until_host_s)
+
+    @property
+    def device_seconds(self) -> float:
+        return self.device_window[1] - self.device_window[0]
 
     def due(self, rate_hz: float) -> int:
         """Samples per servo the window should hold at `rate_hz`."""
-        return round(rate_hz * self.seconds)
+        return round(rate_hz * self.device_seconds)
+
+    def arrived(self, n_servos: int) -> list[int]:
+        """Samples per servo in the device window that arrived (once; a duplicate is not another)."""
+        inside = self.trace.between(*self.device_window)
+        return [int(np.sum(inside.flags[:, s] >= 0)) for s in range(n_servos)]
 
     @staticmethod
     def slack(rate_hz: float) -> int:
-        """Samples the window may lack through where its edges fall: a frame the host sees up to
-        HOST_JITTER_S late at either end (a busy host), and one in flight."""
+        """Samples the window may lack through where its edges fall: each end's device time is
+        mapped from the host's by a time sync a busy host may stamp up to HOST_JITTER_S off; and one
+        in flight."""
         return math.ceil(2 * HOST_JITTER_S * rate_hz) + 1
 
 

@@ -8,6 +8,7 @@ answer every command the first time, and each check reads the record and judges 
 
 from __future__ import annotations
 
+import bisect
 import random
 import threading
 import time
@@ -163,6 +164,11 @@ class Probe:
         """A position in the record: `since(mark)` is everything received after it."""
         with self._cond:
             return len(self.log)
+
+    def mark_at(self, host_s: float) -> int:
+        """The position of the first message received at or after host time `host_s`."""
+        with self._cond:
+            return bisect.bisect_left(self.log, host_s, key=lambda rx: rx.host_s)
 
     def since(self, mark: int, until: int | None = None) -> list[Rx]:
         with self._cond:

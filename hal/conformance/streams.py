@@ -21,13 +21,14 @@ from hal.conformance.context import (
     ODOMETRY_RESET_AFTER_S,
     RATE_TOLERANCE,
     SAMPLE_CLOCK_EVERY,
+    SOAK_TAIL_WAIT_S,
     Context,
     Outcome,
     Soak,
     ms,
 )
 from hal.conformance.host import HostDemand, Problems
-from hal.conformance.trace import Trace, decode_telemetry
+from hal.conformance.trace import Trace
 
 __all__ = [
     "check_odometry",
@@ -39,30 +40,44 @@ __all__ = [
 
 
 def _soak(c: Context) -> Soak:
-    """The oscillator running, telemetry at the suite's rate, for `soak_s`: shared by the stream checks."""
+    """The oscillator running, telemetry at the suite's rate, for `soak_s`: shared by the stream
+    checks. The window's ends are mapped onto the device's clock by a time sync at each, and the
+    samples its clock put in that window are counted wherever they arrived: from a little before
+    the soak (a mapping a busy host stamped late puts the start early) to up to SOAK_TAIL_WAIT_S
+    after it (a reader or a device a busy host held back sends them late; a stream that stopped
+    never does)."""
     if c.soak is not None:
         return c.soak
     p = c.probe
     c.ensure_running()
+    p.sync_now()
     mark, bad0, t0 = p.mark(), p.frames_bad, time.monotonic()
+    d0 = p.device_time(t0)
     c.progress(
         f"soak: {c.opts.soak_s:g} s of telemetry at {c.opts.telemetry_rate_hz} Hz, the oscillator running"
     )
     time.sleep(c.opts.soak_s)
-    mark1, bad1, t1 = p.mark(), p.frames_bad, time.monotonic()
-    rxs = p.since(mark, mark1)
-    c.soak = Soak(rxs, decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n), bad1 - bad0, t1 - t0, t1)
+    t1 = time.monotonic()
+    p.sync_now()
+    d1 = p.device_time(t1)
+    until = _wait_for_samples(c, mark, d1, t1 + SOAK_TAIL_WAIT_S)
+    mark1, bad1 = p.mark(), p.frames_bad
+    # the trace from a little before the soak: a mapping that put d0 early still finds its samples
+    trace = c.trace(p.mark_at(t0 - SOAK_TAIL_WAIT_S), mark1)
+    c.soak = Soak(p.since(mark, mark1), trace, bad1 - bad0, t1 - t0, t1, (d0, d1), until)
     return c.soak
 
 
-def _arrived(soak: Soak, n_servos: int) -> list[int]:
-    """Telemetry frames per servo over the soak, duplicates aside (those before its first SampleClock
-    too, which the trace cannot place)."""
-    got = [0] * n_servos
-    for rx in soak.rxs:
-        if isinstance(rx.msg, fp.Telemetry) and rx.msg.servo < n_servos:
-            got[rx.msg.servo] += 1
-    return [g - d for g, d in zip(got, soak.trace.duplicates, strict=True)]
+def _wait_for_samples(c: Context, since: int, device_s: float, deadline: float) -> float:
+    """Host time when every servo's last sample before `device_s` (device clock) had arrived, waiting
+    until `deadline` at most (then `deadline`)."""
+    p, rate = c.probe, c.opts.telemetry_rate_hz
+    while True:
+        tr = c.trace(max(since, p.mark() - 4 * SAMPLE_CLOCK_EVERY * c.n))  # the newest few hundred frames
+        last = tr.time_s >= device_s - 1.0 / rate
+        if all(np.any(last & (tr.flags[:, s] >= 0)) for s in range(c.n)) or time.monotonic() >= deadline:
+            return time.monotonic()
+        time.sleep(0.005)
 
 
 def check_telemetry_rate(c: Context) -> Outcome:
@@ -82,7 +97,7 @@ def check_telemetry_rate(c: Context) -> Outcome:
     host_tolerance = RATE_TOLERANCE + HOST_JITTER_S / soak.seconds
     host_judged = soak.seconds >= HOST_RATE_MIN_SOAK_S
     due, slack = soak.due(rate), Soak.slack(rate)
-    arrived = min(_arrived(soak, c.n), default=0)
+    arrived = min(soak.arrived(c.n), default=0)
     # each shortfall as the seconds of stream a host that did not read in time would have cost
     problems = Problems()
     if not abs(dev_rate / rate - 1) <= RATE_TOLERANCE:
@@ -103,9 +118,18 @@ def check_telemetry_rate(c: Context) -> Outcome:
         unit="Hz",
         detail=f"device clock {dev_rate:.2f} Hz, host clock {host_rate:.2f} Hz over {soak.seconds:.1f} s "
         f"(host tolerance: 1 % + {HOST_JITTER_S * 1e3:g} ms of arrival jitter over the soak); "
-        f"{arrived} of {due} samples due arrived for the servo with fewest",
+        f"{arrived} of {due} samples due arrived for the servo with fewest ({_tail(soak)})",
         host=problems.demand(),
         window=soak.window,
+    )
+
+
+def _tail(soak: Soak) -> str:
+    """The window on the device's clock, and how long after it the host had its last sample."""
+    d0, d1 = soak.device_window
+    return (
+        f"the soak's {soak.seconds:.3f} s were {d1 - d0:.3f} s on the device's clock, "
+        f"its last sample in {ms(soak.until_host_s - soak.end_host_s)}"
     )
 
 
@@ -177,9 +201,9 @@ def check_zero_loss(c: Context) -> Outcome:
     the samples the soak's window owed a servo and did not bring (less `Soak.slack` for its
     edges), not only the holes between the first and the last sample that arrived."""
     soak = _soak(c)
-    tr = soak.trace
+    tr = soak.trace.between(*soak.device_window)
     due, slack = soak.due(c.opts.telemetry_rate_hz), Soak.slack(c.opts.telemetry_rate_hz)
-    lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, _arrived(soak, c.n), strict=True)]
+    lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, soak.arrived(c.n), strict=True)]
     total = sum(lost) + sum(tr.duplicates) + soak.bad_frames
     # lost samples may be a host that did not read them in time; duplicates and bad frames are not
     host = None
