@@ -21,9 +21,13 @@ in `--device`.
 | code | meaning |
 |---|---|
 | 0 | done |
-| 1 | a trial failed (timeout) or faulted, or a device could not be reached |
+| 1 | a trial failed (timeout) or faulted, or a device could not be reached (`find-phase`: below) |
 | 2 | bad usage or bad input: refused before anything moves, one line on stderr saying what is wrong |
 | 130 | interrupted (Ctrl-C, SIGTERM, SIGHUP): the robot stopped first, what finished kept |
+
+`find-phase` exits 1 when no best phase could be fitted or a trial faulted; a trial that timed out
+there is a phase slower than the timeout, and the search goes on without it (`search` and
+`timed_out` in its JSON say what happened).
 
 With `--json`, stdout holds exactly one JSON document on every path, its `status` agreeing with the
 code (`ok`, `failed`, `error`, `interrupted`); `monitor --json` and `emulate --json` print JSON

@@ -304,11 +304,20 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
     except ValueError as exc:  # too few trials finished to fit a response: no best phase to give
         print(f"crawler: find-phase: no best phase: {exc}", file=sys.stderr)
         fit = None
+    # What happened to the search, said once: a trial that timed out is a phase slower than the
+    # timeout (the fit goes on without it), not a failure of the search; one that faulted or was
+    # aborted is the robot's, and fails the command whatever the fit says.
+    search_outcome = "none" if fit is None else "found" if fit.local is not None else "undecided"
+    broke = [r for r in failed if r["status"] != "timeout"]
+    status = "failed" if search_outcome == "none" or broke else "ok"
+    timeout_s = campaign.tasks()[0].spec.timeout_s
     doc = {
-        "status": "failed" if failed else "ok",
+        "status": status,
+        "search": search_outcome,
         "best_phase_deg": fit.best_phase_deg if fit is not None else None,
         "ci_deg": [fit.ci_deg[0], fit.ci_deg[1]] if fit is not None else [None, None],
         "trials": len(points),
+        "timed_out": len(failed) - len(broke),
         "points": [{"phase_deg": p, "time_s": None if math.isnan(t) else t} for p, t in points],
         "failed": [
             {"key": r["key"], "phase_deg": r["phase_deg"], "status": r["status"], "reason": r["reason"]}
@@ -316,22 +325,31 @@ def _cmd_find_phase(args: argparse.Namespace) -> int:
         ],
         "out": str(out),
     }
-    _emit_doc(
-        args,
-        doc,
-        lambda d: (
-            (
-                f"best phase {d['best_phase_deg']:g}° (95 % interval {d['ci_deg'][0]:g}° to "
-                f"{d['ci_deg'][1]:g}°)"
-                if d["best_phase_deg"] is not None
-                else "no best phase"
+    _emit_doc(args, doc, lambda d: _find_phase_text(d, timeout_s))
+    return EXIT_FAILED if status == "failed" else EXIT_OK
+
+
+def _find_phase_text(d: dict[str, Any], timeout_s: float) -> str:
+    if d["best_phase_deg"] is None:
+        head = "no best phase"
+    else:
+        interval = f"95 % interval {d['ci_deg'][0]:g}° to {d['ci_deg'][1]:g}°"
+        head = f"best phase {d['best_phase_deg']:g}° ({interval})"
+        if d["search"] == "undecided":  # the evidence cannot place the minimum: say so
+            head = (
+                f"no minimum pinned down: too few trials near the fastest; the fitted curve's lowest "
+                f"point is {d['best_phase_deg']:g}° ({interval}); a larger --budget places it"
             )
-            + f" from {d['trials']} trials"
-            + (f", {len(d['failed'])} of them did not complete" if d["failed"] else "")
-            + f"\nresults: {d['out']}"
-        ),
-    )
-    return EXIT_FAILED if any(math.isnan(t) for _, t in points) else EXIT_OK
+    lines = [head + f" from {d['trials']} trials"]
+    if d["timed_out"]:
+        lines.append(
+            f"{d['timed_out']} trial(s) timed out (slower than {timeout_s:g} s at their phase); "
+            "the fit goes on without them"
+        )
+    broke = len(d["failed"]) - d["timed_out"]
+    if broke:
+        lines.append(f"{broke} trial(s) faulted or were aborted: the robot's, not the search's (see stderr)")
+    return "\n".join([*lines, f"results: {d['out']}"])
 
 
 def _cmd_report(args: argparse.Namespace) -> int:

@@ -357,16 +357,39 @@ def test_a_trial_with_telemetry_loss_says_so(tmp_path: Path) -> None:
     assert "Trials with telemetry loss" in (tmp_path / "l" / "table.md").read_text()
 
 
-def test_find_phase_names_the_trials_that_failed(tmp_path: Path) -> None:
-    # a timeout shorter than the slow phases take: some trials time out, the fit goes on without them
-    result = crawler("find-phase", "--spine", "spring", "--stiffness", "7.54", "--timeout", "2.6",
-                     "--out", str(tmp_path / "f"), "--rerun", "off", "--json", *SHORT)  # fmt: skip
-    assert result.returncode == 1
+def test_find_phase_names_the_trials_that_timed_out_and_still_gives_its_answer(tmp_path: Path) -> None:
+    # a timeout shorter than the slow phases take: some trials time out, the fit goes on without
+    # them, and the search's answer stands (it was reported `failed`, exit 1, with its best phase)
+    args = ("find-phase", "--spine", "spring", "--stiffness", "7.54", "--timeout", "2.6", "--rerun", "off")
+    result = crawler(*args, "--out", str(tmp_path / "f"), "--json", *SHORT)
+    assert result.returncode == 0, result.stderr
     doc = one_json(result)
+    assert doc["status"] == "ok" and doc["search"] == "found" and doc["best_phase_deg"] is not None
+    assert doc["ci_deg"][0] <= doc["best_phase_deg"] <= doc["ci_deg"][1]
     assert doc["failed"] and all(f["status"] == "timeout" for f in doc["failed"])
+    assert doc["timed_out"] == len(doc["failed"])
+    assert sum(p["time_s"] is None for p in doc["points"]) == doc["timed_out"]
     for f in doc["failed"]:
         assert f["key"] in result.stderr
     assert "timeout" in result.stderr
+    # the text says the same: the answer, then what timed out
+    text = crawler(*args, "--out", str(tmp_path / "t"), *SHORT)
+    assert text.returncode == 0
+    assert f"best phase {doc['best_phase_deg']:g}°" in text.stdout
+    assert f"{doc['timed_out']} trial(s) timed out (slower than 2.6 s at their phase)" in text.stdout
+
+
+def test_find_phase_on_its_spread_alone_says_it_cannot_place_the_minimum(tmp_path: Path) -> None:
+    # --budget 6 is the spread alone, 60° apart: no two trials within the local fit's ±45° of the
+    # fastest, so the answer is the fitted curve's lowest point, and the command says so
+    result = crawler("find-phase", "--spine", "rigid", "--budget", "6", "--distance", "20", "--rerun", "off",
+                     "--out", str(tmp_path / "f"))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "no minimum pinned down: too few trials near the fastest" in result.stdout
+    assert "a larger --budget places it" in result.stdout
+    again = one_json(crawler("find-phase", "--spine", "rigid", "--budget", "6", "--distance", "20",
+                             "--rerun", "off", "--out", str(tmp_path / "j"), "--json"))  # fmt: skip
+    assert again["search"] == "undecided" and again["status"] == "ok" and again["timed_out"] == 0
 
 
 def test_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
