@@ -246,6 +246,11 @@ class Robot(ABC):
         """After a faulted trial: can the campaign go on? (The sim always can.)"""
         return True
 
+    @property
+    def needs_operator_finish(self) -> bool:
+        """Neither odometry nor a finish-line sensor: the operator's Enter marks each finish."""
+        return False
+
     def finish_time_s(self) -> float | None:
         """When the run crossed the finish line by a finish-line sensor or the operator's Enter,
         on the run's clock; None when the robot's distance says it instead (or not yet)."""

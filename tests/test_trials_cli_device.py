@@ -177,6 +177,36 @@ def test_the_operator_marks_the_finish_when_the_robot_cannot(tmp_path: Path) -> 
     assert 3.0 < doc["time_s"] < 8.0  # the press, on the device's clock
 
 
+def test_a_robot_only_the_operator_can_time_is_refused_when_nobody_is_at_stdin(tmp_path: Path) -> None:
+    """No odometry, no finish-line sensor, stdin at its end: each trial would wait its whole timeout
+    for an Enter that cannot come, and report a distance it cannot measure. Refused before anything
+    moves; with somebody at stdin who never presses, the trial times out, its distance unmeasured."""
+    argv = [sys.executable, "-m", "crawler", "trial", "--spine", "rigid", "--yes", "--rerun", "off", "--json"]
+    with emulator(tmp_path, "--serial", "--speed", "5", "--no-odometry") as emu:
+        argv += ["--device", emu.uri]
+        refused = subprocess.run(
+            [*argv, "--out", str(tmp_path / "r")],
+            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert emu.first("start") is None  # nothing moved
+        with (tmp_path / "w.json").open("w") as out:
+            waited = subprocess.Popen(
+                [*argv, "--timeout", "2", "--out", str(tmp_path / "w")], stdin=subprocess.PIPE, stdout=out,
+                stderr=subprocess.PIPE, text=True,
+            )  # fmt: skip
+            assert waited.stderr is not None
+            err = waited.stderr.read()  # (stdin held open: somebody there, who never presses Enter)
+            waited.wait(timeout=60)
+    assert refused.returncode == 2, refused.stderr
+    line = refused.stderr.strip().splitlines()[-1]
+    assert "neither odometry nor a finish-line sensor" in line and "stdin is at its end" in line, line
+    assert json.loads(refused.stdout)["status"] == "error"
+    assert not (tmp_path / "r").exists()
+    assert waited.returncode == 1, err
+    doc = json.loads((tmp_path / "w.json").read_text())
+    assert doc["status"] == "timeout" and doc["distance_mm"] is None, doc  # not 0.0: nothing measured it
+
+
 def test_after_a_device_reset_the_campaign_configures_it_again_and_carries_on(tmp_path: Path) -> None:
     # 2 s after the first Start: within the first trial (3.7 s of crawl on the short course)
     with emulator(tmp_path, "--serial", "--speed", "20", "--faults", "reset=2") as emu:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from hal.errors import LimitError
+from hal.operator import stdin_at_end
 from hal.robot import Robot, TelemetryBlock
 from trials.spec import TrialSpec, TrialSpecError
 from trials.tasks import RobotFactory, Task, TaskOutcome
@@ -359,7 +360,14 @@ def aborted_result(spec: TrialSpec, reason: str) -> TrialResult:
 
 def preflight(robot: Robot, tasks: Iterable[Task]) -> None:
     """Check every task's drive against the robot's limits (LimitError naming the first that fails),
-    before anything is created or moves."""
+    and that each finish can be told (CampaignError), before anything is created or moves."""
+    if robot.needs_operator_finish and stdin_at_end():
+        raise CampaignError(
+            f"{robot.info.uri} has neither odometry nor a finish-line sensor, so the operator's Enter "
+            "marks each finish, and stdin is at its end: nobody could press it, and each trial would "
+            "wait its whole timeout. Run from a terminal, feed stdin a line per finish, or give the "
+            "robot a finish-line sensor (docs/hardware.md; servos: finish=PORT in the URI, docs/servos.md)"
+        )
     seen = set()
     for task in tasks:
         s = task.spec

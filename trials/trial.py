@@ -319,8 +319,9 @@ def _summarise(
         # the run's clock starts at the start, as the distance does: speed = distance / time since then
         duration = float(tel.time_s[-1])
         mean_current, rms_current, energy = _current_and_energy(tel.current_a, dt)
-        dist = np.nan_to_num(tel.distance_m)
-        covered = float(dist[-1])
+        # the last distance measured; NaN (not 0) for a robot that measures none (no odometry)
+        measured = tel.distance_m[np.isfinite(tel.distance_m)]
+        covered = float(measured[-1]) if len(measured) else math.nan
         slip = [float(tel.foot_slip_m[-1, i] * 1e3) for i in range(n_servos)]
     else:
         duration, mean_current, rms_current, energy, covered, slip = 0.0, nan, nan, math.nan, math.nan, nan

@@ -601,6 +601,10 @@ class ServoRobot(Robot):
             body_x_m=np.full((n, 2), math.nan),
         )
 
+    @property
+    def needs_operator_finish(self) -> bool:
+        return self.plant is None and not self._finish_port  # (an emulator's plant gives the distance)
+
     def finish_time_s(self) -> float | None:
         return None if self._finish is None else self._finish.at_s
 
