@@ -3,9 +3,10 @@ passes every check; firmwares broken in one way each fail the check that covers 
 
 The virtual firmware runs the whole table with a short soak (`--soak 1`). Each broken firmware runs
 the check that covers it together with the checks that share what it breaks (the state it leaves
-behind, the commands it mishandles, the stream it spoils), `--only`: where a wrong verdict could
-come from, it would show here. The whole table on every broken firmware takes a minute:
-`python bench/conformance_bench.py` runs it and fails unless each fails exactly its own check. The
+behind, the commands it mishandles, the stream it spoils), as `--only` does, with the suite in
+this process: where a wrong verdict could come from, it would show here. The whole table on every
+broken firmware takes a minute: `python bench/conformance_bench.py` runs it and fails unless each
+fails exactly the checks that cover it. The
 host allowance is raised to 40 ms for these runs (the test machine runs several suites at once,
 and a virtual firmware on a loaded host answers late); none of the broken behaviours is within
 reach of it.
@@ -99,10 +100,14 @@ BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
 def test_a_broken_firmware_fails_the_check_that_covers_it(
     kind: str, check: str, beside: tuple[str, ...]
 ) -> None:
+    # the suite in this process (the command line's own path is the tests above; this spares a
+    # Python start-up per firmware)
+    from hal.conformance import SuiteOptions, run_suite
+
     with broken(kind) as uri:
-        code, doc = conformance(uri, "--only", ",".join((check, *beside)), *SUITE_ARGS)
-    assert code == 1
-    assert doc["passed"] is False
+        report = run_suite(uri, SuiteOptions(soak_s=1.0, host_allowance_s=0.040), only=[check, *beside])
+    doc = report.as_dict()
+    assert report.passed is False and doc["passed"] is False
     assert {c["name"] for c in doc["checks"]} == {"handshake", check, *beside}  # each ran, none skipped
     assert not [c["name"] for c in doc["checks"] if c["skipped"]]
     assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}

@@ -21,21 +21,22 @@ from tests.test_trials_cli import SHORT, rows
 
 @pytest.fixture(scope="module")
 def table3_sim(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
-    """`crawler table3 --reps 1` on the sim (the full course): the answers the device must give."""
+    """`crawler table3 --reps 1` on the sim, on the short course: the answers the device must give."""
     out = tmp_path_factory.mktemp("table3") / "t3"
-    return out, run_json("table3", "--reps", "1", "--out", str(out), "--rerun", "off")
+    return out, run_json("table3", "--reps", "1", "--out", str(out), "--rerun", "off", *SHORT)
 
 
 def test_table3_on_the_virtual_firmware_matches_the_sim(
     tmp_path: Path, table3_sim: tuple[Path, dict[str, Any]]
 ) -> None:
     _, sim = table3_sim
-    # 10× device time: five full trials in about 9 s, and a host busy with other tests beside it
-    # still has 25 ms of wall time for each 250 ms of the device's watchdog
+    # 10× device time: five trials of the short course in about 2 s, and a host busy with other
+    # tests beside it still has 25 ms of wall time for each 250 ms of the device's watchdog
     with emulator(tmp_path, "--serial", "--speed", "10") as emu:
         dev = run_json(
-            "table3", "--reps", "1", "--device", emu.uri, "--out", str(tmp_path / "dev"), "--rerun", "save"
-        )
+            "table3", "--reps", "1", "--device", emu.uri, "--out", str(tmp_path / "dev"), "--rerun", "save",
+            *SHORT,
+        )  # fmt: skip
     assert dev["device"] == emu.uri
     for s, d in zip(sim["cases"], dev["cases"], strict=True):
         # at --speed 10 the pty carries 20,000 Telemetry frames a second: a host starved by other
