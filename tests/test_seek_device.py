@@ -17,10 +17,11 @@ def test_on_the_virtual_firmware_it_settles_near_the_sims_answer(tmp_path: Path)
     with emulator(tmp_path, "--serial", "--speed", "6") as emu:
         doc = run_json(
             "seek-phase", "--spine", "spring", "--stiffness", "7.54", "--start", "90",
-            "--device", emu.uri, "--out", str(tmp_path / "s"), "--rerun", "off",
+            "--device", emu.uri, "--out", str(tmp_path / "s"), "--rerun", "off", ok=(0, 1),
         )  # fmt: skip
+        # (exit 1 too: a run that did not settle says why in its document, asserted below)
         starts = [e for e in emu.events() if e["event"] == "start"]
-    assert doc["outcome"] == "settled", doc["reason"]
+    assert doc["outcome"] == "settled", doc
     assert abs(doc["phase_deg"] - 180.0) < 5.0 and doc["ci_deg"][0] <= doc["phase_deg"] <= doc["ci_deg"][1]
     assert doc["device_info"]["virtual"] and "ODOMETRY" in doc["device_info"]["capabilities"]
     # one run: the first Start begins it, every later phase is a retarget (a Start while RUNNING)

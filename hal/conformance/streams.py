@@ -204,18 +204,20 @@ def check_zero_loss(c: Context) -> Outcome:
     tr = soak.trace.between(*soak.device_window)
     due, slack = soak.due(c.opts.telemetry_rate_hz), Soak.slack(c.opts.telemetry_rate_hz)
     lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, soak.arrived(c.n), strict=True)]
-    total = sum(lost) + sum(tr.duplicates) + soak.bad_frames
-    # lost samples may be a host that did not read them in time; duplicates and bad frames are not
+    total = sum(lost) + sum(tr.duplicates) + sum(tr.misplaced) + soak.bad_frames
+    # lost samples may be a host that did not read them in time, and so may frames a gap left its
+    # seq unable to place (`Trace.misplaced`); a sample sent twice and bad frames are not
     host = None
     if total and not sum(tr.duplicates) and not soak.bad_frames and len(tr.k):
-        host = HostDemand(total_s=max(lost) / c.opts.telemetry_rate_hz)
+        host = HostDemand(total_s=(max(lost) + max(tr.misplaced, default=0)) / c.opts.telemetry_rate_hz)
     return Outcome(
         total == 0 and len(tr.k) > 0,
         total,
         "0 lost, 0 duplicated, 0 bad frames",
         unit="frames",
         detail=f"{len(tr.k)} samples × {c.n} servos over {soak.seconds:.1f} s ({due} due); lost {lost}, "
-        f"duplicated {tr.duplicates}, bad frames {soak.bad_frames}",
+        f"duplicated {tr.duplicates}, bad frames {soak.bad_frames}"
+        + (f", unplaceable after a gap {tr.misplaced}" if sum(tr.misplaced) else ""),
         host=host,
         window=soak.window,
     )

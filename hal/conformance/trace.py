@@ -37,6 +37,11 @@ class Trace:
     duplicates: list[int]  # frames of a (k, servo) already seen
     clocks: list[tuple[int, float]] = field(default_factory=list)  # SampleClock (index, device s)
     unanchored: int = 0  # frames before any SampleClock
+    # frames whose seq put them on a sample already held, with other values: not the device sending
+    # a sample twice but a frame the 8-bit seq cannot place, after a gap of 240 samples or more
+    # (frames the host did not read in time, dropped by a device's full buffer) and before the
+    # next SampleClock re-anchors the count
+    misplaced: list[int] = field(default_factory=list)
 
     @property
     def lost(self) -> list[int]:
@@ -98,6 +103,7 @@ class Trace:
             self.duplicates,
             self.clocks,
             self.unanchored,
+            self.misplaced,
         )
 
 
@@ -108,6 +114,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
     host: dict[int, float] = {}
     received = [0] * n_servos
     duplicates = [0] * n_servos
+    misplaced = [0] * n_servos
     last_k: int | None = None
     unanchored = 0
     for rx in rxs:
@@ -116,7 +123,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
             if anchors and msg.sample_index < anchors[-1][0]:
                 # telemetry restarted: what came before belongs to another count
                 anchors, rows, host, last_k = [], {}, {}, None
-                received, duplicates = [0] * n_servos, [0] * n_servos
+                received, duplicates, misplaced = [0] * n_servos, [0] * n_servos, [0] * n_servos
             anchors.append((msg.sample_index, rx.device_s))
             if last_k is None or msg.sample_index - 1 > last_k:
                 last_k = msg.sample_index - 1
@@ -134,10 +141,14 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
             row = rows.setdefault(k, [math.nan] * (3 * n_servos))
             host.setdefault(k, rx.host_s)
             base = 3 * msg.servo
+            values = (msg.position_mm, msg.command_mm, float(int(msg.flags)))
             if not math.isnan(row[base + 2]):
-                duplicates[msg.servo] += 1
+                if tuple(row[base : base + 3]) == values:
+                    duplicates[msg.servo] += 1
+                else:
+                    misplaced[msg.servo] += 1
                 continue
-            row[base : base + 3] = (msg.position_mm, msg.command_mm, float(int(msg.flags)))
+            row[base : base + 3] = values
             received[msg.servo] += 1
     if not rows:
         empty = np.zeros((0, n_servos))
@@ -152,6 +163,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
             duplicates,
             anchors,
             unanchored,
+            misplaced,
         )
     k_arr = np.arange(min(rows), max(rows) + 1, dtype=np.int64)
     data = np.full((len(k_arr), n_servos, 3), np.nan)
@@ -175,6 +187,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
         duplicates,
         anchors,
         unanchored,
+        misplaced,
     )
 
 
