@@ -127,6 +127,8 @@ def cmd_conformance(args: argparse.Namespace) -> int:
     doc = report.as_dict()
     if args.json:
         _emit(args, doc, _summary)
+        if not report.passed:  # the document is for scripts; one line on stderr for the reader
+            print(f"crawler: conformance: {_summary(doc).splitlines()[0]}", file=sys.stderr)
     else:
         print(_summary(doc))
     sys.stdout.flush()

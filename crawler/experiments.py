@@ -209,6 +209,7 @@ def _cmd_trial(args: argparse.Namespace) -> int:
         row = store.rows()[-1]
     doc = _trial_doc(row, store.folder)
     emit(args, doc, _trial_text)
+    _warn_failed([row])  # one line on stderr saying why, with --json too
     return EXIT_OK if row["status"] == "completed" else EXIT_FAILED
 
 

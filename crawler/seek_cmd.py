@@ -310,6 +310,8 @@ def _cmd_seek_phase(args: argparse.Namespace) -> int:
     emit(args, doc, _text)
     if run.outcome.status == "fault":
         print(f"crawler: {run.outcome.reason}", file=sys.stderr)
+    elif run.outcome.status != "settled":  # (text and --json alike: the document is for scripts)
+        print(f"crawler: seek-phase: {run.outcome.status}: {run.outcome.reason}", file=sys.stderr)
     return EXIT_OK if run.outcome.status == "settled" else EXIT_FAILED
 
 

@@ -38,7 +38,11 @@ def conformance(uri: str, *args: str) -> tuple[int, dict[str, Any]]:
         timeout=180,
     )
     assert proc.stdout.strip(), proc.stderr
-    return proc.returncode, json.loads(proc.stdout)
+    doc = json.loads(proc.stdout)
+    if proc.returncode == 1:  # --json: the verdict on stderr too, in one line, for the reader
+        lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("crawler: conformance: ")]
+        assert len(lines) == 1 and ("NOT CONFORM" in lines[0] or "INCONCLUSIVE" in lines[0]), proc.stderr
+    return proc.returncode, doc
 
 
 def failed(doc: dict[str, Any]) -> set[str]:

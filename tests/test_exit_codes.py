@@ -167,6 +167,9 @@ def _check_case(work: Path, uri: str, argv: list[str], code: int) -> str | None:
             return f"{where}: exit 0 but not passed: {doc}"
         elif "status" in doc and cmd != "conformance" and doc["status"] != STATUS[code]:
             return f"{where}: status {doc['status']!r} with exit {code}"
+    if code == 1 and as_json and not [ln for ln in result.stderr.splitlines() if ln.startswith("crawler")]:
+        # with --json the document is for scripts; a person reading the terminal still hears why
+        return f"{where}: exit 1 with --json, and no line on stderr saying what failed"
     if code == 2 and not result.stderr.strip().splitlines()[-1].startswith("crawler"):
         return f"{where}: the last line of stderr does not say what is wrong: {result.stderr[-300:]}"
     return None
