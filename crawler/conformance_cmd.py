@@ -7,7 +7,8 @@ Each check prints its measured figure beside its limit and the spec section it e
 "inconclusive" when the only failures are timing checks the host itself was too busy to time (it
 measures its own timers and a loopback round trip throughout; `host`). Exit 0 when every check
 passed (skipped ones do not fail), 1 when one failed, the verdict is inconclusive, or the device
-could not be reached, 2 on bad usage. docs/conformance.md lists the checks.
+could not be reached, 2 on bad usage. docs/conformance.md lists the checks. `--list` prints every
+rule of the spec with the checks that judge it, or why none does (`hal.conformance.rules`).
 """
 
 from __future__ import annotations
@@ -34,9 +35,13 @@ def add_parser(sub: Any, common_parent: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--device",
-        required=True,
         metavar="URI",
-        help="serial:PORT[?baudrate=N] | can:INTERFACE:CHANNEL[?bitrate=N&node=N]",
+        help="serial:PORT[?baudrate=N] | can:INTERFACE:CHANNEL[?bitrate=N&node=N] (required but with --list)",
+    )
+    p.add_argument(
+        "--list",
+        action="store_true",
+        help="print every rule of the spec with the checks that judge it, or why none does; grade nothing",
     )
     p.add_argument(
         "--quick", action="store_true", help=f"a {QUICK_SOAK_S:g} s telemetry soak, not 10 s (for tests)"
@@ -51,6 +56,32 @@ def add_parser(sub: Any, common_parent: argparse.ArgumentParser) -> None:
         help="what the host adds to every round trip, added to the spec's 10 ms (default 5)",
     )
     p.set_defaults(run=cmd_conformance)
+
+
+def _list_rules(args: argparse.Namespace) -> int:
+    from hal.conformance.rules import NO_CHECK_YET, RULES
+
+    doc = {
+        "status": "ok",
+        "rules": [r.as_dict() for r in RULES],
+        "checked": sum(1 for r in RULES if r.checks),
+        "no_check_yet": sum(1 for r in RULES if r.why_not.startswith(NO_CHECK_YET)),
+    }
+
+    def text(d: dict[str, Any]) -> str:
+        lines = []
+        for r in d["rules"]:
+            judged = ", ".join(r["checks"]) if r["checks"] else f"— {r['why_not']}"
+            lines.append(f"{r['name']:<30} {judged}\n    {r['rule']}  [{r['section']}]")
+        untestable = len(d["rules"]) - d["checked"] - d["no_check_yet"]
+        lines.append(
+            f"{len(d['rules'])} rules: {d['checked']} judged by a check, {d['no_check_yet']} with no check "
+            f"yet, {untestable} not testable through the protocol"
+        )
+        return "\n".join(lines)
+
+    _emit(args, doc, text)
+    return EXIT_OK
 
 
 def _format(result: Any) -> str:
@@ -97,6 +128,10 @@ def cmd_conformance(args: argparse.Namespace) -> int:
     from hal.conformance import SuiteOptions, check_names, run_suite
     from hal.errors import DeviceUriError, LinkError
 
+    if args.list:
+        return _list_rules(args)
+    if not args.device:
+        raise UsageError("--device URI is required (or --list, for the rules and their checks)")
     only = [n.strip() for n in (args.only or "").split(",") if n.strip()]
     unknown = sorted(set(only) - set(check_names()))
     if unknown:
