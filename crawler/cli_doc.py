@@ -31,8 +31,8 @@ there is a phase slower than the timeout, and the search goes on without it (`se
 
 With `--json`, stdout holds exactly one JSON document on every path, its `status` agreeing with the
 code (`ok`, `failed`, `error`, `interrupted`); `monitor --json` and `emulate --json` print JSON
-lines instead (one reading, one event a line). The documents' shapes: `docs/schemas/`. A command
-that fails also says why on stderr, in a line starting `crawler:`, with `--json` or without.
+lines instead (one reading, one event a line). The documents' shapes: `docs/schemas/`. With
+`--json`, a command that fails also says why on stderr, in a line starting `crawler:`.
 
 Units: mm, N/mm, degrees, Hz, seconds, amperes. Trial options default to the built-in sim's
 operating point (docs/sim.md); a campaign file's or `--config`'s `[trial]` table changes the

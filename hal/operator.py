@@ -6,6 +6,7 @@ come. `stdin_at_end()` tells, without taking anything from stdin that a prompt w
 
 from __future__ import annotations
 
+import array
 import os
 import select
 import stat
@@ -28,15 +29,26 @@ def stdin_at_end() -> bool:
         st = os.fstat(fd)
         mode = st.st_mode
         if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+            # Read nothing: what a peek pulled into Python's buffer, a select() on the descriptor
+            # (the finish watchers') would no longer see. Readable with no byte waiting: its end.
             ready, _, _ = select.select([fd], [], [], 0)
             if not ready:
                 return False  # open, nothing yet
+            import fcntl  # (POSIX; here, as the module is imported everywhere trials run)
+            import termios
+
+            waiting = array.array("i", [0])
+            fcntl.ioctl(fd, termios.FIONREAD, waiting)
+            if waiting[0]:
+                return False
+            # the descriptor is at its end: a peek returns at once, with what an earlier prompt
+            # read ahead into Python's buffer, if anything
         elif stat.S_ISCHR(mode):
             if not os.path.samestat(st, os.stat(os.devnull)):
                 return False  # some other device: it may answer
         elif not stat.S_ISREG(mode):
             return False
-        # (readable now, so this does not block) what the buffer holds, or one read of the fd
+        # (a file or /dev/null: a peek cannot block, and what it buffers a readline still reads)
         buffer = getattr(f, "buffer", None)
         return buffer is not None and not buffer.peek(1)
     except (OSError, ValueError):  # no usable descriptor

@@ -48,5 +48,29 @@ def test_frames_after_a_long_gap_are_not_taken_for_duplicates() -> None:
     rxs = [clock(0), *frames(range(0, 100)), *frames(range(350, 360)), clock(384), *frames(range(384, 400))]
     tr = decode_telemetry(rxs, RATE, 2)
     assert tr.duplicates == [0, 0]
-    assert tr.misplaced[0] > 0 and tr.misplaced == [tr.misplaced[0]] * 2
+    # 350..355 land on 94..99, held; 356..359 on 100..103, free: phantom samples there
+    assert tr.misplaced == [6, 6]
+    # 0..103 and 384..399 held, of 0..399: the 280 holes count the lost samples, misplaced ones among them
+    assert tr.lost == [280, 280]
     assert tr.position_mm[-1, 0] == pytest.approx(3.99)  # re-anchored by the next SampleClock
+
+
+def test_a_seq_that_goes_back_without_a_gap_is_a_duplicate_not_a_misplaced_frame() -> None:
+    # a device that sends samples 50..59 again with new values (its seq went back by ten), no
+    # sample skipped: the next SampleClock follows the last sample held, so these are the device's
+    again = _moved(frames(range(50, 60)))
+    rxs = [clock(0), *frames(range(0, 60)), *again, *frames(range(60, 128)), clock(128)]
+    tr = decode_telemetry(rxs, RATE, 2)
+    assert tr.misplaced == [0, 0] and tr.duplicates == [10, 10]
+
+
+def _moved(rxs: list[Rx]) -> list[Rx]:
+    """The same frames with other positions."""
+    out = []
+    for rx in rxs:
+        m = rx.msg
+        assert isinstance(m, fp.Telemetry)
+        moved = fp.Telemetry(seq=m.seq, servo=m.servo, flags=m.flags, position_mm=m.position_mm + 0.5,
+                             command_mm=m.command_mm, current_a=m.current_a)  # fmt: skip
+        out.append(Rx(rx.host_s, moved, rx.device_s))
+    return out

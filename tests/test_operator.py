@@ -62,3 +62,21 @@ def test_a_pipe_whose_writer_left_empty_is_the_end() -> None:
     r = written_pipe(b"")
     assert probe(r) == "True ''"
     os.close(r)
+
+
+def test_a_line_waiting_in_an_open_pipe_is_left_for_the_finish_watcher() -> None:
+    # the watchers select() on the descriptor: a probe that pulled the line into Python's buffer
+    # would hide it from them, and the operator's early Enter would be lost
+    waits = (
+        "import select, sys; from hal.operator import stdin_at_end as e; at_end = e(); "
+        "ready = select.select([sys.stdin], [], [], 5)[0]; "
+        "print(at_end, bool(ready), repr(sys.stdin.readline()))"
+    )
+    r, w = os.pipe()
+    os.write(w, b"\n")  # written, the writer still there
+    proc = subprocess.run([sys.executable, "-c", waits], stdin=r, capture_output=True, text=True, timeout=30,
+                          cwd=ROOT)  # fmt: skip
+    os.close(r)
+    os.close(w)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "False True '\\n'"

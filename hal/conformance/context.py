@@ -119,17 +119,21 @@ class Run:
 class Soak:
     """What arrived over the soak: the window `end_host_s - seconds` .. `end_host_s` of the host's
     monotonic clock (the clock of `Rx.host_s`), and the same moments on the device's clock
-    (`device_window`, from a time sync at each end). The samples the device owed are those its own
-    clock put in `device_window`; `rxs` and `trace` run on to `until_host_s`, when the window's last
-    sample had arrived (or the host stopped waiting for it)."""
+    (`device_window`, from a time sync at each end; None where none was answered, or the two
+    disagree with the host's by more than half: the window is then counted on the host's clock).
+    `rxs` and `trace` hold what arrived from the soak's start until `until_host_s`, when the
+    window's last sample had come (or the host stopped waiting for it); `counted` holds from a
+    little before the start, so that a window whose start was mapped early finds its samples."""
 
     rxs: list[Rx]
     trace: Trace
+    counted: Trace
     bad_frames: int
     seconds: float
     end_host_s: float
-    device_window: tuple[float, float]
+    device_window: tuple[float, float] | None
     until_host_s: float
+    restarted: bool = False  # a SampleClock's index went back: telemetry restarted in the soak
 
     @property
     def window(self) -> tuple[float, float]:
@@ -137,23 +141,32 @@ class Soak:
         return (self.end_host_s - self.seconds, self.until_host_s)
 
     @property
-    def device_seconds(self) -> float:
+    def window_seconds(self) -> float:
+        """The window's length on the clock it is counted on."""
+        if self.device_window is None:
+            return self.seconds
         return self.device_window[1] - self.device_window[0]
 
     def due(self, rate_hz: float) -> int:
         """Samples per servo the window should hold at `rate_hz`."""
-        return round(rate_hz * self.device_seconds)
+        return round(rate_hz * self.window_seconds)
+
+    def inside(self) -> Trace:
+        """The samples in the window: by their device time, or (no mapping) by their arrival."""
+        if self.device_window is None:
+            return self.trace.arrived_within(self.end_host_s - self.seconds, self.end_host_s)
+        return self.counted.between(*self.device_window)
 
     def arrived(self, n_servos: int) -> list[int]:
-        """Samples per servo in the device window that arrived (once; a duplicate is not another)."""
-        inside = self.trace.between(*self.device_window)
+        """Samples per servo in the window that arrived (once; a duplicate is not another)."""
+        inside = self.inside()
         return [int(np.sum(inside.flags[:, s] >= 0)) for s in range(n_servos)]
 
     @staticmethod
     def slack(rate_hz: float) -> int:
         """Samples the window may lack through where its edges fall: each end's device time is
-        mapped from the host's by a time sync a busy host may stamp up to HOST_JITTER_S off; and one
-        in flight."""
+        mapped from the host's by a time sync a busy host may stamp up to HOST_JITTER_S off (or,
+        counted on the host's clock, its first or last frame seen that late); and one in flight."""
         return math.ceil(2 * HOST_JITTER_S * rate_hz) + 1
 
 

@@ -28,7 +28,7 @@ from hal.conformance.context import (
     ms,
 )
 from hal.conformance.host import HostDemand, Problems
-from hal.conformance.trace import Trace
+from hal.conformance.trace import Trace, decode_telemetry
 
 __all__ = [
     "check_odometry",
@@ -37,6 +37,9 @@ __all__ = [
     "check_time_sync",
     "check_zero_loss",
 ]
+
+
+RESTARTED = "telemetry restarted during the soak (a SampleClock's index went back)"
 
 
 def _soak(c: Context) -> Soak:
@@ -50,7 +53,7 @@ def _soak(c: Context) -> Soak:
         return c.soak
     p = c.probe
     c.ensure_running()
-    p.sync_now()
+    synced = p.sync_now()
     mark, bad0, t0 = p.mark(), p.frames_bad, time.monotonic()
     d0 = p.device_time(t0)
     c.progress(
@@ -58,13 +61,26 @@ def _soak(c: Context) -> Soak:
     )
     time.sleep(c.opts.soak_s)
     t1 = time.monotonic()
-    p.sync_now()
+    synced = p.sync_now() and synced
     d1 = p.device_time(t1)
-    until = _wait_for_samples(c, mark, d1, t1 + SOAK_TAIL_WAIT_S)
+    seconds = t1 - t0
+    # the window on the device's clock, where both ends were mapped and agree with the host's
+    mapped = synced and math.isfinite(d0) and math.isfinite(d1) and 0.5 <= (d1 - d0) / seconds <= 2.0
+    until = _wait_for_samples(c, mark, d1, t1 + SOAK_TAIL_WAIT_S) if mapped else time.monotonic()
     mark1, bad1 = p.mark(), p.frames_bad
-    # the trace from a little before the soak: a mapping that put d0 early still finds its samples
-    trace = c.trace(p.mark_at(t0 - SOAK_TAIL_WAIT_S), mark1)
-    c.soak = Soak(p.since(mark, mark1), trace, bad1 - bad0, t1 - t0, t1, (d0, d1), until)
+    rxs = p.since(mark, mark1)
+    indices = [rx.msg.sample_index for rx in rxs if isinstance(rx.msg, fp.SampleClock)]
+    c.soak = Soak(
+        rxs,
+        decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n),
+        c.trace(p.mark_at(t0 - SOAK_TAIL_WAIT_S), mark1),
+        bad1 - bad0,
+        seconds,
+        t1,
+        (d0, d1) if mapped else None,
+        until,
+        restarted=any(b < a for a, b in itertools.pairwise(indices)),
+    )
     return c.soak
 
 
@@ -106,9 +122,11 @@ def check_telemetry_rate(c: Context) -> Outcome:
         problems.append("host clock rate", total_s=abs(host_rate / rate - 1) * soak.seconds)
     if not arrived >= due - slack:
         problems.append("samples short", total_s=(due - slack - arrived) / rate)
+    if soak.restarted:  # no host makes a device restart its count
+        problems.append(RESTARTED)
     passed = not problems
     # the figure shown: the device clock's rate, or the soak's own where too few samples came
-    shown = dev_rate if arrived >= due - slack else arrived / soak.seconds
+    shown = dev_rate if arrived >= due - slack else arrived / soak.window_seconds
     return Outcome(
         bool(passed),
         round(shown, 2) if math.isfinite(shown) else None,
@@ -126,9 +144,10 @@ def check_telemetry_rate(c: Context) -> Outcome:
 
 def _tail(soak: Soak) -> str:
     """The window on the device's clock, and how long after it the host had its last sample."""
-    d0, d1 = soak.device_window
+    if soak.device_window is None:
+        return "no time sync mapped the soak onto the device's clock: counted as they arrived"
     return (
-        f"the soak's {soak.seconds:.3f} s were {d1 - d0:.3f} s on the device's clock, "
+        f"the soak's {soak.seconds:.3f} s were {soak.window_seconds:.3f} s on the device's clock, "
         f"its last sample in {ms(soak.until_host_s - soak.end_host_s)}"
     )
 
@@ -201,23 +220,26 @@ def check_zero_loss(c: Context) -> Outcome:
     the samples the soak's window owed a servo and did not bring (less `Soak.slack` for its
     edges), not only the holes between the first and the last sample that arrived."""
     soak = _soak(c)
-    tr = soak.trace.between(*soak.device_window)
+    tr = soak.inside()
+    dups, misplaced = soak.trace.duplicates, soak.trace.misplaced  # (over the soak's own frames)
     due, slack = soak.due(c.opts.telemetry_rate_hz), Soak.slack(c.opts.telemetry_rate_hz)
     lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, soak.arrived(c.n), strict=True)]
-    total = sum(lost) + sum(tr.duplicates) + sum(tr.misplaced) + soak.bad_frames
-    # lost samples may be a host that did not read them in time, and so may frames a gap left its
-    # seq unable to place (`Trace.misplaced`); a sample sent twice and bad frames are not
+    # (a misplaced frame's sample is a hole, counted in lost already)
+    total = sum(lost) + sum(dups) + soak.bad_frames
+    # lost samples may be a host that did not read them in time, and so may the frames such a gap
+    # left the seq unable to place; a sample sent twice, a bad frame or a restart are not
     host = None
-    if total and not sum(tr.duplicates) and not soak.bad_frames and len(tr.k):
-        host = HostDemand(total_s=(max(lost) + max(tr.misplaced, default=0)) / c.opts.telemetry_rate_hz)
+    if total and not sum(dups) and not soak.bad_frames and not soak.restarted and len(tr.k):
+        host = HostDemand(total_s=max(lost) / c.opts.telemetry_rate_hz)
     return Outcome(
-        total == 0 and len(tr.k) > 0,
+        total == 0 and len(tr.k) > 0 and not soak.restarted,
         total,
         "0 lost, 0 duplicated, 0 bad frames",
         unit="frames",
         detail=f"{len(tr.k)} samples × {c.n} servos over {soak.seconds:.1f} s ({due} due); lost {lost}, "
-        f"duplicated {tr.duplicates}, bad frames {soak.bad_frames}"
-        + (f", unplaceable after a gap {tr.misplaced}" if sum(tr.misplaced) else ""),
+        f"duplicated {dups}, bad frames {soak.bad_frames}"
+        + (f" ({misplaced} frames unplaceable after a gap, among the lost)" if sum(misplaced) else "")
+        + (f"; {RESTARTED}" if soak.restarted else ""),
         host=host,
         window=soak.window,
     )

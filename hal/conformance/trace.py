@@ -37,10 +37,10 @@ class Trace:
     duplicates: list[int]  # frames of a (k, servo) already seen
     clocks: list[tuple[int, float]] = field(default_factory=list)  # SampleClock (index, device s)
     unanchored: int = 0  # frames before any SampleClock
-    # frames whose seq put them on a sample already held, with other values: not the device sending
-    # a sample twice but a frame the 8-bit seq cannot place, after a gap of 240 samples or more
-    # (frames the host did not read in time, dropped by a device's full buffer) and before the
-    # next SampleClock re-anchors the count
+    # frames whose seq put them on a sample already held, with other values, where the next
+    # SampleClock shows that samples were skipped: not the device sending a sample twice but frames
+    # the 8-bit seq cannot place after a gap of 240 samples or more (frames the host did not read in
+    # time, dropped by a device's full buffer). Their samples count as lost too (holes).
     misplaced: list[int] = field(default_factory=list)
 
     @property
@@ -87,6 +87,10 @@ class Trace:
         """The samples with t0 ≤ time < t1."""
         return self._select((self.time_s >= t0_s) & (self.time_s < t1_s))
 
+    def arrived_within(self, h0_s: float, h1_s: float) -> Trace:
+        """The samples whose first frame arrived at host time h0 ≤ t ≤ h1."""
+        return self._select((self.host_s >= h0_s) & (self.host_s <= h1_s))
+
     def arrived_from(self, host_s: float) -> Trace:
         """The samples whose first frame arrived at or after host time `host_s`."""
         return self._select(self.host_s >= host_s)
@@ -107,6 +111,11 @@ class Trace:
         )
 
 
+def _same(held: Sequence[float], values: Sequence[float]) -> bool:
+    """The same sample's values, NaN equal to NaN."""
+    return all(a == b or (math.isnan(a) and math.isnan(b)) for a, b in zip(held, values, strict=True))
+
+
 def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
     """The telemetry in `rxs`, indexed by full sample index and timed by the SampleClocks among them."""
     anchors: list[tuple[int, float]] = []
@@ -115,6 +124,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
     received = [0] * n_servos
     duplicates = [0] * n_servos
     misplaced = [0] * n_servos
+    clashes = [0] * n_servos
     last_k: int | None = None
     unanchored = 0
     for rx in rxs:
@@ -124,6 +134,15 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
                 # telemetry restarted: what came before belongs to another count
                 anchors, rows, host, last_k = [], {}, {}, None
                 received, duplicates, misplaced = [0] * n_servos, [0] * n_servos, [0] * n_servos
+                clashes = [0] * n_servos
+            # Frames since the last SampleClock that landed on a sample already held, with other
+            # values: misplaced if this SampleClock shows samples were skipped (a gap the 8-bit seq
+            # could not bridge), else the device repeated a seq (duplicates).
+            gap = last_k is not None and msg.sample_index - 1 > last_k
+            into = misplaced if gap else duplicates
+            for s in range(n_servos):
+                into[s] += clashes[s]
+            clashes = [0] * n_servos
             anchors.append((msg.sample_index, rx.device_s))
             if last_k is None or msg.sample_index - 1 > last_k:
                 last_k = msg.sample_index - 1
@@ -143,13 +162,15 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
             base = 3 * msg.servo
             values = (msg.position_mm, msg.command_mm, float(int(msg.flags)))
             if not math.isnan(row[base + 2]):
-                if tuple(row[base : base + 3]) == values:
+                if _same(row[base : base + 3], values):
                     duplicates[msg.servo] += 1
                 else:
-                    misplaced[msg.servo] += 1
+                    clashes[msg.servo] += 1
                 continue
             row[base : base + 3] = values
             received[msg.servo] += 1
+    for s in range(n_servos):  # clashes no later SampleClock explained: a repeated seq, for all we know
+        duplicates[s] += clashes[s]
     if not rows:
         empty = np.zeros((0, n_servos))
         return Trace(
