@@ -50,6 +50,24 @@ class LateWatchdog(VirtualFirmware):
             self.cfg.watchdog_s = configured
 
 
+class DeafWatchdog(VirtualFirmware):
+    """While RUNNING its watchdog does not hear Heartbeats (only entering RUNNING restarts it) and
+    trips at half the configured timeout: it faults while the host's heartbeat is going."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        if not (isinstance(msg, fp.Heartbeat) and self.state == fp.DeviceState.RUNNING):
+            super()._handle(msg)
+
+    def _housekeeping(self, blk: Any) -> None:
+        configured = self.cfg.watchdog_s
+        if self.state == fp.DeviceState.RUNNING:
+            self.cfg.watchdog_s = configured / 2
+        try:
+            super()._housekeeping(blk)
+        finally:
+            self.cfg.watchdog_s = configured
+
+
 class NoDirectWatchdog(VirtualFirmware):
     """Arms its watchdog in RUNNING and STOPPING but not in DIRECT (streamed Setpoints)."""
 
@@ -124,6 +142,7 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "silent-stage-shape": SilentStageShape,
     "retry-acts-twice": RetryActsTwice,
     "late-watchdog": LateWatchdog,
+    "deaf-watchdog": DeafWatchdog,
     "ignores-estop": IgnoresEStop,
     "no-direct-watchdog": NoDirectWatchdog,
     "corrupts-telemetry": VirtualFirmware,

@@ -152,6 +152,21 @@ def test_an_estop_that_took_effect_before_it_was_sent_is_not_a_pass() -> None:
     assert "before the send" in estop["detail"], estop
 
 
+@pytest.mark.anywhere  # the device trips with the host's Heartbeats 20 ms apart: no host stall does that
+def test_a_watchdog_that_trips_while_the_heartbeat_goes_fails_naming_it() -> None:
+    """A watchdog deaf to Heartbeats while RUNNING trips 100 ms into the run, before the suite pauses
+    its heartbeat. That read as "no Fault WATCHDOG" (it came before the pause) and a trip time
+    measured from a pause that never mattered; it is named, and with the host's own Heartbeats
+    20 ms apart no host stall excuses it. (A loaded CI host whose heartbeat thread stalled past the
+    timeout once tripped a healthy device so; the same line then asks for that stall.)"""
+    with broken("deaf-watchdog") as uri:
+        code, doc = conformance(uri, "--only", "watchdog", *SUITE_ARGS)
+    assert code == 1
+    (wd,) = [c for c in doc["checks"] if c["name"] == "watchdog"]
+    assert not wd["passed"] and not wd["inconclusive"], wd
+    assert "tripped before the heartbeat was paused" in wd["detail"], wd
+
+
 def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
     # Every frame the device sends leaves 50 ms late (the emulator's own fault injection), twice the
     # 10 ms + 15 ms allowed: 60 acked commands wait that long each.

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 
@@ -195,6 +196,30 @@ def _trip_stall(
     return (h_last - 2 * timeout_s, h_last, timeout_s - heartbeat_s)
 
 
+WATCHDOG_CODE = fp.FaultCode.WATCHDOG
+
+
+def _early_trip(
+    c: Context, since: int, until: int, started: float, timeout_s: float, heartbeat_s: float
+) -> tuple[str, list[tuple[float, float, float]] | None] | None:
+    """A Fault WATCHDOG between `since` and `until` (record positions), before the heartbeat was
+    paused: what to say, and the host stall that would explain it (the host's own Heartbeats, sent
+    from `started` on, leaving a gap of a timeout less a period: a busy host), else None."""
+    p = c.probe
+    fault = next(
+        (rx for rx in p.since(since, until) if isinstance(rx.msg, fp.Fault) and rx.msg.code == WATCHDOG_CODE),
+        None,
+    )
+    if fault is None:
+        return None
+    sent = [t for t in p.heartbeats_sent if started <= t <= fault.host_s]
+    gaps = [(y - x, x, y) for x, y in itertools.pairwise(sent)]
+    gap, a, b = max(gaps, default=(math.nan, started, fault.host_s))
+    text = f"tripped before the heartbeat was paused (the host's Heartbeats at most {ms(gap)} apart)"
+    # the host's doing only if its own Heartbeats left the device a timeout (less a period) of quiet
+    return text, [(a, b, timeout_s - heartbeat_s)] if gap >= timeout_s - heartbeat_s else None
+
+
 def check_watchdog(c: Context) -> Outcome:
     """With the watchdog at 200 ms: not armed in IDLE (no trip with the heartbeat paused for three
     timeouts); while running, the heartbeat paused trips it within timeout + two heartbeat periods
@@ -217,6 +242,7 @@ def check_watchdog(c: Context) -> Outcome:
         isinstance(rx.msg, fp.Status) and rx.msg.state != S.IDLE for rx in idle_rxs
     ):
         problems.append("tripped in IDLE")
+    started = time.monotonic()
     run = c.start_run()
     if run is None:
         return Outcome(False, None, "", detail="; ".join([*problems, "the oscillator did not start"]))
@@ -224,6 +250,15 @@ def check_watchdog(c: Context) -> Outcome:
     p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=o.watchdog_ms)
     p.sync_now(5)
     mark = p.mark()
+    early = _early_trip(c, run.mark, mark, started, timeout_s, hb_s)
+    if early is not None:  # it tripped with the heartbeat still going: nothing else to time
+        text, events = early
+        problems.append(text, events=events)
+        c.run = None
+        return Outcome(
+            False, None, f"{timeout_s * 1e3:g}…{limit_hi * 1e3:g} ms (timeout + 2 heartbeat periods)",
+            unit="ms", detail="; ".join(problems), host=problems.demand(),
+        )  # fmt: skip
     h_last = p.heartbeat(False)
     t_hb = p.device_time(h_last)
     fault_rx = p.wait_for(
