@@ -30,7 +30,7 @@ __all__ = ["check_limits", "check_phase", "check_setpoint", "check_start_time", 
 
 def check_limits(c: Context) -> Outcome:
     """Start beyond a servo's travel or speed, and ConfigureLimits above DeviceLimits, are refused with
-    Nack LIMIT naming the servo, and nothing moves."""
+    Nack LIMIT naming the servo; a Start 2 s in the past with Nack TIME_PAST; and nothing moves."""
     p, o = c.probe, c.opts
     assert c.wave is not None
     c.recover_idle()
@@ -106,6 +106,9 @@ def check_limits(c: Context) -> Outcome:
                 0,
             )
         )
+    # A Start 2 s behind the device clock, beyond the second a late Start may be: TIME_PAST.
+    past_us = round((p.device_now_s() - 2.0) * 1e6) % (1 << 32) or 1
+    past = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=past_us)
     time.sleep(0.15)
     rxs = p.since(mark)
     moved_state = [
@@ -120,6 +123,8 @@ def check_limits(c: Context) -> Outcome:
         for what, a, servo in results
         if not a.nack(fp.NackCode.LIMIT, servo)
     ]
+    if not past.nack(fp.NackCode.TIME_PAST):
+        problems.append(f"Start 2 s in the past: {past.describe()} (expected Nack TIME_PAST)")
     if moved_state or oscillating:
         problems.append(
             f"it moved: {len(moved_state)} Status RUNNING/STOPPING, {oscillating} samples OSCILLATING"
@@ -128,10 +133,12 @@ def check_limits(c: Context) -> Outcome:
     c.recover_idle()
     return Outcome(
         bool(results) and not problems,
-        f"{refused}/{len(results)} refused with Nack LIMIT (servo named); "
+        f"{refused}/{len(results)} refused with Nack LIMIT (servo named), the past Start "
+        f"{'refused' if past.nack(fp.NackCode.TIME_PAST) else 'not refused'}; "
         f"moved: {'yes' if moved_state or oscillating else 'no'}",
         "every one refused, nothing moves",
-        detail="; ".join(problems + notes) or ", ".join(f"{w}: {a.describe()}" for w, a, _ in results),
+        detail="; ".join(problems + notes)
+        or ", ".join(f"{w}: {a.describe()}" for w, a, _ in [*results, ("past", past, 0)]),
     )
 
 
@@ -261,8 +268,8 @@ def check_stop_decay(c: Context) -> Outcome:
 
 def check_setpoint(c: Context) -> Outcome:
     """From IDLE, Setpoints streamed at 100 Hz ramp both servos by 1 mm: the device enters DIRECT, the
-    commanded position (Telemetry.command_mm) is the last setpoint, and Stop returns to IDLE at once
-    holding it."""
+    commanded position (Telemetry.command_mm) is the last setpoint, a Start is refused with Nack
+    BAD_STATE, and Stop returns to IDLE at once holding it."""
     p = c.probe
     c.recover_idle()
     time.sleep(0.05)
@@ -284,6 +291,8 @@ def check_setpoint(c: Context) -> Outcome:
     target = [round(hold[s] + step[s], 2) for s in range(c.n)]
     time.sleep(0.15)
     in_direct = p.wait_state({S.DIRECT}, 0.1, since=mark)
+    # a Start in DIRECT is refused (BAD_STATE); nothing staged need be looked at for that
+    in_direct_start = p.command(fp.Start, c.opts.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=0)
     mark_stop = p.mark()
     p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
     idle = p.wait_for(lambda m: isinstance(m, fp.Status) and m.state == S.IDLE, 0.2, mark_stop)
@@ -306,6 +315,8 @@ def check_setpoint(c: Context) -> Outcome:
                 errs.append(float(np.max(np.abs(col - target[s]))))
     if idle is None:
         problems.append("not IDLE within 0.2 s of Stop")
+    if not in_direct_start.nack(fp.NackCode.BAD_STATE):
+        problems.append(f"Start in DIRECT: {in_direct_start.describe()} (expected Nack BAD_STATE)")
     worst = max(errs, default=math.nan)
     if not worst <= SETPOINT_LIMIT_MM:
         problems.append(f"command {worst:.3f} mm from the last setpoint")

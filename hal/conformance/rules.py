@@ -87,10 +87,11 @@ RULES: tuple[Rule, ...] = (
          ("limits_refused",)),
     Rule("start_refused_nothing_staged", STATES, "Start refused Nack BAD_VALUE (detail servo) when a "
          "selected servo has nothing staged", why_not=_gap("no check starts an unstaged servo")),
-    Rule("start_refused_in_direct", STATES, "Start refused Nack BAD_STATE in DIRECT",
-         why_not=_gap("no check sends a Start in DIRECT")),
-    Rule("start_time_wrapping", STATES, "a start up to 1 s late commits at once; later than that Nack "
-         "TIME_PAST, on the signed 32-bit difference", why_not=_gap("no check sends a Start in the past")),
+    Rule("start_refused_in_direct", STATES, "Start refused Nack BAD_STATE in DIRECT", ("direct_setpoints",)),
+    Rule("start_time_past", STATES, "a Start more than 1 s late (the signed 32-bit difference) refused Nack "
+         "TIME_PAST", ("limits_refused",)),
+    Rule("start_late_commits", STATES, "a Start up to 1 s late commits at once",
+         why_not=_gap("no check sends a Start less than a second in the past")),
     Rule("stop_decays", STATES, "Stop stops every servo whatever its mask: amplitudes decay at α (STOPPING), "
          "IDLE below 1 µm", ("stop_decays_at_alpha",)),
     Rule("stop_cancels_pending_start", STATES, "Stop cancels a Start not yet committed",
