@@ -167,6 +167,7 @@ def test_a_watchdog_that_trips_while_the_heartbeat_goes_fails_naming_it() -> Non
     assert "tripped before the heartbeat was paused" in wd["detail"], wd
 
 
+@pytest.mark.anywhere  # 50 ms late on every answer: a loaded host only makes them later
 def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
     # Every frame the device sends leaves 50 ms late (the emulator's own fault injection), twice the
     # 10 ms + 15 ms allowed: 60 acked commands wait that long each.
