@@ -68,6 +68,16 @@ class DeafWatchdog(VirtualFirmware):
             self.cfg.watchdog_s = configured
 
 
+class StopKeepsStart(VirtualFirmware):
+    """A Stop does not cancel a deferred Start that has not yet committed."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        pending = self.pending_start if isinstance(msg, fp.Stop) else None
+        super()._handle(msg)
+        if pending is not None:
+            self.pending_start = pending
+
+
 class NoDirectWatchdog(VirtualFirmware):
     """Arms its watchdog in RUNNING and STOPPING but not in DIRECT (streamed Setpoints)."""
 
@@ -143,6 +153,7 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "retry-acts-twice": RetryActsTwice,
     "late-watchdog": LateWatchdog,
     "deaf-watchdog": DeafWatchdog,
+    "stop-keeps-start": StopKeepsStart,
     "ignores-estop": IgnoresEStop,
     "no-direct-watchdog": NoDirectWatchdog,
     "corrupts-telemetry": VirtualFirmware,

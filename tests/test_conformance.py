@@ -167,6 +167,15 @@ def test_a_watchdog_that_trips_while_the_heartbeat_goes_fails_naming_it() -> Non
     assert "tripped before the heartbeat was paused" in wd["detail"], wd
 
 
+@pytest.mark.anywhere  # a Start 0.6 s ahead, the Stop sent at once: no host is that late
+def test_a_stop_that_does_not_cancel_a_deferred_start_fails_the_refusals() -> None:
+    with broken("stop-keeps-start") as uri:
+        code, doc = conformance(uri, "--only", "limits_refused", *SUITE_ARGS)
+    assert code == 1
+    (lim,) = [c for c in doc["checks"] if c["name"] == "limits_refused"]
+    assert not lim["passed"] and "a deferred Start went ahead after a Stop" in lim["detail"], lim
+
+
 @pytest.mark.anywhere  # 50 ms late on every answer: a loaded host only makes them later
 def test_late_answers_fail_the_ack_deadline(tmp_path: Path) -> None:
     # Every frame the device sends leaves 50 ms late (the emulator's own fault injection), twice the

@@ -30,7 +30,8 @@ __all__ = ["check_limits", "check_phase", "check_setpoint", "check_start_time", 
 
 def check_limits(c: Context) -> Outcome:
     """Start beyond a servo's travel or speed, and ConfigureLimits above DeviceLimits, are refused with
-    Nack LIMIT naming the servo; a Start 2 s in the past with Nack TIME_PAST; and nothing moves."""
+    Nack LIMIT naming the servo; a Start 2 s in the past with Nack TIME_PAST; a deferred Start is
+    cancelled by a Stop sent before its time; and nothing moves."""
     p, o = c.probe, c.opts
     assert c.wave is not None
     c.recover_idle()
@@ -109,6 +110,14 @@ def check_limits(c: Context) -> Outcome:
     # A Start 2 s behind the device clock, beyond the second a late Start may be: TIME_PAST.
     past_us = round((p.device_now_s() - 2.0) * 1e6) % (1 << 32) or 1
     past = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=past_us)
+    # A Start deferred START_LEAD_S, then a Stop before it commits: cancelled, so nothing moves.
+    ahead_s = p.device_now_s() + START_LEAD_S
+    deferred = p.command(
+        fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=round(ahead_s * 1e6) % (1 << 32) or 1
+    )
+    cancel_mark = p.mark()
+    p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    c.sleep_until_device(ahead_s + 0.3)  # past the time it would have started
     time.sleep(0.15)
     rxs = p.since(mark)
     moved_state = [
@@ -125,6 +134,11 @@ def check_limits(c: Context) -> Outcome:
     ]
     if not past.nack(fp.NackCode.TIME_PAST):
         problems.append(f"Start 2 s in the past: {past.describe()} (expected Nack TIME_PAST)")
+    if not isinstance(deferred.reply, fp.Ack):
+        problems.append(f"a deferred Start: {deferred.describe()} (expected Ack)")
+    went = [rx for rx in p.since(cancel_mark) if isinstance(rx.msg, fp.Status) and rx.msg.state == S.RUNNING]
+    if went:
+        problems.append("a deferred Start went ahead after a Stop sent before its time (Status RUNNING)")
     if moved_state or oscillating:
         problems.append(
             f"it moved: {len(moved_state)} Status RUNNING/STOPPING, {oscillating} samples OSCILLATING"

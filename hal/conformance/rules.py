@@ -94,8 +94,7 @@ RULES: tuple[Rule, ...] = (
          why_not=_gap("no check sends a Start less than a second in the past")),
     Rule("stop_decays", STATES, "Stop stops every servo whatever its mask: amplitudes decay at α (STOPPING), "
          "IDLE below 1 µm", ("stop_decays_at_alpha",)),
-    Rule("stop_cancels_pending_start", STATES, "Stop cancels a Start not yet committed",
-         why_not=_gap("no check stops before a deferred Start commits")),
+    Rule("stop_cancels_pending_start", STATES, "Stop cancels a Start not yet committed", ("limits_refused",)),
     Rule("stop_in_direct", STATES, "in DIRECT, Stop holds the last setpoint and returns to IDLE at once",
          ("direct_setpoints",)),
     Rule("stop_elsewhere_changes_nothing", STATES, "in IDLE, FAULT and ESTOP a Stop changes nothing",
