@@ -74,3 +74,13 @@ def _moved(rxs: list[Rx]) -> list[Rx]:
                              command_mm=m.command_mm, current_a=m.current_a)  # fmt: skip
         out.append(Rx(rx.host_s, moved, rx.device_s))
     return out
+
+
+def test_clashes_after_the_last_sample_clock_wait_for_the_next_one() -> None:
+    # the frames after a gap, with no SampleClock after them yet: neither duplicates nor misplaced
+    # until one comes (the soak then waits for it, hal.conformance.streams._duplicates)
+    rxs = [clock(0), *frames(range(0, 100)), *frames(range(350, 356))]
+    tr = decode_telemetry(rxs, RATE, 2)
+    assert tr.unresolved == [6, 6] and tr.duplicates == [0, 0] and tr.misplaced == [0, 0]
+    settled = decode_telemetry([*rxs, clock(384)], RATE, 2)
+    assert settled.unresolved == [0, 0] and settled.misplaced == [6, 6]

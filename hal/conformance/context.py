@@ -134,6 +134,11 @@ class Soak:
     device_window: tuple[float, float] | None
     until_host_s: float
     restarted: bool = False  # a SampleClock's index went back: telemetry restarted in the soak
+    # samples sent twice, and frames a gap left the seq unable to place (`Trace.misplaced`), per
+    # servo, over the soak's own frames (and on to the SampleClock after them, which tells the two
+    # apart for frames that came after the soak's last one)
+    duplicates: list[int] = field(default_factory=list)
+    misplaced: list[int] = field(default_factory=list)
 
     @property
     def window(self) -> tuple[float, float]:

@@ -70,9 +70,11 @@ def _soak(c: Context) -> Soak:
     mark1, bad1 = p.mark(), p.frames_bad
     rxs = p.since(mark, mark1)
     indices = [rx.msg.sample_index for rx in rxs if isinstance(rx.msg, fp.SampleClock)]
+    trace = decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n)
+    dups, misplaced = _duplicates(c, trace, mark, mark1)
     c.soak = Soak(
         rxs,
-        decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n),
+        trace,
         c.trace(p.mark_at(t0 - SOAK_TAIL_WAIT_S), mark1),
         bad1 - bad0,
         seconds,
@@ -80,8 +82,22 @@ def _soak(c: Context) -> Soak:
         (d0, d1) if mapped else None,
         until,
         restarted=any(b < a for a, b in itertools.pairwise(indices)),
+        duplicates=dups,
+        misplaced=misplaced,
     )
     return c.soak
+
+
+def _duplicates(c: Context, trace: Trace, mark: int, mark1: int) -> tuple[list[int], list[int]]:
+    """The soak's duplicates and misplaced frames. Frames that landed on a held sample after the
+    soak's last SampleClock are told apart by the next one (a gap, or not): wait for it (one comes
+    at least once a second) and decode through it; without it, count them as duplicates."""
+    if not sum(trace.unresolved):
+        return list(trace.duplicates), list(trace.misplaced)
+    p = c.probe
+    if p.wait_for(lambda m: isinstance(m, fp.SampleClock), 1.0 + SOAK_TAIL_WAIT_S, mark1) is not None:
+        trace = decode_telemetry(p.since(mark, p.mark()), c.opts.telemetry_rate_hz, c.n)
+    return [d + u for d, u in zip(trace.duplicates, trace.unresolved, strict=True)], list(trace.misplaced)
 
 
 def _wait_for_samples(c: Context, since: int, device_s: float, deadline: float) -> float:
@@ -221,7 +237,7 @@ def check_zero_loss(c: Context) -> Outcome:
     edges), not only the holes between the first and the last sample that arrived."""
     soak = _soak(c)
     tr = soak.inside()
-    dups, misplaced = soak.trace.duplicates, soak.trace.misplaced  # (over the soak's own frames)
+    dups, misplaced = soak.duplicates, soak.misplaced
     due, slack = soak.due(c.opts.telemetry_rate_hz), Soak.slack(c.opts.telemetry_rate_hz)
     lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, soak.arrived(c.n), strict=True)]
     # (a misplaced frame's sample is a hole, counted in lost already)

@@ -42,6 +42,8 @@ class Trace:
     # the 8-bit seq cannot place after a gap of 240 samples or more (frames the host did not read in
     # time, dropped by a device's full buffer). Their samples count as lost too (holes).
     misplaced: list[int] = field(default_factory=list)
+    # such frames after the last SampleClock, which no later one has yet explained either way
+    unresolved: list[int] = field(default_factory=list)
 
     @property
     def lost(self) -> list[int]:
@@ -108,6 +110,7 @@ class Trace:
             self.clocks,
             self.unanchored,
             self.misplaced,
+            self.unresolved,
         )
 
 
@@ -169,8 +172,6 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
                 continue
             row[base : base + 3] = values
             received[msg.servo] += 1
-    for s in range(n_servos):  # clashes no later SampleClock explained: a repeated seq, for all we know
-        duplicates[s] += clashes[s]
     if not rows:
         empty = np.zeros((0, n_servos))
         return Trace(
@@ -185,6 +186,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
             anchors,
             unanchored,
             misplaced,
+            clashes,
         )
     k_arr = np.arange(min(rows), max(rows) + 1, dtype=np.int64)
     data = np.full((len(k_arr), n_servos, 3), np.nan)
@@ -209,6 +211,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
         anchors,
         unanchored,
         misplaced,
+        clashes,
     )
 
 
