@@ -67,8 +67,21 @@ def _handler(signum: int, frame: types.FrameType | None) -> None:
     global _pending
     sig = signal.Signals(signum)
     _pending = sig
-    if not _deferring and (frame is None or _may_raise_in(frame.f_code.co_filename)):
+    if not _deferring and (frame is None or _may_raise_in_frame(frame)):
         raise _interrupt_for(sig)
+
+
+# Standard-library code that runs as a finalizer or weakref callback (during garbage collection,
+# anywhere): an exception raised there is printed as "Exception ignored" and dropped (CI: a
+# SIGTERM landed in WeakValueDictionary's `remove`). Left pending, the next check_stop() raises it.
+_CALLBACK_FILES = ("weakref.py", "_weakrefset.py")
+
+
+def _may_raise_in_frame(frame: types.FrameType) -> bool:
+    code = frame.f_code
+    if code.co_name == "__del__" or code.co_filename.endswith(_CALLBACK_FILES):
+        return False
+    return _may_raise_in(code.co_filename)
 
 
 def stop_requested() -> bool:

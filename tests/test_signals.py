@@ -48,6 +48,23 @@ def test_a_signal_in_our_code_or_the_standard_library_is_raised_at_once() -> Non
         signals._pending = None
 
 
+def test_a_signal_in_a_weakref_callback_or_a_finalizer_waits_too() -> None:
+    # the standard library's weakref callbacks run inside garbage collection, where an exception is
+    # printed as "Exception ignored" and dropped (CI: a SIGTERM landed in WeakValueDictionary.remove)
+    import weakref
+
+    scope: dict[str, object] = {"sys": sys}
+    exec(compile("def __del__():\n    return sys._getframe()\n", STDLIB, "exec"), scope)
+    finalizer = scope["__del__"]()  # type: ignore[operator]
+    for frame in (_frame_in(weakref.__file__), finalizer):
+        with stop_on_signals():
+            signals._handler(signal.SIGTERM, frame)  # not raised here
+            assert stop_requested()
+            with pytest.raises(KeyboardInterrupt, match=r"^signal SIGTERM$"):
+                check_stop()
+            signals._pending = None
+
+
 def test_a_signal_in_a_library_s_code_waits_for_the_next_safe_point() -> None:
     with stop_on_signals():
         signals._handler(signal.SIGTERM, _frame_in(SITE))  # no exception here: it would be dropped
