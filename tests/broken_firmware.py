@@ -38,19 +38,29 @@ class RetryActsTwice(VirtualFirmware):
         super()._handle(msg)
 
 
-class LateWatchdog(VirtualFirmware):
-    """Trips its watchdog at four times the configured timeout."""
+class _WatchdogTimeout(VirtualFirmware):
+    """A firmware whose watchdog times out at `timeout_factor()` times the configured timeout."""
+
+    def timeout_factor(self) -> float:
+        return 1.0
 
     def _housekeeping(self, blk: Any) -> None:
         configured = self.cfg.watchdog_s
-        self.cfg.watchdog_s = 4 * configured
+        self.cfg.watchdog_s = configured * self.timeout_factor()
         try:
             super()._housekeeping(blk)
         finally:
             self.cfg.watchdog_s = configured
 
 
-class DeafWatchdog(VirtualFirmware):
+class LateWatchdog(_WatchdogTimeout):
+    """Trips its watchdog at four times the configured timeout."""
+
+    def timeout_factor(self) -> float:
+        return 4.0
+
+
+class DeafWatchdog(_WatchdogTimeout):
     """While RUNNING its watchdog does not hear Heartbeats (only entering RUNNING restarts it) and
     trips at half the configured timeout: it faults while the host's heartbeat is going."""
 
@@ -58,14 +68,8 @@ class DeafWatchdog(VirtualFirmware):
         if not (isinstance(msg, fp.Heartbeat) and self.state == fp.DeviceState.RUNNING):
             super()._handle(msg)
 
-    def _housekeeping(self, blk: Any) -> None:
-        configured = self.cfg.watchdog_s
-        if self.state == fp.DeviceState.RUNNING:
-            self.cfg.watchdog_s = configured / 2
-        try:
-            super()._housekeeping(blk)
-        finally:
-            self.cfg.watchdog_s = configured
+    def timeout_factor(self) -> float:
+        return 0.5 if self.state == fp.DeviceState.RUNNING else 1.0
 
 
 class StopKeepsStart(VirtualFirmware):
@@ -78,17 +82,11 @@ class StopKeepsStart(VirtualFirmware):
             self.pending_start = pending
 
 
-class NoDirectWatchdog(VirtualFirmware):
+class NoDirectWatchdog(_WatchdogTimeout):
     """Arms its watchdog in RUNNING and STOPPING but not in DIRECT (streamed Setpoints)."""
 
-    def _housekeeping(self, blk: Any) -> None:
-        configured = self.cfg.watchdog_s
-        if self.state == fp.DeviceState.DIRECT:
-            self.cfg.watchdog_s = 1e9
-        try:
-            super()._housekeeping(blk)
-        finally:
-            self.cfg.watchdog_s = configured
+    def timeout_factor(self) -> float:
+        return 1e9 if self.state == fp.DeviceState.DIRECT else 1.0  # (never, in practice)
 
 
 class IgnoresEStop(VirtualFirmware):
