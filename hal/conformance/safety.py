@@ -26,6 +26,10 @@ from hal.conformance.host import Problems
 __all__ = ["check_clear_fault", "check_estop", "check_reset_plant", "check_watchdog", "check_watchdog_direct"]
 
 
+def _watchdog_fault(msg: fp.Message) -> bool:
+    return isinstance(msg, fp.Fault) and msg.code == fp.FaultCode.WATCHDOG
+
+
 def check_estop(c: Context) -> Outcome:
     """EStop while running: every servo unpowered (ENABLED clear) in the same sample, within 10 ms
     plus the host allowance of the send, their commands still from then on; one Fault ESTOP (servo
@@ -144,14 +148,7 @@ def check_watchdog_direct(c: Context) -> Outcome:
     deadline = time.monotonic() + 4 * timeout_s + 0.5
     while fault_rx is None and time.monotonic() < deadline:
         setpoints()
-        fault_rx = next(
-            (
-                rx
-                for rx in p.since(mark)
-                if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.WATCHDOG
-            ),
-            None,
-        )
+        fault_rx = next((rx for rx in p.since(mark) if _watchdog_fault(rx.msg)), None)
     p.heartbeat(True)
     problems = Problems()
     if not in_direct:
@@ -196,9 +193,6 @@ def _trip_stall(
     return (h_last - 2 * timeout_s, h_last, timeout_s - heartbeat_s)
 
 
-WATCHDOG_CODE = fp.FaultCode.WATCHDOG
-
-
 def _early_trip(
     c: Context, since: int, until: int, started: float, timeout_s: float, heartbeat_s: float
 ) -> tuple[str, list[tuple[float, float, float]] | None] | None:
@@ -206,10 +200,7 @@ def _early_trip(
     paused: what to say, and the host stall that would explain it (the host's own Heartbeats, sent
     from `started` on, leaving a gap of a timeout less a period: a busy host), else None."""
     p = c.probe
-    fault = next(
-        (rx for rx in p.since(since, until) if isinstance(rx.msg, fp.Fault) and rx.msg.code == WATCHDOG_CODE),
-        None,
-    )
+    fault = next((rx for rx in p.since(since, until) if _watchdog_fault(rx.msg)), None)
     if fault is None:
         return None
     sent = [t for t in p.heartbeats_sent if started <= t <= fault.host_s]
@@ -238,7 +229,7 @@ def check_watchdog(c: Context) -> Outcome:
     time.sleep(3 * timeout_s + 0.1)
     idle_rxs = p.since(mark)
     p.heartbeat(True)
-    if any(isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.WATCHDOG for rx in idle_rxs) or any(
+    if any(_watchdog_fault(rx.msg) for rx in idle_rxs) or any(
         isinstance(rx.msg, fp.Status) and rx.msg.state != S.IDLE for rx in idle_rxs
     ):
         problems.append("tripped in IDLE")
@@ -261,9 +252,7 @@ def check_watchdog(c: Context) -> Outcome:
         )  # fmt: skip
     h_last = p.heartbeat(False)
     t_hb = p.device_time(h_last)
-    fault_rx = p.wait_for(
-        lambda m: isinstance(m, fp.Fault) and m.code == fp.FaultCode.WATCHDOG, 4 * timeout_s + 0.5, mark
-    )
+    fault_rx = p.wait_for(_watchdog_fault, 4 * timeout_s + 0.5, mark)
     time.sleep(0.05)
     tr = c.trace(run.mark).between(t_hb, math.inf)
     idx = np.flatnonzero(np.logical_and.reduce([tr.lacks(s, F.OSCILLATING) for s in range(c.n)]))
