@@ -6,7 +6,10 @@ against the same 60 crawls through `sim.run_crawl` in one process, and on 2 work
 Prints the wall times and two ratios, each measured in this run:
   campaign / physics   `crawler sweep-phase --workers 1 --rerun off` over `python -c <60 run_crawl>`
                        (both whole processes: start-up, imports and the report included); goal ≤ 1.2;
-                       and the same in CPU time, which a busy host's steal does not inflate
+                       the median and range of the ratio of each round's pair (the two run one after
+                       the other, so a drift in the machine's speed falls on both), beside the ratio
+                       of the best of each; and the same in CPU time, which a busy host's steal does
+                       not inflate (the campaign's includes its report helper's, on another core)
   1 worker / 2 workers the same sweep on `--workers 2` (goal near 2 on a machine with 2 free cores;
                        beside it, the same crawls as two plain processes side by side, which is
                        what the machine can give two processes during this run)
@@ -20,6 +23,7 @@ import json
 import os
 import resource
 import sqlite3
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -78,7 +82,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=60)
     ap.add_argument("--distance-mm", type=float, default=2300.0)
-    ap.add_argument("--repeat", type=int, default=2, help="best of N runs of each")
+    ap.add_argument("--repeat", type=int, default=5, help="rounds: N runs of each, interleaved")
     ap.add_argument("--budget", type=int, default=16, help="find-phase trials")
     a = ap.parse_args()
     step = 360.0 / a.trials
@@ -112,11 +116,15 @@ def main() -> None:
             for w in (1, 2):
                 times.setdefault(f"  trials only, {w} w.", []).append(_span(work / f"s{w}-{i}"))
         best = {k: min(v) for k, v in times.items()}
-    print(f"{a.trials} trials of {a.distance_mm:g} mm, best of {a.repeat}, {os.cpu_count()} cores")
+    print(f"{a.trials} trials of {a.distance_mm:g} mm, best of {a.repeat} rounds, {os.cpu_count()} cores")
     for name, t in best.items():
         print(f"  {name:<24} {t:6.2f} s")
     physics, one, two = best["physics"], best["sweep, 1 worker"], best["sweep, 2 workers"]
-    print(f"campaign / physics (goal ≤ 1.2):         {one / physics:.2f}")
+    pairs = sorted(s / p for s, p in zip(times["sweep, 1 worker"], times["physics"], strict=True))
+    print(
+        f"campaign / physics (goal ≤ 1.2):         {statistics.median(pairs):.2f} median of "
+        f"{len(pairs)} rounds ({pairs[0]:.2f}–{pairs[-1]:.2f}); of the best runs {one / physics:.2f}"
+    )
     print(f"1 worker / 2 workers (goal near 2):       {one / two:.2f}")
     print(f"  what the machine gives 2 processes now: {physics / best['physics, 2 processes']:.2f}")
     print(
@@ -130,12 +138,14 @@ def main() -> None:
     # CPU time is what steal from a busy hypervisor or a neighbour does not inflate (the campaign's
     # includes its report worker, which runs beside it on another core)
     cpu = {k: min(v) for k, v in CPU.items()}
-    cpu_ratio = cpu["sweep, 1 worker"] / cpu["physics"]
-    print(f"  the same in CPU time (best of {a.repeat}):   {cpu_ratio:.2f}")
+    cpu_ratio = statistics.median(s / p for s, p in zip(CPU["sweep, 1 worker"], CPU["physics"], strict=True))
+    print(f"  the same in CPU time (median):          {cpu_ratio:.2f}")
     summary = {
         "seconds": best,
         "cpu_seconds": cpu,
-        "campaign_over_physics": one / physics,
+        "campaign_over_physics": statistics.median(pairs),
+        "campaign_over_physics_rounds": pairs,
+        "campaign_over_physics_best": one / physics,
         "campaign_over_physics_cpu": cpu_ratio,
         "speedup_2_workers": one / two,
     }
