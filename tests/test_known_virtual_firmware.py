@@ -578,24 +578,45 @@ def test_telemetry_flags_in_each_state(dev: Device) -> None:
 
 def test_overcurrent_faults_with_the_current_in_ma(dev: Device) -> None:
     """Current limit 1 A; the exact plant draws 200 A/m: 5 mm is 1.0 A, at the limit (only above it
-    is over); 6 mm is 1.2 A → Fault OVERCURRENT, servo 0, value 1200 mA; FAULT; the FAULT flag in
+    is over). The command climbs at the 100 mm/s speed limit, 0.1 mm a tick: the first tick past
+    5 mm is 5.1 mm, 1.02 A → Fault OVERCURRENT, servo 0, value 1020 mA; FAULT; the FAULT flag in
     later Telemetry."""
     dev.ack(fp.ConfigureLimits, servo=0, travel_mm=15.0, current_a=1.0, speed_mm_s=100.0)
     dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=0b01, status_rate_hz=10)
     dev.send(fp.Setpoint(servo=0, seq=0, position_mm=5.0))  # 200 A/m × 5 mm = 1.0 A: at the limit, fine
-    dev.run(5)
+    dev.run(60)
     assert dev.fw.state is S.DIRECT
     assert dev.sent(fp.Telemetry)[-1].current_a == pytest.approx(1.0)
     assert fp.ServoFlags(dev.sent(fp.Telemetry)[-1].flags) == fp.ServoFlags.ENABLED | fp.ServoFlags.DIRECT
     dev.send(fp.Setpoint(servo=0, seq=1, position_mm=6.0))
     dev.run(1)
-    assert dev.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=0, value=1200)
+    assert dev.sent(fp.Fault)[-1] == fp.Fault(code=fp.FaultCode.OVERCURRENT, servo=0, value=1020)
     assert dev.fw.state is S.FAULT
     assert dev.fw.faults == fp.FaultFlags.RESET | fp.FaultFlags.OVERCURRENT
     dev.run(1)
     flags = fp.ServoFlags(dev.sent(fp.Telemetry)[-1].flags)
     assert flags == fp.ServoFlags.ENABLED | fp.ServoFlags.OVERCURRENT | fp.ServoFlags.FAULT
     assert all(t.servo == 0 for t in dev.sent(fp.Telemetry))  # mask 0b01: servo 0 only
+
+
+def test_commands_are_clipped_to_the_speed_limit_and_the_travel_flagged_limited(dev: Device) -> None:
+    """Travel 3 mm, speed 50 mm/s: a Setpoint 2 mm away is reached at 0.05 mm a tick, in 40 ticks,
+    each flagged LIMITED, then held unflagged; a Setpoint at 5 mm climbs the same way and stops at
+    the 3 mm travel, flagged LIMITED for as long as it is asked for."""
+    dev.ack(fp.ConfigureLimits, servo=0, travel_mm=3.0, current_a=1.0, speed_mm_s=50.0)
+    dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=0b01, status_rate_hz=10)
+    dev.run(5)
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=2.0))
+    ramp = [t for t in dev.run(45) if isinstance(t, fp.Telemetry)]
+    commands = [t.command_mm for t in ramp]
+    limited = [bool(t.flags & fp.ServoFlags.LIMITED) for t in ramp]
+    assert commands[:3] == pytest.approx([0.05, 0.10, 0.15]) and commands[39:] == pytest.approx([2.0] * 6)
+    assert limited[:39] == [True] * 39 and limited[40:] == [False] * 5
+    dev.send(fp.Setpoint(servo=0, seq=1, position_mm=5.0))
+    beyond = [t for t in dev.run(40) if isinstance(t, fp.Telemetry)]
+    assert beyond[0].command_mm == pytest.approx(2.05) and beyond[19].command_mm == pytest.approx(3.0)
+    assert [t.command_mm for t in beyond[19:]] == pytest.approx([3.0] * 21)
+    assert all(t.flags & fp.ServoFlags.LIMITED for t in beyond)
 
 
 def test_clear_fault_from_fault_and_while_running(dev: Device) -> None:
@@ -611,11 +632,12 @@ def test_telemetry_samples_and_sample_clock_on_the_device_clock(dev: Device) -> 
     """At 500 Hz (every 2 ticks) from tick T: sample k is taken after tick T + 1 + 2k and carries
     seq k mod 256; a SampleClock at k = 0 and every 128 samples ties k to device time
     (T + 1 + 2k) ms; commands and positions in mm (the exact plant is where it was commanded)."""
-    dev.run(10)
+    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=-12.34))  # reached within the speed limit first
+    dev.send(fp.Heartbeat(seq=1))
+    dev.run(100)
+    dev.send(fp.Heartbeat(seq=1))
     t0 = dev.fw.tick
     dev.ack(fp.ConfigureTelemetry, rate_hz=500, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
-    dev.send(fp.Setpoint(servo=1, seq=0, position_mm=-12.34))
-    dev.send(fp.Heartbeat(seq=1))
     frames: list[fp.Telemetry] = []
     clocks: list[fp.SampleClock] = []
     for _ in range(30):  # 600 ms, under the watchdog; heartbeats as a host sends them
@@ -785,7 +807,7 @@ def test_configure_limits_lowers_never_raises(dev: Device) -> None:
     # commands are clipped to ±travel
     dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=1, status_rate_hz=10)
     dev.send(fp.Setpoint(servo=0, seq=0, position_mm=-3.0))
-    dev.run(2)
+    dev.run(45)  # at the 50 mm/s speed limit: 40 ticks to the travel
     last = dev.sent(fp.Telemetry)[-1]
     assert last.command_mm == pytest.approx(-2.0) and last.flags & fp.ServoFlags.LIMITED
     for kind in (fp.StageWaveform, fp.StageShape):
@@ -1135,7 +1157,7 @@ def test_a_setpoint_from_idle_enters_direct_and_counts_as_the_first_start(dev: D
     dev.send(fp.Setpoint(servo=2, seq=1, position_mm=1.0))  # in DIRECT too
     dev.run(10)
     dev.send(fp.Setpoint(servo=0, seq=1, position_mm=2.0))
-    dev.run(1)
+    dev.run(2)  # 1 mm a tick at the 1000 mm/s speed limit
     assert dev.plants[-1].position_m == pytest.approx([2e-3, 1e-3])
     assert dev.fw.first_start_s == pytest.approx(0.25)  # the first one only
 
@@ -1205,7 +1227,7 @@ def test_commands_are_clipped_to_the_travel_and_flagged_only_beyond_it(dev: Devi
     dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=fp.ALL_SERVOS, status_rate_hz=10)
     dev.send(fp.Setpoint(servo=0, seq=0, position_mm=15.0))  # exactly the travel: not clipped
     dev.send(fp.Setpoint(servo=1, seq=0, position_mm=20.0))
-    dev.run(2)
+    dev.run(20)  # 1 mm a tick at the 1000 mm/s speed limit
     rear, front = dev.sent(fp.Telemetry)[-2:]
     assert rear.command_mm == pytest.approx(15.0) and not rear.flags & fp.ServoFlags.LIMITED
     assert front.command_mm == pytest.approx(15.0) and front.flags & fp.ServoFlags.LIMITED

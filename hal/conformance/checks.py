@@ -15,6 +15,7 @@ import firmware_protocol as fp
 from hal.conformance.context import (
     SEC_ACKS,
     SEC_CLEAR,
+    SEC_CLIP,
     SEC_DIRECT,
     SEC_ESTOP,
     SEC_GARBAGE,
@@ -27,12 +28,14 @@ from hal.conformance.context import (
     SEC_STREAMS,
     SEC_SYNC,
     SEC_WATCHDOG,
+    SEC_WAVEFORM,
     Check,
     Context,
     Outcome,
     SuiteOptions,
 )
 from hal.conformance.drive import (
+    check_duty,
     check_limits,
     check_phase,
     check_setpoint,
@@ -40,6 +43,7 @@ from hal.conformance.drive import (
     check_stop_decay,
 )
 from hal.conformance.handshake import check_acked_latency, check_garbage, check_handshake, check_retry
+from hal.conformance.limits import check_clipping, check_overcurrent
 from hal.conformance.safety import (
     check_clear_fault,
     check_estop,
@@ -55,6 +59,8 @@ from hal.conformance.streams import (
     check_zero_loss,
 )
 
+CURRENT_SENSE = fp.Capability.CURRENT_SENSE
+
 __all__ = ["CHECKS", "Check", "Context", "Outcome", "SuiteOptions"]
 
 
@@ -64,6 +70,7 @@ CHECKS: tuple[Check, ...] = (
     Check("limits_refused", SEC_LIMITS, check_limits, fp.Capability.OSCILLATOR),
     Check("direct_setpoints", SEC_DIRECT, check_setpoint, fp.Capability.DIRECT_SETPOINT),
     Check("watchdog_direct", SEC_WATCHDOG, check_watchdog_direct, fp.Capability.DIRECT_SETPOINT),
+    Check("commands_clipped", SEC_CLIP, check_clipping, fp.Capability.DIRECT_SETPOINT),
     Check("start_at_device_time", SEC_START, check_start_time, fp.Capability.OSCILLATOR),
     Check("phase_first_cycle", SEC_START, check_phase, fp.Capability.OSCILLATOR),
     Check("garbage_and_unknown_ids", SEC_GARBAGE, check_garbage, fp.Capability.OSCILLATOR),
@@ -73,6 +80,8 @@ CHECKS: tuple[Check, ...] = (
     Check("odometry_monotone", SEC_ODOMETRY, check_odometry, fp.Capability.ODOMETRY),
     Check("time_sync", SEC_SYNC, check_time_sync),
     Check("stop_decays_at_alpha", SEC_STOP, check_stop_decay, fp.Capability.OSCILLATOR),
+    Check("duty_factor", SEC_WAVEFORM, check_duty, fp.Capability.OSCILLATOR),
+    Check("overcurrent_faults", SEC_CLIP, check_overcurrent, fp.Capability.OSCILLATOR | CURRENT_SENSE),
     Check("reset_plant", SEC_RESET, check_reset_plant, fp.Capability.PLANT_RESET | fp.Capability.OSCILLATOR),
     Check("watchdog", SEC_WATCHDOG, check_watchdog, fp.Capability.OSCILLATOR),
     Check("clear_fault", SEC_CLEAR, check_clear_fault, fp.Capability.OSCILLATOR),

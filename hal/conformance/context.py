@@ -56,6 +56,8 @@ SEC_DIRECT = "States (IDLE: the first Setpoint enters DIRECT; Stop in DIRECT)"
 SEC_ODOMETRY = "Streams and timing (Odometry)"
 SEC_GARBAGE = "Answers to what a device does not expect"
 SEC_RESET = "States (ResetPlant)"
+SEC_WAVEFORM = "The waveform (duty factor)"
+SEC_CLIP = "Limits (commands clipped, over-current)"
 
 
 @dataclass(frozen=True, slots=True)
@@ -221,8 +223,8 @@ class Context:
             return True
         return False
 
-    def stage(self, wave: Wave | None = None) -> list[Answer]:
-        """Stage every servo's waveform and shape."""
+    def stage(self, wave: Wave | None = None, duties: tuple[float, ...] = (0.5,)) -> list[Answer]:
+        """Stage every servo's waveform and shape (servo s the duty factor `duties[s % len]`)."""
         w = wave or self.wave
         assert w is not None
         p, wait = self.probe, self.opts.ack_wait_s
@@ -244,18 +246,21 @@ class Context:
                     wait,
                     servo=s,
                     offset_mm=0.0,
-                    duty=0.5,
+                    duty=duties[s % len(duties)],
                     coupling_per_s=w.coupling_per_s,
                     alpha_per_s=w.alpha_per_s,
                 )
             )
         return out
 
-    def start_run(self, delay_s: float = 0.15) -> Run | None:
-        """Stage the suite's wave and Start it `delay_s` ahead on the device clock (on a whole
-        millisecond, where the reference firmware's ticks fall); None if it did not start."""
+    def start_run(
+        self, delay_s: float = 0.15, wave: Wave | None = None, duties: tuple[float, ...] = (0.5,)
+    ) -> Run | None:
+        """Stage the suite's wave (or `wave`, `duties`) and Start it `delay_s` ahead on the device
+        clock (on a whole millisecond, where the reference firmware's ticks fall); None if it did not
+        start."""
         p = self.probe
-        self.stage()
+        self.stage(wave, duties)
         p.sync_now()
         t0_us = round((p.device_now_s() + delay_s) * 1e3) * 1000
         t0_s = t0_us * 1e-6
@@ -285,6 +290,18 @@ class Context:
         if left > 0:
             time.sleep(left)
         return self.run
+
+    def held_mm(self) -> list[float]:
+        """Each servo's latest commanded position (mm; 0 where none was received): where a device
+        in IDLE holds."""
+        time.sleep(0.05)
+        tr = self.trace(max(0, self.probe.mark() - 1500))  # the latest samples, a SampleClock among them
+        hold = []
+        for s in range(self.n):
+            col = tr.command_mm[:, s]
+            col = col[np.isfinite(col)]
+            hold.append(float(col[-1]) if len(col) else 0.0)
+        return hold
 
     def trace(self, since: int, until: int | None = None) -> Trace:
         """The telemetry received after `since`, decoded from the SampleClock before it (so a window

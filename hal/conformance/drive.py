@@ -4,6 +4,7 @@ from the first cycle, the soft stop's decay at α, and direct setpoints.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 
@@ -20,12 +21,27 @@ from hal.conformance.context import (
     F,
     Outcome,
     S,
+    Wave,
     wrap_deg,
 )
 from hal.conformance.probe import Answer
-from hal.conformance.trace import fit_decay, fit_phases
+from hal.conformance.trace import FloatArray, fit_decay, fit_phases
 
-__all__ = ["check_limits", "check_phase", "check_setpoint", "check_start_time", "check_stop_decay"]
+__all__ = [
+    "check_duty",
+    "check_limits",
+    "check_phase",
+    "check_setpoint",
+    "check_start_time",
+    "check_stop_decay",
+    "falling_share",
+]
+
+DUTIES = (0.3, 0.7)  # staged on alternate servos: a device that runs 1 − D fails as one that runs 0.5
+DUTY_TOLERANCE = 0.01  # of the period; the crossings are timed to a fraction of a sample
+DUTY_ALPHA_PER_S = 50.0  # the amplitude within 1e-6 of its target 0.3 s after the Start
+DUTY_SETTLE_S = 0.3
+DUTY_PERIODS = 2
 
 
 def check_limits(c: Context) -> Outcome:
@@ -280,19 +296,88 @@ def check_stop_decay(c: Context) -> Outcome:
     )
 
 
+def _crossings(t: FloatArray, x: FloatArray, level: float) -> list[tuple[float, int]]:
+    """Where `x` crosses `level`: (time, +1 upwards or −1 downwards), interpolated between samples."""
+    above = x > level
+    out = []
+    for i in np.flatnonzero(above[1:] != above[:-1]):
+        frac = (level - x[i]) / (x[i + 1] - x[i])
+        out.append((float(t[i] + frac * (t[i + 1] - t[i])), 1 if above[i + 1] else -1))
+    return out
+
+
+def falling_share(t: FloatArray, x: FloatArray) -> float:
+    """The share of its period a wave spends falling (+a towards −a): from the times it crosses two
+    levels, halfway between its centre and each extreme. Falling from the upper level's crossing
+    to the lower's takes 2D(π − 2θ₁)/ω, rising back 2(1 − D)(π − 2θ₁)/ω (θ₁ = π/3 at these levels),
+    so their ratio gives D whatever the amplitude, and to a fraction of a sample."""
+    ok = np.isfinite(x)
+    t, x = t[ok], x[ok]
+    if len(x) < 3:
+        return math.nan
+    centre, half = (np.max(x) + np.min(x)) / 2, (np.max(x) - np.min(x)) / 2
+    hi, lo = centre + half / 2, centre - half / 2
+    events = sorted(
+        [(when, "hi", way) for when, way in _crossings(t, x, hi)]
+        + [(when, "lo", way) for when, way in _crossings(t, x, lo)]
+    )
+    falls, rises = [], []
+    for (t_a, level_a, way_a), (t_b, level_b, way_b) in itertools.pairwise(events):
+        if (level_a, way_a, level_b, way_b) == ("hi", -1, "lo", -1):
+            falls.append(t_b - t_a)
+        elif (level_a, way_a, level_b, way_b) == ("lo", 1, "hi", 1):
+            rises.append(t_b - t_a)
+    if not falls or not rises:
+        return math.nan
+    fall, rise = float(np.mean(falls)), float(np.mean(rises))  # a window may hold one more of either
+    return fall / (fall + rise)
+
+
+def check_duty(c: Context) -> Outcome:
+    """Duty factors 0.3 and 0.7 staged on alternate servos (α 50/s, the suite's amplitude and
+    phases): over two whole periods once the amplitude has settled, each commanded wave moves from
+    +a to −a for D of its period (the waveform's θ piecewise in φ)."""
+    assert c.wave is not None
+    w = c.wave
+    duties = tuple(DUTIES[s % len(DUTIES)] for s in range(c.n))
+    speed = min(c.limits[s].speed_mm_s for s in range(c.n))
+    # the peak speed 2πfA / (2·min(D, 1 − D)) at half the speed limit, as the suite's wave
+    narrowest = min(min(d, 1 - d) for d in duties)
+    f = min(w.frequency_hz, 0.5 * speed * 2 * narrowest / (2 * math.pi * w.amplitude_mm))
+    wave = Wave(w.amplitude_mm, round(f, 3), DUTY_ALPHA_PER_S, 0.0, w.phases_deg)
+    c.recover_idle()
+    run = c.start_run(wave=wave, duties=duties)
+    if run is None:
+        c.recover_idle()
+        return Outcome(False, None, "", detail=f"the oscillator did not start with duty factors {duties}")
+    t0, t1 = run.t0_s + DUTY_SETTLE_S, run.t0_s + DUTY_SETTLE_S + DUTY_PERIODS / wave.frequency_hz
+    c.sleep_until_device(t1 + 0.05)
+    time.sleep(0.05)
+    tr = c.trace(run.mark).between(t0, t1)
+    c.recover_idle()
+    c.run = None
+    shares = [falling_share(tr.time_s, tr.command_mm[:, s]) for s in range(c.n)]
+    errors = [abs(m - d) for m, d in zip(shares, duties, strict=True)]
+    worst = max(errors) if errors and all(math.isfinite(e) for e in errors) else math.nan
+    return Outcome(
+        worst <= DUTY_TOLERANCE,
+        round(worst, 4) if math.isfinite(worst) else None,
+        f"|measured − staged D| ≤ {DUTY_TOLERANCE} of the period",
+        detail=", ".join(
+            f"servo {s}: D {d:g} staged, falling for {m:.3f} of the period"
+            for s, (d, m) in enumerate(zip(duties, shares, strict=True))
+        )
+        + f" ({wave.amplitude_mm:g} mm at {wave.frequency_hz:g} Hz, {len(tr.k)} samples)",
+    )
+
+
 def check_setpoint(c: Context) -> Outcome:
     """From IDLE, Setpoints streamed at 100 Hz ramp both servos by 1 mm: the device enters DIRECT, the
     commanded position (Telemetry.command_mm) is the last setpoint, a Start is refused with Nack
     BAD_STATE, and Stop returns to IDLE at once holding it."""
     p = c.probe
     c.recover_idle()
-    time.sleep(0.05)
-    tr = c.trace(max(0, p.mark() - 1500))  # the latest samples, with a SampleClock among them
-    hold = []
-    for s in range(c.n):
-        col = tr.command_mm[:, s]
-        col = col[np.isfinite(col)]
-        hold.append(float(col[-1]) if len(col) else 0.0)
+    hold = c.held_mm()
     step = [min(1.0, 0.1 * c.limits[s].travel_mm) * (1 if hold[s] <= 0 else -1) for s in range(c.n)]
     mark = p.mark()
     seqs = [0] * c.n

@@ -21,6 +21,7 @@ __all__ = ["Trace", "decode_telemetry", "fit_decay", "fit_phases"]
 
 FloatArray = NDArray[np.float64]
 SEQ_BEHIND = 16  # a frame may arrive at most this many samples late
+FIELDS = 4  # a sample's values per servo: position, command, flags, current
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,6 +45,7 @@ class Trace:
     misplaced: list[int] = field(default_factory=list)
     # such frames after the last SampleClock, which no later one has yet explained either way
     unresolved: list[int] = field(default_factory=list)
+    current_a: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))  # (N, S)
 
     @property
     def lost(self) -> list[int]:
@@ -111,6 +113,7 @@ class Trace:
             self.unanchored,
             self.misplaced,
             self.unresolved,
+            self.current_a[sel],
         )
 
 
@@ -160,17 +163,17 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
                 delta -= 256
             k = last_k + delta
             last_k = max(last_k, k)
-            row = rows.setdefault(k, [math.nan] * (3 * n_servos))
+            row = rows.setdefault(k, [math.nan] * (FIELDS * n_servos))
             host.setdefault(k, rx.host_s)
-            base = 3 * msg.servo
-            values = (msg.position_mm, msg.command_mm, float(int(msg.flags)))
+            base = FIELDS * msg.servo
+            values = (msg.position_mm, msg.command_mm, float(int(msg.flags)), msg.current_a)
             if not math.isnan(row[base + 2]):
-                if _same(row[base : base + 3], values):
+                if _same(row[base : base + FIELDS], values):
                     duplicates[msg.servo] += 1
                 else:
                     clashes[msg.servo] += 1
                 continue
-            row[base : base + 3] = values
+            row[base : base + FIELDS] = values
             received[msg.servo] += 1
     if not rows:
         empty = np.zeros((0, n_servos))
@@ -187,12 +190,13 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
             unanchored,
             misplaced,
             clashes,
+            empty,
         )
     k_arr = np.arange(min(rows), max(rows) + 1, dtype=np.int64)
-    data = np.full((len(k_arr), n_servos, 3), np.nan)
+    data = np.full((len(k_arr), n_servos, FIELDS), np.nan)
     host_arr = np.full(len(k_arr), np.nan)
     for k, row in rows.items():
-        data[k - k_arr[0]] = np.array(row).reshape(n_servos, 3)
+        data[k - k_arr[0]] = np.array(row).reshape(n_servos, FIELDS)
         host_arr[k - k_arr[0]] = host[k]
     idx = np.array([a[0] for a in anchors], dtype=np.int64)
     dev = np.array([a[1] for a in anchors])
@@ -212,6 +216,7 @@ def decode_telemetry(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> Trace:
         unanchored,
         misplaced,
         clashes,
+        data[:, :, 3],
     )
 
 

@@ -125,6 +125,7 @@ class VirtualFirmware(PacedDevice):
         self.pending_start: tuple[float, int] | None = None  # device time, servo mask
         self.hold = self.plant.state().position_m.copy()  # where the servos are held when not moving
         self.direct = self.hold.copy()
+        self.command = self.hold.copy()  # the last tick's command, after the limits (m)
         self._restart_watchdog()  # power-on
         self.status_seq = 0
         self.heartbeat_seq = 0
@@ -267,14 +268,29 @@ class VirtualFirmware(PacedDevice):
             command = np.broadcast_to(self.direct, (n, N_SERVOS))
         else:
             command = np.broadcast_to(self.hold, (n, N_SERVOS))
-        travel = np.array(self.cfg.travel_mm) * 1e-3
-        limited = np.abs(command) > travel
-        command = np.clip(command, -travel, travel)
+        command, limited = self._limit(command)
         blk = self.plant.step_block(np.ascontiguousarray(command))
         start_tick = self.tick
         self.tick += n
         self._telemetry(start_tick, blk, command, limited)
         self._housekeeping(blk)
+
+    def _limit(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`command` (n ticks × servos, m) clipped to ±travel, then to the speed limit from the last
+        tick's command, tick by tick; and where either clipped it (Telemetry's LIMITED)."""
+        travel = np.array(self.cfg.travel_mm) * 1e-3
+        limited = np.abs(command) > travel
+        command = np.clip(command, -travel, travel)
+        step = np.array(self.cfg.speed_mm_s) * 1e-3 * self.dt
+        moves = np.diff(command, axis=0, prepend=self.command[None, :])
+        if np.any(np.abs(moves) > step * (1 + 1e-9)):  # a step, not a waveform inside its limits
+            prev = self.command
+            for k in range(len(command)):
+                want = command[k].copy()
+                command[k] = prev = np.clip(want, prev - step, prev + step)
+                limited[k] |= command[k] != want
+        self.command = command[-1].copy()
+        return command, limited
 
     def _telemetry(self, start_tick: int, blk: Any, command: np.ndarray, limited: np.ndarray) -> None:
         if not self.cfg.telemetry_hz or self.next_sample_tick is None:
@@ -571,6 +587,7 @@ class VirtualFirmware(PacedDevice):
         self.plant.reset(msg.seed)
         self.tick = tick  # the device clock runs on; only the robot is placed anew
         self.hold = self.plant.state().position_m.copy()
+        self.command = self.hold.copy()  # the robot was placed, not driven, there
         self.distance_origin_m = self.plant.state().distance_m
         self.log("reset_plant", seed=msg.seed, stiffness_n_per_mm=stiffness)
         return None
