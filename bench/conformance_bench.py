@@ -1,13 +1,18 @@
-"""The whole conformance table on every broken virtual firmware (the full run of a suite check).
+"""The whole conformance table on every broken virtual firmware, and on the C reference firmware
+with each of its device-side faults (the full run of the suite's own tests).
 
-    python bench/conformance_bench.py [--soak S]
+    python bench/conformance_bench.py [--soak S] [--no-c]
 
 tests/test_conformance.py grades each broken firmware of tests/broken_firmware.py on the check that
 covers it and the checks beside it (`--only`, a few seconds each). This runs the whole table on
 each of them, in real time, one after another as the tests do, and exits 1 unless every one fails
 exactly the checks that cover it and the virtual firmware passes them all. It prints each run's
-wall time against the virtual firmware's whole-table run, measured first in the same run. Run it on
-a quiet machine: the whole table holds timing checks that a host loaded several times over fails.
+wall time against the virtual firmware's whole-table run, measured first in the same run. Then the
+same for the C firmware's POSIX build (`firmware/run posix`, needs make and a C compiler): the
+faultless build first, then one run per fault of tests/c_firmware.py's C_FAULTS, each of which
+must fail exactly its check; the table it prints is (rule broken, build, the checks that failed).
+Run it on a quiet machine: the whole table holds timing checks that a host loaded several times
+over fails.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the devices and the table of broken firmwares live with the tests
 
+from tests.c_firmware import C_ALSO, C_FAULTS, firmware  # noqa: E402
 from tests.emulator import emulator  # noqa: E402
 from tests.test_conformance import BROKEN, broken, conformance, failed  # noqa: E402
 
@@ -34,8 +40,9 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--soak", type=float, default=1.0, help="seconds of telemetry soak (default 1)")
-    soak = parser.parse_args().soak
-    args = ("--soak", f"{soak:g}", "--host-allowance", "40")
+    parser.add_argument("--no-c", action="store_true", help="leave out the C firmware's faults")
+    opts = parser.parse_args()
+    args = ("--soak", f"{opts.soak:g}", "--host-allowance", "40")
     ok = True
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.monotonic()
@@ -59,7 +66,33 @@ def main() -> int:
         for c in doc["checks"]:
             if not c["passed"] and c["name"] not in want:
                 print(f"    {c['name']}: {c['detail']}")
+    if not opts.no_c:
+        ok &= _c_faults(args)
     return 0 if ok else 1
+
+
+def _c_faults(args: tuple[str, ...]) -> bool:
+    t0 = time.monotonic()
+    with firmware("posix") as uri:
+        code, doc = conformance(uri, *args)
+    base_s = time.monotonic() - t0
+    bad = sorted(failed(doc))
+    print(f"{'C firmware':<20} exit {code}  failed {bad or 'none'}  {base_s:5.1f} s (baseline)")
+    ok = code == 0 and not bad
+    for fault, check, _ in C_FAULTS:
+        t0 = time.monotonic()
+        with firmware("posix", "--fault", fault) as uri:
+            code, doc = conformance(uri, *args)
+        wall_s = time.monotonic() - t0
+        got = failed(doc)
+        want = {check, *C_ALSO.get(fault, ())}
+        verdict = "ok" if code == 1 and got == want else f"WRONG: expected only {sorted(want)}"
+        ok &= verdict == "ok"
+        print(f"C --fault {fault:<18} exit {code}  failed {sorted(got)}  {wall_s:5.1f} s  {verdict}")
+        for c in doc["checks"]:
+            if not c["passed"] and c["name"] not in want:
+                print(f"    {c['name']}: {c['detail']}")
+    return ok
 
 
 if __name__ == "__main__":

@@ -397,7 +397,7 @@ class Telemetry(Message):
     servo: int = wire(U2, doc=SERVO_DOC)
     flags: ServoFlags = wire(U6, enum=ServoFlags, doc="servo status bits")
     position_mm: float = wire(I16, scale=0.01, unit="mm", doc="measured slider position")
-    command_mm: float = wire(I16, scale=0.01, unit="mm", doc="commanded slider position")
+    command_mm: float = wire(I16, scale=0.01, unit="mm", doc="commanded slider position, after the limits")
     current_a: float = wire(I16, scale=0.001, unit="A", doc="motor current")
 
 

@@ -97,6 +97,38 @@ class IgnoresEStop(VirtualFirmware):
             super()._handle(msg)
 
 
+class NoSpeedClip(VirtualFirmware):
+    """Clips its commands to the travel but not to the speed limit: a Setpoint step is taken in one
+    tick."""
+
+    def _limit(self, command: Any) -> tuple[Any, Any]:
+        configured = self.cfg.speed_mm_s
+        self.cfg.speed_mm_s = [float("inf")] * len(configured)
+        try:
+            return super()._limit(command)
+        finally:
+            self.cfg.speed_mm_s = configured
+
+
+class NoOvercurrent(VirtualFirmware):
+    """Flags a current above its limit in Telemetry but never faults on it."""
+
+    def _housekeeping(self, blk: Any) -> None:
+        configured = self.cfg.current_a
+        self.cfg.current_a = [float("inf")] * len(configured)
+        try:
+            super()._housekeeping(blk)
+        finally:
+            self.cfg.current_a = configured
+
+
+class IgnoresDuty(VirtualFirmware):
+    """Runs every wave as a pure sinusoid (D = 0.5), whatever duty factor was staged."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        super()._handle(dataclasses.replace(msg, duty=0.5) if isinstance(msg, fp.StageShape) else msg)
+
+
 class CorruptingPort(PtyPort):
     """Flips one bit in every 400th Telemetry frame it sends (the CRC then fails at the host)."""
 
@@ -154,6 +186,9 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "stop-keeps-start": StopKeepsStart,
     "ignores-estop": IgnoresEStop,
     "no-direct-watchdog": NoDirectWatchdog,
+    "no-speed-clip": NoSpeedClip,
+    "no-overcurrent": NoOvercurrent,
+    "ignores-duty": IgnoresDuty,
     "corrupts-telemetry": VirtualFirmware,
     "mutes-telemetry": VirtualFirmware,
     "early-sample-clock": VirtualFirmware,

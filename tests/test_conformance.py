@@ -95,6 +95,12 @@ BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
     ("ignores-estop", "estop_both_servos", ("watchdog", "clear_fault")),
     # no watchdog in DIRECT: the RUNNING watchdog and the Setpoints themselves are fine
     ("no-direct-watchdog", "watchdog_direct", ("direct_setpoints", "watchdog")),
+    # commands clipped to the travel only: the travel half of the same check, and Setpoints, are fine
+    ("no-speed-clip", "commands_clipped", ("direct_setpoints",)),
+    # over-current flagged, never faulted: the other latches (watchdog) and their ClearFault work
+    ("no-overcurrent", "overcurrent_faults", ("clear_fault",)),
+    # every wave a pure sinusoid: a wave at D = 0.5 starts and keeps its phase as ever
+    ("ignores-duty", "duty_factor", ("phase_first_cycle",)),
     # one bad Telemetry frame in 400: the soak's rate and SampleClock cadence stay right
     ("corrupts-telemetry", "telemetry_zero_loss", ("telemetry_rate", "sample_clock_cadence")),
 ]

@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from tests.c_firmware import firmware, firmware_process
-from tests.test_conformance import conformance
+from tests.c_firmware import C_FAULTS, QUICK, firmware, firmware_process
+from tests.test_conformance import conformance, failed
 
 pytestmark = pytest.mark.skipif(
     shutil.which("make") is None or shutil.which("cc") is None,
@@ -35,6 +35,25 @@ def test_the_c_firmware_conforms() -> None:
             assert "the host itself stalled" in c["detail"] and c["host_stall"]["worst_ms"] > 2, c
     assert {c["name"] for c in doc["checks"] if c.get("skipped")} == {"reset_plant"}  # no PLANT_RESET
     assert doc["host"]["samples"] > 1000  # the monitor sampled the whole run (every 5 ms)
+
+
+QUICK_FAULTS = [f for f in C_FAULTS if f[0] in QUICK]
+
+
+@pytest.mark.parametrize(("fault", "check", "beside"), QUICK_FAULTS, ids=[f[0] for f in QUICK_FAULTS])
+def test_a_c_firmware_broken_on_purpose_fails_the_check_that_covers_it(
+    fault: str, check: str, beside: tuple[str, ...]
+) -> None:
+    """The POSIX build with one device-side fault (`--fault`) fails the check for the rule it
+    breaks and passes the checks beside it (bench/conformance_bench.py runs every fault)."""
+    from hal.conformance import SuiteOptions, run_suite
+
+    with firmware("posix", "--fault", fault) as uri:
+        report = run_suite(uri, SuiteOptions(soak_s=1.0, host_allowance_s=0.040), only=[check, *beside])
+    doc = report.as_dict()
+    assert {c["name"] for c in doc["checks"]} == {"handshake", check, *beside}
+    assert not [c["name"] for c in doc["checks"] if c["skipped"]]
+    assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
 
 
 STREAMS = "telemetry_rate,telemetry_zero_loss,sample_clock_cadence"

@@ -652,7 +652,7 @@ def test_dbc_signals_carry_each_field_s_layout_scale_range_and_unit() -> None:
     assert f"schema 0x{fp.SCHEMA_HASH:04X}" in export_dbc(node=3).splitlines()[0]
 
 
-C_HEADER_SHA256 = "938d0aa3720ccaeda2145a71b1619fc47c2dd298ffcad2192141bea8d0530f36"
+C_HEADER_SHA256 = "7c9e8c201c0841c0736e4e66cd39111eba3e86ab29e42a061680da7a56489883"
 
 
 def test_c_header_is_the_one_firmware_is_built_from() -> None:

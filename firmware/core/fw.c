@@ -23,7 +23,7 @@
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
-crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0};
+crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0};
 #define FAULT(name) (crawler_faults.name)
 #else
 #define FAULT(name) 0
@@ -731,7 +731,7 @@ static void commit_start(uint32_t tick_us)
         w.frequency_raw = st->wave.frequency_raw;
         w.phase_raw = st->wave.phase_raw;
         w.offset_raw = st->shape.offset_raw;
-        w.duty_raw = st->shape.duty_raw;
+        w.duty_raw = FAULT(ignore_duty) ? (uint8_t)125u : st->shape.duty_raw; /* 125 × 0.004 = 0.5 */
         w.coupling_raw = st->shape.coupling_raw;
         w.alpha_raw = st->shape.alpha_raw;
         osc_adopt(&fw.osc, i, &w, CRAWLER_TICK_US);
@@ -815,6 +815,7 @@ static void control_tick(uint32_t tick_us)
         fw.limited[i] = 0;
         if (want > fw.travel_mm[i]) want = fw.travel_mm[i], fw.limited[i] = 1;
         if (want < -fw.travel_mm[i]) want = -fw.travel_mm[i], fw.limited[i] = 1;
+        if (FAULT(no_speed_clip)) step_max = 1e9f;
         if (want > prev + step_max) want = prev + step_max, fw.limited[i] = 1;
         if (want < prev - step_max) want = prev - step_max, fw.limited[i] = 1;
         fw.command_mm[i] = want;
@@ -825,7 +826,7 @@ static void control_tick(uint32_t tick_us)
     for (i = 0; i < n_servos(); ++i) {
         float c = fw.current_a[i] < 0.0f ? -fw.current_a[i] : fw.current_a[i];
         if (c > fw.current_limit_a[i] && fw.state != CRAWLER_DEVICE_STATE_FAULT
-            && fw.state != CRAWLER_DEVICE_STATE_ESTOP)
+            && fw.state != CRAWLER_DEVICE_STATE_ESTOP && !FAULT(no_overcurrent))
             latch_fault(CRAWLER_FAULT_CODE_OVERCURRENT, CRAWLER_FAULT_FLAGS_OVERCURRENT, (uint8_t)i,
                         (int32_t)(c * 1000.0f + 0.5f));
     }

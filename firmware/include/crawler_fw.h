@@ -88,6 +88,9 @@ typedef struct {
     uint8_t silent_unknown;        /* unknown ids and garbage get no answer */
     uint8_t odometry_backwards;    /* Odometry counts down */
     uint8_t clear_fault_ignored;   /* ClearFault is acked but nothing is cleared */
+    uint8_t no_speed_clip;         /* commands clipped to the travel only, not the speed limit */
+    uint8_t no_overcurrent;        /* a current above its limit is flagged, never faulted */
+    uint8_t ignore_duty;           /* every wave runs at D = 0.5, whatever was staged */
 } crawler_faults_t;
 extern crawler_faults_t crawler_faults;
 #endif

@@ -646,7 +646,7 @@ typedef struct {
     uint8_t servo; /* servo index (0 = rear, 1 = front) */
     uint8_t flags; /* servo status bits */
     int16_t position_raw; /* raw, × 0.01f = mm; measured slider position */
-    int16_t command_raw; /* raw, × 0.01f = mm; commanded slider position */
+    int16_t command_raw; /* raw, × 0.01f = mm; commanded slider position, after the limits */
     int16_t current_raw; /* raw, × 0.001f = A; motor current */
 } crawler_telemetry_t;
 

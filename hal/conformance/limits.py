@@ -138,10 +138,13 @@ def _judge_clip(tr: Trace, s: int, plan: _Plan) -> tuple[list[str], dict[str, fl
 
 
 def _describe_clip(s: int, pl: _Plan, fig: dict[str, float]) -> str:
+    def share(key: str) -> str:
+        x = fig.get(key, math.nan)
+        return f"{x:.0%}" if math.isfinite(x) else "—"
+
     return (
         f"servo {s}: {pl.hold:+.2f} → {pl.inside:+.2f} → {pl.beyond:+.2f} mm asked, travel ±{pl.travel:g}, "
-        f"LIMITED on {fig.get('ramp', math.nan):.0%} of the ramp, {fig.get('edge', math.nan):.0%} at the "
-        f"travel, {fig.get('inside', math.nan):.0%} inside"
+        f"LIMITED on {share('ramp')} of the ramp, {share('edge')} at the travel, {share('inside')} inside"
     )
 
 
@@ -253,7 +256,7 @@ def check_overcurrent(c: Context) -> Outcome:
             problems.append(f"Fault OVERCURRENT value {msg.value} mA, not above the {limit_a * 1e3:g} mA")
     if not latched:
         problems.append("no Status FAULT")
-    for s in range(c.n):
+    for s in range(c.n if fault is not None else 0):  # the hold, after a fault that came
         col = tr_after.command_mm[:, s]
         col = col[np.isfinite(col)]
         if len(col) and float(np.ptp(col)) > 2 * RAW_MM:

@@ -135,9 +135,9 @@ RULES: tuple[Rule, ...] = (
     Rule("limits_never_raised", LIMITS, "ConfigureLimits may lower the maxima, never raise them (Nack LIMIT)",
          ("limits_refused",)),
     Rule("commands_clipped", LIMITS, "commands clipped to ±travel and to the speed limit, Telemetry flag "
-         "LIMITED", why_not=_gap("no check drives a command past a lowered limit")),
+         "LIMITED", ("commands_clipped",)),
     Rule("overcurrent", LIMITS, "a current above the limit: Fault OVERCURRENT (mA) and FAULT, servos holding",
-         why_not=_gap("no check lowers the current limit below what moving draws")),
+         ("overcurrent_faults",)),
     # Streams and timing
     Rule("status_rate", STREAMS, "Status at status_rate_hz in every state", why_not=_gap(
         "the suite reads Status at 50 Hz throughout but does not judge its rate")),
@@ -171,7 +171,7 @@ RULES: tuple[Rule, ...] = (
     Rule("waveform_sinusoid", WAVEFORM, "x = a cos θ + o with the phase at 2πf; a and o reach A and O at α",
          ("start_at_device_time", "phase_first_cycle", "stop_decays_at_alpha")),
     Rule("waveform_duty", WAVEFORM, "the duty factor D: θ piecewise in φ, D the fraction moving from +a "
-         "to −a", why_not=_gap("the suite runs D = 0.5 only")),
+         "to −a", ("duty_factor",)),
     Rule("waveform_coupling", WAVEFORM, "the coupling k·sin(φ_j − φ_i − φ_ij), an explicit Euler step",
          why_not=_gap("the suite runs without coupling")),
 )  # fmt: skip

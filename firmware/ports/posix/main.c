@@ -59,7 +59,10 @@ static const char USAGE[] =
     "      no-sample-clock    SampleClock only when telemetry starts\n"
     "      silent-unknown     unknown ids get no Nack\n"
     "      odometry-backwards Odometry counts down\n"
-    "      clear-fault-ignored ClearFault is acked but clears nothing\n";
+    "      clear-fault-ignored ClearFault is acked but clears nothing\n"
+    "      no-speed-clip      commands clipped to the travel only, not the speed limit\n"
+    "      no-overcurrent     a current above its limit is flagged, never faulted\n"
+    "      ignore-duty        every wave runs at D = 0.5 whatever duty factor was staged\n";
 
 static volatile sig_atomic_t stop_requested;
 static int link_fd = -1;   /* where bytes go: the pty master or the TCP client */
@@ -175,6 +178,9 @@ static void parse_faults(char *spec)
         else if (!strcmp(item, "silent-unknown")) crawler_faults.silent_unknown = 1;
         else if (!strcmp(item, "odometry-backwards")) crawler_faults.odometry_backwards = 1;
         else if (!strcmp(item, "clear-fault-ignored")) crawler_faults.clear_fault_ignored = 1;
+        else if (!strcmp(item, "no-speed-clip")) crawler_faults.no_speed_clip = 1;
+        else if (!strcmp(item, "no-overcurrent")) crawler_faults.no_overcurrent = 1;
+        else if (!strcmp(item, "ignore-duty")) crawler_faults.ignore_duty = 1;
         else die_usage("unknown fault (see --help)", item);
 #undef NEED_VALUE
         if ((!strcmp(item, "corrupt") || !strcmp(item, "drop-telemetry")) && value && number(value, item) < 1)
