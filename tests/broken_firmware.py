@@ -129,6 +129,28 @@ class IgnoresDuty(VirtualFirmware):
         super()._handle(dataclasses.replace(msg, duty=0.5) if isinstance(msg, fp.StageShape) else msg)
 
 
+class StopClearsLatch(VirtualFirmware):
+    """A Stop in FAULT or ESTOP returns it to IDLE, as if it were ClearFault."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        if isinstance(msg, fp.Stop) and self.state in (fp.DeviceState.FAULT, fp.DeviceState.ESTOP):
+            self.state = fp.DeviceState.IDLE
+            return
+        super()._handle(msg)
+
+
+class SlowStatus(VirtualFirmware):
+    """Sends Status at half the configured rate."""
+
+    def _housekeeping(self, blk: Any) -> None:
+        configured = self.cfg.status_hz
+        self.cfg.status_hz = configured / 2
+        try:
+            super()._housekeeping(blk)
+        finally:
+            self.cfg.status_hz = configured
+
+
 class CorruptingPort(PtyPort):
     """Flips one bit in every 400th Telemetry frame it sends (the CRC then fails at the host)."""
 
@@ -189,6 +211,8 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "no-speed-clip": NoSpeedClip,
     "no-overcurrent": NoOvercurrent,
     "ignores-duty": IgnoresDuty,
+    "stop-clears-latch": StopClearsLatch,
+    "slow-status": SlowStatus,
     "corrupts-telemetry": VirtualFirmware,
     "mutes-telemetry": VirtualFirmware,
     "early-sample-clock": VirtualFirmware,

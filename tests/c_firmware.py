@@ -47,9 +47,35 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
     ("stop-abrupt", "stop_decays_at_alpha", ("phase_first_cycle",)),
     ("no-overcurrent", "overcurrent_faults", ("clear_fault",)),
     ("watchdog-late", "watchdog", ("clear_fault",)),
+    ("watchdog-any-range", "garbage_and_unknown_ids", ("acked_within_10ms",)),
+    ("stop-clears-latch", "latched_state", ("clear_fault",)),
+    ("slow-status", "status_rate", ("time_sync",)),
     ("clear-fault-ignored", "clear_fault", ("estop_both_servos",)),
     ("estop-one", "estop_both_servos", ("watchdog",)),
 ]
-# A fault two checks cover: the late watchdog is late in DIRECT too.
-C_ALSO: dict[str, tuple[str, ...]] = {"watchdog-late": ("watchdog_direct",)}
+# Faults more than one check covers: the late watchdog is late in DIRECT too; telemetry 2 % slow puts its
+# samples' times, by the spec's t_k from their SampleClock, up to 2.6 ms off, and the first
+# OSCILLATING sample so before the Start's time.
+# A phase 5° off on servo 1 is, to the start check's fit of the staged phases, a start 6.9 ms late.
+# SampleClocks only at the start leave the soak's device rate untimed. A ClearFault that clears
+# nothing leaves the device latched from the first trip (watchdog_direct's) on: every check after
+# it that needs a moving device fails.
+C_ALSO: dict[str, tuple[str, ...]] = {
+    "watchdog-late": ("watchdog_direct",),
+    "telemetry-rate=2": ("start_at_device_time",),
+    "phase-error=5": ("start_at_device_time",),
+    "no-sample-clock": ("telemetry_rate",),
+    "slow-status": ("latched_state",),  # which times the Status in FAULT too
+    "clear-fault-ignored": (
+        "commands_clipped",
+        "duty_factor",
+        "estop_both_servos",
+        "garbage_and_unknown_ids",
+        "overcurrent_faults",
+        "phase_first_cycle",
+        "start_at_device_time",
+        "stop_decays_at_alpha",
+        "watchdog",
+    ),
+}
 QUICK = ("no-speed-clip", "no-overcurrent", "ignore-duty")

@@ -101,12 +101,24 @@ BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
     ("no-overcurrent", "overcurrent_faults", ("clear_fault",)),
     # every wave a pure sinusoid: a wave at D = 0.5 starts and keeps its phase as ever
     ("ignores-duty", "duty_factor", ("phase_first_cycle",)),
+    # a Stop undoes a latch: the latch itself (the watchdog's) and ClearFault are as ever
+    ("stop-clears-latch", "latched_state", ("watchdog", "clear_fault")),
+    # Status at half its rate: the device's clock and time syncs are right
+    ("slow-status", "status_rate", ("time_sync",)),
     # one bad Telemetry frame in 400: the soak's rate and SampleClock cadence stay right
     ("corrupts-telemetry", "telemetry_zero_loss", ("telemetry_rate", "sample_clock_cadence")),
 ]
 
 
-@pytest.mark.parametrize(("kind", "check", "beside"), BROKEN, ids=[b[0] for b in BROKEN])
+# judged on the device's own record, not on its timing: these run beside the real-time group
+UNTIMED = {"no-speed-clip", "no-overcurrent", "ignores-duty", "stop-clears-latch", "slow-status"}
+
+
+@pytest.mark.parametrize(
+    ("kind", "check", "beside"),
+    [pytest.param(*b, marks=[pytest.mark.anywhere] if b[0] in UNTIMED else []) for b in BROKEN],
+    ids=[b[0] for b in BROKEN],
+)
 def test_a_broken_firmware_fails_the_check_that_covers_it(
     kind: str, check: str, beside: tuple[str, ...]
 ) -> None:

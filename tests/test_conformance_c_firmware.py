@@ -40,6 +40,7 @@ def test_the_c_firmware_conforms() -> None:
 QUICK_FAULTS = [f for f in C_FAULTS if f[0] in QUICK]
 
 
+@pytest.mark.anywhere  # judged on the device's own record (device clock, values), not on its timing
 @pytest.mark.parametrize(("fault", "check", "beside"), QUICK_FAULTS, ids=[f[0] for f in QUICK_FAULTS])
 def test_a_c_firmware_broken_on_purpose_fails_the_check_that_covers_it(
     fault: str, check: str, beside: tuple[str, ...]

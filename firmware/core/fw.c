@@ -23,7 +23,7 @@
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
-crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0};
+crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
 #define FAULT(name) (crawler_faults.name)
 #else
 #define FAULT(name) 0
@@ -397,6 +397,9 @@ static void on_stop(const crawler_stop_t *m)
     } else if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) {
         for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.direct_mm[i];
         fw.state = CRAWLER_DEVICE_STATE_IDLE;
+    } else if (FAULT(stop_clears_latch)
+               && (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP)) {
+        fw.state = CRAWLER_DEVICE_STATE_IDLE;
     }
 }
 
@@ -496,7 +499,7 @@ static uint8_t bad_field(uint8_t id, const uint8_t *payload)
     for (i = 0; i < sizeof RANGES / sizeof RANGES[0]; ++i) {
         const field_range_t *f = &RANGES[i];
         int64_t raw;
-        if (f->id != id) continue;
+        if (f->id != id || (FAULT(watchdog_any_range) && id == CRAWLER_ID_CONFIGURE_WATCHDOG)) continue;
         raw = crawler_get_le(payload + f->offset, f->size);
         if (f->is_signed) raw = crawler_sign_extend(raw, 8u * f->size);
         if (raw < f->raw_min || raw > f->raw_max) return f->index;
@@ -873,6 +876,7 @@ static void control_tick(uint32_t tick_us)
     }
     if (--fw.status_countdown == 0u || fw.status_countdown > TICKS_PER_S) {
         fw.status_countdown = (TICKS_PER_S + fw.status_hz / 2u) / (fw.status_hz ? fw.status_hz : 1u);
+        if (FAULT(slow_status)) fw.status_countdown *= 2u;
         send_status();
     }
 }

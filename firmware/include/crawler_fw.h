@@ -91,6 +91,9 @@ typedef struct {
     uint8_t no_speed_clip;         /* commands clipped to the travel only, not the speed limit */
     uint8_t no_overcurrent;        /* a current above its limit is flagged, never faulted */
     uint8_t ignore_duty;           /* every wave runs at D = 0.5, whatever was staged */
+    uint8_t stop_clears_latch;     /* a Stop in FAULT or ESTOP returns to IDLE */
+    uint8_t slow_status;           /* Status at half the configured rate */
+    uint8_t watchdog_any_range;    /* ConfigureWatchdog accepted whatever its timeout */
 } crawler_faults_t;
 extern crawler_faults_t crawler_faults;
 #endif

@@ -24,6 +24,7 @@ F = fp.ServoFlags
 ACK_LIMIT_S = 0.010  # the spec's number: an acked command is answered within 10 ms
 MAX_CONTROL_PERIOD_S = 0.002  # the spec allows any control period from 0.5 to 2 ms
 STATUS_HZ = 50  # the suite asks for Status at 50 Hz, so a state change shows within 20 ms
+STATUS_RATE_TOLERANCE = 0.05  # timed on the device clock to a sample: the device's own rounding
 PHASE_LIMIT_DEG = 0.5
 START_FIT_LIMIT_S = 500e-6
 START_LEAD_S = 0.6  # far enough ahead that a host's clock mapping never puts it in the device's past
@@ -35,6 +36,7 @@ ODOMETRY_HZ = 100.0
 ODOMETRY_RATE_TOLERANCE = 0.20  # the host times each message itself; a rate off by a little is harmless
 ODOMETRY_BACKWARD_MM = 0.5
 ODOMETRY_RESET_AFTER_S = 0.003  # the first message surely sent after the Start committed
+ODOMETRY_COAST_MM_S = 300.0  # the most a robot still rolling from its last run moves on: 2× its crawl
 SAMPLE_CLOCK_EVERY = 128
 MAX_GAP_SAMPLES = 4  # a few lost frames are the link's; a longer gap is a device that stalled
 TRIP_EARLY_S = 0.02  # how well a loaded host maps its Heartbeat's send time onto the device clock
@@ -57,6 +59,7 @@ SEC_ODOMETRY = "Streams and timing (Odometry)"
 SEC_GARBAGE = "Answers to what a device does not expect"
 SEC_RESET = "States (ResetPlant)"
 SEC_WAVEFORM = "The waveform (duty factor)"
+SEC_LATCHED = "States (FAULT and ESTOP); The watchdog"
 SEC_CLIP = "Limits (commands clipped, over-current)"
 
 
@@ -302,6 +305,12 @@ class Context:
             col = col[np.isfinite(col)]
             hold.append(float(col[-1]) if len(col) else 0.0)
         return hold
+
+    def since_clock(self, since: int, until: int | None = None) -> list[Rx]:
+        """What was received after `since` (until `until`), from the SampleClock before it on: the
+        samples in it can be indexed and timed (a device whose SampleClocks are rare still is)."""
+        anchor = self.probe.last_index(fp.SampleClock, since)
+        return self.probe.since(since if anchor is None else anchor, until)
 
     def trace(self, since: int, until: int | None = None) -> Trace:
         """The telemetry received after `since`, decoded from the SampleClock before it (so a window

@@ -333,6 +333,16 @@ def _garbage_battery(c: Context) -> list[tuple[str, Callable[[], float], tuple[i
             lambda: p.send_raw(fp.StageWaveform.ID, bytes(wave)),
             (fp.StageWaveform.ID, 0x46, bad, 1),
         ),
+        (
+            "ConfigureWatchdog 9 ms (the range is 10–10,000)",
+            lambda: p.send_raw(fp.ConfigureWatchdog.ID, bytes((0x48,)) + (9).to_bytes(2, "little")),
+            (fp.ConfigureWatchdog.ID, 0x48, bad, 1),
+        ),
+        (
+            "ConfigureWatchdog 10,001 ms",
+            lambda: p.send_raw(fp.ConfigureWatchdog.ID, bytes((0x49,)) + (10001).to_bytes(2, "little")),
+            (fp.ConfigureWatchdog.ID, 0x49, bad, 1),
+        ),
         ("Heartbeat of 2 bytes (unacked: dropped)", lambda: p.send_raw(fp.Heartbeat.ID, b"\x01\x02"), None),
     ]
     return items

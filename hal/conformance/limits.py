@@ -113,7 +113,9 @@ def _judge_clip(tr: Trace, s: int, plan: _Plan) -> tuple[list[str], dict[str, fl
     edge = plan.sign * plan.travel
     at_edge = np.flatnonzero(seen & (np.abs(x - edge) <= RAW_MM))
     furthest = float(np.nanmax(plan.sign * x))
-    limit = plan.speed * 1.02 + RAW_MM / SPEED_WINDOW_S
+    # 5 %: the samples are timed by the spec's t_k from their SampleClock, which a telemetry rate
+    # off by a little (a rule of its own) stretches; a device that does not clip is many times over
+    limit = plan.speed * 1.05 + RAW_MM / SPEED_WINDOW_S
     if not fastest <= limit:
         problems.append(
             f"servo {s}: moved {fastest:.1f} mm/s over {SPEED_WINDOW_S * 1e3:g} ms, "

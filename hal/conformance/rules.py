@@ -98,14 +98,13 @@ RULES: tuple[Rule, ...] = (
     Rule("stop_in_direct", STATES, "in DIRECT, Stop holds the last setpoint and returns to IDLE at once",
          ("direct_setpoints",)),
     Rule("stop_elsewhere_changes_nothing", STATES, "in IDLE, FAULT and ESTOP a Stop changes nothing",
-         why_not=_gap("the suite sends Stop in IDLE on the way to each check but does not judge it")),
+         ("latched_state", "limits_refused")),
     Rule("estop", STATES, "EStop unpowers the motors at once in any state, ESTOP latched, the ESTOP bit, one "
          "Fault ESTOP (servo 0xFF, value 0) when not already e-stopped", ("estop_both_servos",)),
     Rule("latched_refuses", STATES, "FAULT and ESTOP Nack every acked command but ClearFault FAULT_LATCHED "
          "(detail the FaultCode, 0 if several)", ("estop_both_servos", "watchdog")),
     Rule("latched_serves", STATES, "in FAULT and ESTOP, GetInfo, TimeSyncRequest, Heartbeat, EStop and Stop "
-         "are served; Setpoint is ignored", why_not=_gap("no check sends GetInfo, a time sync or a Setpoint "
-                                                           "while latched")),
+         "are served; Setpoint is ignored", ("latched_state",)),
     Rule("clear_fault", STATES, "ClearFault clears every latched bit; from FAULT or ESTOP the device enters "
          "IDLE, the servos holding", ("clear_fault",)),
     Rule("clear_fault_cause_persists", STATES, "ClearFault refused FAULT_LATCHED while a cause persists",
@@ -118,7 +117,7 @@ RULES: tuple[Rule, ...] = (
     Rule("watchdog_disarmed_idle", WATCHDOG, "disarmed in IDLE: no trip however long the heartbeat pauses",
          ("watchdog",)),
     Rule("watchdog_disarmed_latched", WATCHDOG, "disarmed in FAULT and ESTOP (and BOOT)",
-         why_not=_gap("no check pauses the heartbeat while latched")),
+         ("latched_state",)),
     Rule("watchdog_trips", WATCHDOG, "armed in RUNNING and STOPPING: past the timeout the servos hold, Fault "
          "WATCHDOG (value the ms since the restart), FAULT, within the timeout plus one period",
          ("watchdog",)),
@@ -129,7 +128,7 @@ RULES: tuple[Rule, ...] = (
     Rule("watchdog_default", WATCHDOG, "500 ms from power-on until ConfigureWatchdog",
          why_not=_untestable("the device's power-on state is not the host's to bring about")),
     Rule("watchdog_range", WATCHDOG, "ConfigureWatchdog 10–10,000 ms; outside it Nack BAD_VALUE",
-         why_not=_gap("no check configures a timeout out of range")),
+         ("garbage_and_unknown_ids",)),
     # Limits
     Rule("device_limits", LIMITS, "one DeviceLimits per servo after every DeviceInfo", ("handshake",)),
     Rule("limits_never_raised", LIMITS, "ConfigureLimits may lower the maxima, never raise them (Nack LIMIT)",
@@ -139,8 +138,7 @@ RULES: tuple[Rule, ...] = (
     Rule("overcurrent", LIMITS, "a current above the limit: Fault OVERCURRENT (mA) and FAULT, servos holding",
          ("overcurrent_faults",)),
     # Streams and timing
-    Rule("status_rate", STREAMS, "Status at status_rate_hz in every state", why_not=_gap(
-        "the suite reads Status at 50 Hz throughout but does not judge its rate")),
+    Rule("status_rate", STREAMS, "Status at status_rate_hz in every state", ("status_rate", "latched_state")),
     Rule("telemetry_off_at_boot", STREAMS, "Telemetry off at boot until configured",
          why_not=_untestable("the device's power-on state is not the host's to bring about")),
     Rule("telemetry_rate", STREAMS, "Telemetry at the configured rate, every sample", ("telemetry_rate",

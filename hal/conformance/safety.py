@@ -14,6 +14,8 @@ import firmware_protocol as fp
 from hal.conformance.context import (
     ACK_LIMIT_S,
     MAX_GAP_SAMPLES,
+    STATUS_HZ,
+    STATUS_RATE_TOLERANCE,
     TRIP_EARLY_S,
     Context,
     F,
@@ -22,8 +24,19 @@ from hal.conformance.context import (
     ms,
 )
 from hal.conformance.host import Problems
+from hal.conformance.trace import status_rate
 
-__all__ = ["check_clear_fault", "check_estop", "check_reset_plant", "check_watchdog", "check_watchdog_direct"]
+__all__ = [
+    "check_clear_fault",
+    "check_estop",
+    "check_latched",
+    "check_reset_plant",
+    "check_watchdog",
+    "check_watchdog_direct",
+]
+
+LATCHED_WATCH_TIMEOUTS = 3  # the heartbeat paused this many watchdog timeouts while latched
+RAW_MM = 0.015  # one raw unit of command_mm (0.01 mm) and its rounding
 
 
 def _watchdog_fault(msg: fp.Message) -> bool:
@@ -293,6 +306,74 @@ def check_watchdog(c: Context) -> Outcome:
         unit="ms",
         detail="; ".join([*notes, *problems]),
         host=problems.demand(),
+    )
+
+
+def _latch(c: Context) -> fp.DeviceState | None:
+    """The latched state the device is in (the watchdog's FAULT, left by `check_watchdog`), or an
+    EStop's ESTOP where nothing is latched; None if neither could be had."""
+    st = c.status()
+    if st is not None and st.state in (S.FAULT, S.ESTOP):
+        return S(st.state)
+    c.probe.send(fp.EStop())
+    return S.ESTOP if c.probe.wait_state({S.ESTOP}, 0.5) else None
+
+
+def check_latched(c: Context) -> Outcome:
+    """Latched (the watchdog's FAULT, or an EStop's ESTOP if nothing is latched): a Stop changes
+    nothing; GetInfo is answered with DeviceInfo and a TimeSyncRequest with TimeSyncResponse; a
+    Setpoint is ignored (no DIRECT, every command still); the watchdog is disarmed (the heartbeat
+    paused for three timeouts: no Fault WATCHDOG); Status at the configured rate throughout, every
+    one showing the latched state. Leaves the device latched, as it found it."""
+    p, o = c.probe, c.opts
+    latched = _latch(c)
+    if latched is None:
+        return Outcome(False, None, "", detail="could not latch a fault (no watchdog trip, EStop ignored)")
+    hold = c.held_mm()
+    mark = p.mark()
+    p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    time.sleep(0.1)
+    info_mark = p.mark()
+    p.send(fp.GetInfo())
+    info = p.wait_for(lambda m: isinstance(m, fp.DeviceInfo), 0.5, info_mark)
+    sync_mark = p.mark()
+    p.sync()
+    synced = p.wait_for(lambda m: isinstance(m, fp.TimeSyncResponse), 0.5, sync_mark)
+    for seq in range(10):  # 100 ms of Setpoints 1 mm from where servo 0 holds
+        p.send(fp.Setpoint(servo=0, seq=seq, position_mm=round(hold[0] + 1.0, 2)))
+        time.sleep(0.01)
+    p.heartbeat(False)
+    time.sleep(LATCHED_WATCH_TIMEOUTS * o.watchdog_ms / 1000 + 0.05)
+    p.heartbeat(True)
+    time.sleep(0.05)
+    rxs = p.since(mark)
+    tr = c.trace(mark)
+    problems = []
+    others = sorted({S(rx.msg.state).name for rx in rxs if isinstance(rx.msg, fp.Status)} - {latched.name})
+    if others:
+        problems.append(f"left {latched.name}: Status {', '.join(others)} (after a Stop, a Setpoint)")
+    if info is None:
+        problems.append(f"GetInfo not answered in {latched.name}")
+    if synced is None:
+        problems.append(f"TimeSyncRequest not answered in {latched.name}")
+    if any(_watchdog_fault(rx.msg) for rx in rxs):
+        problems.append(f"the watchdog tripped in {latched.name} (disarmed there)")
+    for s in range(c.n):
+        if np.any(tr.has(s, F.DIRECT)):
+            problems.append(f"servo {s}: DIRECT after a Setpoint in {latched.name}")
+        col = tr.command_mm[:, s]
+        col = col[np.isfinite(col)]
+        if len(col) and float(np.ptp(col)) > 2 * RAW_MM:
+            problems.append(f"servo {s}: the command moved {np.ptp(col):.2f} mm while latched")
+    rate, _ = status_rate(c.since_clock(mark), o.telemetry_rate_hz, c.n)
+    if not abs(rate / STATUS_HZ - 1) <= STATUS_RATE_TOLERANCE:
+        problems.append(f"Status at {rate:.1f} Hz in {latched.name} ({STATUS_HZ} Hz configured)")
+    return Outcome(
+        not problems,
+        latched.name,
+        f"still {latched.name} after Stop and Setpoint; GetInfo, time sync served; no watchdog trip; "
+        f"Status {STATUS_HZ} Hz",
+        detail="; ".join(problems) or f"Status {rate:.1f} Hz on the device clock, every one {latched.name}",
     )
 
 

@@ -16,19 +16,23 @@ from hal.conformance.context import (
     HOST_JITTER_S,
     HOST_RATE_MIN_SOAK_S,
     ODOMETRY_BACKWARD_MM,
+    ODOMETRY_COAST_MM_S,
     ODOMETRY_HZ,
     ODOMETRY_RATE_TOLERANCE,
     ODOMETRY_RESET_AFTER_S,
     RATE_TOLERANCE,
     SAMPLE_CLOCK_EVERY,
     SOAK_TAIL_WAIT_S,
+    STATUS_HZ,
+    STATUS_RATE_TOLERANCE,
     Context,
     Outcome,
     Soak,
     ms,
 )
 from hal.conformance.host import HostDemand, Problems
-from hal.conformance.trace import Trace, decode_telemetry
+from hal.conformance.probe import Rx
+from hal.conformance.trace import Trace, decode_telemetry, status_rate
 
 __all__ = [
     "check_odometry",
@@ -132,7 +136,9 @@ def check_telemetry_rate(c: Context) -> Outcome:
     arrived = min(soak.arrived(c.n), default=0)
     # each shortfall as the seconds of stream a host that did not read in time would have cost
     problems = Problems()
-    if not abs(dev_rate / rate - 1) <= RATE_TOLERANCE:
+    if math.isnan(dev_rate):  # no host stall keeps a device from sending SampleClocks
+        problems.append("fewer than two SampleClocks over the soak: the device's rate cannot be timed")
+    elif not abs(dev_rate / rate - 1) <= RATE_TOLERANCE:
         problems.append("device clock rate", total_s=abs(dev_rate / rate - 1) * soak.seconds)
     if host_judged and not abs(host_rate / rate - 1) <= host_tolerance:
         problems.append("host clock rate", total_s=abs(host_rate / rate - 1) * soak.seconds)
@@ -284,16 +290,9 @@ def check_odometry(c: Context) -> Outcome:
     if back > ODOMETRY_BACKWARD_MM:
         problems.append(f"went back by {back:.1f} mm")
     if c.run is not None:
-        first = next(
-            (
-                rx
-                for rx in c.probe.since(c.run.mark)
-                if isinstance(rx.msg, fp.Odometry) and rx.device_s >= c.run.t0_s + ODOMETRY_RESET_AFTER_S
-            ),
-            None,
-        )
-        if first is not None and isinstance(first.msg, fp.Odometry) and abs(first.msg.distance_mm) > 1.0:
-            problems.append(f"not reset at Start: {first.msg.distance_mm:.1f} mm just after it")
+        reset = _odometry_reset(c.probe.since(c.run.mark), c.run.t0_s)
+        if reset is not None:
+            problems.append(reset)
     return Outcome(
         not problems,
         round(back, 2),
@@ -302,6 +301,53 @@ def check_odometry(c: Context) -> Outcome:
         unit="mm",
         detail=f"{len(od)} messages at {rate:.1f} Hz, {d[0]:.1f} → {d[-1]:.1f} mm; " + "; ".join(problems),
         host=problems.demand(),
+        window=soak.window,
+    )
+
+
+def _odometry_reset(rxs: list[Rx], t0_s: float) -> str | None:
+    """Whether the distance was reset at the Start from IDLE at `t0_s`: the first Odometry after it
+    within 1 mm of zero, or of where the robot could have rolled since (a robot still coasting from
+    the last run when a Start comes moves on at its speed); what is wrong, or None."""
+    od = [
+        (rx.device_s, rx.msg.distance_mm)
+        for rx in rxs
+        if isinstance(rx.msg, fp.Odometry) and rx.msg.event == fp.OdometryEvent.PERIODIC
+    ]
+    after = [(t, d) for t, d in od if t >= t0_s + ODOMETRY_RESET_AFTER_S]
+    before = [(t, d) for t, d in od if t < t0_s]
+    if not after:
+        return None
+    t1, d1 = after[0]
+    rolled_mm = ODOMETRY_COAST_MM_S * (t1 - t0_s)
+    dropped = bool(before) and abs(d1) < abs(before[-1][1]) - 1.0  # from the last run's distance
+    if abs(d1) <= 1.0 or (dropped and abs(d1) <= 1.0 + rolled_mm):
+        return None
+    return f"not reset at Start: {d1:.1f} mm {1e3 * (t1 - t0_s):.0f} ms after it"
+
+
+def check_status_rate(c: Context) -> Outcome:
+    """Status at the configured 50 Hz over the soak (RUNNING): the Status messages sent (Status.seq
+    counts them) per second of device time, timed by the telemetry samples between the first and
+    the last (`trace.status_rate`), so neither a host reading late nor a device clock running slow
+    against the host's moves it."""
+    soak = _soak(c)
+    p = c.probe
+    rxs = c.since_clock(p.mark_at(soak.end_host_s - soak.seconds), p.mark_at(soak.until_host_s))
+    rate, sent = status_rate(rxs, c.opts.telemetry_rate_hz, c.n)
+    received = sum(isinstance(rx.msg, fp.Status) for rx in soak.rxs)
+    ok = abs(rate / STATUS_HZ - 1) <= STATUS_RATE_TOLERANCE
+    return Outcome(
+        ok,
+        round(rate, 2) if math.isfinite(rate) else None,
+        f"{STATUS_HZ} Hz ± {STATUS_RATE_TOLERANCE:.0%} on the device clock",
+        unit="Hz",
+        detail=f"{sent} Status sent over the soak, {received} received"
+        + (
+            ""
+            if math.isfinite(rate)
+            else "; too few Status, or no SampleClock before the first, to time them"
+        ),
         window=soak.window,
     )
 

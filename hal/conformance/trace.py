@@ -7,6 +7,7 @@ check reads as "record, then judge".
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -17,7 +18,7 @@ from numpy.typing import NDArray
 import firmware_protocol as fp
 from hal.conformance.probe import Rx
 
-__all__ = ["Trace", "decode_telemetry", "fit_decay", "fit_phases"]
+__all__ = ["Trace", "decode_telemetry", "fit_decay", "fit_phases", "status_rate"]
 
 FloatArray = NDArray[np.float64]
 SEQ_BEHIND = 16  # a frame may arrive at most this many samples late
@@ -286,3 +287,28 @@ def fit_decay(
         alphas.append(best)
         residuals.append(rms(best))
     return alphas, residuals
+
+
+def status_rate(rxs: Sequence[Rx], rate_hz: float, n_servos: int) -> tuple[float, int]:
+    """Status messages per second of device time over `rxs`, and how many were sent (by their seq):
+    from the first Status to the last, timed by the telemetry samples that arrived between them
+    (a link delivers a device's frames in the order sent, so a Status came after the sample before
+    it), which a host's late reading or a device's slow clock cannot skew; from the first
+    SampleClock on (the samples before it have no index). NaN, 0 without two Status after it."""
+    clocks = [i for i, rx in enumerate(rxs) if isinstance(rx.msg, fp.SampleClock)]
+    if not clocks:
+        return math.nan, 0
+    at = [i for i, rx in enumerate(rxs) if isinstance(rx.msg, fp.Status) and i > clocks[0]]
+    if len(at) < 2:
+        return math.nan, 0
+    anchor = max(i for i in clocks if i < at[0])
+    first = decode_telemetry(rxs[anchor : at[0]], rate_hz, n_servos)
+    last = decode_telemetry(rxs[anchor : at[-1]], rate_hz, n_servos)
+    if not len(first.k) or not len(last.k) or last.k[-1] <= first.k[-1]:
+        return math.nan, 0
+    sent = 0
+    for a, b in itertools.pairwise(at):
+        prev, cur = rxs[a].msg, rxs[b].msg
+        assert isinstance(prev, fp.Status) and isinstance(cur, fp.Status)
+        sent += (cur.seq - prev.seq) % 256  # Status.seq counts every Status sent
+    return sent * rate_hz / float(last.k[-1] - first.k[-1]), sent

@@ -62,7 +62,10 @@ static const char USAGE[] =
     "      clear-fault-ignored ClearFault is acked but clears nothing\n"
     "      no-speed-clip      commands clipped to the travel only, not the speed limit\n"
     "      no-overcurrent     a current above its limit is flagged, never faulted\n"
-    "      ignore-duty        every wave runs at D = 0.5 whatever duty factor was staged\n";
+    "      ignore-duty        every wave runs at D = 0.5 whatever duty factor was staged\n"
+    "      stop-clears-latch  a Stop in FAULT or ESTOP returns to IDLE\n"
+    "      slow-status        Status at half the configured rate\n"
+    "      watchdog-any-range ConfigureWatchdog accepted whatever its timeout\n";
 
 static volatile sig_atomic_t stop_requested;
 static int link_fd = -1;   /* where bytes go: the pty master or the TCP client */
@@ -181,6 +184,9 @@ static void parse_faults(char *spec)
         else if (!strcmp(item, "no-speed-clip")) crawler_faults.no_speed_clip = 1;
         else if (!strcmp(item, "no-overcurrent")) crawler_faults.no_overcurrent = 1;
         else if (!strcmp(item, "ignore-duty")) crawler_faults.ignore_duty = 1;
+        else if (!strcmp(item, "stop-clears-latch")) crawler_faults.stop_clears_latch = 1;
+        else if (!strcmp(item, "slow-status")) crawler_faults.slow_status = 1;
+        else if (!strcmp(item, "watchdog-any-range")) crawler_faults.watchdog_any_range = 1;
         else die_usage("unknown fault (see --help)", item);
 #undef NEED_VALUE
         if ((!strcmp(item, "corrupt") || !strcmp(item, "drop-telemetry")) && value && number(value, item) < 1)
