@@ -121,6 +121,12 @@ def _summary(doc: dict[str, Any]) -> str:
         )
     elif host.get("error"):
         line += f"\nhost: {host['error']}"
+    rate, asked = doc.get("telemetry_rate_hz"), doc.get("asked_telemetry_rate_hz")
+    if rate and asked and rate < asked:
+        line += (
+            f"\ntelemetry at {rate} Hz: the device refused {asked} Hz as not dividing its control rate "
+            "(a control period of more than 1 ms, which the spec allows)"
+        )
     return line
 
 

@@ -4,7 +4,7 @@
 # Both with -std=c99 -Wall -Wextra -pedantic -Werror. Outputs are written under a temporary name
 # and renamed, so a firmware/run that starts while another one builds never runs half a file.
 # `make size` prints the Cortex-M image's flash and RAM; `make clean` removes build/ (`BUILD=DIR`
-# builds elsewhere).
+# builds elsewhere; `TICK_US=US` another control period, below).
 
 STRICT   := -std=c99 -Wall -Wextra -pedantic -Werror
 CORE     := core/fw.c core/osc.c bench/standin.c
@@ -16,7 +16,11 @@ ARM_CC   := arm-none-eabi-gcc
 ARM_SIZE := arm-none-eabi-size
 HAVE_ARM := $(shell command -v $(ARM_CC) >/dev/null 2>&1 && echo yes)
 
-BUILD     ?= build
+# TICK_US=500|1000|2000: the control period (the spec allows 0.5 to 2 ms; default 1 ms), built
+# under build/tick-US unless BUILD is given.
+TICK_US   ?=
+TICK_DEFS := $(if $(TICK_US),-DCRAWLER_TICK_US=$(TICK_US)u)
+BUILD     ?= build$(if $(TICK_US),/tick-$(TICK_US))
 POSIX_BIN := $(BUILD)/posix/crawler-fw-posix
 ARM_ELF   := $(BUILD)/mps2-an385/crawler-fw.elf
 # A Linux process may be stopped by the scheduler for a while: it catches up to 2 s of missed ticks
@@ -41,11 +45,11 @@ mps2-an385: $(ARM_ELF)
 
 $(POSIX_BIN): $(CORE) ports/posix/main.c $(HEADERS) Makefile
 	@mkdir -p $(dir $@)
-	$(CC) $(STRICT) -O2 $(POSIX_DEFS) $(INCLUDES) -o $@.$$$$ $(CORE) ports/posix/main.c && mv -f $@.$$$$ $@
+	$(CC) $(STRICT) -O2 $(POSIX_DEFS) $(TICK_DEFS) $(INCLUDES) -o $@.$$$$ $(CORE) ports/posix/main.c && mv -f $@.$$$$ $@
 
 $(ARM_ELF): $(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c ports/mps2-an385/link.ld $(HEADERS) Makefile
 	@mkdir -p $(dir $@)
-	$(ARM_CC) $(STRICT) $(ARM_FLAGS) $(MPS2_DEFS) $(INCLUDES) -nostartfiles --specs=nano.specs --specs=nosys.specs \
+	$(ARM_CC) $(STRICT) $(ARM_FLAGS) $(MPS2_DEFS) $(TICK_DEFS) $(INCLUDES) -nostartfiles --specs=nano.specs --specs=nosys.specs \
 		-T ports/mps2-an385/link.ld -Wl,--gc-sections -Wl,-Map=$(@:.elf=.map) -o $@.$$$$ \
 		$(CORE) ports/mps2-an385/board.c ports/mps2-an385/startup.c && mv -f $@.$$$$ $@
 	$(ARM_SIZE) $@

@@ -15,8 +15,15 @@
 #define CRAWLER_FW_VERSION_MINOR 0u
 #define CRAWLER_FW_VERSION_PATCH 0u
 
-/* The control period: the oscillator, limits, sampling and the watchdog run every tick. */
+/* The control period: the oscillator, limits, sampling and the watchdog run every tick. The spec
+ * allows 500 to 2000 us (`make TICK_US=500|2000`); a period that does not divide a second evenly
+ * would leave the 100 Hz Odometry and the telemetry rates without whole ticks. */
+#ifndef CRAWLER_TICK_US
 #define CRAWLER_TICK_US 1000u
+#endif
+#if CRAWLER_TICK_US < 500u || CRAWLER_TICK_US > 2000u || 10000u % CRAWLER_TICK_US != 0u
+#error "CRAWLER_TICK_US: the spec allows 500..2000 us, and 100 Hz Odometry needs it to divide 10 ms"
+#endif
 
 /* Ring buffer sizes (powers of two). RX holds what arrives between two polls; TX holds about
  * 40 ms of telemetry at 1 kHz × 2 servos, so a slow link loses frames only after that. */

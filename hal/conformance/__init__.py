@@ -71,6 +71,8 @@ class Report:
     checks: list[CheckResult] = field(default_factory=list)
     info: dict[str, Any] | None = None
     host: dict[str, Any] = field(default_factory=dict)  # HostMonitor.summary() over the whole run
+    telemetry_rate_hz: int | None = None  # the rate the checks ran at (below the asked one if refused)
+    asked_telemetry_rate_hz: int | None = None  # SuiteOptions.telemetry_rate_hz
 
     @property
     def passed(self) -> bool:
@@ -96,6 +98,8 @@ class Report:
             "device": self.device,
             "info": self.info,
             "host": self.host,
+            "telemetry_rate_hz": self.telemetry_rate_hz,
+            "asked_telemetry_rate_hz": self.asked_telemetry_rate_hz,
             "checks": [c.as_dict() for c in self.checks],
         }
 
@@ -190,6 +194,8 @@ def run_on_link(
                 on_result(result)
         if ctx.info is not None:
             report.info = ctx.info.fields_dict()
+            report.telemetry_rate_hz = ctx.telemetry_hz
+            report.asked_telemetry_rate_hz = opts.telemetry_rate_hz
     finally:
         _leave(ctx)
         probe.close()

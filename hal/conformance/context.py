@@ -29,6 +29,7 @@ PHASE_LIMIT_DEG = 0.5
 START_FIT_LIMIT_S = 500e-6
 START_LEAD_S = 0.6  # far enough ahead that a host's clock mapping never puts it in the device's past
 RATE_TOLERANCE = 0.01
+TELEMETRY_FALLBACK_HZ = (500, 250, 200, 100)  # divide every control rate of 0.5–2 ms periods
 HOST_RATE_MIN_SOAK_S = 5.0  # shorter soaks (--quick) report the host-clock rate without judging it
 HOST_JITTER_S = 0.02  # how far off a busy host may time the soak's first or last moment
 SOAK_TAIL_WAIT_S = 0.25  # how long after the soak the host waits for the samples its window owes
@@ -196,7 +197,13 @@ class Context:
     first_run: Run | None = None  # the run they were fitted in
     soak: Soak | None = None
     telemetry_ack_mark: int | None = None  # where the setup's ConfigureTelemetry was acked
+    # the telemetry rate the device accepted: the suite's, or the highest of TELEMETRY_FALLBACK_HZ
+    # below it that divides a control rate the device refused it for (a 2 ms device: 500 Hz)
+    telemetry_hz: int = 0
     abort: str | None = None  # set when nothing after this can be judged (no device, wrong protocol)
+
+    def __post_init__(self) -> None:
+        self.telemetry_hz = self.telemetry_hz or self.opts.telemetry_rate_hz
 
     @property
     def n(self) -> int:
@@ -318,7 +325,7 @@ class Context:
         p = self.probe
         anchor = p.last_index(fp.SampleClock, since)
         rxs = p.since(since if anchor is None else anchor, until)
-        tr = decode_telemetry(rxs, self.opts.telemetry_rate_hz, self.n)
+        tr = decode_telemetry(rxs, self.telemetry_hz, self.n)
         if anchor is None or anchor == since:
             return tr
         first = p.since(since, since + 1)

@@ -184,7 +184,7 @@ def check_start_time(c: Context) -> Outcome:
     period_s = 1.0 / c.wave.frequency_hz
     c.sleep_until_device(run.t0_s + period_s + 0.05)
     tr = c.trace(run.mark)
-    sample_s = 1.0 / c.opts.telemetry_rate_hz
+    sample_s = 1.0 / c.telemetry_hz
     problems = []
     switches = [tr.switch(s, F.OSCILLATING, True) for s in range(c.n)]
     err_flags = math.nan

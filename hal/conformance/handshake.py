@@ -17,6 +17,7 @@ from hal.conformance.context import (
     MAX_GAP_SAMPLES,
     PHASE_LIMIT_DEG,
     STATUS_HZ,
+    TELEMETRY_FALLBACK_HZ,
     Context,
     F,
     Outcome,
@@ -110,14 +111,18 @@ def _setup(c: Context) -> list[str]:
             )
         )
     answers.append(p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=500))
-    mark = p.mark()
-    tel = p.command(
-        fp.ConfigureTelemetry,
-        o.ack_wait_s,
-        rate_hz=o.telemetry_rate_hz,
-        servo_mask=fp.ALL_SERVOS,
-        status_rate_hz=STATUS_HZ,
-    )
+    for rate in (o.telemetry_rate_hz, *(r for r in TELEMETRY_FALLBACK_HZ if r < o.telemetry_rate_hz)):
+        mark = p.mark()
+        tel = p.command(
+            fp.ConfigureTelemetry,
+            o.ack_wait_s,
+            rate_hz=rate,
+            servo_mask=fp.ALL_SERVOS,
+            status_rate_hz=STATUS_HZ,
+        )
+        c.telemetry_hz = rate
+        if not tel.nack(fp.NackCode.BAD_VALUE, 1):  # refused only as not dividing its control rate
+            break
     answers.append(tel)
     c.telemetry_ack_mark = mark
     p.sync_now(5)
@@ -140,7 +145,7 @@ def check_retry(c: Context) -> Outcome:
     acted on (so the test can see acting)."""
     p, o = c.probe, c.opts
     c.recover_idle()
-    fields = dict(rate_hz=o.telemetry_rate_hz, servo_mask=fp.ALL_SERVOS, status_rate_hz=STATUS_HZ)
+    fields = dict(rate_hz=c.telemetry_hz, servo_mask=fp.ALL_SERVOS, status_rate_hz=STATUS_HZ)
     cmd = fp.ConfigureTelemetry(seq=p.next_seq(), **fields)
     first = p.resend(cmd, o.ack_wait_s)
     time.sleep(0.2)

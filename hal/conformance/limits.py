@@ -208,12 +208,30 @@ def check_clipping(c: Context) -> Outcome:
     )
 
 
+def _unlatch_and_restore(c: Context, attempts: int = 3) -> list[str]:
+    """Out of the over-current FAULT with servo 0's limits back at its maxima. ConfigureLimits is
+    refused while latched, and a servo holding where a fault stopped it can draw more than the
+    lowered limit (ClearFault refused while the cause persists, or FAULT again a tick after it):
+    so EStop first (the motors unpowered, the current gone), ClearFault once it has settled, the
+    limits restored at once; again if the device latched before they were."""
+    p, o = c.probe, c.opts
+    left: list[str] = []
+    for _ in range(attempts):
+        p.send(fp.EStop())
+        p.wait_state({S.ESTOP}, 0.3)
+        time.sleep(0.2)
+        p.command(fp.ClearFault, o.ack_wait_s)
+        left = _restore(c, range(1))
+        if not left:
+            return []
+    return left
+
+
 def check_overcurrent(c: Context) -> Outcome:
     """Servo 0's current limit lowered to half of what it draws running the suite's wave: the
     device sends Fault OVERCURRENT (servo 0, the current in mA, above the limit), enters FAULT and
-    holds (the command still); ClearFault (after an EStop if a holding current keeps the cause)
-    and the limits restored."""
-    p, o = c.probe, c.opts
+    holds (the command still); then out of it (`_unlatch_and_restore`) with the limits restored."""
+    p = c.probe
     run = c.ensure_running(0.6)
     if run is None:
         return Outcome(False, None, "", detail="the suite's wave did not start")
@@ -265,12 +283,7 @@ def check_overcurrent(c: Context) -> Outcome:
             problems.append(f"servo {s}: the command moved {np.ptp(col):.2f} mm after the fault (hold)")
         if np.any(tr_after.has(s, F.OSCILLATING)):
             problems.append(f"servo {s}: still OSCILLATING after the fault")
-    cleared = p.command(fp.ClearFault, o.ack_wait_s)
-    if not isinstance(cleared.reply, fp.Ack):  # a holding current above the limit keeps the cause
-        p.send(fp.EStop())
-        time.sleep(0.05)
-        p.command(fp.ClearFault, o.ack_wait_s)
-    problems += _restore(c, range(1))
+    problems += _unlatch_and_restore(c)
     c.recover_idle()
     value = fault.msg.value if fault is not None and isinstance(fault.msg, fp.Fault) else None
     return Outcome(

@@ -91,7 +91,7 @@ def check_estop(c: Context) -> Outcome:
                 f"unpowered {ms(latency)} after the send",
                 events=[(sent_e, sent_e + latency, latency - limit_s)],
             )
-        elif latency < -(1.0 / o.telemetry_rate_hz + TRIP_EARLY_S):
+        elif latency < -(1.0 / c.telemetry_hz + TRIP_EARLY_S):
             # (the send's device time comes through the time syncs: on a loaded host that mapping
             # may put it up to TRIP_EARLY_S late, as the watchdog check allows; −3.1 ms was seen)
             # before it was sent: no device does that; its sample times or its clock are wrong
@@ -365,7 +365,7 @@ def check_latched(c: Context) -> Outcome:
         col = col[np.isfinite(col)]
         if len(col) and float(np.ptp(col)) > 2 * RAW_MM:
             problems.append(f"servo {s}: the command moved {np.ptp(col):.2f} mm while latched")
-    rate, _ = status_rate(c.since_clock(mark), o.telemetry_rate_hz, c.n)
+    rate, _ = status_rate(c.since_clock(mark), c.telemetry_hz, c.n)
     if not abs(rate / STATUS_HZ - 1) <= STATUS_RATE_TOLERANCE:
         problems.append(f"Status at {rate:.1f} Hz in {latched.name} ({STATUS_HZ} Hz configured)")
     return Outcome(

@@ -60,9 +60,7 @@ def _soak(c: Context) -> Soak:
     synced = p.sync_now()
     mark, bad0, t0 = p.mark(), p.frames_bad, time.monotonic()
     d0 = p.device_time(t0)
-    c.progress(
-        f"soak: {c.opts.soak_s:g} s of telemetry at {c.opts.telemetry_rate_hz} Hz, the oscillator running"
-    )
+    c.progress(f"soak: {c.opts.soak_s:g} s of telemetry at {c.telemetry_hz} Hz, the oscillator running")
     time.sleep(c.opts.soak_s)
     t1 = time.monotonic()
     synced = p.sync_now() and synced
@@ -74,7 +72,7 @@ def _soak(c: Context) -> Soak:
     mark1, bad1 = p.mark(), p.frames_bad
     rxs = p.since(mark, mark1)
     indices = [rx.msg.sample_index for rx in rxs if isinstance(rx.msg, fp.SampleClock)]
-    trace = decode_telemetry(rxs, c.opts.telemetry_rate_hz, c.n)
+    trace = decode_telemetry(rxs, c.telemetry_hz, c.n)
     dups, misplaced = _duplicates(c, trace, mark, mark1)
     c.soak = Soak(
         rxs,
@@ -100,14 +98,14 @@ def _duplicates(c: Context, trace: Trace, mark: int, mark1: int) -> tuple[list[i
         return list(trace.duplicates), list(trace.misplaced)
     p = c.probe
     if p.wait_for(lambda m: isinstance(m, fp.SampleClock), 1.0 + SOAK_TAIL_WAIT_S, mark1) is not None:
-        trace = decode_telemetry(p.since(mark, p.mark()), c.opts.telemetry_rate_hz, c.n)
+        trace = decode_telemetry(p.since(mark, p.mark()), c.telemetry_hz, c.n)
     return [d + u for d, u in zip(trace.duplicates, trace.unresolved, strict=True)], list(trace.misplaced)
 
 
 def _wait_for_samples(c: Context, since: int, device_s: float, deadline: float) -> float:
     """Host time when every servo's last sample before `device_s` (device clock) had arrived, waiting
     until `deadline` at most (then `deadline`)."""
-    p, rate = c.probe, c.opts.telemetry_rate_hz
+    p, rate = c.probe, c.telemetry_hz
     while True:
         tr = c.trace(max(since, p.mark() - 4 * SAMPLE_CLOCK_EVERY * c.n))  # the newest few hundred frames
         last = tr.time_s >= device_s - 1.0 / rate
@@ -124,7 +122,7 @@ def check_telemetry_rate(c: Context) -> Outcome:
     `Soak.slack` for where the window's edges fall). Rates measured between the first and the last
     sample received alone would pass a stream that stopped part-way through the soak."""
     soak = _soak(c)
-    rate = c.opts.telemetry_rate_hz
+    rate = c.telemetry_hz
     clocks = soak.trace.clocks
     dev_rate = host_rate = math.nan
     if len(clocks) >= 2 and clocks[-1][1] > clocks[0][1]:
@@ -202,7 +200,7 @@ def check_sample_clock(c: Context) -> Outcome:
     worst_t = max(gaps_t, default=0.0)
     if len(clocks) < 2:
         problems.append(f"{len(clocks)} SampleClock in {soak.seconds:.1f} s")
-    rate = c.opts.telemetry_rate_hz
+    rate = c.telemetry_hz
     if worst_k > SAMPLE_CLOCK_EVERY:  # (or a SampleClock frame the host let a buffer drop)
         problems.append(f"a gap of {worst_k} samples", total_s=(worst_k - SAMPLE_CLOCK_EVERY) / rate)
     if worst_t > 1.0 + 1.0 / rate:
@@ -244,7 +242,7 @@ def check_zero_loss(c: Context) -> Outcome:
     soak = _soak(c)
     tr = soak.inside()
     dups, misplaced = soak.duplicates, soak.misplaced
-    due, slack = soak.due(c.opts.telemetry_rate_hz), Soak.slack(c.opts.telemetry_rate_hz)
+    due, slack = soak.due(c.telemetry_hz), Soak.slack(c.telemetry_hz)
     lost = [max(inside, due - slack - got) for inside, got in zip(tr.lost, soak.arrived(c.n), strict=True)]
     # (a misplaced frame's sample is a hole, counted in lost already)
     total = sum(lost) + sum(dups) + soak.bad_frames
@@ -252,7 +250,7 @@ def check_zero_loss(c: Context) -> Outcome:
     # left the seq unable to place; a sample sent twice, a bad frame or a restart are not
     host = None
     if total and not sum(dups) and not soak.bad_frames and not soak.restarted and len(tr.k):
-        host = HostDemand(total_s=max(lost) / c.opts.telemetry_rate_hz)
+        host = HostDemand(total_s=max(lost) / c.telemetry_hz)
     return Outcome(
         total == 0 and len(tr.k) > 0 and not soak.restarted,
         total,
@@ -334,7 +332,7 @@ def check_status_rate(c: Context) -> Outcome:
     soak = _soak(c)
     p = c.probe
     rxs = c.since_clock(p.mark_at(soak.end_host_s - soak.seconds), p.mark_at(soak.until_host_s))
-    rate, sent = status_rate(rxs, c.opts.telemetry_rate_hz, c.n)
+    rate, sent = status_rate(rxs, c.telemetry_hz, c.n)
     received = sum(isinstance(rx.msg, fp.Status) for rx in soak.rxs)
     ok = abs(rate / STATUS_HZ - 1) <= STATUS_RATE_TOLERANCE
     return Outcome(
