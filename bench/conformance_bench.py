@@ -30,9 +30,10 @@ from tests.c_firmware import C_ALSO, C_FAULTS, firmware  # noqa: E402
 from tests.emulator import emulator  # noqa: E402
 from tests.test_conformance import BROKEN, broken, conformance, failed  # noqa: E402
 
-# A fault that two checks cover: the late watchdog is late in DIRECT too (801 ms after the last
-# Heartbeat, against 200 configured), which watchdog_direct judges since it reads the device clock.
-ALSO = {"late-watchdog": ("watchdog_direct",)}
+# Faults that two checks cover: the late watchdog is late in DIRECT too (801 ms after the last
+# Heartbeat, against 200 configured), which watchdog_direct judges since it reads the device clock;
+# Status at half its rate is so in FAULT too, which latched_state times.
+ALSO = {"late-watchdog": ("watchdog_direct",), "slow-status": ("latched_state",)}  # the Status rate in FAULT
 
 
 def main() -> int:
@@ -79,6 +80,20 @@ def _c_faults(args: tuple[str, ...]) -> bool:
     bad = sorted(failed(doc))
     print(f"{'C firmware':<20} exit {code}  failed {bad or 'none'}  {base_s:5.1f} s (baseline)")
     ok = code == 0 and not bad
+    for tick_us in (500, 2000):  # the other control periods the spec allows: every check passes
+        t0 = time.monotonic()
+        with firmware("posix", "--tick-us", str(tick_us)) as uri:
+            code, doc = conformance(uri, *args)
+        bad = sorted(failed(doc))
+        good = code == 0 and not bad
+        ok &= good
+        print(
+            f"C --tick-us {tick_us:<15} exit {code}  failed {bad or 'none'}  {time.monotonic() - t0:5.1f} s  "
+            f"telemetry {doc.get('telemetry_rate_hz')} Hz  {'ok' if good else 'WRONG: expected none'}"
+        )
+        for c in doc["checks"]:
+            if not c["passed"]:
+                print(f"    {c['name']}: {c['detail']}")
     for fault, check, _ in C_FAULTS:
         t0 = time.monotonic()
         with firmware("posix", "--fault", fault) as uri:

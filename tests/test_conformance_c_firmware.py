@@ -57,6 +57,29 @@ def test_a_c_firmware_broken_on_purpose_fails_the_check_that_covers_it(
     assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
 
 
+# what a control period changes: where a Start lands, the phase, the sampling, the trip, the limits
+PERIOD_CHECKS = [
+    "start_at_device_time", "phase_first_cycle", "telemetry_rate", "status_rate", "duty_factor",
+    "commands_clipped", "watchdog",
+]  # fmt: skip
+
+
+def test_the_c_firmware_conforms_with_a_2_ms_control_period() -> None:
+    """The spec allows a control period of 0.5 to 2 ms. Built for 2 ms (`--tick-us 2000`), the
+    firmware refuses 1 kHz telemetry (it does not divide its 500 Hz control rate), the suite runs at
+    500 Hz, and every check that the period touches passes (bench/conformance_bench.py runs the
+    whole table at 0.5 and 2 ms)."""
+    from hal.conformance import SuiteOptions, run_suite
+
+    with firmware("posix", "--tick-us", "2000") as uri:
+        report = run_suite(uri, SuiteOptions(soak_s=1.0, host_allowance_s=0.040), only=PERIOD_CHECKS)
+    doc = report.as_dict()
+    assert doc["telemetry_rate_hz"] == 500 and doc["asked_telemetry_rate_hz"] == 1000
+    assert {c["name"] for c in doc["checks"]} == {"handshake", *PERIOD_CHECKS}
+    failed = {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"] and not c["inconclusive"]}
+    assert not failed, failed
+
+
 STREAMS = "telemetry_rate,telemetry_zero_loss,sample_clock_cadence"
 
 

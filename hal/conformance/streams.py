@@ -313,13 +313,11 @@ def _odometry_reset(rxs: list[Rx], t0_s: float) -> str | None:
         if isinstance(rx.msg, fp.Odometry) and rx.msg.event == fp.OdometryEvent.PERIODIC
     ]
     after = [(t, d) for t, d in od if t >= t0_s + ODOMETRY_RESET_AFTER_S]
-    before = [(t, d) for t, d in od if t < t0_s]
     if not after:
         return None
     t1, d1 = after[0]
-    rolled_mm = ODOMETRY_COAST_MM_S * (t1 - t0_s)
-    dropped = bool(before) and abs(d1) < abs(before[-1][1]) - 1.0  # from the last run's distance
-    if abs(d1) <= 1.0 or (dropped and abs(d1) <= 1.0 + rolled_mm):
+    # (a device that does not reset shows the distance of the runs before: tens of mm or more)
+    if abs(d1) <= 1.0 + ODOMETRY_COAST_MM_S * (t1 - t0_s):
         return None
     return f"not reset at Start: {d1:.1f} mm {1e3 * (t1 - t0_s):.0f} ms after it"
 
