@@ -21,6 +21,9 @@ import argparse
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
+from functools import partial
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +39,39 @@ from tests.test_conformance import BROKEN, broken, conformance, failed  # noqa: 
 ALSO = {"late-watchdog": ("watchdog_direct",), "slow-status": ("latched_state",)}  # the Status rate in FAULT
 
 
+def _grade(
+    label: str,
+    device: Callable[[], AbstractContextManager[str]],
+    args: tuple[str, ...],
+    want: set[str],
+    base_s: float | None = None,
+) -> tuple[bool, float]:
+    """The whole table on the device `device()` opens (its URI): whether exactly `want` failed (an
+    empty `want`: whether it conforms), and the run's wall time. Prints one line, and the detail of
+    every check that failed unexpected."""
+    t0 = time.monotonic()
+    with device() as uri:
+        code, doc = conformance(uri, *args)
+    wall_s = time.monotonic() - t0
+    got = failed(doc)
+    good = code == 1 and got == want if want else code == 0 and not got
+    verdict = "ok" if good else f"WRONG: expected {f'only {sorted(want)}' if want else 'none'}"
+    ratio = f" ({wall_s / base_s:.2f}×)" if base_s else " (baseline)" if not want else ""
+    rate = doc.get("telemetry_rate_hz")
+    shown = sorted(got) or "none"
+    print(f"{label:<30} exit {code}  failed {shown}  {wall_s:5.1f} s{ratio}  {rate} Hz  {verdict}")
+    for c in doc["checks"]:
+        if not c["passed"] and c["name"] not in want:
+            print(f"    {c['name']}: {c['detail']}")
+    return good, wall_s
+
+
+@contextmanager
+def _virtual(tmp: Path) -> Iterator[str]:
+    with emulator(tmp, "--serial", "--speed", "1") as emu:
+        yield emu.uri
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -44,70 +80,25 @@ def main() -> int:
     parser.add_argument("--no-c", action="store_true", help="leave out the C firmware's faults")
     opts = parser.parse_args()
     args = ("--soak", f"{opts.soak:g}", "--host-allowance", "40")
-    ok = True
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.monotonic()
-        with emulator(Path(tmp), "--serial", "--speed", "1") as emu:
-            code, doc = conformance(emu.uri, *args)
-        base_s = time.monotonic() - t0
-    bad = sorted(failed(doc))
-    print(f"{'virtual firmware':<20} exit {code}  failed {bad or 'none'}  {base_s:5.1f} s (baseline)")
-    ok &= code == 0 and not bad
+        ok, base_s = _grade("virtual firmware", partial(_virtual, Path(tmp)), args, set())
     for kind, check, _ in BROKEN:
-        t0 = time.monotonic()
-        with broken(kind) as uri:
-            code, doc = conformance(uri, *args)
-        wall_s = time.monotonic() - t0
-        got = failed(doc)
         want = {check, *ALSO.get(kind, ())}
-        verdict = "ok" if code == 1 and got == want else f"WRONG: expected only {sorted(want)}"
-        ok &= verdict == "ok"
-        ratio = wall_s / base_s
-        print(f"{kind:<20} exit {code}  failed {sorted(got)}  {wall_s:5.1f} s ({ratio:.2f}×)  {verdict}")
-        for c in doc["checks"]:
-            if not c["passed"] and c["name"] not in want:
-                print(f"    {c['name']}: {c['detail']}")
-    if not opts.no_c:
-        ok &= _c_faults(args)
-    return 0 if ok else 1
-
-
-def _c_faults(args: tuple[str, ...]) -> bool:
-    t0 = time.monotonic()
-    with firmware("posix") as uri:
-        code, doc = conformance(uri, *args)
-    base_s = time.monotonic() - t0
-    bad = sorted(failed(doc))
-    print(f"{'C firmware':<20} exit {code}  failed {bad or 'none'}  {base_s:5.1f} s (baseline)")
-    ok = code == 0 and not bad
+        ok &= _grade(kind, partial(broken, kind), args, want, base_s)[0]
+    if opts.no_c:
+        return 0 if ok else 1
+    good, base_s = _grade("C firmware", partial(firmware, "posix"), args, set())
+    ok &= good
     for tick_us in (500, 2000):  # the other control periods the spec allows: every check passes
-        t0 = time.monotonic()
-        with firmware("posix", "--tick-us", str(tick_us)) as uri:
-            code, doc = conformance(uri, *args)
-        bad = sorted(failed(doc))
-        good = code == 0 and not bad
+        device = partial(firmware, "posix", "--tick-us", str(tick_us))
+        good, _ = _grade(f"C --tick-us {tick_us}", device, args, set())
         ok &= good
-        print(
-            f"C --tick-us {tick_us:<15} exit {code}  failed {bad or 'none'}  {time.monotonic() - t0:5.1f} s  "
-            f"telemetry {doc.get('telemetry_rate_hz')} Hz  {'ok' if good else 'WRONG: expected none'}"
-        )
-        for c in doc["checks"]:
-            if not c["passed"]:
-                print(f"    {c['name']}: {c['detail']}")
     for fault, check, _ in C_FAULTS:
-        t0 = time.monotonic()
-        with firmware("posix", "--fault", fault) as uri:
-            code, doc = conformance(uri, *args)
-        wall_s = time.monotonic() - t0
-        got = failed(doc)
         want = {check, *C_ALSO.get(fault, ())}
-        verdict = "ok" if code == 1 and got == want else f"WRONG: expected only {sorted(want)}"
-        ok &= verdict == "ok"
-        print(f"C --fault {fault:<18} exit {code}  failed {sorted(got)}  {wall_s:5.1f} s  {verdict}")
-        for c in doc["checks"]:
-            if not c["passed"] and c["name"] not in want:
-                print(f"    {c['name']}: {c['detail']}")
-    return ok
+        device = partial(firmware, "posix", "--fault", fault)
+        good, _ = _grade(f"C --fault {fault}", device, args, want, base_s)
+        ok &= good
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
