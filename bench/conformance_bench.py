@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))  # the devices and the table of broken firmwares l
 
 from tests.c_firmware import C_ALSO, C_FAULTS, firmware  # noqa: E402
 from tests.emulator import emulator  # noqa: E402
-from tests.test_conformance import BROKEN, broken, conformance, failed  # noqa: E402
+from tests.test_conformance import BENCH_BROKEN, BROKEN, broken, conformance, failed  # noqa: E402
 
 # Faults that two checks cover: the late watchdog is late in DIRECT too (801 ms after the last
 # Heartbeat, against 200 configured), which watchdog_direct judges since it reads the device clock;
@@ -82,7 +82,7 @@ def main() -> int:
     args = ("--soak", f"{opts.soak:g}", "--host-allowance", "40")
     with tempfile.TemporaryDirectory() as tmp:
         ok, base_s = _grade("virtual firmware", partial(_virtual, Path(tmp)), args, set())
-    for kind, check, _ in BROKEN:
+    for kind, check, _ in [*BROKEN, *BENCH_BROKEN]:
         want = {check, *ALSO.get(kind, ())}
         ok &= _grade(kind, partial(broken, kind), args, want, base_s)[0]
     if opts.no_c:

@@ -151,6 +151,41 @@ class SlowStatus(VirtualFirmware):
             self.cfg.status_hz = configured
 
 
+class NoCommBit(VirtualFirmware):
+    """Drops bad frames as it should but never sets the fault bit COMM."""
+
+    def service(self, wait_s: float) -> None:
+        super().service(wait_s)
+        self.faults &= ~fp.FaultFlags.COMM
+
+
+class AnyTelemetryRate(VirtualFirmware):
+    """Acks a telemetry rate that does not divide its control rate (and keeps the rate it had)."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        if (
+            isinstance(msg, fp.ConfigureTelemetry)
+            and msg.rate_hz
+            and round(1 / (msg.rate_hz * self.dt)) * (msg.rate_hz * self.dt) != 1.0
+        ):
+            self._send(fp.Ack(command_id=fp.ConfigureTelemetry.ID, seq=msg.seq))
+            return
+        super()._handle(msg)
+
+
+class LateStartWaits(VirtualFirmware):
+    """Compares start times unsigned: a Start a little in the past waits for the clock to wrap
+    (about 71 minutes), where the spec commits it at once."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        super()._handle(msg)
+        if isinstance(msg, fp.Start) and msg.start_time_us and self.pending_start is not None:
+            at, mask = self.pending_start
+            late_s = (round(self.now_s * 1e6) - msg.start_time_us) % (1 << 32) * 1e-6
+            if 0 < late_s <= 1.0:
+                self.pending_start = (at + (1 << 32) * 1e-6 - late_s, mask)
+
+
 class CorruptingPort(PtyPort):
     """Flips one bit in every 400th Telemetry frame it sends (the CRC then fails at the host)."""
 
@@ -213,6 +248,9 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "ignores-duty": IgnoresDuty,
     "stop-clears-latch": StopClearsLatch,
     "slow-status": SlowStatus,
+    "no-comm-bit": NoCommBit,
+    "any-telemetry-rate": AnyTelemetryRate,
+    "late-start-waits": LateStartWaits,
     "corrupts-telemetry": VirtualFirmware,
     "mutes-telemetry": VirtualFirmware,
     "early-sample-clock": VirtualFirmware,

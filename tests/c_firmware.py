@@ -78,4 +78,4 @@ C_ALSO: dict[str, tuple[str, ...]] = {
         "watchdog",
     ),
 }
-QUICK = ("no-speed-clip", "no-overcurrent", "ignore-duty")
+QUICK = ("no-overcurrent", "ignore-duty", "slow-status")  # the virtual quick set has no-speed-clip

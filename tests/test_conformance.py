@@ -85,10 +85,6 @@ def test_the_virtual_firmware_passes_every_check(tmp_path: Path) -> None:
 
 # Each broken firmware: the check that covers it, and the checks beside it that meet the same fault.
 BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
-    # StageShape is never acked: the checks that stage an oscillator must still run it and judge it
-    ("silent-stage-shape", "acked_within_10ms", ("start_at_device_time", "phase_first_cycle")),
-    # a repeat is carried out again: only the retry can tell; fresh commands are answered as ever
-    ("retry-acts-twice", "retry_answered_once", ("acked_within_10ms",)),
     # the watchdog trips late: ClearFault from the FAULT it leaves latched still works
     ("late-watchdog", "watchdog", ("clear_fault",)),
     # EStop ignored: the watchdog's latch and its ClearFault are not the EStop's
@@ -97,21 +93,34 @@ BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
     ("no-direct-watchdog", "watchdog_direct", ("direct_setpoints", "watchdog")),
     # commands clipped to the travel only: the travel half of the same check, and Setpoints, are fine
     ("no-speed-clip", "commands_clipped", ("direct_setpoints",)),
-    # over-current flagged, never faulted: the other latches (watchdog) and their ClearFault work
-    ("no-overcurrent", "overcurrent_faults", ("clear_fault",)),
-    # every wave a pure sinusoid: a wave at D = 0.5 starts and keeps its phase as ever
-    ("ignores-duty", "duty_factor", ("phase_first_cycle",)),
     # a Stop undoes a latch: the latch itself (the watchdog's) and ClearFault are as ever
     ("stop-clears-latch", "latched_state", ("watchdog", "clear_fault")),
-    # Status at half its rate: the device's clock and time syncs are right
-    ("slow-status", "status_rate", ("time_sync",)),
     # one bad Telemetry frame in 400: the soak's rate and SampleClock cadence stay right
     ("corrupts-telemetry", "telemetry_zero_loss", ("telemetry_rate", "sample_clock_cadence")),
 ]
 
 
+# More, each failing one check, that only bench/conformance_bench.py runs (the tests' time goes to
+# those above; the C firmware's quick subset in tests/test_conformance_c_firmware.py breaks the
+# over-current, duty and Status rules).
+BENCH_BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
+    # StageShape is never acked: the checks that stage an oscillator must still run it and judge it
+    ("silent-stage-shape", "acked_within_10ms", ("start_at_device_time", "phase_first_cycle")),
+    # a repeat is carried out again: only the retry can tell; fresh commands are answered as ever
+    ("retry-acts-twice", "retry_answered_once", ("acked_within_10ms",)),
+    # over-current flagged, never faulted: the other latches (watchdog) and their ClearFault work
+    ("no-overcurrent", "overcurrent_faults", ("clear_fault",)),
+    # every wave a pure sinusoid: a wave at D = 0.5 starts and keeps its phase as ever
+    ("ignores-duty", "duty_factor", ("phase_first_cycle",)),
+    # Status at half its rate: the device's clock and time syncs are right
+    ("slow-status", "status_rate", ("time_sync",)),
+    ("no-comm-bit", "garbage_and_unknown_ids", ()),
+    ("any-telemetry-rate", "limits_refused", ()),
+    ("late-start-waits", "start_late_commits", ()),
+]
+
 # judged on the device's own record, not on its timing: these run beside the real-time group
-UNTIMED = {"no-speed-clip", "no-overcurrent", "ignores-duty", "stop-clears-latch", "slow-status"}
+UNTIMED = {"no-speed-clip", "stop-clears-latch"}
 
 
 @pytest.mark.parametrize(
@@ -234,4 +243,4 @@ def test_over_can_the_frame_level_checks_use_can_frames(tmp_path: Path) -> None:
         code, doc = conformance(emu.uri, "--only", "garbage_and_unknown_ids,retry_answered_once", *SUITE_ARGS)
     assert code == 0, [c for c in doc["checks"] if not c["passed"]]
     garbage = next(c for c in doc["checks"] if c["name"] == "garbage_and_unknown_ids")
-    assert garbage["measured"].startswith("5/5 Nacks")
+    assert garbage["measured"].startswith("7/7 Nacks")  # no COBS or CRC on CAN; the two watchdog ranges

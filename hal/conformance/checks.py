@@ -40,6 +40,7 @@ from hal.conformance.drive import (
     check_limits,
     check_phase,
     check_setpoint,
+    check_start_late,
     check_start_time,
     check_stop_decay,
 )
@@ -71,6 +72,7 @@ CHECKS: tuple[Check, ...] = (
     Check("handshake", SEC_INFO, check_handshake),
     Check("retry_answered_once", SEC_ACKS, check_retry),
     Check("limits_refused", SEC_LIMITS, check_limits, fp.Capability.OSCILLATOR),
+    Check("start_late_commits", SEC_START, check_start_late, fp.Capability.OSCILLATOR),
     Check("direct_setpoints", SEC_DIRECT, check_setpoint, fp.Capability.DIRECT_SETPOINT),
     Check("watchdog_direct", SEC_WATCHDOG, check_watchdog_direct, fp.Capability.DIRECT_SETPOINT),
     Check("commands_clipped", SEC_CLIP, check_clipping, fp.Capability.DIRECT_SETPOINT),

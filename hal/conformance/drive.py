@@ -13,10 +13,13 @@ import numpy as np
 import firmware_protocol as fp
 from hal.conformance.context import (
     ALPHA_TOLERANCE,
+    MAX_CONTROL_PERIOD_S,
     PHASE_LIMIT_DEG,
     SETPOINT_LIMIT_MM,
     START_FIT_LIMIT_S,
     START_LEAD_S,
+    STATUS_HZ,
+    TRIP_EARLY_S,
     Context,
     F,
     Outcome,
@@ -32,11 +35,14 @@ __all__ = [
     "check_limits",
     "check_phase",
     "check_setpoint",
+    "check_start_late",
     "check_start_time",
     "check_stop_decay",
     "falling_share",
 ]
 
+LATE_START_S = 0.5  # inside the second a late Start commits at once
+ODD_TELEMETRY_HZ = 7  # a rate no control rate of 500, 1000 or 2000 Hz is a whole multiple of
 DUTIES = (0.3, 0.7)  # staged on alternate servos: a device that runs 1 − D fails as one that runs 0.5
 DUTY_TOLERANCE = 0.01  # of the period; the crossings are timed to a fraction of a sample
 DUTY_ALPHA_PER_S = 50.0  # the amplitude within 1e-6 of its target 0.3 s after the Start
@@ -46,8 +52,9 @@ DUTY_PERIODS = 2
 
 def check_limits(c: Context) -> Outcome:
     """Start beyond a servo's travel or speed, and ConfigureLimits above DeviceLimits, are refused with
-    Nack LIMIT naming the servo; a Start 2 s in the past with Nack TIME_PAST; a deferred Start is
-    cancelled by a Stop sent before its time; and nothing moves."""
+    Nack LIMIT naming the servo; telemetry at 7 Hz (it divides no control rate) with Nack BAD_VALUE
+    detail 1; a Start 2 s in the past with Nack TIME_PAST; a deferred Start is cancelled by a Stop
+    sent before its time; and nothing moves."""
     p, o = c.probe, c.opts
     assert c.wave is not None
     c.recover_idle()
@@ -123,6 +130,11 @@ def check_limits(c: Context) -> Outcome:
                 0,
             )
         )
+    # A telemetry rate that divides no control rate of 0.5, 1 or 2 ms (nor any not a multiple of 7 Hz)
+    streams = dict(servo_mask=fp.ALL_SERVOS, status_rate_hz=STATUS_HZ)
+    odd_rate = p.command(fp.ConfigureTelemetry, o.ack_wait_s, rate_hz=ODD_TELEMETRY_HZ, **streams)
+    if isinstance(odd_rate.reply, fp.Ack):  # the device took it: the suite's own rate back
+        p.command(fp.ConfigureTelemetry, o.ack_wait_s, rate_hz=c.telemetry_hz, **streams)
     # A Start 2 s behind the device clock, beyond the second a late Start may be: TIME_PAST.
     past_us = round((p.device_now_s() - 2.0) * 1e6) % (1 << 32) or 1
     past = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=past_us)
@@ -148,6 +160,11 @@ def check_limits(c: Context) -> Outcome:
         for what, a, servo in results
         if not a.nack(fp.NackCode.LIMIT, servo)
     ]
+    if not odd_rate.nack(fp.NackCode.BAD_VALUE, 1):
+        problems.append(
+            f"ConfigureTelemetry at {ODD_TELEMETRY_HZ} Hz: {odd_rate.describe()} (expected Nack BAD_VALUE "
+            "detail 1: it divides no control rate)"
+        )
     if not past.nack(fp.NackCode.TIME_PAST):
         problems.append(f"Start 2 s in the past: {past.describe()} (expected Nack TIME_PAST)")
     if not isinstance(deferred.reply, fp.Ack):
@@ -164,7 +181,8 @@ def check_limits(c: Context) -> Outcome:
     return Outcome(
         bool(results) and not problems,
         f"{refused}/{len(results)} refused with Nack LIMIT (servo named), the past Start "
-        f"{'refused' if past.nack(fp.NackCode.TIME_PAST) else 'not refused'}; "
+        f"{'refused' if past.nack(fp.NackCode.TIME_PAST) else 'not refused'}, {ODD_TELEMETRY_HZ} Hz "
+        f"telemetry {'refused' if odd_rate.nack(fp.NackCode.BAD_VALUE, 1) else 'not refused'}; "
         f"moved: {'yes' if moved_state or oscillating else 'no'}",
         "every one refused, nothing moves",
         detail="; ".join(problems + notes)
@@ -218,6 +236,54 @@ def check_start_time(c: Context) -> Outcome:
         unit="µs",
         detail=f"first OSCILLATING sample {err_flags * 1e6:+.0f} µs after the requested time "
         f"(samples {first_k}); " + "; ".join(problems),
+    )
+
+
+def check_start_late(c: Context) -> Outcome:
+    """A Start 0.5 s behind the device clock (inside the second a late Start may be): Acked, and it
+    commits at once: RUNNING, and every servo's first OSCILLATING sample the same one, between the
+    send and the Ack's arrival (both mapped onto the device clock by the time syncs, 20 ms allowed
+    for that mapping on a loaded host) plus two control periods and a sample."""
+    p, o = c.probe, c.opts
+    c.recover_idle()
+    c.stage()
+    p.sync_now()
+    mark = p.mark()
+    late_us = round((p.device_now_s() - LATE_START_S) * 1e6) % (1 << 32) or 1
+    ans = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=late_us)
+    running = p.wait_state({S.RUNNING}, 0.5, since=mark)
+    time.sleep(0.1)
+    tr = c.trace(mark)
+    c.recover_idle()
+    c.run = None
+    problems = []
+    if not ans.acked:
+        problems.append(f"{ans.describe()} (expected Ack: up to 1 s late commits at once)")
+    if not running:
+        problems.append("no Status RUNNING within 0.5 s")
+    first = [tr.switch(s, F.OSCILLATING, True) for s in range(c.n)]
+    starts = {int(tr.k[f[1]]) for f in first if f is not None}
+    lo = p.device_time(ans.sent_s) - TRIP_EARLY_S
+    answered = ans.sent_s + (ans.latency_s if ans.latency_s is not None else o.ack_wait_s)
+    hi = p.device_time(answered) + TRIP_EARLY_S + 2 * MAX_CONTROL_PERIOD_S + 1.0 / c.telemetry_hz
+    at = math.nan
+    if None in first or len(starts) != 1:
+        problems.append(f"first OSCILLATING samples {sorted(starts)} (every servo's the same one expected)")
+    else:
+        f0 = first[0]
+        assert f0 is not None
+        at = float(tr.time_s[f0[1]])
+        if not lo <= at <= hi:
+            problems.append(
+                f"the oscillators committed {1e3 * (at - lo - TRIP_EARLY_S):+.1f} ms after the send "
+                f"(expected between the send and the Ack, {1e3 * (hi - lo - 2 * TRIP_EARLY_S):.1f} ms later)"
+            )
+    return Outcome(
+        not problems,
+        round(1e3 * (at - lo - TRIP_EARLY_S), 2) if math.isfinite(at) else None,
+        f"a Start {LATE_START_S:g} s late Acked and committed on receipt (between the send and the Ack)",
+        unit="ms",
+        detail="; ".join(problems),
     )
 
 

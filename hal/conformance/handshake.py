@@ -357,13 +357,17 @@ def check_garbage(c: Context) -> Outcome:
     """While the oscillator runs: garbage, bad CRC, bad COBS, unknown and device → host ids, bad
     lengths and out-of-range fields. Each answered exactly as the spec says (or not at all), and the
     oscillator undisturbed: no sample lost, OSCILLATING throughout, the phases of the commanded waves
-    in the cycle after equal to those in the cycle before (≤ 0.5°)."""
+    in the cycle after equal to those in the cycle before (≤ 0.5°); on serial, the bad frames set
+    the fault bit COMM (cleared by a ClearFault just before)."""
     p = c.probe
     assert c.wave is not None
     run = c.ensure_running(settled_s=0.3)
     if run is None:
         return Outcome(False, None, "", detail="the oscillator did not start")
     period_s = 1.0 / c.wave.frequency_hz
+    serial = hasattr(p.link, "port")
+    if serial:  # ClearFault while RUNNING clears COMM (and RESET), so that the bad frames set it anew
+        p.command(fp.ClearFault, c.opts.ack_wait_s)
     c.sleep_until_device(run.t0_s + period_s + 0.05)
     t_before = p.device_now_s()
     mark = p.mark()
@@ -412,6 +416,11 @@ def check_garbage(c: Context) -> Outcome:
     states = {S(rx.msg.state).name for rx in rxs if isinstance(rx.msg, fp.Status)}
     if states - {"RUNNING"}:
         problems.append(f"states seen {sorted(states)}")
+    comm = [rx for rx in rxs if isinstance(rx.msg, fp.Status) and rx.msg.faults & fp.FaultFlags.COMM]
+    if serial and not comm:
+        problems.append(
+            "no Status with the fault bit COMM after the bad frames (informational, but the spec's)"
+        )
     return Outcome(
         not problems,
         f"{len(expected) - len(missing)}/{len(expected)} Nacks as specified, "

@@ -91,7 +91,7 @@ RULES: tuple[Rule, ...] = (
     Rule("start_time_past", STATES, "a Start more than 1 s late (the signed 32-bit difference) refused Nack "
          "TIME_PAST", ("limits_refused",)),
     Rule("start_late_commits", STATES, "a Start up to 1 s late commits at once",
-         why_not=_gap("no check sends a Start less than a second in the past")),
+         ("start_late_commits",)),
     Rule("stop_decays", STATES, "Stop stops every servo whatever its mask: amplitudes decay at α (STOPPING), "
          "IDLE below 1 µm", ("stop_decays_at_alpha",)),
     Rule("stop_cancels_pending_start", STATES, "Stop cancels a Start not yet committed", ("limits_refused",)),
@@ -144,8 +144,7 @@ RULES: tuple[Rule, ...] = (
     Rule("telemetry_rate", STREAMS, "Telemetry at the configured rate, every sample", ("telemetry_rate",
                                                                                        "telemetry_zero_loss")),
     Rule("telemetry_rate_divides", STREAMS, "a rate that does not divide the control rate: Nack BAD_VALUE "
-         "(detail 1)", why_not=_gap("no check asks for such a rate, and DeviceInfo does not give the control "
-                                    "period to choose one")),
+         "(detail 1)", ("limits_refused",)),
     Rule("odometry", STREAMS, "(ODOMETRY) PERIODIC at 100 Hz in every state, distance since the last Start "
          "from IDLE", ("odometry_monotone",)),
     Rule("finish_line", STREAMS, "(FINISH_LINE) one event per run at the device time the sensor saw the "
@@ -164,7 +163,7 @@ RULES: tuple[Rule, ...] = (
     Rule("bad_frames_dropped", ANSWERS, "a bad CRC, bad COBS or over-long frame dropped; a running "
          "oscillator undisturbed", ("garbage_and_unknown_ids",)),
     Rule("bad_frames_comm_bit", ANSWERS, "and the fault bit COMM set (informational)",
-         why_not=_gap("the garbage check does not read the COMM bit")),
+         ("garbage_and_unknown_ids",)),
     # The waveform
     Rule("waveform_sinusoid", WAVEFORM, "x = a cos θ + o with the phase at 2πf; a and o reach A and O at α",
          ("start_at_device_time", "phase_first_cycle", "stop_decays_at_alpha")),
