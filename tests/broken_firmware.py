@@ -186,6 +186,15 @@ class LateStartWaits(VirtualFirmware):
                 self.pending_start = (at + (1 << 32) * 1e-6 - late_s, mask)
 
 
+class RestartOnRetarget(VirtualFirmware):
+    """Takes a Start while RUNNING as one from rest: the oscillators begin again at a = 0, φ = p."""
+
+    def _commit_start(self) -> None:
+        if self.state in (fp.DeviceState.RUNNING, fp.DeviceState.STOPPING):
+            self.state = fp.DeviceState.IDLE
+        super()._commit_start()
+
+
 class CorruptingPort(PtyPort):
     """Flips one bit in every 400th Telemetry frame it sends (the CRC then fails at the host)."""
 
@@ -251,6 +260,7 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "no-comm-bit": NoCommBit,
     "any-telemetry-rate": AnyTelemetryRate,
     "late-start-waits": LateStartWaits,
+    "restart-on-retarget": RestartOnRetarget,
     "corrupts-telemetry": VirtualFirmware,
     "mutes-telemetry": VirtualFirmware,
     "early-sample-clock": VirtualFirmware,

@@ -117,6 +117,7 @@ BENCH_BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
     ("no-comm-bit", "garbage_and_unknown_ids", ()),
     ("any-telemetry-rate", "limits_refused", ()),
     ("late-start-waits", "start_late_commits", ()),
+    ("restart-on-retarget", "start_while_running", ()),
 ]
 
 # judged on the device's own record, not on its timing: these run beside the real-time group

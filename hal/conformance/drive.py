@@ -34,6 +34,7 @@ __all__ = [
     "check_duty",
     "check_limits",
     "check_phase",
+    "check_retarget",
     "check_setpoint",
     "check_start_late",
     "check_start_time",
@@ -41,6 +42,8 @@ __all__ = [
     "falling_share",
 ]
 
+RETARGET_SETTLE_TAUS = 5.0  # the new amplitude within e^-5 (0.7 %) of its target
+RETARGET_AMPLITUDE_TOLERANCE = 0.025  # of the old amplitude: 5 % of the new
 LATE_START_S = 0.5  # inside the second a late Start commits at once
 ODD_TELEMETRY_HZ = 7  # a rate no control rate of 500, 1000 or 2000 Hz is a whole multiple of
 DUTIES = (0.3, 0.7)  # staged on alternate servos: a device that runs 1 − D fails as one that runs 0.5
@@ -314,6 +317,53 @@ def check_phase(c: Context) -> Outcome:
         + ", ".join(f"{x:.2f}°" for x in phases)
         + f" (staged {', '.join(f'{x:g}°' for x in c.wave.phases_deg)}), amplitudes "
         + ", ".join(f"{a:.3f} mm" for a in amps),
+    )
+
+
+def check_retarget(c: Context) -> Outcome:
+    """While RUNNING, the suite's wave staged again at half its amplitude and Started at once: Acked,
+    Status RUNNING throughout, and one cycle 5/α later the commanded waves at half the amplitude
+    (± 5 %) with the phases they ran on at (± 0.5°): a Start while running adopts the new targets
+    through α and keeps φ, where a restart from rest would put φ back to p at the new Start."""
+    p, o = c.probe, c.opts
+    assert c.wave is not None
+    w = c.wave
+    run = c.ensure_running(settled_s=0.4)
+    if run is None:
+        return Outcome(False, None, "", detail="the oscillator did not start")
+    half = Wave(round(w.amplitude_mm / 2, 2), w.frequency_hz, w.alpha_per_s, w.coupling_per_s, w.phases_deg)
+    mark = p.mark()
+    c.stage(half)
+    t1 = p.device_now_s()
+    ans = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    settle_s, period_s = RETARGET_SETTLE_TAUS / w.alpha_per_s, 1.0 / w.frequency_hz
+    c.sleep_until_device(t1 + settle_s + period_s + 0.05)
+    time.sleep(0.05)
+    after = c.trace(run.mark).between(t1 + settle_s, t1 + settle_s + period_s)
+    states = {S(rx.msg.state).name for rx in p.since(mark) if isinstance(rx.msg, fp.Status)}
+    c.recover_idle()
+    c.run = None
+    phases, amps = fit_phases(after, run.t0_s, w.frequency_hz, w.alpha_per_s)
+    problems = []
+    if not ans.acked:
+        problems.append(f"{ans.describe()} (expected Ack: a Start while RUNNING retargets)")
+    if states - {"RUNNING"}:
+        problems.append(f"states seen after the Start: {sorted(states)} (RUNNING throughout expected)")
+    off = [abs(wrap_deg(ph - w.phases_deg[s % len(w.phases_deg)])) for s, ph in enumerate(phases)]
+    ratio = [a / w.amplitude_mm for a in amps]
+    worst = max(off, default=math.nan)
+    if not worst <= PHASE_LIMIT_DEG:
+        problems.append(f"phases {', '.join(f'{x:.2f}°' for x in off)} off where they ran on")
+    if not all(abs(r - 0.5) <= RETARGET_AMPLITUDE_TOLERANCE for r in ratio):
+        problems.append(f"amplitudes {', '.join(f'{r:.3f}' for r in ratio)} of the old (0.5 staged)")
+    return Outcome(
+        not problems,
+        round(worst, 3) if math.isfinite(worst) else None,
+        f"≤ {PHASE_LIMIT_DEG}° from the phase it ran on; amplitude 0.5 ± {RETARGET_AMPLITUDE_TOLERANCE} "
+        "of the old; RUNNING throughout",
+        unit="°",
+        detail="; ".join(problems)
+        or f"amplitudes {', '.join(f'{r:.3f}' for r in ratio)} of the old, {settle_s:.2f} s after the Start",
     )
 
 

@@ -82,7 +82,7 @@ RULES: tuple[Rule, ...] = (
     Rule("start_from_idle", STATES, "from IDLE each oscillator starts at φ = p, a = 0, o at the measured "
          "position (a soft start through α)", ("start_at_device_time", "phase_first_cycle")),
     Rule("start_while_running", STATES, "a Start while RUNNING or STOPPING adopts the newly staged targets "
-         "smoothly", why_not=_gap("no check retargets a running oscillator")),
+         "smoothly", ("start_while_running",)),
     Rule("start_refused_limit", STATES, "Start refused Nack LIMIT (detail servo) beyond travel or speed",
          ("limits_refused",)),
     Rule("start_refused_nothing_staged", STATES, "Start refused Nack BAD_VALUE (detail servo) when a "
