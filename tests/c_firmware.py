@@ -74,6 +74,7 @@ C_ALSO: dict[str, tuple[str, ...]] = {
         "overcurrent_faults",
         "phase_first_cycle",
         "start_at_device_time",
+        "start_while_running",
         "stop_decays_at_alpha",
         "watchdog",
     ),

@@ -323,12 +323,14 @@ def check_phase(c: Context) -> Outcome:
 def check_retarget(c: Context) -> Outcome:
     """While RUNNING, the suite's wave staged again at half its amplitude and Started at once: Acked,
     Status RUNNING throughout, and one cycle 5/α later the commanded waves at half the amplitude
-    (± 5 %) with the phases they ran on at (± 0.5°): a Start while running adopts the new targets
-    through α and keeps φ, where a restart from rest would put φ back to p at the new Start."""
+    (± 5 %) and at the phases fitted over the cycle before the Start (± 0.5°): a Start while
+    running adopts the new targets through α and keeps φ, where a restart from rest would put φ
+    back to p at the new Start."""
     p, o = c.probe, c.opts
     assert c.wave is not None
     w = c.wave
-    run = c.ensure_running(settled_s=0.4)
+    period_s = 1.0 / w.frequency_hz
+    run = c.ensure_running(settled_s=period_s + 0.1)  # a whole cycle run before the retarget
     if run is None:
         return Outcome(False, None, "", detail="the oscillator did not start")
     half = Wave(round(w.amplitude_mm / 2, 2), w.frequency_hz, w.alpha_per_s, w.coupling_per_s, w.phases_deg)
@@ -336,20 +338,23 @@ def check_retarget(c: Context) -> Outcome:
     c.stage(half)
     t1 = p.device_now_s()
     ans = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=0)
-    settle_s, period_s = RETARGET_SETTLE_TAUS / w.alpha_per_s, 1.0 / w.frequency_hz
+    settle_s = RETARGET_SETTLE_TAUS / w.alpha_per_s
     c.sleep_until_device(t1 + settle_s + period_s + 0.05)
     time.sleep(0.05)
-    after = c.trace(run.mark).between(t1 + settle_s, t1 + settle_s + period_s)
+    tr = c.trace(run.mark)
+    before = tr.between(max(run.t0_s, t1 - period_s - 0.02), t1 - 0.02)
+    after = tr.between(t1 + settle_s, t1 + settle_s + period_s)
     states = {S(rx.msg.state).name for rx in p.since(mark) if isinstance(rx.msg, fp.Status)}
     c.recover_idle()
     c.run = None
+    ran, _ = fit_phases(before, run.t0_s, w.frequency_hz, w.alpha_per_s)
     phases, amps = fit_phases(after, run.t0_s, w.frequency_hz, w.alpha_per_s)
     problems = []
     if not ans.acked:
         problems.append(f"{ans.describe()} (expected Ack: a Start while RUNNING retargets)")
     if states - {"RUNNING"}:
         problems.append(f"states seen after the Start: {sorted(states)} (RUNNING throughout expected)")
-    off = [abs(wrap_deg(ph - w.phases_deg[s % len(w.phases_deg)])) for s, ph in enumerate(phases)]
+    off = [abs(wrap_deg(ph - r)) for ph, r in zip(phases, ran, strict=True)]
     ratio = [a / w.amplitude_mm for a in amps]
     worst = max(off, default=math.nan)
     if not worst <= PHASE_LIMIT_DEG:
