@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the devices and the table of broken firmwares live with the tests
 
-from tests.c_firmware import C_ALSO, C_FAULTS, firmware  # noqa: E402
+from tests.c_firmware import C_ALSO, C_FAULTS, C_MAY, firmware  # noqa: E402
 from tests.emulator import emulator  # noqa: E402
 from tests.test_conformance import BENCH_BROKEN, BROKEN, broken, conformance, failed  # noqa: E402
 
@@ -45,23 +45,24 @@ def _grade(
     args: tuple[str, ...],
     want: set[str],
     base_s: float | None = None,
+    may: tuple[str, ...] = (),
 ) -> tuple[bool, float]:
-    """The whole table on the device `device()` opens (its URI): whether exactly `want` failed (an
-    empty `want`: whether it conforms), and the run's wall time. Prints one line, and the detail of
-    every check that failed unexpected."""
+    """The whole table on the device `device()` opens (its URI): whether exactly `want` failed, with
+    perhaps some of `may` (an empty `want`: whether it conforms), and the run's wall time. Prints
+    one line, and the detail of every check that failed unexpected."""
     t0 = time.monotonic()
     with device() as uri:
         code, doc = conformance(uri, *args)
     wall_s = time.monotonic() - t0
     got = failed(doc)
-    good = code == 1 and got == want if want else code == 0 and not got
+    good = code == 1 and want <= got <= want | set(may) if want else code == 0 and not got
     verdict = "ok" if good else f"WRONG: expected {f'only {sorted(want)}' if want else 'none'}"
     ratio = f" ({wall_s / base_s:.2f}×)" if base_s else " (baseline)" if not want else ""
     rate = doc.get("telemetry_rate_hz")
     shown = sorted(got) or "none"
     print(f"{label:<30} exit {code}  failed {shown}  {wall_s:5.1f} s{ratio}  {rate} Hz  {verdict}")
     for c in doc["checks"]:
-        if not c["passed"] and c["name"] not in want:
+        if not c["passed"] and c["name"] not in want | set(may):
             print(f"    {c['name']}: {c['detail']}")
     return good, wall_s
 
@@ -91,12 +92,12 @@ def main() -> int:
     ok &= good
     for tick_us in (500, 2000):  # the other control periods the spec allows: every check passes
         device = partial(firmware, "posix", "--tick-us", str(tick_us))
-        good, _ = _grade(f"C --tick-us {tick_us}", device, args, set())
+        good, _ = _grade(f"C --tick-us {tick_us}", device, args, set(), base_s)
         ok &= good
     for fault, check, _ in C_FAULTS:
         want = {check, *C_ALSO.get(fault, ())}
         device = partial(firmware, "posix", "--fault", fault)
-        good, _ = _grade(f"C --fault {fault}", device, args, want, base_s)
+        good, _ = _grade(f"C --fault {fault}", device, args, want, base_s, C_MAY.get(fault, ()))
         ok &= good
     return 0 if ok else 1
 

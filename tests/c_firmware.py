@@ -79,4 +79,11 @@ C_ALSO: dict[str, tuple[str, ...]] = {
         "watchdog",
     ),
 }
+# Checks a fault may fail too, by how its error falls, and so neither must nor must not: telemetry
+# 2 % slow puts each sample up to 2.6 ms from where the spec's t_k puts it, so a phase fitted over a
+# cycle of those samples (the garbage check's before and after, the retarget's) can move by 0.4–0.5°
+# against a 0.5° limit.
+C_MAY: dict[str, tuple[str, ...]] = {
+    "telemetry-rate=2": ("garbage_and_unknown_ids", "start_while_running", "phase_first_cycle"),
+}
 QUICK = ("no-overcurrent", "ignore-duty", "slow-status")  # the virtual quick set has no-speed-clip
