@@ -19,7 +19,6 @@ from hal.conformance.context import (
     START_FIT_LIMIT_S,
     START_LEAD_S,
     STATUS_HZ,
-    TRIP_EARLY_S,
     Context,
     F,
     Outcome,
@@ -242,18 +241,31 @@ def check_start_time(c: Context) -> Outcome:
     )
 
 
+def _device_stamp(c: Context, timeout_s: float = 0.5) -> float:
+    """The device time at which the device received a TimeSyncRequest sent now (from its answer;
+    NaN if none came). A link delivers in order, so it falls after whatever was sent before it and
+    before whatever is sent after: an order on the device's own clock, whatever the host's load."""
+    p = c.probe
+    mark = p.mark()
+    p.sync()
+    rx = p.wait_for(lambda m: isinstance(m, fp.TimeSyncResponse), timeout_s, mark)
+    return rx.device_s if rx is not None else math.nan
+
+
 def check_start_late(c: Context) -> Outcome:
     """A Start 0.5 s behind the device clock (inside the second a late Start may be): Acked, and it
-    commits at once: RUNNING, and every servo's first OSCILLATING sample the same one, between the
-    send and the Ack's arrival (both mapped onto the device clock by the time syncs, 20 ms allowed
-    for that mapping on a loaded host) plus two control periods and a sample."""
+    commits at once: RUNNING, and every servo's first OSCILLATING sample the same one, after a
+    TimeSyncRequest sent just before the Start reached the device and no later than two control
+    periods and a sample after one sent once the Ack came (both by the device's own stamps)."""
     p, o = c.probe, c.opts
     c.recover_idle()
     c.stage()
     p.sync_now()
     mark = p.mark()
+    before = _device_stamp(c)
     late_us = round((p.device_now_s() - LATE_START_S) * 1e6) % (1 << 32) or 1
     ans = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=late_us)
+    after = _device_stamp(c)
     running = p.wait_state({S.RUNNING}, 0.5, since=mark)
     time.sleep(0.1)
     tr = c.trace(mark)
@@ -264,11 +276,11 @@ def check_start_late(c: Context) -> Outcome:
         problems.append(f"{ans.describe()} (expected Ack: up to 1 s late commits at once)")
     if not running:
         problems.append("no Status RUNNING within 0.5 s")
+    if not (math.isfinite(before) and math.isfinite(after)):
+        problems.append("a TimeSyncRequest around the Start was not answered")
     first = [tr.switch(s, F.OSCILLATING, True) for s in range(c.n)]
     starts = {int(tr.k[f[1]]) for f in first if f is not None}
-    lo = p.device_time(ans.sent_s) - TRIP_EARLY_S
-    answered = ans.sent_s + (ans.latency_s if ans.latency_s is not None else o.ack_wait_s)
-    hi = p.device_time(answered) + TRIP_EARLY_S + 2 * MAX_CONTROL_PERIOD_S + 1.0 / c.telemetry_hz
+    hi = after + 2 * MAX_CONTROL_PERIOD_S + 1.0 / c.telemetry_hz
     at = math.nan
     if None in first or len(starts) != 1:
         problems.append(f"first OSCILLATING samples {sorted(starts)} (every servo's the same one expected)")
@@ -276,15 +288,17 @@ def check_start_late(c: Context) -> Outcome:
         f0 = first[0]
         assert f0 is not None
         at = float(tr.time_s[f0[1]])
-        if not lo <= at <= hi:
+        if not before <= at <= hi:
             problems.append(
-                f"the oscillators committed {1e3 * (at - lo - TRIP_EARLY_S):+.1f} ms after the send "
-                f"(expected between the send and the Ack, {1e3 * (hi - lo - 2 * TRIP_EARLY_S):.1f} ms later)"
+                f"the oscillators committed {1e3 * (at - before):+.1f} ms after the device had the time sync "
+                f"sent before the Start (expected by {1e3 * (hi - before):.1f} ms, the one after the Ack "
+                "and two control periods and a sample)"
             )
     return Outcome(
         not problems,
-        round(1e3 * (at - lo - TRIP_EARLY_S), 2) if math.isfinite(at) else None,
-        f"a Start {LATE_START_S:g} s late Acked and committed on receipt (between the send and the Ack)",
+        round(1e3 * (at - before), 2) if math.isfinite(at) else None,
+        f"a Start {LATE_START_S:g} s late Acked and committed on receipt (between two time syncs "
+        "around it, on the device's clock)",
         unit="ms",
         detail="; ".join(problems),
     )
