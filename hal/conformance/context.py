@@ -42,7 +42,8 @@ SAMPLE_CLOCK_EVERY = 128
 MAX_GAP_SAMPLES = 4  # a few lost frames are the link's; a longer gap is a device that stalled
 TRIP_EARLY_S = 0.02  # how well a loaded host maps its Heartbeat's send time onto the device clock
 ALPHA_TOLERANCE = 0.10
-SETPOINT_LIMIT_MM = 0.015  # one raw unit of command_mm (0.01 mm) plus rounding
+RAW_MM = 0.015  # one raw unit of command_mm (0.01 mm) plus rounding
+SETPOINT_LIMIT_MM = RAW_MM  # |command − last setpoint|: the command is the setpoint, to the unit
 
 NO_CAPABILITY = fp.Capability(0)
 SEC_INFO = "DeviceInfo — 0x21, DeviceLimits — 0x29; For the host"
@@ -300,6 +301,36 @@ class Context:
         if left > 0:
             time.sleep(left)
         return self.run
+
+    def configure_limits(
+        self,
+        servo: int,
+        travel_mm: float | None = None,
+        current_a: float | None = None,
+        speed_mm_s: float | None = None,
+    ) -> Answer:
+        """ConfigureLimits for `servo`: the values given, the device's own maxima (DeviceLimits) for
+        the others."""
+        lim = self.limits[servo]
+        return self.probe.command(
+            fp.ConfigureLimits,
+            self.opts.ack_wait_s,
+            servo=servo,
+            travel_mm=lim.travel_mm if travel_mm is None else travel_mm,
+            current_a=lim.current_a if current_a is None else current_a,
+            speed_mm_s=lim.speed_mm_s if speed_mm_s is None else speed_mm_s,
+        )
+
+    def device_stamp(self, timeout_s: float = 0.5) -> float:
+        """The device time at which the device received a TimeSyncRequest sent now (from its
+        answer; NaN if none came). A link delivers in order, so it falls after whatever was sent
+        before it and before whatever is sent after: an order on the device's own clock, whatever
+        the host's load."""
+        p = self.probe
+        mark = p.mark()
+        p.sync()
+        rx = p.wait_for(lambda m: isinstance(m, fp.TimeSyncResponse), timeout_s, mark)
+        return rx.device_s if rx is not None else math.nan
 
     def held_mm(self) -> list[float]:
         """Each servo's latest commanded position (mm; 0 where none was received): where a device

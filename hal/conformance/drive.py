@@ -241,17 +241,6 @@ def check_start_time(c: Context) -> Outcome:
     )
 
 
-def _device_stamp(c: Context, timeout_s: float = 0.5) -> float:
-    """The device time at which the device received a TimeSyncRequest sent now (from its answer;
-    NaN if none came). A link delivers in order, so it falls after whatever was sent before it and
-    before whatever is sent after: an order on the device's own clock, whatever the host's load."""
-    p = c.probe
-    mark = p.mark()
-    p.sync()
-    rx = p.wait_for(lambda m: isinstance(m, fp.TimeSyncResponse), timeout_s, mark)
-    return rx.device_s if rx is not None else math.nan
-
-
 def check_start_late(c: Context) -> Outcome:
     """A Start 0.5 s behind the device clock (inside the second a late Start may be): Acked, and it
     commits at once: RUNNING, and every servo's first OSCILLATING sample the same one, after a
@@ -262,10 +251,10 @@ def check_start_late(c: Context) -> Outcome:
     c.stage()
     p.sync_now()
     mark = p.mark()
-    before = _device_stamp(c)
+    before = c.device_stamp()
     late_us = round((p.device_now_s() - LATE_START_S) * 1e6) % (1 << 32) or 1
     ans = p.command(fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=late_us)
-    after = _device_stamp(c)
+    after = c.device_stamp()
     running = p.wait_state({S.RUNNING}, 0.5, since=mark)
     time.sleep(0.1)
     tr = c.trace(mark)

@@ -98,18 +98,7 @@ def _setup(c: Context) -> list[str]:
     p.heartbeat(True)
     p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
     answers = [p.command(fp.ClearFault, o.ack_wait_s)]
-    for s in range(c.n):
-        lim = c.limits[s]
-        answers.append(
-            p.command(
-                fp.ConfigureLimits,
-                o.ack_wait_s,
-                servo=s,
-                travel_mm=lim.travel_mm,
-                current_a=lim.current_a,
-                speed_mm_s=lim.speed_mm_s,
-            )
-        )
+    answers += [c.configure_limits(s) for s in range(c.n)]  # at the device's own maxima
     answers.append(p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=500))
     for rate in (o.telemetry_rate_hz, *(r for r in TELEMETRY_FALLBACK_HZ if r < o.telemetry_rate_hz)):
         mark = p.mark()

@@ -13,8 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import firmware_protocol as fp
-from hal.conformance.context import Context, F, Outcome, S, skip
-from hal.conformance.probe import Answer
+from hal.conformance.context import RAW_MM, Context, F, Outcome, S, skip
 from hal.conformance.trace import FloatArray, Trace
 
 __all__ = ["check_clipping", "check_overcurrent"]
@@ -24,36 +23,16 @@ CLIP_STEP_MM = 1.5  # the step inside the travel, clipped by speed alone
 CLIP_ROOM_MM = 3.0  # the lowered travel: this far beyond where the servo holds
 CLIP_BEYOND_MM = 2.0  # the Setpoint past the lowered travel
 SPEED_WINDOW_S = 0.010  # the speed is judged over this much device time (ten samples at 1 kHz)
-RAW_MM = 0.015  # one raw unit of command_mm (0.01 mm) and its rounding
 LIMITED_SHARE = 0.9  # of the samples a limit clips, at least this share flagged LIMITED
 CURRENT_SHARE = 0.5  # the lowered current limit: this share of what the servo draws running
 OVERCURRENT_WAIT_S = 2.0  # after the Start, the longest the suite waits for the Fault
-
-
-def _configure(
-    c: Context,
-    s: int,
-    travel_mm: float | None = None,
-    current_a: float | None = None,
-    speed_mm_s: float | None = None,
-) -> Answer:
-    """ConfigureLimits for servo `s`: the values given, the device's own maxima for the others."""
-    lim = c.limits[s]
-    return c.probe.command(
-        fp.ConfigureLimits,
-        c.opts.ack_wait_s,
-        servo=s,
-        travel_mm=lim.travel_mm if travel_mm is None else travel_mm,
-        current_a=lim.current_a if current_a is None else current_a,
-        speed_mm_s=lim.speed_mm_s if speed_mm_s is None else speed_mm_s,
-    )
 
 
 def _restore(c: Context, servos: range) -> list[str]:
     """Each servo's limits back at the device's own maxima; what refused."""
     out = []
     for s in servos:
-        ans = _configure(c, s)
+        ans = c.configure_limits(s)
         if not isinstance(ans.reply, fp.Ack):
             out.append(f"restoring servo {s}'s limits: {ans.describe()}")
     return out
@@ -172,7 +151,7 @@ def check_clipping(c: Context) -> Outcome:
         return skip("; ".join(notes))
     refused = []
     for s, plan in plans.items():
-        ans = _configure(c, s, travel_mm=plan.travel, speed_mm_s=plan.speed)
+        ans = c.configure_limits(s, travel_mm=plan.travel, speed_mm_s=plan.speed)
         if not isinstance(ans.reply, fp.Ack):
             refused.append(
                 f"ConfigureLimits servo {s} (travel {plan.travel:g} mm, speed {plan.speed:g} mm/s): "
@@ -245,7 +224,7 @@ def check_overcurrent(c: Context) -> Outcome:
     typical = float(np.percentile(drawn, 90))
     limit_a = max(0.001, round(CURRENT_SHARE * typical, 3))
     c.recover_idle()
-    ans = _configure(c, 0, current_a=limit_a)
+    ans = c.configure_limits(0, current_a=limit_a)
     problems = []
     if not isinstance(ans.reply, fp.Ack):
         problems.append(f"ConfigureLimits servo 0 at {limit_a:g} A: {ans.describe()} (expected Ack)")
@@ -277,10 +256,9 @@ def check_overcurrent(c: Context) -> Outcome:
     if not latched:
         problems.append("no Status FAULT")
     for s in range(c.n if fault is not None else 0):  # the hold, after a fault that came
-        col = tr_after.command_mm[:, s]
-        col = col[np.isfinite(col)]
-        if len(col) and float(np.ptp(col)) > 2 * RAW_MM:
-            problems.append(f"servo {s}: the command moved {np.ptp(col):.2f} mm after the fault (hold)")
+        moved = tr_after.command_moved_mm(s)
+        if moved > 2 * RAW_MM:
+            problems.append(f"servo {s}: the command moved {moved:.2f} mm after the fault (hold)")
         if np.any(tr_after.has(s, F.OSCILLATING)):
             problems.append(f"servo {s}: still OSCILLATING after the fault")
     problems += _unlatch_and_restore(c)

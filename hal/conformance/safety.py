@@ -14,6 +14,7 @@ import firmware_protocol as fp
 from hal.conformance.context import (
     ACK_LIMIT_S,
     MAX_GAP_SAMPLES,
+    RAW_MM,
     STATUS_HZ,
     STATUS_RATE_TOLERANCE,
     TRIP_EARLY_S,
@@ -36,7 +37,6 @@ __all__ = [
 ]
 
 LATCHED_WATCH_TIMEOUTS = 3  # the heartbeat paused this many watchdog timeouts while latched
-RAW_MM = 0.015  # one raw unit of command_mm (0.01 mm) and its rounding
 
 
 def _watchdog_fault(msg: fp.Message) -> bool:
@@ -336,9 +336,7 @@ def check_latched(c: Context) -> Outcome:
     info_mark = p.mark()
     p.send(fp.GetInfo())
     info = p.wait_for(lambda m: isinstance(m, fp.DeviceInfo), 0.5, info_mark)
-    sync_mark = p.mark()
-    p.sync()
-    synced = p.wait_for(lambda m: isinstance(m, fp.TimeSyncResponse), 0.5, sync_mark)
+    synced = math.isfinite(c.device_stamp())
     for seq in range(10):  # 100 ms of Setpoints 1 mm from where servo 0 holds
         p.send(fp.Setpoint(servo=0, seq=seq, position_mm=round(hold[0] + 1.0, 2)))
         time.sleep(0.01)
@@ -354,17 +352,16 @@ def check_latched(c: Context) -> Outcome:
         problems.append(f"left {latched.name}: Status {', '.join(others)} (after a Stop, a Setpoint)")
     if info is None:
         problems.append(f"GetInfo not answered in {latched.name}")
-    if synced is None:
+    if not synced:
         problems.append(f"TimeSyncRequest not answered in {latched.name}")
     if any(_watchdog_fault(rx.msg) for rx in rxs):
         problems.append(f"the watchdog tripped in {latched.name} (disarmed there)")
     for s in range(c.n):
         if np.any(tr.has(s, F.DIRECT)):
             problems.append(f"servo {s}: DIRECT after a Setpoint in {latched.name}")
-        col = tr.command_mm[:, s]
-        col = col[np.isfinite(col)]
-        if len(col) and float(np.ptp(col)) > 2 * RAW_MM:
-            problems.append(f"servo {s}: the command moved {np.ptp(col):.2f} mm while latched")
+        moved = tr.command_moved_mm(s)
+        if moved > 2 * RAW_MM:
+            problems.append(f"servo {s}: the command moved {moved:.2f} mm while latched")
     rate, _ = status_rate(c.since_clock(mark), c.telemetry_hz, c.n)
     if not abs(rate / STATUS_HZ - 1) <= STATUS_RATE_TOLERANCE:
         problems.append(f"Status at {rate:.1f} Hz in {latched.name} ({STATUS_HZ} Hz configured)")
@@ -381,12 +378,7 @@ def check_clear_fault(c: Context) -> Outcome:
     """From a latched state (the watchdog's FAULT, or an EStop's): ClearFault is Acked, the device is
     IDLE with no fault bit; in RUNNING it is Acked, clears the bits and the oscillator runs on."""
     p, o = c.probe, c.opts
-    st = c.status()
-    latched = st is not None and st.state in (S.FAULT, S.ESTOP)
-    if not latched:
-        p.send(fp.EStop())
-        latched = p.wait_state({S.ESTOP}, 0.5)
-    if not latched:
+    if _latch(c) is None:
         return Outcome(
             False, None, "", detail="could not latch a fault to clear (no watchdog trip, EStop ignored)"
         )

@@ -59,6 +59,12 @@ class Trace:
         out: NDArray[np.bool_] = (f >= 0) & ((f & int(flag)) == 0)
         return out
 
+    def command_moved_mm(self, s: int) -> float:
+        """How far servo `s`'s command moved over the trace: the span of its samples (0 without)."""
+        x = self.command_mm[:, s]
+        x = x[np.isfinite(x)]
+        return float(np.ptp(x)) if len(x) else 0.0
+
     def has(self, s: int, flag: fp.ServoFlags) -> NDArray[np.bool_]:
         f = self.flags[:, s]
         out: NDArray[np.bool_] = (f >= 0) & ((f & int(flag)) != 0)
