@@ -9,10 +9,13 @@ as `crawler emulate` runs, so the suite meets it exactly as it meets a board.
 from __future__ import annotations
 
 import dataclasses
+import math
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import firmware_protocol as fp
@@ -38,6 +41,24 @@ class RetryActsTwice(VirtualFirmware):
         super()._handle(msg)
 
 
+@contextmanager
+def _seen_as(cfg: Any, **change: Callable[[Any], Any]) -> Iterator[None]:
+    """`cfg`'s named fields as each `change` makes them of what was configured, for the length of
+    the block: a firmware that misreads one setting, where it acts on it."""
+    configured = {name: getattr(cfg, name) for name in change}
+    for name, misread in change.items():
+        setattr(cfg, name, misread(configured[name]))
+    try:
+        yield
+    finally:
+        for name, value in configured.items():
+            setattr(cfg, name, value)
+
+
+def _unlimited(limits: list[float]) -> list[float]:
+    return [math.inf] * len(limits)
+
+
 class _WatchdogTimeout(VirtualFirmware):
     """A firmware whose watchdog times out at `timeout_factor()` times the configured timeout."""
 
@@ -45,12 +66,8 @@ class _WatchdogTimeout(VirtualFirmware):
         return 1.0
 
     def _housekeeping(self, blk: Any) -> None:
-        configured = self.cfg.watchdog_s
-        self.cfg.watchdog_s = configured * self.timeout_factor()
-        try:
+        with _seen_as(self.cfg, watchdog_s=lambda timeout_s: timeout_s * self.timeout_factor()):
             super()._housekeeping(blk)
-        finally:
-            self.cfg.watchdog_s = configured
 
 
 class LateWatchdog(_WatchdogTimeout):
@@ -102,24 +119,16 @@ class NoSpeedClip(VirtualFirmware):
     tick."""
 
     def _limit(self, command: Any) -> tuple[Any, Any]:
-        configured = self.cfg.speed_mm_s
-        self.cfg.speed_mm_s = [float("inf")] * len(configured)
-        try:
+        with _seen_as(self.cfg, speed_mm_s=_unlimited):
             return super()._limit(command)
-        finally:
-            self.cfg.speed_mm_s = configured
 
 
 class NoOvercurrent(VirtualFirmware):
     """Flags a current above its limit in Telemetry but never faults on it."""
 
     def _housekeeping(self, blk: Any) -> None:
-        configured = self.cfg.current_a
-        self.cfg.current_a = [float("inf")] * len(configured)
-        try:
+        with _seen_as(self.cfg, current_a=_unlimited):
             super()._housekeeping(blk)
-        finally:
-            self.cfg.current_a = configured
 
 
 class IgnoresDuty(VirtualFirmware):
@@ -143,12 +152,8 @@ class SlowStatus(VirtualFirmware):
     """Sends Status at half the configured rate."""
 
     def _housekeeping(self, blk: Any) -> None:
-        configured = self.cfg.status_hz
-        self.cfg.status_hz = configured / 2
-        try:
+        with _seen_as(self.cfg, status_hz=lambda hz: hz / 2):
             super()._housekeeping(blk)
-        finally:
-            self.cfg.status_hz = configured
 
 
 class NoCommBit(VirtualFirmware):
