@@ -191,15 +191,17 @@ def _unlatch_and_restore(c: Context, attempts: int = 3) -> list[str]:
     """Out of the over-current FAULT with servo 0's limits back at its maxima. ConfigureLimits is
     refused while latched, and a servo holding where a fault stopped it can draw more than the
     lowered limit (ClearFault refused while the cause persists, or FAULT again a tick after it):
-    so EStop first (the motors unpowered, the current gone), ClearFault once it has settled, the
-    limits restored at once; again if the device latched before they were."""
-    p, o = c.probe, c.opts
+    so EStop first (the motors unpowered, the current gone), then ClearFault once it has settled
+    with the limits restored right behind it; again if the device latched before they were."""
+    p = c.probe
     left: list[str] = []
     for _ in range(attempts):
         p.send(fp.EStop())
         p.wait_state({S.ESTOP}, 0.3)
         time.sleep(0.2)
-        p.command(fp.ClearFault, o.ack_wait_s)
+        # the ClearFault and the limits back to back, not the limits after the ClearFault's Ack: a
+        # device reads both before its next tick, and a loaded host cannot open a tick between them
+        p.send(fp.ClearFault(seq=p.next_seq()))
         left = _restore(c, range(1))
         if not left:
             return []
