@@ -114,6 +114,10 @@ def cmd_info(args: argparse.Namespace) -> int:
             doc["bus_voltage_v"] = (
                 round(session.bus_voltage_v, 2) if math.isfinite(session.bus_voltage_v) else None
             )
+            if hasattr(session, "timing"):  # our firmware's (a servo bus reports no DeviceTiming)
+                timing = session.timing
+                doc["control_period_us"] = None if timing is None else timing.control_period_us
+                doc["telemetry_rate_hz"] = session.telemetry_rate_hz
             doc["clock"] = _clock_doc(session.clock)
             doc["loss"] = session.loss.as_dict()
             if (heartbeat := _heartbeat_doc(session)) is not None:
@@ -129,7 +133,7 @@ def cmd_info(args: argparse.Namespace) -> int:
                 silent = ", ".join(str(i) for i, n in enumerate(received) if not n)
                 raise DeviceError(
                     f"{args.device}: no telemetry from servo(s) {silent} within {INFO_SETTLE_S:g} s of "
-                    f"configuring {session.config.telemetry_rate_hz} Hz (the device answers, but sends no "
+                    f"configuring {session.telemetry_rate_hz} Hz (the device answers, but sends no "
                     "Telemetry: check its ConfigureTelemetry handling)"
                 )
 

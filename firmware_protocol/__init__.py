@@ -35,6 +35,7 @@ from firmware_protocol.messages import (
     DeviceInfo,
     DeviceLimits,
     DeviceState,
+    DeviceTiming,
     EStop,
     Fault,
     FaultCode,
@@ -60,8 +61,9 @@ from firmware_protocol.messages import (
     describe_fault,
     meaning,
     refusal_for,
+    telemetry_rate_for,
 )
-from firmware_protocol.schema import Direction, FieldSpec, Message, schema_hash, schema_text
+from firmware_protocol.schema import Direction, FieldSpec, Message, schema_hash, schema_text, to_raw
 from firmware_protocol.serial import (
     MAX_FRAME,
     BadFrame,
@@ -72,7 +74,7 @@ from firmware_protocol.serial import (
     encode_frame,
 )
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """Bumped by hand when the meaning of the protocol changes in a way the schema hash cannot see."""
 
 SCHEMA_HASH = schema_hash(MESSAGES)
@@ -100,6 +102,7 @@ __all__ = [
     "DeviceInfo",
     "DeviceLimits",
     "DeviceState",
+    "DeviceTiming",
     "Direction",
     "EStop",
     "Fault",
@@ -144,4 +147,6 @@ __all__ = [
     "schema_hash",
     "schema_text",
     "split_can_id",
+    "telemetry_rate_for",
+    "to_raw",
 ]

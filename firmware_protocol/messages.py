@@ -41,6 +41,7 @@ __all__ = [
     "DeviceInfo",
     "DeviceLimits",
     "DeviceState",
+    "DeviceTiming",
     "EStop",
     "Fault",
     "FaultCode",
@@ -65,6 +66,7 @@ __all__ = [
     "TimeSyncResponse",
     "describe_fault",
     "meaning",
+    "telemetry_rate_for",
 ]
 
 H2D = Direction.HOST_TO_DEVICE
@@ -170,7 +172,7 @@ MEANINGS: dict[type[enum.Enum], dict[enum.Enum, str]] = {
         DeviceState.RUNNING: "the on-board oscillators drive the servos; the watchdog is armed",
         DeviceState.STOPPING: "soft stop in progress: amplitudes decaying towards zero at α; watchdog armed",
         DeviceState.DIRECT: "following streamed Setpoint messages; the watchdog is armed",
-        DeviceState.FAULT: "a latched fault stopped the servos (they hold where they were); "
+        DeviceState.FAULT: "a latched fault stopped the servos (they hold where they were measured); "
         "ClearFault to leave",
         DeviceState.ESTOP: "e-stopped: motors unpowered; ClearFault to leave",
     },
@@ -181,10 +183,12 @@ MEANINGS: dict[type[enum.Enum], dict[enum.Enum, str]] = {
         FaultFlags.UNDERVOLTAGE: "the motor supply fell below the firmware's minimum",
         FaultFlags.OVERVOLTAGE: "the motor supply rose above the firmware's maximum",
         FaultFlags.STALL: "a servo could not follow its command",
-        FaultFlags.COMM: "received frames with bad CRC or framing (informational: does not stop the servos)",
+        FaultFlags.COMM: "received serial frames with a bad CRC, bad COBS or over-long (informational: "
+        "does not stop the servos)",
         FaultFlags.ESTOP: "an EStop was received",
         FaultFlags.INTERNAL: "a firmware-internal error (its Fault value says which)",
-        FaultFlags.RESET: "the device restarted (set at boot until cleared; informational)",
+        FaultFlags.RESET: "the device restarted (set at boot until cleared; informational): the lasting "
+        "record of a restart, since the Fault RESET sent at boot may reach no host",
     },
     FaultCode: {
         FaultCode.WATCHDOG: "value: ms since the last watchdog restart (Heartbeat) when it tripped",
@@ -193,7 +197,8 @@ MEANINGS: dict[type[enum.Enum], dict[enum.Enum, str]] = {
         FaultCode.UNDERVOLTAGE: "value: the bus voltage in mV, below the firmware's minimum",
         FaultCode.OVERVOLTAGE: "value: the bus voltage in mV, above the firmware's maximum",
         FaultCode.STALL: "value: the following error in 0.01 mm",
-        FaultCode.COMM: "value: the count of bad frames received since boot",
+        FaultCode.COMM: "value: the count of bad frames received since boot (sent once as the COMM bit "
+        "is set, not per frame)",
         FaultCode.ESTOP: "value: 0 (the EStop message itself)",
         FaultCode.INTERNAL: "value: a firmware-defined error code",
         FaultCode.RESET: "value: a firmware-defined reset cause (0 = power-on)",
@@ -204,7 +209,7 @@ MEANINGS: dict[type[enum.Enum], dict[enum.Enum, str]] = {
         ServoFlags.DIRECT: "streamed setpoints drive this servo",
         ServoFlags.LIMITED: "the command was clipped to the configured travel or speed",
         ServoFlags.OVERCURRENT: "current above the configured limit this sample",
-        ServoFlags.FAULT: "a latched fault concerns this servo",
+        ServoFlags.FAULT: "the device is in FAULT: set on every servo, since any fault stops them all",
     },
     Capability: {
         Capability.OSCILLATOR: "runs the reference oscillator on board (StageWaveform/StageShape/Start)",
@@ -224,7 +229,8 @@ MEANINGS: dict[type[enum.Enum], dict[enum.Enum, str]] = {
         "offending field (0 = first), 0xFF for a wrong length",
         NackCode.BAD_STATE: "not allowed in this state; detail: the DeviceState the device is in",
         NackCode.LIMIT: "beyond the device's limits; detail: the servo index whose limit the command exceeds",
-        NackCode.BAD_SERVO: "no such servo; detail: the servo index that does not exist",
+        NackCode.BAD_SERVO: "no such servo; detail: the servo index that does not exist, 0xFF for a "
+        "servo_mask that selects none of the device's servos",
         NackCode.UNSUPPORTED: "the device lacks a capability; detail: the Capability bit number",
         NackCode.FAULT_LATCHED: "a fault is latched (or its cause persists, for ClearFault); detail: the "
         "FaultCode concerned, 0 if none in particular",
@@ -276,7 +282,8 @@ def describe_fault(code: FaultCode, servo: int, value: int) -> str:
 def refusal_for(message_id: int, payload: bytes) -> Nack | None:
     """What a device answers to an intact frame it cannot act on (see "Answers to what a device does
     not expect" in the spec): an unknown or device → host id, or an acked command with a wrong length
-    or a field out of range. None where the spec says to drop it silently (a bad unacked message)."""
+    or a field out of range, which come first in the order of refusals. None where the spec says to
+    drop it silently (a bad unacked message) or to act on it (an EStop of any length)."""
     seq = payload[0] if payload else 0
     cls = DECODERS.get(message_id)
     if cls is None or cls.DIRECTION is Direction.DEVICE_TO_HOST:
@@ -291,6 +298,17 @@ def refusal_for(message_id: int, payload: bytes) -> Nack | None:
     return Nack(command_id=message_id, seq=seq, error=NackCode.BAD_VALUE, detail=bad)
 
 
+def telemetry_rate_for(control_period_us: int, at_most: int) -> int:
+    """The highest telemetry rate of at most `at_most` Hz that a device of this control period
+    accepts: one whose samples are a whole number of periods apart (10⁶ / (r × dt) whole)."""
+    for rate in range(min(at_most, 2000), 0, -1):
+        if 1_000_000 % (rate * control_period_us) == 0:
+            return rate
+    raise ValueError(
+        f"no telemetry rate of at most {at_most} Hz fits a control period of {control_period_us} µs"
+    )
+
+
 # --- safety: 0x00–0x07 -----------------------------------------------------------------------
 
 
@@ -299,7 +317,8 @@ class EStop(Message):
     """Immediate stop: motors unpowered at once, in every state; never refused, never answered.
 
     The device enters ESTOP, sets the ESTOP fault bit and sends `Fault ESTOP` (value 0) once per
-    EStop that finds it not already e-stopped; it stays in ESTOP until an accepted ClearFault.
+    EStop that finds it not already e-stopped; it stays in ESTOP until an accepted ClearFault. Any
+    intact frame of id 0x00 is an EStop, whatever its payload length.
     """
 
 
@@ -317,11 +336,13 @@ class Stop(Message):
     """Soft stop of every servo: amplitudes decay to zero at rate α, then the servos hold. Unacked.
 
     A Stop always stops every servo, whatever its mask (stopping one slider and leaving the other
-    running is not offered); it also cancels a Start not yet committed. In DIRECT the servos hold the
-    last setpoint at once. In IDLE, FAULT and ESTOP it changes nothing.
+    running is not offered). In every state it cancels a Start not yet committed. In DIRECT the servos
+    hold their last command at once. In IDLE, FAULT and ESTOP it changes nothing else.
     """
 
-    servo_mask: int = wire(U8, doc="0xFF (v1 defined a mask; a v2 device stops every servo whatever it says)")
+    servo_mask: int = wire(
+        U8, doc="0xFF (v1 defined a mask; since v2 a device stops every servo whatever it says)"
+    )
 
 
 @message(0x03, H2D, acked=True)
@@ -447,7 +468,8 @@ class TimeSyncResponse(Message):
 
 @message(0x20, H2D)
 class GetInfo(Message):
-    """Asks who the device is: answered, in every state, by DeviceInfo then one DeviceLimits per servo."""
+    """Asks who the device is: answered, in every state, by DeviceInfo, DeviceTiming, then one
+    DeviceLimits per servo, in that order."""
 
 
 @message(0x21, D2H)
@@ -461,6 +483,19 @@ class DeviceInfo(Message):
     schema_hash: int = wire(U16, doc="SCHEMA_HASH the firmware was built against")
     servo_count: int = wire(U8, lo=1, hi=4, doc="number of servos")
     capabilities: Capability = wire(U8, enum=Capability, doc="what the device can do")
+
+
+@message(0x2A, D2H)
+class DeviceTiming(Message):
+    """The device's control period (sent after DeviceInfo, before the DeviceLimits).
+
+    The oscillator, the servo loop, the limits and the watchdog run once per period. Telemetry may run
+    at any rate r with 10⁶ / (r × control_period_us) a whole number of periods; 100 Hz always can.
+    """
+
+    control_period_us: int = wire(
+        U16, lo=500, hi=2000, unit="µs", doc="dt: 500–2000 µs, a whole divisor of 10,000 µs"
+    )
 
 
 @message(0x29, D2H)
@@ -479,7 +514,10 @@ class DeviceLimits(Message):
 
 @message(0x22, H2D, acked=True)
 class ConfigureLimits(Message):
-    """One servo's limits, at most its DeviceLimits; the device clips commands to them and faults beyond."""
+    """One servo's limits, at most its DeviceLimits; the device clips commands to them and faults beyond.
+
+    Accepted in IDLE, RUNNING, STOPPING and DIRECT; the new limits apply from the next control period.
+    """
 
     seq: int = wire(U8, doc=SEQ_DOC)
     servo: int = wire(U8, hi=3, doc=SERVO_DOC)
@@ -490,7 +528,14 @@ class ConfigureLimits(Message):
 
 @message(0x23, H2D, acked=True)
 class ConfigureTelemetry(Message):
-    """Telemetry and Status rates; telemetry restarts at sample index 0 with a SampleClock."""
+    """Telemetry and Status rates; telemetry restarts at sample index 0 with a SampleClock.
+
+    The Ack goes out before the first frame of the new stream, which begins with SampleClock(0): every
+    Telemetry and SampleClock received before the Ack belongs to the previous configuration. Bits of
+    servo_mask for servos the device lacks are ignored; a rate above 0 with a mask that selects none of
+    its servos is refused with `Nack BAD_SERVO` (detail 0xFF); a rate that is not a whole number of
+    control periods, with `Nack BAD_VALUE` (detail 1).
+    """
 
     seq: int = wire(U8, doc=SEQ_DOC)
     rate_hz: int = wire(U16, hi=2000, unit="Hz", doc="Telemetry samples per second per servo (0 = off)")
@@ -514,8 +559,10 @@ class ConfigureWatchdog(Message):
 class StageWaveform(Message):
     """Stage one servo's oscillator targets (A_i, f, phase p_i); they take effect at Start.
 
-    While running, a staged change takes effect at the next Start too, and the oscillator moves to it
-    smoothly (amplitude at rate α, phase through the coupling).
+    Accepted in IDLE, RUNNING, STOPPING and DIRECT. While running, a staged change takes effect at the
+    next Start too, and the oscillator moves to it smoothly (amplitude at rate α, phase through the
+    coupling). What is staged stays staged until replaced (a Start commits it, and a later Start
+    commits it again); a reset forgets it.
     """
 
     seq: int = wire(U8, doc=SEQ_DOC)
@@ -527,7 +574,11 @@ class StageWaveform(Message):
 
 @message(0x26, H2D, acked=True)
 class StageShape(Message):
-    """Stage one servo's offset, duty factor, coupling and α; they take effect at Start."""
+    """Stage one servo's offset, duty factor, coupling and α; they take effect at Start.
+
+    There are no defaults: a servo is staged once it has accepted both a StageWaveform and a
+    StageShape since boot. Accepted in the states StageWaveform is.
+    """
 
     seq: int = wire(U8, doc=SEQ_DOC)
     servo: int = wire(U8, hi=3, doc=SERVO_DOC)
@@ -541,16 +592,17 @@ class StageShape(Message):
 class Start(Message):
     """Commit every staged parameter of the selected servos at one device time (a deferred trigger).
 
-    From IDLE the oscillators start with φ_i = p_i, a_i = 0 and o_i at the servo's *measured*
-    position, so the phase difference is exact from the first cycle; while RUNNING the staged targets
-    are adopted. "Past" is decided on the wrapping clock by the signed 32-bit difference
-    d = (start_time_us − now) mod 2³² read as int32: d ≥ 0 commits at that time, −10⁶ ≤ d < 0 (up to
-    1 s late) commits at once, d < −10⁶ is refused with `Nack TIME_PAST`.
+    The staged values are read at the commit, not at the Ack. From IDLE the oscillators start with
+    φ_i = p_i, a_i = 0 and o_i at the servo's *measured* position, so the phase difference is exact
+    from the first cycle; while RUNNING the staged targets are adopted. "Past" is decided on the
+    wrapping clock by the signed 32-bit difference d = (start_time_us − now) mod 2³² read as int32:
+    d ≥ 0 commits at that time, −10⁶ ≤ d < 0 (up to 1 s late) commits at once, d < −10⁶ is refused
+    with `Nack TIME_PAST`. start_time_us 0 means "on receipt": a host that means device time 0 sends 1.
     """
 
     seq: int = wire(U8, doc=SEQ_DOC)
     servo_mask: int = wire(U8, doc=MASK_DOC)
-    start_time_us: int = wire(U32, unit="µs", doc="device time to commit at; 0 = on receipt")
+    start_time_us: int = wire(U32, unit="µs", doc="device time to commit at; 0 = on receipt (never a time)")
 
 
 @message(0x28, H2D, acked=True)
@@ -558,6 +610,9 @@ class ResetPlant(Message):
     """Virtual devices only (Capability.PLANT_RESET): rebuild the simulated robot at the start, at rest.
 
     What an operator does by hand on a real robot: fit the spine and place the robot at the start line.
+    It resets the simulated robot only (its pose, speeds, spine and scatter seed; the servos hold where
+    it now stands; the distance restarts at 0); the state, the staged waveforms, the limits, the
+    streams, the watchdog and the device clock are as they were. Only in IDLE (`Nack BAD_STATE`).
     """
 
     seq: int = wire(U8, doc=SEQ_DOC)
@@ -584,6 +639,7 @@ MESSAGES: tuple[type[Message], ...] = (
     TimeSyncResponse,
     GetInfo,
     DeviceInfo,
+    DeviceTiming,
     DeviceLimits,
     ConfigureLimits,
     ConfigureTelemetry,

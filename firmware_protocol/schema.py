@@ -15,6 +15,7 @@ import hashlib
 import math
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields
+from fractions import Fraction
 from typing import Any, ClassVar, TypeVar, dataclass_transform
 
 from firmware_protocol.errors import FieldValueError, FrameLengthError, LocalProtocolError
@@ -37,6 +38,7 @@ __all__ = [
     "Message",
     "WireType",
     "message",
+    "to_raw",
     "wire",
 ]
 
@@ -64,6 +66,24 @@ class WireType:
 
 
 U2, U4, U6, U8, U12, U16, U24, U32 = (WireType(b, False) for b in (2, 4, 6, 8, 12, 16, 24, 32))
+
+
+def to_raw(value: float, per_unit: int) -> int:
+    """The raw value of a physical `value` on a field of `per_unit` raw units per unit: the integer
+    nearest to value × per_unit, ties away from zero, judged on the exact product (the spec's one
+    rounding rule: 0.125 mm at 0.01 mm is 13, a duty of 0.25 at 0.004 is 63).
+
+    The product is exact in binary64 for every field of this protocol except near a tie, where it is
+    recomputed as a fraction (the float's exact binary value times an integer)."""
+    q = value * per_unit
+    whole = math.floor(abs(q))
+    if abs(abs(q) - whole - 0.5) > 1e-6:  # not near a tie: the nearest integer is q's
+        return round(q)
+    exact = Fraction(value) * per_unit
+    n = math.floor(abs(exact) + Fraction(1, 2))
+    return n if exact >= 0 else -n
+
+
 I8, I16, I24, I32 = (WireType(b, True) for b in (8, 16, 24, 32))
 
 
@@ -86,6 +106,15 @@ class FieldSpec:
     enum: type[enum.IntEnum] | type[enum.IntFlag] | None
     shift: int = 0  # bit offset in the payload, set when the message is laid out
     raw_range: tuple[int, int] = (0, 0)  # the valid range in wire units, set with the layout
+    per_unit: int = 1  # raw units per physical unit: every scale is 1/per_unit, exactly
+
+    def to_raw(self, value: float) -> int:
+        """`value`'s raw wire value, by the spec's rounding rule (integers pass as they are)."""
+        return value if self.is_integer else to_raw(value, self.per_unit)  # type: ignore[return-value]
+
+    def from_raw(self, raw: int) -> float:
+        """The physical value of `raw`: raw / per_unit, correctly rounded (raw × 0.01 is not)."""
+        return raw if self.is_integer else raw / self.per_unit
 
     @property
     def is_integer(self) -> bool:
@@ -104,7 +133,7 @@ class FieldSpec:
             raise LocalProtocolError(f"{label} must be an integer, not {value!r}")
         # Compared in wire units: a value is valid when what would be sent is within range.
         raw_lo, raw_hi = self.raw_range
-        if not math.isfinite(value) or not raw_lo <= round(value / self.scale) <= raw_hi:
+        if not math.isfinite(value) or not raw_lo <= self.to_raw(value) <= raw_hi:
             raise LocalProtocolError(
                 f"{label} = {value!r} is out of range {_fmt(self.lo)}..{_fmt(self.hi)}"
                 + (f" {self.unit}" if self.unit else "")
@@ -189,9 +218,9 @@ class Message:
     def encode(self) -> bytes:
         """The payload bytes of this message."""
         packed = 0
-        for name, shift, mask, scale, is_int in self._ENCODE:
+        for name, shift, mask, per_unit, is_int in self._ENCODE:
             value = getattr(self, name)
-            raw = value if is_int else round(value / scale)
+            raw = value if is_int else to_raw(value, per_unit)
             packed |= (raw & mask) << shift
         return packed.to_bytes(self.SIZE, "little")
 
@@ -204,14 +233,14 @@ class Message:
         # Raw values are integers of the right width by construction, so only the range and the
         # enumeration need checking: the object is built without re-running __post_init__.
         msg = object.__new__(cls)
-        for name, shift, mask, sign_bit, raw_lo, raw_hi, scale, convert in cls._DECODE:
+        for name, shift, mask, sign_bit, raw_lo, raw_hi, per_unit, convert in cls._DECODE:
             raw = (packed >> shift) & mask
             if raw & sign_bit:
                 raw -= mask + 1
             if not raw_lo <= raw <= raw_hi:
                 raise FieldValueError(cls._out_of_range(name, raw), field=name)
             if convert is None:
-                value: Any = raw * scale
+                value: Any = raw / per_unit
             elif convert is int:
                 value = raw
             else:
@@ -235,7 +264,7 @@ class Message:
     @classmethod
     def _out_of_range(cls, name: str, raw: int) -> str:
         spec = next(s for s in cls.FIELDS if s.name == name)
-        value = raw if spec.is_integer else raw * spec.scale
+        value = spec.from_raw(raw)
         return f"{cls.__name__}.{name} = {value!r} is out of range {_fmt(spec.lo)}..{_fmt(spec.hi)}" + (
             f" {spec.unit}" if spec.unit else ""
         )
@@ -243,15 +272,15 @@ class Message:
     @classmethod
     def from_raw(cls: type[M], **raw: int) -> M:
         """The message whose fields have these raw wire values (physical = raw × scale)."""
-        return cls(**{s.name: raw[s.name] if s.is_integer else raw[s.name] * s.scale for s in cls.FIELDS})
+        return cls(**{s.name: s.from_raw(raw[s.name]) for s in cls.FIELDS})
 
     def fields_dict(self) -> dict[str, Any]:
         """Field values by name (enums as plain ints), for JSON."""
         return {spec.name: _plain(getattr(self, spec.name)) for spec in self.FIELDS}
 
     # Filled in by @message: flat tables that make the codec a single loop.
-    _ENCODE: ClassVar[tuple[tuple[str, int, int, float, bool], ...]]
-    _DECODE: ClassVar[tuple[tuple[str, int, int, int, int, int, float, Any], ...]]
+    _ENCODE: ClassVar[tuple[tuple[str, int, int, int, bool], ...]]
+    _DECODE: ClassVar[tuple[tuple[str, int, int, int, int, int, int, Any], ...]]
 
 
 def _plain(value: Any) -> Any:
@@ -279,8 +308,13 @@ def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Callab
             hi = wt.raw_max * scale if hi is None else hi
             if lo < wt.raw_min * scale or hi > wt.raw_max * scale:
                 raise TypeError(f"{cls.__name__}.{f.name}: range {lo}..{hi} does not fit {wt.name}×{scale}")
-            raw_range = (math.ceil(lo / scale - 1e-9), math.floor(hi / scale + 1e-9))
-            specs.append(FieldSpec(f.name, wt, scale, unit, lo, hi, doc, enum_type, shift, raw_range))
+            per_unit = round(1 / scale)
+            if scale != 1 and abs(per_unit * scale - 1) > 1e-12:
+                raise TypeError(f"{cls.__name__}.{f.name}: scale {scale} is not 1/n for a whole n")
+            raw_range = (math.ceil(lo * per_unit - 1e-9), math.floor(hi * per_unit + 1e-9))
+            specs.append(
+                FieldSpec(f.name, wt, scale, unit, lo, hi, doc, enum_type, shift, raw_range, per_unit)
+            )
             shift += wt.bits
         if shift % 8 or shift > 8 * MAX_PAYLOAD:
             raise TypeError(f"{cls.__name__} is {shift} bits: must be whole bytes, at most {MAX_PAYLOAD}")
@@ -289,7 +323,7 @@ def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Callab
         cls.ACKED = acked
         cls.FIELDS = tuple(specs)
         cls.SIZE = shift // 8
-        cls._ENCODE = tuple((s.name, s.shift, s.mask, s.scale, s.is_integer) for s in specs)
+        cls._ENCODE = tuple((s.name, s.shift, s.mask, s.per_unit, s.is_integer) for s in specs)
         cls._DECODE = tuple(
             (
                 s.name,
@@ -297,7 +331,7 @@ def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Callab
                 s.mask,
                 (1 << (s.wire.bits - 1)) if s.wire.signed else 0,
                 *s.raw_range,
-                s.scale,
+                s.per_unit,
                 _EnumDecoder(s.enum) if s.enum is not None else (int if s.is_integer else None),
             )
             for s in specs

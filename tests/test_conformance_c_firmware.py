@@ -66,15 +66,33 @@ PERIOD_CHECKS = [
 
 def test_the_c_firmware_conforms_with_a_2_ms_control_period() -> None:
     """The spec allows a control period of 0.5 to 2 ms. Built for 2 ms (`--tick-us 2000`), the
-    firmware refuses 1 kHz telemetry (it does not divide its 500 Hz control rate), the suite runs at
-    500 Hz, and every check that the period touches passes (bench/conformance_bench.py runs the
-    whole table at 0.5 and 2 ms)."""
+    firmware reports 2000 µs in its DeviceTiming, the suite runs at the 500 Hz that period allows
+    (1 kHz is not a whole number of periods), and every check that the period touches passes
+    (bench/conformance_bench.py runs the whole table at 0.5 and 2 ms). A host session asking for
+    1 kHz streams at 500 Hz too, and its telemetry flows."""
     from hal.conformance import SuiteOptions, run_suite
+    from hal.firmware.links import open_link
+    from hal.firmware.session import DeviceSession, SessionConfig
+    from hal.uri import parse_device_uri
 
     with firmware("posix", "--tick-us", "2000") as uri:
         report = run_suite(uri, SuiteOptions(soak_s=1.0, host_allowance_s=0.040), only=PERIOD_CHECKS)
+        session = DeviceSession(open_link(parse_device_uri(uri)), SessionConfig(telemetry_rate_hz=1000))
+        try:
+            session.open()
+            time.sleep(0.3)
+            timing, rate, received = (
+                session.timing,
+                session.telemetry_rate_hz,
+                session.loss.telemetry_received,
+            )
+        finally:
+            session.close()
+    assert timing is not None and timing.control_period_us == 2000
+    assert rate == 500 and min(received) > 50, received
     doc = report.as_dict()
     assert doc["telemetry_rate_hz"] == 500 and doc["asked_telemetry_rate_hz"] == 1000
+    assert "dt 2000 µs" in doc["checks"][0]["measured"]
     assert {c["name"] for c in doc["checks"]} == {"handshake", *PERIOD_CHECKS}
     failed = {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"] and not c["inconclusive"]}
     assert not failed, failed

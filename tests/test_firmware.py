@@ -161,7 +161,9 @@ def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
         result = info(uri)
     assert result.returncode == 0, result.stderr
     doc = json.loads(result.stdout)
-    assert doc["info"]["protocol_version"] == 2
+    assert doc["info"]["protocol_version"] == 3
+    # its DeviceTiming: the 1 ms control period, and the host's 500 Hz telemetry fits it
+    assert doc["control_period_us"] == 1000 and doc["telemetry_rate_hz"] == 500
     assert [lim["current_a"] for lim in doc["device_limits"]] == [3.0, 3.0]
     assert [lim["current_a"] for lim in doc["limits"]] == [3.0, 3.0]  # the lower of asked and allowed
     assert set(doc["info"]["capabilities"]) >= {"OSCILLATOR", "DIRECT_SETPOINT", "ODOMETRY"}

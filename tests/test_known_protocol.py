@@ -224,6 +224,32 @@ def test_rounding_is_to_the_nearest_step_on_both_sides_of_zero() -> None:
     assert fp.Setpoint.SIZE == 4 and fp.Telemetry.SIZE == 8 and fp.EStop.SIZE == 0
 
 
+def test_ties_round_away_from_zero_on_the_exact_product() -> None:
+    # v3's one rule. 0.125 mm × 100 = 12.5 exactly: 13 (round-half-even gave 12), −0.125 → −13.
+    assert fp.Setpoint(servo=0, seq=0, position_mm=0.125).encode()[2:] == bytes.fromhex("0d 00")
+    assert fp.Setpoint(servo=0, seq=0, position_mm=-0.125).encode()[2:] == bytes.fromhex("f3 ff")
+    # A duty of 0.25 × 250 = 62.5 exactly: 63 (0.25 / 0.004 in floating point is 62.4999…: 62).
+    shape = fp.StageShape(seq=0, servo=0, offset_mm=0, duty=0.25, coupling_per_s=0, alpha_per_s=5)
+    assert shape.encode()[4] == 63
+    # 0.375 mm → 37.5 → 38; 2.5 raw units of α (0.5/s at 1/5) → 3; not ties: 0.29 mm → 29
+    assert fp.to_raw(0.375, 100) == 38 and fp.to_raw(0.5, 5) == 3 and fp.to_raw(0.29, 100) == 29
+    # 1.005 is 1.00499999999999989… in binary64: below the tie, 100 (the rule judges the exact value)
+    assert fp.to_raw(1.005, 100) == 100
+    # decoding divides (correctly rounded): raw 29 at 1/100 is 0.29, where 29 × 0.01 is 0.29000000000000004
+    assert fp.Setpoint.decode(bytes.fromhex("00 00 1d 00")).position_mm == 0.29
+
+
+def test_every_scale_is_one_over_a_whole_number() -> None:
+    for msg in fp.MESSAGES:
+        for spec in msg.FIELDS:
+            assert spec.per_unit * spec.scale == pytest.approx(1, abs=1e-12), (msg.__name__, spec.name)
+    with pytest.raises(TypeError, match="is not 1/n"):
+
+        @message(0x7E, fp.Direction.HOST_TO_DEVICE)
+        class Odd(Message):
+            x: float = wire(U8, scale=0.3, doc="x")
+
+
 def test_decode_refuses_a_payload_of_the_wrong_length_saying_both() -> None:
     with pytest.raises(fp.FrameLengthError, match=r"^Setpoint payload is 5 bytes, expected 4$"):
         fp.Setpoint.decode(bytes(5))
@@ -327,7 +353,7 @@ def test_schema_hash_is_the_first_two_bytes_of_sha256_big_endian() -> None:
     assert fp.schema_hash(tuple(reversed(fp.MESSAGES))) == fp.SCHEMA_HASH
     assert fp.schema_hash(fp.MESSAGES[:-1]) != fp.SCHEMA_HASH
     # The contract firmware is built against (docs/protocol.md, vectors.json, the C header).
-    assert fp.SCHEMA_HASH == 0x4AF0 and fp.PROTOCOL_VERSION == 2
+    assert fp.SCHEMA_HASH == 0xCB26 and fp.PROTOCOL_VERSION == 3
 
 
 # ------------------------------------------------------------------------------ refusal_for
@@ -652,7 +678,7 @@ def test_dbc_signals_carry_each_field_s_layout_scale_range_and_unit() -> None:
     assert f"schema 0x{fp.SCHEMA_HASH:04X}" in export_dbc(node=3).splitlines()[0]
 
 
-C_HEADER_SHA256 = "7c9e8c201c0841c0736e4e66cd39111eba3e86ab29e42a061680da7a56489883"
+C_HEADER_SHA256 = "7bebb22a63209cb305d4e64d2bdf6c27b7f7a080376becc4d53c8138e3989fbc"
 
 
 def test_c_header_is_the_one_firmware_is_built_from() -> None:

@@ -146,3 +146,80 @@ def test_c_unpack_rejects_what_python_rejects(tmp_path: Path) -> None:
     for payload, cls in ((bytes([9, 0, 0, 0]), fp.Setpoint), (bytes([0x25, 1, 200, 0]), fp.Nack)):
         with pytest.raises(fp.FieldValueError):
             cls.decode(payload)
+
+
+def test_refusal_vectors_are_what_the_host_s_reference_device_answers() -> None:
+    for v in VECTORS["refusals"]:
+        payload = bytes.fromhex(v["payload_hex"])
+        # the serial frame is intact (COBS and CRC right) and carries that id and payload: the codec
+        # refuses it (the error keeps both for the device's reply), or it is a device → host message
+        try:
+            msg = fp.decode_frame(bytes.fromhex(v["serial_frame_hex"])[:-1])
+        except fp.RemoteProtocolError as refused:
+            assert (refused.message_id, refused.payload) == (v["id"], payload), v["name"]
+        else:
+            assert v["id"] == msg.ID and msg.DIRECTION is fp.Direction.DEVICE_TO_HOST, v["name"]
+        if v["answer"] == "estop":
+            assert v["id"] == fp.EStop.ID
+            continue
+        nack = fp.refusal_for(v["id"], payload)
+        assert (nack.fields_dict() | {"message": "Nack"} if nack else "dropped") == v["answer"], v["name"]
+    names = {v["name"] for v in VECTORS["refusals"]}
+    assert {"EStop/long", "Start/servo_mask", "ConfigureWatchdog/timeout_ms", "StageShape/duty"} - names == {
+        "Start/servo_mask"  # a u8 mask has no value out of its range
+    }
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+def test_c_header_checks_name_the_field_and_round_as_the_vectors_say(tmp_path: Path) -> None:
+    """The header's _check() gives every refusal vector's Nack detail, and its _to_raw() every
+    rounding vector's raw value: an implementation apart from the Python codec that made them."""
+    (tmp_path / "crawler_protocol.h").write_text(export_c_header())
+    body = []
+    for i, v in enumerate(VECTORS["refusals"]):
+        cls = fp.DECODERS.get(v["id"])
+        if cls is None or cls.DIRECTION is not fp.Direction.HOST_TO_DEVICE:
+            continue
+        payload = bytes.fromhex(v["payload_hex"])
+        data = ", ".join(str(b) for b in payload) or "0"
+        body.append(
+            f'    {{ static const uint8_t p[] = {{{data}}}; printf("r{i} %d\\n", '
+            f"crawler_{c_name(cls)}_check(p, {len(payload)}u)); }}"
+        )
+    for i, v in enumerate(VECTORS["rounding"]):
+        cls = next(m for m in fp.MESSAGES if m.__name__ == v["message"])
+        spec = next(s for s in cls.FIELDS if s.name == v["field"])
+        body.append(
+            f'    printf("t{i} %ld\\n", (long)crawler_{c_name(cls)}_{spec.name}_to_raw({v["value"]!r}f));'
+        )
+    program = (
+        '#include "crawler_protocol.h"\n#include <stdio.h>\nint main(void) {\n'
+        + "\n".join(body)
+        + "\n    return 0;\n}\n"
+    )
+    (tmp_path / "t.c").write_text(program)
+    subprocess.run(
+        ["gcc", "-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", "-o", "t", "t.c"],
+        cwd=tmp_path,
+        check=True,
+        capture_output=True,
+    )
+    got = dict(
+        line.split()
+        for line in subprocess.run(
+            [str(tmp_path / "t")], check=True, capture_output=True, text=True
+        ).stdout.splitlines()
+    )
+    checked = 0
+    for i, v in enumerate(VECTORS["refusals"]):
+        if f"r{i}" not in got:
+            continue
+        answer = v["answer"]
+        if isinstance(answer, dict):  # an acked command: its BAD_VALUE detail
+            assert int(got[f"r{i}"]) == answer["detail"], v["name"]
+        elif answer == "dropped":  # an unacked message: invalid, whatever the field
+            assert int(got[f"r{i}"]) != -1, v["name"]
+        checked += 1
+    assert checked > 30
+    for i, v in enumerate(VECTORS["rounding"]):
+        assert int(got[f"t{i}"]) == v["raw"], (v["message"], v["field"], v["value"])

@@ -182,6 +182,11 @@ static void send_info(void)
     m.servo_count = fw.board->servo_count;
     m.capabilities = fw.capabilities;
     SEND(device_info, CRAWLER_ID_DEVICE_INFO, CRAWLER_SIZE_DEVICE_INFO, m);
+    {
+        crawler_device_timing_t t;
+        t.control_period_us = CRAWLER_TICK_US;
+        SEND(device_timing, CRAWLER_ID_DEVICE_TIMING, CRAWLER_SIZE_DEVICE_TIMING, t);
+    }
     for (i = 0; i < fw.board->servo_count; ++i) {
         crawler_device_limits_t l;
         l.servo = (uint8_t)i;
@@ -296,6 +301,7 @@ static verdict_t on_limits(const crawler_configure_limits_t *m)
 
 static verdict_t on_telemetry_cfg(const crawler_configure_telemetry_t *m)
 {
+    if (m->rate_hz && !(m->servo_mask & ((1u << n_servos()) - 1u))) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, 0xFFu);
     if (m->rate_hz && TICKS_PER_S % m->rate_hz) return refuse(CRAWLER_NACK_CODE_BAD_VALUE, 1u);
     fw.telemetry_hz = m->rate_hz;
     fw.telemetry_mask = m->servo_mask;
@@ -341,12 +347,16 @@ static verdict_t on_clear_fault(void)
 static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
 {
     unsigned i;
+    /* in the spec's order: the servos, the state, what is staged, the limits, the time */
+    if (!(m->servo_mask & ((1u << n_servos()) - 1u))) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, 0xFFu);
     if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) return refuse(CRAWLER_NACK_CODE_BAD_STATE, fw.state);
+    for (i = 0; i < n_servos(); ++i)
+        if ((m->servo_mask & (1u << i)) && (!fw.staged[i].have_wave || !fw.staged[i].have_shape))
+            return refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)i);
     for (i = 0; i < n_servos(); ++i) {
         const staged_t *st = &fw.staged[i];
         float a, d, o, peak;
         if (!(m->servo_mask & (1u << i))) continue;
-        if (!st->have_wave || !st->have_shape) return refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)i);
         a = crawler_stage_waveform_amplitude_mm_from_raw(st->wave.amplitude_raw);
         d = crawler_stage_shape_duty_from_raw(st->shape.duty_raw);
         o = crawler_stage_shape_offset_mm_from_raw(st->shape.offset_raw);
@@ -395,7 +405,8 @@ static void on_stop(const crawler_stop_t *m)
         }
         fw.state = CRAWLER_DEVICE_STATE_STOPPING;
     } else if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) {
-        for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.direct_mm[i];
+        /* the last command, after the limits: a speed-clipped move stops where it is */
+        for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.command_mm[i];
         fw.state = CRAWLER_DEVICE_STATE_IDLE;
     } else if (FAULT(stop_clears_latch)
                && (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP)) {
@@ -464,47 +475,27 @@ static void send_answer(uint8_t id, uint8_t seq, verdict_t v, uint32_t now_us)
     send_raw(reply_id, payload, size);
 }
 
-/* The fields of acked commands whose range is narrower than their type, for the Nack BAD_VALUE
-   detail (the field's index in the message's table): every such field is whole bytes, at a byte
-   offset; the ranges come from the generated header. */
-typedef struct {
-    uint8_t id, index, offset, size, is_signed;
-    int32_t raw_min, raw_max;
-} field_range_t;
-
-#define RANGE(ID, idx, off, size, sgn, F) {CRAWLER_ID_##ID, idx, off, size, sgn, CRAWLER_##F##_RAW_MIN, CRAWLER_##F##_RAW_MAX}
-static const field_range_t RANGES[] = {
-    RANGE(CONFIGURE_LIMITS, 1, 1, 1, 0, CONFIGURE_LIMITS_SERVO),
-    RANGE(CONFIGURE_LIMITS, 2, 2, 2, 0, CONFIGURE_LIMITS_TRAVEL_MM),
-    RANGE(CONFIGURE_LIMITS, 3, 4, 2, 0, CONFIGURE_LIMITS_CURRENT_A),
-    RANGE(CONFIGURE_LIMITS, 4, 6, 2, 0, CONFIGURE_LIMITS_SPEED_MM_S),
-    RANGE(CONFIGURE_TELEMETRY, 1, 1, 2, 0, CONFIGURE_TELEMETRY_RATE_HZ),
-    RANGE(CONFIGURE_TELEMETRY, 3, 4, 1, 0, CONFIGURE_TELEMETRY_STATUS_RATE_HZ),
-    RANGE(CONFIGURE_WATCHDOG, 1, 1, 2, 0, CONFIGURE_WATCHDOG_TIMEOUT_MS),
-    RANGE(STAGE_WAVEFORM, 1, 1, 1, 0, STAGE_WAVEFORM_SERVO),
-    RANGE(STAGE_WAVEFORM, 2, 2, 2, 0, STAGE_WAVEFORM_AMPLITUDE_MM),
-    RANGE(STAGE_WAVEFORM, 3, 4, 2, 0, STAGE_WAVEFORM_FREQUENCY_HZ),
-    RANGE(STAGE_WAVEFORM, 4, 6, 2, 0, STAGE_WAVEFORM_PHASE_DEG),
-    RANGE(STAGE_SHAPE, 1, 1, 1, 0, STAGE_SHAPE_SERVO),
-    RANGE(STAGE_SHAPE, 2, 2, 2, 1, STAGE_SHAPE_OFFSET_MM),
-    RANGE(STAGE_SHAPE, 3, 4, 1, 0, STAGE_SHAPE_DUTY),
-    RANGE(STAGE_SHAPE, 4, 5, 2, 0, STAGE_SHAPE_COUPLING_PER_S),
-    RANGE(STAGE_SHAPE, 5, 7, 1, 0, STAGE_SHAPE_ALPHA_PER_S),
-    RANGE(RESET_PLANT, 2, 5, 3, 0, RESET_PLANT_STIFFNESS_N_PER_MM),
-};
-
-static uint8_t bad_field(uint8_t id, const uint8_t *payload)
+/* The first invalid field of an acked command (the header's check functions): CRAWLER_CHECK_OK,
+   CRAWLER_CHECK_LENGTH, or the field's index, which Nack BAD_VALUE carries as its detail. */
+static int check_payload(uint8_t id, const uint8_t *payload, int len)
 {
-    size_t i;
-    for (i = 0; i < sizeof RANGES / sizeof RANGES[0]; ++i) {
-        const field_range_t *f = &RANGES[i];
-        int64_t raw;
-        if (f->id != id || (FAULT(watchdog_any_range) && id == CRAWLER_ID_CONFIGURE_WATCHDOG)) continue;
-        raw = crawler_get_le(payload + f->offset, f->size);
-        if (f->is_signed) raw = crawler_sign_extend(raw, 8u * f->size);
-        if (raw < f->raw_min || raw > f->raw_max) return f->index;
+    size_t n = (size_t)len;
+    switch (id) {
+    case CRAWLER_ID_CLEAR_FAULT: return crawler_clear_fault_check(payload, n);
+    case CRAWLER_ID_CONFIGURE_LIMITS: return crawler_configure_limits_check(payload, n);
+    case CRAWLER_ID_CONFIGURE_TELEMETRY: return crawler_configure_telemetry_check(payload, n);
+    case CRAWLER_ID_CONFIGURE_WATCHDOG: {
+        int bad = crawler_configure_watchdog_check(payload, n);
+        /* a firmware that takes any timeout (and then names the wrong field) */
+        if (FAULT(watchdog_any_range) && bad == 1) return 0;
+        return bad;
     }
-    return 0u;
+    case CRAWLER_ID_STAGE_WAVEFORM: return crawler_stage_waveform_check(payload, n);
+    case CRAWLER_ID_STAGE_SHAPE: return crawler_stage_shape_check(payload, n);
+    case CRAWLER_ID_START: return crawler_start_check(payload, n);
+    case CRAWLER_ID_RESET_PLANT: return crawler_reset_plant_check(payload, n);
+    default: return CRAWLER_CHECK_OK;
+    }
 }
 
 static uint8_t latched_code(void)
@@ -530,11 +521,13 @@ static uint8_t latched_code(void)
     return code;
 }
 
-/* An acked command: a retry of the last one is answered again without acting twice. */
+/* An acked command, judged in the spec's order of refusals: a retry of the last one is answered
+   again without acting twice; then its length and fields; then BOOT and a latched fault; then the
+   command's own rules. */
 static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t now_us)
 {
     verdict_t v = ACCEPT;
-    int bad = 0;
+    int bad;
     uint8_t seq = len > 0 ? payload[0] : 0u;
 #ifdef CRAWLER_FAULTS
     if (crawler_faults.no_ack_id == (int16_t)id) return;
@@ -544,59 +537,60 @@ static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t n
         send_raw(fw.last_reply[0], fw.last_reply + 1, (size_t)fw.last_reply_len - 1u);
         return;
     }
-    if (fw.state == CRAWLER_DEVICE_STATE_BOOT) {
+    bad = check_payload(id, payload, len);
+    if (bad != CRAWLER_CHECK_OK) {
+        v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)bad);
+    } else if (fw.state == CRAWLER_DEVICE_STATE_BOOT) {
         v = refuse(CRAWLER_NACK_CODE_BAD_STATE, CRAWLER_DEVICE_STATE_BOOT);
     } else if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
         if (id != CRAWLER_ID_CLEAR_FAULT) v = refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, latched_code());
     }
-    if (v.error == 0u) {
+    if (v.error == 0u) { /* (each unpack succeeds: the payload was checked) */
         switch (id) {
         case CRAWLER_ID_CLEAR_FAULT: {
             crawler_clear_fault_t m;
-            if ((bad = crawler_clear_fault_unpack(&m, payload, (size_t)len)) == 0) v = on_clear_fault();
+            if (crawler_clear_fault_unpack(&m, payload, (size_t)len) == 0) v = on_clear_fault();
             break;
         }
         case CRAWLER_ID_CONFIGURE_LIMITS: {
             crawler_configure_limits_t m;
-            if ((bad = crawler_configure_limits_unpack(&m, payload, (size_t)len)) == 0) v = on_limits(&m);
+            if (crawler_configure_limits_unpack(&m, payload, (size_t)len) == 0) v = on_limits(&m);
             break;
         }
         case CRAWLER_ID_CONFIGURE_TELEMETRY: {
             crawler_configure_telemetry_t m;
-            if ((bad = crawler_configure_telemetry_unpack(&m, payload, (size_t)len)) == 0) v = on_telemetry_cfg(&m);
+            if (crawler_configure_telemetry_unpack(&m, payload, (size_t)len) == 0) v = on_telemetry_cfg(&m);
             break;
         }
         case CRAWLER_ID_CONFIGURE_WATCHDOG: {
             crawler_configure_watchdog_t m;
-            if ((bad = crawler_configure_watchdog_unpack(&m, payload, (size_t)len)) == 0) v = on_watchdog(&m);
+            if (crawler_configure_watchdog_unpack(&m, payload, (size_t)len) == 0) v = on_watchdog(&m);
             break;
         }
         case CRAWLER_ID_STAGE_WAVEFORM: {
             crawler_stage_waveform_t m;
-            if ((bad = crawler_stage_waveform_unpack(&m, payload, (size_t)len)) == 0) v = on_stage_wave(&m);
+            if (crawler_stage_waveform_unpack(&m, payload, (size_t)len) == 0) v = on_stage_wave(&m);
             break;
         }
         case CRAWLER_ID_STAGE_SHAPE: {
             crawler_stage_shape_t m;
-            if ((bad = crawler_stage_shape_unpack(&m, payload, (size_t)len)) == 0) v = on_stage_shape(&m);
+            if (crawler_stage_shape_unpack(&m, payload, (size_t)len) == 0) v = on_stage_shape(&m);
             break;
         }
         case CRAWLER_ID_START: {
             crawler_start_t m;
-            if ((bad = crawler_start_unpack(&m, payload, (size_t)len)) == 0) v = on_start(&m, now_us);
+            if (crawler_start_unpack(&m, payload, (size_t)len) == 0) v = on_start(&m, now_us);
             break;
         }
         case CRAWLER_ID_RESET_PLANT: {
             crawler_reset_plant_t m;
-            if ((bad = crawler_reset_plant_unpack(&m, payload, (size_t)len)) == 0) v = refuse(CRAWLER_NACK_CODE_UNSUPPORTED, 6u); /* Capability PLANT_RESET is bit 6 */
+            if (crawler_reset_plant_unpack(&m, payload, (size_t)len) == 0) v = refuse(CRAWLER_NACK_CODE_UNSUPPORTED, 6u); /* Capability PLANT_RESET is bit 6 */
             break;
         }
         default:
             break;
         }
     }
-    if (bad == CRAWLER_ERR_LENGTH) v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, 0xFFu);
-    else if (bad) v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, bad_field(id, payload));
     fw.last_cmd[0] = id;
     memcpy(fw.last_cmd + 1, payload, (size_t)len);
     fw.last_cmd_len = (uint8_t)(len + 1);
@@ -629,12 +623,9 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
         return;
     }
     switch (id) {
-    case CRAWLER_ID_E_STOP: {
-        crawler_e_stop_t m;
-        if (crawler_e_stop_unpack(&m, payload, (size_t)len)) break;
+    case CRAWLER_ID_E_STOP: /* any intact frame of id 0x00 is an EStop, whatever its length */
         on_estop();
         return;
-    }
     case CRAWLER_ID_STOP: {
         crawler_stop_t m;
         if (crawler_stop_unpack(&m, payload, (size_t)len)) break;
@@ -687,7 +678,10 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
 static void bad_frame(void)
 {
     ++stats.frames_bad;
-    fw.faults |= CRAWLER_FAULT_FLAGS_COMM; /* informational: nothing stops */
+    ++stats.framing_errors;
+    /* informational: nothing stops. One Fault COMM as the bit is set, not one per bad frame. */
+    if (!(fw.faults & CRAWLER_FAULT_FLAGS_COMM)) send_fault(CRAWLER_FAULT_CODE_COMM, 0xFFu, (int32_t)stats.framing_errors);
+    fw.faults |= CRAWLER_FAULT_FLAGS_COMM;
 }
 
 static void receive(void)

@@ -65,6 +65,7 @@ uint32_t crawler_idle_us(void);
 typedef struct {
     uint32_t frames_in;       /* good frames received */
     uint32_t frames_bad;      /* bad CRC, bad COBS, too long, bad length or value */
+    uint32_t framing_errors;  /* of those, not intact: bad CRC, bad COBS, too long (the COMM bit) */
     uint32_t rx_overflow;     /* bytes lost because the RX ring was full */
     uint32_t tx_dropped;      /* frames not sent because the TX ring was full */
     uint32_t ticks_late;      /* control ticks skipped because the main loop fell behind */

@@ -7,8 +7,8 @@
 #include <stdint.h>
 #include <string.h>
 
-#define CRAWLER_PROTOCOL_VERSION 2u
-#define CRAWLER_SCHEMA_HASH 0x4AF0u                              /* carried in DeviceInfo and Status */
+#define CRAWLER_PROTOCOL_VERSION 3u
+#define CRAWLER_SCHEMA_HASH 0xCB26u                              /* carried in DeviceInfo and Status */
 #define CRAWLER_MAX_PAYLOAD 8u
 #define CRAWLER_MAX_FRAME 12u                                    /* a COBS frame without its 0x00 delimiter */
 
@@ -17,6 +17,26 @@
 #define CRAWLER_ERR_CRC    (-3)
 #define CRAWLER_ERR_COBS   (-4)
 #define CRAWLER_ERR_ID     (-5)
+
+/* What the crawler_<message>_check() functions return besides a field's index. */
+#define CRAWLER_CHECK_OK (-1)
+#define CRAWLER_CHECK_LENGTH 0xFF /* Nack BAD_VALUE's detail for a wrong length */
+
+/* The spec's rounding rule: the integer nearest to value × per_unit, ties away from zero, judged on
+   the exact product (a float times a whole per_unit of at most 1000 is exact in a double), clamped
+   to [lo, hi]. 0.125 mm at 1/100 is 13; a duty of 0.25 at 1/250 is 63. */
+static inline int64_t crawler_to_raw(float value, int32_t per_unit, int64_t lo, int64_t hi)
+{
+    double q = (double)value * (double)per_unit, whole;
+    int64_t r;
+    if (!(q > (double)lo)) return lo; /* below, or not a number */
+    if (q >= (double)hi) return hi;
+    r = (int64_t)q; /* toward zero */
+    whole = (double)r;
+    if (q - whole >= 0.5) ++r;
+    else if (whole - q >= 0.5) --r;
+    return r < lo ? lo : (r > hi ? hi : r);
+}
 
 /* CAN: arbitration id = message id << 4 | node id (node 0 = broadcast from the host). */
 #define CRAWLER_CAN_ID(msg_id, node) ((uint16_t)((((unsigned)(msg_id)) << 4) | ((unsigned)(node) & 0xFu)))
@@ -216,16 +236,26 @@ static inline int crawler_e_stop_unpack(crawler_e_stop_t *m, const uint8_t *in, 
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid EStop payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_e_stop_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 0u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 0u);
+    (void)v;
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- Fault (0x01, device → host): A fault happened (sent once per occurrence; Status keeps the latched bit). */
 #define CRAWLER_ID_FAULT 0x01u
 #define CRAWLER_SIZE_FAULT 6u
-#define CRAWLER_FAULT_CODE_SCALE 1                               /* u8 at bit 0; raw × scale = */
+#define CRAWLER_FAULT_CODE_PER_UNIT 1                            /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_FAULT_CODE_RAW_MIN 0
 #define CRAWLER_FAULT_CODE_RAW_MAX 255
-#define CRAWLER_FAULT_SERVO_SCALE 1                              /* u8 at bit 8; raw × scale = */
+#define CRAWLER_FAULT_SERVO_PER_UNIT 1                           /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_FAULT_SERVO_RAW_MIN 0
 #define CRAWLER_FAULT_SERVO_RAW_MAX 255
-#define CRAWLER_FAULT_VALUE_SCALE 1                              /* i32 at bit 16; raw × scale = */
+#define CRAWLER_FAULT_VALUE_PER_UNIT 1                           /* i32 at bit 16; raw / per unit = */
 #define CRAWLER_FAULT_VALUE_RAW_MIN (-2147483647LL - 1)
 #define CRAWLER_FAULT_VALUE_RAW_MAX 2147483647
 typedef struct {
@@ -268,14 +298,36 @@ static inline int crawler_fault_unpack(crawler_fault_t *m, const uint8_t *in, si
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid Fault payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_fault_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 6u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 6u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_FAULT_CODE_RAW_MIN || r > CRAWLER_FAULT_CODE_RAW_MAX) return 0;
+        if (r != 1 && r != 2 && r != 3 && r != 4 && r != 5 && r != 6 && r != 7 && r != 8 && r != 9 && r != 10) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_FAULT_SERVO_RAW_MIN || r > CRAWLER_FAULT_SERVO_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = crawler_sign_extend((int64_t)((v >> 16) & 0xFFFFFFFFu), 32);
+        if (r < CRAWLER_FAULT_VALUE_RAW_MIN || r > CRAWLER_FAULT_VALUE_RAW_MAX) return 2;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- Stop (0x02, host → device): Soft stop of every servo: amplitudes decay to zero at rate α, then the servos hold. Unacked. */
 #define CRAWLER_ID_STOP 0x02u
 #define CRAWLER_SIZE_STOP 1u
-#define CRAWLER_STOP_SERVO_MASK_SCALE 1                          /* u8 at bit 0; raw × scale = */
+#define CRAWLER_STOP_SERVO_MASK_PER_UNIT 1                       /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_STOP_SERVO_MASK_RAW_MIN 0
 #define CRAWLER_STOP_SERVO_MASK_RAW_MAX 255
 typedef struct {
-    uint8_t servo_mask; /* 0xFF (v1 defined a mask; a v2 device stops every servo whatever it says) */
+    uint8_t servo_mask; /* 0xFF (v1 defined a mask; since v2 a device stops every servo whatever it says) */
 } crawler_stop_t;
 
 static inline void crawler_stop_pack(const crawler_stop_t *m, uint8_t *out)
@@ -299,10 +351,23 @@ static inline int crawler_stop_unpack(crawler_stop_t *m, const uint8_t *in, size
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid Stop payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_stop_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 1u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 1u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_STOP_SERVO_MASK_RAW_MIN || r > CRAWLER_STOP_SERVO_MASK_RAW_MAX) return 0;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- ClearFault (0x03, host → device, acked): Clear every latched fault bit (and an e-stop): from FAULT or ESTOP the device enters IDLE. */
 #define CRAWLER_ID_CLEAR_FAULT 0x03u
 #define CRAWLER_SIZE_CLEAR_FAULT 1u
-#define CRAWLER_CLEAR_FAULT_SEQ_SCALE 1                          /* u8 at bit 0; raw × scale = */
+#define CRAWLER_CLEAR_FAULT_SEQ_PER_UNIT 1                       /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_CLEAR_FAULT_SEQ_RAW_MIN 0
 #define CRAWLER_CLEAR_FAULT_SEQ_RAW_MAX 255
 typedef struct {
@@ -330,10 +395,23 @@ static inline int crawler_clear_fault_unpack(crawler_clear_fault_t *m, const uin
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid ClearFault payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_clear_fault_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 1u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 1u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_CLEAR_FAULT_SEQ_RAW_MIN || r > CRAWLER_CLEAR_FAULT_SEQ_RAW_MAX) return 0;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- Heartbeat (0x08, host → device): The host is alive: every Heartbeat restarts the device's watchdog window. */
 #define CRAWLER_ID_HEARTBEAT 0x08u
 #define CRAWLER_SIZE_HEARTBEAT 1u
-#define CRAWLER_HEARTBEAT_SEQ_SCALE 1                            /* u8 at bit 0; raw × scale = */
+#define CRAWLER_HEARTBEAT_SEQ_PER_UNIT 1                         /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_HEARTBEAT_SEQ_RAW_MIN 0
 #define CRAWLER_HEARTBEAT_SEQ_RAW_MAX 255
 typedef struct {
@@ -361,31 +439,44 @@ static inline int crawler_heartbeat_unpack(crawler_heartbeat_t *m, const uint8_t
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid Heartbeat payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_heartbeat_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 1u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 1u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_HEARTBEAT_SEQ_RAW_MIN || r > CRAWLER_HEARTBEAT_SEQ_RAW_MAX) return 0;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- Status (0x09, device → host): The device's heartbeat, sent at the configured status rate (default 10 Hz). */
 #define CRAWLER_ID_STATUS 0x09u
 #define CRAWLER_SIZE_STATUS 8u
-#define CRAWLER_STATUS_STATE_SCALE 1                             /* u4 at bit 0; raw × scale = */
+#define CRAWLER_STATUS_STATE_PER_UNIT 1                          /* u4 at bit 0; raw / per unit = */
 #define CRAWLER_STATUS_STATE_RAW_MIN 0
 #define CRAWLER_STATUS_STATE_RAW_MAX 15
-#define CRAWLER_STATUS_FAULTS_SCALE 1                            /* u12 at bit 4; raw × scale = */
+#define CRAWLER_STATUS_FAULTS_PER_UNIT 1                         /* u12 at bit 4; raw / per unit = */
 #define CRAWLER_STATUS_FAULTS_RAW_MIN 0
 #define CRAWLER_STATUS_FAULTS_RAW_MAX 4095
-#define CRAWLER_STATUS_BUS_VOLTAGE_V_SCALE 0.001f                /* u16 at bit 16; raw × scale = V */
+#define CRAWLER_STATUS_BUS_VOLTAGE_V_PER_UNIT 1000               /* u16 at bit 16; raw / per unit = V */
 #define CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MIN 0
 #define CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MAX 65535
-#define CRAWLER_STATUS_SCHEMA_HASH_SCALE 1                       /* u16 at bit 32; raw × scale = */
+#define CRAWLER_STATUS_SCHEMA_HASH_PER_UNIT 1                    /* u16 at bit 32; raw / per unit = */
 #define CRAWLER_STATUS_SCHEMA_HASH_RAW_MIN 0
 #define CRAWLER_STATUS_SCHEMA_HASH_RAW_MAX 65535
-#define CRAWLER_STATUS_HEARTBEAT_SEQ_SCALE 1                     /* u8 at bit 48; raw × scale = */
+#define CRAWLER_STATUS_HEARTBEAT_SEQ_PER_UNIT 1                  /* u8 at bit 48; raw / per unit = */
 #define CRAWLER_STATUS_HEARTBEAT_SEQ_RAW_MIN 0
 #define CRAWLER_STATUS_HEARTBEAT_SEQ_RAW_MAX 255
-#define CRAWLER_STATUS_SEQ_SCALE 1                               /* u8 at bit 56; raw × scale = */
+#define CRAWLER_STATUS_SEQ_PER_UNIT 1                            /* u8 at bit 56; raw / per unit = */
 #define CRAWLER_STATUS_SEQ_RAW_MIN 0
 #define CRAWLER_STATUS_SEQ_RAW_MAX 255
 typedef struct {
     uint8_t state; /* device state */
     uint16_t faults; /* latched fault bits */
-    uint16_t bus_voltage_raw; /* raw, × 0.001f = V; supply voltage at the motor drivers */
+    uint16_t bus_voltage_raw; /* raw, / 1000 = V; supply voltage at the motor drivers */
     uint16_t schema_hash; /* the device's SCHEMA_HASH; a host refuses a mismatch */
     uint8_t heartbeat_seq; /* seq of the last Heartbeat received */
     uint8_t seq; /* increments with every Status, for loss counting */
@@ -444,24 +535,56 @@ static inline int crawler_status_unpack(crawler_status_t *m, const uint8_t *in, 
     return 0;
 }
 
-/* Status.bus_voltage_v: raw → V. */
-static inline float crawler_status_bus_voltage_v_from_raw(int32_t raw) { return (float)raw * CRAWLER_STATUS_BUS_VOLTAGE_V_SCALE; }
-/* Status.bus_voltage_v: V → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid Status payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_status_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFu);
+        if (r < CRAWLER_STATUS_STATE_RAW_MIN || r > CRAWLER_STATUS_STATE_RAW_MAX) return 0;
+        if (r != 0 && r != 1 && r != 2 && r != 3 && r != 4 && r != 5 && r != 6) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 4) & 0xFFFu);
+        if (r < CRAWLER_STATUS_FAULTS_RAW_MIN || r > CRAWLER_STATUS_FAULTS_RAW_MAX) return 1;
+        if (r & ~0x3FFLL) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 16) & 0xFFFFu);
+        if (r < CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MIN || r > CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MAX) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFFFu);
+        if (r < CRAWLER_STATUS_SCHEMA_HASH_RAW_MIN || r > CRAWLER_STATUS_SCHEMA_HASH_RAW_MAX) return 3;
+    }
+    {
+        int64_t r = (int64_t)((v >> 48) & 0xFFu);
+        if (r < CRAWLER_STATUS_HEARTBEAT_SEQ_RAW_MIN || r > CRAWLER_STATUS_HEARTBEAT_SEQ_RAW_MAX) return 4;
+    }
+    {
+        int64_t r = (int64_t)((v >> 56) & 0xFFu);
+        if (r < CRAWLER_STATUS_SEQ_RAW_MIN || r > CRAWLER_STATUS_SEQ_RAW_MAX) return 5;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* Status.bus_voltage_v: raw → V (raw / 1000, correctly rounded). */
+static inline float crawler_status_bus_voltage_v_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STATUS_BUS_VOLTAGE_V_PER_UNIT; }
+/* Status.bus_voltage_v: V → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_status_bus_voltage_v_to_raw(float value)
 {
-    float r = value / CRAWLER_STATUS_BUS_VOLTAGE_V_SCALE;
-    if (r <= (float)CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MIN) return (uint16_t)CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MIN;
-    if (r >= (float)CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MAX) return (uint16_t)CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_STATUS_BUS_VOLTAGE_V_PER_UNIT, CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MIN, CRAWLER_STATUS_BUS_VOLTAGE_V_RAW_MAX);
 }
 
 /* ---- Ack (0x0A, device → host): An acked command was accepted. */
 #define CRAWLER_ID_ACK 0x0Au
 #define CRAWLER_SIZE_ACK 2u
-#define CRAWLER_ACK_COMMAND_ID_SCALE 1                           /* u8 at bit 0; raw × scale = */
+#define CRAWLER_ACK_COMMAND_ID_PER_UNIT 1                        /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_ACK_COMMAND_ID_RAW_MIN 0
 #define CRAWLER_ACK_COMMAND_ID_RAW_MAX 127
-#define CRAWLER_ACK_SEQ_SCALE 1                                  /* u8 at bit 8; raw × scale = */
+#define CRAWLER_ACK_SEQ_PER_UNIT 1                               /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_ACK_SEQ_RAW_MIN 0
 #define CRAWLER_ACK_SEQ_RAW_MAX 255
 typedef struct {
@@ -496,19 +619,36 @@ static inline int crawler_ack_unpack(crawler_ack_t *m, const uint8_t *in, size_t
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid Ack payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_ack_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 2u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 2u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_ACK_COMMAND_ID_RAW_MIN || r > CRAWLER_ACK_COMMAND_ID_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_ACK_SEQ_RAW_MIN || r > CRAWLER_ACK_SEQ_RAW_MAX) return 1;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- Nack (0x0B, device → host): An acked command was refused; nothing of it took effect. */
 #define CRAWLER_ID_NACK 0x0Bu
 #define CRAWLER_SIZE_NACK 4u
-#define CRAWLER_NACK_COMMAND_ID_SCALE 1                          /* u8 at bit 0; raw × scale = */
+#define CRAWLER_NACK_COMMAND_ID_PER_UNIT 1                       /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_NACK_COMMAND_ID_RAW_MIN 0
 #define CRAWLER_NACK_COMMAND_ID_RAW_MAX 127
-#define CRAWLER_NACK_SEQ_SCALE 1                                 /* u8 at bit 8; raw × scale = */
+#define CRAWLER_NACK_SEQ_PER_UNIT 1                              /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_NACK_SEQ_RAW_MIN 0
 #define CRAWLER_NACK_SEQ_RAW_MAX 255
-#define CRAWLER_NACK_ERROR_SCALE 1                               /* u8 at bit 16; raw × scale = */
+#define CRAWLER_NACK_ERROR_PER_UNIT 1                            /* u8 at bit 16; raw / per unit = */
 #define CRAWLER_NACK_ERROR_RAW_MIN 0
 #define CRAWLER_NACK_ERROR_RAW_MAX 255
-#define CRAWLER_NACK_DETAIL_SCALE 1                              /* u8 at bit 24; raw × scale = */
+#define CRAWLER_NACK_DETAIL_PER_UNIT 1                           /* u8 at bit 24; raw / per unit = */
 #define CRAWLER_NACK_DETAIL_RAW_MIN 0
 #define CRAWLER_NACK_DETAIL_RAW_MAX 255
 typedef struct {
@@ -558,22 +698,48 @@ static inline int crawler_nack_unpack(crawler_nack_t *m, const uint8_t *in, size
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid Nack payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_nack_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 4u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 4u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_NACK_COMMAND_ID_RAW_MIN || r > CRAWLER_NACK_COMMAND_ID_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_NACK_SEQ_RAW_MIN || r > CRAWLER_NACK_SEQ_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 16) & 0xFFu);
+        if (r < CRAWLER_NACK_ERROR_RAW_MIN || r > CRAWLER_NACK_ERROR_RAW_MAX) return 2;
+        if (r != 1 && r != 2 && r != 3 && r != 4 && r != 5 && r != 6 && r != 7 && r != 8) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 24) & 0xFFu);
+        if (r < CRAWLER_NACK_DETAIL_RAW_MIN || r > CRAWLER_NACK_DETAIL_RAW_MAX) return 3;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- Setpoint (0x10, host → device): Direct mode: the position one servo must go to now (unacked; stream at a fixed rate). */
 #define CRAWLER_ID_SETPOINT 0x10u
 #define CRAWLER_SIZE_SETPOINT 4u
-#define CRAWLER_SETPOINT_SERVO_SCALE 1                           /* u8 at bit 0; raw × scale = */
+#define CRAWLER_SETPOINT_SERVO_PER_UNIT 1                        /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_SETPOINT_SERVO_RAW_MIN 0
 #define CRAWLER_SETPOINT_SERVO_RAW_MAX 3
-#define CRAWLER_SETPOINT_SEQ_SCALE 1                             /* u8 at bit 8; raw × scale = */
+#define CRAWLER_SETPOINT_SEQ_PER_UNIT 1                          /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_SETPOINT_SEQ_RAW_MIN 0
 #define CRAWLER_SETPOINT_SEQ_RAW_MAX 255
-#define CRAWLER_SETPOINT_POSITION_MM_SCALE 0.01f                 /* i16 at bit 16; raw × scale = mm */
+#define CRAWLER_SETPOINT_POSITION_MM_PER_UNIT 100                /* i16 at bit 16; raw / per unit = mm */
 #define CRAWLER_SETPOINT_POSITION_MM_RAW_MIN (-32768)
 #define CRAWLER_SETPOINT_POSITION_MM_RAW_MAX 32767
 typedef struct {
     uint8_t servo; /* servo index (0 = rear, 1 = front) */
     uint8_t seq; /* increments per servo with every Setpoint, for loss counting */
-    int16_t position_raw; /* raw, × 0.01f = mm; slider position from the slide's centre */
+    int16_t position_raw; /* raw, / 100 = mm; slider position from the slide's centre */
 } crawler_setpoint_t;
 
 static inline void crawler_setpoint_pack(const crawler_setpoint_t *m, uint8_t *out)
@@ -609,45 +775,63 @@ static inline int crawler_setpoint_unpack(crawler_setpoint_t *m, const uint8_t *
     return 0;
 }
 
-/* Setpoint.position_mm: raw → mm. */
-static inline float crawler_setpoint_position_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_SETPOINT_POSITION_MM_SCALE; }
-/* Setpoint.position_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid Setpoint payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_setpoint_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 4u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 4u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_SETPOINT_SERVO_RAW_MIN || r > CRAWLER_SETPOINT_SERVO_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_SETPOINT_SEQ_RAW_MIN || r > CRAWLER_SETPOINT_SEQ_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = crawler_sign_extend((int64_t)((v >> 16) & 0xFFFFu), 16);
+        if (r < CRAWLER_SETPOINT_POSITION_MM_RAW_MIN || r > CRAWLER_SETPOINT_POSITION_MM_RAW_MAX) return 2;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* Setpoint.position_mm: raw → mm (raw / 100, correctly rounded). */
+static inline float crawler_setpoint_position_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_SETPOINT_POSITION_MM_PER_UNIT; }
+/* Setpoint.position_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline int16_t crawler_setpoint_position_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_SETPOINT_POSITION_MM_SCALE;
-    if (r <= (float)CRAWLER_SETPOINT_POSITION_MM_RAW_MIN) return (int16_t)CRAWLER_SETPOINT_POSITION_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_SETPOINT_POSITION_MM_RAW_MAX) return (int16_t)CRAWLER_SETPOINT_POSITION_MM_RAW_MAX;
-    return (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (int16_t)crawler_to_raw(value, CRAWLER_SETPOINT_POSITION_MM_PER_UNIT, CRAWLER_SETPOINT_POSITION_MM_RAW_MIN, CRAWLER_SETPOINT_POSITION_MM_RAW_MAX);
 }
 
 /* ---- Telemetry (0x11, device → host): One servo's sample. Sample k of every servo is taken at the same device time (see SampleClock). */
 #define CRAWLER_ID_TELEMETRY 0x11u
 #define CRAWLER_SIZE_TELEMETRY 8u
-#define CRAWLER_TELEMETRY_SEQ_SCALE 1                            /* u8 at bit 0; raw × scale = */
+#define CRAWLER_TELEMETRY_SEQ_PER_UNIT 1                         /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_TELEMETRY_SEQ_RAW_MIN 0
 #define CRAWLER_TELEMETRY_SEQ_RAW_MAX 255
-#define CRAWLER_TELEMETRY_SERVO_SCALE 1                          /* u2 at bit 8; raw × scale = */
+#define CRAWLER_TELEMETRY_SERVO_PER_UNIT 1                       /* u2 at bit 8; raw / per unit = */
 #define CRAWLER_TELEMETRY_SERVO_RAW_MIN 0
 #define CRAWLER_TELEMETRY_SERVO_RAW_MAX 3
-#define CRAWLER_TELEMETRY_FLAGS_SCALE 1                          /* u6 at bit 10; raw × scale = */
+#define CRAWLER_TELEMETRY_FLAGS_PER_UNIT 1                       /* u6 at bit 10; raw / per unit = */
 #define CRAWLER_TELEMETRY_FLAGS_RAW_MIN 0
 #define CRAWLER_TELEMETRY_FLAGS_RAW_MAX 63
-#define CRAWLER_TELEMETRY_POSITION_MM_SCALE 0.01f                /* i16 at bit 16; raw × scale = mm */
+#define CRAWLER_TELEMETRY_POSITION_MM_PER_UNIT 100               /* i16 at bit 16; raw / per unit = mm */
 #define CRAWLER_TELEMETRY_POSITION_MM_RAW_MIN (-32768)
 #define CRAWLER_TELEMETRY_POSITION_MM_RAW_MAX 32767
-#define CRAWLER_TELEMETRY_COMMAND_MM_SCALE 0.01f                 /* i16 at bit 32; raw × scale = mm */
+#define CRAWLER_TELEMETRY_COMMAND_MM_PER_UNIT 100                /* i16 at bit 32; raw / per unit = mm */
 #define CRAWLER_TELEMETRY_COMMAND_MM_RAW_MIN (-32768)
 #define CRAWLER_TELEMETRY_COMMAND_MM_RAW_MAX 32767
-#define CRAWLER_TELEMETRY_CURRENT_A_SCALE 0.001f                 /* i16 at bit 48; raw × scale = A */
+#define CRAWLER_TELEMETRY_CURRENT_A_PER_UNIT 1000                /* i16 at bit 48; raw / per unit = A */
 #define CRAWLER_TELEMETRY_CURRENT_A_RAW_MIN (-32768)
 #define CRAWLER_TELEMETRY_CURRENT_A_RAW_MAX 32767
 typedef struct {
     uint8_t seq; /* sample index k mod 256 (the same for every servo's frame of one sample) */
     uint8_t servo; /* servo index (0 = rear, 1 = front) */
     uint8_t flags; /* servo status bits */
-    int16_t position_raw; /* raw, × 0.01f = mm; measured slider position */
-    int16_t command_raw; /* raw, × 0.01f = mm; commanded slider position, after the limits */
-    int16_t current_raw; /* raw, × 0.001f = A; motor current */
+    int16_t position_raw; /* raw, / 100 = mm; measured slider position */
+    int16_t command_raw; /* raw, / 100 = mm; commanded slider position, after the limits */
+    int16_t current_raw; /* raw, / 1000 = A; motor current */
 } crawler_telemetry_t;
 
 static inline void crawler_telemetry_pack(const crawler_telemetry_t *m, uint8_t *out)
@@ -702,46 +886,71 @@ static inline int crawler_telemetry_unpack(crawler_telemetry_t *m, const uint8_t
     return 0;
 }
 
-/* Telemetry.position_mm: raw → mm. */
-static inline float crawler_telemetry_position_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_TELEMETRY_POSITION_MM_SCALE; }
-/* Telemetry.position_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid Telemetry payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_telemetry_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_TELEMETRY_SEQ_RAW_MIN || r > CRAWLER_TELEMETRY_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0x3u);
+        if (r < CRAWLER_TELEMETRY_SERVO_RAW_MIN || r > CRAWLER_TELEMETRY_SERVO_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 10) & 0x3Fu);
+        if (r < CRAWLER_TELEMETRY_FLAGS_RAW_MIN || r > CRAWLER_TELEMETRY_FLAGS_RAW_MAX) return 2;
+        if (r & ~0x3FLL) return 2;
+    }
+    {
+        int64_t r = crawler_sign_extend((int64_t)((v >> 16) & 0xFFFFu), 16);
+        if (r < CRAWLER_TELEMETRY_POSITION_MM_RAW_MIN || r > CRAWLER_TELEMETRY_POSITION_MM_RAW_MAX) return 3;
+    }
+    {
+        int64_t r = crawler_sign_extend((int64_t)((v >> 32) & 0xFFFFu), 16);
+        if (r < CRAWLER_TELEMETRY_COMMAND_MM_RAW_MIN || r > CRAWLER_TELEMETRY_COMMAND_MM_RAW_MAX) return 4;
+    }
+    {
+        int64_t r = crawler_sign_extend((int64_t)((v >> 48) & 0xFFFFu), 16);
+        if (r < CRAWLER_TELEMETRY_CURRENT_A_RAW_MIN || r > CRAWLER_TELEMETRY_CURRENT_A_RAW_MAX) return 5;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* Telemetry.position_mm: raw → mm (raw / 100, correctly rounded). */
+static inline float crawler_telemetry_position_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_TELEMETRY_POSITION_MM_PER_UNIT; }
+/* Telemetry.position_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline int16_t crawler_telemetry_position_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_TELEMETRY_POSITION_MM_SCALE;
-    if (r <= (float)CRAWLER_TELEMETRY_POSITION_MM_RAW_MIN) return (int16_t)CRAWLER_TELEMETRY_POSITION_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_TELEMETRY_POSITION_MM_RAW_MAX) return (int16_t)CRAWLER_TELEMETRY_POSITION_MM_RAW_MAX;
-    return (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (int16_t)crawler_to_raw(value, CRAWLER_TELEMETRY_POSITION_MM_PER_UNIT, CRAWLER_TELEMETRY_POSITION_MM_RAW_MIN, CRAWLER_TELEMETRY_POSITION_MM_RAW_MAX);
 }
 
-/* Telemetry.command_mm: raw → mm. */
-static inline float crawler_telemetry_command_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_TELEMETRY_COMMAND_MM_SCALE; }
-/* Telemetry.command_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* Telemetry.command_mm: raw → mm (raw / 100, correctly rounded). */
+static inline float crawler_telemetry_command_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_TELEMETRY_COMMAND_MM_PER_UNIT; }
+/* Telemetry.command_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline int16_t crawler_telemetry_command_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_TELEMETRY_COMMAND_MM_SCALE;
-    if (r <= (float)CRAWLER_TELEMETRY_COMMAND_MM_RAW_MIN) return (int16_t)CRAWLER_TELEMETRY_COMMAND_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_TELEMETRY_COMMAND_MM_RAW_MAX) return (int16_t)CRAWLER_TELEMETRY_COMMAND_MM_RAW_MAX;
-    return (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (int16_t)crawler_to_raw(value, CRAWLER_TELEMETRY_COMMAND_MM_PER_UNIT, CRAWLER_TELEMETRY_COMMAND_MM_RAW_MIN, CRAWLER_TELEMETRY_COMMAND_MM_RAW_MAX);
 }
 
-/* Telemetry.current_a: raw → A. */
-static inline float crawler_telemetry_current_a_from_raw(int32_t raw) { return (float)raw * CRAWLER_TELEMETRY_CURRENT_A_SCALE; }
-/* Telemetry.current_a: A → raw, rounded to nearest, clamped to the field's range. */
+/* Telemetry.current_a: raw → A (raw / 1000, correctly rounded). */
+static inline float crawler_telemetry_current_a_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_TELEMETRY_CURRENT_A_PER_UNIT; }
+/* Telemetry.current_a: A → raw by the spec's rounding rule, clamped to the field's range. */
 static inline int16_t crawler_telemetry_current_a_to_raw(float value)
 {
-    float r = value / CRAWLER_TELEMETRY_CURRENT_A_SCALE;
-    if (r <= (float)CRAWLER_TELEMETRY_CURRENT_A_RAW_MIN) return (int16_t)CRAWLER_TELEMETRY_CURRENT_A_RAW_MIN;
-    if (r >= (float)CRAWLER_TELEMETRY_CURRENT_A_RAW_MAX) return (int16_t)CRAWLER_TELEMETRY_CURRENT_A_RAW_MAX;
-    return (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (int16_t)crawler_to_raw(value, CRAWLER_TELEMETRY_CURRENT_A_PER_UNIT, CRAWLER_TELEMETRY_CURRENT_A_RAW_MIN, CRAWLER_TELEMETRY_CURRENT_A_RAW_MAX);
 }
 
 /* ---- SampleClock (0x12, device → host): Ties sample indices to device time: sample `sample_index` was taken at `device_time_us`. */
 #define CRAWLER_ID_SAMPLE_CLOCK 0x12u
 #define CRAWLER_SIZE_SAMPLE_CLOCK 8u
-#define CRAWLER_SAMPLE_CLOCK_SAMPLE_INDEX_SCALE 1                /* u32 at bit 0; raw × scale = */
+#define CRAWLER_SAMPLE_CLOCK_SAMPLE_INDEX_PER_UNIT 1             /* u32 at bit 0; raw / per unit = */
 #define CRAWLER_SAMPLE_CLOCK_SAMPLE_INDEX_RAW_MIN 0
 #define CRAWLER_SAMPLE_CLOCK_SAMPLE_INDEX_RAW_MAX 4294967295
-#define CRAWLER_SAMPLE_CLOCK_DEVICE_TIME_US_SCALE 1              /* u32 at bit 32; raw × scale = µs */
+#define CRAWLER_SAMPLE_CLOCK_DEVICE_TIME_US_PER_UNIT 1           /* u32 at bit 32; raw / per unit = µs */
 #define CRAWLER_SAMPLE_CLOCK_DEVICE_TIME_US_RAW_MIN 0
 #define CRAWLER_SAMPLE_CLOCK_DEVICE_TIME_US_RAW_MAX 4294967295
 typedef struct {
@@ -776,21 +985,38 @@ static inline int crawler_sample_clock_unpack(crawler_sample_clock_t *m, const u
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid SampleClock payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_sample_clock_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFFFFFFFu);
+        if (r < CRAWLER_SAMPLE_CLOCK_SAMPLE_INDEX_RAW_MIN || r > CRAWLER_SAMPLE_CLOCK_SAMPLE_INDEX_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFFFFFFFu);
+        if (r < CRAWLER_SAMPLE_CLOCK_DEVICE_TIME_US_RAW_MIN || r > CRAWLER_SAMPLE_CLOCK_DEVICE_TIME_US_RAW_MAX) return 1;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- Odometry (0x13, device → host): Distance the robot has travelled along the track, measured on the robot or at a sensor. */
 #define CRAWLER_ID_ODOMETRY 0x13u
 #define CRAWLER_SIZE_ODOMETRY 8u
-#define CRAWLER_ODOMETRY_DEVICE_TIME_US_SCALE 1                  /* u32 at bit 0; raw × scale = µs */
+#define CRAWLER_ODOMETRY_DEVICE_TIME_US_PER_UNIT 1               /* u32 at bit 0; raw / per unit = µs */
 #define CRAWLER_ODOMETRY_DEVICE_TIME_US_RAW_MIN 0
 #define CRAWLER_ODOMETRY_DEVICE_TIME_US_RAW_MAX 4294967295
-#define CRAWLER_ODOMETRY_DISTANCE_MM_SCALE 0.1f                  /* i24 at bit 32; raw × scale = mm */
+#define CRAWLER_ODOMETRY_DISTANCE_MM_PER_UNIT 10                 /* i24 at bit 32; raw / per unit = mm */
 #define CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MIN (-8388608)
 #define CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MAX 8388607
-#define CRAWLER_ODOMETRY_EVENT_SCALE 1                           /* u8 at bit 56; raw × scale = */
+#define CRAWLER_ODOMETRY_EVENT_PER_UNIT 1                        /* u8 at bit 56; raw / per unit = */
 #define CRAWLER_ODOMETRY_EVENT_RAW_MIN 0
 #define CRAWLER_ODOMETRY_EVENT_RAW_MAX 255
 typedef struct {
     uint32_t device_time_us; /* device clock when measured */
-    int32_t distance_raw; /* raw, × 0.1f = mm; distance since the last Start from IDLE (a Start while RUNNING keeps it) */
+    int32_t distance_raw; /* raw, / 10 = mm; distance since the last Start from IDLE (a Start while RUNNING keeps it) */
     uint8_t event; /* why this was sent */
 } crawler_odometry_t;
 
@@ -828,21 +1054,40 @@ static inline int crawler_odometry_unpack(crawler_odometry_t *m, const uint8_t *
     return 0;
 }
 
-/* Odometry.distance_mm: raw → mm. */
-static inline float crawler_odometry_distance_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_ODOMETRY_DISTANCE_MM_SCALE; }
-/* Odometry.distance_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid Odometry payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_odometry_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFFFFFFFu);
+        if (r < CRAWLER_ODOMETRY_DEVICE_TIME_US_RAW_MIN || r > CRAWLER_ODOMETRY_DEVICE_TIME_US_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = crawler_sign_extend((int64_t)((v >> 32) & 0xFFFFFFu), 24);
+        if (r < CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MIN || r > CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 56) & 0xFFu);
+        if (r < CRAWLER_ODOMETRY_EVENT_RAW_MIN || r > CRAWLER_ODOMETRY_EVENT_RAW_MAX) return 2;
+        if (r != 0 && r != 1 && r != 2) return 2;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* Odometry.distance_mm: raw → mm (raw / 10, correctly rounded). */
+static inline float crawler_odometry_distance_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_ODOMETRY_DISTANCE_MM_PER_UNIT; }
+/* Odometry.distance_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline int32_t crawler_odometry_distance_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_ODOMETRY_DISTANCE_MM_SCALE;
-    if (r <= (float)CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MIN) return (int32_t)CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MAX) return (int32_t)CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MAX;
-    return (int32_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (int32_t)crawler_to_raw(value, CRAWLER_ODOMETRY_DISTANCE_MM_PER_UNIT, CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MIN, CRAWLER_ODOMETRY_DISTANCE_MM_RAW_MAX);
 }
 
 /* ---- TimeSyncRequest (0x14, host → device): Asks for the device clock; answered at once by TimeSyncResponse. */
 #define CRAWLER_ID_TIME_SYNC_REQUEST 0x14u
 #define CRAWLER_SIZE_TIME_SYNC_REQUEST 4u
-#define CRAWLER_TIME_SYNC_REQUEST_HOST_TIME_US_SCALE 1           /* u32 at bit 0; raw × scale = µs */
+#define CRAWLER_TIME_SYNC_REQUEST_HOST_TIME_US_PER_UNIT 1        /* u32 at bit 0; raw / per unit = µs */
 #define CRAWLER_TIME_SYNC_REQUEST_HOST_TIME_US_RAW_MIN 0
 #define CRAWLER_TIME_SYNC_REQUEST_HOST_TIME_US_RAW_MAX 4294967295
 typedef struct {
@@ -870,13 +1115,26 @@ static inline int crawler_time_sync_request_unpack(crawler_time_sync_request_t *
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid TimeSyncRequest payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_time_sync_request_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 4u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 4u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFFFFFFFu);
+        if (r < CRAWLER_TIME_SYNC_REQUEST_HOST_TIME_US_RAW_MIN || r > CRAWLER_TIME_SYNC_REQUEST_HOST_TIME_US_RAW_MAX) return 0;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- TimeSyncResponse (0x15, device → host): Both clocks: the request's host time and the device time at which the request was received. */
 #define CRAWLER_ID_TIME_SYNC_RESPONSE 0x15u
 #define CRAWLER_SIZE_TIME_SYNC_RESPONSE 8u
-#define CRAWLER_TIME_SYNC_RESPONSE_HOST_TIME_US_SCALE 1          /* u32 at bit 0; raw × scale = µs */
+#define CRAWLER_TIME_SYNC_RESPONSE_HOST_TIME_US_PER_UNIT 1       /* u32 at bit 0; raw / per unit = µs */
 #define CRAWLER_TIME_SYNC_RESPONSE_HOST_TIME_US_RAW_MIN 0
 #define CRAWLER_TIME_SYNC_RESPONSE_HOST_TIME_US_RAW_MAX 4294967295
-#define CRAWLER_TIME_SYNC_RESPONSE_DEVICE_TIME_US_SCALE 1        /* u32 at bit 32; raw × scale = µs */
+#define CRAWLER_TIME_SYNC_RESPONSE_DEVICE_TIME_US_PER_UNIT 1     /* u32 at bit 32; raw / per unit = µs */
 #define CRAWLER_TIME_SYNC_RESPONSE_DEVICE_TIME_US_RAW_MIN 0
 #define CRAWLER_TIME_SYNC_RESPONSE_DEVICE_TIME_US_RAW_MAX 4294967295
 typedef struct {
@@ -911,7 +1169,24 @@ static inline int crawler_time_sync_response_unpack(crawler_time_sync_response_t
     return 0;
 }
 
-/* ---- GetInfo (0x20, host → device): Asks who the device is: answered, in every state, by DeviceInfo then one DeviceLimits per servo. */
+/* CRAWLER_CHECK_OK if this is a valid TimeSyncResponse payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_time_sync_response_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFFFFFFFu);
+        if (r < CRAWLER_TIME_SYNC_RESPONSE_HOST_TIME_US_RAW_MIN || r > CRAWLER_TIME_SYNC_RESPONSE_HOST_TIME_US_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFFFFFFFu);
+        if (r < CRAWLER_TIME_SYNC_RESPONSE_DEVICE_TIME_US_RAW_MIN || r > CRAWLER_TIME_SYNC_RESPONSE_DEVICE_TIME_US_RAW_MAX) return 1;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* ---- GetInfo (0x20, host → device): Asks who the device is: answered, in every state, by DeviceInfo, DeviceTiming, then one */
 #define CRAWLER_ID_GET_INFO 0x20u
 #define CRAWLER_SIZE_GET_INFO 0u
 typedef struct {
@@ -936,28 +1211,38 @@ static inline int crawler_get_info_unpack(crawler_get_info_t *m, const uint8_t *
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid GetInfo payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_get_info_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 0u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 0u);
+    (void)v;
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- DeviceInfo (0x21, device → host): Who the device is; the host checks protocol_version and schema_hash before anything else. */
 #define CRAWLER_ID_DEVICE_INFO 0x21u
 #define CRAWLER_SIZE_DEVICE_INFO 8u
-#define CRAWLER_DEVICE_INFO_FIRMWARE_MAJOR_SCALE 1               /* u8 at bit 0; raw × scale = */
+#define CRAWLER_DEVICE_INFO_FIRMWARE_MAJOR_PER_UNIT 1            /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_DEVICE_INFO_FIRMWARE_MAJOR_RAW_MIN 0
 #define CRAWLER_DEVICE_INFO_FIRMWARE_MAJOR_RAW_MAX 255
-#define CRAWLER_DEVICE_INFO_FIRMWARE_MINOR_SCALE 1               /* u8 at bit 8; raw × scale = */
+#define CRAWLER_DEVICE_INFO_FIRMWARE_MINOR_PER_UNIT 1            /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_DEVICE_INFO_FIRMWARE_MINOR_RAW_MIN 0
 #define CRAWLER_DEVICE_INFO_FIRMWARE_MINOR_RAW_MAX 255
-#define CRAWLER_DEVICE_INFO_FIRMWARE_PATCH_SCALE 1               /* u8 at bit 16; raw × scale = */
+#define CRAWLER_DEVICE_INFO_FIRMWARE_PATCH_PER_UNIT 1            /* u8 at bit 16; raw / per unit = */
 #define CRAWLER_DEVICE_INFO_FIRMWARE_PATCH_RAW_MIN 0
 #define CRAWLER_DEVICE_INFO_FIRMWARE_PATCH_RAW_MAX 255
-#define CRAWLER_DEVICE_INFO_PROTOCOL_VERSION_SCALE 1             /* u8 at bit 24; raw × scale = */
+#define CRAWLER_DEVICE_INFO_PROTOCOL_VERSION_PER_UNIT 1          /* u8 at bit 24; raw / per unit = */
 #define CRAWLER_DEVICE_INFO_PROTOCOL_VERSION_RAW_MIN 0
 #define CRAWLER_DEVICE_INFO_PROTOCOL_VERSION_RAW_MAX 255
-#define CRAWLER_DEVICE_INFO_SCHEMA_HASH_SCALE 1                  /* u16 at bit 32; raw × scale = */
+#define CRAWLER_DEVICE_INFO_SCHEMA_HASH_PER_UNIT 1               /* u16 at bit 32; raw / per unit = */
 #define CRAWLER_DEVICE_INFO_SCHEMA_HASH_RAW_MIN 0
 #define CRAWLER_DEVICE_INFO_SCHEMA_HASH_RAW_MAX 65535
-#define CRAWLER_DEVICE_INFO_SERVO_COUNT_SCALE 1                  /* u8 at bit 48; raw × scale = */
+#define CRAWLER_DEVICE_INFO_SERVO_COUNT_PER_UNIT 1               /* u8 at bit 48; raw / per unit = */
 #define CRAWLER_DEVICE_INFO_SERVO_COUNT_RAW_MIN 1
 #define CRAWLER_DEVICE_INFO_SERVO_COUNT_RAW_MAX 4
-#define CRAWLER_DEVICE_INFO_CAPABILITIES_SCALE 1                 /* u8 at bit 56; raw × scale = */
+#define CRAWLER_DEVICE_INFO_CAPABILITIES_PER_UNIT 1              /* u8 at bit 56; raw / per unit = */
 #define CRAWLER_DEVICE_INFO_CAPABILITIES_RAW_MIN 0
 #define CRAWLER_DEVICE_INFO_CAPABILITIES_RAW_MAX 255
 typedef struct {
@@ -1028,26 +1313,108 @@ static inline int crawler_device_info_unpack(crawler_device_info_t *m, const uin
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid DeviceInfo payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_device_info_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_DEVICE_INFO_FIRMWARE_MAJOR_RAW_MIN || r > CRAWLER_DEVICE_INFO_FIRMWARE_MAJOR_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_DEVICE_INFO_FIRMWARE_MINOR_RAW_MIN || r > CRAWLER_DEVICE_INFO_FIRMWARE_MINOR_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 16) & 0xFFu);
+        if (r < CRAWLER_DEVICE_INFO_FIRMWARE_PATCH_RAW_MIN || r > CRAWLER_DEVICE_INFO_FIRMWARE_PATCH_RAW_MAX) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 24) & 0xFFu);
+        if (r < CRAWLER_DEVICE_INFO_PROTOCOL_VERSION_RAW_MIN || r > CRAWLER_DEVICE_INFO_PROTOCOL_VERSION_RAW_MAX) return 3;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFFFu);
+        if (r < CRAWLER_DEVICE_INFO_SCHEMA_HASH_RAW_MIN || r > CRAWLER_DEVICE_INFO_SCHEMA_HASH_RAW_MAX) return 4;
+    }
+    {
+        int64_t r = (int64_t)((v >> 48) & 0xFFu);
+        if (r < CRAWLER_DEVICE_INFO_SERVO_COUNT_RAW_MIN || r > CRAWLER_DEVICE_INFO_SERVO_COUNT_RAW_MAX) return 5;
+    }
+    {
+        int64_t r = (int64_t)((v >> 56) & 0xFFu);
+        if (r < CRAWLER_DEVICE_INFO_CAPABILITIES_RAW_MIN || r > CRAWLER_DEVICE_INFO_CAPABILITIES_RAW_MAX) return 6;
+        if (r & ~0xFFLL) return 6;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* ---- DeviceTiming (0x2A, device → host): The device's control period (sent after DeviceInfo, before the DeviceLimits). */
+#define CRAWLER_ID_DEVICE_TIMING 0x2Au
+#define CRAWLER_SIZE_DEVICE_TIMING 2u
+#define CRAWLER_DEVICE_TIMING_CONTROL_PERIOD_US_PER_UNIT 1       /* u16 at bit 0; raw / per unit = µs */
+#define CRAWLER_DEVICE_TIMING_CONTROL_PERIOD_US_RAW_MIN 500
+#define CRAWLER_DEVICE_TIMING_CONTROL_PERIOD_US_RAW_MAX 2000
+typedef struct {
+    uint16_t control_period_us; /* dt: 500–2000 µs, a whole divisor of 10,000 µs */
+} crawler_device_timing_t;
+
+static inline void crawler_device_timing_pack(const crawler_device_timing_t *m, uint8_t *out)
+{
+    uint64_t v = 0;
+    v |= ((uint64_t)(int64_t)m->control_period_us & 0xFFFFu) << 0;
+    crawler_put_le(v, out, 2u);
+}
+
+/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if not a valid DeviceTiming. */
+static inline int crawler_device_timing_unpack(crawler_device_timing_t *m, const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 2u) return CRAWLER_ERR_LENGTH;
+    v = crawler_get_le(in, 2u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFFFu);
+        if (r < CRAWLER_DEVICE_TIMING_CONTROL_PERIOD_US_RAW_MIN || r > CRAWLER_DEVICE_TIMING_CONTROL_PERIOD_US_RAW_MAX) return CRAWLER_ERR_VALUE;
+        m->control_period_us = (uint16_t)r;
+    }
+    return 0;
+}
+
+/* CRAWLER_CHECK_OK if this is a valid DeviceTiming payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_device_timing_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 2u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 2u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFFFu);
+        if (r < CRAWLER_DEVICE_TIMING_CONTROL_PERIOD_US_RAW_MIN || r > CRAWLER_DEVICE_TIMING_CONTROL_PERIOD_US_RAW_MAX) return 0;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- DeviceLimits (0x29, device → host): One servo's maxima: what the firmware allows at most (sent after DeviceInfo, one per servo). */
 #define CRAWLER_ID_DEVICE_LIMITS 0x29u
 #define CRAWLER_SIZE_DEVICE_LIMITS 7u
-#define CRAWLER_DEVICE_LIMITS_SERVO_SCALE 1                      /* u8 at bit 0; raw × scale = */
+#define CRAWLER_DEVICE_LIMITS_SERVO_PER_UNIT 1                   /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_DEVICE_LIMITS_SERVO_RAW_MIN 0
 #define CRAWLER_DEVICE_LIMITS_SERVO_RAW_MAX 3
-#define CRAWLER_DEVICE_LIMITS_TRAVEL_MM_SCALE 0.01f              /* u16 at bit 8; raw × scale = mm */
+#define CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT 100             /* u16 at bit 8; raw / per unit = mm */
 #define CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MIN 0
 #define CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MAX 30000
-#define CRAWLER_DEVICE_LIMITS_CURRENT_A_SCALE 0.001f             /* u16 at bit 24; raw × scale = A */
+#define CRAWLER_DEVICE_LIMITS_CURRENT_A_PER_UNIT 1000            /* u16 at bit 24; raw / per unit = A */
 #define CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MIN 0
 #define CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MAX 30000
-#define CRAWLER_DEVICE_LIMITS_SPEED_MM_S_SCALE 0.1f              /* u16 at bit 40; raw × scale = mm/s */
+#define CRAWLER_DEVICE_LIMITS_SPEED_MM_S_PER_UNIT 10             /* u16 at bit 40; raw / per unit = mm/s */
 #define CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MIN 0
 #define CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MAX 50000
 typedef struct {
     uint8_t servo; /* servo index (0 = rear, 1 = front) */
-    uint16_t travel_raw; /* raw, × 0.01f = mm; largest allowed |position| */
-    uint16_t current_raw; /* raw, × 0.001f = A; largest over-current threshold */
-    uint16_t speed_raw; /* raw, × 0.1f = mm/s; largest commanded speed */
+    uint16_t travel_raw; /* raw, / 100 = mm; largest allowed |position| */
+    uint16_t current_raw; /* raw, / 1000 = A; largest over-current threshold */
+    uint16_t speed_raw; /* raw, / 10 = mm/s; largest commanded speed */
 } crawler_device_limits_t;
 
 static inline void crawler_device_limits_pack(const crawler_device_limits_t *m, uint8_t *out)
@@ -1089,63 +1456,79 @@ static inline int crawler_device_limits_unpack(crawler_device_limits_t *m, const
     return 0;
 }
 
-/* DeviceLimits.travel_mm: raw → mm. */
-static inline float crawler_device_limits_travel_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_DEVICE_LIMITS_TRAVEL_MM_SCALE; }
-/* DeviceLimits.travel_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid DeviceLimits payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_device_limits_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 7u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 7u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_DEVICE_LIMITS_SERVO_RAW_MIN || r > CRAWLER_DEVICE_LIMITS_SERVO_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFFFu);
+        if (r < CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MIN || r > CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 24) & 0xFFFFu);
+        if (r < CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MIN || r > CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MAX) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 40) & 0xFFFFu);
+        if (r < CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MIN || r > CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MAX) return 3;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* DeviceLimits.travel_mm: raw → mm (raw / 100, correctly rounded). */
+static inline float crawler_device_limits_travel_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT; }
+/* DeviceLimits.travel_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_device_limits_travel_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_DEVICE_LIMITS_TRAVEL_MM_SCALE;
-    if (r <= (float)CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MIN) return (uint16_t)CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MAX) return (uint16_t)CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT, CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MIN, CRAWLER_DEVICE_LIMITS_TRAVEL_MM_RAW_MAX);
 }
 
-/* DeviceLimits.current_a: raw → A. */
-static inline float crawler_device_limits_current_a_from_raw(int32_t raw) { return (float)raw * CRAWLER_DEVICE_LIMITS_CURRENT_A_SCALE; }
-/* DeviceLimits.current_a: A → raw, rounded to nearest, clamped to the field's range. */
+/* DeviceLimits.current_a: raw → A (raw / 1000, correctly rounded). */
+static inline float crawler_device_limits_current_a_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_DEVICE_LIMITS_CURRENT_A_PER_UNIT; }
+/* DeviceLimits.current_a: A → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_device_limits_current_a_to_raw(float value)
 {
-    float r = value / CRAWLER_DEVICE_LIMITS_CURRENT_A_SCALE;
-    if (r <= (float)CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MIN) return (uint16_t)CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MIN;
-    if (r >= (float)CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MAX) return (uint16_t)CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_DEVICE_LIMITS_CURRENT_A_PER_UNIT, CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MIN, CRAWLER_DEVICE_LIMITS_CURRENT_A_RAW_MAX);
 }
 
-/* DeviceLimits.speed_mm_s: raw → mm/s. */
-static inline float crawler_device_limits_speed_mm_s_from_raw(int32_t raw) { return (float)raw * CRAWLER_DEVICE_LIMITS_SPEED_MM_S_SCALE; }
-/* DeviceLimits.speed_mm_s: mm/s → raw, rounded to nearest, clamped to the field's range. */
+/* DeviceLimits.speed_mm_s: raw → mm/s (raw / 10, correctly rounded). */
+static inline float crawler_device_limits_speed_mm_s_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_DEVICE_LIMITS_SPEED_MM_S_PER_UNIT; }
+/* DeviceLimits.speed_mm_s: mm/s → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_device_limits_speed_mm_s_to_raw(float value)
 {
-    float r = value / CRAWLER_DEVICE_LIMITS_SPEED_MM_S_SCALE;
-    if (r <= (float)CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MIN) return (uint16_t)CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MIN;
-    if (r >= (float)CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MAX) return (uint16_t)CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_DEVICE_LIMITS_SPEED_MM_S_PER_UNIT, CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MIN, CRAWLER_DEVICE_LIMITS_SPEED_MM_S_RAW_MAX);
 }
 
 /* ---- ConfigureLimits (0x22, host → device, acked): One servo's limits, at most its DeviceLimits; the device clips commands to them and faults beyond. */
 #define CRAWLER_ID_CONFIGURE_LIMITS 0x22u
 #define CRAWLER_SIZE_CONFIGURE_LIMITS 8u
-#define CRAWLER_CONFIGURE_LIMITS_SEQ_SCALE 1                     /* u8 at bit 0; raw × scale = */
+#define CRAWLER_CONFIGURE_LIMITS_SEQ_PER_UNIT 1                  /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_CONFIGURE_LIMITS_SEQ_RAW_MIN 0
 #define CRAWLER_CONFIGURE_LIMITS_SEQ_RAW_MAX 255
-#define CRAWLER_CONFIGURE_LIMITS_SERVO_SCALE 1                   /* u8 at bit 8; raw × scale = */
+#define CRAWLER_CONFIGURE_LIMITS_SERVO_PER_UNIT 1                /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_CONFIGURE_LIMITS_SERVO_RAW_MIN 0
 #define CRAWLER_CONFIGURE_LIMITS_SERVO_RAW_MAX 3
-#define CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_SCALE 0.01f           /* u16 at bit 16; raw × scale = mm */
+#define CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_PER_UNIT 100          /* u16 at bit 16; raw / per unit = mm */
 #define CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MIN 0
 #define CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MAX 30000
-#define CRAWLER_CONFIGURE_LIMITS_CURRENT_A_SCALE 0.001f          /* u16 at bit 32; raw × scale = A */
+#define CRAWLER_CONFIGURE_LIMITS_CURRENT_A_PER_UNIT 1000         /* u16 at bit 32; raw / per unit = A */
 #define CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MIN 0
 #define CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MAX 30000
-#define CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_SCALE 0.1f           /* u16 at bit 48; raw × scale = mm/s */
+#define CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_PER_UNIT 10          /* u16 at bit 48; raw / per unit = mm/s */
 #define CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MIN 0
 #define CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MAX 50000
 typedef struct {
     uint8_t seq; /* command sequence number (host's choice, usually incrementing), echoed in the Ack or Nack */
     uint8_t servo; /* servo index (0 = rear, 1 = front) */
-    uint16_t travel_raw; /* raw, × 0.01f = mm; allowed |position| from centre */
-    uint16_t current_raw; /* raw, × 0.001f = A; over-current fault threshold */
-    uint16_t speed_raw; /* raw, × 0.1f = mm/s; maximum commanded speed */
+    uint16_t travel_raw; /* raw, / 100 = mm; allowed |position| from centre */
+    uint16_t current_raw; /* raw, / 1000 = A; over-current fault threshold */
+    uint16_t speed_raw; /* raw, / 10 = mm/s; maximum commanded speed */
 } crawler_configure_limits_t;
 
 static inline void crawler_configure_limits_pack(const crawler_configure_limits_t *m, uint8_t *out)
@@ -1193,52 +1576,72 @@ static inline int crawler_configure_limits_unpack(crawler_configure_limits_t *m,
     return 0;
 }
 
-/* ConfigureLimits.travel_mm: raw → mm. */
-static inline float crawler_configure_limits_travel_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_SCALE; }
-/* ConfigureLimits.travel_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid ConfigureLimits payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_configure_limits_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_CONFIGURE_LIMITS_SEQ_RAW_MIN || r > CRAWLER_CONFIGURE_LIMITS_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_CONFIGURE_LIMITS_SERVO_RAW_MIN || r > CRAWLER_CONFIGURE_LIMITS_SERVO_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 16) & 0xFFFFu);
+        if (r < CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MIN || r > CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MAX) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFFFu);
+        if (r < CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MIN || r > CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MAX) return 3;
+    }
+    {
+        int64_t r = (int64_t)((v >> 48) & 0xFFFFu);
+        if (r < CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MIN || r > CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MAX) return 4;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* ConfigureLimits.travel_mm: raw → mm (raw / 100, correctly rounded). */
+static inline float crawler_configure_limits_travel_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_PER_UNIT; }
+/* ConfigureLimits.travel_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_configure_limits_travel_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_SCALE;
-    if (r <= (float)CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MIN) return (uint16_t)CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MAX) return (uint16_t)CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_PER_UNIT, CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MIN, CRAWLER_CONFIGURE_LIMITS_TRAVEL_MM_RAW_MAX);
 }
 
-/* ConfigureLimits.current_a: raw → A. */
-static inline float crawler_configure_limits_current_a_from_raw(int32_t raw) { return (float)raw * CRAWLER_CONFIGURE_LIMITS_CURRENT_A_SCALE; }
-/* ConfigureLimits.current_a: A → raw, rounded to nearest, clamped to the field's range. */
+/* ConfigureLimits.current_a: raw → A (raw / 1000, correctly rounded). */
+static inline float crawler_configure_limits_current_a_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_CONFIGURE_LIMITS_CURRENT_A_PER_UNIT; }
+/* ConfigureLimits.current_a: A → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_configure_limits_current_a_to_raw(float value)
 {
-    float r = value / CRAWLER_CONFIGURE_LIMITS_CURRENT_A_SCALE;
-    if (r <= (float)CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MIN) return (uint16_t)CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MIN;
-    if (r >= (float)CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MAX) return (uint16_t)CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_CONFIGURE_LIMITS_CURRENT_A_PER_UNIT, CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MIN, CRAWLER_CONFIGURE_LIMITS_CURRENT_A_RAW_MAX);
 }
 
-/* ConfigureLimits.speed_mm_s: raw → mm/s. */
-static inline float crawler_configure_limits_speed_mm_s_from_raw(int32_t raw) { return (float)raw * CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_SCALE; }
-/* ConfigureLimits.speed_mm_s: mm/s → raw, rounded to nearest, clamped to the field's range. */
+/* ConfigureLimits.speed_mm_s: raw → mm/s (raw / 10, correctly rounded). */
+static inline float crawler_configure_limits_speed_mm_s_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_PER_UNIT; }
+/* ConfigureLimits.speed_mm_s: mm/s → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_configure_limits_speed_mm_s_to_raw(float value)
 {
-    float r = value / CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_SCALE;
-    if (r <= (float)CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MIN) return (uint16_t)CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MIN;
-    if (r >= (float)CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MAX) return (uint16_t)CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_PER_UNIT, CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MIN, CRAWLER_CONFIGURE_LIMITS_SPEED_MM_S_RAW_MAX);
 }
 
 /* ---- ConfigureTelemetry (0x23, host → device, acked): Telemetry and Status rates; telemetry restarts at sample index 0 with a SampleClock. */
 #define CRAWLER_ID_CONFIGURE_TELEMETRY 0x23u
 #define CRAWLER_SIZE_CONFIGURE_TELEMETRY 5u
-#define CRAWLER_CONFIGURE_TELEMETRY_SEQ_SCALE 1                  /* u8 at bit 0; raw × scale = */
+#define CRAWLER_CONFIGURE_TELEMETRY_SEQ_PER_UNIT 1               /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_CONFIGURE_TELEMETRY_SEQ_RAW_MIN 0
 #define CRAWLER_CONFIGURE_TELEMETRY_SEQ_RAW_MAX 255
-#define CRAWLER_CONFIGURE_TELEMETRY_RATE_HZ_SCALE 1              /* u16 at bit 8; raw × scale = Hz */
+#define CRAWLER_CONFIGURE_TELEMETRY_RATE_HZ_PER_UNIT 1           /* u16 at bit 8; raw / per unit = Hz */
 #define CRAWLER_CONFIGURE_TELEMETRY_RATE_HZ_RAW_MIN 0
 #define CRAWLER_CONFIGURE_TELEMETRY_RATE_HZ_RAW_MAX 2000
-#define CRAWLER_CONFIGURE_TELEMETRY_SERVO_MASK_SCALE 1           /* u8 at bit 24; raw × scale = */
+#define CRAWLER_CONFIGURE_TELEMETRY_SERVO_MASK_PER_UNIT 1        /* u8 at bit 24; raw / per unit = */
 #define CRAWLER_CONFIGURE_TELEMETRY_SERVO_MASK_RAW_MIN 0
 #define CRAWLER_CONFIGURE_TELEMETRY_SERVO_MASK_RAW_MAX 255
-#define CRAWLER_CONFIGURE_TELEMETRY_STATUS_RATE_HZ_SCALE 1       /* u8 at bit 32; raw × scale = Hz */
+#define CRAWLER_CONFIGURE_TELEMETRY_STATUS_RATE_HZ_PER_UNIT 1    /* u8 at bit 32; raw / per unit = Hz */
 #define CRAWLER_CONFIGURE_TELEMETRY_STATUS_RATE_HZ_RAW_MIN 1
 #define CRAWLER_CONFIGURE_TELEMETRY_STATUS_RATE_HZ_RAW_MAX 100
 typedef struct {
@@ -1287,13 +1690,38 @@ static inline int crawler_configure_telemetry_unpack(crawler_configure_telemetry
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid ConfigureTelemetry payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_configure_telemetry_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 5u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 5u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_CONFIGURE_TELEMETRY_SEQ_RAW_MIN || r > CRAWLER_CONFIGURE_TELEMETRY_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFFFu);
+        if (r < CRAWLER_CONFIGURE_TELEMETRY_RATE_HZ_RAW_MIN || r > CRAWLER_CONFIGURE_TELEMETRY_RATE_HZ_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 24) & 0xFFu);
+        if (r < CRAWLER_CONFIGURE_TELEMETRY_SERVO_MASK_RAW_MIN || r > CRAWLER_CONFIGURE_TELEMETRY_SERVO_MASK_RAW_MAX) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFu);
+        if (r < CRAWLER_CONFIGURE_TELEMETRY_STATUS_RATE_HZ_RAW_MIN || r > CRAWLER_CONFIGURE_TELEMETRY_STATUS_RATE_HZ_RAW_MAX) return 3;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- ConfigureWatchdog (0x24, host → device, acked): Watchdog timeout (500 ms from power-on until configured); accepting it restarts the window. */
 #define CRAWLER_ID_CONFIGURE_WATCHDOG 0x24u
 #define CRAWLER_SIZE_CONFIGURE_WATCHDOG 3u
-#define CRAWLER_CONFIGURE_WATCHDOG_SEQ_SCALE 1                   /* u8 at bit 0; raw × scale = */
+#define CRAWLER_CONFIGURE_WATCHDOG_SEQ_PER_UNIT 1                /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_CONFIGURE_WATCHDOG_SEQ_RAW_MIN 0
 #define CRAWLER_CONFIGURE_WATCHDOG_SEQ_RAW_MAX 255
-#define CRAWLER_CONFIGURE_WATCHDOG_TIMEOUT_MS_SCALE 1            /* u16 at bit 8; raw × scale = ms */
+#define CRAWLER_CONFIGURE_WATCHDOG_TIMEOUT_MS_PER_UNIT 1         /* u16 at bit 8; raw / per unit = ms */
 #define CRAWLER_CONFIGURE_WATCHDOG_TIMEOUT_MS_RAW_MIN 10
 #define CRAWLER_CONFIGURE_WATCHDOG_TIMEOUT_MS_RAW_MAX 10000
 typedef struct {
@@ -1328,30 +1756,47 @@ static inline int crawler_configure_watchdog_unpack(crawler_configure_watchdog_t
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid ConfigureWatchdog payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_configure_watchdog_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 3u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 3u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_CONFIGURE_WATCHDOG_SEQ_RAW_MIN || r > CRAWLER_CONFIGURE_WATCHDOG_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFFFu);
+        if (r < CRAWLER_CONFIGURE_WATCHDOG_TIMEOUT_MS_RAW_MIN || r > CRAWLER_CONFIGURE_WATCHDOG_TIMEOUT_MS_RAW_MAX) return 1;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- StageWaveform (0x25, host → device, acked): Stage one servo's oscillator targets (A_i, f, phase p_i); they take effect at Start. */
 #define CRAWLER_ID_STAGE_WAVEFORM 0x25u
 #define CRAWLER_SIZE_STAGE_WAVEFORM 8u
-#define CRAWLER_STAGE_WAVEFORM_SEQ_SCALE 1                       /* u8 at bit 0; raw × scale = */
+#define CRAWLER_STAGE_WAVEFORM_SEQ_PER_UNIT 1                    /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_STAGE_WAVEFORM_SEQ_RAW_MIN 0
 #define CRAWLER_STAGE_WAVEFORM_SEQ_RAW_MAX 255
-#define CRAWLER_STAGE_WAVEFORM_SERVO_SCALE 1                     /* u8 at bit 8; raw × scale = */
+#define CRAWLER_STAGE_WAVEFORM_SERVO_PER_UNIT 1                  /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_STAGE_WAVEFORM_SERVO_RAW_MIN 0
 #define CRAWLER_STAGE_WAVEFORM_SERVO_RAW_MAX 3
-#define CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_SCALE 0.01f          /* u16 at bit 16; raw × scale = mm */
+#define CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_PER_UNIT 100         /* u16 at bit 16; raw / per unit = mm */
 #define CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MIN 0
 #define CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MAX 10000
-#define CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_SCALE 0.001f         /* u16 at bit 32; raw × scale = Hz */
+#define CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_PER_UNIT 1000        /* u16 at bit 32; raw / per unit = Hz */
 #define CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MIN 0
 #define CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MAX 20000
-#define CRAWLER_STAGE_WAVEFORM_PHASE_DEG_SCALE 0.01f             /* u16 at bit 48; raw × scale = ° */
+#define CRAWLER_STAGE_WAVEFORM_PHASE_DEG_PER_UNIT 100            /* u16 at bit 48; raw / per unit = ° */
 #define CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MIN 0
 #define CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MAX 35999
 typedef struct {
     uint8_t seq; /* command sequence number (host's choice, usually incrementing), echoed in the Ack or Nack */
     uint8_t servo; /* servo index (0 = rear, 1 = front) */
-    uint16_t amplitude_raw; /* raw, × 0.01f = mm; target amplitude A_i */
-    uint16_t frequency_raw; /* raw, × 0.001f = Hz; oscillator frequency f */
-    uint16_t phase_raw; /* raw, × 0.01f = °; phase p_i; φ_ij = p_j − p_i */
+    uint16_t amplitude_raw; /* raw, / 100 = mm; target amplitude A_i */
+    uint16_t frequency_raw; /* raw, / 1000 = Hz; oscillator frequency f */
+    uint16_t phase_raw; /* raw, / 100 = °; phase p_i; φ_ij = p_j − p_i */
 } crawler_stage_waveform_t;
 
 static inline void crawler_stage_waveform_pack(const crawler_stage_waveform_t *m, uint8_t *out)
@@ -1399,67 +1844,87 @@ static inline int crawler_stage_waveform_unpack(crawler_stage_waveform_t *m, con
     return 0;
 }
 
-/* StageWaveform.amplitude_mm: raw → mm. */
-static inline float crawler_stage_waveform_amplitude_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_SCALE; }
-/* StageWaveform.amplitude_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid StageWaveform payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_stage_waveform_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_STAGE_WAVEFORM_SEQ_RAW_MIN || r > CRAWLER_STAGE_WAVEFORM_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_STAGE_WAVEFORM_SERVO_RAW_MIN || r > CRAWLER_STAGE_WAVEFORM_SERVO_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 16) & 0xFFFFu);
+        if (r < CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MIN || r > CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MAX) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFFFu);
+        if (r < CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MIN || r > CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MAX) return 3;
+    }
+    {
+        int64_t r = (int64_t)((v >> 48) & 0xFFFFu);
+        if (r < CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MIN || r > CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MAX) return 4;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* StageWaveform.amplitude_mm: raw → mm (raw / 100, correctly rounded). */
+static inline float crawler_stage_waveform_amplitude_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_PER_UNIT; }
+/* StageWaveform.amplitude_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_stage_waveform_amplitude_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_SCALE;
-    if (r <= (float)CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MIN) return (uint16_t)CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MAX) return (uint16_t)CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_PER_UNIT, CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MIN, CRAWLER_STAGE_WAVEFORM_AMPLITUDE_MM_RAW_MAX);
 }
 
-/* StageWaveform.frequency_hz: raw → Hz. */
-static inline float crawler_stage_waveform_frequency_hz_from_raw(int32_t raw) { return (float)raw * CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_SCALE; }
-/* StageWaveform.frequency_hz: Hz → raw, rounded to nearest, clamped to the field's range. */
+/* StageWaveform.frequency_hz: raw → Hz (raw / 1000, correctly rounded). */
+static inline float crawler_stage_waveform_frequency_hz_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_PER_UNIT; }
+/* StageWaveform.frequency_hz: Hz → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_stage_waveform_frequency_hz_to_raw(float value)
 {
-    float r = value / CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_SCALE;
-    if (r <= (float)CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MIN) return (uint16_t)CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MIN;
-    if (r >= (float)CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MAX) return (uint16_t)CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_PER_UNIT, CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MIN, CRAWLER_STAGE_WAVEFORM_FREQUENCY_HZ_RAW_MAX);
 }
 
-/* StageWaveform.phase_deg: raw → °. */
-static inline float crawler_stage_waveform_phase_deg_from_raw(int32_t raw) { return (float)raw * CRAWLER_STAGE_WAVEFORM_PHASE_DEG_SCALE; }
-/* StageWaveform.phase_deg: ° → raw, rounded to nearest, clamped to the field's range. */
+/* StageWaveform.phase_deg: raw → ° (raw / 100, correctly rounded). */
+static inline float crawler_stage_waveform_phase_deg_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STAGE_WAVEFORM_PHASE_DEG_PER_UNIT; }
+/* StageWaveform.phase_deg: ° → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_stage_waveform_phase_deg_to_raw(float value)
 {
-    float r = value / CRAWLER_STAGE_WAVEFORM_PHASE_DEG_SCALE;
-    if (r <= (float)CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MIN) return (uint16_t)CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MIN;
-    if (r >= (float)CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MAX) return (uint16_t)CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_STAGE_WAVEFORM_PHASE_DEG_PER_UNIT, CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MIN, CRAWLER_STAGE_WAVEFORM_PHASE_DEG_RAW_MAX);
 }
 
 /* ---- StageShape (0x26, host → device, acked): Stage one servo's offset, duty factor, coupling and α; they take effect at Start. */
 #define CRAWLER_ID_STAGE_SHAPE 0x26u
 #define CRAWLER_SIZE_STAGE_SHAPE 8u
-#define CRAWLER_STAGE_SHAPE_SEQ_SCALE 1                          /* u8 at bit 0; raw × scale = */
+#define CRAWLER_STAGE_SHAPE_SEQ_PER_UNIT 1                       /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_STAGE_SHAPE_SEQ_RAW_MIN 0
 #define CRAWLER_STAGE_SHAPE_SEQ_RAW_MAX 255
-#define CRAWLER_STAGE_SHAPE_SERVO_SCALE 1                        /* u8 at bit 8; raw × scale = */
+#define CRAWLER_STAGE_SHAPE_SERVO_PER_UNIT 1                     /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_STAGE_SHAPE_SERVO_RAW_MIN 0
 #define CRAWLER_STAGE_SHAPE_SERVO_RAW_MAX 3
-#define CRAWLER_STAGE_SHAPE_OFFSET_MM_SCALE 0.01f                /* i16 at bit 16; raw × scale = mm */
+#define CRAWLER_STAGE_SHAPE_OFFSET_MM_PER_UNIT 100               /* i16 at bit 16; raw / per unit = mm */
 #define CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MIN (-10000)
 #define CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MAX 10000
-#define CRAWLER_STAGE_SHAPE_DUTY_SCALE 0.004f                    /* u8 at bit 32; raw × scale = */
+#define CRAWLER_STAGE_SHAPE_DUTY_PER_UNIT 250                    /* u8 at bit 32; raw / per unit = */
 #define CRAWLER_STAGE_SHAPE_DUTY_RAW_MIN 25
 #define CRAWLER_STAGE_SHAPE_DUTY_RAW_MAX 225
-#define CRAWLER_STAGE_SHAPE_COUPLING_PER_S_SCALE 0.01f           /* u16 at bit 40; raw × scale = 1/s */
+#define CRAWLER_STAGE_SHAPE_COUPLING_PER_S_PER_UNIT 100          /* u16 at bit 40; raw / per unit = 1/s */
 #define CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MIN 0
 #define CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MAX 20000
-#define CRAWLER_STAGE_SHAPE_ALPHA_PER_S_SCALE 0.2f               /* u8 at bit 56; raw × scale = 1/s */
+#define CRAWLER_STAGE_SHAPE_ALPHA_PER_S_PER_UNIT 5               /* u8 at bit 56; raw / per unit = 1/s */
 #define CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MIN 1
 #define CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MAX 250
 typedef struct {
     uint8_t seq; /* command sequence number (host's choice, usually incrementing), echoed in the Ack or Nack */
     uint8_t servo; /* servo index (0 = rear, 1 = front) */
-    int16_t offset_raw; /* raw, × 0.01f = mm; target offset O_i */
-    uint8_t duty_raw; /* raw, × 0.004f = physical; duty factor D (0.5 = pure sinusoid) */
-    uint16_t coupling_raw; /* raw, × 0.01f = 1/s; coupling gain k_ij */
-    uint8_t alpha_raw; /* raw, × 0.2f = 1/s; amplitude/offset rate α */
+    int16_t offset_raw; /* raw, / 100 = mm; target offset O_i */
+    uint8_t duty_raw; /* raw, / 250 = physical; duty factor D (0.5 = pure sinusoid) */
+    uint16_t coupling_raw; /* raw, / 100 = 1/s; coupling gain k_ij */
+    uint8_t alpha_raw; /* raw, / 5 = 1/s; amplitude/offset rate α */
 } crawler_stage_shape_t;
 
 static inline void crawler_stage_shape_pack(const crawler_stage_shape_t *m, uint8_t *out)
@@ -1513,66 +1978,87 @@ static inline int crawler_stage_shape_unpack(crawler_stage_shape_t *m, const uin
     return 0;
 }
 
-/* StageShape.offset_mm: raw → mm. */
-static inline float crawler_stage_shape_offset_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_STAGE_SHAPE_OFFSET_MM_SCALE; }
-/* StageShape.offset_mm: mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid StageShape payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_stage_shape_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_STAGE_SHAPE_SEQ_RAW_MIN || r > CRAWLER_STAGE_SHAPE_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_STAGE_SHAPE_SERVO_RAW_MIN || r > CRAWLER_STAGE_SHAPE_SERVO_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = crawler_sign_extend((int64_t)((v >> 16) & 0xFFFFu), 16);
+        if (r < CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MIN || r > CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MAX) return 2;
+    }
+    {
+        int64_t r = (int64_t)((v >> 32) & 0xFFu);
+        if (r < CRAWLER_STAGE_SHAPE_DUTY_RAW_MIN || r > CRAWLER_STAGE_SHAPE_DUTY_RAW_MAX) return 3;
+    }
+    {
+        int64_t r = (int64_t)((v >> 40) & 0xFFFFu);
+        if (r < CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MIN || r > CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MAX) return 4;
+    }
+    {
+        int64_t r = (int64_t)((v >> 56) & 0xFFu);
+        if (r < CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MIN || r > CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MAX) return 5;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* StageShape.offset_mm: raw → mm (raw / 100, correctly rounded). */
+static inline float crawler_stage_shape_offset_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STAGE_SHAPE_OFFSET_MM_PER_UNIT; }
+/* StageShape.offset_mm: mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline int16_t crawler_stage_shape_offset_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_STAGE_SHAPE_OFFSET_MM_SCALE;
-    if (r <= (float)CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MIN) return (int16_t)CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MAX) return (int16_t)CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MAX;
-    return (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (int16_t)crawler_to_raw(value, CRAWLER_STAGE_SHAPE_OFFSET_MM_PER_UNIT, CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MIN, CRAWLER_STAGE_SHAPE_OFFSET_MM_RAW_MAX);
 }
 
-/* StageShape.duty: raw → physical units. */
-static inline float crawler_stage_shape_duty_from_raw(int32_t raw) { return (float)raw * CRAWLER_STAGE_SHAPE_DUTY_SCALE; }
-/* StageShape.duty: physical units → raw, rounded to nearest, clamped to the field's range. */
+/* StageShape.duty: raw → physical units (raw / 250, correctly rounded). */
+static inline float crawler_stage_shape_duty_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STAGE_SHAPE_DUTY_PER_UNIT; }
+/* StageShape.duty: physical units → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint8_t crawler_stage_shape_duty_to_raw(float value)
 {
-    float r = value / CRAWLER_STAGE_SHAPE_DUTY_SCALE;
-    if (r <= (float)CRAWLER_STAGE_SHAPE_DUTY_RAW_MIN) return (uint8_t)CRAWLER_STAGE_SHAPE_DUTY_RAW_MIN;
-    if (r >= (float)CRAWLER_STAGE_SHAPE_DUTY_RAW_MAX) return (uint8_t)CRAWLER_STAGE_SHAPE_DUTY_RAW_MAX;
-    return (uint8_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint8_t)crawler_to_raw(value, CRAWLER_STAGE_SHAPE_DUTY_PER_UNIT, CRAWLER_STAGE_SHAPE_DUTY_RAW_MIN, CRAWLER_STAGE_SHAPE_DUTY_RAW_MAX);
 }
 
-/* StageShape.coupling_per_s: raw → 1/s. */
-static inline float crawler_stage_shape_coupling_per_s_from_raw(int32_t raw) { return (float)raw * CRAWLER_STAGE_SHAPE_COUPLING_PER_S_SCALE; }
-/* StageShape.coupling_per_s: 1/s → raw, rounded to nearest, clamped to the field's range. */
+/* StageShape.coupling_per_s: raw → 1/s (raw / 100, correctly rounded). */
+static inline float crawler_stage_shape_coupling_per_s_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STAGE_SHAPE_COUPLING_PER_S_PER_UNIT; }
+/* StageShape.coupling_per_s: 1/s → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint16_t crawler_stage_shape_coupling_per_s_to_raw(float value)
 {
-    float r = value / CRAWLER_STAGE_SHAPE_COUPLING_PER_S_SCALE;
-    if (r <= (float)CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MIN) return (uint16_t)CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MIN;
-    if (r >= (float)CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MAX) return (uint16_t)CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MAX;
-    return (uint16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint16_t)crawler_to_raw(value, CRAWLER_STAGE_SHAPE_COUPLING_PER_S_PER_UNIT, CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MIN, CRAWLER_STAGE_SHAPE_COUPLING_PER_S_RAW_MAX);
 }
 
-/* StageShape.alpha_per_s: raw → 1/s. */
-static inline float crawler_stage_shape_alpha_per_s_from_raw(int32_t raw) { return (float)raw * CRAWLER_STAGE_SHAPE_ALPHA_PER_S_SCALE; }
-/* StageShape.alpha_per_s: 1/s → raw, rounded to nearest, clamped to the field's range. */
+/* StageShape.alpha_per_s: raw → 1/s (raw / 5, correctly rounded). */
+static inline float crawler_stage_shape_alpha_per_s_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_STAGE_SHAPE_ALPHA_PER_S_PER_UNIT; }
+/* StageShape.alpha_per_s: 1/s → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint8_t crawler_stage_shape_alpha_per_s_to_raw(float value)
 {
-    float r = value / CRAWLER_STAGE_SHAPE_ALPHA_PER_S_SCALE;
-    if (r <= (float)CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MIN) return (uint8_t)CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MIN;
-    if (r >= (float)CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MAX) return (uint8_t)CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MAX;
-    return (uint8_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint8_t)crawler_to_raw(value, CRAWLER_STAGE_SHAPE_ALPHA_PER_S_PER_UNIT, CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MIN, CRAWLER_STAGE_SHAPE_ALPHA_PER_S_RAW_MAX);
 }
 
 /* ---- Start (0x27, host → device, acked): Commit every staged parameter of the selected servos at one device time (a deferred trigger). */
 #define CRAWLER_ID_START 0x27u
 #define CRAWLER_SIZE_START 6u
-#define CRAWLER_START_SEQ_SCALE 1                                /* u8 at bit 0; raw × scale = */
+#define CRAWLER_START_SEQ_PER_UNIT 1                             /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_START_SEQ_RAW_MIN 0
 #define CRAWLER_START_SEQ_RAW_MAX 255
-#define CRAWLER_START_SERVO_MASK_SCALE 1                         /* u8 at bit 8; raw × scale = */
+#define CRAWLER_START_SERVO_MASK_PER_UNIT 1                      /* u8 at bit 8; raw / per unit = */
 #define CRAWLER_START_SERVO_MASK_RAW_MIN 0
 #define CRAWLER_START_SERVO_MASK_RAW_MAX 255
-#define CRAWLER_START_START_TIME_US_SCALE 1                      /* u32 at bit 16; raw × scale = µs */
+#define CRAWLER_START_START_TIME_US_PER_UNIT 1                   /* u32 at bit 16; raw / per unit = µs */
 #define CRAWLER_START_START_TIME_US_RAW_MIN 0
 #define CRAWLER_START_START_TIME_US_RAW_MAX 4294967295
 typedef struct {
     uint8_t seq; /* command sequence number (host's choice, usually incrementing), echoed in the Ack or Nack */
     uint8_t servo_mask; /* bit i selects servo i; 0xFF = every servo */
-    uint32_t start_time_us; /* device time to commit at; 0 = on receipt */
+    uint32_t start_time_us; /* device time to commit at; 0 = on receipt (never a time) */
 } crawler_start_t;
 
 static inline void crawler_start_pack(const crawler_start_t *m, uint8_t *out)
@@ -1608,22 +2094,43 @@ static inline int crawler_start_unpack(crawler_start_t *m, const uint8_t *in, si
     return 0;
 }
 
+/* CRAWLER_CHECK_OK if this is a valid Start payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_start_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 6u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 6u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_START_SEQ_RAW_MIN || r > CRAWLER_START_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFu);
+        if (r < CRAWLER_START_SERVO_MASK_RAW_MIN || r > CRAWLER_START_SERVO_MASK_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 16) & 0xFFFFFFFFu);
+        if (r < CRAWLER_START_START_TIME_US_RAW_MIN || r > CRAWLER_START_START_TIME_US_RAW_MAX) return 2;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
 /* ---- ResetPlant (0x28, host → device, acked): Virtual devices only (Capability.PLANT_RESET): rebuild the simulated robot at the start, at rest. */
 #define CRAWLER_ID_RESET_PLANT 0x28u
 #define CRAWLER_SIZE_RESET_PLANT 8u
-#define CRAWLER_RESET_PLANT_SEQ_SCALE 1                          /* u8 at bit 0; raw × scale = */
+#define CRAWLER_RESET_PLANT_SEQ_PER_UNIT 1                       /* u8 at bit 0; raw / per unit = */
 #define CRAWLER_RESET_PLANT_SEQ_RAW_MIN 0
 #define CRAWLER_RESET_PLANT_SEQ_RAW_MAX 255
-#define CRAWLER_RESET_PLANT_SEED_SCALE 1                         /* u32 at bit 8; raw × scale = */
+#define CRAWLER_RESET_PLANT_SEED_PER_UNIT 1                      /* u32 at bit 8; raw / per unit = */
 #define CRAWLER_RESET_PLANT_SEED_RAW_MIN 0
 #define CRAWLER_RESET_PLANT_SEED_RAW_MAX 4294967295
-#define CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_SCALE 0.001f      /* u24 at bit 40; raw × scale = N/mm */
+#define CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_PER_UNIT 1000     /* u24 at bit 40; raw / per unit = N/mm */
 #define CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MIN 0
 #define CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MAX 10000000
 typedef struct {
     uint8_t seq; /* command sequence number (host's choice, usually incrementing), echoed in the Ack or Nack */
     uint32_t seed; /* seed of the repetition's scatter */
-    uint32_t stiffness_raw; /* raw, × 0.001f = N/mm; spine spring stiffness; 0 = a rigid spine */
+    uint32_t stiffness_raw; /* raw, / 1000 = N/mm; spine spring stiffness; 0 = a rigid spine */
 } crawler_reset_plant_t;
 
 static inline void crawler_reset_plant_pack(const crawler_reset_plant_t *m, uint8_t *out)
@@ -1659,15 +2166,33 @@ static inline int crawler_reset_plant_unpack(crawler_reset_plant_t *m, const uin
     return 0;
 }
 
-/* ResetPlant.stiffness_n_per_mm: raw → N/mm. */
-static inline float crawler_reset_plant_stiffness_n_per_mm_from_raw(int32_t raw) { return (float)raw * CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_SCALE; }
-/* ResetPlant.stiffness_n_per_mm: N/mm → raw, rounded to nearest, clamped to the field's range. */
+/* CRAWLER_CHECK_OK if this is a valid ResetPlant payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+static inline int crawler_reset_plant_check(const uint8_t *in, size_t len)
+{
+    uint64_t v;
+    if (len != 8u) return CRAWLER_CHECK_LENGTH;
+    v = crawler_get_le(in, 8u);
+    {
+        int64_t r = (int64_t)((v >> 0) & 0xFFu);
+        if (r < CRAWLER_RESET_PLANT_SEQ_RAW_MIN || r > CRAWLER_RESET_PLANT_SEQ_RAW_MAX) return 0;
+    }
+    {
+        int64_t r = (int64_t)((v >> 8) & 0xFFFFFFFFu);
+        if (r < CRAWLER_RESET_PLANT_SEED_RAW_MIN || r > CRAWLER_RESET_PLANT_SEED_RAW_MAX) return 1;
+    }
+    {
+        int64_t r = (int64_t)((v >> 40) & 0xFFFFFFu);
+        if (r < CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MIN || r > CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MAX) return 2;
+    }
+    return CRAWLER_CHECK_OK;
+}
+
+/* ResetPlant.stiffness_n_per_mm: raw → N/mm (raw / 1000, correctly rounded). */
+static inline float crawler_reset_plant_stiffness_n_per_mm_from_raw(int32_t raw) { return (float)raw / (float)CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_PER_UNIT; }
+/* ResetPlant.stiffness_n_per_mm: N/mm → raw by the spec's rounding rule, clamped to the field's range. */
 static inline uint32_t crawler_reset_plant_stiffness_n_per_mm_to_raw(float value)
 {
-    float r = value / CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_SCALE;
-    if (r <= (float)CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MIN) return (uint32_t)CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MIN;
-    if (r >= (float)CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MAX) return (uint32_t)CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MAX;
-    return (uint32_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    return (uint32_t)crawler_to_raw(value, CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_PER_UNIT, CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MIN, CRAWLER_RESET_PLANT_STIFFNESS_N_PER_MM_RAW_MAX);
 }
 
 #endif /* CRAWLER_PROTOCOL_H */

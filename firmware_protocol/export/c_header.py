@@ -1,8 +1,11 @@
-"""A C99 header for firmware: ids, sizes, scales, ranges, structs and pack/unpack functions, the CRC,
-COBS framing and the schema hash — everything generated from the same definitions as the Python
-codec, so the two cannot drift. Structs hold raw wire values: physical = raw × scale. A scaled field's
+"""A C99 header for firmware: ids, sizes, scales, ranges, structs, pack/unpack/check functions, the
+CRC, COBS framing and the schema hash — everything generated from the same definitions as the Python
+codec, so the two cannot drift. Structs hold raw wire values: physical = raw / n, where each scaled
+field's `…_PER_UNIT` is that whole n (100 for 0.01 mm; no float scale is given). A scaled field's
 member is named `<quantity>_raw` (`position_raw`, in 0.01 mm), never by its physical unit, and comes
-with inline helpers `crawler_<message>_<field>_from_raw()` and `…_to_raw()` (rounded, clamped to range).
+with inline helpers `crawler_<message>_<field>_from_raw()` (raw / n) and `…_to_raw()` (the spec's
+rounding rule: nearest, ties away from zero, on the exact product; clamped to range).
+`crawler_<message>_check()` names the first invalid field of a payload, as `Nack BAD_VALUE` must.
 """
 
 from __future__ import annotations
@@ -45,8 +48,35 @@ def _define(name: str, value: str, comment: str = "") -> str:
     return f"{line:<64} /* {comment} */" if comment else line
 
 
-def _scale_literal(spec: FieldSpec) -> str:
-    return f"{spec.scale:.10g}f" if not spec.is_integer else "1"
+def _per_unit(spec: FieldSpec) -> str:
+    return f"1/{spec.per_unit}" if not spec.is_integer else "1"
+
+
+def _field_checks(msg: type[Message], failed: str) -> list[str]:
+    """The lines that read each field of `v` and `return <failed>` (formatted with the field's index)
+    if its raw value is out of range or not in its enumeration."""
+    up = c_name(msg).upper()
+    out = []
+    for i, s in enumerate(msg.FIELDS):
+        mask = (1 << s.wire.bits) - 1
+        raw = f"(int64_t)((v >> {s.shift}) & 0x{mask:X}u)"
+        if s.wire.signed:
+            raw = f"crawler_sign_extend({raw}, {s.wire.bits})"
+        f = f"CRAWLER_{up}_{s.name.upper()}"
+        bad = failed.format(index=i)
+        out.append("    {")
+        out.append(f"        int64_t r = {raw};")
+        out.append(f"        if (r < {f}_RAW_MIN || r > {f}_RAW_MAX) return {bad};")
+        if s.enum is not None and issubclass(s.enum, enum.IntFlag):
+            allowed = sum(int(x) for x in s.enum)
+            out.append(f"        if (r & ~0x{allowed:X}LL) return {bad};")
+        elif s.enum is not None:
+            cond = " && ".join(f"r != {int(x)}" for x in s.enum)
+            out.append(f"        if ({cond}) return {bad};")
+        if failed == "CRAWLER_ERR_VALUE":
+            out.append(f"        m->{c_field(s)} = ({c_type(s.wire)})r;")
+        out.append("    }")
+    return out
 
 
 def _int_literal(value: int) -> str:
@@ -67,7 +97,9 @@ def _message_block(msg: type[Message]) -> list[str]:
         f = f"CRAWLER_{up}_{s.name.upper()}"
         unit = f" {s.unit}" if s.unit else ""
         out.append(
-            _define(f"{f}_SCALE", _scale_literal(s), f"{s.wire.name} at bit {s.shift}; raw × scale ={unit}")
+            _define(
+                f"{f}_PER_UNIT", f"{s.per_unit}", f"{s.wire.name} at bit {s.shift}; raw / per unit ={unit}"
+            )
         )
         out.append(_define(f"{f}_RAW_MIN", _int_literal(s.raw_range[0])))
         out.append(_define(f"{f}_RAW_MAX", _int_literal(s.raw_range[1])))
@@ -75,7 +107,7 @@ def _message_block(msg: type[Message]) -> list[str]:
     if not msg.FIELDS:
         out.append("    uint8_t unused_; /* no fields: C99 has no empty structs */")
     for s in msg.FIELDS:
-        unit = f"raw, × {_scale_literal(s)} = {s.unit or 'physical'}; " if not s.is_integer else ""
+        unit = f"raw, / {s.per_unit} = {s.unit or 'physical'}; " if not s.is_integer else ""
         out.append(f"    {c_type(s.wire)} {c_field(s)}; /* {unit}{s.doc} */")
     out.append(f"}} {PREFIX}_{n}_t;")
     out.append("")
@@ -101,24 +133,24 @@ def _message_block(msg: type[Message]) -> list[str]:
     if not msg.FIELDS:
         out.append("    (void)v;")
         out.append("    m->unused_ = 0;")
-    for s in msg.FIELDS:
-        mask = (1 << s.wire.bits) - 1
-        raw = f"(int64_t)((v >> {s.shift}) & 0x{mask:X}u)"
-        if s.wire.signed:
-            raw = f"crawler_sign_extend({raw}, {s.wire.bits})"
-        f = f"CRAWLER_{up}_{s.name.upper()}"
-        out.append("    {")
-        out.append(f"        int64_t r = {raw};")
-        out.append(f"        if (r < {f}_RAW_MIN || r > {f}_RAW_MAX) return CRAWLER_ERR_VALUE;")
-        if s.enum is not None and issubclass(s.enum, enum.IntFlag):
-            allowed = sum(int(x) for x in s.enum)
-            out.append(f"        if (r & ~0x{allowed:X}LL) return CRAWLER_ERR_VALUE;")
-        elif s.enum is not None:
-            cond = " && ".join(f"r != {int(x)}" for x in s.enum)
-            out.append(f"        if ({cond}) return CRAWLER_ERR_VALUE;")
-        out.append(f"        m->{c_field(s)} = ({c_type(s.wire)})r;")
-        out.append("    }")
+    out += _field_checks(msg, "CRAWLER_ERR_VALUE")
     out.append("    return 0;")
+    out.append("}")
+    out.append("")
+    # check: the Nack BAD_VALUE detail
+    out.append(
+        f"/* CRAWLER_CHECK_OK if this is a valid {msg.__name__} payload; CRAWLER_CHECK_LENGTH if its length "
+        "is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */"
+    )
+    out.append(f"static inline int {PREFIX}_{n}_check(const uint8_t *in, size_t len)")
+    out.append("{")
+    out.append("    uint64_t v;")
+    out.append(f"    if (len != {msg.SIZE}u) return CRAWLER_CHECK_LENGTH;")
+    out.append(f"    v = crawler_get_le(in, {msg.SIZE}u);")
+    if not msg.FIELDS:
+        out.append("    (void)v;")
+    out += _field_checks(msg, "{index}")
+    out.append("    return CRAWLER_CHECK_OK;")
     out.append("}")
     out.append("")
     for s in msg.FIELDS:
@@ -128,15 +160,13 @@ def _message_block(msg: type[Message]) -> list[str]:
         fn = f"{PREFIX}_{n}_{s.name}"
         unit = s.unit or "physical units"
         out += [
-            f"/* {msg.__name__}.{s.name}: raw → {unit}. */",
-            f"static inline float {fn}_from_raw(int32_t raw) {{ return (float)raw * {f}_SCALE; }}",
-            f"/* {msg.__name__}.{s.name}: {unit} → raw, rounded to nearest, clamped to the field's range. */",
+            f"/* {msg.__name__}.{s.name}: raw → {unit} (raw / {s.per_unit}, correctly rounded). */",
+            f"static inline float {fn}_from_raw(int32_t raw) {{ return (float)raw / (float){f}_PER_UNIT; }}",
+            f"/* {msg.__name__}.{s.name}: {unit} → raw by the spec's rounding rule, clamped to the field's "
+            "range. */",
             f"static inline {c_type(s.wire)} {fn}_to_raw(float value)",
             "{",
-            f"    float r = value / {f}_SCALE;",
-            f"    if (r <= (float){f}_RAW_MIN) return ({c_type(s.wire)}){f}_RAW_MIN;",
-            f"    if (r >= (float){f}_RAW_MAX) return ({c_type(s.wire)}){f}_RAW_MAX;",
-            f"    return ({c_type(s.wire)})(r < 0.0f ? r - 0.5f : r + 0.5f);",
+            f"    return ({c_type(s.wire)})crawler_to_raw(value, {f}_PER_UNIT, {f}_RAW_MIN, {f}_RAW_MAX);",
             "}",
             "",
         ]
@@ -156,6 +186,26 @@ _PRELUDE = r"""
 #define CRAWLER_ERR_CRC    (-3)
 #define CRAWLER_ERR_COBS   (-4)
 #define CRAWLER_ERR_ID     (-5)
+
+/* What the crawler_<message>_check() functions return besides a field's index. */
+#define CRAWLER_CHECK_OK (-1)
+#define CRAWLER_CHECK_LENGTH 0xFF /* Nack BAD_VALUE's detail for a wrong length */
+
+/* The spec's rounding rule: the integer nearest to value × per_unit, ties away from zero, judged on
+   the exact product (a float times a whole per_unit of at most 1000 is exact in a double), clamped
+   to [lo, hi]. 0.125 mm at 1/100 is 13; a duty of 0.25 at 1/250 is 63. */
+static inline int64_t crawler_to_raw(float value, int32_t per_unit, int64_t lo, int64_t hi)
+{
+    double q = (double)value * (double)per_unit, whole;
+    int64_t r;
+    if (!(q > (double)lo)) return lo; /* below, or not a number */
+    if (q >= (double)hi) return hi;
+    r = (int64_t)q; /* toward zero */
+    whole = (double)r;
+    if (q - whole >= 0.5) ++r;
+    else if (whole - q >= 0.5) --r;
+    return r < lo ? lo : (r > hi ? hi : r);
+}
 
 /* CAN: arbitration id = message id << 4 | node id (node 0 = broadcast from the host). */
 #define CRAWLER_CAN_ID(msg_id, node) ((uint16_t)((((unsigned)(msg_id)) << 4) | ((unsigned)(node) & 0xFu)))

@@ -41,10 +41,18 @@ Every message is a fixed-size payload of 0–8 bytes, so it fits one classic CAN
 are packed **least-significant bit first, in the order listed**, into one little-endian integer:
 field 0 occupies bits 0…w₀−1, field 1 the next w₁ bits, and so on (a DBC file calls this Intel byte
 order; most fields are whole bytes, a few share one). Signed fields are two's complement of their
-width. A field's physical value is `raw × scale`; the host rounds to the nearest raw value when it
-encodes. A receiver must reject a payload whose length differs from the message's size, and a field
-whose raw value is outside the listed range or enumeration (Nack `BAD_VALUE` on the device; the
-host counts it as a remote protocol error).
+width. A field's physical value is `raw × scale`, and every scale is 1/n for a whole n (0.01 mm is
+1/100 mm): compute it as raw / n, which is correctly rounded, not as raw × 0.01.
+- **Rounding, one rule for every sender**: a physical value x becomes the integer nearest to x × n,
+  ties away from zero, judged on the exact product of the number the sender holds (a binary64 or
+  binary32 value) and n. So 0.125 mm is 13 (not 12, as round-half-to-even gives), −0.125 mm is −13,
+  a duty of 0.25 is 63 (0.25 / 0.004 in floating point is 62.49…: multiply by 250 instead). The
+  header's `…_to_raw()` helpers and the host follow this rule; the test vectors' `rounding` list
+  holds its ties.
+- A receiver must reject a payload whose length differs from the message's size, and a field whose
+  raw value is outside the listed range or enumeration (Nack `BAD_VALUE` on the device; the host
+  counts it as a remote protocol error). The one exception is EStop: any intact frame of id 0x00 is
+  an EStop, whatever its length.
 
 ## CAN
 - Classic CAN, 11-bit identifiers: `arbitration_id = (message_id << 4) | node_id`. The message id
@@ -94,41 +102,80 @@ Everything below is what a device must do; where a rule names a number, that num
 
 ### States
 `DeviceState`: BOOT → IDLE after start-up, with fault bit RESET set (informational; it does not
-stop anything) until a ClearFault, and one `Fault RESET` sent.
+stop anything) until a ClearFault. The device sends one `Fault RESET` (servo 0xFF, value = the reset
+cause) as it boots, whether or not a host listens, and never again: a host that connects later
+learns of the restart from the RESET bit in Status, which is the lasting record.
 - **BOOT** lasts at most 1 s after power-on. The device sends Status, answers GetInfo and
-  TimeSyncRequest, and answers every acked command with `Nack BAD_STATE` (detail 0 = BOOT). A host
-  waits for a Status that shows another state.
+  TimeSyncRequest, serves EStop, Stop and Heartbeat, ignores Setpoint, and answers every acked
+  command with `Nack BAD_STATE` (detail 0 = BOOT). A host waits for a Status that shows another state.
 - **IDLE**: servos hold position. Waveforms may be staged (`StageWaveform`, `StageShape`); nothing
   moves until `Start`. The first `Setpoint` enters DIRECT.
-- **Start** commits every staged parameter of the selected servos at `start_time_us` (device time;
-  0 = on receipt) together, like a deferred trigger. From IDLE each oscillator starts with φ_i = p_i,
-  a_i = 0 and o_i at the servo's **measured** position (a soft start through α); the state becomes
-  RUNNING. While RUNNING (or STOPPING), a Start adopts newly staged targets and the oscillator
-  reaches them smoothly. Start is refused with `Nack LIMIT` (detail = servo) when |O_i| + A_i exceeds
-  the servo's travel or the peak speed 2π·f·A_i / (2·min(D, 1 − D)) exceeds its speed limit; with
-  `Nack BAD_VALUE` (detail = servo) when a selected servo has nothing staged; with `Nack BAD_STATE`
-  in DIRECT. Whether `start_time_us` is past is decided on the wrapping clock by the signed 32-bit
-  difference d = (start_time_us − now) mod 2³² read as int32: d ≥ 0 commits at that time (so a start
-  may be scheduled up to about 35 minutes ahead); −1,000,000 ≤ d < 0 (up to 1 s late) commits at
-  once; d < −1,000,000 is refused with `Nack TIME_PAST`.
-- **Stop** (soft, unacked) stops **every** servo whatever its mask (hosts send 0xFF) and cancels a
-  Start not yet committed: target amplitudes become zero and decay at α (STOPPING); when every
-  amplitude is below 1 µm the servos hold and the state is IDLE. In DIRECT, Stop holds the last
-  setpoint and returns to IDLE at once. In IDLE, FAULT and ESTOP it changes nothing.
-- **EStop** (unacked, never refused): motors unpowered at once, whatever the state. The device
-  enters ESTOP, sets the fault bit ESTOP **and** sends one `Fault ESTOP` (servo 0xFF, value 0) when
-  it was not already e-stopped. ESTOP is latched until an accepted ClearFault.
+- **Staging.** A servo *has something staged* once it has accepted both a StageWaveform and a
+  StageShape since boot: there are no defaults for A, f, p, O, D, k or α. Staging is accepted in IDLE,
+  RUNNING, STOPPING and DIRECT and changes nothing until a Start commits it; what is staged stays
+  staged (a Start commits it, a later Start commits it again) until replaced or the device resets.
+- **Start** commits the staged parameters of the selected servos at `start_time_us` (device time;
+  0 = on receipt, never a time: a host that means device time 0 sends 1) together, like a deferred
+  trigger. Bits of `servo_mask` for servos the device lacks are ignored; a mask that selects none of
+  its servos is refused (`Nack BAD_SERVO`, detail 0xFF). The staged values are read **at the commit**:
+  a StageWaveform accepted between the Start's Ack and its commit time is part of it. Until the commit
+  the device stays in its state (from IDLE: still IDLE, the watchdog disarmed, the distance not
+  reset); at the commit tick it enters RUNNING, restarts the watchdog window and (from IDLE) restarts
+  the distance at 0. From IDLE each oscillator starts with φ_i = p_i, a_i = 0 and o_i at the servo's
+  **measured** position (a soft start through α). While RUNNING (or STOPPING), a Start adopts the
+  staged targets and the oscillator reaches them smoothly. Start is refused with `Nack LIMIT` (detail
+  = servo) when |O_i| + A_i exceeds the servo's travel or the peak speed 2π·f·A_i / (2·min(D, 1 − D))
+  exceeds its speed limit; with `Nack BAD_VALUE` (detail = servo) when a selected servo has nothing
+  staged; with `Nack BAD_STATE` in DIRECT. Whether `start_time_us` is past is decided on the wrapping
+  clock by the signed 32-bit difference d = (start_time_us − now) mod 2³² read as int32: d ≥ 0 commits
+  at that time (so a start may be scheduled up to about 35 minutes ahead); −1,000,000 ≤ d < 0 (up to
+  1 s late) commits at once; d < −1,000,000 is refused with `Nack TIME_PAST`.
+- **Stop** (soft, unacked) stops **every** servo whatever its mask (hosts send 0xFF), and in every
+  state cancels a Start not yet committed (in IDLE too, where it changes nothing else). From
+  RUNNING, target amplitudes become zero and decay at α (STOPPING); when every amplitude is below
+  1 µm the servos hold their last command and the state is IDLE. In DIRECT the servos hold their last
+  command (the setpoint after the limits: a clipped move stops where it is) and the state is IDLE at
+  once. In FAULT and ESTOP it changes nothing else.
+- **EStop** (unacked, never refused): motors unpowered at once, whatever the state. Any intact frame
+  of id 0x00 is an EStop whatever its payload length (on CAN, any DLC). The device enters ESTOP, sets
+  the fault bit ESTOP **and** sends one `Fault ESTOP` (servo 0xFF, value 0) when it was not already
+  e-stopped. ESTOP is latched until an accepted ClearFault.
 - **FAULT** and **ESTOP** refuse every acked command but ClearFault with `Nack FAULT_LATCHED`
   (detail = the FaultCode that latched, 0 if several); GetInfo, TimeSyncRequest, Heartbeat, EStop and
-  Stop are served as usual, and Setpoint is ignored.
+  Stop are served as usual, and Setpoint is ignored. In FAULT every servo's Telemetry flag FAULT is
+  set, whichever servo (or the whole device) the fault concerned: a fault stops them all.
+- **Holding.** Where this spec says the servos *hold where they are* (a latched fault, the watchdog,
+  an EStop, a ClearFault that leaves FAULT or ESTOP), each holds its **measured** position at that
+  moment: a servo behind its command stops where it is instead of catching up. Where it says they
+  *hold their last command* (the end of a soft stop, Stop in DIRECT), the command stays where it was
+  on the last control period.
 - **ClearFault** clears every latched bit; from FAULT or ESTOP the device enters IDLE (servos hold
   where they are). It is refused with `Nack FAULT_LATCHED` (detail = the FaultCode) while a cause
   persists — a current still above its limit, a hardware e-stop input still asserted — and then
-  nothing is cleared. In RUNNING, STOPPING or DIRECT it is accepted, clears the bits (RESET, COMM)
-  and changes nothing else. In BOOT it is refused like every acked command.
+  nothing is cleared. In IDLE, RUNNING, STOPPING or DIRECT it is accepted, clears the bits (RESET,
+  COMM) and changes nothing else. In BOOT it is refused like every acked command.
+- **Setpoint** (unacked) is acted on in IDLE (it enters DIRECT) and DIRECT; in every other state it
+  is ignored, and one naming a servo the device lacks is ignored too.
+- **ConfigureLimits**, **ConfigureTelemetry** and **ConfigureWatchdog** are accepted in IDLE,
+  RUNNING, STOPPING and DIRECT; new limits apply from the next control period (a command beyond a
+  lowered travel is clipped, with LIMITED).
 - A device that reports capability `VIRTUAL` is a simulation; with `PLANT_RESET` it accepts
-  `ResetPlant`, which puts the simulated robot back at the start (only in IDLE; `Nack BAD_STATE`
-  otherwise).
+  `ResetPlant` (only in IDLE; `Nack BAD_STATE` otherwise), which resets the simulated robot alone: its
+  pose, speeds, spine and scatter seed; the servos then hold where it stands and the distance restarts
+  at 0. The state, the staged waveforms, the limits, the streams, the watchdog and the device clock
+  are as they were.
+
+### The order of refusals
+An acked command is judged in this order, and the first rule it breaks names the Nack:
+1. the very command answered last (same id, seq and payload bytes): its answer again, acting once;
+2. a wrong payload length: `BAD_VALUE`, detail 0xFF;
+3. a field out of its range or enumeration: `BAD_VALUE`, detail = the first such field's index;
+4. BOOT: `BAD_STATE`, detail 0;
+5. FAULT or ESTOP, for any command but ClearFault: `FAULT_LATCHED`;
+6. the command's own rules, in the order its text lists them: a servo the device lacks
+   (`BAD_SERVO`), a capability it lacks (`UNSUPPORTED`), the state (`BAD_STATE`), nothing staged
+   (`BAD_VALUE`), the limits (`LIMIT`), the time (`TIME_PAST`); for ClearFault, a cause that persists
+   (`FAULT_LATCHED`).
 
 ### The watchdog
 - The watchdog is **armed only in RUNNING, STOPPING and DIRECT** — the states in which the servos
@@ -150,19 +197,29 @@ stop anything) until a ClearFault, and one `Fault RESET` sent.
   them (`Nack LIMIT`, detail = servo). A host applies the lower of what its user asked and these, and
   refuses a trial that needs more before anything moves.
 - Commands are clipped to ±travel and to the speed limit (Telemetry flag LIMITED); a current above
-  the limit sends `Fault OVERCURRENT` (value in mA) and enters FAULT with the servos holding.
+  the limit sends `Fault OVERCURRENT` (value in mA) and enters FAULT with the servos holding where
+  they are.
 
 ### Streams and timing
 - **Status** is sent at `status_rate_hz` (default 10 Hz) in every state, BOOT included.
-- **Telemetry** is off at boot (`rate_hz` 0) until configured; the rate must divide the control rate
-  (`Nack BAD_VALUE`, detail 1, otherwise).
+- **Telemetry** is off at boot (`rate_hz` 0) until configured; a sample must fall every whole number
+  of control periods (`Nack BAD_VALUE`, detail 1, otherwise); 100 Hz always does.
+- **The session boundary.** A device's streams outlive a host: when a host leaves, the device goes on
+  sending Status, Odometry and the telemetry it was configured for. A new host owns the telemetry
+  stream from the Ack of its own ConfigureTelemetry: the device sends that Ack before the first frame
+  of the new stream, which begins with SampleClock(sample_index 0). Telemetry and SampleClocks that
+  arrive before the Ack are the previous configuration's, and a host counts no loss in them.
 - **Odometry** (capability `ODOMETRY`): a PERIODIC message at 100 Hz in every state, with the distance
   since the last Start from IDLE; a Start while RUNNING does not reset it. A `FINISH_LINE` event
   (capability `FINISH_LINE`) is sent once per run, at the device time the sensor saw the robot.
 - **Control period**: the reference firmware runs the oscillator and the servo loop at dt = 1 ms.
-  A device may use any dt from 0.5 to 2 ms: from IDLE every servo starts at its exact phase and,
-  at equal frequencies, the phase difference stays exact whatever dt (the coupling term is zero);
-  while the coupling re-phases the oscillators after a retarget, 2 ms against 1 ms changes the phase
+  A device may use any dt from 500 to 2000 µs that divides 10,000 µs (500, 625, 1000, 1250 or
+  2000 µs, so Odometry's 100 Hz is a whole number of periods), and reports it in `DeviceTiming`.
+  From IDLE every servo starts at its exact phase and, at equal frequencies, the phase difference
+  stays what was staged (p_j − p_i, exact in raw units: a device should keep phases in a fixed-point
+  fraction of a turn, as the reference firmware does, or in double precision, so that no rounding
+  builds up over a run: float32 phases lose 0.01° within minutes); the coupling term is zero. While
+  the coupling re-phases the oscillators after a retarget, 2 ms against 1 ms changes the phase
   difference by at most 0.2° (measured: 180° → 90° with k = 10/s).
 
 ### Answers to what a device does not expect
@@ -174,16 +231,44 @@ stop anything) until a ClearFault, and one `Fault RESET` sent.
   out of range: `Nack BAD_VALUE`, detail = the index of that field in the message's table (0 = seq).
   Their `seq` is the first payload byte. Unacked messages with such errors are dropped.
 - A serial frame with a bad CRC or bad COBS, or an over-long frame: dropped, counted, fault bit COMM
-  set (informational); the receiver resynchronises at the next 0x00. None of these may disturb a
-  running oscillator.
+  set (informational); the receiver resynchronises at the next 0x00. When the bit goes from clear to
+  set the device sends one `Fault COMM` (servo 0xFF, value = the bad frames counted since boot); more
+  bad frames while it is set send nothing (a noisy line must not flood the link), and after a
+  ClearFault the next bad frame sends one again. An intact frame with a wrong length or value is not
+  a framing error: it is refused (acked commands) or dropped, and sets no COMM bit. None of these may
+  disturb a running oscillator.
 
 ### For the host
-A trial's course is 2300 mm by default (`crawler trial --distance MM`). The host opens a session by
-sending 0x00, GetInfo (it reads DeviceInfo and the DeviceLimits), a Heartbeat, Stop, ClearFault,
-time syncs, ConfigureWatchdog, ConfigureLimits and ConfigureTelemetry, then heartbeats every 20 ms
-for as long as it holds the link.
+A trial's course is 2300 mm by default (`crawler trial --distance MM`). The `crawler` host opens a
+session in this order: (serial) a lone 0x00; GetInfo, reading DeviceInfo (it refuses another
+protocol version or schema hash), DeviceTiming and the DeviceLimits; it waits up to 0.5 s for a
+Status and, while the device is in BOOT, up to 1.5 s for another state; then a Heartbeat (and every
+20 ms from then on, for as long as it holds the link), Stop, ClearFault, seven TimeSyncRequests 20 ms
+apart, ConfigureWatchdog, ConfigureTelemetry (at the highest rate of at most 500 Hz the control period
+allows), and one ConfigureLimits per servo (the lower of what its user asked and the DeviceLimits).
 
-## Changes from version 1
+## Changes from version 2
+- `DeviceTiming` (0x2A, new): the control period, sent after DeviceInfo; GetInfo's answer is
+  DeviceInfo, DeviceTiming, then the DeviceLimits. The period must divide 10 ms.
+- One rounding rule (nearest, ties away from zero, on the exact product) for every sender, and
+  scales are 1/n: v2's host rounded half to even and the header divided by a float scale.
+- An EStop of any payload length is an EStop (v2 dropped one of the wrong length).
+- Stop cancels a pending Start in every state, IDLE included; Stop in DIRECT holds the last command
+  after the limits (v2: the setpoint, which a speed-clipped servo then went on moving to).
+- What "nothing staged" means (both StageWaveform and StageShape since boot; no defaults), when the
+  staged values are read (at the commit), and when a deferred Start enters RUNNING (at the commit).
+- `servo_mask`: absent servos' bits ignored, a mask selecting none refused with `BAD_SERVO` 0xFF.
+- `start_time_us` 0 is "on receipt" only; "hold where they are" is the measured position; the
+  FAULT servo flag is set on every servo in FAULT; Setpoint, staging and the Configure commands in
+  every state; what ResetPlant resets.
+- `Fault COMM` once as the bit is set; `Fault RESET` once at boot, the RESET bit being the record.
+- The order of refusals; the session boundary (the Ack of ConfigureTelemetry before the new stream).
+- The schema text: each line ends with a newline, the last one too.
+- The C header: a `…_check()` per message returning the index of the first bad field (what
+  `Nack BAD_VALUE` must carry), scales as whole `…_PER_UNIT` counts, `…_from_raw()` as raw / n and
+  `…_to_raw()` by the rounding rule. The test vectors add refusals, rounding ties and bad frames.
+
+## Changes from version 1 to 2
 - `DeviceLimits` (0x29, new): the device reports each servo's maxima after DeviceInfo.
 - The watchdog runs only in RUNNING, STOPPING and DIRECT, and the events that restart it are listed;
   v1 said "whenever a servo is powered", which tripped a literal device between host sessions. The
@@ -291,7 +376,10 @@ def export_spec() -> str:
                 seen.setdefault(s.enum.__name__, s.enum)
     for kind in seen.values():
         parts += _enum_section(kind)
-    parts.append("## Schema text\nThe schema hash is computed over exactly this text (UTF-8):\n")
+    parts.append(
+        "## Schema text\nThe schema hash is computed over exactly this text (UTF-8): one line per "
+        "message, each line ending with a newline (LF), the last one too.\n"
+    )
     from firmware_protocol.schema import schema_text
 
     parts.append("```\n" + schema_text(MESSAGES) + "```\n")

@@ -198,9 +198,11 @@ class Context:
     first_run: Run | None = None  # the run they were fitted in
     soak: Soak | None = None
     telemetry_ack_mark: int | None = None  # where the setup's ConfigureTelemetry was acked
-    # the telemetry rate the device accepted: the suite's, or the highest of TELEMETRY_FALLBACK_HZ
-    # below it that divides a control rate the device refused it for (a 2 ms device: 500 Hz)
+    # the telemetry rate the checks run at: the highest of at most the suite's that the device's
+    # control period allows (a 2 ms device: 500 Hz); without a DeviceTiming, the highest of
+    # TELEMETRY_FALLBACK_HZ it accepts
     telemetry_hz: int = 0
+    timing: fp.DeviceTiming | None = None  # the device's DeviceTiming, from the handshake
     abort: str | None = None  # set when nothing after this can be judged (no device, wrong protocol)
 
     def __post_init__(self) -> None:

@@ -33,10 +33,14 @@ __all__ = ["check_acked_latency", "check_garbage", "check_handshake", "check_ret
 
 
 def check_handshake(c: Context) -> Outcome:
-    """GetInfo → DeviceInfo (version, schema, servo count) and one DeviceLimits per servo; a Status
-    out of BOOT carrying the schema; then the session setup every host makes is accepted."""
+    """GetInfo → DeviceInfo (version, schema, servo count), DeviceTiming (a control period the spec
+    allows), then one DeviceLimits per servo, in that order; a Status out of BOOT carrying the schema;
+    then the session setup every host makes is accepted."""
     p = c.probe
-    limit = f"v{fp.PROTOCOL_VERSION}, schema 0x{fp.SCHEMA_HASH:04X}, one DeviceLimits per servo, setup Acked"
+    limit = (
+        f"v{fp.PROTOCOL_VERSION}, schema 0x{fp.SCHEMA_HASH:04X}, DeviceTiming 500–2000 µs dividing 10 ms, "
+        "then one DeviceLimits per servo, setup Acked"
+    )
     mark = p.mark()
     info_rx = None
     for _ in range(3):
@@ -53,13 +57,23 @@ def check_handshake(c: Context) -> Outcome:
     after = p.since(mark)
     i = next(j for j, rx in enumerate(after) if rx is info_rx)
     servos: list[int] = []
+    problems = []
     for rx in after[i + 1 :]:
         if isinstance(rx.msg, fp.DeviceInfo):
             break
+        if isinstance(rx.msg, fp.DeviceTiming) and c.timing is None:
+            c.timing = rx.msg
+            if servos:
+                problems.append(
+                    "DeviceTiming after a DeviceLimits (DeviceInfo, DeviceTiming, then the limits)"
+                )
         if isinstance(rx.msg, fp.DeviceLimits):
             servos.append(rx.msg.servo)
             c.limits[rx.msg.servo] = rx.msg
-    problems = []
+    if c.timing is None:
+        problems.append("no DeviceTiming after DeviceInfo")
+    elif 10_000 % c.timing.control_period_us:
+        problems.append(f"control period {c.timing.control_period_us} µs does not divide 10,000 µs")
     if info.protocol_version != fp.PROTOCOL_VERSION:
         problems.append(f"protocol v{info.protocol_version}")
     if info.schema_hash != fp.SCHEMA_HASH:
@@ -85,7 +99,9 @@ def check_handshake(c: Context) -> Outcome:
         f"servo {s}: {v.travel_mm:g} mm, {v.current_a:g} A, {v.speed_mm_s:g} mm/s"
         for s, v in sorted(c.limits.items())
     )
-    measured = f"v{info.protocol_version}, schema 0x{info.schema_hash:04X}, {info.servo_count} servos, {caps}"
+    period = "no DeviceTiming" if c.timing is None else f"dt {c.timing.control_period_us} µs"
+    measured = f"v{info.protocol_version}, schema 0x{info.schema_hash:04X}, {info.servo_count} servos"
+    measured += f", {period}, {caps}"
     detail = f"firmware {info.firmware_major}.{info.firmware_minor}.{info.firmware_patch}; limits {lims}" + (
         "; " + "; ".join(problems) if problems else ""
     )
@@ -100,7 +116,12 @@ def _setup(c: Context) -> list[str]:
     answers = [p.command(fp.ClearFault, o.ack_wait_s)]
     answers += [c.configure_limits(s) for s in range(c.n)]  # at the device's own maxima
     answers.append(p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=500))
-    for rate in (o.telemetry_rate_hz, *(r for r in TELEMETRY_FALLBACK_HZ if r < o.telemetry_rate_hz)):
+    if c.timing is not None and not 10_000 % c.timing.control_period_us:
+        # the highest rate of at most the asked one that the reported period allows
+        rates: tuple[int, ...] = (fp.telemetry_rate_for(c.timing.control_period_us, o.telemetry_rate_hz),)
+    else:  # no period reported (the handshake fails): the highest the device accepts
+        rates = (o.telemetry_rate_hz, *(r for r in TELEMETRY_FALLBACK_HZ if r < o.telemetry_rate_hz))
+    for rate in rates:
         mark = p.mark()
         tel = p.command(
             fp.ConfigureTelemetry,

@@ -127,12 +127,18 @@ class DevicePort(ABC):
         self.received = 0
         self.dropped = 0
         self.bad_frames = 0
+        self.framing_errors = 0  # of those, frames not intact (bad CRC or COBS, over-long): the COMM bit
         self.refusals: list[fp.Nack] = []  # answers to intact frames the firmware cannot act on
 
-    def _refuse(self, message_id: int, payload: bytes) -> None:
+    def _intact_but_invalid(self, message_id: int, payload: bytes) -> Message | None:
+        """An intact frame the codec refused: an EStop whatever its length (the spec's one exception,
+        returned to act on); otherwise the Nack it is owed, if any, is queued."""
+        if message_id == fp.EStop.ID:
+            return fp.EStop()
         nack = fp.refusal_for(message_id, payload)
         if nack is not None:
             self.refusals.append(nack)
+        return None
 
     def take_refusals(self) -> list[fp.Nack]:
         """The Nacks owed for unknown ids and bad commands received since the last call."""
@@ -268,11 +274,15 @@ class _SerialStreamPort(DevicePort):
             if isinstance(event, BadFrame):
                 err = event.error
                 if err.message_id is not None and err.payload is not None:
-                    self._refuse(err.message_id, err.payload)
+                    estop = self._intact_but_invalid(err.message_id, err.payload)
+                    if estop is not None:
+                        msgs.append(estop)
+                else:
+                    self.framing_errors += 1
             elif event.message.DIRECTION is Direction.HOST_TO_DEVICE:
                 msgs.append(event.message)
             else:
-                self._refuse(event.message.ID, event.message.encode())
+                self._intact_but_invalid(event.message.ID, event.message.encode())
         self.bad_frames = self.decoder.frames_bad
         return msgs
 
@@ -396,7 +406,8 @@ class _CanFramePort(DevicePort):
             self.bad_frames += 1
             ours = (frame.arbitration_id & 0xF) in (self.node, fp.BROADCAST_NODE)
             if ours and not frame.is_extended_id and exc.message_id is not None and exc.payload is not None:
-                self._refuse(exc.message_id, exc.payload)
+                estop = self._intact_but_invalid(exc.message_id, exc.payload)
+                return [] if estop is None else [estop]
             return []
         if node not in (self.node, fp.BROADCAST_NODE):
             return []

@@ -175,6 +175,7 @@ class DeviceSession:
         self.bus_voltage_v = math.nan
         self.fault_reports: list[fp.Fault] = []
         self.device_limits: dict[int, fp.DeviceLimits] = {}  # servo → the firmware's own maxima
+        self.timing: fp.DeviceTiming | None = None  # the device's control period (DeviceTiming)
         self.faults_at_connect = fp.FaultFlags(0)
         self.state_at_connect: fp.DeviceState | None = None
         self.failure: HalError | None = None
@@ -312,7 +313,15 @@ class DeviceSession:
     def configure(self) -> None:
         """The watchdog and telemetry configuration (again, after a device restarted)."""
         self.command(fp.ConfigureWatchdog, timeout_ms=self.watchdog_ms)
-        self.configure_telemetry(self.config.telemetry_rate_hz)
+        self.configure_telemetry(self.telemetry_rate_hz)
+
+    @property
+    def telemetry_rate_hz(self) -> int:
+        """The rate this session streams at: the configured one, or the highest below it that the
+        device's control period allows (a sample every whole number of periods)."""
+        if self.timing is None:
+            return self.config.telemetry_rate_hz
+        return fp.telemetry_rate_for(self.timing.control_period_us, self.config.telemetry_rate_hz)
 
     def _request_info(self) -> fp.DeviceInfo:
         for _ in range(5):
@@ -321,9 +330,12 @@ class DeviceSession:
                 if self._cond.wait_for(lambda: self.info is not None, timeout=0.4):
                     info, self.info = self.info, None
                     assert info is not None
-                    # Its DeviceLimits follow at once, one per servo (a v1 device sends none).
+                    # Its DeviceTiming and DeviceLimits follow at once, one per servo.
                     count = info.servo_count
-                    self._cond.wait_for(lambda: len(self.device_limits) >= count, timeout=0.2)  # noqa: B023
+                    self._cond.wait_for(
+                        lambda: len(self.device_limits) >= count and self.timing is not None,  # noqa: B023
+                        timeout=0.2,
+                    )
                     return info
         raise LinkError(
             f"{self.link.name}: no DeviceInfo from the device (is it powered, is this the right port, "
@@ -620,6 +632,11 @@ class DeviceSession:
             self.device_limits[msg.servo] = msg
             self._cond.notify_all()
 
+    def _on_timing(self, host_s: float, msg: fp.DeviceTiming) -> None:
+        with self._cond:
+            self.timing = msg
+            self._cond.notify_all()
+
     def _on_time_sync(self, host_s: float, msg: fp.TimeSyncResponse) -> None:
         with self._cond:
             sent = self._sync_sent.pop(msg.host_time_us, None)
@@ -733,6 +750,7 @@ _HANDLERS: dict[type[fp.Message], Callable[[DeviceSession, float, fp.Message], N
     fp.Nack: DeviceSession._on_ack,  # type: ignore[dict-item]
     fp.DeviceInfo: DeviceSession._on_info,  # type: ignore[dict-item]
     fp.DeviceLimits: DeviceSession._on_limits,  # type: ignore[dict-item]
+    fp.DeviceTiming: DeviceSession._on_timing,  # type: ignore[dict-item]
     fp.TimeSyncResponse: DeviceSession._on_time_sync,  # type: ignore[dict-item]
     fp.Odometry: DeviceSession._on_odometry,  # type: ignore[dict-item]
 }

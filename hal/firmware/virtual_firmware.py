@@ -166,8 +166,10 @@ class VirtualFirmware(PacedDevice):
         for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
             self._send(nack)
             self.log("refused", command_id=nack.command_id, error=nack.error.name)
-        if self.port.bad_frames > self._bad_seen:  # new bad frames (informational)
-            self._bad_seen = self.port.bad_frames
+        if self.port.framing_errors > self._bad_seen:  # new framing errors (informational)
+            self._bad_seen = self.port.framing_errors
+            if not self.faults & fp.FaultFlags.COMM:  # one Fault COMM as the bit is set, not one per frame
+                self._send(fp.Fault(code=fp.FaultCode.COMM, servo=0xFF, value=self.port.framing_errors))
             self.faults |= fp.FaultFlags.COMM
         self._flush()
 
@@ -355,7 +357,7 @@ class VirtualFirmware(PacedDevice):
             self._fault(fp.FaultCode.WATCHDOG, fp.FaultFlags.WATCHDOG, 0xFF, quiet_ms)
         if self.state == S.STOPPING and self.osc.settled:
             self.state = S.IDLE
-            self.hold = self.plant.state().position_m.copy()
+            self.hold = self.command.copy()  # the end of a soft stop: the last command
             self.log("servos_stopped")
         if now >= self.next_status_s:
             self.next_status_s = now + 1.0 / self.cfg.status_hz
@@ -471,6 +473,7 @@ class VirtualFirmware(PacedDevice):
                 capabilities=self.capabilities,
             )
         )
+        self._send(fp.DeviceTiming(control_period_us=self.dt_us))
         for servo, (travel, current, speed) in enumerate(self.maxima):
             self._send(fp.DeviceLimits(servo=servo, travel_mm=travel, current_a=current, speed_mm_s=speed))
 
@@ -496,14 +499,15 @@ class VirtualFirmware(PacedDevice):
             self.log("stop")
         elif self.state == S.DIRECT:
             self.state = S.IDLE
-            self.hold = self.direct.copy()
+            self.hold = self.command.copy()  # the last command, after the limits: a clipped move ends here
             self.log("servos_stopped")
-        self.pending_start = None
+        self.pending_start = None  # in every state
 
     def _on_clear_fault(self, msg: fp.ClearFault) -> Refusal:
         self.faults = fp.FaultFlags(0)
         if self.state in (S.FAULT, S.ESTOP):
             self.state = S.IDLE
+            self.hold = self.plant.state().position_m.copy()  # where they are now (measured)
         self._restart_watchdog()
         return None
 
@@ -513,6 +517,8 @@ class VirtualFirmware(PacedDevice):
         return None
 
     def _on_telemetry_cfg(self, msg: fp.ConfigureTelemetry) -> Refusal:
+        if msg.rate_hz and not msg.servo_mask & ((1 << N_SERVOS) - 1):
+            return fp.NackCode.BAD_SERVO, 0xFF  # a stream of no servo
         if msg.rate_hz and abs(1.0 / (msg.rate_hz * self.dt) - round(1.0 / (msg.rate_hz * self.dt))) > 1e-9:
             return fp.NackCode.BAD_VALUE, 1  # the rate must divide the control rate
         self.cfg.telemetry_hz = msg.rate_hz
@@ -546,14 +552,18 @@ class VirtualFirmware(PacedDevice):
         return None
 
     def _on_start(self, msg: fp.Start) -> Refusal:
+        # in the spec's order: the servos, the state, what is staged, the limits, the time
+        selected = [s for s in range(N_SERVOS) if msg.servo_mask & (1 << s)]
+        if not selected:
+            return fp.NackCode.BAD_SERVO, 0xFF
         if self.state == S.DIRECT:
             return fp.NackCode.BAD_STATE, int(self.state)
-        for s in range(N_SERVOS):
-            if not msg.servo_mask & (1 << s):
-                continue
-            st = self.staged[s]
-            if st.wave is None or st.shape is None:
+        for s in selected:
+            if self.staged[s].wave is None or self.staged[s].shape is None:
                 return fp.NackCode.BAD_VALUE, s
+        for s in selected:
+            st = self.staged[s]
+            assert st.wave is not None and st.shape is not None
             a, d = st.wave.amplitude_mm, st.shape.duty
             peak = 2 * math.pi * st.wave.frequency_hz * a / (2 * min(d, 1 - d))
             if abs(st.shape.offset_mm) + a > self.cfg.travel_mm[s] or peak > self.cfg.speed_mm_s[s]:
