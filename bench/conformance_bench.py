@@ -1,7 +1,7 @@
 """The whole conformance table on every broken virtual firmware, and on the C reference firmware
 with each of its device-side faults (the full run of the suite's own tests).
 
-    python bench/conformance_bench.py [--soak S] [--no-c]
+    python bench/conformance_bench.py [--soak S] [--no-c] [--faults NAME,...]
 
 tests/test_conformance.py grades each broken firmware of tests/broken_firmware.py on the check that
 covers it and the checks beside it (`--only`, a few seconds each). This runs the whole table on
@@ -79,22 +79,35 @@ def main() -> int:
     )
     parser.add_argument("--soak", type=float, default=1.0, help="seconds of telemetry soak (default 1)")
     parser.add_argument("--no-c", action="store_true", help="leave out the C firmware's faults")
+    parser.add_argument(
+        "--faults",
+        help="only these C firmware faults (comma-separated names of C_FAULTS), after the C baseline; "
+        "no broken virtual firmware",
+    )
     opts = parser.parse_args()
+    chosen = set(opts.faults.split(",")) if opts.faults else None
+    unknown = (chosen or set()) - {f for f, _, _ in C_FAULTS}
+    if unknown:
+        parser.error(f"no such C fault: {', '.join(sorted(unknown))}")
     args = ("--soak", f"{opts.soak:g}", "--host-allowance", "40")
     with tempfile.TemporaryDirectory() as tmp:
-        ok, base_s = _grade("virtual firmware", partial(_virtual, Path(tmp)), args, set())
-    for kind, check, _ in [*BROKEN, *BENCH_BROKEN]:
+        ok, base_s = (
+            (True, None) if chosen else _grade("virtual firmware", partial(_virtual, Path(tmp)), args, set())
+        )
+    for kind, check, _ in [] if chosen else [*BROKEN, *BENCH_BROKEN]:
         want = {check, *ALSO.get(kind, ())}
         ok &= _grade(kind, partial(broken, kind), args, want, base_s)[0]
     if opts.no_c:
         return 0 if ok else 1
     good, base_s = _grade("C firmware", partial(firmware, "posix"), args, set())
     ok &= good
-    for tick_us in (500, 2000):  # the other control periods the spec allows: every check passes
+    for tick_us in () if chosen else (500, 2000):  # the other control periods the spec allows: all pass
         device = partial(firmware, "posix", "--tick-us", str(tick_us))
         good, _ = _grade(f"C --tick-us {tick_us}", device, args, set(), base_s)
         ok &= good
     for fault, check, _ in C_FAULTS:
+        if chosen is not None and fault not in chosen:
+            continue
         want = {check, *C_ALSO.get(fault, ())}
         device = partial(firmware, "posix", "--fault", fault)
         good, _ = _grade(f"C --fault {fault}", device, args, want, base_s, C_MAY.get(fault, ()))

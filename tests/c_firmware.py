@@ -52,6 +52,18 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
     ("slow-status", "status_rate", ("time_sync",)),
     ("clear-fault-ignored", "clear_fault", ("estop_both_servos",)),
     ("estop-one", "estop_both_servos", ("watchdog",)),
+    # protocol v3's rules
+    ("estop-exact-length", "estop_any_length", ("estop_both_servos",)),
+    ("comm-fault-every", "garbage_and_unknown_ids", ("acked_within_10ms",)),
+    ("accept-unstaged", "limits_refused", ("direct_setpoints",)),
+    ("empty-mask", "limits_refused", ("direct_setpoints",)),
+    ("latched-first", "latched_state", ("clear_fault",)),
+    ("fault-flag-one", "watchdog", ("clear_fault",)),
+    ("running-before-commit", "start_at_device_time", ("telemetry_rate",)),
+    ("clock-before-ack", "sample_clock_cadence", ("time_sync",)),
+    ("hold-command", "overcurrent_faults", ("clear_fault",)),
+    ("no-coupling", "waveform_coupling", ("phase_first_cycle",)),
+    ("read-at-ack", "staged_at_commit", ("start_at_device_time",)),
 ]
 # Faults more than one check covers: the late watchdog is late in DIRECT too; telemetry 2 % slow puts its
 # samples' times, by the spec's t_k from their SampleClock, up to 2.6 ms off, and the first
@@ -86,4 +98,4 @@ C_ALSO: dict[str, tuple[str, ...]] = {
 C_MAY: dict[str, tuple[str, ...]] = {
     "telemetry-rate=2": ("garbage_and_unknown_ids", "start_while_running", "phase_first_cycle"),
 }
-QUICK = ("no-overcurrent", "ignore-duty", "slow-status")  # the virtual quick set has no-speed-clip
+QUICK = ("no-overcurrent", "ignore-duty", "slow-status", "estop-exact-length")  # the virtual quick set has no-speed-clip

@@ -48,6 +48,6 @@ def test_the_command_lists_them_without_a_device() -> None:
     assert doc["no_check_yet"] == sum(1 for r in RULES if r.why_not.startswith(NO_CHECK_YET))
     text = subprocess.run(run, capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert text.returncode == 0 and text.stdout.strip().splitlines()[-1].startswith(f"{len(RULES)} rules: ")
-    assert "waveform_coupling              — no check yet: " in text.stdout
+    assert "finish_line                    — not testable through the protocol: " in text.stdout
     bare = subprocess.run(run[:-1], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert bare.returncode == 2 and "--device URI is required (or --list" in bare.stderr

@@ -23,7 +23,7 @@
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
-crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
 #define FAULT(name) (crawler_faults.name)
 #else
 #define FAULT(name) 0
@@ -50,6 +50,7 @@ static struct {
     const crawler_board_info_t *board;
     uint8_t state;
     uint16_t faults;
+    uint8_t fault_servo; /* the servo the latched fault named (0xFF: the device) */
     uint8_t capabilities;
     /* configuration (lost at a reset) */
     uint32_t watchdog_us;
@@ -72,6 +73,9 @@ static struct {
     uint8_t limited[MAX_SERVOS], powered[MAX_SERVOS];
     osc_t osc;
     staged_t staged[MAX_SERVOS];
+#ifdef CRAWLER_FAULTS
+    staged_t staged_at_ack[MAX_SERVOS]; /* the read-at-ack fault commits these */
+#endif
     uint8_t start_pending, start_mask;
     uint32_t start_at_us;
     /* odometry */
@@ -161,6 +165,8 @@ static void send_status(void)
 {
     crawler_status_t m;
     m.state = fw.state;
+    if (FAULT(running_before_commit) && fw.start_pending && fw.state == CRAWLER_DEVICE_STATE_IDLE)
+        m.state = CRAWLER_DEVICE_STATE_RUNNING;
     m.faults = fw.faults;
     m.bus_voltage_raw = crawler_status_bus_voltage_v_to_raw(board_bus_voltage_v());
     m.schema_hash = CRAWLER_SCHEMA_HASH;
@@ -215,11 +221,12 @@ static void hold_here(void)
     unsigned i;
     osc_reset(&fw.osc, n_servos());
     fw.start_pending = 0;
-    for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.position_mm[i];
+    for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = FAULT(hold_command) ? fw.command_mm[i] : fw.position_mm[i];
 }
 
 static void latch_fault(uint8_t code, uint16_t flag, uint8_t servo, int32_t value)
 {
+    fw.fault_servo = servo;
     fw.faults |= flag;
     fw.state = CRAWLER_DEVICE_STATE_FAULT;
     hold_here();
@@ -313,6 +320,12 @@ static verdict_t on_telemetry_cfg(const crawler_configure_telemetry_t *m)
     fw.sample_k = 0u;
     fw.next_clock_k = 0u;
     fw.telemetry_phase_us = 0u;
+    if (FAULT(clock_before_ack) && m->rate_hz) {
+        crawler_sample_clock_t c;
+        c.sample_index = 0u;
+        c.device_time_us = fw.next_tick_us;
+        SEND(sample_clock, CRAWLER_ID_SAMPLE_CLOCK, CRAWLER_SIZE_SAMPLE_CLOCK, c);
+    }
     return ACCEPT;
 }
 
@@ -348,15 +361,16 @@ static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
 {
     unsigned i;
     /* in the spec's order: the servos, the state, what is staged, the limits, the time */
-    if (!(m->servo_mask & ((1u << n_servos()) - 1u))) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, 0xFFu);
+    if (!(m->servo_mask & ((1u << n_servos()) - 1u)) && !FAULT(empty_mask))
+        return refuse(CRAWLER_NACK_CODE_BAD_SERVO, 0xFFu);
     if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) return refuse(CRAWLER_NACK_CODE_BAD_STATE, fw.state);
-    for (i = 0; i < n_servos(); ++i)
+    for (i = 0; i < n_servos() && !FAULT(accept_unstaged); ++i)
         if ((m->servo_mask & (1u << i)) && (!fw.staged[i].have_wave || !fw.staged[i].have_shape))
             return refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)i);
     for (i = 0; i < n_servos(); ++i) {
         const staged_t *st = &fw.staged[i];
         float a, d, o, peak;
-        if (!(m->servo_mask & (1u << i))) continue;
+        if (!(m->servo_mask & (1u << i)) || !st->have_wave || !st->have_shape) continue;
         a = crawler_stage_waveform_amplitude_mm_from_raw(st->wave.amplitude_raw);
         d = crawler_stage_shape_duty_from_raw(st->shape.duty_raw);
         o = crawler_stage_shape_offset_mm_from_raw(st->shape.offset_raw);
@@ -370,6 +384,9 @@ static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
         return refuse(CRAWLER_NACK_CODE_TIME_PAST, 0u);
     fw.start_pending = 1;
     fw.start_mask = m->servo_mask;
+#ifdef CRAWLER_FAULTS
+    memcpy(fw.staged_at_ack, fw.staged, sizeof fw.staged);
+#endif
     fw.start_at_us = m->start_time_us ? m->start_time_us : now_us;
 #ifdef CRAWLER_FAULTS
     fw.start_at_us += (uint32_t)crawler_faults.start_late_us;
@@ -538,6 +555,9 @@ static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t n
         return;
     }
     bad = check_payload(id, payload, len);
+    if (FAULT(latched_first) && (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP)
+        && id != CRAWLER_ID_CLEAR_FAULT)
+        bad = CRAWLER_CHECK_OK; /* v2's order: the latch first */
     if (bad != CRAWLER_CHECK_OK) {
         v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)bad);
     } else if (fw.state == CRAWLER_DEVICE_STATE_BOOT) {
@@ -624,6 +644,7 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
     }
     switch (id) {
     case CRAWLER_ID_E_STOP: /* any intact frame of id 0x00 is an EStop, whatever its length */
+        if (FAULT(estop_exact_length) && len != 0) break;
         on_estop();
         return;
     case CRAWLER_ID_STOP: {
@@ -680,7 +701,7 @@ static void bad_frame(void)
     ++stats.frames_bad;
     ++stats.framing_errors;
     /* informational: nothing stops. One Fault COMM as the bit is set, not one per bad frame. */
-    if (!(fw.faults & CRAWLER_FAULT_FLAGS_COMM)) send_fault(CRAWLER_FAULT_CODE_COMM, 0xFFu, (int32_t)stats.framing_errors);
+    if (!(fw.faults & CRAWLER_FAULT_FLAGS_COMM) || FAULT(comm_fault_every)) send_fault(CRAWLER_FAULT_CODE_COMM, 0xFFu, (int32_t)stats.framing_errors);
     fw.faults |= CRAWLER_FAULT_FLAGS_COMM;
 }
 
@@ -723,13 +744,16 @@ static void commit_start(uint32_t tick_us)
     for (i = 0; i < n_servos(); ++i) {
         const staged_t *st = &fw.staged[i];
         osc_wave_t w;
+#ifdef CRAWLER_FAULTS
+        if (crawler_faults.read_at_ack) st = &fw.staged_at_ack[i];
+#endif
         if (!(fw.start_mask & (1u << i)) || !st->have_wave || !st->have_shape) continue;
         w.amplitude_raw = st->wave.amplitude_raw;
         w.frequency_raw = st->wave.frequency_raw;
         w.phase_raw = st->wave.phase_raw;
         w.offset_raw = st->shape.offset_raw;
         w.duty_raw = FAULT(ignore_duty) ? (uint8_t)125u : st->shape.duty_raw; /* 125 × 0.004 = 0.5 */
-        w.coupling_raw = st->shape.coupling_raw;
+        w.coupling_raw = FAULT(no_coupling) ? (uint16_t)0u : st->shape.coupling_raw;
         w.alpha_raw = st->shape.alpha_raw;
         osc_adopt(&fw.osc, i, &w, CRAWLER_TICK_US);
 #ifdef CRAWLER_FAULTS
@@ -756,7 +780,8 @@ static uint8_t servo_flags(unsigned i)
     if (fw.limited[i]) f |= CRAWLER_SERVO_FLAGS_LIMITED;
     if (fw.current_a[i] > fw.current_limit_a[i] || -fw.current_a[i] > fw.current_limit_a[i])
         f |= CRAWLER_SERVO_FLAGS_OVERCURRENT;
-    if (fw.state == CRAWLER_DEVICE_STATE_FAULT) f |= CRAWLER_SERVO_FLAGS_FAULT;
+    if (fw.state == CRAWLER_DEVICE_STATE_FAULT && (!FAULT(fault_flag_one) || fw.fault_servo == i))
+        f |= CRAWLER_SERVO_FLAGS_FAULT;
     return f;
 }
 

@@ -102,6 +102,17 @@ typedef struct {
     uint8_t stop_clears_latch;     /* a Stop in FAULT or ESTOP returns to IDLE */
     uint8_t slow_status;           /* Status at half the configured rate */
     uint8_t watchdog_any_range;    /* ConfigureWatchdog accepted whatever its timeout */
+    uint8_t estop_exact_length;    /* an EStop with a payload is dropped (only 0 bytes e-stop) */
+    uint8_t comm_fault_every;      /* a Fault COMM for every bad frame, not once as the bit is set */
+    uint8_t accept_unstaged;       /* a Start of a servo with nothing staged is accepted */
+    uint8_t empty_mask;            /* a Start whose mask selects no servo is accepted */
+    uint8_t latched_first;         /* a latched fault is named before a bad length or field (v2's order) */
+    uint8_t fault_flag_one;        /* the FAULT flag only on the servo a fault named (none if the device) */
+    uint8_t running_before_commit; /* a deferred Start shows RUNNING from its Ack */
+    uint8_t clock_before_ack;      /* ConfigureTelemetry sends its SampleClock(0) before the Ack */
+    uint8_t hold_command;          /* a fault holds the servos at their command, not where they are */
+    uint8_t no_coupling;           /* the coupling gain is taken as 0 (the phases never re-phase) */
+    uint8_t read_at_ack;           /* a Start commits what was staged at its Ack, not at its time */
 } crawler_faults_t;
 extern crawler_faults_t crawler_faults;
 #endif

@@ -47,9 +47,11 @@ from hal.conformance.drive import (
 )
 from hal.conformance.handshake import check_acked_latency, check_garbage, check_handshake, check_retry
 from hal.conformance.limits import check_clipping, check_overcurrent
+from hal.conformance.retarget import check_coupling, check_staged_at_commit
 from hal.conformance.safety import (
     check_clear_fault,
     check_estop,
+    check_estop_any_length,
     check_latched,
     check_reset_plant,
     check_watchdog,
@@ -89,12 +91,15 @@ CHECKS: tuple[Check, ...] = (
     Check("stop_decays_at_alpha", SEC_STOP, check_stop_decay, fp.Capability.OSCILLATOR),
     Check("start_while_running", SEC_START, check_retarget, fp.Capability.OSCILLATOR),
     Check("duty_factor", SEC_WAVEFORM, check_duty, fp.Capability.OSCILLATOR),
+    Check("waveform_coupling", SEC_WAVEFORM, check_coupling, fp.Capability.OSCILLATOR),
+    Check("staged_at_commit", SEC_START, check_staged_at_commit, fp.Capability.OSCILLATOR),
     Check("overcurrent_faults", SEC_CLIP, check_overcurrent, fp.Capability.OSCILLATOR | CURRENT_SENSE),
     Check("reset_plant", SEC_RESET, check_reset_plant, fp.Capability.PLANT_RESET | fp.Capability.OSCILLATOR),
     Check("watchdog", SEC_WATCHDOG, check_watchdog, fp.Capability.OSCILLATOR),
     Check("latched_state", SEC_LATCHED, check_latched),
     Check("clear_fault", SEC_CLEAR, check_clear_fault, fp.Capability.OSCILLATOR),
     Check("estop_both_servos", SEC_ESTOP, check_estop, fp.Capability.OSCILLATOR),
+    Check("estop_any_length", SEC_ESTOP, check_estop_any_length, fp.Capability.OSCILLATOR),
     Check("acked_within_10ms", SEC_ACKS, check_acked_latency),
 )
 """Every check, in the order they run (see the module docstring for why the order matters)."""

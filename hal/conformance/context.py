@@ -203,6 +203,7 @@ class Context:
     # TELEMETRY_FALLBACK_HZ it accepts
     telemetry_hz: int = 0
     timing: fp.DeviceTiming | None = None  # the device's DeviceTiming, from the handshake
+    reset_at_connect: bool = False  # the RESET bit was set at connect: no host has cleared it since boot
     abort: str | None = None  # set when nothing after this can be judged (no device, wrong protocol)
 
     def __post_init__(self) -> None:

@@ -50,20 +50,84 @@ DUTY_TOLERANCE = 0.01  # of the period; the crossings are timed to a fraction of
 DUTY_ALPHA_PER_S = 50.0  # the amplitude within 1e-6 of its target 0.3 s after the Start
 DUTY_SETTLE_S = 0.3
 DUTY_PERIODS = 2
+DEFERRED_MARGIN_S = 0.1  # a Status received this long before a Start's time was sent before it
+UNSTAGED_LEAD_S = 2.0  # a Start that should be refused is deferred this far: a Stop cancels it if not
+
+
+def _unstaged_start(c: Context) -> tuple[Answer, str | None]:
+    """A Start of servo 0 before this suite has staged anything: Nack BAD_VALUE detail 0 if nothing was
+    staged since the device booted. Scheduled UNSTAGED_LEAD_S ahead, so that if something was (a
+    previous session's waveform: staging persists), the Stop sent at once cancels it before it moves.
+    An Ack is a failure where the RESET bit was still set at connect (no host had cleared it since
+    the boot, so no session like this one ran); otherwise the rule cannot be judged here, as the note
+    says."""
+    p, o = c.probe, c.opts
+    ahead_us = round((p.device_now_s() + UNSTAGED_LEAD_S) * 1e6) % (1 << 32) or 1
+    ans = p.command(fp.Start, o.ack_wait_s, servo_mask=0x01, start_time_us=ahead_us)
+    if isinstance(ans.reply, fp.Ack):
+        p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+        if c.reset_at_connect:
+            return ans, None  # judged: a fresh device with nothing staged took it
+        return ans, (
+            "a Start of servo 0 before the suite staged anything was accepted: something was staged "
+            "before this session (staging lasts until the device resets), so 'nothing staged' is not "
+            "judged (cancelled by a Stop; run the suite on a freshly started device to judge it)"
+        )
+    return ans, None
 
 
 def check_limits(c: Context) -> Outcome:
     """Start beyond a servo's travel or speed, and ConfigureLimits above DeviceLimits, are refused with
     Nack LIMIT naming the servo; telemetry at 7 Hz (it divides no control rate) with Nack BAD_VALUE
     detail 1; a Start 2 s in the past with Nack TIME_PAST; a deferred Start is cancelled by a Stop
-    sent before its time; and nothing moves."""
+    sent before its time; and nothing moves. Before the suite stages anything: a Start of an unstaged
+    servo is refused with Nack BAD_VALUE (detail the servo). A Start, and a telemetry stream, whose
+    servo_mask selects none of the device's servos, with Nack BAD_SERVO detail 0xFF; ConfigureLimits
+    of a servo it lacks (within the field's range), with Nack BAD_SERVO naming it."""
     p, o = c.probe, c.opts
     assert c.wave is not None
     c.recover_idle()
-    c.stage()
     mark = p.mark()
+    unstaged, unstaged_note = _unstaged_start(c)
+    c.stage()
     results: list[tuple[str, Answer, int]] = []
-    notes = []
+    notes = [unstaged_note] if unstaged_note else []
+    # servo masks that select none of the device's servos (0, and the bits of servos it lacks)
+    absent_bits = fp.ALL_SERVOS & ~((1 << c.n) - 1) & 0x0F
+    empty: list[tuple[str, Answer]] = []
+    for mask in (0x00, absent_bits) if absent_bits else (0x00,):
+        ahead_us = round((p.device_now_s() + UNSTAGED_LEAD_S) * 1e6) % (1 << 32) or 1
+        ans = p.command(fp.Start, o.ack_wait_s, servo_mask=mask, start_time_us=ahead_us)
+        if isinstance(ans.reply, fp.Ack):  # (a device that read the mask as every servo: cancelled)
+            p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+        empty.append((f"Start mask 0x{mask:02X}", ans))
+    empty.append(
+        (
+            "ConfigureTelemetry mask 0x00",
+            p.command(
+                fp.ConfigureTelemetry,
+                o.ack_wait_s,
+                rate_hz=c.telemetry_hz,
+                servo_mask=0,
+                status_rate_hz=STATUS_HZ,
+            ),
+        )
+    )
+    if isinstance(empty[-1][1].reply, fp.Ack):  # a stream of no servo: the suite's own back
+        p.command(
+            fp.ConfigureTelemetry,
+            o.ack_wait_s,
+            rate_hz=c.telemetry_hz,
+            servo_mask=fp.ALL_SERVOS,
+            status_rate_hz=STATUS_HZ,
+        )
+    absent_servo = None
+    if c.n <= fp.ConfigureLimits.FIELDS[1].raw_range[1]:
+        lim0 = c.limits[0]
+        absent_servo = p.command(
+            fp.ConfigureLimits, o.ack_wait_s, servo=c.n, travel_mm=lim0.travel_mm, current_a=lim0.current_a,
+            speed_mm_s=lim0.speed_mm_s,
+        )  # fmt: skip
     # Beyond travel, on the last servo (so the detail must name it, not servo 0).
     s_t = c.n - 1
     lim_t = c.limits[s_t]
@@ -162,6 +226,20 @@ def check_limits(c: Context) -> Outcome:
         for what, a, servo in results
         if not a.nack(fp.NackCode.LIMIT, servo)
     ]
+    if unstaged_note is None and not unstaged.nack(fp.NackCode.BAD_VALUE, 0):
+        problems.append(
+            f"a Start of servo 0 with nothing staged: {unstaged.describe()} (expected Nack BAD_VALUE 0)"
+        )
+    problems += [
+        f"{what} (selects no servo): {a.describe()} (expected Nack BAD_SERVO detail 0xFF)"
+        for what, a in empty
+        if not a.nack(fp.NackCode.BAD_SERVO, 0xFF)
+    ]
+    if absent_servo is not None and not absent_servo.nack(fp.NackCode.BAD_SERVO, c.n):
+        problems.append(
+            f"ConfigureLimits of servo {c.n} (it has {c.n}): {absent_servo.describe()} "
+            f"(expected Nack BAD_SERVO {c.n})"
+        )
     if not odd_rate.nack(fp.NackCode.BAD_VALUE, 1):
         problems.append(
             f"ConfigureTelemetry at {ODD_TELEMETRY_HZ} Hz: {odd_rate.describe()} (expected Nack BAD_VALUE "
@@ -206,6 +284,15 @@ def check_start_time(c: Context) -> Outcome:
     tr = c.trace(run.mark)
     sample_s = 1.0 / c.telemetry_hz
     problems = []
+    # until its commit a deferred Start leaves the device IDLE (Statuses sent well before t0)
+    p = c.probe
+    early = sorted(
+        {S(rx.msg.state).name for rx in p.since(run.mark) if isinstance(rx.msg, fp.Status)
+         and rx.host_s > run.start.sent_s and p.device_time(rx.host_s) < run.t0_s - DEFERRED_MARGIN_S
+         and rx.msg.state != S.IDLE}
+    )  # fmt: skip
+    if early:
+        problems.append(f"Status {', '.join(early)} before the Start's time (IDLE until the commit)")
     switches = [tr.switch(s, F.OSCILLATING, True) for s in range(c.n)]
     err_flags = math.nan
     first_k: list[int] = []

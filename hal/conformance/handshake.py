@@ -90,8 +90,11 @@ def check_handshake(c: Context) -> Outcome:
     status = p.wait_for(lambda m: isinstance(m, fp.Status) and m.state != S.BOOT, 1.5, mark)
     if status is None or not isinstance(status.msg, fp.Status):
         problems.append("no Status out of BOOT within 1.5 s")
-    elif status.msg.schema_hash != fp.SCHEMA_HASH:
-        problems.append(f"Status carries schema 0x{status.msg.schema_hash:04X}")
+    else:
+        # the RESET bit, before the setup's ClearFault: no host has cleared it since the device booted
+        c.reset_at_connect = bool(status.msg.faults & fp.FaultFlags.RESET)
+        if status.msg.schema_hash != fp.SCHEMA_HASH:
+            problems.append(f"Status carries schema 0x{status.msg.schema_hash:04X}")
     if c.abort is None:
         problems += _setup(c)
     caps = "|".join(f.name or "?" for f in fp.Capability if f & info.capabilities) or "none"
@@ -430,6 +433,19 @@ def check_garbage(c: Context) -> Outcome:
     if serial and not comm:
         problems.append(
             "no Status with the fault bit COMM after the bad frames (informational, but the spec's)"
+        )
+    # one Fault COMM as the bit is set by the framing errors (serial), none for intact frames (CAN)
+    comm_faults = [rx.msg for rx in rxs if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.COMM]
+    want = 1 if serial else 0
+    if len(comm_faults) != want:
+        problems.append(
+            f"{len(comm_faults)} Fault COMM for the bad frames ({want} expected: one as the COMM bit is "
+            "set, not one per frame; intact frames of a wrong length or value set no COMM)"
+        )
+    elif comm_faults and (comm_faults[0].servo != 0xFF or comm_faults[0].value < 1):
+        problems.append(
+            f"Fault COMM servo {comm_faults[0].servo} value {comm_faults[0].value} "
+            "(0xFF, ≥ 1: the bad frames since boot)"
         )
     return Outcome(
         not problems,

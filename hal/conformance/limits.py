@@ -257,7 +257,12 @@ def check_overcurrent(c: Context) -> Outcome:
             problems.append(f"Fault OVERCURRENT value {msg.value} mA, not above the {limit_a * 1e3:g} mA")
     if not latched:
         problems.append("no Status FAULT")
+    notes = []
+    tr_fault = c.trace(mark_run)
     for s in range(c.n if fault is not None else 0):  # the hold, after a fault that came
+        problem, note = _held_where_measured(tr_fault, s)
+        problems += [problem] if problem else []
+        notes += [note] if note else []
         moved = tr_after.command_moved_mm(s)
         if moved > 2 * RAW_MM:
             problems.append(f"servo {s}: the command moved {moved:.2f} mm after the fault (hold)")
@@ -272,6 +277,31 @@ def check_overcurrent(c: Context) -> Outcome:
         f"Fault OVERCURRENT (servo 0) above the lowered {limit_a * 1000:g} mA, FAULT, holding",
         unit="mA",
         detail="; ".join(problems)
-        or f"running drew {typical * 1000:.0f} mA (90th percentile) on servo 0; the limit lowered to "
-        f"{limit_a * 1000:g} mA; Fault OVERCURRENT {value} mA, FAULT, the servos held",
+        or "; ".join(notes)
+        + ("; " if notes else "")
+        + f"running drew {typical * 1000:.0f} mA (90th percentile) on servo 0; the limit lowered to "
+        f"{limit_a * 1000:g} mA; Fault OVERCURRENT {value} mA, FAULT, the servos held where they were",
+    )
+
+
+def _held_where_measured(tr: Trace, s: int) -> tuple[str | None, str | None]:
+    """A fault holds servo `s` where it is: its held command is the position measured as the fault
+    came (the last sample before the FAULT flag), not the command it was behind. Judged only where the
+    two differed by more than twice what the servo moves in a sample: (problem, note)."""
+    sw = tr.switch(s, F.FAULT, True)
+    if sw is None or sw[1] + 1 >= len(tr.k):
+        return None, None
+    before, after = sw
+    measured, commanded = float(tr.position_mm[before, s]), float(tr.command_mm[before, s])
+    held = float(np.nanmedian(tr.command_mm[after : after + 20, s]))
+    step = abs(float(tr.position_mm[before, s] - tr.position_mm[max(before - 1, 0), s]))
+    tolerance = 2 * RAW_MM + 2 * step
+    if not abs(commanded - measured) > 2 * tolerance:
+        return None, None  # (the servo was on its command: either reading holds the same place)
+    if abs(held - measured) <= tolerance:
+        return None, f"servo {s} held at {held:.2f} mm, measured {measured:.2f} (commanded {commanded:.2f})"
+    return (
+        f"servo {s} held at {held:.2f} mm after the fault, where it was measured at {measured:.2f} mm "
+        f"(commanded {commanded:.2f} mm): hold where it is, the measured position",
+        None,
     )

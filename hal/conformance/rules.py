@@ -21,6 +21,7 @@ STATES = "Device behaviour: States"
 WATCHDOG = "Device behaviour: The watchdog"
 LIMITS = "Device behaviour: Limits"
 STREAMS = "Device behaviour: Streams and timing"
+ORDER = "Device behaviour: The order of refusals"
 ANSWERS = "Device behaviour: Answers to what a device does not expect"
 WAVEFORM = "The waveform"
 
@@ -86,7 +87,12 @@ RULES: tuple[Rule, ...] = (
     Rule("start_refused_limit", STATES, "Start refused Nack LIMIT (detail servo) beyond travel or speed",
          ("limits_refused",)),
     Rule("start_refused_nothing_staged", STATES, "Start refused Nack BAD_VALUE (detail servo) when a "
-         "selected servo has nothing staged", why_not=_gap("no check starts an unstaged servo")),
+         "selected servo has nothing staged (no StageWaveform and StageShape since boot: no defaults)",
+         ("limits_refused",)),
+    Rule("start_mask_none", STATES, "a Start whose servo_mask selects none of the device's servos refused "
+         "Nack BAD_SERVO detail 0xFF (absent servos' bits ignored)", ("limits_refused",)),
+    Rule("deferred_start_idle", STATES, "until its commit time a deferred Start leaves the device IDLE; at "
+         "the commit it enters RUNNING", ("start_at_device_time",)),
     Rule("start_refused_in_direct", STATES, "Start refused Nack BAD_STATE in DIRECT", ("direct_setpoints",)),
     Rule("start_time_past", STATES, "a Start more than 1 s late (the signed 32-bit difference) refused Nack "
          "TIME_PAST", ("limits_refused",)),
@@ -94,17 +100,24 @@ RULES: tuple[Rule, ...] = (
          ("start_late_commits",)),
     Rule("stop_decays", STATES, "Stop stops every servo whatever its mask: amplitudes decay at α (STOPPING), "
          "IDLE below 1 µm", ("stop_decays_at_alpha",)),
-    Rule("stop_cancels_pending_start", STATES, "Stop cancels a Start not yet committed", ("limits_refused",)),
-    Rule("stop_in_direct", STATES, "in DIRECT, Stop holds the last setpoint and returns to IDLE at once",
-         ("direct_setpoints",)),
+    Rule("stop_cancels_pending_start", STATES, "Stop cancels a Start not yet committed, in every state "
+         "(IDLE too)", ("limits_refused",)),
+    Rule("stop_in_direct", STATES, "in DIRECT, Stop holds the last command (after the limits) and returns to "
+         "IDLE at once", ("direct_setpoints",)),
     Rule("stop_elsewhere_changes_nothing", STATES, "in IDLE, FAULT and ESTOP a Stop changes nothing",
          ("latched_state", "limits_refused")),
     Rule("estop", STATES, "EStop unpowers the motors at once in any state, ESTOP latched, the ESTOP bit, one "
          "Fault ESTOP (servo 0xFF, value 0) when not already e-stopped", ("estop_both_servos",)),
+    Rule("estop_any_length", STATES, "any intact frame of id 0x00 is an EStop, whatever its payload length",
+         ("estop_any_length",)),
     Rule("latched_refuses", STATES, "FAULT and ESTOP Nack every acked command but ClearFault FAULT_LATCHED "
          "(detail the FaultCode, 0 if several)", ("estop_both_servos", "watchdog")),
     Rule("latched_serves", STATES, "in FAULT and ESTOP, GetInfo, TimeSyncRequest, Heartbeat, EStop and Stop "
          "are served; Setpoint is ignored", ("latched_state",)),
+    Rule("fault_flag_every_servo", STATES, "in FAULT every servo's Telemetry flag FAULT is set, whichever "
+         "the fault concerned", ("watchdog",)),
+    Rule("hold_measured", STATES, "\"hold where they are\" (a fault, the watchdog, an EStop) is the measured "
+         "position, not the command it was behind", ("overcurrent_faults",)),
     Rule("clear_fault", STATES, "ClearFault clears every latched bit; from FAULT or ESTOP the device enters "
          "IDLE, the servos holding", ("clear_fault",)),
     Rule("clear_fault_cause_persists", STATES, "ClearFault refused FAULT_LATCHED while a cause persists",
@@ -113,6 +126,12 @@ RULES: tuple[Rule, ...] = (
          "nothing else", ("clear_fault",)),
     Rule("reset_plant", STATES, "(PLANT_RESET) ResetPlant accepted only in IDLE, Nack BAD_STATE otherwise",
          ("reset_plant",)),
+    Rule("staged_read_at_commit", STATES, "the staged values are read at the commit: a StageWaveform "
+         "accepted between a deferred Start's Ack and its time is part of it", ("staged_at_commit",)),
+    # The order of refusals
+    Rule("refusal_order", ORDER, "length, then fields, then BOOT, then the latch, then the command's own "
+         "rules: a bad length or field in FAULT or ESTOP is Nacked BAD_VALUE, not FAULT_LATCHED",
+         ("latched_state", "limits_refused")),
     # The watchdog
     Rule("watchdog_disarmed_idle", WATCHDOG, "disarmed in IDLE: no trip however long the heartbeat pauses",
          ("watchdog",)),
@@ -130,7 +149,10 @@ RULES: tuple[Rule, ...] = (
     Rule("watchdog_range", WATCHDOG, "ConfigureWatchdog 10–10,000 ms; outside it Nack BAD_VALUE",
          ("garbage_and_unknown_ids",)),
     # Limits
-    Rule("device_limits", LIMITS, "one DeviceLimits per servo after every DeviceInfo", ("handshake",)),
+    Rule("device_limits", LIMITS, "one DeviceLimits per servo after every DeviceInfo (and its DeviceTiming)",
+         ("handshake",)),
+    Rule("limits_absent_servo", LIMITS, "ConfigureLimits of a servo the device lacks: Nack BAD_SERVO naming "
+         "it", ("limits_refused",)),
     Rule("limits_never_raised", LIMITS, "ConfigureLimits may lower the maxima, never raise them (Nack LIMIT)",
          ("limits_refused",)),
     Rule("commands_clipped", LIMITS, "commands clipped to ±travel and to the speed limit, Telemetry flag "
@@ -143,14 +165,19 @@ RULES: tuple[Rule, ...] = (
          why_not=_untestable("the device's power-on state is not the host's to bring about")),
     Rule("telemetry_rate", STREAMS, "Telemetry at the configured rate, every sample", ("telemetry_rate",
                                                                                        "telemetry_zero_loss")),
-    Rule("telemetry_rate_divides", STREAMS, "a rate that does not divide the control rate: Nack BAD_VALUE "
-         "(detail 1)", ("limits_refused",)),
+    Rule("telemetry_rate_divides", STREAMS, "a rate that is not a whole number of control periods: Nack "
+         "BAD_VALUE (detail 1)", ("limits_refused",)),
+    Rule("telemetry_mask_none", STREAMS, "a telemetry rate with a servo_mask selecting none of the device's "
+         "servos: Nack BAD_SERVO detail 0xFF", ("limits_refused",)),
+    Rule("session_boundary", STREAMS, "the ConfigureTelemetry's Ack before the new stream, which begins "
+         "with SampleClock(0)", ("sample_clock_cadence",)),
     Rule("odometry", STREAMS, "(ODOMETRY) PERIODIC at 100 Hz in every state, distance since the last Start "
          "from IDLE", ("odometry_monotone",)),
     Rule("finish_line", STREAMS, "(FINISH_LINE) one event per run at the device time the sensor saw the "
          "robot", why_not=_untestable("a sensor must see the robot cross the line")),
-    Rule("control_period", STREAMS, "any control period from 0.5 to 2 ms; at equal frequencies the phase "
-         "difference exact", ("phase_first_cycle",)),
+    Rule("control_period", STREAMS, "a control period of 500–2000 µs dividing 10 ms, reported in "
+         "DeviceTiming after DeviceInfo; at equal frequencies the phase difference exact",
+         ("handshake", "phase_first_cycle")),
     # Answers to what a device does not expect
     Rule("unknown_id", ANSWERS, "an unknown id (or, on serial, a device → host id): Nack UNKNOWN_COMMAND, "
          "seq = the first payload byte; on CAN device → host ids ignored", ("garbage_and_unknown_ids",)),
@@ -164,13 +191,15 @@ RULES: tuple[Rule, ...] = (
          "oscillator undisturbed", ("garbage_and_unknown_ids",)),
     Rule("bad_frames_comm_bit", ANSWERS, "and the fault bit COMM set (informational)",
          ("garbage_and_unknown_ids",)),
+    Rule("comm_fault_once", ANSWERS, "one Fault COMM as the COMM bit is set, not one per bad frame; intact "
+         "frames of a wrong length or value set no COMM", ("garbage_and_unknown_ids",)),
     # The waveform
     Rule("waveform_sinusoid", WAVEFORM, "x = a cos θ + o with the phase at 2πf; a and o reach A and O at α",
          ("start_at_device_time", "phase_first_cycle", "stop_decays_at_alpha")),
     Rule("waveform_duty", WAVEFORM, "the duty factor D: θ piecewise in φ, D the fraction moving from +a "
          "to −a", ("duty_factor",)),
     Rule("waveform_coupling", WAVEFORM, "the coupling k·sin(φ_j − φ_i − φ_ij), an explicit Euler step",
-         why_not=_gap("the suite runs without coupling")),
+         ("waveform_coupling",)),
 )  # fmt: skip
 
 

@@ -30,6 +30,7 @@ from hal.conformance.trace import status_rate
 __all__ = [
     "check_clear_fault",
     "check_estop",
+    "check_estop_any_length",
     "check_latched",
     "check_reset_plant",
     "check_watchdog",
@@ -121,6 +122,36 @@ def check_estop(c: Context) -> Outcome:
         unit="ms",
         detail="; ".join(problems),
         host=problems.demand(),
+    )
+
+
+def check_estop_any_length(c: Context) -> Outcome:
+    """An EStop frame with a payload (1 byte; an EStop has none) while running is an EStop all the
+    same: ESTOP, one Fault ESTOP, every servo unpowered. Cleared afterwards."""
+    p = c.probe
+    run = c.ensure_running(settled_s=0.2)
+    if run is None:
+        return Outcome(False, None, "", detail="the oscillator did not start")
+    mark = p.mark()
+    p.send_raw(fp.EStop.ID, b"\x01")
+    in_estop = p.wait_state({S.ESTOP}, 0.5, since=mark)
+    time.sleep(0.05)
+    rxs = p.since(mark)
+    tr = c.trace(mark)
+    problems = []
+    if not in_estop:
+        problems.append("no Status ESTOP after an EStop of 1 byte (it was dropped)")
+    if sum(1 for rx in rxs if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.ESTOP) != 1:
+        problems.append("not one Fault ESTOP")
+    powered = [s for s in range(c.n) if tr.switch(s, F.ENABLED, False) is None]
+    if powered:
+        problems.append(f"servo(s) {powered} still powered")
+    c.recover_idle()
+    return Outcome(
+        not problems,
+        "e-stopped" if in_estop else "ignored",
+        "ESTOP, one Fault ESTOP, every servo unpowered",
+        detail="; ".join(problems),
     )
 
 
@@ -291,6 +322,11 @@ def check_watchdog(c: Context) -> Outcome:
     st = c.status()
     if st is None or st.state != S.FAULT or not st.faults & fp.FaultFlags.WATCHDOG:
         problems.append(f"not latched: Status {S(st.state).name if st else 'none'} with the heartbeat back")
+    # In FAULT every servo's FAULT flag, whichever the fault concerned (the watchdog: the device)
+    latched = c.trace(run.mark).between(p.device_now_s() - 0.2, math.inf)
+    unflagged = [s for s in range(c.n) if len(latched.k) and np.any(latched.lacks(s, F.FAULT))]
+    if unflagged:
+        problems.append(f"in FAULT, Telemetry without the FAULT flag on servo(s) {unflagged}")
     refused = p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=500)
     if not (
         refused.nack(fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.WATCHDOG))
@@ -333,6 +369,14 @@ def check_latched(c: Context) -> Outcome:
     mark = p.mark()
     p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
     time.sleep(0.1)
+    # The order of refusals: a bad field or length is named before the latch, and nothing is acted on
+    p.send_raw(fp.ConfigureWatchdog.ID, bytes((0x4A,)) + (9).to_bytes(2, "little"))  # 9 ms: field 1
+    p.send_raw(fp.ClearFault.ID, bytes((0x4B, 0x00)))  # 2 bytes: a wrong length (and no clearing)
+    order_expected = {
+        (fp.ConfigureWatchdog.ID, 0x4A): (fp.NackCode.BAD_VALUE, 1),
+        (fp.ClearFault.ID, 0x4B): (fp.NackCode.BAD_VALUE, 0xFF),
+    }
+    time.sleep(0.1)
     info_mark = p.mark()
     p.send(fp.GetInfo())
     info = p.wait_for(lambda m: isinstance(m, fp.DeviceInfo), 0.5, info_mark)
@@ -356,6 +400,21 @@ def check_latched(c: Context) -> Outcome:
         problems.append(f"TimeSyncRequest not answered in {latched.name}")
     if any(_watchdog_fault(rx.msg) for rx in rxs):
         problems.append(f"the watchdog tripped in {latched.name} (disarmed there)")
+    answers = {(rx.msg.command_id, rx.msg.seq): rx.msg for rx in rxs if isinstance(rx.msg, fp.Ack | fp.Nack)}
+    for (cid, seq), (code, detail) in order_expected.items():
+        got = answers.get((cid, seq))
+        if not isinstance(got, fp.Nack) or (got.error, got.detail) != (code, detail):
+            said = (
+                "nothing"
+                if got is None
+                else (
+                    "Ack" if isinstance(got, fp.Ack) else f"Nack {fp.NackCode(got.error).name} {got.detail}"
+                )
+            )
+            problems.append(
+                f"in {latched.name}, a bad {fp.DECODERS[cid].__name__} answered {said} (expected Nack "
+                f"{code.name} {detail}: a bad field or length comes before the latch)"
+            )
     for s in range(c.n):
         if np.any(tr.has(s, F.DIRECT)):
             problems.append(f"servo {s}: DIRECT after a Setpoint in {latched.name}")

@@ -188,8 +188,8 @@ def _host_rate(tr: Trace, rate_hz: float) -> float:
 
 
 def check_sample_clock(c: Context) -> Outcome:
-    """SampleClock when telemetry starts (index 0 before the first sample), then at least every 128
-    samples and once a second."""
+    """SampleClock when telemetry starts (index 0 after the ConfigureTelemetry's Ack, before the first
+    sample), then at least every 128 samples and once a second."""
     soak = _soak(c)
     p = c.probe
     clocks = soak.trace.clocks
@@ -212,14 +212,21 @@ def check_sample_clock(c: Context) -> Outcome:
         problems.append(f"none in the soak's last {tail_s:.3f} s", worst_s=tail_s - 1.0)
         worst_t = max(worst_t, tail_s)
     if c.telemetry_ack_mark is not None:
-        # The restart is where SampleClock(0) appears (its Ack may come before or after it); the
-        # next frame must be sample 0's, or the SampleClock came after the sample it anchors.
+        # The restart is where SampleClock(0) appears, after the ConfigureTelemetry's Ack (the session
+        # boundary: what came before the Ack is the previous configuration's); the next frame must be
+        # sample 0's, or the SampleClock came after the sample it anchors.
         after = p.since(c.telemetry_ack_mark)
         i0 = next((i for i, rx in enumerate(after) if isinstance(rx.msg, fp.SampleClock)
                    and rx.msg.sample_index == 0), None)  # fmt: skip
+        i_ack = next((i for i, rx in enumerate(after) if isinstance(rx.msg, fp.Ack)
+                      and rx.msg.command_id == fp.ConfigureTelemetry.ID), None)  # fmt: skip
         if i0 is None:
             problems.append("no SampleClock(sample_index=0) when telemetry (re)started")
-        else:
+        elif i_ack is not None and i0 < i_ack:
+            problems.append(
+                "SampleClock(0) before the ConfigureTelemetry's Ack (the new stream must follow it)"
+            )
+        if i0 is not None:
             nxt = next((rx.msg for rx in after[i0 + 1 :] if isinstance(rx.msg, fp.Telemetry)), None)
             if nxt is not None and nxt.seq != 0:
                 problems.append(f"the first sample after SampleClock(0) has seq {nxt.seq}")

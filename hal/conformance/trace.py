@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 import firmware_protocol as fp
 from hal.conformance.probe import Rx
 
-__all__ = ["Trace", "decode_telemetry", "fit_decay", "fit_phases", "status_rate"]
+__all__ = ["Trace", "decode_telemetry", "fit_decay", "fit_phases", "fit_wave_phases", "status_rate"]
 
 FloatArray = NDArray[np.float64]
 SEQ_BEHIND = 16  # a frame may arrive at most this many samples late
@@ -233,13 +233,20 @@ def fit_phases(
     """Each servo's phase (degrees) and amplitude (mm) in the commanded positions of `trace`, for an
     oscillator started from rest at `t0_s`: x = g(τ)·A·cos(2πfτ + p) + u + v·e^(−ατ), g = 1 − e^(−ατ)
     (the soft start of eq. 12 at D = 0.5), fitted by linear least squares in A·cos p, A·sin p, u, v."""
-    tau = trace.time_s - t0_s
+    return fit_wave_phases(trace.time_s, trace.command_mm, t0_s, frequency_hz, alpha_per_s)
+
+
+def fit_wave_phases(
+    time_s: FloatArray, command_mm: FloatArray, t0_s: float, frequency_hz: float, alpha_per_s: float
+) -> tuple[list[float], list[float]]:
+    """`fit_phases` on bare arrays: sample times (N) and commanded positions (N, servos)."""
+    tau = time_s - t0_s
     w = 2 * math.pi * frequency_hz
     env = np.exp(-alpha_per_s * tau)
     g = 1.0 - env
     phases, amps = [], []
-    for s in range(trace.command_mm.shape[1]):
-        x = trace.command_mm[:, s]
+    for s in range(command_mm.shape[1]):
+        x = command_mm[:, s]
         ok = np.isfinite(x)
         if ok.sum() < 8:
             phases.append(math.nan)

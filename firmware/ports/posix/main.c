@@ -65,7 +65,19 @@ static const char USAGE[] =
     "      ignore-duty        every wave runs at D = 0.5 whatever duty factor was staged\n"
     "      stop-clears-latch  a Stop in FAULT or ESTOP returns to IDLE\n"
     "      slow-status        Status at half the configured rate\n"
-    "      watchdog-any-range ConfigureWatchdog accepted whatever its timeout\n";
+    "      watchdog-any-range ConfigureWatchdog accepted whatever its timeout\n"
+    "      estop-exact-length an EStop with a payload is dropped (only 0 bytes e-stop)\n"
+    "      comm-fault-every   a Fault COMM for every bad frame, not once as the bit is set\n"
+    "      accept-unstaged    a Start of a servo with nothing staged is accepted\n"
+    "      empty-mask         a Start whose mask selects no servo is accepted\n"
+    "      latched-first      a latched fault is named before a bad length or field (v2's order)\n"
+    "      fault-flag-one     the FAULT flag only on the servo a fault named (none if the device)\n"
+    "      running-before-commit\n"
+    "                         a deferred Start shows RUNNING from its Ack\n"
+    "      clock-before-ack   ConfigureTelemetry sends its SampleClock(0) before the Ack\n"
+    "      hold-command       a fault holds the servos at their command, not where they are\n"
+    "      no-coupling        the coupling gain is taken as 0 (the phases never re-phase)\n"
+    "      read-at-ack        a Start commits what was staged at its Ack, not at its time\n";
 
 static volatile sig_atomic_t stop_requested;
 static int link_fd = -1;   /* where bytes go: the pty master or the TCP client */
@@ -187,6 +199,17 @@ static void parse_faults(char *spec)
         else if (!strcmp(item, "stop-clears-latch")) crawler_faults.stop_clears_latch = 1;
         else if (!strcmp(item, "slow-status")) crawler_faults.slow_status = 1;
         else if (!strcmp(item, "watchdog-any-range")) crawler_faults.watchdog_any_range = 1;
+        else if (!strcmp(item, "estop-exact-length")) crawler_faults.estop_exact_length = 1;
+        else if (!strcmp(item, "comm-fault-every")) crawler_faults.comm_fault_every = 1;
+        else if (!strcmp(item, "accept-unstaged")) crawler_faults.accept_unstaged = 1;
+        else if (!strcmp(item, "empty-mask")) crawler_faults.empty_mask = 1;
+        else if (!strcmp(item, "latched-first")) crawler_faults.latched_first = 1;
+        else if (!strcmp(item, "fault-flag-one")) crawler_faults.fault_flag_one = 1;
+        else if (!strcmp(item, "running-before-commit")) crawler_faults.running_before_commit = 1;
+        else if (!strcmp(item, "clock-before-ack")) crawler_faults.clock_before_ack = 1;
+        else if (!strcmp(item, "hold-command")) crawler_faults.hold_command = 1;
+        else if (!strcmp(item, "no-coupling")) crawler_faults.no_coupling = 1;
+        else if (!strcmp(item, "read-at-ack")) crawler_faults.read_at_ack = 1;
         else die_usage("unknown fault (see --help)", item);
 #undef NEED_VALUE
         if ((!strcmp(item, "corrupt") || !strcmp(item, "drop-telemetry")) && value && number(value, item) < 1)
