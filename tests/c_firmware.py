@@ -98,4 +98,9 @@ C_ALSO: dict[str, tuple[str, ...]] = {
 C_MAY: dict[str, tuple[str, ...]] = {
     "telemetry-rate=2": ("garbage_and_unknown_ids", "start_while_running", "phase_first_cycle"),
 }
-QUICK = ("no-overcurrent", "ignore-duty", "slow-status", "estop-exact-length")  # the virtual quick set has no-speed-clip
+QUICK = (
+    "no-overcurrent",
+    "ignore-duty",
+    "slow-status",
+    "estop-exact-length",
+)  # the virtual quick set has no-speed-clip

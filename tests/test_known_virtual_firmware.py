@@ -779,6 +779,7 @@ def test_device_info_limits_and_time_sync(dev: Device) -> None:
             servo_count=2,
             capabilities=caps,
         ),
+        fp.DeviceTiming(control_period_us=1000),  # between DeviceInfo and the limits (v3)
         fp.DeviceLimits(servo=0, travel_mm=travel, current_a=current, speed_mm_s=speed),
         fp.DeviceLimits(servo=1, travel_mm=travel, current_a=current, speed_mm_s=speed),
     ]
@@ -839,6 +840,81 @@ def test_a_device_claiming_another_protocol_says_so() -> None:
         assert d.sent(fp.Status)[0].schema_hash == 0x1234
     finally:
         d.close()
+
+
+def _serial_raw(message_id: int, payload: bytes) -> bytes:
+    """An intact serial frame (good COBS and CRC) of any id and payload, as no host would build."""
+    from cobs import cobs
+
+    body = bytes((message_id,)) + payload
+    return bytes(cobs.encode(body + fp.crc16(body).to_bytes(2, "little"))) + b"\x00"
+
+
+def _serve_until(dev: Device, done: Any) -> None:
+    for _ in range(50):
+        dev.fw.service(0.05)
+        if done():
+            return
+
+
+def test_one_fault_comm_as_the_bit_is_set_and_none_for_intact_frames(dev: Device) -> None:
+    """v3: three bad frames in a row send one Fault COMM (servo 0xFF, the bad frames since boot);
+    an intact frame of a wrong length sets no COMM; after a ClearFault the next bad frame sends one
+    again."""
+    host = os.open(dev.port.slave_name, os.O_RDWR | os.O_NOCTTY)
+    try:
+        bad = bytearray(fp.encode_frame(fp.Heartbeat(seq=9)))
+        bad[2] ^= 0x01
+        mark = len(dev.port.out)
+        os.write(host, bytes(bad) * 3 + fp.encode_frame(fp.Heartbeat(seq=9)))
+        _serve_until(dev, lambda: dev.fw.heartbeat_seq == 9)
+        comm = [f for f in dev.sent(fp.Fault, mark) if f.code == fp.FaultCode.COMM]
+        # one Fault, whatever chunks the pty delivered the three in: the count when the bit was set
+        assert len(comm) == 1 and comm[0].servo == 0xFF and 1 <= comm[0].value <= 3, comm
+        dev.ack(fp.ClearFault)
+        os.write(host, _serial_raw(fp.Heartbeat.ID, b"\x0a\x0b") + fp.encode_frame(fp.Heartbeat(seq=10)))
+        _serve_until(dev, lambda: dev.fw.heartbeat_seq == 10)
+        assert dev.fw.faults == fp.FaultFlags(0)  # the 2-byte Heartbeat was intact: dropped, no COMM
+        mark = len(dev.port.out)
+        os.write(host, bytes(bad))
+        _serve_until(dev, lambda: bool(dev.fw.faults))
+        assert [(f.code, f.value) for f in dev.sent(fp.Fault, mark)] == [(fp.FaultCode.COMM, 4)]
+    finally:
+        os.close(host)
+
+
+def test_an_estop_of_any_length_e_stops(dev: Device) -> None:
+    """v3: an intact frame of id 0x00 with a payload (which no EStop has) is an EStop all the same."""
+    dev.start_running()
+    host = os.open(dev.port.slave_name, os.O_RDWR | os.O_NOCTTY)
+    try:
+        mark = len(dev.port.out)
+        os.write(host, _serial_raw(fp.EStop.ID, b"\x01\x02"))
+        _serve_until(dev, lambda: dev.fw.state is S.ESTOP)
+        assert dev.fw.state is S.ESTOP
+        assert [f.code for f in dev.sent(fp.Fault, mark)] == [fp.FaultCode.ESTOP]
+    finally:
+        os.close(host)
+
+
+def test_masks_that_select_no_servo_are_refused_and_absent_bits_ignored(dev: Device) -> None:
+    dev.stage()
+    assert dev.nack(fp.Start, servo_mask=0x00, start_time_us=0) == (fp.NackCode.BAD_SERVO, 0xFF)
+    assert dev.nack(fp.Start, servo_mask=0xF0, start_time_us=0) == (fp.NackCode.BAD_SERVO, 0xFF)
+    tel = dict(rate_hz=100, status_rate_hz=10)
+    assert dev.nack(fp.ConfigureTelemetry, servo_mask=0x00, **tel) == (fp.NackCode.BAD_SERVO, 0xFF)
+    dev.ack(fp.ConfigureTelemetry, servo_mask=0x00, rate_hz=0, status_rate_hz=10)  # no stream: fine
+    dev.ack(fp.Start, servo_mask=0x06, start_time_us=0)  # servo 1, and servo 2 it lacks: ignored
+    dev.run(2)
+    assert dev.fw.state is S.RUNNING and dev.fw.osc.running.tolist() == [False, True]
+
+
+def test_nothing_staged_is_refused_before_the_limits_for_any_selected_servo(dev: Device) -> None:
+    # servo 0 staged beyond its travel, servo 1 not staged at all: "nothing staged" comes first
+    dev.stage(amplitude_mm=20.0, servos=(0,))
+    assert dev.nack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0) == (fp.NackCode.BAD_VALUE, 1)
+    dev.stage(servos=(1,))
+    assert dev.nack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0) == (fp.NackCode.LIMIT, 0)
 
 
 def test_bad_frames_set_the_comm_bit_and_unknown_ids_are_refused(dev: Device) -> None:
@@ -973,13 +1049,16 @@ def test_speed_must_be_positive() -> None:
         port.close()
 
 
-def test_stop_in_direct_holds_the_last_setpoint_and_idles_at_once(dev: Device) -> None:
+def test_stop_in_direct_holds_the_last_command_and_idles_at_once(dev: Device) -> None:
+    # v3: the last command after the limits. At 1000 mm/s a 4 mm setpoint is 1 mm per 1 ms tick:
+    # three ticks in, the command is at 3 mm, and a Stop holds it there (v2 held the setpoint,
+    # which the speed-clipped servo then went on moving to)
     dev.send(fp.Setpoint(servo=1, seq=0, position_mm=4.0))
     dev.run(3)
     dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
     assert dev.fw.state is S.IDLE
     dev.run(50)
-    assert dev.plants[-1].position_m == pytest.approx([0.0, 4e-3])
+    assert dev.plants[-1].position_m == pytest.approx([0.0, 3e-3])
 
 
 def test_start_of_one_servo_leaves_the_other_holding(dev: Device) -> None:
