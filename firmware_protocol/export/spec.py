@@ -46,7 +46,7 @@ width. A field's physical value is `raw × scale`, and every scale is 1/n for a 
 - **Rounding, one rule for every sender**: a physical value x becomes the integer nearest to x × n,
   ties away from zero, judged on the exact product of the number the sender holds (a binary64 or
   binary32 value) and n. So 0.125 mm is 13 (not 12, as round-half-to-even gives), −0.125 mm is −13,
-  a duty of 0.25 is 63 (0.25 / 0.004 in floating point is 62.49…: multiply by 250 instead). The
+  a duty of 0.25 is 63 (0.25f / 0.004f in binary32 is 62.499996: multiply by 250 instead). The
   header's `…_to_raw()` helpers and the host follow this rule; the test vectors' `rounding` list
   holds its ties.
 - A receiver must reject a payload whose length differs from the message's size, and a field whose
