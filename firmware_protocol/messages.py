@@ -350,9 +350,10 @@ class ClearFault(Message):
     """Clear every latched fault bit (and an e-stop): from FAULT or ESTOP the device enters IDLE.
 
     Refused with `Nack FAULT_LATCHED` (detail = the FaultCode) while a cause persists (a current still
-    above its limit, an e-stop input still asserted), and then nothing is cleared. Accepted in every
-    other state too: in RUNNING, STOPPING or DIRECT it clears the bits (RESET, COMM) and nothing else
-    changes. An accepted ClearFault restarts the watchdog window.
+    above its limit, an e-stop input still asserted), and then nothing is cleared. Accepted in IDLE,
+    RUNNING, STOPPING and DIRECT too: there it clears the bits (RESET, COMM) and nothing else changes
+    (in BOOT it is refused like every acked command). An accepted ClearFault restarts the watchdog
+    window.
     """
 
     seq: int = wire(U8, doc=SEQ_DOC)
@@ -502,8 +503,10 @@ class DeviceTiming(Message):
 class DeviceLimits(Message):
     """One servo's maxima: what the firmware allows at most (sent after DeviceInfo, one per servo).
 
-    They are also the limits in force after boot. ConfigureLimits may lower them, never raise them
-    (`Nack LIMIT`); a host applies the lower of what its user asked and these.
+    They are also the limits in force after boot. Each is the firmware's maximum rounded toward zero
+    (never above what it allows), and a ConfigureLimits of exactly these raw values is accepted.
+    ConfigureLimits may lower them, never raise them (`Nack LIMIT`); a host applies the lower of what
+    its user asked and these.
     """
 
     servo: int = wire(U8, hi=3, doc=SERVO_DOC)

@@ -64,6 +64,7 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
     ("hold-command", "overcurrent_faults", ("clear_fault",)),
     ("no-coupling", "waveform_coupling", ("phase_first_cycle",)),
     ("read-at-ack", "staged_at_commit", ("start_at_device_time",)),
+    ("comm-on-intact", "garbage_and_unknown_ids", ("acked_within_10ms",)),
 ]
 # Faults more than one check covers: the late watchdog is late in DIRECT too; telemetry 2 % slow puts its
 # samples' times, by the spec's t_k from their SampleClock, up to 2.6 ms off, and the first
@@ -78,6 +79,7 @@ C_ALSO: dict[str, tuple[str, ...]] = {
     "phase-error=5": ("start_at_device_time",),
     "no-sample-clock": ("telemetry_rate",),
     "slow-status": ("latched_state",),  # which times the Status in FAULT too
+    "hold-command": ("watchdog",),  # which judges the hold after its trip too
     "clear-fault-ignored": (
         "commands_clipped",
         "duty_factor",

@@ -678,7 +678,7 @@ def test_dbc_signals_carry_each_field_s_layout_scale_range_and_unit() -> None:
     assert f"schema 0x{fp.SCHEMA_HASH:04X}" in export_dbc(node=3).splitlines()[0]
 
 
-C_HEADER_SHA256 = "7bebb22a63209cb305d4e64d2bdf6c27b7f7a080376becc4d53c8138e3989fbc"
+C_HEADER_SHA256 = "29cc47d7faa22fa069e87f95f0c46350f0a3c2da8e199bc2a43b1fc47572df54"
 
 
 def test_c_header_is_the_one_firmware_is_built_from() -> None:

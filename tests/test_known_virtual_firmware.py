@@ -909,6 +909,52 @@ def test_masks_that_select_no_servo_are_refused_and_absent_bits_ignored(dev: Dev
     assert dev.fw.state is S.RUNNING and dev.fw.osc.running.tolist() == [False, True]
 
 
+def test_reported_maxima_round_toward_zero_and_are_accepted_back() -> None:
+    """A maximum the wire cannot carry (12.345 mm at 0.01 mm) is reported as 12.34, never 12.35
+    (above what the firmware allows), and a ConfigureLimits of what was reported is accepted."""
+    d = Device(maxima=(12.345, 2.0005, 99.99))
+    try:
+        lim = next(m for m in d.send(fp.GetInfo()) if isinstance(m, fp.DeviceLimits))
+        assert (lim.travel_mm, lim.current_a, lim.speed_mm_s) == (12.34, 2.0, 99.9)
+        d.ack(
+            fp.ConfigureLimits,
+            servo=0,
+            travel_mm=lim.travel_mm,
+            current_a=lim.current_a,
+            speed_mm_s=lim.speed_mm_s,
+        )
+        assert d.nack(fp.ConfigureLimits, servo=0, travel_mm=12.35, current_a=1.0, speed_mm_s=1.0) == (
+            fp.NackCode.LIMIT,
+            0,
+        )
+    finally:
+        d.close()
+
+
+def test_a_setpoint_that_enters_direct_cancels_a_pending_start(dev: Device) -> None:
+    dev.stage()
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=200_000)  # 200 ms ahead
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=0.0))
+    assert dev.fw.state is S.DIRECT
+    dev.run(300)  # past the Start's time: it never commits (a Start in DIRECT is refused)
+    assert dev.fw.state is S.DIRECT and dev.fw.pending_start is None
+
+
+def test_estop_freezes_the_command_where_it_was_measured_and_clear_fault_does_not_move_back(
+    dev: Device,
+) -> None:
+    dev.start_running()
+    dev.run(300)
+    dev.send(fp.EStop())
+    measured = dev.plants[-1].state().position_m.copy()
+    dev.run(50)
+    assert dev.fw.command.tolist() == pytest.approx(measured.tolist())
+    dev.ack(fp.ClearFault)
+    assert dev.fw.state is S.IDLE
+    assert dev.fw.hold.tolist() == pytest.approx(dev.plants[-1].state().position_m.tolist())
+    assert dev.fw.command.tolist() == pytest.approx(dev.fw.hold.tolist())
+
+
 def test_nothing_staged_is_refused_before_the_limits_for_any_selected_servo(dev: Device) -> None:
     # servo 0 staged beyond its travel, servo 1 not staged at all: "nothing staged" comes first
     dev.stage(amplitude_mm=20.0, servos=(0,))
@@ -1033,7 +1079,7 @@ def test_injected_stall_silences_the_link_for_its_span() -> None:
 def test_helpers_clip_and_unwrap() -> None:
     assert _clip_i16(1000.0, 0.01) == pytest.approx(327.67)  # i16 max × scale
     assert _clip_i16(-1000.0, 0.01) == pytest.approx(-327.67)
-    assert _clip_i16(1.234, 0.01) == pytest.approx(1.23)
+    assert _clip_i16(1.234, 0.01) == 1.234  # clamped only: the encoder rounds, by the spec's rule
     span = (1 << 32) * 1e-6  # 4294.967296 s
     assert _unwrap_near(0.05, span - 0.05) == pytest.approx(span + 0.05)
     assert _unwrap_near(span - 0.05, 0.05) == pytest.approx(-0.05)

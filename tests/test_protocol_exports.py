@@ -219,7 +219,19 @@ def test_c_header_checks_name_the_field_and_round_as_the_vectors_say(tmp_path: P
             assert int(got[f"r{i}"]) == answer["detail"], v["name"]
         elif answer == "dropped":  # an unacked message: invalid, whatever the field
             assert int(got[f"r{i}"]) != -1, v["name"]
+        else:  # an EStop of any length: valid, to act on
+            assert answer == "estop" and int(got[f"r{i}"]) == -1, v["name"]
         checked += 1
     assert checked > 30
     for i, v in enumerate(VECTORS["rounding"]):
         assert int(got[f"t{i}"]) == v["raw"], (v["message"], v["field"], v["value"])
+
+
+def test_bad_frame_vectors_are_what_the_decoder_drops_and_counts() -> None:
+    for v in VECTORS["bad_frames"]:
+        decoder = fp.SerialDecoder()
+        decoder.feed(bytes.fromhex(v["bytes_hex"]))
+        got = [type(m).__name__ for m in decoder.messages()]
+        framing = sum(1 for e in decoder.errors if e.error.message_id is None)  # not intact
+        assert (decoder.frames_bad, framing) == (v["frames_bad"], v["framing_errors"]), v["name"]
+        assert got == ([v["then"]] if "then" in v else []), v["name"]

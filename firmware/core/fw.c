@@ -23,7 +23,7 @@
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
-crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
 #define FAULT(name) (crawler_faults.name)
 #else
 #define FAULT(name) 0
@@ -94,6 +94,8 @@ static struct {
 } fw;
 
 static crawler_stats_t stats;
+
+static void bad_frame(void);
 
 /* ------------------------------------------------------------------------------------ link */
 
@@ -176,6 +178,13 @@ static void send_status(void)
     SEND(status, CRAWLER_ID_STATUS, CRAWLER_SIZE_STATUS, m);
 }
 
+/* A maximum as DeviceLimits reports it: rounded toward zero (never above what the board allows). */
+static uint16_t max_raw(float value, int32_t per_unit)
+{
+    double q = (double)value * (double)per_unit;
+    return (uint16_t)(q <= 0.0 ? 0.0 : (q >= 65535.0 ? 65535.0 : q));
+}
+
 static void send_info(void)
 {
     crawler_device_info_t m;
@@ -196,9 +205,9 @@ static void send_info(void)
     for (i = 0; i < fw.board->servo_count; ++i) {
         crawler_device_limits_t l;
         l.servo = (uint8_t)i;
-        l.travel_raw = crawler_device_limits_travel_mm_to_raw(fw.board->max_travel_mm[i]);
-        l.current_raw = crawler_device_limits_current_a_to_raw(fw.board->max_current_a[i]);
-        l.speed_raw = crawler_device_limits_speed_mm_s_to_raw(fw.board->max_speed_mm_s[i]);
+        l.travel_raw = max_raw(fw.board->max_travel_mm[i], CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT);
+        l.current_raw = max_raw(fw.board->max_current_a[i], CRAWLER_DEVICE_LIMITS_CURRENT_A_PER_UNIT);
+        l.speed_raw = max_raw(fw.board->max_speed_mm_s[i], CRAWLER_DEVICE_LIMITS_SPEED_MM_S_PER_UNIT);
         SEND(device_limits, CRAWLER_ID_DEVICE_LIMITS, CRAWLER_SIZE_DEVICE_LIMITS, l);
     }
 }
@@ -297,8 +306,10 @@ static verdict_t on_limits(const crawler_configure_limits_t *m)
     float current = crawler_configure_limits_current_a_from_raw(m->current_raw);
     float speed = crawler_configure_limits_speed_mm_s_from_raw(m->speed_raw);
     if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
-    if (travel > b->max_travel_mm[m->servo] + 1e-4f || current > b->max_current_a[m->servo] + 1e-5f
-        || speed > b->max_speed_mm_s[m->servo] + 1e-3f)
+    /* raw against the reported raw maxima: what DeviceLimits said is always accepted */
+    if (m->travel_raw > max_raw(b->max_travel_mm[m->servo], CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT)
+        || m->current_raw > max_raw(b->max_current_a[m->servo], CRAWLER_DEVICE_LIMITS_CURRENT_A_PER_UNIT)
+        || m->speed_raw > max_raw(b->max_speed_mm_s[m->servo], CRAWLER_DEVICE_LIMITS_SPEED_MM_S_PER_UNIT))
         return refuse(CRAWLER_NACK_CODE_LIMIT, m->servo);
     fw.travel_mm[m->servo] = travel;
     fw.current_limit_a[m->servo] = current;
@@ -347,11 +358,12 @@ static verdict_t on_clear_fault(void)
     fw.faults = 0u;
     if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
         unsigned i;
-        fw.state = CRAWLER_DEVICE_STATE_IDLE;
         for (i = 0; i < n_servos(); ++i) {
-            fw.hold_mm[i] = fw.position_mm[i];
+            fw.hold_mm[i] = fw.position_mm[i]; /* where they are now */
+            if (fw.state == CRAWLER_DEVICE_STATE_ESTOP) fw.command_mm[i] = fw.position_mm[i]; /* no move back */
             fw.powered[i] = 1;
         }
+        fw.state = CRAWLER_DEVICE_STATE_IDLE;
     }
     fw.last_heartbeat_us = board_time_us();
     return ACCEPT;
@@ -438,7 +450,10 @@ static void on_estop(void)
     fw.faults |= CRAWLER_FAULT_FLAGS_ESTOP;
     fw.state = CRAWLER_DEVICE_STATE_ESTOP;
     hold_here();
-    for (i = 0; i < n_servos(); ++i) fw.powered[i] = (uint8_t)(FAULT(estop_one) && i != 0u);
+    for (i = 0; i < n_servos(); ++i) {
+        fw.powered[i] = (uint8_t)(FAULT(estop_one) && i != 0u);
+        if (!fw.powered[i]) fw.command_mm[i] = fw.position_mm[i]; /* frozen where it was measured */
+    }
     /* unpowered now, not at the next tick */
     for (i = 0; i < n_servos(); ++i) board_servo_command(i, fw.position_mm[i], fw.powered[i]);
 }
@@ -450,6 +465,7 @@ static void on_setpoint(const crawler_setpoint_t *m)
     if (fw.state == CRAWLER_DEVICE_STATE_IDLE) {
         for (i = 0; i < n_servos(); ++i) fw.direct_mm[i] = fw.hold_mm[i];
         fw.state = CRAWLER_DEVICE_STATE_DIRECT;
+        fw.start_pending = 0; /* a Start never commits in DIRECT */
         fw.last_heartbeat_us = board_time_us(); /* entering DIRECT restarts the watchdog window */
     }
     if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) fw.direct_mm[m->servo] = crawler_setpoint_position_mm_from_raw(m->position_raw);
@@ -560,6 +576,7 @@ static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t n
         bad = CRAWLER_CHECK_OK; /* v2's order: the latch first */
     if (bad != CRAWLER_CHECK_OK) {
         v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)bad);
+        if (FAULT(comm_on_intact)) bad_frame();
     } else if (fw.state == CRAWLER_DEVICE_STATE_BOOT) {
         v = refuse(CRAWLER_NACK_CODE_BAD_STATE, CRAWLER_DEVICE_STATE_BOOT);
     } else if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
@@ -831,7 +848,7 @@ static void control_tick(uint32_t tick_us)
         else if (st == CRAWLER_DEVICE_STATE_DIRECT)
             want = fw.direct_mm[i];
         else if (st == CRAWLER_DEVICE_STATE_ESTOP && !fw.powered[i])
-            want = prev = fw.position_mm[i];
+            want = prev; /* unpowered: the command stays where the EStop measured it */
         else
             want = fw.hold_mm[i];
         fw.limited[i] = 0;

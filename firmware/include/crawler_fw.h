@@ -113,6 +113,7 @@ typedef struct {
     uint8_t hold_command;          /* a fault holds the servos at their command, not where they are */
     uint8_t no_coupling;           /* the coupling gain is taken as 0 (the phases never re-phase) */
     uint8_t read_at_ack;           /* a Start commits what was staged at its Ack, not at its time */
+    uint8_t comm_on_intact;        /* an intact frame of a wrong length or value sets COMM (a framing error's bit) */
 } crawler_faults_t;
 extern crawler_faults_t crawler_faults;
 #endif

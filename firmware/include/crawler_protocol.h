@@ -225,24 +225,21 @@ static inline void crawler_e_stop_pack(const crawler_e_stop_t *m, uint8_t *out)
     crawler_put_le(v, out, 0u);
 }
 
-/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if not a valid EStop. */
+/* Always 0: any intact frame of EStop's id is an EStop, whatever its payload length (the spec's
+   one exception to the length rule; a payload is ignored). */
 static inline int crawler_e_stop_unpack(crawler_e_stop_t *m, const uint8_t *in, size_t len)
 {
-    uint64_t v;
-    if (len != 0u) return CRAWLER_ERR_LENGTH;
-    v = crawler_get_le(in, 0u);
-    (void)v;
+    (void)in;
+    (void)len;
     m->unused_ = 0;
     return 0;
 }
 
-/* CRAWLER_CHECK_OK if this is a valid EStop payload; CRAWLER_CHECK_LENGTH if its length is wrong; else the index of its first invalid field (Nack BAD_VALUE's detail). */
+/* Always CRAWLER_CHECK_OK: an EStop of any length is valid (act on it). */
 static inline int crawler_e_stop_check(const uint8_t *in, size_t len)
 {
-    uint64_t v;
-    if (len != 0u) return CRAWLER_CHECK_LENGTH;
-    v = crawler_get_le(in, 0u);
-    (void)v;
+    (void)in;
+    (void)len;
     return CRAWLER_CHECK_OK;
 }
 

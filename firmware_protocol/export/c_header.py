@@ -14,7 +14,7 @@ import enum
 import re
 
 from firmware_protocol import MAX_FRAME, PROTOCOL_VERSION, SCHEMA_HASH
-from firmware_protocol.messages import MESSAGES
+from firmware_protocol.messages import MESSAGES, EStop
 from firmware_protocol.schema import FieldSpec, Message, WireType
 
 __all__ = ["c_field", "c_name", "c_type", "export_c_header"]
@@ -123,6 +123,8 @@ def _message_block(msg: type[Message]) -> list[str]:
     out.append(f"    crawler_put_le(v, out, {msg.SIZE}u);")
     out.append("}")
     out.append("")
+    if msg is EStop:  # the spec's one exception: any intact frame of its id is an EStop
+        return [*out, *_estop_unpack_and_check(n)]
     # unpack
     out.append(f"/* 0 on success; CRAWLER_ERR_LENGTH or CRAWLER_ERR_VALUE if not a valid {msg.__name__}. */")
     out.append(f"static inline int {PREFIX}_{n}_unpack({PREFIX}_{n}_t *m, const uint8_t *in, size_t len)")
@@ -171,6 +173,29 @@ def _message_block(msg: type[Message]) -> list[str]:
             "",
         ]
     return out
+
+
+def _estop_unpack_and_check(n: str) -> list[str]:
+    return [
+        "/* Always 0: any intact frame of EStop's id is an EStop, whatever its payload length (the spec's",
+        "   one exception to the length rule; a payload is ignored). */",
+        f"static inline int {PREFIX}_{n}_unpack({PREFIX}_{n}_t *m, const uint8_t *in, size_t len)",
+        "{",
+        "    (void)in;",
+        "    (void)len;",
+        "    m->unused_ = 0;",
+        "    return 0;",
+        "}",
+        "",
+        "/* Always CRAWLER_CHECK_OK: an EStop of any length is valid (act on it). */",
+        f"static inline int {PREFIX}_{n}_check(const uint8_t *in, size_t len)",
+        "{",
+        "    (void)in;",
+        "    (void)len;",
+        "    return CRAWLER_CHECK_OK;",
+        "}",
+        "",
+    ]
 
 
 def _enum_block(kind: type[enum.IntEnum] | type[enum.IntFlag]) -> list[str]:

@@ -120,16 +120,22 @@ learns of the restart from the RESET bit in Status, which is the lasting record.
   its servos is refused (`Nack BAD_SERVO`, detail 0xFF). The staged values are read **at the commit**:
   a StageWaveform accepted between the Start's Ack and its commit time is part of it. Until the commit
   the device stays in its state (from IDLE: still IDLE, the watchdog disarmed, the distance not
-  reset); at the commit tick it enters RUNNING, restarts the watchdog window and (from IDLE) restarts
-  the distance at 0. From IDLE each oscillator starts with φ_i = p_i, a_i = 0 and o_i at the servo's
-  **measured** position (a soft start through α). While RUNNING (or STOPPING), a Start adopts the
-  staged targets and the oscillator reaches them smoothly. Start is refused with `Nack LIMIT` (detail
-  = servo) when |O_i| + A_i exceeds the servo's travel or the peak speed 2π·f·A_i / (2·min(D, 1 − D))
-  exceeds its speed limit; with `Nack BAD_VALUE` (detail = servo) when a selected servo has nothing
-  staged; with `Nack BAD_STATE` in DIRECT. Whether `start_time_us` is past is decided on the wrapping
-  clock by the signed 32-bit difference d = (start_time_us − now) mod 2³² read as int32: d ≥ 0 commits
-  at that time (so a start may be scheduled up to about 35 minutes ahead); −1,000,000 ≤ d < 0 (up to
-  1 s late) commits at once; d < −1,000,000 is refused with `Nack TIME_PAST`.
+  reset); at the commit tick it enters (or stays in) RUNNING; a commit from IDLE also restarts the
+  watchdog window and the distance at 0 (one while RUNNING or STOPPING restarts neither). A Start
+  not yet committed is cancelled by a Stop, by anything that latches FAULT or ESTOP, and by a
+  Setpoint that enters DIRECT: it never commits in another state than the one it was accepted in
+  (IDLE, RUNNING or STOPPING). From IDLE each oscillator starts with φ_i = p_i, a_i = 0 and o_i at
+  the servo's **measured** position (a soft start through α). While RUNNING (or STOPPING), a Start
+  adopts the staged targets and the oscillator reaches them smoothly. Start is refused, in this
+  order: with `Nack BAD_SERVO` (detail 0xFF) when its mask selects none of the device's servos; with
+  `Nack BAD_STATE` in DIRECT; with `Nack BAD_VALUE` (detail = servo) when a selected servo has
+  nothing staged (every selected servo is looked at for this before any limit); with `Nack LIMIT`
+  (detail = servo) when |O_i| + A_i exceeds the servo's travel or the peak speed 2π·f·A_i /
+  (2·min(D, 1 − D)) exceeds its speed limit; with `Nack TIME_PAST` (below). Whether `start_time_us`
+  is past is decided on the wrapping clock by the signed 32-bit difference d = (start_time_us − now)
+  mod 2³² read as int32: d ≥ 0 commits at that time (so a start may be scheduled up to about 35
+  minutes ahead); −1,000,000 ≤ d < 0 (up to 1 s late) commits at once; d < −1,000,000 is refused
+  with `Nack TIME_PAST`.
 - **Stop** (soft, unacked) stops **every** servo whatever its mask (hosts send 0xFF), and in every
   state cancels a Start not yet committed (in IDLE too, where it changes nothing else). From
   RUNNING, target amplitudes become zero and decay at α (STOPPING); when every amplitude is below
@@ -137,18 +143,24 @@ learns of the restart from the RESET bit in Status, which is the lasting record.
   command (the setpoint after the limits: a clipped move stops where it is) and the state is IDLE at
   once. In FAULT and ESTOP it changes nothing else.
 - **EStop** (unacked, never refused): motors unpowered at once, whatever the state. Any intact frame
-  of id 0x00 is an EStop whatever its payload length (on CAN, any DLC). The device enters ESTOP, sets
-  the fault bit ESTOP **and** sends one `Fault ESTOP` (servo 0xFF, value 0) when it was not already
-  e-stopped. ESTOP is latched until an accepted ClearFault.
+  of id 0x00 is an EStop whatever its payload length (on CAN, any data frame of that id, whatever
+  its DLC; remote frames are not part of this protocol and are ignored). In ESTOP nothing holds the
+  sliders: each servo's reported command stays at the position measured at the EStop, and an
+  accepted ClearFault powers them again holding where they are then measured (no move back). The
+  device enters ESTOP, sets the fault bit ESTOP **and** sends one `Fault ESTOP` (servo 0xFF, value
+  0) when it was not already e-stopped. ESTOP is latched until an accepted ClearFault.
 - **FAULT** and **ESTOP** refuse every acked command but ClearFault with `Nack FAULT_LATCHED`
-  (detail = the FaultCode that latched, 0 if several); GetInfo, TimeSyncRequest, Heartbeat, EStop and
+  (detail = the FaultCode of the one latched bit, 0 if several; RESET and COMM, which are
+  informational, do not count); GetInfo, TimeSyncRequest, Heartbeat, EStop and
   Stop are served as usual, and Setpoint is ignored. In FAULT every servo's Telemetry flag FAULT is
   set, whichever servo (or the whole device) the fault concerned: a fault stops them all.
 - **Holding.** Where this spec says the servos *hold where they are* (a latched fault, the watchdog,
-  an EStop, a ClearFault that leaves FAULT or ESTOP), each holds its **measured** position at that
-  moment: a servo behind its command stops where it is instead of catching up. Where it says they
-  *hold their last command* (the end of a soft stop, Stop in DIRECT), the command stays where it was
-  on the last control period.
+  a ClearFault that leaves FAULT or ESTOP), each holds its **measured** position at that moment: a
+  servo behind its command stops where it is instead of catching up (from a fault, its command goes
+  there within the speed limit). An EStop holds nothing (the motors are unpowered): the command it
+  reports stays at the position measured at the EStop. Where the spec says they *hold their last
+  command* (the end of a soft stop, Stop in DIRECT), the command stays where it was on the last
+  control period.
 - **ClearFault** clears every latched bit; from FAULT or ESTOP the device enters IDLE (servos hold
   where they are). It is refused with `Nack FAULT_LATCHED` (detail = the FaultCode) while a cause
   persists — a current still above its limit, a hardware e-stop input still asserted — and then
@@ -172,28 +184,34 @@ An acked command is judged in this order, and the first rule it breaks names the
 3. a field out of its range or enumeration: `BAD_VALUE`, detail = the first such field's index;
 4. BOOT: `BAD_STATE`, detail 0;
 5. FAULT or ESTOP, for any command but ClearFault: `FAULT_LATCHED`;
-6. the command's own rules, in the order its text lists them: a servo the device lacks
-   (`BAD_SERVO`), a capability it lacks (`UNSUPPORTED`), the state (`BAD_STATE`), nothing staged
-   (`BAD_VALUE`), the limits (`LIMIT`), the time (`TIME_PAST`); for ClearFault, a cause that persists
-   (`FAULT_LATCHED`).
+6. the command's own rules, in this order: a servo the device lacks or a mask that selects none of
+   its servos (`BAD_SERVO`); a capability it lacks (`UNSUPPORTED`); the state (`BAD_STATE`); a value
+   in range that the device cannot take (`BAD_VALUE`: nothing staged for a Start, detail the servo;
+   a telemetry rate that is not a whole number of control periods, detail 1); the limits (`LIMIT`);
+   the time (`TIME_PAST`); for ClearFault, a cause that persists (`FAULT_LATCHED`).
 
 ### The watchdog
 - The watchdog is **armed only in RUNNING, STOPPING and DIRECT** — the states in which the servos
   follow a moving command. In BOOT, IDLE, FAULT and ESTOP it is disarmed and never trips, so a
   device left alone between host sessions stays IDLE.
 - Its window **restarts** at power-on, at every Heartbeat, at an accepted ClearFault, at an accepted
-  ConfigureWatchdog, and on entering RUNNING or DIRECT (the command that moves the robot came from a
-  live host). While armed, when more than the timeout has passed since the window last restarted,
-  the device stops the oscillators and setpoint streams at once (the servos hold where they are),
-  sends `Fault WATCHDOG` (value = the ms since the last restart), sets the fault bit and enters FAULT.
-  A device checks at least every control period, so it trips within the timeout plus one period.
+  ConfigureWatchdog, at a Start's commit from IDLE and on entering DIRECT (the command that moves
+  the robot from rest came from a live host; a Start while RUNNING or STOPPING, and a Setpoint in
+  DIRECT, do not restart it: only a Heartbeat says the host is still there). While armed, when more
+  than the timeout has passed since the window last restarted, the device stops the oscillators and
+  setpoint streams at once (the servos hold where they are), sends `Fault WATCHDOG` (value = the ms
+  since the last restart), sets the fault bit and enters FAULT. A device checks at least every
+  control period, so it trips within the timeout plus one period.
 - The timeout is **500 ms** from power-on until a `ConfigureWatchdog` sets another (10–10,000 ms);
   a reset restores 500 ms. The `crawler` host configures 250 ms, and sends a Heartbeat every 20 ms
   (at least four per timeout), its first one before any ClearFault.
 
 ### Limits
 - At boot each servo's limits are the firmware's own maxima, which the device reports in one
-  `DeviceLimits` per servo after every `DeviceInfo`. `ConfigureLimits` may lower them, never raise
+  `DeviceLimits` per servo after every `DeviceInfo`, each rounded toward zero to its field's
+  resolution (the one exception to the rounding rule: a reported maximum is never above what the
+  firmware allows), and compares a ConfigureLimits raw value against that reported raw value, so the
+  reported maxima themselves are always accepted. `ConfigureLimits` may lower them, never raise
   them (`Nack LIMIT`, detail = servo). A host applies the lower of what its user asked and these, and
   refuses a trial that needs more before anything moves.
 - Commands are clipped to ±travel and to the speed limit (Telemetry flag LIMITED); a current above
@@ -230,13 +248,13 @@ An acked command is judged in this order, and the first rule it breaks names the
 - An acked command whose payload length is wrong: `Nack BAD_VALUE`, detail 0xFF; one whose field is
   out of range: `Nack BAD_VALUE`, detail = the index of that field in the message's table (0 = seq).
   Their `seq` is the first payload byte. Unacked messages with such errors are dropped.
-- A serial frame with a bad CRC or bad COBS, or an over-long frame: dropped, counted, fault bit COMM
-  set (informational); the receiver resynchronises at the next 0x00. When the bit goes from clear to
-  set the device sends one `Fault COMM` (servo 0xFF, value = the bad frames counted since boot); more
-  bad frames while it is set send nothing (a noisy line must not flood the link), and after a
-  ClearFault the next bad frame sends one again. An intact frame with a wrong length or value is not
-  a framing error: it is refused (acked commands) or dropped, and sets no COMM bit. None of these may
-  disturb a running oscillator.
+- A serial frame with a bad CRC or bad COBS, shorter than an id and a CRC, or over-long: dropped,
+  counted, fault bit COMM set (informational); the receiver resynchronises at the next 0x00. When
+  the bit goes from clear to set the device sends one `Fault COMM` (servo 0xFF, value = the bad
+  frames counted since boot); more bad frames while it is set send nothing (a noisy line must not
+  flood the link), and after a ClearFault the next bad frame sends one again. An intact frame with a
+  wrong length or value is not a framing error: it is refused (acked commands) or dropped, and sets
+  no COMM bit. None of these may disturb a running oscillator.
 
 ### For the host
 A trial's course is 2300 mm by default (`crawler trial --distance MM`). The `crawler` host opens a
@@ -258,9 +276,11 @@ allows), and one ConfigureLimits per servo (the lower of what its user asked and
 - What "nothing staged" means (both StageWaveform and StageShape since boot; no defaults), when the
   staged values are read (at the commit), and when a deferred Start enters RUNNING (at the commit).
 - `servo_mask`: absent servos' bits ignored, a mask selecting none refused with `BAD_SERVO` 0xFF.
-- `start_time_us` 0 is "on receipt" only; "hold where they are" is the measured position; the
-  FAULT servo flag is set on every servo in FAULT; Setpoint, staging and the Configure commands in
-  every state; what ResetPlant resets.
+- `start_time_us` 0 is "on receipt" only; "hold where they are" is the measured position (and in
+  ESTOP the command stays at the position measured at the EStop); the FAULT servo flag is set on
+  every servo in FAULT; where Setpoint, staging and the Configure commands are accepted; what
+  ResetPlant resets; what cancels a pending Start; which commits restart the watchdog window
+  (from IDLE only); DeviceLimits round toward zero.
 - `Fault COMM` once as the bit is set; `Fault RESET` once at boot, the RESET bit being the record.
 - The order of refusals; the session boundary (the Ack of ConfigureTelemetry before the new stream).
 - The schema text: each line ends with a newline, the last one too.

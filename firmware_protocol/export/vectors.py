@@ -129,7 +129,7 @@ def refusal_vectors() -> list[dict[str, Any]]:
                     (f"{cls.__name__}/{spec.name}", cls.ID, _pack_raw(cls, {**good, spec.name: bad}))
                 )
     cases.append(("unknown id 0x7F", 0x7F, bytes([0x5A, 1, 2])))
-    cases.append(("device → host id (Ack) received by the device", Nack.ID - 1, bytes([0x25, 0x5A])))
+    cases.append(("device → host id (Ack), serial only", Nack.ID - 1, bytes([0x25, 0x5A])))
     cases.append(("id byte 0xA5 (serial only)", 0xA5, bytes([0x5A])))
     return [
         {
@@ -138,6 +138,8 @@ def refusal_vectors() -> list[dict[str, Any]]:
             "payload_hex": payload.hex(),
             "serial_frame_hex": _serial_frame(message_id, payload).hex(),
             "answer": _answer(message_id, payload),
+            # on CAN a device ignores device → host ids (other devices send them); ids are 7 bits
+            "serial_only": "serial only" in name,
         }
         for name, message_id, payload in cases
     ]
@@ -173,23 +175,29 @@ def rounding_vectors() -> list[dict[str, Any]]:
 
 
 def bad_frame_vectors() -> list[dict[str, Any]]:
-    """Serial byte strings a receiver drops (counting them, setting COMM), and resynchronises after."""
-    good = encode_frame(Setpoint(servo=0, seq=1, position_mm=1.0))
+    """Serial byte strings a receiver drops, and resynchronises after: `frames_bad` the frames a
+    decoder counts as bad, `framing_errors` those of them that set the COMM bit (not intact: an intact
+    frame of a wrong length is refused or dropped, and sets no COMM)."""
+    setpoint = Setpoint(servo=0, seq=1, position_mm=1.0)
+    good = encode_frame(setpoint)
     bad_crc = bytearray(good)
     bad_crc[-2] ^= 0x01 if bad_crc[-2] != 0x01 else 0x02  # a CRC byte changed, never to 0x00
-    return [
-        {"name": "bad CRC", "bytes_hex": bytes(bad_crc).hex(), "frames_bad": 1},
-        {"name": "bad COBS (a code byte past the end)", "bytes_hex": "0511223300", "frames_bad": 1},
-        {"name": "over-long (13 non-zero bytes)", "bytes_hex": "01" * 13 + "00", "frames_bad": 1},
-        {"name": "shorter than id + CRC", "bytes_hex": "03112200", "frames_bad": 1},
-        {"name": "empty frames are idle fill, not errors", "bytes_hex": "000000", "frames_bad": 0},
-        {
-            "name": "garbage, then a good frame (resynchronised)",
-            "bytes_hex": "7f7f7f00" + good.hex(),
-            "frames_bad": 1,
-            "then": "Setpoint",
-        },
+    short = _serial_frame(Setpoint.ID, setpoint.encode()[:-1])
+    cases = [
+        ("bad CRC", bytes(bad_crc).hex(), 1, 1),
+        ("bad COBS (a code byte past the end)", "0511223300", 1, 1),
+        ("over-long (13 non-zero bytes)", "01" * 13 + "00", 1, 1),
+        ("shorter than id + CRC", "03112200", 1, 1),
+        ("empty frames are idle fill, not errors", "000000", 0, 0),
+        ("garbage, then a good frame (resynchronised)", "7f7f7f00" + good.hex(), 1, 1),
+        ("an intact Setpoint of 3 bytes (dropped: unacked; not a framing error)", short.hex(), 1, 0),
     ]
+    out: list[dict[str, Any]] = [
+        {"name": name, "bytes_hex": data, "frames_bad": bad, "framing_errors": framing}
+        for name, data, bad, framing in cases
+    ]
+    out[5]["then"] = "Setpoint"
+    return out
 
 
 def vectors_document() -> dict[str, Any]:

@@ -89,38 +89,39 @@ def check_limits(c: Context) -> Outcome:
     c.recover_idle()
     mark = p.mark()
     unstaged, unstaged_note = _unstaged_start(c)
+    half_staged = None
+    if unstaged.nack(fp.NackCode.BAD_VALUE, 0):  # nothing was staged: now the waveform alone
+        w = c.wave
+        p.command(fp.StageWaveform, o.ack_wait_s, servo=0, amplitude_mm=w.amplitude_mm,
+                  frequency_hz=w.frequency_hz, phase_deg=w.phases_deg[0])  # fmt: skip
+        half_staged, _ = _unstaged_start(c)
     c.stage()
     results: list[tuple[str, Answer, int]] = []
     notes = [unstaged_note] if unstaged_note else []
     # servo masks that select none of the device's servos (0, and the bits of servos it lacks)
     absent_bits = fp.ALL_SERVOS & ~((1 << c.n) - 1) & 0x0F
     empty: list[tuple[str, Answer]] = []
-    for mask in (0x00, absent_bits) if absent_bits else (0x00,):
+    masks = (0x00, absent_bits) if absent_bits else (0x00,)
+    for mask in masks:
         ahead_us = round((p.device_now_s() + UNSTAGED_LEAD_S) * 1e6) % (1 << 32) or 1
         ans = p.command(fp.Start, o.ack_wait_s, servo_mask=mask, start_time_us=ahead_us)
         if isinstance(ans.reply, fp.Ack):  # (a device that read the mask as every servo: cancelled)
             p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
         empty.append((f"Start mask 0x{mask:02X}", ans))
-    empty.append(
-        (
-            "ConfigureTelemetry mask 0x00",
-            p.command(
-                fp.ConfigureTelemetry,
-                o.ack_wait_s,
-                rate_hz=c.telemetry_hz,
-                servo_mask=0,
-                status_rate_hz=STATUS_HZ,
-            ),
-        )
-    )
-    if isinstance(empty[-1][1].reply, fp.Ack):  # a stream of no servo: the suite's own back
-        p.command(
+    for mask in masks:
+        tel = p.command(
             fp.ConfigureTelemetry,
             o.ack_wait_s,
             rate_hz=c.telemetry_hz,
-            servo_mask=fp.ALL_SERVOS,
+            servo_mask=mask,
             status_rate_hz=STATUS_HZ,
         )
+        empty.append((f"ConfigureTelemetry mask 0x{mask:02X}", tel))
+        if isinstance(tel.reply, fp.Ack):  # a stream of no servo: the suite's own back
+            p.command(
+                fp.ConfigureTelemetry, o.ack_wait_s, rate_hz=c.telemetry_hz, servo_mask=fp.ALL_SERVOS,
+                status_rate_hz=STATUS_HZ,
+            )  # fmt: skip
     absent_servo = None
     if c.n <= fp.ConfigureLimits.FIELDS[1].raw_range[1]:
         lim0 = c.limits[0]
@@ -229,6 +230,11 @@ def check_limits(c: Context) -> Outcome:
     if unstaged_note is None and not unstaged.nack(fp.NackCode.BAD_VALUE, 0):
         problems.append(
             f"a Start of servo 0 with nothing staged: {unstaged.describe()} (expected Nack BAD_VALUE 0)"
+        )
+    if half_staged is not None and not half_staged.nack(fp.NackCode.BAD_VALUE, 0):
+        problems.append(
+            f"a Start of servo 0 with only its StageWaveform staged: {half_staged.describe()} (expected Nack "
+            "BAD_VALUE 0: a StageShape is needed too, there are no defaults)"
         )
     problems += [
         f"{what} (selects no servo): {a.describe()} (expected Nack BAD_SERVO detail 0xFF)"

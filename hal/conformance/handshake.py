@@ -297,7 +297,12 @@ def check_acked_latency(c: Context) -> Outcome:
     )
 
 
-def _garbage_battery(c: Context) -> list[tuple[str, Callable[[], float], tuple[int, int, int, int] | None]]:
+Battery = list[tuple[str, Callable[[], float], tuple[int, int, int, int] | None]]
+
+
+def _garbage_battery(c: Context) -> tuple[Battery, Battery]:
+    """The intact frames a device must refuse or drop (setting no COMM), then (serial) the framing
+    errors (setting COMM): each with the Nack it is owed, if any."""
     """(what, send it, the Nack expected as (command_id, seq, error, detail) or None for silence)."""
     from cobs import cobs
 
@@ -315,11 +320,12 @@ def _garbage_battery(c: Context) -> list[tuple[str, Callable[[], float], tuple[i
     wave[1] = 9  # servo 9: above its range (field 1)
     unknown = fp.NackCode.UNKNOWN_COMMAND
     bad = fp.NackCode.BAD_VALUE
-    items: list[tuple[str, Callable[[], float], tuple[int, int, int, int] | None]] = []
+    items: Battery = []
+    framing: Battery = []
     if serial:
         body = bytes((fp.ConfigureWatchdog.ID,)) + fp.ConfigureWatchdog(seq=0x47, timeout_ms=10).encode()
         bad_crc = cobs.encode(body + ((fp.crc16(body) ^ 0x0101).to_bytes(2, "little"))) + b"\x00"
-        items += [
+        framing += [
             (
                 "an over-long frame",
                 lambda: p.send_raw(0, b"", serial_bytes=bytes(range(1, 60)) + b"\x00"),
@@ -327,8 +333,10 @@ def _garbage_battery(c: Context) -> list[tuple[str, Callable[[], float], tuple[i
             ),
             ("a bad CRC", lambda: p.send_raw(0, b"", serial_bytes=bad_crc), None),
             ("bad COBS", lambda: p.send_raw(0, b"", serial_bytes=b"\x07\x01\x02\x00"), None),
-            ("a device → host id", lambda: p.send_raw(fp.Ack.ID, b"\x33\x00"), (fp.Ack.ID, 0x33, unknown, 0)),
         ]
+        items.append(
+            ("a device → host id", lambda: p.send_raw(fp.Ack.ID, b"\x33\x00"), (fp.Ack.ID, 0x33, unknown, 0))
+        )
     else:
         items.append(
             ("a device → host id (ignored on CAN)", lambda: p.send_raw(fp.Ack.ID, b"\x33\x00"), None)
@@ -363,7 +371,7 @@ def _garbage_battery(c: Context) -> list[tuple[str, Callable[[], float], tuple[i
         ),
         ("Heartbeat of 2 bytes (unacked: dropped)", lambda: p.send_raw(fp.Heartbeat.ID, b"\x01\x02"), None),
     ]
-    return items
+    return items, framing
 
 
 def check_garbage(c: Context) -> Outcome:
@@ -386,7 +394,12 @@ def check_garbage(c: Context) -> Outcome:
     mark = p.mark()
     expected: list[tuple[int, int, int, int]] = []
     silent = []
-    for what, send, nack in _garbage_battery(c):
+    intact, framing = _garbage_battery(c)
+    comm_early = None
+    for i, (what, send, nack) in enumerate([*intact, *framing]):
+        if i == len(intact) and serial:  # the intact frames alone must set no COMM
+            time.sleep(0.05)
+            comm_early = p.fresh_status()
         send()
         if nack is None:
             silent.append(what)
@@ -429,6 +442,8 @@ def check_garbage(c: Context) -> Outcome:
     states = {S(rx.msg.state).name for rx in rxs if isinstance(rx.msg, fp.Status)}
     if states - {"RUNNING"}:
         problems.append(f"states seen {sorted(states)}")
+    if comm_early is not None and comm_early.faults & fp.FaultFlags.COMM:
+        problems.append("the COMM bit set by intact frames (a wrong length or value is not a framing error)")
     comm = [rx for rx in rxs if isinstance(rx.msg, fp.Status) and rx.msg.faults & fp.FaultFlags.COMM]
     if serial and not comm:
         problems.append(

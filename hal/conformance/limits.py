@@ -16,7 +16,7 @@ import firmware_protocol as fp
 from hal.conformance.context import RAW_MM, Context, F, Outcome, S, skip
 from hal.conformance.trace import FloatArray, Trace
 
-__all__ = ["check_clipping", "check_overcurrent"]
+__all__ = ["check_clipping", "check_overcurrent", "held_where_measured"]
 
 CLIP_SPEED_MM_S = 20.0  # the lowered speed limit: a 1.5 mm step takes 75 ms, 75 samples at 1 kHz
 CLIP_STEP_MM = 1.5  # the step inside the travel, clipped by speed alone
@@ -260,7 +260,7 @@ def check_overcurrent(c: Context) -> Outcome:
     notes = []
     tr_fault = c.trace(mark_run)
     for s in range(c.n if fault is not None else 0):  # the hold, after a fault that came
-        problem, note = _held_where_measured(tr_fault, s)
+        problem, note = held_where_measured(tr_fault, s)
         problems += [problem] if problem else []
         notes += [note] if note else []
         moved = tr_after.command_moved_mm(s)
@@ -284,7 +284,7 @@ def check_overcurrent(c: Context) -> Outcome:
     )
 
 
-def _held_where_measured(tr: Trace, s: int) -> tuple[str | None, str | None]:
+def held_where_measured(tr: Trace, s: int) -> tuple[str | None, str | None]:
     """A fault holds servo `s` where it is: its held command is the position measured as the fault
     came (the last sample before the FAULT flag), not the command it was behind. Judged only where the
     two differed by more than twice what the servo moves in a sample: (problem, note)."""
@@ -296,8 +296,11 @@ def _held_where_measured(tr: Trace, s: int) -> tuple[str | None, str | None]:
     held = float(np.nanmedian(tr.command_mm[after : after + 20, s]))
     step = abs(float(tr.position_mm[before, s] - tr.position_mm[max(before - 1, 0), s]))
     tolerance = 2 * RAW_MM + 2 * step
-    if not abs(commanded - measured) > 2 * tolerance:
-        return None, None  # (the servo was on its command: either reading holds the same place)
+    if not abs(commanded - measured) > 2 * tolerance:  # either reading holds the same place
+        return None, (
+            f"servo {s} was on its command at the fault ({abs(commanded - measured):.3f} mm off): where "
+            "it is held is not judged"
+        )
     if abs(held - measured) <= tolerance:
         return None, f"servo {s} held at {held:.2f} mm, measured {measured:.2f} (commanded {commanded:.2f})"
     return (

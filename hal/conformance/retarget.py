@@ -32,7 +32,9 @@ COUPLING_LIMIT_DEG = 1.0  # the device's phase difference from the reference's, 
 def check_staged_at_commit(c: Context) -> Outcome:
     """A Start 0.4 s ahead; between its Ack and its time, every servo's wave staged again at half
     the amplitude: the run that commits is the half one (the staged values are read at the commit),
-    the commanded waves fitted one cycle 5/α after the start at 0.5 ± 0.025 of the first staging."""
+    the commanded waves fitted one cycle 5/α after the start at 0.5 ± 0.025 of the first staging.
+    Then stopped, and started again with nothing staged anew: the half wave again (staging persists
+    until replaced: a later Start commits it again)."""
     p, o = c.probe, c.opts
     assert c.wave is not None
     w = c.wave
@@ -58,6 +60,20 @@ def check_staged_at_commit(c: Context) -> Outcome:
     c.run = None
     _, amps = fit_phases(window, t0_s, w.frequency_hz, w.alpha_per_s)
     ratio = [a / w.amplitude_mm for a in amps]
+    # again, with nothing staged since: what was staged is committed again
+    p.sync_now()
+    t2_us = round((p.device_now_s() + 0.2) * 1e3) * 1000
+    mark2 = p.mark()
+    again = p.command(
+        fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=(t2_us % (1 << 32)) or 1000
+    )
+    t2_s = t2_us * 1e-6
+    c.sleep_until_device(t2_s + settle_s + period_s + 0.05)
+    time.sleep(0.05)
+    window2 = c.trace(mark2).between(t2_s + settle_s, t2_s + settle_s + period_s)
+    c.recover_idle()
+    _, amps2 = fit_phases(window2, t2_s, w.frequency_hz, w.alpha_per_s)
+    ratio2 = [a / w.amplitude_mm for a in amps2]
     problems = Problems()
     if not ans.acked:
         problems.append(f"the deferred Start: {ans.describe()} (expected Ack)")
@@ -74,12 +90,20 @@ def check_staged_at_commit(c: Context) -> Outcome:
             f"amplitudes {', '.join(f'{r:.3f}' for r in ratio)} of the first staging (0.5: what was staged "
             "when the Start committed)"
         )
+    if not again.acked:
+        problems.append(f"a Start with the staging kept: {again.describe()} (expected Ack: staging persists)")
+    elif not all(abs(r - 0.5) <= AMPLITUDE_TOLERANCE for r in ratio2):
+        problems.append(
+            f"started again with nothing staged anew: amplitudes {', '.join(f'{r:.3f}' for r in ratio2)} "
+            "of the first staging (0.5: the staging persists)"
+        )
     return Outcome(
         not problems,
         round(max(abs(r - 0.5) for r in ratio), 3) if ratio and all(map(math.isfinite, ratio)) else None,
         f"the amplitude staged at the commit: 0.5 ± {AMPLITUDE_TOLERANCE} of the first",
         detail="; ".join(problems)
-        or f"amplitudes {', '.join(f'{r:.3f}' for r in ratio)} of the first staging",
+        or f"amplitudes {', '.join(f'{r:.3f}' for r in ratio)} of the first staging, then "
+        f"{', '.join(f'{r:.3f}' for r in ratio2)} started again",
         host=problems.demand(),
     )
 

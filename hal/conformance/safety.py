@@ -25,7 +25,10 @@ from hal.conformance.context import (
     ms,
 )
 from hal.conformance.host import Problems
+from hal.conformance.limits import held_where_measured
 from hal.conformance.trace import status_rate
+
+INFORMATIONAL = fp.FaultFlags.RESET | fp.FaultFlags.COMM  # latched bits that stop nothing
 
 __all__ = [
     "check_clear_fault",
@@ -38,6 +41,15 @@ __all__ = [
 ]
 
 LATCHED_WATCH_TIMEOUTS = 3  # the heartbeat paused this many watchdog timeouts while latched
+
+
+def _latched_detail(c: Context) -> tuple[int, str]:
+    """The Nack FAULT_LATCHED detail the latest Status calls for: the FaultCode of its one latched
+    bit (RESET and COMM are informational and do not count), 0 if several; and the bits, named."""
+    st = c.status()
+    bits = [f for f in fp.FaultFlags if st is not None and st.faults & f and f not in INFORMATIONAL]
+    names = "|".join(f.name or "?" for f in bits) or "none"
+    return (int(fp.FaultCode[str(bits[0].name)]) if len(bits) == 1 else 0), names
 
 
 def _watchdog_fault(msg: fp.Message) -> bool:
@@ -108,11 +120,11 @@ def check_estop(c: Context) -> Outcome:
     last = next((rx.msg for rx in reversed(rxs) if isinstance(rx.msg, fp.Status)), None)
     if not in_estop or last is None or last.state != S.ESTOP or not last.faults & fp.FaultFlags.ESTOP:
         problems.append("no Status ESTOP with the ESTOP bit")
-    if not (
-        refused.nack(fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.ESTOP))
-        or refused.nack(fp.NackCode.FAULT_LATCHED, 0)
-    ):
-        problems.append(f"in ESTOP {refused.describe()} (expected Nack FAULT_LATCHED)")
+    detail, bits = _latched_detail(c)
+    if not refused.nack(fp.NackCode.FAULT_LATCHED, detail):
+        problems.append(
+            f"in ESTOP {refused.describe()} (expected Nack FAULT_LATCHED detail {detail}: latched {bits})"
+        )
     c.recover_idle()
     return Outcome(
         not problems,
@@ -141,6 +153,11 @@ def check_estop_any_length(c: Context) -> Outcome:
     problems = []
     if not in_estop:
         problems.append("no Status ESTOP after an EStop of 1 byte (it was dropped)")
+    answered = [
+        rx.msg for rx in rxs if isinstance(rx.msg, fp.Ack | fp.Nack) and rx.msg.command_id == fp.EStop.ID
+    ]
+    if answered:
+        problems.append(f"the EStop was answered ({answered[0]!r}): an EStop is never answered")
     if sum(1 for rx in rxs if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.ESTOP) != 1:
         problems.append("not one Fault ESTOP")
     powered = [s for s in range(c.n) if tr.switch(s, F.ENABLED, False) is None]
@@ -328,11 +345,17 @@ def check_watchdog(c: Context) -> Outcome:
     if unflagged:
         problems.append(f"in FAULT, Telemetry without the FAULT flag on servo(s) {unflagged}")
     refused = p.command(fp.ConfigureWatchdog, o.ack_wait_s, timeout_ms=500)
-    if not (
-        refused.nack(fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.WATCHDOG))
-        or refused.nack(fp.NackCode.FAULT_LATCHED, 0)
-    ):
-        problems.append(f"latched: {refused.describe()} (expected Nack FAULT_LATCHED)")
+    detail, bits = _latched_detail(c)
+    if not refused.nack(fp.NackCode.FAULT_LATCHED, detail):
+        problems.append(
+            f"latched: {refused.describe()} (expected Nack FAULT_LATCHED detail {detail}: latched {bits})"
+        )
+    for s in range(c.n):  # held where each servo was measured as the watchdog stopped it
+        problem, note = held_where_measured(c.trace(run.mark), s)
+        if problem:
+            problems.append(problem)
+        elif note:
+            notes.append(note)
     c.run = None
     return Outcome(
         not problems,

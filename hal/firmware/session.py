@@ -336,6 +336,14 @@ class DeviceSession:
                         lambda: len(self.device_limits) >= count and self.timing is not None,  # noqa: B023
                         timeout=0.2,
                     )
+                    if self.timing is None and info.protocol_version == fp.PROTOCOL_VERSION:
+                        warnings.warn(
+                            f"{self.link.name}: no DeviceTiming after DeviceInfo (protocol v3 asks for it): "
+                            f"telemetry at {self.config.telemetry_rate_hz} Hz, which its control period "
+                            "may refuse",
+                            RuntimeWarning,
+                            stacklevel=3,
+                        )
                     return info
         raise LinkError(
             f"{self.link.name}: no DeviceInfo from the device (is it powered, is this the right port, "

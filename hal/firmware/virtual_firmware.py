@@ -101,8 +101,10 @@ class VirtualFirmware(PacedDevice):
             self.capabilities |= fp.Capability.FINISH_LINE
         self._finished = False
         # The firmware's own maxima per servo (travel mm, current A, speed mm/s): the limits at boot,
-        # reported in DeviceLimits; ConfigureLimits may lower them, not raise them.
-        self.maxima = [maxima] * N_SERVOS
+        # reported in DeviceLimits, rounded toward zero to their fields' resolution (so that what is
+        # reported is what is allowed, and a ConfigureLimits of it is accepted); ConfigureLimits may
+        # lower them, not raise them.
+        self.maxima = [_reported_maxima(maxima)] * N_SERVOS
         self.dt_us = round(self.dt * 1e6)  # the watchdog counts whole µs: no float edge at its timeout
         self._on_die = on_die
         self.first_start_s: float | None = None
@@ -126,6 +128,7 @@ class VirtualFirmware(PacedDevice):
         self.hold = self.plant.state().position_m.copy()  # where the servos are held when not moving
         self.direct = self.hold.copy()
         self.command = self.hold.copy()  # the last tick's command, after the limits (m)
+        self.current_a = np.zeros(N_SERVOS)  # the last tick's motor currents
         self._restart_watchdog()  # power-on
         self.status_seq = 0
         self.heartbeat_seq = 0
@@ -165,6 +168,7 @@ class VirtualFirmware(PacedDevice):
             self._handle(msg)
         for nack in self.port.take_refusals():  # unknown ids, bad commands: as the spec says
             self._send(nack)
+            self.last_command = None  # the command answered last is that one: no earlier one is a retry
             self.log("refused", command_id=nack.command_id, error=nack.error.name)
         if self.port.framing_errors > self._bad_seen:  # new framing errors (informational)
             self._bad_seen = self.port.framing_errors
@@ -347,6 +351,7 @@ class VirtualFirmware(PacedDevice):
         now = self.now_s
         # over-current: a real fault, from the plant's own current
         peak = np.max(np.abs(blk.current_a), axis=0)
+        self.current_a = np.asarray(blk.current_a[-1], dtype=float).copy()
         for s in range(N_SERVOS):
             if peak[s] > self.cfg.current_a[s] and self.state not in (S.FAULT, S.ESTOP):
                 self._fault(fp.FaultCode.OVERCURRENT, fp.FaultFlags.OVERCURRENT, s, int(peak[s] * 1000))
@@ -395,7 +400,7 @@ class VirtualFirmware(PacedDevice):
             self._send(
                 fp.Odometry(
                     device_time_us=self._now_us(),
-                    distance_mm=max(-838860.0, min(838860.0, round(distance_mm, 1))),
+                    distance_mm=max(-838860.0, min(838860.0, distance_mm)),
                     event=fp.OdometryEvent.PERIODIC,
                 )
             )
@@ -428,7 +433,7 @@ class VirtualFirmware(PacedDevice):
             self.osc.start(waves, self.plant.state().position_m)
             self.distance_origin_m = self.plant.state().distance_m
             self._finished = False
-            self._restart_watchdog()  # entering RUNNING
+            self._restart_watchdog()  # a commit from IDLE: entering RUNNING from rest
         self.state = S.RUNNING
         if self.first_start_s is None:
             self.first_start_s = self.now_s
@@ -487,9 +492,10 @@ class VirtualFirmware(PacedDevice):
     def _on_estop(self, msg: fp.EStop) -> None:
         if self.state != S.ESTOP:
             self._send(fp.Fault(code=fp.FaultCode.ESTOP, servo=0xFF, value=0))
-        self.faults |= fp.FaultFlags.ESTOP
-        self.state = S.ESTOP
-        self._hold_here()
+            self.faults |= fp.FaultFlags.ESTOP
+            self.state = S.ESTOP
+            self._hold_here()
+            self.command = self.hold.copy()  # unpowered: the command stays where it was measured
         self.log("estop")
 
     def _on_stop(self, msg: fp.Stop) -> None:
@@ -504,8 +510,14 @@ class VirtualFirmware(PacedDevice):
         self.pending_start = None  # in every state
 
     def _on_clear_fault(self, msg: fp.ClearFault) -> Refusal:
+        # a cause that persists: a current still above its limit (in FAULT: in ESTOP the motors are
+        # unpowered and draw nothing)
+        if self.state == S.FAULT and np.any(np.abs(self.current_a) > np.array(self.cfg.current_a)):
+            return fp.NackCode.FAULT_LATCHED, int(fp.FaultCode.OVERCURRENT)
         self.faults = fp.FaultFlags(0)
         if self.state in (S.FAULT, S.ESTOP):
+            if self.state == S.ESTOP:  # powered again where the sliders are now: no move back
+                self.command = self.plant.state().position_m.copy()
             self.state = S.IDLE
             self.hold = self.plant.state().position_m.copy()  # where they are now (measured)
         self._restart_watchdog()
@@ -583,6 +595,7 @@ class VirtualFirmware(PacedDevice):
         if self.state == S.IDLE:
             self.direct = self.hold.copy()
             self.state = S.DIRECT
+            self.pending_start = None  # a Start never commits in DIRECT
             self._restart_watchdog()  # entering DIRECT
             if self.first_start_s is None:
                 self.first_start_s = self.now_s
@@ -609,8 +622,15 @@ _FLAG_CODES = {f: fp.FaultCode[str(f.name)] for f in fp.FaultFlags if f.name in 
 
 
 def _clip_i16(value: float, scale: float) -> float:
+    """`value` clamped to an i16 field of `scale` (the encoder rounds it, by the spec's one rule)."""
     limit = 32767 * scale
-    return max(-limit, min(limit, round(value / scale) * scale))
+    return max(-limit, min(limit, value))
+
+
+def _reported_maxima(maxima: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Travel, current and speed maxima rounded toward zero to DeviceLimits' resolution."""
+    fields = fp.DeviceLimits.FIELDS[1:]
+    return tuple(math.floor(x * f.per_unit + 1e-9) / f.per_unit for x, f in zip(maxima, fields, strict=True))  # type: ignore[return-value]
 
 
 def _unwrap_near(t_s: float, now_s: float) -> float:

@@ -77,7 +77,8 @@ static const char USAGE[] =
     "      clock-before-ack   ConfigureTelemetry sends its SampleClock(0) before the Ack\n"
     "      hold-command       a fault holds the servos at their command, not where they are\n"
     "      no-coupling        the coupling gain is taken as 0 (the phases never re-phase)\n"
-    "      read-at-ack        a Start commits what was staged at its Ack, not at its time\n";
+    "      read-at-ack        a Start commits what was staged at its Ack, not at its time\n"
+    "      comm-on-intact     an intact frame of a wrong length or value sets COMM\n";
 
 static volatile sig_atomic_t stop_requested;
 static int link_fd = -1;   /* where bytes go: the pty master or the TCP client */
@@ -210,6 +211,7 @@ static void parse_faults(char *spec)
         else if (!strcmp(item, "hold-command")) crawler_faults.hold_command = 1;
         else if (!strcmp(item, "no-coupling")) crawler_faults.no_coupling = 1;
         else if (!strcmp(item, "read-at-ack")) crawler_faults.read_at_ack = 1;
+        else if (!strcmp(item, "comm-on-intact")) crawler_faults.comm_on_intact = 1;
         else die_usage("unknown fault (see --help)", item);
 #undef NEED_VALUE
         if ((!strcmp(item, "corrupt") || !strcmp(item, "drop-telemetry")) && value && number(value, item) < 1)
