@@ -156,7 +156,9 @@ def test_trials_on_the_posix_firmware_by_odometry_and_by_finish_line(tmp_path: P
 
 
 def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
-    with firmware("posix", "--tcp", "0", "--max-current", "3") as uri:
+    # 12.345 mm cannot be carried (0.01 mm): reported rounded toward zero, and accepted back (v2 sent
+    # 12.35 and refused the host's ConfigureLimits of it, so no session could open)
+    with firmware("posix", "--tcp", "0", "--max-current", "3", "--max-travel", "12.345") as uri:
         assert re.fullmatch(r"serial:socket://127\.0\.0\.1:\d+", uri)
         result = info(uri)
     assert result.returncode == 0, result.stderr
@@ -165,6 +167,7 @@ def test_info_over_tcp_reports_the_firmwares_own_maxima() -> None:
     # its DeviceTiming: the 1 ms control period, and the host's 500 Hz telemetry fits it
     assert doc["control_period_us"] == 1000 and doc["telemetry_rate_hz"] == 500
     assert [lim["current_a"] for lim in doc["device_limits"]] == [3.0, 3.0]
+    assert [lim["travel_mm"] for lim in doc["device_limits"]] == [12.34, 12.34]
     assert [lim["current_a"] for lim in doc["limits"]] == [3.0, 3.0]  # the lower of asked and allowed
     assert set(doc["info"]["capabilities"]) >= {"OSCILLATOR", "DIRECT_SETPOINT", "ODOMETRY"}
     # the C firmware's clock is the host's monotonic clock: 1 lies in the range the round trips
