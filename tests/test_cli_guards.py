@@ -20,6 +20,7 @@ from typing import Any
 
 import pytest
 
+from tests.commands import in_process
 from tests.emulator import emulator, free_port
 
 PY = sys.executable
@@ -58,7 +59,7 @@ def done(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.mark.parametrize("target", ["x.txt", "results.sqlite", "cmp.json", "/dev/full"])
 def test_compare_refuses_a_plot_that_is_not_an_image(done: Path, tmp_path: Path, target: str) -> None:
     path = target if target.startswith("/") else str(tmp_path / target)
-    proc = crawler("compare", str(done), str(done), "--plot", path)
+    proc = in_process("compare", str(done), str(done), "--plot", path)
     refused(proc, f"--plot {path}", ".png, .svg, .pdf")
     assert proc.stdout == ""
     if not target.startswith("/"):
@@ -67,7 +68,7 @@ def test_compare_refuses_a_plot_that_is_not_an_image(done: Path, tmp_path: Path,
 
 def test_compare_draws_svg_and_pdf_too(done: Path, tmp_path: Path) -> None:
     for suffix, magic in ((".svg", b"<?xml"), (".pdf", b"%PDF")):
-        proc = crawler("compare", str(done), str(done), "--json", "--plot", str(tmp_path / f"c{suffix}"))
+        proc = in_process("compare", str(done), str(done), "--json", "--plot", str(tmp_path / f"c{suffix}"))
         assert proc.returncode == 0, proc.stderr
         assert json.loads(proc.stdout)["plot"] == str(tmp_path / f"c{suffix}")
         assert (tmp_path / f"c{suffix}").read_bytes().startswith(magic)
@@ -77,7 +78,7 @@ def test_report_that_cannot_write_its_table_is_an_error(done: Path, tmp_path: Pa
     folder = tmp_path / "r"
     shutil.copytree(done, folder)
     (folder / "table.md").mkdir()  # where the table must go
-    proc = crawler("report", str(folder), "--json")
+    proc = in_process("report", str(folder), "--json")
     line = refused(proc, str(folder), "tables and plots not written")
     assert "table.md" in line
     doc = json.loads(proc.stdout)

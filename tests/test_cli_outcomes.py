@@ -1,6 +1,8 @@
 """What a user meets at the command line: results folders that never collide or vanish, bad input
 refused in one line before anything runs, one JSON document on every exit path, interrupts that say
-how to go on, and output a person can read. Real processes throughout."""
+how to go on, and output a person can read. Real processes throughout, but for the refusals of bad
+input: the command line's `main` in this process (tests/commands.py `in_process`), the same exit
+code and output without a Python start-up each."""
 
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from typing import Any
 
 import pytest
 
+from tests.commands import in_process
 from tests.emulator import emulator
 
 SHORT = ["--set", "trial.distance_mm=300"]
@@ -265,11 +268,11 @@ def test_bad_input_is_one_line_and_makes_nothing(
         (tmp_path / name).write_bytes(data)
     argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
     started = time.monotonic()
-    result = crawler(*argv, cwd=tmp_path)
+    result = in_process(*argv, cwd=tmp_path)
     one_line_error(result, code, *words)
     assert time.monotonic() - started < 30  # refused up front, not after running anything
     assert not (tmp_path / "runs").exists()
-    as_json = crawler(*argv, "--json", cwd=tmp_path)
+    as_json = in_process(*argv, "--json", cwd=tmp_path)
     doc = one_json(as_json)
     assert as_json.returncode == code and doc["status"] == "error" and doc["error"]["kind"] == "UsageError"
 

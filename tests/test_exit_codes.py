@@ -2,9 +2,13 @@
 failed or faulted, 2 bad usage or bad input, 130 interrupted with the servos stopped first).
 
 One table: each command's cheapest path to each code it can give, on the sim or on the virtual
-firmware in another process. With --json, stdout holds exactly one document on every path, and its
-"status" agrees with the code. Then a table of bad argument values, each refused (exit 2, one
-line, no traceback) with a message naming what is wrong.
+firmware in another process. The rows that run trials are `python -m crawler` processes, three at a
+time; the rest (refusals, one-shot commands, the device's rows) run meanwhile as the command line's
+`main` with the row's argv in this process (tests/commands.py `in_process`: the same exit code and
+output, without a Python start-up each). The interrupts (130) are real processes sent SIGTERM.
+With --json, stdout holds exactly one document on every path, and its "status" agrees with the code.
+Then a table of bad argument values, each refused (exit 2, one line, no traceback) with a message
+naming what is wrong.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import pytest
 from tqdm import tqdm
 
 from crawler.cli import main
+from tests.commands import in_process
 from tests.emulator import Emulator, emulator
 
 PY = sys.executable
@@ -141,12 +146,21 @@ NO_JSON = {"view"}  # opens a viewer: it has no --json
 JSON_LINES = {"monitor"}  # --json prints a line per reading, not one document
 
 
+# The rows that run trials (seconds of sim each): in processes of their own, beside the others.
+RUNS_TRIALS = {"table3", "campaign", "sweep-phase", "find-phase", "seek-phase"}
+
+
+def _runs_trials(argv: list[str], code: int) -> bool:
+    return bool(argv) and argv[0] in RUNS_TRIALS and code != 2
+
+
 def _check_case(work: Path, uri: str, argv: list[str], code: int) -> str | None:
     """Run one row of CASES; what is wrong with its outcome, or None."""
     args = [a.replace("{dev}", uri) for a in argv]
     cmd = args[0] if args else ""
     as_json = cmd not in NO_JSON
-    result = crawler(*args, *(["--json"] if as_json else []), cwd=work)
+    run = crawler if _runs_trials(argv, code) else in_process
+    result = run(*args, *(["--json"] if as_json else []), cwd=work)
     where = f"crawler {' '.join(argv)}"
     if result.returncode != code:
         return f"{where}: exit {result.returncode}, not {code}: {result.stderr[-600:]}"
@@ -176,16 +190,13 @@ def _check_case(work: Path, uri: str, argv: list[str], code: int) -> str | None:
 
 
 def test_each_command_exits_with_its_documented_code(work: Path, device: Emulator) -> None:
-    """The whole table, three commands at a time (each is mostly a process starting up)."""
+    """The whole table: the rows that run trials three processes at a time, the others meanwhile in
+    this process, one after another (the device's rows on its one device)."""
     (work / "capture.bin").write_bytes(bytes.fromhex("02 08 03 a6 94 00"))  # one Heartbeat frame
-    on_device = [c for c in CASES if "{dev}" in c[0]]  # one device: one command at a time on it
     with ThreadPoolExecutor(max_workers=3) as pool:
-        outcomes = list(
-            pool.map(
-                lambda case: _check_case(work, device.uri, *case), [c for c in CASES if c not in on_device]
-            )
-        )
-    outcomes += [_check_case(work, device.uri, *case) for case in on_device]
+        runs = [pool.submit(_check_case, work, device.uri, *c) for c in CASES if _runs_trials(*c)]
+        outcomes = [_check_case(work, device.uri, *c) for c in CASES if not _runs_trials(*c)]
+        outcomes += [r.result() for r in runs]
     wrong = [o for o in outcomes if o is not None]
     assert not wrong, "\n".join(wrong)
     assert {code for _, code in CASES} == {0, 1, 2}  # 130: the test below

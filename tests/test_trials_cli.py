@@ -1,5 +1,6 @@
-"""The experiment commands as a user runs them on the sim: real processes, real results folders.
-The same on the virtual firmware in another process: tests/test_trials_cli_device.py."""
+"""The experiment commands as a user runs them on the sim: real processes, real results folders (the
+refusals of bad input through the command line's `main` in this process: tests/commands.py
+`in_process`). The same on the virtual firmware in another process: tests/test_trials_cli_device.py."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from typing import Any
 
 import pytest
 
-from tests.commands import crawler, run_json
+from tests.commands import in_process, run_json
 
 SHORT = ["--set", "trial.distance_mm=500"]
 PAPER_ORDER = ["linear, normal", "linear, hard", "linear, soft", "rigid", "linear, very soft"]
@@ -225,7 +226,7 @@ def test_single_trial_json_shape(tmp_path: Path) -> None:
     ],
 )
 def test_bad_input_is_refused_before_anything_moves(tmp_path: Path, args: list[str], message: str) -> None:
-    result = crawler(*args, "--out", str(tmp_path / "x"))
+    result = in_process(*args, "--out", str(tmp_path / "x"))
     assert result.returncode == 2, result.stderr
     assert message in result.stderr and result.stdout == ""
 
@@ -235,7 +236,7 @@ def test_campaign_file_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text(
         'name = "x"\nreps = 2\n[[case]]\nname = "a"\nspine = "spring"\nstiffness_n_per_mm = 0.01\n'
     )
-    result = crawler("campaign", str(bad), "--out", str(tmp_path / "y"))
+    result = in_process("campaign", str(bad), "--out", str(tmp_path / "y"))
     assert result.returncode == 2 and "case 'a'" in result.stderr and "stiffness" in result.stderr
     assert not (tmp_path / "y").exists()
 
