@@ -2,10 +2,9 @@
 failed or faulted, 2 bad usage or bad input, 130 interrupted with the servos stopped first).
 
 One table: each command's cheapest path to each code it can give, on the sim or on the virtual
-firmware in another process. The rows that run trials are `python -m crawler` processes, three at a
-time; the rest (refusals, one-shot commands, the device's rows) run meanwhile as the command line's
-`main` with the row's argv in this process (tests/commands.py `in_process`: the same exit code and
-output, without a Python start-up each). The interrupts (130) are real processes sent SIGTERM.
+firmware in another process. Each row is the command line's `main` with the row's argv, in this
+process, one after another (tests/commands.py `in_process`: the exit code and output `python -m
+crawler` gives, without 42 Python start-ups). The interrupts (130) are real processes sent SIGTERM.
 With --json, stdout holds exactly one document on every path, and its "status" agrees with the code.
 Then a table of bad argument values, each refused (exit 2, one line, no traceback) with a message
 naming what is wrong.
@@ -20,7 +19,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -146,21 +144,12 @@ NO_JSON = {"view"}  # opens a viewer: it has no --json
 JSON_LINES = {"monitor"}  # --json prints a line per reading, not one document
 
 
-# The rows that run trials (seconds of sim each): in processes of their own, beside the others.
-RUNS_TRIALS = {"table3", "campaign", "sweep-phase", "find-phase", "seek-phase"}
-
-
-def _runs_trials(argv: list[str], code: int) -> bool:
-    return bool(argv) and argv[0] in RUNS_TRIALS and code != 2
-
-
 def _check_case(work: Path, uri: str, argv: list[str], code: int) -> str | None:
     """Run one row of CASES; what is wrong with its outcome, or None."""
     args = [a.replace("{dev}", uri) for a in argv]
     cmd = args[0] if args else ""
     as_json = cmd not in NO_JSON
-    run = crawler if _runs_trials(argv, code) else in_process
-    result = run(*args, *(["--json"] if as_json else []), cwd=work)
+    result = in_process(*args, *(["--json"] if as_json else []), cwd=work)
     where = f"crawler {' '.join(argv)}"
     if result.returncode != code:
         return f"{where}: exit {result.returncode}, not {code}: {result.stderr[-600:]}"
@@ -190,13 +179,10 @@ def _check_case(work: Path, uri: str, argv: list[str], code: int) -> str | None:
 
 
 def test_each_command_exits_with_its_documented_code(work: Path, device: Emulator) -> None:
-    """The whole table: the rows that run trials three processes at a time, the others meanwhile in
-    this process, one after another (the device's rows on its one device)."""
+    """The whole table, one row after another in this process (the device's rows on its one
+    device). Three processes at a time took 40–90 s here, most of it Python starting up."""
     (work / "capture.bin").write_bytes(bytes.fromhex("02 08 03 a6 94 00"))  # one Heartbeat frame
-    with ThreadPoolExecutor(max_workers=3) as pool:
-        runs = [pool.submit(_check_case, work, device.uri, *c) for c in CASES if _runs_trials(*c)]
-        outcomes = [_check_case(work, device.uri, *c) for c in CASES if not _runs_trials(*c)]
-        outcomes += [r.result() for r in runs]
+    outcomes = [_check_case(work, device.uri, *case) for case in CASES]
     wrong = [o for o in outcomes if o is not None]
     assert not wrong, "\n".join(wrong)
     assert {code for _, code in CASES} == {0, 1, 2}  # 130: the test below
