@@ -91,7 +91,7 @@ def test_report_on_a_row_edited_by_hand_names_the_folder(done: Path, tmp_path: P
     with sqlite3.connect(folder / "results.sqlite") as db:
         db.execute("UPDATE trials SET time_s = 'fast'")
     db.close()
-    refused(crawler("report", str(folder)), str(folder), "damaged")
+    refused(in_process("report", str(folder)), str(folder), "damaged")
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads every folder whatever its mode")
@@ -100,7 +100,7 @@ def test_report_on_an_unreadable_folder_names_it(done: Path, tmp_path: Path) -> 
     shutil.copytree(done, folder)
     (folder / "results.sqlite").chmod(0)
     try:
-        refused(crawler("report", str(folder)), str(folder))
+        refused(in_process("report", str(folder)), str(folder))
     finally:
         (folder / "results.sqlite").chmod(0o644)
 
@@ -242,7 +242,7 @@ def test_case_names_in_any_script_each_their_own_files(tmp_path: Path) -> None:
 
 def test_a_case_name_too_long_for_a_file_name_is_refused(tmp_path: Path) -> None:
     name = "柔" * 85  # 255 bytes in UTF-8
-    proc = crawler("campaign", str(_campaign(tmp_path, [name])), "--out", str(tmp_path / "l"))
+    proc = in_process("campaign", str(_campaign(tmp_path, [name])), "--out", str(tmp_path / "l"))
     refused(proc, "255 bytes in UTF-8", "at most 120")
     assert not (tmp_path / "l").exists()
 
@@ -265,16 +265,16 @@ def test_a_corrected_paper_figure_does_not_stop_resume(tmp_path: Path) -> None:
     # what decides a trial still must not change
     other = _campaign(tmp_path, ["a"], paper=16.1)
     other.write_text(other.read_text().replace("distance_mm = 20", "distance_mm = 30"))
-    refused(crawler("campaign", str(other), "--out", str(out), "--resume"), "same campaign")
+    refused(in_process("campaign", str(other), "--out", str(out), "--resume"), "same campaign")
 
 
 def test_config_limits_table_is_applied_and_set_wins_over_it(tmp_path: Path) -> None:
     config = tmp_path / "c.toml"
     config.write_text("[trial]\ndistance_mm = 20\n[limits]\ncurrent_a = 0.0001\n")  # no [sim] table
-    tight = crawler("drive", "--config", str(config), "--duration", "0.3", "--json")
+    tight = in_process("drive", "--config", str(config), "--duration", "0.3", "--json")
     assert tight.returncode == 1, tight.stderr  # the sim's guard trips at the limit the file asked
     assert "above the limit 0.0001 A" in json.loads(tight.stdout)["error"]["message"]
-    loose = crawler(
+    loose = in_process(
         "drive", "--config", str(config), "--set", "limits.current_a=5", "--duration", "0.3", "--json"
     )
     assert loose.returncode == 0, loose.stderr
@@ -288,7 +288,7 @@ def test_a_campaign_file_sets_the_report_s_fit_order(tmp_path: Path) -> None:
     assert json.loads((out / "campaign.json").read_text())["fit_order"] == 3
     bad = tmp_path / "bad.toml"
     bad.write_text(path.read_text().replace("fit_order = 3", "fit_order = 9"))
-    refused(crawler("campaign", str(bad), "--out", str(tmp_path / "b")), "fit_order", "1 to 4")
+    refused(in_process("campaign", str(bad), "--out", str(tmp_path / "b")), "fit_order", "1 to 4")
 
 
 def test_resume_refuses_another_phase_grid_and_adds_nothing(tmp_path: Path) -> None:
@@ -300,7 +300,7 @@ def test_resume_refuses_another_phase_grid_and_adds_nothing(tmp_path: Path) -> N
     grid = ["sweep-phase", "--spine", "rigid", "--out", str(out), *TINY]
     assert crawler(*grid, "--phases", "0:360:90").returncode == 0
     assert _trial_count(out) == 4
-    refused(crawler(*grid, "--phases", "0:360:45", "--resume"), "same campaign", "phases_deg")
+    refused(in_process(*grid, "--phases", "0:360:45", "--resume"), "same campaign", "phases_deg")
     assert _trial_count(out) == 4
     again = crawler(*grid, "--phases", "0:360:90", "--resume", "--json")
     assert again.returncode == 0, again.stderr

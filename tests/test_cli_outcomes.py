@@ -162,7 +162,7 @@ def test_find_phase_report_draws_the_fit_that_chose_the_phase(tmp_path: Path) ->
 def test_case_names_that_share_a_key_are_refused_up_front(tmp_path: Path) -> None:
     mine = tmp_path / "m.toml"
     mine.write_text('[[case]]\nname = "a b"\nspine = "rigid"\n[[case]]\nname = "a_b"\nspine = "rigid"\n')
-    result = crawler("campaign", str(mine), "--out", str(tmp_path / "x"))
+    result = in_process("campaign", str(mine), "--out", str(tmp_path / "x"))
     one_line_error(result, 2, "'a b'", "'a_b'", "too alike")
     assert not (tmp_path / "x").exists()
 
@@ -417,10 +417,10 @@ def test_argument_errors_with_json_are_one_document() -> None:
 
 
 def test_export_takes_json(tmp_path: Path) -> None:
-    doc = one_json(crawler("export", "dbc", "--json"))
+    doc = one_json(in_process("export", "dbc", "--json"))
     assert doc["status"] == "ok" and "BO_" in doc["text"]
     path = tmp_path / "x.dbc"
-    doc = one_json(crawler("export", "dbc", "-o", str(path), "--json"))
+    doc = one_json(in_process("export", "dbc", "-o", str(path), "--json"))
     assert doc["path"] == str(path) and path.read_text().count("BO_") > 3
 
 

@@ -1,10 +1,11 @@
-"""`crawler decode` and `crawler export` as a user runs them: a real process, real files."""
+"""`crawler decode` and `crawler export` as a user runs them: real files, the command line's `main`
+with the user's argv (in this process: tests/commands.py `in_process`, the exit code and output a
+`python -m crawler` gives)."""
 
 from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import can
@@ -12,6 +13,7 @@ import pytest
 
 import firmware_protocol as fp
 from hal.firmware.can_frames import to_can_message
+from tests.commands import in_process
 
 MESSAGES = [
     fp.Heartbeat(seq=1),
@@ -21,9 +23,7 @@ MESSAGES = [
 
 
 def crawler(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "crawler", *args], capture_output=True, text=True, timeout=60
-    )
+    return in_process(*args)
 
 
 def test_decode_serial_reports_messages_and_errors_with_offsets(tmp_path: Path) -> None:

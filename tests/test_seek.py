@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.commands import crawler, run_json
+from tests.commands import crawler, in_process, run_json
 from trials.recording import read_series
 from trials.seek import Level, PhaseSeeker, SeekError, SeekSettings, _fit_top
 
@@ -181,7 +181,7 @@ def test_bad_options_are_refused_before_anything_moves(tmp_path: Path) -> None:
         (["--distance", "-3"], "--distance"),
         (["--stiffness", "7.54"], "rigid spine takes no stiffness"),
     ]:
-        r = crawler("seek-phase", "--spine", "rigid", *args, "--out", str(tmp_path / "x"))
+        r = in_process("seek-phase", "--spine", "rigid", *args, "--out", str(tmp_path / "x"))
         assert r.returncode == 2 and says in r.stderr, (args, r.stderr)
         assert not (tmp_path / "x").exists()
 
