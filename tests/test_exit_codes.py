@@ -2,9 +2,12 @@
 failed or faulted, 2 bad usage or bad input, 130 interrupted with the servos stopped first).
 
 One table: each command's cheapest path to each code it can give, on the sim or on the virtual
-firmware in another process. With --json, stdout holds exactly one document on every path, and its
-"status" agrees with the code. Then a table of bad argument values, each refused (exit 2, one
-line, no traceback) with a message naming what is wrong.
+firmware in another process. Each row is the command line's `main` with the row's argv, in this
+process, one after another (tests/commands.py `in_process`: the exit code and output `python -m
+crawler` gives, without 42 Python start-ups). The interrupts (130) are real processes sent SIGTERM.
+With --json, stdout holds exactly one document on every path, and its "status" agrees with the code.
+Then a table of bad argument values, each refused (exit 2, one line, no traceback) with a message
+naming what is wrong.
 """
 
 from __future__ import annotations
@@ -16,7 +19,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,7 @@ import pytest
 from tqdm import tqdm
 
 from crawler.cli import main
+from tests.commands import in_process
 from tests.emulator import Emulator, emulator
 
 PY = sys.executable
@@ -146,7 +149,7 @@ def _check_case(work: Path, uri: str, argv: list[str], code: int) -> str | None:
     args = [a.replace("{dev}", uri) for a in argv]
     cmd = args[0] if args else ""
     as_json = cmd not in NO_JSON
-    result = crawler(*args, *(["--json"] if as_json else []), cwd=work)
+    result = in_process(*args, *(["--json"] if as_json else []), cwd=work)
     where = f"crawler {' '.join(argv)}"
     if result.returncode != code:
         return f"{where}: exit {result.returncode}, not {code}: {result.stderr[-600:]}"
@@ -176,16 +179,10 @@ def _check_case(work: Path, uri: str, argv: list[str], code: int) -> str | None:
 
 
 def test_each_command_exits_with_its_documented_code(work: Path, device: Emulator) -> None:
-    """The whole table, three commands at a time (each is mostly a process starting up)."""
+    """The whole table, one row after another in this process (the device's rows on its one
+    device). Three processes at a time took 40–90 s here, most of it Python starting up."""
     (work / "capture.bin").write_bytes(bytes.fromhex("02 08 03 a6 94 00"))  # one Heartbeat frame
-    on_device = [c for c in CASES if "{dev}" in c[0]]  # one device: one command at a time on it
-    with ThreadPoolExecutor(max_workers=3) as pool:
-        outcomes = list(
-            pool.map(
-                lambda case: _check_case(work, device.uri, *case), [c for c in CASES if c not in on_device]
-            )
-        )
-    outcomes += [_check_case(work, device.uri, *case) for case in on_device]
+    outcomes = [_check_case(work, device.uri, *case) for case in CASES]
     wrong = [o for o in outcomes if o is not None]
     assert not wrong, "\n".join(wrong)
     assert {code for _, code in CASES} == {0, 1, 2}  # 130: the test below
