@@ -36,7 +36,18 @@ from tests.test_conformance import BENCH_BROKEN, BROKEN, broken, conformance, fa
 # Faults that two checks cover: the late watchdog is late in DIRECT too (801 ms after the last
 # Heartbeat, against 200 configured), which watchdog_direct judges since it reads the device clock;
 # Status at half its rate is so in FAULT too, which latched_state times.
-ALSO = {"late-watchdog": ("watchdog_direct",), "slow-status": ("latched_state",)}  # the Status rate in FAULT
+# Protocol v3's checks meet some of them too: a firmware that ignores EStop ignores one of any length;
+# one that restarts from rest on a retarget never re-phases through the coupling; one that never acks
+# StageShape stalls every restaging (the commit check's, the coupling's), and in two whole-table runs
+# its Status in FAULT was timed at 46.8–46.9 Hz (49.6 Hz with only the watchdog before it; not
+# explained).
+ALSO = {
+    "late-watchdog": ("watchdog_direct",),
+    "slow-status": ("latched_state",),  # the Status rate in FAULT
+    "ignores-estop": ("estop_any_length",),
+    "restart-on-retarget": ("waveform_coupling",),
+    "silent-stage-shape": ("staged_at_commit", "waveform_coupling", "latched_state"),
+}
 
 
 def _grade(

@@ -76,13 +76,17 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
 C_ALSO: dict[str, tuple[str, ...]] = {
     "watchdog-late": ("watchdog_direct",),
     "telemetry-rate=2": ("start_at_device_time",),
-    "phase-error=5": ("start_at_device_time",),
+    "phase-error=5": ("start_at_device_time", "waveform_coupling"),  # the coupling holds it 5° off
     "no-sample-clock": ("telemetry_rate",),
     "slow-status": ("latched_state",),  # which times the Status in FAULT too
     "hold-command": ("watchdog",),  # which judges the hold after its trip too
+    "watchdog-any-range": ("latched_state",),  # its bad 9 ms answered BAD_VALUE 0 there too
+    "estop-one": ("estop_any_length",),
+    "running-before-commit": ("waveform_coupling",),  # the suite retargets a Start not yet committed
     "clear-fault-ignored": (
         "commands_clipped",
         "duty_factor",
+        "estop_any_length",
         "estop_both_servos",
         "garbage_and_unknown_ids",
         "overcurrent_faults",
@@ -90,7 +94,9 @@ C_ALSO: dict[str, tuple[str, ...]] = {
         "start_at_device_time",
         "start_while_running",
         "stop_decays_at_alpha",
+        "staged_at_commit",
         "watchdog",
+        "waveform_coupling",
     ),
 }
 # Checks a fault may fail too, by how its error falls, and so neither must nor must not: telemetry
@@ -98,7 +104,12 @@ C_ALSO: dict[str, tuple[str, ...]] = {
 # cycle of those samples (the garbage check's before and after, the retarget's) can move by 0.4–0.5°
 # against a 0.5° limit.
 C_MAY: dict[str, tuple[str, ...]] = {
-    "telemetry-rate=2": ("garbage_and_unknown_ids", "start_while_running", "phase_first_cycle"),
+    "telemetry-rate=2": (
+        "garbage_and_unknown_ids",
+        "start_while_running",
+        "phase_first_cycle",
+        "start_late_commits",
+    ),
 }
 QUICK = (
     "no-overcurrent",

@@ -286,25 +286,25 @@ def check_overcurrent(c: Context) -> Outcome:
 
 def held_where_measured(tr: Trace, s: int) -> tuple[str | None, str | None]:
     """A fault holds servo `s` where it is: its held command is the position measured as the fault
-    came (the last sample before the FAULT flag), not the command it was behind. Judged only where the
-    two differed by more than twice what the servo moves in a sample: (problem, note)."""
+    came, not the command it was behind. "As it came" is the last sample before the FAULT flag or the
+    first with it (a device may latch in the tick of either: the first FAULT sample's position is the
+    one it read in the faulting tick); either is the measured position, within two raw units. Judged
+    only where the command was further than twice that from both: (problem, note)."""
     sw = tr.switch(s, F.FAULT, True)
     if sw is None or sw[1] + 1 >= len(tr.k):
         return None, None
     before, after = sw
-    measured, commanded = float(tr.position_mm[before, s]), float(tr.command_mm[before, s])
+    measured = [float(tr.position_mm[before, s]), float(tr.position_mm[after, s])]
+    commanded = float(tr.command_mm[before, s])
     held = float(np.nanmedian(tr.command_mm[after : after + 20, s]))
-    step = abs(float(tr.position_mm[before, s] - tr.position_mm[max(before - 1, 0), s]))
-    tolerance = 2 * RAW_MM + 2 * step
-    if not abs(commanded - measured) > 2 * tolerance:  # either reading holds the same place
-        return None, (
-            f"servo {s} was on its command at the fault ({abs(commanded - measured):.3f} mm off): where "
-            "it is held is not judged"
-        )
-    if abs(held - measured) <= tolerance:
-        return None, f"servo {s} held at {held:.2f} mm, measured {measured:.2f} (commanded {commanded:.2f})"
+    tolerance = 2 * RAW_MM
+    where = f"measured {measured[0]:.2f}–{measured[1]:.2f} mm as it came"
+    if not min(abs(commanded - m) for m in measured) > 2 * tolerance:  # either reading holds there
+        return None, f"servo {s} was on its command at the fault ({where}): where it is held is not judged"
+    if min(abs(held - m) for m in measured) <= tolerance:
+        return None, f"servo {s} held at {held:.2f} mm, {where} (commanded {commanded:.2f})"
     return (
-        f"servo {s} held at {held:.2f} mm after the fault, where it was measured at {measured:.2f} mm "
-        f"(commanded {commanded:.2f} mm): hold where it is, the measured position",
+        f"servo {s} held at {held:.2f} mm after the fault, {where} (commanded {commanded:.2f} mm): hold "
+        "where it is, the measured position",
         None,
     )

@@ -25,7 +25,7 @@ AMPLITUDE_TOLERANCE = 0.025  # of the first staging's amplitude: 5 % of the half
 COUPLING_PER_S = 2.0  # k on every servo: the phase error decays at 2k = 4/s
 COUPLING_STEP_DEG = 60.0  # how far servo 1's staged phase moves
 COUPLING_LEAD_S = 0.3  # the retarget is a Start this far ahead of the device clock
-COUPLING_WINDOWS = 3  # cycles fitted after the retarget (the error falls to e^-6 of 60°: 0.15°)
+COUPLING_WINDOWS = 4  # cycles fitted after the retarget (the last centred 3.5 cycles on: e^-7 of 60°)
 COUPLING_LIMIT_DEG = 1.0  # the device's phase difference from the reference's, per cycle
 
 
