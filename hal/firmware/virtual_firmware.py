@@ -135,7 +135,7 @@ class VirtualFirmware(PacedDevice):
         self.sample_k = 0
         self.next_sample_tick: int | None = None
         self.next_sample_clock_tick: float = math.inf  # the tick of the next SampleClock
-        self.next_status_s = self.now_s
+        self.next_status_tick = self.tick + 1.0  # the first after the first tick, then on a grid of ticks
         self.next_odometry_s = self.now_s
         self.distance_origin_m = self.plant.state().distance_m
         self.last_command: tuple[fp.Message, fp.Message] | None = None  # and its answer, for retries
@@ -364,8 +364,11 @@ class VirtualFirmware(PacedDevice):
             self.state = S.IDLE
             self.hold = self.command.copy()  # the end of a soft stop: the last command
             self.log("servos_stopped")
-        if now >= self.next_status_s:
-            self.next_status_s = now + 1.0 / self.cfg.status_hz
+        if self.tick >= self.next_status_tick - 1e-9:
+            # on a fixed grid of ticks, not `now` plus a period in float seconds: that rounded up to
+            # the next block at some clock values (22 ms for 20), and Status ran at 46.8 Hz for 50
+            period = 1.0 / (self.cfg.status_hz * self.dt)
+            self.next_status_tick = max(self.next_status_tick + period, self.tick + period - len(blk.time_s))
             self.status_seq = (self.status_seq + 1) % 256
             self._send(
                 fp.Status(
