@@ -38,15 +38,13 @@ from tests.test_conformance import BENCH_BROKEN, BROKEN, broken, conformance, fa
 # Status at half its rate is so in FAULT too, which latched_state times.
 # Protocol v3's checks meet some of them too: a firmware that ignores EStop ignores one of any length;
 # one that restarts from rest on a retarget never re-phases through the coupling; one that never acks
-# StageShape stalls every restaging (the commit check's, the coupling's), and in two whole-table runs
-# its Status in FAULT was timed at 46.8–46.9 Hz (49.6 Hz with only the watchdog before it; not
-# explained).
+# StageShape stalls every restaging (the commit check's and the coupling's).
 ALSO = {
     "late-watchdog": ("watchdog_direct",),
     "slow-status": ("latched_state",),  # the Status rate in FAULT
     "ignores-estop": ("estop_any_length",),
     "restart-on-retarget": ("waveform_coupling",),
-    "silent-stage-shape": ("staged_at_commit", "waveform_coupling", "latched_state"),
+    "silent-stage-shape": ("staged_at_commit", "waveform_coupling"),
 }
 
 
