@@ -519,7 +519,7 @@ static int check_payload(uint8_t id, const uint8_t *payload, int len)
     case CRAWLER_ID_CONFIGURE_TELEMETRY: return crawler_configure_telemetry_check(payload, n);
     case CRAWLER_ID_CONFIGURE_WATCHDOG: {
         int bad = crawler_configure_watchdog_check(payload, n);
-        /* a firmware that takes any timeout (and then names the wrong field) */
+        /* a firmware that names the wrong field (0, not 1) for an out-of-range timeout */
         if (FAULT(watchdog_any_range) && bad == 1) return 0;
         return bad;
     }

@@ -101,7 +101,7 @@ typedef struct {
     uint8_t ignore_duty;           /* every wave runs at D = 0.5, whatever was staged */
     uint8_t stop_clears_latch;     /* a Stop in FAULT or ESTOP returns to IDLE */
     uint8_t slow_status;           /* Status at half the configured rate */
-    uint8_t watchdog_any_range;    /* ConfigureWatchdog accepted whatever its timeout */
+    uint8_t watchdog_any_range;    /* an out-of-range ConfigureWatchdog timeout Nacked as field 0, not 1 */
     uint8_t estop_exact_length;    /* an EStop with a payload is dropped (only 0 bytes e-stop) */
     uint8_t comm_fault_every;      /* a Fault COMM for every bad frame, not once as the bit is set */
     uint8_t accept_unstaged;       /* a Start of a servo with nothing staged is accepted */

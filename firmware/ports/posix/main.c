@@ -65,7 +65,7 @@ static const char USAGE[] =
     "      ignore-duty        every wave runs at D = 0.5 whatever duty factor was staged\n"
     "      stop-clears-latch  a Stop in FAULT or ESTOP returns to IDLE\n"
     "      slow-status        Status at half the configured rate\n"
-    "      watchdog-any-range ConfigureWatchdog accepted whatever its timeout\n"
+    "      watchdog-any-range an out-of-range ConfigureWatchdog timeout named as field 0, not 1\n"
     "      estop-exact-length an EStop with a payload is dropped (only 0 bytes e-stop)\n"
     "      comm-fault-every   a Fault COMM for every bad frame, not once as the bit is set\n"
     "      accept-unstaged    a Start of a servo with nothing staged is accepted\n"
