@@ -65,6 +65,15 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
     ("no-coupling", "waveform_coupling", ("phase_first_cycle",)),
     ("read-at-ack", "staged_at_commit", ("start_at_device_time",)),
     ("comm-on-intact", "garbage_and_unknown_ids", ("acked_within_10ms",)),
+    ("start-in-direct", "direct_setpoints", ("limits_refused",)),
+    ("past-start-commits", "limits_refused", ("direct_setpoints",)),
+    ("limits-raised", "limits_refused", ("direct_setpoints",)),
+    ("absent-servo-limits", "limits_refused", ("direct_setpoints",)),
+    ("empty-telemetry-mask", "limits_refused", ("direct_setpoints",)),
+    ("length-detail-zero", "garbage_and_unknown_ids", ("acked_within_10ms",)),
+    ("latched-accepts", "estop_both_servos", ("clear_fault",)),
+    ("watchdog-in-idle", "watchdog", ("clear_fault",)),
+    ("clear-stops-running", "clear_fault", ("estop_both_servos",)),
 ]
 # Faults more than one check covers: the late watchdog is late in DIRECT too; telemetry 2 % slow puts its
 # samples' times, by the spec's t_k from their SampleClock, up to 2.6 ms off, and the first

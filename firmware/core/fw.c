@@ -23,7 +23,7 @@
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
-crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
 #define FAULT(name) (crawler_faults.name)
 #else
 #define FAULT(name) 0
@@ -305,11 +305,11 @@ static verdict_t on_limits(const crawler_configure_limits_t *m)
     float travel = crawler_configure_limits_travel_mm_from_raw(m->travel_raw);
     float current = crawler_configure_limits_current_a_from_raw(m->current_raw);
     float speed = crawler_configure_limits_speed_mm_s_from_raw(m->speed_raw);
-    if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
+    if (m->servo >= n_servos()) return FAULT(absent_servo_limits) ? ACCEPT : refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
     /* raw against the reported raw maxima: what DeviceLimits said is always accepted */
-    if (m->travel_raw > max_raw(b->max_travel_mm[m->servo], CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT)
+    if (!FAULT(limits_raised) && (m->travel_raw > max_raw(b->max_travel_mm[m->servo], CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT)
         || m->current_raw > max_raw(b->max_current_a[m->servo], CRAWLER_DEVICE_LIMITS_CURRENT_A_PER_UNIT)
-        || m->speed_raw > max_raw(b->max_speed_mm_s[m->servo], CRAWLER_DEVICE_LIMITS_SPEED_MM_S_PER_UNIT))
+        || m->speed_raw > max_raw(b->max_speed_mm_s[m->servo], CRAWLER_DEVICE_LIMITS_SPEED_MM_S_PER_UNIT)))
         return refuse(CRAWLER_NACK_CODE_LIMIT, m->servo);
     fw.travel_mm[m->servo] = travel;
     fw.current_limit_a[m->servo] = current;
@@ -319,7 +319,8 @@ static verdict_t on_limits(const crawler_configure_limits_t *m)
 
 static verdict_t on_telemetry_cfg(const crawler_configure_telemetry_t *m)
 {
-    if (m->rate_hz && !(m->servo_mask & ((1u << n_servos()) - 1u))) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, 0xFFu);
+    if (m->rate_hz && !(m->servo_mask & ((1u << n_servos()) - 1u)) && !FAULT(empty_telemetry_mask))
+        return refuse(CRAWLER_NACK_CODE_BAD_SERVO, 0xFFu);
     if (m->rate_hz && TICKS_PER_S % m->rate_hz) return refuse(CRAWLER_NACK_CODE_BAD_VALUE, 1u);
     fw.telemetry_hz = m->rate_hz;
     fw.telemetry_mask = m->servo_mask;
@@ -356,6 +357,11 @@ static verdict_t on_clear_fault(void)
         if (c > fw.current_limit_a[s]) return refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, CRAWLER_FAULT_CODE_OVERCURRENT);
     }
     fw.faults = 0u;
+    if (FAULT(clear_stops_running)
+        && (fw.state == CRAWLER_DEVICE_STATE_RUNNING || fw.state == CRAWLER_DEVICE_STATE_STOPPING)) {
+        hold_here();
+        fw.state = CRAWLER_DEVICE_STATE_IDLE;
+    }
     if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
         unsigned i;
         for (i = 0; i < n_servos(); ++i) {
@@ -375,7 +381,8 @@ static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
     /* in the spec's order: the servos, the state, what is staged, the limits, the time */
     if (!(m->servo_mask & ((1u << n_servos()) - 1u)) && !FAULT(empty_mask))
         return refuse(CRAWLER_NACK_CODE_BAD_SERVO, 0xFFu);
-    if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) return refuse(CRAWLER_NACK_CODE_BAD_STATE, fw.state);
+    if (fw.state == CRAWLER_DEVICE_STATE_DIRECT && !FAULT(start_in_direct))
+        return refuse(CRAWLER_NACK_CODE_BAD_STATE, fw.state);
     for (i = 0; i < n_servos() && !FAULT(accept_unstaged); ++i)
         if ((m->servo_mask & (1u << i)) && (!fw.staged[i].have_wave || !fw.staged[i].have_shape))
             return refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)i);
@@ -392,7 +399,8 @@ static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
         if ((o < 0.0f ? -o : o) + a > fw.travel_mm[i] + 1e-4f || peak > fw.speed_mm_s[i] + 1e-3f)
             return refuse(CRAWLER_NACK_CODE_LIMIT, (uint8_t)i);
     }
-    if (m->start_time_us != 0u && (int32_t)(m->start_time_us - now_us) < -START_PAST_LIMIT_US)
+    if (m->start_time_us != 0u && (int32_t)(m->start_time_us - now_us) < -START_PAST_LIMIT_US
+        && !FAULT(past_start_commits))
         return refuse(CRAWLER_NACK_CODE_TIME_PAST, 0u);
     fw.start_pending = 1;
     fw.start_mask = m->servo_mask;
@@ -574,13 +582,14 @@ static void handle_acked(uint8_t id, const uint8_t *payload, int len, uint32_t n
     if (FAULT(latched_first) && (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP)
         && id != CRAWLER_ID_CLEAR_FAULT)
         bad = CRAWLER_CHECK_OK; /* v2's order: the latch first */
+    if (bad == CRAWLER_CHECK_LENGTH && FAULT(length_detail_zero)) bad = 0;
     if (bad != CRAWLER_CHECK_OK) {
         v = refuse(CRAWLER_NACK_CODE_BAD_VALUE, (uint8_t)bad);
         if (FAULT(comm_on_intact)) bad_frame();
     } else if (fw.state == CRAWLER_DEVICE_STATE_BOOT) {
         v = refuse(CRAWLER_NACK_CODE_BAD_STATE, CRAWLER_DEVICE_STATE_BOOT);
     } else if (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP) {
-        if (id != CRAWLER_ID_CLEAR_FAULT) v = refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, latched_code());
+        if (id != CRAWLER_ID_CLEAR_FAULT && !FAULT(latched_accepts)) v = refuse(CRAWLER_NACK_CODE_FAULT_LATCHED, latched_code());
     }
     if (v.error == 0u) { /* (each unpack succeeds: the payload was checked) */
         switch (id) {
@@ -871,7 +880,8 @@ static void control_tick(uint32_t tick_us)
     }
     /* the watchdog: while anything moves */
     if ((fw.state == CRAWLER_DEVICE_STATE_RUNNING || fw.state == CRAWLER_DEVICE_STATE_STOPPING
-         || fw.state == CRAWLER_DEVICE_STATE_DIRECT) && !FAULT(no_watchdog)) {
+         || fw.state == CRAWLER_DEVICE_STATE_DIRECT
+         || (FAULT(watchdog_in_idle) && fw.state == CRAWLER_DEVICE_STATE_IDLE)) && !FAULT(no_watchdog)) {
         uint32_t gap = tick_us - fw.last_heartbeat_us;
         uint32_t limit = FAULT(watchdog_late) ? 4u * fw.watchdog_us : fw.watchdog_us;
         if ((int32_t)gap > (int32_t)limit)

@@ -114,6 +114,15 @@ typedef struct {
     uint8_t no_coupling;           /* the coupling gain is taken as 0 (the phases never re-phase) */
     uint8_t read_at_ack;           /* a Start commits what was staged at its Ack, not at its time */
     uint8_t comm_on_intact;        /* an intact frame of a wrong length or value sets COMM (a framing error's bit) */
+    uint8_t start_in_direct;       /* a Start in DIRECT is accepted */
+    uint8_t past_start_commits;    /* a Start more than 1 s in the past commits at once */
+    uint8_t limits_raised;         /* ConfigureLimits above the maxima is accepted */
+    uint8_t absent_servo_limits;   /* ConfigureLimits of a servo it lacks is Acked */
+    uint8_t empty_telemetry_mask;  /* telemetry with a mask selecting no servo is Acked */
+    uint8_t length_detail_zero;    /* a wrong length is Nacked BAD_VALUE with detail 0, not 0xFF */
+    uint8_t latched_accepts;       /* acked commands are carried out in FAULT and ESTOP */
+    uint8_t watchdog_in_idle;      /* the watchdog is armed in IDLE too */
+    uint8_t clear_stops_running;   /* ClearFault in RUNNING or STOPPING stops the servos */
 } crawler_faults_t;
 extern crawler_faults_t crawler_faults;
 #endif

@@ -250,15 +250,18 @@ class HostMonitor:
         return end, np.maximum(late, rtt - quiet)
 
     def stalls(self, t0: float, t1: float) -> HostStalls:
-        """What the host lost between `t0` and `t1` (time.monotonic()): samples whose stall overlaps
-        the window."""
+        """What the host lost between `t0` and `t1` (time.monotonic()): each stall that overlaps the
+        window, counted for the part inside it (a stall that began before a late answer was sent, or
+        ended after the window, cost that answer or window only its overlap: a CI host's echo held
+        off 50 ms before a forced 0.4 s stop once "explained" a span that ended before the stop)."""
         end, stall = self._arrays()
         if len(end) == 0:
             return NO_STALLS
-        inside = (end >= t0) & (end - stall <= t1)
+        start = end - stall
+        inside = (end >= t0) & (start <= t1)
         if not inside.any():
             return NO_STALLS
-        s = stall[inside]
+        s = np.minimum(end[inside], t1) - np.maximum(start[inside], t0)
         return HostStalls(float(s.max()), float(s[s >= LONG_STALL_S].sum()), int(inside.sum()))
 
     def summary(self) -> dict[str, float | int | str]:

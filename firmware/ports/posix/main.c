@@ -42,7 +42,9 @@ static const char USAGE[] =
     "  --no-odometry     a robot that does not measure its distance\n"
     "  --finish-line MM  a finish-line sensor MM ahead of where each run starts from rest\n"
     "  --fault SPEC      behave wrongly on purpose, for testing hosts and conformance suites;\n"
-    "                    SPEC is a comma-separated list, --fault may be repeated:\n"
+    "                    SPEC is a comma-separated list, --fault may be repeated:\n";
+/* (in two strings: C99 promises string literals of 4095 characters at most) */
+static const char USAGE_FAULTS[] =
     "      corrupt=N          flip a bit in every Nth frame sent (its CRC fails)\n"
     "      drop-telemetry=N   leave out every Nth Telemetry frame\n"
     "      no-ack=ID          never answer the acked command with this id (0x27 or 39)\n"
@@ -78,7 +80,19 @@ static const char USAGE[] =
     "      hold-command       a fault holds the servos at their command, not where they are\n"
     "      no-coupling        the coupling gain is taken as 0 (the phases never re-phase)\n"
     "      read-at-ack        a Start commits what was staged at its Ack, not at its time\n"
-    "      comm-on-intact     an intact frame of a wrong length or value sets COMM\n";
+    "      comm-on-intact     an intact frame of a wrong length or value sets COMM\n"
+    "      start-in-direct    a Start in DIRECT is accepted\n"
+    "      past-start-commits a Start more than 1 s in the past commits at once\n"
+    "      limits-raised      ConfigureLimits above the maxima is accepted\n"
+    "      absent-servo-limits\n"
+    "                         ConfigureLimits of a servo it lacks is Acked\n"
+    "      empty-telemetry-mask\n"
+    "                         telemetry with a mask selecting no servo is Acked\n"
+    "      length-detail-zero a wrong length is Nacked BAD_VALUE with detail 0, not 0xFF\n"
+    "      latched-accepts    acked commands are carried out in FAULT and ESTOP\n"
+    "      watchdog-in-idle   the watchdog is armed in IDLE too\n"
+    "      clear-stops-running\n"
+    "                         ClearFault in RUNNING or STOPPING stops the servos\n";
 
 static volatile sig_atomic_t stop_requested;
 static int link_fd = -1;   /* where bytes go: the pty master or the TCP client */
@@ -212,6 +226,15 @@ static void parse_faults(char *spec)
         else if (!strcmp(item, "no-coupling")) crawler_faults.no_coupling = 1;
         else if (!strcmp(item, "read-at-ack")) crawler_faults.read_at_ack = 1;
         else if (!strcmp(item, "comm-on-intact")) crawler_faults.comm_on_intact = 1;
+        else if (!strcmp(item, "start-in-direct")) crawler_faults.start_in_direct = 1;
+        else if (!strcmp(item, "past-start-commits")) crawler_faults.past_start_commits = 1;
+        else if (!strcmp(item, "limits-raised")) crawler_faults.limits_raised = 1;
+        else if (!strcmp(item, "absent-servo-limits")) crawler_faults.absent_servo_limits = 1;
+        else if (!strcmp(item, "empty-telemetry-mask")) crawler_faults.empty_telemetry_mask = 1;
+        else if (!strcmp(item, "length-detail-zero")) crawler_faults.length_detail_zero = 1;
+        else if (!strcmp(item, "latched-accepts")) crawler_faults.latched_accepts = 1;
+        else if (!strcmp(item, "watchdog-in-idle")) crawler_faults.watchdog_in_idle = 1;
+        else if (!strcmp(item, "clear-stops-running")) crawler_faults.clear_stops_running = 1;
         else die_usage("unknown fault (see --help)", item);
 #undef NEED_VALUE
         if ((!strcmp(item, "corrupt") || !strcmp(item, "drop-telemetry")) && value && number(value, item) < 1)
@@ -298,6 +321,7 @@ int main(int argc, char **argv)
         }
         if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
             fputs(USAGE, stdout);
+            fputs(USAGE_FAULTS, stdout);
             return 0;
         }
         if (!strcmp(a, "--no-odometry")) {
