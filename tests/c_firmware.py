@@ -74,6 +74,7 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
     ("latched-accepts", "estop_both_servos", ("clear_fault",)),
     ("watchdog-in-idle", "watchdog", ("clear_fault",)),
     ("clear-stops-running", "clear_fault", ("estop_both_servos",)),
+    ("slow-ack=60", "acked_within_10ms", ("time_sync",)),
 ]
 # Faults more than one check covers: the late watchdog is late in DIRECT too; telemetry 2 % slow puts its
 # samples' times, by the spec's t_k from their SampleClock, up to 2.6 ms off, and the first
@@ -92,6 +93,13 @@ C_ALSO: dict[str, tuple[str, ...]] = {
     "watchdog-any-range": ("latched_state",),  # its bad 9 ms answered BAD_VALUE 0 there too
     "estop-one": ("estop_any_length",),
     "running-before-commit": ("waveform_coupling",),  # the suite retargets a Start not yet committed
+    "latched-accepts": ("watchdog",),  # whose latch is judged by a refused command too
+    "length-detail-zero": ("latched_state",),  # whose 2-byte ClearFault gets detail 0 too
+    "clear-stops-running": ("garbage_and_unknown_ids",),  # which clears COMM with a ClearFault while running
+    # answers held 60 ms in one slot: answers sent meanwhile are lost (the garbage battery's, the
+    # latched state's), the ConfigureTelemetry Ack comes after the new stream, and the restaging
+    # before a deferred commit takes longer than the check allows
+    "slow-ack=60": ("garbage_and_unknown_ids", "latched_state", "sample_clock_cadence", "staged_at_commit"),
     "clear-fault-ignored": (
         "commands_clipped",
         "duty_factor",
