@@ -75,6 +75,8 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
     ("watchdog-in-idle", "watchdog", ("clear_fault",)),
     ("clear-stops-running", "clear_fault", ("estop_both_servos",)),
     ("slow-ack=60", "acked_within_10ms", ("time_sync",)),
+    ("setpoint-ignored", "direct_setpoints", ("limits_refused",)),
+    ("watchdog-in-latched", "latched_state", ("clear_fault",)),
 ]
 # Faults more than one check covers: the late watchdog is late in DIRECT too; telemetry 2 % slow puts its
 # samples' times, by the spec's t_k from their SampleClock, up to 2.6 ms off, and the first
@@ -95,6 +97,7 @@ C_ALSO: dict[str, tuple[str, ...]] = {
     "running-before-commit": ("waveform_coupling",),  # the suite retargets a Start not yet committed
     "latched-accepts": ("watchdog",),  # whose latch is judged by a refused command too
     "length-detail-zero": ("latched_state",),  # whose 2-byte ClearFault gets detail 0 too
+    "setpoint-ignored": ("watchdog_direct", "commands_clipped"),  # which need DIRECT too
     "clear-stops-running": ("garbage_and_unknown_ids",),  # which clears COMM with a ClearFault while running
     # answers held 60 ms in one slot: answers sent meanwhile are lost (the garbage battery's, the
     # latched state's), the ConfigureTelemetry Ack comes after the new stream, and the restaging

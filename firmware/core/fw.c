@@ -23,7 +23,7 @@
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
-crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
 #define FAULT(name) (crawler_faults.name)
 #else
 #define FAULT(name) 0
@@ -469,7 +469,7 @@ static void on_estop(void)
 static void on_setpoint(const crawler_setpoint_t *m)
 {
     unsigned i;
-    if (m->servo >= n_servos()) return;
+    if (m->servo >= n_servos() || FAULT(setpoint_ignored)) return;
     if (fw.state == CRAWLER_DEVICE_STATE_IDLE) {
         for (i = 0; i < n_servos(); ++i) fw.direct_mm[i] = fw.hold_mm[i];
         fw.state = CRAWLER_DEVICE_STATE_DIRECT;
@@ -881,7 +881,10 @@ static void control_tick(uint32_t tick_us)
     /* the watchdog: while anything moves */
     if ((fw.state == CRAWLER_DEVICE_STATE_RUNNING || fw.state == CRAWLER_DEVICE_STATE_STOPPING
          || fw.state == CRAWLER_DEVICE_STATE_DIRECT
-         || (FAULT(watchdog_in_idle) && fw.state == CRAWLER_DEVICE_STATE_IDLE)) && !FAULT(no_watchdog)) {
+         || (FAULT(watchdog_in_idle) && fw.state == CRAWLER_DEVICE_STATE_IDLE)
+         || (FAULT(watchdog_in_latched)
+             && (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP)))
+        && !FAULT(no_watchdog)) {
         uint32_t gap = tick_us - fw.last_heartbeat_us;
         uint32_t limit = FAULT(watchdog_late) ? 4u * fw.watchdog_us : fw.watchdog_us;
         if ((int32_t)gap > (int32_t)limit)

@@ -123,6 +123,8 @@ typedef struct {
     uint8_t latched_accepts;       /* acked commands are carried out in FAULT and ESTOP */
     uint8_t watchdog_in_idle;      /* the watchdog is armed in IDLE too */
     uint8_t clear_stops_running;   /* ClearFault in RUNNING or STOPPING stops the servos */
+    uint8_t setpoint_ignored;      /* a Setpoint in IDLE is ignored (never enters DIRECT) */
+    uint8_t watchdog_in_latched;   /* the watchdog stays armed in FAULT and ESTOP */
 } crawler_faults_t;
 extern crawler_faults_t crawler_faults;
 #endif

@@ -92,7 +92,10 @@ static const char USAGE_FAULTS[] =
     "      latched-accepts    acked commands are carried out in FAULT and ESTOP\n"
     "      watchdog-in-idle   the watchdog is armed in IDLE too\n"
     "      clear-stops-running\n"
-    "                         ClearFault in RUNNING or STOPPING stops the servos\n";
+    "                         ClearFault in RUNNING or STOPPING stops the servos\n"
+    "      setpoint-ignored   a Setpoint in IDLE is ignored (never enters DIRECT)\n"
+    "      watchdog-in-latched\n"
+    "                         the watchdog stays armed in FAULT and ESTOP\n";
 
 static volatile sig_atomic_t stop_requested;
 static int link_fd = -1;   /* where bytes go: the pty master or the TCP client */
@@ -235,6 +238,8 @@ static void parse_faults(char *spec)
         else if (!strcmp(item, "latched-accepts")) crawler_faults.latched_accepts = 1;
         else if (!strcmp(item, "watchdog-in-idle")) crawler_faults.watchdog_in_idle = 1;
         else if (!strcmp(item, "clear-stops-running")) crawler_faults.clear_stops_running = 1;
+        else if (!strcmp(item, "setpoint-ignored")) crawler_faults.setpoint_ignored = 1;
+        else if (!strcmp(item, "watchdog-in-latched")) crawler_faults.watchdog_in_latched = 1;
         else die_usage("unknown fault (see --help)", item);
 #undef NEED_VALUE
         if ((!strcmp(item, "corrupt") || !strcmp(item, "drop-telemetry")) && value && number(value, item) < 1)
