@@ -72,6 +72,7 @@ from firmware_protocol.serial import (
     crc16,
     decode_frame,
     encode_frame,
+    encode_raw_frame,
 )
 
 PROTOCOL_VERSION = 3
@@ -142,6 +143,7 @@ __all__ = [
     "describe_fault",
     "encode_can",
     "encode_frame",
+    "encode_raw_frame",
     "meaning",
     "refusal_for",
     "schema_hash",

@@ -36,6 +36,7 @@ __all__ = [
     "crc16",
     "decode_frame",
     "encode_frame",
+    "encode_raw_frame",
 ]
 
 DELIMITER = b"\x00"
@@ -53,7 +54,13 @@ def crc16(data: bytes) -> int:
 
 def encode_frame(msg: Message) -> bytes:
     """The bytes that carry `msg` on a serial link, delimiter included."""
-    body = bytes((msg.ID,)) + msg.encode()
+    return encode_raw_frame(msg.ID, msg.encode())
+
+
+def encode_raw_frame(message_id: int, payload: bytes) -> bytes:
+    """An intact serial frame (good COBS and CRC, delimiter included) of any id byte and payload,
+    valid message or not: what `encode_frame` sends, and what tests and vectors need of bad ones."""
+    body = bytes((message_id,)) + payload
     stuffed: bytes = cobs.encode(body + crc16(body).to_bytes(2, "little"))
     return stuffed + DELIMITER
 

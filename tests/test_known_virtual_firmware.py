@@ -842,14 +842,6 @@ def test_a_device_claiming_another_protocol_says_so() -> None:
         d.close()
 
 
-def _serial_raw(message_id: int, payload: bytes) -> bytes:
-    """An intact serial frame (good COBS and CRC) of any id and payload, as no host would build."""
-    from cobs import cobs
-
-    body = bytes((message_id,)) + payload
-    return bytes(cobs.encode(body + fp.crc16(body).to_bytes(2, "little"))) + b"\x00"
-
-
 def _serve_until(dev: Device, done: Any) -> None:
     for _ in range(50):
         dev.fw.service(0.05)
@@ -872,7 +864,8 @@ def test_one_fault_comm_as_the_bit_is_set_and_none_for_intact_frames(dev: Device
         # one Fault, whatever chunks the pty delivered the three in: the count when the bit was set
         assert len(comm) == 1 and comm[0].servo == 0xFF and 1 <= comm[0].value <= 3, comm
         dev.ack(fp.ClearFault)
-        os.write(host, _serial_raw(fp.Heartbeat.ID, b"\x0a\x0b") + fp.encode_frame(fp.Heartbeat(seq=10)))
+        two_bytes = fp.encode_raw_frame(fp.Heartbeat.ID, b"\x0a\x0b")
+        os.write(host, two_bytes + fp.encode_frame(fp.Heartbeat(seq=10)))
         _serve_until(dev, lambda: dev.fw.heartbeat_seq == 10)
         assert dev.fw.faults == fp.FaultFlags(0)  # the 2-byte Heartbeat was intact: dropped, no COMM
         mark = len(dev.port.out)
@@ -889,7 +882,7 @@ def test_an_estop_of_any_length_e_stops(dev: Device) -> None:
     host = os.open(dev.port.slave_name, os.O_RDWR | os.O_NOCTTY)
     try:
         mark = len(dev.port.out)
-        os.write(host, _serial_raw(fp.EStop.ID, b"\x01\x02"))
+        os.write(host, fp.encode_raw_frame(fp.EStop.ID, b"\x01\x02"))
         _serve_until(dev, lambda: dev.fw.state is S.ESTOP)
         assert dev.fw.state is S.ESTOP
         assert [f.code for f in dev.sent(fp.Fault, mark)] == [fp.FaultCode.ESTOP]

@@ -15,13 +15,11 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from cobs import cobs
-
 from firmware_protocol import PROTOCOL_VERSION, SCHEMA_HASH
 from firmware_protocol.can import encode_can
 from firmware_protocol.messages import MESSAGES, EStop, Nack, Setpoint, refusal_for
 from firmware_protocol.schema import MAX_PAYLOAD, Direction, FieldSpec, Message, to_raw
-from firmware_protocol.serial import crc16, encode_frame
+from firmware_protocol.serial import encode_frame, encode_raw_frame
 
 __all__ = ["VECTORS_PATH", "VECTOR_NODE", "export_vectors", "vector_messages"]
 
@@ -75,11 +73,6 @@ def _pack_raw(cls: type[Message], raw: dict[str, int]) -> bytes:
     for spec in cls.FIELDS:
         packed |= (raw[spec.name] & spec.mask) << spec.shift
     return packed.to_bytes(cls.SIZE, "little")
-
-
-def _serial_frame(message_id: int, payload: bytes) -> bytes:
-    body = bytes([message_id]) + payload
-    return bytes(cobs.encode(body + crc16(body).to_bytes(2, "little"))) + b"\x00"
 
 
 def _out_of_range(spec: FieldSpec) -> int | None:
@@ -136,7 +129,7 @@ def refusal_vectors() -> list[dict[str, Any]]:
             "name": name,
             "id": message_id,
             "payload_hex": payload.hex(),
-            "serial_frame_hex": _serial_frame(message_id, payload).hex(),
+            "serial_frame_hex": encode_raw_frame(message_id, payload).hex(),
             "answer": _answer(message_id, payload),
             # on CAN a device ignores device → host ids (other devices send them); ids are 7 bits
             "serial_only": "serial only" in name,
@@ -182,7 +175,7 @@ def bad_frame_vectors() -> list[dict[str, Any]]:
     good = encode_frame(setpoint)
     bad_crc = bytearray(good)
     bad_crc[-2] ^= 0x01 if bad_crc[-2] != 0x01 else 0x02  # a CRC byte changed, never to 0x00
-    short = _serial_frame(Setpoint.ID, setpoint.encode()[:-1])
+    short = encode_raw_frame(Setpoint.ID, setpoint.encode()[:-1])
     cases = [
         ("bad CRC", bytes(bad_crc).hex(), 1, 1),
         ("bad COBS (a code byte past the end)", "0511223300", 1, 1),

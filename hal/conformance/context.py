@@ -275,9 +275,21 @@ class Context:
         start."""
         p = self.probe
         self.stage(wave, duties)
+        t0_s, mark, ans = self.start_at(delay_s)
+        if isinstance(ans.reply, fp.Nack):
+            return None
+        if not p.wait_state({S.RUNNING}, delay_s + 2.0, since=mark):  # a loaded host's device is late
+            return None
+        self.run = Run(t0_s, mark, ans)
+        return self.run
+
+    def start_at(self, delay_s: float) -> tuple[float, int, Answer]:
+        """A Start of every servo `delay_s` ahead on the device clock, on a whole millisecond (where
+        the reference firmware's ticks fall), of whatever is staged: its device time, the record's
+        mark before it, and its answer."""
+        p = self.probe
         p.sync_now()
         t0_us = round((p.device_now_s() + delay_s) * 1e3) * 1000
-        t0_s = t0_us * 1e-6
         mark = p.mark()
         ans = p.command(
             fp.Start,
@@ -285,12 +297,7 @@ class Context:
             servo_mask=fp.ALL_SERVOS,
             start_time_us=(t0_us % (1 << 32)) or 1000,
         )
-        if isinstance(ans.reply, fp.Nack):
-            return None
-        if not p.wait_state({S.RUNNING}, delay_s + 2.0, since=mark):  # a loaded host's device is late
-            return None
-        self.run = Run(t0_s, mark, ans)
-        return self.run
+        return t0_us * 1e-6, mark, ans
 
     def ensure_running(self, settled_s: float = 0.3) -> Run | None:
         """The oscillator run in progress, or a new one; waits until it is `settled_s` old."""

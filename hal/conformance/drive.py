@@ -54,6 +54,17 @@ DEFERRED_MARGIN_S = 0.1  # a Status received this long before a Start's time was
 UNSTAGED_LEAD_S = 2.0  # a Start that should be refused is deferred this far: a Stop cancels it if not
 
 
+def _refusable_start(c: Context, mask: int) -> Answer:
+    """A Start the device should refuse, scheduled UNSTAGED_LEAD_S ahead so that, if it is taken
+    anyway, the Stop sent at once cancels it before anything moves."""
+    p = c.probe
+    ahead_us = round((p.device_now_s() + UNSTAGED_LEAD_S) * 1e6) % (1 << 32) or 1
+    ans = p.command(fp.Start, c.opts.ack_wait_s, servo_mask=mask, start_time_us=ahead_us)
+    if isinstance(ans.reply, fp.Ack):
+        p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    return ans
+
+
 def _unstaged_start(c: Context) -> tuple[Answer, str | None]:
     """A Start of servo 0 before this suite has staged anything: Nack BAD_VALUE detail 0 if nothing was
     staged since the device booted. Scheduled UNSTAGED_LEAD_S ahead, so that if something was (a
@@ -61,11 +72,8 @@ def _unstaged_start(c: Context) -> tuple[Answer, str | None]:
     An Ack is a failure where the RESET bit was still set at connect (no host had cleared it since
     the boot, so no session like this one ran); otherwise the rule cannot be judged here, as the note
     says."""
-    p, o = c.probe, c.opts
-    ahead_us = round((p.device_now_s() + UNSTAGED_LEAD_S) * 1e6) % (1 << 32) or 1
-    ans = p.command(fp.Start, o.ack_wait_s, servo_mask=0x01, start_time_us=ahead_us)
+    ans = _refusable_start(c, 0x01)
     if isinstance(ans.reply, fp.Ack):
-        p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
         if c.reset_at_connect:
             return ans, None  # judged: a fresh device with nothing staged took it
         return ans, (
@@ -102,12 +110,8 @@ def check_limits(c: Context) -> Outcome:
     absent_bits = fp.ALL_SERVOS & ~((1 << c.n) - 1) & 0x0F
     empty: list[tuple[str, Answer]] = []
     masks = (0x00, absent_bits) if absent_bits else (0x00,)
-    for mask in masks:
-        ahead_us = round((p.device_now_s() + UNSTAGED_LEAD_S) * 1e6) % (1 << 32) or 1
-        ans = p.command(fp.Start, o.ack_wait_s, servo_mask=mask, start_time_us=ahead_us)
-        if isinstance(ans.reply, fp.Ack):  # (a device that read the mask as every servo: cancelled)
-            p.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
-        empty.append((f"Start mask 0x{mask:02X}", ans))
+    # (a device that read the mask as every servo: cancelled before it moves)
+    empty += [(f"Start mask 0x{mask:02X}", _refusable_start(c, mask)) for mask in masks]
     for mask in masks:
         tel = p.command(
             fp.ConfigureTelemetry,

@@ -224,10 +224,7 @@ class Probe:
         t = time.monotonic()
         if isinstance(self.link, SerialLink):
             if serial_bytes is None:
-                from cobs import cobs
-
-                body = bytes((message_id,)) + payload
-                serial_bytes = cobs.encode(body + fp.crc16(body).to_bytes(2, "little")) + b"\x00"
+                serial_bytes = fp.encode_raw_frame(message_id, payload)
             _write_serial(self.link, serial_bytes)
         elif isinstance(self.link, CanLink):
             if serial_bytes is not None:

@@ -10,7 +10,6 @@ import time
 
 import numpy as np
 
-import firmware_protocol as fp
 from firmware_protocol.waveform import Oscillator, ServoWave
 from hal.conformance.context import PHASE_LIMIT_DEG, Context, Outcome, Wave, skip, wrap_deg
 from hal.conformance.host import Problems
@@ -35,19 +34,13 @@ def check_staged_at_commit(c: Context) -> Outcome:
     the commanded waves fitted one cycle 5/α after the start at 0.5 ± 0.025 of the first staging.
     Then stopped, and started again with nothing staged anew: the half wave again (staging persists
     until replaced: a later Start commits it again)."""
-    p, o = c.probe, c.opts
+    p = c.probe
     assert c.wave is not None
     w = c.wave
     period_s = 1.0 / w.frequency_hz
     c.recover_idle()
     c.stage()
-    p.sync_now()
-    t0_us = round((p.device_now_s() + COMMIT_LEAD_S) * 1e3) * 1000
-    t0_s = t0_us * 1e-6
-    mark = p.mark()
-    ans = p.command(
-        fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=(t0_us % (1 << 32)) or 1000
-    )
+    t0_s, mark, ans = c.start_at(COMMIT_LEAD_S)
     half = Wave(round(w.amplitude_mm / 2, 2), w.frequency_hz, w.alpha_per_s, w.coupling_per_s, w.phases_deg)
     staged = c.stage(half)
     restaged_host_s = time.monotonic()
@@ -61,13 +54,7 @@ def check_staged_at_commit(c: Context) -> Outcome:
     _, amps = fit_phases(window, t0_s, w.frequency_hz, w.alpha_per_s)
     ratio = [a / w.amplitude_mm for a in amps]
     # again, with nothing staged since: what was staged is committed again
-    p.sync_now()
-    t2_us = round((p.device_now_s() + 0.2) * 1e3) * 1000
-    mark2 = p.mark()
-    again = p.command(
-        fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=(t2_us % (1 << 32)) or 1000
-    )
-    t2_s = t2_us * 1e-6
+    t2_s, mark2, again = c.start_at(0.2)
     c.sleep_until_device(t2_s + settle_s + period_s + 0.05)
     time.sleep(0.05)
     window2 = c.trace(mark2).between(t2_s + settle_s, t2_s + settle_s + period_s)
@@ -145,7 +132,6 @@ def check_coupling(c: Context) -> Outcome:
     the phase difference of the commanded waves (fitted per cycle) equals the host's reference
     oscillator's (eq. 12's coupling, an explicit Euler step at the device's control period, fitted
     the same way) within 1°, and the last cycle's is the new staged difference within 0.5°."""
-    p, o = c.probe, c.opts
     assert c.wave is not None
     w = c.wave
     if c.n < 2:
@@ -162,12 +148,7 @@ def check_coupling(c: Context) -> Outcome:
     if run is None:
         return Outcome(False, None, "", detail="the oscillator did not start")
     c.stage(moved)
-    p.sync_now()
-    t1_us = round((p.device_now_s() + COUPLING_LEAD_S) * 1e3) * 1000
-    t1_s = t1_us * 1e-6
-    ans = p.command(
-        fp.Start, o.ack_wait_s, servo_mask=fp.ALL_SERVOS, start_time_us=(t1_us % (1 << 32)) or 1000
-    )
+    t1_s, _, ans = c.start_at(COUPLING_LEAD_S)
     end_s = t1_s + COUPLING_WINDOWS * period_s
     c.sleep_until_device(end_s + 0.05)
     time.sleep(0.05)
