@@ -148,6 +148,20 @@ class StopClearsLatch(VirtualFirmware):
         super()._handle(msg)
 
 
+class ResetAnyState(VirtualFirmware):
+    """Accepts ResetPlant in any state: the robot is placed anew while it runs."""
+
+    def _handle(self, msg: fp.Message) -> None:
+        if isinstance(msg, fp.ResetPlant) and self.state != fp.DeviceState.IDLE:
+            state, self.state = self.state, fp.DeviceState.IDLE
+            try:
+                super()._handle(msg)
+            finally:
+                self.state = state
+            return
+        super()._handle(msg)
+
+
 class SlowStatus(VirtualFirmware):
     """Sends Status at half the configured rate."""
 
@@ -266,6 +280,7 @@ KINDS: dict[str, type[VirtualFirmware]] = {
     "any-telemetry-rate": AnyTelemetryRate,
     "late-start-waits": LateStartWaits,
     "restart-on-retarget": RestartOnRetarget,
+    "reset-any-state": ResetAnyState,
     "corrupts-telemetry": VirtualFirmware,
     "mutes-telemetry": VirtualFirmware,
     "early-sample-clock": VirtualFirmware,

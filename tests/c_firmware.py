@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from hal.conformance import check_names
 from tests.emulator import device_process
 
 FIRMWARE = Path(__file__).resolve().parent.parent / "firmware"
@@ -77,6 +78,18 @@ C_FAULTS: list[tuple[str, str, tuple[str, ...]]] = [
     ("slow-ack=60", "acked_within_10ms", ("time_sync",)),
     ("setpoint-ignored", "direct_setpoints", ("limits_refused",)),
     ("watchdog-in-latched", "latched_state", ("clear_fault",)),
+    ("seq-skip", "telemetry_zero_loss", ("time_sync",)),
+    ("no-clock-at-start", "sample_clock_cadence", ("time_sync",)),
+    ("sync-echo-off", "time_sync", ("acked_within_10ms",)),
+    ("clock-rate=2", "time_sync", ("phase_first_cycle",)),
+    ("stage-starts", "start_at_device_time", ("direct_setpoints",)),
+    ("direct-stop-zero", "direct_setpoints", ("limits_refused",)),
+    ("latched-no-info", "latched_state", ("clear_fault",)),
+    ("watchdog-range-wide", "garbage_and_unknown_ids", ("acked_within_10ms",)),
+    ("limits-one-servo", "handshake", ()),
+    ("nack-unacked", "garbage_and_unknown_ids", ("acked_within_10ms",)),
+    ("bad-frame-stops", "garbage_and_unknown_ids", ("acked_within_10ms",)),
+    ("triangle-wave", "phase_first_cycle", ("direct_setpoints",)),
 ]
 # Faults more than one check covers: the late watchdog is late in DIRECT too; telemetry 2 % slow puts its
 # samples' times, by the spec's t_k from their SampleClock, up to 2.6 ms off, and the first
@@ -103,6 +116,65 @@ C_ALSO: dict[str, tuple[str, ...]] = {
     # latched state's), the ConfigureTelemetry Ack comes after the new stream, and the restaging
     # before a deferred commit takes longer than the check allows
     "slow-ack=60": ("garbage_and_unknown_ids", "latched_state", "sample_clock_cadence", "staged_at_commit"),
+    # Telemetry.seq is how every check places a sample in time (t_k from its SampleClock): counted
+    # by two, each sample is put at twice its time, and whatever is judged on the stream's clock fails
+    "seq-skip": (
+        "duty_factor",
+        "estop_both_servos",
+        "garbage_and_unknown_ids",
+        "latched_state",
+        "phase_first_cycle",
+        "staged_at_commit",
+        "start_at_device_time",
+        "start_late_commits",
+        "start_while_running",
+        "status_rate",
+        "stop_decays_at_alpha",
+        "telemetry_rate",
+        "watchdog",
+        "watchdog_direct",
+        "waveform_coupling",
+    ),
+    "no-clock-at-start": ("retry_answered_once",),  # which sees a restart of telemetry by its SampleClock(0)
+    # no echo the host can match: no time sync, so no Start at a device time (each lands in the past)
+    "sync-echo-off": (
+        "clear_fault",
+        "duty_factor",
+        "estop_any_length",
+        "estop_both_servos",
+        "garbage_and_unknown_ids",
+        "limits_refused",
+        "overcurrent_faults",
+        "phase_first_cycle",
+        "staged_at_commit",
+        "start_at_device_time",
+        "start_late_commits",
+        "start_while_running",
+        "stop_decays_at_alpha",
+        "watchdog",
+        "waveform_coupling",
+    ),
+    # each restaging in IDLE starts the servo there and then: the refused Starts see it move, the
+    # first cycle is not from rest at the Start's time, the distance is not reset at the Start
+    "stage-starts": (
+        "limits_refused",
+        "odometry_monotone",
+        "phase_first_cycle",
+        "start_while_running",
+        "waveform_coupling",
+    ),
+    "watchdog-range-wide": ("latched_state",),  # whose 9 ms ConfigureWatchdog is then valid, so latched
+    # the suite stops at the handshake: with a servo's limits unknown nothing may be driven
+    "limits-one-servo": tuple(n for n in check_names() if n != "handshake"),
+    # every check that fits a cosine to the commanded wave, or times its crossings, meets the triangle
+    "triangle-wave": (
+        "duty_factor",
+        "garbage_and_unknown_ids",
+        "staged_at_commit",
+        "start_while_running",
+        "stop_decays_at_alpha",
+        "waveform_coupling",
+    ),
     "clear-fault-ignored": (
         "commands_clipped",
         "duty_factor",
@@ -136,4 +208,6 @@ QUICK = (
     "ignore-duty",
     "slow-status",
     "estop-exact-length",
+    "triangle-wave",  # the first cycle's amplitude and shape, not its phase alone
+    "clock-rate=2",  # the device clock's rate, bounded by the time syncs
 )  # the virtual quick set has no-speed-clip

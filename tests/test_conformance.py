@@ -49,6 +49,18 @@ def failed(doc: dict[str, Any]) -> set[str]:
     return {c["name"] for c in doc["checks"] if not c["passed"]}
 
 
+def fails_only(doc: dict[str, Any], check: str) -> None:
+    """`check` failed, and every other check passed, or (a check the fault leaves alone, on a host
+    that stalled while it was timed: 263 ms of a starved heartbeat thread was seen beside the suite)
+    is inconclusive naming the stall: no verdict against the device but the one expected."""
+    others = {c["name"]: c for c in doc["checks"] if not c["passed"] and c["name"] != check}
+    assert check in failed(doc), {c["name"]: c["detail"] for c in doc["checks"]}
+    for c in others.values():
+        assert c["inconclusive"] and "the host itself stalled" in c["detail"], {
+            n: o["detail"] for n, o in others.items()
+        }
+
+
 @contextmanager
 def broken(kind: str) -> Iterator[str]:
     """`python -m tests.broken_firmware KIND` in a subprocess; yields its device URI."""
@@ -118,6 +130,8 @@ BENCH_BROKEN: list[tuple[str, str, tuple[str, ...]]] = [
     ("any-telemetry-rate", "limits_refused", ()),
     ("late-start-waits", "start_late_commits", ()),
     ("restart-on-retarget", "start_while_running", ()),
+    # ResetPlant taken while running: the oscillator itself starts and stops as ever
+    ("reset-any-state", "reset_plant", ("start_at_device_time",)),
 ]
 
 # judged on the device's own record, not on its timing: these run beside the real-time group
@@ -142,7 +156,7 @@ def test_a_broken_firmware_fails_the_check_that_covers_it(
     assert report.passed is False and doc["passed"] is False
     assert {c["name"] for c in doc["checks"]} == {"handshake", check, *beside}  # each ran, none skipped
     assert not [c["name"] for c in doc["checks"] if c["skipped"]]
-    assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
+    fails_only(doc, check)
 
 
 @pytest.mark.anywhere  # 862 of 2000 samples: far from any host's jitter

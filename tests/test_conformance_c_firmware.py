@@ -13,7 +13,7 @@ import time
 import pytest
 
 from tests.c_firmware import C_FAULTS, QUICK, firmware, firmware_process
-from tests.test_conformance import conformance, failed
+from tests.test_conformance import conformance, fails_only
 
 pytestmark = pytest.mark.skipif(
     shutil.which("make") is None or shutil.which("cc") is None,
@@ -54,7 +54,7 @@ def test_a_c_firmware_broken_on_purpose_fails_the_check_that_covers_it(
     doc = report.as_dict()
     assert {c["name"] for c in doc["checks"]} == {"handshake", check, *beside}
     assert not [c["name"] for c in doc["checks"] if c["skipped"]]
-    assert failed(doc) == {check}, {c["name"]: c["detail"] for c in doc["checks"] if not c["passed"]}
+    fails_only(doc, check)
 
 
 # what a control period changes: where a Start lands, the phase, the sampling, the trip, the limits

@@ -23,7 +23,7 @@
 #define SETTLED_MM 0.001f
 
 #ifdef CRAWLER_FAULTS
-crawler_faults_t crawler_faults = {0, 0, -1, 0, 0, 0, 0, 0, 0.0f, 0, 0, 0, 0.0f, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+crawler_faults_t crawler_faults = {.no_ack_id = -1}; /* every other fault off */
 #define FAULT(name) (crawler_faults.name)
 #else
 #define FAULT(name) 0
@@ -202,7 +202,7 @@ static void send_info(void)
         t.control_period_us = CRAWLER_TICK_US;
         SEND(device_timing, CRAWLER_ID_DEVICE_TIMING, CRAWLER_SIZE_DEVICE_TIMING, t);
     }
-    for (i = 0; i < fw.board->servo_count; ++i) {
+    for (i = 0; i < fw.board->servo_count && !(FAULT(limits_one_servo) && i > 0u); ++i) {
         crawler_device_limits_t l;
         l.servo = (uint8_t)i;
         l.travel_raw = max_raw(fw.board->max_travel_mm[i], CRAWLER_DEVICE_LIMITS_TRAVEL_MM_PER_UNIT);
@@ -414,11 +414,22 @@ static verdict_t on_start(const crawler_start_t *m, uint32_t now_us)
     return ACCEPT;
 }
 
+/* the stage-starts fault: a servo staged whole in IDLE starts at the next tick, as on a Start */
+static void stage_starts(uint8_t servo)
+{
+    if (!FAULT(stage_starts) || fw.state != CRAWLER_DEVICE_STATE_IDLE) return;
+    if (!fw.staged[servo].have_wave || !fw.staged[servo].have_shape) return;
+    fw.start_pending = 1;
+    fw.start_mask = (uint8_t)(fw.start_mask | (1u << servo));
+    fw.start_at_us = board_time_us();
+}
+
 static verdict_t on_stage_wave(const crawler_stage_waveform_t *m)
 {
     if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
     fw.staged[m->servo].wave = *m;
     fw.staged[m->servo].have_wave = 1;
+    stage_starts(m->servo);
     return ACCEPT;
 }
 
@@ -427,6 +438,7 @@ static verdict_t on_stage_shape(const crawler_stage_shape_t *m)
     if (m->servo >= n_servos()) return refuse(CRAWLER_NACK_CODE_BAD_SERVO, m->servo);
     fw.staged[m->servo].shape = *m;
     fw.staged[m->servo].have_shape = 1;
+    stage_starts(m->servo);
     return ACCEPT;
 }
 
@@ -443,7 +455,7 @@ static void on_stop(const crawler_stop_t *m)
         fw.state = CRAWLER_DEVICE_STATE_STOPPING;
     } else if (fw.state == CRAWLER_DEVICE_STATE_DIRECT) {
         /* the last command, after the limits: a speed-clipped move stops where it is */
-        for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = fw.command_mm[i];
+        for (i = 0; i < n_servos(); ++i) fw.hold_mm[i] = FAULT(direct_stop_zero) ? 0.0f : fw.command_mm[i];
         fw.state = CRAWLER_DEVICE_STATE_IDLE;
     } else if (FAULT(stop_clears_latch)
                && (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP)) {
@@ -529,6 +541,7 @@ static int check_payload(uint8_t id, const uint8_t *payload, int len)
         int bad = crawler_configure_watchdog_check(payload, n);
         /* a firmware that names the wrong field (0, not 1) for an out-of-range timeout */
         if (FAULT(watchdog_any_range) && bad == 1) return 0;
+        if (FAULT(watchdog_range_wide) && bad == 1 && n == CRAWLER_SIZE_CONFIGURE_WATCHDOG) return CRAWLER_CHECK_OK;
         return bad;
     }
     case CRAWLER_ID_STAGE_WAVEFORM: return crawler_stage_waveform_check(payload, n);
@@ -696,7 +709,7 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
         crawler_time_sync_request_t m;
         crawler_time_sync_response_t r;
         if (crawler_time_sync_request_unpack(&m, payload, (size_t)len)) break;
-        r.host_time_us = m.host_time_us;
+        r.host_time_us = FAULT(sync_echo_off) ? m.host_time_us + 1u : m.host_time_us;
         r.device_time_us = now_us;
         SEND(time_sync_response, CRAWLER_ID_TIME_SYNC_RESPONSE, CRAWLER_SIZE_TIME_SYNC_RESPONSE, r);
         return;
@@ -704,6 +717,9 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
     case CRAWLER_ID_GET_INFO: {
         crawler_get_info_t m;
         if (crawler_get_info_unpack(&m, payload, (size_t)len)) break;
+        if (FAULT(latched_no_info)
+            && (fw.state == CRAWLER_DEVICE_STATE_FAULT || fw.state == CRAWLER_DEVICE_STATE_ESTOP))
+            return;
         send_info();
         return;
     }
@@ -720,6 +736,7 @@ static void handle_message(uint8_t id, const uint8_t *payload, int len)
     }
     ++stats.frames_bad; /* an unacked message with a bad length or value: dropped */
     --stats.frames_in;
+    if (FAULT(nack_unacked)) send_answer(id, len > 0 ? payload[0] : 0u, refuse(CRAWLER_NACK_CODE_BAD_VALUE, 0xFFu), now_us);
 }
 
 static void bad_frame(void)
@@ -729,6 +746,11 @@ static void bad_frame(void)
     /* informational: nothing stops. One Fault COMM as the bit is set, not one per bad frame. */
     if (!(fw.faults & CRAWLER_FAULT_FLAGS_COMM) || FAULT(comm_fault_every)) send_fault(CRAWLER_FAULT_CODE_COMM, 0xFFu, (int32_t)stats.framing_errors);
     fw.faults |= CRAWLER_FAULT_FLAGS_COMM;
+    if (FAULT(bad_frame_stops)) {
+        crawler_stop_t stop;
+        stop.servo_mask = ALL_SERVOS;
+        on_stop(&stop);
+    }
 }
 
 static void receive(void)
@@ -819,7 +841,8 @@ static void sample(uint32_t tick_us)
         uint32_t every = fw.telemetry_hz < SAMPLE_CLOCK_EVERY ? fw.telemetry_hz : SAMPLE_CLOCK_EVERY;
         c.sample_index = fw.sample_k;
         c.device_time_us = tick_us;
-        SEND(sample_clock, CRAWLER_ID_SAMPLE_CLOCK, CRAWLER_SIZE_SAMPLE_CLOCK, c);
+        if (!(FAULT(no_clock_at_start) && fw.sample_k == 0u))
+            SEND(sample_clock, CRAWLER_ID_SAMPLE_CLOCK, CRAWLER_SIZE_SAMPLE_CLOCK, c);
         fw.next_clock_k = fw.sample_k + (every ? every : 1u);
     }
     for (i = 0; i < n_servos(); ++i) {
@@ -830,7 +853,7 @@ static void sample(uint32_t tick_us)
         if (crawler_faults.drop_telemetry_every && fw.telemetry_frames % crawler_faults.drop_telemetry_every == 0)
             continue;
 #endif
-        t.seq = (uint8_t)fw.sample_k;
+        t.seq = (uint8_t)(FAULT(seq_skip) ? 2u * fw.sample_k : fw.sample_k);
         t.servo = (uint8_t)i;
         t.flags = servo_flags(i);
         t.position_raw = crawler_telemetry_position_mm_to_raw(fw.position_mm[i]);
@@ -852,9 +875,16 @@ static void control_tick(uint32_t tick_us)
     st = fw.state;
     for (i = 0; i < n_servos(); ++i) {
         float want, step_max = fw.speed_mm_s[i] * dt_s, prev = fw.command_mm[i];
-        if (st == CRAWLER_DEVICE_STATE_RUNNING || st == CRAWLER_DEVICE_STATE_STOPPING)
+        if (st == CRAWLER_DEVICE_STATE_RUNNING || st == CRAWLER_DEVICE_STATE_STOPPING) {
             want = fw.osc.servo[i].running ? osc_position_mm(&fw.osc, i) : fw.hold_mm[i];
-        else if (st == CRAWLER_DEVICE_STATE_DIRECT)
+#ifdef CRAWLER_FAULTS
+            if (FAULT(triangle_wave) && fw.osc.servo[i].running) {
+                const osc_servo_t *o = &fw.osc.servo[i];
+                float u = (float)o->phase * (1.0f / 4294967296.0f); /* in turns: cos θ = 1 at 0 */
+                want = o->amplitude_mm * (1.0f - 4.0f * (u < 0.5f ? u : 1.0f - u)) + o->offset_mm;
+            }
+#endif
+        } else if (st == CRAWLER_DEVICE_STATE_DIRECT)
             want = fw.direct_mm[i];
         else if (st == CRAWLER_DEVICE_STATE_ESTOP && !fw.powered[i])
             want = prev; /* unpowered: the command stays where the EStop measured it */

@@ -125,6 +125,18 @@ typedef struct {
     uint8_t clear_stops_running;   /* ClearFault in RUNNING or STOPPING stops the servos */
     uint8_t setpoint_ignored;      /* a Setpoint in IDLE is ignored (never enters DIRECT) */
     uint8_t watchdog_in_latched;   /* the watchdog stays armed in FAULT and ESTOP */
+    uint8_t seq_skip;              /* Telemetry.seq counts by two (2k mod 256, not the sample index) */
+    uint8_t no_clock_at_start;     /* no SampleClock(0) when telemetry starts (the periodic ones stay) */
+    uint8_t sync_echo_off;         /* TimeSyncResponse echoes the host's time plus 1 µs */
+    float clock_rate_error;        /* the device clock runs this fraction slow (0.02 = 2 %; POSIX port) */
+    uint8_t stage_starts;          /* a StageWaveform in IDLE starts its servo at once */
+    uint8_t direct_stop_zero;      /* Stop in DIRECT holds 0 mm, not the last command */
+    uint8_t latched_no_info;       /* GetInfo is not answered in FAULT and ESTOP */
+    uint8_t watchdog_range_wide;   /* ConfigureWatchdog accepts any timeout from 1 ms */
+    uint8_t limits_one_servo;      /* DeviceLimits for servo 0 only, whatever the servo count */
+    uint8_t nack_unacked;          /* an unacked message of a wrong length is Nacked, not dropped */
+    uint8_t bad_frame_stops;       /* a framing error stops the oscillator (as a Stop would) */
+    uint8_t triangle_wave;         /* x = a·tri(θ) + o, not a·cos θ + o (same phase, same amplitude) */
 } crawler_faults_t;
 extern crawler_faults_t crawler_faults;
 #endif

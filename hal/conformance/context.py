@@ -194,7 +194,8 @@ class Context:
     limits: dict[int, fp.DeviceLimits] = field(default_factory=dict)
     wave: Wave | None = None
     run: Run | None = None
-    first_fit: tuple[list[float], list[float]] | None = None  # phases and amplitudes, first cycle
+    # the first cycle's fit: phases, amplitudes, RMS residuals
+    first_fit: tuple[list[float], list[float], list[float]] | None = None
     first_run: Run | None = None  # the run they were fitted in
     soak: Soak | None = None
     telemetry_ack_mark: int | None = None  # where the setup's ConfigureTelemetry was acked

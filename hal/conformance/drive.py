@@ -15,6 +15,7 @@ from hal.conformance.context import (
     ALPHA_TOLERANCE,
     MAX_CONTROL_PERIOD_S,
     PHASE_LIMIT_DEG,
+    RAW_MM,
     SETPOINT_LIMIT_MM,
     START_FIT_LIMIT_S,
     START_LEAD_S,
@@ -27,7 +28,7 @@ from hal.conformance.context import (
     wrap_deg,
 )
 from hal.conformance.probe import Answer
-from hal.conformance.trace import FloatArray, fit_decay, fit_phases
+from hal.conformance.trace import FloatArray, fit_decay, fit_phases, fit_wave
 
 __all__ = [
     "check_duty",
@@ -319,8 +320,9 @@ def check_start_time(c: Context) -> Outcome:
             if not -1e-4 <= err_flags <= sample_s + 1e-4:
                 problems.append(f"first OSCILLATING sample {err_flags * 1e6:+.0f} µs from the requested time")
     window = tr.between(run.t0_s, run.t0_s + period_s)
-    phases, amps = fit_phases(window, run.t0_s, c.wave.frequency_hz, c.wave.alpha_per_s)
-    c.first_fit = (phases, amps)
+    w = c.wave
+    c.first_fit = fit_wave(window.time_s, window.command_mm, run.t0_s, w.frequency_hz, w.alpha_per_s)
+    phases = c.first_fit[0]
     c.first_run = run
     lags = [wrap_deg(c.wave.phases_deg[s] - phases[s]) / (360.0 * c.wave.frequency_hz) for s in range(c.n)]
     worst = max((abs(x) for x in lags), default=math.nan)
@@ -401,23 +403,50 @@ def check_phase(c: Context) -> Outcome:
         period_s = 1.0 / c.wave.frequency_hz
         c.sleep_until_device(run.t0_s + period_s + 0.05)
         window = c.trace(run.mark).between(run.t0_s, run.t0_s + period_s)
-        c.first_fit = fit_phases(window, run.t0_s, c.wave.frequency_hz, c.wave.alpha_per_s)
-    phases, amps = c.first_fit
+        w = c.wave
+        c.first_fit = fit_wave(window.time_s, window.command_mm, run.t0_s, w.frequency_hz, w.alpha_per_s)
+    phases, amps, residuals = c.first_fit
     errors = [
         wrap_deg((phases[s] - phases[0]) - (c.wave.phases_deg[s] - c.wave.phases_deg[0]))
         for s in range(1, c.n)
     ]
     worst = max((abs(e) for e in errors), default=math.nan)
+    problems = []
+    if not worst <= PHASE_LIMIT_DEG:
+        problems.append(f"phase difference {worst:.2f}° off the staged one")
+    # the wave itself: x = a cos θ + o, with a reaching A at α (eq. 12), not another shape or size
+    a_mm = c.wave.amplitude_mm
+    amp_tol, shape_tol = wave_tolerances_mm(a_mm)
+    for s in range(c.n):
+        if not abs(amps[s] - a_mm) <= amp_tol:
+            problems.append(f"servo {s}: amplitude {amps[s]:.3f} mm, staged {a_mm:g} mm (± {amp_tol:.3f})")
+        if not residuals[s] <= shape_tol:
+            problems.append(
+                f"servo {s}: {residuals[s]:.3f} mm RMS off a soft-started cosine (≤ {shape_tol:.3f}): "
+                "the commanded wave is not x = a cos θ + o"
+            )
     return Outcome(
-        worst <= PHASE_LIMIT_DEG,
+        not problems,
         round(worst, 3) if math.isfinite(worst) else None,
-        f"≤ {PHASE_LIMIT_DEG}° over the first cycle",
+        f"≤ {PHASE_LIMIT_DEG}° over the first cycle; amplitude A ± {amp_tol:.3f} mm, "
+        f"≤ {shape_tol:.3f} mm RMS off the cosine",
         unit="°",
         detail="fitted phases "
         + ", ".join(f"{x:.2f}°" for x in phases)
         + f" (staged {', '.join(f'{x:g}°' for x in c.wave.phases_deg)}), amplitudes "
-        + ", ".join(f"{a:.3f} mm" for a in amps),
+        + ", ".join(f"{a:.3f} mm" for a in amps)
+        + ", RMS residuals "
+        + ", ".join(f"{r:.4f} mm" for r in residuals)
+        + ("; " + "; ".join(problems) if problems else ""),
     )
+
+
+def wave_tolerances_mm(amplitude_mm: float) -> tuple[float, float]:
+    """How far a first cycle's fitted amplitude may be from the staged A, and how far (RMS) the
+    commanded positions may be from the fitted soft-started cosine: 1 % of A, and never below
+    two raw steps of the commanded position (0.01 mm each) for the wire's rounding. A triangle of
+    the same amplitude fits a cosine of 0.81·A, 6.9 % of A RMS off it."""
+    return max(0.01 * amplitude_mm, 2 * RAW_MM), max(0.01 * amplitude_mm, 2 * RAW_MM)
 
 
 def check_retarget(c: Context) -> Outcome:

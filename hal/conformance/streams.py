@@ -357,9 +357,11 @@ def check_status_rate(c: Context) -> Outcome:
 
 def check_time_sync(c: Context) -> Outcome:
     """20 TimeSyncRequests answered at once (median round trip within 10 ms plus the host
-    allowance), the host time echoed exactly and the device clock increasing; the device clock's
-    rate against the host's over the whole run is reported, not judged."""
+    allowance), the host time echoed exactly, the device clock increasing and, where these exchanges
+    bound its rate against the host's, within ±1 % of it; the rate fitted over the whole run is
+    reported, not judged."""
     p, o = c.probe, c.opts
+    start_s = time.monotonic()
     n0 = len(p.sync_spans)
     mark = p.mark()
     sent = 20
@@ -369,11 +371,26 @@ def check_time_sync(c: Context) -> Outcome:
         deadline = time.monotonic() + 0.1
         while len(p.sync_spans) == before and time.monotonic() < deadline:
             time.sleep(0.0005)
-        time.sleep(0.005)
+        time.sleep(0.01)
     time.sleep(0.05)
-    rtts = np.array([t1 - t0 for t0, t1 in p.sync_spans[n0:]])
+    spans = p.sync_spans[n0:]
+    rtts = np.array([t1 - t0 for t0, t1 in spans])
     dev = [rx.device_s for rx in p.since(mark) if isinstance(rx.msg, fp.TimeSyncResponse)]
     problems = Problems()
+    # The device clock's rate against the host's, bounded by the newest exchanges (these and those
+    # before them; each stamp lies between its request's send and its answer's receipt): judged
+    # only where the bounds exclude the ±1 % every rate of the spec is judged to, so a host that
+    # delayed them widens the bounds and cannot make a good clock fail; a device whose clock lagged
+    # while its host stalled (a virtual one) is the host's doing if it stalled that long.
+    rate_lo, rate_hi = p.clock.drift_bounds
+    first_s, last_s = p.clock.span
+    if rate_lo > 1 + RATE_TOLERANCE or rate_hi < 1 - RATE_TOLERANCE:
+        off = rate_lo - 1 if rate_lo > 1 else 1 - rate_hi
+        problems.append(
+            f"the device clock runs {rate_lo:.4f}–{rate_hi:.4f}× the host's over {last_s - first_s:.1f} s "
+            f"(a microsecond counter: ± {RATE_TOLERANCE:.0%})",
+            worst_s=off * (last_s - first_s),
+        )
     answered = len(dev)
     if answered < sent:  # each waited for 100 ms: a host stalled that long misses its answer
         problems.append(f"{answered}/{sent} answered", worst_s=0.1)
@@ -392,9 +409,12 @@ def check_time_sync(c: Context) -> Outcome:
     return Outcome(
         not problems,
         round(p50 * 1e3, 3) if math.isfinite(p50) else None,
-        f"all answered, echo exact, device time increasing, round trip median ≤ {limit_s * 1e3:g} ms",
+        f"all answered, echo exact, device time increasing at 1 ± {RATE_TOLERANCE:g} of the host's rate, "
+        f"round trip median ≤ {limit_s * 1e3:g} ms",
         unit="ms",
         detail=f"round trip p50 {ms(p50)}, p99 {ms(p99)}; clock rate {drift:.6f} from {p.clock.samples} "
-        "exchanges; " + "; ".join(problems),
+        f"exchanges (the newest {p.clock.points} bound it to {rate_lo:.4f}–{rate_hi:.4f}); "
+        + "; ".join(problems),
         host=problems.demand(),
+        window=(min(first_s, start_s), time.monotonic()) if math.isfinite(first_s) else None,
     )

@@ -240,24 +240,35 @@ def fit_wave_phases(
     time_s: FloatArray, command_mm: FloatArray, t0_s: float, frequency_hz: float, alpha_per_s: float
 ) -> tuple[list[float], list[float]]:
     """`fit_phases` on bare arrays: sample times (N) and commanded positions (N, servos)."""
+    phases, amps, _ = fit_wave(time_s, command_mm, t0_s, frequency_hz, alpha_per_s)
+    return phases, amps
+
+
+def fit_wave(
+    time_s: FloatArray, command_mm: FloatArray, t0_s: float, frequency_hz: float, alpha_per_s: float
+) -> tuple[list[float], list[float], list[float]]:
+    """`fit_wave_phases` and each servo's RMS residual (mm) of the fit: what of the commanded wave is
+    not the soft-started sinusoid (a wave of another shape leaves its harmonics here)."""
     tau = time_s - t0_s
     w = 2 * math.pi * frequency_hz
     env = np.exp(-alpha_per_s * tau)
     g = 1.0 - env
-    phases, amps = [], []
+    phases, amps, residuals = [], [], []
     for s in range(command_mm.shape[1]):
         x = command_mm[:, s]
         ok = np.isfinite(x)
         if ok.sum() < 8:
             phases.append(math.nan)
             amps.append(math.nan)
+            residuals.append(math.nan)
             continue
         basis = np.column_stack([g * np.cos(w * tau), g * np.sin(w * tau), np.ones_like(tau), env])[ok]
         coef, *_ = np.linalg.lstsq(basis, x[ok], rcond=None)
         c, sn = float(coef[0]), float(coef[1])
         phases.append(math.degrees(math.atan2(-sn, c)) % 360.0)
         amps.append(math.hypot(c, sn))
-    return phases, amps
+        residuals.append(float(np.sqrt(np.mean((basis @ coef - x[ok]) ** 2))))
+    return phases, amps, residuals
 
 
 def fit_decay(

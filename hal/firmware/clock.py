@@ -39,6 +39,19 @@ class ClockEstimate:
             self.offset_s = float(last[1] - self.drift * last[0])
 
     @property
+    def points(self) -> int:
+        """How many exchanges the fit and `drift_bounds` hold (the newest, at most 32)."""
+        return len(self._points)
+
+    @property
+    def span(self) -> tuple[float, float]:
+        """The host times (midpoints) of the oldest and newest exchange held; NaN with none."""
+        if not self._points:
+            return (math.nan, math.nan)
+        mids = [p[0] for p in self._points]
+        return (min(mids), max(mids))
+
+    @property
     def drift_bounds(self) -> tuple[float, float]:
         """The rates the exchanges allow, whatever the delays were: each device time was stamped
         between its request's send and its answer's receipt (less the stamp's resolution `q`: a

@@ -96,6 +96,20 @@ static const char USAGE_FAULTS[] =
     "      setpoint-ignored   a Setpoint in IDLE is ignored (never enters DIRECT)\n"
     "      watchdog-in-latched\n"
     "                         the watchdog stays armed in FAULT and ESTOP\n";
+static const char USAGE_FAULTS2[] =
+    "      seq-skip           Telemetry.seq counts by two, not the sample index\n"
+    "      no-clock-at-start  no SampleClock(0) when telemetry starts (the later ones stay)\n"
+    "      sync-echo-off      TimeSyncResponse echoes the host's time plus 1 microsecond\n"
+    "      clock-rate=PCT     the device clock runs PCT percent slow\n"
+    "      stage-starts       a StageWaveform in IDLE starts its servo at once\n"
+    "      direct-stop-zero   Stop in DIRECT holds 0 mm, not the last command\n"
+    "      latched-no-info    GetInfo is not answered in FAULT and ESTOP\n"
+    "      watchdog-range-wide\n"
+    "                         ConfigureWatchdog accepts any timeout from 1 ms\n"
+    "      limits-one-servo   DeviceLimits for servo 0 only\n"
+    "      nack-unacked       an unacked message of a wrong length is Nacked, not dropped\n"
+    "      bad-frame-stops    a framing error stops the oscillator, as a Stop would\n"
+    "      triangle-wave      the wave is a triangle, not a cosine (same phase and amplitude)\n";
 
 static volatile sig_atomic_t stop_requested;
 static int link_fd = -1;   /* where bytes go: the pty master or the TCP client */
@@ -118,6 +132,8 @@ uint32_t board_time_us(void)
     uint64_t us;
     clock_gettime(CLOCK_MONOTONIC, &t);
     us = (uint64_t)(t.tv_sec - t0.tv_sec) * 1000000u + (uint64_t)((t.tv_nsec - t0.tv_nsec) / 1000);
+    /* the clock-rate fault: a board whose clock runs slow (its crystal off), as it counts */
+    if (crawler_faults.clock_rate_error != 0.0f) us = (uint64_t)((double)us * (1.0 - crawler_faults.clock_rate_error));
     return (uint32_t)(us + clock_start_us);
 }
 
@@ -240,6 +256,18 @@ static void parse_faults(char *spec)
         else if (!strcmp(item, "clear-stops-running")) crawler_faults.clear_stops_running = 1;
         else if (!strcmp(item, "setpoint-ignored")) crawler_faults.setpoint_ignored = 1;
         else if (!strcmp(item, "watchdog-in-latched")) crawler_faults.watchdog_in_latched = 1;
+        else if (!strcmp(item, "seq-skip")) crawler_faults.seq_skip = 1;
+        else if (!strcmp(item, "no-clock-at-start")) crawler_faults.no_clock_at_start = 1;
+        else if (!strcmp(item, "sync-echo-off")) crawler_faults.sync_echo_off = 1;
+        else if (!strcmp(item, "clock-rate")) { NEED_VALUE(); crawler_faults.clock_rate_error = (float)(number(value, "clock-rate=PCT") / 100.0); }
+        else if (!strcmp(item, "stage-starts")) crawler_faults.stage_starts = 1;
+        else if (!strcmp(item, "direct-stop-zero")) crawler_faults.direct_stop_zero = 1;
+        else if (!strcmp(item, "latched-no-info")) crawler_faults.latched_no_info = 1;
+        else if (!strcmp(item, "watchdog-range-wide")) crawler_faults.watchdog_range_wide = 1;
+        else if (!strcmp(item, "limits-one-servo")) crawler_faults.limits_one_servo = 1;
+        else if (!strcmp(item, "nack-unacked")) crawler_faults.nack_unacked = 1;
+        else if (!strcmp(item, "bad-frame-stops")) crawler_faults.bad_frame_stops = 1;
+        else if (!strcmp(item, "triangle-wave")) crawler_faults.triangle_wave = 1;
         else die_usage("unknown fault (see --help)", item);
 #undef NEED_VALUE
         if ((!strcmp(item, "corrupt") || !strcmp(item, "drop-telemetry")) && value && number(value, item) < 1)
@@ -327,6 +355,7 @@ int main(int argc, char **argv)
         if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
             fputs(USAGE, stdout);
             fputs(USAGE_FAULTS, stdout);
+            fputs(USAGE_FAULTS2, stdout);
             return 0;
         }
         if (!strcmp(a, "--no-odometry")) {
