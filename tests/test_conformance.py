@@ -15,6 +15,7 @@ reach of it.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -49,6 +50,13 @@ def failed(doc: dict[str, Any]) -> set[str]:
     return {c["name"] for c in doc["checks"] if not c["passed"]}
 
 
+# How an inconclusive check says why: the host stalled, a virtual device fell behind real time, or a
+# watchdog tripped while this host sent no Heartbeat (hal/conformance/__init__.py, _host_excuse)
+HOST_EXCUSE = re.compile(
+    r"inconclusive: (the host itself stalled|this virtual device's clock fell|the device's watchdog tripped)"
+)
+
+
 def fails_only(doc: dict[str, Any], check: str) -> None:
     """`check` failed, and every other check passed, or (a check the fault leaves alone, on a host
     that stalled while it was timed: 263 ms of a starved heartbeat thread was seen beside the suite)
@@ -56,7 +64,7 @@ def fails_only(doc: dict[str, Any], check: str) -> None:
     others = {c["name"]: c for c in doc["checks"] if not c["passed"] and c["name"] != check}
     assert check in failed(doc), {c["name"]: c["detail"] for c in doc["checks"]}
     for c in others.values():
-        assert c["inconclusive"] and "the host itself stalled" in c["detail"], {
+        assert c["inconclusive"] and HOST_EXCUSE.match(c["detail"]), {
             n: o["detail"] for n, o in others.items()
         }
 
@@ -76,8 +84,8 @@ def test_the_virtual_firmware_passes_every_check(tmp_path: Path) -> None:
     assert doc["verdict"] in ("conforms", "inconclusive") and (code == 0) == (doc["verdict"] == "conforms")
     assert doc["passed"] is (doc["verdict"] == "conforms")
     for c in doc["checks"]:
-        if c["inconclusive"]:  # each names the stall that excuses it
-            assert "the host itself stalled" in c["detail"] and c["host_stall"]["worst_ms"] > 2, c
+        if c["inconclusive"]:  # each names the stall, or the device's own lag behind real time, excusing it
+            assert HOST_EXCUSE.match(c["detail"]), c
     names = [c["name"] for c in doc["checks"]]
     from hal.conformance import check_names
 

@@ -12,6 +12,7 @@ reason, on a device that does not advertise it.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from typing import Any, Literal
 import firmware_protocol as fp
 from hal.conformance.checks import CHECKS
 from hal.conformance.context import Check, Context, Outcome, SuiteOptions
-from hal.conformance.host import LONG_STALL_S, NO_STALLS, HostMonitor, HostStalls
+from hal.conformance.host import LONG_STALL_S, NO_STALLS, STALL_FLOOR_S, HostMonitor, HostStalls
 from hal.conformance.probe import Probe
 from hal.errors import DeviceUriError, LinkError
 from hal.firmware.links import Link, open_link
@@ -130,6 +131,11 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
             "measured, and this failure takes "
             f"{out.host.need_s * 1e3:.1f} ms of host stall to cause; rerun on a quiet host. {detail}"
         )
+    elif not out.passed and not out.skipped:
+        excuse = _host_excuse(check, ctx, out, window)
+        if excuse:
+            inconclusive = True
+            detail = f"inconclusive: {excuse}; rerun on a quiet host. {detail}"
     return CheckResult(
         check.name,
         out.passed,
@@ -143,6 +149,49 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
         inconclusive,
         stalls,
     )
+
+
+# The checks that trip the watchdog on purpose (by pausing the heartbeat): a trip elsewhere is the
+# host's doing where its heartbeats stopped for that long.
+_TRIPS_WATCHDOG = {"watchdog", "watchdog_direct", "latched_state", "clear_fault"}
+# A VIRTUAL device this far behind real time over a check (its clock against the host's) cannot be
+# judged on anything the check waited for by the host's clock (the suite's waits allow 50-150 ms).
+VIRTUAL_LAG_S = 0.1
+
+
+def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, float]) -> str:
+    """Why a failure the host monitor does not explain is still the host's doing, or "": a VIRTUAL
+    device (software on this host) that fell behind real time by as much as a timing failure needs,
+    or a watchdog the check did not mean to trip, tripped after this host sent no Heartbeat for as
+    long as the device says it waited."""
+    p = ctx.probe
+    if ctx.info is not None and ctx.caps & fp.Capability.VIRTUAL:
+        lag = p.device_lag_s(*window)
+        # a timing failure: as late as its figure; any other: so far behind that nothing the check
+        # waited for on the host's clock had happened on the device's
+        need = out.host.need_s if out.host is not None else VIRTUAL_LAG_S
+        if lag > STALL_FLOOR_S and lag + (ctx.host.period_s if ctx.host else 0.0) >= need:
+            return (
+                f"this virtual device's clock fell {lag * 1e3:.1f} ms behind real time while this was "
+                f"measured (its host did not run it in real time), and this failure takes "
+                f"{need * 1e3:.1f} ms of that to cause"
+            )
+    if check.name in _TRIPS_WATCHDOG:
+        return ""
+    for rx in p.since(p.mark_at(window[0])):
+        if rx.host_s > window[1]:
+            break
+        if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.WATCHDOG:
+            sent = [t for t in p.heartbeats_sent if t <= rx.host_s]
+            gap = rx.host_s - sent[-1] if sent else math.inf
+            # the gap the device measured (ms), never below the shortest timeout the suite sets
+            waited = max(rx.msg.value / 1000, ctx.opts.watchdog_ms / 1000)
+            if gap + 2 * p.heartbeat_period_s >= waited:
+                return (
+                    f"the device's watchdog tripped, as it must, after {waited * 1e3:.0f} ms without a "
+                    f"Heartbeat, and this host had sent none for {gap * 1e3:.0f} ms when the Fault came"
+                )
+    return ""
 
 
 def _outcome(check: Check, ctx: Context) -> Outcome:

@@ -29,10 +29,15 @@ OVERCURRENT_WAIT_S = 2.0  # after the Start, the longest the suite waits for the
 
 
 def _restore(c: Context, servos: range) -> list[str]:
-    """Each servo's limits back at the device's own maxima; what refused."""
+    """Each servo's limits back at the device's own maxima; what refused. Refused as latched (a
+    fault during the check: a watchdog a stalled host let trip), again once out of the latch, so
+    that no later check runs inside the lowered limits."""
     out = []
     for s in servos:
         ans = c.configure_limits(s)
+        if ans.nack(fp.NackCode.FAULT_LATCHED):
+            c.recover_idle()
+            ans = c.configure_limits(s)
         if not isinstance(ans.reply, fp.Ack):
             out.append(f"restoring servo {s}'s limits: {ans.describe()}")
     return out
