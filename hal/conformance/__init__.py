@@ -167,14 +167,22 @@ def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, 
     p = ctx.probe
     if ctx.info is not None and ctx.caps & fp.Capability.VIRTUAL:
         lag = p.device_lag_s(*window)
-        # a timing failure: as late as its figure; any other: so far behind that nothing the check
-        # waited for on the host's clock had happened on the device's
-        need = out.host.need_s if out.host is not None else VIRTUAL_LAG_S
-        if lag > STALL_FLOOR_S and lag + (ctx.host.period_s if ctx.host else 0.0) >= need:
+        res = ctx.host.period_s if ctx.host is not None else 0.0
+        d = out.host
+        # so far behind that nothing the check waited for on the host's clock had happened on the
+        # device's; or a timing failure each of whose figures the device's lag covers
+        lags = [p.device_lag_s(t0, t1) for t0, t1, _ in d.events] if d is not None else []
+        explained = lag + res >= VIRTUAL_LAG_S or (
+            d is not None
+            and max([lag, *lags]) > STALL_FLOOR_S
+            and lag + res >= max(d.worst_s, d.total_s)
+            and all(x + res >= e[2] for x, e in zip(lags, d.events, strict=True))
+        )
+        if explained:
+            lag = max([lag, *lags])
             return (
                 f"this virtual device's clock fell {lag * 1e3:.1f} ms behind real time while this was "
-                f"measured (its host did not run it in real time), and this failure takes "
-                f"{need * 1e3:.1f} ms of that to cause"
+                "measured (its host did not run it in real time)"
             )
     if check.name in _TRIPS_WATCHDOG:
         return ""

@@ -197,6 +197,7 @@ class Context:
     # the first cycle's fit: phases, amplitudes, RMS residuals
     first_fit: tuple[list[float], list[float], list[float]] | None = None
     first_run: Run | None = None  # the run they were fitted in
+    first_window: tuple[float, float] | None = None  # when that run was measured (host time)
     soak: Soak | None = None
     telemetry_ack_mark: int | None = None  # where the setup's ConfigureTelemetry was acked
     # the telemetry rate the checks run at: the highest of at most the suite's that the device's

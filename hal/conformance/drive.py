@@ -324,6 +324,7 @@ def check_start_time(c: Context) -> Outcome:
     c.first_fit = fit_wave(window.time_s, window.command_mm, run.t0_s, w.frequency_hz, w.alpha_per_s)
     phases = c.first_fit[0]
     c.first_run = run
+    c.first_window = (run.start.sent_s, time.monotonic())
     lags = [wrap_deg(c.wave.phases_deg[s] - phases[s]) / (360.0 * c.wave.frequency_hz) for s in range(c.n)]
     worst = max((abs(x) for x in lags), default=math.nan)
     if not worst <= START_FIT_LIMIT_S:
@@ -393,18 +394,23 @@ def check_start_late(c: Context) -> Outcome:
 
 
 def check_phase(c: Context) -> Outcome:
-    """The phase difference of the commanded waves over the first cycle equals the staged one."""
+    """The phase difference of the commanded waves over the first cycle equals the staged one; the
+    wave's amplitude is the staged one and its shape a cosine (`wave_tolerances_mm`). Judged on
+    `check_start_time`'s run where it is still the one running (over that run's window)."""
     assert c.wave is not None
+    window = c.first_window
     if c.first_fit is None or c.run is None:
+        t0 = time.monotonic()
         c.recover_idle()
         run = c.start_run()
         if run is None:
             return Outcome(False, None, "", detail="the oscillator did not start")
         period_s = 1.0 / c.wave.frequency_hz
         c.sleep_until_device(run.t0_s + period_s + 0.05)
-        window = c.trace(run.mark).between(run.t0_s, run.t0_s + period_s)
+        cycle = c.trace(run.mark).between(run.t0_s, run.t0_s + period_s)
         w = c.wave
-        c.first_fit = fit_wave(window.time_s, window.command_mm, run.t0_s, w.frequency_hz, w.alpha_per_s)
+        c.first_fit = fit_wave(cycle.time_s, cycle.command_mm, run.t0_s, w.frequency_hz, w.alpha_per_s)
+        window = (t0, time.monotonic())
     phases, amps, residuals = c.first_fit
     errors = [
         wrap_deg((phases[s] - phases[0]) - (c.wave.phases_deg[s] - c.wave.phases_deg[0]))
@@ -438,6 +444,7 @@ def check_phase(c: Context) -> Outcome:
         + ", RMS residuals "
         + ", ".join(f"{r:.4f} mm" for r in residuals)
         + ("; " + "; ".join(problems) if problems else ""),
+        window=window,
     )
 
 

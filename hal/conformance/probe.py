@@ -95,7 +95,7 @@ def _device_time_us(msg: fp.Message) -> int | None:
 class Probe:
     """Talks to one device over a `Link` at the frame level (start with `start()`, end with `close()`)."""
 
-    def __init__(self, link: Link, *, heartbeat_period_s: float = 0.02, sync_period_s: float = 0.5) -> None:
+    def __init__(self, link: Link, *, heartbeat_period_s: float = 0.02, sync_period_s: float = 0.2) -> None:
         self.link = link
         self.heartbeat_period_s = heartbeat_period_s
         self.sync_period_s = sync_period_s
@@ -346,11 +346,15 @@ class Probe:
 
     def device_lag_s(self, t0: float, t1: float) -> float:
         """The most real time the device's clock lost against the host's between any two time syncs
-        from a period before `t0` to `t1` (less their round trips: what the exchanges prove). A
-        device's clock is hardware and loses none; a VIRTUAL device's is its pace through its
-        ticks, and it falls behind real time when its host does not give it the CPU it needs."""
+        from the last before `t0` to the first after `t1` (less their round trips: what the
+        exchanges prove). A device's clock is hardware and loses none; a VIRTUAL device's is its
+        pace through its ticks, and it falls behind real time when its host does not give it the
+        CPU it needs."""
         with self._cond:
-            pts = [x for x in self._exchanges if t0 - self.sync_period_s <= x[0] <= t1]
+            mids = [x[0] for x in self._exchanges]
+            lo = max(0, bisect.bisect_right(mids, t0) - 1)
+            hi = bisect.bisect_left(mids, t1) + 1
+            pts = list(self._exchanges)[lo:hi]
         lag = 0.0
         for i, (h0, d0, r0) in enumerate(pts):
             for h1, d1, r1 in pts[i + 1 :]:
