@@ -294,9 +294,10 @@ class Probe:
                 return  # paused between the loop's wake-up and now
             self._hb_seq = (self._hb_seq + 1) % 256
             seq = self._hb_seq
-            t = time.monotonic()
             self.link.send(fp.Heartbeat(seq=seq))
-            self.heartbeats_sent.append(t)
+            # stamped once written, not before: a host held off between the two (or a write the
+            # device's full input held back) sent it late, and the gap between stamps shows it
+            self.heartbeats_sent.append(time.monotonic())
 
     def _beat_loop(self) -> None:
         next_sync = time.monotonic()
