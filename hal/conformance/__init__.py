@@ -151,9 +151,6 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
     )
 
 
-# The checks that trip the watchdog on purpose (by pausing the heartbeat): a trip elsewhere is the
-# host's doing where its heartbeats stopped for that long.
-_TRIPS_WATCHDOG = {"watchdog", "watchdog_direct", "latched_state", "clear_fault"}
 # A VIRTUAL device this far behind real time over a check (its clock against the host's) cannot be
 # judged on anything the check waited for by the host's clock (the suite's waits allow 50-150 ms).
 VIRTUAL_LAG_S = 0.1
@@ -162,8 +159,8 @@ VIRTUAL_LAG_S = 0.1
 def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, float]) -> str:
     """Why a failure the host monitor does not explain is still the host's doing, or "": a VIRTUAL
     device (software on this host) that fell behind real time by as much as a timing failure needs,
-    or a watchdog the check did not mean to trip, tripped after this host sent no Heartbeat for as
-    long as the device says it waited."""
+    or a watchdog the suite did not mean to trip (its heartbeat not paused), tripped after this host
+    sent no Heartbeat for as long as the device says it waited."""
     p = ctx.probe
     if ctx.info is not None and ctx.caps & fp.Capability.VIRTUAL:
         lag = p.device_lag_s(*window)
@@ -184,14 +181,14 @@ def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, 
                 f"this virtual device's clock fell {lag * 1e3:.1f} ms behind real time while this was "
                 "measured (its host did not run it in real time)"
             )
-    if check.name in _TRIPS_WATCHDOG:
-        return ""
     for rx in p.since(p.mark_at(window[0])):
         if rx.host_s > window[1]:
             break
         if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.WATCHDOG:
             sent = [t for t in p.heartbeats_sent if t <= rx.host_s]
             gap = rx.host_s - sent[-1] if sent else math.inf
+            if not sent or p.paused_between(sent[-1], rx.host_s):
+                continue  # the suite stopped the heartbeat itself: the trip it meant
             # the gap the device measured (ms), never below the shortest timeout the suite sets
             waited = max(rx.msg.value / 1000, ctx.opts.watchdog_ms / 1000)
             if gap + 2 * p.heartbeat_period_s >= waited:

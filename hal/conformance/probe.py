@@ -9,6 +9,7 @@ answer every command the first time, and each check reads the record and judges 
 from __future__ import annotations
 
 import bisect
+import math
 import random
 import threading
 import time
@@ -105,6 +106,7 @@ class Probe:
         self.sync_echo_errors = 0
         self.sync_spans: list[tuple[float, float]] = []  # each answered TimeSyncRequest: (sent, answered)
         self.heartbeats_sent: list[float] = []  # host times
+        self.pauses: list[list[float]] = []  # [from, to] each heartbeat pause (to: inf while paused)
         self.status: fp.Status | None = None
         self._cond = threading.Condition()
         self._replies: dict[tuple[int, int], list[tuple[float, fp.Ack | fp.Nack]]] = {}
@@ -282,11 +284,20 @@ class Probe:
         """Start or pause the heartbeat; when pausing, the host time of the last Heartbeat sent."""
         if on:
             self._heartbeating.set()
+            with self._cond:
+                if self.pauses and self.pauses[-1][1] == math.inf:
+                    self.pauses[-1][1] = time.monotonic()
             self._send_heartbeat()
             return time.monotonic()
         self._heartbeating.clear()
         with self._cond:  # a Heartbeat leaving right now has gone once we hold the lock
+            self.pauses.append([time.monotonic(), math.inf])
             return self.heartbeats_sent[-1] if self.heartbeats_sent else float("nan")
+
+    def paused_between(self, t0: float, t1: float) -> bool:
+        """Whether the suite paused the heartbeat at any time between host times `t0` and `t1`."""
+        with self._cond:
+            return any(a <= t1 and b >= t0 for a, b in self.pauses)
 
     def _send_heartbeat(self) -> None:
         with self._cond:
