@@ -61,6 +61,24 @@ def main() -> None:
                 pass
         assert decoder.frames_ok == n
 
+    values = [{f.name: getattr(m, f.name) for f in fp.Telemetry.FIELDS} for m in msgs]
+    values += [{**v, "flags": fp.ServoFlags(v["flags"])} for v in values[: n // 2]]  # as a device builds them
+    values = values[:n]
+
+    def full_check(self: fp.Message) -> None:  # the baseline: every field through FieldSpec.check
+        for spec in self.FIELDS:
+            spec.check(type(self).__name__, getattr(self, spec.name))
+
+    # what a device pays to build each frame it sends (every field checked): the fast path for plain
+    # numbers inside their range, against the full check of every field (before 2026-12-21)
+    built = rate("construct (fields checked)", n, lambda: [fp.Telemetry(**v) for v in values])
+    fast = fp.Telemetry.__post_init__
+    fp.Telemetry.__post_init__ = full_check  # type: ignore[method-assign]
+    try:
+        slow = rate("  baseline: every field fully checked", n, lambda: [fp.Telemetry(**v) for v in values])
+    finally:
+        fp.Telemetry.__post_init__ = fast  # type: ignore[method-assign]
+    print(f"  construction at {slow / built:.2f}x the baseline's time")
     rate("payload encode", n, lambda: [m.encode() for m in msgs])
     rate("payload decode", n, lambda: [fp.Telemetry.decode(f.data) for f in can_frames])
     rate("CAN encode (message → CanFrame)", n, lambda: [fp.encode_can(m) for m in msgs])

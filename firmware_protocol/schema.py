@@ -211,9 +211,17 @@ class Message:
     __slots__ = ()
 
     def __post_init__(self) -> None:
-        name = type(self).__name__
-        for spec in self.FIELDS:
-            spec.check(name, getattr(self, spec.name))
+        # A plain number inside the field's physical range always rounds into its raw range: that
+        # is the common case, taken without the full check (a device builds thousands a second).
+        for name, is_int, lo, hi, spec in self._CHECK:
+            value = getattr(self, name)
+            if (
+                type(value) is not bool
+                and (isinstance(value, int) or (not is_int and isinstance(value, float)))
+                and lo <= value <= hi
+            ):
+                continue
+            spec.check(type(self).__name__, value)  # the rest: accepted, or an error naming the field
 
     def encode(self) -> bytes:
         """The payload bytes of this message."""
@@ -280,7 +288,16 @@ class Message:
 
     # Filled in by @message: flat tables that make the codec a single loop.
     _ENCODE: ClassVar[tuple[tuple[str, int, int, int, bool], ...]]
+    _CHECK: ClassVar[tuple[tuple[str, bool, float, float, FieldSpec], ...]]
     _DECODE: ClassVar[tuple[tuple[str, int, int, int, int, int, int, Any], ...]]
+
+
+def _fast_range(spec: FieldSpec) -> tuple[float, float]:
+    """The physical values `Message.__post_init__` accepts without the full check: those inside the
+    field's raw range (an empty range for an enumeration's field, whose members need checking)."""
+    if spec.enum is not None:
+        return (math.inf, -math.inf)
+    return (spec.raw_range[0] / spec.per_unit, spec.raw_range[1] / spec.per_unit)
 
 
 def _plain(value: Any) -> Any:
@@ -324,6 +341,9 @@ def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Callab
         cls.FIELDS = tuple(specs)
         cls.SIZE = shift // 8
         cls._ENCODE = tuple((s.name, s.shift, s.mask, s.per_unit, s.is_integer) for s in specs)
+        cls._CHECK = tuple(  # (an enumeration's field: always the full check, of its members too)
+            (s.name, s.is_integer, *_fast_range(s), s) for s in specs
+        )
         cls._DECODE = tuple(
             (
                 s.name,
