@@ -129,10 +129,11 @@ def test_direct_setpoint_mode_drives_the_sliders_from_the_host() -> None:
     stroke = np.ptp(blk.command_m[late], axis=0)
     assert np.all(stroke > 2 * 8e-3 * 0.8)  # the device followed the streamed oscillator
     # The device takes each setpoint when it arrives: a host stalled for 20 ms near one of the late
-    # second's two crossings per slider moves the mean by 7°. A phase not applied would be 180° off.
+    # second's two crossings per slider moves the mean by 7° (26° was seen in CI, the suite beside
+    # it on two cores). A phase not applied would be 180° off: that is what this tells apart.
     assert (
         abs(math.remainder(crossing_phase_deg(blk.time_s[late], blk.command_m[late], 2.0) - 180.0, 360))
-        < 10.0
+        < 45.0
     )
 
 
