@@ -152,7 +152,7 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
 
 
 # A VIRTUAL device this far behind real time over a check (its clock against the host's) cannot be
-# judged on anything the check waited for by the host's clock (the suite's waits allow 50-150 ms).
+# judged on any timing the check measured by the host's clock (the suite's waits allow 50-150 ms).
 VIRTUAL_LAG_S = 0.1
 
 
@@ -166,14 +166,18 @@ def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, 
         lag = p.device_lag_s(*window)
         res = ctx.host.period_s if ctx.host is not None else 0.0
         d = out.host
-        # so far behind that nothing the check waited for on the host's clock had happened on the
-        # device's; or a timing failure each of whose figures the device's lag covers
+        # a timing failure (only those: a wrong answer or a trip while heartbeats came is the
+        # device's whatever its pace) where the device was so far behind real time that nothing the
+        # check timed by the host's clock had happened on the device's, or whose every figure the
+        # device's lag covers
         lags = [p.device_lag_s(t0, t1) for t0, t1, _ in d.events] if d is not None else []
-        explained = lag + res >= VIRTUAL_LAG_S or (
-            d is not None
-            and max([lag, *lags]) > STALL_FLOOR_S
-            and lag + res >= max(d.worst_s, d.total_s)
-            and all(x + res >= e[2] for x, e in zip(lags, d.events, strict=True))
+        explained = d is not None and (
+            lag + res >= VIRTUAL_LAG_S
+            or (
+                max([lag, *lags]) > STALL_FLOOR_S
+                and lag + res >= max(d.worst_s, d.total_s)
+                and all(x + res >= e[2] for x, e in zip(lags, d.events, strict=True))
+            )
         )
         if explained:
             lag = max([lag, *lags])
