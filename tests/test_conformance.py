@@ -50,11 +50,9 @@ def failed(doc: dict[str, Any]) -> set[str]:
     return {c["name"] for c in doc["checks"] if not c["passed"]}
 
 
-# How an inconclusive check says why: the host stalled, a virtual device fell behind real time, or a
-# watchdog tripped while this host sent no Heartbeat (hal/conformance/__init__.py, _host_excuse)
-HOST_EXCUSE = re.compile(
-    r"inconclusive: (the host itself stalled|this virtual device's clock fell|the device's watchdog tripped)"
-)
+# How an inconclusive check says why: the host stalled, or a watchdog tripped while this host sent no
+# Heartbeat (hal/conformance/__init__.py, _host_excuse)
+HOST_EXCUSE = re.compile(r"inconclusive: (the host itself stalled|the device's watchdog tripped)")
 
 
 def fails_only(doc: dict[str, Any], check: str) -> None:
@@ -84,7 +82,7 @@ def test_the_virtual_firmware_passes_every_check(tmp_path: Path) -> None:
     assert doc["verdict"] in ("conforms", "inconclusive") and (code == 0) == (doc["verdict"] == "conforms")
     assert doc["passed"] is (doc["verdict"] == "conforms")
     for c in doc["checks"]:
-        if c["inconclusive"]:  # each names the stall, or the device's own lag behind real time, excusing it
+        if c["inconclusive"]:  # each names the stall (or the heartbeats it held back) excusing it
             assert HOST_EXCUSE.match(c["detail"]), c
     names = [c["name"] for c in doc["checks"]]
     from hal.conformance import check_names

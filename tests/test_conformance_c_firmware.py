@@ -31,8 +31,8 @@ def test_the_c_firmware_conforms() -> None:
     assert not failed and doc["verdict"] in ("conforms", "inconclusive"), failed
     assert (code == 0) == (doc["verdict"] == "conforms")
     for c in doc["checks"]:
-        if c["inconclusive"]:  # the stall, or the heartbeats it held back (not VIRTUAL: no lag excuse)
-            assert HOST_EXCUSE.match(c["detail"]) and "virtual device" not in c["detail"], c
+        if c["inconclusive"]:  # the stall, or the heartbeats it held back
+            assert HOST_EXCUSE.match(c["detail"]), c
     assert {c["name"] for c in doc["checks"] if c.get("skipped")} == {"reset_plant"}  # no PLANT_RESET
     assert doc["host"]["samples"] > 1000  # the monitor sampled the whole run (every 5 ms)
 

@@ -449,7 +449,8 @@ def test_fault_estop_one() -> None:
         w.send(fp.ConfigureTelemetry(seq=1, rate_hz=100, servo_mask=0xFF, status_rate_hz=20))
         w.answer(0x23, 1)
         w.send(fp.EStop())
-        time.sleep(0.1)
+        # the samples sent after the device said ESTOP (a loaded host reads older ones late)
+        w.wait_for(lambda m: isinstance(m, fp.Status) and m.state == fp.DeviceState.ESTOP)
         w.seen.clear()
         tel = [w.wait_for(_telemetry_of(servo)) for servo in (0, 1)]
         enabled = [bool(m.flags & fp.ServoFlags.ENABLED) for m in tel if isinstance(m, fp.Telemetry)]

@@ -21,7 +21,7 @@ from typing import Any, Literal
 import firmware_protocol as fp
 from hal.conformance.checks import CHECKS
 from hal.conformance.context import Check, Context, Outcome, SuiteOptions
-from hal.conformance.host import LONG_STALL_S, NO_STALLS, STALL_FLOOR_S, HostMonitor, HostStalls
+from hal.conformance.host import LONG_STALL_S, NO_STALLS, HostMonitor, HostStalls
 from hal.conformance.probe import Probe
 from hal.errors import DeviceUriError, LinkError
 from hal.firmware.links import Link, open_link
@@ -151,40 +151,11 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
     )
 
 
-# A VIRTUAL device this far behind real time over a check (its clock against the host's) cannot be
-# judged on any timing the check measured by the host's clock (the suite's waits allow 50-150 ms).
-VIRTUAL_LAG_S = 0.1
-
-
 def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, float]) -> str:
-    """Why a failure the host monitor does not explain is still the host's doing, or "": a VIRTUAL
-    device (software on this host) that fell behind real time by as much as a timing failure needs,
-    or a watchdog the suite did not mean to trip (its heartbeat not paused), tripped after this host
-    sent no Heartbeat for as long as the device says it waited."""
+    """Why a failure the host monitor does not explain is still the host's doing, or "": a watchdog
+    the suite did not mean to trip (its heartbeat not paused), tripped after this host sent no
+    Heartbeat for as long as the device says it waited."""
     p = ctx.probe
-    if ctx.info is not None and ctx.caps & fp.Capability.VIRTUAL:
-        lag = p.device_lag_s(*window)
-        res = ctx.host.period_s if ctx.host is not None else 0.0
-        d = out.host
-        # a timing failure (only those: a wrong answer or a trip while heartbeats came is the
-        # device's whatever its pace) where the device was so far behind real time that nothing the
-        # check timed by the host's clock had happened on the device's, or whose every figure the
-        # device's lag covers
-        lags = [p.device_lag_s(t0, t1) for t0, t1, _ in d.events] if d is not None else []
-        explained = d is not None and (
-            lag + res >= VIRTUAL_LAG_S
-            or (
-                max([lag, *lags]) > STALL_FLOOR_S
-                and lag + res >= max(d.worst_s, d.total_s)
-                and all(x + res >= e[2] for x, e in zip(lags, d.events, strict=True))
-            )
-        )
-        if explained:
-            lag = max([lag, *lags])
-            return (
-                f"this virtual device's clock fell {lag * 1e3:.1f} ms behind real time while this was "
-                "measured (its host did not run it in real time)"
-            )
     for rx in p.since(p.mark_at(window[0])):
         if rx.host_s > window[1]:
             break

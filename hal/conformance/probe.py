@@ -96,7 +96,7 @@ def _device_time_us(msg: fp.Message) -> int | None:
 class Probe:
     """Talks to one device over a `Link` at the frame level (start with `start()`, end with `close()`)."""
 
-    def __init__(self, link: Link, *, heartbeat_period_s: float = 0.02, sync_period_s: float = 0.2) -> None:
+    def __init__(self, link: Link, *, heartbeat_period_s: float = 0.02, sync_period_s: float = 0.5) -> None:
         self.link = link
         self.heartbeat_period_s = heartbeat_period_s
         self.sync_period_s = sync_period_s
@@ -111,7 +111,7 @@ class Probe:
         self._cond = threading.Condition()
         self._replies: dict[tuple[int, int], list[tuple[float, fp.Ack | fp.Nack]]] = {}
         self._syncs: dict[int, float] = {}
-        self._exchanges: deque[tuple[float, float, float]] = deque(maxlen=4096)  # host mid, device, rtt
+        self._exchanges: deque[tuple[float, float, float]] = deque(maxlen=64)  # host mid, device, rtt
         self._unwrap = _Unwrap32()
         self._seq = random.randrange(256)
         self._hb_seq = random.randrange(256)
@@ -355,23 +355,6 @@ class Probe:
             mid, dev, _ = self._exchanges[-1]
             rate = min(1.01, max(0.99, self.clock.drift))
             return dev + rate * (host_s - mid)
-
-    def device_lag_s(self, t0: float, t1: float) -> float:
-        """The most real time the device's clock lost against the host's between any two time syncs
-        from the last before `t0` to the first after `t1` (less their round trips: what the
-        exchanges prove). A device's clock is hardware and loses none; a VIRTUAL device's is its
-        pace through its ticks, and it falls behind real time when its host does not give it the
-        CPU it needs."""
-        with self._cond:
-            mids = [x[0] for x in self._exchanges]
-            lo = max(0, bisect.bisect_right(mids, t0) - 1)
-            hi = bisect.bisect_left(mids, t1) + 1
-            pts = list(self._exchanges)[lo:hi]
-        lag = 0.0
-        for i, (h0, d0, r0) in enumerate(pts):
-            for h1, d1, r1 in pts[i + 1 :]:
-                lag = max(lag, (h1 - h0) - (d1 - d0) - (r0 + r1) / 2)
-        return lag
 
     def device_now_s(self) -> float:
         return self.device_time(time.monotonic())
