@@ -12,7 +12,7 @@ reason, on a device that does not advertise it.
 
 from __future__ import annotations
 
-import math
+import bisect
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -132,7 +132,7 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
             f"{out.host.need_s * 1e3:.1f} ms of host stall to cause; rerun on a quiet host. {detail}"
         )
     elif not out.passed and not out.skipped:
-        excuse = _host_excuse(check, ctx, out, window)
+        excuse = _host_excuse(ctx, window)
         if excuse:
             inconclusive = True
             detail = f"inconclusive: {excuse}; rerun on a quiet host. {detail}"
@@ -151,7 +151,7 @@ def _run_one(check: Check, ctx: Context) -> CheckResult:
     )
 
 
-def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, float]) -> str:
+def _host_excuse(ctx: Context, window: tuple[float, float]) -> str:
     """Why a failure the host monitor does not explain is still the host's doing, or "": a watchdog
     the suite did not mean to trip (its heartbeat not paused), tripped after this host sent no
     Heartbeat for as long as the device says it waited."""
@@ -160,10 +160,10 @@ def _host_excuse(check: Check, ctx: Context, out: Outcome, window: tuple[float, 
         if rx.host_s > window[1]:
             break
         if isinstance(rx.msg, fp.Fault) and rx.msg.code == fp.FaultCode.WATCHDOG:
-            sent = [t for t in p.heartbeats_sent if t <= rx.host_s]
-            gap = rx.host_s - sent[-1] if sent else math.inf
-            if not sent or p.paused_between(sent[-1], rx.host_s):
+            i = bisect.bisect_right(p.heartbeats_sent, rx.host_s)  # the last Heartbeat before it
+            if i == 0 or p.paused_between(p.heartbeats_sent[i - 1], rx.host_s):
                 continue  # the suite stopped the heartbeat itself: the trip it meant
+            gap = rx.host_s - p.heartbeats_sent[i - 1]
             # the gap the device measured (ms), never below the shortest timeout the suite sets
             waited = max(rx.msg.value / 1000, ctx.opts.watchdog_ms / 1000)
             if gap + 2 * p.heartbeat_period_s >= waited:

@@ -395,7 +395,7 @@ def check_start_late(c: Context) -> Outcome:
 
 def check_phase(c: Context) -> Outcome:
     """The phase difference of the commanded waves over the first cycle equals the staged one; the
-    wave's amplitude is the staged one and its shape a cosine (`wave_tolerances_mm`). Judged on
+    wave's amplitude is the staged one and its shape a cosine (`wave_tolerance_mm`). Judged on
     `check_start_time`'s run where it is still the one running (over that run's window)."""
     assert c.wave is not None
     window = c.first_window
@@ -422,20 +422,20 @@ def check_phase(c: Context) -> Outcome:
         problems.append(f"phase difference {worst:.2f}° off the staged one")
     # the wave itself: x = a cos θ + o, with a reaching A at α (eq. 12), not another shape or size
     a_mm = c.wave.amplitude_mm
-    amp_tol, shape_tol = wave_tolerances_mm(a_mm)
+    tol = wave_tolerance_mm(a_mm)
     for s in range(c.n):
-        if not abs(amps[s] - a_mm) <= amp_tol:
-            problems.append(f"servo {s}: amplitude {amps[s]:.3f} mm, staged {a_mm:g} mm (± {amp_tol:.3f})")
-        if not residuals[s] <= shape_tol:
+        if not abs(amps[s] - a_mm) <= tol:
+            problems.append(f"servo {s}: amplitude {amps[s]:.3f} mm, staged {a_mm:g} mm (± {tol:.3f})")
+        if not residuals[s] <= tol:
             problems.append(
-                f"servo {s}: {residuals[s]:.3f} mm RMS off a soft-started cosine (≤ {shape_tol:.3f}): "
+                f"servo {s}: {residuals[s]:.3f} mm RMS off a soft-started cosine (≤ {tol:.3f}): "
                 "the commanded wave is not x = a cos θ + o"
             )
     return Outcome(
         not problems,
         round(worst, 3) if math.isfinite(worst) else None,
-        f"≤ {PHASE_LIMIT_DEG}° over the first cycle; amplitude A ± {amp_tol:.3f} mm, "
-        f"≤ {shape_tol:.3f} mm RMS off the cosine",
+        f"≤ {PHASE_LIMIT_DEG}° over the first cycle; amplitude A ± {tol:.3f} mm, "
+        f"≤ {tol:.3f} mm RMS off the cosine",
         unit="°",
         detail="fitted phases "
         + ", ".join(f"{x:.2f}°" for x in phases)
@@ -448,12 +448,12 @@ def check_phase(c: Context) -> Outcome:
     )
 
 
-def wave_tolerances_mm(amplitude_mm: float) -> tuple[float, float]:
-    """How far a first cycle's fitted amplitude may be from the staged A, and how far (RMS) the
-    commanded positions may be from the fitted soft-started cosine: 1 % of A, and never below
+def wave_tolerance_mm(amplitude_mm: float) -> float:
+    """How far a first cycle's fitted amplitude may be from the staged A, and likewise how far (RMS)
+    the commanded positions may be from the fitted soft-started cosine: 1 % of A, and never below
     two raw steps of the commanded position (0.01 mm each) for the wire's rounding. A triangle of
     the same amplitude fits a cosine of 0.81·A, 6.9 % of A RMS off it."""
-    return max(0.01 * amplitude_mm, 2 * RAW_MM), max(0.01 * amplitude_mm, 2 * RAW_MM)
+    return max(0.01 * amplitude_mm, 2 * RAW_MM)
 
 
 def check_retarget(c: Context) -> Outcome:

@@ -371,10 +371,9 @@ def check_time_sync(c: Context) -> Outcome:
         deadline = time.monotonic() + 0.1
         while len(p.sync_spans) == before and time.monotonic() < deadline:
             time.sleep(0.0005)
-        time.sleep(0.01)
+        time.sleep(0.005)
     time.sleep(0.05)
-    spans = p.sync_spans[n0:]
-    rtts = np.array([t1 - t0 for t0, t1 in spans])
+    rtts = np.array([t1 - t0 for t0, t1 in p.sync_spans[n0:]])
     dev = [rx.device_s for rx in p.since(mark) if isinstance(rx.msg, fp.TimeSyncResponse)]
     problems = Problems()
     # The device clock's rate against the host's, bounded by the newest exchanges (these and those
