@@ -213,9 +213,13 @@ class Message:
     def __post_init__(self) -> None:
         # A plain number inside the field's physical range always rounds into its raw range: that
         # is the common case, taken without the full check (a device builds thousands a second).
-        for name, is_int, lo, hi, spec in self._CHECK:
+        # So is a member of the field's own enumeration (for flags: setting only the bits it defines).
+        for name, is_int, lo, hi, spec, kind, undefined in self._CHECK:
             value = getattr(self, name)
-            if (
+            if type(value) is kind:
+                if not value & undefined:
+                    continue
+            elif (
                 type(value) is not bool
                 and (isinstance(value, int) or (not is_int and isinstance(value, float)))
                 and lo <= value <= hi
@@ -288,8 +292,23 @@ class Message:
 
     # Filled in by @message: flat tables that make the codec a single loop.
     _ENCODE: ClassVar[tuple[tuple[str, int, int, int, bool], ...]]
-    _CHECK: ClassVar[tuple[tuple[str, bool, float, float, FieldSpec], ...]]
+    _CHECK: ClassVar[tuple[tuple[str, bool, float, float, FieldSpec, Any, int], ...]]  # Any: an enum or None
     _DECODE: ClassVar[tuple[tuple[str, int, int, int, int, int, int, Any], ...]]
+
+
+def _fast_enum(spec: FieldSpec) -> tuple[type | None, int]:
+    """The enumeration whose members `Message.__post_init__` accepts at once, and the bits a member
+    must not set: none for an IntEnum (its members are its values), those a flag type leaves
+    undefined (a pseudo-member such as `ServoFlags(0x40)` is not a valid value); no type for a
+    plain field."""
+    if spec.enum is None:
+        return (None, 0)
+    widest = _flag_mask(spec.enum) if issubclass(spec.enum, enum.IntFlag) else max(spec.enum)
+    if not (spec.raw_range[0] <= min(int(m) for m in spec.enum) and widest <= spec.raw_range[1]):
+        raise TypeError(f"{spec.name}: {spec.enum.__name__} has values outside {spec.wire.name}")
+    if issubclass(spec.enum, enum.IntFlag):
+        return (spec.enum, ~_flag_mask(spec.enum))
+    return (spec.enum, 0)
 
 
 def _fast_range(spec: FieldSpec) -> tuple[float, float]:
@@ -341,9 +360,7 @@ def message(msg_id: int, direction: Direction, *, acked: bool = False) -> Callab
         cls.FIELDS = tuple(specs)
         cls.SIZE = shift // 8
         cls._ENCODE = tuple((s.name, s.shift, s.mask, s.per_unit, s.is_integer) for s in specs)
-        cls._CHECK = tuple(  # (an enumeration's field: always the full check, of its members too)
-            (s.name, s.is_integer, *_fast_range(s), s) for s in specs
-        )
+        cls._CHECK = tuple((s.name, s.is_integer, *_fast_range(s), s, *_fast_enum(s)) for s in specs)
         cls._DECODE = tuple(
             (
                 s.name,

@@ -4,7 +4,13 @@
 family's emulator): its clock is its plant's (device time = tick × dt), advanced in short blocks of
 plant steps and paced so that device time runs `speed` times faster than wall time (as fast as it
 can when `speed` is inf). Between blocks it serves its wire; a device fills in `service()` (read and
-answer the wire for at most a given wall time) and `block()` (advance one block of its plant).
+answer the wire for at most a given wall time) and `block(n)` (advance its plant by n steps).
+
+A device the host holds off the CPU falls behind wall time. It then catches up as a real one keeps
+its clock: the next block covers the ticks it is late too (up to `CATCH_UP_BLOCKS` blocks at once,
+and far cheaper per tick than short blocks), so device time keeps pace with wall time wherever the
+device gets the CPU its ticks need rather than its blocks' overhead; its answers are then up to
+that block late, as a firmware's are after an overrun. The halt event says how often and how far.
 Every notable event goes to an optional JSON-lines log, so tests can check from the device side.
 
 `realtime_priority()` raises the calling thread to a real-time priority where the host allows it.
@@ -28,6 +34,8 @@ __all__ = ["PacedDevice", "PlantFactory", "realtime_priority"]
 
 PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
 BLOCK_WALL_S = 0.002  # a block of plant steps covers about this much wall time (at most 50× speed)
+CATCH_UP_BLOCKS = 10  # a device behind wall time runs at most this many blocks' ticks at once
+EARLY_S = 100e-6  # a wait that ends this close to a block's time ends it (the kernel's timer slack)
 
 
 def realtime_priority() -> bool:
@@ -57,6 +65,8 @@ class PacedDevice(ABC):
         self.dt = self.plant.dt_s
         self.block_ticks = max(2, round(BLOCK_WALL_S * min(speed, 50.0) / self.dt))
         self.tick = 0  # device time = tick × dt
+        self.catch_ups = 0  # blocks run longer to catch up with wall time
+        self.behind_max_s = 0.0  # the furthest behind wall time it fell (wall seconds)
         self._events = events
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -78,8 +88,9 @@ class PacedDevice(ABC):
         """Read the wire for at most `timeout_s` (wall), act on what arrived, send what is due."""
 
     @abstractmethod
-    def block(self) -> bool:
-        """Advance the plant by one block of `block_ticks` steps; True if the device died instead."""
+    def block(self, n: int) -> bool:
+        """Advance the plant by `n` steps (`block_ticks`, more when catching up); True if the device
+        died instead."""
 
     def on_boot(self) -> dict[str, Any]:
         """Called on the device's thread as its loop starts; the result joins the boot event."""
@@ -104,17 +115,27 @@ class PacedDevice(ABC):
         wall0 = time.monotonic()
         dev0 = self.now_s
         self.log("boot", **self.on_boot())
+        paced = math.isfinite(self.speed)
         try:
             while not stop.is_set() and not self._stop.is_set():
                 if on_main:
                     check_stop()  # `crawler emulate`: a signal that arrived inside the plant's C code
-                due = wall0 + (self.now_s - dev0) / self.speed if math.isfinite(self.speed) else 0.0
-                while True:
+                due = wall0 + (self.now_s - dev0) / self.speed if paced else 0.0
+                while True:  # the wire is served at least once a block, however late the block is
                     wait = due - time.monotonic()
                     self.service(max(0.0, min(wait, self.poll_s)))
-                    if wait <= 0:
+                    if time.monotonic() >= due - EARLY_S:
                         break
-                if self.block():
+                n = self.block_ticks
+                if paced:
+                    behind_s = time.monotonic() - due
+                    late = int(behind_s * self.speed / self.dt)
+                    if late > 0:
+                        self.behind_max_s = max(self.behind_max_s, behind_s)
+                        if late >= self.block_ticks:
+                            self.catch_ups += 1
+                            n = min(n * CATCH_UP_BLOCKS, n + late)
+                if self.block(n):
                     return
         finally:
-            self.log("halt")
+            self.log("halt", catch_ups=self.catch_ups, behind_max_s=round(self.behind_max_s, 6))

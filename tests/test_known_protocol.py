@@ -167,6 +167,18 @@ def test_local_range_errors_name_field_value_range_and_unit() -> None:
     with pytest.raises(fp.LocalProtocolError, match=r"^Status.faults = 1024 is not a FaultFlags$"):
         fp.Status(state=1, faults=1 << 10, bus_voltage_v=0, schema_hash=0, heartbeat_seq=0, seq=0)  # type: ignore[arg-type]
     fp.Status(state=1, faults=(1 << 10) - 1, bus_voltage_v=0, schema_hash=0, heartbeat_seq=0, seq=0)  # type: ignore[arg-type]
+    # a value of the field's own flag type is taken at once only if it sets no bit the type leaves
+    # undefined (IntFlag keeps such bits: FaultFlags(1 << 10) is a value of the type)
+    with pytest.raises(
+        fp.LocalProtocolError, match=r"^Status.faults = <FaultFlags: 1024> is not a FaultFlags$"
+    ):
+        fp.Status(
+            state=1, faults=fp.FaultFlags(1 << 10), bus_voltage_v=0, schema_hash=0, heartbeat_seq=0, seq=0
+        )
+    with pytest.raises(
+        fp.LocalProtocolError, match=r"^Telemetry.flags = <ServoFlags: 64> is out of range 0..63$"
+    ):
+        fp.Telemetry(seq=0, servo=0, flags=fp.ServoFlags(64), position_mm=0, command_mm=0, current_a=0)
 
 
 # --------------------------------------------------------------------------- payloads by hand

@@ -15,9 +15,11 @@ import io
 import json
 import math
 import os
+import signal
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -32,6 +34,7 @@ from hal.firmware.virtual_firmware import (
     _clip_i16,
     _unwrap_near,
 )
+from tests.emulator import emulator
 from tests.plant_records import Block, State
 
 S = fp.DeviceState
@@ -1385,3 +1388,30 @@ def test_telemetry_of_servo_1_alone_and_a_sample_clock_after_the_clock_wraps(dev
     (clock,) = dev.sent(fp.SampleClock)
     assert clock.device_time_us == (wrap_ticks + 6) * 1000 % (1 << 32)
     assert [t.servo for t in dev.sent(fp.Telemetry)] == [1, 1, 1, 1]
+
+
+def test_a_starved_firmware_keeps_its_clock_with_longer_blocks(tmp_path: Path) -> None:
+    """`crawler emulate` in another process, allowed to run 4 ms in every 80 (SIGSTOP/SIGCONT from
+    here) for 3 s: stepping 2 ms blocks back to back it fell 1.7 s behind wall time in those 3 s
+    (measured before the catch-up); catching up in blocks of up to 20 ticks it stays within a few
+    blocks of wall time (0.1 s at worst here), and says so when it halts (the halt event: how
+    often it caught up, how far behind it fell)."""
+    with emulator(tmp_path, "--serial") as emu:
+        emu.wait_for("boot")
+        try:
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end:
+                os.kill(emu.proc.pid, signal.SIGSTOP)
+                time.sleep(0.076)
+                os.kill(emu.proc.pid, signal.SIGCONT)
+                time.sleep(0.004)
+        finally:
+            os.kill(emu.proc.pid, signal.SIGCONT)
+        os.kill(emu.proc.pid, signal.SIGTERM)
+        halt = emu.wait_for("halt", timeout_s=10.0)
+    boot = emu.first("boot")
+    assert boot is not None
+    lag_s = (halt["wall"] - boot["wall"]) - (halt["t"] - boot["t"])
+    assert halt["catch_ups"] > 20, halt
+    assert halt["behind_max_s"] < 0.5, halt
+    assert lag_s < 0.5, (lag_s, halt)

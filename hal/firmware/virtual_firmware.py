@@ -155,10 +155,10 @@ class VirtualFirmware(PacedDevice):
         self.port.flush_delayed()
 
     # ------------------------------------------------------------------ running (hal.pacing)
-    def block(self) -> bool:
+    def block(self, n: int) -> bool:
         if self._inject_faults():
             return True
-        self._advance(self.block_ticks)
+        self._advance(n)
         self._flush()
         return False
 
@@ -270,12 +270,11 @@ class VirtualFirmware(PacedDevice):
     def _step(self, n: int) -> None:
         if self.state in (S.RUNNING, S.STOPPING):
             command = self.osc.run(n, self.dt)
-        elif self.state == S.DIRECT:
-            command = np.broadcast_to(self.direct, (n, N_SERVOS))
-        else:
-            command = np.broadcast_to(self.hold, (n, N_SERVOS))
+        else:  # one position held for the block (a new array: the limits write into it)
+            command = np.empty((n, N_SERVOS))
+            command[:] = self.direct if self.state == S.DIRECT else self.hold
         command, limited = self._limit(command)
-        blk = self.plant.step_block(np.ascontiguousarray(command))
+        blk = self.plant.step_block(command)
         start_tick = self.tick
         self.tick += n
         self._telemetry(start_tick, blk, command, limited)
@@ -286,10 +285,15 @@ class VirtualFirmware(PacedDevice):
         tick's command, tick by tick; and where either clipped it (Telemetry's LIMITED)."""
         travel = np.array(self.cfg.travel_mm) * 1e-3
         limited = np.abs(command) > travel
-        command = np.clip(command, -travel, travel)
+        command = np.minimum(np.maximum(command, -travel), travel)  # np.clip's result, without its cost
         step = np.array(self.cfg.speed_mm_s) * 1e-3 * self.dt
-        moves = np.diff(command, axis=0, prepend=self.command[None, :])
-        if np.any(np.abs(moves) > step * (1 + 1e-9)):  # a step, not a waveform inside its limits
+        bound = step * (1 + 1e-9)
+        if (
+            (np.abs(command[0] - self.command) > bound).any()
+            or (  # a step, not a waveform inside its limits
+                len(command) > 1 and (np.abs(command[1:] - command[:-1]) > bound).any()
+            )
+        ):
             prev = self.command
             for k in range(len(command)):
                 want = command[k].copy()
@@ -303,6 +307,14 @@ class VirtualFirmware(PacedDevice):
             return
         every = round(1.0 / (self.cfg.telemetry_hz * self.dt))
         end_tick = start_tick + len(blk.time_s)
+        if self.next_sample_tick > end_tick:
+            return
+        servos = [s for s in range(N_SERVOS) if self.cfg.telemetry_mask & (1 << s)]
+        flags = self._state_flags()
+        # the block's values as Python floats once (a numpy scalar per field costs more than the sample)
+        position_mm = (blk.position_m * 1e3).tolist()
+        command_mm = (command * 1e3).tolist()
+        current_a = np.asarray(blk.current_a, dtype=float).tolist()
         while self.next_sample_tick <= end_tick:
             row = self.next_sample_tick - start_tick - 1  # state after tick next_sample_tick
             if row >= 0:
@@ -316,14 +328,13 @@ class VirtualFirmware(PacedDevice):
                     )
                     period_s = min(SAMPLE_CLOCK_PERIOD_S, SAMPLE_CLOCK_EVERY / self.cfg.telemetry_hz)
                     self.next_sample_clock_tick = self.next_sample_tick + round(period_s / self.dt)
-                for s in range(N_SERVOS):
-                    if not self.cfg.telemetry_mask & (1 << s):
-                        continue
-                    self._send(self._sample(s, blk, row, command, limited))
+                for s in servos:
+                    self._send(self._sample(s, row, flags, position_mm, command_mm, current_a, limited))
                 self.sample_k += 1
             self.next_sample_tick += every
 
-    def _sample(self, s: int, blk: Any, row: int, command: np.ndarray, limited: np.ndarray) -> fp.Telemetry:
+    def _state_flags(self) -> fp.ServoFlags:
+        """The flags every servo's sample carries in the present state."""
         flags = fp.ServoFlags(0)
         if self.state != S.ESTOP:
             flags |= fp.ServoFlags.ENABLED
@@ -331,19 +342,32 @@ class VirtualFirmware(PacedDevice):
             flags |= fp.ServoFlags.OSCILLATING
         if self.state == S.DIRECT:
             flags |= fp.ServoFlags.DIRECT
-        if limited[row, s]:
-            flags |= fp.ServoFlags.LIMITED
-        current = float(blk.current_a[row, s])
-        if abs(current) > self.cfg.current_a[s]:
-            flags |= fp.ServoFlags.OVERCURRENT
         if self.state == S.FAULT:
             flags |= fp.ServoFlags.FAULT
+        return flags
+
+    def _sample(
+        self,
+        s: int,
+        row: int,
+        flags: fp.ServoFlags,
+        position_mm: list[list[float]],
+        command_mm: list[list[float]],
+        current_a: list[list[float]],
+        limited: np.ndarray,
+    ) -> fp.Telemetry:
+        """Servo `s`'s sample from row `row` of its block (positions and currents as plain floats)."""
+        current = current_a[row][s]
+        if limited[row, s]:
+            flags |= fp.ServoFlags.LIMITED
+        if abs(current) > self.cfg.current_a[s]:
+            flags |= fp.ServoFlags.OVERCURRENT
         return fp.Telemetry(
             seq=self.sample_k % 256,
             servo=s,
             flags=flags,
-            position_mm=_clip_i16(blk.position_m[row, s] * 1e3, 0.01),
-            command_mm=_clip_i16(command[row, s] * 1e3, 0.01),
+            position_mm=_clip_i16(position_mm[row][s], 0.01),
+            command_mm=_clip_i16(command_mm[row][s], 0.01),
             current_a=_clip_i16(current, 0.001),
         )
 

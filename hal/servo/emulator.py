@@ -101,9 +101,9 @@ class ServoEmulator(PacedDevice):
         self.realtime = realtime_priority()  # a servo keeps its own time whatever else runs
         return {"speed": self.speed, "realtime": self.realtime}
 
-    def block(self) -> bool:
+    def block(self, n: int) -> bool:
         self._plant_requests()
-        self._step(self.block_ticks)
+        self._step(n)
         return False
 
     def _plant_requests(self) -> None:
