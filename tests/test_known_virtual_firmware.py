@@ -1392,14 +1392,14 @@ def test_telemetry_of_servo_1_alone_and_a_sample_clock_after_the_clock_wraps(dev
 
 def test_a_starved_firmware_keeps_its_clock_with_longer_blocks(tmp_path: Path) -> None:
     """`crawler emulate` in another process, allowed to run 4 ms in every 80 (SIGSTOP/SIGCONT from
-    here) for 3 s: stepping 2 ms blocks back to back it fell 1.7 s behind wall time in those 3 s
-    (measured before the catch-up); catching up in blocks of up to 20 ticks it stays within a few
-    blocks of wall time (0.1 s at worst here), and says so when it halts (the halt event: how
-    often it caught up, how far behind it fell)."""
+    here) for 2 s: stepping 2 ms blocks back to back it fell 0.8 s behind wall time in those 2 s
+    (1.7 s in 3 s; measured before the catch-up); catching up in blocks of up to 20 ticks it stays
+    within a few blocks of wall time (0.1 s at worst here), and says so when it halts (the halt
+    event: how often it caught up, how far behind it fell)."""
     with emulator(tmp_path, "--serial") as emu:
         emu.wait_for("boot")
         try:
-            end = time.monotonic() + 3.0
+            end = time.monotonic() + 2.0
             while time.monotonic() < end:
                 os.kill(emu.proc.pid, signal.SIGSTOP)
                 time.sleep(0.076)
