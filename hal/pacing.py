@@ -7,8 +7,9 @@ can when `speed` is inf). Between blocks it serves its wire; a device fills in `
 answer the wire for at most a given wall time) and `block(n)` (advance its plant by n steps).
 
 A device the host holds off the CPU falls behind wall time. It then catches up as a real one keeps
-its clock: the next block covers the ticks it is late too (up to `CATCH_UP_BLOCKS` blocks at once,
-and far cheaper per tick than short blocks), so device time keeps pace with wall time wherever the
+its clock: the next block covers the ticks it is late too (up to `CATCH_UP_BLOCKS` blocks and
+`CATCH_UP_MAX_S` of device time at once, so not in scaled time, where blocks are already that long;
+far cheaper per tick than short blocks), so device time keeps pace with wall time wherever the
 device gets the CPU its ticks need rather than its blocks' overhead; its answers are then up to
 that block late, as a firmware's are after an overrun. The halt event says how often and how far.
 Every notable event goes to an optional JSON-lines log, so tests can check from the device side.
@@ -34,7 +35,8 @@ __all__ = ["PacedDevice", "PlantFactory", "realtime_priority"]
 
 PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
 BLOCK_WALL_S = 0.002  # a block of plant steps covers about this much wall time (at most 50× speed)
-CATCH_UP_BLOCKS = 10  # a device behind wall time runs at most this many blocks' ticks at once
+CATCH_UP_BLOCKS = 10  # a device behind wall time runs at most this many blocks' ticks at once,
+CATCH_UP_MAX_S = 0.02  # and at most this much device time (a host's Start 20 ms ahead stays ahead)
 EARLY_S = 100e-6  # a wait that ends this close to a block's time ends it (the kernel's timer slack)
 
 
@@ -64,6 +66,10 @@ class PacedDevice(ABC):
         self.plant.reset(0)
         self.dt = self.plant.dt_s
         self.block_ticks = max(2, round(BLOCK_WALL_S * min(speed, 50.0) / self.dt))
+        # the longest block a late device runs (in scaled time, blocks are already that long)
+        self.catch_up_ticks = max(
+            self.block_ticks, min(self.block_ticks * CATCH_UP_BLOCKS, round(CATCH_UP_MAX_S / self.dt))
+        )
         self.tick = 0  # device time = tick × dt
         self.catch_ups = 0  # blocks run longer to catch up with wall time
         self.behind_max_s = 0.0  # the furthest behind wall time it fell (wall seconds)
@@ -132,9 +138,9 @@ class PacedDevice(ABC):
                     late = int(behind_s * self.speed / self.dt)
                     if late > 0:
                         self.behind_max_s = max(self.behind_max_s, behind_s)
-                        if late >= self.block_ticks:
+                        if late >= self.block_ticks and self.catch_up_ticks > n:
                             self.catch_ups += 1
-                            n = min(n * CATCH_UP_BLOCKS, n + late)
+                            n = min(self.catch_up_ticks, n + late)
                 if self.block(n):
                     return
         finally:
