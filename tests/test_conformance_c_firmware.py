@@ -106,6 +106,7 @@ def _graded_with_a_pause(uri: str, pid: int | None, pause_s: float) -> tuple[int
     (the suite's own when `pid` is None) stopped by the OS for `pause_s` half a second into the soak
     (from the line it prints as the soak begins), as a host starved by other work stops it.
     Returns the exit code and the text it printed."""
+    began = time.monotonic()
     proc = subprocess.Popen(
         [sys.executable, "-m", "crawler", "conformance", "--device", uri, "--only", STREAMS,
          "--soak", f"{pause_s + 2:g}", "--host-allowance", "40"],
@@ -123,10 +124,16 @@ def _graded_with_a_pause(uri: str, pid: int | None, pause_s: float) -> tuple[int
     stopped_at = time.monotonic()
     time.sleep(pause_s)
     os.kill(target, signal.SIGCONT)
+    resumed_at = time.monotonic()
     out, err = proc.communicate(timeout=120)
     if stopped_at - read_at > 1.5:  # this test itself was held off the CPU: the stop may miss the soak
         pytest.skip(f"the test process was {stopped_at - read_at - 0.5:.1f} s late to stop its target")
-    return proc.returncode, first + soak + out + err
+    when = (
+        f"\n(this test: soak line read {read_at - began:.2f} s after the start, the target stopped "
+        f"{stopped_at - began:.2f}–{resumed_at - began:.2f} s, the suite ended "
+        f"{time.monotonic() - began:.2f} s)"
+    )
+    return proc.returncode, first + soak + out + err + when
 
 
 @pytest.mark.anywhere  # the stall is forced, seconds long: no load beside it decides the verdict
