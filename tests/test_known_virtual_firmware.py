@@ -622,6 +622,47 @@ def test_commands_are_clipped_to_the_speed_limit_and_the_travel_flagged_limited(
     assert all(t.flags & fp.ServoFlags.LIMITED for t in beyond)
 
 
+@pytest.mark.parametrize("block", [2, 20])
+def test_the_clips_hold_in_the_blocks_the_firmware_runs(dev: Device, block: int) -> None:
+    """The same limits in blocks of 2 ticks (real time) and of 20 (a late device catching up,
+    hal.pacing): a Setpoint from +2 mm to −2 mm ramps down through zero at 0.05 mm a tick, LIMITED
+    until it arrives; one to 5 mm climbs at 0.05 mm a tick to the 3 mm travel and stays there,
+    LIMITED throughout (the travel clip, then both at once). Then running a 5 mm, 1 Hz wave (peak
+    31.4 mm/s) with the speed limit lowered to 10 mm/s: no two ticks' commands are more than
+    0.01 mm apart (0.02 in telemetry's 0.01 mm steps), inside a block or across one."""
+    dev.ack(fp.ConfigureLimits, servo=0, travel_mm=3.0, current_a=1.0, speed_mm_s=50.0)
+    dev.ack(fp.ConfigureTelemetry, rate_hz=1000, servo_mask=0b01, status_rate_hz=10)
+    dev.run(4, block)
+    dev.send(fp.Setpoint(servo=0, seq=0, position_mm=2.0))
+    dev.run(60, block)
+    dev.send(fp.Heartbeat(seq=1))
+    dev.send(fp.Setpoint(servo=0, seq=1, position_mm=-2.0))
+    down = [t for t in dev.run(100, block) if isinstance(t, fp.Telemetry)]
+    assert [t.command_mm for t in down[:80]] == pytest.approx([2.0 - 0.05 * (k + 1) for k in range(80)])
+    assert [t.command_mm for t in down[80:]] == pytest.approx([-2.0] * 20)
+    assert all(t.flags & fp.ServoFlags.LIMITED for t in down[:79])
+    assert not any(t.flags & fp.ServoFlags.LIMITED for t in down[80:])
+    dev.send(fp.Heartbeat(seq=2))
+    dev.send(fp.Setpoint(servo=0, seq=2, position_mm=5.0))
+    up = [t for t in dev.run(140, block) if isinstance(t, fp.Telemetry)]
+    assert [t.command_mm for t in up[:100]] == pytest.approx([-2.0 + 0.05 * (k + 1) for k in range(100)])
+    assert [t.command_mm for t in up[100:]] == pytest.approx([3.0] * 40)
+    assert all(t.flags & fp.ServoFlags.LIMITED for t in up)
+    dev.send(fp.Stop(servo_mask=fp.ALL_SERVOS))
+    dev.run(block, block)
+    dev.ack(fp.ConfigureLimits, servo=0, travel_mm=15.0, current_a=10.0, speed_mm_s=1000.0)
+    dev.stage(alpha_per_s=50.0)
+    dev.ack(fp.Start, servo_mask=fp.ALL_SERVOS, start_time_us=0)
+    dev.run(200, block)  # the amplitude at 5 mm (α = 50/s)
+    dev.ack(fp.ConfigureLimits, servo=0, travel_mm=15.0, current_a=10.0, speed_mm_s=10.0)
+    wave: list[float] = []
+    for _ in range(10):
+        dev.send(fp.Heartbeat(seq=3))
+        wave += [t.command_mm for t in dev.run(100, block) if isinstance(t, fp.Telemetry)]
+    assert dev.fw.state is S.RUNNING and len(wave) == 1000
+    assert float(np.abs(np.diff(wave)).max()) <= 0.02 + 1e-9
+
+
 def test_clear_fault_from_fault_and_while_running(dev: Device) -> None:
     dev.start_running()
     dev.ack(fp.ClearFault)  # while RUNNING: accepted, clears RESET, changes nothing else
