@@ -179,6 +179,13 @@ def test_local_range_errors_name_field_value_range_and_unit() -> None:
         fp.LocalProtocolError, match=r"^Telemetry.flags = <ServoFlags: 64> is out of range 0..63$"
     ):
         fp.Telemetry(seq=0, servo=0, flags=fp.ServoFlags(64), position_mm=0, command_mm=0, current_a=0)
+    # and a valid member ends nothing: the fields after it are checked all the same
+    with pytest.raises(
+        fp.LocalProtocolError, match=r"^Telemetry.position_mm = 400.0 is out of range -327.68..327.67 mm$"
+    ):
+        fp.Telemetry(
+            seq=0, servo=0, flags=fp.ServoFlags.ENABLED, position_mm=400.0, command_mm=0, current_a=0
+        )
 
 
 # --------------------------------------------------------------------------- payloads by hand
