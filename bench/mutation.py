@@ -75,6 +75,10 @@ MODULES: dict[str, Module] = {
     # Not tests/test_hal_session.py: two of its tests time the device clock and fail on a loaded
     # machine, and then mutmut cannot run at all; test_known_limits drives the same virtual firmware
     # on a pty without timing assertions.
+    # compare: its known answers are worked out from a sim campaign's rows, edited in the store
+    # (tests/test_compare_sim.py; tests/test_compare.py puts the virtual firmware beside it, in
+    # another process, and would kill nothing here).
+    "compare": Module(("trials/compare.py",), ("tests/test_compare_sim.py",)),
     "limits": Module(
         ("hal/robot.py", "hal/sim_robot.py", "hal/firmware/robot.py", "crawler/wiring.py"),
         ("tests/test_known_limits.py",),
