@@ -25,7 +25,7 @@ import firmware_protocol as fp
 from crawler.wiring import stiffness_plant_factory
 from hal.firmware.device_ports import PtyPort
 from hal.firmware.virtual_firmware import VirtualFirmware
-from hal.pacing import BLOCK_WALL_S, CATCH_UP_BLOCKS
+from hal.pacing import block_ticks, catch_up_ticks
 from sim.params import SimParams
 
 
@@ -104,8 +104,8 @@ def main() -> None:
         help="plant steps per block (repeatable; default: as at speed 1, and the most a catch-up runs)",
     )
     args = ap.parse_args()
-    at_speed_1 = max(2, round(BLOCK_WALL_S / SimParams().dt_s))
-    for ticks in args.block_ticks or [at_speed_1, at_speed_1 * CATCH_UP_BLOCKS]:
+    dt_s = SimParams().dt_s
+    for ticks in args.block_ticks or [block_ticks(1.0, dt_s), catch_up_ticks(1.0, dt_s)]:
         plant, idle, running = np.median([_round(args.seconds, ticks) for _ in range(args.rounds)], axis=0)
         print(f"virtual firmware, blocks of {ticks} ticks, median of {args.rounds} × {args.seconds:g} s")
         print(f"  bare plant.step_block (baseline)        {plant:.3f} CPU-s per device-s")

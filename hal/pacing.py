@@ -7,9 +7,9 @@ can when `speed` is inf). Between blocks it serves its wire; a device fills in `
 answer the wire for at most a given wall time) and `block(n)` (advance its plant by n steps).
 
 A device the host holds off the CPU falls behind wall time. It then catches up as a real one keeps
-its clock: the next block covers the ticks it is late too (up to `CATCH_UP_BLOCKS` blocks and
-`CATCH_UP_MAX_S` of device time at once, so not in scaled time, where blocks are already that long;
-far cheaper per tick than short blocks), so device time keeps pace with wall time wherever the
+its clock: the next block covers the ticks it is late too (up to `CATCH_UP_MAX_S` of device time
+at once: `catch_up_ticks`, so not in scaled time, where blocks are already that long; far cheaper
+per tick than short blocks), so device time keeps pace with wall time wherever the
 device gets the CPU its ticks need rather than its blocks' overhead; its answers are then up to
 that block late, as a firmware's are after an overrun. The halt event says how often and how far.
 Every notable event goes to an optional JSON-lines log, so tests can check from the device side.
@@ -31,13 +31,24 @@ from typing import IO, Any
 from hal.plant import Plant
 from hal.signals import check_stop
 
-__all__ = ["PacedDevice", "PlantFactory", "realtime_priority"]
+__all__ = ["PacedDevice", "PlantFactory", "block_ticks", "catch_up_ticks", "realtime_priority"]
 
 PlantFactory = Callable[[float | None], Plant]  # stiffness in N/mm, None for a rigid spine
 BLOCK_WALL_S = 0.002  # a block of plant steps covers about this much wall time (at most 50× speed)
-CATCH_UP_BLOCKS = 10  # a device behind wall time runs at most this many blocks' ticks at once,
-CATCH_UP_MAX_S = 0.02  # and at most this much device time (a host's Start 20 ms ahead stays ahead)
+CATCH_UP_MAX_S = 0.02  # a late device's block covers at most this much device time (a host's Start
+# 20 ms ahead stays ahead)
 EARLY_S = 100e-6  # a wait that ends this close to a block's time ends it (the kernel's timer slack)
+
+
+def block_ticks(speed: float, dt_s: float) -> int:
+    """Plant steps in a block at `speed`: about BLOCK_WALL_S of wall time, at least two."""
+    return max(2, round(BLOCK_WALL_S * min(speed, 50.0) / dt_s))
+
+
+def catch_up_ticks(speed: float, dt_s: float) -> int:
+    """The most plant steps a device behind wall time runs in one block: CATCH_UP_MAX_S of device
+    time, or an ordinary block where that is longer (scaled time: no catch-up beyond it)."""
+    return max(block_ticks(speed, dt_s), round(CATCH_UP_MAX_S / dt_s))
 
 
 def realtime_priority() -> bool:
@@ -65,11 +76,8 @@ class PacedDevice(ABC):
         self.plant = make_plant(None)
         self.plant.reset(0)
         self.dt = self.plant.dt_s
-        self.block_ticks = max(2, round(BLOCK_WALL_S * min(speed, 50.0) / self.dt))
-        # the longest block a late device runs (in scaled time, blocks are already that long)
-        self.catch_up_ticks = max(
-            self.block_ticks, min(self.block_ticks * CATCH_UP_BLOCKS, round(CATCH_UP_MAX_S / self.dt))
-        )
+        self.block_ticks = block_ticks(speed, self.dt)
+        self.catch_up_ticks = catch_up_ticks(speed, self.dt)  # the longest block a late device runs
         self.tick = 0  # device time = tick × dt
         self.catch_ups = 0  # blocks run longer to catch up with wall time
         self.behind_max_s = 0.0  # the furthest behind wall time it fell (wall seconds)
