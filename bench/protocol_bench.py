@@ -70,7 +70,8 @@ def main() -> None:
             spec.check(type(self).__name__, getattr(self, spec.name))
 
     # what a device pays to build each frame it sends (every field checked): the fast path for plain
-    # numbers inside their range, against the full check of every field (before 2026-12-21)
+    # numbers inside their range and for members of a field's own enumeration, against the full
+    # check of every field (before 2026-12-21)
     built = rate("construct (fields checked)", n, lambda: [fp.Telemetry(**v) for v in values])
     fast = fp.Telemetry.__post_init__
     fp.Telemetry.__post_init__ = full_check  # type: ignore[method-assign]
